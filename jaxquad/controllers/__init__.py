@@ -1,0 +1,1 @@
+"""Tracking controllers, all with the signature (gains, model, reference, measurement, state) -> (f, tau, state')."""

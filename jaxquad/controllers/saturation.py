@@ -1,0 +1,33 @@
+"""The saturated PD virtual control of the translational loop: sigma (4.13), saturated at once (4.11) or per term (4.12)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+SATURATIONS = ("joint", "separate")
+"""'joint': u = -sigma(k_rho rho_e + k_nu nu_e) (4.11)/(4.16); 'separate': u = -sigma(k_rho rho_e) - sigma(k_nu nu_e) (4.12)."""
+
+DEFAULT_KINF_FACTOR = {"joint": 0.9, "separate": 0.45}
+"""epsilon / f_min of (4.14) and (4.15)."""
+
+
+def sigma(e: Array, k0: Array, k_inf: Array) -> Array:
+    """(4.13): sigma(e) = k0 k_inf e / sqrt(k_inf^2 + k0^2 e^T e); slope k0 at 0, ||sigma|| < k_inf."""
+    return k0 * k_inf * e / jnp.sqrt(k_inf**2 + k0**2 * jnp.dot(e, e))
+
+
+def virtual_control(saturation: str, k_rho, k_nu, k0, k_inf, rho_e: Array, nu_e: Array) -> Array:
+    """u of (4.11)/(4.16) ('joint') or (4.12) ('separate'), in the reference body frame [m/s^2]."""
+    if saturation == "joint":
+        return -sigma(k_rho * rho_e + k_nu * nu_e, k0, k_inf)
+    if saturation == "separate":
+        return -sigma(k_rho * rho_e, k0, k_inf) - sigma(k_nu * nu_e, k0, k_inf)
+    raise ValueError(f"unknown saturation {saturation!r}; choose one of {SATURATIONS}")
+
+
+def k_inf(kinf_factor, f_min, m):
+    """(4.14)/(4.15): k_inf = kinf_factor f_min / m [m/s^2], so that f_r e3 + m u keeps a positive third entry."""
+    return kinf_factor * f_min / m

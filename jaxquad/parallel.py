@@ -1,0 +1,90 @@
+"""Batches split over all local devices: a 1-D mesh named 'batch', vmap inside each shard (jax.shard_map).
+
+On a CPU host, XLA runs one vmapped computation on one core; with jax_num_cpu_devices set to the core count,
+each core is a device and takes its share of the batch.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+BATCH = "batch"
+
+
+def use_all_cpu_cores(n: int | None = None) -> bool:
+    """Expose n (default: every core) CPU cores as JAX devices. Returns False if JAX's backend is already running.
+
+    Must run before the first computation; `import jaxquad` calls it unless JAXQUAD_CPU_DEVICES=1 or XLA_FLAGS
+    already sets a device count.
+    """
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        return False
+    jax.config.update("jax_num_cpu_devices", int(n or os.cpu_count() or 1))
+    return True
+
+
+def batch_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """A 1-D mesh over the given devices (default: all local devices)."""
+    return Mesh(np.asarray(devices if devices is not None else jax.local_devices()), (BATCH,))
+
+
+def _pad(x: jax.Array, n: int) -> jax.Array:
+    """Pad the leading axis to length n by repeating the last member (padded members are dropped afterwards)."""
+    extra = n - x.shape[0]
+    return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
+
+
+def batch_size(args, in_axes) -> int:
+    """The common leading-axis length of every batched leaf; ValueError if they disagree or none is batched."""
+    sizes = set()
+    for a, ax in zip(args, in_axes, strict=True):
+        if ax is not None:
+            sizes.update(leaf.shape[0] for leaf in jax.tree.leaves(a))
+    if len(sizes) != 1:
+        raise ValueError(f"batched inputs must share one leading batch size, got sizes {sorted(sizes)}")
+    return sizes.pop()
+
+
+DEFAULT_CHUNK = 128
+"""Members vmapped together on one device: larger chunks fall out of cache (benchmarks/rollout.py measures it)."""
+
+
+def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = None, chunk: int = DEFAULT_CHUNK):
+    """vmap(fn, in_axes)(*args) with the batch split over mesh's devices; results keep the batch leading axis.
+
+    in_axes holds 0 (batched along the leading axis) or None (shared) for each positional argument. The batch is
+    padded to a multiple of the device count and trimmed after; each device runs its share in vmapped chunks of
+    `chunk` members one after the other (lax.map), so that memory and cache use stay bounded. Call it under jax.jit.
+    """
+    if chunk < 1:
+        raise ValueError(f"chunk must be a positive number of batch members, got {chunk}")
+    mesh = mesh or batch_mesh()
+    n_dev = mesh.devices.size
+    B = batch_size(args, in_axes)
+    padded_B = -(-B // n_dev) * n_dev
+    args = tuple(
+        jax.tree.map(lambda leaf: _pad(leaf, padded_B), a) if ax is not None else a for a, ax in zip(args, in_axes)
+    )
+    specs = tuple(PartitionSpec(BATCH) if ax is not None else PartitionSpec() for ax in in_axes)
+    per_device = padded_B // n_dev
+
+    def on_device(*local):
+        batched = tuple(a for a, ax in zip(local, in_axes) if ax is not None)
+
+        def one(members):
+            it = iter(members)
+            return fn(*(next(it) if ax is not None else a for a, ax in zip(local, in_axes)))
+
+        return jax.lax.map(one, batched, batch_size=min(chunk, per_device))
+
+    mapped = jax.shard_map(on_device, mesh=mesh, in_specs=specs, out_specs=PartitionSpec(BATCH), check_vma=False)
+    out = mapped(*args)
+    return jax.tree.map(lambda leaf: leaf[:B], out)

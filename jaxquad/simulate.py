@@ -1,0 +1,215 @@
+"""Continuous-time closed-loop rollouts: the jit boundary. Plant and controller stay separate functions.
+
+Two solvers: "dopri5", the adaptive Dormand-Prince pair of MATLAB's ode45 (diffrax.Dopri5 with a PID step-size
+controller on rtol and atol), and "rk4", the classical fixed-step Runge-Kutta method in a lax.scan.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .controllers.base import Measurement
+from .dynamics import PlantState, plant_vector_field
+from .metrics import Metrics, Series, series_at, summarize
+from .parallel import sharded_vmap
+from .params import QuadrotorModel
+from .reference import Reference
+
+Array = jax.Array
+
+SOLVERS = ("dopri5", "rk4")
+
+
+@dataclasses.dataclass(frozen=True)
+class Simulation:
+    """Static settings of a rollout (part of the compiled program: changing one recompiles)."""
+
+    duration: float = 30.0
+    """End time [s]; the run starts at t = 0."""
+    output_dt: float = 0.01
+    """Spacing of the saved samples [s]; metrics are computed on them."""
+    solver: str = "dopri5"
+    """'dopri5' (adaptive) or 'rk4' (fixed step dt, R projected back onto SO(3) after each step)."""
+    rtol: float = 1e-8
+    """Relative tolerance of the adaptive solver."""
+    atol: float = 1e-10
+    """Absolute tolerance of the adaptive solver."""
+    dt: float = 0.005
+    """Step of the fixed-step solver [s]; must divide output_dt."""
+    max_steps: int = 1_000_000
+    """Step budget of the adaptive solver; a run that needs more is reported as diverged."""
+    divergence_bound: float = 100.0
+    """A run whose position error exceeds this [m] is reported as diverged."""
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"unknown solver {self.solver!r}; choose one of {SOLVERS}")
+        for name in ("duration", "output_dt", "rtol", "atol", "dt", "divergence_bound"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"simulation {name} must be positive, got {getattr(self, name)}")
+        if self.output_dt > self.duration:
+            raise ValueError(f"output_dt = {self.output_dt} s exceeds the duration {self.duration} s")
+        n = self.duration / self.output_dt
+        if abs(n - round(n)) > 1e-9 * n:
+            raise ValueError(f"duration {self.duration} s is not a whole number of output_dt = {self.output_dt} s")
+        if self.solver == "rk4":
+            k = self.output_dt / self.dt
+            if abs(k - round(k)) > 1e-9 * k or round(k) < 1:
+                raise ValueError(
+                    f"output_dt = {self.output_dt} s is not a whole number of rk4 steps dt = {self.dt} s; "
+                    f"choose dt = output_dt / n"
+                )
+
+    @property
+    def n_outputs(self) -> int:
+        return round(self.duration / self.output_dt) + 1
+
+    @property
+    def ts(self) -> Array:
+        return jnp.arange(self.n_outputs) * self.output_dt
+
+
+class LoopParams(eqx.Module):
+    """The numbers of one closed loop: any of them may carry a batch axis (gain sweeps, domain randomisation)."""
+
+    gains: Any
+    """The controller's gains pytree."""
+    plant: QuadrotorModel
+    """The simulated vehicle."""
+    model: QuadrotorModel
+    """The controller's nominal model of the vehicle."""
+    reference: Reference
+    """The path to track and its f_min."""
+
+
+class Rollout(eqx.Module):
+    """Result of one rollout (leading batch axis on every leaf for a batch)."""
+
+    ts: Array
+    """Sample times (T,) [s]."""
+    series: Series
+    metrics: Metrics
+    x: PlantState | None
+    """Plant states at ts (leading axis T), if kept."""
+    controller_state: Any
+    """Controller states at ts, if kept."""
+    rho_r: Array | None
+    """Reference positions at ts (T, 3) [m], if kept."""
+    num_steps: Array
+    """Solver steps taken."""
+
+
+def measure(t: Array, x: PlantState) -> Measurement:
+    """The ideal continuous-time sensor: the controller measures the plant state exactly."""
+    return Measurement(t=t, rho=x.rho, nu=x.nu, R=x.R, omega=x.omega)
+
+
+def closed_loop_field(controller, params: LoopParams):
+    """The closed-loop vector field (t, (x, c)) -> (x', c') of plant (3.24) and controller."""
+
+    def field(t, state, args=None):
+        x, c = state
+        f, tau, dc = controller(params.gains, params.model, params.reference, measure(t, x), c)
+        return plant_vector_field(params.plant, x, f, tau), dc
+
+    return field
+
+
+def project_attitude(state):
+    """One Newton-Schulz step R <- R (3 I - R^T R) / 2 towards the polar factor of the plant's R (keeps it on SO(3))."""
+    x, c = state
+    R = x.R
+    R = 0.5 * R @ (3.0 * jnp.eye(3, dtype=R.dtype) - R.T @ R)
+    return PlantState(rho=x.rho, nu=x.nu, R=R, omega=x.omega), c
+
+
+def _rk4(field, y0, ts: Array, substeps: int, dt: float, project):
+    """Classical RK4 with `substeps` steps of dt between consecutive output times, each followed by `project`."""
+    axpy = lambda a, x, y: jax.tree.map(lambda xi, yi: yi + a * xi, x, y)  # noqa: E731
+    dtype = ts.dtype
+    # Classical RK4: stage i evaluates at t + c_i dt, y + c_i dt k_{i-1}, and the step adds dt sum_i b_i k_i. Each
+    # stage uses only the one before, so a scan over the stages keeps one copy of the vector field in the program.
+    c = jnp.array([0.0, 0.5, 0.5, 1.0], dtype)
+    b = jnp.array([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
+
+    def step(y, t):
+        def stage(carry, cb):
+            k_prev, acc = carry
+            ci, bi = cb
+            k = field(t + ci * dt, axpy(ci * dt, k_prev, y))
+            return (k, axpy(bi, k, acc)), None
+
+        zeros = jax.tree.map(jnp.zeros_like, y)
+        (_, incr), _ = jax.lax.scan(stage, (zeros, zeros), (c, b))
+        return project(axpy(dt, incr, y))
+
+    def between_outputs(y, t_out):
+        y = jax.lax.fori_loop(0, substeps, lambda i, yi: step(yi, t_out + i * dt), y)
+        return y, y
+
+    _, ys = jax.lax.scan(between_outputs, y0, ts[:-1])
+    return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), y0, ys), jnp.asarray(substeps * (ts.shape[0] - 1))
+
+
+def _solve(field, y0, sim: Simulation):
+    """(states at sim.ts, solver failed, steps)."""
+    ts = sim.ts.astype(jax.tree.leaves(y0)[0].dtype)
+    if sim.solver == "rk4":
+        ys, steps = _rk4(field, y0, ts, round(sim.output_dt / sim.dt), sim.dt, project_attitude)
+        return ys, jnp.asarray(False), steps
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        diffrax.Dopri5(),
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=None,
+        y0=y0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(rtol=sim.rtol, atol=sim.atol),
+        max_steps=sim.max_steps,
+        throw=False,
+    )
+    return sol.ys, sol.result != diffrax.RESULTS.successful, sol.stats["num_steps"]
+
+
+def rollout(controller, sim: Simulation, params: LoopParams, x0: PlantState, keep_states: bool = True) -> Rollout:
+    """One closed-loop run from x0 over [0, sim.duration]; pure and traceable (jit, vmap and grad it at the edge)."""
+    y0_meas = measure(jnp.zeros((), x0.rho.dtype), x0)
+    c0 = controller.init(params.gains, params.model, params.reference, y0_meas)
+    (xs, cs), failed, steps = _solve(closed_loop_field(controller, params), (x0, c0), sim)
+    ts = sim.ts.astype(x0.rho.dtype)
+
+    def at(t, x, c):
+        err = controller.errors(params.gains, params.model, params.reference, measure(t, x), c)
+        return series_at(err, x.R), params.reference.path.position(t)
+
+    series, rho_r = jax.vmap(at)(ts, xs, cs)
+    metrics = summarize(ts, series, failed, sim.divergence_bound)
+    if not keep_states:
+        xs, cs, rho_r = None, None, None
+    return Rollout(ts=ts, series=series, metrics=metrics, x=xs, controller_state=cs, rho_r=rho_r, num_steps=steps)
+
+
+@eqx.filter_jit
+def simulate(controller, sim: Simulation, params: LoopParams, x0: PlantState) -> Rollout:
+    """One rollout, jit-compiled (the compiled program is reused for equal shapes and settings)."""
+    return rollout(controller, sim, params, x0)
+
+
+@eqx.filter_jit
+def simulate_batch(
+    controller, sim: Simulation, params: LoopParams, x0: PlantState, params_batched: bool = False,
+    keep_states: bool = False,
+) -> Rollout:  # fmt: skip
+    """A batch of rollouts: x0 carries a leading batch axis, and params too if params_batched.
+
+    The batch is split over all local devices (jaxquad.parallel) and vmapped within each.
+    """
+    fn = lambda p, x: rollout(controller, sim, p, x, keep_states=keep_states)  # noqa: E731
+    return sharded_vmap(fn, (params, x0), (0 if params_batched else None, 0))
