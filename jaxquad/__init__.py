@@ -1,5 +1,41 @@
-"""jaxquad: a differentiable JAX simulator of the Parrot Mambo under the Lefeber et al. tracking controllers."""
+"""jaxquad: a differentiable JAX simulator of the Parrot Mambo under the Lefeber et al. tracking controllers.
+
+Importing jaxquad turns on float64 and, unless JAXQUAD_CPU_DEVICES says otherwise or JAX is already running,
+exposes every CPU core as a JAX device so that batches are split over all cores (jaxquad.parallel).
+"""
+
+import os
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+from .parallel import use_all_cpu_cores  # noqa: E402
+
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    use_all_cpu_cores(int(os.environ["JAXQUAD_CPU_DEVICES"]) if "JAXQUAD_CPU_DEVICES" in os.environ else None)
+
+from . import so3  # noqa: E402
+from .controllers.base import Measurement  # noqa: E402
+from .controllers.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains, thesis_gains  # noqa: E402
+from .dynamics import PlantState, plant_vector_field  # noqa: E402
+from .params import QuadrotorModel, make_model, mambo  # noqa: E402
+from .reference import (  # noqa: E402
+    InfeasiblePathError,
+    Reference,
+    UserPath,
+    circle,
+    hover,
+    lemniscate,
+    make_reference,
+    reference_state,
+)
+from .scenario import Scenario, ScenarioError, load  # noqa: E402
+from .simulate import LoopParams, Rollout, Simulation, rollout, simulate, simulate_batch  # noqa: E402
+
+__all__ = [
+    "InfeasiblePathError", "LoopParams", "Measurement", "PlantState", "QuadrotorModel", "Reference", "Rollout",
+    "Scenario", "ScenarioError", "Simulation", "StateFeedback", "StateFeedbackGains", "UserPath", "circle", "hover",
+    "lemniscate", "load", "make_model", "make_reference", "mambo", "plant_vector_field", "reference_state", "rollout",
+    "simulate", "simulate_batch", "so3", "state_feedback_gains", "thesis_gains", "use_all_cpu_cores",
+]  # fmt: skip

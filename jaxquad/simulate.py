@@ -193,6 +193,8 @@ def rollout(controller, sim: Simulation, params: LoopParams, x0: PlantState, kee
     metrics = summarize(ts, series, failed, sim.divergence_bound)
     if not keep_states:
         xs, cs, rho_r = None, None, None
+    elif not any(leaf.size for leaf in jax.tree.leaves(cs)):
+        cs = None  # a controller without state (state feedback)
     return Rollout(ts=ts, series=series, metrics=metrics, x=xs, controller_state=cs, rho_r=rho_r, num_steps=steps)
 
 

@@ -1,0 +1,80 @@
+"""The command line: `jaxquad simulate (PRESET | FILE.toml)`, `jaxquad presets`."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import jax
+
+
+def _enable_compilation_cache() -> None:
+    """Reuse compiled programs across invocations (JAX's persistent cache; JAXQUAD_CACHE_DIR overrides the place)."""
+    cache = os.environ.get("JAXQUAD_CACHE_DIR", str(Path.home() / ".cache" / "jaxquad" / "xla"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _simulate(args) -> int:
+    from .report import run_scenario, summary_table, to_json, write_json
+    from .scenario import load
+
+    scenario = load(args.scenario, args.set)
+    run = run_scenario(scenario, keep_states=args.plot is not None)
+    doc = to_json(run)
+    print(summary_table(doc))
+    if args.json:
+        write_json(doc, args.json)
+        print(f"wrote {args.json}")
+    if args.plot:
+        from .plotting import plot_run
+
+        plot_run(run, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _presets(args) -> int:
+    from .scenario import PRESETS
+
+    w = max(map(len, PRESETS))
+    for name, (description, _) in PRESETS.items():
+        print(f"{name:<{w}}  {description}")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxquad", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("simulate", help="run a scenario (a preset name or a TOML file) and print its metrics")
+    s.add_argument("scenario", help="a preset (see `jaxquad presets`) or a scenario TOML file")
+    s.add_argument("--json", metavar="OUT.json", help="write the run as JSON")
+    s.add_argument("--plot", metavar="OUT.png", help="plot reference and actual position and the error norms")
+    s.add_argument(
+        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+        help="override a scenario key with a TOML value, e.g. --set gains.k0=1 --set controller.saturation=separate",
+    )  # fmt: skip
+    s.set_defaults(run=_simulate)
+    sub.add_parser("presets", help="list the built-in scenarios").set_defaults(run=_presets)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    _enable_compilation_cache()
+    from .scenario import ScenarioError
+
+    try:
+        return args.run(args)
+    except ScenarioError as e:
+        print(f"jaxquad: error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # InfeasiblePathError and checked inputs
+        print(f"jaxquad: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

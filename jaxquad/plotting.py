@@ -1,0 +1,50 @@
+"""Figures of a run: reference against actual position per axis, and the error norms (as the thesis' Figs. 4.2, 4.3, 6.1)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .report import ScenarioRun  # noqa: E402
+
+
+def plot_run(run: ScenarioRun, path: str, max_members: int = 32) -> None:
+    """Save a PNG: per axis rho_r against rho (first member), and ||rho_e||, (4.3), ||log R_e||, ||omega_e|| over time
+    for up to max_members members."""
+    r = run.rollout
+    ts = np.asarray(r.ts[0])
+    fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex=True)
+    if r.x is not None:
+        rho, rho_r = np.asarray(r.x.rho[0]), np.asarray(r.rho_r[0])
+        for i, label in enumerate(("x (north)", "y (east)", "z (down)")):
+            ax = axes[i, 0]
+            ax.plot(ts, rho_r[:, i], "k--", label="reference")
+            ax.plot(ts, rho[:, i], label="drone")
+            ax.set_ylabel(f"{label} [m]")
+            ax.grid(alpha=0.3)
+        axes[0, 0].legend(loc="upper right")
+    axes[3, 0].plot(ts, np.asarray(r.series.f[0]))
+    axes[3, 0].set_ylabel("thrust f [N]")
+    axes[3, 0].set_xlabel("time [s]")
+    axes[3, 0].grid(alpha=0.3)
+    n = min(max_members, run.batch_size)
+    panels = [
+        ("position_error", "||rho - rho_r|| [m]"),
+        ("error_measure", "error measure (4.3)"),
+        ("angle_R_e", "||log R_e|| [rad]"),
+        ("omega_e_norm", "||omega_e|| [rad/s]"),
+    ]
+    for ax, (key, label) in zip(axes[:, 1], panels):
+        vals = np.asarray(getattr(r.series, key))
+        for j in range(n):
+            ax.semilogy(ts, np.maximum(vals[j], 1e-16), lw=0.8, alpha=0.6 if n > 1 else 1.0)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+    axes[3, 1].set_xlabel("time [s]")
+    fig.suptitle(f"{run.scenario.name}: {run.batch_size} run(s), {run.scenario.simulation.solver}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

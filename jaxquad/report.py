@@ -1,0 +1,138 @@
+"""Run a scenario with compile and run time measured apart, and report it as a table and as JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .controllers.base import Measurement
+from .scenario import Scenario
+from .simulate import Rollout, simulate_batch
+
+
+@dataclasses.dataclass
+class ScenarioRun:
+    scenario: Scenario
+    rollout: Rollout
+    """Batched rollout (leading axis: batch member; a single run is a batch of one)."""
+    compile_s: float
+    run_s: float
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.rollout.metrics.diverged.shape[0])
+
+
+def run_scenario(scenario: Scenario, keep_states: bool = True) -> ScenarioRun:
+    """Compile, then run, the scenario's batch (a batch of one without [batch])."""
+    x0 = scenario.initial_batch()
+    args = (scenario.controller, scenario.simulation, scenario.params, x0)
+    t0 = time.perf_counter()
+    compiled = simulate_batch.lower(*args, keep_states=keep_states).compile()
+    t1 = time.perf_counter()
+    rollout = jax.block_until_ready(compiled(*args, keep_states=keep_states))
+    t2 = time.perf_counter()
+    return ScenarioRun(scenario=scenario, rollout=rollout, compile_s=t1 - t0, run_s=t2 - t1)
+
+
+def initial_errors(scenario: Scenario) -> dict[str, list]:
+    """rho_e, nu_e, R_e, omega_e at t = 0 for the nominal initial state."""
+    x = scenario.initial
+    y = Measurement(t=jnp.zeros(()), rho=x.rho, nu=x.nu, R=x.R, omega=x.omega)
+    p = scenario.params
+    c0 = scenario.controller.init(p.gains, p.model, p.reference, y)
+    e = scenario.controller.errors(p.gains, p.model, p.reference, y, c0)
+    return {k: np.asarray(getattr(e, k)).tolist() for k in ("rho_e", "nu_e", "R_e", "omega_e")}
+
+
+METRIC_KEYS = (
+    "mean_position_error", "settling_time", "final_position_error", "max_position_error", "mean_error_measure",
+    "max_rotation_defect",
+)  # fmt: skip
+
+
+def _finite_or_none(x: float):
+    return x if math.isfinite(x) else None
+
+
+def batch_metrics(rollout: Rollout) -> dict:
+    """Batch means of the metrics over the members that did not diverge, with the per-member lists beside them."""
+    m = rollout.metrics
+    ok = ~np.asarray(m.diverged)
+    out: dict = {}
+    for k in METRIC_KEYS:
+        v = np.asarray(getattr(m, k), dtype=np.float64)
+        out[k] = _finite_or_none(float(np.mean(v[ok]))) if ok.any() else None
+    out["settled"] = int(np.sum(np.asarray(m.settled) & ok))
+    out["diverged"] = int(np.sum(~ok))
+    out["per_member"] = {
+        k: [_finite_or_none(float(x)) for x in np.asarray(getattr(m, k), dtype=np.float64)] for k in METRIC_KEYS
+    }
+    out["per_member"]["settled"] = np.asarray(m.settled).tolist()
+    out["per_member"]["diverged"] = np.asarray(m.diverged).tolist()
+    return out
+
+
+def to_json(run: ScenarioRun) -> dict:
+    """The JSON document of `jaxquad simulate --json` (keys are a contract: extend, never rename)."""
+    r = run.rollout
+    ok = ~np.asarray(r.metrics.diverged)
+    members = ok if ok.any() else np.ones_like(ok)
+    series = lambda a: [_finite_or_none(float(x)) for x in np.mean(np.asarray(a)[members], axis=0)]  # noqa: E731
+    sim = run.scenario.simulation
+    B = run.batch_size
+    return {
+        "scenario": run.scenario.resolved | {"name": run.scenario.name},
+        "t": np.asarray(r.ts[0]).tolist(),
+        "position_error": series(r.series.position_error),
+        "error_measure": series(r.series.error_measure),
+        "metrics": batch_metrics(r),
+        "initial_errors": initial_errors(run.scenario),
+        "timing": {
+            "compile_s": run.compile_s,
+            "run_s": run.run_s,
+            "sim_seconds_per_wall_second": B * sim.duration / run.run_s,
+            "batch_size": B,
+            "devices": len(jax.devices()),
+            "solver": sim.solver,
+            "solver_steps_max": int(np.max(np.asarray(r.num_steps))),
+        },
+    }
+
+
+def write_json(doc: dict, path: str) -> None:
+    with open(path, "w") as fh:
+        json.dump(doc, fh, indent=1, allow_nan=False)
+        fh.write("\n")
+
+
+def summary_table(doc: dict) -> str:
+    """A plain-text table of a to_json document."""
+    m, t = doc["metrics"], doc["timing"]
+    name = doc["scenario"]["name"]
+    rows = [
+        ("scenario", name),
+        ("controller", f"{doc['scenario']['controller']['kind']} feedback, saturation {doc['scenario']['controller']['saturation']}"),
+        ("batch size", f"{t['batch_size']} ({m['diverged']} diverged, {m['settled']} settled)"),
+        ("mean position error", _fmt(m["mean_position_error"], "m")),
+        ("settling time (2 %)", _fmt(m["settling_time"], "s")),
+        ("final position error", _fmt(m["final_position_error"], "m")),
+        ("largest position error", _fmt(m["max_position_error"], "m")),
+        ("mean error measure (4.3)", _fmt(m["mean_error_measure"], "")),
+        ("largest ||R^T R - I||", _fmt(m["max_rotation_defect"], "")),
+        ("solver", f"{t['solver']}, {t['solver_steps_max']} steps"),
+        ("compile / run", f"{t['compile_s']:.2f} s / {t['run_s']:.3f} s"),
+        ("simulated s per wall s", f"{t['sim_seconds_per_wall_second']:.0f}"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def _fmt(x, unit: str) -> str:
+    return "n/a" if x is None else f"{x:.6g} {unit}".rstrip()
