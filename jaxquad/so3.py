@@ -50,7 +50,7 @@ def exp(theta: Array) -> Array:
     a = jnp.where(small, 1.0 - th2 / 6.0 + th2**2 / 120.0, jnp.sin(th) / th)
     b = jnp.where(small, 0.5 - th2 / 24.0 + th2**2 / 720.0, (1.0 - jnp.cos(th)) / th2_safe)
     K = skew(theta)
-    eye = jnp.eye(3, dtype=theta.dtype)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=theta.dtype), K.shape)
     return eye + a * K + b * (K @ K)
 
 
@@ -100,7 +100,7 @@ def distance(R1: Array, R2: Array) -> Array:
 
 def orthonormality_defect(R: Array) -> Array:
     """||R^T R - I||_F: zero on SO(3)."""
-    eye = jnp.eye(3, dtype=R.dtype)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
     return jnp.linalg.norm(jnp.swapaxes(R, -1, -2) @ R - eye, axis=(-2, -1))
 
 

@@ -1,0 +1,127 @@
+"""The autodiff derivative chains equal Appendix A's closed forms (A.1)-(A.6), (A.13)-(A.19), (4.22), (4.30)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxquad import so3
+from jaxquad.controllers.base import Measurement
+from jaxquad.controllers.state_feedback import StateFeedback, state_feedback_gains
+from jaxquad.jets import flow_derivatives, time_derivatives
+from jaxquad.params import mambo
+from jaxquad.reference import Circle, Reference, reference_state, thrust_direction_and_magnitude
+
+from . import appendix_a
+
+N = 100
+
+
+def random_cases(seed, saturation):
+    """N random states, circle paths and gains (kept feasible: f_r e3 + m u has a positive third entry)."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    while len(cases) < N:
+        path = dict(cx=rng.normal(), cy=rng.normal(), a=rng.uniform(0.2, 2.0), w=rng.uniform(0.3, 1.5),
+                    h=rng.uniform(0.5, 3.0), b=rng.uniform(0.0, 1.0), zs=rng.choice([-1.0, 1.0]))  # fmt: skip
+        gains = dict(k_rho=rng.uniform(0.3, 3.0), k_nu=rng.uniform(0.3, 3.0), k0=rng.uniform(0.5, 10.0),
+                     kinf_factor=rng.uniform(0.1, 0.9) * (0.5 if saturation == "separate" else 1.0))  # fmt: skip
+        state = dict(t=rng.uniform(0, 30), rho=rng.normal(size=3), nu=0.5 * rng.normal(size=3),
+                     R=np.asarray(so3.exp(jnp.asarray(rng.normal(size=3) * 0.5))), omega=0.5 * rng.normal(size=3))  # fmt: skip
+        cases.append((path, gains, state))
+    return cases
+
+
+def autodiff_chain(saturation, path, gains, f_min, y):
+    """The same quantities as appendix_a.chain, by jax.jvp through jaxquad's own functions."""
+    model = mambo()
+    ctrl = StateFeedback(saturation)
+    reference = Reference(path=path, f_min=f_min)
+    ref = reference_state(path, model, y.t)
+    r, r1, r2 = time_derivatives(
+        lambda t: thrust_direction_and_magnitude(model, time_derivatives(path.position, t, 2)[2])[0], y.t, 2
+    )
+    z = ctrl.error_state(ref, y)
+    flow = ctrl.error_flow(gains, model, reference, ref, ref.R_r.T @ y.R, y.omega)
+    thrust = lambda z_: ctrl.thrust_vector(gains, model, reference, z_.rho_e, z_.nu_e, z_.f_r)  # noqa: E731
+    u, u1, u2 = flow_derivatives(lambda z_: thrust(z_)[0], z, flow, 2)
+    f, f1 = flow_derivatives(lambda z_: jnp.linalg.norm(thrust(z_)[1]), z, flow, 1)
+    f_d, f_d1, f_d2 = flow_derivatives(lambda z_: thrust(z_)[1] / jnp.linalg.norm(thrust(z_)[1]), z, flow, 2)
+    rho_e, rho_e1, rho_e2 = flow_derivatives(lambda z_: z_.rho_e, z, flow, 2)
+    nu_e, nu_e1, nu_e2 = flow_derivatives(lambda z_: z_.nu_e, z, flow, 2)
+    terms = ctrl.terms(gains, model, reference, y)
+    return dict(
+        r=r, r1=r1, r2=r2, f_r=ref.f_r, f_r1=ref.f_r_dot, f_r2=ref.f_r_ddot, R_r=ref.R_r, omega_r=ref.omega_r,
+        omega_r1=ref.omega_r_dot, rho_e=rho_e, nu_e=nu_e, rho_e1=rho_e1, nu_e1=nu_e1, rho_e2=rho_e2, nu_e2=nu_e2,
+        u=u, u1=u1, u2=u2, f=f, f1=f1, f_d=f_d, f_d1=f_d1, f_d2=f_d2, R_d=terms.R_d, omega_d=terms.omega_d,
+        omega_d1=terms.omega_d_dot,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("saturation", ["joint", "separate"])
+def test_autodiff_reproduces_appendix_a(saturation):
+    model = mambo()
+    m, g = float(model.m), float(model.g)
+    cases = random_cases(0 if saturation == "joint" else 1, saturation)
+    paths, gains, ys, f_mins, hand = [], [], [], [], []
+    for p, gn, st in cases:
+        path = Circle(jnp.array([p["cx"], p["cy"]]), *(jnp.asarray(p[k]) for k in ("a", "w", "h", "b", "zs")))
+        f_min = float(path.thrust_min(model, 30.0))
+        gains.append(state_feedback_gains(k=(1.0, 1.0, 1.0), K_omega=(1.0, 1.0, 1.0), K_R=(1.0, 1.0, 1.0), **gn))
+        paths.append(path)
+        f_mins.append(f_min)
+        ys.append(Measurement(t=jnp.asarray(st["t"]), rho=jnp.asarray(st["rho"]), nu=jnp.asarray(st["nu"]),
+                              R=jnp.asarray(st["R"]), omega=jnp.asarray(st["omega"])))  # fmt: skip
+        kinf = gn["kinf_factor"] * f_min / m
+        jet = appendix_a.circle_jet(st["t"], p["cx"], p["cy"], p["a"], p["w"], p["h"], p["b"], p["zs"])
+        hand.append(appendix_a.chain(jet, m, g, st["rho"], st["nu"], st["R"], st["omega"], gn["k_rho"], gn["k_nu"],
+                                     gn["k0"], kinf, saturation))  # fmt: skip
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    auto = jax.jit(jax.vmap(lambda p, gn, fm, y: autodiff_chain(saturation, p, gn, fm, y)))(
+        stack(paths), stack(gains), jnp.asarray(f_mins), stack(ys)
+    )
+    for key in hand[0]:
+        a = np.asarray(auto[key])
+        h = np.stack([c[key] for c in hand])
+        err = np.linalg.norm((a - h).reshape(N, -1), axis=1)
+        scale = np.linalg.norm(h.reshape(N, -1), axis=1)
+        # Relative to the size of the quantity, with a floor of 1e-12 of the chain's typical magnitude (1) for
+        # entries that vanish (e.g. omega_r's third entry on a flat circle).
+        rel = err / np.maximum(scale, 1.0)
+        assert rel.max() < 1e-12, f"{key}: autodiff and Appendix A differ by {rel.max():.3g} (relative)"
+
+
+def test_plant_coordinate_chain_agrees_for_any_omega_dot():
+    """omega_d, omega_d' by jvp of R_d(t, rho, nu, R, omega) along the nominal plant (3.24), with any omega', equal the
+    controller's error-coordinate chain: f_d'' depends on omega but never on omega' (no algebraic loop with tau)."""
+    from jaxquad.dynamics import PlantState, plant_vector_field
+    from jaxquad.reference import circle, make_reference
+
+    model = mambo()
+    ctrl = StateFeedback()
+    reference = make_reference(circle(), model, 30.0)
+    gains = state_feedback_gains(1.8, 1.0, 10.0, 0.9, (0.9, 1.0, 1.1), (1.0, 1.0, 1.0), (1.0, 1.0, 1.0))
+    y = Measurement(t=jnp.asarray(1.3), rho=jnp.array([0.1, -0.2, -1.0]), nu=jnp.array([0.3, 0.1, -0.2]),
+                    R=so3.exp(jnp.array([0.1, -0.2, 0.3])), omega=jnp.array([0.2, -0.1, 0.4]))  # fmt: skip
+
+    def error_state(y_):
+        return ctrl.error_state(reference_state(reference.path, model, y_.t), y_)
+
+    def R_d(y_):
+        return ctrl.desired_rotation(gains, model, reference, error_state(y_))
+
+    def rates(omega_dot):
+        def flow(y_):
+            z = error_state(y_)
+            f = jnp.linalg.norm(ctrl.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r)[1])
+            dx = plant_vector_field(model, PlantState(y_.rho, y_.nu, y_.R, y_.omega), f, jnp.zeros(3))
+            return Measurement(t=jnp.ones(()), rho=dx.rho, nu=dx.nu, R=dx.R, omega=omega_dot)
+
+        Rd, dRd, ddRd = jax.jit(lambda y_: flow_derivatives(R_d, y_, flow, 2))(y)
+        return so3.vee(Rd.T @ dRd), so3.vee(Rd.T @ ddRd)
+
+    terms = ctrl.terms(gains, model, reference, y)
+    for omega_dot in (jnp.zeros(3), jnp.array([5.0, -3.0, 2.0])):
+        w, wd = rates(omega_dot)
+        np.testing.assert_allclose(w, terms.omega_d, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(wd, terms.omega_d_dot, rtol=1e-12, atol=1e-14)

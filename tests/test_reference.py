@@ -1,0 +1,99 @@
+"""Reference dynamics (3.7)-(3.16): autodiff jets against hand derivatives, omega_r, R_r on SO(3), feasibility."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxquad import so3
+from jaxquad.jets import time_derivatives
+from jaxquad.params import mambo
+from jaxquad.reference import (
+    InfeasiblePathError,
+    UserPath,
+    circle,
+    hover,
+    lemniscate,
+    make_reference,
+    reference_state,
+    reference_torque,
+)
+
+from . import appendix_a
+
+TS = jnp.linspace(0.0, 30.0, 37)
+
+
+def test_circle_jet_equals_hand_derivatives():
+    p = dict(cx=0.3, cy=-0.7, a=1.3, w=0.8, h=2.0, b=0.6, zs=-1.0)
+    path = circle(center=(p["cx"], p["cy"]), radius=p["a"], rate=p["w"], altitude=p["h"], z_amplitude=p["b"], z_sign=p["zs"])
+    for t in np.asarray(TS):
+        auto = time_derivatives(path.position, jnp.asarray(t), 4)
+        hand = appendix_a.circle_jet(t, *p.values())
+        for a, h in zip(auto, hand):
+            np.testing.assert_allclose(np.asarray(a), h, rtol=1e-13, atol=1e-14)
+
+
+@pytest.mark.parametrize("path", [circle(), circle(z_sign=1.0), lemniscate(), circle(rate=1.7, radius=0.5)])
+def test_omega_r_is_3_14_and_vee_of_R_r_dot(path):
+    model = mambo()
+    state = lambda s: reference_state(path, model, s)  # noqa: E731
+
+    @jax.jit
+    @jax.vmap
+    def at(t):
+        ref = state(t)
+        R_r, dR_r = jax.jvp(lambda s: state(s).R_r, (t,), (jnp.ones(()),))
+        d_omega = jax.jvp(lambda s: state(s).omega_r, (t,), (jnp.ones(()),))[1]
+        r_jet = time_derivatives(lambda s: state(s).R_r[:, 2], t, 2)
+        p2 = time_derivatives(path.position, t, 2)[2]
+        return ref, R_r, dR_r, d_omega, r_jet, p2, reference_torque(model, ref)
+
+    ref, R_r, dR_r, d_omega, (r, r1, r2), p2, tau = jax.tree.map(np.asarray, at(TS))
+    S = np.einsum("tji,tjk->tik", R_r, dR_r)
+    np.testing.assert_allclose(S + np.swapaxes(S, 1, 2), 0.0, atol=1e-14)  # R_r^T R_r' is skew
+    np.testing.assert_allclose(np.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]], 1), ref.omega_r, atol=1e-13)  # (3.13)
+    hand = [appendix_a.minimal_rotation_rate(*v) for v in zip(r, r1, r2)]
+    np.testing.assert_allclose(ref.omega_r, [h[0] for h in hand], atol=1e-13)  # (3.14)
+    np.testing.assert_allclose(ref.omega_r_dot, [h[1] for h in hand], atol=1e-12)  # (3.15)
+    np.testing.assert_allclose(ref.omega_r_dot, d_omega, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(so3.orthonormality_defect(jnp.asarray(R_r))), 0.0, atol=1e-15)
+    np.testing.assert_allclose(np.linalg.det(R_r), 1.0, atol=1e-15)
+    # (3.9): rho_r'' = g e3 - R_r (f_r/m) e3, and (3.16).
+    g, m, J = float(model.g), float(model.m), np.asarray(model.J)
+    np.testing.assert_allclose(p2, g * np.eye(3)[2] - R_r[:, :, 2] * ref.f_r[:, None] / m, atol=1e-13)
+    np.testing.assert_allclose(tau, ref.omega_r_dot @ J.T - np.cross(ref.omega_r @ J.T, ref.omega_r), atol=1e-18)
+
+
+def test_reference_state_at_t0_matches_reference_values(thesis_reference):
+    model = mambo()
+    for conv, zs in (("convention_thesis_3_8", -1.0), ("convention_table_4_1", 1.0)):
+        c = thesis_reference["initial_errors"][conv]
+        ref = reference_state(circle(z_sign=zs), model, jnp.zeros(()))
+        np.testing.assert_allclose(np.asarray(ref.rho_r), c["rho_r0"], atol=1e-15)
+        np.testing.assert_allclose(np.asarray(ref.R_r), c["R_r0"], atol=1e-15)
+        np.testing.assert_allclose(np.asarray(ref.omega_r), c["omega_r0"], atol=1e-15)
+        np.testing.assert_allclose(float(ref.f_r), c["f_r0"], rtol=1e-15)
+
+
+def test_f_min_and_k_inf():
+    model = mambo()
+    ref = make_reference(circle(), model, 30.0)
+    np.testing.assert_allclose(float(ref.f_min), 0.558594039441883, rtol=1e-14)  # equations.md section 2
+    np.testing.assert_allclose(0.9 * float(ref.f_min) / float(model.m), 7.97991, atol=5e-6)
+    np.testing.assert_allclose(float(make_reference(hover(), model, 5.0).f_min), 0.063 * 9.81, rtol=1e-15)
+    # Grid minimum (user paths) agrees with the analytic one of the circle.
+    fn = lambda t: jnp.stack([jnp.cos(t), jnp.sin(t), -1.5 - jnp.sin(t)])  # noqa: E731  (3.8)
+    np.testing.assert_allclose(float(make_reference(UserPath(fn), model, 30.0).f_min), float(ref.f_min), rtol=1e-6)
+
+
+def test_infeasible_paths_are_refused():
+    model = mambo()
+    with pytest.raises(InfeasiblePathError, match=r"r33 = -1 .*t = 0 s"):  # a descent at 2 g needs upside-down flight
+        make_reference(UserPath(lambda t: jnp.array([0.0, 0.0, 9.81 * t**2])), model, 2.0)
+    with pytest.raises(InfeasiblePathError, match="f_r = 0"):  # free fall
+        make_reference(UserPath(lambda t: jnp.array([0.0, 0.0, 0.5 * 9.81 * t**2])), model, 2.0)
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        make_reference(UserPath(lambda t: jnp.array([t, t])), model, 2.0)
+    with pytest.raises(ValueError, match="z_sign"):
+        circle(z_sign=2.0)
