@@ -228,6 +228,17 @@ def _grid_thrust_min(path: Path, model: QuadrotorModel, ts: Array) -> Array:
     return jnp.min(f_r)
 
 
+@jax.jit
+def _feasibility_samples(path: Path, model: QuadrotorModel, ts: Array):
+    """(rho_r, r33, f_r) at each of ts."""
+
+    def at(t):
+        p0, _, R_r, f_r = reference_kinematics(path, model, t)
+        return p0, R_r[2, 2], f_r
+
+    return jax.vmap(at)(ts)
+
+
 def check_feasible(path: Path, model: QuadrotorModel, horizon: float, n: int = 3001, margin: float = 1e-6) -> None:
     """Raise InfeasiblePathError unless f_r > 0 and r33 > -1 on a grid of n times over [0, horizon].
 
@@ -237,12 +248,7 @@ def check_feasible(path: Path, model: QuadrotorModel, horizon: float, n: int = 3
     if out.shape != (3,):
         raise ValueError(f"the path must return a position of shape (3,) for a scalar t, got shape {out.shape}")
     ts = jnp.linspace(0.0, float(horizon), n)
-
-    def at(t):
-        p0, _, R_r, f_r = reference_kinematics(path, model, t)
-        return p0, R_r[2, 2], f_r
-
-    p0, r33, f_r = (np.asarray(a) for a in jax.jit(jax.vmap(at))(ts))
+    p0, r33, f_r = (np.asarray(a) for a in _feasibility_samples(path, model, ts))
     ts = np.asarray(ts)
     scale = float(model.m * model.g)
     bad = ~np.isfinite(p0).all(axis=1) | ~np.isfinite(f_r)

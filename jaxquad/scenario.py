@@ -315,8 +315,8 @@ def sample_initial_states(nominal: PlantState, spec: BatchSpec) -> PlantState:
     n, dt = spec.size, nominal.rho.dtype
     theta = _ball(keys[2], n, spec.attitude, dt)
     return PlantState(
-        rho=nominal.rho + _ball(keys[0], n, spec.position, dt),
-        nu=nominal.nu + _ball(keys[1], n, spec.velocity, dt),
-        R=nominal.R @ so3.exp(theta),
-        omega=nominal.omega + _ball(keys[3], n, spec.rate, dt),
+        rho=nominal.rho[None] + _ball(keys[0], n, spec.position, dt),
+        nu=nominal.nu[None] + _ball(keys[1], n, spec.velocity, dt),
+        R=nominal.R[None] @ so3.exp(theta),
+        omega=nominal.omega[None] + _ball(keys[3], n, spec.rate, dt),
     )

@@ -1,0 +1,70 @@
+"""Bad input gets a clear error that names the value and the fix."""
+
+import pytest
+
+from jaxquad.controllers.state_feedback import state_feedback_gains
+from jaxquad.params import make_model
+from jaxquad.reference import InfeasiblePathError
+from jaxquad.scenario import ScenarioError, load
+
+GOOD = dict(k_rho=1.8, k_nu=1.0, k0=10.0, kinf_factor=0.9, k=(0.9, 1.0, 1.1), K_omega=(1.0, 1.0, 1.0), K_R=(1.0, 1.0, 1.0))
+
+
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        (dict(k_rho=-1.8), r"k_rho must be positive .*-1.8"),
+        (dict(k0=0.0), r"k0 must be positive .*0.0"),
+        (dict(K_R=(1.0, -2.0, 1.0)), r"K_R must be positive .*-2.0"),
+        (dict(k=(1.0, 1.0)), r"gain k must have shape \(3,\)"),
+        (dict(kinf_factor=1.2), r"kinf_factor = 1.2 must be < 1"),
+        (dict(k_nu=float("nan")), r"k_nu must be positive and finite"),
+    ],
+)
+def test_bad_gains(change, match):
+    with pytest.raises(ValueError, match=match):
+        state_feedback_gains(**(GOOD | change))
+
+
+def test_bad_model():
+    with pytest.raises(ValueError, match="mass must be positive, got m = -0.1"):
+        make_model(-0.1, (1e-4, 1e-4, 1e-4), 9.81)
+    with pytest.raises(ValueError, match="symmetric positive definite"):
+        make_model(0.063, (1e-4, -1e-4, 1e-4), 9.81)
+
+
+@pytest.mark.parametrize(
+    "overrides,error,match",
+    [
+        (["gains.k_rho=-1.0"], ScenarioError, r"k_rho must be positive .*-1.0"),
+        (["gains.K_omega=[1.0, 2.0]"], ScenarioError, r"K_omega must have shape \(3,\)"),
+        (["initial.R=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.1, 1.0]]"], ScenarioError, "not a rotation matrix"),
+        (["initial.rho=[0.0, 0.0]"], ScenarioError, r"\[initial\] rho must have shape \(3,\)"),
+        (["gains.kp=1.0"], ScenarioError, r"unknown key\(s\) \['kp'\] in \[gains\]"),
+        (["trajectory.kind='spiral'"], ScenarioError, "kind = 'spiral' is unknown"),
+        (["controller.saturation='both'"], ScenarioError, "saturation = 'both' is unknown"),
+        (["simulation.solver='euler'"], ScenarioError, "unknown solver 'euler'"),
+        (["batch.size=0"], ScenarioError, "size must be a positive integer"),
+        (["batch.size=4", "batch.position=-1.0"], ScenarioError, "position is a spread and must be >= 0"),
+        # A vertical bob of 1 m at 4 rad/s accelerates downwards at 16 m/s^2 > g: it needs upside-down flight.
+        (["trajectory.radius=0.0", "trajectory.rate=4.0"], InfeasiblePathError, "r33 = -1"),
+    ],
+)
+def test_bad_scenarios(overrides, error, match):
+    with pytest.raises(error, match=match):
+        load("thesis-6.1", overrides)
+
+
+def test_unknown_preset_or_file():
+    with pytest.raises(ScenarioError, match=r"'thesis-9.9' is neither a preset nor a file; presets: \["):
+        load("thesis-9.9")
+
+
+def test_bad_toml(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("[gains]\nk_rho = \n")
+    with pytest.raises(ScenarioError, match="bad.toml"):
+        load(str(f))
+    f.write_text("[gaines]\nk_rho = 1.0\n")
+    with pytest.raises(ScenarioError, match=r"unknown key\(s\) \['gaines'\] in \[scenario\]"):
+        load(str(f))

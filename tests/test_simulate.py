@@ -1,0 +1,88 @@
+"""Composition: a batch equals a loop of single runs, a second call does not compile, 1 and 2 devices agree."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import monitoring
+
+from jaxquad.parallel import batch_mesh, sharded_vmap
+from jaxquad.scenario import load
+from jaxquad.simulate import Simulation, rollout, simulate, simulate_batch
+
+OVERRIDES = ["simulation.duration=2.0", "simulation.solver='rk4'", "simulation.dt=0.01", "simulation.output_dt=0.05",
+             "batch.size=5", "batch.seed=7", "batch.position=0.5", "batch.velocity=0.3", "batch.attitude=0.4",
+             "batch.rate=0.5"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load("thesis-6.1", OVERRIDES)
+
+
+class CompileCounter:
+    def __init__(self):
+        self.count = 0
+        monitoring.register_event_duration_secs_listener(self)
+
+    def __call__(self, event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            self.count += 1
+
+
+COMPILES = CompileCounter()
+
+
+def test_batch_equals_loop_of_single_runs(scenario):
+    x0 = scenario.initial_batch()
+    batch = simulate_batch(scenario.controller, scenario.simulation, scenario.params, x0, keep_states=True)
+    for i in range(scenario.batch.size):
+        xi = jax.tree.map(lambda a: a[i], x0)
+        single = simulate(scenario.controller, scenario.simulation, scenario.params, xi)
+        np.testing.assert_allclose(np.asarray(batch.x.rho[i]), np.asarray(single.x.rho), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(batch.series.error_measure[i]), np.asarray(single.series.error_measure),
+                                   rtol=1e-12, atol=1e-14)  # fmt: skip
+        np.testing.assert_allclose(float(batch.metrics.settling_time[i]), float(single.metrics.settling_time), rtol=1e-12)
+
+
+def test_second_call_does_not_compile(scenario):
+    x0 = scenario.initial_batch()
+    args = (scenario.controller, scenario.simulation, scenario.params, x0)
+    jax.block_until_ready(simulate_batch(*args))
+    other = load("thesis-6.1", OVERRIDES + ["gains.k0=3.0", "batch.seed=8"])  # new numbers, same shapes
+    x1 = other.initial_batch()
+    before = COMPILES.count
+    jax.block_until_ready(simulate_batch(other.controller, other.simulation, other.params, x1))
+    jax.block_until_ready(simulate_batch(*args))
+    assert COMPILES.count == before
+
+
+def test_two_devices_give_identical_numbers(scenario):
+    assert len(jax.devices()) >= 2, "conftest should expose 2 CPU devices"
+    # Equal to round-off: each device runs its own compiled program (one chunk here, two chunks on one device), and
+    # XLA fuses the two variants differently, which moves some results by 1-2 ulp.
+    x0 = jax.tree.map(lambda a: a[:4], scenario.initial_batch())
+    fn = lambda x: rollout(scenario.controller, scenario.simulation, scenario.params, x, keep_states=False)  # noqa: E731
+    one = jax.jit(lambda x: sharded_vmap(fn, (x,), (0,), mesh=batch_mesh(jax.devices()[:1]), chunk=2))(x0)
+    two = jax.jit(lambda x: sharded_vmap(fn, (x,), (0,), mesh=batch_mesh(jax.devices()[:2]), chunk=2))(x0)
+    np.testing.assert_allclose(np.asarray(one.series.position_error), np.asarray(two.series.position_error), rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(one.metrics.mean_position_error), np.asarray(two.metrics.mean_position_error),
+                               rtol=1e-13)  # fmt: skip
+
+
+def test_diverging_run_is_reported_not_raised(scenario):
+    """A plant 10x heavier than the controller's model falls away (about 0.9 g): flagged as diverged, not raised."""
+    bad = load("thesis-6.1", OVERRIDES + ["plant.mass=0.63", "simulation.duration=10.0"])
+    assert float(bad.params.plant.m) == 0.63 and float(bad.params.model.m) == 0.063
+    r = simulate_batch(bad.controller, bad.simulation, bad.params, bad.initial_batch())
+    assert bool(jnp.all(r.metrics.diverged))
+    assert bool(jnp.all(r.metrics.max_position_error > 100.0))
+
+
+def test_simulation_settings_are_checked():
+    with pytest.raises(ValueError, match="whole number of rk4 steps"):
+        Simulation(solver="rk4", dt=0.003, output_dt=0.01)
+    with pytest.raises(ValueError, match="unknown solver"):
+        Simulation(solver="euler")
+    with pytest.raises(ValueError, match="duration must be positive"):
+        Simulation(duration=-1.0)
