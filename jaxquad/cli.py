@@ -21,6 +21,9 @@ def _simulate(args) -> int:
     from .report import run_scenario, summary_table, to_json, write_json
     from .scenario import load
 
+    for out in (args.json, args.plot):
+        if out:
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
     scenario = load(args.scenario, args.set)
     run = run_scenario(scenario, keep_states=args.plot is not None)
     doc = to_json(run)

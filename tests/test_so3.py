@@ -100,3 +100,12 @@ def test_check_rotation_refuses_non_orthonormal_matrices():
         so3.check_rotation(np.eye(2))
     R = so3.project([[0.995, 0, 0.101], [0, 1, 0], [-0.101, 0, 0.995]])
     np.testing.assert_allclose(np.arctan2(R[0, 2], R[0, 0]), np.arctan2(0.101, 0.995), atol=1e-15)
+
+
+def test_distance_2_3_is_the_angle_between_rotations():
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=3), rng.normal(size=3)
+    R1, R2 = so3.exp(jnp.asarray(a)), so3.exp(jnp.asarray(b))
+    expected = (Rotation.from_rotvec(a) * Rotation.from_rotvec(b).inv()).magnitude()
+    np.testing.assert_allclose(float(so3.distance(R1, R2)), expected, rtol=1e-12)
+    np.testing.assert_allclose(float(so3.distance(R1, R1)), 0.0, atol=1e-14)

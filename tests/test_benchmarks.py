@@ -1,0 +1,22 @@
+"""The benchmark scripts run (at toy sizes): benchmarks nobody runs rot."""
+
+import importlib.util
+import json
+import os
+
+import pytest
+
+
+@pytest.mark.slow
+def test_rollout_benchmark_quick(tmp_path):
+    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "rollout.py")
+    spec = importlib.util.spec_from_file_location("rollout_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / "rollout.json"
+    rows = module.main(["--quick", "--batch-sizes", "2", "--out", str(out)])
+    doc = json.loads(out.read_text())
+    assert doc["rows"] == json.loads(json.dumps(rows))
+    peers = {r["peer"] for r in rows}
+    assert peers == {"jaxquad", "scipy solve_ivp RK45"}
+    assert all(r["diverged"] == 0 and r["sim_s_per_wall_s"] > 0 for r in rows)
