@@ -62,7 +62,6 @@ BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitu
 """[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and
 velocity [m/s] in balls, attitude R exp(S(theta)) with ||theta|| up to it [rad], rate [rad/s] in a ball."""
 
-_THESIS_SCENARIO = {"trajectory": {"kind": "circle"}, "simulation": {"duration": 30.0}}
 PRESETS: dict[str, tuple[str, dict]] = {
     "thesis-4.2": ("Table 4.2 gains (k0 = 10), PD saturated at once, (3.8) from rest at the origin", {"gains": {"k0": 10.0}}),
     "thesis-4.2-separate": ("as thesis-4.2, P and D saturated separately (4.12)",
@@ -276,7 +275,7 @@ def load(source: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
         ScenarioError: an unknown preset or file, a TOML syntax error, or any bad key or value.
     """
     if source in PRESETS:
-        raw, name = _merge(_THESIS_SCENARIO, PRESETS[source][1]), source
+        raw, name = copy.deepcopy(PRESETS[source][1]), source
     else:
         path = FilePath(source)
         if not path.is_file():
