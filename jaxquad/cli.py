@@ -67,14 +67,9 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     _enable_compilation_cache()
-    from .scenario import ScenarioError
-
     try:
         return args.run(args)
-    except ScenarioError as e:
-        print(f"jaxquad: error: {e}", file=sys.stderr)
-        return 2
-    except ValueError as e:  # InfeasiblePathError and checked inputs
+    except ValueError as e:  # ScenarioError, InfeasiblePathError and every other checked input
         print(f"jaxquad: error: {e}", file=sys.stderr)
         return 2
 

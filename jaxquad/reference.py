@@ -223,11 +223,6 @@ def reference_torque(model: QuadrotorModel, ref: ReferenceState) -> Array:
     return model.J @ ref.omega_r_dot - skew(model.J @ ref.omega_r) @ ref.omega_r
 
 
-def _grid_thrust_min(path: Path, model: QuadrotorModel, ts: Array) -> Array:
-    f_r = jax.vmap(lambda t: reference_kinematics(path, model, t)[3])(ts)
-    return jnp.min(f_r)
-
-
 @jax.jit
 def _feasibility_samples(path: Path, model: QuadrotorModel, ts: Array):
     """(rho_r, r33, f_r) at each of ts."""
@@ -237,6 +232,10 @@ def _feasibility_samples(path: Path, model: QuadrotorModel, ts: Array):
         return p0, R_r[2, 2], f_r
 
     return jax.vmap(at)(ts)
+
+
+def _grid_thrust_min(path: Path, model: QuadrotorModel, ts: Array) -> Array:
+    return jnp.min(_feasibility_samples(path, model, ts)[2])
 
 
 def check_feasible(path: Path, model: QuadrotorModel, horizon: float, n: int = 3001, margin: float = 1e-6) -> None:

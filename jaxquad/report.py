@@ -11,9 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .controllers.base import Measurement
 from .scenario import Scenario
-from .simulate import Rollout, simulate_batch
+from .simulate import Rollout, measure, simulate_batch
 
 
 @dataclasses.dataclass
@@ -43,8 +42,7 @@ def run_scenario(scenario: Scenario, keep_states: bool = True) -> ScenarioRun:
 
 def initial_errors(scenario: Scenario) -> dict[str, list]:
     """rho_e, nu_e, R_e, omega_e at t = 0 for the nominal initial state."""
-    x = scenario.initial
-    y = Measurement(t=jnp.zeros(()), rho=x.rho, nu=x.nu, R=x.R, omega=x.omega)
+    y = measure(jnp.zeros(()), scenario.initial)
     p = scenario.params
     c0 = scenario.controller.init(p.gains, p.model, p.reference, y)
     e = scenario.controller.errors(p.gains, p.model, p.reference, y, c0)

@@ -203,13 +203,11 @@ def _initial_state(ini: dict) -> PlantState:
 def _path(traj: dict):
     kind = traj["kind"]
     args = {k: v for k, v in traj.items() if k != "kind"}
-    if kind == "circle":
+    if "center" in args:
         _vector("trajectory", "center", args["center"], (2,))
-        return circle(**args)
     if kind == "hover":
         return hover(_vector("trajectory", "position", args["position"], (3,)))
-    _vector("trajectory", "center", args["center"], (2,))
-    return lemniscate(**args)
+    return (circle if kind == "circle" else lemniscate)(**args)
 
 
 def build(resolved: dict, name: str = "scenario") -> Scenario:
