@@ -1,4 +1,4 @@
-"""Batches split over all local devices: a 1-D mesh named 'batch', vmap inside each shard (jax.shard_map).
+"""Batches split over all local devices: a 1-D mesh named 'batch', vmap inside each device's share.
 
 On a CPU host, XLA runs one vmapped computation on one core; with jax_num_cpu_devices set to the core count,
 each core is a device and takes its share of the batch.
@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 BATCH = "batch"
 
@@ -61,8 +61,11 @@ def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = 
     """vmap(fn, in_axes)(*args) with the batch split over mesh's devices; results keep the batch leading axis.
 
     in_axes holds 0 (batched along the leading axis) or None (shared) for each positional argument. The batch is
-    padded to a multiple of the device count and trimmed after; each device runs its share in vmapped chunks of
-    `chunk` members one after the other (lax.map), so that memory and cache use stay bounded. Call it under jax.jit.
+    padded to a multiple of the device count, reshaped to (devices, members per device) with the first axis sharded
+    over the mesh, and trimmed after; each device runs its members in vmapped chunks of `chunk` one after the other
+    (lax.map), so that memory and cache use stay bounded. XLA's SPMD partitioner splits the program along that axis.
+    (jax.shard_map would do the same by hand, but lineax's linear solves, which the implicit solvers use, refuse the
+    shardings it attaches: lineax issue #185.) Call it under jax.jit.
     """
     if chunk < 1:
         raise ValueError(f"chunk must be a positive number of batch members, got {chunk}")
@@ -70,11 +73,14 @@ def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = 
     n_dev = mesh.devices.size
     B = batch_size(args, in_axes)
     padded_B = -(-B // n_dev) * n_dev
-    args = tuple(
-        jax.tree.map(lambda leaf: _pad(leaf, padded_B), a) if ax is not None else a for a, ax in zip(args, in_axes)
-    )
-    specs = tuple(PartitionSpec(BATCH) if ax is not None else PartitionSpec() for ax in in_axes)
     per_device = padded_B // n_dev
+    split = NamedSharding(mesh, PartitionSpec(BATCH))
+
+    def by_device(leaf):
+        leaf = _pad(leaf, padded_B).reshape(n_dev, per_device, *leaf.shape[1:])
+        return jax.lax.with_sharding_constraint(leaf, split)
+
+    args = tuple(jax.tree.map(by_device, a) if ax is not None else a for a, ax in zip(args, in_axes))
 
     def on_device(*local):
         batched = tuple(a for a, ax in zip(local, in_axes) if ax is not None)
@@ -85,6 +91,6 @@ def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = 
 
         return jax.lax.map(one, batched, batch_size=min(chunk, per_device))
 
-    mapped = jax.shard_map(on_device, mesh=mesh, in_specs=specs, out_specs=PartitionSpec(BATCH), check_vma=False)
-    out = mapped(*args)
-    return jax.tree.map(lambda leaf: leaf[:B], out)
+    out = jax.vmap(on_device, in_axes=tuple(0 if ax is not None else None for ax in in_axes))(*args)
+    out = jax.tree.map(lambda leaf: jax.lax.with_sharding_constraint(leaf, split), out)
+    return jax.tree.map(lambda leaf: leaf.reshape(padded_B, *leaf.shape[2:])[:B], out)

@@ -1,7 +1,8 @@
 """Continuous-time closed-loop rollouts: the jit boundary. Plant and controller stay separate functions.
 
-Two solvers: "dopri5", the adaptive Dormand-Prince pair of MATLAB's ode45 (diffrax.Dopri5 with a PID step-size
-controller on rtol and atol), and "rk4", the classical fixed-step Runge-Kutta method in a lax.scan.
+Solvers: "dopri5", the adaptive explicit Dormand-Prince pair of MATLAB's ode45; "kvaerno5" and "kvaerno3", adaptive
+L-stable ESDIRK methods for stiff loops (the output-feedback gains are stiff: equations.md section 7), all diffrax with
+a PID step-size controller on rtol and atol; and "rk4", the classical fixed-step Runge-Kutta method in a lax.scan.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import optimistix as optx
 
 from .controllers.base import Measurement
 from .dynamics import PlantState, plant_vector_field
@@ -23,7 +25,18 @@ from .reference import Reference
 
 Array = jax.Array
 
-SOLVERS = ("dopri5", "rk4")
+def _implicit(method):
+    """An ESDIRK method whose stage equations are solved by a chord iteration (one Jacobian per stage) at the step
+    tolerances; diffrax's default VeryChord (one Jacobian per step) rejects most steps of the output-feedback loop."""
+    return lambda rtol, atol: method(root_finder=optx.Chord(rtol=rtol, atol=atol))
+
+
+ADAPTIVE_SOLVERS = {
+    "dopri5": lambda rtol, atol: diffrax.Dopri5(),
+    "kvaerno5": _implicit(diffrax.Kvaerno5),
+    "kvaerno3": _implicit(diffrax.Kvaerno3),
+}
+SOLVERS = (*ADAPTIVE_SOLVERS, "rk4")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +48,8 @@ class Simulation:
     output_dt: float = 0.01
     """Spacing of the saved samples [s]; metrics are computed on them."""
     solver: str = "dopri5"
-    """'dopri5' (adaptive) or 'rk4' (fixed step dt, R projected back onto SO(3) after each step)."""
+    """'dopri5' (adaptive explicit), 'kvaerno5' or 'kvaerno3' (adaptive implicit, for stiff loops) or 'rk4' (fixed step
+    dt, R and the controller's rotations projected back onto SO(3) after each step)."""
     rtol: float = 1e-8
     """Relative tolerance of the adaptive solver."""
     atol: float = 1e-10
@@ -95,6 +109,8 @@ class Rollout(eqx.Module):
     """Sample times (T,) [s]."""
     series: Series
     metrics: Metrics
+    diagnostics: dict
+    """The controller's diagnostic series at ts, each (T,) (Lyapunov functions and their rates for output feedback)."""
     x: PlantState | None
     """Plant states at ts (leading axis T), if kept."""
     controller_state: Any
@@ -121,12 +137,17 @@ def closed_loop_field(controller, params: LoopParams):
     return field
 
 
-def project_attitude(state):
-    """One Newton-Schulz step R <- R (3 I - R^T R) / 2 towards the polar factor of the plant's R (keeps it on SO(3))."""
-    x, c = state
-    R = x.R
-    R = 0.5 * R @ (3.0 * jnp.eye(3, dtype=R.dtype) - R.T @ R)
-    return PlantState(rho=x.rho, nu=x.nu, R=R, omega=x.omega), c
+def project_attitude(controller):
+    """(x, c) -> (x, c) with one Newton-Schulz step R <- R (3 I - R^T R) / 2 towards the polar factor of the plant's R,
+    and the controller's own projection of its state (keeps every rotation on SO(3) under a fixed-step solver)."""
+
+    def project(state):
+        x, c = state
+        R = x.R
+        R = 0.5 * R @ (3.0 * jnp.eye(3, dtype=R.dtype) - R.T @ R)
+        return PlantState(rho=x.rho, nu=x.nu, R=R, omega=x.omega), controller.project(c)
+
+    return project
 
 
 def _rk4(field, y0, ts: Array, substeps: int, dt: float, project):
@@ -157,15 +178,15 @@ def _rk4(field, y0, ts: Array, substeps: int, dt: float, project):
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), y0, ys), jnp.asarray(substeps * (ts.shape[0] - 1))
 
 
-def _solve(field, y0, sim: Simulation):
+def _solve(field, y0, sim: Simulation, project):
     """(states at sim.ts, solver failed, steps)."""
     ts = sim.ts.astype(jax.tree.leaves(y0)[0].dtype)
     if sim.solver == "rk4":
-        ys, steps = _rk4(field, y0, ts, round(sim.output_dt / sim.dt), sim.dt, project_attitude)
+        ys, steps = _rk4(field, y0, ts, round(sim.output_dt / sim.dt), sim.dt, project)
         return ys, jnp.asarray(False), steps
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
-        diffrax.Dopri5(),
+        ADAPTIVE_SOLVERS[sim.solver](sim.rtol, sim.atol),
         t0=ts[0],
         t1=ts[-1],
         dt0=None,
@@ -178,40 +199,55 @@ def _solve(field, y0, sim: Simulation):
     return sol.ys, sol.result != diffrax.RESULTS.successful, sol.stats["num_steps"]
 
 
-def rollout(controller, sim: Simulation, params: LoopParams, x0: PlantState, keep_states: bool = True) -> Rollout:
-    """One closed-loop run from x0 over [0, sim.duration]; pure and traceable (jit, vmap and grad it at the edge)."""
-    y0_meas = measure(jnp.zeros((), x0.rho.dtype), x0)
-    c0 = controller.init(params.gains, params.model, params.reference, y0_meas)
-    (xs, cs), failed, steps = _solve(closed_loop_field(controller, params), (x0, c0), sim)
+def rollout(
+    controller, sim: Simulation, params: LoopParams, x0: PlantState, c0: Any = None, keep_states: bool = True,
+) -> Rollout:  # fmt: skip
+    """One closed-loop run from x0 (and controller state c0, by default controller.init) over [0, sim.duration].
+
+    Pure and traceable (jit, vmap and grad it at the edge). The controller's diagnostics are sampled at the output
+    times, and each entry named V_* gets its total time derivative along the simulated loop by jax.jvp, as dV_*.
+    """
+    t0 = jnp.zeros((), x0.rho.dtype)
+    if c0 is None:
+        c0 = controller.init(params.gains, params.model, params.reference, measure(t0, x0))
+    field = closed_loop_field(controller, params)
+    (xs, cs), failed, steps = _solve(field, (x0, c0), sim, project_attitude(controller))
     ts = sim.ts.astype(x0.rho.dtype)
+
+    def diagnostics(t, x, c):
+        return controller.diagnostics(params.gains, params.model, params.reference, measure(t, x), c)
 
     def at(t, x, c):
         err = controller.errors(params.gains, params.model, params.reference, measure(t, x), c)
-        return series_at(err, x.R), params.reference.path.position(t)
+        diag, rates = jax.jvp(diagnostics, (t, x, c), (jnp.ones_like(t), *field(t, (x, c))))
+        diag |= {"d" + k: v for k, v in rates.items() if k.startswith("V_")}
+        return series_at(err, x.R), diag, params.reference.path.position(t)
 
-    series, rho_r = jax.vmap(at)(ts, xs, cs)
+    series, diag, rho_r = jax.vmap(at)(ts, xs, cs)
     metrics = summarize(ts, series, failed, sim.divergence_bound)
     if not keep_states:
         xs, cs, rho_r = None, None, None
     elif not any(leaf.size for leaf in jax.tree.leaves(cs)):
         cs = None  # a controller without state (state feedback)
-    return Rollout(ts=ts, series=series, metrics=metrics, x=xs, controller_state=cs, rho_r=rho_r, num_steps=steps)
+    return Rollout(
+        ts=ts, series=series, metrics=metrics, diagnostics=diag, x=xs, controller_state=cs, rho_r=rho_r, num_steps=steps,
+    )  # fmt: skip
 
 
 @eqx.filter_jit
-def simulate(controller, sim: Simulation, params: LoopParams, x0: PlantState) -> Rollout:
+def simulate(controller, sim: Simulation, params: LoopParams, x0: PlantState, c0: Any = None) -> Rollout:
     """One rollout, jit-compiled (the compiled program is reused for equal shapes and settings)."""
-    return rollout(controller, sim, params, x0)
+    return rollout(controller, sim, params, x0, c0)
 
 
 @eqx.filter_jit
 def simulate_batch(
     controller, sim: Simulation, params: LoopParams, x0: PlantState, params_batched: bool = False,
-    keep_states: bool = False,
+    keep_states: bool = False, c0: Any = None,
 ) -> Rollout:  # fmt: skip
-    """A batch of rollouts: x0 carries a leading batch axis, and params too if params_batched.
+    """A batch of rollouts: x0 (and c0, if given) carry a leading batch axis, and params too if params_batched.
 
     The batch is split over all local devices (jaxquad.parallel) and vmapped within each.
     """
-    fn = lambda p, x: rollout(controller, sim, p, x, keep_states=keep_states)  # noqa: E731
-    return sharded_vmap(fn, (params, x0), (0 if params_batched else None, 0))
+    fn = lambda p, x, c: rollout(controller, sim, p, x, c, keep_states=keep_states)  # noqa: E731
+    return sharded_vmap(fn, (params, x0, c0), (0 if params_batched else None, 0, None if c0 is None else 0))

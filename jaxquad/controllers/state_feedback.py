@@ -230,6 +230,14 @@ class StateFeedback(eqx.Module):
         t = self.terms(gains, model, reference, y)
         return TrackingErrors(rho_e=t.rho_e, nu_e=t.nu_e, R_e=t.R_e, omega_e=t.omega_e, f=t.f, tau=t.tau)
 
+    def diagnostics(self, gains, model, reference, y: Measurement, state: Array) -> dict[str, Array]:
+        """Extra time series beside the metrics: none for state feedback."""
+        return {}
+
+    def project(self, state: Array) -> Array:
+        """Nothing to keep on SO(3)."""
+        return state
+
     def __call__(self, gains, model, reference, y: Measurement, state: Array):
         """(f, tau, d/dt state) for a measurement; state feedback has no state (an empty array)."""
         terms = self.terms(gains, model, reference, y)
