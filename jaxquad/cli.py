@@ -25,9 +25,11 @@ def _simulate(args) -> int:
         if out:
             Path(out).parent.mkdir(parents=True, exist_ok=True)
     scenario = load(args.scenario, args.set)
-    run = run_scenario(scenario, keep_states=args.plot is not None)
+    run = run_scenario(scenario, keep_states=args.plot is not None or args.stiffness)
     doc = to_json(run)
     print(summary_table(doc))
+    if args.stiffness:
+        doc["stiffness"] = _stiffness(run)
     if args.json:
         write_json(doc, args.json)
         print(f"wrote {args.json}")
@@ -37,6 +39,22 @@ def _simulate(args) -> int:
         plot_run(run, args.plot)
         print(f"wrote {args.plot}")
     return 0
+
+
+def _stiffness(run) -> list[dict]:
+    """Eigen-analysis of the first member's closed loop at t = 0 and at the end of the run, printed as a table."""
+    from .stiffness import stiffness, stiffness_table
+
+    r, p = run.rollout, run.scenario.params
+    at = lambda tree, i: jax.tree.map(lambda a: a[0, i], tree)  # noqa: E731  (first member, sample i)
+    no_state = jax.numpy.zeros((0,))  # state feedback keeps no controller state
+    reports = [
+        stiffness(run.scenario.controller, p, r.ts[0, i], at(r.x, i), no_state if r.controller_state is None else at(r.controller_state, i))
+        for i in (0, -1)
+    ]
+    print("\nclosed-loop Jacobian (jax.jacfwd), first member")
+    print(stiffness_table(reports))
+    return reports
 
 
 def _presets(args) -> int:
@@ -55,6 +73,11 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help="a preset (see `jaxquad presets`) or a scenario TOML file")
     s.add_argument("--json", metavar="OUT.json", help="write the run as JSON")
     s.add_argument("--plot", metavar="OUT.png", help="plot reference and actual position and the error norms")
+    s.add_argument(
+        "--stiffness", action="store_true",
+        help="print the closed-loop eigenvalues, fastest time constant and the largest stable forward-Euler and RK4 "
+        "steps at the start and the end of the run (also into --json)",
+    )  # fmt: skip
     s.add_argument(
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
         help="override a scenario key with a TOML value, e.g. --set gains.k0=1 --set controller.saturation=separate",

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .lyapunov import monotonicity
 from .scenario import Scenario
 from .simulate import Rollout, measure, simulate_batch
 
@@ -32,10 +33,11 @@ def run_scenario(scenario: Scenario, keep_states: bool = True) -> ScenarioRun:
     """Compile, then run, the scenario's batch (a batch of one without [batch])."""
     x0 = scenario.initial_batch()
     args = (scenario.controller, scenario.simulation, scenario.params, x0)
+    kwargs = {"keep_states": keep_states, "c0": scenario.controller_initial_batch()}
     t0 = time.perf_counter()
-    compiled = simulate_batch.lower(*args, keep_states=keep_states).compile()
+    compiled = simulate_batch.lower(*args, **kwargs).compile()
     t1 = time.perf_counter()
-    rollout = jax.block_until_ready(compiled(*args, keep_states=keep_states))
+    rollout = jax.block_until_ready(compiled(*args, **kwargs))
     t2 = time.perf_counter()
     return ScenarioRun(scenario=scenario, rollout=rollout, compile_s=t1 - t0, run_s=t2 - t1)
 
@@ -44,7 +46,9 @@ def initial_errors(scenario: Scenario) -> dict[str, list]:
     """rho_e, nu_e, R_e, omega_e at t = 0 for the nominal initial state."""
     y = measure(jnp.zeros(()), scenario.initial)
     p = scenario.params
-    c0 = scenario.controller.init(p.gains, p.model, p.reference, y)
+    c0 = scenario.controller_initial
+    if c0 is None:
+        c0 = scenario.controller.init(p.gains, p.model, p.reference, y)
     e = scenario.controller.errors(p.gains, p.model, p.reference, y, c0)
     return {k: np.asarray(getattr(e, k)).tolist() for k in ("rho_e", "nu_e", "R_e", "omega_e")}
 
@@ -85,7 +89,7 @@ def to_json(run: ScenarioRun) -> dict:
     series = lambda a: [_finite_or_none(float(x)) for x in np.mean(np.asarray(a)[members], axis=0)]  # noqa: E731
     sim = run.scenario.simulation
     B = run.batch_size
-    return {
+    doc = {
         "scenario": run.scenario.resolved | {"name": run.scenario.name},
         "t": np.asarray(r.ts[0]).tolist(),
         "position_error": series(r.series.position_error),
@@ -102,6 +106,28 @@ def to_json(run: ScenarioRun) -> dict:
             "solver_steps_max": int(np.max(np.asarray(r.num_steps))),
         },
     }
+    if r.diagnostics:
+        doc["diagnostics"] = {k: series(v) for k, v in r.diagnostics.items()}
+        doc["lyapunov"] = lyapunov_summary(r)
+    return doc
+
+
+def lyapunov_summary(r: Rollout) -> dict:
+    """For each Lyapunov function V_* of the rollout: the monotonicity summary of the first member, the number of
+    members along which it never increases (above its floor), and the largest gap between the autodiff dV/dt and the
+    controller's claimed derivative (B.1 beside V_5_9, B.2 beside V_5_27)."""
+    claimed = {"V_5_9": "B_1", "V_5_27": "B_2"}
+    out = {}
+    ts = np.asarray(r.ts[0])
+    for name in (k for k in r.diagnostics if k.startswith("V_")):
+        V = np.asarray(r.diagnostics[name])
+        per = [monotonicity(ts, v) for v in V]
+        entry = per[0] | {"members_monotone_above_floor": sum(p["above_floor"]["monotone_nonincreasing"] for p in per)}
+        if claimed.get(name) in r.diagnostics:
+            gap = np.abs(np.asarray(r.diagnostics["d" + name]) - np.asarray(r.diagnostics[claimed[name]]))
+            entry[f"max_abs_dV_minus_{claimed[name]}"] = _finite_or_none(float(np.max(gap)))
+        out[name] = entry
+    return out
 
 
 def write_json(doc: dict, path: str) -> None:
@@ -116,7 +142,7 @@ def summary_table(doc: dict) -> str:
     name = doc["scenario"]["name"]
     rows = [
         ("scenario", name),
-        ("controller", f"{doc['scenario']['controller']['kind']} feedback, saturation {doc['scenario']['controller']['saturation']}"),
+        ("controller", _controller_line(doc["scenario"]["controller"])),
         ("batch size", f"{t['batch_size']} ({m['diverged']} diverged, {m['settled']} settled)"),
         ("mean position error", _fmt(m["mean_position_error"], "m")),
         ("settling time (2 %)", _fmt(m["settling_time"], "s")),
@@ -128,8 +154,18 @@ def summary_table(doc: dict) -> str:
         ("compile / run", f"{t['compile_s']:.2f} s / {t['run_s']:.3f} s"),
         ("simulated s per wall s", f"{t['sim_seconds_per_wall_second']:.0f}"),
     ]
+    for name, v in doc.get("lyapunov", {}).items():
+        a = v["above_floor"]
+        trend = "monotone" if a["monotone_nonincreasing"] else f"rises first at t = {a['first_increase_t']:.4g} s"
+        rows.append((f"{name} (above floor)", f"{v['V0']:.4g} -> {v['V_end']:.3g}, {trend}, min {v['V_min']:.3g} at {v['t_V_min']:.4g} s"))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def _controller_line(c: dict) -> str:
+    if c["kind"] == "output":
+        return f"output feedback, torque {c['torque']}, nu_e_hat input {c['nuhat_input']}"
+    return f"state feedback, saturation {c['saturation']}"
 
 
 def _fmt(x, unit: str) -> str:

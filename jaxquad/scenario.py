@@ -17,12 +17,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import so3
+from .controllers.output_feedback import NUHAT_INPUTS, THESIS_DIRECTIONS, TORQUES, EstimatorState, OutputFeedback, output_feedback_gains
 from .controllers.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
 from .controllers.state_feedback import StateFeedback, state_feedback_gains
 from .dynamics import PlantState
 from .params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
 from .reference import Reference, circle, hover, lemniscate, make_reference
-from .simulate import LoopParams, Simulation
+from .simulate import LoopParams, Simulation, measure
 
 
 class ScenarioError(ValueError):
@@ -37,30 +38,62 @@ TRAJECTORY_KINDS = {
 
 _J_THESIS = np.asarray(MAMBO_THESIS["J"])
 
+CONTROLLER_KINDS = ("state", "output")
+"""'state': Section 4 (measures the full state); 'output': Section 5 (measures rho, R, omega)."""
+
 DEFAULTS: dict[str, dict[str, Any]] = {
     "trajectory": {"kind": "circle"},
     "controller": {"kind": "state", "saturation": "joint"},
-    # Table 4.2 with (4.32): K_omega = 30 J, K_R = 70 J for the thesis' J.
-    "gains": {
-        "k_rho": 1.8, "k_nu": 1.0, "k0": 10.0, "k": [0.9, 1.0, 1.1],
-        "K_omega": (30.0 * _J_THESIS).tolist(), "K_R": (70.0 * _J_THESIS).tolist(),
-    },  # fmt: skip
+    "gains": {},
     "initial": {"rho": [0.0, 0.0, 0.0], "nu": [0.0, 0.0, 0.0], "omega": [0.0, 0.0, 0.0]},
-    "simulation": {"duration": 30.0, "solver": "dopri5", "rtol": 1e-8, "atol": 1e-10, "dt": 0.005, "output_dt": 0.01},
+    "simulation": {"duration": 30.0, "rtol": 1e-8, "atol": 1e-10, "dt": 0.005, "output_dt": 0.01},
     "model": {"source": "thesis"},
     "plant": {},
 }
-"""Every section and key a scenario may hold, with its default ([batch] is optional and has its own keys)."""
+"""Every section and key a scenario may hold, with its default ([batch] is optional and has its own keys; [gains],
+the solver and some [controller] and [initial] keys depend on the controller kind: KIND_DEFAULTS)."""
+
+KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
+    "state": {
+        # Table 4.2 with (4.32): K_omega = 30 J, K_R = 70 J for the thesis' J.
+        "gains": {
+            "k_rho": 1.8, "k_nu": 1.0, "k0": 10.0, "k": [0.9, 1.0, 1.1],
+            "K_omega": (30.0 * _J_THESIS).tolist(), "K_R": (70.0 * _J_THESIS).tolist(),
+        },  # fmt: skip
+        "controller": {},
+        "simulation": {"solver": "dopri5"},
+    },
+    "output": {
+        # Table 5.2 and (5.26).
+        "gains": {
+            "k_rho": 0.5, "k_nu": 1.0, "k0": 10.0, "L": [1.0, 1.0, 3.0], "k": [2.0, 3.0, 4.0],
+            "K_omega": [1.0, 1.0, 1.0], "C_omega": [1.0, 1.0, 1.0], "c_R": 1.0, "c_omega": 2.0,
+        },  # fmt: skip
+        "controller": {"torque": "thesis", "nuhat_input": "u", "directions": [list(v) for v in THESIS_DIRECTIONS]},
+        # The thesis gains are stiff (equations.md section 7): the implicit solver takes ~1.2e3 steps for 30 s where
+        # dopri5 needs ~2.7e5 (benchmarks/rollout.py).
+        "simulation": {"solver": "kvaerno5"},
+    },
+}
+
+ESTIMATOR_KEYS = ("rho_e_hat", "nu_e_hat", "z", "R_hat", "omega_hat")
+"""[initial] keys of the output-feedback estimator (5.25b)/(5.25c); by default the estimator starts at zero
+translational estimates, R_hat = R_r(0)^T R(0) and omega_hat = omega(0) - R(0)^T R_r(0) omega_r(0)."""
 
 OPTIONAL_KEYS = {
     "controller": {"kinf_factor"},
     "initial": {"R", "euler"},
     "model": {"mass", "inertia", "gravity"},
     "plant": {"source", "mass", "inertia", "gravity"},
+    "simulation": {"solver"},
 }
 BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitude": 0.0, "rate": 0.0}
 """[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and
 velocity [m/s] in balls, attitude R exp(S(theta)) with ||theta|| up to it [rad], rate [rad/s] in a ball."""
+
+_R_HAT_5_25C = [[0.995, 0.0, 0.101], [0.0, 1.0, 0.0], [-0.101, 0.0, 0.995]]
+"""(5.25c) as printed: not orthonormal (column norm 1.000113), so the presets start from its projection onto SO(3)."""
+_THESIS_OUTPUT_INITIAL = {"R_hat": so3.project(_R_HAT_5_25C).tolist(), "omega_hat": [-0.1, 0.2, 0.05]}
 
 PRESETS: dict[str, tuple[str, dict]] = {
     "thesis-4.2": ("Table 4.2 gains (k0 = 10), PD saturated at once, (3.8) from rest at the origin", {"gains": {"k0": 10.0}}),
@@ -69,6 +102,14 @@ PRESETS: dict[str, tuple[str, dict]] = {
     "thesis-6.1": ("Section 6.1: k0 = 1, PD saturated at once, (3.8) from rest at the origin", {"gains": {"k0": 1.0}}),
     "thesis-6.1-separate": ("as thesis-6.1, P and D saturated separately (4.12)",
                             {"gains": {"k0": 1.0}, "controller": {"saturation": "separate"}}),
+    "thesis-5.3": ("Section 5.3: the output-feedback attitude controller/observer from (5.25) over 10 s (Fig. 5.3)",
+                   {"controller": {"kind": "output"}, "initial": _THESIS_OUTPUT_INITIAL, "simulation": {"duration": 10.0}}),
+    "thesis-6.2": ("Section 6.2: output feedback, Table 5.2 and (5.26), (3.8) from (5.25) with R_hat(0) projected",
+                   {"controller": {"kind": "output"}, "initial": _THESIS_OUTPUT_INITIAL}),
+    "thesis-6.2-exact": ("as thesis-6.2 with the torque (5.22) + Delta, so that (5.16), (5.21b) and (B.2) hold exactly",
+                         {"controller": {"kind": "output", "torque": "exact"}, "initial": _THESIS_OUTPUT_INITIAL}),
+    "thesis-6.2-actual": ("as thesis-6.2 with the observer input of (A.8) instead of u (5.5b)",
+                          {"controller": {"kind": "output", "nuhat_input": "actual"}, "initial": _THESIS_OUTPUT_INITIAL}),
 }  # fmt: skip
 """Built-in scenarios: (description, the keys that differ from DEFAULTS)."""
 
@@ -90,9 +131,11 @@ class Scenario:
     name: str
     resolved: dict
     """The scenario as plain values with every default filled in (what a JSON output records)."""
-    controller: StateFeedback
+    controller: StateFeedback | OutputFeedback
     params: LoopParams
     initial: PlantState
+    controller_initial: EstimatorState | None
+    """The output-feedback estimator at t = 0 (None for state feedback)."""
     simulation: Simulation
     batch: BatchSpec | None
 
@@ -102,6 +145,13 @@ class Scenario:
             return jax.tree.map(lambda a: a[None], self.initial)
         return sample_initial_states(self.initial, self.batch)
 
+    def controller_initial_batch(self) -> EstimatorState | None:
+        """The estimator start, the same for every member of the batch (None for state feedback)."""
+        if self.controller_initial is None:
+            return None
+        n = 1 if self.batch is None else self.batch.size
+        return jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), self.controller_initial)
+
 
 def _merge(base: dict, over: dict) -> dict:
     out = copy.deepcopy(base)
@@ -110,10 +160,10 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
-def _check_keys(section: str, given: dict, allowed: set[str]) -> None:
+def _check_keys(section: str, given: dict, allowed: set[str], note: str = "") -> None:
     unknown = sorted(set(given) - allowed)
     if unknown:
-        raise ScenarioError(f"unknown key(s) {unknown} in [{section}]; allowed: {sorted(allowed)}")
+        raise ScenarioError(f"unknown key(s) {unknown} in [{section}]{note}; allowed: {sorted(allowed)}")
 
 
 def _vector(section: str, key: str, value, shape) -> np.ndarray:
@@ -143,13 +193,29 @@ def resolve(raw: dict) -> dict:
         raise ScenarioError(f"[trajectory] kind = {kind!r} is unknown; choose one of {sorted(TRAJECTORY_KINDS)}")
     _check_keys("trajectory", traj, {"kind"} | set(TRAJECTORY_KINDS[kind]))
     out["trajectory"] = {"kind": kind} | _merge(TRAJECTORY_KINDS[kind], traj)
-    for section in ("controller", "gains", "initial", "simulation", "model", "plant"):
-        _check_keys(section, out[section], set(DEFAULTS[section]) | OPTIONAL_KEYS.get(section, set()))
     ctrl = out["controller"]
-    if ctrl["kind"] != "state":
-        raise ScenarioError(f"[controller] kind = {ctrl['kind']!r} is not available; choose 'state'")
+    kind = ctrl["kind"]
+    if kind not in CONTROLLER_KINDS:
+        raise ScenarioError(f"[controller] kind = {kind!r} is unknown; choose one of {CONTROLLER_KINDS}")
+    for section, defaults in KIND_DEFAULTS[kind].items():
+        out[section] = _merge(defaults, out[section])
+    ctrl = out["controller"]
+    allowed = {
+        "controller": set(DEFAULTS["controller"]) | set(KIND_DEFAULTS[kind]["controller"]) | OPTIONAL_KEYS["controller"],
+        "gains": set(KIND_DEFAULTS[kind]["gains"]),
+        "initial": set(DEFAULTS["initial"]) | OPTIONAL_KEYS["initial"] | (set(ESTIMATOR_KEYS) if kind == "output" else set()),
+    }
+    for section in ("controller", "gains", "initial", "simulation", "model", "plant"):
+        keys = allowed.get(section, set(DEFAULTS[section]) | OPTIONAL_KEYS.get(section, set()))
+        _check_keys(section, out[section], keys, f" for controller kind {kind!r}" if section in allowed else "")
     if ctrl["saturation"] not in SATURATIONS:
         raise ScenarioError(f"[controller] saturation = {ctrl['saturation']!r} is unknown; choose one of {SATURATIONS}")
+    if kind == "output":
+        if ctrl["saturation"] != "joint":
+            raise ScenarioError("[controller] the output-feedback PD (5.3) is saturated at once: saturation = 'joint'")
+        for key, choices in (("torque", TORQUES), ("nuhat_input", NUHAT_INPUTS)):
+            if ctrl[key] not in choices:
+                raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
     ctrl.setdefault("kinf_factor", DEFAULT_KINF_FACTOR[ctrl["saturation"]])
     ini = out["initial"]
     if "R" in ini and "euler" in ini:
@@ -200,6 +266,25 @@ def _initial_state(ini: dict) -> PlantState:
     return PlantState(rho=jnp.asarray(rho), nu=jnp.asarray(nu), R=jnp.asarray(R), omega=jnp.asarray(omega))
 
 
+def _controller_initial(controller, params: LoopParams, x0: PlantState, ini: dict):
+    """The output-feedback estimator at t = 0: controller.init's defaults with the [initial] estimator keys over them;
+    None for state feedback."""
+    if not isinstance(controller, OutputFeedback):
+        return None
+    c0 = controller.init(params.gains, params.model, params.reference, measure(jnp.zeros(()), x0))
+    given = {}
+    for key in ESTIMATOR_KEYS:
+        if key in ini:
+            if key == "R_hat":
+                try:
+                    given[key] = jnp.asarray(so3.check_rotation(ini[key], name="[initial] R_hat"))
+                except ValueError as err:
+                    raise ScenarioError(str(err)) from None
+            else:
+                given[key] = jnp.asarray(_vector("initial", key, ini[key], (3,)))
+    return EstimatorState(**{k: given.get(k, getattr(c0, k)) for k in ESTIMATOR_KEYS})
+
+
 def _path(traj: dict):
     kind = traj["kind"]
     args = {k: v for k, v in traj.items() if k != "kind"}
@@ -226,14 +311,18 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
     g = resolved["gains"]
     ctrl = resolved["controller"]
     try:
-        gains = state_feedback_gains(
-            k_rho=g["k_rho"], k_nu=g["k_nu"], k0=g["k0"], kinf_factor=ctrl["kinf_factor"], k=g["k"],
-            K_omega=g["K_omega"], K_R=g["K_R"],
-        )  # fmt: skip
+        if ctrl["kind"] == "state":
+            controller = StateFeedback(saturation=ctrl["saturation"])
+            gains = state_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
+        else:
+            controller = OutputFeedback(torque=ctrl["torque"], nuhat_input=ctrl["nuhat_input"], directions=ctrl["directions"])
+            gains = output_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         path = _path(resolved["trajectory"])
-    except ValueError as e:
+    except (ValueError, TypeError) as e:
         raise ScenarioError(f"[gains]/[controller]/[trajectory]: {e}") from None
     reference: Reference = make_reference(path, model, sim.duration)
+    params = LoopParams(gains=gains, plant=plant, model=model, reference=reference)
+    initial = _initial_state(resolved["initial"])
     batch = None
     if "batch" in resolved:
         b = resolved["batch"]
@@ -247,9 +336,10 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
     return Scenario(
         name=name,
         resolved=resolved,
-        controller=StateFeedback(saturation=ctrl["saturation"]),
-        params=LoopParams(gains=gains, plant=plant, model=model, reference=reference),
-        initial=_initial_state(resolved["initial"]),
+        controller=controller,
+        params=params,
+        initial=initial,
+        controller_initial=_controller_initial(controller, params, initial, resolved["initial"]),
         simulation=sim,
         batch=batch,
     )

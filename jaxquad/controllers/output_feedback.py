@@ -169,27 +169,34 @@ class OutputFeedbackTerms(eqx.Module):
 
 
 class OutputFeedback(eqx.Module):
-    """The output-feedback controller of Section 5; same call signature as StateFeedback, state EstimatorState."""
+    """The output-feedback controller of Section 5; same call signature as StateFeedback, state EstimatorState.
 
-    torque: str = eqx.field(static=True, default="thesis")
-    """'thesis' (the literal (5.22)) or 'exact' ((5.22) + Delta)."""
-    nuhat_input: str = eqx.field(static=True, default="u")
-    """'u' ((5.5b)) or 'actual' (A.8)."""
-    directions: tuple = eqx.field(static=True, default=THESIS_DIRECTIONS)
-    """The inertial directions v1, v2, v3 of (5.24), unit vectors, at least two not parallel."""
+    The variants are array leaves, not static settings: one compiled program serves all of them, and a batch may mix
+    them (vmap over the controller).
+    """
 
-    def __check_init__(self):
-        if self.torque not in TORQUES:
-            raise ValueError(f"unknown torque variant {self.torque!r}; choose one of {TORQUES}")
-        if self.nuhat_input not in NUHAT_INPUTS:
-            raise ValueError(f"unknown nuhat_input {self.nuhat_input!r}; choose one of {NUHAT_INPUTS}")
-        V = np.asarray(self.directions, dtype=np.float64)
+    exact_torque: Array
+    """True: torque 'exact', (5.22) + Delta; False: 'thesis', the literal (5.22)."""
+    actual_nuhat_input: Array
+    """True: nuhat_input 'actual' (A.8); False: 'u' ((5.5b))."""
+    directions: Array
+    """Rows v1, v2, v3: the inertial directions of (5.24), unit vectors, at least two not parallel."""
+
+    def __init__(self, torque: str = "thesis", nuhat_input: str = "u", directions=THESIS_DIRECTIONS):
+        if torque not in TORQUES:
+            raise ValueError(f"unknown torque variant {torque!r}; choose one of {TORQUES}")
+        if nuhat_input not in NUHAT_INPUTS:
+            raise ValueError(f"unknown nuhat_input {nuhat_input!r}; choose one of {NUHAT_INPUTS}")
+        V = np.asarray(directions, dtype=np.float64)
         if V.shape != (3, 3) or not np.all(np.isfinite(V)):
-            raise ValueError(f"directions must be three 3-vectors v1, v2, v3, got {self.directions!r}")
+            raise ValueError(f"directions must be three 3-vectors v1, v2, v3, got {directions!r}")
         if np.max(np.abs(np.linalg.norm(V, axis=1) - 1.0)) > 1e-9:
             raise ValueError(f"directions v_i must be unit vectors, got norms {np.linalg.norm(V, axis=1).tolist()}")
         if np.linalg.matrix_rank(V, tol=1e-6) < 2:
             raise ValueError(f"directions {V.tolist()} are all parallel: (5.20a) needs two that are not")
+        self.exact_torque = jnp.asarray(torque == "exact")
+        self.actual_nuhat_input = jnp.asarray(nuhat_input == "actual")
+        self.directions = jnp.asarray(V)
 
     def init(self, gains, model, reference, measurement) -> EstimatorState:
         """Default estimator start: zero translational estimates, R_hat = Q(0) and omega_hat = w(0) as measured."""
@@ -211,10 +218,9 @@ class OutputFeedback(eqx.Module):
         """(5.5a)-(5.5c): (rho_e_hat', nu_e_hat', z')."""
         L1, L2, L3 = gains.L
         u, F = self._thrust_vector(gains, model, reference, s)
-        if self.nuhat_input == "u":
-            a = u
-        else:  # A.8: the acceleration the thrust actually gives, Q (f/m) e3 - (f_r/m) e3
-            a = (jnp.linalg.norm(F) / model.m) * s.q3 - (s.f_r / model.m) * E3.astype(u.dtype)
+        # A.8: the acceleration the thrust actually gives, Q (f/m) e3 - (f_r/m) e3
+        a_actual = (jnp.linalg.norm(F) / model.m) * s.q3 - (s.f_r / model.m) * E3.astype(u.dtype)
+        a = jnp.where(self.actual_nuhat_input, a_actual, u)
         rho_dot = -jnp.cross(omega_r, s.rho_e_hat) + s.nu_e_hat + L1 * s.z
         nu_dot = -jnp.cross(omega_r, s.nu_e_hat) + a + L2 * s.z
         z_dot = -jnp.cross(omega_r, s.z) - (L1 + L3) * s.z + (L1 + L3) * (s.rho_e - s.rho_e_hat)
@@ -269,7 +275,7 @@ class OutputFeedback(eqx.Module):
         omega_d = vee(R_d.T @ dR_d)
         omega_d_dot = vee(R_d.T @ ddR_d)
         J = model.J
-        V = jnp.asarray(self.directions, dtype=Q.dtype)  # rows v_i
+        V = self.directions.astype(Q.dtype)  # rows v_i
         R_e = R_d @ Q.T  # (5.12)
         omega_e = omega_d - w  # (5.14)
         R_tilde = c.R_hat @ Q.T  # (5.17)
@@ -287,12 +293,11 @@ class OutputFeedback(eqx.Module):
             tau_d + jnp.cross(J @ (omega_d - c.omega_hat), omega_d) + gains.K_omega * (omega_d - c.omega_hat)
             + gains.k @ jnp.cross(Rd_v, Rhat_v)
         )  # (5.22)  # fmt: skip
-        tau = tau_obs
-        if self.torque == "exact":  # Delta = S(J w) w - S(J omega) omega - J S(omega) Q^T omega_r + J Q^T omega_r'
-            tau = tau + (
-                jnp.cross(J @ w, w) - jnp.cross(J @ y.omega, y.omega)
-                + J @ (Q.T @ ref.omega_r_dot - jnp.cross(y.omega, Q.T @ ref.omega_r))
-            )  # fmt: skip
+        Delta = (
+            jnp.cross(J @ w, w) - jnp.cross(J @ y.omega, y.omega)
+            + J @ (Q.T @ ref.omega_r_dot - jnp.cross(y.omega, Q.T @ ref.omega_r))
+        )  # S(J w) w - S(J omega) omega - J S(omega) Q^T omega_r + J Q^T omega_r'  # fmt: skip
+        tau = jnp.where(self.exact_torque, tau_obs + Delta, tau_obs)
         rho_dot, nu_dot, z_dot = self.translational_filter(gains, model, reference, s, ref.omega_r)
         derivative = EstimatorState(
             rho_e_hat=rho_dot,
@@ -321,7 +326,7 @@ class OutputFeedback(eqx.Module):
         t = self.terms(gains, model, reference, y, c)
         nu_e = t.ref.R_r.T @ (t.ref.rho_r_dot - y.R @ y.nu)
         kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-        V = jnp.asarray(self.directions, dtype=t.Q.dtype)
+        V = self.directions.astype(t.Q.dtype)
         trans = (gains, kinf, t.rho_e, nu_e, c.rho_e_hat, c.nu_e_hat, c.z)
         att = (t.R_d, c.R_hat, t.Q, t.omega_e, t.omega_tilde)
         return {
