@@ -1,4 +1,4 @@
-"""The command line: `jaxquad simulate (PRESET | FILE.toml)`, `jaxquad presets`."""
+"""The command line: `jaxquad simulate (PRESET | FILE.toml)`, `jaxquad presets`, `jaxquad reproduce`."""
 
 from __future__ import annotations
 
@@ -57,6 +57,14 @@ def _stiffness(run) -> list[dict]:
     return reports
 
 
+def _reproduce(args) -> int:
+    from .reproduce import reproduce
+
+    numbers = reproduce(args.out)
+    print(f"wrote {len(numbers['figures'])} figures, report.md and numbers.json to {args.out} ({numbers['wall_s']:.0f} s)")
+    return 0
+
+
 def _presets(args) -> int:
     from .scenario import PRESETS
 
@@ -84,6 +92,9 @@ def parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     s.set_defaults(run=_simulate)
     sub.add_parser("presets", help="list the built-in scenarios").set_defaults(run=_presets)
+    r = sub.add_parser("reproduce", help="regenerate the thesis' figures and a report of its claims beside ours")
+    r.add_argument("--out", default="out/reproduce", metavar="DIR", help="folder for the PNGs, report.md, numbers.json")
+    r.set_defaults(run=_reproduce)
     return p
 
 

@@ -68,3 +68,31 @@ def test_bad_toml(tmp_path):
     f.write_text("[gaines]\nk_rho = 1.0\n")
     with pytest.raises(ScenarioError, match=r"unknown key\(s\) \['gaines'\] in \[scenario\]"):
         load(str(f))
+
+
+@pytest.mark.parametrize(
+    "overrides,match",
+    [
+        (["gains.L=[1.0, 1.0, 2.0]"], r"L = \[1.0, 1.0, 2.0\] violate L3 > 2 L2 / L1 = 2"),
+        (["gains.c_R=-1.0"], r"c_R must be positive .*-1.0"),
+        (["gains.C_omega=[1.0, 0.0, 1.0]"], r"C_omega must be positive"),
+        (["gains.K_R=[1.0, 1.0, 1.0]"], r"unknown key\(s\) \['K_R'\] in \[gains\] for controller kind 'output'"),
+        (["controller.torque='approximate'"], r"torque = 'approximate' is unknown; choose one of \('thesis', 'exact'\)"),
+        (["controller.nuhat_input='nu'"], r"nuhat_input = 'nu' is unknown"),
+        (["controller.saturation='separate'"], "saturated at once"),
+        (["controller.directions=[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]"], "all parallel"),
+        (["controller.directions=[[0.0, 0.0, 2.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]"], "unit vectors"),
+        (["initial.omega_hat=[0.1, 0.2]"], r"\[initial\] omega_hat must have shape \(3,\)"),
+        # (5.25c) as printed is not orthonormal: refused, with the projection named as the fix.
+        (["initial.R_hat=[[0.995, 0.0, 0.101], [0.0, 1.0, 0.0], [-0.101, 0.0, 0.995]]"],
+         r"\[initial\] R_hat is not a rotation matrix: .* project it with jaxquad.so3.project"),
+    ],
+)  # fmt: skip
+def test_bad_output_feedback_scenarios(overrides, match):
+    with pytest.raises(ScenarioError, match=match):
+        load("thesis-6.2", overrides)
+
+
+def test_estimator_keys_need_the_output_controller():
+    with pytest.raises(ScenarioError, match=r"unknown key\(s\) \['R_hat'\] in \[initial\] for controller kind 'state'"):
+        load("thesis-6.1", ["initial.R_hat=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]"])

@@ -18,5 +18,5 @@ def test_rollout_benchmark_quick(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["rows"] == json.loads(json.dumps(rows))
     peers = {r["peer"] for r in rows}
-    assert peers == {"jaxquad", "scipy solve_ivp RK45"}
+    assert peers == {"jaxquad", "jaxquad (output)", "scipy solve_ivp RK45", "scipy solve_ivp Radau", "scipy solve_ivp LSODA"}
     assert all(r["diverged"] == 0 and r["sim_s_per_wall_s"] > 0 for r in rows)

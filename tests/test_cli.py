@@ -58,3 +58,19 @@ def test_presets_and_errors(capsys):
     assert "thesis-6.1-separate" in capsys.readouterr().out
     assert main(["simulate", "thesis-6.1", "--set", "gains.k0=-1.0"]) == 2
     assert "k0 must be positive" in capsys.readouterr().err
+
+
+def test_output_feedback_run_reports_lyapunov_and_stiffness(tmp_path, capsys):
+    out = tmp_path / "of.json"
+    argv = ["simulate", "thesis-5.3", "--set", "simulation.duration=1.0", "--stiffness", "--json", str(out)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "output feedback, torque thesis" in printed and "forward Euler step bound" in printed
+    doc = json.loads(out.read_text())
+    assert doc["scenario"]["controller"]["kind"] == "output"
+    assert doc["scenario"]["initial"]["omega_hat"] == [-0.1, 0.2, 0.05]
+    assert {"V_5_9", "V_5_27", "dV_5_9", "dV_5_27", "B_1", "B_2", "angle_R_tilde"} <= set(doc["diagnostics"])
+    assert doc["lyapunov"]["V_5_9"]["above_floor"]["first_increase_t"] == pytest.approx(0.61, abs=0.011)
+    assert doc["lyapunov"]["V_5_27"]["above_floor"]["monotone_nonincreasing"]
+    assert [r["t"] for r in doc["stiffness"]] == [0.0, 1.0]
+    assert doc["stiffness"][0]["forward_euler_step_bound_s"] == pytest.approx(3.886e-5, rel=1e-3)

@@ -4,11 +4,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax import monitoring
 
 from jaxquad.parallel import batch_mesh, sharded_vmap
 from jaxquad.scenario import load
 from jaxquad.simulate import Simulation, rollout, simulate, simulate_batch
+
+from .compiles import COMPILES
 
 OVERRIDES = ["simulation.duration=2.0", "simulation.solver='rk4'", "simulation.dt=0.01", "simulation.output_dt=0.05",
              "batch.size=5", "batch.seed=7", "batch.position=0.5", "batch.velocity=0.3", "batch.attitude=0.4",
@@ -18,19 +19,6 @@ OVERRIDES = ["simulation.duration=2.0", "simulation.solver='rk4'", "simulation.d
 @pytest.fixture(scope="module")
 def scenario():
     return load("thesis-6.1", OVERRIDES)
-
-
-class CompileCounter:
-    def __init__(self):
-        self.count = 0
-        monitoring.register_event_duration_secs_listener(self)
-
-    def __call__(self, event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            self.count += 1
-
-
-COMPILES = CompileCounter()
 
 
 def test_batch_equals_loop_of_single_runs(scenario):

@@ -1,0 +1,143 @@
+"""The output-feedback controller of Section 5 against the independent reference (scipy Radau, no JAX), its
+estimators, its Lyapunov functions and the Delta inconsistency of (5.19b)/(5.22) (equations.md sections 4, 5, 8)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxquad import load, simulate, so3
+from jaxquad.controllers.output_feedback import OutputFeedback
+from jaxquad.simulate import closed_loop_field, measure
+
+from .compiles import COMPILES
+
+VARIANTS = {  # preset -> reference run
+    "thesis-6.2": "of_circle",
+    "thesis-6.2-exact": "of_circle_exact",
+    "thesis-6.2-actual": "of_circle_nuhat_actual_A8",
+}
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """The three variants over 30 s: one compiled program (the variants are array leaves of the controller)."""
+    out = {}
+    for preset in VARIANTS:
+        s = load(preset)
+        before = COMPILES.count
+        r = jax.block_until_ready(simulate(s.controller, s.simulation, s.params, s.initial, s.controller_initial))
+        out[preset] = (s, r, COMPILES.count - before)
+    return out
+
+
+def _at(run, t):
+    return int(round(t / 0.01))
+
+
+@pytest.mark.parametrize("preset", VARIANTS)
+def test_thesis_6_2_matches_the_reference(runs, thesis_reference, preset):
+    ref = thesis_reference["runs"][VARIANTS[preset]]
+    _, r, _ = runs[preset]
+    m = r.metrics
+    assert not bool(m.diverged)
+    assert float(m.mean_position_error) == pytest.approx(ref["mean_pos_err"], rel=1e-5)
+    assert float(m.settling_time) == pytest.approx(ref["settling_time_2pct"], abs=2e-3)
+    s = ref["samples"]
+    for i, t in enumerate(s["t"]):
+        j = _at(r, t)
+        np.testing.assert_allclose(r.x.rho[j], s["rho"][i], atol=2e-6)
+        np.testing.assert_allclose(r.x.R[j].ravel(), s["R"][i], atol=2e-6)
+        np.testing.assert_allclose(r.controller_state.R_hat[j].ravel(), s["R_hat"][i], atol=2e-6)
+        np.testing.assert_allclose(r.controller_state.z[j], s["z"][i], atol=2e-6)
+        assert float(r.diagnostics["V_5_9"][j]) == pytest.approx(s["V59"][i], rel=1e-4, abs=1e-10)
+        assert float(r.diagnostics["B_1"][j]) == pytest.approx(s["Vdot_B1"][i], rel=1e-4, abs=1e-10)
+        assert float(r.diagnostics["V_5_27"][j]) == pytest.approx(s["V527"][i], rel=1e-3, abs=1e-12)
+        assert float(r.diagnostics["B_2"][j]) == pytest.approx(s["Vdot_B2"][i], rel=1e-3, abs=1e-12)
+    assert float(m.max_rotation_defect) < 1e-8
+
+
+def test_the_estimates_converge_to_what_they_estimate(runs, thesis_reference):
+    """rho_e_hat -> rho_e, nu_e_hat -> nu_e, R_hat -> R_r^T R, omega_hat -> omega - R^T R_r omega_r (Fig. 6.3)."""
+    _, r, _ = runs["thesis-6.2"]
+    s = thesis_reference["runs"]["of_circle"]["samples"]
+    d = r.diagnostics
+    pairs = [("rho_e_tilde_norm", "rho_e_tilde_norm"), ("nu_e_tilde_norm", "nu_e_tilde_norm"),
+             ("angle_R_tilde", "logRt"), ("omega_tilde_norm", "omega_t_norm")]  # fmt: skip
+    for ours, theirs in pairs:  # both solvers run at rtol 1e-8: near the floor, differences of 1e-8 absolute remain
+        for i, t in enumerate(s["t"]):
+            assert float(d[ours][_at(r, t)]) == pytest.approx(s[theirs][i], rel=1e-3, abs=1e-7), (ours, t)
+        assert float(d[ours][-1]) < 1e-4 * float(d[ours][0]), ours
+    # The estimate of Q is a rotation throughout.
+    assert float(jnp.max(so3.orthonormality_defect(r.controller_state.R_hat))) < 1e-8
+
+
+def test_the_literal_torque_stalls_and_the_exact_one_converges(runs, thesis_reference):
+    """equations.md section 5: with the literal (5.22) the attitude error stalls near 3e-6 rad; with Delta added it
+    keeps falling, and (B.2) is then the exact derivative of (5.27) along the loop."""
+    literal, exact = runs["thesis-6.2"][1], runs["thesis-6.2-exact"][1]
+    assert 1e-6 < float(literal.series.angle_R_e[-1]) < 1e-5
+    # About 1e-11 (the reference: 1.4e-11); below the solver's atol = 1e-10 only the order of magnitude is meaningful.
+    assert float(exact.series.angle_R_e[-1]) < 1e-10
+    assert float(exact.series.angle_R_e[-1]) > 0.1 * thesis_reference["runs"]["of_circle_exact"]["samples"]["logRe"][-1]
+    gap = lambda r: np.abs(np.asarray(r.diagnostics["dV_5_27"] - r.diagnostics["B_2"]))  # noqa: E731
+    scale = lambda r: np.abs(np.asarray(r.diagnostics["B_2"]))  # noqa: E731
+    assert np.all(gap(exact) <= 1e-7 * scale(exact) + 1e-15)
+    # Without Delta the two differ: the test above can fail.
+    assert np.max(gap(literal) / (scale(literal) + 1e-15)) > 1e-2
+
+
+def test_lyapunov_monotonicity_matches_the_reference(runs, thesis_reference):
+    from jaxquad.lyapunov import monotonicity
+
+    _, r, _ = runs["thesis-6.2"]
+    ref = thesis_reference["runs"]["of_circle"]
+    m59 = monotonicity(r.ts, r.diagnostics["V_5_9"])
+    assert not m59["above_floor"]["monotone_nonincreasing"]
+    assert m59["above_floor"]["first_increase_t"] == pytest.approx(ref["lyapunov_5_9"]["above_floor"]["first_increase_t"], abs=0.011)
+    m527 = monotonicity(r.ts, r.diagnostics["V_5_27"])
+    assert m527["above_floor"]["monotone_nonincreasing"]
+    assert m527["V_min"] == pytest.approx(ref["lyapunov_5_27"]["V_min"], rel=0.05)
+    assert m527["t_V_min"] == pytest.approx(ref["lyapunov_5_27"]["t_V_min"], abs=0.05)
+
+
+@pytest.mark.parametrize("torque", ["thesis", "exact"])
+def test_observer_error_dynamics_and_delta(torque):
+    """J omega_tilde' = delta_omega (5.21b) exactly with the exact torque; with the literal one the residual is
+    Delta (equations.md section 5), by jax.jvp along the closed loop at the thesis' initial state."""
+    s = load("thesis-6.2", [f"controller.torque={torque!r}".replace("'", '"')])
+    ctrl, p = s.controller, s.params
+    field = closed_loop_field(ctrl, p)
+    y0 = (s.initial, s.controller_initial)
+
+    def omega_tilde(t, y):
+        return ctrl.terms(p.gains, p.model, p.reference, measure(t, y[0]), y[1]).omega_tilde
+
+    t0 = jnp.asarray(0.5)
+    _, d = jax.jvp(omega_tilde, (t0, y0), (jnp.ones(()), field(t0, y0)))
+    terms = ctrl.terms(p.gains, p.model, p.reference, measure(t0, y0[0]), y0[1])
+    residual = p.model.J @ d - terms.delta_omega
+    delta = terms.tau - terms.tau_observer if torque == "exact" else None
+    if torque == "exact":
+        np.testing.assert_allclose(residual, 0.0, atol=1e-12 * float(jnp.linalg.norm(terms.delta_omega)))
+        assert float(jnp.linalg.norm(delta)) > 1e-7  # Delta is not negligible at this state
+    else:
+        assert float(jnp.linalg.norm(residual)) > 1e-7
+
+
+def test_the_controller_never_reads_the_velocity():
+    s = load("thesis-6.2")
+    p, c0 = s.params, s.controller_initial
+    y = measure(jnp.asarray(0.3), s.initial)
+    blind = type(y)(t=y.t, rho=y.rho, nu=jnp.full(3, jnp.nan), R=y.R, omega=y.omega)
+    f, tau, dc = s.controller(p.gains, p.model, p.reference, y, c0)
+    f2, tau2, dc2 = s.controller(p.gains, p.model, p.reference, blind, c0)
+    assert np.isfinite(float(f2)) and np.all(np.isfinite(tau2))
+    np.testing.assert_array_equal(tau, tau2)
+    for a, b in zip(jax.tree.leaves(dc), jax.tree.leaves(dc2), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_variants_share_one_compiled_program(runs):
+    assert isinstance(runs["thesis-6.2"][0].controller, OutputFeedback)
+    assert [runs[p][2] for p in ("thesis-6.2-exact", "thesis-6.2-actual")] == [0, 0]
