@@ -25,6 +25,8 @@ def _simulate(args) -> int:
         if out:
             Path(out).parent.mkdir(parents=True, exist_ok=True)
     scenario = load(args.scenario, args.set)
+    if scenario.altitude_initial is not None:
+        return _simulate_altitude(scenario, args)
     run = run_scenario(scenario, keep_states=args.plot is not None or args.stiffness)
     doc = to_json(run)
     print(summary_table(doc))
@@ -37,6 +39,25 @@ def _simulate(args) -> int:
         from .plotting import plot_run
 
         plot_run(run, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _simulate_altitude(scenario, args) -> int:
+    """[controller] loop = 'altitude': the reduced error system of Sec. 5.2."""
+    from .report import altitude_document, altitude_summary, write_json
+
+    if args.stiffness:
+        raise ValueError("--stiffness analyses the full closed loop; this scenario has [controller] loop = 'altitude'")
+    doc = altitude_document(scenario)
+    print(altitude_summary(doc))
+    if args.json:
+        write_json(doc, args.json)
+        print(f"wrote {args.json}")
+    if args.plot:
+        from .plotting import plot_altitude
+
+        plot_altitude(doc, args.plot)
         print(f"wrote {args.plot}")
     return 0
 

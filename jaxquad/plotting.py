@@ -48,3 +48,24 @@ def plot_run(run: ScenarioRun, path: str, max_members: int = 32) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_altitude(doc: dict, path: str) -> None:
+    """Save a PNG of a reduced altitude run (Figs. 5.1, 5.2, B.1): errors against estimates, V (5.9), -(B.1)."""
+    t, d = np.asarray(doc["t"]), doc["diagnostics"]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    axes[0].plot(t, doc["position_error"], label="||rho_e||")
+    axes[0].plot(t, d["rho_e_hat_norm"], "--", label="||rho_e_hat||")
+    axes[1].plot(t, d["nu_e_norm"], label="||nu_e||")
+    axes[1].plot(t, d["nu_e_hat_norm"], "--", label="||nu_e_hat||")
+    axes[2].semilogy(t, d["V_5_9"], label="V (5.9)")
+    axes[3].semilogy(t, -np.asarray(d["B_1"]), label="-(B.1)")
+    axes[3].semilogy(t, -np.asarray(d["dV_5_9"]), "k:", label="-dV/dt (jax.jvp)")
+    for ax in axes:
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+    fig.suptitle(f"{doc['scenario']['name']}: reduced altitude error system")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

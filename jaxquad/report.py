@@ -130,6 +130,61 @@ def lyapunov_summary(r: Rollout) -> dict:
     return out
 
 
+def altitude_document(scenario: Scenario) -> dict:
+    """Run the reduced altitude system of a [controller] loop = 'altitude' scenario; its JSON document (the keys of
+    to_json where they apply: position_error is ||rho_e||, and there is no attitude)."""
+    from .error_systems import simulate_altitude_error
+
+    sim, p, s0 = scenario.simulation, scenario.params, scenario.altitude_initial
+    args = (p.gains, p.model, p.reference, s0, sim.ts, sim.rtol, sim.atol)
+    t0 = time.perf_counter()
+    compiled = simulate_altitude_error.lower(*args).compile()
+    t1 = time.perf_counter()
+    run = jax.block_until_ready(compiled(*args))
+    t2 = time.perf_counter()
+    norm = lambda a: np.linalg.norm(np.asarray(a), axis=-1)  # noqa: E731
+    rho_n = norm(run.states.rho_e)
+    ts = np.asarray(run.ts)
+    lyap = monotonicity(ts, run.V) | {"max_abs_dV_minus_B_1": float(np.max(np.abs(np.asarray(run.dV - run.B1))))}
+    return {
+        "scenario": scenario.resolved | {"name": scenario.name},
+        "t": ts.tolist(),
+        "position_error": rho_n.tolist(),
+        "metrics": {
+            "mean_position_error": float(run.mean_rho_e_norm), "settling_time": float(run.settling_time),
+            "final_position_error": float(rho_n[-1]), "max_position_error": float(rho_n.max()),
+            "mean_nu_e_norm": float(run.mean_nu_e_norm), "settled": int(rho_n[-1] <= 0.02 * rho_n[0]), "diverged": 0,
+        },  # fmt: skip
+        "initial_errors": {"rho_e": np.asarray(s0.rho_e).tolist(), "nu_e": np.asarray(s0.nu_e).tolist()},
+        "diagnostics": {
+            "V_5_9": np.asarray(run.V).tolist(), "dV_5_9": np.asarray(run.dV).tolist(), "B_1": np.asarray(run.B1).tolist(),
+            "nu_e_norm": norm(run.states.nu_e).tolist(), "rho_e_hat_norm": norm(run.states.rho_e_hat).tolist(),
+            "nu_e_hat_norm": norm(run.states.nu_e_hat).tolist(),
+        },  # fmt: skip
+        "lyapunov": {"V_5_9": lyap},
+        "timing": {"compile_s": t1 - t0, "run_s": t2 - t1, "batch_size": 1, "solver": "dopri5 (the reduced system is not stiff)"},
+    }
+
+
+def altitude_summary(doc: dict) -> str:
+    """A plain-text table of an altitude_document."""
+    m, v = doc["metrics"], doc["lyapunov"]["V_5_9"]
+    a = v["above_floor"]
+    rows = [
+        ("scenario", doc["scenario"]["name"]),
+        ("system", "reduced altitude error system (4.6) with (5.3), (5.5)"),
+        ("mean ||rho_e||", _fmt(m["mean_position_error"], "m")),
+        ("mean ||nu_e||", _fmt(m["mean_nu_e_norm"], "m/s")),
+        ("settling time (2 %)", _fmt(m["settling_time"], "s")),
+        ("final ||rho_e||", _fmt(m["final_position_error"], "m")),
+        ("V_5_9", f"{v['V0']:.4g} -> {v['V_end']:.3g}, " + ("monotone" if a["monotone_nonincreasing"] else "not monotone")),
+        ("max |dV/dt - (B.1)|", f"{v['max_abs_dV_minus_B_1']:.3g}"),
+        ("compile / run", f"{doc['timing']['compile_s']:.2f} s / {doc['timing']['run_s']:.3f} s"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
 def write_json(doc: dict, path: str) -> None:
     with open(path, "w") as fh:
         json.dump(doc, fh, indent=1, allow_nan=False)

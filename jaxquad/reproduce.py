@@ -208,8 +208,9 @@ def _numbers(runs, alt, stiff) -> dict:
         "thesis-6.2-exact": {
             "V_5_27": monotonicity(r62x.ts, r62x.diagnostics["V_5_27"]),
             "final_angle_R_e": float(r62x.series.angle_R_e[-1]),
+            # relative to |(B.2)|, with a floor of 1e-12 |(B.2)(0)| where both are round-off
             "max_rel_dV_minus_B2": float(jnp.max(jnp.abs(r62x.diagnostics["dV_5_27"] - r62x.diagnostics["B_2"])
-                                             / (jnp.abs(r62x.diagnostics["B_2"]) + 1e-300))),
+                                             / (jnp.abs(r62x.diagnostics["B_2"]) + 1e-12 * jnp.abs(r62x.diagnostics["B_2"][0])))),
         },  # fmt: skip
         "stiffness": stiff,
     }
@@ -261,7 +262,7 @@ def _report(n: dict) -> str:
         "",
         "| claim | thesis | jaxquad |",
         "|---|---|---|",
-        *(f"| {a} | {b} | {c} |" for a, b, c in rows),
+        *(f"| {a} | {b} | {c} |".replace("||", "‖") for a, b, c in rows),
         "",
         "| figure | file |",
         "|---|---|",

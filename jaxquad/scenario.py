@@ -21,8 +21,9 @@ from .controllers.output_feedback import NUHAT_INPUTS, THESIS_DIRECTIONS, TORQUE
 from .controllers.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
 from .controllers.state_feedback import StateFeedback, state_feedback_gains
 from .dynamics import PlantState
+from .error_systems import AltitudeErrorState
 from .params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
-from .reference import Reference, circle, hover, lemniscate, make_reference
+from .reference import Reference, circle, hover, lemniscate, make_reference, reference_state
 from .simulate import LoopParams, Simulation, measure
 
 
@@ -69,7 +70,9 @@ KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
             "k_rho": 0.5, "k_nu": 1.0, "k0": 10.0, "L": [1.0, 1.0, 3.0], "k": [2.0, 3.0, 4.0],
             "K_omega": [1.0, 1.0, 1.0], "C_omega": [1.0, 1.0, 1.0], "c_R": 1.0, "c_omega": 2.0,
         },  # fmt: skip
-        "controller": {"torque": "thesis", "nuhat_input": "u", "directions": [list(v) for v in THESIS_DIRECTIONS]},
+        "controller": {
+            "torque": "thesis", "nuhat_input": "u", "directions": [list(v) for v in THESIS_DIRECTIONS], "loop": "full",
+        },  # fmt: skip
         # The thesis gains are stiff (equations.md section 7): the implicit solver takes ~1.2e3 steps for 30 s where
         # dopri5 needs ~2.7e5 (benchmarks/rollout.py).
         "simulation": {"solver": "kvaerno5"},
@@ -79,6 +82,11 @@ KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
 ESTIMATOR_KEYS = ("rho_e_hat", "nu_e_hat", "z", "R_hat", "omega_hat")
 """[initial] keys of the output-feedback estimator (5.25b)/(5.25c); by default the estimator starts at zero
 translational estimates, R_hat = R_r(0)^T R(0) and omega_hat = omega(0) - R(0)^T R_r(0) omega_r(0)."""
+
+LOOPS = ("full", "altitude")
+"""[controller] loop of the output-feedback kind: 'full', plant (3.24) and the whole controller; 'altitude', the reduced
+error system (4.6) with (5.3) and (5.5) of Sec. 5.2, from [initial] rho_e and nu_e (by default those of the drone's
+initial state)."""
 
 OPTIONAL_KEYS = {
     "controller": {"kinf_factor"},
@@ -102,6 +110,9 @@ PRESETS: dict[str, tuple[str, dict]] = {
     "thesis-6.1": ("Section 6.1: k0 = 1, PD saturated at once, (3.8) from rest at the origin", {"gains": {"k0": 1.0}}),
     "thesis-6.1-separate": ("as thesis-6.1, P and D saturated separately (4.12)",
                             {"gains": {"k0": 1.0}, "controller": {"saturation": "separate"}}),
+    "thesis-5.2": ("Section 5.2: the reduced altitude error system (4.6) with (5.3), (5.5) from Table 5.1",
+                   {"controller": {"kind": "output", "loop": "altitude"},
+                    "initial": {"rho_e": [0.84, 0.0, 1.59], "nu_e": [-0.10, 0.0, 0.99]}}),
     "thesis-5.3": ("Section 5.3: the output-feedback attitude controller/observer from (5.25) over 10 s (Fig. 5.3)",
                    {"controller": {"kind": "output"}, "initial": _THESIS_OUTPUT_INITIAL, "simulation": {"duration": 10.0}}),
     "thesis-6.2": ("Section 6.2: output feedback, Table 5.2 and (5.26), (3.8) from (5.25) with R_hat(0) projected",
@@ -136,6 +147,8 @@ class Scenario:
     initial: PlantState
     controller_initial: EstimatorState | None
     """The output-feedback estimator at t = 0 (None for state feedback)."""
+    altitude_initial: AltitudeErrorState | None
+    """The reduced altitude system's start, for [controller] loop = 'altitude' (None otherwise)."""
     simulation: Simulation
     batch: BatchSpec | None
 
@@ -203,7 +216,8 @@ def resolve(raw: dict) -> dict:
     allowed = {
         "controller": set(DEFAULTS["controller"]) | set(KIND_DEFAULTS[kind]["controller"]) | OPTIONAL_KEYS["controller"],
         "gains": set(KIND_DEFAULTS[kind]["gains"]),
-        "initial": set(DEFAULTS["initial"]) | OPTIONAL_KEYS["initial"] | (set(ESTIMATOR_KEYS) if kind == "output" else set()),
+        "initial": set(DEFAULTS["initial"]) | OPTIONAL_KEYS["initial"]
+        | ({*ESTIMATOR_KEYS, "rho_e", "nu_e"} if kind == "output" else set()),
     }
     for section in ("controller", "gains", "initial", "simulation", "model", "plant"):
         keys = allowed.get(section, set(DEFAULTS[section]) | OPTIONAL_KEYS.get(section, set()))
@@ -213,7 +227,7 @@ def resolve(raw: dict) -> dict:
     if kind == "output":
         if ctrl["saturation"] != "joint":
             raise ScenarioError("[controller] the output-feedback PD (5.3) is saturated at once: saturation = 'joint'")
-        for key, choices in (("torque", TORQUES), ("nuhat_input", NUHAT_INPUTS)):
+        for key, choices in (("torque", TORQUES), ("nuhat_input", NUHAT_INPUTS), ("loop", LOOPS)):
             if ctrl[key] not in choices:
                 raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
     ctrl.setdefault("kinf_factor", DEFAULT_KINF_FACTOR[ctrl["saturation"]])
@@ -285,6 +299,15 @@ def _controller_initial(controller, params: LoopParams, x0: PlantState, ini: dic
     return EstimatorState(**{k: given.get(k, getattr(c0, k)) for k in ESTIMATOR_KEYS})
 
 
+def _altitude_initial(params: LoopParams, x0: PlantState, c0: EstimatorState, resolved: dict) -> AltitudeErrorState:
+    """[initial] rho_e, nu_e (default: (4.4) at the drone's initial state) and the estimator's translational start."""
+    ini = resolved["initial"]
+    ref = reference_state(params.reference.path, params.model, jnp.zeros(()))
+    default = {"rho_e": ref.R_r.T @ (ref.rho_r - x0.rho), "nu_e": ref.R_r.T @ (ref.rho_r_dot - x0.R @ x0.nu)}
+    e = {k: jnp.asarray(_vector("initial", k, ini[k], (3,))) if k in ini else default[k] for k in default}
+    return AltitudeErrorState(rho_e=e["rho_e"], nu_e=e["nu_e"], rho_e_hat=c0.rho_e_hat, nu_e_hat=c0.nu_e_hat, z=c0.z)
+
+
 def _path(traj: dict):
     kind = traj["kind"]
     args = {k: v for k, v in traj.items() if k != "kind"}
@@ -333,13 +356,15 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
             if not (isinstance(b[key], int | float) and b[key] >= 0):
                 raise ScenarioError(f"[batch] {key} is a spread and must be >= 0, got {b[key]!r}")
         batch = BatchSpec(size=size, seed=int(b["seed"]), **{k: float(b[k]) for k in ("position", "velocity", "attitude", "rate")})
+    c0 = _controller_initial(controller, params, initial, resolved["initial"])
     return Scenario(
         name=name,
         resolved=resolved,
         controller=controller,
         params=params,
         initial=initial,
-        controller_initial=_controller_initial(controller, params, initial, resolved["initial"]),
+        controller_initial=c0,
+        altitude_initial=_altitude_initial(params, initial, c0, resolved) if ctrl.get("loop") == "altitude" else None,
         simulation=sim,
         batch=batch,
     )

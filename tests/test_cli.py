@@ -74,3 +74,19 @@ def test_output_feedback_run_reports_lyapunov_and_stiffness(tmp_path, capsys):
     assert doc["lyapunov"]["V_5_27"]["above_floor"]["monotone_nonincreasing"]
     assert [r["t"] for r in doc["stiffness"]] == [0.0, 1.0]
     assert doc["stiffness"][0]["forward_euler_step_bound_s"] == pytest.approx(3.886e-5, rel=1e-3)
+
+
+def test_reduced_altitude_preset(tmp_path, capsys, thesis_reference):
+    out, png = tmp_path / "alt.json", tmp_path / "alt.png"
+    assert main(["simulate", "thesis-5.2", "--json", str(out), "--plot", str(png)]) == 0
+    assert "reduced altitude error system" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    ref = thesis_reference["error_systems"]["err_of_table_5_1"]
+    assert doc["metrics"]["mean_position_error"] == pytest.approx(ref["mean_rho_e_norm_0_30"], rel=1e-5)
+    assert doc["metrics"]["settling_time"] == pytest.approx(ref["settling_time_2pct"], abs=2e-3)
+    assert doc["initial_errors"]["rho_e"] == [0.84, 0.0, 1.59]
+    assert doc["lyapunov"]["V_5_9"]["above_floor"]["monotone_nonincreasing"]
+    assert doc["lyapunov"]["V_5_9"]["max_abs_dV_minus_B_1"] < 1e-8 * doc["lyapunov"]["V_5_9"]["V0"]
+    assert png.stat().st_size > 10_000
+    assert main(["simulate", "thesis-5.2", "--stiffness"]) == 2
+    assert "full closed loop" in capsys.readouterr().err
