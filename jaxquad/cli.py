@@ -18,46 +18,32 @@ def _enable_compilation_cache() -> None:
 
 
 def _simulate(args) -> int:
-    from .report import run_scenario, summary_table, to_json, write_json
+    from .plotting import plot_altitude, plot_run
+    from .report import altitude_document, altitude_summary, run_scenario, summary_table, to_json, write_json
     from .scenario import load
 
     for out in (args.json, args.plot):
         if out:
             Path(out).parent.mkdir(parents=True, exist_ok=True)
     scenario = load(args.scenario, args.set)
-    if scenario.altitude_initial is not None:
-        return _simulate_altitude(scenario, args)
-    run = run_scenario(scenario, keep_states=args.plot is not None or args.stiffness)
-    doc = to_json(run)
-    print(summary_table(doc))
-    if args.stiffness:
-        doc["stiffness"] = _stiffness(run)
+    if scenario.altitude_initial is not None:  # [controller] loop = 'altitude': the reduced system of Sec. 5.2
+        if args.stiffness:
+            raise ValueError("--stiffness analyses the full closed loop; this scenario has [controller] loop = 'altitude'")
+        doc = altitude_document(scenario)
+        print(altitude_summary(doc))
+        plot = lambda path: plot_altitude(doc, path)  # noqa: E731
+    else:
+        run = run_scenario(scenario, keep_states=args.plot is not None or args.stiffness)
+        doc = to_json(run)
+        print(summary_table(doc))
+        if args.stiffness:
+            doc["stiffness"] = _stiffness(run)
+        plot = lambda path: plot_run(run, path)  # noqa: E731
     if args.json:
         write_json(doc, args.json)
         print(f"wrote {args.json}")
     if args.plot:
-        from .plotting import plot_run
-
-        plot_run(run, args.plot)
-        print(f"wrote {args.plot}")
-    return 0
-
-
-def _simulate_altitude(scenario, args) -> int:
-    """[controller] loop = 'altitude': the reduced error system of Sec. 5.2."""
-    from .report import altitude_document, altitude_summary, write_json
-
-    if args.stiffness:
-        raise ValueError("--stiffness analyses the full closed loop; this scenario has [controller] loop = 'altitude'")
-    doc = altitude_document(scenario)
-    print(altitude_summary(doc))
-    if args.json:
-        write_json(doc, args.json)
-        print(f"wrote {args.json}")
-    if args.plot:
-        from .plotting import plot_altitude
-
-        plot_altitude(doc, args.plot)
+        plot(args.plot)
         print(f"wrote {args.plot}")
     return 0
 
