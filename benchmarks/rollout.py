@@ -15,6 +15,7 @@ Compile time is measured apart; run times are the best of repeats.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -111,18 +112,24 @@ def bench_output_feedback(B: int, duration: float, repeats: int) -> dict:
     )  # fmt: skip
 
 
+@functools.cache
+def flat_closed_loop(preset: str):
+    """(scenario, initial state, jitted right-hand side, jitted Jacobian) of a preset's closed loop on the flat state
+    vector that scipy integrates; compiled once per preset and shared by the scipy methods."""
+    scenario = load(preset)
+    field = closed_loop_field(scenario.controller, scenario.params)
+    c0 = scenario.controller_initial if scenario.controller_initial is not None else jnp.zeros((0,))
+    flat0, unravel = jax.flatten_util.ravel_pytree((scenario.initial, c0))
+    flat_field = lambda t, y: jax.flatten_util.ravel_pytree(field(t, unravel(y)))[0]  # noqa: E731
+    return scenario, flat0, jax.jit(flat_field), jax.jit(jax.jacfwd(flat_field, argnums=1))
+
+
 def bench_scipy(duration: float, preset: str = "thesis-6.1", method: str = "RK45") -> dict:
     """solve_ivp (rtol 1e-8, atol 1e-10) on jaxquad's own closed-loop vector field, one trajectory; the implicit
     methods get its Jacobian by jax.jacfwd."""
     from scipy.integrate import solve_ivp
 
-    scenario = load(preset)
-    field = closed_loop_field(scenario.controller, scenario.params)
-    x0 = scenario.initial
-    c0 = scenario.controller_initial if scenario.controller_initial is not None else jnp.zeros((0,))
-    flat0, unravel = jax.flatten_util.ravel_pytree((x0, c0))
-    flat_field = lambda t, y: jax.flatten_util.ravel_pytree(field(t, unravel(y)))[0]  # noqa: E731
-    rhs_jit, jac_jit = jax.jit(flat_field), jax.jit(jax.jacfwd(flat_field, argnums=1))
+    scenario, flat0, rhs_jit, jac_jit = flat_closed_loop(preset)
     rhs = lambda t, y: np.asarray(rhs_jit(t, y))  # noqa: E731
     jac = lambda t, y: np.asarray(jac_jit(t, y))  # noqa: E731
     rhs(0.0, np.asarray(flat0))  # compile outside the timing
@@ -189,7 +196,7 @@ def main(argv=None) -> list[dict]:
         for method, span in (("Radau", of_duration), ("LSODA", of_duration), ("RK45", args.rk45_duration or (0.05 if args.quick else 1.0))):
             rows.append(bench_scipy(span, "thesis-6.2", method))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
-        for B in args.output_batch_sizes or ([2] if args.quick else [1, 8, 32]):
+        for B in args.output_batch_sizes or ([1] if args.quick else [1, 8, 32]):
             rows.append(bench_output_feedback(B, of_duration, repeats))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
         radau_rate = rows[first]["sim_s_per_wall_s"]

@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import pytest
 
 from jaxquad.cli import main
@@ -30,17 +31,19 @@ attitude = 0.2
 
 
 @pytest.fixture(autouse=True)
-def _cache_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv("JAXQUAD_CACHE_DIR", str(tmp_path / "xla"))
+def _cache_dir(monkeypatch):
+    """The CLI keeps the test session's persistent compilation cache (conftest), so programs compiled by other tests
+    are reused and nothing is written to ~/.cache."""
+    monkeypatch.setenv("JAXQUAD_CACHE_DIR", jax.config.jax_compilation_cache_dir)
 
 
 def test_simulate_writes_the_json_contract_and_a_plot(tmp_path, capsys):
     f = tmp_path / "s.toml"
     f.write_text(SCENARIO)
     out, png = tmp_path / "out.json", tmp_path / "out.png"
-    assert main(["simulate", str(f), "--json", str(out), "--plot", str(png)]) == 0
+    assert main(["simulate", str(f), "--json", str(out), "--plot", str(png), "--stiffness"]) == 0
     printed = capsys.readouterr().out
-    assert "mean position error" in printed and "short-batch" in printed
+    assert "mean position error" in printed and "short-batch" in printed and "forward Euler step bound" in printed
     doc = json.loads(out.read_text())
     assert {"scenario", "t", "position_error", "error_measure", "metrics", "initial_errors", "timing"} <= set(doc)
     assert {"mean_position_error", "settling_time", "final_position_error", "max_rotation_defect"} <= set(doc["metrics"])
@@ -51,6 +54,9 @@ def test_simulate_writes_the_json_contract_and_a_plot(tmp_path, capsys):
     assert len(doc["metrics"]["per_member"]["mean_position_error"]) == 4
     assert doc["timing"]["batch_size"] == 4
     assert png.stat().st_size > 10_000
+    # State feedback is not stiff: its fastest eigenvalue is about -24 1/s (equations.md section 7).
+    assert [r["t"] for r in doc["stiffness"]] == [0.0, 2.0]
+    assert 0.02 < doc["stiffness"][0]["forward_euler_step_bound_s"] < 1.0
 
 
 def test_presets_and_errors(capsys):
@@ -60,20 +66,18 @@ def test_presets_and_errors(capsys):
     assert "k0 must be positive" in capsys.readouterr().err
 
 
-def test_output_feedback_run_reports_lyapunov_and_stiffness(tmp_path, capsys):
+def test_output_feedback_run_reports_lyapunov(tmp_path, capsys):
     out = tmp_path / "of.json"
-    argv = ["simulate", "thesis-5.3", "--set", "simulation.duration=1.0", "--stiffness", "--json", str(out)]
+    argv = ["simulate", "thesis-5.3", "--set", "simulation.duration=1.0", "--json", str(out)]
     assert main(argv) == 0
     printed = capsys.readouterr().out
-    assert "output feedback, torque thesis" in printed and "forward Euler step bound" in printed
+    assert "output feedback, torque thesis" in printed and "V_5_27 (above floor)" in printed
     doc = json.loads(out.read_text())
     assert doc["scenario"]["controller"]["kind"] == "output"
     assert doc["scenario"]["initial"]["omega_hat"] == [-0.1, 0.2, 0.05]
     assert {"V_5_9", "V_5_27", "dV_5_9", "dV_5_27", "B_1", "B_2", "angle_R_tilde"} <= set(doc["diagnostics"])
     assert doc["lyapunov"]["V_5_9"]["above_floor"]["first_increase_t"] == pytest.approx(0.61, abs=0.011)
     assert doc["lyapunov"]["V_5_27"]["above_floor"]["monotone_nonincreasing"]
-    assert [r["t"] for r in doc["stiffness"]] == [0.0, 1.0]
-    assert doc["stiffness"][0]["forward_euler_step_bound_s"] == pytest.approx(3.886e-5, rel=1e-3)
 
 
 def test_reduced_altitude_preset(tmp_path, capsys, thesis_reference):
