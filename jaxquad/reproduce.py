@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 from . import so3  # noqa: E402
 from .error_systems import AltitudeErrorState, simulate_altitude_error  # noqa: E402
 from .lyapunov import monotonicity  # noqa: E402
+from .reference import reference_state  # noqa: E402
 from .scenario import load  # noqa: E402
 from .simulate import simulate  # noqa: E402
 from .stiffness import stiffness  # noqa: E402
@@ -149,8 +150,9 @@ def reproduce(out: str, progress=print) -> dict:
     figs["6.1"] = _positions(*runs["thesis-6.1"], "thesis-6.1: state feedback, k0 = 1", out, "fig_6_1.png")
     figs["6.2"] = _positions(*runs["thesis-6.2"], "thesis-6.2: output feedback", out, "fig_6_2.png")
     c = r62.controller_state
-    Q = jnp.einsum("tji,tjk->tik", jax.vmap(lambda t: _R_r(s62, t))(r62.ts), r62.x.R)
-    w = r62.x.omega - jnp.einsum("tji,tj->ti", Q, jax.vmap(lambda t: _omega_r(s62, t))(r62.ts))
+    refs = jax.vmap(lambda t: reference_state(reference.path, model, t))(r62.ts)
+    Q = jnp.einsum("tji,tjk->tik", refs.R_r, r62.x.R)  # R_r^T R, which R_hat estimates
+    w = r62.x.omega - jnp.einsum("tji,tj->ti", Q, refs.omega_r)  # omega - R^T R_r omega_r, which omega_hat estimates
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for i, lab in enumerate(("roll", "pitch", "yaw")):
         axes[0].plot(t62, so3.to_euler(c.R_hat)[:, i], label=f"{lab} of R_hat")
@@ -171,18 +173,6 @@ def reproduce(out: str, progress=print) -> dict:
     with open(os.path.join(out, "report.md"), "w") as fh:
         fh.write(_report(numbers))
     return numbers
-
-
-def _R_r(s, t):
-    from .reference import reference_state
-
-    return reference_state(s.params.reference.path, s.params.model, t).R_r
-
-
-def _omega_r(s, t):
-    from .reference import reference_state
-
-    return reference_state(s.params.reference.path, s.params.model, t).omega_r
 
 
 def _numbers(runs, alt, stiff) -> dict:
