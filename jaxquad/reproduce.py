@@ -223,7 +223,7 @@ def _report(n: dict) -> str:
          "monotone" if alt["V_5_9"]["above_floor"]["monotone_nonincreasing"] else
          f"rises at {alt['V_5_9']['above_floor']['first_increase_t']} s"),
         ("Fig. B.1: (B.1) < 0", "negative definite",
-         f"max (B.1) = {alt['max_B1']:.3g}; |dV/dt - (B.1)| <= {alt['max_abs_dV_minus_B1']:.2g} (with (5.11) corrected by k0^2)"),
+         f"max (B.1) = {alt['max_B1']:.3g}; abs(dV/dt - (B.1)) <= {alt['max_abs_dV_minus_B1']:.2g} (with (5.11) corrected by k0^2)"),
         ("Fig. 6.2: output feedback tracks (3.8)", "converges",
          f"mean error {m['thesis-6.2']['mean_position_error']:.5f} m, settling {m['thesis-6.2']['settling_time']:.3f} s"),
         ("Full loop: V (5.9) decreases", "(plotted for the reduced system only)",
@@ -235,7 +235,7 @@ def _report(n: dict) -> str:
         ("Fig. 5.4 / B.2: V (5.27) decreases, (B.2) is its derivative", "decreasing",
          f"literal: min {of['V_5_27']['V_min']:.2e} at {of['V_5_27']['t_V_min']:.2f} s, then rises to "
          f"{of['V_5_27']['V_end']:.2e}; with Delta: monotone to {ofx['V_5_27']['V_end']:.2e}, "
-         f"max |dV/dt - (B.2)| / |(B.2)| = {ofx['max_rel_dV_minus_B2']:.1e}"),
+         f"max abs(dV/dt - (B.2)) / abs(B.2) = {ofx['max_rel_dV_minus_B2']:.1e}"),
         ("Sec. 6.2: the discrete output-feedback loop diverges at Ts = 5 ms", "diverges; works for Ts <= 1e-5 s",
          f"fastest eigenvalues {st['eigenvalues_top6'][0][0]:.0f} +- {abs(st['eigenvalues_top6'][0][1]):.0f}i: "
          f"forward Euler is stable only for h < {st['forward_euler_step_bound_s']:.3g} s, RK4 for h < "
