@@ -1,4 +1,5 @@
-"""The command line: `jaxquad simulate (PRESET | FILE.toml)`, `jaxquad presets`, `jaxquad reproduce`."""
+"""The command line: `jaxquad simulate (PRESET | FILE.toml)`, `jaxquad tune (PRESET | FILE.toml)`, `jaxquad presets`,
+`jaxquad reproduce`."""
 
 from __future__ import annotations
 
@@ -64,6 +65,44 @@ def _stiffness(run) -> list[dict]:
     return reports
 
 
+def _tune(args) -> int:
+    from .plotting import plot_tuning
+    from .report import write_json
+    from .scenario import load
+    from .tuning import tune
+    from .tuning.report import comparison_flights, gains_table, to_json, validation_table
+
+    scenario = load(args.scenario, args.set)
+    overrides = {k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("seed", args.seed)) if v is not None}
+    if "seed" in overrides and overrides["seed"] == scenario.tuning().validation_seed:
+        overrides["validation_seed"] = overrides["seed"] + 1  # keep validation apart from the chosen training seed
+    cfg = scenario.tuning(overrides)
+    checkpoint = args.checkpoint or (
+        str(Path(args.json).with_suffix(".checkpoint.npz")) if args.json else f"out/tune/{scenario.name}.checkpoint.npz"
+    )
+    print(f"tuning {', '.join(cfg.tuned)} of {scenario.name}: {cfg.steps} steps, batch {cfg.batch}, "
+          f"validation {cfg.validation_batch}; checkpoint {checkpoint}")  # fmt: skip
+    try:
+        result = tune(scenario, cfg, checkpoint=checkpoint, resume=args.resume)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: progress saved in {checkpoint}; run the same command with --resume to continue",
+              file=sys.stderr)  # fmt: skip
+        return 130
+    doc = to_json(result, scenario, cfg)
+    print(gains_table(doc))
+    print()
+    print(validation_table(doc))
+    print(f"skipped updates (non-finite gradient): {result.skipped_updates}; {result.timing['wall_s']:.0f} s")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        write_json(doc, args.json)
+        print(f"wrote {args.json}")
+    if args.plot:
+        for path in plot_tuning(doc, comparison_flights(scenario, cfg, result), args.plot):
+            print(f"wrote {path}")
+    return 0
+
+
 def _reproduce(args) -> int:
     from .reproduce import reproduce
 
@@ -98,6 +137,19 @@ def parser() -> argparse.ArgumentParser:
         help="override a scenario key with a TOML value, e.g. --set gains.k0=1 --set controller.saturation=separate",
     )  # fmt: skip
     s.set_defaults(run=_simulate)
+    t = sub.add_parser("tune", help="tune the gains by gradient descent over batches of initial conditions ([tuning])")
+    t.add_argument("scenario", help="a preset (e.g. tune-sf) or a scenario TOML file with a [tuning] section")
+    t.add_argument("--steps", type=int, metavar="N", help="optimiser steps (overrides [tuning] steps)")
+    t.add_argument("--batch", type=int, metavar="B", help="training initial conditions per step ([tuning] batch)")
+    t.add_argument("--seed", type=int, metavar="S", help="seed of the training batch ([tuning] seed)")
+    t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
+    t.add_argument("--checkpoint", metavar="FILE.npz",
+                   help="where progress is saved (default: beside --json, else out/tune/NAME.checkpoint.npz)")
+    t.add_argument("--json", metavar="OUT.json", help="write gains, validation metrics and the per-step history")
+    t.add_argument("--plot", metavar="DIR", help="write loss.png, trajectories.png and errors.png into DIR")
+    t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a scenario key, e.g. --set tuning.learning_rate=0.02")  # fmt: skip
+    t.set_defaults(run=_tune)
     sub.add_parser("presets", help="list the built-in scenarios").set_defaults(run=_presets)
     r = sub.add_parser("reproduce", help="regenerate the thesis' figures and a report of its claims beside ours")
     r.add_argument("--out", default="out/reproduce", metavar="DIR", help="folder for the PNGs, report.md, numbers.json")

@@ -69,3 +69,55 @@ def plot_altitude(doc: dict, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_tuning(doc: dict, flights: dict, out_dir: str) -> list[str]:
+    """Save loss.png (training and validation objective per step), trajectories.png (reference against the first
+    validation member's position per axis, starting and tuned gains) and errors.png (||rho - rho_r|| of the first
+    validation members, before and after) into out_dir; returns the paths."""
+    from pathlib import Path
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    train = [(r["step"], r["train"]["objective"]) for r in doc["history"] if "train" in r]
+    val = [(r["step"], r["validation"]["objective"]) for r in doc["history"] if "validation" in r]
+    ax.plot(*zip(*train), label="training batch")
+    ax.plot(*zip(*val), "o-", label="validation batch")
+    ax.set_xlabel("step")
+    ax.set_ylabel("objective: mean ||rho - rho_r|| + w S [m]")
+    ax.set_title(f"tuning {doc['scenario'].get('name', '')}".strip())
+    ax.grid(alpha=0.3)
+    ax.legend()
+    paths.append(str(out / "loss.png"))
+    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    ts, rho_r = flights["ts"], flights["rho_r"]
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for i, (ax, label) in enumerate(zip(axes, ("x (north)", "y (east)", "z (down)"))):
+        ax.plot(ts, rho_r[:, i], "k--", label="reference")
+        ax.plot(ts, flights["start"]["rho"][0, :, i], label="starting gains")
+        ax.plot(ts, flights["tuned"]["rho"][0, :, i], label="tuned gains")
+        ax.set_ylabel(f"{label} [m]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right")
+    axes[-1].set_xlabel("time [s]")
+    paths.append(str(out / "trajectories.png"))
+    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for label, style in (("start", "--"), ("tuned", "-")):
+        for j, e in enumerate(flights[label]["position_error"]):
+            ax.semilogy(ts, np.maximum(e, 1e-12), style, color=f"C{j}", label=f"member {j}, {label}")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("||rho - rho_r|| [m]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    paths.append(str(out / "errors.png"))
+    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return paths

@@ -22,9 +22,11 @@ from .controllers.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
 from .controllers.state_feedback import StateFeedback, state_feedback_gains
 from .dynamics import PlantState
 from .error_systems import AltitudeErrorState
+from .initial_conditions import BatchSpec, sample_initial_states
 from .params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
 from .reference import Reference, circle, hover, lemniscate, make_reference, reference_state
 from .simulate import LoopParams, Simulation, measure
+from .tuning.config import TUNING_DEFAULTS, TuningConfig, tuning_config
 
 
 class ScenarioError(ValueError):
@@ -93,7 +95,7 @@ OPTIONAL_KEYS = {
     "initial": {"R", "euler"},
     "model": {"mass", "inertia", "gravity"},
     "plant": {"source", "mass", "inertia", "gravity"},
-    "simulation": {"solver"},
+    "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound"},
 }
 BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitude": 0.0, "rate": 0.0}
 """[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and
@@ -121,18 +123,11 @@ PRESETS: dict[str, tuple[str, dict]] = {
                          {"controller": {"kind": "output", "torque": "exact"}, "initial": _THESIS_OUTPUT_INITIAL}),
     "thesis-6.2-actual": ("as thesis-6.2 with the observer input of (A.8) instead of u (5.5b)",
                           {"controller": {"kind": "output", "nuhat_input": "actual"}, "initial": _THESIS_OUTPUT_INITIAL}),
+    "tune-sf": ("tune the state-feedback gains from Table 4.2 (k0 = 10) on (3.8), starts around rest at the origin "
+                "(RK4 at 25 ms; `jaxquad tune`)",
+                {"gains": {"k0": 10.0}, "simulation": {"solver": "rk4", "dt": 0.025, "output_dt": 0.05}, "tuning": {}}),
 }  # fmt: skip
 """Built-in scenarios: (description, the keys that differ from DEFAULTS)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class BatchSpec:
-    size: int
-    seed: int
-    position: float
-    velocity: float
-    attitude: float
-    rate: float
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,6 +146,18 @@ class Scenario:
     """The reduced altitude system's start, for [controller] loop = 'altitude' (None otherwise)."""
     simulation: Simulation
     batch: BatchSpec | None
+
+    def tuning(self, overrides: dict | None = None) -> TuningConfig:
+        """The [tuning] section (TUNING_DEFAULTS where absent), with overrides (e.g. from the command line) over it.
+
+        Raises:
+            ScenarioError: a bad [tuning] key or value (the message names it).
+        """
+        section = {**self.resolved.get("tuning", {}), **(overrides or {})}
+        try:
+            return tuning_config(section, self.resolved["controller"]["kind"])
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
 
     def initial_batch(self) -> PlantState:
         """The batch of initial states drawn around [initial] (a batch of one without [batch])."""
@@ -195,7 +202,7 @@ def resolve(raw: dict) -> dict:
     """Fill in defaults and check every key; returns plain values only (TOML/JSON-compatible)."""
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario is a table of sections, got {type(raw).__name__}")
-    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "name", "description"})
+    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "tuning", "name", "description"})
     out = _merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
     for section, given in raw.items():
         if section in DEFAULTS and not isinstance(given, dict):
@@ -242,6 +249,14 @@ def resolve(raw: dict) -> dict:
         if "size" not in b:
             raise ScenarioError("[batch] needs size = the number of initial conditions")
         out["batch"] = {**BATCH_KEYS, **b}
+    if "tuning" in raw:
+        if not isinstance(raw["tuning"], dict):
+            raise ScenarioError(f"[tuning] must be a table, got {raw['tuning']!r}")
+        out["tuning"] = {**copy.deepcopy(TUNING_DEFAULTS), **raw["tuning"]}
+        try:
+            tuning_config(out["tuning"], kind)
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
     for key in ("name", "description"):
         if key in raw:
             out[key] = raw[key]
@@ -409,26 +424,3 @@ def load(source: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
                 raise ScenarioError(f"--set {item!r}: {k} is not a section")
         node[keys[-1]] = value
     return build(resolve(raw), name=name)
-
-
-def _ball(key, n: int, radius: float, dtype) -> jax.Array:
-    """n points uniform in the 3-D ball of the given radius."""
-    k1, k2 = jax.random.split(key)
-    d = jax.random.normal(k1, (n, 3), dtype)
-    d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
-    r = radius * jax.random.uniform(k2, (n, 1), dtype) ** (1.0 / 3.0)
-    return d * r
-
-
-def sample_initial_states(nominal: PlantState, spec: BatchSpec) -> PlantState:
-    """spec.size initial states around nominal: rho + ball, nu + ball, R exp(S(theta)) with ||theta|| <= attitude,
-    omega + ball; reproducible from spec.seed."""
-    keys = jax.random.split(jax.random.PRNGKey(spec.seed), 4)
-    n, dt = spec.size, nominal.rho.dtype
-    theta = _ball(keys[2], n, spec.attitude, dt)
-    return PlantState(
-        rho=nominal.rho[None] + _ball(keys[0], n, spec.position, dt),
-        nu=nominal.nu[None] + _ball(keys[1], n, spec.velocity, dt),
-        R=nominal.R[None] @ so3.exp(theta),
-        omega=nominal.omega[None] + _ball(keys[3], n, spec.rate, dt),
-    )

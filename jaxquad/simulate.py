@@ -60,11 +60,14 @@ class Simulation:
     """Step budget of the adaptive solver; a run that needs more is reported as diverged."""
     divergence_bound: float = 100.0
     """A run whose position error exceeds this [m] is reported as diverged."""
+    escape_bound: float = 1e4
+    """A state entry beyond this magnitude (or non-finite) stops the run where it is (guard_escape) and reports it as
+    diverged (SI units: 10 km, 10 km/s, 1e4 rad/s)."""
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {SOLVERS}")
-        for name in ("duration", "output_dt", "rtol", "atol", "dt", "divergence_bound"):
+        for name in ("duration", "output_dt", "rtol", "atol", "dt", "divergence_bound", "escape_bound"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"simulation {name} must be positive, got {getattr(self, name)}")
         if self.output_dt > self.duration:
@@ -137,6 +140,24 @@ def closed_loop_field(controller, params: LoopParams):
     return field
 
 
+def escaped(state, bound: float) -> Array:
+    """Whether any entry of the state pytree is non-finite or larger than bound in magnitude."""
+    return ~jnp.all(jnp.stack([jnp.all(jnp.abs(leaf) <= bound) for leaf in jax.tree.leaves(state)]))
+
+
+def unless_escaped(fn, anchor, bound: float, otherwise):
+    """y -> fn(y), or otherwise(y) where y has escaped (escaped(y, bound)). There fn is evaluated at `anchor` (a valid
+    state) and discarded, never at the escaped state, so no NaN of the unused branch reaches a gradient (the
+    double-where). fn(y) and otherwise(y) share one pytree structure."""
+
+    def guarded(y):
+        out = escaped(y, bound)
+        value = fn(jax.tree.map(lambda a, b: jnp.where(out, b, a), y, anchor))
+        return jax.tree.map(lambda v, w: jnp.where(out, w, v), value, otherwise(y))
+
+    return guarded
+
+
 def project_attitude(controller):
     """(x, c) -> (x, c) with one Newton-Schulz step R <- R (3 I - R^T R) / 2 towards the polar factor of the plant's R,
     and the controller's own projection of its state (keeps every rotation on SO(3) under a fixed-step solver)."""
@@ -170,6 +191,10 @@ def _rk4(field, y0, ts: Array, substeps: int, dt: float, project):
         (_, incr), _ = jax.lax.scan(stage, (zeros, zeros), (c, b))
         return project(axpy(dt, incr, y))
 
+    # Reverse mode recomputes each step's stages from its start instead of storing them: less memory traffic, and
+    # value_and_grad of a 30 s rollout costs about 6 forward passes instead of about 16 (benchmarks/tuning.py).
+    step = jax.checkpoint(step)
+
     def between_outputs(y, t_out):
         y = jax.lax.fori_loop(0, substeps, lambda i, yi: step(yi, t_out + i * dt), y)
         return y, y
@@ -201,25 +226,38 @@ def _solve(field, y0, sim: Simulation, project):
 
 def rollout(
     controller, sim: Simulation, params: LoopParams, x0: PlantState, c0: Any = None, keep_states: bool = True,
+    diagnostics: bool = True,
 ) -> Rollout:  # fmt: skip
     """One closed-loop run from x0 (and controller state c0, by default controller.init) over [0, sim.duration].
 
-    Pure and traceable (jit, vmap and grad it at the edge). The controller's diagnostics are sampled at the output
-    times, and each entry named V_* gets its total time derivative along the simulated loop by jax.jvp, as dV_*.
+    Pure and traceable (jit, vmap and grad it at the edge). With `diagnostics`, the controller's diagnostics are
+    sampled at the output times, and each entry named V_* gets its total time derivative along the simulated loop by
+    jax.jvp, as dV_*. A run whose state escapes sim.escape_bound is frozen there (unless_escaped) and flagged diverged.
     """
     t0 = jnp.zeros((), x0.rho.dtype)
     if c0 is None:
         c0 = controller.init(params.gains, params.model, params.reference, measure(t0, x0))
     field = closed_loop_field(controller, params)
-    (xs, cs), failed, steps = _solve(field, (x0, c0), sim, project_attitude(controller))
+    y0 = (x0, c0)
+    # A state that escapes sim.escape_bound freezes there (its field is zero, it is not projected): the run stays
+    # finite, its adaptive solver finishes instead of shrinking its step to the budget, its gradients stay finite.
+    def guarded_field(t, y, args=None):
+        at_rest = lambda z: jax.tree.map(jnp.zeros_like, z)  # noqa: E731
+        return unless_escaped(lambda z: field(t, z), y0, sim.escape_bound, at_rest)(y)
+
+    project = unless_escaped(project_attitude(controller), y0, sim.escape_bound, lambda y: y)
+    (xs, cs), failed, steps = _solve(guarded_field, y0, sim, project)
+    failed = failed | jnp.any(jax.vmap(lambda y: escaped(y, sim.escape_bound))((xs, cs)))
     ts = sim.ts.astype(x0.rho.dtype)
 
-    def diagnostics(t, x, c):
+    def controller_diagnostics(t, x, c):
         return controller.diagnostics(params.gains, params.model, params.reference, measure(t, x), c)
 
     def at(t, x, c):
         err = controller.errors(params.gains, params.model, params.reference, measure(t, x), c)
-        diag, rates = jax.jvp(diagnostics, (t, x, c), (jnp.ones_like(t), *field(t, (x, c))))
+        if not diagnostics:
+            return series_at(err, x.R), {}, params.reference.path.position(t)
+        diag, rates = jax.jvp(controller_diagnostics, (t, x, c), (jnp.ones_like(t), *field(t, (x, c))))
         diag |= {"d" + k: v for k, v in rates.items() if k.startswith("V_")}
         return series_at(err, x.R), diag, params.reference.path.position(t)
 
