@@ -191,7 +191,7 @@ def main(argv=None) -> list[dict]:
         for r in rows:
             r["speedup_vs_scipy"] = r["sim_s_per_wall_s"] / scipy_rate
     if "output" in args.loops:
-        of_duration = 0.5 if args.quick else 30.0
+        of_duration = 1.0 if args.quick else 30.0  # quick: the program of the CLI test of thesis-5.3 (one compile)
         first = len(rows)
         for method, span in (("Radau", of_duration), ("LSODA", of_duration), ("RK45", args.rk45_duration or (0.05 if args.quick else 1.0))):
             rows.append(bench_scipy(span, "thesis-6.2", method))

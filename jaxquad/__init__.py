@@ -6,7 +6,12 @@ exposes every CPU core as a JAX device so that batches are split over all cores 
 
 import os
 
-import jax
+# Runtime checks inside compiled programs (equinox's error_if, which diffrax uses) return NaN instead of calling back
+# to the host: a rollout reports NaN as divergence anyway, and only programs without host callbacks can be kept in
+# JAX's persistent compilation cache. EQX_ON_ERROR=raise, set before importing jaxquad, restores equinox's default.
+os.environ.setdefault("EQX_ON_ERROR", "nan")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

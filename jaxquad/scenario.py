@@ -95,7 +95,7 @@ OPTIONAL_KEYS = {
     "initial": {"R", "euler"},
     "model": {"mass", "inertia", "gravity"},
     "plant": {"source", "mass", "inertia", "gravity"},
-    "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound"},
+    "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound", "checkpoint_steps"},
 }
 BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitude": 0.0, "rate": 0.0}
 """[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and

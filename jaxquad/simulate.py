@@ -56,6 +56,9 @@ class Simulation:
     """Absolute tolerance of the adaptive solver."""
     dt: float = 0.005
     """Step of the fixed-step solver [s]; must divide output_dt."""
+    checkpoint_steps: bool = True
+    """RK4 under reverse mode: recompute each step's stages from its start (jax.checkpoint) instead of storing them;
+    less memory and, measured, faster value_and_grad (benchmarks/tuning.py)."""
     max_steps: int = 1_000_000
     """Step budget of the adaptive solver; a run that needs more is reported as diverged."""
     divergence_bound: float = 100.0
@@ -171,8 +174,9 @@ def project_attitude(controller):
     return project
 
 
-def _rk4(field, y0, ts: Array, substeps: int, dt: float, project):
-    """Classical RK4 with `substeps` steps of dt between consecutive output times, each followed by `project`."""
+def _rk4(field, y0, ts: Array, substeps: int, dt: float, project, checkpoint: bool):
+    """Classical RK4 with `substeps` steps of dt between consecutive output times, each followed by `project`; with
+    `checkpoint`, reverse mode recomputes each step instead of storing its stages."""
     axpy = lambda a, x, y: jax.tree.map(lambda xi, yi: yi + a * xi, x, y)  # noqa: E731
     dtype = ts.dtype
     # Classical RK4: stage i evaluates at t + c_i dt, y + c_i dt k_{i-1}, and the step adds dt sum_i b_i k_i. Each
@@ -191,9 +195,8 @@ def _rk4(field, y0, ts: Array, substeps: int, dt: float, project):
         (_, incr), _ = jax.lax.scan(stage, (zeros, zeros), (c, b))
         return project(axpy(dt, incr, y))
 
-    # Reverse mode recomputes each step's stages from its start instead of storing them: less memory traffic, and
-    # value_and_grad of a 30 s rollout costs about 6 forward passes instead of about 16 (benchmarks/tuning.py).
-    step = jax.checkpoint(step)
+    if checkpoint:
+        step = jax.checkpoint(step)
 
     def between_outputs(y, t_out):
         y = jax.lax.fori_loop(0, substeps, lambda i, yi: step(yi, t_out + i * dt), y)
@@ -207,7 +210,7 @@ def _solve(field, y0, sim: Simulation, project):
     """(states at sim.ts, solver failed, steps)."""
     ts = sim.ts.astype(jax.tree.leaves(y0)[0].dtype)
     if sim.solver == "rk4":
-        ys, steps = _rk4(field, y0, ts, round(sim.output_dt / sim.dt), sim.dt, project)
+        ys, steps = _rk4(field, y0, ts, round(sim.output_dt / sim.dt), sim.dt, project, sim.checkpoint_steps)
         return ys, jnp.asarray(False), steps
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),

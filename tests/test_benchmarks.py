@@ -20,3 +20,16 @@ def test_rollout_benchmark_quick(tmp_path):
     peers = {r["peer"] for r in rows}
     assert peers == {"jaxquad", "jaxquad (output)", "scipy solve_ivp RK45", "scipy solve_ivp Radau", "scipy solve_ivp LSODA"}
     assert all(r["diverged"] == 0 and r["sim_s_per_wall_s"] > 0 for r in rows)
+
+
+@pytest.mark.slow
+def test_tuning_benchmark_quick(tmp_path):
+    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "tuning.py")
+    spec = importlib.util.spec_from_file_location("tuning_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / "tuning.json"
+    rows = module.main(["--quick", "--out", str(out)])
+    assert json.loads(out.read_text())["rows"] == json.loads(json.dumps(rows))
+    assert [r["checkpoint_steps"] for r in rows] == [True]
+    assert all(r["step_s"] > 0 and r["forward_s"] > 0 and r["step_memory_mib"] > 0 for r in rows)

@@ -1,0 +1,106 @@
+"""Tuning-step cost: time per optimiser step against batch size and horizon, value_and_grad over forward time, and
+the memory XLA plans for a step with and without per-step checkpointing of RK4 (jax.checkpoint).
+
+Loop: tune-sf (state feedback from Table 4.2 on (3.8), RK4 at 25 ms, output every 50 ms), float64, the batch split
+over all CPU cores as JAX devices. "forward" is the batch objective alone (jaxquad.tuning.evaluate), "step" the jitted
+update (value_and_grad, clipping, adam); both best of repeats after a compile measured apart. Memory: XLA's buffer
+assignment of the compiled step (arguments, outputs and temporaries: Compiled.memory_analysis()).
+
+    python benchmarks/tuning.py [--quick] [--out benchmarks/results/tuning.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+
+from jaxquad.scenario import load
+from jaxquad.tuning import draw_batch, evaluate, make_objective, make_optimizer
+from jaxquad.tuning.loop import make_train_step
+
+
+def time_best(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench(B: int, horizon: float, repeats: int, checkpoint_steps: bool = True) -> dict:
+    scenario = load("tune-sf", [f"simulation.duration={horizon}", f"simulation.checkpoint_steps={str(checkpoint_steps).lower()}"])
+    cfg = scenario.tuning({"batch": B})
+    objective = make_objective(scenario, cfg)
+    optimizer = make_optimizer(cfg)
+    step = make_train_step(cfg)
+    theta = objective.gain_map.theta0()
+    state = optimizer.init(theta)
+    batch = draw_batch(scenario, cfg, B, cfg.seed)
+    t0 = time.perf_counter()
+    compiled = step.lower(objective, theta, state, batch).compile()
+    step_compile_s = time.perf_counter() - t0
+    memory = compiled.compiled.memory_analysis()  # the jax.stages.Compiled inside equinox's wrapper
+    t0 = time.perf_counter()
+    jax.block_until_ready(evaluate(objective, theta, batch))
+    forward_compile_s = time.perf_counter() - t0
+    forward_s = time_best(lambda: evaluate(objective, theta, batch), repeats)
+    step_s = time_best(lambda: compiled(objective, theta, state, batch), repeats)
+    step_bytes = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
+    return dict(
+        batch=B, horizon_s=horizon, checkpoint_steps=checkpoint_steps, forward_s=forward_s, step_s=step_s,
+        grad_over_forward=step_s / forward_s, step_compile_s=step_compile_s, forward_compile_s=forward_compile_s,
+        step_memory_mib=step_bytes / 2**20, sim_s_per_wall_s_in_step=B * horizon / step_s,
+    )  # fmt: skip
+
+
+def table(rows: list[dict]) -> str:
+    head = "| B | horizon [s] | checkpointed RK4 steps | forward [s] | step [s] | step / forward | step compile [s] | step memory [MiB] |"
+    lines = [head, "|" + "---:|" * 8]
+    for r in rows:
+        lines.append(
+            f"| {r['batch']} | {r['horizon_s']:g} | {'yes' if r['checkpoint_steps'] else 'no'} | {r['forward_s']:.3f} | "
+            f"{r['step_s']:.3f} | {r['grad_over_forward']:.1f} | {r['step_compile_s']:.1f} | {r['step_memory_mib']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="toy sizes (a smoke test): B = 2, 2 s")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "tuning.json"))
+    args = ap.parse_args(argv)
+    repeats = 1 if args.quick else 3
+    grid = [(2, 2.0)] if args.quick else [(8, 10.0), (32, 10.0), (128, 10.0), (8, 30.0), (32, 30.0), (128, 30.0)]
+    rows = []
+    for B, horizon in grid:
+        rows.append(bench(B, horizon, repeats))
+        print(table(rows[-1:]).splitlines()[-1], flush=True)
+    if not args.quick:  # B = 32 over 30 s again, without jax.checkpoint
+        rows.append(bench(32, 30.0, repeats, checkpoint_steps=False))
+        print(table(rows[-1:]).splitlines()[-1], flush=True)
+    print()
+    print(table(rows))
+    doc = {
+        "benchmark": "tuning",
+        "scenario": "tune-sf",
+        "device": f"{len(jax.devices())} x {jax.devices()[0].device_kind} ({platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores)",
+        "dtype": "float64",
+        "jax": jax.__version__,
+        "rows": rows,
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump(doc, fh, indent=1)
+    print(f"wrote {args.out}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
