@@ -7,12 +7,18 @@ import os
 import pytest
 
 
-@pytest.mark.slow
-def test_rollout_benchmark_quick(tmp_path):
-    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "rollout.py")
-    spec = importlib.util.spec_from_file_location("rollout_benchmark", path)
+def _script(name: str):
+    """A benchmark script loaded as a module."""
+    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"{name}_benchmark", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_rollout_benchmark_quick(tmp_path):
+    module = _script("rollout")
     out = tmp_path / "rollout.json"
     rows = module.main(["--quick", "--batch-sizes", "2", "--out", str(out)])
     doc = json.loads(out.read_text())
@@ -24,10 +30,7 @@ def test_rollout_benchmark_quick(tmp_path):
 
 @pytest.mark.slow
 def test_tuning_benchmark_quick(tmp_path):
-    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "tuning.py")
-    spec = importlib.util.spec_from_file_location("tuning_benchmark", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _script("tuning")
     out = tmp_path / "tuning.json"
     rows = module.main(["--quick", "--out", str(out)])
     assert json.loads(out.read_text())["rows"] == json.loads(json.dumps(rows))
