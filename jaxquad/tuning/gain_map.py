@@ -31,14 +31,6 @@ _ELEMENT = {"L1": ("L", 0), "L2": ("L", 1), "L3": ("L", 2), "k1": ("k", 0), "k2"
 """Names that are one entry of a gain vector: (field, index)."""
 
 
-def controller_kind(gains) -> str:
-    if isinstance(gains, StateFeedbackGains):
-        return "state"
-    if isinstance(gains, OutputFeedbackGains):
-        return "output"
-    raise TypeError(f"no tunable gains in {type(gains).__name__}")
-
-
 def expand(names, kind: str) -> tuple[str, ...]:
     """Names with the shorthands L, k expanded, checked against TUNABLE[kind], in TUNABLE order.
 

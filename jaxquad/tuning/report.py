@@ -10,7 +10,7 @@ import numpy as np
 from ..scenario import Scenario
 from ..simulate import LoopParams, simulate_batch
 from .config import TuningConfig
-from .loop import TuningResult, draw_batch
+from .loop import TuningResult, draw_batch, make_objective
 
 VALIDATION_KEYS = ("objective", "mean_position_error", "settling_time", "max_position_error", "diverged")
 
@@ -58,8 +58,6 @@ def validation_table(doc: dict) -> str:
 def comparison_flights(scenario: Scenario, cfg: TuningConfig, result: TuningResult, members: int = 4) -> dict:
     """The first validation members flown (on the nominal plant) with the starting and with the tuned gains, states kept:
     {"ts", "rho_r", "start": {"rho", "position_error"}, "tuned": {...}} as arrays, for the before/after plots."""
-    from .loop import make_objective
-
     batch = draw_batch(scenario, cfg, min(members, cfg.validation_batch), cfg.validation_seed)
     gain_map = make_objective(scenario, cfg).gain_map
     out: dict = {}
