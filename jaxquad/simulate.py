@@ -64,7 +64,7 @@ class Simulation:
     divergence_bound: float = 100.0
     """A run whose position error exceeds this [m] is reported as diverged."""
     escape_bound: float = 1e4
-    """A state entry beyond this magnitude (or non-finite) stops the run where it is (guard_escape) and reports it as
+    """A state entry beyond this magnitude (or non-finite) freezes the run where it is (unless_escaped), reported as
     diverged (SI units: 10 km, 10 km/s, 1e4 rad/s)."""
 
     def __post_init__(self):
