@@ -16,9 +16,8 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
-import platform
+import sys
 import time
 
 import jax
@@ -29,6 +28,9 @@ import numpy as np
 import jaxquad
 from jaxquad.scenario import load
 from jaxquad.simulate import LoopParams, Simulation, closed_loop_field, simulate_batch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
+from common import time_best, write_results  # noqa: E402
 
 THESIS_MEAN = {"thesis-6.1": 0.12749785576214617, "thesis-6.2": 0.3429712214511762}
 """Reference mean position errors (scipy RK45 and Radau, rtol 1e-8, ../shared/reference)."""
@@ -55,15 +57,6 @@ def batch_of_initial_states(scenario, B: int):
     spread = load(scenario.name, [f"batch.size={B}", "batch.position=0.2", "batch.attitude=0.1", "batch.seed=0"])
     x0 = spread.initial_batch()
     return jax.tree.map(lambda a, n: a.at[0].set(n), x0, scenario.initial)
-
-
-def time_best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def bench_jaxquad(mode: str, dtype: str, B: int, duration: float, repeats: int) -> dict:
@@ -207,16 +200,10 @@ def main(argv=None) -> list[dict]:
     doc = {
         "benchmark": "rollout",
         "scenario": {"state": "thesis-6.1", "output": "thesis-6.2"},
-        "device": f"{len(jax.devices())} x {jax.devices()[0].device_kind} ({platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores)",
-        "jax": jax.__version__,
         "jaxquad": jaxquad.__name__,
         "rows": rows,
     }
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(doc, fh, indent=1)
-    print(f"wrote {args.out}")
+    write_results(doc, args.out)
     return rows
 
 

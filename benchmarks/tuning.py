@@ -12,9 +12,8 @@ assignment of the compiled step (arguments, outputs and temporaries: Compiled.me
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
+import sys
 import time
 
 import jax
@@ -23,14 +22,8 @@ from jaxquad.scenario import load
 from jaxquad.tuning import draw_batch, evaluate, make_objective, make_optimizer
 from jaxquad.tuning.loop import make_train_step
 
-
-def time_best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
+from common import time_best, write_results  # noqa: E402
 
 
 def bench(B: int, horizon: float, repeats: int, checkpoint_steps: bool = True) -> dict:
@@ -89,16 +82,10 @@ def main(argv=None) -> list[dict]:
     doc = {
         "benchmark": "tuning",
         "scenario": "tune-sf",
-        "device": f"{len(jax.devices())} x {jax.devices()[0].device_kind} ({platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores)",
         "dtype": "float64",
-        "jax": jax.__version__,
         "rows": rows,
     }
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(doc, fh, indent=1)
-    print(f"wrote {args.out}")
+    write_results(doc, args.out)
     return rows
 
 
