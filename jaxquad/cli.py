@@ -1,5 +1,5 @@
-"""The command line: `jaxquad simulate (PRESET | FILE.toml)`, `jaxquad tune (PRESET | FILE.toml)`, `jaxquad presets`,
-`jaxquad reproduce`."""
+"""The command line: `jaxquad simulate (PRESET | FILE.toml)`, `jaxquad tune (PRESET | FILE.toml)`,
+`jaxquad study sample-time (PRESET | FILE.toml)`, `jaxquad presets`, `jaxquad reproduce`."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ from pathlib import Path
 
 import jax
 
+from .sampled import INTEGRATORS, SENSOR_KINDS
+
 
 def _enable_compilation_cache() -> None:
     """Reuse compiled programs across invocations (JAX's persistent cache; JAXQUAD_CACHE_DIR overrides the place)."""
@@ -18,9 +20,19 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _write_json(doc: dict, path: str | None) -> None:
+    """Write a command's JSON document where --json says (creating its folder), if it says."""
+    from .report import write_json
+
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        write_json(doc, path)
+        print(f"wrote {path}")
+
+
 def _simulate(args) -> int:
     from .plotting import plot_altitude, plot_run
-    from .report import altitude_document, altitude_summary, run_scenario, summary_table, to_json, write_json
+    from .report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
     from .scenario import load
 
     for out in (args.json, args.plot):
@@ -40,9 +52,7 @@ def _simulate(args) -> int:
         if args.stiffness:
             doc["stiffness"] = _stiffness(run)
         plot = lambda path: plot_run(run, path)  # noqa: E731
-    if args.json:
-        write_json(doc, args.json)
-        print(f"wrote {args.json}")
+    _write_json(doc, args.json)
     if args.plot:
         plot(args.plot)
         print(f"wrote {args.plot}")
@@ -67,7 +77,6 @@ def _stiffness(run) -> list[dict]:
 
 def _tune(args) -> int:
     from .plotting import plot_tuning
-    from .report import write_json
     from .scenario import load
     from .tuning import tune
     from .tuning.report import comparison_flights, gains_table, to_json, validation_table
@@ -93,13 +102,51 @@ def _tune(args) -> int:
     print()
     print(validation_table(doc))
     print(f"skipped updates (non-finite gradient): {result.skipped_updates}; {result.timing['wall_s']:.0f} s")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        write_json(doc, args.json)
-        print(f"wrote {args.json}")
+    _write_json(doc, args.json)
     if args.plot:
         for path in plot_tuning(doc, comparison_flights(scenario, cfg, result), args.plot):
             print(f"wrote {path}")
+    return 0
+
+
+def _study_sample_time(args) -> int:
+    import time
+
+    import numpy as np
+
+    from .plotting import plot_sample_time
+    from .sample_time import GRID, study
+    from .sampled import Sampling
+    from .scenario import load
+
+    scenario = load(args.scenario, args.set)
+    if scenario.batch is not None:
+        print("the study linearises on the reference: [batch] is ignored")
+    print(f"sample-time study of {scenario.name} ({scenario.resolved['controller']['kind']} feedback): spectral radius "
+          "of the one-sample map on the reference, Ts from 1e-6 to 1e-2 s")  # fmt: skip
+    print(f"{'integrator':<10} {'sensors':<7} {'max stable Ts [s]':>18} {'bound in [s]':>24} {'radius at 5 ms':>15}"
+          "  dominant mode at the bound, log(mu)/Ts [1/s]")  # fmt: skip
+    at_5ms = int(np.argmin(np.abs(GRID - 0.005)))
+
+    def show(row):
+        ts, bound = row["max_stable_Ts"], row.get("stability_bound_Ts")
+        mode = row.get("at_bound", {}).get("log_mu_over_Ts")
+        print(f"{row['controller_integrator']:<10} {row['sensors']:<7} {'none' if ts is None else f'{ts:.3g}':>18} "
+              f"{'-' if bound is None else f'{bound[0]:.3g} .. {bound[1]:.3g}':>24} "
+              f"{row['spectral_radius'][at_5ms]:>15.6g}  {'-' if mode is None else f'{mode[0]:.4g} {mode[1]:+.4g}i'}",
+              flush=True)  # fmt: skip
+
+    t0 = time.perf_counter()
+    doc = study(scenario.controller, scenario.params, scenario.sampling or Sampling(), integrators=args.integrators,
+                sensors=args.sensors, progress=show)  # fmt: skip
+    doc |= {"scenario": scenario.resolved | {"name": scenario.name}, "wall_s": time.perf_counter() - t0,
+            "title": f"{scenario.name}: one-sample map on the reference"}  # fmt: skip
+    print(f"{doc['wall_s']:.0f} s")
+    _write_json(doc, args.json)
+    if args.plot:
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        plot_sample_time(doc, args.plot)
+        print(f"wrote {args.plot}")
     return 0
 
 
@@ -150,6 +197,20 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a scenario key, e.g. --set tuning.learning_rate=0.02")  # fmt: skip
     t.set_defaults(run=_tune)
+    st = sub.add_parser("study", help="studies of a scenario's closed loop").add_subparsers(dest="study", required=True)
+    sst = st.add_parser("sample-time", help="the largest stable sample time of the sampled-data loop per controller "
+                        "integrator, ideal and Mambo sensors, with the eigenvalues that explain it")  # fmt: skip
+    sst.add_argument("scenario", help="a preset or a scenario TOML file ([sampling] gives plant_substeps and rotors)")
+    sst.add_argument("--json", metavar="OUT.json", help="write {'results': [{controller_integrator, sensors, "
+                     "max_stable_Ts, ...}]}")  # fmt: skip
+    sst.add_argument("--plot", metavar="OUT.png", help="plot the spectral radius against Ts")
+    sst.add_argument("--integrators", nargs="+", choices=INTEGRATORS, default=list(INTEGRATORS),
+                     help="controller integrators to study (default: all)")  # fmt: skip
+    sst.add_argument("--sensors", nargs="+", choices=SENSOR_KINDS, default=list(SENSOR_KINDS),
+                     help="sensor models to study (default: both)")  # fmt: skip
+    sst.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                     help="override a scenario key, e.g. --set gains.K_omega=[0.0017,0.0022,0.003]")  # fmt: skip
+    sst.set_defaults(run=_study_sample_time)
     sub.add_parser("presets", help="list the built-in scenarios").set_defaults(run=_presets)
     r = sub.add_parser("reproduce", help="regenerate the thesis' figures and a report of its claims beside ours")
     r.add_argument("--out", default="out/reproduce", metavar="DIR", help="folder for the PNGs, report.md, numbers.json")

@@ -23,6 +23,8 @@ def plot_run(run: ScenarioRun, path: str, max_members: int = 32) -> None:
             ax = axes[i, 0]
             ax.plot(ts, rho_r[:, i], "k--", label="reference")
             ax.plot(ts, rho[:, i], label="drone")
+            if r.measured is not None:  # the sampled-data loop: what the controller measured
+                ax.plot(np.asarray(r.measured.t[0]), np.asarray(r.measured.rho[0])[:, i], ":", label="estimate")
             ax.set_ylabel(f"{label} [m]")
             ax.grid(alpha=0.3)
         axes[0, 0].legend(loc="upper right")
@@ -121,3 +123,23 @@ def plot_tuning(doc: dict, flights: dict, out_dir: str) -> list[str]:
     fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
     plt.close(fig)
     return paths
+
+
+def plot_sample_time(doc: dict, path: str) -> None:
+    """Save a PNG of `jaxquad study sample-time`: the spectral radius of the one-sample map against Ts, one line per
+    (controller integrator, sensors), with the stability limit 1 and the Mambo's 5 ms marked."""
+    fig, ax = plt.subplots(figsize=(8, 5))
+    grid = np.asarray(doc["grid"])
+    for row in doc["results"]:
+        ax.loglog(grid, np.asarray(row["spectral_radius"]) - 1.0 + 1e-12, marker=".",
+                  label=f"{row['controller_integrator']}, {row['sensors']} sensors")  # fmt: skip
+    ax.axvline(0.005, color="k", ls=":", lw=1, label="Ts = 5 ms (Mambo)")
+    ax.axhline(doc["stability_tol"], color="r", ls="--", lw=1, label="stability limit (radius 1)")
+    ax.set_xlabel("sample time Ts [s]")
+    ax.set_ylabel("spectral radius - 1 of the one-sample map")
+    ax.set_title(doc.get("title", "sampled-data loop linearised on the reference"))
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

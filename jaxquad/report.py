@@ -13,6 +13,7 @@ import numpy as np
 
 from .lyapunov import monotonicity
 from .scenario import Scenario
+from .sampled import simulate_sampled_batch
 from .simulate import Rollout, measure, simulate_batch
 
 
@@ -32,10 +33,15 @@ class ScenarioRun:
 def run_scenario(scenario: Scenario, keep_states: bool = True) -> ScenarioRun:
     """Compile, then run, the scenario's batch (a batch of one without [batch])."""
     x0 = scenario.initial_batch()
-    args = (scenario.controller, scenario.simulation, scenario.params, x0)
     kwargs = {"keep_states": keep_states, "c0": scenario.controller_initial_batch()}
+    if scenario.sampling is None:
+        fn, args = simulate_batch, (scenario.controller, scenario.simulation, scenario.params, x0)
+    else:
+        fn = simulate_sampled_batch
+        args = (scenario.controller, scenario.simulation, scenario.sampling, scenario.params, scenario.hardware, x0,
+                scenario.noise_keys())  # fmt: skip
     t0 = time.perf_counter()
-    compiled = simulate_batch.lower(*args, **kwargs).compile()
+    compiled = fn.lower(*args, **kwargs).compile()
     t1 = time.perf_counter()
     rollout = jax.block_until_ready(compiled(*args, **kwargs))
     t2 = time.perf_counter()
@@ -102,10 +108,12 @@ def to_json(run: ScenarioRun) -> dict:
             "sim_seconds_per_wall_second": B * sim.duration / run.run_s,
             "batch_size": B,
             "devices": len(jax.devices()),
-            "solver": sim.solver,
+            "solver": sim.solver if run.scenario.sampling is None else "sampled",
             "solver_steps_max": int(np.max(np.asarray(r.num_steps))),
         },
     }
+    if r.rotor_saturation is not None:
+        doc["metrics"]["rotor_saturated_fraction"] = np.asarray(r.rotor_saturation).tolist()
     if r.diagnostics:
         doc["diagnostics"] = {k: series(v) for k, v in r.diagnostics.items()}
         doc["lyapunov"] = lyapunov_summary(r)

@@ -25,6 +25,7 @@ from .error_systems import AltitudeErrorState
 from .initial_conditions import BatchSpec, sample_initial_states
 from .params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
 from .reference import Reference, circle, hover, lemniscate, make_reference, reference_state
+from .sampled import Hardware, Sampling, mambo_hardware, plant_steps
 from .simulate import LoopParams, Simulation, measure
 from .tuning.config import TUNING_DEFAULTS, TuningConfig, tuning_config
 
@@ -97,6 +98,13 @@ OPTIONAL_KEYS = {
     "plant": {"source", "mass", "inertia", "gravity"},
     "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound", "checkpoint_steps"},
 }
+SAMPLING_KEYS = {
+    "Ts": 0.005, "plant_substeps": 4, "controller_integrator": "euler", "sensors": "ideal", "rotors": False,
+    "noise_scale": 1.0, "seed": 0,
+}  # fmt: skip
+"""[sampling] (optional; present, the run is the sampled-data flight loop of jaxquad.sampled): Ts [s], plant_substeps
+(or plant_dt [s], a divisor of Ts), controller_integrator 'euler' | 'rk4' | 'exact', sensors 'ideal' | 'mambo', rotors,
+noise_scale (factor on the Mambo's noise sigmas) and seed (of the per-member noise streams)."""
 BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitude": 0.0, "rate": 0.0}
 """[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and
 velocity [m/s] in balls, attitude R exp(S(theta)) with ||theta|| up to it [rad], rate [rad/s] in a ball."""
@@ -123,6 +131,16 @@ PRESETS: dict[str, tuple[str, dict]] = {
                          {"controller": {"kind": "output", "torque": "exact"}, "initial": _THESIS_OUTPUT_INITIAL}),
     "thesis-6.2-actual": ("as thesis-6.2 with the observer input of (A.8) instead of u (5.5b)",
                           {"controller": {"kind": "output", "nuhat_input": "actual"}, "initial": _THESIS_OUTPUT_INITIAL}),
+    "mambo-6.1": ("thesis-6.1 in the Mambo's 5 ms flight loop: its sensors (one sample late), estimator and rotors "
+                  "(Fig. 6.1's Simulink run)",
+                  {"gains": {"k0": 1.0}, "sampling": {"sensors": "mambo", "rotors": True}}),
+    "mambo-6.2": ("thesis-6.2 at Ts = 5 ms with forward Euler, ideal sensors: the thesis' diverging Simulink run",
+                  {"controller": {"kind": "output"}, "initial": _THESIS_OUTPUT_INITIAL, "sampling": {}}),
+    "mambo-6.2-scaled": ("as mambo-6.2 with the attitude gains scaled with J (K_omega = C_omega = 30 J, k = 1.8e-3 "
+                         "(2, 3, 4), c_R = 100): stable at 5 ms",
+                         {"controller": {"kind": "output"}, "initial": _THESIS_OUTPUT_INITIAL, "sampling": {},
+                          "gains": {"K_omega": (30.0 * _J_THESIS).tolist(), "C_omega": (30.0 * _J_THESIS).tolist(),
+                                    "k": [3.6e-3, 5.4e-3, 7.2e-3], "c_R": 100.0}}),
     "tune-sf": ("tune the state-feedback gains from Table 4.2 (k0 = 10) on (3.8), starts around rest at the origin "
                 "(RK4 at 25 ms; `jaxquad tune`)",
                 {"gains": {"k0": 10.0}, "simulation": {"solver": "rk4", "dt": 0.025, "output_dt": 0.05}, "tuning": {}}),
@@ -146,6 +164,15 @@ class Scenario:
     """The reduced altitude system's start, for [controller] loop = 'altitude' (None otherwise)."""
     simulation: Simulation
     batch: BatchSpec | None
+    sampling: Sampling | None = None
+    """The sampled-data loop of [sampling] (None: continuous time)."""
+    hardware: Hardware | None = None
+    """Sensors, estimator calibration and rotors of the sampled-data loop."""
+
+    def noise_keys(self) -> jax.Array:
+        """One noise key per batch member, from [sampling] seed."""
+        n = 1 if self.batch is None else self.batch.size
+        return jax.random.split(jax.random.key(self.resolved["sampling"]["seed"]), n)
 
     def tuning(self, overrides: dict | None = None) -> TuningConfig:
         """The [tuning] section (TUNING_DEFAULTS where absent), with overrides (e.g. from the command line) over it.
@@ -202,7 +229,7 @@ def resolve(raw: dict) -> dict:
     """Fill in defaults and check every key; returns plain values only (TOML/JSON-compatible)."""
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario is a table of sections, got {type(raw).__name__}")
-    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "tuning", "name", "description"})
+    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "tuning", "sampling", "name", "description"})
     out = _merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
     for section, given in raw.items():
         if section in DEFAULTS and not isinstance(given, dict):
@@ -249,6 +276,19 @@ def resolve(raw: dict) -> dict:
         if "size" not in b:
             raise ScenarioError("[batch] needs size = the number of initial conditions")
         out["batch"] = {**BATCH_KEYS, **b}
+    if "sampling" in raw:
+        smp = raw["sampling"]
+        if not isinstance(smp, dict):
+            raise ScenarioError(f"[sampling] must be a table, got {smp!r}")
+        _check_keys("sampling", smp, set(SAMPLING_KEYS) | {"plant_dt"})
+        if "plant_dt" in smp and "plant_substeps" in smp:
+            raise ScenarioError("[sampling] give either plant_substeps or plant_dt, not both")
+        out["sampling"] = {**SAMPLING_KEYS, **smp}
+        if "plant_dt" in smp:
+            try:
+                out["sampling"]["plant_substeps"] = plant_steps(out["sampling"]["Ts"], smp["plant_dt"])
+            except (TypeError, ValueError) as e:
+                raise ScenarioError(f"[sampling] {e}") from None
     if "tuning" in raw:
         if not isinstance(raw["tuning"], dict):
             raise ScenarioError(f"[tuning] must be a table, got {raw['tuning']!r}")
@@ -372,6 +412,18 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
                 raise ScenarioError(f"[batch] {key} is a spread and must be >= 0, got {b[key]!r}")
         batch = BatchSpec(size=size, seed=int(b["seed"]), **{k: float(b[k]) for k in ("position", "velocity", "attitude", "rate")})
     c0 = _controller_initial(controller, params, initial, resolved["initial"])
+    sampling = hardware = None
+    if "sampling" in resolved:
+        smp = {k: v for k, v in resolved["sampling"].items() if k not in ("seed", "plant_dt")}
+        if not isinstance(resolved["sampling"]["seed"], int):
+            raise ScenarioError(f"[sampling] seed must be an integer, got {resolved['sampling']['seed']!r}")
+        try:
+            sampling = Sampling(**smp)
+            for interval in ("output_dt", "duration"):
+                sampling.samples_per(getattr(sim, interval), f"[simulation] {interval}")
+        except (TypeError, ValueError) as e:
+            raise ScenarioError(f"[sampling] {e}") from None
+        hardware = mambo_hardware(sampling)
     return Scenario(
         name=name,
         resolved=resolved,
@@ -382,6 +434,8 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         altitude_initial=_altitude_initial(params, initial, c0, resolved) if ctrl.get("loop") == "altitude" else None,
         simulation=sim,
         batch=batch,
+        sampling=sampling,
+        hardware=hardware,
     )
 
 

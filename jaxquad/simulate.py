@@ -22,6 +22,7 @@ from .metrics import Metrics, Series, series_at, summarize
 from .parallel import sharded_vmap
 from .params import QuadrotorModel
 from .reference import Reference
+from .so3 import newton_schulz
 
 Array = jax.Array
 
@@ -124,7 +125,11 @@ class Rollout(eqx.Module):
     rho_r: Array | None
     """Reference positions at ts (T, 3) [m], if kept."""
     num_steps: Array
-    """Solver steps taken."""
+    """Solver steps taken (samples, for the sampled-data loop)."""
+    measured: Measurement | None = None
+    """Sampled-data loop: what the controller measured at the last sample before each of ts, if kept."""
+    rotor_saturation: Array | None = None
+    """Sampled-data loop with rotors: the fraction of samples at which a rotor command was out of its range."""
 
 
 def measure(t: Array, x: PlantState) -> Measurement:
@@ -161,39 +166,52 @@ def unless_escaped(fn, anchor, bound: float, otherwise):
     return guarded
 
 
+def project_plant(x: PlantState) -> PlantState:
+    """The plant state with one Newton-Schulz step of R towards SO(3)."""
+    return PlantState(rho=x.rho, nu=x.nu, R=newton_schulz(x.R), omega=x.omega)
+
+
 def project_attitude(controller):
     """(x, c) -> (x, c) with one Newton-Schulz step R <- R (3 I - R^T R) / 2 towards the polar factor of the plant's R,
     and the controller's own projection of its state (keeps every rotation on SO(3) under a fixed-step solver)."""
 
     def project(state):
         x, c = state
-        R = x.R
-        R = 0.5 * R @ (3.0 * jnp.eye(3, dtype=R.dtype) - R.T @ R)
-        return PlantState(rho=x.rho, nu=x.nu, R=R, omega=x.omega), controller.project(c)
+        return project_plant(x), controller.project(c)
 
     return project
+
+
+def _axpy(a, x, y):
+    """y + a x for pytrees x, y."""
+    return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
+
+
+def rk4_step(field, t: Array, y, dt):
+    """One classical RK4 step of y' = field(t, y) from t over dt (pytree y)."""
+    # Stage i evaluates at t + c_i dt, y + c_i dt k_{i-1}, and the step adds dt sum_i b_i k_i. Each stage uses only
+    # the one before, so a scan over the stages keeps one copy of the vector field in the program.
+    dtype = jnp.asarray(t).dtype
+    c = jnp.array([0.0, 0.5, 0.5, 1.0], dtype)
+    b = jnp.array([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
+
+    def stage(carry, cb):
+        k_prev, acc = carry
+        ci, bi = cb
+        k = field(t + ci * dt, _axpy(ci * dt, k_prev, y))
+        return (k, _axpy(bi, k, acc)), None
+
+    zeros = jax.tree.map(jnp.zeros_like, y)
+    (_, incr), _ = jax.lax.scan(stage, (zeros, zeros), (c, b))
+    return _axpy(dt, incr, y)
 
 
 def _rk4(field, y0, ts: Array, substeps: int, dt: float, project, checkpoint: bool):
     """Classical RK4 with `substeps` steps of dt between consecutive output times, each followed by `project`; with
     `checkpoint`, reverse mode recomputes each step instead of storing its stages."""
-    axpy = lambda a, x, y: jax.tree.map(lambda xi, yi: yi + a * xi, x, y)  # noqa: E731
-    dtype = ts.dtype
-    # Classical RK4: stage i evaluates at t + c_i dt, y + c_i dt k_{i-1}, and the step adds dt sum_i b_i k_i. Each
-    # stage uses only the one before, so a scan over the stages keeps one copy of the vector field in the program.
-    c = jnp.array([0.0, 0.5, 0.5, 1.0], dtype)
-    b = jnp.array([1.0, 2.0, 2.0, 1.0], dtype) / 6.0
 
     def step(y, t):
-        def stage(carry, cb):
-            k_prev, acc = carry
-            ci, bi = cb
-            k = field(t + ci * dt, axpy(ci * dt, k_prev, y))
-            return (k, axpy(bi, k, acc)), None
-
-        zeros = jax.tree.map(jnp.zeros_like, y)
-        (_, incr), _ = jax.lax.scan(stage, (zeros, zeros), (c, b))
-        return project(axpy(dt, incr, y))
+        return project(rk4_step(field, t, y, dt))
 
     if checkpoint:
         step = jax.checkpoint(step)

@@ -104,6 +104,11 @@ def orthonormality_defect(R: Array) -> Array:
     return jnp.linalg.norm(jnp.swapaxes(R, -1, -2) @ R - eye, axis=(-2, -1))
 
 
+def newton_schulz(R: Array) -> Array:
+    """One Newton-Schulz step R (3 I - R^T R) / 2 towards the polar factor of R (keeps fixed-step integrators on SO(3))."""
+    return 0.5 * R @ (3.0 * jnp.eye(3, dtype=R.dtype) - jnp.swapaxes(R, -1, -2) @ R)
+
+
 def from_euler(phi: Array, theta: Array, psi: Array) -> Array:
     """R from roll phi, pitch theta, yaw psi (2.4): R = R_z(psi) R_y(theta) R_x(phi), body to inertial (NED).
 

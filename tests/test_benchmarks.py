@@ -36,3 +36,14 @@ def test_tuning_benchmark_quick(tmp_path):
     assert json.loads(out.read_text())["rows"] == json.loads(json.dumps(rows))
     assert [r["checkpoint_steps"] for r in rows] == [True]
     assert all(r["step_s"] > 0 and r["forward_s"] > 0 and r["step_memory_mib"] > 0 for r in rows)
+
+
+@pytest.mark.slow
+def test_sampled_benchmark_quick(tmp_path):
+    module = _script("sampled")
+    out = tmp_path / "sampled.json"
+    module.main(["--quick", "--out", str(out)])
+    doc = json.loads(out.read_text())
+    assert {(r["sensors"], r["batch"]) for r in doc["throughput"]} == {(s, b) for s in ("ideal", "mambo") for b in (1, 8)}
+    assert all(r["diverged"] == 0 and r["sim_seconds_per_wall_second"] > 0 for r in doc["throughput"])
+    assert set(doc["stage_us_per_member_sample"]) == {"sensors", "estimator", "controller", "plant (4 RK4 substeps)"}

@@ -20,7 +20,7 @@ from ..lyapunov import v_5_9, v_5_27, vdot_b1, vdot_b2
 from ..metrics import TrackingErrors
 from ..params import QuadrotorModel
 from ..reference import Reference, ReferenceState, minimal_rotation, reference_state
-from ..so3 import rotation_angle, skew, vee
+from ..so3 import newton_schulz, rotation_angle, skew, vee
 from .base import Measurement
 from .saturation import k_inf, sigma
 
@@ -344,8 +344,7 @@ class OutputFeedback(eqx.Module):
 
     def project(self, c: EstimatorState) -> EstimatorState:
         """One Newton-Schulz step of R_hat towards SO(3) (for fixed-step solvers)."""
-        R = c.R_hat
-        return eqx.tree_at(lambda s: s.R_hat, c, 0.5 * R @ (3.0 * jnp.eye(3, dtype=R.dtype) - R.T @ R))
+        return eqx.tree_at(lambda s: s.R_hat, c, newton_schulz(c.R_hat))
 
     def __call__(self, gains, model, reference, y: Measurement, c: EstimatorState):
         """(f, tau, d/dt estimator state) from a measurement."""

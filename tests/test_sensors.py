@@ -1,0 +1,150 @@
+"""The Mambo's sensors, estimator and rotors against the parameter table, scipy and closed-form values."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.signal
+
+from jaxquad.dynamics import E3, PlantState
+from jaxquad.estimators import (
+    ACCEL_FIR,
+    ALTITUDE_BUTTER,
+    GYRO_CHEBY2,
+    complementary_filter,
+    make_filter,
+    mambo_kalman_filters,
+)
+from jaxquad.params import mambo
+from jaxquad.rotors import MAX_THRUST, TORQUE_TO_THRUST, apply_rotors, mambo_rotors
+from jaxquad.sensors import mambo_sensors, read_sensors, sensor_model, specific_force
+from jaxquad.so3 import exp, from_euler
+
+PLANT = mambo()
+TS = 0.005
+
+
+def state(rho=(0.3, -0.2, -1.2), nu=(0.4, -0.3, 0.2), R=None, omega=(0.5, -0.7, 0.2)):
+    R = exp(jnp.array([0.1, -0.2, 0.3])) if R is None else R
+    return PlantState(rho=jnp.array(rho), nu=jnp.array(nu), R=jnp.asarray(R), omega=jnp.array(omega))
+
+
+def noiseless(Ts=TS):
+    return sensor_model(Ts, noise_scale=0.0)
+
+
+def test_filter_coefficients_are_matlab_designs():
+    """designfilt lowpassfir order 5 cutoff 0.1 (Hamming window), cheby2(5, 40, 0.8), butter(3, 0.01)."""
+    np.testing.assert_allclose(ACCEL_FIR[0], scipy.signal.firwin(6, 0.1), rtol=1e-14)
+    for (b, a), design in ((GYRO_CHEBY2, scipy.signal.cheby2(5, 40, 0.8)), (ALTITUDE_BUTTER, scipy.signal.butter(3, 0.01))):
+        np.testing.assert_allclose(b, design[0], rtol=1e-12)
+        np.testing.assert_allclose(a, design[1], rtol=1e-12)
+
+
+@pytest.mark.parametrize("ba", [ACCEL_FIR, GYRO_CHEBY2, ALTITUDE_BUTTER], ids=["fir", "cheby2", "butter"])
+def test_filter_matches_lfilter_from_steady_state(ba):
+    filt = make_filter(ba)
+    x = np.random.default_rng(0).normal(size=(200, 2)) + np.array([3.0, -1.0])
+    z0 = filt.steady_state(jnp.asarray(x[0]))
+    _, ys = jax.lax.scan(lambda z, xi: filt.step(z, xi)[::-1], z0, jnp.asarray(x))
+    zi = scipy.signal.lfilter_zi(*ba)
+    expected = np.stack([scipy.signal.lfilter(*ba, x[:, j], zi=zi * x[0, j])[0] for j in range(2)], -1)
+    np.testing.assert_allclose(np.asarray(ys), expected, rtol=1e-10, atol=1e-10)
+
+
+def test_specific_force_is_thrust_over_mass():
+    """A drag-free multirotor's accelerometer reads only its thrust: A_b - g = -(f/m) e3 (3.20)."""
+    a = specific_force(PLANT, state(), jnp.asarray(0.7), jnp.array([1e-4, -2e-4, 3e-5]))
+    np.testing.assert_allclose(np.asarray(a), -0.7 / 0.063 * np.asarray(E3), atol=1e-13)
+
+
+def test_imu_scale_bias_and_saturation_match_the_table():
+    s = noiseless()
+    np.testing.assert_allclose(np.asarray(s.accel_scale), [1.00596, 1.00383, 0.99454])
+    np.testing.assert_allclose(np.asarray(s.accel_bias), [0.09, -0.06, -9.473 + 9.81], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(s.gyro_scale), [0.99861, 1.00644, 0.99997])
+    np.testing.assert_allclose(np.asarray(s.gyro_bias), [-0.0095, -0.0075, 0.0015])
+    x = state()
+    r = read_sensors(s, PLANT, x, jnp.asarray(0.5), jnp.zeros(3), jax.random.key(0))
+    np.testing.assert_allclose(np.asarray(r.accel), np.asarray(s.accel_scale) * [0, 0, -0.5 / 0.063] + np.asarray(s.accel_bias))
+    np.testing.assert_allclose(np.asarray(r.gyro), np.asarray(s.gyro_scale * x.omega + s.gyro_bias))
+    fast = read_sensors(s, PLANT, state(omega=(20.0, -15.0, 0.1)), jnp.asarray(4.0), jnp.zeros(3), jax.random.key(0))
+    assert fast.gyro[0] == 10.0 and fast.gyro[1] == -10.0  # gyroLimits +-10 rad/s
+    assert fast.accel[2] == -50.0  # accLimits +-50 m/s^2: 4 N / 0.063 kg = 63 m/s^2
+
+
+def test_optical_flow_sonar_and_pressure():
+    s = noiseless()
+    x = state()
+    r = read_sensors(s, PLANT, x, jnp.asarray(0.6), jnp.zeros(3), jax.random.key(0))
+    h = 1.2
+    np.testing.assert_allclose(np.asarray(r.flow), [0.4 + 0.8 * (-0.7) * h, -0.3 - 0.8 * 0.5 * h, 0.2])
+    assert float(r.sonar) == pytest.approx(1.2)
+    assert float(r.pressure) == pytest.approx(9.81 * 1.225 * -1.2 + 101270.95)
+    low = read_sensors(s, PLANT, state(rho=(0.0, 0.0, -0.1)), jnp.asarray(0.6), jnp.zeros(3), jax.random.key(0))
+    assert float(low.sonar) == 0.44  # altSensorMin
+
+
+def test_noise_sigma_per_sample_and_statistics():
+    """sigma = sqrt(P / Ts); 20000 samples have that standard deviation and the noise-free mean."""
+    s = mambo_sensors(TS)
+    np.testing.assert_allclose(np.asarray(s.accel_sigma), [0.209, 0.193, 0.273], rtol=5e-3)
+    np.testing.assert_allclose(np.asarray(s.gyro_sigma), [1.46e-3, 1.61e-3, 1.54e-3], rtol=5e-3)
+    x = state()
+    keys = jax.random.split(jax.random.key(1), 20000)
+    r = jax.vmap(lambda k: read_sensors(s, PLANT, x, jnp.asarray(0.6), jnp.zeros(3), k))(keys)
+    clean = read_sensors(noiseless(), PLANT, x, jnp.asarray(0.6), jnp.zeros(3), keys[0])
+    n = keys.shape[0]
+    for got, mean, sigma in ((r.accel, clean.accel, s.accel_sigma), (r.gyro, clean.gyro, s.gyro_sigma)):
+        got, sigma = np.asarray(got), np.asarray(sigma)
+        assert np.all(np.abs(got.mean(0) - np.asarray(mean)) < 4 * sigma / np.sqrt(n))
+        np.testing.assert_allclose(got.std(0), sigma, rtol=0.03)  # sampling error of a std: 1/sqrt(2n) = 0.5 %
+
+
+def test_negative_sigma_is_refused():
+    with pytest.raises(ValueError, match="noise sigma accel_sigma must be >= 0"):
+        sensor_model(TS, accel_sigma=[-0.1, 0.2, 0.2])
+    with pytest.raises(ValueError, match="noise_scale"):
+        sensor_model(TS, noise_scale=-1.0)
+
+
+@pytest.mark.parametrize("name", ["altitude", "velocity", "position"])
+def test_kalman_steady_state_gain_is_the_riccati_solution(name):
+    """The filter's gain after its covariance recursion from P0 equals the one of scipy's discrete Riccati solution."""
+    kf = mambo_kalman_filters(TS)[name]
+    P = jax.lax.fori_loop(0, 20000, lambda i, P: kf.covariance_step(P, kf.innovation_gain(P)), 10.0 * jnp.eye(kf.A.shape[0]))
+    A, C, G, Q, R = (np.asarray(m) for m in (kf.A, kf.C, kf.G, kf.Q, kf.R))
+    P_are = scipy.linalg.solve_discrete_are(A.T, C.T, G @ Q @ G.T, R)
+    M_are = P_are @ C.T @ np.linalg.inv(C @ P_are @ C.T + R)
+    np.testing.assert_allclose(np.asarray(kf.innovation_gain(P)), M_are, rtol=1e-7)
+
+
+def test_complementary_filter_recovers_a_static_tilt():
+    """At rest on a tilted surface the accelerometer reads -g R^T e3; from level, roll and pitch converge to the
+    tilt with the time constant Ts / w = 5 s."""
+    tilt = jnp.array([0.12, -0.07, 0.3])
+    a = -9.81 * from_euler(*tilt).T @ E3
+
+    def step(euler, _):
+        return complementary_filter(euler, jnp.zeros(3), a, TS, 9.81)[0], None
+
+    euler, _ = jax.lax.scan(step, jnp.array([0.0, 0.0, 0.3]), None, length=round(60.0 / TS))
+    expected_error = np.abs(np.asarray(tilt[:2])) * np.exp(-60.0 * 0.001 / TS)
+    np.testing.assert_allclose(np.asarray(euler[:2]), np.asarray(tilt[:2]), atol=2 * float(expected_error.max()))
+    assert float(euler[2]) == pytest.approx(0.3)  # the accelerometer says nothing of yaw
+
+
+def test_rotor_constants_and_mixing():
+    assert MAX_THRUST == pytest.approx(0.3266, rel=1e-3)
+    assert TORQUE_TO_THRUST == pytest.approx(2.41e-3, rel=2e-3)
+    rotors = mambo_rotors()
+    T = np.linalg.solve(np.asarray(rotors.mixer), [0.063 * 9.81, 0, 0, 0])
+    np.testing.assert_allclose(T, 0.063 * 9.81 / 4)  # hover: four equal thrusts of 0.1545 N
+    f, tau, out = apply_rotors(rotors, jnp.asarray(0.7), jnp.array([2e-3, -1e-3, 1e-4]))
+    assert not out and float(f) == pytest.approx(0.7, abs=1e-12)
+    np.testing.assert_allclose(np.asarray(tau), [2e-3, -1e-3, 1e-4], atol=1e-12)
+    f, tau, out = apply_rotors(rotors, jnp.asarray(0.63), jnp.array([0.0, 0.0, 2e-3]))  # yaw beyond what rotors give
+    assert out and float(tau[2]) < 2e-3
+    T_delivered = np.linalg.solve(np.asarray(rotors.mixer), np.concatenate([[float(f)], np.asarray(tau)]))
+    assert np.all(T_delivered > -1e-3 * MAX_THRUST) and np.all(T_delivered < MAX_THRUST * 1.001)
