@@ -13,8 +13,7 @@ import numpy as np
 
 from .lyapunov import monotonicity
 from .scenario import Scenario
-from .sampled import simulate_sampled_batch
-from .simulate import Rollout, measure, simulate_batch
+from .simulate import Rollout, measure
 
 
 @dataclasses.dataclass
@@ -34,12 +33,7 @@ def run_scenario(scenario: Scenario, keep_states: bool = True) -> ScenarioRun:
     """Compile, then run, the scenario's batch (a batch of one without [batch])."""
     x0 = scenario.initial_batch()
     kwargs = {"keep_states": keep_states, "c0": scenario.controller_initial_batch()}
-    if scenario.sampling is None:
-        fn, args = simulate_batch, (scenario.controller, scenario.simulation, scenario.params, x0)
-    else:
-        fn = simulate_sampled_batch
-        args = (scenario.controller, scenario.simulation, scenario.sampling, scenario.params, scenario.hardware, x0,
-                scenario.noise_keys())  # fmt: skip
+    fn, args = scenario.rollout_program(scenario.params, x0)
     t0 = time.perf_counter()
     compiled = fn.lower(*args, **kwargs).compile()
     t1 = time.perf_counter()

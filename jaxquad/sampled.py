@@ -236,6 +236,9 @@ def sampled_rollout(
         stepped = sample(jax.tree.map(lambda a, b: jnp.where(gone, b, a), carry, start), k)
         return jax.tree.map(lambda a, b: jnp.where(gone, b, a), stepped, carry)
 
+    if sim.checkpoint_steps:  # reverse mode recomputes each sample instead of storing its intermediates
+        guarded = jax.checkpoint(guarded)
+
     def between_outputs(carry, j):
         carry = jax.lax.fori_loop(0, per_output, lambda i, cy: guarded(cy, j * per_output + i), carry)
         return carry, (carry.x, carry.c, carry.y)

@@ -25,8 +25,8 @@ from .error_systems import AltitudeErrorState
 from .initial_conditions import BatchSpec, sample_initial_states
 from .params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
 from .reference import Reference, circle, hover, lemniscate, make_reference, reference_state
-from .sampled import Hardware, Sampling, mambo_hardware, plant_steps
-from .simulate import LoopParams, Simulation, measure
+from .sampled import Hardware, Sampling, mambo_hardware, plant_steps, simulate_sampled_batch
+from .simulate import LoopParams, Simulation, measure, simulate_batch
 from .tuning.config import TUNING_DEFAULTS, TuningConfig, tuning_config
 
 
@@ -141,6 +141,14 @@ PRESETS: dict[str, tuple[str, dict]] = {
                          {"controller": {"kind": "output"}, "initial": _THESIS_OUTPUT_INITIAL, "sampling": {},
                           "gains": {"K_omega": (30.0 * _J_THESIS).tolist(), "C_omega": (30.0 * _J_THESIS).tolist(),
                                     "k": [3.6e-3, 5.4e-3, 7.2e-3], "c_R": 100.0}}),
+    "tune-of-5ms": ("tune the output-feedback gains in the Mambo's 5 ms loop (its sensors, estimator and rotors) "
+                    "from mambo-6.2-scaled's gains, 10 s flights (the thesis gains diverge at 5 ms: mambo-6.2)",
+                    {"controller": {"kind": "output"}, "initial": _THESIS_OUTPUT_INITIAL,
+                     "sampling": {"sensors": "mambo", "rotors": True},
+                     "gains": {"K_omega": (30.0 * _J_THESIS).tolist(), "C_omega": (30.0 * _J_THESIS).tolist(),
+                               "k": [3.6e-3, 5.4e-3, 7.2e-3], "c_R": 100.0},
+                     "simulation": {"duration": 10.0, "output_dt": 0.05},
+                     "tuning": {"batch": 16, "validation_batch": 32, "steps": 40}}),
     "tune-sf": ("tune the state-feedback gains from Table 4.2 (k0 = 10) on (3.8), starts around rest at the origin "
                 "(RK4 at 25 ms; `jaxquad tune`)",
                 {"gains": {"k0": 10.0}, "simulation": {"solver": "rk4", "dt": 0.025, "output_dt": 0.05}, "tuning": {}}),
@@ -168,6 +176,15 @@ class Scenario:
     """The sampled-data loop of [sampling] (None: continuous time)."""
     hardware: Hardware | None = None
     """Sensors, estimator calibration and rotors of the sampled-data loop."""
+
+    def rollout_program(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None):
+        """(the jitted batch function, its positional arguments) that fly the batch x0 with params: the continuous-time
+        loop (simulate_batch) or, with [sampling], the sampled-data loop (simulate_sampled_batch, noise keys by
+        default from noise_keys). Both take keep_states and c0 by keyword."""
+        if self.sampling is None:
+            return simulate_batch, (self.controller, self.simulation, params, x0)
+        keys = self.noise_keys() if keys is None else keys
+        return simulate_sampled_batch, (self.controller, self.simulation, self.sampling, params, self.hardware, x0, keys)
 
     def noise_keys(self) -> jax.Array:
         """One noise key per batch member, from [sampling] seed."""

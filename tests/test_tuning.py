@@ -34,16 +34,36 @@ def loss_and_grad(objective, theta, batch):
 def test_gradient_equals_central_differences():
     """jax.grad of the batch objective against central differences in every tuned direction (float64)."""
     objective, batch = _objective()
-    loss = lambda th: float(jnp.mean(evaluate(objective, th, batch)["objective"]))  # noqa: E731
     theta = {k: v + 0.05 for k, v in objective.gain_map.theta0().items()}  # away from the starting point
     _, grad = loss_and_grad(objective, theta, batch)
-    flat, unravel = jax.flatten_util.ravel_pytree(theta)
     g = jax.flatten_util.ravel_pytree(grad)[0]
-    h = 1e-5
-    fd = np.array([(loss(unravel(flat.at[i].add(h))) - loss(unravel(flat.at[i].add(-h)))) / (2 * h) for i in range(flat.size)])
+    fd = _central_differences(objective, theta, batch)
     assert objective.settling_weight > 0  # the settling surrogate is part of what is checked
     assert np.all(np.abs(fd) > 1e-8), "every tuned gain moves the objective"
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-4, atol=1e-6 * np.max(np.abs(fd)))
+
+
+def _central_differences(objective, theta, batch, h=1e-5):
+    loss = lambda th: float(jnp.mean(evaluate(objective, th, batch)["objective"]))  # noqa: E731
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+    return np.array([(loss(unravel(flat.at[i].add(h))) - loss(unravel(flat.at[i].add(-h)))) / (2 * h) for i in range(flat.size)])
+
+
+@pytest.mark.slow
+def test_gradient_through_the_sampled_mambo_loop():
+    """The same check through the 5 ms loop: Mambo sensors with noise, one sample of delay, the estimator chain,
+    forward-Euler observer, rotors; output feedback from tune-of-5ms's start over 0.5 s."""
+    s = load("tune-of-5ms", ["simulation.duration=0.5", "tuning.tune=['k_rho', 'k_nu', 'L1', 'K_omega', 'c_R']"])
+    cfg = s.tuning()
+    objective, batch = make_objective(s, cfg), draw_batch(s, cfg, 2, cfg.seed)
+    assert batch.keys is not None and objective.sampling.sensors == "mambo" and objective.sampling.rotors
+    theta = {k: v + 0.05 for k, v in objective.gain_map.theta0().items()}
+    (_, per_member), grad = loss_and_grad(objective, theta, batch)
+    assert not np.any(np.asarray(per_member["diverged"]))
+    g = jax.flatten_util.ravel_pytree(grad)[0]
+    fd = _central_differences(objective, theta, batch)
+    assert np.all(np.abs(fd) > 1e-8), "every tuned gain moves the objective"
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-4)
 
 
 def test_gain_map_starts_at_the_gains_and_keeps_l3_above_2_l2_over_l1():

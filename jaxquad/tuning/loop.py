@@ -40,7 +40,8 @@ Array = jax.Array
 
 def draw_batch(scenario: Scenario, cfg: TuningConfig, size: int, seed: int) -> TuningBatch:
     """size initial conditions around the scenario's [initial] (and estimator start), with per-member plants if the
-    configuration randomises mass or inertia; reproducible from seed."""
+    configuration randomises mass or inertia, and per-member noise keys for the sampled-data loop; reproducible from
+    seed."""
     spec = BatchSpec(size=size, seed=seed, position=cfg.position, velocity=cfg.velocity, attitude=cfg.attitude, rate=cfg.rate)
     x0 = sample_initial_states(scenario.initial, spec)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
@@ -63,14 +64,18 @@ def draw_batch(scenario: Scenario, cfg: TuningConfig, size: int, seed: int) -> T
         scale = 1.0 + jax.random.uniform(k_J, (size, 3), p.J.dtype, -cfg.inertia, cfg.inertia)
         J = p.J[None] * scale[:, :, None] ** 0.5 * scale[:, None, :] ** 0.5
         plant = QuadrotorModel(m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J))
-    return TuningBatch(x0=x0, c0=c0, plant=plant)
+    keys = None
+    if scenario.sampling is not None:
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 11), size)
+    return TuningBatch(x0=x0, c0=c0, plant=plant, keys=keys)
 
 
 def make_objective(scenario: Scenario, cfg: TuningConfig) -> Objective:
     return Objective(
         controller=scenario.controller, sim=scenario.simulation, params=scenario.params,
         gain_map=GainMap(initial=scenario.params.gains, tuned=cfg.tuned), settling_weight=cfg.settling_weight,
-        settling_width=cfg.settling_width, divergence_penalty=cfg.divergence_penalty,
+        settling_width=cfg.settling_width, divergence_penalty=cfg.divergence_penalty, sampling=scenario.sampling,
+        hardware=scenario.hardware,
     )  # fmt: skip
 
 

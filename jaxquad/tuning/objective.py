@@ -18,6 +18,7 @@ from ..dynamics import PlantState
 from ..metrics import time_average
 from ..params import QuadrotorModel
 from ..parallel import sharded_vmap
+from ..sampled import Hardware, Sampling, sampled_rollout
 from ..simulate import LoopParams, Simulation, rollout
 from .gain_map import GainMap
 
@@ -49,6 +50,8 @@ class TuningBatch(eqx.Module):
     """Initial controller states (the output-feedback estimator), or None for the controller's own init."""
     plant: QuadrotorModel | None
     """Per-member plants (domain randomisation), or None for the scenario's plant."""
+    keys: Array | None = None
+    """Per-member sensor-noise keys of the sampled-data loop, or None in continuous time."""
 
     @property
     def size(self) -> int:
@@ -69,12 +72,19 @@ class Objective(eqx.Module):
     """Width of the surrogate's smoothing, in ln(e / band) (settling_surrogate)."""
     divergence_penalty: float = eqx.field(static=True)
     """J of a member that diverged [m]."""
+    sampling: Sampling | None = eqx.field(static=True, default=None)
+    """The sampled-data loop's settings, or None for the continuous-time loop."""
+    hardware: Hardware | None = None
+    """Sensors, estimator calibration and rotors of the sampled-data loop."""
 
-    def member(self, gains, x0: PlantState, c0, plant: QuadrotorModel | None) -> dict[str, Array]:
-        """The metrics of one member's rollout (MEMBER_METRICS)."""
+    def member(self, gains, x0: PlantState, c0, plant: QuadrotorModel | None, key: Array | None) -> dict[str, Array]:
+        """The metrics of one member's rollout (MEMBER_METRICS); key draws its sensor noise in the sampled loop."""
         params = LoopParams(gains=gains, plant=self.params.plant if plant is None else plant, model=self.params.model,
                             reference=self.params.reference)  # fmt: skip
-        run = rollout(self.controller, self.sim, params, x0, c0, keep_states=False, diagnostics=False)
+        if self.sampling is None:
+            run = rollout(self.controller, self.sim, params, x0, c0, keep_states=False, diagnostics=False)
+        else:
+            run = sampled_rollout(self.controller, self.sim, self.sampling, params, self.hardware, x0, key, c0, False)
         m = run.metrics
         surrogate = settling_surrogate(run.ts, run.series.position_error, width=self.settling_width)
         raw = m.mean_position_error + self.settling_weight * surrogate
@@ -95,8 +105,9 @@ class Objective(eqx.Module):
         of across the devices at every solver step (which made value_and_grad ten times slower on 2 devices).
         """
         gains = jax.tree.map(lambda g: jnp.broadcast_to(g, (batch.size, *g.shape)), self.gain_map(theta))
-        return sharded_vmap(self.member, (gains, batch.x0, batch.c0, batch.plant),
-                            (0, 0, None if batch.c0 is None else 0, None if batch.plant is None else 0))  # fmt: skip
+        optional = lambda leaf: None if leaf is None else 0  # noqa: E731
+        return sharded_vmap(self.member, (gains, batch.x0, batch.c0, batch.plant, batch.keys),
+                            (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys)))  # fmt: skip
 
     def __call__(self, theta: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
         """(the batch mean of J, per-member metrics)."""

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 
 from ..scenario import Scenario
-from ..simulate import LoopParams, simulate_batch
+from ..simulate import LoopParams
 from .config import TuningConfig
 from .loop import TuningResult, draw_batch, make_objective
 
@@ -64,8 +64,8 @@ def comparison_flights(scenario: Scenario, cfg: TuningConfig, result: TuningResu
     for label, theta in (("start", gain_map.theta0()), ("tuned", result.theta)):
         params = LoopParams(gains=gain_map(theta), plant=scenario.params.plant, model=scenario.params.model,
                             reference=scenario.params.reference)  # fmt: skip
-        run = jax.device_get(simulate_batch(scenario.controller, scenario.simulation, params, batch.x0, keep_states=True,
-                                            c0=batch.c0))  # fmt: skip
+        fn, args = scenario.rollout_program(params, batch.x0, batch.keys)
+        run = jax.device_get(fn(*args, keep_states=True, c0=batch.c0))
         out["ts"], out["rho_r"] = np.asarray(run.ts[0]), np.asarray(run.rho_r[0])
         out[label] = {"rho": np.asarray(run.x.rho), "position_error": np.asarray(run.series.position_error)}
     return out
