@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -110,8 +111,6 @@ def _tune(args) -> int:
 
 
 def _study_sample_time(args) -> int:
-    import time
-
     import numpy as np
 
     from .plotting import plot_sample_time
@@ -147,6 +146,52 @@ def _study_sample_time(args) -> int:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         plot_sample_time(doc, args.plot)
         print(f"wrote {args.plot}")
+    return 0
+
+
+def _sweep(args) -> int:
+    from .plotting import plot_sweep
+    from .scenario import load
+    from .sweep import run_sweep, write_table
+
+    scenario = load(args.scenario, args.set)
+    spec = scenario.sweep()
+    out = args.out or f"out/sweep/{scenario.name}"
+    B = 1 if scenario.batch is None else scenario.batch.size
+    print(f"sweep of {', '.join(spec.names)} on {scenario.name}: {spec.values.shape[0]} points x {B} starts = "
+          f"{spec.values.shape[0] * B} rollouts in chunks of {spec.chunk}; progress in {out}/progress.npz")  # fmt: skip
+    t0 = time.perf_counter()
+    doc = run_sweep(scenario, spec, out, resume=args.resume)
+    doc["wall_s"] = time.perf_counter() - t0
+    Path(out).mkdir(parents=True, exist_ok=True)
+    _write_json(doc, f"{out}/sweep.json")
+    write_table(doc, f"{out}/sweep.csv")
+    print(f"wrote {out}/sweep.csv")
+    plot_sweep(doc, f"{out}/sweep.png")
+    print(f"wrote {out}/sweep.png")
+    best = min((r for r in doc["points"] if r["mean_position_error_mean"] is not None),
+               key=lambda r: r["mean_position_error_mean"], default=None)  # fmt: skip
+    if best is not None:
+        print("lowest mean position error: " + ", ".join(f"{n} = {best[n]:.4g}" for n in spec.names)
+              + f" -> {best['mean_position_error_mean']:.4g} m (settling {best['settling_time_mean']:.3g} s)")
+    print(f"{doc['wall_s']:.0f} s")
+    return 0
+
+
+def _compare_saturation(args) -> int:
+    from .compare import comparison_table, sweep_comparison, thesis_comparison, wins_table
+    from .plotting import plot_saturation_comparison
+
+    t0 = time.perf_counter()
+    thesis = thesis_comparison()
+    print("the thesis' scenarios (from rest at the origin, the scenarios' own solver):")
+    print(comparison_table(thesis))
+    doc = {"thesis": thesis, "sweep": sweep_comparison(args.scenario, args.out)}
+    print(wins_table(doc["sweep"]))
+    doc["wall_s"] = time.perf_counter() - t0
+    _write_json(doc, f"{args.out}/compare-saturation.json")
+    plot_saturation_comparison(doc["sweep"], f"{args.out}/compare-saturation.png")
+    print(f"wrote {args.out}/compare-saturation.png ({doc['wall_s']:.0f} s)")
     return 0
 
 
@@ -211,6 +256,18 @@ def parser() -> argparse.ArgumentParser:
     sst.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                      help="override a scenario key, e.g. --set gains.K_omega=[0.0017,0.0022,0.003]")  # fmt: skip
     sst.set_defaults(run=_study_sample_time)
+    sw = sub.add_parser("sweep", help="fly a grid or random set of gains ([sweep]) from a batch of starts ([batch])")
+    sw.add_argument("scenario", help="a scenario TOML file with a [sweep] section")
+    sw.add_argument("--out", metavar="DIR", help="folder for sweep.json, sweep.csv, sweep.png (default out/sweep/NAME)")
+    sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep from DIR/progress.npz")
+    sw.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a scenario key")
+    sw.set_defaults(run=_sweep)
+    cs = sub.add_parser("compare-saturation", help="the PD saturated at once (4.11) against P and D separately (4.12) "
+                        "on the thesis' scenarios and over a sweep of gains x starts")  # fmt: skip
+    cs.add_argument("scenario", nargs="?", help="a scenario TOML file with [sweep] and [batch] (default: a built-in "
+                    "grid of k_rho, k_nu, k0 x 32 starts)")  # fmt: skip
+    cs.add_argument("--out", default="out/compare-saturation", metavar="DIR", help="folder for the JSON and PNG")
+    cs.set_defaults(run=_compare_saturation)
     sub.add_parser("presets", help="list the built-in scenarios").set_defaults(run=_presets)
     r = sub.add_parser("reproduce", help="regenerate the thesis' figures and a report of its claims beside ours")
     r.add_argument("--out", default="out/reproduce", metavar="DIR", help="folder for the PNGs, report.md, numbers.json")

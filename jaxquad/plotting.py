@@ -143,3 +143,62 @@ def plot_sample_time(doc: dict, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_sweep(doc: dict, path: str, metric: str = "mean_position_error_mean") -> None:
+    """Save a PNG of a sweep: a heatmap of `metric` for a 2-D grid (the scenario's own gains marked), otherwise the
+    points over the first two swept names (or against the one), coloured by it; diverged members counted in red."""
+    names, rows = doc["names"], doc["points"]
+    value = np.array([np.nan if r[metric] is None else r[metric] for r in rows])
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    base = doc["base_point"]
+    if doc["kind"] == "grid" and len(names) == 2:
+        xs, ys = (sorted({r[n] for r in rows}) for n in names)
+        grid = np.full((len(ys), len(xs)), np.nan)
+        for r, v in zip(rows, value):
+            grid[ys.index(r[names[1]]), xs.index(r[names[0]])] = v
+        im = ax.pcolormesh(np.arange(len(xs) + 1) - 0.5, np.arange(len(ys) + 1) - 0.5, grid, shading="flat")
+        ax.set_xticks(range(len(xs)), [f"{x:.3g}" for x in xs])
+        ax.set_yticks(range(len(ys)), [f"{y:.3g}" for y in ys])
+        for r in rows:
+            if r["diverged"]:
+                ax.text(xs.index(r[names[0]]), ys.index(r[names[1]]), str(r["diverged"]), color="r", ha="center", va="center")
+        bx, by = np.interp(base[names[0]], xs, range(len(xs))), np.interp(base[names[1]], ys, range(len(ys)))
+        ax.plot([bx], [by], "w*", ms=16, mec="k", label=f"scenario gains ({base[names[0]]:.3g}, {base[names[1]]:.3g})")
+    else:
+        x = np.array([r[names[0]] for r in rows])
+        y = np.array([r[names[1]] for r in rows]) if len(names) > 1 else value
+        im = ax.scatter(x, y, c=value, s=30)
+        ax.plot([base[names[0]]], [base[names[1]] if len(names) > 1 else np.nanmin(value)], "k*", ms=14, label="scenario gains")
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1] if len(names) > 1 else metric)
+    fig.colorbar(im, ax=ax, label=metric.replace("_", " ") + " [m]")
+    ax.set_title(f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (red: diverged)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_saturation_comparison(doc: dict, path: str) -> None:
+    """Save a PNG: per gain point, the separate variant's batch-mean position error and settling time against the
+    joint one's (below the diagonal: separate wins)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
+    for ax, key, unit in zip(axes, ("mean_position_error", "settling_time"), ("m", "s")):
+        pts = [(r[f"joint_{key}"], r[f"separate_{key}"]) for r in doc["points"]
+               if r[f"joint_{key}"] is not None and r[f"separate_{key}"] is not None]  # fmt: skip
+        j, s = np.array(pts).T
+        k0 = np.array([r.get("k0", np.nan) for r in doc["points"]
+                       if r[f"joint_{key}"] is not None and r[f"separate_{key}"] is not None])  # fmt: skip
+        sc = ax.scatter(j, s, c=np.log10(k0) if np.all(np.isfinite(k0)) else None, s=25)
+        lim = [min(j.min(), s.min()), max(j.max(), s.max())]
+        ax.plot(lim, lim, "k--", lw=1)
+        ax.set_xlabel(f"saturated at once (4.11): {key.replace('_', ' ')} [{unit}]")
+        ax.set_ylabel(f"P and D separately (4.12) [{unit}]")
+        ax.grid(alpha=0.3)
+        if np.all(np.isfinite(k0)):
+            fig.colorbar(sc, ax=ax, label="log10 k0")
+    fig.suptitle(f"{len(doc['points'])} gain points x {doc['members']} starts: above the diagonal, 'at once' wins")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

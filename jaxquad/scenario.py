@@ -27,6 +27,7 @@ from .params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
 from .reference import Reference, circle, hover, lemniscate, make_reference, reference_state
 from .sampled import Hardware, Sampling, mambo_hardware, plant_steps, simulate_sampled_batch
 from .simulate import LoopParams, Simulation, measure, simulate_batch
+from .sweep import SweepSpec, sweep_spec
 from .tuning.config import TUNING_DEFAULTS, TuningConfig, tuning_config
 
 
@@ -177,6 +178,16 @@ class Scenario:
     hardware: Hardware | None = None
     """Sensors, estimator calibration and rotors of the sampled-data loop."""
 
+    def sweep(self) -> SweepSpec:
+        """The [sweep] section, checked.
+
+        Raises:
+            ScenarioError: no [sweep] section, or a bad key or value in it.
+        """
+        if "sweep" not in self.resolved:
+            raise ScenarioError(f"{self.name} has no [sweep] section: add one with [sweep.gains] (see `jaxquad sweep -h`)")
+        return sweep_spec(self.resolved["sweep"], self.resolved["controller"]["kind"])
+
     def rollout_program(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None):
         """(the jitted batch function, its positional arguments) that fly the batch x0 with params: the continuous-time
         loop (simulate_batch) or, with [sampling], the sampled-data loop (simulate_sampled_batch, noise keys by
@@ -246,7 +257,7 @@ def resolve(raw: dict) -> dict:
     """Fill in defaults and check every key; returns plain values only (TOML/JSON-compatible)."""
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario is a table of sections, got {type(raw).__name__}")
-    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "tuning", "sampling", "name", "description"})
+    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "tuning", "sampling", "sweep", "name", "description"})
     out = _merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
     for section, given in raw.items():
         if section in DEFAULTS and not isinstance(given, dict):
@@ -314,6 +325,12 @@ def resolve(raw: dict) -> dict:
             tuning_config(out["tuning"], kind)
         except ValueError as e:
             raise ScenarioError(str(e)) from None
+    if "sweep" in raw:
+        try:
+            sweep_spec(raw["sweep"] if isinstance(raw["sweep"], dict) else {"gains": None}, kind)
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
+        out["sweep"] = copy.deepcopy(raw["sweep"])
     for key in ("name", "description"):
         if key in raw:
             out[key] = raw[key]

@@ -1,0 +1,140 @@
+"""Gain sweeps and the saturation comparison: per-point numbers equal direct rollouts, resume, bad input, the
+thesis' Sec. 4.2 claim."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jaxquad import sweep as sweep_module
+from jaxquad.cli import main
+from jaxquad.compare import sweep_comparison, thesis_comparison
+from jaxquad.scenario import ScenarioError, load
+from jaxquad.simulate import LoopParams, simulate_batch
+from jaxquad.sweep import run_sweep, with_gains
+
+SWEEP_TOML = """
+name = "small-sweep"
+[gains]
+k0 = 10.0
+[simulation]
+solver = "rk4"
+dt = 0.025
+duration = 2.0
+output_dt = 0.05
+[batch]
+size = 3
+position = 0.5
+attitude = 0.2
+[sweep]
+chunk = 5
+[sweep.gains]
+k_rho = [1.0, 1.8]
+k_nu = [0.7, 1.0]
+K_omega = [1.0, 2.0]
+"""
+
+
+@pytest.fixture
+def sweep_file(tmp_path):
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP_TOML)
+    return str(path)
+
+
+def test_sweep_points_equal_direct_rollouts(sweep_file, tmp_path):
+    """Each point's statistics equal a batch of direct rollouts with those gains (the chunking, the wrap-around of
+    the last chunk and the (point, member) bookkeeping change nothing)."""
+    sc = load(sweep_file)
+    spec = sc.sweep()
+    assert spec.values.shape == (8, 3) and spec.chunk == 5  # 24 rollouts: 5 chunks, the last one wraps
+    doc = run_sweep(sc, spec, str(tmp_path / "out"), progress=False)
+    x0 = sc.initial_batch()
+    for row, values in zip(doc["points"], spec.values):
+        gains = with_gains(sc.params.gains, spec.names, jax.numpy.asarray(values))
+        assert float(gains.K_omega[0]) == pytest.approx(values[2] * float(sc.params.gains.K_omega[0]))
+        params = LoopParams(gains=gains, plant=sc.params.plant, model=sc.params.model, reference=sc.params.reference)
+        m = simulate_batch(sc.controller, sc.simulation, params, x0).metrics
+        err = np.asarray(m.mean_position_error)
+        np.testing.assert_allclose(row["mean_position_error_mean"], err.mean(), rtol=1e-12)
+        np.testing.assert_allclose(row["mean_position_error_max"], err.max(), rtol=1e-12)
+        np.testing.assert_allclose(row["settling_time_p50"], np.percentile(np.asarray(m.settling_time), 50), rtol=1e-12)
+        assert row["diverged"] == 0 and row["members"] == 3
+
+
+def test_sweep_resumes_after_an_interruption(sweep_file, tmp_path, monkeypatch):
+    sc = load(sweep_file)
+    spec = sc.sweep()
+    whole = run_sweep(sc, spec, str(tmp_path / "whole"), progress=False)
+    calls = {"n": 0}
+    real = sweep_module.sweep_chunk
+
+    def interrupted(*args):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(sweep_module, "sweep_chunk", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(sc, spec, str(tmp_path / "part"), progress=False)
+    monkeypatch.setattr(sweep_module, "sweep_chunk", real)
+    assert int(np.load(tmp_path / "part" / "progress.npz")["chunks_done"]) == 2
+    resumed = run_sweep(sc, spec, str(tmp_path / "part"), resume=True, progress=False)
+    assert resumed["points"] == whole["points"]
+    other = load(sweep_file, ["batch.size=4"])
+    with pytest.raises(ValueError, match="belongs to another sweep"):
+        run_sweep(other, other.sweep(), str(tmp_path / "part"), resume=True, progress=False)
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ("sweep.gains.k_rho=[]", "empty grid"),
+        ("sweep.gains.k_pos=[1.0]", "unknown gain 'k_pos'"),
+        ("sweep.chunk=0", "chunk must be a positive integer"),
+        ("sweep.gains.k_nu=[-1.0, 1.0]", "positive and finite"),
+        ("sweep.kind='latin'", "kind = 'latin' is unknown"),
+    ],
+)
+def test_bad_sweep_input(sweep_file, override, match):
+    with pytest.raises(ScenarioError, match=match):
+        load(sweep_file, [override])
+
+
+def test_sweep_cli_writes_table_json_and_heatmap(tmp_path):
+    path = tmp_path / "grid.toml"
+    path.write_text(SWEEP_TOML.replace("K_omega = [1.0, 2.0]\n", ""))
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out)]) == 0
+    doc = json.loads((out / "sweep.json").read_text())
+    assert doc["names"] == ["k_rho", "k_nu"] and len(doc["points"]) == 4
+    header = (out / "sweep.csv").read_text().splitlines()[0].split(",")
+    assert {"k_rho", "k_nu", "mean_position_error_mean", "mean_position_error_p90", "settling_time_mean", "diverged"} <= set(header)
+    assert (out / "sweep.png").stat().st_size > 0
+
+
+def test_saturation_comparison_reproduces_sec_4_2(thesis_reference):
+    """At once settles faster and tracks closer than separately: 2.11 s against 2.52 s at k0 = 10 and 8.44 s against
+    8.59 s at k0 = 1; every number within 0.5 % of the independent reference."""
+    refs = {("thesis-4.2", "joint"): "sf_circle_k0_10_once", ("thesis-4.2", "separate"): "sf_circle_k0_10_sep",
+            ("thesis-6.1", "joint"): "sf_circle_k0_1_once", ("thesis-6.1", "separate"): "sf_circle_k0_1_sep"}  # fmt: skip
+    rows = {(r["scenario"], r["saturation"]): r for r in thesis_comparison()}
+    for key, name in refs.items():
+        ref = thesis_reference["runs"][name]
+        assert rows[key]["settling_time"] == pytest.approx(ref["settling_time_2pct"], rel=5e-3)
+        assert rows[key]["mean_position_error"] == pytest.approx(ref["mean_pos_err"], rel=5e-3)
+    thesis = {("thesis-4.2", "joint"): 2.11, ("thesis-4.2", "separate"): 2.52, ("thesis-6.1", "joint"): 8.44,
+              ("thesis-6.1", "separate"): 8.59}  # fmt: skip
+    for key, claimed in thesis.items():
+        assert rows[key]["settling_time"] == pytest.approx(claimed, rel=5e-3)
+
+
+def test_saturation_sweep_compares_point_by_point(sweep_file, tmp_path):
+    doc = sweep_comparison(sweep_file, str(tmp_path), progress=False)
+    assert len(doc["points"]) == 8 and doc["members"] == 3
+    for r in doc["points"]:
+        j, s = r["joint_mean_position_error"], r["separate_mean_position_error"]
+        assert r["error_winner"] == ("joint" if j < s else "separate")
+    assert sum(doc["wins"]["error_winner"].values()) == 8
