@@ -161,7 +161,7 @@ def _sweep(args) -> int:
     print(f"sweep of {', '.join(spec.names)} on {scenario.name}: {spec.values.shape[0]} points x {B} starts = "
           f"{spec.values.shape[0] * B} rollouts in chunks of {spec.chunk}; progress in {out}/progress.npz")  # fmt: skip
     t0 = time.perf_counter()
-    doc = run_sweep(scenario, spec, out, resume=args.resume)
+    doc = run_sweep(scenario, spec, out, resume=args.resume, devices=args.devices)
     doc["wall_s"] = time.perf_counter() - t0
     Path(out).mkdir(parents=True, exist_ok=True)
     _write_json(doc, f"{out}/sweep.json")
@@ -260,6 +260,8 @@ def parser() -> argparse.ArgumentParser:
     sw.add_argument("scenario", help="a scenario TOML file with a [sweep] section")
     sw.add_argument("--out", metavar="DIR", help="folder for sweep.json, sweep.csv, sweep.png (default out/sweep/NAME)")
     sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep from DIR/progress.npz")
+    sw.add_argument("--devices", type=int, metavar="N", help="split each chunk over the first N JAX devices "
+                    "(default: all; on a CPU host one device per core)")  # fmt: skip
     sw.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a scenario key")
     sw.set_defaults(run=_sweep)
     cs = sub.add_parser("compare-saturation", help="the PD saturated at once (4.11) against P and D separately (4.12) "

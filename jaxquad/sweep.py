@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .parallel import sharded_vmap
+from .parallel import batch_mesh, sharded_vmap
 from .sampled import sampled_rollout
 from .simulate import LoopParams, rollout
 from .tuning.gain_map import _ELEMENT, TUNABLE, expand, gain_value
@@ -130,8 +130,9 @@ def check_points(gains, spec: SweepSpec) -> None:
 
 
 @eqx.filter_jit
-def sweep_chunk(scenario_parts, names: tuple[str, ...], rows, x0, c0, keys):
-    """Metrics of one chunk of rollouts: member i flies the gains of rows[i] from x0[i] (c0[i], keys[i] if given)."""
+def sweep_chunk(scenario_parts, names: tuple[str, ...], rows, x0, c0, keys, mesh=None):
+    """Metrics of one chunk of rollouts: member i flies the gains of rows[i] from x0[i] (c0[i], keys[i] if given),
+    the chunk split over mesh's devices (default: all local devices)."""
     controller, sim, sampling, params, hardware = scenario_parts
 
     def one(row, x, c, key):
@@ -144,16 +145,18 @@ def sweep_chunk(scenario_parts, names: tuple[str, ...], rows, x0, c0, keys):
         return {k: getattr(r.metrics, k) for k in (*METRICS, "diverged")}
 
     optional = lambda leaf: None if leaf is None else 0  # noqa: E731
-    return sharded_vmap(one, (rows, x0, c0, keys), (0, 0, optional(c0), optional(keys)))
+    return sharded_vmap(one, (rows, x0, c0, keys), (0, 0, optional(c0), optional(keys)), mesh=mesh)
 
 
 def _fingerprint(resolved: dict) -> str:
     return hashlib.sha256(json.dumps(resolved, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progress: bool = True) -> dict:
-    """Fly every (point, member) pair, chunk by chunk; progress (per-rollout metrics, chunks done) is saved to
-    OUT/progress.npz after each chunk, and `resume` continues from it. Returns the per-point summary document."""
+def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progress: bool = True,
+              devices: int | None = None) -> dict:  # fmt: skip
+    """Fly every (point, member) pair, chunk by chunk, each chunk split over the first `devices` local devices
+    (default: all); progress (per-rollout metrics, chunks done) is saved to OUT/progress.npz after each chunk, and
+    `resume` continues from it. Returns the per-point summary document."""
     from tqdm.auto import tqdm
 
     check_points(scenario.params.gains, spec)
@@ -177,13 +180,17 @@ def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progres
         done = int(saved["chunks_done"])
         results = {k: saved[k].copy() for k in results}
     parts = (scenario.controller, scenario.simulation, scenario.sampling, scenario.params, scenario.hardware)
+    available = jax.local_devices()
+    if devices is not None and not 1 <= devices <= len(available):
+        raise ValueError(f"devices = {devices}: this host has {len(available)} JAX devices; choose 1 to {len(available)}")
+    mesh = batch_mesh(available[:devices])
     take = lambda tree, idx: None if tree is None else jax.tree.map(lambda a: a[idx], tree)  # noqa: E731
     bar = tqdm(total=n_chunks, initial=done, desc=f"sweep {scenario.name}", unit="chunk", disable=not progress)
     for c in range(done, n_chunks):
         flat = np.arange(c * spec.chunk, (c + 1) * spec.chunk) % total  # the last chunk wraps: same shape, same program
         point, member = flat // B, flat % B
         m = jax.device_get(sweep_chunk(parts, spec.names, jnp.asarray(spec.values[point]), take(x0_all, member),
-                                       take(c0_all, member), take(keys_all, member)))  # fmt: skip
+                                       take(c0_all, member), take(keys_all, member), mesh))  # fmt: skip
         n = min(spec.chunk, total - c * spec.chunk)
         for k in results:
             results[k][flat[:n]] = np.asarray(m[k])[:n]

@@ -88,6 +88,24 @@ def test_sweep_resumes_after_an_interruption(sweep_file, tmp_path, monkeypatch):
         run_sweep(other, other.sweep(), str(tmp_path / "part"), resume=True, progress=False)
 
 
+def test_sweep_over_two_devices_equals_one(sweep_file, tmp_path):
+    """The same sweep with each chunk split over both CPU devices or kept on one: the same numbers to round-off.
+
+    Not bitwise: each device vmaps 3 members instead of 5, and XLA vectorises the two widths differently (measured:
+    differences of 1-3 ulp, relative 5e-16)."""
+    if len(jax.local_devices()) < 2:
+        pytest.skip("needs 2 JAX devices (jax_num_cpu_devices)")
+    sc = load(sweep_file)
+    one = run_sweep(sc, sc.sweep(), str(tmp_path / "one"), progress=False, devices=1)
+    two = run_sweep(sc, sc.sweep(), str(tmp_path / "two"), progress=False, devices=2)
+    for a, b in zip(one["points"], two["points"]):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert a[k] == pytest.approx(b[k], rel=1e-14, abs=0), k
+    with pytest.raises(ValueError, match="devices = 3"):
+        run_sweep(sc, sc.sweep(), str(tmp_path / "three"), progress=False, devices=3)
+
+
 @pytest.mark.parametrize(
     "override, match",
     [
