@@ -1,7 +1,9 @@
 """jaxquad: a differentiable JAX simulator of the Parrot Mambo under the Lefeber et al. tracking controllers.
 
 Importing jaxquad turns on float64 and, unless JAXQUAD_CPU_DEVICES says otherwise or JAX is already running,
-exposes every CPU core as a JAX device so that batches are split over all cores (jaxquad.parallel).
+exposes every CPU core as a JAX device so that batches are split over all cores (jaxquad.parallel). With
+JAXQUAD_COORDINATOR=host:port, JAXQUAD_NUM_PROCESSES and JAXQUAD_PROCESS_ID set, it first joins the other processes
+(jax.distributed.initialize), and batches are split over the devices of all of them.
 """
 
 import os
@@ -14,6 +16,11 @@ os.environ.setdefault("EQX_ON_ERROR", "nan")
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+if os.environ.get("JAXQUAD_COORDINATOR"):  # one of several processes (hosts): join them before any computation
+    from .parallel import join_processes  # noqa: E402
+
+    join_processes(os.environ["JAXQUAD_COORDINATOR"], os.environ["JAXQUAD_NUM_PROCESSES"], os.environ["JAXQUAD_PROCESS_ID"])
 
 from .parallel import use_all_cpu_cores  # noqa: E402
 

@@ -163,6 +163,8 @@ def _sweep(args) -> int:
     t0 = time.perf_counter()
     doc = run_sweep(scenario, spec, out, resume=args.resume, devices=args.devices)
     doc["wall_s"] = time.perf_counter() - t0
+    if jax.process_index() != 0:
+        return 0  # one of several processes (JAXQUAD_COORDINATOR): the first one writes the results
     Path(out).mkdir(parents=True, exist_ok=True)
     _write_json(doc, f"{out}/sweep.json")
     write_table(doc, f"{out}/sweep.csv")
@@ -179,15 +181,23 @@ def _sweep(args) -> int:
 
 
 def _compare_saturation(args) -> int:
-    from .compare import comparison_table, sweep_comparison, thesis_comparison, wins_table
+    from .compare import comparison_table, sweep_comparison, thesis_comparison, tuned_comparison, tuned_table, wins_table
     from .plotting import plot_saturation_comparison
 
     t0 = time.perf_counter()
-    thesis = thesis_comparison()
-    print("the thesis' scenarios (from rest at the origin, the scenarios' own solver):")
+    thesis = thesis_comparison(output=args.output)
+    print("the thesis' scenarios (the scenarios' own start and solver):")
     print(comparison_table(thesis))
-    doc = {"thesis": thesis, "sweep": sweep_comparison(args.scenario, args.out)}
-    print(wins_table(doc["sweep"]))
+    doc = {"thesis": thesis, "sweep": sweep_comparison(args.scenario, f"{args.out}/state")}
+    print("state feedback: " + wins_table(doc["sweep"]))
+    if args.output:
+        doc["output_sweep"] = sweep_comparison("output", f"{args.out}/output")
+        print("output feedback (mambo-6.2-scaled, 5 ms): " + wins_table(doc["output_sweep"]))
+        plot_saturation_comparison(doc["output_sweep"], f"{args.out}/compare-saturation-output.png")
+    if args.tuned:
+        doc["tuned"] = tuned_comparison(args.out)
+        print("each variant tuned first (tune-sf's [tuning]), then validated on the same starts:")
+        print(tuned_table(doc["tuned"]))
     doc["wall_s"] = time.perf_counter() - t0
     _write_json(doc, f"{args.out}/compare-saturation.json")
     plot_saturation_comparison(doc["sweep"], f"{args.out}/compare-saturation.png")
@@ -269,6 +279,10 @@ def parser() -> argparse.ArgumentParser:
     cs.add_argument("scenario", nargs="?", help="a scenario TOML file with [sweep] and [batch] (default: a built-in "
                     "grid of k_rho, k_nu, k0 x 32 starts)")  # fmt: skip
     cs.add_argument("--out", default="out/compare-saturation", metavar="DIR", help="folder for the JSON and PNG")
+    cs.add_argument("--output", action="store_true", help="also compare the variants for output feedback: thesis-6.2 "
+                    "(Kvaerno5, about 2 minutes of compiling) and a sweep of mambo-6.2-scaled in the 5 ms loop")  # fmt: skip
+    cs.add_argument("--tuned", action="store_true", help="also the fair comparison: tune each state-feedback variant "
+                    "with tune-sf's [tuning], then validate both on the same starts (about 8 minutes)")  # fmt: skip
     cs.set_defaults(run=_compare_saturation)
     sub.add_parser("presets", help="list the built-in scenarios").set_defaults(run=_presets)
     r = sub.add_parser("reproduce", help="regenerate the thesis' figures and a report of its claims beside ours")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .controllers.saturation import SATURATIONS
 from .report import run_scenario
-from .scenario import build, load, resolve
+from .scenario import PRESETS, build, load, resolve
 from .sweep import run_sweep
 
 THESIS_CASES = {"thesis-4.2": 10.0, "thesis-6.1": 1.0}
@@ -29,10 +29,23 @@ DEFAULT_SWEEP = {
 """The built-in sweep: 27 gain points x 32 starts around rest at the origin, 30 s, RK4 at 25 ms."""
 
 
-def thesis_comparison() -> list[dict]:
-    """Both variants on thesis-4.2 (k0 = 10) and thesis-6.1 (k0 = 1), nominal start, the scenarios' own solver."""
+DEFAULT_OUTPUT_SWEEP = {
+    "name": "compare-saturation-output",
+    "base": "mambo-6.2-scaled",
+    "simulation": {"duration": 30.0, "output_dt": 0.05},
+    "batch": {"size": 16, "seed": 0, "position": 0.5, "velocity": 0.2, "attitude": 0.3, "rate": 0.5},
+    "sweep": {"kind": "grid", "chunk": 1024,
+              "gains": {"k_rho": [0.25, 0.5, 1.0], "k_nu": [0.5, 1.0, 2.0], "k0": [1.0, 3.0, 10.0]}},
+}  # fmt: skip
+"""Output feedback: mambo-6.2-scaled (the 5 ms loop, ideal sensors, forward Euler) over 27 gain points x 16 starts."""
+
+
+def thesis_comparison(output: bool = False) -> list[dict]:
+    """Both variants on thesis-4.2 (k0 = 10) and thesis-6.1 (k0 = 1), nominal start, the scenarios' own solver; with
+    `output`, also on thesis-6.2 (output feedback, Kvaerno5)."""
     rows = []
-    for preset, k0 in THESIS_CASES.items():
+    cases = THESIS_CASES | ({"thesis-6.2": 10.0} if output else {})
+    for preset, k0 in cases.items():
         for saturation in SATURATIONS:
             m = run_scenario(load(preset, [f"controller.saturation='{saturation}'"]), keep_states=False).rollout.metrics
             rows.append({"scenario": preset, "k0": k0, "saturation": saturation,
@@ -48,9 +61,10 @@ def _winner(a, b) -> str:
 
 
 def sweep_comparison(source: str | None, out: str, progress: bool = True) -> dict:
-    """Both variants over the [sweep] x [batch] of `source` (a TOML file; None: DEFAULT_SWEEP), point by point: the
-    batch means and which variant wins on mean position error and on settling time."""
-    raw = DEFAULT_SWEEP if source is None else tomllib.loads(Path(source).read_text())
+    """Both variants over the [sweep] x [batch] of `source` (a TOML file; None: DEFAULT_SWEEP; "output":
+    DEFAULT_OUTPUT_SWEEP), point by point: the batch means and which variant wins on mean position error and on
+    settling time."""
+    raw = DEFAULT_SWEEP if source is None else DEFAULT_OUTPUT_SWEEP if source == "output" else tomllib.loads(Path(source).read_text())
     docs = {}
     for saturation in SATURATIONS:
         scenario = _scenario(raw, saturation)
@@ -72,11 +86,42 @@ def sweep_comparison(source: str | None, out: str, progress: bool = True) -> dic
 
 
 def _scenario(raw: dict, saturation: str):
-    """The sweep scenario with the given saturation (and that variant's default k_inf)."""
+    """The sweep scenario with the given saturation (and that variant's default k_inf); a "base" key names a preset
+    whose sections the others extend."""
     raw = copy.deepcopy(raw)
+    if "base" in raw:
+        base = copy.deepcopy(PRESETS[raw.pop("base")][1])
+        raw = {k: {**base.get(k, {}), **v} if isinstance(v, dict) else v for k, v in raw.items()} | {
+            k: v for k, v in base.items() if k not in raw}
     raw.setdefault("controller", {})["saturation"] = saturation
     raw["controller"].pop("kinf_factor", None)
     return build(resolve(raw), name=f"{raw.get('name', 'sweep')}-{saturation}")
+
+
+def tuned_comparison(out: str, preset: str = "tune-sf", steps: int | None = None, progress: bool = True) -> list[dict]:
+    """The fair comparison: each variant tuned by the preset's [tuning] (same batches, seeds and steps), then both
+    validated on the same starts; one row per variant with its tuned gains and validation figures."""
+    from .tuning import tune
+
+    rows = []
+    for saturation in SATURATIONS:
+        scenario = load(preset, [f"controller.saturation='{saturation}'"])
+        cfg = scenario.tuning({} if steps is None else {"steps": steps})
+        result = tune(scenario, cfg, checkpoint=f"{out}/tuned-{saturation}.checkpoint.npz", progress=progress)
+        rows.append({"saturation": saturation, "tuned_gains": result.tuned_gains, **{
+            f"{when}_{k}": result.validation[when][k] for when in ("initial", "tuned")
+            for k in ("objective", "mean_position_error", "settling_time", "diverged")}})  # fmt: skip
+    return rows
+
+
+def tuned_table(rows: list[dict]) -> str:
+    lines = [f"{'saturation':<10} {'objective':>20} {'mean error [m]':>20} {'settling [s]':>18} {'diverged':>9}",
+             f"{'':<10} {'start -> tuned':>20} {'start -> tuned':>20} {'start -> tuned':>18}"]  # fmt: skip
+    for r in rows:
+        lines.append(f"{r['saturation']:<10} {r['initial_objective']:>9.4f} -> {r['tuned_objective']:<7.4f} "
+                     f"{r['initial_mean_position_error']:>9.4f} -> {r['tuned_mean_position_error']:<7.4f} "
+                     f"{r['initial_settling_time']:>7.3f} -> {r['tuned_settling_time']:<7.3f} {r['tuned_diverged']:>9}")  # fmt: skip
+    return "\n".join(lines)
 
 
 def comparison_table(thesis: list[dict]) -> str:

@@ -31,9 +31,25 @@ def use_all_cpu_cores(n: int | None = None) -> bool:
     return True
 
 
+def join_processes(coordinator: str, num_processes, process_id) -> None:
+    """jax.distributed.initialize for one of num_processes processes (one per host, or several on one host): after it
+    jax.devices() holds every process's devices and batch_mesh spans them. CPU devices exchange results over gloo."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=int(num_processes), process_id=int(process_id))
+
+
 def batch_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """A 1-D mesh over the given devices (default: all local devices)."""
-    return Mesh(np.asarray(devices if devices is not None else jax.local_devices()), (BATCH,))
+    """A 1-D mesh over the given devices (default: all devices, of every process)."""
+    return Mesh(np.asarray(devices if devices is not None else jax.devices()), (BATCH,))
+
+
+def gather(tree):
+    """A pytree of (possibly multi-process) arrays as host numpy arrays, whole on every process."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
 
 
 def _pad(x: jax.Array, n: int) -> jax.Array:

@@ -33,9 +33,8 @@ Array = jax.Array
 INTEGRATORS = ("euler", "rk4", "exact")
 SENSOR_KINDS = ("ideal", "mambo")
 """'ideal': the controller measures the exact state at each sample (no noise, bias or delay, no estimator);
-'mambo': the Mambo's sensors, one sample of delay, and its estimator (jaxquad.estimators)."""
-SENSOR_DELAY = 1
-"""Sensors.sensorDelay: the Mambo's readings reach the estimator one sample late."""
+'mambo': the Mambo's sensors, their readings one sample late (Sensors.sensorDelay = 1), and its estimator
+(jaxquad.estimators)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,7 +197,7 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
         x = carry.x
         if sampling.sensors == "mambo":
             r = read_sensors(hardware.sensors, params.plant, x, carry.f, carry.tau, jax.random.fold_in(key, k))
-            y, est = estimator.update(carry.estimator, carry.pending if SENSOR_DELAY else r, t)
+            y, est = estimator.update(carry.estimator, carry.pending, t)  # last sample's readings: one late
             pending = r
         else:
             y, est, pending = measure(t, x), carry.estimator, carry.pending

@@ -287,8 +287,6 @@ def resolve(raw: dict) -> dict:
     if ctrl["saturation"] not in SATURATIONS:
         raise ScenarioError(f"[controller] saturation = {ctrl['saturation']!r} is unknown; choose one of {SATURATIONS}")
     if kind == "output":
-        if ctrl["saturation"] != "joint":
-            raise ScenarioError("[controller] the output-feedback PD (5.3) is saturated at once: saturation = 'joint'")
         for key, choices in (("torque", TORQUES), ("nuhat_input", NUHAT_INPUTS), ("loop", LOOPS)):
             if ctrl[key] not in choices:
                 raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
@@ -427,7 +425,8 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
             controller = StateFeedback(saturation=ctrl["saturation"])
             gains = state_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         else:
-            controller = OutputFeedback(torque=ctrl["torque"], nuhat_input=ctrl["nuhat_input"], directions=ctrl["directions"])
+            controller = OutputFeedback(torque=ctrl["torque"], nuhat_input=ctrl["nuhat_input"], directions=ctrl["directions"],
+                                        saturation=ctrl["saturation"])  # fmt: skip
             gains = output_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         path = _path(resolved["trajectory"])
     except (ValueError, TypeError) as e:

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .parallel import batch_mesh, sharded_vmap
+from .parallel import batch_mesh, gather, sharded_vmap
 from .sampled import sampled_rollout
 from .simulate import LoopParams, rollout
 from .tuning.gain_map import _ELEMENT, TUNABLE, expand, gain_value
@@ -154,8 +154,8 @@ def _fingerprint(resolved: dict) -> str:
 
 def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progress: bool = True,
               devices: int | None = None) -> dict:  # fmt: skip
-    """Fly every (point, member) pair, chunk by chunk, each chunk split over the first `devices` local devices
-    (default: all); progress (per-rollout metrics, chunks done) is saved to OUT/progress.npz after each chunk, and
+    """Fly every (point, member) pair, chunk by chunk, each chunk split over the first `devices` JAX devices
+    (default: all, of every process after jax.distributed); progress (per-rollout metrics, chunks done) is saved to OUT/progress.npz after each chunk, and
     `resume` continues from it. Returns the per-point summary document."""
     from tqdm.auto import tqdm
 
@@ -180,24 +180,26 @@ def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progres
         done = int(saved["chunks_done"])
         results = {k: saved[k].copy() for k in results}
     parts = (scenario.controller, scenario.simulation, scenario.sampling, scenario.params, scenario.hardware)
-    available = jax.local_devices()
+    available = jax.devices()  # every process's, once jax.distributed is initialised
     if devices is not None and not 1 <= devices <= len(available):
-        raise ValueError(f"devices = {devices}: this host has {len(available)} JAX devices; choose 1 to {len(available)}")
+        raise ValueError(f"devices = {devices}: there are {len(available)} JAX devices; choose 1 to {len(available)}")
     mesh = batch_mesh(available[:devices])
+    writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
     take = lambda tree, idx: None if tree is None else jax.tree.map(lambda a: a[idx], tree)  # noqa: E731
     bar = tqdm(total=n_chunks, initial=done, desc=f"sweep {scenario.name}", unit="chunk", disable=not progress)
     for c in range(done, n_chunks):
         flat = np.arange(c * spec.chunk, (c + 1) * spec.chunk) % total  # the last chunk wraps: same shape, same program
         point, member = flat // B, flat % B
-        m = jax.device_get(sweep_chunk(parts, spec.names, jnp.asarray(spec.values[point]), take(x0_all, member),
-                                       take(c0_all, member), take(keys_all, member), mesh))  # fmt: skip
+        m = gather(sweep_chunk(parts, spec.names, jnp.asarray(spec.values[point]), take(x0_all, member),
+                               take(c0_all, member), take(keys_all, member), mesh))  # fmt: skip
         n = min(spec.chunk, total - c * spec.chunk)
         for k in results:
             results[k][flat[:n]] = np.asarray(m[k])[:n]
-        os.makedirs(out, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, fingerprint=fingerprint, chunks_done=c + 1, **results)
-        os.replace(tmp, path)
+        if writer:
+            os.makedirs(out, exist_ok=True)
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, fingerprint=fingerprint, chunks_done=c + 1, **results)
+            os.replace(tmp, path)
         bar.update(1)
     bar.close()
     return summarize(scenario, spec, results, B)

@@ -47,3 +47,16 @@ def test_sampled_benchmark_quick(tmp_path):
     assert {(r["sensors"], r["batch"]) for r in doc["throughput"]} == {(s, b) for s in ("ideal", "mambo") for b in (1, 8)}
     assert all(r["diverged"] == 0 and r["sim_seconds_per_wall_second"] > 0 for r in doc["throughput"])
     assert set(doc["stage_us_per_member_sample"]) == {"sensors", "estimator", "controller", "plant (4 RK4 substeps)"}
+
+
+@pytest.mark.slow
+def test_run_all_composes_the_results(tmp_path):
+    module = _script("run_all")
+    out = tmp_path / "results.json"
+    doc = module.main(["--quick", "--only", "sampled", "sweep", "--out", str(out)])
+    assert json.loads(out.read_text())["comparison"] == json.loads(json.dumps(doc["comparison"]))
+    assert {r["batch"] for r in doc["comparison"]} == {1, 8}
+    md = (tmp_path / "results.md").read_text()
+    assert "| peer | mode | dtype | B | sim s / wall s |" in md and "30-s rollouts per hour" in md
+    (sweep,) = doc["benchmarks"]["sweep"]["rows"]
+    assert sweep["rollouts"] == 4 * 4 * 32 and sweep["rollouts_per_hour"] > 0 and sweep["diverged"] == 0

@@ -141,3 +141,21 @@ def test_the_controller_never_reads_the_velocity():
 def test_the_variants_share_one_compiled_program(runs):
     assert isinstance(runs["thesis-6.2"][0].controller, OutputFeedback)
     assert [runs[p][2] for p in ("thesis-6.2-exact", "thesis-6.2-actual")] == [0, 0]
+
+
+def test_separately_saturated_output_feedback_pd():
+    """saturation = 'separate' gives u = -sigma(k_rho rho_e_hat) - sigma(k_nu nu_e_hat) with k_inf = 0.45 f_min / m,
+    the (4.12) form, where the default keeps the joint (5.3)."""
+    from jaxquad import load
+
+    joint, separate = load("thesis-6.2"), load("thesis-6.2", ["controller.saturation='separate'"])
+    assert float(separate.params.gains.kinf_factor) == 0.45 and float(joint.params.gains.kinf_factor) == 0.9
+    rho, nu = jnp.array([0.3, -1.2, 0.5]), jnp.array([-0.4, 0.2, 2.0])
+    for sc in (joint, separate):
+        g, ref = sc.params.gains, sc.params.reference
+        kinf = float(g.kinf_factor) * float(ref.f_min) / float(sc.params.model.m)
+        sig = lambda e: float(g.k0) * kinf * np.asarray(e) / np.sqrt(kinf**2 + float(g.k0) ** 2 * np.dot(e, e))  # noqa: E731
+        expected = (-sig(float(g.k_rho) * rho) - sig(float(g.k_nu) * nu) if sc is separate
+                    else -sig(float(g.k_rho) * rho + float(g.k_nu) * nu))  # fmt: skip
+        u = sc.controller.virtual_control(g, sc.params.model, ref, rho, nu)
+        np.testing.assert_allclose(np.asarray(u), expected, rtol=1e-14, atol=1e-15)  # entries O(1): round-off

@@ -2,6 +2,9 @@
 thesis' Sec. 4.2 claim."""
 
 import json
+import os
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -104,6 +107,27 @@ def test_sweep_over_two_devices_equals_one(sweep_file, tmp_path):
             assert a[k] == pytest.approx(b[k], rel=1e-14, abs=0), k
     with pytest.raises(ValueError, match="devices = 3"):
         run_sweep(sc, sc.sweep(), str(tmp_path / "three"), progress=False, devices=3)
+
+
+@pytest.mark.slow
+def test_sweep_over_two_processes_equals_one(sweep_file, tmp_path):
+    """Two processes joined by jax.distributed (JAXQUAD_COORDINATOR, one CPU device each, as two hosts would be)
+    split every chunk between them; the first writes the result, which equals a one-process run to round-off."""
+    port = 20000 + os.getpid() % 20000
+    env = {**os.environ, "JAXQUAD_COORDINATOR": f"127.0.0.1:{port}", "JAXQUAD_NUM_PROCESSES": "2",
+           "JAXQUAD_CPU_DEVICES": "1"}  # fmt: skip
+    out = tmp_path / "two-processes"
+    procs = [subprocess.Popen([sys.executable, "-m", "jaxquad.cli", "sweep", sweep_file, "--out", str(out)],
+                              env=env | {"JAXQUAD_PROCESS_ID": str(i)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+             for i in (0, 1)]  # fmt: skip
+    logs = [p.communicate(timeout=600)[0].decode() for p in procs]
+    assert all(p.returncode == 0 for p in procs), logs
+    sc = load(sweep_file)
+    one = run_sweep(sc, sc.sweep(), str(tmp_path / "one"), progress=False)
+    two = json.loads((out / "sweep.json").read_text())
+    for a, b in zip(one["points"], two["points"]):
+        for k in a:
+            assert a[k] == pytest.approx(b[k], rel=1e-14, abs=0), k
 
 
 @pytest.mark.parametrize(

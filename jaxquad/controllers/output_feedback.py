@@ -22,7 +22,7 @@ from ..params import QuadrotorModel
 from ..reference import Reference, ReferenceState, minimal_rotation, reference_state
 from ..so3 import newton_schulz, rotation_angle, skew, vee
 from .base import Measurement
-from .saturation import k_inf, sigma
+from .saturation import SATURATIONS, k_inf, virtual_control
 
 Array = jax.Array
 
@@ -181,12 +181,18 @@ class OutputFeedback(eqx.Module):
     """True: nuhat_input 'actual' (A.8); False: 'u' ((5.5b))."""
     directions: Array
     """Rows v1, v2, v3: the inertial directions of (5.24), unit vectors, at least two not parallel."""
+    separate_saturation: Array
+    """True: P and D saturated separately, as (4.12) for state feedback (not in the thesis: for the comparison of
+    Sec. 4.2; (5.9) and (B.1) are derived for the joint (5.3)); False: the joint (5.3)."""
 
-    def __init__(self, torque: str = "thesis", nuhat_input: str = "u", directions=THESIS_DIRECTIONS):
+    def __init__(self, torque: str = "thesis", nuhat_input: str = "u", directions=THESIS_DIRECTIONS,
+                 saturation: str = "joint"):  # fmt: skip
         if torque not in TORQUES:
             raise ValueError(f"unknown torque variant {torque!r}; choose one of {TORQUES}")
         if nuhat_input not in NUHAT_INPUTS:
             raise ValueError(f"unknown nuhat_input {nuhat_input!r}; choose one of {NUHAT_INPUTS}")
+        if saturation not in SATURATIONS:
+            raise ValueError(f"unknown saturation {saturation!r}; choose one of {SATURATIONS}")
         V = np.asarray(directions, dtype=np.float64)
         if V.shape != (3, 3) or not np.all(np.isfinite(V)):
             raise ValueError(f"directions must be three 3-vectors v1, v2, v3, got {directions!r}")
@@ -197,6 +203,7 @@ class OutputFeedback(eqx.Module):
         self.exact_torque = jnp.asarray(torque == "exact")
         self.actual_nuhat_input = jnp.asarray(nuhat_input == "actual")
         self.directions = jnp.asarray(V)
+        self.separate_saturation = jnp.asarray(saturation == "separate")
 
     def init(self, gains, model, reference, measurement) -> EstimatorState:
         """Default estimator start: zero translational estimates, R_hat = Q(0) and omega_hat = w(0) as measured."""
@@ -206,9 +213,10 @@ class OutputFeedback(eqx.Module):
         return EstimatorState(zero, zero, zero, Q, measurement.omega - Q.T @ ref.omega_r)
 
     def virtual_control(self, gains: OutputFeedbackGains, model, reference: Reference, rho_e_hat, nu_e_hat) -> Array:
-        """(5.3)/(5.4): u = -sigma(k_rho rho_e_hat + k_nu nu_e_hat) [m/s^2]."""
+        """(5.3)/(5.4): u = -sigma(k_rho rho_e_hat + k_nu nu_e_hat) [m/s^2]; separately saturated, the (4.12) form."""
         kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-        return -sigma(gains.k_rho * rho_e_hat + gains.k_nu * nu_e_hat, gains.k0, kinf)
+        args = (gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e_hat, nu_e_hat)
+        return jnp.where(self.separate_saturation, virtual_control("separate", *args), virtual_control("joint", *args))
 
     def _thrust_vector(self, gains, model, reference, s: FilterState) -> tuple[Array, Array]:
         u = self.virtual_control(gains, model, reference, s.rho_e_hat, s.nu_e_hat)

@@ -1,0 +1,125 @@
+"""Every benchmark in one run, quick (a smoke test) or full, with the peers side by side: writes benchmarks/results.json
+and benchmarks/results.md (one table of the state-feedback loop across simulators, with ratios).
+
+Peers: scipy's solve_ivp on our vector field (inside rollout.py) and, with --peers, RotorPy 3.0.0 flying its own SE3
+controller on a circle, sequential and batched in torch. RotorPy and torch are no dependency of jaxquad: --peers makes
+an environment for them in benchmarks/.peers (torch's CPU build, so that pip does not fetch the CUDA one) and runs
+rotorpy_peer.py there.
+
+    python benchmarks/run_all.py [--quick] [--peers] [--peer-duration S] [--only rollout tuning sampled sweep]
+                                 [--out benchmarks/results.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SCRIPTS = ("rollout", "tuning", "sampled", "sweep")
+PEER_ENV = os.path.join(HERE, ".peers")
+PEER_PACKAGES = ("torch==2.13.0", "rotorpy==3.0.0", "roma==1.8.0", "torchdiffeq==0.2.5")
+"""RotorPy 3.0.0 imports roma and torchdiffeq without requiring them: they are installed beside it."""
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(HERE, f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def peer_python() -> str:
+    """The Python of benchmarks/.peers, made and filled on first use (JAXQUAD_PEER_PYTHON names another one)."""
+    if os.environ.get("JAXQUAD_PEER_PYTHON"):
+        return os.environ["JAXQUAD_PEER_PYTHON"]
+    python = os.path.join(PEER_ENV, "bin", "python")
+    if not os.path.exists(python):
+        subprocess.run([sys.executable, "-m", "venv", PEER_ENV], check=True)
+        subprocess.run([python, "-m", "pip", "install", "--quiet", "torch==2.13.0"], check=True)
+        subprocess.run([python, "-m", "pip", "install", "--quiet", "rotorpy==3.0.0"], check=True)
+        subprocess.run([python, "-m", "pip", "install", "--quiet", "--no-deps", *PEER_PACKAGES[2:]], check=True)
+    return python
+
+
+def rotorpy(quick: bool, out_dir: str, duration: float) -> dict:
+    out = os.path.join(out_dir, "rotorpy.json")
+    sizes = ["10"] if quick else ["1", "100", "1000"]
+    subprocess.run([peer_python(), os.path.join(HERE, "rotorpy_peer.py"), "--duration", str(2.0 if quick else duration),
+                    "--batch-sizes", *sizes, "--out", out], check=True)  # fmt: skip
+    with open(out) as fh:
+        return json.load(fh)
+
+
+def comparison(results: dict) -> list[dict]:
+    """The state-feedback loop across simulators: one row per (peer, mode, dtype, batch), with the ratio to RotorPy's
+    best batched rate where RotorPy ran."""
+    rows = []
+    for r in results.get("rollout", {}).get("rows", []):
+        if r["peer"] in ("jaxquad", "scipy solve_ivp RK45") and r.get("duration_s") in (2.0, 30.0):
+            rows.append({"peer": r["peer"], "mode": r["mode"], "dtype": r["dtype"], "batch": r["batch"],
+                         "sim_s_per_wall_s": r["sim_s_per_wall_s"]})  # fmt: skip
+    for r in results.get("sampled", {}).get("throughput", []):
+        rows.append({"peer": "jaxquad (5 ms sampled loop)", "mode": f"{r['sensors']} sensors", "dtype": "float64",
+                     "batch": r["batch"], "sim_s_per_wall_s": r["sim_seconds_per_wall_second"]})  # fmt: skip
+    for r in results.get("rotorpy", {}).get("rows", []):
+        rows.append({"peer": r["peer"], "mode": r["mode"], "dtype": r["dtype"], "batch": r["batch"],
+                     "sim_s_per_wall_s": r["sim_seconds_per_wall_second"]})  # fmt: skip
+    rotorpy_best = max((r["sim_s_per_wall_s"] for r in rows if r["peer"].startswith("RotorPy")), default=None)
+    for r in rows:
+        r["ratio_to_rotorpy_best"] = r["sim_s_per_wall_s"] / rotorpy_best if rotorpy_best else None
+    return rows
+
+
+def markdown(rows: list[dict], device: str, sweeps: list[dict]) -> str:
+    lines = [f"State-feedback loop on a circle, simulated seconds per wall second ({device}).", "",
+             "| peer | mode | dtype | B | sim s / wall s | ratio to RotorPy's best |", "|---|---|---|---:|---:|---:|"]  # fmt: skip
+    for r in rows:
+        ratio = "–" if r["ratio_to_rotorpy_best"] is None else f"{r['ratio_to_rotorpy_best']:.3g}"
+        lines.append(f"| {r['peer']} | {r['mode']} | {r['dtype']} | {r['batch']} | {r['sim_s_per_wall_s']:,.1f} | {ratio} |")
+    if sweeps:
+        lines += ["", "Sweeps (benchmarks/sweep.py), 30-s rollouts per hour:", "", "| chunk | rollouts | per hour | peak RSS [MiB] |",
+                  "|---:|---:|---:|---:|"]  # fmt: skip
+        lines += [f"| {r['chunk']} | {r['rollouts']} | {r['rollouts_per_hour']:,.0f} | {r['peak_rss_mib']:.0f} |" for r in sweeps]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="every benchmark at its smoke-test size")
+    ap.add_argument("--peers", action="store_true", help="also run RotorPy (makes benchmarks/.peers on first use)")
+    ap.add_argument("--only", nargs="+", choices=SCRIPTS, default=list(SCRIPTS), help="a subset of the benchmarks")
+    ap.add_argument("--peer-duration", type=float, default=30.0, help="RotorPy's flight length [s] (B = 1000 at "
+                    "30 s takes about 20 minutes here)")  # fmt: skip
+    ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
+    args = ap.parse_args(argv)
+    out_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), "results")
+    os.makedirs(out_dir, exist_ok=True)
+    results = {}
+    for name in args.only:
+        path = os.path.join(out_dir, f"{name}{'-quick' if args.quick else ''}.json")
+        print(f"\n== {name} ==", flush=True)
+        _script(name).main((["--quick"] if args.quick else []) + ["--out", path])
+        with open(path) as fh:
+            results[name] = json.load(fh)
+    if args.peers:
+        print("\n== RotorPy ==", flush=True)
+        results["rotorpy"] = rotorpy(args.quick, out_dir, args.peer_duration)
+    common = _script("common")
+    rows = comparison(results)
+    doc = {"quick": args.quick, "benchmarks": results, "comparison": rows}
+    common.write_results(doc, args.out)
+    device = common.device_description()
+    md = markdown(rows, device, results.get("sweep", {}).get("rows", []))
+    with open(os.path.splitext(args.out)[0] + ".md", "w") as fh:
+        fh.write(md)
+    print(md)
+    return doc
+
+
+if __name__ == "__main__":
+    main()
