@@ -15,8 +15,11 @@ from .sampled import INTEGRATORS, SENSOR_KINDS
 
 
 def _enable_compilation_cache() -> None:
-    """Reuse compiled programs across invocations (JAX's persistent cache; JAXQUAD_CACHE_DIR overrides the place)."""
+    """Reuse compiled programs across invocations (JAX's persistent cache; JAXQUAD_CACHE_DIR overrides the place,
+    JAXQUAD_CACHE_DIR=off turns it off)."""
     cache = os.environ.get("JAXQUAD_CACHE_DIR", str(Path.home() / ".cache" / "jaxquad" / "xla"))
+    if cache == "off":
+        return
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 

@@ -8,8 +8,10 @@ import pytest
 import jaxquad  # noqa: F401  (turns on x64 and the CPU devices before any computation)
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
-jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.dirname(__file__), "..", ".cache", "xla"))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+# No persistent compilation cache in the tests (the CLI's included): a suite run compiles each program once in
+# memory anyway, and twice the cache's write path crashed the test process (a segfault and an abort inside jaxlib's
+# compile-and-write-cache, in test_tuning, not reproduced in isolation).
+os.environ["JAXQUAD_CACHE_DIR"] = "off"
 
 REFERENCE = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference", "thesis_scenarios.json")
 

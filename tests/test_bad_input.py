@@ -79,7 +79,7 @@ def test_bad_toml(tmp_path):
         (["gains.K_R=[1.0, 1.0, 1.0]"], r"unknown key\(s\) \['K_R'\] in \[gains\] for controller kind 'output'"),
         (["controller.torque='approximate'"], r"torque = 'approximate' is unknown; choose one of \('thesis', 'exact'\)"),
         (["controller.nuhat_input='nu'"], r"nuhat_input = 'nu' is unknown"),
-        (["controller.saturation='separate'"], "saturated at once"),
+        (["controller.saturation='per-term'"], r"saturation = 'per-term' is unknown"),
         (["controller.directions=[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]"], "all parallel"),
         (["controller.directions=[[0.0, 0.0, 2.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]"], "unit vectors"),
         (["initial.omega_hat=[0.1, 0.2]"], r"\[initial\] omega_hat must have shape \(3,\)"),

@@ -2,7 +2,6 @@
 
 import json
 
-import jax
 import pytest
 
 from jaxquad.cli import main
@@ -28,13 +27,6 @@ seed = 3
 position = 0.3
 attitude = 0.2
 """
-
-
-@pytest.fixture(autouse=True)
-def _cache_dir(monkeypatch):
-    """The CLI keeps the test session's persistent compilation cache (conftest), so programs compiled by other tests
-    are reused and nothing is written to ~/.cache."""
-    monkeypatch.setenv("JAXQUAD_CACHE_DIR", jax.config.jax_compilation_cache_dir)
 
 
 def test_simulate_writes_the_json_contract_and_a_plot(tmp_path, capsys):
