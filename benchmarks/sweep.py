@@ -1,8 +1,8 @@
 """Sweep throughput: thirty-second rollouts per hour of a gain sweep in fixed-size chunks, and the process's peak
 memory (the process's high-water mark so far: chunk sizes run in increasing order), against the chunk size.
 
-State feedback on thesis-4.2's loop (RK4 at 25 ms, 30 s, float64), a grid of (k_rho, k_nu) times a batch of starts
-around rest at the origin, every chunk split over all CPU cores as JAX devices. The first chunk (which compiles) is
+State feedback on thesis-4.2's loop (RK4 at 25 ms, 30 s, float64), a 4 x 4 grid of (k_rho, k_nu) times 1,024 starts
+around rest at the origin (16,384 rollouts), every chunk split over all CPU cores as JAX devices. The first chunk (which compiles) is
 timed apart; the rate is that of the chunks after it, in 30-s rollouts (a --quick run's 2-s flights count 2/30).
 
     python benchmarks/sweep.py [--quick] [--chunks 1024 4096] [--out benchmarks/results/sweep.json]
@@ -81,7 +81,7 @@ def main(argv=None) -> list[dict]:
     rows = []
     print(f"{'chunk':>6} {'rollouts':>9} {'first chunk s':>14} {'chunk s':>8} {'30-s rollouts / hour':>21} {'peak RSS MiB':>13}")
     for chunk in chunks:
-        r = bench(chunk, 4 if args.quick else 8, 32 if args.quick else 1024, duration)
+        r = bench(chunk, 4, 32 if args.quick else 1024, duration)
         rows.append(r)
         print(f"{chunk:>6} {r['rollouts']:>9} {r['first_chunk_s']:>14.2f} {r['chunk_s']:>8.2f} "
               f"{r['rollouts_per_hour']:>21,.0f} {r['peak_rss_mib']:>13.0f}", flush=True)  # fmt: skip
