@@ -4,9 +4,10 @@ State feedback: thesis-6.1 ((3.8), k0 = 1), 30 s, member 0 from the thesis' init
 it. Modes: adaptive Dormand-Prince (diffrax Dopri5) and fixed-step RK4, in float64 and float32; the batch split over
 all CPU cores as JAX devices. In the same run: scipy.integrate.solve_ivp (RK45, same tolerances) on the same vector
 field, one trajectory at a time.
-Output feedback: thesis-6.2 (stiff: equations.md section 7), the implicit diffrax Kvaerno5 against scipy's Radau and
-LSODA over 30 s and RK45 over a shorter span (its ~2e6 right-hand-side evaluations for 30 s take minutes), all on the
-same vector field at rtol 1e-8, atol 1e-10.
+Output feedback: thesis-6.2 (stiff: equations.md section 7), ROS2 at 5 ms (jaxquad.rosenbrock, the default) at
+B = 1, 64, 1024 and the adaptive implicit diffrax Kvaerno5 at B = 1, 8, against scipy's Radau and LSODA over 30 s and
+RK45 over a shorter span (its ~2e6 right-hand-side evaluations for 30 s take minutes), all on the same vector field;
+the adaptive ones at rtol 1e-8, atol 1e-10.
 Compile time is measured apart; run times are the best of repeats.
 
     python benchmarks/rollout.py [--quick] [--loops state output] [--out benchmarks/results/rollout.json]
@@ -83,9 +84,9 @@ def bench_jaxquad(mode: str, dtype: str, B: int, duration: float, repeats: int) 
     )  # fmt: skip
 
 
-def bench_output_feedback(B: int, duration: float, repeats: int) -> dict:
-    """thesis-6.2 with the implicit Kvaerno5 (the scenario's default solver), float64."""
-    scenario = load("thesis-6.2", [f"simulation.duration={duration}"])
+def bench_output_feedback(solver: str, B: int, duration: float, repeats: int) -> dict:
+    """thesis-6.2 with ROS2 at 5 ms (the scenario's default) or the adaptive implicit Kvaerno5, float64."""
+    scenario = load("thesis-6.2", [f"simulation.duration={duration}", f"simulation.solver='{solver}'"])
     x0 = batch_of_initial_states(scenario, B)
     c0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (B, *a.shape)), scenario.controller_initial)
     args = (scenario.controller, scenario.simulation, scenario.params, x0)
@@ -97,7 +98,7 @@ def bench_output_feedback(B: int, duration: float, repeats: int) -> dict:
     steps = float(np.sum(np.asarray(out.num_steps)))
     mean0 = float(out.metrics.mean_position_error[0])
     return dict(
-        peer="jaxquad (output)", mode="kvaerno5", dtype="float64", batch=B, duration_s=duration, compile_s=compile_s,
+        peer="jaxquad (output)", mode=solver, dtype="float64", batch=B, duration_s=duration, compile_s=compile_s,
         run_s=run_s, sim_s_per_wall_s=B * duration / run_s, steps_per_s=steps / run_s, steps_per_member=steps / B,
         mean_position_error=mean0,
         rel_error_vs_thesis=abs(mean0 / THESIS_MEAN["thesis-6.2"] - 1) if duration == 30.0 else None,
@@ -163,7 +164,7 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--quick", action="store_true", help="toy sizes (a smoke test): B in {1, 4}, 2 s")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=None)
     ap.add_argument("--loops", nargs="+", choices=("state", "output"), default=["state", "output"])
-    ap.add_argument("--output-batch-sizes", type=int, nargs="+", default=None, help="batch sizes of the output loop")
+    ap.add_argument("--output-batch-sizes", type=int, nargs="+", default=None, help="batch sizes of the output loop under ROS2 (kvaerno5: 1 and 8)")
     ap.add_argument("--rk45-duration", type=float, default=None, help="span of scipy RK45 on the stiff loop [s]")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "rollout.json"))
     args = ap.parse_args(argv)
@@ -189,9 +190,12 @@ def main(argv=None) -> list[dict]:
         for method, span in (("Radau", of_duration), ("LSODA", of_duration), ("RK45", args.rk45_duration or (0.05 if args.quick else 1.0))):
             rows.append(bench_scipy(span, "thesis-6.2", method))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
-        for B in args.output_batch_sizes or ([1] if args.quick else [1, 8, 32]):
-            rows.append(bench_output_feedback(B, of_duration, repeats))
-            print(table(rows[-1:]).splitlines()[-1], flush=True)
+        solver_sizes = {"ros2": args.output_batch_sizes or ([1] if args.quick else [1, 64, 1024]),
+                        "kvaerno5": [] if args.quick else [1, 8]}  # fmt: skip
+        for solver, sizes_of in solver_sizes.items():
+            for B in sizes_of:
+                rows.append(bench_output_feedback(solver, B, of_duration, repeats))
+                print(table(rows[-1:]).splitlines()[-1], flush=True)
         radau_rate = rows[first]["sim_s_per_wall_s"]
         for r in rows[first:]:
             r["speedup_vs_scipy_radau"] = r["sim_s_per_wall_s"] / radau_rate

@@ -283,7 +283,7 @@ def parser() -> argparse.ArgumentParser:
                     "grid of k_rho, k_nu, k0 x 32 starts)")  # fmt: skip
     cs.add_argument("--out", default="out/compare-saturation", metavar="DIR", help="folder for the JSON and PNG")
     cs.add_argument("--output", action="store_true", help="also compare the variants for output feedback: thesis-6.2 "
-                    "(Kvaerno5, about 2 minutes of compiling) and a sweep of mambo-6.2-scaled in the 5 ms loop")  # fmt: skip
+                    "(ROS2 at 5 ms) and a sweep of mambo-6.2-scaled in the 5 ms loop")  # fmt: skip
     cs.add_argument("--tuned", action="store_true", help="also the fair comparison: tune each state-feedback variant "
                     "with tune-sf's [tuning], then validate both on the same starts (about 8 minutes)")  # fmt: skip
     cs.set_defaults(run=_compare_saturation)

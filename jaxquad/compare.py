@@ -42,7 +42,7 @@ DEFAULT_OUTPUT_SWEEP = {
 
 def thesis_comparison(output: bool = False) -> list[dict]:
     """Both variants on thesis-4.2 (k0 = 10) and thesis-6.1 (k0 = 1), nominal start, the scenarios' own solver; with
-    `output`, also on thesis-6.2 (output feedback, Kvaerno5)."""
+    `output`, also on thesis-6.2 (output feedback, its default ROS2 at 5 ms)."""
     rows = []
     cases = THESIS_CASES | ({"thesis-6.2": 10.0} if output else {})
     for preset, k0 in cases.items():

@@ -77,9 +77,9 @@ KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         "controller": {
             "torque": "thesis", "nuhat_input": "u", "directions": [list(v) for v in THESIS_DIRECTIONS], "loop": "full",
         },  # fmt: skip
-        # The thesis gains are stiff (equations.md section 7): the implicit solver takes ~1.2e3 steps for 30 s where
-        # dopri5 needs ~2.7e5 (benchmarks/rollout.py).
-        "simulation": {"solver": "kvaerno5"},
+        # The thesis gains are stiff (equations.md section 7): ROS2 at 5 ms is within 1e-4 relative of the reference
+        # on thesis-6.2, 28 times faster than kvaerno5 for one flight and 85 times batched (benchmarks/rollout.py).
+        "simulation": {"solver": "ros2"},
     },
 }
 
@@ -97,7 +97,8 @@ OPTIONAL_KEYS = {
     "initial": {"R", "euler"},
     "model": {"mass", "inertia", "gravity"},
     "plant": {"source", "mass", "inertia", "gravity"},
-    "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound", "checkpoint_steps"},
+    "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound", "checkpoint_steps", "jacobian_dt",
+                   "stiff_states"},
 }
 SAMPLING_KEYS = {
     "Ts": 0.005, "plant_substeps": 4, "controller_integrator": "euler", "sensors": "ideal", "rotors": False,
@@ -150,6 +151,11 @@ PRESETS: dict[str, tuple[str, dict]] = {
                                "k": [3.6e-3, 5.4e-3, 7.2e-3], "c_R": 100.0},
                      "simulation": {"duration": 10.0, "output_dt": 0.05},
                      "tuning": {"batch": 16, "validation_batch": 32, "steps": 40}}),
+    "tune-of": ("tune the output-feedback gains from Table 5.2 and (5.26) in continuous time (ROS2 at 10 ms), 10 s "
+                "flights from starts around (5.25)",
+                {"controller": {"kind": "output"}, "initial": _THESIS_OUTPUT_INITIAL,
+                 "simulation": {"duration": 10.0, "dt": 0.01, "output_dt": 0.05},
+                 "tuning": {"batch": 16, "validation_batch": 32, "steps": 40}}),
     "tune-sf": ("tune the state-feedback gains from Table 4.2 (k0 = 10) on (3.8), starts around rest at the origin "
                 "(RK4 at 25 ms; `jaxquad tune`)",
                 {"gains": {"k0": 10.0}, "simulation": {"solver": "rk4", "dt": 0.025, "output_dt": 0.05}, "tuning": {}}),
@@ -210,9 +216,13 @@ class Scenario:
         """
         section = {**self.resolved.get("tuning", {}), **(overrides or {})}
         try:
-            return tuning_config(section, self.resolved["controller"]["kind"])
+            cfg = tuning_config(section, self.resolved["controller"]["kind"])
         except ValueError as e:
             raise ScenarioError(str(e)) from None
+        if cfg.noise and (self.sampling is None or self.sampling.sensors != "mambo"):
+            raise ScenarioError(f"[tuning] noise = {cfg.noise} randomises sensor noise: it needs [sampling] sensors = "
+                                f"'mambo'")  # fmt: skip
+        return cfg
 
     def initial_batch(self) -> PlantState:
         """The batch of initial states drawn around [initial] (a batch of one without [batch])."""

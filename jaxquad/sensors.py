@@ -55,6 +55,11 @@ class SensorModel(eqx.Module):
     pressure_bias: Array
     """altToPrsBias [Pa], the pressure at take-off."""
 
+    def noise_scaled(self, factor) -> SensorModel:
+        """This model with the accelerometer and gyro noise sigmas times factor."""
+        return eqx.tree_at(lambda s: (s.accel_sigma, s.gyro_sigma), self,
+                           (self.accel_sigma * factor, self.gyro_sigma * factor))  # fmt: skip
+
 
 def mambo_sensors(Ts: float = 0.005) -> SensorModel:
     """The Mambo's sensors at sample time Ts [s] (the noise sigmas scale as 1/sqrt(Ts))."""

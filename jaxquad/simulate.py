@@ -2,7 +2,8 @@
 
 Solvers: "dopri5", the adaptive explicit Dormand-Prince pair of MATLAB's ode45; "kvaerno5" and "kvaerno3", adaptive
 L-stable ESDIRK methods for stiff loops (the output-feedback gains are stiff: equations.md section 7), all diffrax with
-a PID step-size controller on rtol and atol; and "rk4", the classical fixed-step Runge-Kutta method in a lax.scan.
+a PID step-size controller on rtol and atol; and at a fixed step in a lax.scan, "rk4", the classical Runge-Kutta
+method, and "ros2", the L-stable Rosenbrock-W method of jaxquad.rosenbrock.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from .metrics import Metrics, Series, series_at, summarize
 from .parallel import sharded_vmap
 from .params import QuadrotorModel
 from .reference import Reference
+from .rosenbrock import ros2_stepper
 from .so3 import newton_schulz
 
 Array = jax.Array
@@ -37,7 +39,8 @@ ADAPTIVE_SOLVERS = {
     "kvaerno5": _implicit(diffrax.Kvaerno5),
     "kvaerno3": _implicit(diffrax.Kvaerno3),
 }
-SOLVERS = (*ADAPTIVE_SOLVERS, "rk4")
+FIXED_STEP_SOLVERS = ("rk4", "ros2")
+SOLVERS = (*ADAPTIVE_SOLVERS, *FIXED_STEP_SOLVERS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,14 +52,20 @@ class Simulation:
     output_dt: float = 0.01
     """Spacing of the saved samples [s]; metrics are computed on them."""
     solver: str = "dopri5"
-    """'dopri5' (adaptive explicit), 'kvaerno5' or 'kvaerno3' (adaptive implicit, for stiff loops) or 'rk4' (fixed step
-    dt, R and the controller's rotations projected back onto SO(3) after each step)."""
+    """'dopri5' (adaptive explicit), 'kvaerno5' or 'kvaerno3' (adaptive implicit, for stiff loops), or at the fixed step
+    dt, with R and the controller's rotations projected back onto SO(3) after each step: 'rk4' (explicit) or 'ros2'
+    (linearly implicit in stiff_states, for stiff loops: jaxquad.rosenbrock)."""
     rtol: float = 1e-8
     """Relative tolerance of the adaptive solver."""
     atol: float = 1e-10
     """Absolute tolerance of the adaptive solver."""
     dt: float = 0.005
     """Step of the fixed-step solver [s]; must divide output_dt."""
+    stiff_states: tuple[str, ...] | str = ("omega", "omega_hat")
+    """ROS2: the state leaves (by name, in the plant's or the controller's state) whose Jacobian columns it computes
+    and treats implicitly; the rest it treats explicitly. 'all' for the whole Jacobian."""
+    jacobian_dt: float = 0.1
+    """Time between ROS2's Jacobian refreshes [s], rounded to a whole number (at least one) of output_dt."""
     checkpoint_steps: bool = True
     """RK4 under reverse mode: recompute each step's stages from its start (jax.checkpoint) instead of storing them;
     less memory and, measured, faster value_and_grad (benchmarks/tuning.py)."""
@@ -69,9 +78,14 @@ class Simulation:
     diverged (SI units: 10 km, 10 km/s, 1e4 rad/s)."""
 
     def __post_init__(self):
+        if self.stiff_states != "all":
+            names = (self.stiff_states,) if isinstance(self.stiff_states, str) else self.stiff_states
+            if not all(isinstance(n, str) for n in names):
+                raise ValueError(f"stiff_states must be 'all' or state leaf names, got {self.stiff_states!r}")
+            object.__setattr__(self, "stiff_states", tuple(names))  # hashable: part of the compiled program
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {SOLVERS}")
-        for name in ("duration", "output_dt", "rtol", "atol", "dt", "divergence_bound", "escape_bound"):
+        for name in ("duration", "output_dt", "rtol", "atol", "dt", "jacobian_dt", "divergence_bound", "escape_bound"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"simulation {name} must be positive, got {getattr(self, name)}")
         if self.output_dt > self.duration:
@@ -79,13 +93,18 @@ class Simulation:
         n = self.duration / self.output_dt
         if abs(n - round(n)) > 1e-9 * n:
             raise ValueError(f"duration {self.duration} s is not a whole number of output_dt = {self.output_dt} s")
-        if self.solver == "rk4":
+        if self.solver in FIXED_STEP_SOLVERS:
             k = self.output_dt / self.dt
             if abs(k - round(k)) > 1e-9 * k or round(k) < 1:
                 raise ValueError(
-                    f"output_dt = {self.output_dt} s is not a whole number of rk4 steps dt = {self.dt} s; "
+                    f"output_dt = {self.output_dt} s is not a whole number of {self.solver} steps dt = {self.dt} s; "
                     f"choose dt = output_dt / n"
                 )
+
+    @property
+    def jacobian_every(self) -> int:
+        """ROS2 refreshes its Jacobian at every jacobian_every-th output time."""
+        return max(1, round(self.jacobian_dt / self.output_dt))
 
     @property
     def n_outputs(self) -> int:
@@ -206,29 +225,44 @@ def rk4_step(field, t: Array, y, dt):
     return _axpy(dt, incr, y)
 
 
-def _rk4(field, y0, ts: Array, substeps: int, dt: float, project, checkpoint: bool):
-    """Classical RK4 with `substeps` steps of dt between consecutive output times, each followed by `project`; with
-    `checkpoint`, reverse mode recomputes each step instead of storing its stages."""
+def _fixed_steps(step, prepare, y0, ts: Array, substeps: int, dt: float, project, checkpoint: bool, prepare_every: int = 1):
+    """States at ts from y0 = y(ts[0]) and the steps taken: `substeps` steps y <- project(step(t, y, aux)) of dt between
+    consecutive output times, aux = prepare(t_out, y) at every `prepare_every`-th output time; with `checkpoint`,
+    reverse mode recomputes each step instead of storing its stages."""
 
-    def step(y, t):
-        return project(rk4_step(field, t, y, dt))
+    def one(y, t, aux):
+        return project(step(t, y, aux))
 
     if checkpoint:
-        step = jax.checkpoint(step)
+        one = jax.checkpoint(one)
 
-    def between_outputs(y, t_out):
-        y = jax.lax.fori_loop(0, substeps, lambda i, yi: step(yi, t_out + i * dt), y)
-        return y, y
+    def between_outputs(carry, it):
+        y, aux = carry
+        i, t_out = it
+        aux = jax.lax.cond(i % prepare_every == 0, lambda: prepare(t_out, y), lambda: aux)
+        y = jax.lax.fori_loop(0, substeps, lambda j, yj: one(yj, t_out + j * dt, aux), y)
+        return (y, aux), y
 
-    _, ys = jax.lax.scan(between_outputs, y0, ts[:-1])
+    aux0 = prepare(ts[0], y0)
+    _, ys = jax.lax.scan(between_outputs, (y0, aux0), (jnp.arange(ts.shape[0] - 1), ts[:-1]))
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), y0, ys), jnp.asarray(substeps * (ts.shape[0] - 1))
+
+
+def _fixed_step_method(solver: str, field, y0, dt: float, stiff):
+    """(step, prepare) of a fixed-step solver."""
+    if solver == "ros2":
+        prepare, step = ros2_stepper(field, y0, dt, stiff)
+        return step, prepare
+    return (lambda t, y, _: rk4_step(field, t, y, dt)), (lambda t, y: ())
 
 
 def _solve(field, y0, sim: Simulation, project):
     """(states at sim.ts, solver failed, steps)."""
     ts = sim.ts.astype(jax.tree.leaves(y0)[0].dtype)
-    if sim.solver == "rk4":
-        ys, steps = _rk4(field, y0, ts, round(sim.output_dt / sim.dt), sim.dt, project, sim.checkpoint_steps)
+    if sim.solver in FIXED_STEP_SOLVERS:
+        step, prepare = _fixed_step_method(sim.solver, field, y0, sim.dt, sim.stiff_states)
+        ys, steps = _fixed_steps(step, prepare, y0, ts, round(sim.output_dt / sim.dt), sim.dt, project, sim.checkpoint_steps,
+                                 sim.jacobian_every)
         return ys, jnp.asarray(False), steps
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),

@@ -44,6 +44,9 @@ def test_bad_model():
         (["trajectory.kind='spiral'"], ScenarioError, "kind = 'spiral' is unknown"),
         (["controller.saturation='both'"], ScenarioError, "saturation = 'both' is unknown"),
         (["simulation.solver='euler'"], ScenarioError, "unknown solver 'euler'"),
+        (["simulation.stiff_states=[3]"], ScenarioError, "stiff_states must be 'all' or state leaf names, got \\[3\\]"),
+        (["simulation.solver='ros2'", "simulation.jacobian_dt=0.0"], ScenarioError, "jacobian_dt must be positive"),
+        (["simulation.solver='ros2'", "simulation.dt=0.003"], ScenarioError, "not a whole number of ros2 steps"),
         (["batch.size=0"], ScenarioError, "size must be a positive integer"),
         (["batch.size=4", "batch.position=-1.0"], ScenarioError, "position is a spread and must be >= 0"),
         # A vertical bob of 1 m at 4 rad/s accelerates downwards at 16 m/s^2 > g: it needs upside-down flight.

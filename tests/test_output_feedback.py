@@ -21,10 +21,12 @@ VARIANTS = {  # preset -> reference run
 
 @pytest.fixture(scope="module")
 def runs():
-    """The three variants over 30 s: one compiled program (the variants are array leaves of the controller)."""
+    """The three variants over 30 s: one compiled program (the variants are array leaves of the controller), with the
+    adaptive implicit kvaerno5 at rtol 1e-8 so that states compare with the reference to 2e-6 (the default ROS2 at 5 ms:
+    tests/test_rosenbrock.py)."""
     out = {}
     for preset in VARIANTS:
-        s = load(preset)
+        s = load(preset, ["simulation.solver='kvaerno5'"])
         before = COMPILES.count
         r = jax.block_until_ready(simulate(s.controller, s.simulation, s.params, s.initial, s.controller_initial))
         out[preset] = (s, r, COMPILES.count - before)

@@ -52,11 +52,15 @@ def _central_differences(objective, theta, batch, h=1e-5):
 @pytest.mark.slow
 def test_gradient_through_the_sampled_mambo_loop():
     """The same check through the 5 ms loop: Mambo sensors with noise, one sample of delay, the estimator chain,
-    forward-Euler observer, rotors; output feedback from tune-of-5ms's start over 0.5 s."""
-    s = load("tune-of-5ms", ["simulation.duration=0.5", "tuning.tune=['k_rho', 'k_nu', 'L1', 'K_omega', 'c_R']"])
+    forward-Euler observer, rotors, each member's noise sigmas randomised; output feedback from tune-of-5ms's start
+    over 0.5 s."""
+    s = load("tune-of-5ms", ["simulation.duration=0.5", "tuning.tune=['k_rho', 'k_nu', 'L1', 'K_omega', 'c_R']",
+                             "tuning.noise=0.5"])  # fmt: skip
     cfg = s.tuning()
     objective, batch = make_objective(s, cfg), draw_batch(s, cfg, 2, cfg.seed)
     assert batch.keys is not None and objective.sampling.sensors == "mambo" and objective.sampling.rotors
+    scales = np.asarray(batch.noise_scale)
+    assert np.all((scales >= 0.5) & (scales <= 1.5)) and scales[0] != scales[1]
     theta = {k: v + 0.05 for k, v in objective.gain_map.theta0().items()}
     (_, per_member), grad = loss_and_grad(objective, theta, batch)
     assert not np.any(np.asarray(per_member["diverged"]))
@@ -150,12 +154,25 @@ def test_resumed_run_ends_with_the_same_gains(tmp_path):
         ({"position": -0.1}, "position must be >= 0"),
         ({"schedule": "warm"}, "schedule = 'warm' is unknown"),
         ({"momentum": 0.9}, "unknown key"),
+        ({"noise": 0.2}, "needs \\[sampling\\] sensors = 'mambo'"),
+        ({"noise": 1.5}, "noise is a relative spread and must be < 1"),
     ],
 )
 def test_bad_tuning_input_is_refused_with_the_reason(tuning, message):
     s = load("thesis-4.2")
     with pytest.raises(ScenarioError, match=message):
         s.tuning(tuning)
+
+
+def test_noise_scaled_sensors_scale_the_sigmas_only():
+    from jaxquad.sensors import mambo_sensors
+
+    base = mambo_sensors(0.005)
+    scaled = base.noise_scaled(0.5)
+    np.testing.assert_allclose(scaled.accel_sigma, 0.5 * base.accel_sigma, rtol=1e-15)
+    np.testing.assert_allclose(scaled.gyro_sigma, 0.5 * base.gyro_sigma, rtol=1e-15)
+    for name in ("accel_scale", "accel_bias", "gyro_bias", "pressure_bias", "sonar_min"):
+        np.testing.assert_array_equal(getattr(scaled, name), getattr(base, name))
 
 
 def test_cli_tune_writes_the_json_contract_and_plots(tmp_path, capsys):

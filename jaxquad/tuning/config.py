@@ -34,6 +34,7 @@ TUNING_DEFAULTS = {
     "estimator_rate": 0.0,
     "mass": 0.0,
     "inertia": 0.0,
+    "noise": 0.0,
 }
 """Every [tuning] key with its default (tune = None: every gain in TUNABLE for the controller kind)."""
 
@@ -89,6 +90,9 @@ class TuningConfig:
     """Domain randomisation: each member's plant mass m (1 + u), u uniform in [-mass, mass] (controller keeps m)."""
     inertia: float
     """Domain randomisation: each diagonal entry of the plant's J times (1 + u), u uniform in [-inertia, inertia]."""
+    noise: float
+    """Domain randomisation of the sampled-data loop with Mambo sensors: each member's accelerometer and gyro noise
+    sigmas times (1 + u), u uniform in [-noise, noise] (the estimator keeps its nominal calibration)."""
 
 
 def tuning_config(section: dict, kind: str) -> TuningConfig:
@@ -125,12 +129,12 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
         if not (isinstance(v[key], int | float) and v[key] > 0):
             raise ValueError(f"[tuning] {key} must be positive, got {v[key]!r}")
     for key in ("settling_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
-                "estimator_attitude", "estimator_rate", "mass", "inertia"):  # fmt: skip
+                "estimator_attitude", "estimator_rate", "mass", "inertia", "noise"):  # fmt: skip
         if not (isinstance(v[key], int | float) and v[key] >= 0):
             raise ValueError(f"[tuning] {key} must be >= 0, got {v[key]!r}")
-    for key in ("mass", "inertia"):
+    for key in ("mass", "inertia", "noise"):
         if not v[key] < 1:
-            raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive plant), got {v[key]!r}")
+            raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive factor), got {v[key]!r}")
     if kind == "state" and (v["estimator_attitude"] or v["estimator_rate"]):
         raise ValueError("[tuning] estimator_attitude and estimator_rate apply to output feedback only")
     if v["schedule"] not in SCHEDULES:

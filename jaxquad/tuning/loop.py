@@ -40,8 +40,8 @@ Array = jax.Array
 
 def draw_batch(scenario: Scenario, cfg: TuningConfig, size: int, seed: int) -> TuningBatch:
     """size initial conditions around the scenario's [initial] (and estimator start), with per-member plants if the
-    configuration randomises mass or inertia, and per-member noise keys for the sampled-data loop; reproducible from
-    seed."""
+    configuration randomises mass or inertia, per-member noise keys for the sampled-data loop and noise factors if it
+    randomises the sensor noise; reproducible from seed."""
     spec = BatchSpec(size=size, seed=seed, position=cfg.position, velocity=cfg.velocity, attitude=cfg.attitude, rate=cfg.rate)
     x0 = sample_initial_states(scenario.initial, spec)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
@@ -64,10 +64,13 @@ def draw_batch(scenario: Scenario, cfg: TuningConfig, size: int, seed: int) -> T
         scale = 1.0 + jax.random.uniform(k_J, (size, 3), p.J.dtype, -cfg.inertia, cfg.inertia)
         J = p.J[None] * scale[:, :, None] ** 0.5 * scale[:, None, :] ** 0.5
         plant = QuadrotorModel(m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J))
-    keys = None
+    keys = noise_scale = None
     if scenario.sampling is not None:
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 11), size)
-    return TuningBatch(x0=x0, c0=c0, plant=plant, keys=keys)
+    if cfg.noise > 0:
+        k_noise = jax.random.fold_in(jax.random.PRNGKey(seed), 13)
+        noise_scale = 1.0 + jax.random.uniform(k_noise, (size,), x0.rho.dtype, -cfg.noise, cfg.noise)
+    return TuningBatch(x0=x0, c0=c0, plant=plant, keys=keys, noise_scale=noise_scale)
 
 
 def make_objective(scenario: Scenario, cfg: TuningConfig) -> Objective:

@@ -52,6 +52,8 @@ class TuningBatch(eqx.Module):
     """Per-member plants (domain randomisation), or None for the scenario's plant."""
     keys: Array | None = None
     """Per-member sensor-noise keys of the sampled-data loop, or None in continuous time."""
+    noise_scale: Array | None = None
+    """Per-member factors on the sensor noise sigmas (domain randomisation), or None for the nominal noise."""
 
     @property
     def size(self) -> int:
@@ -77,14 +79,19 @@ class Objective(eqx.Module):
     hardware: Hardware | None = None
     """Sensors, estimator calibration and rotors of the sampled-data loop."""
 
-    def member(self, gains, x0: PlantState, c0, plant: QuadrotorModel | None, key: Array | None) -> dict[str, Array]:
-        """The metrics of one member's rollout (MEMBER_METRICS); key draws its sensor noise in the sampled loop."""
+    def member(self, gains, x0: PlantState, c0, plant: QuadrotorModel | None, key: Array | None,
+               noise_scale: Array | None = None) -> dict[str, Array]:  # fmt: skip
+        """The metrics of one member's rollout (MEMBER_METRICS); key draws its sensor noise in the sampled loop, with
+        the sigmas times noise_scale if given."""
         params = LoopParams(gains=gains, plant=self.params.plant if plant is None else plant, model=self.params.model,
                             reference=self.params.reference)  # fmt: skip
         if self.sampling is None:
             run = rollout(self.controller, self.sim, params, x0, c0, keep_states=False, diagnostics=False)
         else:
-            run = sampled_rollout(self.controller, self.sim, self.sampling, params, self.hardware, x0, key, c0, False)
+            hardware = self.hardware
+            if noise_scale is not None:
+                hardware = eqx.tree_at(lambda h: h.sensors, hardware, hardware.sensors.noise_scaled(noise_scale))
+            run = sampled_rollout(self.controller, self.sim, self.sampling, params, hardware, x0, key, c0, False)
         m = run.metrics
         surrogate = settling_surrogate(run.ts, run.series.position_error, width=self.settling_width)
         raw = m.mean_position_error + self.settling_weight * surrogate
@@ -106,8 +113,9 @@ class Objective(eqx.Module):
         """
         gains = jax.tree.map(lambda g: jnp.broadcast_to(g, (batch.size, *g.shape)), self.gain_map(theta))
         optional = lambda leaf: None if leaf is None else 0  # noqa: E731
-        return sharded_vmap(self.member, (gains, batch.x0, batch.c0, batch.plant, batch.keys),
-                            (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys)))  # fmt: skip
+        return sharded_vmap(self.member, (gains, batch.x0, batch.c0, batch.plant, batch.keys, batch.noise_scale),
+                            (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys),
+                             optional(batch.noise_scale)))  # fmt: skip
 
     def __call__(self, theta: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
         """(the batch mean of J, per-member metrics)."""
