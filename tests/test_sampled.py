@@ -44,8 +44,8 @@ def test_state_feedback_converges_to_continuous_time_at_first_order():
 @pytest.mark.parametrize("integrator", ["euler", "rk4", "exact"])
 def test_output_feedback_converges_to_continuous_time(integrator):
     """thesis-6.2 with ideal sensors over 20 ms, below the forward-Euler bound: first order for every integrator."""
-    sc = load("thesis-6.2", ["simulation.duration=0.02", "simulation.output_dt=0.01", "simulation.rtol=1e-11",
-                             "simulation.atol=1e-13"])  # fmt: skip
+    sc = load("thesis-6.2", ["simulation.duration=0.02", "simulation.output_dt=0.01", "simulation.solver='kvaerno5'",
+                             "simulation.rtol=1e-11", "simulation.atol=1e-13"])  # fmt: skip
     reference = simulate(sc.controller, sc.simulation, sc.params, sc.initial, sc.controller_initial)
     sim = Simulation(duration=0.02, output_dt=0.01)
     steps = [1e-5, 5e-6]

@@ -207,3 +207,17 @@ def test_tuning_cuts_the_state_feedback_validation_objective_by_30_percent():
     assert v["tuned"]["diverged"] == 0 and v["initial"]["diverged"] == 0
     assert v["tuned"]["objective"] < 0.7 * v["initial"]["objective"], v
     assert result.skipped_updates == 0
+
+
+@pytest.mark.slow
+def test_tuning_cuts_the_output_feedback_validation_objective_by_30_percent():
+    """tune-of from the thesis gains (Table 5.2, (5.26)) in continuous time, through the stiff loop's ROS2, at a
+    quarter of its steps and half its batches (the full preset: -76.0 %, tuning/README.md). Most of its time is the
+    update step's compile (about 4 minutes)."""
+    s = load("tune-of")
+    cfg = s.tuning({"steps": 10, "batch": 8, "validation_batch": 16})
+    result = tune(s, cfg, progress=False)
+    v = result.validation
+    assert v["tuned"]["diverged"] == 0 and v["initial"]["diverged"] == 0
+    assert v["tuned"]["objective"] < 0.7 * v["initial"]["objective"], v
+    assert result.skipped_updates == 0
