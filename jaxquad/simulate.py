@@ -225,7 +225,7 @@ def rk4_step(field, t: Array, y, dt):
     return _axpy(dt, incr, y)
 
 
-def _fixed_steps(step, prepare, y0, ts: Array, substeps: int, dt: float, project, checkpoint: bool, prepare_every: int = 1):
+def _fixed_steps(prepare, step, y0, ts: Array, substeps: int, dt: float, project, checkpoint: bool, prepare_every: int = 1):
     """States at ts from y0 = y(ts[0]) and the steps taken: `substeps` steps y <- project(step(t, y, aux)) of dt between
     consecutive output times, aux = prepare(t_out, y) at every `prepare_every`-th output time; with `checkpoint`,
     reverse mode recomputes each step instead of storing its stages."""
@@ -249,19 +249,19 @@ def _fixed_steps(step, prepare, y0, ts: Array, substeps: int, dt: float, project
 
 
 def _fixed_step_method(solver: str, field, y0, dt: float, stiff):
-    """(step, prepare) of a fixed-step solver."""
+    """(prepare, step) of a fixed-step solver: prepare(t, y) once per output interval (ROS2's Jacobian; nothing for
+    RK4), step(t, y, prepared) one step."""
     if solver == "ros2":
-        prepare, step = ros2_stepper(field, y0, dt, stiff)
-        return step, prepare
-    return (lambda t, y, _: rk4_step(field, t, y, dt)), (lambda t, y: ())
+        return ros2_stepper(field, y0, dt, stiff)
+    return (lambda t, y: ()), (lambda t, y, _: rk4_step(field, t, y, dt))
 
 
 def _solve(field, y0, sim: Simulation, project):
     """(states at sim.ts, solver failed, steps)."""
     ts = sim.ts.astype(jax.tree.leaves(y0)[0].dtype)
     if sim.solver in FIXED_STEP_SOLVERS:
-        step, prepare = _fixed_step_method(sim.solver, field, y0, sim.dt, sim.stiff_states)
-        ys, steps = _fixed_steps(step, prepare, y0, ts, round(sim.output_dt / sim.dt), sim.dt, project, sim.checkpoint_steps,
+        prepare, step = _fixed_step_method(sim.solver, field, y0, sim.dt, sim.stiff_states)
+        ys, steps = _fixed_steps(prepare, step, y0, ts, round(sim.output_dt / sim.dt), sim.dt, project, sim.checkpoint_steps,
                                  sim.jacobian_every)
         return ys, jnp.asarray(False), steps
     sol = diffrax.diffeqsolve(
