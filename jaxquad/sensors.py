@@ -91,12 +91,10 @@ def sensor_model(Ts: float = 0.005, *, noise_scale: float = 1.0, **overrides) ->
     Raises:
         ValueError: a negative sigma or noise_scale, a non-positive scale factor or limit, or an unknown field.
     """
-    base = mambo_sensors(Ts)
     if not noise_scale >= 0:
         raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
+    base = mambo_sensors(Ts).noise_scaled(noise_scale)
     fields = {f: getattr(base, f) for f in SensorModel.__dataclass_fields__}
-    fields["accel_sigma"] = fields["accel_sigma"] * noise_scale
-    fields["gyro_sigma"] = fields["gyro_sigma"] * noise_scale
     for key, value in overrides.items():
         if key not in fields:
             raise ValueError(f"unknown sensor constant {key!r}; choose from {sorted(fields)}")
