@@ -201,6 +201,10 @@ def _compare_saturation(args) -> int:
         doc["tuned"] = tuned_comparison(args.out)
         print("each variant tuned first (tune-sf's [tuning]), then validated on the same starts:")
         print(tuned_table(doc["tuned"]))
+        if args.output:
+            doc["tuned_output"] = tuned_comparison(f"{args.out}/output", preset="tune-of")
+            print("output feedback, each variant tuned first (tune-of's [tuning]), then validated on the same starts:")
+            print(tuned_table(doc["tuned_output"]))
     doc["wall_s"] = time.perf_counter() - t0
     _write_json(doc, f"{args.out}/compare-saturation.json")
     plot_saturation_comparison(doc["sweep"], f"{args.out}/compare-saturation.png")
@@ -269,7 +273,8 @@ def parser() -> argparse.ArgumentParser:
     sst.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                      help="override a scenario key, e.g. --set gains.K_omega=[0.0017,0.0022,0.003]")  # fmt: skip
     sst.set_defaults(run=_study_sample_time)
-    sw = sub.add_parser("sweep", help="fly a grid or random set of gains ([sweep]) from a batch of starts ([batch])")
+    sw = sub.add_parser("sweep", help="fly a grid or random set of gains, trajectory parameters and [batch] spreads "
+                        "([sweep]) from a batch of starts ([batch])")  # fmt: skip
     sw.add_argument("scenario", help="a scenario TOML file with a [sweep] section")
     sw.add_argument("--out", metavar="DIR", help="folder for sweep.json, sweep.csv, sweep.png (default out/sweep/NAME)")
     sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep from DIR/progress.npz")
@@ -285,7 +290,8 @@ def parser() -> argparse.ArgumentParser:
     cs.add_argument("--output", action="store_true", help="also compare the variants for output feedback: thesis-6.2 "
                     "(ROS2 at 5 ms) and a sweep of mambo-6.2-scaled in the 5 ms loop")  # fmt: skip
     cs.add_argument("--tuned", action="store_true", help="also the fair comparison: tune each state-feedback variant "
-                    "with tune-sf's [tuning], then validate both on the same starts (about 8 minutes)")  # fmt: skip
+                    "with tune-sf's [tuning], then validate both on the same starts (about 8 minutes); with --output, "
+                    "each output-feedback variant with tune-of's too (about 12 minutes more)")  # fmt: skip
     cs.set_defaults(run=_compare_saturation)
     sub.add_parser("presets", help="list the built-in scenarios").set_defaults(run=_presets)
     r = sub.add_parser("reproduce", help="regenerate the thesis' figures and a report of its claims beside ours")

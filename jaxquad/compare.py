@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .controllers.saturation import SATURATIONS
 from .report import run_scenario
-from .scenario import PRESETS, build, load, resolve
+from .scenario import PRESETS, build, load, merge, resolve
 from .sweep import run_sweep
 
 THESIS_CASES = {"thesis-4.2": 10.0, "thesis-6.1": 1.0}
@@ -90,9 +90,7 @@ def _scenario(raw: dict, saturation: str):
     whose sections the others extend."""
     raw = copy.deepcopy(raw)
     if "base" in raw:
-        base = copy.deepcopy(PRESETS[raw.pop("base")][1])
-        raw = {k: {**base.get(k, {}), **v} if isinstance(v, dict) else v for k, v in raw.items()} | {
-            k: v for k, v in base.items() if k not in raw}
+        raw = merge(PRESETS[raw.pop("base")][1], raw)
     raw.setdefault("controller", {})["saturation"] = saturation
     raw["controller"].pop("kinf_factor", None)
     return build(resolve(raw), name=f"{raw.get('name', 'sweep')}-{saturation}")

@@ -1,4 +1,8 @@
-"""Batches of initial conditions drawn around a nominal one: offsets in balls, attitudes R exp(S(theta))."""
+"""Batches of initial conditions drawn around a nominal one: offsets in balls, attitudes R exp(S(theta)).
+
+A batch is drawn as unit-ball offsets scaled by the spreads, so a sweep over a spread flies the same directions at
+every spread (common random numbers).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,9 @@ import jax.numpy as jnp
 
 from . import so3
 from .dynamics import PlantState
+
+SPREADS = ("position", "velocity", "attitude", "rate")
+"""The spreads of [batch], in the order of the offsets' second axis."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,6 +29,11 @@ class BatchSpec:
     attitude: float
     rate: float
 
+    @property
+    def spreads(self) -> tuple[float, float, float, float]:
+        """(position [m], velocity [m/s], attitude [rad], rate [rad/s]), the order of SPREADS."""
+        return tuple(getattr(self, name) for name in SPREADS)
+
 
 def ball(key, n: int, radius: float, dtype) -> jax.Array:
     """n points uniform in the 3-D ball of the given radius."""
@@ -32,15 +44,21 @@ def ball(key, n: int, radius: float, dtype) -> jax.Array:
     return d * r
 
 
+def unit_offsets(seed: int, n: int, dtype=jnp.float64) -> jax.Array:
+    """(n, 4, 3): for each member, one point of the unit ball per spread (position, velocity, attitude, rate)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(SPREADS))
+    return jnp.stack([ball(k, n, 1.0, dtype) for k in keys], axis=1)
+
+
+def perturb(nominal: PlantState, offsets: jax.Array, spreads: jax.Array) -> PlantState:
+    """One initial state: rho + s_p d_p, nu + s_v d_v, R exp(S(s_a d_a)), omega + s_w d_w, for the unit offsets
+    d (4, 3) and the spreads s (4,)."""
+    d = offsets * jnp.asarray(spreads, offsets.dtype)[:, None]
+    return PlantState(rho=nominal.rho + d[0], nu=nominal.nu + d[1], R=nominal.R @ so3.exp(d[2]), omega=nominal.omega + d[3])
+
+
 def sample_initial_states(nominal: PlantState, spec: BatchSpec) -> PlantState:
-    """spec.size initial states around nominal: rho + ball, nu + ball, R exp(S(theta)) with ||theta|| <= attitude,
-    omega + ball; reproducible from spec.seed."""
-    keys = jax.random.split(jax.random.PRNGKey(spec.seed), 4)
-    n, dt = spec.size, nominal.rho.dtype
-    theta = ball(keys[2], n, spec.attitude, dt)
-    return PlantState(
-        rho=nominal.rho[None] + ball(keys[0], n, spec.position, dt),
-        nu=nominal.nu[None] + ball(keys[1], n, spec.velocity, dt),
-        R=nominal.R[None] @ so3.exp(theta),
-        omega=nominal.omega[None] + ball(keys[3], n, spec.rate, dt),
-    )
+    """spec.size initial states around nominal (perturb of unit_offsets by the spec's spreads); reproducible from
+    spec.seed."""
+    offsets = unit_offsets(spec.seed, spec.size, nominal.rho.dtype)
+    return jax.vmap(perturb, (None, 0, None))(nominal, offsets, jnp.asarray(spec.spreads, nominal.rho.dtype))

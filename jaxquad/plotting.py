@@ -146,9 +146,12 @@ def plot_sample_time(doc: dict, path: str) -> None:
 
 
 def plot_sweep(doc: dict, path: str, metric: str = "mean_position_error_mean") -> None:
-    """Save a PNG of a sweep: a heatmap of `metric` for a 2-D grid (the scenario's own gains marked), otherwise the
-    points over the first two swept names (or against the one), coloured by it; diverged members counted in red."""
+    """Save a PNG of a sweep: a heatmap of `metric` for a 2-D grid (the scenario's own values starred), parallel
+    coordinates for three or more swept names, otherwise the points over the two names (or against the one),
+    coloured by it; diverged members counted in red."""
     names, rows = doc["names"], doc["points"]
+    if len(names) >= 3:
+        return _plot_parallel(doc, path, metric)
     value = np.array([np.nan if r[metric] is None else r[metric] for r in rows])
     fig, ax = plt.subplots(figsize=(7, 5.5))
     base = doc["base_point"]
@@ -164,17 +167,65 @@ def plot_sweep(doc: dict, path: str, metric: str = "mean_position_error_mean") -
             if r["diverged"]:
                 ax.text(xs.index(r[names[0]]), ys.index(r[names[1]]), str(r["diverged"]), color="r", ha="center", va="center")
         bx, by = np.interp(base[names[0]], xs, range(len(xs))), np.interp(base[names[1]], ys, range(len(ys)))
-        ax.plot([bx], [by], "w*", ms=16, mec="k", label=f"scenario gains ({base[names[0]]:.3g}, {base[names[1]]:.3g})")
+        ax.plot([bx], [by], "w*", ms=16, mec="k", label=f"scenario ({base[names[0]]:.3g}, {base[names[1]]:.3g})")
     else:
         x = np.array([r[names[0]] for r in rows])
         y = np.array([r[names[1]] for r in rows]) if len(names) > 1 else value
         im = ax.scatter(x, y, c=value, s=30)
-        ax.plot([base[names[0]]], [base[names[1]] if len(names) > 1 else np.nanmin(value)], "k*", ms=14, label="scenario gains")
+        ax.plot([base[names[0]]], [base[names[1]] if len(names) > 1 else np.nanmin(value)], "k*", ms=14, label="scenario")
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1] if len(names) > 1 else metric)
-    fig.colorbar(im, ax=ax, label=metric.replace("_", " ") + " [m]")
+    fig.colorbar(im, ax=ax, label=_metric_label(metric))
     ax.set_title(f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (red: diverged)")
     ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _metric_label(metric: str) -> str:
+    return metric.replace("_", " ") + (" [s]" if metric.startswith("settling") else " [m]")
+
+
+def _plot_parallel(doc: dict, path: str, metric: str) -> None:
+    """Parallel coordinates: one vertical axis per swept name and a last one for `metric`, each scaled to its range
+    (a gain logarithmically where it spans a decade or more); a line per point, coloured by the metric, points with
+    diverged members dotted red, the scenario's own values dashed black."""
+    names, rows = doc["names"], doc["points"]
+    cols = [*names, metric]
+    table = np.array([[np.nan if r[c] is None else r[c] for c in cols] for r in rows], dtype=float)
+    base = np.array([doc["base_point"][n] for n in names] + [np.nan])
+    lo, hi = np.nanmin(table, axis=0), np.nanmax(table, axis=0)
+    log = np.array(["." not in c for c in names] + [False]) & (lo > 0) & (hi >= 10 * lo)
+
+    def scaled(v):
+        v = np.where(log, np.log10(np.where(log, np.maximum(v, 1e-300), 1.0)), v)
+        a, b = np.where(log, np.log10(np.where(log, lo, 1.0)), lo), np.where(log, np.log10(np.where(log, hi, 1.0)), hi)
+        return (v - a) / np.where(b > a, b - a, 1.0)
+
+    fig, ax = plt.subplots(figsize=(2.0 + 1.6 * len(cols), 5.5))
+    cmap = plt.get_cmap("viridis")
+    order = np.argsort(-np.nan_to_num(table[:, -1], nan=np.inf))  # the best points drawn last, on top
+    finite = table[:, -1][np.isfinite(table[:, -1])]
+    vmin, vmax = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
+    xs = np.arange(len(cols))
+    for i in order:
+        y = scaled(table[i])
+        if rows[i]["diverged"]:
+            ax.plot(xs, y, ":", color="r", lw=0.8, alpha=0.7)
+        else:
+            ax.plot(xs, y, color=cmap((table[i, -1] - vmin) / max(vmax - vmin, 1e-300)), lw=0.9, alpha=0.8)
+    ax.plot(xs[:-1], scaled(base)[:-1], "k--", lw=2)
+    for x, c, a, b, lg in zip(xs, cols, lo, hi, log):
+        ax.axvline(x, color="k", lw=0.8)
+        ax.text(x, -0.04, f"{a:.3g}", ha="center", va="top", fontsize=8)
+        ax.text(x, 1.04, f"{b:.3g}" + (" (log)" if lg else ""), ha="center", va="bottom", fontsize=8)
+    ax.set_xticks(xs, [*names, _metric_label(metric)], rotation=20, fontsize=8)
+    ax.set_yticks([])
+    ax.set_ylim(-0.12, 1.12)
+    fig.colorbar(plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(vmin, vmax)), ax=ax, label=_metric_label(metric))
+    ax.set_title(f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (dashed: the "
+                 "scenario's values; dotted red: diverged)", fontsize=10)  # fmt: skip
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -234,6 +234,19 @@ def _feasibility_samples(path: Path, model: QuadrotorModel, ts: Array):
     return jax.vmap(at)(ts)
 
 
+@jax.jit
+def feasibility_margins(paths: Path, model: QuadrotorModel, ts: Array) -> tuple[Array, Array, Array]:
+    """For a batch of paths (leading axis on every leaf): min over ts of f_r / (m g) and of 1 + r33, and whether
+    the path is finite at every t; check_feasible's tests for many paths at once, 64 paths at a time."""
+
+    def one(path):
+        p0, r33, f_r = _feasibility_samples(path, model, ts)
+        finite = jnp.all(jnp.isfinite(p0)) & jnp.all(jnp.isfinite(f_r))
+        return jnp.min(f_r) / (model.m * model.g), jnp.min(1.0 + r33), finite
+
+    return jax.lax.map(one, paths, batch_size=64)
+
+
 def _grid_thrust_min(path: Path, model: QuadrotorModel, ts: Array) -> Array:
     return jnp.min(_feasibility_samples(path, model, ts)[2])
 

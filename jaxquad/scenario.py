@@ -192,7 +192,8 @@ class Scenario:
         """
         if "sweep" not in self.resolved:
             raise ScenarioError(f"{self.name} has no [sweep] section: add one with [sweep.gains] (see `jaxquad sweep -h`)")
-        return sweep_spec(self.resolved["sweep"], self.resolved["controller"]["kind"])
+        r = self.resolved
+        return sweep_spec(r["sweep"], r["controller"]["kind"], r["trajectory"]["kind"], batch="batch" in r)
 
     def rollout_program(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None):
         """(the jitted batch function, its positional arguments) that fly the batch x0 with params: the continuous-time
@@ -238,10 +239,11 @@ class Scenario:
         return jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), self.controller_initial)
 
 
-def _merge(base: dict, over: dict) -> dict:
+def merge(base: dict, over: dict) -> dict:
+    """base with over laid on it, table by table (nested tables merged, everything else replaced); copies."""
     out = copy.deepcopy(base)
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
     return out
 
 
@@ -268,7 +270,7 @@ def resolve(raw: dict) -> dict:
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario is a table of sections, got {type(raw).__name__}")
     _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "tuning", "sampling", "sweep", "name", "description"})
-    out = _merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
+    out = merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
     for section, given in raw.items():
         if section in DEFAULTS and not isinstance(given, dict):
             raise ScenarioError(f"[{section}] must be a table, got {given!r}")
@@ -277,13 +279,13 @@ def resolve(raw: dict) -> dict:
     if kind not in TRAJECTORY_KINDS:
         raise ScenarioError(f"[trajectory] kind = {kind!r} is unknown; choose one of {sorted(TRAJECTORY_KINDS)}")
     _check_keys("trajectory", traj, {"kind"} | set(TRAJECTORY_KINDS[kind]))
-    out["trajectory"] = {"kind": kind} | _merge(TRAJECTORY_KINDS[kind], traj)
+    out["trajectory"] = {"kind": kind} | merge(TRAJECTORY_KINDS[kind], traj)
     ctrl = out["controller"]
     kind = ctrl["kind"]
     if kind not in CONTROLLER_KINDS:
         raise ScenarioError(f"[controller] kind = {kind!r} is unknown; choose one of {CONTROLLER_KINDS}")
     for section, defaults in KIND_DEFAULTS[kind].items():
-        out[section] = _merge(defaults, out[section])
+        out[section] = merge(defaults, out[section])
     ctrl = out["controller"]
     allowed = {
         "controller": set(DEFAULTS["controller"]) | set(KIND_DEFAULTS[kind]["controller"]) | OPTIONAL_KEYS["controller"],
@@ -334,8 +336,10 @@ def resolve(raw: dict) -> dict:
         except ValueError as e:
             raise ScenarioError(str(e)) from None
     if "sweep" in raw:
+        if not isinstance(raw["sweep"], dict):
+            raise ScenarioError(f"[sweep] must be a table, got {raw['sweep']!r}")
         try:
-            sweep_spec(raw["sweep"] if isinstance(raw["sweep"], dict) else {"gains": None}, kind)
+            sweep_spec(raw["sweep"], kind, out["trajectory"]["kind"], batch="batch" in raw)
         except ValueError as e:
             raise ScenarioError(str(e)) from None
         out["sweep"] = copy.deepcopy(raw["sweep"])

@@ -1,5 +1,6 @@
-"""Gain sweeps: a grid or random set of gain points, each flown from a batch of initial conditions, in chunks of a
-fixed size (one compiled program, bounded memory), resumable, aggregated per point.
+"""Sweeps: a grid or random set of points over gains, trajectory parameters and initial-condition spreads, each
+point flown from a batch of initial conditions, in chunks of a fixed size (one compiled program, bounded memory),
+resumable, aggregated per point.
 
 A sweep file is a scenario TOML with a [sweep] section:
 
@@ -9,9 +10,16 @@ A sweep file is a scenario TOML with a [sweep] section:
     [sweep.gains]
     k_rho = [0.5, 1.0, 1.8]    # grid: the values of each name (the grid is their product)
     k_nu = {low = 0.2, high = 3.0, log = true}   # random: a range (with points = N and seed = S in [sweep])
+    [sweep.trajectory]
+    rate = [0.5, 1.0]          # a scalar of the [trajectory] (TRAJECTORY_PARAMETERS)
+    [sweep.initial]
+    attitude = [0.1, 0.3, 0.6] # a spread of [batch]: position, velocity, attitude, rate
 
-Names are those of jaxquad.tuning.gain_map.TUNABLE. A diagonal (K_omega, K_R, C_omega) sweeps a factor on the
-scenario's diagonal; every other name sets the gain itself. The initial conditions are the scenario's [batch].
+Gain names are those of jaxquad.tuning.gain_map.TUNABLE. A diagonal (K_omega, K_R, C_omega) sweeps a factor on the
+scenario's diagonal; every other name sets the value itself. The table's columns name the trajectory and initial
+parameters "trajectory.NAME" and "initial.NAME". A trajectory point gets its own f_min (so k_inf follows it, (4.14))
+and, for output feedback, its own estimator start; an initial spread scales the batch's unit offsets, so every spread
+flies the same directions.
 """
 
 from __future__ import annotations
@@ -29,22 +37,47 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .initial_conditions import SPREADS, perturb, unit_offsets
 from .parallel import batch_mesh, gather, sharded_vmap
+from .reference import Circle, Hover, InfeasiblePathError, Lemniscate, Reference, check_feasible, feasibility_margins
 from .sampled import sampled_rollout
-from .simulate import LoopParams, rollout
+from .simulate import LoopParams, measure, rollout
 from .tuning.gain_map import _ELEMENT, TUNABLE, expand, gain_value
 
-SWEEP_DEFAULTS = {"kind": "grid", "chunk": 4096, "points": 64, "seed": 0, "gains": {}}
+SWEEP_DEFAULTS = {"kind": "grid", "chunk": 4096, "points": 64, "seed": 0, "gains": {}, "trajectory": {}, "initial": {}}
 KINDS = ("grid", "random")
 DIAGONALS = ("K_omega", "K_R", "C_omega")
 """Names whose sweep value is a factor on the scenario's diagonal."""
+TRAJECTORY_PARAMETERS = {
+    "circle": {"radius": ("radius", None, "nonnegative"), "rate": ("rate", None, "positive"),
+               "altitude": ("altitude", None, "finite"), "z_amplitude": ("z_amplitude", None, "nonnegative"),
+               "center_x": ("center", 0, "finite"), "center_y": ("center", 1, "finite")},
+    "lemniscate": {"radius": ("radius", None, "nonnegative"), "rate": ("rate", None, "positive"),
+                   "altitude": ("altitude", None, "finite"), "center_x": ("center", 0, "finite"),
+                   "center_y": ("center", 1, "finite")},
+    "hover": {"position_x": ("point", 0, "finite"), "position_y": ("point", 1, "finite"),
+              "position_z": ("point", 2, "finite")},
+}  # fmt: skip
+"""[sweep.trajectory] names by [trajectory] kind: (the path's field, its entry or None, the values allowed)."""
+PATH_KINDS = {Circle: "circle", Lemniscate: "lemniscate", Hover: "hover"}
+BOUNDS = {"positive": (lambda v: v > 0, "> 0"), "nonnegative": (lambda v: v >= 0, ">= 0"), "finite": (lambda v: True, "finite")}
+PREFIXES = {"trajectory": "trajectory.", "initial": "initial."}
 PERCENTILES = (50, 90)
 METRICS = ("mean_position_error", "settling_time", "max_position_error")
 
 
+def columns(names: tuple[str, ...], group: str) -> tuple[tuple[int, str], ...]:
+    """(column index, bare name) of the swept columns of one group: "gains", "trajectory" or "initial"."""
+    if group == "gains":
+        return tuple((i, n) for i, n in enumerate(names) if "." not in n)
+    prefix = PREFIXES[group]
+    return tuple((i, n[len(prefix):]) for i, n in enumerate(names) if n.startswith(prefix))
+
+
 @dataclasses.dataclass(frozen=True)
 class SweepSpec:
-    """A checked [sweep]: the names swept and the (points, names) table of their values."""
+    """A checked [sweep]: the columns swept (gain names, "trajectory.NAME", "initial.NAME") and the (points,
+    columns) table of their values."""
 
     kind: str
     names: tuple[str, ...]
@@ -52,11 +85,37 @@ class SweepSpec:
     chunk: int
 
 
-def sweep_spec(section: dict, controller_kind: str) -> SweepSpec:
-    """SweepSpec from a [sweep] table.
+def _axis(table: str, name: str, value, kind: str, bound: str, rng, points: int) -> np.ndarray:
+    """The values of one swept name: a grid axis, or `points` random draws from its range; checked against bound."""
+    ok, wanted = BOUNDS[bound]
+    if kind == "grid":
+        v = np.asarray(value, dtype=np.float64).ravel()
+        if v.size == 0:
+            raise ValueError(f"[sweep.{table}] {name} = [] is an empty grid axis: give at least one value")
+    else:
+        if not (isinstance(value, dict) and {"low", "high"} <= set(value) and set(value) <= {"low", "high", "log"}):
+            raise ValueError(f"[sweep.{table}] {name} must be {{low = ..., high = ..., log = true|false}} for a random "
+                             f"sweep, got {value!r}")  # fmt: skip
+        lo, hi, log = float(value["low"]), float(value["high"]), bool(value.get("log", False))
+        if not (lo <= hi and (lo > 0 or not log)):
+            raise ValueError(f"[sweep.{table}] {name}: need low <= high (and low > 0 with log = true), got low = {lo}, "
+                             f"high = {hi}")  # fmt: skip
+        u = rng.uniform(size=points)
+        v = lo * (hi / lo) ** u if log else lo + (hi - lo) * u
+    bad = v[~(np.isfinite(v) & ok(v))]
+    if bad.size:
+        raise ValueError(f"[sweep.{table}] {name} = {bad[0]:g}: every value must be {wanted}"
+                         + (" (gains are positive and finite)" if table == "gains" else ""))  # fmt: skip
+    return v
+
+
+def sweep_spec(section: dict, controller_kind: str, trajectory_kind: str = "circle", batch: bool = True) -> SweepSpec:
+    """SweepSpec from a [sweep] table, for a scenario of the given controller and trajectory kinds, with or without
+    a [batch] (whose spreads [sweep.initial] sweeps).
 
     Raises:
-        ValueError: an unknown key or gain, an empty grid, a non-positive value, a bad range, chunk or points < 1.
+        ValueError: an unknown key, gain or parameter, an empty sweep or grid axis, a value out of range, a bad
+            range, chunk or points < 1.
     """
     unknown = sorted(set(section) - set(SWEEP_DEFAULTS))
     if unknown:
@@ -67,47 +126,41 @@ def sweep_spec(section: dict, controller_kind: str) -> SweepSpec:
     for key in ("chunk", "points"):
         if not (isinstance(s[key], int) and s[key] >= 1):
             raise ValueError(f"[sweep] {key} must be a positive integer, got {s[key]!r}")
-    gains = s["gains"]
-    if not isinstance(gains, dict) or not gains:
-        raise ValueError("[sweep.gains] is empty: give at least one gain and its values, e.g. k_rho = [1.0, 1.8]")
-    for name in gains:
+    for table in ("gains", "trajectory", "initial"):
+        if not isinstance(s[table], dict):
+            raise ValueError(f"[sweep.{table}] must be a table of names and values, got {s[table]!r}")
+    if not (s["gains"] or s["trajectory"] or s["initial"]):
+        raise ValueError("[sweep.gains] is empty (and so are [sweep.trajectory] and [sweep.initial]): give at least "
+                         "one name and its values, e.g. k_rho = [1.0, 1.8]")  # fmt: skip
+    for name in s["gains"]:
         if name not in TUNABLE[controller_kind]:
             raise ValueError(f"unknown gain {name!r} in [sweep.gains] for controller kind {controller_kind!r}; "
                              f"sweepable: {list(TUNABLE[controller_kind])}")  # fmt: skip
-    names = expand(gains, controller_kind)
-    if s["kind"] == "grid":
-        axes = []
-        for name in names:
-            v = np.asarray(gains[name], dtype=np.float64).ravel()
-            if v.size == 0:
-                raise ValueError(f"[sweep.gains] {name} = [] is an empty grid axis: give at least one value")
-            axes.append(v)
-        values = np.array(list(itertools.product(*axes)), dtype=np.float64)
-    else:
-        rng = np.random.default_rng(s["seed"])
-        cols = []
-        for name in names:
-            r = gains[name]
-            if not (isinstance(r, dict) and {"low", "high"} <= set(r) and set(r) <= {"low", "high", "log"}):
-                raise ValueError(f"[sweep.gains] {name} must be {{low = ..., high = ..., log = true|false}} for a "
-                                 f"random sweep, got {r!r}")  # fmt: skip
-            lo, hi = float(r["low"]), float(r["high"])
-            if not 0 < lo <= hi:
-                raise ValueError(f"[sweep.gains] {name}: need 0 < low <= high, got low = {lo}, high = {hi}")
-            u = rng.uniform(size=s["points"])
-            cols.append(lo * (hi / lo) ** u if r.get("log", False) else lo + (hi - lo) * u)
-        values = np.stack(cols, -1)
-    if not np.all(np.isfinite(values) & (values > 0)):
-        bad = values[~np.all(np.isfinite(values) & (values > 0), axis=1)][0]
-        raise ValueError(f"every swept gain must be positive and finite; the point {dict(zip(names, bad.tolist()))} "
-                         "is not")  # fmt: skip
-    return SweepSpec(kind=s["kind"], names=names, values=values, chunk=s["chunk"])
+    allowed = TRAJECTORY_PARAMETERS[trajectory_kind]
+    for name in s["trajectory"]:
+        if name not in allowed:
+            raise ValueError(f"unknown parameter {name!r} in [sweep.trajectory] for [trajectory] kind "
+                             f"{trajectory_kind!r}; sweepable: {list(allowed)}")  # fmt: skip
+    for name in s["initial"]:
+        if name not in SPREADS:
+            raise ValueError(f"unknown parameter {name!r} in [sweep.initial]; sweepable: the [batch] spreads {list(SPREADS)}")
+    if s["initial"] and not batch:
+        raise ValueError("[sweep.initial] sweeps the spreads of [batch]: add a [batch] section (size = ...)")
+    entries = [("gains", n, n, "positive") for n in expand(s["gains"], controller_kind)]
+    entries += [("trajectory", n, PREFIXES["trajectory"] + n, allowed[n][2]) for n in s["trajectory"]]
+    entries += [("initial", n, PREFIXES["initial"] + n, "nonnegative") for n in s["initial"]]
+    rng = np.random.default_rng(s["seed"])
+    axes = [_axis(t, n, s[t][n], s["kind"], bound, rng, s["points"]) for t, n, _, bound in entries]
+    values = np.array(list(itertools.product(*axes)) if s["kind"] == "grid" else np.stack(axes, -1), dtype=np.float64)
+    return SweepSpec(kind=s["kind"], names=tuple(col for _, _, col, _ in entries), values=values, chunk=s["chunk"])
 
 
 def with_gains(gains, names: tuple[str, ...], row: jax.Array):
-    """gains with each name set to its value in row (a diagonal scaled by it)."""
+    """gains with each gain name of names set to its value in row (a diagonal scaled by it); other columns ignored."""
     updates: dict[str, Any] = {}
     for name, v in zip(names, row):
+        if "." in name:
+            continue
         if name in _ELEMENT:
             field, i = _ELEMENT[name]
             updates[field] = updates.get(field, getattr(gains, field)).at[i].set(v)
@@ -115,55 +168,118 @@ def with_gains(gains, names: tuple[str, ...], row: jax.Array):
             updates[name] = gain_value(gains, name) * v
         else:
             updates[name] = v
+    if not updates:
+        return gains
     return eqx.tree_at(lambda g: [getattr(g, f) for f in updates], gains, list(updates.values()))
 
 
-def check_points(gains, spec: SweepSpec) -> None:
-    """L3 > 2 L2 / L1 at every point that sweeps an observer gain (Sec. 5.2), else a ValueError naming the point."""
-    if not {"L1", "L2", "L3"} & set(spec.names):
+def with_path(path, columns: tuple[tuple[int, str], ...], row: jax.Array):
+    """The path with each (column, trajectory name) set to its value in row."""
+    updates: dict[str, jax.Array] = {}
+    for i, name in columns:
+        field, entry, _ = TRAJECTORY_PARAMETERS[PATH_KINDS[type(path)]][name]
+        value = jnp.asarray(row[i], getattr(path, field).dtype)
+        updates[field] = value if entry is None else updates.get(field, getattr(path, field)).at[entry].set(value)
+    if not updates:
+        return path
+    return eqx.tree_at(lambda p: [getattr(p, f) for f in updates], path, list(updates.values()))
+
+
+def with_point(params: LoopParams, names: tuple[str, ...], row: jax.Array, horizon: float) -> LoopParams:
+    """The loop's parameters at one sweep point: its gains, and its path with that path's own f_min."""
+    reference = params.reference
+    trajectory = columns(names, "trajectory")
+    if trajectory:
+        path = with_path(reference.path, trajectory, row)
+        reference = Reference(path=path, f_min=jnp.asarray(path.thrust_min(params.model, horizon)))
+    return LoopParams(gains=with_gains(params.gains, names, row), plant=params.plant, model=params.model,
+                      reference=reference)  # fmt: skip
+
+
+def check_points(scenario, spec: SweepSpec) -> None:
+    """Every point flyable: L3 > 2 L2 / L1 where an observer gain is swept (Sec. 5.2), and a feasible path (f_r > 0,
+    r33 > -1 over the horizon, as check_feasible) where a trajectory parameter is; else a ValueError naming the
+    point."""
+    gains, name = scenario.params.gains, lambda row: dict(zip(spec.names, row.tolist()))  # noqa: E731
+    if {"L1", "L2", "L3"} & set(spec.names):
+        for row in spec.values:
+            L1, L2, L3 = np.asarray(with_gains(gains, spec.names, jnp.asarray(row)).L)
+            if not L3 > 2 * L2 / L1:
+                raise ValueError(f"the point {name(row)} violates L3 > 2 L2 / L1 ({L3:g} <= {2 * L2 / L1:g}); narrow "
+                                 "the L ranges")  # fmt: skip
+    trajectory = columns(spec.names, "trajectory")
+    if not trajectory:
         return
-    for row in spec.values:
-        L1, L2, L3 = np.asarray(with_gains(gains, spec.names, jnp.asarray(row)).L)
-        if not L3 > 2 * L2 / L1:
-            raise ValueError(f"the point {dict(zip(spec.names, row.tolist()))} violates L3 > 2 L2 / L1 "
-                             f"({L3:g} <= {2 * L2 / L1:g}); narrow the L ranges")  # fmt: skip
+    path, model, horizon = scenario.params.reference.path, scenario.params.model, scenario.simulation.duration
+    paths = jax.vmap(lambda row: with_path(path, trajectory, row))(jnp.asarray(spec.values))
+    thrust, tilt, finite = (np.asarray(a) for a in feasibility_margins(paths, model, jnp.linspace(0.0, horizon, 3001)))
+    bad = np.flatnonzero(~finite | (thrust <= 1e-6) | (tilt <= 1e-6))
+    if bad.size:
+        row = spec.values[bad[0]]
+        try:
+            check_feasible(with_path(path, trajectory, jnp.asarray(row)), model, horizon)
+        except InfeasiblePathError as e:
+            raise InfeasiblePathError(f"the sweep point {name(row)}: {e}") from None
+
+
+def spreads_at(spreads: jax.Array, names: tuple[str, ...], row: jax.Array) -> jax.Array:
+    """The [batch] spreads (SPREADS order) at one point: the swept ones from row, the others as given."""
+    swept = {n: i for i, n in columns(names, "initial")}
+    return jnp.stack([row[swept[n]] if n in swept else spreads[j] for j, n in enumerate(SPREADS)])
 
 
 @eqx.filter_jit
-def sweep_chunk(scenario_parts, names: tuple[str, ...], rows, x0, c0, keys, mesh=None):
-    """Metrics of one chunk of rollouts: member i flies the gains of rows[i] from x0[i] (c0[i], keys[i] if given),
-    the chunk split over mesh's devices (default: all local devices)."""
-    controller, sim, sampling, params, hardware = scenario_parts
+def sweep_chunk(base, names: tuple[str, ...], rows, offsets, keys, mesh=None):
+    """Metrics of one chunk of rollouts: member i flies the point rows[i] from the nominal start moved by offsets[i]
+    (unit-ball offsets (4, 3), scaled by the point's spreads), with keys[i] as its noise key if given; the chunk split
+    over mesh's devices (default: all local devices). base: (controller, simulation, sampling, params, hardware,
+    nominal start, [batch] spreads, estimator start, the estimator keys that [initial] gives)."""
+    controller, sim, sampling, params, hardware, nominal, spreads, c0, c0_given = base
+    new_path = bool(columns(names, "trajectory"))
 
-    def one(row, x, c, key):
-        p = LoopParams(gains=with_gains(params.gains, names, row), plant=params.plant, model=params.model,
-                       reference=params.reference)  # fmt: skip
+    def one(row, offset, key):
+        p = with_point(params, names, row, sim.duration)
+        x = perturb(nominal, offset, spreads_at(spreads, names, row))
+        c = c0
+        if c0 is not None and new_path:  # build()'s estimator start, for this point's path
+            c = controller.init(p.gains, p.model, p.reference, measure(jnp.zeros(()), nominal))
+            if c0_given:
+                c = eqx.tree_at(lambda e: [getattr(e, k) for k in c0_given], c, [getattr(c0, k) for k in c0_given])
         if sampling is None:
             r = rollout(controller, sim, p, x, c, keep_states=False, diagnostics=False)
         else:
             r = sampled_rollout(controller, sim, sampling, p, hardware, x, key, c, keep_states=False)
         return {k: getattr(r.metrics, k) for k in (*METRICS, "diverged")}
 
-    optional = lambda leaf: None if leaf is None else 0  # noqa: E731
-    return sharded_vmap(one, (rows, x0, c0, keys), (0, 0, optional(c0), optional(keys)), mesh=mesh)
+    return sharded_vmap(one, (rows, offsets, keys), (0, 0, None if keys is None else 0), mesh=mesh)
 
 
 def _fingerprint(resolved: dict) -> str:
     return hashlib.sha256(json.dumps(resolved, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def sweep_base(scenario) -> tuple:
+    """What every rollout of a sweep of scenario shares (sweep_chunk's base)."""
+    dtype = scenario.initial.rho.dtype
+    spreads = jnp.asarray(scenario.batch.spreads if scenario.batch else (0.0,) * len(SPREADS), dtype)
+    c0 = scenario.controller_initial
+    given = () if c0 is None else tuple(f.name for f in dataclasses.fields(c0) if f.name in scenario.resolved["initial"])
+    return (scenario.controller, scenario.simulation, scenario.sampling, scenario.params, scenario.hardware,
+            scenario.initial, spreads, c0, given)  # fmt: skip
+
+
 def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progress: bool = True,
               devices: int | None = None) -> dict:  # fmt: skip
     """Fly every (point, member) pair, chunk by chunk, each chunk split over the first `devices` JAX devices
-    (default: all, of every process after jax.distributed); progress (per-rollout metrics, chunks done) is saved to OUT/progress.npz after each chunk, and
-    `resume` continues from it. Returns the per-point summary document."""
+    (default: all, of every process after jax.distributed); progress (per-rollout metrics, chunks done) is saved to
+    OUT/progress.npz after each chunk, and `resume` continues from it. Returns the per-point summary document."""
     from tqdm.auto import tqdm
 
-    check_points(scenario.params.gains, spec)
-    x0_all = scenario.initial_batch()
-    c0_all = scenario.controller_initial_batch()
+    check_points(scenario, spec)
+    B = 1 if scenario.batch is None else scenario.batch.size
+    dtype = scenario.initial.rho.dtype
+    offsets_all = unit_offsets(scenario.batch.seed, B, dtype) if scenario.batch else jnp.zeros((1, len(SPREADS), 3), dtype)
     keys_all = None if scenario.sampling is None else scenario.noise_keys()
-    B = int(x0_all.rho.shape[0])
     P = spec.values.shape[0]
     total = P * B
     n_chunks = -(-total // spec.chunk)
@@ -179,19 +295,18 @@ def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progres
             raise ValueError(f"--resume: {path} belongs to another sweep (its scenario or [sweep] differ)")
         done = int(saved["chunks_done"])
         results = {k: saved[k].copy() for k in results}
-    parts = (scenario.controller, scenario.simulation, scenario.sampling, scenario.params, scenario.hardware)
+    base = sweep_base(scenario)
     available = jax.devices()  # every process's, once jax.distributed is initialised
     if devices is not None and not 1 <= devices <= len(available):
         raise ValueError(f"devices = {devices}: there are {len(available)} JAX devices; choose 1 to {len(available)}")
     mesh = batch_mesh(available[:devices])
     writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
-    take = lambda tree, idx: None if tree is None else jax.tree.map(lambda a: a[idx], tree)  # noqa: E731
     bar = tqdm(total=n_chunks, initial=done, desc=f"sweep {scenario.name}", unit="chunk", disable=not progress)
     for c in range(done, n_chunks):
         flat = np.arange(c * spec.chunk, (c + 1) * spec.chunk) % total  # the last chunk wraps: same shape, same program
         point, member = flat // B, flat % B
-        m = gather(sweep_chunk(parts, spec.names, jnp.asarray(spec.values[point]), take(x0_all, member),
-                               take(c0_all, member), take(keys_all, member), mesh))  # fmt: skip
+        keys = None if keys_all is None else keys_all[member]
+        m = gather(sweep_chunk(base, spec.names, jnp.asarray(spec.values[point]), offsets_all[member], keys, mesh))
         n = min(spec.chunk, total - c * spec.chunk)
         for k in results:
             results[k][flat[:n]] = np.asarray(m[k])[:n]
@@ -205,23 +320,35 @@ def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progres
     return summarize(scenario, spec, results, B)
 
 
+def base_point(scenario, spec: SweepSpec) -> dict[str, float]:
+    """The scenario's own value of each swept column (a diagonal's factor: 1)."""
+    out = {}
+    for i, n in columns(spec.names, "gains"):
+        out[n] = 1.0 if n in DIAGONALS else float(np.asarray(gain_value(scenario.params.gains, n)).ravel()[0])
+    path = scenario.params.reference.path
+    for i, n in columns(spec.names, "trajectory"):
+        field, entry, _ = TRAJECTORY_PARAMETERS[PATH_KINDS[type(path)]][n]
+        out[spec.names[i]] = float(np.asarray(getattr(path, field)).ravel()[0 if entry is None else entry])
+    for i, n in columns(spec.names, "initial"):
+        out[spec.names[i]] = float(getattr(scenario.batch, n))
+    return out
+
+
 def summarize(scenario, spec: SweepSpec, results: dict, B: int) -> dict:
-    """One row per point: its gains, mean, max and percentiles of each metric over the members that did not diverge,
-    and the diverged count."""
+    """One row per point: its values, mean, max and percentiles of each metric over the members that did not
+    diverge, and the diverged count."""
     rows = []
+    stats = {"mean": np.mean, "max": np.max} | {f"p{q}": (lambda a, q=q: np.percentile(a, q)) for q in PERCENTILES}
     for p, values in enumerate(spec.values):
         sl = slice(p * B, (p + 1) * B)
         ok = ~results["diverged"][sl]
         row = {"point": p, **dict(zip(spec.names, values.tolist())), "members": B, "diverged": int(np.sum(~ok))}
         for k in METRICS:
             v = results[k][sl][ok]
-            stats = {"mean": np.mean, "max": np.max} | {f"p{q}": (lambda a, q=q: np.percentile(a, q)) for q in PERCENTILES}
             row |= {f"{k}_{s}": (float(f(v)) if v.size else None) for s, f in stats.items()}
         rows.append(row)
-    base = {n: float(np.asarray(gain_value(scenario.params.gains, n)).ravel()[0]) if n not in DIAGONALS else 1.0
-            for n in spec.names}  # fmt: skip
     return {"scenario": scenario.resolved | {"name": scenario.name}, "names": list(spec.names), "kind": spec.kind,
-            "base_point": base, "points": rows}  # fmt: skip
+            "base_point": base_point(scenario, spec), "points": rows}  # fmt: skip
 
 
 def write_table(doc: dict, path: str) -> None:

@@ -13,6 +13,8 @@ import pytest
 from jaxquad import sweep as sweep_module
 from jaxquad.cli import main
 from jaxquad.compare import sweep_comparison, thesis_comparison
+from jaxquad.plotting import plot_sweep
+from jaxquad.reference import InfeasiblePathError
 from jaxquad.scenario import ScenarioError, load
 from jaxquad.simulate import LoopParams, simulate_batch
 from jaxquad.sweep import run_sweep, with_gains
@@ -130,6 +132,64 @@ def test_sweep_over_two_processes_equals_one(sweep_file, tmp_path):
             assert a[k] == pytest.approx(b[k], rel=1e-14, abs=0), k
 
 
+def test_trajectory_and_spread_points_equal_direct_rollouts(sweep_file, tmp_path):
+    """A point over a gain, a trajectory parameter and a [batch] spread equals the scenario built with those values
+    (its own f_min, so its own k_inf, and the batch drawn at that spread), flown directly; the parallel-coordinates
+    plot of the three names is written."""
+    sc = load(sweep_file, ["sweep.gains={k_rho = [1.0, 1.8]}", "sweep.trajectory={rate = [0.7, 1.3]}",
+                           "sweep.initial={attitude = [0.0, 0.4]}"])  # fmt: skip
+    spec = sc.sweep()
+    assert spec.names == ("k_rho", "trajectory.rate", "initial.attitude") and spec.values.shape == (8, 3)
+    doc = run_sweep(sc, spec, str(tmp_path / "out"), progress=False)
+    assert doc["base_point"] == {"k_rho": 1.8, "trajectory.rate": 1.0, "initial.attitude": 0.2}
+    for row, (k_rho, rate, attitude) in zip(doc["points"], spec.values):
+        direct = load(sweep_file, [f"gains.k_rho={k_rho}", f"trajectory.rate={rate}", f"batch.attitude={attitude}"])
+        m = simulate_batch(direct.controller, direct.simulation, direct.params, direct.initial_batch()).metrics
+        np.testing.assert_allclose(row["mean_position_error_mean"], np.mean(m.mean_position_error), rtol=1e-12)
+        np.testing.assert_allclose(row["max_position_error_max"], np.max(m.max_position_error), rtol=1e-12)
+    rates = {r["trajectory.rate"]: r["mean_position_error_mean"] for r in doc["points"] if r["k_rho"] == 1.8}
+    assert rates[0.7] != rates[1.3]
+    plot_sweep(doc, str(tmp_path / "parallel.png"))
+    assert (tmp_path / "parallel.png").stat().st_size > 0
+
+
+OUTPUT_TRAJECTORY_SWEEP = """
+name = "of-trajectory-sweep"
+[controller]
+kind = "output"
+[gains]
+K_omega = [1.749e-3, 2.151e-3, 3.0e-3]
+C_omega = [1.749e-3, 2.151e-3, 3.0e-3]
+k = [3.6e-3, 5.4e-3, 7.2e-3]
+c_R = 100.0
+[simulation]
+duration = 0.5
+output_dt = 0.05
+[sampling]
+[batch]
+size = 2
+attitude = 0.1
+[sweep]
+chunk = 3
+[sweep.trajectory]
+rate = [0.8, 1.2]
+"""
+
+
+def test_output_feedback_trajectory_point_starts_its_own_estimator(tmp_path):
+    """Output feedback in the 5 ms loop: R_hat(0) = R_r(0)^T R(0) and omega_hat(0) depend on the path, so a
+    trajectory point starts the estimator as the scenario built with that path does (same numbers as flying it)."""
+    path = tmp_path / "of.toml"
+    path.write_text(OUTPUT_TRAJECTORY_SWEEP)
+    sc = load(str(path))
+    doc = run_sweep(sc, sc.sweep(), str(tmp_path / "out"), progress=False)
+    for row in doc["points"]:
+        direct = load(str(path), [f"trajectory.rate={row['trajectory.rate']}"])
+        fn, args = direct.rollout_program(direct.params, direct.initial_batch())
+        m = fn(*args, c0=direct.controller_initial_batch()).metrics
+        np.testing.assert_allclose(row["mean_position_error_mean"], np.mean(m.mean_position_error), rtol=1e-12)
+
+
 @pytest.mark.parametrize(
     "override, match",
     [
@@ -138,11 +198,31 @@ def test_sweep_over_two_processes_equals_one(sweep_file, tmp_path):
         ("sweep.chunk=0", "chunk must be a positive integer"),
         ("sweep.gains.k_nu=[-1.0, 1.0]", "positive and finite"),
         ("sweep.kind='latin'", "kind = 'latin' is unknown"),
+        ("sweep.trajectory={radius_x = [1.0]}", "unknown parameter 'radius_x' in \\[sweep.trajectory\\]"),
+        ("sweep.trajectory={rate = [0.0]}", "rate = 0: every value must be > 0"),
+        ("sweep.initial={attitude = [-0.1]}", "attitude = -0.1: every value must be >= 0"),
+        ("sweep.initial={yaw = [0.1]}", "unknown parameter 'yaw' in \\[sweep.initial\\]"),
+        ("sweep.other=1", "unknown key"),
     ],
 )
 def test_bad_sweep_input(sweep_file, override, match):
     with pytest.raises(ScenarioError, match=match):
         load(sweep_file, [override])
+
+
+def test_initial_spread_sweep_needs_a_batch(sweep_file, tmp_path):
+    text = SWEEP_TOML.replace("[batch]\nsize = 3\nposition = 0.5\nattitude = 0.2\n", "")
+    assert "[batch]" not in text
+    (tmp_path / "nobatch.toml").write_text(text + "[sweep.initial]\nattitude = [0.1]\n")
+    with pytest.raises(ScenarioError, match="add a \\[batch\\] section"):
+        load(str(tmp_path / "nobatch.toml"))
+
+
+def test_infeasible_trajectory_point_is_named(sweep_file, tmp_path):
+    """radius 0, z amplitude 1 at rate 4: the path falls faster than g (b w^2 = 16 > g), which needs r33 = -1."""
+    sc = load(sweep_file, ["trajectory.radius=0.0", "sweep.trajectory={rate = [1.0, 4.0]}"])
+    with pytest.raises(InfeasiblePathError, match=r"the sweep point \{.*'trajectory.rate': 4.0\}: infeasible path"):
+        run_sweep(sc, sc.sweep(), str(tmp_path / "out"), progress=False)
 
 
 def test_sweep_cli_writes_table_json_and_heatmap(tmp_path):
