@@ -86,8 +86,11 @@ def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = 
     if chunk < 1:
         raise ValueError(f"chunk must be a positive number of batch members, got {chunk}")
     mesh = mesh or batch_mesh()
-    n_dev = mesh.devices.size
     B = batch_size(args, in_axes)
+    if B < mesh.devices.size and jax.process_count() == 1:
+        # no device gets padding only: the devices of an adaptive solver's while loop wait on each other every step
+        mesh = batch_mesh(mesh.devices.ravel()[:B])
+    n_dev = mesh.devices.size
     padded_B = -(-B // n_dev) * n_dev
     per_device = padded_B // n_dev
     split = NamedSharding(mesh, PartitionSpec(BATCH))

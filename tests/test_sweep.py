@@ -12,7 +12,7 @@ import pytest
 
 from jaxquad import sweep as sweep_module
 from jaxquad.cli import main
-from jaxquad.compare import sweep_comparison, thesis_comparison
+from jaxquad.compare import sweep_comparison, thesis_comparison, tuned_comparison, tuned_table
 from jaxquad.plotting import plot_sweep
 from jaxquad.reference import InfeasiblePathError
 from jaxquad.scenario import ScenarioError, load
@@ -260,3 +260,27 @@ def test_saturation_sweep_compares_point_by_point(sweep_file, tmp_path):
         j, s = r["joint_mean_position_error"], r["separate_mean_position_error"]
         assert r["error_winner"] == ("joint" if j < s else "separate")
     assert sum(doc["wins"]["error_winner"].values()) == 8
+
+
+def test_tuned_comparison_tunes_each_variant_alike(tmp_path, monkeypatch):
+    """The fair comparison tunes both variants with one [tuning] (same batches, seeds, steps), each with its own
+    saturation and k_inf, and tabulates their validation figures."""
+    import types
+
+    import jaxquad.tuning
+
+    calls = []
+
+    def fake_tune(scenario, cfg, checkpoint, progress):
+        calls.append((scenario.resolved["controller"], cfg, checkpoint))
+        figures = {"objective": 1.0, "mean_position_error": 0.5, "settling_time": 2.0, "diverged": 0}
+        return types.SimpleNamespace(tuned_gains={"k_rho": 2.0}, validation={"initial": figures, "tuned": figures})
+
+    monkeypatch.setattr(jaxquad.tuning, "tune", fake_tune)
+    rows = tuned_comparison(str(tmp_path), preset="tune-of", steps=3, progress=False)
+    assert [r["saturation"] for r in rows] == ["joint", "separate"]
+    assert [c[0]["saturation"] for c in calls] == ["joint", "separate"]
+    assert [c[0]["kinf_factor"] for c in calls] == [0.9, 0.45] and {c[0]["kind"] for c in calls} == {"output"}
+    assert calls[0][1] == calls[1][1] and calls[0][1].steps == 3
+    assert calls[0][2] != calls[1][2]
+    assert "separate" in tuned_table(rows)
