@@ -67,11 +67,12 @@ def _stiffness(run) -> list[dict]:
     """Eigen-analysis of the first member's closed loop at t = 0 and at the end of the run, printed as a table."""
     from .stiffness import stiffness, stiffness_table
 
-    r, p = run.rollout, run.scenario.params
+    r, p, sim = run.rollout, run.scenario.params, run.scenario.simulation
     at = lambda tree, i: jax.tree.map(lambda a: a[0, i], tree)  # noqa: E731  (first member, sample i)
     no_state = jax.numpy.zeros((0,))  # state feedback keeps no controller state
     reports = [
-        stiffness(run.scenario.controller, p, r.ts[0, i], at(r.x, i), no_state if r.controller_state is None else at(r.controller_state, i))
+        stiffness(run.scenario.controller, p, r.ts[0, i], at(r.x, i), no_state if r.controller_state is None else at(r.controller_state, i),
+                  ros2_dt=sim.dt, stiff_states=sim.stiff_states)  # fmt: skip
         for i in (0, -1)
     ]
     print("\nclosed-loop Jacobian (jax.jacfwd), first member")
@@ -238,8 +239,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", metavar="OUT.png", help="plot reference and actual position and the error norms")
     s.add_argument(
         "--stiffness", action="store_true",
-        help="print the closed-loop eigenvalues, fastest time constant and the largest stable forward-Euler and RK4 "
-        "steps at the start and the end of the run (also into --json)",
+        help="print the closed-loop eigenvalues, fastest time constant, the largest stable forward-Euler and RK4 "
+        "steps and ROS2's spectral radius at [simulation] dt, at the start and the end of the run (also into --json)",
     )  # fmt: skip
     s.add_argument(
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",

@@ -1,5 +1,6 @@
 """Stiffness of a closed loop: the Jacobian of its vector field by jax.jacfwd, its eigenvalues, the fastest time
-constant, and the largest stable steps of forward Euler and of classical RK4 on the linearisation."""
+constant, the largest stable steps of forward Euler and of classical RK4 on the linearisation, and the spectral
+radius of ROS2's step there (L-stable: no step bound, but its W-matrix holds only the stiff states' columns)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from .rosenbrock import GAMMA, stiff_indices
 from .simulate import LoopParams, closed_loop_field
 
 NEUTRAL_FRACTION = 1e-6
@@ -37,13 +39,26 @@ def rk4_step_bound(lam: complex, iters: int = 200) -> float:
     return lo
 
 
-def stiffness(controller, params: LoopParams, t, x, c) -> dict:
+def ros2_amplification(A: np.ndarray, h: float, S: np.ndarray) -> np.ndarray:
+    """The matrix of one ROS2 step (rosenbrock.ros2_step) of y' = A y over h, its W-matrix A's columns S."""
+    eye = np.eye(A.shape[0])
+    W = np.zeros_like(A)
+    W[:, S] = A[:, S]
+    M = np.linalg.inv(eye - GAMMA * h * W)
+    k1 = M @ A
+    k2 = M @ (A @ (eye + h * k1) - 2.0 * k1)
+    return eye + h * (1.5 * k1 + 0.5 * k2)
+
+
+def stiffness(controller, params: LoopParams, t, x, c, ros2_dt: float = 0.005, stiff_states=("omega", "omega_hat")) -> dict:
     """Eigen-analysis of the closed-loop Jacobian at one instant (plain values, JSON-ready).
 
     forward_euler_step_bound_s = min 2 |Re lam| / |lam|^2 over the non-neutral eigenvalues (|1 + h lam| <= 1);
-    rk4_step_bound_s the same for RK4's stability polynomial; fastest_time_constant_s = 1 / max(-Re lam).
+    rk4_step_bound_s the same for RK4's stability polynomial; fastest_time_constant_s = 1 / max(-Re lam);
+    ros2_spectral_radius that of ros2_amplification at ros2_dt with the stiff_states' columns (<= 1: stable).
     """
     A = np.asarray(closed_loop_jacobian(controller, params, jnp.asarray(t, dtype=x.rho.dtype), x, c), dtype=np.float64)
+    S = stiff_indices((x, c), stiff_states)
     lam = np.linalg.eigvals(A)
     order = np.argsort(-np.abs(lam))
     lam = lam[order]
@@ -59,6 +74,9 @@ def stiffness(controller, params: LoopParams, t, x, c) -> dict:
         "neutral_modes": int(lam.size - damped.size),
         "forward_euler_step_bound_s": float(np.min(2.0 * np.abs(damped.real) / np.abs(damped) ** 2)),
         "rk4_step_bound_s": float(min(rk4_step_bound(complex(v)) for v in damped)),
+        "ros2_dt_s": float(ros2_dt),
+        "ros2_stiff_states": stiff_states if stiff_states == "all" else list(stiff_states),
+        "ros2_spectral_radius": float(np.max(np.abs(np.linalg.eigvals(ros2_amplification(A, ros2_dt, S))))),
     }
 
 
@@ -73,6 +91,7 @@ def stiffness_table(reports: list[dict]) -> str:
         ("largest Re lambda [1/s]", [f"{r['max_real_part']:.3g}" for r in reports]),
         ("forward Euler step bound [s]", [f"{r['forward_euler_step_bound_s']:.4g}" for r in reports]),
         ("RK4 step bound [s]", [f"{r['rk4_step_bound_s']:.4g}" for r in reports]),
+        (f"ROS2 spectral radius at {reports[0]['ros2_dt_s']:g} s", [f"{r['ros2_spectral_radius']:.10g}" for r in reports]),
         ("neutral modes (left out)", [str(r["neutral_modes"]) for r in reports]),
     ]
     w = max(len(k) for k, _ in rows)

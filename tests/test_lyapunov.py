@@ -90,3 +90,8 @@ def test_stiffness_of_the_output_feedback_loop(thesis_reference):
     np.testing.assert_allclose(sorted(-np.asarray(rep["eigenvalues_top6"])[::2, 0]), sorted(1.0 / J), rtol=1e-3)
     # RK4's region reaches further along that ray than forward Euler's disc.
     assert 2.0 * rep["forward_euler_step_bound_s"] < rep["rk4_step_bound_s"] < 4.0 * rep["forward_euler_step_bound_s"]
+    # ROS2 at its default 5 ms with the omega, omega_hat columns is stable (a neutral mode: radius 1 to round-off);
+    # with no column (Heun's method) it is not, 130 times past forward Euler's bound.
+    assert rep["ros2_dt_s"] == 0.005 and rep["ros2_spectral_radius"] < 1.0 + 1e-8
+    heun = stiffness(s.controller, s.params, 0.0, s.initial, s.controller_initial, stiff_states=())
+    assert heun["ros2_spectral_radius"] > 10.0

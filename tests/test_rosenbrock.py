@@ -8,8 +8,9 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from jaxquad import load, simulate
-from jaxquad.rosenbrock import GAMMA, inverse, ros2_stepper, stiff_indices
+from jaxquad.rosenbrock import GAMMA, inverse, ros2_step, ros2_stepper, stage_map, stiff_indices
 from jaxquad.simulate import PlantState, simulate_batch
+from jaxquad.stiffness import ros2_amplification
 
 
 def test_inverse_matches_numpy_and_its_derivative_matches_finite_differences():
@@ -110,3 +111,15 @@ def test_a_sharded_batch_runs_through_ros2():
     r = jax.block_until_ready(simulate_batch(s.controller, s.simulation, s.params, x0, c0=c0))
     assert not bool(jnp.any(r.metrics.diverged))
     assert np.allclose(r.metrics.mean_position_error, r.metrics.mean_position_error[0], rtol=1e-12)
+
+
+def test_ros2_amplification_is_one_step_on_a_linear_field():
+    """stiffness.ros2_amplification (numpy) against one ros2_step of y' = A y (jnp, the StageMap by jvps)."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(7, 7)) - 30.0 * np.eye(7)
+    S = np.array([1, 4, 5])
+    h = 0.02
+    f = lambda t, y: jnp.asarray(A) @ y  # noqa: E731
+    y = jnp.asarray(rng.normal(size=7))
+    step = ros2_step(f, 0.0, y, h, stage_map(f, 0.0, y, h, S), S)
+    np.testing.assert_allclose(ros2_amplification(A, h, S) @ np.asarray(y), step, rtol=1e-13, atol=1e-14)

@@ -284,3 +284,9 @@ def test_tuned_comparison_tunes_each_variant_alike(tmp_path, monkeypatch):
     assert calls[0][1] == calls[1][1] and calls[0][1].steps == 3
     assert calls[0][2] != calls[1][2]
     assert "separate" in tuned_table(rows)
+
+
+@pytest.mark.parametrize("name, shape", [("k-rho-k-nu", (30, 2)), ("gains-path-spread", (96, 5))])
+def test_shipped_sweep_files_are_valid(name, shape):
+    path = os.path.join(os.path.dirname(__file__), "..", "tuning", "sweeps", f"{name}.toml")
+    assert load(path).sweep().values.shape == shape
