@@ -6,14 +6,17 @@ controller on a circle, sequential and batched in torch. RotorPy and torch are n
 an environment for them in benchmarks/.peers (torch's CPU build, so that pip does not fetch the CUDA one) and runs
 rotorpy_peer.py there.
 
+Each benchmark runs in a process of its own (a process that compiles every benchmark's programs runs out of memory
+mappings: vm.max_map_count) and writes its JSON beside the results file; --resume reuses those written by an
+earlier, interrupted run instead of running them again.
+
     python benchmarks/run_all.py [--quick] [--peers] [--peer-duration S] [--only rollout tuning sampled sweep]
-                                 [--out benchmarks/results.json]
+                                 [--resume] [--out benchmarks/results.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import subprocess
@@ -24,13 +27,6 @@ SCRIPTS = ("rollout", "tuning", "sampled", "sweep")
 PEER_ENV = os.path.join(HERE, ".peers")
 PEER_PACKAGES = ("torch==2.13.0", "rotorpy==3.0.0", "roma==1.8.0", "torchdiffeq==0.2.5")
 """RotorPy 3.0.0 imports roma and torchdiffeq without requiring them: they are installed beside it."""
-
-
-def _script(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", os.path.join(HERE, f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def peer_python() -> str:
@@ -46,13 +42,15 @@ def peer_python() -> str:
     return python
 
 
-def rotorpy(quick: bool, out_dir: str, duration: float) -> dict:
-    out = os.path.join(out_dir, "rotorpy.json")
+def rotorpy(quick: bool, out: str, duration: float) -> None:
     sizes = ["10"] if quick else ["1", "100", "1000"]
     subprocess.run([peer_python(), os.path.join(HERE, "rotorpy_peer.py"), "--duration", str(2.0 if quick else duration),
                     "--batch-sizes", *sizes, "--out", out], check=True)  # fmt: skip
-    with open(out) as fh:
-        return json.load(fh)
+
+
+def benchmark(name: str, quick: bool, out: str) -> None:
+    """benchmarks/NAME.py in a process of its own, its JSON to out."""
+    subprocess.run([sys.executable, os.path.join(HERE, f"{name}.py"), *(["--quick"] if quick else []), "--out", out], check=True)
 
 
 def comparison(results: dict) -> list[dict]:
@@ -95,21 +93,29 @@ def main(argv=None) -> dict:
     ap.add_argument("--only", nargs="+", choices=SCRIPTS, default=list(SCRIPTS), help="a subset of the benchmarks")
     ap.add_argument("--peer-duration", type=float, default=30.0, help="RotorPy's flight length [s] (B = 1000 at "
                     "30 s takes about 20 minutes here)")  # fmt: skip
+    ap.add_argument("--resume", action="store_true", help="reuse each benchmark's JSON that an earlier run of the "
+                    "same size wrote, run the others")  # fmt: skip
     ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
     args = ap.parse_args(argv)
     out_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), "results")
     os.makedirs(out_dir, exist_ok=True)
     results = {}
-    for name in args.only:
+    runs = {name: lambda out, name=name: benchmark(name, args.quick, out) for name in args.only}
+    if args.peers:
+        runs["rotorpy"] = lambda out: rotorpy(args.quick, out, args.peer_duration)
+    for name, run in runs.items():
         path = os.path.join(out_dir, f"{name}{'-quick' if args.quick else ''}.json")
         print(f"\n== {name} ==", flush=True)
-        _script(name).main((["--quick"] if args.quick else []) + ["--out", path])
+        if args.resume and os.path.exists(path):
+            print(f"reusing {path}", flush=True)
+        else:
+            run(path)
         with open(path) as fh:
             results[name] = json.load(fh)
-    if args.peers:
-        print("\n== RotorPy ==", flush=True)
-        results["rotorpy"] = rotorpy(args.quick, out_dir, args.peer_duration)
-    common = _script("common")
+    import jaxquad  # noqa: F401  (every core a JAX device, as in the benchmarks' own processes)
+
+    sys.path.insert(0, HERE)  # the shared helpers beside this script
+    import common
     rows = comparison(results)
     doc = {"quick": args.quick, "benchmarks": results, "comparison": rows}
     common.write_results(doc, args.out)
