@@ -173,10 +173,10 @@ def with_gains(gains, names: tuple[str, ...], row: jax.Array):
     return eqx.tree_at(lambda g: [getattr(g, f) for f in updates], gains, list(updates.values()))
 
 
-def with_path(path, columns: tuple[tuple[int, str], ...], row: jax.Array):
-    """The path with each (column, trajectory name) set to its value in row."""
+def with_path(path, trajectory: tuple[tuple[int, str], ...], row: jax.Array):
+    """The path with each (column, trajectory name) of `trajectory` set to its value in row."""
     updates: dict[str, jax.Array] = {}
-    for i, name in columns:
+    for i, name in trajectory:
         field, entry, _ = TRAJECTORY_PARAMETERS[PATH_KINDS[type(path)]][name]
         value = jnp.asarray(row[i], getattr(path, field).dtype)
         updates[field] = value if entry is None else updates.get(field, getattr(path, field)).at[entry].set(value)
@@ -323,7 +323,7 @@ def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progres
 def base_point(scenario, spec: SweepSpec) -> dict[str, float]:
     """The scenario's own value of each swept column (a diagonal's factor: 1)."""
     out = {}
-    for i, n in columns(spec.names, "gains"):
+    for _, n in columns(spec.names, "gains"):
         out[n] = 1.0 if n in DIAGONALS else float(np.asarray(gain_value(scenario.params.gains, n)).ravel()[0])
     path = scenario.params.reference.path
     for i, n in columns(spec.names, "trajectory"):
