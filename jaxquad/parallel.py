@@ -69,8 +69,10 @@ def batch_size(args, in_axes) -> int:
     return sizes.pop()
 
 
-DEFAULT_CHUNK = 128
-"""Members vmapped together on one device: larger chunks fall out of cache (benchmarks/rollout.py measures it)."""
+DEFAULT_CHUNK = 256
+"""Members vmapped together on one device: larger chunks fall out of cache. At B = 1024 over 2 CPU devices, 256
+against 128 gave +8 % (RK4 state feedback), +0 % (ROS2 output feedback) and +10 % (the 5 ms sampled loop); 512 lost
+6 % on ROS2."""
 
 
 def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = None, chunk: int = DEFAULT_CHUNK):
