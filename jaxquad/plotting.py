@@ -197,11 +197,9 @@ def _plot_parallel(doc: dict, path: str, metric: str) -> None:
     base = np.array([doc["base_point"][n] for n in names] + [np.nan])
     lo, hi = np.nanmin(table, axis=0), np.nanmax(table, axis=0)
     log = np.array(["." not in c for c in names] + [False]) & (lo > 0) & (hi >= 10 * lo)
-
-    def scaled(v):
-        v = np.where(log, np.log10(np.where(log, np.maximum(v, 1e-300), 1.0)), v)
-        a, b = np.where(log, np.log10(np.where(log, lo, 1.0)), lo), np.where(log, np.log10(np.where(log, hi, 1.0)), hi)
-        return (v - a) / np.where(b > a, b - a, 1.0)
+    axis = lambda v: np.where(log, np.log10(np.where(log, v, 1.0)), v)  # noqa: E731  (positive where log)
+    a, b = axis(lo), axis(hi)
+    scaled = lambda v: (axis(v) - a) / np.where(b > a, b - a, 1.0)  # noqa: E731
 
     fig, ax = plt.subplots(figsize=(2.0 + 1.6 * len(cols), 5.5))
     cmap = plt.get_cmap("viridis")
