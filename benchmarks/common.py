@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import platform
+import tempfile
 import time
 
 import jax
@@ -26,10 +28,23 @@ def device_description() -> str:
             f"{os.cpu_count()} cores)")  # fmt: skip
 
 
+def provenance() -> dict:
+    """When and where a benchmark ran: UTC date, host, JAX devices and version."""
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": f"{platform.system()} {platform.machine()}, {os.cpu_count()} cores",
+        "device": device_description(),
+        "device_count": len(jax.devices()),
+        "jax": jax.__version__,
+    }
+
+
 def write_results(doc: dict, path: str) -> None:
-    """Write a benchmark's JSON document (with the device and the JAX version added) and say where."""
-    doc = {**doc, "device": device_description(), "jax": jax.__version__}
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as fh:
+    """Write a benchmark's JSON document with its provenance, atomically (a failed write keeps the old file)."""
+    doc = {**doc, **provenance()}
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=folder, suffix=".tmp", delete=False) as fh:
         json.dump(doc, fh, indent=1)
+    os.replace(fh.name, path)
     print(f"wrote {path}")

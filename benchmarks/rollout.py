@@ -4,7 +4,7 @@ State feedback: thesis-6.1 ((3.8), k0 = 1), 30 s, member 0 from the thesis' init
 it. Modes: adaptive Dormand-Prince (diffrax Dopri5) and fixed-step RK4, in float64 and float32; the batch split over
 all CPU cores as JAX devices. In the same run: scipy.integrate.solve_ivp (RK45, same tolerances) on the same vector
 field, one trajectory at a time.
-Output feedback: thesis-6.2 (stiff: equations.md section 7), ROS2 at 5 ms (jaxquad.rosenbrock, the default) at
+Output feedback: thesis-6.2 (stiff: docs/model.md section 9.7), ROS2 at 5 ms (jaxquad.rosenbrock, the default) at
 B = 1, 64, 1024 and the adaptive implicit diffrax Kvaerno5 at B = 1, 8, against scipy's Radau and LSODA over 30 s and
 RK45 over a shorter span (its ~2e6 right-hand-side evaluations for 30 s take minutes), all on the same vector field;
 the adaptive ones at rtol 1e-8, atol 1e-10.
@@ -34,7 +34,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared hel
 from common import time_best, write_results  # noqa: E402
 
 THESIS_MEAN = {"thesis-6.1": 0.12749785576214617, "thesis-6.2": 0.3429712214511762}
-"""Reference mean position errors (scipy RK45 and Radau, rtol 1e-8, ../shared/reference)."""
+"""Reference mean position errors (scipy RK45 and Radau, rtol 1e-8: tests/data/thesis_reference.json)."""
 
 MODES = {
     # name: (solver settings per dtype)

@@ -124,6 +124,9 @@ def main(argv=None) -> dict:
     with open(os.path.splitext(args.out)[0] + ".md", "w") as fh:
         fh.write(md)
     print(md)
+    if not args.quick and os.path.abspath(args.out) == os.path.abspath(os.path.join(HERE, "results.json")):
+        # docs/benchmarks.md and the README's headline figures follow the results file
+        subprocess.run([sys.executable, os.path.join(HERE, "..", "docs", "generate.py")], check=True)
     return doc
 
 

@@ -20,8 +20,9 @@ import time
 import jax
 
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
-from jaxquad import sweep as sweep_module
 from jaxquad.scenario import build, resolve
+
+sweep_module = sys.modules["jaxquad.sweep"]  # the module (the package's attribute `sweep` is the function)
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import write_results  # noqa: E402

@@ -1,36 +1,33 @@
 """jaxquad: a differentiable JAX simulator of the Parrot Mambo under the Lefeber et al. tracking controllers.
 
-Importing jaxquad turns on float64 and, unless JAXQUAD_CPU_DEVICES says otherwise or JAX is already running,
-exposes every CPU core as a JAX device so that batches are split over all cores (jaxquad.parallel). With
-JAXQUAD_COORDINATOR=host:port, JAXQUAD_NUM_PROCESSES and JAXQUAD_PROCESS_ID set, it first joins the other processes
-(jax.distributed.initialize), and batches are split over the devices of all of them.
+Importing jaxquad calls configure() (jaxquad.runtime): float64, and every CPU core a JAX device so that batches are
+split over all cores, unless JAXQUAD_CPU_DEVICES says otherwise; with JAXQUAD_COORDINATOR set it first joins the
+other processes (jax.distributed). Call jaxquad.configure(...) again before the first computation to change that.
 """
 
 import os
 
-# Runtime checks inside compiled programs (equinox's error_if, which diffrax uses) return NaN instead of calling back
-# to the host: a rollout reports NaN as divergence anyway, and only programs without host callbacks can be kept in
-# JAX's persistent compilation cache. EQX_ON_ERROR=raise, set before importing jaxquad, restores equinox's default.
+# Before equinox is imported (runtime.py says why); EQX_ON_ERROR=raise, set before importing jaxquad, restores
+# equinox's default.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 
-import jax  # noqa: E402
+from .runtime import configure  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
-
-if os.environ.get("JAXQUAD_COORDINATOR"):  # one of several processes (hosts): join them before any computation
-    from .parallel import join_processes  # noqa: E402
-
-    join_processes(os.environ["JAXQUAD_COORDINATOR"], os.environ["JAXQUAD_NUM_PROCESSES"], os.environ["JAXQUAD_PROCESS_ID"])
-
-from .parallel import use_all_cpu_cores  # noqa: E402
-
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    use_all_cpu_cores(int(os.environ["JAXQUAD_CPU_DEVICES"]) if "JAXQUAD_CPU_DEVICES" in os.environ else None)
+configure()
 
 from . import so3  # noqa: E402
 from .controllers.base import Measurement  # noqa: E402
+from .controllers.output_feedback import (  # noqa: E402
+    EstimatorState,
+    OutputFeedback,
+    OutputFeedbackGains,
+    output_feedback_gains,
+    thesis_output_gains,
+)
 from .controllers.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains, thesis_gains  # noqa: E402
 from .dynamics import PlantState, plant_vector_field  # noqa: E402
+from .initial_conditions import BatchSpec, sample_initial_states  # noqa: E402
+from .parallel import use_all_cpu_cores  # noqa: E402
 from .params import QuadrotorModel, make_model, mambo  # noqa: E402
 from .reference import (  # noqa: E402
     InfeasiblePathError,
@@ -42,12 +39,31 @@ from .reference import (  # noqa: E402
     make_reference,
     reference_state,
 )
-from .scenario import Scenario, ScenarioError, load  # noqa: E402
+from .report import ScenarioRun, run_scenario  # noqa: E402
+from .sampled import Sampling, simulate_sampled_batch  # noqa: E402
+from .scenario import PRESETS, Scenario, ScenarioError, load  # noqa: E402
 from .simulate import LoopParams, Rollout, Simulation, rollout, simulate, simulate_batch  # noqa: E402
+from .sweep import sweep  # noqa: E402
+from .tuning import TuningResult, tune  # noqa: E402
+
+_PLOTTING = ("plot_run", "plot_tuning", "plot_sweep", "plot_sample_time", "plot_saturation_comparison", "save_figure")
+"""jaxquad.plotting's functions, imported (with matplotlib) on first use: `import jaxquad` stays light."""
+
+
+def __getattr__(name: str):
+    if name in _PLOTTING:
+        from . import plotting
+
+        return getattr(plotting, name)
+    raise AttributeError(f"module 'jaxquad' has no attribute {name!r}")
+
 
 __all__ = [
-    "InfeasiblePathError", "LoopParams", "Measurement", "PlantState", "QuadrotorModel", "Reference", "Rollout",
-    "Scenario", "ScenarioError", "Simulation", "StateFeedback", "StateFeedbackGains", "UserPath", "circle", "hover",
-    "lemniscate", "load", "make_model", "make_reference", "mambo", "plant_vector_field", "reference_state", "rollout",
-    "simulate", "simulate_batch", "so3", "state_feedback_gains", "thesis_gains", "use_all_cpu_cores",
+    "PRESETS", "BatchSpec", "EstimatorState", "InfeasiblePathError", "LoopParams", "Measurement", "OutputFeedback",
+    "OutputFeedbackGains", "PlantState", "QuadrotorModel", "Reference", "Rollout", "Sampling", "Scenario",
+    "ScenarioError", "ScenarioRun", "Simulation", "StateFeedback", "StateFeedbackGains", "TuningResult", "UserPath",
+    "circle", "configure", "hover", "lemniscate", "load", "make_model", "make_reference", "mambo",
+    "output_feedback_gains", "plant_vector_field", "reference_state", "rollout", "run_scenario",
+    "sample_initial_states", "simulate", "simulate_batch", "simulate_sampled_batch", "so3", "state_feedback_gains",
+    "sweep", "thesis_gains", "thesis_output_gains", "tune", "use_all_cpu_cores", *_PLOTTING,
 ]  # fmt: skip

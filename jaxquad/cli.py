@@ -1,5 +1,5 @@
-"""The command line: `jaxquad simulate (PRESET | FILE.toml)`, `jaxquad tune (PRESET | FILE.toml)`,
-`jaxquad study sample-time (PRESET | FILE.toml)`, `jaxquad presets`, `jaxquad reproduce`."""
+"""The command line: `jaxquad simulate | tune | study sample-time (PRESET | FILE.toml)`, `jaxquad sweep FILE.toml`,
+`jaxquad compare-saturation [FILE.toml]`, `jaxquad presets`, `jaxquad reproduce` (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def _write_json(doc: dict, path: str | None) -> None:
 
 
 def _simulate(args) -> int:
-    from .plotting import plot_altitude, plot_run
+    from .plotting import plot_altitude, plot_run, save_figure
     from .report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
     from .scenario import load
 
@@ -48,18 +48,17 @@ def _simulate(args) -> int:
             raise ValueError("--stiffness analyses the full closed loop; this scenario has [controller] loop = 'altitude'")
         doc = altitude_document(scenario)
         print(altitude_summary(doc))
-        plot = lambda path: plot_altitude(doc, path)  # noqa: E731
+        plot = lambda: plot_altitude(doc)  # noqa: E731
     else:
         run = run_scenario(scenario, keep_states=args.plot is not None or args.stiffness)
         doc = to_json(run)
         print(summary_table(doc))
         if args.stiffness:
             doc["stiffness"] = _stiffness(run)
-        plot = lambda path: plot_run(run, path)  # noqa: E731
+        plot = lambda: plot_run(run)  # noqa: E731
     _write_json(doc, args.json)
     if args.plot:
-        plot(args.plot)
-        print(f"wrote {args.plot}")
+        print(f"wrote {save_figure(plot(), args.plot, dpi=110)}")
     return 0
 
 
@@ -81,7 +80,7 @@ def _stiffness(run) -> list[dict]:
 
 
 def _tune(args) -> int:
-    from .plotting import plot_tuning
+    from .plotting import plot_tuning, save_figure
     from .scenario import load
     from .tuning import tune
     from .tuning.report import comparison_flights, gains_table, to_json, validation_table
@@ -109,15 +108,15 @@ def _tune(args) -> int:
     print(f"skipped updates (non-finite gradient): {result.skipped_updates}; {result.timing['wall_s']:.0f} s")
     _write_json(doc, args.json)
     if args.plot:
-        for path in plot_tuning(doc, comparison_flights(scenario, cfg, result), args.plot):
-            print(f"wrote {path}")
+        for name, fig in plot_tuning(doc, comparison_flights(scenario, cfg, result)).items():
+            print(f"wrote {save_figure(fig, f'{args.plot}/{name}.png')}")
     return 0
 
 
 def _study_sample_time(args) -> int:
     import numpy as np
 
-    from .plotting import plot_sample_time
+    from .plotting import plot_sample_time, save_figure
     from .sample_time import GRID, study
     from .sampled import Sampling
     from .scenario import load
@@ -147,14 +146,12 @@ def _study_sample_time(args) -> int:
     print(f"{doc['wall_s']:.0f} s")
     _write_json(doc, args.json)
     if args.plot:
-        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
-        plot_sample_time(doc, args.plot)
-        print(f"wrote {args.plot}")
+        print(f"wrote {save_figure(plot_sample_time(doc), args.plot)}")
     return 0
 
 
 def _sweep(args) -> int:
-    from .plotting import plot_sweep
+    from .plotting import plot_sweep, save_figure
     from .scenario import load
     from .sweep import run_sweep, write_table
 
@@ -173,8 +170,7 @@ def _sweep(args) -> int:
     _write_json(doc, f"{out}/sweep.json")
     write_table(doc, f"{out}/sweep.csv")
     print(f"wrote {out}/sweep.csv")
-    plot_sweep(doc, f"{out}/sweep.png")
-    print(f"wrote {out}/sweep.png")
+    print(f"wrote {save_figure(plot_sweep(doc), f'{out}/sweep.png')}")
     best = min((r for r in doc["points"] if r["mean_position_error_mean"] is not None),
                key=lambda r: r["mean_position_error_mean"], default=None)  # fmt: skip
     if best is not None:
@@ -186,7 +182,7 @@ def _sweep(args) -> int:
 
 def _compare_saturation(args) -> int:
     from .compare import comparison_table, sweep_comparison, thesis_comparison, tuned_comparison, tuned_table, wins_table
-    from .plotting import plot_saturation_comparison
+    from .plotting import plot_saturation_comparison, save_figure
 
     t0 = time.perf_counter()
     thesis = thesis_comparison(output=args.output)
@@ -197,7 +193,7 @@ def _compare_saturation(args) -> int:
     if args.output:
         doc["output_sweep"] = sweep_comparison("output", f"{args.out}/output")
         print("output feedback (mambo-6.2-scaled, 5 ms): " + wins_table(doc["output_sweep"]))
-        plot_saturation_comparison(doc["output_sweep"], f"{args.out}/compare-saturation-output.png")
+        save_figure(plot_saturation_comparison(doc["output_sweep"]), f"{args.out}/compare-saturation-output.png")
     if args.tuned:
         doc["tuned"] = tuned_comparison(args.out)
         print("each variant tuned first (tune-sf's [tuning]), then validated on the same starts:")
@@ -208,7 +204,7 @@ def _compare_saturation(args) -> int:
             print(tuned_table(doc["tuned_output"]))
     doc["wall_s"] = time.perf_counter() - t0
     _write_json(doc, f"{args.out}/compare-saturation.json")
-    plot_saturation_comparison(doc["sweep"], f"{args.out}/compare-saturation.png")
+    save_figure(plot_saturation_comparison(doc["sweep"]), f"{args.out}/compare-saturation.png")
     print(f"wrote {args.out}/compare-saturation.png ({doc['wall_s']:.0f} s)")
     return 0
 
@@ -248,7 +244,8 @@ def parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     s.set_defaults(run=_simulate)
     t = sub.add_parser("tune", help="tune the gains by gradient descent over batches of initial conditions ([tuning])")
-    t.add_argument("scenario", help="a preset (e.g. tune-sf) or a scenario TOML file with a [tuning] section")
+    t.add_argument("scenario", help="a preset (e.g. tune-sf) or a scenario TOML file; its [tuning] section, if any, "
+                   "over the defaults")
     t.add_argument("--steps", type=int, metavar="N", help="optimiser steps (overrides [tuning] steps)")
     t.add_argument("--batch", type=int, metavar="B", help="training initial conditions per step ([tuning] batch)")
     t.add_argument("--seed", type=int, metavar="S", help="seed of the training batch ([tuning] seed)")

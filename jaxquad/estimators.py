@@ -1,7 +1,7 @@
 """The Mambo's state estimator (Sec. 3.6): IMU prefilters, the complementary filter (3.23) and three Kalman filters,
 run once per sample on the sensor readings. It turns readings into the Measurement a controller takes.
 
-Constants: asbQuadcopter's tasks/estimatorVars.m (mambo_parameters.md section 1.6). The filter coefficients are those
+Constants: asbQuadcopter's tasks/estimatorVars.m (docs/model.md section 8). The filter coefficients are those
 MATLAB designs from the stated specifications; tests/test_estimators.py recomputes them with scipy.signal.
 Readings of the Simulink model that the parameter list leaves open are marked "reading" in the docstrings.
 """
@@ -127,7 +127,7 @@ KF_P0 = 10.0
 
 
 def euler_rates(euler: Array, omega: Array) -> Array:
-    """(2.5) with cos(phi)/cos(theta) in the last row (equations.md 8.7): (phi', theta', psi') from the body rate."""
+    """(2.5) with cos(phi)/cos(theta) in the last row (docs/model.md section 9.1): (phi', theta', psi') from the body rate."""
     phi, theta = euler[0], euler[1]
     sf, cf, tt, ct = jnp.sin(phi), jnp.cos(phi), jnp.tan(theta), jnp.cos(theta)
     p, q, r = omega

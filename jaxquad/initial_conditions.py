@@ -23,11 +23,25 @@ class BatchSpec:
     """How many initial states, from which seed, and the spreads around the nominal one (scenario [batch])."""
 
     size: int
-    seed: int
-    position: float
-    velocity: float
-    attitude: float
-    rate: float
+    seed: int = 0
+    position: float = 0.0
+    """Radius of the ball of position offsets [m]."""
+    velocity: float = 0.0
+    """Radius of the ball of velocity offsets [m/s]."""
+    attitude: float = 0.0
+    """Largest rotation angle of R exp(S(theta)) [rad]."""
+    rate: float = 0.0
+    """Radius of the ball of body-rate offsets [rad/s]."""
+
+    def __post_init__(self):
+        if isinstance(self.size, bool) or not isinstance(self.size, int) or self.size < 1:
+            raise ValueError(f"batch size must be a positive integer, got {self.size!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"batch seed must be an integer, got {self.seed!r}")
+        for name in SPREADS:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v < float("inf"):
+                raise ValueError(f"batch {name} is a spread and must be a finite number >= 0, got {v!r}")
 
     @property
     def spreads(self) -> tuple[float, float, float, float]:

@@ -69,6 +69,15 @@ def batch_size(args, in_axes) -> int:
     return sizes.pop()
 
 
+def per_member(tree, n: int):
+    """tree with every array leaf broadcast to a leading axis of n members (no copy until XLA needs one).
+
+    A batch function that differentiates with respect to an input shared by all members should take it this way:
+    each member's cotangent then stays its own and they add up once, after the batch, instead of across the devices
+    at every solver step (ten times slower value_and_grad on 2 CPU devices, measured on the tuning step)."""
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), tree)
+
+
 DEFAULT_CHUNK = 256
 """Members vmapped together on one device: larger chunks fall out of cache. At B = 1024 over 2 CPU devices, 256
 against 128 gave +8 % (RK4 state feedback), +0 % (ROS2 output feedback) and +10 % (the 5 ms sampled loop); 512 lost

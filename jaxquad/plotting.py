@@ -1,22 +1,33 @@
-"""Figures of a run: reference against actual position per axis, and the error norms (as the thesis' Figs. 4.2, 4.3, 6.1)."""
+"""Figures of runs, tuning, sweeps and studies (as the thesis' Figs. 4.2, 4.3, 6.1): each function returns matplotlib
+Figures and leaves the backend alone (they are made without pyplot); save_figure writes one as PNG.
+In a notebook a returned Figure shows itself; `fig.savefig(path)` saves it anywhere.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .report import ScenarioRun  # noqa: E402
+from .report import ScenarioRun
 
 
-def plot_run(run: ScenarioRun, path: str, max_members: int = 32) -> None:
-    """Save a PNG: per axis rho_r against rho (first member), and ||rho_e||, (4.3), ||log R_e||, ||omega_e|| over time
-    for up to max_members members."""
+def save_figure(fig: Figure, path: str, dpi: int = 120) -> str:
+    """Write fig as a PNG at path (creating its folder); returns the path."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi, bbox_inches="tight")
+    return str(path)
+
+
+def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
+    """Per axis rho_r against rho (first member), and ||rho_e||, (4.3), ||log R_e||, ||omega_e|| over time for up to
+    max_members members."""
     r = run.rollout
     ts = np.asarray(r.ts[0])
-    fig, axes = plt.subplots(4, 2, figsize=(12, 10), sharex=True)
+    fig = Figure(figsize=(12, 10))
+    axes = fig.subplots(4, 2, sharex=True)
     if r.x is not None:
         rho, rho_r = np.asarray(r.x.rho[0]), np.asarray(r.rho_r[0])
         for i, label in enumerate(("x (north)", "y (east)", "z (down)")):
@@ -48,14 +59,14 @@ def plot_run(run: ScenarioRun, path: str, max_members: int = 32) -> None:
     axes[3, 1].set_xlabel("time [s]")
     fig.suptitle(f"{run.scenario.name}: {run.batch_size} run(s), {run.scenario.simulation.solver}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
-def plot_altitude(doc: dict, path: str) -> None:
-    """Save a PNG of a reduced altitude run (Figs. 5.1, 5.2, B.1): errors against estimates, V (5.9), -(B.1)."""
+def plot_altitude(doc: dict) -> Figure:
+    """A reduced altitude run (Figs. 5.1, 5.2, B.1): errors against estimates, V (5.9), -(B.1)."""
     t, d = np.asarray(doc["t"]), doc["diagnostics"]
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    fig = Figure(figsize=(16, 3.8))
+    axes = fig.subplots(1, 4)
     axes[0].plot(t, doc["position_error"], label="||rho_e||")
     axes[0].plot(t, d["rho_e_hat_norm"], "--", label="||rho_e_hat||")
     axes[1].plot(t, d["nu_e_norm"], label="||nu_e||")
@@ -69,21 +80,15 @@ def plot_altitude(doc: dict, path: str) -> None:
         ax.legend()
     fig.suptitle(f"{doc['scenario']['name']}: reduced altitude error system")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
-def plot_tuning(doc: dict, flights: dict, out_dir: str) -> list[str]:
-    """Save loss.png (training and validation objective per step), trajectories.png (reference against the first
-    validation member's position per axis, starting and tuned gains) and errors.png (||rho - rho_r|| of the first
-    validation members, before and after) into out_dir; returns the paths."""
-    from pathlib import Path
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
-
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
+    """{"loss": training and validation objective per step, "trajectories": reference against the first validation
+    member's position per axis, starting and tuned gains, "errors": ||rho - rho_r|| of the first validation members,
+    before and after} (the CLI saves them as NAME.png)."""
+    loss = Figure(figsize=(8, 4.5))
+    ax = loss.subplots()
     train = [(r["step"], r["train"]["objective"]) for r in doc["history"] if "train" in r]
     val = [(r["step"], r["validation"]["objective"]) for r in doc["history"] if "validation" in r]
     ax.plot(*zip(*train), label="training batch")
@@ -93,12 +98,10 @@ def plot_tuning(doc: dict, flights: dict, out_dir: str) -> list[str]:
     ax.set_title(f"tuning {doc['scenario'].get('name', '')}".strip())
     ax.grid(alpha=0.3)
     ax.legend()
-    paths.append(str(out / "loss.png"))
-    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
 
     ts, rho_r = flights["ts"], flights["rho_r"]
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    trajectories = Figure(figsize=(9, 8))
+    axes = trajectories.subplots(3, 1, sharex=True)
     for i, (ax, label) in enumerate(zip(axes, ("x (north)", "y (east)", "z (down)"))):
         ax.plot(ts, rho_r[:, i], "k--", label="reference")
         ax.plot(ts, flights["start"]["rho"][0, :, i], label="starting gains")
@@ -107,11 +110,9 @@ def plot_tuning(doc: dict, flights: dict, out_dir: str) -> list[str]:
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right")
     axes[-1].set_xlabel("time [s]")
-    paths.append(str(out / "trajectories.png"))
-    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    errors = Figure(figsize=(9, 4.5))
+    ax = errors.subplots()
     for label, style in (("start", "--"), ("tuned", "-")):
         for j, e in enumerate(flights[label]["position_error"]):
             ax.semilogy(ts, np.maximum(e, 1e-12), style, color=f"C{j}", label=f"member {j}, {label}")
@@ -119,16 +120,14 @@ def plot_tuning(doc: dict, flights: dict, out_dir: str) -> list[str]:
     ax.set_ylabel("||rho - rho_r|| [m]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2)
-    paths.append(str(out / "errors.png"))
-    fig.savefig(paths[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return paths
+    return {"loss": loss, "trajectories": trajectories, "errors": errors}
 
 
-def plot_sample_time(doc: dict, path: str) -> None:
-    """Save a PNG of `jaxquad study sample-time`: the spectral radius of the one-sample map against Ts, one line per
+def plot_sample_time(doc: dict) -> Figure:
+    """`jaxquad study sample-time`: the spectral radius of the one-sample map against Ts, one line per
     (controller integrator, sensors), with the stability limit 1 and the Mambo's 5 ms marked."""
-    fig, ax = plt.subplots(figsize=(8, 5))
+    fig = Figure(figsize=(8, 5))
+    ax = fig.subplots()
     grid = np.asarray(doc["grid"])
     for row in doc["results"]:
         ax.loglog(grid, np.asarray(row["spectral_radius"]) - 1.0 + 1e-12, marker=".",
@@ -141,19 +140,19 @@ def plot_sample_time(doc: dict, path: str) -> None:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
-def plot_sweep(doc: dict, path: str, metric: str = "mean_position_error_mean") -> None:
-    """Save a PNG of a sweep: a heatmap of `metric` for a 2-D grid (the scenario's own values starred), parallel
+def plot_sweep(doc: dict, metric: str = "mean_position_error_mean") -> Figure:
+    """A sweep: a heatmap of `metric` for a 2-D grid (the scenario's own values starred), parallel
     coordinates for three or more swept names, otherwise the points over the two names (or against the one),
     coloured by it; diverged members counted in red."""
     names, rows = doc["names"], doc["points"]
     if len(names) >= 3:
-        return _plot_parallel(doc, path, metric)
+        return _plot_parallel(doc, metric)
     value = np.array([np.nan if r[metric] is None else r[metric] for r in rows])
-    fig, ax = plt.subplots(figsize=(7, 5.5))
+    fig = Figure(figsize=(7, 5.5))
+    ax = fig.subplots()
     base = doc["base_point"]
     if doc["kind"] == "grid" and len(names) == 2:
         xs, ys = (sorted({r[n] for r in rows}) for n in names)
@@ -179,15 +178,14 @@ def plot_sweep(doc: dict, path: str, metric: str = "mean_position_error_mean") -
     ax.set_title(f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (red: diverged)")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def _metric_label(metric: str) -> str:
     return metric.replace("_", " ") + (" [s]" if metric.startswith("settling") else " [m]")
 
 
-def _plot_parallel(doc: dict, path: str, metric: str) -> None:
+def _plot_parallel(doc: dict, metric: str) -> Figure:
     """Parallel coordinates: one vertical axis per swept name and a last one for `metric`, each scaled to its range
     (a gain logarithmically where it spans a decade or more); a line per point, coloured by the metric, points with
     diverged members dotted red, the scenario's own values dashed black."""
@@ -201,8 +199,9 @@ def _plot_parallel(doc: dict, path: str, metric: str) -> None:
     a, b = axis(lo), axis(hi)
     scaled = lambda v: (axis(v) - a) / np.where(b > a, b - a, 1.0)  # noqa: E731
 
-    fig, ax = plt.subplots(figsize=(2.0 + 1.6 * len(cols), 5.5))
-    cmap = plt.get_cmap("viridis")
+    fig = Figure(figsize=(2.0 + 1.6 * len(cols), 5.5))
+    ax = fig.subplots()
+    cmap = matplotlib.colormaps["viridis"]
     order = np.argsort(-np.nan_to_num(table[:, -1], nan=np.inf))  # the best points drawn last, on top
     finite = table[:, -1][np.isfinite(table[:, -1])]
     vmin, vmax = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
@@ -221,18 +220,18 @@ def _plot_parallel(doc: dict, path: str, metric: str) -> None:
     ax.set_xticks(xs, [*names, _metric_label(metric)], rotation=20, fontsize=8)
     ax.set_yticks([])
     ax.set_ylim(-0.12, 1.12)
-    fig.colorbar(plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(vmin, vmax)), ax=ax, label=_metric_label(metric))
+    fig.colorbar(matplotlib.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(vmin, vmax)), ax=ax, label=_metric_label(metric))
     ax.set_title(f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (dashed: the "
                  "scenario's values; dotted red: diverged)", fontsize=10)  # fmt: skip
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
-def plot_saturation_comparison(doc: dict, path: str) -> None:
-    """Save a PNG: per gain point, the separate variant's batch-mean position error and settling time against the
+def plot_saturation_comparison(doc: dict) -> Figure:
+    """Per gain point, the separate variant's batch-mean position error and settling time against the
     joint one's (below the diagonal: separate wins)."""
-    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
+    fig = Figure(figsize=(11, 5))
+    axes = fig.subplots(1, 2)
     for ax, key, unit in zip(axes, ("mean_position_error", "settling_time"), ("m", "s")):
         pts = [(r[f"joint_{key}"], r[f"separate_{key}"]) for r in doc["points"]
                if r[f"joint_{key}"] is not None and r[f"separate_{key}"] is not None]  # fmt: skip
@@ -249,5 +248,4 @@ def plot_saturation_comparison(doc: dict, path: str) -> None:
             fig.colorbar(sc, ax=ax, label="log10 k0")
     fig.suptitle(f"{len(doc['points'])} gain points x {doc['members']} starts: above the diagonal, 'at once' wins")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig

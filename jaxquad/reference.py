@@ -137,6 +137,18 @@ class Reference(eqx.Module):
     path: Path
     f_min: Array
     """min over the horizon of f_r [N]."""
+    horizon: float = eqx.field(static=True)
+    """The end of the interval [0, horizon] [s] that the path was checked over and f_min taken on."""
+
+    def check_covers(self, duration: float) -> None:
+        """Raise ValueError unless a flight of `duration` seconds stays within the horizon (the two are given apart:
+        make_reference's horizon and Simulation.duration)."""
+        if duration > self.horizon * (1.0 + 1e-12):
+            raise ValueError(
+                f"the flight lasts {duration} s but its reference was checked and f_min taken over [0, {self.horizon}] s "
+                f"only: build it with make_reference(path, model, horizon={duration}) (or load the scenario with "
+                f"simulation.duration = {duration})"
+            )
 
 
 def thrust_direction_and_magnitude(model: QuadrotorModel, rho_r_ddot: Array) -> tuple[Array, Array]:
@@ -290,4 +302,4 @@ def make_reference(path: Path, model: QuadrotorModel, horizon: float) -> Referen
         InfeasiblePathError: f_r <= 0 or r33 <= -1 somewhere on the horizon.
     """
     check_feasible(path, model, horizon)
-    return Reference(path=path, f_min=jnp.asarray(path.thrust_min(model, horizon)))
+    return Reference(path=path, f_min=jnp.asarray(path.thrust_min(model, horizon)), horizon=float(horizon))

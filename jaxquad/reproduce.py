@@ -1,5 +1,5 @@
 """`jaxquad reproduce`: the thesis' figures regenerated from our model, and a report that sets each claim of the
-thesis beside our number (equations.md section 8 lists the known discrepancies)."""
+thesis beside our number (docs/model.md lists where jaxquad departs from the printed thesis)."""
 
 from __future__ import annotations
 
@@ -9,19 +9,16 @@ import time
 
 import jax
 import jax.numpy as jnp
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from . import so3  # noqa: E402
-from .error_systems import AltitudeErrorState, simulate_altitude_error  # noqa: E402
-from .lyapunov import monotonicity  # noqa: E402
-from .reference import reference_state  # noqa: E402
-from .scenario import load  # noqa: E402
-from .simulate import simulate  # noqa: E402
-from .stiffness import stiffness  # noqa: E402
+from . import so3
+from .error_systems import AltitudeErrorState, simulate_altitude_error
+from .lyapunov import monotonicity
+from .reference import reference_state
+from .scenario import load
+from .simulate import simulate
+from .stiffness import stiffness
 
 TABLE_5_1 = {"rho_e": [0.84, 0.0, 1.59], "nu_e": [-0.10, 0.0, 0.99]}
 """Table 5.1: the initial errors of the reduced altitude system (estimates start at zero)."""
@@ -45,13 +42,13 @@ def _save(fig, out, name) -> str:
     path = os.path.join(out, name)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return name
 
 
 def _positions(s, r, title, out, name):
     ts, rho, rho_r = np.asarray(r.ts), np.asarray(r.x.rho), np.asarray(r.rho_r)
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    fig = Figure(figsize=(8, 7))
+    axes = fig.subplots(3, 1, sharex=True)
     for i, lab in enumerate(("x", "y", "z")):
         axes[i].plot(ts, rho_r[:, i], "r", label="reference")
         axes[i].plot(ts, rho[:, i], "b", label="jaxquad")
@@ -82,7 +79,8 @@ def reproduce(out: str, progress=print) -> dict:
     figs = {}
 
     # Fig. 4.2/4.3: state feedback, k0 = 10, both saturations (full loop; the thesis plots the reduced systems).
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     for preset, style in (("thesis-4.2", "b"), ("thesis-4.2-separate", "g--")):
         r = runs[preset][1]
         axes[0].plot(r.ts, r.series.rho_e_norm, style, label=preset)
@@ -91,7 +89,8 @@ def reproduce(out: str, progress=print) -> dict:
     for ax in axes:
         ax.set_xlim(0, 8), ax.set_xlabel("time [s]"), ax.grid(alpha=0.3), ax.legend()
     figs["4.2"] = _save(fig, out, "fig_4_2.png")
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     r = runs["thesis-4.2"][1]
     axes[0].plot(r.ts, r.series.angle_R_e), axes[0].set_ylabel("||log R_e|| [rad]")
     axes[1].plot(r.ts, r.series.omega_e_norm), axes[1].set_ylabel("||omega_e|| [rad/s]")
@@ -101,7 +100,8 @@ def reproduce(out: str, progress=print) -> dict:
 
     # Fig. 5.1, 5.2, B.1: the reduced altitude system.
     ts = np.asarray(alt.ts)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     axes[0].plot(ts, np.linalg.norm(alt.states.rho_e, axis=1), "b", label="||rho_e||")
     axes[0].plot(ts, np.linalg.norm(alt.states.rho_e_hat, axis=1), "r--", label="||rho_e_hat||")
     axes[1].plot(ts, np.linalg.norm(alt.states.nu_e, axis=1), "b", label="||nu_e||")
@@ -109,11 +109,13 @@ def reproduce(out: str, progress=print) -> dict:
     for ax in axes:
         ax.set_xlim(0, 20), ax.set_xlabel("time [s]"), ax.grid(alpha=0.3), ax.legend()
     figs["5.1"] = _save(fig, out, "fig_5_1.png")
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     ax.plot(ts, alt.V)
     _log_axes(ax, "V (5.9)")
     figs["5.2"] = _save(fig, out, "fig_5_2.png")
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     ax.plot(ts, -np.asarray(alt.B1), label="-(B.1)")
     ax.plot(ts, -np.asarray(alt.dV), "k:", label="-dV/dt by jax.jvp")
     _log_axes(ax, "-dV/dt")
@@ -125,7 +127,8 @@ def reproduce(out: str, progress=print) -> dict:
     d = r62.diagnostics
     t62 = np.asarray(r62.ts)
     first10 = t62 <= 10.0
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     axes[0].plot(t62[first10], np.asarray(r62.series.angle_R_e)[first10], "b", label="||log R_e||")
     axes[0].plot(t62[first10], np.asarray(d["angle_R_tilde"])[first10], "r--", label="||log R_tilde||")
     axes[1].plot(t62[first10], np.asarray(r62.series.omega_e_norm)[first10], "b", label="||omega_e||")
@@ -133,13 +136,15 @@ def reproduce(out: str, progress=print) -> dict:
     for ax in axes:
         ax.set_xlabel("time [s]"), ax.grid(alpha=0.3), ax.legend()
     figs["5.3"] = _save(fig, out, "fig_5_3.png")
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     ax.plot(t62, d["V_5_27"], label="torque thesis (literal)")
     ax.plot(t62, r62x.diagnostics["V_5_27"], "--", label="torque exact")
     _log_axes(ax, "V (5.27)")
     ax.legend()
     figs["5.4"] = _save(fig, out, "fig_5_4.png")
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     ax.plot(t62[first10], -np.asarray(r62x.diagnostics["B_2"])[first10], label="-(B.2), torque exact")
     ax.plot(t62[first10], -np.asarray(r62x.diagnostics["dV_5_27"])[first10], "k:", label="-dV/dt by jax.jvp")
     _log_axes(ax, "-dV/dt")
@@ -153,7 +158,8 @@ def reproduce(out: str, progress=print) -> dict:
     refs = jax.vmap(lambda t: reference_state(reference.path, model, t))(r62.ts)
     Q = jnp.einsum("tji,tjk->tik", refs.R_r, r62.x.R)  # R_r^T R, which R_hat estimates
     w = r62.x.omega - jnp.einsum("tji,tj->ti", Q, refs.omega_r)  # omega - R^T R_r omega_r, which omega_hat estimates
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     for i, lab in enumerate(("roll", "pitch", "yaw")):
         axes[0].plot(t62, so3.to_euler(c.R_hat)[:, i], label=f"{lab} of R_hat")
         axes[0].plot(t62, so3.to_euler(Q)[:, i], "k:", lw=0.8)
@@ -245,7 +251,7 @@ def _report(n: dict) -> str:
         "# The thesis reproduced by jaxquad",
         "",
         "Every figure in this folder is regenerated from jaxquad's model; the table sets each claim of the thesis",
-        "beside our number. Known discrepancies with the thesis' printed numbers: `shared/spec/equations.md` section 8",
+        "beside our number. Known discrepancies with the thesis' printed numbers: docs/model.md, \"Where jaxquad departs\"",
         "((3.8) vs Table 4.1, (4.31) not reproducible, the k0^2 slip in (5.11), Delta in (5.19b)/(5.22), A.8 vs",
         "(5.5b), the non-orthonormal (5.25c)). Figs. 4.2 and 4.3 show the full closed loop (the thesis plots the",
         "reduced error systems).",

@@ -10,7 +10,7 @@ be the whole Jacobian, nor fresh: jaxquad takes A = J[:, S] E_S^T, the Jacobian'
 only (by one jax.jvp each), refreshed every jacobian_dt, and applies (I - gamma h A)^(-1) through the Woodbury
 identity with an |S| x |S| inverse. The coordinates in S are treated implicitly, the rest explicitly. On the
 output-feedback loop S is the plant's omega and the controller's omega_hat: the six fast modes (about -1.7e4
-+- 2.4e4 i s^-1, equations.md section 7) live there, the next is at -15 s^-1. Time enters through autonomisation
++- 2.4e4 i s^-1, docs/model.md section 9.7) live there, the next is at -15 s^-1. Time enters through autonomisation
 (t' = 1, its column of A left out), which is exact for a W-method. L-stability damps the fast modes at any h, so
 the step is bounded by the accuracy of the slow dynamics, not by their 58 us time constant; in the stiff limit the
 error is first order in h (order reduction), as on thesis-6.2.

@@ -1,6 +1,6 @@
 """The Mambo's four rotors: (f, tau) mixed to rotor thrusts in its X layout, each limited to what a rotor gives.
 
-Constants: asbQuadcopter's tasks/vehicleVars.m (mambo_parameters.md section 1.4): arm d = 0.0624 m, rotor radius
+Constants: asbQuadcopter's tasks/vehicleVars.m (docs/model.md section 8): arm d = 0.0624 m, rotor radius
 0.033 m, Ct = 0.0107, Cq = Ct sqrt(Ct / 2), motor command 10..500 times commandToW2Gain 13840.8.
 """
 

@@ -21,7 +21,7 @@ from .controllers.base import Measurement
 from .dynamics import PlantState, plant_vector_field
 from .estimators import MamboEstimator
 from .metrics import series_at, summarize
-from .parallel import sharded_vmap
+from .parallel import per_member, sharded_vmap
 from .rotors import Rotors, apply_rotors, mambo_rotors
 from .sensors import SensorModel, mambo_sensors, read_sensors, sensor_model
 from .simulate import LoopParams, Rollout, Simulation, escaped, measure, project_plant, rk4_step
@@ -223,6 +223,7 @@ def sampled_rollout(
     of sample k is drawn from fold_in(key, k). A run whose plant or controller state escapes sim.escape_bound freezes
     there and is reported as diverged. num_steps counts samples.
     """
+    params.reference.check_covers(sim.duration)
     per_output = sampling.samples_per(sim.output_dt, "output_dt")
     sampling.samples_per(sim.duration, "duration")
     dtype = x0.rho.dtype
@@ -273,7 +274,9 @@ def simulate_sampled_batch(
     keys: Array, params_batched: bool = False, keep_states: bool = False, c0: Any = None,
 ) -> Rollout:  # fmt: skip
     """A batch of sampled-data runs: x0, keys (one noise stream per member) and c0 (if given) carry a leading batch
-    axis, params too if params_batched; split over the local devices and vmapped within each."""
+    axis, params too if params_batched; split over the local devices and vmapped within each (shared params as one
+    copy per member: parallel.per_member)."""
     fn = lambda p, x, k, c: sampled_rollout(controller, sim, sampling, p, hardware, x, k, c, keep_states)  # noqa: E731
-    axes = (0 if params_batched else None, 0, 0, None if c0 is None else 0)
+    params = params if params_batched else per_member(params, x0.rho.shape[0])
+    axes = (0, 0, 0, None if c0 is None else 0)
     return sharded_vmap(fn, (params, x0, keys, c0), axes)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 import tomllib
 from pathlib import Path as FilePath
 from typing import Any
@@ -22,13 +23,14 @@ from .controllers.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
 from .controllers.state_feedback import StateFeedback, state_feedback_gains
 from .dynamics import PlantState
 from .error_systems import AltitudeErrorState
-from .initial_conditions import BatchSpec, sample_initial_states
+from .initial_conditions import SPREADS, BatchSpec, sample_initial_states
 from .params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
 from .reference import Reference, circle, hover, lemniscate, make_reference, reference_state
 from .sampled import Hardware, Sampling, mambo_hardware, plant_steps, simulate_sampled_batch
 from .simulate import LoopParams, Simulation, measure, simulate_batch
-from .sweep import SweepSpec, sweep_spec
+from .sweep import SWEEP_DEFAULTS, TRAJECTORY_PARAMETERS, SweepSpec, sweep_spec
 from .tuning.config import TUNING_DEFAULTS, TuningConfig, tuning_config
+from .tuning.gain_map import TUNABLE
 
 
 class ScenarioError(ValueError):
@@ -77,7 +79,7 @@ KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         "controller": {
             "torque": "thesis", "nuhat_input": "u", "directions": [list(v) for v in THESIS_DIRECTIONS], "loop": "full",
         },  # fmt: skip
-        # The thesis gains are stiff (equations.md section 7): ROS2 at 5 ms is within 1e-4 relative of the reference
+        # The thesis gains are stiff (docs/model.md section 9.7): ROS2 at 5 ms is within 1e-4 relative of the reference
         # on thesis-6.2, 28 times faster than kvaerno5 for one flight and 85 times batched (benchmarks/rollout.py).
         "simulation": {"solver": "ros2"},
     },
@@ -163,6 +165,59 @@ PRESETS: dict[str, tuple[str, dict]] = {
 """Built-in scenarios: (description, the keys that differ from DEFAULTS)."""
 
 
+NO_DEFAULT = "(none)"
+"""schema()'s default of a key that is absent unless given (an optional key, or a required one: [batch] size)."""
+
+
+def schema() -> dict[str, dict[str, dict[str, Any]]]:
+    """Every key a scenario accepts: {section: {key: {variant: default}}}, from the same tables resolve() checks
+    against. variant is "" where the default holds throughout, else the controller kind ("state", "output") or the
+    trajectory kind it belongs to. Top-level keys are in section "" and sub-tables of [sweep] in "sweep.NAME"."""
+    out: dict[str, dict[str, dict[str, Any]]] = {"": {"name": {"": NO_DEFAULT}, "description": {"": NO_DEFAULT}}}
+
+    def add(section, key, default, variant=""):
+        out.setdefault(section, {}).setdefault(key, {})[variant] = default
+
+    add("trajectory", "kind", DEFAULTS["trajectory"]["kind"])
+    for kind, keys in TRAJECTORY_KINDS.items():
+        for key, default in keys.items():
+            add("trajectory", key, default, kind)
+    for section in ("controller", "gains", "initial", "simulation", "model", "plant"):
+        for key, default in DEFAULTS[section].items():
+            add(section, key, default)
+        for kind in CONTROLLER_KINDS:
+            for key, default in KIND_DEFAULTS[kind].get(section, {}).items():
+                add(section, key, default, kind)
+    sim_defaults = {f.name: f.default for f in dataclasses.fields(Simulation)}
+    for section, keys in OPTIONAL_KEYS.items():
+        for key in sorted(keys):
+            if key not in out.get(section, {}):
+                add(section, key, sim_defaults.get(key, NO_DEFAULT) if section == "simulation" else NO_DEFAULT)
+    for key in (*ESTIMATOR_KEYS, "rho_e", "nu_e"):
+        add("initial", key, NO_DEFAULT, "output")
+    for key, default in BATCH_KEYS.items():
+        add("batch", key, NO_DEFAULT if default is None else default)
+    for key, default in SAMPLING_KEYS.items():
+        add("sampling", key, default)
+    add("sampling", "plant_dt", NO_DEFAULT)
+    for key, default in TUNING_DEFAULTS.items():
+        add("tuning", key, NO_DEFAULT if default is None else default)
+    for key, default in SWEEP_DEFAULTS.items():
+        if isinstance(default, dict):
+            out.setdefault(f"sweep.{key}", {})
+        else:
+            add("sweep", key, default)
+    for kind in CONTROLLER_KINDS:
+        for name in TUNABLE[kind]:
+            add("sweep.gains", name, NO_DEFAULT, kind)
+    for kind, names in TRAJECTORY_PARAMETERS.items():
+        for name in names:
+            add("sweep.trajectory", name, NO_DEFAULT, kind)
+    for name in SPREADS:
+        add("sweep.initial", name, NO_DEFAULT)
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class Scenario:
     """A resolved, checked scenario: everything a rollout needs."""
@@ -184,16 +239,21 @@ class Scenario:
     hardware: Hardware | None = None
     """Sensors, estimator calibration and rotors of the sampled-data loop."""
 
-    def sweep(self) -> SweepSpec:
-        """The [sweep] section, checked.
+    def sweep(self, section: dict | None = None) -> SweepSpec:
+        """The [sweep] section checked: section (a dict of [sweep] keys) if given, else the scenario's own.
 
         Raises:
             ScenarioError: no [sweep] section, or a bad key or value in it.
         """
-        if "sweep" not in self.resolved:
-            raise ScenarioError(f"{self.name} has no [sweep] section: add one with [sweep.gains] (see `jaxquad sweep -h`)")
         r = self.resolved
-        return sweep_spec(r["sweep"], r["controller"]["kind"], r["trajectory"]["kind"], batch="batch" in r)
+        if section is None:
+            if "sweep" not in r:
+                raise ScenarioError(f"{self.name} has no [sweep] section: add one with [sweep.gains] (see `jaxquad sweep -h`)")
+            section = r["sweep"]
+        try:
+            return sweep_spec(section, r["controller"]["kind"], r["trajectory"]["kind"], batch="batch" in r)
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
 
     def rollout_program(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None):
         """(the jitted batch function, its positional arguments) that fly the batch x0 with params: the continuous-time
@@ -497,13 +557,31 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
     return key.strip().split("."), parsed
 
 
-def load(source: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    """A preset by name or a TOML file by path, with optional 'section.key=value' overrides (TOML values).
+def _plain(value):
+    """A dict scenario's values as TOML would give them: arrays and tuples as lists, NumPy/JAX scalars as numbers."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray | jax.Array | np.generic):
+        return np.asarray(value).tolist()
+    return value
+
+
+def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """A preset by name, a TOML file by path, or a dict with a TOML file's sections and keys (the same checks and
+    defaults), with optional 'section.key=value' overrides (TOML values).
 
     Raises:
         ScenarioError: an unknown preset or file, a TOML syntax error, or any bad key or value.
     """
-    if source in PRESETS:
+    if isinstance(source, dict):
+        raw = _plain(source)
+        name = raw.get("name", "scenario")
+    elif not isinstance(source, str | os.PathLike):
+        raise ScenarioError(f"a scenario is a preset name, a TOML file path or a dict of sections, got "
+                            f"{type(source).__name__}")  # fmt: skip
+    elif source in PRESETS:
         raw, name = copy.deepcopy(PRESETS[source][1]), source
     else:
         path = FilePath(source)

@@ -1,8 +1,8 @@
 """The Parrot Mambo's sensors (3.18)-(3.22), sonar and pressure, sampled once per flight-control step Ts.
 
-Values: MathWorks' asbQuadcopter model files, as listed in mambo_parameters.md section 1.5. Noise convention: a noise
+Values: MathWorks' asbQuadcopter model files, as listed in docs/model.md section 8. Noise convention: a noise
 power P (Simulink's Band-Limited White Noise) gives independent samples of standard deviation sqrt(P / Ts) per
-sample (mambo_parameters.md: "noise per sample").
+sample (docs/model.md section 7: "noise per sample").
 """
 
 from __future__ import annotations

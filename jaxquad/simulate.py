@@ -1,7 +1,7 @@
 """Continuous-time closed-loop rollouts: the jit boundary. Plant and controller stay separate functions.
 
 Solvers: "dopri5", the adaptive explicit Dormand-Prince pair of MATLAB's ode45; "kvaerno5" and "kvaerno3", adaptive
-L-stable ESDIRK methods for stiff loops (the output-feedback gains are stiff: equations.md section 7), all diffrax with
+L-stable ESDIRK methods for stiff loops (the output-feedback gains are stiff: docs/model.md section 9.7), all diffrax with
 a PID step-size controller on rtol and atol; and at a fixed step in a lax.scan, "rk4", the classical Runge-Kutta
 method, and "ros2", the L-stable Rosenbrock-W method of jaxquad.rosenbrock.
 """
@@ -20,7 +20,7 @@ import optimistix as optx
 from .controllers.base import Measurement
 from .dynamics import PlantState, plant_vector_field
 from .metrics import Metrics, Series, series_at, summarize
-from .parallel import sharded_vmap
+from .parallel import per_member, sharded_vmap
 from .params import QuadrotorModel
 from .reference import Reference
 from .rosenbrock import ros2_stepper
@@ -126,6 +126,10 @@ class LoopParams(eqx.Module):
     """The controller's nominal model of the vehicle."""
     reference: Reference
     """The path to track and its f_min."""
+
+    def with_gains(self, gains) -> LoopParams:
+        """The same loop with other gains (e.g. under jax.grad)."""
+        return dataclasses.replace(self, gains=gains)
 
 
 class Rollout(eqx.Module):
@@ -289,6 +293,7 @@ def rollout(
     sampled at the output times, and each entry named V_* gets its total time derivative along the simulated loop by
     jax.jvp, as dV_*. A run whose state escapes sim.escape_bound is frozen there (unless_escaped) and flagged diverged.
     """
+    params.reference.check_covers(sim.duration)
     t0 = jnp.zeros((), x0.rho.dtype)
     if c0 is None:
         c0 = controller.init(params.gains, params.model, params.reference, measure(t0, x0))
@@ -340,7 +345,9 @@ def simulate_batch(
 ) -> Rollout:  # fmt: skip
     """A batch of rollouts: x0 (and c0, if given) carry a leading batch axis, and params too if params_batched.
 
-    The batch is split over all local devices (jaxquad.parallel) and vmapped within each.
+    The batch is split over all local devices (jaxquad.parallel) and vmapped within each. Shared params are given to
+    every member as its own copy (per_member), so that a gradient with respect to them takes the fast path.
     """
     fn = lambda p, x, c: rollout(controller, sim, p, x, c, keep_states=keep_states)  # noqa: E731
-    return sharded_vmap(fn, (params, x0, c0), (0 if params_batched else None, 0, None if c0 is None else 0))
+    params = params if params_batched else per_member(params, x0.rho.shape[0])
+    return sharded_vmap(fn, (params, x0, c0), (0, 0, None if c0 is None else 0))

@@ -113,7 +113,7 @@ def from_euler(phi: Array, theta: Array, psi: Array) -> Array:
     """R from roll phi, pitch theta, yaw psi (2.4): R = R_z(psi) R_y(theta) R_x(phi), body to inertial (NED).
 
     The thesis prints the three factors in this order but labels them with the letters swapped
-    (equations.md section 8.7); this is the aerospace z-y-x convention that its kinematics (2.5) belong to.
+    (docs/model.md section 9.1); this is the aerospace z-y-x convention that its kinematics (2.5) belong to.
     """
     cf, sf = jnp.cos(phi), jnp.sin(phi)
     ct, st = jnp.cos(theta), jnp.sin(theta)

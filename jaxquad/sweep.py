@@ -191,7 +191,7 @@ def with_point(params: LoopParams, names: tuple[str, ...], row: jax.Array, horiz
     trajectory = columns(names, "trajectory")
     if trajectory:
         path = with_path(reference.path, trajectory, row)
-        reference = Reference(path=path, f_min=jnp.asarray(path.thrust_min(params.model, horizon)))
+        reference = Reference(path=path, f_min=jnp.asarray(path.thrust_min(params.model, horizon)), horizon=horizon)
     return LoopParams(gains=with_gains(params.gains, names, row), plant=params.plant, model=params.model,
                       reference=reference)  # fmt: skip
 
@@ -268,13 +268,29 @@ def sweep_base(scenario) -> tuple:
             scenario.initial, spreads, c0, given)  # fmt: skip
 
 
-def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progress: bool = True,
+def sweep(scenario, spec: SweepSpec | dict | None = None, out: str | None = None, resume: bool = False,
+          progress: bool = True, devices: int | None = None) -> dict:  # fmt: skip
+    """Run a sweep of scenario from Python: spec is a [sweep] table as a dict (the same keys and checks as in a
+    scenario file), a SweepSpec, or None for the scenario's own [sweep]. Returns what sweep.json holds (run_sweep).
+
+    Raises:
+        ScenarioError: a bad [sweep] key or value, or no [sweep] anywhere.
+    """
+    if not isinstance(spec, SweepSpec):
+        spec = scenario.sweep(spec)
+    return run_sweep(scenario, spec, out, resume=resume, progress=progress, devices=devices)
+
+
+def run_sweep(scenario, spec: SweepSpec, out: str | None, resume: bool = False, progress: bool = True,
               devices: int | None = None) -> dict:  # fmt: skip
     """Fly every (point, member) pair, chunk by chunk, each chunk split over the first `devices` JAX devices
     (default: all, of every process after jax.distributed); progress (per-rollout metrics, chunks done) is saved to
-    OUT/progress.npz after each chunk, and `resume` continues from it. Returns the per-point summary document."""
+    OUT/progress.npz after each chunk (out = None: nowhere), and `resume` continues from it. Returns the per-point
+    summary document."""
     from tqdm.auto import tqdm
 
+    if resume and out is None:
+        raise ValueError("resume continues from OUT/progress.npz: give the folder of the interrupted sweep as out")
     check_points(scenario, spec)
     B = 1 if scenario.batch is None else scenario.batch.size
     dtype = scenario.initial.rho.dtype
@@ -283,7 +299,7 @@ def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progres
     P = spec.values.shape[0]
     total = P * B
     n_chunks = -(-total // spec.chunk)
-    path = Path(out) / "progress.npz"
+    path = None if out is None else Path(out) / "progress.npz"
     fingerprint = _fingerprint(scenario.resolved)
     results = {k: np.full(total, np.nan) for k in METRICS} | {"diverged": np.zeros(total, bool)}
     done = 0
@@ -310,7 +326,7 @@ def run_sweep(scenario, spec: SweepSpec, out: str, resume: bool = False, progres
         n = min(spec.chunk, total - c * spec.chunk)
         for k in results:
             results[k][flat[:n]] = np.asarray(m[k])[:n]
-        if writer:
+        if writer and path is not None:
             os.makedirs(out, exist_ok=True)
             tmp = path.with_suffix(".tmp.npz")
             np.savez(tmp, fingerprint=fingerprint, chunks_done=c + 1, **results)

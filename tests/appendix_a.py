@@ -1,4 +1,5 @@
-"""The thesis' hand-derived chains, Appendix A as restored in shared/spec/appendix_a.md, in plain NumPy.
+"""The thesis' hand-derived chains, Appendix A (with the hats and dots its PDF
+text loses restored, as in docs/model.md), in plain NumPy.
 
 This is the independent side of tests/test_appendix_a.py: no JAX, no autodiff, one formula per equation.
 """

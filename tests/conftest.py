@@ -23,7 +23,8 @@ def _release_compiled_programs():
     jax.clear_caches()
     gc.collect()
 
-REFERENCE = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference", "thesis_scenarios.json")
+REFERENCE = os.path.join(os.path.dirname(__file__), "data", "thesis_reference.json")
+"""Independent reference values (numpy, sympy, scipy; no JAX): how they were computed is in its "about" entry."""
 
 
 @pytest.fixture(scope="session")

@@ -60,3 +60,8 @@ def test_run_all_composes_the_results(tmp_path):
     assert "| peer | mode | dtype | B | sim s / wall s |" in md and "30-s rollouts per hour" in md
     (sweep,) = doc["benchmarks"]["sweep"]["rows"]
     assert sweep["rollouts"] == 4 * 4 * 32 and sweep["rollouts_per_hour"] > 0 and sweep["diverged"] == 0
+    # docs/benchmarks.md's generator renders what run_all wrote: every benchmark, with its provenance
+    results = json.loads(out.read_text())
+    text = _script("report").markdown(results)
+    assert "A quick (smoke-test) run" in text and "## The 5 ms sampled-data loop" in text and "## Sweep throughput" in text
+    assert f"({results['device_count']} JAX devices)" in text and results["date"] in text

@@ -46,7 +46,7 @@ def test_simulate_writes_the_json_contract_and_a_plot(tmp_path, capsys):
     assert len(doc["metrics"]["per_member"]["mean_position_error"]) == 4
     assert doc["timing"]["batch_size"] == 4
     assert png.stat().st_size > 10_000
-    # State feedback is not stiff: its fastest eigenvalue is about -24 1/s (equations.md section 7).
+    # State feedback is not stiff: its fastest eigenvalue is about -24 1/s (docs/model.md section 9.7).
     assert [r["t"] for r in doc["stiffness"]] == [0.0, 2.0]
     assert 0.02 < doc["stiffness"][0]["forward_euler_step_bound_s"] < 1.0
 

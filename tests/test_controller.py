@@ -22,7 +22,7 @@ AT_REST = Measurement(t=jnp.zeros(()), rho=jnp.zeros(3), nu=jnp.zeros(3), R=jnp.
 
 
 def test_table_4_1_with_z_flipped():
-    """Table 4.1 is reproduced by the z_sign = +1 member of the circle family (equations.md section 8.1)."""
+    """Table 4.1 is reproduced by the z_sign = +1 member of the circle family (docs/model.md section 9.2)."""
     ref = make_reference(circle(z_sign=1.0), MODEL, 30.0)
     t = StateFeedback().terms(thesis_gains(), MODEL, ref, AT_REST)
     np.testing.assert_allclose(np.asarray(t.rho_e), [0.8427, 0.0, 1.5937], atol=5e-5)

@@ -85,7 +85,7 @@ def test_stiffness_of_the_output_feedback_loop(thesis_reference):
     np.testing.assert_allclose(rep["eigenvalues_top6"], ref["eig_top6"], rtol=1e-6)
     assert rep["forward_euler_step_bound_s"] == pytest.approx(ref["forward_euler_stable_step_bound_s"], rel=1e-6)
     assert rep["fastest_time_constant_s"] == pytest.approx(ref["fastest_time_constant_s"], rel=1e-6)
-    # Each axis: lambda = (1/J_ii)(-1 +- i sqrt 2) (equations.md section 7).
+    # Each axis: lambda = (1/J_ii)(-1 +- i sqrt 2) (docs/model.md section 9.7).
     J = np.diag(np.asarray(s.params.model.J))
     np.testing.assert_allclose(sorted(-np.asarray(rep["eigenvalues_top6"])[::2, 0]), sorted(1.0 / J), rtol=1e-3)
     # RK4's region reaches further along that ray than forward Euler's disc.

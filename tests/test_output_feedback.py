@@ -1,5 +1,5 @@
 """The output-feedback controller of Section 5 against the independent reference (scipy Radau, no JAX), its
-estimators, its Lyapunov functions and the Delta inconsistency of (5.19b)/(5.22) (equations.md sections 4, 5, 8)."""
+estimators, its Lyapunov functions and the Delta inconsistency of (5.19b)/(5.22) (docs/model.md sections 5 and 9)."""
 
 import jax
 import jax.numpy as jnp
@@ -75,7 +75,7 @@ def test_the_estimates_converge_to_what_they_estimate(runs, thesis_reference):
 
 
 def test_the_literal_torque_stalls_and_the_exact_one_converges(runs, thesis_reference):
-    """equations.md section 5: with the literal (5.22) the attitude error stalls near 3e-6 rad; with Delta added it
+    """docs/model.md section 9.5: with the literal (5.22) the attitude error stalls near 3e-6 rad; with Delta added it
     keeps falling, and (B.2) is then the exact derivative of (5.27) along the loop."""
     literal, exact = runs["thesis-6.2"][1], runs["thesis-6.2-exact"][1]
     assert 1e-6 < float(literal.series.angle_R_e[-1]) < 1e-5
@@ -106,7 +106,7 @@ def test_lyapunov_monotonicity_matches_the_reference(runs, thesis_reference):
 @pytest.mark.parametrize("torque", ["thesis", "exact"])
 def test_observer_error_dynamics_and_delta(torque):
     """J omega_tilde' = delta_omega (5.21b) exactly with the exact torque; with the literal one the residual is
-    Delta (equations.md section 5), by jax.jvp along the closed loop at the thesis' initial state."""
+    Delta (docs/model.md section 9.5), by jax.jvp along the closed loop at the thesis' initial state."""
     s = load("thesis-6.2", [f"controller.torque={torque!r}".replace("'", '"')])
     ctrl, p = s.controller, s.params
     field = closed_loop_field(ctrl, p)

@@ -79,7 +79,7 @@ def test_reference_state_at_t0_matches_reference_values(thesis_reference):
 def test_f_min_and_k_inf():
     model = mambo()
     ref = make_reference(circle(), model, 30.0)
-    np.testing.assert_allclose(float(ref.f_min), 0.558594039441883, rtol=1e-14)  # equations.md section 2
+    np.testing.assert_allclose(float(ref.f_min), 0.558594039441883, rtol=1e-14)  # docs/model.md section 3
     np.testing.assert_allclose(0.9 * float(ref.f_min) / float(model.m), 7.97991, atol=5e-6)
     np.testing.assert_allclose(float(make_reference(hover(), model, 5.0).f_min), 0.063 * 9.81, rtol=1e-15)
     # Grid minimum (user paths) agrees with the analytic one of the circle.

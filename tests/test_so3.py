@@ -56,7 +56,7 @@ def test_rotation_angle_is_norm_of_log():
     theta = edge_vectors(np.random.default_rng(1))
     R = jax.vmap(so3.exp)(jnp.asarray(theta))
     np.testing.assert_allclose(np.asarray(jax.vmap(so3.rotation_angle)(R)), np.linalg.norm(theta, axis=1), atol=1e-12)
-    # MATLAB's norm(logm(R)) is the spectral norm of the skew matrix log R, i.e. the angle (equations.md section 0).
+    # MATLAB's norm(logm(R)) is the spectral norm of the skew matrix log R, i.e. the angle (docs/model.md section 1).
     L = np.asarray(so3.skew(jnp.asarray(theta[0])))
     np.testing.assert_allclose(np.linalg.norm(L, 2), np.linalg.norm(theta[0]), rtol=1e-12)
 

@@ -10,14 +10,16 @@ import jax
 import numpy as np
 import pytest
 
-from jaxquad import sweep as sweep_module
+import jaxquad
 from jaxquad.cli import main
 from jaxquad.compare import sweep_comparison, thesis_comparison, tuned_comparison, tuned_table
-from jaxquad.plotting import plot_sweep
+from jaxquad.plotting import plot_sweep, save_figure
 from jaxquad.reference import InfeasiblePathError
 from jaxquad.scenario import ScenarioError, load
 from jaxquad.simulate import LoopParams, simulate_batch
 from jaxquad.sweep import run_sweep, with_gains
+
+sweep_module = sys.modules["jaxquad.sweep"]  # the module (the package's attribute `sweep` is the function)
 
 SWEEP_TOML = """
 name = "small-sweep"
@@ -101,8 +103,9 @@ def test_sweep_over_two_devices_equals_one(sweep_file, tmp_path):
     if len(jax.local_devices()) < 2:
         pytest.skip("needs 2 JAX devices (jax_num_cpu_devices)")
     sc = load(sweep_file)
-    one = run_sweep(sc, sc.sweep(), str(tmp_path / "one"), progress=False, devices=1)
+    one = jaxquad.sweep(sc, sc.resolved["sweep"], progress=False, devices=1)  # a dict, no progress file
     two = run_sweep(sc, sc.sweep(), str(tmp_path / "two"), progress=False, devices=2)
+    assert not (tmp_path / "one").exists()
     for a, b in zip(one["points"], two["points"]):
         assert a.keys() == b.keys()
         for k in a:
@@ -149,7 +152,7 @@ def test_trajectory_and_spread_points_equal_direct_rollouts(sweep_file, tmp_path
         np.testing.assert_allclose(row["max_position_error_max"], np.max(m.max_position_error), rtol=1e-12)
     rates = {r["trajectory.rate"]: r["mean_position_error_mean"] for r in doc["points"] if r["k_rho"] == 1.8}
     assert rates[0.7] != rates[1.3]
-    plot_sweep(doc, str(tmp_path / "parallel.png"))
+    save_figure(plot_sweep(doc), str(tmp_path / "parallel.png"))
     assert (tmp_path / "parallel.png").stat().st_size > 0
 
 

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxquad
 from jaxquad import load
 from jaxquad.cli import main
 from jaxquad.scenario import ScenarioError
@@ -118,8 +119,9 @@ def test_divergent_member_is_penalised_counted_and_keeps_gradients_finite():
 
 def test_resumed_run_ends_with_the_same_gains(tmp_path):
     s = load("thesis-4.2", SHORT_SF)
-    cfg = s.tuning({"steps": 4, "batch": 2, "validation_batch": 2, "checkpoint_every": 1, "validate_every": 2})
-    whole = tune(s, cfg, checkpoint=tmp_path / "whole.npz", progress=False)
+    section = {"steps": 4, "batch": 2, "validation_batch": 2, "checkpoint_every": 1, "validate_every": 2}
+    cfg = s.tuning(section)
+    whole = jaxquad.tune(s, section, checkpoint=tmp_path / "whole.npz", progress=False)  # a dict, as from a notebook
 
     def stop(step, record):
         if step == 1:

@@ -4,7 +4,7 @@ Translation (5.3)-(5.8): a saturated PD on the estimates rho_e_hat, nu_e_hat of 
 Attitude (5.12)-(5.24): a combined controller/observer on SO(3) whose estimates R_hat, omega_hat track Q = R_r^T R and
 w = omega - Q^T omega_r; the torque (5.22) uses omega_hat, never the gyro directly.
 omega_d and omega_d' are total time derivatives by jax.jvp of R_d along the estimator ODE the controller integrates.
-Readings of the thesis follow equations.md sections 4 and 5.
+Readings of the thesis follow docs/model.md sections 5 and 9.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from .saturation import SATURATIONS, k_inf, virtual_control
 Array = jax.Array
 
 TORQUES = ("thesis", "exact")
-"""'thesis': the literal (5.22). 'exact': (5.22) + Delta (equations.md section 5), so (5.16), (5.21b), (B.2) hold exactly."""
+"""'thesis': the literal (5.22). 'exact': (5.22) + Delta (docs/model.md section 9.5), so (5.16), (5.21b), (B.2) hold exactly."""
 
 NUHAT_INPUTS = ("u", "actual")
 """Input of the nu_e_hat observer: 'u', the virtual control (5.5b); 'actual', Q (f/m) e3 - (f_r/m) e3 (A.8)."""

@@ -116,7 +116,7 @@ class StateFeedbackTerms(eqx.Module):
 
 class ErrorState(eqx.Module):
     """Where the controller differentiates its desired attitude: the tracking errors and the reference quantities
-    that their nominal dynamics (4.5) involve (equations.md section 3)."""
+    that their nominal dynamics (4.5) involve (docs/model.md section 4)."""
 
     rho_e: Array
     """(4.4) [m]."""

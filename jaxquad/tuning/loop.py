@@ -197,16 +197,20 @@ def fingerprint(scenario: Scenario, cfg: TuningConfig) -> str:
 
 
 def tune(
-    scenario: Scenario, cfg: TuningConfig, checkpoint: str | os.PathLike | None = None, resume: bool = False,
-    progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
+    scenario: Scenario, cfg: TuningConfig | dict | None = None, checkpoint: str | os.PathLike | None = None,
+    resume: bool = False, progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
 ) -> TuningResult:  # fmt: skip
     """Tune the scenario's gains by cfg; checkpoint every cfg.checkpoint_every steps (and when interrupted).
 
-    on_step(step, record) runs after every step (a KeyboardInterrupt raised there, or by the user, saves a checkpoint
-    and propagates: resume=True continues from it and ends where an uninterrupted run ends).
+    cfg: a TuningConfig, or a dict of [tuning] keys laid over the scenario's own [tuning] (None: that section as it
+    is), checked as in a scenario file. on_step(step, record) runs after every step (a KeyboardInterrupt raised there,
+    or by the user, saves a checkpoint and propagates: resume=True continues from it and ends where an uninterrupted
+    run ends).
     """
     from tqdm.auto import tqdm
 
+    if not isinstance(cfg, TuningConfig):
+        cfg = scenario.tuning(cfg)
     objective = make_objective(scenario, cfg)
     optimizer = make_optimizer(cfg)
     train_step = make_train_step(cfg)
