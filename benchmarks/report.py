@@ -117,7 +117,7 @@ def headline(results: dict) -> str:
     ros2 = _pick(rows, peer="jaxquad (output)", mode="ros2", batch=1024)
     if dopri and rk4 and ros2:
         lines.append(f"* Accuracy: the mean position error of the thesis' Sec. 6.1 flight is within "
-                     f"{dopri['rel_error_vs_thesis']:.1e} of the independent reference with dopri5, "
+                     f"{dopri['rel_error_vs_thesis']:.1e} (relative) of the independent reference with dopri5, "
                      f"{rk4['rel_error_vs_thesis']:.1e} with RK4 at 25 ms; Sec. 6.2's output feedback within "
                      f"{ros2['rel_error_vs_thesis']:.1e} with ROS2 at 5 ms {link}.")  # fmt: skip
     if rk4:
@@ -125,7 +125,7 @@ def headline(results: dict) -> str:
         ratio = rotorpy and rotorpy.get("ratio_to_rotorpy_best")
         lines.append(f"* Throughput, state feedback, RK4 in float64 at B = 1,024: {rk4['sim_s_per_wall_s']:,.0f} "
                      f"simulated seconds per wall second, {rk4['speedup_vs_scipy']:,.0f} times scipy's RK45 on the "
-                     f"same vector field" + (f" and {ratio:.0f} times RotorPy's best batched rate" if ratio else "")
+                     f"same vector field" + (f" and {ratio:.0f} times RotorPy's best batched rate per simulated second" if ratio else "")
                      + f" {link}.")  # fmt: skip
     if ros2:
         lines.append(f"* The stiff output-feedback loop, ROS2 at B = 1,024: {ros2['sim_s_per_wall_s']:,.0f} simulated "

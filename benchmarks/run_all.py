@@ -60,13 +60,14 @@ def comparison(results: dict) -> list[dict]:
     for r in results.get("rollout", {}).get("rows", []):
         if r["peer"] in ("jaxquad", "scipy solve_ivp RK45") and r.get("duration_s") in (2.0, 30.0):
             rows.append({"peer": r["peer"], "mode": r["mode"], "dtype": r["dtype"], "batch": r["batch"],
-                         "sim_s_per_wall_s": r["sim_s_per_wall_s"]})  # fmt: skip
+                         "duration_s": r["duration_s"], "sim_s_per_wall_s": r["sim_s_per_wall_s"]})  # fmt: skip
     for r in results.get("sampled", {}).get("throughput", []):
         rows.append({"peer": "jaxquad (5 ms sampled loop)", "mode": f"{r['sensors']} sensors", "dtype": "float64",
-                     "batch": r["batch"], "sim_s_per_wall_s": r["sim_seconds_per_wall_second"]})  # fmt: skip
+                     "batch": r["batch"], "duration_s": r["duration_s"],
+                     "sim_s_per_wall_s": r["sim_seconds_per_wall_second"]})  # fmt: skip
     for r in results.get("rotorpy", {}).get("rows", []):
         rows.append({"peer": r["peer"], "mode": r["mode"], "dtype": r["dtype"], "batch": r["batch"],
-                     "sim_s_per_wall_s": r["sim_seconds_per_wall_second"]})  # fmt: skip
+                     "duration_s": r["duration_s"], "sim_s_per_wall_s": r["sim_seconds_per_wall_second"]})  # fmt: skip
     rotorpy_best = max((r["sim_s_per_wall_s"] for r in rows if r["peer"].startswith("RotorPy")), default=None)
     for r in rows:
         r["ratio_to_rotorpy_best"] = r["sim_s_per_wall_s"] / rotorpy_best if rotorpy_best else None

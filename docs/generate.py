@@ -35,6 +35,8 @@ def documents() -> dict[str, str]:
     from jaxquad.keys import markdown
 
     report = _benchmark_report()
+    if not os.path.exists(report.RESULTS):
+        raise SystemExit(f"{report.RESULTS} is missing: run python benchmarks/run_all.py --peers first")
     with open(report.RESULTS) as fh:
         results = json.load(fh)
     readme_path = os.path.join(ROOT, "README.md")

@@ -58,6 +58,10 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'jaxquad' has no attribute {name!r}")
 
 
+def __dir__():
+    return sorted({*globals(), *_PLOTTING})
+
+
 __all__ = [
     "PRESETS", "BatchSpec", "EstimatorState", "InfeasiblePathError", "LoopParams", "Measurement", "OutputFeedback",
     "OutputFeedbackGains", "PlantState", "QuadrotorModel", "Reference", "Rollout", "Sampling", "Scenario",

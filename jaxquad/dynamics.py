@@ -5,14 +5,16 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .params import QuadrotorModel
 from .so3 import skew
 
 Array = jax.Array
 
-E3 = jnp.array([0.0, 0.0, 1.0])
-"""e3: the inertial down axis (NED) and the body axis opposite to the thrust."""
+E3 = np.array([0.0, 0.0, 1.0])
+"""e3: the inertial down axis (NED) and the body axis opposite to the thrust (a NumPy constant, so that importing
+jaxquad starts no JAX backend and jaxquad.configure can still set the devices)."""
 
 
 class PlantState(eqx.Module):

@@ -1,6 +1,6 @@
 """Figures of runs, tuning, sweeps and studies (as the thesis' Figs. 4.2, 4.3, 6.1): each function returns matplotlib
 Figures and leaves the backend alone (they are made without pyplot); save_figure writes one as PNG.
-In a notebook a returned Figure shows itself; `fig.savefig(path)` saves it anywhere.
+In a notebook, display(fig) shows one; `fig.savefig(path)` or save_figure saves it.
 """
 
 from __future__ import annotations

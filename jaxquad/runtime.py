@@ -32,19 +32,20 @@ def _env_int(name: str) -> int | None:
 
 
 def configure(x64: bool = True, cpu_devices: int | None = None, coordinator: str | None = None,
-              num_processes: int | None = None, process_id: int | None = None) -> int:  # fmt: skip
-    """Set float64 and the devices; returns the number of JAX devices batches are split over.
+              num_processes: int | None = None, process_id: int | None = None) -> None:  # fmt: skip
+    """Set float64 and the devices batches are split over.
 
     x64: float64 throughout (what every comparison with the thesis and scipy needs). cpu_devices: CPU devices to
     expose (default: JAXQUAD_CPU_DEVICES, else one per core). coordinator, num_processes, process_id: join the other
     processes (default: the JAXQUAD_* variables; nothing to join without a coordinator).
 
-    The device count can only be set before JAX's first computation. Called later with a count JAX does not have,
-    it warns (naming the fix) and goes on with the devices there are.
+    `import jaxquad` computes nothing, so `jaxquad.configure(cpu_devices=N)` right after it still takes effect. The
+    device count can only be set before JAX's first computation: called later with a count JAX does not have, it
+    warns (naming the fix) and goes on with the devices there are.
     """
     jax.config.update("jax_enable_x64", x64)
     coordinator = coordinator or os.environ.get("JAXQUAD_COORDINATOR")
-    if coordinator:
+    if coordinator and not jax.distributed.is_initialized():
         n_proc = num_processes if num_processes is not None else _env_int("JAXQUAD_NUM_PROCESSES")
         index = process_id if process_id is not None else _env_int("JAXQUAD_PROCESS_ID")
         if n_proc is None or index is None:
@@ -55,7 +56,7 @@ def configure(x64: bool = True, cpu_devices: int | None = None, coordinator: str
     if wanted is not None and wanted < 1:
         raise ValueError(f"cpu_devices = {wanted}: give at least 1 (or leave it unset for one per core)")
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
-        return len(jax.devices())
+        return
     if not use_all_cpu_cores(wanted):
         target = wanted or os.cpu_count() or 1
         have = jax.local_device_count("cpu") if _has_cpu() else 0
@@ -66,7 +67,6 @@ def configure(x64: bool = True, cpu_devices: int | None = None, coordinator: str
                 f"computation, or set JAXQUAD_CPU_DEVICES={have} to make this the intended count",
                 RuntimeWarning, stacklevel=2,
             )  # fmt: skip
-    return len(jax.devices())
 
 
 def _has_cpu() -> bool:

@@ -21,7 +21,7 @@ from .controllers.base import Measurement
 from .dynamics import PlantState, plant_vector_field
 from .estimators import MamboEstimator
 from .metrics import series_at, summarize
-from .parallel import per_member, sharded_vmap
+from .parallel import sharded_vmap
 from .rotors import Rotors, apply_rotors, mambo_rotors
 from .sensors import SensorModel, mambo_sensors, read_sensors, sensor_model
 from .simulate import LoopParams, Rollout, Simulation, escaped, measure, project_plant, rk4_step
@@ -274,9 +274,14 @@ def simulate_sampled_batch(
     keys: Array, params_batched: bool = False, keep_states: bool = False, c0: Any = None,
 ) -> Rollout:  # fmt: skip
     """A batch of sampled-data runs: x0, keys (one noise stream per member) and c0 (if given) carry a leading batch
-    axis, params too if params_batched; split over the local devices and vmapped within each (shared params as one
-    copy per member: parallel.per_member)."""
-    fn = lambda p, x, k, c: sampled_rollout(controller, sim, sampling, p, hardware, x, k, c, keep_states)  # noqa: E731
-    params = params if params_batched else per_member(params, x0.rho.shape[0])
-    axes = (0, 0, 0, None if c0 is None else 0)
-    return sharded_vmap(fn, (params, x0, keys, c0), axes)
+    axis, params too if params_batched; split over the local devices and vmapped within each (shared gains and plant
+    as one copy per member: LoopParams.split)."""
+    c_axis = None if c0 is None else 0
+    if params_batched:
+        fn = lambda p, x, k, c: sampled_rollout(controller, sim, sampling, p, hardware, x, k, c, keep_states)  # noqa: E731
+        return sharded_vmap(fn, (params, x0, keys, c0), (0, 0, 0, c_axis))
+
+    def fn(own, shared, x, k, c):
+        return sampled_rollout(controller, sim, sampling, LoopParams.join(own, shared), hardware, x, k, c, keep_states)
+
+    return sharded_vmap(fn, (*params.split(x0.rho.shape[0]), x0, keys, c0), (0, None, 0, 0, c_axis))

@@ -251,6 +251,7 @@ class Scenario:
                 raise ScenarioError(f"{self.name} has no [sweep] section: add one with [sweep.gains] (see `jaxquad sweep -h`)")
             section = r["sweep"]
         try:
+            section = _plain(section)
             return sweep_spec(section, r["controller"]["kind"], r["trajectory"]["kind"], batch="batch" in r)
         except ValueError as e:
             raise ScenarioError(str(e)) from None
@@ -275,7 +276,7 @@ class Scenario:
         Raises:
             ScenarioError: a bad [tuning] key or value (the message names it).
         """
-        section = {**self.resolved.get("tuning", {}), **(overrides or {})}
+        section = {**self.resolved.get("tuning", {}), **_plain(overrides or {})}
         try:
             cfg = tuning_config(section, self.resolved["controller"]["kind"])
         except ValueError as e:

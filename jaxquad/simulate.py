@@ -131,6 +131,23 @@ class LoopParams(eqx.Module):
         """The same loop with other gains (e.g. under jax.grad)."""
         return dataclasses.replace(self, gains=gains)
 
+    def split(self, n: int) -> tuple[tuple, tuple]:
+        """((gains, plant) with one copy per member of a batch of n, (model, reference) shared); LoopParams.join
+        undoes it inside the batch function.
+
+        A gradient with respect to shared gains or plant then keeps each member's cotangent apart until the batch
+        is done, instead of adding them up across the devices at every solver step (measured on 2 CPU devices, RK4,
+        B = 64, 10 s: value_and_grad 0.35 s against 5.4 s). The model and the reference stay shared, because the
+        reference state is computed from them once per time step for the whole batch (copied per member, the
+        forward pass loses about 20 %); a gradient with respect to them takes the slow path.
+        """
+        return per_member((self.gains, self.plant), n), (self.model, self.reference)
+
+    @staticmethod
+    def join(own: tuple, shared: tuple) -> LoopParams:
+        """The inverse of split, for one member."""
+        return LoopParams(gains=own[0], plant=own[1], model=shared[0], reference=shared[1])
+
 
 class Rollout(eqx.Module):
     """Result of one rollout (leading batch axis on every leaf for a batch)."""
@@ -345,9 +362,13 @@ def simulate_batch(
 ) -> Rollout:  # fmt: skip
     """A batch of rollouts: x0 (and c0, if given) carry a leading batch axis, and params too if params_batched.
 
-    The batch is split over all local devices (jaxquad.parallel) and vmapped within each. Shared params are given to
-    every member as its own copy (per_member), so that a gradient with respect to them takes the fast path.
+    The batch is split over all local devices (jaxquad.parallel) and vmapped within each. Shared gains and plant are
+    given to every member as its own copy (LoopParams.split), so that a gradient with respect to them takes the fast
+    path.
     """
-    fn = lambda p, x, c: rollout(controller, sim, p, x, c, keep_states=keep_states)  # noqa: E731
-    params = params if params_batched else per_member(params, x0.rho.shape[0])
-    return sharded_vmap(fn, (params, x0, c0), (0, 0, None if c0 is None else 0))
+    c_axis = None if c0 is None else 0
+    if params_batched:
+        fn = lambda p, x, c: rollout(controller, sim, p, x, c, keep_states=keep_states)  # noqa: E731
+        return sharded_vmap(fn, (params, x0, c0), (0, 0, c_axis))
+    fn = lambda own, shared, x, c: rollout(controller, sim, LoopParams.join(own, shared), x, c, keep_states=keep_states)  # noqa: E731
+    return sharded_vmap(fn, (*params.split(x0.rho.shape[0]), x0, c0), (0, None, 0, c_axis))

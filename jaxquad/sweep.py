@@ -254,8 +254,11 @@ def sweep_chunk(base, names: tuple[str, ...], rows, offsets, keys, mesh=None):
     return sharded_vmap(one, (rows, offsets, keys), (0, 0, None if keys is None else 0), mesh=mesh)
 
 
-def _fingerprint(resolved: dict) -> str:
-    return hashlib.sha256(json.dumps(resolved, sort_keys=True, default=str).encode()).hexdigest()[:16]
+def _fingerprint(resolved: dict, spec: SweepSpec, chunk: int) -> str:
+    """A hash of what decides a sweep's numbers and their order: the scenario, the points and the chunk size."""
+    doc = json.dumps({"scenario": resolved, "kind": spec.kind, "names": spec.names, "chunk": chunk}, sort_keys=True,
+                     default=str)  # fmt: skip
+    return hashlib.sha256(doc.encode() + np.ascontiguousarray(spec.values).tobytes()).hexdigest()[:16]
 
 
 def sweep_base(scenario) -> tuple:
@@ -298,9 +301,10 @@ def run_sweep(scenario, spec: SweepSpec, out: str | None, resume: bool = False, 
     keys_all = None if scenario.sampling is None else scenario.noise_keys()
     P = spec.values.shape[0]
     total = P * B
-    n_chunks = -(-total // spec.chunk)
+    chunk = min(spec.chunk, total)  # a sweep smaller than one chunk flies no padding
+    n_chunks = -(-total // chunk)
     path = None if out is None else Path(out) / "progress.npz"
-    fingerprint = _fingerprint(scenario.resolved)
+    fingerprint = _fingerprint(scenario.resolved, spec, chunk)
     results = {k: np.full(total, np.nan) for k in METRICS} | {"diverged": np.zeros(total, bool)}
     done = 0
     if resume:
@@ -319,11 +323,11 @@ def run_sweep(scenario, spec: SweepSpec, out: str | None, resume: bool = False, 
     writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
     bar = tqdm(total=n_chunks, initial=done, desc=f"sweep {scenario.name}", unit="chunk", disable=not progress)
     for c in range(done, n_chunks):
-        flat = np.arange(c * spec.chunk, (c + 1) * spec.chunk) % total  # the last chunk wraps: same shape, same program
+        flat = np.arange(c * chunk, (c + 1) * chunk) % total  # the last chunk wraps: same shape, same program
         point, member = flat // B, flat % B
         keys = None if keys_all is None else keys_all[member]
         m = gather(sweep_chunk(base, spec.names, jnp.asarray(spec.values[point]), offsets_all[member], keys, mesh))
-        n = min(spec.chunk, total - c * spec.chunk)
+        n = min(chunk, total - c * chunk)
         for k in results:
             results[k][flat[:n]] = np.asarray(m[k])[:n]
         if writer and path is not None:

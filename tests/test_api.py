@@ -2,6 +2,7 @@
 that leave the backend alone, and the import-time configuration."""
 
 import json
+import os
 import subprocess
 import sys
 import warnings
@@ -87,9 +88,15 @@ def test_the_gradient_over_shared_gains_matches_finite_differences():
 
 
 def test_plots_are_figures_and_leave_the_backend_alone():
-    """In a fresh process: plotting returns Figures without importing pyplot (which would pick a backend)."""
+    """In a fresh process: `import jaxquad` imports no matplotlib and starts no JAX backend (so configure can still
+    choose the devices), and plotting returns Figures without importing pyplot (which would pick a backend)."""
     code = (
         "import sys, jaxquad as jq\n"
+        "from jax._src import xla_bridge\n"
+        "assert 'matplotlib' not in sys.modules and not xla_bridge.backends_are_initialized()\n"
+        "jq.configure(cpu_devices=1)\n"
+        "import jax\n"
+        "assert jax.local_device_count() == 1  # configure after import still takes effect\n"
         "from matplotlib.figure import Figure\n"
         "doc = {'grid': [1e-4, 1e-3], 'stability_tol': 1e-9, 'results': [{'controller_integrator': 'euler', "
         "'sensors': 'ideal', 'spectral_radius': [0.9, 1.1]}]}\n"
@@ -98,16 +105,19 @@ def test_plots_are_figures_and_leave_the_backend_alone():
         "assert 'matplotlib.pyplot' not in sys.modules\n"
         "print('ok')\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={"JAXQUAD_CPU_DEVICES": "1",
-                         "PATH": "/usr/bin:/bin"}, timeout=120)  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"},
+                         timeout=120)  # fmt: skip
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
 
+@pytest.mark.skipif("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""),
+                    reason="XLA_FLAGS sets the device count: configure leaves it alone")
 def test_configure_warns_when_the_device_count_cannot_change():
     """JAX is running in this process: a different CPU device count cannot take effect, and configure says so."""
     have = jax.local_device_count()
     with pytest.warns(RuntimeWarning, match=rf"already running with {have} CPU device\(s\).*configure\(cpu_devices={have + 1}\)"):
-        assert jq.configure(cpu_devices=have + 1) == have
+        jq.configure(cpu_devices=have + 1)
+    assert jax.local_device_count() == have
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         jq.configure(cpu_devices=have)  # what JAX has: nothing to say

@@ -36,7 +36,7 @@ def autodiff_chain(saturation, path, gains, f_min, y):
     """The same quantities as appendix_a.chain, by jax.jvp through jaxquad's own functions."""
     model = mambo()
     ctrl = StateFeedback(saturation)
-    reference = Reference(path=path, f_min=f_min)
+    reference = Reference(path=path, f_min=f_min, horizon=30.0)  # t is drawn from [0, 30] s
     ref = reference_state(path, model, y.t)
     r, r1, r2 = time_derivatives(
         lambda t: thrust_direction_and_magnitude(model, time_derivatives(path.position, t, 2)[2])[0], y.t, 2
