@@ -80,11 +80,11 @@ def tangent_jacobian(step, carry: Carry) -> Array:
     return jax.jacfwd(lambda d: coordinates(step(perturb(d))))(jnp.zeros(int(sum(sizes)), leaves[0].dtype))
 
 
-def one_sample_jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid) -> np.ndarray:
-    """(len(Ts_grid), n, n): the one-sample Jacobian at the reference for each Ts (noise off)."""
+@eqx.filter_jit
+def _jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid: Array) -> Array:
+    """one_sample_jacobians, compiled once per controller, settings and grid length (params are its inputs)."""
     x_ref = reference_point(params)
 
-    @jax.jit
     def at(Ts):
         carry, key = initial_carry(controller, sampling, params, hardware, x_ref, jax.random.key(0))
         if sampling.sensors == "mambo":  # the Kalman gains at their steady state, not at P0
@@ -93,7 +93,13 @@ def one_sample_jacobians(controller, sampling: Sampling, params: LoopParams, har
         step = sample_step(controller, sampling, params, hardware, key, Ts)
         return tangent_jacobian(lambda c: step(c, 0), carry)
 
-    return np.asarray(jax.vmap(at)(jnp.asarray(Ts_grid, dtype=x_ref.rho.dtype)))
+    return jax.vmap(at)(Ts_grid)
+
+
+def one_sample_jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid) -> np.ndarray:
+    """(len(Ts_grid), n, n): the one-sample Jacobian at the reference for each Ts (noise off)."""
+    dtype = params.reference.f_min.dtype
+    return np.asarray(_jacobians(controller, sampling, params, hardware, jnp.asarray(Ts_grid, dtype=dtype)))
 
 
 def spectral_radii(jacobians: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:

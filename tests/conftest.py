@@ -14,14 +14,27 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 os.environ["JAXQUAD_CACHE_DIR"] = "off"
 
 
+def _mappings() -> tuple[int, int]:
+    """(memory mappings this process holds, the kernel's limit vm.max_map_count); (0, 1) where /proc has neither."""
+    try:
+        with open("/proc/self/maps") as fh:
+            held = sum(1 for _ in fh)
+        with open("/proc/sys/vm/max_map_count") as fh:
+            return held, int(fh.read())
+    except OSError:
+        return 0, 1
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Drop every compiled program after each test module. Each XLA:CPU executable holds memory mappings, and a whole
-    suite in one process otherwise passes the kernel's vm.max_map_count (65530; test_sampled alone leaves ~11,000),
-    after which a compile segfaults or aborts."""
+    """Keep compiled programs across test modules (many fly the same loops), but drop them all once the process
+    holds more than half the kernel's memory mappings. Each XLA:CPU executable holds mappings (test_sampled alone
+    leaves ~11,000), and a whole suite past vm.max_map_count (65530 here) segfaults or aborts in a compile."""
     yield
-    jax.clear_caches()
-    gc.collect()
+    held, limit = _mappings()
+    if held > limit // 2:
+        jax.clear_caches()
+        gc.collect()
 
 REFERENCE = os.path.join(os.path.dirname(__file__), "data", "thesis_reference.json")
 """Independent reference values (numpy, sympy, scipy; no JAX): how they were computed is in its "about" entry."""

@@ -38,10 +38,19 @@ def test_tuning_benchmark_quick(tmp_path):
     assert all(r["step_s"] > 0 and r["forward_s"] > 0 and r["step_memory_mib"] > 0 for r in rows)
 
 
+@pytest.fixture(scope="module")
+def composed(tmp_path_factory):
+    """A folder laid out as run_all's (results.json beside results/NAME-quick.json): the sampled benchmark's smoke
+    test writes its JSON there, and run_all's reuses it (--resume) instead of running it again."""
+    folder = tmp_path_factory.mktemp("benchmarks")
+    (folder / "results").mkdir()
+    return folder
+
+
 @pytest.mark.slow
-def test_sampled_benchmark_quick(tmp_path):
+def test_sampled_benchmark_quick(composed):
     module = _script("sampled")
-    out = tmp_path / "sampled.json"
+    out = composed / "results" / "sampled-quick.json"
     module.main(["--quick", "--out", str(out)])
     doc = json.loads(out.read_text())
     assert {(r["sensors"], r["batch"]) for r in doc["throughput"]} == {(s, b) for s in ("ideal", "mambo") for b in (1, 8)}
@@ -50,13 +59,13 @@ def test_sampled_benchmark_quick(tmp_path):
 
 
 @pytest.mark.slow
-def test_run_all_composes_the_results(tmp_path):
+def test_run_all_composes_the_results(composed):
     module = _script("run_all")
-    out = tmp_path / "results.json"
-    doc = module.main(["--quick", "--only", "sampled", "sweep", "--out", str(out)])
+    out = composed / "results.json"
+    doc = module.main(["--quick", "--only", "sampled", "sweep", "--resume", "--out", str(out)])
     assert json.loads(out.read_text())["comparison"] == json.loads(json.dumps(doc["comparison"]))
     assert {r["batch"] for r in doc["comparison"]} == {1, 8}
-    md = (tmp_path / "results.md").read_text()
+    md = (composed / "results.md").read_text()
     assert "| peer | mode | dtype | B | sim s / wall s |" in md and "30-s rollouts per hour" in md
     (sweep,) = doc["benchmarks"]["sweep"]["rows"]
     assert sweep["rollouts"] == 4 * 4 * 32 and sweep["rollouts_per_hour"] > 0 and sweep["diverged"] == 0
