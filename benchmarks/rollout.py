@@ -28,7 +28,7 @@ import numpy as np
 
 import jaxquad
 from jaxquad.scenario import load
-from jaxquad.simulate import LoopParams, Simulation, closed_loop_field, simulate_batch
+from jaxquad.simulate import Simulation, closed_loop_field, simulate_batch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import time_best, write_results  # noqa: E402

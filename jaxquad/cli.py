@@ -24,12 +24,37 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _writable_folder(folder: Path, what: str) -> None:
+    """ValueError unless folder exists as a writable folder or can be made one."""
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(f"{what}: {existing} is a file, so {folder} cannot be a folder; choose another path")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{what}: the folder {existing} is not writable; choose another path")
+
+
+def _check_outputs(files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None) -> None:
+    """Before any work: every output file ({flag: path}) can be written as a file, every output folder as a folder.
+
+    Raises:
+        ValueError: a file path that is a folder, a folder path that is a file, or a place that cannot be written.
+    """
+    for flag, path in (files or {}).items():
+        if path:
+            if Path(path).is_dir():
+                raise ValueError(f"{flag} {path} is a folder; give a file name, e.g. {Path(path) / 'out'}"
+                                 f"{'.json' if 'json' in flag else '.png'}")  # fmt: skip
+            _writable_folder(Path(path).absolute().parent, f"{flag} {path}")
+    for flag, path in (folders or {}).items():
+        if path:
+            _writable_folder(Path(path).absolute(), f"{flag} {path}")
+
+
 def _write_json(doc: dict, path: str | None) -> None:
-    """Write a command's JSON document where --json says (creating its folder), if it says."""
-    from .report import write_json
+    """Write a command's JSON document where --json says (atomically, creating its folder), if it says."""
+    from .files import write_json
 
     if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
         write_json(doc, path)
         print(f"wrote {path}")
 
@@ -39,9 +64,7 @@ def _simulate(args) -> int:
     from .report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
     from .scenario import load
 
-    for out in (args.json, args.plot):
-        if out:
-            Path(out).parent.mkdir(parents=True, exist_ok=True)
+    _check_outputs({"--json": args.json, "--plot": args.plot})
     scenario = load(args.scenario, args.set)
     if scenario.altitude_initial is not None:  # [controller] loop = 'altitude': the reduced system of Sec. 5.2
         if args.stiffness:
@@ -93,6 +116,7 @@ def _tune(args) -> int:
     checkpoint = args.checkpoint or (
         str(Path(args.json).with_suffix(".checkpoint.npz")) if args.json else f"out/tune/{scenario.name}.checkpoint.npz"
     )
+    _check_outputs({"--json": args.json, "--checkpoint": checkpoint}, {"--plot": args.plot})
     print(f"tuning {', '.join(cfg.tuned)} of {scenario.name}: {cfg.steps} steps, batch {cfg.batch}, "
           f"validation {cfg.validation_batch}; checkpoint {checkpoint}")  # fmt: skip
     try:
@@ -121,6 +145,7 @@ def _study_sample_time(args) -> int:
     from .sampled import Sampling
     from .scenario import load
 
+    _check_outputs({"--json": args.json, "--plot": args.plot})
     scenario = load(args.scenario, args.set)
     if scenario.batch is not None:
         print("the study linearises on the reference: [batch] is ignored")
@@ -158,6 +183,7 @@ def _sweep(args) -> int:
     scenario = load(args.scenario, args.set)
     spec = scenario.sweep()
     out = args.out or f"out/sweep/{scenario.name}"
+    _check_outputs(folders={"--out": out})
     B = 1 if scenario.batch is None else scenario.batch.size
     print(f"sweep of {', '.join(spec.names)} on {scenario.name}: {spec.values.shape[0]} points x {B} starts = "
           f"{spec.values.shape[0] * B} rollouts in chunks of {spec.chunk}; progress in {out}/progress.npz")  # fmt: skip
@@ -184,6 +210,7 @@ def _compare_saturation(args) -> int:
     from .compare import comparison_table, sweep_comparison, thesis_comparison, tuned_comparison, tuned_table, wins_table
     from .plotting import plot_saturation_comparison, save_figure
 
+    _check_outputs(folders={"--out": args.out})
     t0 = time.perf_counter()
     thesis = thesis_comparison(output=args.output)
     print("the thesis' scenarios (the scenarios' own start and solver):")
@@ -212,6 +239,7 @@ def _compare_saturation(args) -> int:
 def _reproduce(args) -> int:
     from .reproduce import reproduce
 
+    _check_outputs(folders={"--out": args.out})
     numbers = reproduce(args.out)
     print(f"wrote {len(numbers['figures'])} figures, report.md and numbers.json to {args.out} ({numbers['wall_s']:.0f} s)")
     return 0
@@ -306,6 +334,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:  # ScenarioError, InfeasiblePathError and every other checked input
         print(f"jaxquad: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a path that cannot be read or written (earlier output files are left as they were)
+        where = f" {e.filename}" if e.filename else ""
+        print(f"jaxquad: error: cannot use{where}: {e.strerror or e}; check that the folder exists and is writable, "
+              f"and that a file is not given where a folder is expected (or the reverse)", file=sys.stderr)  # fmt: skip
+        return 3
 
 
 if __name__ == "__main__":

@@ -5,19 +5,18 @@ In a notebook, display(fig) shows one; `fig.savefig(path)` or save_figure saves 
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 
+from .files import atomic
 from .report import ScenarioRun
 
 
 def save_figure(fig: Figure, path: str, dpi: int = 120) -> str:
-    """Write fig as a PNG at path (creating its folder); returns the path."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
+    """Write fig as a PNG at path, atomically (creating its folder); returns the path."""
+    with atomic(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=dpi, bbox_inches="tight")
     return str(path)
 
 

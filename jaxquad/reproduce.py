@@ -3,7 +3,6 @@ thesis beside our number (docs/model.md lists where jaxquad departs from the pri
 
 from __future__ import annotations
 
-import json
 import os
 import time
 
@@ -14,6 +13,7 @@ from matplotlib.figure import Figure
 
 from . import so3
 from .error_systems import AltitudeErrorState, simulate_altitude_error
+from .files import atomic, write_json, write_text
 from .lyapunov import monotonicity
 from .reference import reference_state
 from .scenario import load
@@ -39,9 +39,9 @@ def _log_axes(ax, ylabel):
 
 
 def _save(fig, out, name) -> str:
-    path = os.path.join(out, name)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic(os.path.join(out, name), "wb") as fh:
+        fig.savefig(fh, format="png", dpi=110)
     return name
 
 
@@ -174,10 +174,8 @@ def reproduce(out: str, progress=print) -> dict:
     numbers = _numbers(runs, alt, stiff)
     numbers["figures"] = figs
     numbers["wall_s"] = time.perf_counter() - t_start
-    with open(os.path.join(out, "numbers.json"), "w") as fh:
-        json.dump(numbers, fh, indent=1)
-    with open(os.path.join(out, "report.md"), "w") as fh:
-        fh.write(_report(numbers))
+    write_json(numbers, os.path.join(out, "numbers.json"))
+    write_text(_report(numbers), os.path.join(out, "report.md"))
     return numbers
 
 

@@ -591,9 +591,12 @@ def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Sce
                 f"{source!r} is neither a preset nor a file; presets: {sorted(PRESETS)} (see `jaxquad presets`)"
             )
         try:
-            raw = tomllib.loads(path.read_text())
+            raw = tomllib.loads(path.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as e:
             raise ScenarioError(f"{source}: {e}") from None
+        except UnicodeDecodeError as e:
+            raise ScenarioError(f"{source} is not a text file (byte {e.start}: {e.reason}): a scenario file is TOML "
+                                f"text in UTF-8") from None  # fmt: skip
         name = raw.get("name", path.stem)
     for item in overrides:
         keys, value = _parse_override(item)

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .files import atomic
 from .initial_conditions import SPREADS, perturb, unit_offsets
 from .parallel import batch_mesh, gather, sharded_vmap
 from .reference import Circle, Hover, InfeasiblePathError, Lemniscate, Reference, check_feasible, feasibility_margins
@@ -375,7 +376,7 @@ def write_table(doc: dict, path: str) -> None:
     """The per-point rows as CSV."""
     rows = doc["points"]
     cols = list(rows[0])
-    with open(path, "w") as fh:
+    with atomic(path) as fh:
         fh.write(",".join(cols) + "\n")
         for r in rows:
             fh.write(",".join("" if r[c] is None else f"{r[c]:.10g}" if isinstance(r[c], float) else str(r[c]) for c in cols) + "\n")

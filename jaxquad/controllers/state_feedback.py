@@ -16,7 +16,7 @@ from ..jets import flow_derivatives
 from ..metrics import TrackingErrors
 from ..params import QuadrotorModel
 from ..reference import Reference, ReferenceState, minimal_rotation, reference_state
-from ..so3 import skew, vee
+from ..so3 import vee
 from .base import Measurement, attitude_restoring_term
 from .saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, virtual_control
 

@@ -1,0 +1,54 @@
+"""Every file jaxquad writes, written atomically: into a temporary file in the target's folder, renamed into place
+only when complete. A run that fails while writing leaves no fragment and never damages an earlier file."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO
+
+
+@contextlib.contextmanager
+def atomic(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
+    """A file handle whose content replaces path when the block ends without an exception (its folder is created);
+    on an exception the temporary file is removed and path is left as it was."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix + ".tmp")
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def finite(value):
+    """value with every non-finite float replaced by None (JSON has no NaN or infinity: a diverged number is data)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite(v) for v in value]
+    return value
+
+
+def write_json(doc: dict, path: str | os.PathLike) -> None:
+    """doc as indented JSON at path, atomically, non-finite numbers as null."""
+    with atomic(path) as fh:
+        json.dump(finite(doc), fh, indent=1, allow_nan=False)
+        fh.write("\n")
+
+
+def write_text(text: str, path: str | os.PathLike) -> None:
+    """text at path, atomically."""
+    with atomic(path) as fh:
+        fh.write(text)

@@ -1,0 +1,87 @@
+"""Faults that must lose nothing and say what went wrong: failed writes keep earlier files, outputs that cannot be
+written are refused before any work, unreadable scenario files are named."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from jaxquad.cli import main
+from jaxquad.files import atomic, write_json
+from jaxquad.plotting import save_figure
+
+
+def test_a_failed_write_keeps_the_earlier_file(tmp_path):
+    path = tmp_path / "run.json"
+    write_json({"metrics": {"mean_position_error": 0.1}}, path)
+    before = path.read_bytes()
+    with pytest.raises(TypeError):
+        write_json({"metrics": {"mean_position_error": object()}}, path)  # fails half-way through the document
+    assert path.read_bytes() == before
+    assert os.listdir(tmp_path) == ["run.json"]  # no temporary file left behind
+    with pytest.raises(KeyboardInterrupt), atomic(path) as fh:
+        fh.write("half a document")
+        raise KeyboardInterrupt
+    assert path.read_bytes() == before
+
+
+def test_non_finite_numbers_are_written_as_null(tmp_path):
+    """A diverged run's NaN and infinity are data (null), not a crash of the writer."""
+    path = tmp_path / "diverged.json"
+    write_json({"settling_time": float("nan"), "max": [1.0, float("inf")], "n": np.float64("-inf")}, path)
+    assert json.loads(path.read_text()) == {"settling_time": None, "max": [1.0, None], "n": None}
+
+
+def test_a_figure_onto_a_folder_fails_and_leaves_it(tmp_path):
+    from matplotlib.figure import Figure
+
+    folder = tmp_path / "plots"
+    folder.mkdir()
+    (folder / "keep.txt").write_text("kept")
+    with pytest.raises(OSError):
+        save_figure(Figure(), str(folder))
+    assert sorted(os.listdir(folder)) == ["keep.txt"] and os.listdir(tmp_path) == ["plots"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["simulate", "thesis-6.1", "--json", "{dir}"], r"--json {dir} is a folder; give a file name"),
+    (["simulate", "thesis-6.1", "--plot", "{file}/run.png"], r"--plot {file}/run.png: {file} is a file"),
+    (["tune", "tune-sf", "--plot", "{file}"], r"--plot {file}: {file} is a file, so {file} cannot be a folder"),
+    (["sweep", "{toml}", "--out", "{file}"], r"--out {file}: {file} is a file"),
+    (["reproduce", "--out", "{file}/sub"], r"--out {file}/sub: {file} is a file"),
+])  # fmt: skip
+def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path, capsys, argv, message):
+    folder, file = tmp_path / "a-folder", tmp_path / "a-file"
+    folder.mkdir()
+    file.write_text("not a folder")
+    toml = tmp_path / "s.toml"
+    toml.write_text("[sweep.gains]\nk_rho = [1.0, 2.0]\n")
+    fill = {"dir": str(folder), "file": str(file), "toml": str(toml)}
+    assert main([a.format(**fill) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxquad: error: ") and "Traceback" not in err
+    assert __import__("re").search(message.format(**fill), err), err
+    assert file.read_text() == "not a folder" and os.listdir(folder) == []
+
+
+def test_a_binary_scenario_file_is_named(tmp_path, capsys):
+    path = tmp_path / "scenario.toml"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff")
+    assert main(["simulate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path} is not a text file" in err and "UTF-8" in err
+
+
+def test_an_unwritable_output_is_an_error_not_a_traceback(tmp_path, capsys, monkeypatch):
+    """An OSError that only shows when writing (here: the JSON writer refused by the system) is one line, exit 3."""
+    import jaxquad.files
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "run.json"))
+
+    monkeypatch.setattr(jaxquad.files.tempfile, "mkstemp", refuse)
+    assert main(["study", "sample-time", "thesis-6.2", "--integrators", "euler", "--sensors", "ideal",
+                 "--json", str(tmp_path / "run.json")]) == 3  # fmt: skip
+    err = capsys.readouterr().err
+    assert f"cannot use {tmp_path / 'run.json'}: Permission denied" in err and "Traceback" not in err
