@@ -115,13 +115,15 @@ def summarize(ts: Array, s: Series, solver_failed: Array, divergence_bound: floa
     finite = jnp.all(jnp.isfinite(s.error_measure)) & jnp.all(jnp.isfinite(s.rotation_defect))
     t_settle, settled = settling_time(ts, s.position_error)
     max_err = jnp.max(s.position_error)
+    diverged = solver_failed | ~finite | ~(max_err <= divergence_bound)
+    settled = settled & ~diverged  # a diverged run is never settled (its frozen error may sit inside the band)
     return Metrics(
         mean_position_error=time_average(ts, s.position_error),
-        settling_time=t_settle,
+        settling_time=jnp.where(settled, t_settle, ts[-1]),
         settled=settled,
         final_position_error=s.position_error[-1],
         max_position_error=max_err,
         mean_error_measure=time_average(ts, s.error_measure),
         max_rotation_defect=jnp.max(s.rotation_defect),
-        diverged=solver_failed | ~finite | ~(max_err <= divergence_bound),
+        diverged=diverged,
     )

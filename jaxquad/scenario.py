@@ -491,6 +491,12 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         sim = Simulation(**resolved["simulation"])
     except (TypeError, ValueError) as e:
         raise ScenarioError(f"[simulation] {e}") from None
+    if sim.stiff_states != "all":
+        known = {f.name for f in dataclasses.fields(PlantState)} | {f.name for f in dataclasses.fields(EstimatorState)}
+        unknown = sorted(set(sim.stiff_states) - known)
+        if unknown:
+            raise ScenarioError(f"[simulation] stiff_states: unknown state name(s) {unknown}; choose among "
+                                f"{sorted(known)}, or give \"all\"")  # fmt: skip
     model, nominal = _model("model", resolved["model"], MAMBO_THESIS)
     plant, _ = _model("plant", resolved["plant"], nominal)
     g = resolved["gains"]
@@ -518,7 +524,9 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         for key in ("position", "velocity", "attitude", "rate"):
             if not (isinstance(b[key], int | float) and b[key] >= 0):
                 raise ScenarioError(f"[batch] {key} is a spread and must be >= 0, got {b[key]!r}")
-        batch = BatchSpec(size=size, seed=int(b["seed"]), **{k: float(b[k]) for k in ("position", "velocity", "attitude", "rate")})
+        if isinstance(b["seed"], bool) or not isinstance(b["seed"], int):
+            raise ScenarioError(f"[batch] seed must be an integer, got {b['seed']!r}")
+        batch = BatchSpec(size=size, seed=b["seed"], **{k: float(b[k]) for k in ("position", "velocity", "attitude", "rate")})
     c0 = _controller_initial(controller, params, initial, resolved["initial"])
     sampling = hardware = None
     if "sampling" in resolved:

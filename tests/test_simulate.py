@@ -74,3 +74,16 @@ def test_simulation_settings_are_checked():
         Simulation(solver="euler")
     with pytest.raises(ValueError, match="duration must be positive"):
         Simulation(duration=-1.0)
+
+
+def test_a_member_is_settled_or_diverged_never_both():
+    """A run whose solver failed after its error had decayed into the 2 % band is diverged, not settled."""
+    from jaxquad.metrics import Series, summarize
+
+    ts = jnp.linspace(0.0, 10.0, 101)
+    e = jnp.exp(-ts)
+    series = Series(**{name: e for name in ("position_error", "error_measure", "rho_e_norm", "nu_e_norm", "angle_R_e",
+                                            "omega_e_norm", "f", "tau_norm")}, rotation_defect=jnp.zeros_like(ts))  # fmt: skip
+    ok, failed = summarize(ts, series, jnp.array(False), 100.0), summarize(ts, series, jnp.array(True), 100.0)
+    assert bool(ok.settled) and not bool(ok.diverged) and float(ok.settling_time) == pytest.approx(float(np.log(50.0)), abs=0.05)
+    assert bool(failed.diverged) and not bool(failed.settled) and float(failed.settling_time) == 10.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from .gain_map import TUNABLE, expand
 
@@ -126,12 +127,12 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
     if v["seed"] == v["validation_seed"]:
         raise ValueError(f"[tuning] seed and validation_seed are both {v['seed']}: validation needs its own draws")
     for key in ("learning_rate", "clip_norm", "settling_width"):
-        if not (isinstance(v[key], int | float) and v[key] > 0):
-            raise ValueError(f"[tuning] {key} must be positive, got {v[key]!r}")
+        if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
+            raise ValueError(f"[tuning] {key} must be a finite positive number, got {v[key]!r}")
     for key in ("settling_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
                 "estimator_attitude", "estimator_rate", "mass", "inertia", "noise"):  # fmt: skip
-        if not (isinstance(v[key], int | float) and v[key] >= 0):
-            raise ValueError(f"[tuning] {key} must be >= 0, got {v[key]!r}")
+        if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 <= v[key] < math.inf):
+            raise ValueError(f"[tuning] {key} must be a finite number >= 0, got {v[key]!r}")
     for key in ("mass", "inertia", "noise"):
         if not v[key] < 1:
             raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive factor), got {v[key]!r}")
