@@ -59,8 +59,9 @@ def table(rows: list[dict]) -> list[str]:
 
 def provenance(doc: dict) -> str:
     got = {k: doc.get(k) for k in PROVENANCE}
+    software = f"JAX {got['jax']}" if got["jax"] else f"torch {doc['torch']}" if doc.get("torch") else "software unrecorded"
     return (f"Measured {got['date'] or 'on an unrecorded date'} on {got['machine'] or 'an unrecorded machine'}: "
-            f"{got['device'] or '?'} ({got['device_count'] or '?'} JAX devices), JAX {got['jax'] or '?'}.")  # fmt: skip
+            f"{got['device'] or '?'} ({got['device_count'] or '?'} devices), {software}.")  # fmt: skip
 
 
 def section(name: str, doc: dict) -> list[str]:

@@ -8,7 +8,9 @@ dependency of jaxquad): benchmarks/run_all.py makes one with --peers and calls t
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import os
 import platform
 import time
 
@@ -86,9 +88,15 @@ def main() -> None:
         r |= {"peer": "RotorPy 3.0.0", "duration_s": args.duration, "dtype": "float64", "dt_s": DT}
         print(f"{r['mode']:<22} B = {r['batch']:>5}  {r['sim_seconds_per_wall_second']:10.1f} sim s / wall s")
     doc = {"rows": rows, "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-           "host": platform.processor() or platform.machine()}  # fmt: skip
-    with open(args.out, "w") as fh:
+           "host": platform.processor() or platform.machine(),
+           # the provenance common.provenance() gives the JAX benchmarks (this environment has no JAX)
+           "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+           "machine": f"{platform.system()} {platform.machine()}, {os.cpu_count()} cores",
+           "device": f"torch {torch.__version__} on the CPU, {torch.get_num_threads()} threads", "device_count": 1}  # fmt: skip
+    tmp = args.out + ".tmp"
+    with open(tmp, "w") as fh:
         json.dump(doc, fh, indent=1)
+    os.replace(tmp, args.out)
 
 
 if __name__ == "__main__":

@@ -52,8 +52,8 @@ def test_bad_model():
         (["simulation.solver='ros2'", "simulation.stiff_states=['omega', 'omgea_hat']"], ScenarioError,
          r"stiff_states: unknown state name\(s\) \['omgea_hat'\]; choose among"),
         (["batch.size=4", "batch.seed=1.5"], ScenarioError, r"\[batch\] seed must be an integer, got 1.5"),
-        (["tuning.learning_rate=inf"], ScenarioError, r"learning_rate must be a finite positive number, got inf"),
-        (["tuning.position=nan"], ScenarioError, r"\[tuning\] position must be a finite number >= 0, got nan"),
+        (["tuning.learning_rate=inf"], ScenarioError, r"learning_rate must be positive and finite, got inf"),
+        (["tuning.position=nan"], ScenarioError, r"\[tuning\] position must be >= 0 and finite, got nan"),
         # A vertical bob of 1 m at 4 rad/s accelerates downwards at 16 m/s^2 > g: it needs upside-down flight.
         (["trajectory.radius=0.0", "trajectory.rate=4.0"], InfeasiblePathError, "r33 = -1"),
     ],

@@ -73,4 +73,4 @@ def test_run_all_composes_the_results(composed):
     results = json.loads(out.read_text())
     text = _script("report").markdown(results)
     assert "A quick (smoke-test) run" in text and "## The 5 ms sampled-data loop" in text and "## Sweep throughput" in text
-    assert f"({results['device_count']} JAX devices)" in text and results["date"] in text
+    assert f"({results['device_count']} devices)" in text and results["date"] in text

@@ -128,11 +128,11 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
         raise ValueError(f"[tuning] seed and validation_seed are both {v['seed']}: validation needs its own draws")
     for key in ("learning_rate", "clip_norm", "settling_width"):
         if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
-            raise ValueError(f"[tuning] {key} must be a finite positive number, got {v[key]!r}")
+            raise ValueError(f"[tuning] {key} must be positive and finite, got {v[key]!r}")
     for key in ("settling_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
                 "estimator_attitude", "estimator_rate", "mass", "inertia", "noise"):  # fmt: skip
         if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 <= v[key] < math.inf):
-            raise ValueError(f"[tuning] {key} must be a finite number >= 0, got {v[key]!r}")
+            raise ValueError(f"[tuning] {key} must be >= 0 and finite, got {v[key]!r}")
     for key in ("mass", "inertia", "noise"):
         if not v[key] < 1:
             raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive factor), got {v[key]!r}")
