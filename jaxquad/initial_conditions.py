@@ -41,7 +41,8 @@ class BatchSpec:
         for name in SPREADS:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v < float("inf"):
-                raise ValueError(f"batch {name} is a spread and must be a finite number >= 0, got {v!r}")
+                raise ValueError(f"batch {name} is a spread and must be >= 0 and finite, got {v!r}")
+            object.__setattr__(self, name, float(v))
 
     @property
     def spreads(self) -> tuple[float, float, float, float]:

@@ -517,16 +517,10 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
     initial = _initial_state(resolved["initial"])
     batch = None
     if "batch" in resolved:
-        b = resolved["batch"]
-        size = b["size"]
-        if not isinstance(size, int) or size < 1:
-            raise ScenarioError(f"[batch] size must be a positive integer, got {size!r}")
-        for key in ("position", "velocity", "attitude", "rate"):
-            if not (isinstance(b[key], int | float) and b[key] >= 0):
-                raise ScenarioError(f"[batch] {key} is a spread and must be >= 0, got {b[key]!r}")
-        if isinstance(b["seed"], bool) or not isinstance(b["seed"], int):
-            raise ScenarioError(f"[batch] seed must be an integer, got {b['seed']!r}")
-        batch = BatchSpec(size=size, seed=b["seed"], **{k: float(b[k]) for k in ("position", "velocity", "attitude", "rate")})
+        try:
+            batch = BatchSpec(**resolved["batch"])
+        except ValueError as e:  # BatchSpec's checks, named as the section: "batch size ..." -> "[batch] size ..."
+            raise ScenarioError("[batch] " + str(e).removeprefix("batch ")) from None
     c0 = _controller_initial(controller, params, initial, resolved["initial"])
     sampling = hardware = None
     if "sampling" in resolved:

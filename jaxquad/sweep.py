@@ -28,7 +28,6 @@ import dataclasses
 import hashlib
 import itertools
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -332,10 +331,8 @@ def run_sweep(scenario, spec: SweepSpec, out: str | None, resume: bool = False, 
         for k in results:
             results[k][flat[:n]] = np.asarray(m[k])[:n]
         if writer and path is not None:
-            os.makedirs(out, exist_ok=True)
-            tmp = path.with_suffix(".tmp.npz")
-            np.savez(tmp, fingerprint=fingerprint, chunks_done=c + 1, **results)
-            os.replace(tmp, path)
+            with atomic(path, "wb") as fh:
+                np.savez(fh, fingerprint=fingerprint, chunks_done=c + 1, **results)
         bar.update(1)
     bar.close()
     return summarize(scenario, spec, results, B)

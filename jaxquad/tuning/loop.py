@@ -26,6 +26,7 @@ import optax
 from .. import so3
 from ..controllers.output_feedback import EstimatorState, OutputFeedback
 from ..initial_conditions import BatchSpec, ball, sample_initial_states
+from ..files import atomic
 from ..parallel import batch_mesh
 from ..params import QuadrotorModel
 from .config import TuningConfig
@@ -158,12 +159,10 @@ class Checkpoint:
         self.fingerprint = fingerprint
 
     def save(self, step: int, theta: dict, opt_state, history: list[dict]) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {f"theta/{k}": np.asarray(v) for k, v in theta.items()}
         arrays |= {f"opt/{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(opt_state))}
-        tmp = self.path.with_suffix(".tmp.npz")
-        np.savez(tmp, step=step, fingerprint=self.fingerprint, history=json.dumps(history), **arrays)
-        os.replace(tmp, self.path)
+        with atomic(self.path, "wb") as fh:
+            np.savez(fh, step=step, fingerprint=self.fingerprint, history=json.dumps(history), **arrays)
 
     def load(self, theta0: dict, opt_state0) -> tuple[int, dict, object, list[dict]]:
         """(step, theta, optimiser state, history), with the structures of theta0 and opt_state0.

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from ..dynamics import PlantState
 from ..metrics import time_average
 from ..params import QuadrotorModel
-from ..parallel import sharded_vmap
+from ..parallel import per_member, sharded_vmap
 from ..sampled import Hardware, Sampling, sampled_rollout
 from ..simulate import LoopParams, Simulation, rollout
 from .gain_map import GainMap
@@ -111,7 +111,7 @@ class Objective(eqx.Module):
         Every member gets its own copy of the gains: their cotangents then add up once, after the rollouts, instead
         of across the devices at every solver step (which made value_and_grad ten times slower on 2 devices).
         """
-        gains = jax.tree.map(lambda g: jnp.broadcast_to(g, (batch.size, *g.shape)), self.gain_map(theta))
+        gains = per_member(self.gain_map(theta), batch.size)
         optional = lambda leaf: None if leaf is None else 0  # noqa: E731
         return sharded_vmap(self.member, (gains, batch.x0, batch.c0, batch.plant, batch.keys, batch.noise_scale),
                             (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys),
