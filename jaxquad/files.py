@@ -20,6 +20,7 @@ def atomic(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix + ".tmp")
+    os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes it private; the file gets the mode open() would give it
     try:
         with os.fdopen(fd, mode) as fh:
             yield fh
@@ -28,6 +29,12 @@ def atomic(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def finite(value):

@@ -20,6 +20,9 @@ def test_a_failed_write_keeps_the_earlier_file(tmp_path):
         write_json({"metrics": {"mean_position_error": object()}}, path)  # fails half-way through the document
     assert path.read_bytes() == before
     assert os.listdir(tmp_path) == ["run.json"]  # no temporary file left behind
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask  # the mode open() gives, not mkstemp's private one
     with pytest.raises(KeyboardInterrupt), atomic(path) as fh:
         fh.write("half a document")
         raise KeyboardInterrupt
