@@ -4,7 +4,7 @@ State feedback: thesis-6.1 ((3.8), k0 = 1), 30 s, member 0 from the thesis' init
 it. Modes: adaptive Dormand-Prince (diffrax Dopri5) and fixed-step RK4, in float64 and float32; the batch split over
 all CPU cores as JAX devices. In the same run: scipy.integrate.solve_ivp (RK45, same tolerances) on the same vector
 field, one trajectory at a time.
-Output feedback: thesis-6.2 (stiff: docs/model.md section 9.7), ROS2 at 5 ms (jaxquad.rosenbrock, the default) at
+Output feedback: thesis-6.2 (stiff: docs/model.md section 9.7), ROS2 at 5 ms (jaxquad.sim.integrators, the default) at
 B = 1, 64, 1024 and the adaptive implicit diffrax Kvaerno5 at B = 1, 8, against scipy's Radau and LSODA over 30 s and
 RK45 over a shorter span (its ~2e6 right-hand-side evaluations for 30 s take minutes), all on the same vector field;
 the adaptive ones at rtol 1e-8, atol 1e-10.
@@ -27,8 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxquad
-from jaxquad.scenario import load
-from jaxquad.simulate import Simulation, closed_loop_field, simulate_batch
+from jaxquad.app.scenario import load
+from jaxquad.sim.batch import simulate_batch
+from jaxquad.sim.continuous import closed_loop_field
+from jaxquad.sim.settings import Simulation
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import time_best, write_results  # noqa: E402

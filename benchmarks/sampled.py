@@ -21,12 +21,13 @@ import jax
 import jax.numpy as jnp
 
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
-from jaxquad.dynamics import plant_vector_field
-from jaxquad.estimators import MamboEstimator
-from jaxquad.sampled import Sampling, mambo_hardware, simulate_sampled_batch
-from jaxquad.scenario import load
-from jaxquad.sensors import read_sensors
-from jaxquad.simulate import Simulation, measure, rk4_step
+from jaxquad.app.scenario import load
+from jaxquad.model.dynamics import plant_vector_field
+from jaxquad.model.estimators import MamboEstimator
+from jaxquad.model.sensors import exact_measurement, read_sensors
+from jaxquad.sim.batch import simulate_sampled_batch
+from jaxquad.sim.integrators import rk4_step
+from jaxquad.sim.settings import Sampling, Simulation, mambo_hardware
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import time_best, write_results  # noqa: E402
@@ -65,7 +66,7 @@ def stage_costs(sc, B: int, repeats: int) -> dict:
     r0 = read_sensors(hw.sensors, p.plant, x, f, tau, keys[0])
     e0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (B, *a.shape)), est.init(r0, x.rho, x.R))
     readings = jax.vmap(lambda z, k: read_sensors(hw.sensors, p.plant, z, f, tau, k))(xs, keys)
-    y = jax.vmap(lambda z: measure(jnp.zeros(()), z))(xs)
+    y = jax.vmap(lambda z: exact_measurement(jnp.zeros(()), z))(xs)
     c = jnp.zeros((B, 0))
     h = smp.Ts / smp.plant_substeps
 

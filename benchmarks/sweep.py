@@ -20,9 +20,9 @@ import time
 import jax
 
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
-from jaxquad.scenario import build, resolve
+from jaxquad.app.scenario import build, resolve
 
-sweep_module = sys.modules["jaxquad.sweep"]  # the module (the package's attribute `sweep` is the function)
+sweep_module = sys.modules["jaxquad.studies.sweep"]
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import write_results  # noqa: E402

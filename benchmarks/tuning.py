@@ -2,7 +2,7 @@
 the memory XLA plans for a step with and without per-step checkpointing of RK4 (jax.checkpoint).
 
 Loop: tune-sf (state feedback from Table 4.2 on (3.8), RK4 at 25 ms, output every 50 ms), float64, the batch split
-over all CPU cores as JAX devices. "forward" is the batch objective alone (jaxquad.tuning.evaluate), "step" the jitted
+over all CPU cores as JAX devices. "forward" is the batch objective alone (jaxquad.studies.tuning.evaluate), "step" the jitted
 update (value_and_grad, clipping, adam); both best of repeats after a compile measured apart. Memory: XLA's buffer
 assignment of the compiled step (arguments, outputs and temporaries: Compiled.memory_analysis()).
 
@@ -18,9 +18,9 @@ import time
 
 import jax
 
-from jaxquad.scenario import load
-from jaxquad.tuning import draw_batch, evaluate, make_objective, make_optimizer
-from jaxquad.tuning.loop import make_train_step
+from jaxquad.app.scenario import load
+from jaxquad.studies.tuning import draw_batch, evaluate, make_objective, make_optimizer
+from jaxquad.studies.tuning.loop import make_train_step
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import time_best, write_results  # noqa: E402

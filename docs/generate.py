@@ -1,4 +1,4 @@
-"""Regenerate the generated documents: docs/scenarios.md from the scenario schema in code (jaxquad.keys), and
+"""Regenerate the generated documents: docs/scenarios.md from the scenario schema in code (jaxquad.app.keys), and
 docs/benchmarks.md and the README's headline figures from benchmarks/results.json (benchmarks/report.py).
 
     python docs/generate.py [--check]
@@ -32,7 +32,7 @@ HEADLINE = re.compile(r"(<!-- headline:start[^\n]*-->\n).*?(<!-- headline:end --
 
 def documents() -> dict[str, str]:
     """{path: the text it should hold}."""
-    from jaxquad.keys import markdown
+    from jaxquad.app.keys import markdown
 
     report = _benchmark_report()
     if not os.path.exists(report.RESULTS):

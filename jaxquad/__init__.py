@@ -11,25 +11,26 @@ import os
 # equinox's default.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 
-from .runtime import configure  # noqa: E402
+from jaxquad.runtime import configure  # noqa: E402
 
 configure()
 
-from . import so3  # noqa: E402
-from .controllers.base import Measurement  # noqa: E402
-from .controllers.output_feedback import (  # noqa: E402
+from jaxquad.app.report import ScenarioRun, run_scenario  # noqa: E402
+from jaxquad.app.scenario import PRESETS, Scenario, ScenarioError, load  # noqa: E402
+from jaxquad.control.output_feedback import (  # noqa: E402
     EstimatorState,
     OutputFeedback,
     OutputFeedbackGains,
     output_feedback_gains,
     thesis_output_gains,
 )
-from .controllers.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains, thesis_gains  # noqa: E402
-from .dynamics import PlantState, plant_vector_field  # noqa: E402
-from .initial_conditions import BatchSpec, sample_initial_states  # noqa: E402
-from .parallel import use_all_cpu_cores  # noqa: E402
-from .params import QuadrotorModel, make_model, mambo  # noqa: E402
-from .reference import (  # noqa: E402
+from jaxquad.control.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains, thesis_gains  # noqa: E402
+from jaxquad.core import so3  # noqa: E402
+from jaxquad.core.parallel import use_all_cpu_cores  # noqa: E402
+from jaxquad.model.dynamics import PlantState, plant_vector_field  # noqa: E402
+from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states  # noqa: E402
+from jaxquad.model.params import QuadrotorModel, make_model, mambo  # noqa: E402
+from jaxquad.model.reference import (  # noqa: E402
     InfeasiblePathError,
     Reference,
     UserPath,
@@ -39,12 +40,12 @@ from .reference import (  # noqa: E402
     make_reference,
     reference_state,
 )
-from .report import ScenarioRun, run_scenario  # noqa: E402
-from .sampled import Sampling, simulate_sampled_batch  # noqa: E402
-from .scenario import PRESETS, Scenario, ScenarioError, load  # noqa: E402
-from .simulate import LoopParams, Rollout, Simulation, rollout, simulate, simulate_batch  # noqa: E402
-from .sweep import sweep  # noqa: E402
-from .tuning import TuningResult, tune  # noqa: E402
+from jaxquad.model.sensors import Measurement
+from jaxquad.sim.batch import simulate, simulate_batch, simulate_sampled_batch
+from jaxquad.sim.rollout import Rollout, rollout
+from jaxquad.sim.settings import LoopParams, Sampling, Simulation
+from jaxquad.studies.sweep import sweep  # noqa: E402
+from jaxquad.studies.tuning import TuningResult, tune  # noqa: E402
 
 _PLOTTING = ("plot_run", "plot_tuning", "plot_sweep", "plot_sample_time", "plot_saturation_comparison", "save_figure")
 """jaxquad.plotting's functions, imported (with matplotlib) on first use: `import jaxquad` stays light."""
@@ -52,7 +53,7 @@ _PLOTTING = ("plot_run", "plot_tuning", "plot_sweep", "plot_sample_time", "plot_
 
 def __getattr__(name: str):
     if name in _PLOTTING:
-        from . import plotting
+        from jaxquad.app import plotting
 
         return getattr(plotting, name)
     raise AttributeError(f"module 'jaxquad' has no attribute {name!r}")

@@ -18,7 +18,7 @@ import warnings
 
 import jax
 
-from .parallel import join_processes, use_all_cpu_cores
+from jaxquad.core.parallel import join_processes, use_all_cpu_cores
 
 
 def _env_int(name: str) -> int | None:

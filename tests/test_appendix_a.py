@@ -5,12 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxquad import so3
-from jaxquad.controllers.base import Measurement
-from jaxquad.controllers.state_feedback import StateFeedback, state_feedback_gains
-from jaxquad.jets import flow_derivatives, time_derivatives
-from jaxquad.params import mambo
-from jaxquad.reference import Circle, Reference, reference_state, thrust_direction_and_magnitude
+from jaxquad.control.state_feedback import StateFeedback, state_feedback_gains
+from jaxquad.core import so3
+from jaxquad.core.jets import flow_derivatives, time_derivatives
+from jaxquad.model.params import mambo
+from jaxquad.model.reference import Circle, Reference, reference_state, thrust_direction_and_magnitude
+from jaxquad.model.sensors import Measurement
 
 from . import appendix_a
 
@@ -94,8 +94,8 @@ def test_autodiff_reproduces_appendix_a(saturation):
 def test_plant_coordinate_chain_agrees_for_any_omega_dot():
     """omega_d, omega_d' by jvp of R_d(t, rho, nu, R, omega) along the nominal plant (3.24), with any omega', equal the
     controller's error-coordinate chain: f_d'' depends on omega but never on omega' (no algebraic loop with tau)."""
-    from jaxquad.dynamics import PlantState, plant_vector_field
-    from jaxquad.reference import circle, make_reference
+    from jaxquad.model.dynamics import PlantState, plant_vector_field
+    from jaxquad.model.reference import circle, make_reference
 
     model = mambo()
     ctrl = StateFeedback()

@@ -2,10 +2,10 @@
 
 import pytest
 
-from jaxquad.controllers.state_feedback import state_feedback_gains
-from jaxquad.params import make_model
-from jaxquad.reference import InfeasiblePathError
-from jaxquad.scenario import ScenarioError, load
+from jaxquad.app.scenario import ScenarioError, load
+from jaxquad.control.state_feedback import state_feedback_gains
+from jaxquad.model.params import make_model
+from jaxquad.model.reference import InfeasiblePathError
 
 GOOD = dict(k_rho=1.8, k_nu=1.0, k0=10.0, kinf_factor=0.9, k=(0.9, 1.0, 1.1), K_omega=(1.0, 1.0, 1.0), K_R=(1.0, 1.0, 1.0))
 

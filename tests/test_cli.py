@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from jaxquad.cli import main
+from jaxquad.app.cli import main
 
 SCENARIO = """
 name = "short-batch"

@@ -8,14 +8,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from jaxquad import so3
-from jaxquad.controllers.base import Measurement
-from jaxquad.controllers.saturation import virtual_control
-from jaxquad.controllers.state_feedback import StateFeedback, thesis_gains
-from jaxquad.dynamics import PlantState
-from jaxquad.params import mambo
-from jaxquad.reference import circle, hover, make_reference
-from jaxquad.simulate import LoopParams, Simulation, closed_loop_field, simulate
+from jaxquad.control.saturation import virtual_control
+from jaxquad.control.state_feedback import StateFeedback, thesis_gains
+from jaxquad.core import so3
+from jaxquad.model.dynamics import PlantState
+from jaxquad.model.params import mambo
+from jaxquad.model.reference import circle, hover, make_reference
+from jaxquad.model.sensors import Measurement
+from jaxquad.sim.batch import simulate
+from jaxquad.sim.continuous import closed_loop_field
+from jaxquad.sim.settings import LoopParams, Simulation
 
 MODEL = mambo()
 AT_REST = Measurement(t=jnp.zeros(()), rho=jnp.zeros(3), nu=jnp.zeros(3), R=jnp.eye(3), omega=jnp.zeros(3))

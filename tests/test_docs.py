@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from jaxquad import keys, scenario
+from jaxquad.app import keys, scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

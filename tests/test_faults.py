@@ -7,9 +7,9 @@ import os
 import numpy as np
 import pytest
 
-from jaxquad.cli import main
-from jaxquad.files import atomic, write_json
-from jaxquad.plotting import save_figure
+from jaxquad.app.cli import main
+from jaxquad.app.plotting import save_figure
+from jaxquad.core.files import atomic, write_json
 
 
 def test_a_failed_write_keeps_the_earlier_file(tmp_path):
@@ -78,12 +78,12 @@ def test_a_binary_scenario_file_is_named(tmp_path, capsys):
 
 def test_an_unwritable_output_is_an_error_not_a_traceback(tmp_path, capsys, monkeypatch):
     """An OSError that only shows when writing (here: the JSON writer refused by the system) is one line, exit 3."""
-    import jaxquad.files
+    import jaxquad.core.files
 
     def refuse(*args, **kwargs):
         raise PermissionError(13, "Permission denied", str(tmp_path / "run.json"))
 
-    monkeypatch.setattr(jaxquad.files.tempfile, "mkstemp", refuse)
+    monkeypatch.setattr(jaxquad.core.files.tempfile, "mkstemp", refuse)
     assert main(["study", "sample-time", "thesis-6.2", "--integrators", "euler", "--sensors", "ideal",
                  "--json", str(tmp_path / "run.json")]) == 3  # fmt: skip
     err = capsys.readouterr().err

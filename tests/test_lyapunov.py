@@ -7,11 +7,16 @@ import numpy as np
 import pytest
 
 from jaxquad import load
-from jaxquad.controllers.output_feedback import thesis_output_gains
-from jaxquad.controllers.saturation import k_inf
-from jaxquad.error_systems import AltitudeErrorState, altitude_error_field, lyapunov_5_9, simulate_altitude_error
-from jaxquad.lyapunov import b1_coefficients, v_sigma, v_sigma_printed, vdot_b1
-from jaxquad.stiffness import stiffness
+from jaxquad.analysis.error_systems import (
+    AltitudeErrorState,
+    altitude_error_field,
+    lyapunov_5_9,
+    simulate_altitude_error,
+)
+from jaxquad.analysis.lyapunov import b1_coefficients, v_sigma, v_sigma_printed, vdot_b1
+from jaxquad.analysis.stiffness import stiffness
+from jaxquad.control.output_feedback import thesis_output_gains
+from jaxquad.control.saturation import k_inf
 
 TABLE_5_1 = AltitudeErrorState(
     rho_e=jnp.array([0.84, 0.0, 1.59]), nu_e=jnp.array([-0.10, 0.0, 0.99]),
@@ -54,7 +59,7 @@ def test_printed_5_11_is_k0_squared_times_the_integral(loop):
     """grad V_sigma must be sigma for (B.1) to follow: true of the corrected (5.11), off by k0^2 for the printed one."""
     gains, model, reference = loop
     kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-    from jaxquad.controllers.saturation import sigma
+    from jaxquad.control.saturation import sigma
 
     e = jnp.array([0.3, -1.2, 0.7])
     np.testing.assert_allclose(jax.grad(v_sigma)(e, gains.k0, kinf), sigma(e, gains.k0, kinf), rtol=1e-13)

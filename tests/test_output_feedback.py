@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 from jaxquad import load, simulate, so3
-from jaxquad.controllers.output_feedback import OutputFeedback
-from jaxquad.simulate import closed_loop_field, measure
+from jaxquad.analysis.lyapunov import diagnostics
+from jaxquad.control.output_feedback import OutputFeedback
+from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.continuous import closed_loop_field
 
 from .compiles import COMPILES
 
@@ -28,7 +30,8 @@ def runs():
     for preset in VARIANTS:
         s = load(preset, ["simulation.solver='kvaerno5'"])
         before = COMPILES.count
-        r = jax.block_until_ready(simulate(s.controller, s.simulation, s.params, s.initial, s.controller_initial))
+        r = jax.block_until_ready(simulate(s.controller, s.simulation, s.params, s.initial, s.controller_initial,
+                                           observer=diagnostics))
         out[preset] = (s, r, COMPILES.count - before)
     return out
 
@@ -90,7 +93,7 @@ def test_the_literal_torque_stalls_and_the_exact_one_converges(runs, thesis_refe
 
 
 def test_lyapunov_monotonicity_matches_the_reference(runs, thesis_reference):
-    from jaxquad.lyapunov import monotonicity
+    from jaxquad.analysis.lyapunov import monotonicity
 
     _, r, _ = runs["thesis-6.2"]
     ref = thesis_reference["runs"]["of_circle"]
@@ -113,11 +116,11 @@ def test_observer_error_dynamics_and_delta(torque):
     y0 = (s.initial, s.controller_initial)
 
     def omega_tilde(t, y):
-        return ctrl.terms(p.gains, p.model, p.reference, measure(t, y[0]), y[1]).omega_tilde
+        return ctrl.terms(p.gains, p.model, p.reference, exact_measurement(t, y[0]), y[1]).omega_tilde
 
     t0 = jnp.asarray(0.5)
     _, d = jax.jvp(omega_tilde, (t0, y0), (jnp.ones(()), field(t0, y0)))
-    terms = ctrl.terms(p.gains, p.model, p.reference, measure(t0, y0[0]), y0[1])
+    terms = ctrl.terms(p.gains, p.model, p.reference, exact_measurement(t0, y0[0]), y0[1])
     residual = p.model.J @ d - terms.delta_omega
     delta = terms.tau - terms.tau_observer if torque == "exact" else None
     if torque == "exact":
@@ -130,7 +133,7 @@ def test_observer_error_dynamics_and_delta(torque):
 def test_the_controller_never_reads_the_velocity():
     s = load("thesis-6.2")
     p, c0 = s.params, s.controller_initial
-    y = measure(jnp.asarray(0.3), s.initial)
+    y = exact_measurement(jnp.asarray(0.3), s.initial)
     blind = type(y)(t=y.t, rho=y.rho, nu=jnp.full(3, jnp.nan), R=y.R, omega=y.omega)
     f, tau, dc = s.controller(p.gains, p.model, p.reference, y, c0)
     f2, tau2, dc2 = s.controller(p.gains, p.model, p.reference, blind, c0)

@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxquad import so3
-from jaxquad.jets import time_derivatives
-from jaxquad.params import mambo
-from jaxquad.reference import (
+from jaxquad.core import so3
+from jaxquad.core.jets import time_derivatives
+from jaxquad.model.params import mambo
+from jaxquad.model.reference import (
     InfeasiblePathError,
     UserPath,
     circle,

@@ -1,4 +1,4 @@
-"""ROS2 (jaxquad.rosenbrock): its pivoted inverse, its order for any Jacobian (the W-property), its L-stability, and
+"""ROS2 (jaxquad.sim.integrators): its pivoted inverse, its order for any Jacobian (the W-property), its L-stability, and
 the stiff thesis-6.2 loop at the default 5 ms step against the independent reference."""
 
 import jax
@@ -8,9 +8,10 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from jaxquad import load, simulate
-from jaxquad.rosenbrock import GAMMA, inverse, ros2_step, ros2_stepper, stage_map, stiff_indices
-from jaxquad.simulate import PlantState, simulate_batch
-from jaxquad.stiffness import ros2_amplification
+from jaxquad.analysis.stiffness import ros2_amplification
+from jaxquad.model.dynamics import PlantState
+from jaxquad.sim.batch import simulate_batch
+from jaxquad.sim.integrators import GAMMA, inverse, ros2_step, ros2_stepper, stage_map, stiff_indices
 
 
 def test_inverse_matches_numpy_and_its_derivative_matches_finite_differences():

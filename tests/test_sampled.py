@@ -11,17 +11,19 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from jaxquad.cli import main
-from jaxquad.report import run_scenario
-from jaxquad.sample_time import one_sample_jacobians, spectral_radii
-from jaxquad.sampled import Sampling, exact_step, mambo_hardware, plant_steps, sampled_rollout
-from jaxquad.scenario import ScenarioError, load
-from jaxquad.simulate import Simulation, simulate
-from jaxquad.so3 import exp, skew
+from jaxquad.analysis.sample_time import one_sample_jacobians, spectral_radii
+from jaxquad.app.cli import main
+from jaxquad.app.report import run_scenario
+from jaxquad.app.scenario import ScenarioError, load
+from jaxquad.core.so3 import exp, skew
+from jaxquad.sim.batch import simulate
+from jaxquad.sim.integrators import exact_step
+from jaxquad.sim.rollout import make_loop, rollout
+from jaxquad.sim.settings import Sampling, Simulation, mambo_hardware, plant_steps
 
 
 def sampled(scenario, sampling, sim, key=0):
-    fn = eqx.filter_jit(lambda p, h, x, c, k: sampled_rollout(scenario.controller, sim, sampling, p, h, x, k, c))
+    fn = eqx.filter_jit(lambda p, h, x, c, k: rollout(make_loop(scenario.controller, sim, sampling, h), p, x, c, k))
     return fn(scenario.params, mambo_hardware(sampling), scenario.initial, scenario.controller_initial, jax.random.key(key))
 
 

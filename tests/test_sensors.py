@@ -7,8 +7,9 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
-from jaxquad.dynamics import E3, PlantState
-from jaxquad.estimators import (
+from jaxquad.core.so3 import exp, from_euler
+from jaxquad.model.dynamics import E3, PlantState
+from jaxquad.model.estimators import (
     ACCEL_FIR,
     ALTITUDE_BUTTER,
     GYRO_CHEBY2,
@@ -16,10 +17,9 @@ from jaxquad.estimators import (
     make_filter,
     mambo_kalman_filters,
 )
-from jaxquad.params import mambo
-from jaxquad.rotors import MAX_THRUST, TORQUE_TO_THRUST, apply_rotors, mambo_rotors
-from jaxquad.sensors import mambo_sensors, read_sensors, sensor_model, specific_force
-from jaxquad.so3 import exp, from_euler
+from jaxquad.model.params import mambo
+from jaxquad.model.rotors import MAX_THRUST, TORQUE_TO_THRUST, apply_rotors, mambo_rotors
+from jaxquad.model.sensors import mambo_sensors, read_sensors, sensor_model, specific_force
 
 PLANT = mambo()
 TS = 0.005

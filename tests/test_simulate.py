@@ -5,9 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxquad.parallel import batch_mesh, sharded_vmap
-from jaxquad.scenario import load
-from jaxquad.simulate import Simulation, rollout, simulate, simulate_batch
+from jaxquad.app.scenario import load
+from jaxquad.core.parallel import batch_mesh, sharded_vmap
+from jaxquad.sim.batch import simulate, simulate_batch
+from jaxquad.sim.rollout import rollout
+from jaxquad.sim.settings import Simulation
 
 from .compiles import COMPILES
 
@@ -50,7 +52,7 @@ def test_two_devices_give_identical_numbers(scenario):
     # Equal to round-off: each device runs its own compiled program (one chunk here, two chunks on one device), and
     # XLA fuses the two variants differently, which moves some results by 1-2 ulp.
     x0 = jax.tree.map(lambda a: a[:4], scenario.initial_batch())
-    fn = lambda x: rollout(scenario.controller, scenario.simulation, scenario.params, x, keep_states=False)  # noqa: E731
+    fn = lambda x: rollout(scenario.loop, scenario.params, x, keep_states=False)  # noqa: E731
     one = jax.jit(lambda x: sharded_vmap(fn, (x,), (0,), mesh=batch_mesh(jax.devices()[:1]), chunk=2))(x0)
     two = jax.jit(lambda x: sharded_vmap(fn, (x,), (0,), mesh=batch_mesh(jax.devices()[:2]), chunk=2))(x0)
     np.testing.assert_allclose(np.asarray(one.series.position_error), np.asarray(two.series.position_error), rtol=1e-13)
@@ -78,7 +80,7 @@ def test_simulation_settings_are_checked():
 
 def test_a_member_is_settled_or_diverged_never_both():
     """A run whose solver failed after its error had decayed into the 2 % band is diverged, not settled."""
-    from jaxquad.metrics import Series, summarize
+    from jaxquad.sim.metrics import Series, summarize
 
     ts = jnp.linspace(0.0, 10.0, 101)
     e = jnp.exp(-ts)

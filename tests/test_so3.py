@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from jaxquad import so3
+from jaxquad.core import so3
 
 vec = st.lists(st.floats(-3, 3, allow_nan=False, allow_subnormal=False), min_size=3, max_size=3).map(np.array)
 settings.register_profile("jaxquad", deadline=None, max_examples=25, derandomize=True)

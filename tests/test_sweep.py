@@ -11,15 +11,16 @@ import numpy as np
 import pytest
 
 import jaxquad
-from jaxquad.cli import main
-from jaxquad.compare import sweep_comparison, thesis_comparison, tuned_comparison, tuned_table
-from jaxquad.plotting import plot_sweep, save_figure
-from jaxquad.reference import InfeasiblePathError
-from jaxquad.scenario import ScenarioError, load
-from jaxquad.simulate import LoopParams, simulate_batch
-from jaxquad.sweep import run_sweep, with_gains
+from jaxquad.app.cli import main
+from jaxquad.app.compare import sweep_comparison, thesis_comparison, tuned_comparison, tuned_table
+from jaxquad.app.plotting import plot_sweep, save_figure
+from jaxquad.app.scenario import ScenarioError, load
+from jaxquad.model.reference import InfeasiblePathError
+from jaxquad.sim.batch import simulate_batch
+from jaxquad.sim.settings import LoopParams
+from jaxquad.studies.sweep import run_sweep, with_gains
 
-sweep_module = sys.modules["jaxquad.sweep"]  # the module (the package's attribute `sweep` is the function)
+sweep_module = sys.modules["jaxquad.studies.sweep"]
 
 SWEEP_TOML = """
 name = "small-sweep"
@@ -122,7 +123,7 @@ def test_sweep_over_two_processes_equals_one(sweep_file, tmp_path):
     env = {**os.environ, "JAXQUAD_COORDINATOR": f"127.0.0.1:{port}", "JAXQUAD_NUM_PROCESSES": "2",
            "JAXQUAD_CPU_DEVICES": "1"}  # fmt: skip
     out = tmp_path / "two-processes"
-    procs = [subprocess.Popen([sys.executable, "-m", "jaxquad.cli", "sweep", sweep_file, "--out", str(out)],
+    procs = [subprocess.Popen([sys.executable, "-m", "jaxquad", "sweep", sweep_file, "--out", str(out)],
                               env=env | {"JAXQUAD_PROCESS_ID": str(i)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
              for i in (0, 1)]  # fmt: skip
     logs = [p.communicate(timeout=600)[0].decode() for p in procs]
@@ -270,7 +271,7 @@ def test_tuned_comparison_tunes_each_variant_alike(tmp_path, monkeypatch):
     saturation and k_inf, and tabulates their validation figures."""
     import types
 
-    import jaxquad.tuning
+    import jaxquad.studies.tuning
 
     calls = []
 
@@ -279,7 +280,7 @@ def test_tuned_comparison_tunes_each_variant_alike(tmp_path, monkeypatch):
         figures = {"objective": 1.0, "mean_position_error": 0.5, "settling_time": 2.0, "diverged": 0}
         return types.SimpleNamespace(tuned_gains={"k_rho": 2.0}, validation={"initial": figures, "tuned": figures})
 
-    monkeypatch.setattr(jaxquad.tuning, "tune", fake_tune)
+    monkeypatch.setattr(jaxquad.studies.tuning, "tune", fake_tune)
     rows = tuned_comparison(str(tmp_path), preset="tune-of", steps=3, progress=False)
     assert [r["saturation"] for r in rows] == ["joint", "separate"]
     assert [c[0]["saturation"] for c in calls] == ["joint", "separate"]

@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxquad.controllers.state_feedback import StateFeedback
-from jaxquad.scenario import load
-from jaxquad.simulate import simulate_batch
+from jaxquad.app.scenario import load
+from jaxquad.control.state_feedback import StateFeedback
+from jaxquad.sim.batch import simulate_batch
 
 RUNS = {"joint": ("sf_circle_k0_1_once", "sf_circle_k0_10_once"), "separate": ("sf_circle_k0_1_sep", "sf_circle_k0_10_sep")}
 ISSUE_NUMBERS = {  # the thesis' claims as the issue states them (mean position error [m], settling time [s])

@@ -10,11 +10,19 @@ import pytest
 
 import jaxquad
 from jaxquad import load
-from jaxquad.cli import main
-from jaxquad.scenario import ScenarioError
-from jaxquad.tuning import GainMap, draw_batch, evaluate, make_objective, observer_gains, settling_surrogate, tune
-from jaxquad.controllers.output_feedback import thesis_output_gains
-from jaxquad.metrics import settling_time
+from jaxquad.app.cli import main
+from jaxquad.app.scenario import ScenarioError
+from jaxquad.control.output_feedback import thesis_output_gains
+from jaxquad.sim.metrics import settling_time
+from jaxquad.studies.tuning import (
+    GainMap,
+    draw_batch,
+    evaluate,
+    make_objective,
+    observer_gains,
+    settling_surrogate,
+    tune,
+)
 
 SHORT_SF = ["simulation.solver='rk4'", "simulation.dt=0.02", "simulation.duration=2.0", "simulation.output_dt=0.04"]
 """State feedback over 2 s with RK4 at 20 ms: every test below shares this compiled loop."""
@@ -167,7 +175,7 @@ def test_bad_tuning_input_is_refused_with_the_reason(tuning, message):
 
 
 def test_noise_scaled_sensors_scale_the_sigmas_only():
-    from jaxquad.sensors import mambo_sensors
+    from jaxquad.model.sensors import mambo_sensors
 
     base = mambo_sensors(0.005)
     scaled = base.noise_scaled(0.5)

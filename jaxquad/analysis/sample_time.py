@@ -1,0 +1,156 @@
+"""How large may Ts be? The sampled-data loop linearised over one sample, on the reference, for a grid of Ts.
+
+The one-sample map carry_k -> carry_{k+1} (jaxquad.sim.sampled.sample_step) is differentiated by jax.jacfwd at the
+reference state at t = 0, with the controller and estimator started on it, noise off. Rotations are perturbed as
+R exp(S(delta)) and read back as vee of the skew part of R_0^T R, so SO(3) adds no spurious directions. The loop is
+stable at Ts when every eigenvalue of that Jacobian lies in the closed unit disc (to STABILITY_TOL): the Mambo's
+estimator has modes at exactly 1 (dead-reckoned x, y and yaw, and the covariance of its position filter, which no
+measurement updates). One compiled program per (integrator, sensors) serves the whole grid (vmap over Ts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.core.so3 import exp as so3_exp
+from jaxquad.core.so3 import vee
+from jaxquad.model.dynamics import PlantState
+from jaxquad.model.estimators import MamboEstimator
+from jaxquad.model.reference import reference_state
+from jaxquad.sim.sampled import Carry, initial_carry, sample_step
+from jaxquad.sim.settings import INTEGRATORS, SENSOR_KINDS, Hardware, LoopParams, Sampling, mambo_hardware
+
+Array = jax.Array
+
+GRID = np.unique(np.concatenate([np.logspace(-6, -2, 25), [5e-3]]))
+"""Ts from 1e-6 to 1e-2 s, six points a decade, and the Mambo's 5 ms."""
+STABILITY_TOL = 1e-7
+"""A loop is stable if its largest eigenvalue modulus is at most 1 + STABILITY_TOL."""
+
+
+def reference_point(params: LoopParams) -> PlantState:
+    """The plant state on the reference at t = 0."""
+    ref = reference_state(params.reference.path, params.model, jnp.zeros(()))
+    return PlantState(rho=ref.rho_r, nu=ref.R_r.T @ ref.rho_r_dot, R=ref.R_r, omega=ref.omega_r)
+
+
+def _is_rotation(leaf) -> bool:
+    return leaf.shape == (3, 3)
+
+
+def _is_covariance(path) -> bool:
+    return getattr(path[-1], "name", "").endswith("_P")
+
+
+def tangent_jacobian(step, carry: Carry) -> Array:
+    """d step / d carry in local coordinates: rotations by their body-frame rotation vector; the integer sample
+    counter and the Kalman covariances (a gain schedule that no state feeds) left out."""
+    paths, treedef = jax.tree_util.tree_flatten_with_path(carry)
+    leaves = [leaf for _, leaf in paths]
+    active = [jnp.issubdtype(leaf.dtype, jnp.floating) and not _is_covariance(path) for path, leaf in paths]
+    sizes = [3 if _is_rotation(leaf) else leaf.size for leaf, a in zip(leaves, active) if a]
+    splits = np.cumsum(sizes)[:-1]
+
+    def perturb(delta):
+        parts = iter(jnp.split(delta, splits))
+        out = []
+        for leaf, a in zip(leaves, active):
+            if not a:
+                out.append(leaf)
+            elif _is_rotation(leaf):
+                out.append(leaf @ so3_exp(next(parts)))
+            else:
+                out.append(leaf + next(parts).reshape(leaf.shape))
+        return treedef.unflatten(out)
+
+    nominal = jax.tree.leaves(step(carry))
+
+    def coordinates(new):
+        out = []
+        for leaf, ref, a in zip(jax.tree.leaves(new), nominal, active):
+            if a:
+                out.append(vee(0.5 * (ref.T @ leaf - leaf.T @ ref)) if _is_rotation(leaf) else (leaf - ref).ravel())
+        return jnp.concatenate(out)
+
+    return jax.jacfwd(lambda d: coordinates(step(perturb(d))))(jnp.zeros(int(sum(sizes)), leaves[0].dtype))
+
+
+@eqx.filter_jit
+def _jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid: Array) -> Array:
+    """one_sample_jacobians, compiled once per controller, settings and grid length (params are its inputs)."""
+    x_ref = reference_point(params)
+
+    def at(Ts):
+        carry = initial_carry(controller, sampling, params, hardware, x_ref, jax.random.key(0))
+        if sampling.sensors == "mambo":  # the Kalman gains at their steady state, not at P0
+            estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts)
+            carry = eqx.tree_at(lambda c: c.estimator, carry, estimator.settled(carry.estimator))
+        step = sample_step(controller, sampling, params, hardware, Ts)
+        return tangent_jacobian(lambda c: step(c, 0), carry)
+
+    return jax.vmap(at)(Ts_grid)
+
+
+def one_sample_jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid) -> np.ndarray:
+    """(len(Ts_grid), n, n): the one-sample Jacobian at the reference for each Ts (noise off)."""
+    dtype = params.reference.f_min.dtype
+    return np.asarray(_jacobians(controller, sampling, params, hardware, jnp.asarray(Ts_grid, dtype=dtype)))
+
+
+def spectral_radii(jacobians: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Largest eigenvalue modulus of each Jacobian, and its eigenvalues sorted by modulus (largest first)."""
+    eigs = [np.linalg.eigvals(J) for J in jacobians]
+    eigs = [e[np.argsort(-np.abs(e))] for e in eigs]
+    return np.array([np.abs(e[0]) for e in eigs]), eigs
+
+
+def largest_stable(grid: np.ndarray, radii: np.ndarray) -> float | None:
+    """The largest Ts of the grid at which the loop is stable (None if it is stable at none)."""
+    stable = np.flatnonzero(radii <= 1.0 + STABILITY_TOL)
+    return float(grid[stable[-1]]) if stable.size else None
+
+
+def study(controller, params: LoopParams, base: Sampling, grid=GRID, integrators=INTEGRATORS, sensors=SENSOR_KINDS,
+          refine: bool = True, progress=None) -> dict:  # fmt: skip
+    """For each (controller_integrator, sensors): the spectral radius over the grid, whether each Ts is stable, the
+    largest stable grid Ts and, with `refine`, the stability bound located between it and the next grid point (a second grid of the same length,
+    so the compiled program is reused). The 'exact' integrator needs a controller state; state feedback has none, so
+    all three integrators coincide there."""
+    grid = np.asarray(grid, dtype=np.float64)
+    results = []
+    for integrator in integrators:
+        for kind in sensors:
+            sampling = dataclasses.replace(base, controller_integrator=integrator, sensors=kind, noise_scale=0.0)
+            hardware = mambo_hardware(sampling)
+            radii, eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, grid))
+            ts_max = largest_stable(grid, radii)
+            row = {
+                "controller_integrator": integrator,
+                "sensors": kind,
+                "max_stable_Ts": ts_max,
+                "stable": (radii <= 1.0 + STABILITY_TOL).tolist(),
+                "spectral_radius": radii.tolist(),
+                "dominant_eigenvalues": [_eig_summary(e, Ts) for e, Ts in zip(eigs, grid)],
+            }
+            if refine and ts_max is not None and ts_max < grid[-1]:
+                fine = np.linspace(ts_max, grid[np.searchsorted(grid, ts_max) + 1], len(grid))
+                fine_radii, fine_eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, fine))
+                k = np.flatnonzero(fine_radii > 1.0 + STABILITY_TOL)[0]
+                row["stability_bound_Ts"] = [float(fine[k - 1]), float(fine[k])]
+                row["at_bound"] = _eig_summary(fine_eigs[k], fine[k])
+            results.append(row)
+            if progress is not None:
+                progress(row)
+    return {"grid": grid.tolist(), "stability_tol": STABILITY_TOL, "results": results}
+
+
+def _eig_summary(eigs: np.ndarray, Ts: float) -> dict:
+    """The dominant eigenvalue mu of the one-sample map and the continuous-time rate log(mu) / Ts it stands for."""
+    mu = complex(eigs[0])
+    s = np.log(mu) / Ts if mu != 0 else complex(-np.inf)
+    return {"Ts": float(Ts), "modulus": abs(mu), "mu": [mu.real, mu.imag], "log_mu_over_Ts": [s.real, s.imag]}

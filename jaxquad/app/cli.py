@@ -1,0 +1,352 @@
+"""The command line: `jaxquad simulate | tune | study sample-time (PRESET | FILE.toml)`, `jaxquad sweep FILE.toml`,
+`jaxquad compare-saturation [FILE.toml]`, `jaxquad presets`, `jaxquad reproduce` (docs/cli.md)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+from jaxquad.sim.settings import INTEGRATORS, SENSOR_KINDS
+
+
+def _enable_compilation_cache() -> None:
+    """Reuse compiled programs across invocations (JAX's persistent cache; JAXQUAD_CACHE_DIR overrides the place,
+    JAXQUAD_CACHE_DIR=off turns it off)."""
+    cache = os.environ.get("JAXQUAD_CACHE_DIR", str(Path.home() / ".cache" / "jaxquad" / "xla"))
+    if cache == "off":
+        return
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _writable_folder(folder: Path, what: str) -> None:
+    """ValueError unless folder exists as a writable folder or can be made one."""
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(f"{what}: {existing} is a file, so {folder} cannot be a folder; choose another path")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{what}: the folder {existing} is not writable; choose another path")
+
+
+def _check_outputs(files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None) -> None:
+    """Before any work: every output file ({flag: path}) can be written as a file, every output folder as a folder.
+
+    Raises:
+        ValueError: a file path that is a folder, a folder path that is a file, or a place that cannot be written.
+    """
+    for flag, path in (files or {}).items():
+        if path:
+            if Path(path).is_dir():
+                raise ValueError(f"{flag} {path} is a folder; give a file name, e.g. {Path(path) / 'out'}"
+                                 f"{'.json' if 'json' in flag else '.png'}")  # fmt: skip
+            _writable_folder(Path(path).absolute().parent, f"{flag} {path}")
+    for flag, path in (folders or {}).items():
+        if path:
+            _writable_folder(Path(path).absolute(), f"{flag} {path}")
+
+
+def _write_json(doc: dict, path: str | None) -> None:
+    """Write a command's JSON document where --json says (atomically, creating its folder), if it says."""
+    from jaxquad.core.files import write_json
+
+    if path:
+        write_json(doc, path)
+        print(f"wrote {path}")
+
+
+def _simulate(args) -> int:
+    from jaxquad.app.plotting import plot_altitude, plot_run, save_figure
+    from jaxquad.app.report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
+    from jaxquad.app.scenario import load
+
+    _check_outputs({"--json": args.json, "--plot": args.plot})
+    scenario = load(args.scenario, args.set)
+    if scenario.altitude_initial is not None:  # [controller] loop = 'altitude': the reduced system of Sec. 5.2
+        if args.stiffness:
+            raise ValueError("--stiffness analyses the full closed loop; this scenario has [controller] loop = 'altitude'")
+        doc = altitude_document(scenario)
+        print(altitude_summary(doc))
+        plot = lambda: plot_altitude(doc)  # noqa: E731
+    else:
+        run = run_scenario(scenario, keep_states=args.plot is not None or args.stiffness)
+        doc = to_json(run)
+        print(summary_table(doc))
+        if args.stiffness:
+            doc["stiffness"] = _stiffness(run)
+        plot = lambda: plot_run(run)  # noqa: E731
+    _write_json(doc, args.json)
+    if args.plot:
+        print(f"wrote {save_figure(plot(), args.plot, dpi=110)}")
+    return 0
+
+
+def _stiffness(run) -> list[dict]:
+    """Eigen-analysis of the first member's closed loop at t = 0 and at the end of the run, printed as a table."""
+    from jaxquad.analysis.stiffness import stiffness, stiffness_table
+
+    r, p, sim = run.rollout, run.scenario.params, run.scenario.simulation
+    at = lambda tree, i: jax.tree.map(lambda a: a[0, i], tree)  # noqa: E731  (first member, sample i)
+    no_state = jax.numpy.zeros((0,))  # state feedback keeps no controller state
+    reports = [
+        stiffness(run.scenario.controller, p, r.ts[0, i], at(r.x, i), no_state if r.controller_state is None else at(r.controller_state, i),
+                  ros2_dt=sim.dt, stiff_states=sim.stiff_states)  # fmt: skip
+        for i in (0, -1)
+    ]
+    print("\nclosed-loop Jacobian (jax.jacfwd), first member")
+    print(stiffness_table(reports))
+    return reports
+
+
+def _tune(args) -> int:
+    from jaxquad.app.plotting import plot_tuning, save_figure
+    from jaxquad.app.scenario import load
+    from jaxquad.app.tuning_report import comparison_flights, gains_table, to_json, validation_table
+    from jaxquad.studies.tuning import tune
+
+    scenario = load(args.scenario, args.set)
+    overrides = {k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("seed", args.seed)) if v is not None}
+    if "seed" in overrides and overrides["seed"] == scenario.tuning().validation_seed:
+        overrides["validation_seed"] = overrides["seed"] + 1  # keep validation apart from the chosen training seed
+    cfg = scenario.tuning(overrides)
+    checkpoint = args.checkpoint or (
+        str(Path(args.json).with_suffix(".checkpoint.npz")) if args.json else f"out/tune/{scenario.name}.checkpoint.npz"
+    )
+    _check_outputs({"--json": args.json, "--checkpoint": checkpoint}, {"--plot": args.plot})
+    print(f"tuning {', '.join(cfg.tuned)} of {scenario.name}: {cfg.steps} steps, batch {cfg.batch}, "
+          f"validation {cfg.validation_batch}; checkpoint {checkpoint}")  # fmt: skip
+    try:
+        result = tune(scenario, cfg, checkpoint=checkpoint, resume=args.resume)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: progress saved in {checkpoint}; run the same command with --resume to continue",
+              file=sys.stderr)  # fmt: skip
+        return 130
+    doc = to_json(result, scenario, cfg)
+    print(gains_table(doc))
+    print()
+    print(validation_table(doc))
+    print(f"skipped updates (non-finite gradient): {result.skipped_updates}; {result.timing['wall_s']:.0f} s")
+    _write_json(doc, args.json)
+    if args.plot:
+        for name, fig in plot_tuning(doc, comparison_flights(scenario, cfg, result)).items():
+            print(f"wrote {save_figure(fig, f'{args.plot}/{name}.png')}")
+    return 0
+
+
+def _study_sample_time(args) -> int:
+    import numpy as np
+
+    from jaxquad.analysis.sample_time import GRID, study
+    from jaxquad.app.plotting import plot_sample_time, save_figure
+    from jaxquad.app.scenario import load
+    from jaxquad.sim.settings import Sampling
+
+    _check_outputs({"--json": args.json, "--plot": args.plot})
+    scenario = load(args.scenario, args.set)
+    if scenario.batch is not None:
+        print("the study linearises on the reference: [batch] is ignored")
+    print(f"sample-time study of {scenario.name} ({scenario.resolved['controller']['kind']} feedback): spectral radius "
+          "of the one-sample map on the reference, Ts from 1e-6 to 1e-2 s")  # fmt: skip
+    print(f"{'integrator':<10} {'sensors':<7} {'max stable Ts [s]':>18} {'bound in [s]':>24} {'radius at 5 ms':>15}"
+          "  dominant mode at the bound, log(mu)/Ts [1/s]")  # fmt: skip
+    at_5ms = int(np.argmin(np.abs(GRID - 0.005)))
+
+    def show(row):
+        ts, bound = row["max_stable_Ts"], row.get("stability_bound_Ts")
+        mode = row.get("at_bound", {}).get("log_mu_over_Ts")
+        print(f"{row['controller_integrator']:<10} {row['sensors']:<7} {'none' if ts is None else f'{ts:.3g}':>18} "
+              f"{'-' if bound is None else f'{bound[0]:.3g} .. {bound[1]:.3g}':>24} "
+              f"{row['spectral_radius'][at_5ms]:>15.6g}  {'-' if mode is None else f'{mode[0]:.4g} {mode[1]:+.4g}i'}",
+              flush=True)  # fmt: skip
+
+    t0 = time.perf_counter()
+    doc = study(scenario.controller, scenario.params, scenario.sampling or Sampling(), integrators=args.integrators,
+                sensors=args.sensors, progress=show)  # fmt: skip
+    doc |= {"scenario": scenario.resolved | {"name": scenario.name}, "wall_s": time.perf_counter() - t0,
+            "title": f"{scenario.name}: one-sample map on the reference"}  # fmt: skip
+    print(f"{doc['wall_s']:.0f} s")
+    _write_json(doc, args.json)
+    if args.plot:
+        print(f"wrote {save_figure(plot_sample_time(doc), args.plot)}")
+    return 0
+
+
+def _sweep(args) -> int:
+    from jaxquad.app.plotting import plot_sweep, save_figure
+    from jaxquad.app.scenario import load
+    from jaxquad.studies.sweep import run_sweep, write_table
+
+    scenario = load(args.scenario, args.set)
+    spec = scenario.sweep()
+    out = args.out or f"out/sweep/{scenario.name}"
+    _check_outputs(folders={"--out": out})
+    B = 1 if scenario.batch is None else scenario.batch.size
+    print(f"sweep of {', '.join(spec.names)} on {scenario.name}: {spec.values.shape[0]} points x {B} starts = "
+          f"{spec.values.shape[0] * B} rollouts in chunks of {spec.chunk}; progress in {out}/progress.npz")  # fmt: skip
+    t0 = time.perf_counter()
+    doc = run_sweep(scenario, spec, out, resume=args.resume, devices=args.devices)
+    doc["wall_s"] = time.perf_counter() - t0
+    if jax.process_index() != 0:
+        return 0  # one of several processes (JAXQUAD_COORDINATOR): the first one writes the results
+    Path(out).mkdir(parents=True, exist_ok=True)
+    _write_json(doc, f"{out}/sweep.json")
+    write_table(doc, f"{out}/sweep.csv")
+    print(f"wrote {out}/sweep.csv")
+    print(f"wrote {save_figure(plot_sweep(doc), f'{out}/sweep.png')}")
+    best = min((r for r in doc["points"] if r["mean_position_error_mean"] is not None),
+               key=lambda r: r["mean_position_error_mean"], default=None)  # fmt: skip
+    if best is not None:
+        print("lowest mean position error: " + ", ".join(f"{n} = {best[n]:.4g}" for n in spec.names)
+              + f" -> {best['mean_position_error_mean']:.4g} m (settling {best['settling_time_mean']:.3g} s)")
+    print(f"{doc['wall_s']:.0f} s")
+    return 0
+
+
+def _compare_saturation(args) -> int:
+    from jaxquad.app.compare import (
+        comparison_table,
+        sweep_comparison,
+        thesis_comparison,
+        tuned_comparison,
+        tuned_table,
+        wins_table,
+    )
+    from jaxquad.app.plotting import plot_saturation_comparison, save_figure
+
+    _check_outputs(folders={"--out": args.out})
+    t0 = time.perf_counter()
+    thesis = thesis_comparison(output=args.output)
+    print("the thesis' scenarios (the scenarios' own start and solver):")
+    print(comparison_table(thesis))
+    doc = {"thesis": thesis, "sweep": sweep_comparison(args.scenario, f"{args.out}/state")}
+    print("state feedback: " + wins_table(doc["sweep"]))
+    if args.output:
+        doc["output_sweep"] = sweep_comparison("output", f"{args.out}/output")
+        print("output feedback (mambo-6.2-scaled, 5 ms): " + wins_table(doc["output_sweep"]))
+        save_figure(plot_saturation_comparison(doc["output_sweep"]), f"{args.out}/compare-saturation-output.png")
+    if args.tuned:
+        doc["tuned"] = tuned_comparison(args.out)
+        print("each variant tuned first (tune-sf's [tuning]), then validated on the same starts:")
+        print(tuned_table(doc["tuned"]))
+        if args.output:
+            doc["tuned_output"] = tuned_comparison(f"{args.out}/output", preset="tune-of")
+            print("output feedback, each variant tuned first (tune-of's [tuning]), then validated on the same starts:")
+            print(tuned_table(doc["tuned_output"]))
+    doc["wall_s"] = time.perf_counter() - t0
+    _write_json(doc, f"{args.out}/compare-saturation.json")
+    save_figure(plot_saturation_comparison(doc["sweep"]), f"{args.out}/compare-saturation.png")
+    print(f"wrote {args.out}/compare-saturation.png ({doc['wall_s']:.0f} s)")
+    return 0
+
+
+def _reproduce(args) -> int:
+    from jaxquad.app.reproduce import reproduce
+
+    _check_outputs(folders={"--out": args.out})
+    numbers = reproduce(args.out)
+    print(f"wrote {len(numbers['figures'])} figures, report.md and numbers.json to {args.out} ({numbers['wall_s']:.0f} s)")
+    return 0
+
+
+def _presets(args) -> int:
+    from jaxquad.app.scenario import PRESETS
+
+    w = max(map(len, PRESETS))
+    for name, (description, _) in PRESETS.items():
+        print(f"{name:<{w}}  {description}")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxquad", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("simulate", help="run a scenario (a preset name or a TOML file) and print its metrics")
+    s.add_argument("scenario", help="a preset (see `jaxquad presets`) or a scenario TOML file")
+    s.add_argument("--json", metavar="OUT.json", help="write the run as JSON")
+    s.add_argument("--plot", metavar="OUT.png", help="plot reference and actual position and the error norms")
+    s.add_argument(
+        "--stiffness", action="store_true",
+        help="print the closed-loop eigenvalues, fastest time constant, the largest stable forward-Euler and RK4 "
+        "steps and ROS2's spectral radius at [simulation] dt, at the start and the end of the run (also into --json)",
+    )  # fmt: skip
+    s.add_argument(
+        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+        help="override a scenario key with a TOML value, e.g. --set gains.k0=1 --set controller.saturation=separate",
+    )  # fmt: skip
+    s.set_defaults(run=_simulate)
+    t = sub.add_parser("tune", help="tune the gains by gradient descent over batches of initial conditions ([tuning])")
+    t.add_argument("scenario", help="a preset (e.g. tune-sf) or a scenario TOML file; its [tuning] section, if any, "
+                   "over the defaults")
+    t.add_argument("--steps", type=int, metavar="N", help="optimiser steps (overrides [tuning] steps)")
+    t.add_argument("--batch", type=int, metavar="B", help="training initial conditions per step ([tuning] batch)")
+    t.add_argument("--seed", type=int, metavar="S", help="seed of the training batch ([tuning] seed)")
+    t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
+    t.add_argument("--checkpoint", metavar="FILE.npz",
+                   help="where progress is saved (default: beside --json, else out/tune/NAME.checkpoint.npz)")
+    t.add_argument("--json", metavar="OUT.json", help="write gains, validation metrics and the per-step history")
+    t.add_argument("--plot", metavar="DIR", help="write loss.png, trajectories.png and errors.png into DIR")
+    t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a scenario key, e.g. --set tuning.learning_rate=0.02")  # fmt: skip
+    t.set_defaults(run=_tune)
+    st = sub.add_parser("study", help="studies of a scenario's closed loop").add_subparsers(dest="study", required=True)
+    sst = st.add_parser("sample-time", help="the largest stable sample time of the sampled-data loop per controller "
+                        "integrator, ideal and Mambo sensors, with the eigenvalues that explain it")  # fmt: skip
+    sst.add_argument("scenario", help="a preset or a scenario TOML file ([sampling] gives plant_substeps and rotors)")
+    sst.add_argument("--json", metavar="OUT.json", help="write {'results': [{controller_integrator, sensors, "
+                     "max_stable_Ts, ...}]}")  # fmt: skip
+    sst.add_argument("--plot", metavar="OUT.png", help="plot the spectral radius against Ts")
+    sst.add_argument("--integrators", nargs="+", choices=INTEGRATORS, default=list(INTEGRATORS),
+                     help="controller integrators to study (default: all)")  # fmt: skip
+    sst.add_argument("--sensors", nargs="+", choices=SENSOR_KINDS, default=list(SENSOR_KINDS),
+                     help="sensor models to study (default: both)")  # fmt: skip
+    sst.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                     help="override a scenario key, e.g. --set gains.K_omega=[0.0017,0.0022,0.003]")  # fmt: skip
+    sst.set_defaults(run=_study_sample_time)
+    sw = sub.add_parser("sweep", help="fly a grid or random set of gains, trajectory parameters and [batch] spreads "
+                        "([sweep]) from a batch of starts ([batch])")  # fmt: skip
+    sw.add_argument("scenario", help="a scenario TOML file with a [sweep] section")
+    sw.add_argument("--out", metavar="DIR", help="folder for sweep.json, sweep.csv, sweep.png (default out/sweep/NAME)")
+    sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep from DIR/progress.npz")
+    sw.add_argument("--devices", type=int, metavar="N", help="split each chunk over the first N JAX devices "
+                    "(default: all; on a CPU host one device per core)")  # fmt: skip
+    sw.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a scenario key")
+    sw.set_defaults(run=_sweep)
+    cs = sub.add_parser("compare-saturation", help="the PD saturated at once (4.11) against P and D separately (4.12) "
+                        "on the thesis' scenarios and over a sweep of gains x starts")  # fmt: skip
+    cs.add_argument("scenario", nargs="?", help="a scenario TOML file with [sweep] and [batch] (default: a built-in "
+                    "grid of k_rho, k_nu, k0 x 32 starts)")  # fmt: skip
+    cs.add_argument("--out", default="out/compare-saturation", metavar="DIR", help="folder for the JSON and PNG")
+    cs.add_argument("--output", action="store_true", help="also compare the variants for output feedback: thesis-6.2 "
+                    "(ROS2 at 5 ms) and a sweep of mambo-6.2-scaled in the 5 ms loop")  # fmt: skip
+    cs.add_argument("--tuned", action="store_true", help="also the fair comparison: tune each state-feedback variant "
+                    "with tune-sf's [tuning], then validate both on the same starts (about 8 minutes); with --output, "
+                    "each output-feedback variant with tune-of's too (about 12 minutes more)")  # fmt: skip
+    cs.set_defaults(run=_compare_saturation)
+    sub.add_parser("presets", help="list the built-in scenarios").set_defaults(run=_presets)
+    r = sub.add_parser("reproduce", help="regenerate the thesis' figures and a report of its claims beside ours")
+    r.add_argument("--out", default="out/reproduce", metavar="DIR", help="folder for the PNGs, report.md, numbers.json")
+    r.set_defaults(run=_reproduce)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    _enable_compilation_cache()
+    try:
+        return args.run(args)
+    except ValueError as e:  # ScenarioError, InfeasiblePathError and every other checked input
+        print(f"jaxquad: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a path that cannot be read or written (earlier output files are left as they were)
+        where = f" {e.filename}" if e.filename else ""
+        print(f"jaxquad: error: cannot use{where}: {e.strerror or e}; check that the folder exists and is writable, "
+              f"and that a file is not given where a folder is expected (or the reverse)", file=sys.stderr)  # fmt: skip
+        return 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""The saturation-variant comparison of Sec. 4.2: the PD saturated at once (4.11) beside P and D saturated separately
+(4.12), on the thesis' scenarios and across a sweep of (k_rho, k_nu, k0) times a batch of initial conditions.
+
+Each variant keeps its own k_inf (0.9 and 0.45 f_min / m, (4.14)/(4.15)); everything else is shared.
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+
+from jaxquad.app.report import run_scenario
+from jaxquad.app.scenario import PRESETS, build, load, merge, resolve
+from jaxquad.control.saturation import SATURATIONS
+from jaxquad.studies.sweep import run_sweep
+
+THESIS_CASES = {"thesis-4.2": 10.0, "thesis-6.1": 1.0}
+"""The thesis' two settings of k0 (Table 4.2 and Sec. 6.1), both from rest at the origin on (3.8)."""
+
+DEFAULT_SWEEP = {
+    "name": "compare-saturation",
+    "gains": {"k0": 10.0},
+    "simulation": {"solver": "rk4", "dt": 0.025, "output_dt": 0.05},
+    "batch": {"size": 32, "seed": 0, "position": 0.5, "velocity": 0.2, "attitude": 0.3, "rate": 0.5},
+    "sweep": {"kind": "grid", "chunk": 1024,
+              "gains": {"k_rho": [1.0, 1.8, 3.0], "k_nu": [0.5, 1.0, 2.0], "k0": [1.0, 3.0, 10.0]}},
+}  # fmt: skip
+"""The built-in sweep: 27 gain points x 32 starts around rest at the origin, 30 s, RK4 at 25 ms."""
+
+
+DEFAULT_OUTPUT_SWEEP = {
+    "name": "compare-saturation-output",
+    "base": "mambo-6.2-scaled",
+    "simulation": {"duration": 30.0, "output_dt": 0.05},
+    "batch": {"size": 16, "seed": 0, "position": 0.5, "velocity": 0.2, "attitude": 0.3, "rate": 0.5},
+    "sweep": {"kind": "grid", "chunk": 1024,
+              "gains": {"k_rho": [0.25, 0.5, 1.0], "k_nu": [0.5, 1.0, 2.0], "k0": [1.0, 3.0, 10.0]}},
+}  # fmt: skip
+"""Output feedback: mambo-6.2-scaled (the 5 ms loop, ideal sensors, forward Euler) over 27 gain points x 16 starts."""
+
+
+def thesis_comparison(output: bool = False) -> list[dict]:
+    """Both variants on thesis-4.2 (k0 = 10) and thesis-6.1 (k0 = 1), nominal start, the scenarios' own solver; with
+    `output`, also on thesis-6.2 (output feedback, its default ROS2 at 5 ms)."""
+    rows = []
+    cases = THESIS_CASES | ({"thesis-6.2": 10.0} if output else {})
+    for preset, k0 in cases.items():
+        for saturation in SATURATIONS:
+            m = run_scenario(load(preset, [f"controller.saturation='{saturation}'"]), keep_states=False).rollout.metrics
+            rows.append({"scenario": preset, "k0": k0, "saturation": saturation,
+                         "settling_time": float(m.settling_time[0]), "mean_position_error": float(m.mean_position_error[0]),
+                         "diverged": bool(m.diverged[0])})  # fmt: skip
+    return rows
+
+
+def _winner(a, b) -> str:
+    if a is None or b is None:
+        return "joint" if b is None and a is not None else "separate" if a is None and b is not None else "neither"
+    return "joint" if a < b else "separate" if b < a else "tie"
+
+
+def sweep_comparison(source: str | None, out: str, progress: bool = True) -> dict:
+    """Both variants over the [sweep] x [batch] of `source` (a TOML file; None: DEFAULT_SWEEP; "output":
+    DEFAULT_OUTPUT_SWEEP), point by point: the batch means and which variant wins on mean position error and on
+    settling time."""
+    raw = DEFAULT_SWEEP if source is None else DEFAULT_OUTPUT_SWEEP if source == "output" else tomllib.loads(Path(source).read_text())
+    docs = {}
+    for saturation in SATURATIONS:
+        scenario = _scenario(raw, saturation)
+        docs[saturation] = run_sweep(scenario, scenario.sweep(), f"{out}/{saturation}", progress=progress)
+    names = docs["joint"]["names"]
+    rows = []
+    for j, s in zip(docs["joint"]["points"], docs["separate"]["points"]):
+        row = {n: j[n] for n in names}
+        for label, r in (("joint", j), ("separate", s)):
+            row |= {f"{label}_mean_position_error": r["mean_position_error_mean"],
+                    f"{label}_settling_time": r["settling_time_mean"], f"{label}_diverged": r["diverged"]}  # fmt: skip
+        row["error_winner"] = _winner(j["mean_position_error_mean"], s["mean_position_error_mean"])
+        row["settling_winner"] = _winner(j["settling_time_mean"], s["settling_time_mean"])
+        rows.append(row)
+    wins = {k: {w: sum(r[k] == w for r in rows) for w in ("joint", "separate", "tie", "neither")}
+            for k in ("error_winner", "settling_winner")}  # fmt: skip
+    return {"names": names, "members": docs["joint"]["points"][0]["members"], "points": rows, "wins": wins,
+            "scenario": docs["joint"]["scenario"]}  # fmt: skip
+
+
+def _scenario(raw: dict, saturation: str):
+    """The sweep scenario with the given saturation (and that variant's default k_inf); a "base" key names a preset
+    whose sections the others extend."""
+    raw = copy.deepcopy(raw)
+    if "base" in raw:
+        raw = merge(PRESETS[raw.pop("base")][1], raw)
+    raw.setdefault("controller", {})["saturation"] = saturation
+    raw["controller"].pop("kinf_factor", None)
+    return build(resolve(raw), name=f"{raw.get('name', 'sweep')}-{saturation}")
+
+
+def tuned_comparison(out: str, preset: str = "tune-sf", steps: int | None = None, progress: bool = True) -> list[dict]:
+    """The fair comparison: each variant tuned by the preset's [tuning] (same batches, seeds and steps), then both
+    validated on the same starts; one row per variant with its tuned gains and validation figures."""
+    from jaxquad.studies.tuning import tune
+
+    rows = []
+    for saturation in SATURATIONS:
+        scenario = load(preset, [f"controller.saturation='{saturation}'"])
+        cfg = scenario.tuning({} if steps is None else {"steps": steps})
+        result = tune(scenario, cfg, checkpoint=f"{out}/tuned-{saturation}.checkpoint.npz", progress=progress)
+        rows.append({"saturation": saturation, "tuned_gains": result.tuned_gains, **{
+            f"{when}_{k}": result.validation[when][k] for when in ("initial", "tuned")
+            for k in ("objective", "mean_position_error", "settling_time", "diverged")}})  # fmt: skip
+    return rows
+
+
+def tuned_table(rows: list[dict]) -> str:
+    lines = [f"{'saturation':<10} {'objective':>20} {'mean error [m]':>20} {'settling [s]':>18} {'diverged':>9}",
+             f"{'':<10} {'start -> tuned':>20} {'start -> tuned':>20} {'start -> tuned':>18}"]  # fmt: skip
+    for r in rows:
+        lines.append(f"{r['saturation']:<10} {r['initial_objective']:>9.4f} -> {r['tuned_objective']:<7.4f} "
+                     f"{r['initial_mean_position_error']:>9.4f} -> {r['tuned_mean_position_error']:<7.4f} "
+                     f"{r['initial_settling_time']:>7.3f} -> {r['tuned_settling_time']:<7.3f} {r['tuned_diverged']:>9}")  # fmt: skip
+    return "\n".join(lines)
+
+
+def comparison_table(thesis: list[dict]) -> str:
+    lines = [f"{'scenario':<12} {'k0':>4} {'saturation':<10} {'settling [s]':>12} {'mean error [m]':>15}"]
+    for r in thesis:
+        lines.append(f"{r['scenario']:<12} {r['k0']:>4g} {r['saturation']:<10} {r['settling_time']:>12.4f} "
+                     f"{r['mean_position_error']:>15.5f}")  # fmt: skip
+    return "\n".join(lines)
+
+
+def wins_table(doc: dict) -> str:
+    w = doc["wins"]
+    n = len(doc["points"])
+    return (f"over {n} gain points x {doc['members']} starts: lower mean position error: joint {w['error_winner']['joint']}, "
+            f"separate {w['error_winner']['separate']}; shorter settling: joint {w['settling_winner']['joint']}, "
+            f"separate {w['settling_winner']['separate']} (ties {w['settling_winner']['tie']})")  # fmt: skip

@@ -1,0 +1,280 @@
+"""What every scenario key means: its type, unit and meaning, beside the defaults that the schema holds.
+
+The defaults and the set of keys come from jaxquad.scenario.schema() (the tables resolve() checks against);
+markdown() joins them with KEY_DOCS into docs/scenarios.md and refuses a key without a description, or a
+description of a key that does not exist.
+"""
+
+from __future__ import annotations
+
+import json
+
+from jaxquad.app.scenario import NO_DEFAULT, schema
+
+SECTIONS = {
+    "": "Top-level keys of a scenario file.",
+    "trajectory": "The reference path rho_r(t) (3.7)-(3.16), NED. Its keys depend on `kind`.",
+    "controller": "Which controller flies the drone and its variants.",
+    "gains": "The controller's gains, SI units; diagonal matrices as 3-vectors. Defaults: Table 4.2 with (4.32) for "
+             "state feedback, Table 5.2 and (5.26) for output feedback.",
+    "initial": "The drone's state at t = 0 and, for output feedback, the estimator's.",
+    "simulation": "The rollout: horizon, solver and output grid (part of the compiled program).",
+    "model": "The controller's nominal model of the vehicle (and the plant's, unless [plant] says otherwise).",
+    "plant": "Optional: a simulated vehicle that differs from the controller's model. Without `source`, each key "
+             "changes the nominal model's value.",
+    "batch": "Optional: `size` initial conditions drawn around [initial] (unit-ball offsets scaled by the spreads).",
+    "sampling": "Optional: present, the run is the Mambo's sampled-data flight loop instead of continuous time.",
+    "tuning": "Optional: gradient-based gain tuning (`jaxquad tune`, `jaxquad.tune`).",
+    "sweep": "Optional: a grid or random set of points (`jaxquad sweep`, `jaxquad.sweep`); at least one of the "
+             "sub-tables below must name something.",
+    "sweep.gains": "Gains to sweep: a list of values (grid) or {low, high, log} (random). A diagonal (K_omega, K_R, "
+                   "C_omega) sweeps a factor on the scenario's diagonal; every other name sets the value.",
+    "sweep.trajectory": "Scalars of [trajectory] to sweep (table columns `trajectory.NAME`); each point is checked "
+                        "for feasibility and gets its own f_min.",
+    "sweep.initial": "Spreads of [batch] to sweep (columns `initial.NAME`); needs a [batch].",
+}
+"""One line per section."""
+
+_V3 = "3 numbers"
+KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
+    "": {
+        "name": ("string", "", "The scenario's name in outputs and plots (default: the file's stem, or `scenario` for "
+                 "a dict)."),
+        "description": ("string", "", "Free text, kept in the resolved scenario."),
+    },
+    "trajectory": {
+        "kind": ("string", "", '"circle" (3.8) | "hover" | "lemniscate".'),
+        "center": ("2 numbers", "m", "Centre (c_x, c_y) of the path."),
+        "radius": ("number", "m", "Radius a of the circle, half-width of the lemniscate."),
+        "rate": ("number", "rad/s", "Angular rate w of the path parameter (> 0)."),
+        "altitude": ("number", "m", "Altitude h above the origin."),
+        "z_amplitude": ("number", "m", "Amplitude b of the altitude oscillation h + b sin(w t)."),
+        "z_sign": ("number", "", "-1: the printed (3.8), flying above the origin (NED); +1 reproduces Table 4.1."),
+        "position": (_V3, "m", "Hover point, NED."),
+    },
+    "controller": {
+        "kind": ("string", "", '"state": Section 4, measures the full state; "output": Section 5, measures rho, R '
+                 "and omega only."),
+        "saturation": ("string", "", '"joint": the PD saturated at once (4.11)/(5.3); "separate": P and D saturated '
+                       "per term (4.12)."),
+        "kinf_factor": ("number", "", "k_inf = kinf_factor f_min / m (4.14)/(4.15), in (0, 1); default 0.9 joint, "
+                        "0.45 separate."),
+        "torque": ("string", "", '"thesis": the literal torque (5.22); "exact": (5.22) + Delta, so that (5.16), '
+                   "(5.21b) and (B.2) hold exactly."),
+        "nuhat_input": ("string", "", 'Input of the nu_e observer: "u", the virtual control (5.5b); "actual", '
+                        "Q (f/m) e3 - (f_r/m) e3 (A.8)."),
+        "directions": ("3 x 3 numbers", "", "The directions v1, v2, v3 of the attitude observer (5.24), inertial."),
+        "loop": ("string", "", '"full": plant (3.24) and the whole controller; "altitude": the reduced error system '
+                 "(4.6) with (5.3), (5.5) of Sec. 5.2."),
+    },
+    "gains": {
+        "k_rho": ("number", "1/s^2", "Position gain of the PD virtual control (4.11)/(5.3)."),
+        "k_nu": ("number", "1/s", "Velocity gain of the PD virtual control."),
+        "k0": ("number", "", "Slope of the saturation sigma at zero (4.13)."),
+        "k": (_V3, "", "(k1, k2, k3): weights of the attitude potential (4.29); output feedback: of the directions "
+              "(5.20a), (5.22) [N m]."),
+        "K_omega": (_V3, "N m s", "diag(K_omega), the rate gain of (4.29) or (5.20b), (5.22)."),
+        "K_R": (_V3, "N m", "diag(K_R), the attitude gain of (4.29)."),
+        "L": (_V3, "1/s", "(L1, L2, L3) of the translational observer (5.5), with L3 > 2 L2 / L1."),
+        "C_omega": (_V3, "N m s", "diag(C_omega), the rate-observer gain (5.20b)."),
+        "c_R": ("number", "1/(N m s)", "Attitude innovation gain (5.20a)."),
+        "c_omega": ("number", "", "Rate innovation gain (5.20b)."),
+    },
+    "initial": {
+        "rho": (_V3, "m", "Position, NED."),
+        "nu": (_V3, "m/s", "Velocity in the body frame."),
+        "omega": (_V3, "rad/s", "Body rate."),
+        "R": ("3 x 3 numbers", "", "Attitude, body to inertial (a rotation matrix); or give euler."),
+        "euler": (_V3, "rad", "Attitude as roll, pitch, yaw (2.4), R = R_z R_y R_x; or give R."),
+        "rho_e_hat": (_V3, "m", "Estimator start rho_e_hat(0) (5.5); default zero."),
+        "nu_e_hat": (_V3, "m/s", "Estimator start nu_e_hat(0) (5.5); default zero."),
+        "z": (_V3, "", "Filter state z(0) of (5.3); default zero."),
+        "R_hat": ("3 x 3 numbers", "", "Attitude estimate R_hat(0) (5.25c); default R_r(0)^T R(0)."),
+        "omega_hat": (_V3, "rad/s", "Rate estimate omega_hat(0); default omega(0) - R(0)^T R_r(0) omega_r(0)."),
+        "rho_e": (_V3, "m", "loop = \"altitude\": rho_e(0) (Table 5.1); default (4.4) at the drone's state."),
+        "nu_e": (_V3, "m/s", "loop = \"altitude\": nu_e(0); default (4.4) at the drone's state."),
+    },
+    "simulation": {
+        "duration": ("number", "s", "End time; the run starts at t = 0. The path is checked and f_min taken over it."),
+        "solver": ("string", "", '"dopri5" (adaptive explicit, ode45\'s method), "kvaerno5" | "kvaerno3" (adaptive '
+                   'implicit), "rk4" (fixed step dt), "ros2" (fixed step, linearly implicit in stiff_states).'),
+        "rtol": ("number", "", "Relative tolerance of the adaptive solvers."),
+        "atol": ("number", "", "Absolute tolerance of the adaptive solvers."),
+        "dt": ("number", "s", "Step of rk4 and ros2; must divide output_dt."),
+        "output_dt": ("number", "s", "Spacing of the saved samples; metrics are computed on them. Must divide "
+                      "duration."),
+        "max_steps": ("integer", "", "Step budget of the adaptive solvers; a run that needs more is reported as "
+                      "diverged."),
+        "divergence_bound": ("number", "m", "A run whose position error exceeds it is reported as diverged."),
+        "escape_bound": ("number", "SI", "A state entry beyond it (or non-finite) freezes the run there, reported as "
+                         "diverged (10 km, 10 km/s, 1e4 rad/s)."),
+        "checkpoint_steps": ("boolean", "", "Fixed steps (rk4, ros2, the sampled loop) under reverse mode: "
+                             "recompute each step's stages (jax.checkpoint) instead of storing them."),
+        "jacobian_dt": ("number", "s", "ros2: time between Jacobian refreshes (a whole number of output_dt)."),
+        "stiff_states": ("list of strings | \"all\"", "", "ros2: the state leaves treated implicitly (their Jacobian "
+                         "columns); the rest explicitly."),
+    },
+    "model": {
+        "source": ("string", "", '"thesis": m = 0.063 kg, J = diag(5.83e-5, 7.17e-5, 1e-4) as printed (Sec. 3.4); '
+                   '"simulink": the asbQuadcopter model\'s J.'),
+        "mass": ("number", "kg", "m, replacing the source's."),
+        "inertia": (_V3, "kg m^2", "diag(J), replacing the source's."),
+        "gravity": ("number", "m/s^2", "g, replacing the source's."),
+    },
+    "plant": {
+        "source": ("string", "", 'Start from "thesis" or "simulink" instead of the nominal model.'),
+        "mass": ("number", "kg", "The simulated m."),
+        "inertia": (_V3, "kg m^2", "The simulated diag(J)."),
+        "gravity": ("number", "m/s^2", "The simulated g."),
+    },
+    "batch": {
+        "size": ("integer", "", "Number of initial conditions (required)."),
+        "seed": ("integer", "", "Seed of the draws (jax.random)."),
+        "position": ("number", "m", "Radius of the ball of position offsets."),
+        "velocity": ("number", "m/s", "Radius of the ball of velocity offsets."),
+        "attitude": ("number", "rad", "Attitudes R exp(S(theta)) with ||theta|| up to it."),
+        "rate": ("number", "rad/s", "Radius of the ball of body-rate offsets."),
+    },
+    "sampling": {
+        "Ts": ("number", "s", "Sample time of sensors, estimator and controller (the Mambo: 5 ms)."),
+        "plant_substeps": ("integer", "", "RK4 plant steps per sample (or give plant_dt)."),
+        "plant_dt": ("number", "s", "Plant step, a divisor of Ts (instead of plant_substeps)."),
+        "controller_integrator": ("string", "", '"euler" (the Simulink model), "rk4", or "exact" (exp map on SO(3) '
+                                  "for R_hat, exponential Rosenbrock-Euler for the rest)."),
+        "sensors": ("string", "", '"ideal": the exact state each sample; "mambo": the Mambo\'s sensors, one sample '
+                    "late, and its estimator."),
+        "rotors": ("boolean", "", "Mix (f, tau) to the four rotors, each limited to [0, 0.3266 N]."),
+        "noise_scale": ("number", "", "Factor on the Mambo's sensor noise sigmas (0: noise-free)."),
+        "seed": ("integer", "", "Seed of the noise streams, one jax.random key per batch member."),
+    },
+    "tuning": {
+        "tune": ("list of strings", "", "Gains to tune (default: every tunable gain of the kind; the groups \"L\" "
+                 "and \"k\" expand)."),
+        "freeze": ("list of strings", "", "Gains left as they are."),
+        "steps": ("integer", "", "Optimiser steps."),
+        "batch": ("integer", "", "Training initial conditions."),
+        "validation_batch": ("integer", "", "Validation initial conditions, never trained on."),
+        "seed": ("integer", "", "Seed of the training batch."),
+        "validation_seed": ("integer", "", "Seed of the validation batch; must differ from seed."),
+        "resample": ("boolean", "", "A fresh training batch every step (fixed by seed and step)."),
+        "learning_rate": ("number", "", "Adam's step on theta = ln(gain / starting gain)."),
+        "schedule": ("string", "", '"cosine" (decay to a tenth) | "constant".'),
+        "clip_norm": ("number", "", "optax.clip_by_global_norm before adam."),
+        "settling_weight": ("number", "m/s", "w in J = mean ||rho - rho_r|| + w S."),
+        "settling_width": ("number", "", "Smoothing of the settling surrogate S, in ln(e / band)."),
+        "divergence_penalty": ("number", "m", "J of a diverged member (no gradient flows from it)."),
+        "checkpoint_every": ("integer", "", "Steps between checkpoints."),
+        "validate_every": ("integer", "", "Steps between validation evaluations."),
+        "position": ("number", "m", "Initial conditions around [initial]: position ball."),
+        "velocity": ("number", "m/s", "Velocity ball."),
+        "attitude": ("number", "rad", "R exp(S(theta)), ||theta|| up to it."),
+        "rate": ("number", "rad/s", "Rate ball."),
+        "estimator_attitude": ("number", "rad", "Output feedback: R_hat(0) exp(S(theta)) beyond the mismatch the "
+                               "offsets already make."),
+        "estimator_rate": ("number", "rad/s", "Output feedback: omega_hat(0) ball."),
+        "mass": ("number", "", "Domain randomisation of the plant: m (1 + u), u in [-mass, mass]; the controller "
+                 "keeps its model."),
+        "inertia": ("number", "", "Each J_ii (1 + u), u in [-inertia, inertia]."),
+        "noise": ("number", "", "[sampling] sensors = \"mambo\": accelerometer and gyro noise sigmas (1 + u) per "
+                  "member, u in [-noise, noise]."),
+    },
+    "sweep": {
+        "kind": ("string", "", '"grid" (the product of all axes) | "random" (`points` draws of all ranges).'),
+        "chunk": ("integer", "", "Rollouts per compiled call: memory stays bounded whatever the sweep's size."),
+        "points": ("integer", "", "kind = \"random\": number of points."),
+        "seed": ("integer", "", "kind = \"random\": seed of the draws."),
+    },
+    "sweep.gains": {
+        **{n: ("list | {low, high, log}", "", f"Values of the gain {n} ([gains])." ) for n in
+           ("k_rho", "k_nu", "k0", "c_R", "c_omega")},
+        **{f"k{i}": ("list | {low, high, log}", "", f"Values of the entry k{i} of k.") for i in (1, 2, 3)},
+        **{f"L{i}": ("list | {low, high, log}", "", f"Values of the entry L{i} of L.") for i in (1, 2, 3)},
+        **{n: ("list | {low, high, log}", "", f"Factors on the diagonal {n}.") for n in ("K_omega", "K_R", "C_omega")},
+    },
+    "sweep.trajectory": {
+        "radius": ("list | {low, high, log}", "m", "Values of [trajectory] radius."),
+        "rate": ("list | {low, high, log}", "rad/s", "Values of [trajectory] rate."),
+        "altitude": ("list | {low, high, log}", "m", "Values of [trajectory] altitude."),
+        "z_amplitude": ("list | {low, high, log}", "m", "Values of [trajectory] z_amplitude."),
+        "center_x": ("list | {low, high, log}", "m", "Values of c_x of [trajectory] center."),
+        "center_y": ("list | {low, high, log}", "m", "Values of c_y of [trajectory] center."),
+        "position_x": ("list | {low, high, log}", "m", "Values of x of the hover position."),
+        "position_y": ("list | {low, high, log}", "m", "Values of y of the hover position."),
+        "position_z": ("list | {low, high, log}", "m", "Values of z of the hover position."),
+    },
+    "sweep.initial": {
+        "position": ("list | {low, high, log}", "m", "Values of [batch] position."),
+        "velocity": ("list | {low, high, log}", "m/s", "Values of [batch] velocity."),
+        "attitude": ("list | {low, high, log}", "rad", "Values of [batch] attitude."),
+        "rate": ("list | {low, high, log}", "rad/s", "Values of [batch] rate."),
+    },
+}  # fmt: skip
+"""(type, unit, meaning) of every key, by section."""
+
+
+def undocumented() -> list[str]:
+    """'[section] key' of every schema key without a description, and of every description without a key."""
+    keys = schema()
+    missing = [f"[{s}] {k}" for s, ks in keys.items() for k in ks if k not in KEY_DOCS.get(s, {})]
+    missing += [f"[{s}] {k} (documented, not in the schema)" for s, ks in KEY_DOCS.items() for k in ks
+                if k not in keys.get(s, {})]  # fmt: skip
+    missing += [f"[{s}] (section without a description)" for s in keys if s not in SECTIONS]
+    return missing
+
+
+def _number(x: float) -> str:
+    """A float as TOML writes it, to 6 significant digits (1.0, 0.001749, 1e-08)."""
+    s = f"{x:.6g}"
+    return s if any(c in s for c in ".en") else s + ".0"
+
+
+def _value(v) -> str:
+    if isinstance(v, str) and v == NO_DEFAULT:
+        return "–"
+    if isinstance(v, float):
+        return _number(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    return json.dumps(v)
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def _default(variants: dict) -> str:
+    if list(variants) == [""]:
+        return f"`{_value(variants[''])}`"
+    return "; ".join(f"{kind}: `{_value(v)}`" for kind, v in variants.items())
+
+
+def markdown() -> str:
+    """docs/scenarios.md: every section and key with type, default, unit and meaning.
+
+    Raises:
+        ValueError: a key without a description, or a description of no key (undocumented()).
+    """
+    missing = undocumented()
+    if missing:
+        raise ValueError("scenario keys and their descriptions disagree: " + "; ".join(missing))
+    lines = [
+        "# Scenario keys",
+        "",
+        "Every key a scenario accepts, as a TOML file, a preset or a Python dict (`jaxquad.load({...})`): the same "
+        "keys, checks and defaults. Generated from the schema in code (`jaxquad.scenario.schema`, "
+        "`jaxquad.keys`) by `python docs/generate.py`; a test fails when it is out of date or a key lacks a "
+        "description. Where a default depends on the controller or trajectory kind, each kind's is given. "
+        "\"–\": no default (the key is optional, or computed as its description says).",
+        "",
+        "Override any key from the command line with `--set section.key=value` (a TOML value).",
+        "",
+    ]
+    for section, keys in schema().items():
+        title = "Top level" if section == "" else f"[{section}]"
+        lines += [f"## {title}", "", SECTIONS[section], "", "| key | type | default | unit | meaning |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for key, variants in keys.items():
+            typ, unit, meaning = KEY_DOCS[section][key]
+            lines.append(f"| `{key}` | {_cell(typ)} | {_cell(_default(variants))} | {unit} | {_cell(meaning)} |")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,250 @@
+"""Figures of runs, tuning, sweeps and studies (as the thesis' Figs. 4.2, 4.3, 6.1): each function returns matplotlib
+Figures and leaves the backend alone (they are made without pyplot); save_figure writes one as PNG.
+In a notebook, display(fig) shows one; `fig.savefig(path)` or save_figure saves it.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+
+from jaxquad.app.report import ScenarioRun
+from jaxquad.core.files import atomic
+
+
+def save_figure(fig: Figure, path: str, dpi: int = 120) -> str:
+    """Write fig as a PNG at path, atomically (creating its folder); returns the path."""
+    with atomic(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=dpi, bbox_inches="tight")
+    return str(path)
+
+
+def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
+    """Per axis rho_r against rho (first member), and ||rho_e||, (4.3), ||log R_e||, ||omega_e|| over time for up to
+    max_members members."""
+    r = run.rollout
+    ts = np.asarray(r.ts[0])
+    fig = Figure(figsize=(12, 10))
+    axes = fig.subplots(4, 2, sharex=True)
+    if r.x is not None:
+        rho, rho_r = np.asarray(r.x.rho[0]), np.asarray(r.rho_r[0])
+        for i, label in enumerate(("x (north)", "y (east)", "z (down)")):
+            ax = axes[i, 0]
+            ax.plot(ts, rho_r[:, i], "k--", label="reference")
+            ax.plot(ts, rho[:, i], label="drone")
+            if r.measured is not None:  # the sampled-data loop: what the controller measured
+                ax.plot(np.asarray(r.measured.t[0]), np.asarray(r.measured.rho[0])[:, i], ":", label="estimate")
+            ax.set_ylabel(f"{label} [m]")
+            ax.grid(alpha=0.3)
+        axes[0, 0].legend(loc="upper right")
+    axes[3, 0].plot(ts, np.asarray(r.series.f[0]))
+    axes[3, 0].set_ylabel("thrust f [N]")
+    axes[3, 0].set_xlabel("time [s]")
+    axes[3, 0].grid(alpha=0.3)
+    n = min(max_members, run.batch_size)
+    panels = [
+        ("position_error", "||rho - rho_r|| [m]"),
+        ("error_measure", "error measure (4.3)"),
+        ("angle_R_e", "||log R_e|| [rad]"),
+        ("omega_e_norm", "||omega_e|| [rad/s]"),
+    ]
+    for ax, (key, label) in zip(axes[:, 1], panels):
+        vals = np.asarray(getattr(r.series, key))
+        for j in range(n):
+            ax.semilogy(ts, np.maximum(vals[j], 1e-16), lw=0.8, alpha=0.6 if n > 1 else 1.0)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+    axes[3, 1].set_xlabel("time [s]")
+    fig.suptitle(f"{run.scenario.name}: {run.batch_size} run(s), {run.scenario.simulation.solver}")
+    fig.tight_layout()
+    return fig
+
+
+def plot_altitude(doc: dict) -> Figure:
+    """A reduced altitude run (Figs. 5.1, 5.2, B.1): errors against estimates, V (5.9), -(B.1)."""
+    t, d = np.asarray(doc["t"]), doc["diagnostics"]
+    fig = Figure(figsize=(16, 3.8))
+    axes = fig.subplots(1, 4)
+    axes[0].plot(t, doc["position_error"], label="||rho_e||")
+    axes[0].plot(t, d["rho_e_hat_norm"], "--", label="||rho_e_hat||")
+    axes[1].plot(t, d["nu_e_norm"], label="||nu_e||")
+    axes[1].plot(t, d["nu_e_hat_norm"], "--", label="||nu_e_hat||")
+    axes[2].semilogy(t, d["V_5_9"], label="V (5.9)")
+    axes[3].semilogy(t, -np.asarray(d["B_1"]), label="-(B.1)")
+    axes[3].semilogy(t, -np.asarray(d["dV_5_9"]), "k:", label="-dV/dt (jax.jvp)")
+    for ax in axes:
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+    fig.suptitle(f"{doc['scenario']['name']}: reduced altitude error system")
+    fig.tight_layout()
+    return fig
+
+
+def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
+    """{"loss": training and validation objective per step, "trajectories": reference against the first validation
+    member's position per axis, starting and tuned gains, "errors": ||rho - rho_r|| of the first validation members,
+    before and after} (the CLI saves them as NAME.png)."""
+    loss = Figure(figsize=(8, 4.5))
+    ax = loss.subplots()
+    train = [(r["step"], r["train"]["objective"]) for r in doc["history"] if "train" in r]
+    val = [(r["step"], r["validation"]["objective"]) for r in doc["history"] if "validation" in r]
+    ax.plot(*zip(*train), label="training batch")
+    ax.plot(*zip(*val), "o-", label="validation batch")
+    ax.set_xlabel("step")
+    ax.set_ylabel("objective: mean ||rho - rho_r|| + w S [m]")
+    ax.set_title(f"tuning {doc['scenario'].get('name', '')}".strip())
+    ax.grid(alpha=0.3)
+    ax.legend()
+
+    ts, rho_r = flights["ts"], flights["rho_r"]
+    trajectories = Figure(figsize=(9, 8))
+    axes = trajectories.subplots(3, 1, sharex=True)
+    for i, (ax, label) in enumerate(zip(axes, ("x (north)", "y (east)", "z (down)"))):
+        ax.plot(ts, rho_r[:, i], "k--", label="reference")
+        ax.plot(ts, flights["start"]["rho"][0, :, i], label="starting gains")
+        ax.plot(ts, flights["tuned"]["rho"][0, :, i], label="tuned gains")
+        ax.set_ylabel(f"{label} [m]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right")
+    axes[-1].set_xlabel("time [s]")
+
+    errors = Figure(figsize=(9, 4.5))
+    ax = errors.subplots()
+    for label, style in (("start", "--"), ("tuned", "-")):
+        for j, e in enumerate(flights[label]["position_error"]):
+            ax.semilogy(ts, np.maximum(e, 1e-12), style, color=f"C{j}", label=f"member {j}, {label}")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("||rho - rho_r|| [m]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    return {"loss": loss, "trajectories": trajectories, "errors": errors}
+
+
+def plot_sample_time(doc: dict) -> Figure:
+    """`jaxquad study sample-time`: the spectral radius of the one-sample map against Ts, one line per
+    (controller integrator, sensors), with the stability limit 1 and the Mambo's 5 ms marked."""
+    fig = Figure(figsize=(8, 5))
+    ax = fig.subplots()
+    grid = np.asarray(doc["grid"])
+    for row in doc["results"]:
+        ax.loglog(grid, np.asarray(row["spectral_radius"]) - 1.0 + 1e-12, marker=".",
+                  label=f"{row['controller_integrator']}, {row['sensors']} sensors")  # fmt: skip
+    ax.axvline(0.005, color="k", ls=":", lw=1, label="Ts = 5 ms (Mambo)")
+    ax.axhline(doc["stability_tol"], color="r", ls="--", lw=1, label="stability limit (radius 1)")
+    ax.set_xlabel("sample time Ts [s]")
+    ax.set_ylabel("spectral radius - 1 of the one-sample map")
+    ax.set_title(doc.get("title", "sampled-data loop linearised on the reference"))
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_sweep(doc: dict, metric: str = "mean_position_error_mean") -> Figure:
+    """A sweep: a heatmap of `metric` for a 2-D grid (the scenario's own values starred), parallel
+    coordinates for three or more swept names, otherwise the points over the two names (or against the one),
+    coloured by it; diverged members counted in red."""
+    names, rows = doc["names"], doc["points"]
+    if len(names) >= 3:
+        return _plot_parallel(doc, metric)
+    value = np.array([np.nan if r[metric] is None else r[metric] for r in rows])
+    fig = Figure(figsize=(7, 5.5))
+    ax = fig.subplots()
+    base = doc["base_point"]
+    if doc["kind"] == "grid" and len(names) == 2:
+        xs, ys = (sorted({r[n] for r in rows}) for n in names)
+        grid = np.full((len(ys), len(xs)), np.nan)
+        for r, v in zip(rows, value):
+            grid[ys.index(r[names[1]]), xs.index(r[names[0]])] = v
+        im = ax.pcolormesh(np.arange(len(xs) + 1) - 0.5, np.arange(len(ys) + 1) - 0.5, grid, shading="flat")
+        ax.set_xticks(range(len(xs)), [f"{x:.3g}" for x in xs])
+        ax.set_yticks(range(len(ys)), [f"{y:.3g}" for y in ys])
+        for r in rows:
+            if r["diverged"]:
+                ax.text(xs.index(r[names[0]]), ys.index(r[names[1]]), str(r["diverged"]), color="r", ha="center", va="center")
+        bx, by = np.interp(base[names[0]], xs, range(len(xs))), np.interp(base[names[1]], ys, range(len(ys)))
+        ax.plot([bx], [by], "w*", ms=16, mec="k", label=f"scenario ({base[names[0]]:.3g}, {base[names[1]]:.3g})")
+    else:
+        x = np.array([r[names[0]] for r in rows])
+        y = np.array([r[names[1]] for r in rows]) if len(names) > 1 else value
+        im = ax.scatter(x, y, c=value, s=30)
+        ax.plot([base[names[0]]], [base[names[1]] if len(names) > 1 else np.nanmin(value)], "k*", ms=14, label="scenario")
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1] if len(names) > 1 else metric)
+    fig.colorbar(im, ax=ax, label=_metric_label(metric))
+    ax.set_title(f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (red: diverged)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _metric_label(metric: str) -> str:
+    return metric.replace("_", " ") + (" [s]" if metric.startswith("settling") else " [m]")
+
+
+def _plot_parallel(doc: dict, metric: str) -> Figure:
+    """Parallel coordinates: one vertical axis per swept name and a last one for `metric`, each scaled to its range
+    (a gain logarithmically where it spans a decade or more); a line per point, coloured by the metric, points with
+    diverged members dotted red, the scenario's own values dashed black."""
+    names, rows = doc["names"], doc["points"]
+    cols = [*names, metric]
+    table = np.array([[np.nan if r[c] is None else r[c] for c in cols] for r in rows], dtype=float)
+    base = np.array([doc["base_point"][n] for n in names] + [np.nan])
+    lo, hi = np.nanmin(table, axis=0), np.nanmax(table, axis=0)
+    log = np.array(["." not in c for c in names] + [False]) & (lo > 0) & (hi >= 10 * lo)
+    axis = lambda v: np.where(log, np.log10(np.where(log, v, 1.0)), v)  # noqa: E731  (positive where log)
+    a, b = axis(lo), axis(hi)
+    scaled = lambda v: (axis(v) - a) / np.where(b > a, b - a, 1.0)  # noqa: E731
+
+    fig = Figure(figsize=(2.0 + 1.6 * len(cols), 5.5))
+    ax = fig.subplots()
+    cmap = matplotlib.colormaps["viridis"]
+    order = np.argsort(-np.nan_to_num(table[:, -1], nan=np.inf))  # the best points drawn last, on top
+    finite = table[:, -1][np.isfinite(table[:, -1])]
+    vmin, vmax = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
+    xs = np.arange(len(cols))
+    for i in order:
+        y = scaled(table[i])
+        if rows[i]["diverged"]:
+            ax.plot(xs, y, ":", color="r", lw=0.8, alpha=0.7)
+        else:
+            ax.plot(xs, y, color=cmap((table[i, -1] - vmin) / max(vmax - vmin, 1e-300)), lw=0.9, alpha=0.8)
+    ax.plot(xs[:-1], scaled(base)[:-1], "k--", lw=2)
+    for x, c, a, b, lg in zip(xs, cols, lo, hi, log):
+        ax.axvline(x, color="k", lw=0.8)
+        ax.text(x, -0.04, f"{a:.3g}", ha="center", va="top", fontsize=8)
+        ax.text(x, 1.04, f"{b:.3g}" + (" (log)" if lg else ""), ha="center", va="bottom", fontsize=8)
+    ax.set_xticks(xs, [*names, _metric_label(metric)], rotation=20, fontsize=8)
+    ax.set_yticks([])
+    ax.set_ylim(-0.12, 1.12)
+    fig.colorbar(matplotlib.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(vmin, vmax)), ax=ax, label=_metric_label(metric))
+    ax.set_title(f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (dashed: the "
+                 "scenario's values; dotted red: diverged)", fontsize=10)  # fmt: skip
+    fig.tight_layout()
+    return fig
+
+
+def plot_saturation_comparison(doc: dict) -> Figure:
+    """Per gain point, the separate variant's batch-mean position error and settling time against the
+    joint one's (below the diagonal: separate wins)."""
+    fig = Figure(figsize=(11, 5))
+    axes = fig.subplots(1, 2)
+    for ax, key, unit in zip(axes, ("mean_position_error", "settling_time"), ("m", "s")):
+        pts = [(r[f"joint_{key}"], r[f"separate_{key}"]) for r in doc["points"]
+               if r[f"joint_{key}"] is not None and r[f"separate_{key}"] is not None]  # fmt: skip
+        j, s = np.array(pts).T
+        k0 = np.array([r.get("k0", np.nan) for r in doc["points"]
+                       if r[f"joint_{key}"] is not None and r[f"separate_{key}"] is not None])  # fmt: skip
+        sc = ax.scatter(j, s, c=np.log10(k0) if np.all(np.isfinite(k0)) else None, s=25)
+        lim = [min(j.min(), s.min()), max(j.max(), s.max())]
+        ax.plot(lim, lim, "k--", lw=1)
+        ax.set_xlabel(f"saturated at once (4.11): {key.replace('_', ' ')} [{unit}]")
+        ax.set_ylabel(f"P and D separately (4.12) [{unit}]")
+        ax.grid(alpha=0.3)
+        if np.all(np.isfinite(k0)):
+            fig.colorbar(sc, ax=ax, label="log10 k0")
+    fig.suptitle(f"{len(doc['points'])} gain points x {doc['members']} starts: above the diagonal, 'at once' wins")
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,224 @@
+"""Run a scenario with compile and run time measured apart, and report it as a table and as JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.analysis.lyapunov import monotonicity, observer_for
+from jaxquad.app.scenario import Scenario
+from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.rollout import Rollout
+
+
+@dataclasses.dataclass
+class ScenarioRun:
+    scenario: Scenario
+    rollout: Rollout
+    """Batched rollout (leading axis: batch member; a single run is a batch of one)."""
+    compile_s: float
+    run_s: float
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.rollout.metrics.diverged.shape[0])
+
+
+def run_scenario(scenario: Scenario, keep_states: bool = True) -> ScenarioRun:
+    """Compile, then run, the scenario's batch (a batch of one without [batch])."""
+    x0 = scenario.initial_batch()
+    kwargs = {"keep_states": keep_states, "c0": scenario.controller_initial_batch(),
+              "observer": observer_for(scenario.controller)}
+    fn, args = scenario.rollout_program(scenario.params, x0)
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args, **kwargs).compile()
+    t1 = time.perf_counter()
+    rollout = jax.block_until_ready(compiled(*args, **kwargs))
+    t2 = time.perf_counter()
+    return ScenarioRun(scenario=scenario, rollout=rollout, compile_s=t1 - t0, run_s=t2 - t1)
+
+
+def initial_errors(scenario: Scenario) -> dict[str, list]:
+    """rho_e, nu_e, R_e, omega_e at t = 0 for the nominal initial state."""
+    y = exact_measurement(jnp.zeros(()), scenario.initial)
+    p = scenario.params
+    c0 = scenario.controller_initial
+    if c0 is None:
+        c0 = scenario.controller.init(p.gains, p.model, p.reference, y)
+    e = scenario.controller.errors(p.gains, p.model, p.reference, y, c0)
+    return {k: np.asarray(getattr(e, k)).tolist() for k in ("rho_e", "nu_e", "R_e", "omega_e")}
+
+
+METRIC_KEYS = (
+    "mean_position_error", "settling_time", "final_position_error", "max_position_error", "mean_error_measure",
+    "max_rotation_defect",
+)  # fmt: skip
+
+
+def _finite_or_none(x: float):
+    return x if math.isfinite(x) else None
+
+
+def batch_metrics(rollout: Rollout) -> dict:
+    """Batch means of the metrics over the members that did not diverge, with the per-member lists beside them."""
+    m = rollout.metrics
+    ok = ~np.asarray(m.diverged)
+    out: dict = {}
+    for k in METRIC_KEYS:
+        v = np.asarray(getattr(m, k), dtype=np.float64)
+        out[k] = _finite_or_none(float(np.mean(v[ok]))) if ok.any() else None
+    out["settled"] = int(np.sum(np.asarray(m.settled) & ok))
+    out["diverged"] = int(np.sum(~ok))
+    out["per_member"] = {
+        k: [_finite_or_none(float(x)) for x in np.asarray(getattr(m, k), dtype=np.float64)] for k in METRIC_KEYS
+    }
+    out["per_member"]["settled"] = np.asarray(m.settled).tolist()
+    out["per_member"]["diverged"] = np.asarray(m.diverged).tolist()
+    return out
+
+
+def to_json(run: ScenarioRun) -> dict:
+    """The JSON document of `jaxquad simulate --json` (keys are a contract: extend, never rename)."""
+    r = run.rollout
+    ok = ~np.asarray(r.metrics.diverged)
+    members = ok if ok.any() else np.ones_like(ok)
+    series = lambda a: [_finite_or_none(float(x)) for x in np.mean(np.asarray(a)[members], axis=0)]  # noqa: E731
+    sim = run.scenario.simulation
+    B = run.batch_size
+    doc = {
+        "scenario": run.scenario.resolved | {"name": run.scenario.name},
+        "t": np.asarray(r.ts[0]).tolist(),
+        "position_error": series(r.series.position_error),
+        "error_measure": series(r.series.error_measure),
+        "metrics": batch_metrics(r),
+        "initial_errors": initial_errors(run.scenario),
+        "timing": {
+            "compile_s": run.compile_s,
+            "run_s": run.run_s,
+            "sim_seconds_per_wall_second": B * sim.duration / run.run_s,
+            "batch_size": B,
+            "devices": len(jax.devices()),
+            "solver": sim.solver if run.scenario.sampling is None else "sampled",
+            "solver_steps_max": int(np.max(np.asarray(r.num_steps))),
+        },
+    }
+    if r.rotor_saturation is not None:
+        doc["metrics"]["rotor_saturated_fraction"] = np.asarray(r.rotor_saturation).tolist()
+    if r.diagnostics:
+        doc["diagnostics"] = {k: series(v) for k, v in r.diagnostics.items()}
+        doc["lyapunov"] = lyapunov_summary(r)
+    return doc
+
+
+def lyapunov_summary(r: Rollout) -> dict:
+    """For each Lyapunov function V_* of the rollout: the monotonicity summary of the first member, the number of
+    members along which it never increases (above its floor), and the largest gap between the autodiff dV/dt and the
+    controller's claimed derivative (B.1 beside V_5_9, B.2 beside V_5_27)."""
+    claimed = {"V_5_9": "B_1", "V_5_27": "B_2"}
+    out = {}
+    ts = np.asarray(r.ts[0])
+    for name in (k for k in r.diagnostics if k.startswith("V_")):
+        V = np.asarray(r.diagnostics[name])
+        per = [monotonicity(ts, v) for v in V]
+        entry = per[0] | {"members_monotone_above_floor": sum(p["above_floor"]["monotone_nonincreasing"] for p in per)}
+        if claimed.get(name) in r.diagnostics:
+            gap = np.abs(np.asarray(r.diagnostics["d" + name]) - np.asarray(r.diagnostics[claimed[name]]))
+            entry[f"max_abs_dV_minus_{claimed[name]}"] = _finite_or_none(float(np.max(gap)))
+        out[name] = entry
+    return out
+
+
+def altitude_document(scenario: Scenario) -> dict:
+    """Run the reduced altitude system of a [controller] loop = 'altitude' scenario; its JSON document (the keys of
+    to_json where they apply: position_error is ||rho_e||, and there is no attitude)."""
+    from jaxquad.analysis.error_systems import simulate_altitude_error
+
+    sim, p, s0 = scenario.simulation, scenario.params, scenario.altitude_initial
+    args = (p.gains, p.model, p.reference, s0, sim.ts, sim.rtol, sim.atol)
+    t0 = time.perf_counter()
+    compiled = simulate_altitude_error.lower(*args).compile()
+    t1 = time.perf_counter()
+    run = jax.block_until_ready(compiled(*args))
+    t2 = time.perf_counter()
+    norm = lambda a: np.linalg.norm(np.asarray(a), axis=-1)  # noqa: E731
+    rho_n = norm(run.states.rho_e)
+    ts = np.asarray(run.ts)
+    lyap = monotonicity(ts, run.V) | {"max_abs_dV_minus_B_1": float(np.max(np.abs(np.asarray(run.dV - run.B1))))}
+    return {
+        "scenario": scenario.resolved | {"name": scenario.name},
+        "t": ts.tolist(),
+        "position_error": rho_n.tolist(),
+        "metrics": {
+            "mean_position_error": float(run.mean_rho_e_norm), "settling_time": float(run.settling_time),
+            "final_position_error": float(rho_n[-1]), "max_position_error": float(rho_n.max()),
+            "mean_nu_e_norm": float(run.mean_nu_e_norm), "settled": int(rho_n[-1] <= 0.02 * rho_n[0]), "diverged": 0,
+        },  # fmt: skip
+        "initial_errors": {"rho_e": np.asarray(s0.rho_e).tolist(), "nu_e": np.asarray(s0.nu_e).tolist()},
+        "diagnostics": {
+            "V_5_9": np.asarray(run.V).tolist(), "dV_5_9": np.asarray(run.dV).tolist(), "B_1": np.asarray(run.B1).tolist(),
+            "nu_e_norm": norm(run.states.nu_e).tolist(), "rho_e_hat_norm": norm(run.states.rho_e_hat).tolist(),
+            "nu_e_hat_norm": norm(run.states.nu_e_hat).tolist(),
+        },  # fmt: skip
+        "lyapunov": {"V_5_9": lyap},
+        "timing": {"compile_s": t1 - t0, "run_s": t2 - t1, "batch_size": 1, "solver": "dopri5 (the reduced system is not stiff)"},
+    }
+
+
+def altitude_summary(doc: dict) -> str:
+    """A plain-text table of an altitude_document."""
+    m, v = doc["metrics"], doc["lyapunov"]["V_5_9"]
+    a = v["above_floor"]
+    rows = [
+        ("scenario", doc["scenario"]["name"]),
+        ("system", "reduced altitude error system (4.6) with (5.3), (5.5)"),
+        ("mean ||rho_e||", _fmt(m["mean_position_error"], "m")),
+        ("mean ||nu_e||", _fmt(m["mean_nu_e_norm"], "m/s")),
+        ("settling time (2 %)", _fmt(m["settling_time"], "s")),
+        ("final ||rho_e||", _fmt(m["final_position_error"], "m")),
+        ("V_5_9", f"{v['V0']:.4g} -> {v['V_end']:.3g}, " + ("monotone" if a["monotone_nonincreasing"] else "not monotone")),
+        ("max |dV/dt - (B.1)|", f"{v['max_abs_dV_minus_B_1']:.3g}"),
+        ("compile / run", f"{doc['timing']['compile_s']:.2f} s / {doc['timing']['run_s']:.3f} s"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def summary_table(doc: dict) -> str:
+    """A plain-text table of a to_json document."""
+    m, t = doc["metrics"], doc["timing"]
+    name = doc["scenario"]["name"]
+    rows = [
+        ("scenario", name),
+        ("controller", _controller_line(doc["scenario"]["controller"])),
+        ("batch size", f"{t['batch_size']} ({m['diverged']} diverged, {m['settled']} settled)"),
+        ("mean position error", _fmt(m["mean_position_error"], "m")),
+        ("settling time (2 %)", _fmt(m["settling_time"], "s")),
+        ("final position error", _fmt(m["final_position_error"], "m")),
+        ("largest position error", _fmt(m["max_position_error"], "m")),
+        ("mean error measure (4.3)", _fmt(m["mean_error_measure"], "")),
+        ("largest ||R^T R - I||", _fmt(m["max_rotation_defect"], "")),
+        ("solver", f"{t['solver']}, {t['solver_steps_max']} steps"),
+        ("compile / run", f"{t['compile_s']:.2f} s / {t['run_s']:.3f} s"),
+        ("simulated s per wall s", f"{t['sim_seconds_per_wall_second']:.0f}"),
+    ]
+    for name, v in doc.get("lyapunov", {}).items():
+        a = v["above_floor"]
+        trend = "monotone" if a["monotone_nonincreasing"] else f"rises first at t = {a['first_increase_t']:.4g} s"
+        rows.append((f"{name} (above floor)", f"{v['V0']:.4g} -> {v['V_end']:.3g}, {trend}, min {v['V_min']:.3g} at {v['t_V_min']:.4g} s"))
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def _controller_line(c: dict) -> str:
+    if c["kind"] == "output":
+        return f"output feedback, torque {c['torque']}, nu_e_hat input {c['nuhat_input']}"
+    return f"state feedback, saturation {c['saturation']}"
+
+
+def _fmt(x, unit: str) -> str:
+    return "n/a" if x is None else f"{x:.6g} {unit}".rstrip()

@@ -1,0 +1,72 @@
+"""A tuning run as tables (starting gains beside tuned gains, validation before and after) and as JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from jaxquad.app.scenario import Scenario
+from jaxquad.sim.settings import LoopParams
+from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.loop import TuningResult, draw_batch, make_objective
+
+VALIDATION_KEYS = ("objective", "mean_position_error", "settling_time", "max_position_error", "diverged")
+
+
+def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict:
+    """The run as JSON: initial_gains, tuned_gains, validation {initial, tuned}, history, and what produced them."""
+    return {
+        "scenario": scenario.resolved,
+        "tuning": dataclasses.asdict(cfg),
+        "initial_gains": result.initial_gains,
+        "tuned_gains": result.tuned_gains,
+        "validation": result.validation,
+        "history": result.history,
+        "skipped_updates": result.skipped_updates,
+        "per_member": result.per_member,
+        "timing": result.timing,
+    }
+
+
+def _fmt(v) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+    return "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def gains_table(doc: dict) -> str:
+    """Starting gains beside tuned gains, one row per gain."""
+    rows = [("gain", "start", "tuned")] + [(k, _fmt(v), _fmt(doc["tuned_gains"][k])) for k, v in doc["initial_gains"].items()]
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    return "\n".join(f"{a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}" for a, b, c in rows)
+
+
+def validation_table(doc: dict) -> str:
+    """The validation batch's figures at the starting and at the tuned gains, and the relative change."""
+    v = doc["validation"]
+    rows = [("validation", "start", "tuned", "change")]
+    for k in VALIDATION_KEYS:
+        a, b = v["initial"][k], v["tuned"][k]
+        change = f"{100.0 * (b - a) / a:+.1f} %" if isinstance(a, float) and isinstance(b, float) and a else "-"
+        rows.append((k, _fmt(a), _fmt(b), change))
+    w = [max(len(r[i]) for r in rows) for i in range(4)]
+    return "\n".join(f"{r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]:>{w[3]}}" for r in rows)
+
+
+def comparison_flights(scenario: Scenario, cfg: TuningConfig, result: TuningResult, members: int = 4) -> dict:
+    """The first validation members flown (on the nominal plant) with the starting and with the tuned gains, states kept:
+    {"ts", "rho_r", "start": {"rho", "position_error"}, "tuned": {...}} as arrays, for the before/after plots."""
+    batch = draw_batch(scenario, cfg, min(members, cfg.validation_batch), cfg.validation_seed)
+    gain_map = make_objective(scenario, cfg).gain_map
+    out: dict = {}
+    for label, theta in (("start", gain_map.theta0()), ("tuned", result.theta)):
+        params = LoopParams(gains=gain_map(theta), plant=scenario.params.plant, model=scenario.params.model,
+                            reference=scenario.params.reference)  # fmt: skip
+        fn, args = scenario.rollout_program(params, batch.x0, batch.keys)
+        run = jax.device_get(fn(*args, keep_states=True, c0=batch.c0))
+        out["ts"], out["rho_r"] = np.asarray(run.ts[0]), np.asarray(run.rho_r[0])
+        out[label] = {"rho": np.asarray(run.x.rho), "position_error": np.asarray(run.series.position_error)}
+    return out
+

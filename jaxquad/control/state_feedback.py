@@ -1,0 +1,216 @@
+"""The state-feedback tracking controller of Section 4: thrust (4.17), desired attitude (4.19)-(4.22), torque (4.29).
+
+The feed-forward omega_d, omega_d' needs f_d' and f_d'' (Appendix A, (A.3)-(A.19)); here they are total time
+derivatives by jax.jvp of the controller's own R_d along its own nominal model (3.24) evaluated at what it measures.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.control.base import Controller, TrackingErrors, attitude_restoring_term, checked_gains
+from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, virtual_control
+from jaxquad.core.jets import flow_derivatives
+from jaxquad.core.so3 import vee
+from jaxquad.model.dynamics import E3
+from jaxquad.model.params import QuadrotorModel
+from jaxquad.model.reference import Reference, ReferenceState, minimal_rotation, reference_state
+from jaxquad.model.sensors import Measurement
+
+Array = jax.Array
+
+
+class StateFeedbackGains(eqx.Module):
+    """Gains of the state-feedback controller, SI units; diagonal matrices as 3-vectors."""
+
+    k_rho: Array
+    """Position gain of the PD virtual control [1/s^2]."""
+    k_nu: Array
+    """Velocity gain of the PD virtual control [1/s]."""
+    k0: Array
+    """Slope of the saturation sigma at zero (4.13) [-]."""
+    kinf_factor: Array
+    """k_inf = kinf_factor f_min / m (4.14)/(4.15) [-]; 0.9 saturated at once, 0.45 per term."""
+    k: Array
+    """(k1, k2, k3): weights of the attitude potential (4.29) [-]."""
+    K_omega: Array
+    """diag(K_omega), rate gain of (4.29), (3,) [N m s]."""
+    K_R: Array
+    """diag(K_R), attitude gain of (4.29), (3,) [N m]."""
+
+
+def state_feedback_gains(k_rho, k_nu, k0, kinf_factor, k, K_omega, K_R) -> StateFeedbackGains:
+    """Checked StateFeedbackGains from numbers.
+
+    Raises:
+        ValueError: a gain that is not positive and finite, a wrong shape, or kinf_factor outside (0, 1).
+    """
+    shapes = {"k_rho": (), "k_nu": (), "k0": (), "kinf_factor": (), "k": (3,), "K_omega": (3,), "K_R": (3,)}
+    values = dict(k_rho=k_rho, k_nu=k_nu, k0=k0, kinf_factor=kinf_factor, k=k, K_omega=K_omega, K_R=K_R)
+    out = checked_gains({n: (values[n], shape) for n, shape in shapes.items()}, "(4.11)-(4.29)")
+    return StateFeedbackGains(**out)
+
+
+def thesis_gains(k0: float = 10.0, saturation: str = "joint", model: QuadrotorModel | None = None) -> StateFeedbackGains:
+    """Table 4.2 (k_rho = 1.8, k_nu = 1, k0 = 10) with (4.32): k = (0.9, 1, 1.1), K_omega = 30 J, K_R = 70 J.
+
+    Section 6.1 uses k0 = 1. J is the diagonal of the model's inertia (default: the thesis' Mambo).
+    """
+    from jaxquad.model.params import mambo
+
+    J = np.diag(np.asarray((model or mambo()).J))
+    return state_feedback_gains(
+        k_rho=1.8, k_nu=1.0, k0=k0, kinf_factor=DEFAULT_KINF_FACTOR[saturation], k=(0.9, 1.0, 1.1),
+        K_omega=30.0 * J, K_R=70.0 * J,
+    )  # fmt: skip
+
+
+class StateFeedbackTerms(eqx.Module):
+    """Every intermediate quantity of the state-feedback law at one instant (for diagnostics and metrics)."""
+
+    ref: ReferenceState
+    rho_e: Array
+    """(4.4) rho_e = R_r^T (rho_r - rho), reference body frame [m]."""
+    nu_e: Array
+    """(4.4) nu_e = nu_r - R_r^T R nu [m/s]."""
+    u: Array
+    """Virtual control (4.11)/(4.12) [m/s^2]."""
+    f: Array
+    """Thrust (4.17) [N]."""
+    f_d: Array
+    """Desired thrust direction (4.19), reference body frame."""
+    R_d: Array
+    """Desired relative attitude (4.20)."""
+    omega_d: Array
+    """vee(R_d^T R_d') (4.21)/(4.22) [rad/s]."""
+    omega_d_dot: Array
+    """omega_d' (4.30) [rad/s^2]."""
+    R_e: Array
+    """Attitude error (4.24) R_e = R_d^T R_r^T R."""
+    omega_e: Array
+    """Rate error (4.25)/(4.26) omega_e = omega - R^T R_r omega_r - R_e^T omega_d [rad/s]."""
+    tau: Array
+    """Torque [N m] that makes J omega_e' equal (4.29) on the nominal model."""
+
+
+class ErrorState(eqx.Module):
+    """Where the controller differentiates its desired attitude: the tracking errors and the reference quantities
+    that their nominal dynamics (4.5) involve (docs/model.md section 4)."""
+
+    rho_e: Array
+    """(4.4) [m]."""
+    nu_e: Array
+    """(4.4) [m/s]."""
+    q3: Array
+    """Q e3 = R_r^T R e3, the measured thrust axis in the reference body frame."""
+    omega_r: Array
+    """Reference body rate (3.13) [rad/s]."""
+    f_r: Array
+    """Reference thrust (3.10) [N]."""
+    f_r_dot: Array
+    """f_r' [N/s]."""
+
+
+class StateFeedback(Controller):
+    """The state-feedback controller of Section 4 (jaxquad.control.base.Controller), a pure function with no
+    internal state."""
+
+    saturation: str = eqx.field(static=True, default="joint")
+    """'joint' (4.11) or 'separate' (4.12)."""
+
+    def __check_init__(self):
+        if self.saturation not in SATURATIONS:
+            raise ValueError(f"unknown saturation {self.saturation!r}; choose one of {SATURATIONS}")
+
+    def init(self, gains, model, reference, measurement) -> Array:
+        """The controller state at t0: state feedback has none (an empty array, so that solvers can carry it)."""
+        return jnp.zeros((0,), measurement.rho.dtype)
+
+    def thrust_vector(self, gains, model: QuadrotorModel, reference: Reference, rho_e, nu_e, f_r):
+        """(u, f_r e3 + m u): the virtual control (4.11)/(4.12) and the thrust vector whose norm is f (4.17)."""
+        kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
+        u = virtual_control(self.saturation, gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e, nu_e)
+        return u, f_r * E3.astype(u.dtype) + model.m * u
+
+    def error_flow(self, gains, model: QuadrotorModel, reference: Reference, ref: ReferenceState, Q, omega):
+        """z -> z': the nominal error dynamics (4.5) under this controller's own thrust, with the actual thrust
+        direction q3 = Q e3, q3' = Q S(omega) e3 - S(omega_r) q3, and the reference's omega_r', f_r'' at this instant.
+
+        f_d'' needs q3' but never q3'', so Q and omega enter q3' as the measured values: omega' never matters (the
+        torque does not feed its own feed-forward), and the tests check this chain against Appendix A.
+        """
+        e3 = E3.astype(ref.f_r.dtype)
+        q3_rate_body = Q @ jnp.cross(omega, e3)  # Q S(omega) e3
+
+        def flow(z: ErrorState) -> ErrorState:
+            f = jnp.linalg.norm(self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r)[1])
+            return ErrorState(
+                rho_e=-jnp.cross(z.omega_r, z.rho_e) + z.nu_e,
+                nu_e=-jnp.cross(z.omega_r, z.nu_e) + (f / model.m) * z.q3 - (z.f_r / model.m) * e3,
+                q3=q3_rate_body - jnp.cross(z.omega_r, z.q3),
+                omega_r=ref.omega_r_dot,
+                f_r=z.f_r_dot,
+                f_r_dot=ref.f_r_ddot,
+            )
+
+        return flow
+
+    def desired_rotation(self, gains, model, reference, z: ErrorState) -> Array:
+        """(4.19)/(4.20): R_d = (3.11) with r replaced by f_d = (f_r e3 + m u)/f."""
+        F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r)[1]
+        return minimal_rotation(F / jnp.linalg.norm(F))
+
+    def error_state(self, ref: ReferenceState, y: Measurement) -> ErrorState:
+        """(4.4) and the thrust axis Q e3 at a measurement."""
+        return ErrorState(
+            rho_e=ref.position_error(y.rho),
+            nu_e=ref.velocity_error(y.R, y.nu),
+            q3=ref.R_r.T @ y.R[:, 2],
+            omega_r=ref.omega_r,
+            f_r=ref.f_r,
+            f_r_dot=ref.f_r_dot,
+        )
+
+    def terms(self, gains: StateFeedbackGains, model: QuadrotorModel, reference: Reference, y: Measurement,
+              c: Array | None = None) -> StateFeedbackTerms:  # fmt: skip
+        """All quantities of the control law at one measurement (c, the empty state, is not read)."""
+        ref = reference_state(reference.path, model, y.t)
+        z = self.error_state(ref, y)
+        Q = ref.R_r.T @ y.R
+        u, F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r)
+        f = jnp.linalg.norm(F)
+        R_d, dR_d, ddR_d = flow_derivatives(
+            lambda z_: self.desired_rotation(gains, model, reference, z_),
+            z,
+            self.error_flow(gains, model, reference, ref, Q, y.omega),
+            2,
+        )
+        omega_d = vee(R_d.T @ dR_d)
+        omega_d_dot = vee(R_d.T @ ddR_d)  # R_d'^T R_d' is symmetric: vee drops it
+        R_e = R_d.T @ Q
+        omega_e = y.omega - Q.T @ ref.omega_r - R_e.T @ omega_d
+        J, w = model.J, y.omega
+        J_omega_e_dot = -gains.K_omega * omega_e + gains.K_R * attitude_restoring_term(gains.k, R_e)  # (4.29)
+        # tau = (4.29) - S(J w) w - J S(w) Q^T omega_r + J Q^T omega_r' - J S(omega_e) R_e^T omega_d + J R_e^T omega_d'
+        Re_omega_d = R_e.T @ omega_d
+        tau = (
+            J_omega_e_dot
+            - jnp.cross(J @ w, w)
+            + J @ (Q.T @ ref.omega_r_dot + R_e.T @ omega_d_dot - jnp.cross(w, Q.T @ ref.omega_r) - jnp.cross(omega_e, Re_omega_d))
+        )
+        return StateFeedbackTerms(
+            ref=ref, rho_e=z.rho_e, nu_e=z.nu_e, u=u, f=f, f_d=F / f, R_d=R_d, omega_d=omega_d,
+            omega_d_dot=omega_d_dot, R_e=R_e, omega_e=omega_e, tau=tau,
+        )  # fmt: skip
+
+    def tracking_errors(self, terms: StateFeedbackTerms, y: Measurement) -> TrackingErrors:
+        """The errors of (4.3) and the commands."""
+        t = terms
+        return TrackingErrors(rho_e=t.rho_e, nu_e=t.nu_e, R_e=t.R_e, omega_e=t.omega_e, f=t.f, tau=t.tau)
+
+    def commands(self, terms: StateFeedbackTerms, c: Array):
+        """(f, tau, d/dt state): state feedback has no state (an empty array)."""
+        return terms.f, terms.tau, jnp.zeros_like(c)

@@ -1,1 +1,0 @@
-"""Tracking controllers, all with the signature (gains, model, reference, measurement, state) -> (f, tau, state')."""

@@ -1,0 +1,49 @@
+"""The rigid-body plant (3.24) as a vector field: forces and torques in, state derivative out. No stepping here."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.core.so3 import skew
+from jaxquad.model.params import QuadrotorModel
+
+Array = jax.Array
+
+E3 = np.array([0.0, 0.0, 1.0])
+"""e3: the inertial down axis (NED) and the body axis opposite to the thrust (a NumPy constant, so that importing
+jaxquad starts no JAX backend and jaxquad.configure can still set the devices)."""
+
+
+class PlantState(eqx.Module):
+    """State of the rigid body (3.24)."""
+
+    rho: Array
+    """Position of the centre of mass in the inertial NED frame, (3,) [m]."""
+    nu: Array
+    """Velocity in body axes, (3,) [m/s]."""
+    R: Array
+    """Rotation from body to inertial axes, (3, 3): v_inertial = R v_body."""
+    omega: Array
+    """Angular velocity in body axes, (3,) [rad/s]."""
+
+
+def plant_vector_field(model: QuadrotorModel, x: PlantState, f: Array, tau: Array) -> PlantState:
+    """(3.24): rho' = R nu, nu' = -S(omega) nu + g R^T e3 - (f/m) e3, R' = R S(omega), J omega' = S(J omega) omega + tau.
+
+    Args:
+        model: mass, inertia, gravity of the plant.
+        x: the state.
+        f: total thrust [N], acting along -e3 in body axes.
+        tau: torque in body axes, (3,) [N m].
+    """
+    e3 = E3.astype(x.nu.dtype)
+    Jw = model.J @ x.omega
+    return PlantState(
+        rho=x.R @ x.nu,
+        nu=-jnp.cross(x.omega, x.nu) + model.g * (x.R.T @ e3) - (f / model.m) * e3,
+        R=x.R @ skew(x.omega),
+        omega=model.J_inv @ (jnp.cross(Jw, x.omega) + tau),
+    )

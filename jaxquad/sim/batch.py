@@ -1,0 +1,61 @@
+"""The jit boundary: one rollout or a batch, split over the local devices (jaxquad.core.parallel) and vmapped within
+each. Shared gains and plant are given to every member as its own copy (LoopParams.split), so that a gradient with
+respect to them takes the fast path."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+
+from jaxquad.core.parallel import sharded_vmap
+from jaxquad.model.dynamics import PlantState
+from jaxquad.sim.loop import Loop
+from jaxquad.sim.rollout import Observer, Rollout, make_loop, rollout
+from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation
+
+Array = jax.Array
+
+
+def batch_rollout(loop: Loop, params: LoopParams, x0: PlantState, keys: Array | None = None, c0: Any = None,
+                  params_batched: bool = False, keep_states: bool = False, observer: Observer | None = None) -> Rollout:  # fmt: skip
+    """A batch of runs of `loop` (traceable; jit it at the edge): x0, and keys and c0 if given, carry a leading batch
+    axis; params too if params_batched."""
+    axis = lambda leaf: None if leaf is None else 0  # noqa: E731
+    if params_batched:
+        fn = lambda p, x, k, c: rollout(loop, p, x, c, k, keep_states, observer)  # noqa: E731
+        return sharded_vmap(fn, (params, x0, keys, c0), (0, 0, axis(keys), axis(c0)))
+
+    def fn(own, shared, x, k, c):
+        return rollout(loop, LoopParams.join(own, shared), x, c, k, keep_states, observer)
+
+    return sharded_vmap(fn, (*params.split(x0.rho.shape[0]), x0, keys, c0), (0, None, 0, axis(keys), axis(c0)))
+
+
+@eqx.filter_jit
+def run_batch(loop: Loop, params: LoopParams, x0: PlantState, keys: Array | None = None, c0: Any = None,
+              params_batched: bool = False, keep_states: bool = False, observer: Observer | None = None) -> Rollout:  # fmt: skip
+    """batch_rollout, jit-compiled (the compiled program is reused for equal shapes and settings)."""
+    return batch_rollout(loop, params, x0, keys, c0, params_batched, keep_states, observer)
+
+
+@eqx.filter_jit
+def simulate(controller, sim: Simulation, params: LoopParams, x0: PlantState, c0: Any = None,
+             observer: Observer | None = None) -> Rollout:  # fmt: skip
+    """One continuous-time rollout, jit-compiled."""
+    return rollout(make_loop(controller, sim), params, x0, c0, observer=observer)
+
+
+def simulate_batch(controller, sim: Simulation, params: LoopParams, x0: PlantState, params_batched: bool = False,
+                   keep_states: bool = False, c0: Any = None, observer: Observer | None = None) -> Rollout:  # fmt: skip
+    """A batch of continuous-time rollouts, jit-compiled (run_batch)."""
+    return run_batch(make_loop(controller, sim), params, x0, None, c0, params_batched, keep_states, observer)
+
+
+def simulate_sampled_batch(controller, sim: Simulation, sampling: Sampling, params: LoopParams, hardware: Hardware,
+                           x0: PlantState, keys: Array, params_batched: bool = False, keep_states: bool = False,
+                           c0: Any = None, observer: Observer | None = None) -> Rollout:  # fmt: skip
+    """A batch of sampled-data runs (one noise stream per member in keys), jit-compiled (run_batch)."""
+    return run_batch(make_loop(controller, sim, sampling, hardware), params, x0, keys, c0, params_batched, keep_states,
+                     observer)  # fmt: skip

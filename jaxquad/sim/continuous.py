@@ -1,0 +1,82 @@
+"""The continuous-time closed loop: the controller measures the plant state exactly at every instant, and plant
+(3.24) and controller state form one vector field, integrated by a fixed-step or an adaptive solver
+(jaxquad.sim.integrators)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxquad.model.dynamics import plant_vector_field
+from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.integrators import FIXED_STEP_SOLVERS, fixed_step_method, fixed_steps, solve_adaptive
+from jaxquad.sim.loop import Loop, Observation, escape_guard, project_plant
+from jaxquad.sim.settings import LoopParams
+
+Array = jax.Array
+
+
+def closed_loop_field(controller, params: LoopParams):
+    """The closed-loop vector field (t, (x, c)) -> (x', c') of plant (3.24) and controller."""
+
+    def field(t, state, args=None):
+        x, c = state
+        f, tau, dc = controller(params.gains, params.model, params.reference, exact_measurement(t, x), c)
+        return plant_vector_field(params.plant, x, f, tau), dc
+
+    return field
+
+
+class ContinuousLoop(Loop):
+    """Plant and controller as one ODE. Carry: ((x, c), prepared), `prepared` what a fixed-step solver refreshes once
+    per output interval (ROS2's Jacobian; nothing for RK4). A state that escapes sim.escape_bound freezes: its field
+    is zero there and it is not projected."""
+
+    def _field(self, params: LoopParams, anchor):
+        field = closed_loop_field(self.controller, params)
+        at_rest = lambda z: jax.tree.map(jnp.zeros_like, z)  # noqa: E731
+        return lambda t, y, args=None: escape_guard(lambda z: field(t, z), anchor, self.sim.escape_bound, at_rest)(y)
+
+    def _method(self, params: LoopParams, y0):
+        return fixed_step_method(self.sim.solver, self._field(params, y0), y0, self.sim.dt, self.sim.stiff_states)
+
+    def init(self, params, x0, c0, key):
+        if c0 is None:
+            c0 = self.controller.init(params.gains, params.model, params.reference,
+                                      exact_measurement(jnp.zeros((), x0.rho.dtype), x0))  # fmt: skip
+        y0 = (x0, c0)
+        if self.sim.solver not in FIXED_STEP_SOLVERS:
+            return y0, ()
+        prepare, _ = self._method(params, y0)
+        return y0, prepare(jnp.zeros((), x0.rho.dtype), y0)
+
+    def step(self, params, start, carry, i):
+        sim, (y0, _) = self.sim, start
+        y, prepared = carry
+        prepare, step = self._method(params, y0)
+        t_out = jnp.asarray(i, y0[0].rho.dtype) * sim.output_dt
+        prepared = jax.lax.cond(i % sim.jacobian_every == 0, lambda: prepare(t_out, y), lambda: prepared)
+        project = escape_guard(lambda z: (project_plant(z[0]), self.controller.project(z[1])), y0, sim.escape_bound,
+                               lambda z: z)  # fmt: skip
+        substeps = round(sim.output_dt / sim.dt)
+        return fixed_steps(step, y, prepared, t_out, substeps, sim.dt, project, sim.checkpoint_steps), prepared
+
+    def observe(self, carry):
+        (x, c), _ = carry
+        return Observation(x=x, c=c)
+
+    def steps_taken(self, last):
+        return jnp.asarray(round(self.sim.output_dt / self.sim.dt) * (self.sim.n_outputs - 1))
+
+    def rate(self, params, t, obs):
+        return closed_loop_field(self.controller, params)(t, (obs.x, obs.c))
+
+    def trajectory(self, params, start):
+        if self.sim.solver in FIXED_STEP_SOLVERS:
+            return super().trajectory(params, start)
+        y0, _ = start
+        sim = self.sim
+        ts = sim.ts.astype(y0[0].rho.dtype)
+        (xs, cs), failed, steps = solve_adaptive(sim.solver, self._field(params, y0), y0, ts, sim.rtol, sim.atol,
+                                                 sim.max_steps)  # fmt: skip
+        return Observation(x=xs, c=cs), None, failed, steps

@@ -1,0 +1,129 @@
+"""Tracking metrics: the error measure (4.3), the time-averaged position error, the 2 % settling time, SO(3) drift."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from jaxquad.core.so3 import orthonormality_defect, rotation_angle
+
+Array = jax.Array
+
+
+class TrackingErrors(eqx.Module):
+    """The errors of (4.3) at one instant, as a controller defines them, plus its commands."""
+
+    rho_e: Array
+    """Position error in the reference body frame (4.4) [m]."""
+    nu_e: Array
+    """Velocity error (4.4) [m/s] (true, never estimated)."""
+    R_e: Array
+    """Attitude error (4.24) or (5.12)."""
+    omega_e: Array
+    """Rate error (4.26) or (5.14) [rad/s]."""
+    f: Array
+    """Thrust command [N]."""
+    tau: Array
+    """Torque command [N m]."""
+
+
+class Series(eqx.Module):
+    """Scalar time series of one rollout, each (T,)."""
+
+    position_error: Array
+    """||rho - rho_r|| [m]."""
+    error_measure: Array
+    """(4.3): ||rho_e|| + ||nu_e|| + ||log R_e|| + ||omega_e||."""
+    rho_e_norm: Array
+    nu_e_norm: Array
+    angle_R_e: Array
+    """||log R_e|| [rad] (the rotation angle, MATLAB's norm(logm(R_e)))."""
+    omega_e_norm: Array
+    f: Array
+    """Thrust [N]."""
+    tau_norm: Array
+    """||tau|| [N m]."""
+    rotation_defect: Array
+    """||R^T R - I||_F of the simulated attitude."""
+
+
+def series_at(err: TrackingErrors, R: Array) -> Series:
+    """The Series entries at one instant, from the controller's errors and the simulated attitude R."""
+    rho_e_norm = jnp.linalg.norm(err.rho_e)
+    nu_e_norm = jnp.linalg.norm(err.nu_e)
+    angle = rotation_angle(err.R_e)
+    omega_e_norm = jnp.linalg.norm(err.omega_e)
+    return Series(
+        position_error=rho_e_norm,  # ||R_r^T (rho_r - rho)|| = ||rho_r - rho||
+        error_measure=rho_e_norm + nu_e_norm + angle + omega_e_norm,
+        rho_e_norm=rho_e_norm,
+        nu_e_norm=nu_e_norm,
+        angle_R_e=angle,
+        omega_e_norm=omega_e_norm,
+        f=err.f,
+        tau_norm=jnp.linalg.norm(err.tau),
+        rotation_defect=orthonormality_defect(R),
+    )
+
+
+def time_average(ts: Array, x: Array) -> Array:
+    """(1/(t_N - t_0)) integral of x over the samples ts, by the trapezoidal rule."""
+    return jnp.trapezoid(x, ts) / (ts[-1] - ts[0])
+
+
+def settling_time(ts: Array, err: Array, fraction: float = 0.02) -> tuple[Array, Array]:
+    """(the last time err exceeds fraction * err(t0), linearly interpolated between samples; settled).
+
+    If err still exceeds the threshold at the last sample, the run has not settled and the time returned is t_N.
+    """
+    thr = fraction * err[0]
+    above = err > thr
+    n = err.shape[0]
+    i = n - 1 - jnp.argmax(above[::-1])
+    settled = ~above[-1]
+    j = jnp.minimum(i + 1, n - 1)
+    drop = err[i] - err[j]
+    frac = jnp.where(drop > 0, (err[i] - thr) / jnp.where(drop > 0, drop, 1.0), 0.0)
+    t = jnp.where(settled, ts[i] + frac * (ts[j] - ts[i]), ts[-1])
+    return t, settled
+
+
+class Metrics(eqx.Module):
+    """Summary of one rollout."""
+
+    mean_position_error: Array
+    """Time average of ||rho - rho_r|| over the run [m]."""
+    settling_time: Array
+    """Last time ||rho - rho_r|| exceeds 2 % of its t0 value [s] (the duration if it never settles)."""
+    settled: Array
+    """Whether the position error ends below that 2 % band."""
+    final_position_error: Array
+    """||rho - rho_r|| at the end [m]."""
+    max_position_error: Array
+    """Largest ||rho - rho_r|| [m]."""
+    mean_error_measure: Array
+    """Time average of (4.3)."""
+    max_rotation_defect: Array
+    """Largest ||R^T R - I||_F over the run."""
+    diverged: Array
+    """The solver failed, a state became non-finite, or the position error left the divergence bound."""
+
+
+def summarize(ts: Array, s: Series, solver_failed: Array, divergence_bound: float) -> Metrics:
+    """Metrics of one rollout from its series."""
+    finite = jnp.all(jnp.isfinite(s.error_measure)) & jnp.all(jnp.isfinite(s.rotation_defect))
+    t_settle, settled = settling_time(ts, s.position_error)
+    max_err = jnp.max(s.position_error)
+    diverged = solver_failed | ~finite | ~(max_err <= divergence_bound)
+    settled = settled & ~diverged  # a diverged run is never settled (its frozen error may sit inside the band)
+    return Metrics(
+        mean_position_error=time_average(ts, s.position_error),
+        settling_time=jnp.where(settled, t_settle, ts[-1]),
+        settled=settled,
+        final_position_error=s.position_error[-1],
+        max_position_error=max_err,
+        mean_error_measure=time_average(ts, s.error_measure),
+        max_rotation_defect=jnp.max(s.rotation_defect),
+        diverged=diverged,
+    )

@@ -1,0 +1,102 @@
+"""The one rollout driver, for every closed loop: from the loop's observations at the output times it computes the
+tracking errors, the series and the metrics, flags escaped runs, and packs a Rollout. Which loop a setting means is
+decided here, once (make_loop).
+
+An observer (optional, off by default) adds time series computed from the same evaluation of the control law as the
+errors, e.g. the Lyapunov functions of jaxquad.analysis.lyapunov.diagnostics; along a continuous loop, each entry
+named V_* also gets its total time derivative, by jax.jvp, as dV_*.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from jaxquad.control.base import has_state
+from jaxquad.model.dynamics import PlantState
+from jaxquad.model.sensors import Measurement, exact_measurement
+from jaxquad.sim.continuous import ContinuousLoop
+from jaxquad.sim.loop import Loop, escaped
+from jaxquad.sim.metrics import Metrics, Series, series_at, summarize
+from jaxquad.sim.sampled import SampledLoop
+from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation
+
+Array = jax.Array
+
+Observer = Callable[..., dict]
+"""observer(controller, params, y, c, terms) -> {name: scalar}: y the true state as a Measurement, terms the control
+law's evaluation there."""
+
+
+class Rollout(eqx.Module):
+    """Result of one rollout (leading batch axis on every leaf for a batch)."""
+
+    ts: Array
+    """Sample times (T,) [s]."""
+    series: Series
+    metrics: Metrics
+    diagnostics: dict
+    """The observer's series at ts, each (T,) (empty without an observer)."""
+    x: PlantState | None
+    """Plant states at ts (leading axis T), if kept."""
+    controller_state: Any
+    """Controller states at ts, if kept (None for a controller without state)."""
+    rho_r: Array | None
+    """Reference positions at ts (T, 3) [m], if kept."""
+    num_steps: Array
+    """Solver steps taken (samples, for the sampled-data loop)."""
+    measured: Measurement | None = None
+    """Sampled-data loop: what the controller measured at the last sample before each of ts, if kept."""
+    rotor_saturation: Array | None = None
+    """Sampled-data loop with rotors: the fraction of samples at which a rotor command was out of its range."""
+
+
+def make_loop(controller, sim: Simulation, sampling: Sampling | None = None, hardware: Hardware | None = None) -> Loop:
+    """The closed loop of these settings: the sampled-data loop with `sampling` (and its hardware), else the
+    continuous-time one."""
+    if sampling is None:
+        return ContinuousLoop(controller=controller, sim=sim)
+    return SampledLoop(controller=controller, sim=sim, sampling=sampling, hardware=hardware)
+
+
+def rollout(loop: Loop, params: LoopParams, x0: PlantState, c0: Any = None, key: Array | None = None,
+            keep_states: bool = True, observer: Observer | None = None) -> Rollout:  # fmt: skip
+    """One run of `loop` from x0 (and controller state c0, by default controller.init) over [0, sim.duration].
+
+    Pure and traceable (jit, vmap and grad it at the edge). key draws the loop's noise (the sampled-data loop with
+    Mambo sensors). A run whose state escapes sim.escape_bound is frozen there (jaxquad.sim.loop.escape_guard) and
+    flagged diverged.
+    """
+    sim, controller = loop.sim, loop.controller
+    params.reference.check_covers(sim.duration)
+    start = loop.init(params, x0, c0, key)
+    obs, last, failed, steps = loop.trajectory(params, start)
+    failed = failed | jnp.any(jax.vmap(lambda x, c: escaped((x, c), sim.escape_bound))(obs.x, obs.c))
+    ts = sim.ts.astype(x0.rho.dtype)
+    g, m, r = params.gains, params.model, params.reference
+
+    def evaluate(t, x, c):
+        y = exact_measurement(t, x)
+        terms = controller.terms(g, m, r, y, c)
+        return controller.tracking_errors(terms, y), ({} if observer is None else observer(controller, params, y, c, terms))
+
+    def at(t, o):
+        rate = None if observer is None else loop.rate(params, t, o)
+        if rate is None:
+            err, diag = evaluate(t, o.x, o.c)
+        else:
+            (err, diag), (_, rates) = jax.jvp(evaluate, (t, o.x, o.c), (jnp.ones_like(t), *rate))
+            diag |= {"d" + k: v for k, v in rates.items() if k.startswith("V_")}
+        return series_at(err, o.x.R), diag, r.path.position(t)
+
+    series, diag, rho_r = jax.vmap(at)(ts, obs)
+    metrics = summarize(ts, series, failed, sim.divergence_bound)
+    xs, cs, ys = obs.x, (obs.c if has_state(obs.c) else None), obs.y
+    if not keep_states:
+        xs, cs, rho_r, ys = None, None, None, None
+    return Rollout(ts=ts, series=series, metrics=metrics, diagnostics=diag, x=xs, controller_state=cs, rho_r=rho_r,
+                   num_steps=steps, measured=ys, **loop.extras(last))  # fmt: skip

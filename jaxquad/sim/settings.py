@@ -1,0 +1,197 @@
+"""What a closed loop is run with: the static settings of a rollout (Simulation) and of the sampled-data loop
+(Sampling), the numbers of a loop that may be batched or differentiated (LoopParams), and the hardware between plant
+and controller (Hardware)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from jaxquad.core.parallel import per_member
+from jaxquad.model.params import QuadrotorModel
+from jaxquad.model.reference import Reference
+from jaxquad.model.rotors import Rotors, mambo_rotors
+from jaxquad.model.sensors import SensorModel, mambo_sensors, sensor_model
+from jaxquad.sim.integrators import FIXED_STEP_SOLVERS, SOLVERS
+
+Array = jax.Array
+
+INTEGRATORS = ("euler", "rk4", "exact")
+"""How the sampled-data loop advances the controller's own state over a sample (jaxquad.sim.sampled)."""
+SENSOR_KINDS = ("ideal", "mambo")
+"""'ideal': the controller measures the exact state at each sample (no noise, bias or delay, no estimator);
+'mambo': the Mambo's sensors, their readings one sample late (Sensors.sensorDelay = 1), and its estimator
+(jaxquad.model.estimators)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Simulation:
+    """Static settings of a rollout (part of the compiled program: changing one recompiles)."""
+
+    duration: float = 30.0
+    """End time [s]; the run starts at t = 0."""
+    output_dt: float = 0.01
+    """Spacing of the saved samples [s]; metrics are computed on them."""
+    solver: str = "dopri5"
+    """'dopri5' (adaptive explicit), 'kvaerno5' or 'kvaerno3' (adaptive implicit, for stiff loops), or at the fixed step
+    dt, with R and the controller's rotations projected back onto SO(3) after each step: 'rk4' (explicit) or 'ros2'
+    (linearly implicit in stiff_states, for stiff loops: jaxquad.rosenbrock)."""
+    rtol: float = 1e-8
+    """Relative tolerance of the adaptive solver."""
+    atol: float = 1e-10
+    """Absolute tolerance of the adaptive solver."""
+    dt: float = 0.005
+    """Step of the fixed-step solver [s]; must divide output_dt."""
+    stiff_states: tuple[str, ...] | str = ("omega", "omega_hat")
+    """ROS2: the state leaves (by name, in the plant's or the controller's state) whose Jacobian columns it computes
+    and treats implicitly; the rest it treats explicitly. 'all' for the whole Jacobian."""
+    jacobian_dt: float = 0.1
+    """Time between ROS2's Jacobian refreshes [s], rounded to a whole number (at least one) of output_dt."""
+    checkpoint_steps: bool = True
+    """RK4 under reverse mode: recompute each step's stages from its start (jax.checkpoint) instead of storing them;
+    less memory and, measured, faster value_and_grad (benchmarks/tuning.py)."""
+    max_steps: int = 1_000_000
+    """Step budget of the adaptive solver; a run that needs more is reported as diverged."""
+    divergence_bound: float = 100.0
+    """A run whose position error exceeds this [m] is reported as diverged."""
+    escape_bound: float = 1e4
+    """A state entry beyond this magnitude (or non-finite) freezes the run where it is (unless_escaped), reported as
+    diverged (SI units: 10 km, 10 km/s, 1e4 rad/s)."""
+
+    def __post_init__(self):
+        if self.stiff_states != "all":
+            names = (self.stiff_states,) if isinstance(self.stiff_states, str) else self.stiff_states
+            if not all(isinstance(n, str) for n in names):
+                raise ValueError(f"stiff_states must be 'all' or state leaf names, got {self.stiff_states!r}")
+            object.__setattr__(self, "stiff_states", tuple(names))  # hashable: part of the compiled program
+        if self.solver not in SOLVERS:
+            raise ValueError(f"unknown solver {self.solver!r}; choose one of {SOLVERS}")
+        for name in ("duration", "output_dt", "rtol", "atol", "dt", "jacobian_dt", "divergence_bound", "escape_bound"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"simulation {name} must be positive, got {getattr(self, name)}")
+        if self.output_dt > self.duration:
+            raise ValueError(f"output_dt = {self.output_dt} s exceeds the duration {self.duration} s")
+        n = self.duration / self.output_dt
+        if abs(n - round(n)) > 1e-9 * n:
+            raise ValueError(f"duration {self.duration} s is not a whole number of output_dt = {self.output_dt} s")
+        if self.solver in FIXED_STEP_SOLVERS:
+            k = self.output_dt / self.dt
+            if abs(k - round(k)) > 1e-9 * k or round(k) < 1:
+                raise ValueError(
+                    f"output_dt = {self.output_dt} s is not a whole number of {self.solver} steps dt = {self.dt} s; "
+                    f"choose dt = output_dt / n"
+                )
+
+    @property
+    def jacobian_every(self) -> int:
+        """ROS2 refreshes its Jacobian at every jacobian_every-th output time."""
+        return max(1, round(self.jacobian_dt / self.output_dt))
+
+    @property
+    def n_outputs(self) -> int:
+        return round(self.duration / self.output_dt) + 1
+
+    @property
+    def ts(self) -> Array:
+        return jnp.arange(self.n_outputs) * self.output_dt
+
+
+class LoopParams(eqx.Module):
+    """The numbers of one closed loop: any of them may carry a batch axis (gain sweeps, domain randomisation)."""
+
+    gains: Any
+    """The controller's gains pytree."""
+    plant: QuadrotorModel
+    """The simulated vehicle."""
+    model: QuadrotorModel
+    """The controller's nominal model of the vehicle."""
+    reference: Reference
+    """The path to track and its f_min."""
+
+    def with_gains(self, gains) -> LoopParams:
+        """The same loop with other gains (e.g. under jax.grad)."""
+        return dataclasses.replace(self, gains=gains)
+
+    def split(self, n: int) -> tuple[tuple, tuple]:
+        """((gains, plant) with one copy per member of a batch of n, (model, reference) shared); LoopParams.join
+        undoes it inside the batch function.
+
+        A gradient with respect to shared gains or plant then keeps each member's cotangent apart until the batch
+        is done, instead of adding them up across the devices at every solver step (measured on 2 CPU devices, RK4,
+        B = 64, 10 s: value_and_grad 0.35 s against 5.4 s). The model and the reference stay shared, because the
+        reference state is computed from them once per time step for the whole batch (copied per member, the
+        forward pass loses about 20 %); a gradient with respect to them takes the slow path.
+        """
+        return per_member((self.gains, self.plant), n), (self.model, self.reference)
+
+    @staticmethod
+    def join(own: tuple, shared: tuple) -> LoopParams:
+        """The inverse of split, for one member."""
+        return LoopParams(gains=own[0], plant=own[1], model=shared[0], reference=shared[1])
+
+
+@dataclasses.dataclass(frozen=True)
+class Sampling:
+    """Static settings of the sampled-data loop ([sampling] in a scenario)."""
+
+    Ts: float = 0.005
+    """Sample time of sensors, estimator and controller [s]."""
+    plant_substeps: int = 4
+    """RK4 steps of the plant per sample."""
+    controller_integrator: str = "euler"
+    """'euler', 'rk4' or 'exact' (module docstring)."""
+    sensors: str = "ideal"
+    """'ideal' or 'mambo' (SENSOR_KINDS)."""
+    rotors: bool = False
+    """Mix (f, tau) to the four rotors and limit each to [0, max thrust] (jaxquad.rotors)."""
+    noise_scale: float = 1.0
+    """Factor on the Mambo's sensor noise sigmas (0: noise-free Mambo sensors)."""
+
+    def __post_init__(self):
+        if not (isinstance(self.Ts, int | float) and self.Ts > 0):
+            raise ValueError(f"sampling Ts must be a positive number of seconds, got {self.Ts!r}")
+        if not (isinstance(self.plant_substeps, int) and self.plant_substeps >= 1):
+            raise ValueError(
+                f"plant_substeps = {self.plant_substeps!r}: Ts must be a whole number (>= 1) of plant steps; "
+                f"give an integer"
+            )
+        if self.controller_integrator not in INTEGRATORS:
+            raise ValueError(f"unknown controller_integrator {self.controller_integrator!r}; choose one of {INTEGRATORS}")
+        if self.sensors not in SENSOR_KINDS:
+            raise ValueError(f"unknown sensors {self.sensors!r}; choose one of {SENSOR_KINDS}")
+        if not self.noise_scale >= 0:
+            raise ValueError(f"noise_scale must be >= 0, got {self.noise_scale}")
+
+    def samples_per(self, interval: float, name: str) -> int:
+        """interval / Ts as an integer, or a ValueError naming the interval."""
+        n = interval / self.Ts
+        if abs(n - round(n)) > 1e-9 * max(n, 1.0) or round(n) < 1:
+            raise ValueError(f"{name} = {interval} s is not a whole number of samples Ts = {self.Ts} s")
+        return round(n)
+
+
+def plant_steps(Ts: float, plant_dt: float) -> int:
+    """Ts / plant_dt as an integer number of plant steps, or a ValueError naming both."""
+    n = Ts / plant_dt
+    if not plant_dt > 0 or abs(n - round(n)) > 1e-9 * max(n, 1.0) or round(n) < 1:
+        raise ValueError(f"Ts = {Ts} s is not a whole number of plant steps plant_dt = {plant_dt} s")
+    return round(n)
+
+
+class Hardware(eqx.Module):
+    """What lies between the plant and the controller: sensors, the estimator's belief of them, and the rotors."""
+
+    sensors: SensorModel
+    calibration: SensorModel
+    """The sensor constants the estimator assumes (by default the true ones)."""
+    rotors: Rotors
+
+
+def mambo_hardware(sampling: Sampling) -> Hardware:
+    """The Mambo's sensors (noise scaled by sampling.noise_scale) and rotors, the estimator calibrated exactly."""
+    sensors = sensor_model(sampling.Ts, noise_scale=sampling.noise_scale)
+    return Hardware(sensors=sensors, calibration=mambo_sensors(sampling.Ts), rotors=mambo_rotors())

@@ -1,0 +1,46 @@
+"""What a study is given: a built problem (jaxquad.app.scenario.Scenario is one), described here as a Protocol so
+that the studies never import the configuration that builds it."""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import jax
+
+from jaxquad.model.dynamics import PlantState
+from jaxquad.model.initial_conditions import BatchSpec
+from jaxquad.sim.loop import Loop
+from jaxquad.sim.settings import LoopParams, Sampling, Simulation
+
+
+class Problem(Protocol):
+    """A closed loop to fly, its numbers and its starts, with the study sections that came with it."""
+
+    name: str
+    resolved: dict
+    """The settings as plain values (what a study's output records and its checkpoints fingerprint)."""
+    controller: Any
+    params: LoopParams
+    initial: PlantState
+    """The nominal initial plant state."""
+    controller_initial: Any
+    """The controller's start where it has state and it is given (None: controller.init)."""
+    simulation: Simulation
+    sampling: Sampling | None
+    batch: BatchSpec | None
+    """How initial states are drawn around `initial` (None: the nominal start alone)."""
+
+    @property
+    def loop(self) -> Loop: ...
+
+    def noise_keys(self) -> jax.Array:
+        """One noise key per batch member."""
+        ...
+
+    def tuning(self, overrides: dict | None = None) -> Any:
+        """The checked [tuning] settings (a TuningConfig) with overrides over them."""
+        ...
+
+    def sweep(self, section: dict | None = None) -> Any:
+        """The checked [sweep] settings (a SweepSpec), `section` instead of the problem's own if given."""
+        ...

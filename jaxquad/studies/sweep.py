@@ -1,0 +1,404 @@
+"""Sweeps: a grid or random set of points over gains, trajectory parameters and initial-condition spreads, each
+point flown from a batch of initial conditions, in chunks of a fixed size (one compiled program, bounded memory),
+resumable, aggregated per point.
+
+A sweep file is a scenario TOML with a [sweep] section:
+
+    [sweep]
+    kind = "grid"              # or "random"
+    chunk = 4096               # rollouts per compiled call
+    [sweep.gains]
+    k_rho = [0.5, 1.0, 1.8]    # grid: the values of each name (the grid is their product)
+    k_nu = {low = 0.2, high = 3.0, log = true}   # random: a range (with points = N and seed = S in [sweep])
+    [sweep.trajectory]
+    rate = [0.5, 1.0]          # a scalar of the [trajectory] (TRAJECTORY_PARAMETERS)
+    [sweep.initial]
+    attitude = [0.1, 0.3, 0.6] # a spread of [batch]: position, velocity, attitude, rate
+
+Gain names are those of jaxquad.tuning.gain_map.TUNABLE. A diagonal (K_omega, K_R, C_omega) sweeps a factor on the
+scenario's diagonal; every other name sets the value itself. The table's columns name the trajectory and initial
+parameters "trajectory.NAME" and "initial.NAME". A trajectory point gets its own f_min (so k_inf follows it, (4.14))
+and, for output feedback, its own estimator start; an initial spread scales the batch's unit offsets, so every spread
+flies the same directions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.core.files import atomic
+from jaxquad.core.parallel import batch_mesh, gather, sharded_vmap
+from jaxquad.model.dynamics import PlantState
+from jaxquad.model.initial_conditions import SPREADS, perturb, unit_offsets
+from jaxquad.model.reference import (
+    Circle,
+    Hover,
+    InfeasiblePathError,
+    Lemniscate,
+    Reference,
+    check_feasible,
+    feasibility_margins,
+)
+from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.loop import Loop
+from jaxquad.sim.rollout import rollout
+from jaxquad.sim.settings import LoopParams
+from jaxquad.studies.problem import Problem
+from jaxquad.studies.tuning.gain_map import ELEMENTS, TUNABLE, expand, gain_value
+
+SWEEP_DEFAULTS = {"kind": "grid", "chunk": 4096, "points": 64, "seed": 0, "gains": {}, "trajectory": {}, "initial": {}}
+KINDS = ("grid", "random")
+DIAGONALS = ("K_omega", "K_R", "C_omega")
+"""Names whose sweep value is a factor on the scenario's diagonal."""
+TRAJECTORY_PARAMETERS = {
+    "circle": {"radius": ("radius", None, "nonnegative"), "rate": ("rate", None, "positive"),
+               "altitude": ("altitude", None, "finite"), "z_amplitude": ("z_amplitude", None, "nonnegative"),
+               "center_x": ("center", 0, "finite"), "center_y": ("center", 1, "finite")},
+    "lemniscate": {"radius": ("radius", None, "nonnegative"), "rate": ("rate", None, "positive"),
+                   "altitude": ("altitude", None, "finite"), "center_x": ("center", 0, "finite"),
+                   "center_y": ("center", 1, "finite")},
+    "hover": {"position_x": ("point", 0, "finite"), "position_y": ("point", 1, "finite"),
+              "position_z": ("point", 2, "finite")},
+}  # fmt: skip
+"""[sweep.trajectory] names by [trajectory] kind: (the path's field, its entry or None, the values allowed)."""
+PATH_KINDS = {Circle: "circle", Lemniscate: "lemniscate", Hover: "hover"}
+BOUNDS = {"positive": (lambda v: v > 0, "> 0"), "nonnegative": (lambda v: v >= 0, ">= 0"), "finite": (lambda v: True, "finite")}
+PREFIXES = {"trajectory": "trajectory.", "initial": "initial."}
+PERCENTILES = (50, 90)
+METRICS = ("mean_position_error", "settling_time", "max_position_error")
+
+
+def columns(names: tuple[str, ...], group: str) -> tuple[tuple[int, str], ...]:
+    """(column index, bare name) of the swept columns of one group: "gains", "trajectory" or "initial"."""
+    if group == "gains":
+        return tuple((i, n) for i, n in enumerate(names) if "." not in n)
+    prefix = PREFIXES[group]
+    return tuple((i, n[len(prefix):]) for i, n in enumerate(names) if n.startswith(prefix))
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """A checked [sweep]: the columns swept (gain names, "trajectory.NAME", "initial.NAME") and the (points,
+    columns) table of their values."""
+
+    kind: str
+    names: tuple[str, ...]
+    values: np.ndarray
+    chunk: int
+
+
+def _axis(table: str, name: str, value, kind: str, bound: str, rng, points: int) -> np.ndarray:
+    """The values of one swept name: a grid axis, or `points` random draws from its range; checked against bound."""
+    ok, wanted = BOUNDS[bound]
+    if kind == "grid":
+        v = np.asarray(value, dtype=np.float64).ravel()
+        if v.size == 0:
+            raise ValueError(f"[sweep.{table}] {name} = [] is an empty grid axis: give at least one value")
+    else:
+        if not (isinstance(value, dict) and {"low", "high"} <= set(value) and set(value) <= {"low", "high", "log"}):
+            raise ValueError(f"[sweep.{table}] {name} must be {{low = ..., high = ..., log = true|false}} for a random "
+                             f"sweep, got {value!r}")  # fmt: skip
+        lo, hi, log = float(value["low"]), float(value["high"]), bool(value.get("log", False))
+        if not (lo <= hi and (lo > 0 or not log)):
+            raise ValueError(f"[sweep.{table}] {name}: need low <= high (and low > 0 with log = true), got low = {lo}, "
+                             f"high = {hi}")  # fmt: skip
+        u = rng.uniform(size=points)
+        v = lo * (hi / lo) ** u if log else lo + (hi - lo) * u
+    bad = v[~(np.isfinite(v) & ok(v))]
+    if bad.size:
+        raise ValueError(f"[sweep.{table}] {name} = {bad[0]:g}: every value must be {wanted}"
+                         + (" (gains are positive and finite)" if table == "gains" else ""))  # fmt: skip
+    return v
+
+
+def sweep_spec(section: dict, controller_kind: str, trajectory_kind: str = "circle", batch: bool = True) -> SweepSpec:
+    """SweepSpec from a [sweep] table, for a scenario of the given controller and trajectory kinds, with or without
+    a [batch] (whose spreads [sweep.initial] sweeps).
+
+    Raises:
+        ValueError: an unknown key, gain or parameter, an empty sweep or grid axis, a value out of range, a bad
+            range, chunk or points < 1.
+    """
+    unknown = sorted(set(section) - set(SWEEP_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown} in [sweep]; allowed: {sorted(SWEEP_DEFAULTS)}")
+    s = {**SWEEP_DEFAULTS, **section}
+    if s["kind"] not in KINDS:
+        raise ValueError(f"[sweep] kind = {s['kind']!r} is unknown; choose one of {KINDS}")
+    for key in ("chunk", "points"):
+        if not (isinstance(s[key], int) and s[key] >= 1):
+            raise ValueError(f"[sweep] {key} must be a positive integer, got {s[key]!r}")
+    for table in ("gains", "trajectory", "initial"):
+        if not isinstance(s[table], dict):
+            raise ValueError(f"[sweep.{table}] must be a table of names and values, got {s[table]!r}")
+    if not (s["gains"] or s["trajectory"] or s["initial"]):
+        raise ValueError("[sweep.gains] is empty (and so are [sweep.trajectory] and [sweep.initial]): give at least "
+                         "one name and its values, e.g. k_rho = [1.0, 1.8]")  # fmt: skip
+    for name in s["gains"]:
+        if name not in TUNABLE[controller_kind]:
+            raise ValueError(f"unknown gain {name!r} in [sweep.gains] for controller kind {controller_kind!r}; "
+                             f"sweepable: {list(TUNABLE[controller_kind])}")  # fmt: skip
+    allowed = TRAJECTORY_PARAMETERS[trajectory_kind]
+    for name in s["trajectory"]:
+        if name not in allowed:
+            raise ValueError(f"unknown parameter {name!r} in [sweep.trajectory] for [trajectory] kind "
+                             f"{trajectory_kind!r}; sweepable: {list(allowed)}")  # fmt: skip
+    for name in s["initial"]:
+        if name not in SPREADS:
+            raise ValueError(f"unknown parameter {name!r} in [sweep.initial]; sweepable: the [batch] spreads {list(SPREADS)}")
+    if s["initial"] and not batch:
+        raise ValueError("[sweep.initial] sweeps the spreads of [batch]: add a [batch] section (size = ...)")
+    entries = [("gains", n, n, "positive") for n in expand(s["gains"], controller_kind)]
+    entries += [("trajectory", n, PREFIXES["trajectory"] + n, allowed[n][2]) for n in s["trajectory"]]
+    entries += [("initial", n, PREFIXES["initial"] + n, "nonnegative") for n in s["initial"]]
+    rng = np.random.default_rng(s["seed"])
+    axes = [_axis(t, n, s[t][n], s["kind"], bound, rng, s["points"]) for t, n, _, bound in entries]
+    values = np.array(list(itertools.product(*axes)) if s["kind"] == "grid" else np.stack(axes, -1), dtype=np.float64)
+    return SweepSpec(kind=s["kind"], names=tuple(col for _, _, col, _ in entries), values=values, chunk=s["chunk"])
+
+
+def with_gains(gains, names: tuple[str, ...], row: jax.Array):
+    """gains with each gain name of names set to its value in row (a diagonal scaled by it); other columns ignored."""
+    updates: dict[str, Any] = {}
+    for name, v in zip(names, row):
+        if "." in name:
+            continue
+        if name in ELEMENTS:
+            field, i = ELEMENTS[name]
+            updates[field] = updates.get(field, getattr(gains, field)).at[i].set(v)
+        elif name in DIAGONALS:
+            updates[name] = gain_value(gains, name) * v
+        else:
+            updates[name] = v
+    if not updates:
+        return gains
+    return eqx.tree_at(lambda g: [getattr(g, f) for f in updates], gains, list(updates.values()))
+
+
+def with_path(path, trajectory: tuple[tuple[int, str], ...], row: jax.Array):
+    """The path with each (column, trajectory name) of `trajectory` set to its value in row."""
+    updates: dict[str, jax.Array] = {}
+    for i, name in trajectory:
+        field, entry, _ = TRAJECTORY_PARAMETERS[PATH_KINDS[type(path)]][name]
+        value = jnp.asarray(row[i], getattr(path, field).dtype)
+        updates[field] = value if entry is None else updates.get(field, getattr(path, field)).at[entry].set(value)
+    if not updates:
+        return path
+    return eqx.tree_at(lambda p: [getattr(p, f) for f in updates], path, list(updates.values()))
+
+
+def with_point(params: LoopParams, names: tuple[str, ...], row: jax.Array, horizon: float) -> LoopParams:
+    """The loop's parameters at one sweep point: its gains, and its path with that path's own f_min."""
+    reference = params.reference
+    trajectory = columns(names, "trajectory")
+    if trajectory:
+        path = with_path(reference.path, trajectory, row)
+        reference = Reference(path=path, f_min=jnp.asarray(path.thrust_min(params.model, horizon)), horizon=horizon)
+    return LoopParams(gains=with_gains(params.gains, names, row), plant=params.plant, model=params.model,
+                      reference=reference)  # fmt: skip
+
+
+def check_points(scenario: Problem, spec: SweepSpec) -> None:
+    """Every point flyable: L3 > 2 L2 / L1 where an observer gain is swept (Sec. 5.2), and a feasible path (f_r > 0,
+    r33 > -1 over the horizon, as check_feasible) where a trajectory parameter is; else a ValueError naming the
+    point."""
+    gains, name = scenario.params.gains, lambda row: dict(zip(spec.names, row.tolist()))  # noqa: E731
+    if {"L1", "L2", "L3"} & set(spec.names):
+        for row in spec.values:
+            L1, L2, L3 = np.asarray(with_gains(gains, spec.names, jnp.asarray(row)).L)
+            if not L3 > 2 * L2 / L1:
+                raise ValueError(f"the point {name(row)} violates L3 > 2 L2 / L1 ({L3:g} <= {2 * L2 / L1:g}); narrow "
+                                 "the L ranges")  # fmt: skip
+    trajectory = columns(spec.names, "trajectory")
+    if not trajectory:
+        return
+    path, model, horizon = scenario.params.reference.path, scenario.params.model, scenario.simulation.duration
+    paths = jax.vmap(lambda row: with_path(path, trajectory, row))(jnp.asarray(spec.values))
+    thrust, tilt, finite = (np.asarray(a) for a in feasibility_margins(paths, model, jnp.linspace(0.0, horizon, 3001)))
+    bad = np.flatnonzero(~finite | (thrust <= 1e-6) | (tilt <= 1e-6))
+    if bad.size:
+        row = spec.values[bad[0]]
+        try:
+            check_feasible(with_path(path, trajectory, jnp.asarray(row)), model, horizon)
+        except InfeasiblePathError as e:
+            raise InfeasiblePathError(f"the sweep point {name(row)}: {e}") from None
+
+
+def spreads_at(spreads: jax.Array, names: tuple[str, ...], row: jax.Array) -> jax.Array:
+    """The [batch] spreads (SPREADS order) at one point: the swept ones from row, the others as given."""
+    swept = {n: i for i, n in columns(names, "initial")}
+    return jnp.stack([row[swept[n]] if n in swept else spreads[j] for j, n in enumerate(SPREADS)])
+
+
+class SweepBase(eqx.Module):
+    """What every rollout of a sweep shares."""
+
+    loop: Loop
+    params: LoopParams
+    """The nominal loop's numbers; each point replaces some gains or path parameters (with_point)."""
+    nominal: PlantState
+    """The nominal start, which each member's offset moves."""
+    spreads: jax.Array
+    """The [batch] spreads, SPREADS order (zeros without [batch])."""
+    c0: Any
+    """The controller's start (None: controller.init)."""
+    c0_given: tuple[str, ...] = eqx.field(static=True)
+    """The fields of c0 that the scenario gives; the others follow each point's path."""
+
+
+@eqx.filter_jit
+def sweep_chunk(base: SweepBase, names: tuple[str, ...], rows, offsets, keys, mesh=None):
+    """Metrics of one chunk of rollouts: member i flies the point rows[i] from the nominal start moved by offsets[i]
+    (unit-ball offsets (4, 3), scaled by the point's spreads), with keys[i] as its noise key if given; the chunk split
+    over mesh's devices (default: all local devices)."""
+    new_path = bool(columns(names, "trajectory"))
+    controller, c0 = base.loop.controller, base.c0
+
+    def one(row, offset, key):
+        p = with_point(base.params, names, row, base.loop.sim.duration)
+        x = perturb(base.nominal, offset, spreads_at(base.spreads, names, row))
+        c = c0
+        if c0 is not None and new_path:  # build()'s estimator start, for this point's path
+            c = controller.init(p.gains, p.model, p.reference, exact_measurement(jnp.zeros(()), base.nominal))
+            if base.c0_given:
+                given = base.c0_given
+                c = eqx.tree_at(lambda e: [getattr(e, k) for k in given], c, [getattr(c0, k) for k in given])
+        r = rollout(base.loop, p, x, c, key, keep_states=False)
+        return {k: getattr(r.metrics, k) for k in (*METRICS, "diverged")}
+
+    return sharded_vmap(one, (rows, offsets, keys), (0, 0, None if keys is None else 0), mesh=mesh)
+
+
+def _fingerprint(resolved: dict, spec: SweepSpec, chunk: int) -> str:
+    """A hash of what decides a sweep's numbers and their order: the scenario, the points and the chunk size."""
+    doc = json.dumps({"scenario": resolved, "kind": spec.kind, "names": spec.names, "chunk": chunk}, sort_keys=True,
+                     default=str)  # fmt: skip
+    return hashlib.sha256(doc.encode() + np.ascontiguousarray(spec.values).tobytes()).hexdigest()[:16]
+
+
+def sweep_base(scenario: Problem) -> SweepBase:
+    """What every rollout of a sweep of scenario shares (sweep_chunk's base)."""
+    dtype = scenario.initial.rho.dtype
+    spreads = jnp.asarray(scenario.batch.spreads if scenario.batch else (0.0,) * len(SPREADS), dtype)
+    c0 = scenario.controller_initial
+    given = () if c0 is None else tuple(f.name for f in dataclasses.fields(c0) if f.name in scenario.resolved["initial"])
+    return SweepBase(loop=scenario.loop, params=scenario.params, nominal=scenario.initial, spreads=spreads, c0=c0,
+                     c0_given=given)  # fmt: skip
+
+
+def sweep(scenario: Problem, spec: SweepSpec | dict | None = None, out: str | None = None, resume: bool = False,
+          progress: bool = True, devices: int | None = None) -> dict:  # fmt: skip
+    """Run a sweep of scenario from Python: spec is a [sweep] table as a dict (the same keys and checks as in a
+    scenario file), a SweepSpec, or None for the scenario's own [sweep]. Returns what sweep.json holds (run_sweep).
+
+    Raises:
+        ScenarioError: a bad [sweep] key or value, or no [sweep] anywhere.
+    """
+    if not isinstance(spec, SweepSpec):
+        spec = scenario.sweep(spec)
+    return run_sweep(scenario, spec, out, resume=resume, progress=progress, devices=devices)
+
+
+def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool = False, progress: bool = True,
+              devices: int | None = None) -> dict:  # fmt: skip
+    """Fly every (point, member) pair, chunk by chunk, each chunk split over the first `devices` JAX devices
+    (default: all, of every process after jax.distributed); progress (per-rollout metrics, chunks done) is saved to
+    OUT/progress.npz after each chunk (out = None: nowhere), and `resume` continues from it. Returns the per-point
+    summary document."""
+    from tqdm.auto import tqdm
+
+    if resume and out is None:
+        raise ValueError("resume continues from OUT/progress.npz: give the folder of the interrupted sweep as out")
+    check_points(scenario, spec)
+    B = 1 if scenario.batch is None else scenario.batch.size
+    dtype = scenario.initial.rho.dtype
+    offsets_all = unit_offsets(scenario.batch.seed, B, dtype) if scenario.batch else jnp.zeros((1, len(SPREADS), 3), dtype)
+    keys_all = None if scenario.sampling is None else scenario.noise_keys()
+    P = spec.values.shape[0]
+    total = P * B
+    chunk = min(spec.chunk, total)  # a sweep smaller than one chunk flies no padding
+    n_chunks = -(-total // chunk)
+    path = None if out is None else Path(out) / "progress.npz"
+    fingerprint = _fingerprint(scenario.resolved, spec, chunk)
+    results = {k: np.full(total, np.nan) for k in METRICS} | {"diverged": np.zeros(total, bool)}
+    done = 0
+    if resume:
+        if not path.is_file():
+            raise ValueError(f"--resume: no progress file {path}; run without --resume to start the sweep")
+        saved = np.load(path)
+        if str(saved["fingerprint"]) != fingerprint:
+            raise ValueError(f"--resume: {path} belongs to another sweep (its scenario or [sweep] differ)")
+        done = int(saved["chunks_done"])
+        results = {k: saved[k].copy() for k in results}
+    base = sweep_base(scenario)
+    available = jax.devices()  # every process's, once jax.distributed is initialised
+    if devices is not None and not 1 <= devices <= len(available):
+        raise ValueError(f"devices = {devices}: there are {len(available)} JAX devices; choose 1 to {len(available)}")
+    mesh = batch_mesh(available[:devices])
+    writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
+    bar = tqdm(total=n_chunks, initial=done, desc=f"sweep {scenario.name}", unit="chunk", disable=not progress)
+    for c in range(done, n_chunks):
+        flat = np.arange(c * chunk, (c + 1) * chunk) % total  # the last chunk wraps: same shape, same program
+        point, member = flat // B, flat % B
+        keys = None if keys_all is None else keys_all[member]
+        m = gather(sweep_chunk(base, spec.names, jnp.asarray(spec.values[point]), offsets_all[member], keys, mesh))
+        n = min(chunk, total - c * chunk)
+        for k in results:
+            results[k][flat[:n]] = np.asarray(m[k])[:n]
+        if writer and path is not None:
+            with atomic(path, "wb") as fh:
+                np.savez(fh, fingerprint=fingerprint, chunks_done=c + 1, **results)
+        bar.update(1)
+    bar.close()
+    return summarize(scenario, spec, results, B)
+
+
+def base_point(scenario, spec: SweepSpec) -> dict[str, float]:
+    """The scenario's own value of each swept column (a diagonal's factor: 1)."""
+    out = {}
+    for _, n in columns(spec.names, "gains"):
+        out[n] = 1.0 if n in DIAGONALS else float(np.asarray(gain_value(scenario.params.gains, n)).ravel()[0])
+    path = scenario.params.reference.path
+    for i, n in columns(spec.names, "trajectory"):
+        field, entry, _ = TRAJECTORY_PARAMETERS[PATH_KINDS[type(path)]][n]
+        out[spec.names[i]] = float(np.asarray(getattr(path, field)).ravel()[0 if entry is None else entry])
+    for i, n in columns(spec.names, "initial"):
+        out[spec.names[i]] = float(getattr(scenario.batch, n))
+    return out
+
+
+def summarize(scenario, spec: SweepSpec, results: dict, B: int) -> dict:
+    """One row per point: its values, mean, max and percentiles of each metric over the members that did not
+    diverge, and the diverged count."""
+    rows = []
+    stats = {"mean": np.mean, "max": np.max} | {f"p{q}": (lambda a, q=q: np.percentile(a, q)) for q in PERCENTILES}
+    for p, values in enumerate(spec.values):
+        sl = slice(p * B, (p + 1) * B)
+        ok = ~results["diverged"][sl]
+        row = {"point": p, **dict(zip(spec.names, values.tolist())), "members": B, "diverged": int(np.sum(~ok))}
+        for k in METRICS:
+            v = results[k][sl][ok]
+            row |= {f"{k}_{s}": (float(f(v)) if v.size else None) for s, f in stats.items()}
+        rows.append(row)
+    return {"scenario": scenario.resolved | {"name": scenario.name}, "names": list(spec.names), "kind": spec.kind,
+            "base_point": base_point(scenario, spec), "points": rows}  # fmt: skip
+
+
+def write_table(doc: dict, path: str) -> None:
+    """The per-point rows as CSV."""
+    rows = doc["points"]
+    cols = list(rows[0])
+    with atomic(path) as fh:
+        fh.write(",".join(cols) + "\n")
+        for r in rows:
+            fh.write(",".join("" if r[c] is None else f"{r[c]:.10g}" if isinstance(r[c], float) else str(r[c]) for c in cols) + "\n")

@@ -1,0 +1,146 @@
+"""The [tuning] section of a scenario: which gains, the objective's weights, the optimiser and the batches."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from jaxquad.studies.tuning.gain_map import TUNABLE, expand
+
+SCHEDULES = ("constant", "cosine")
+"""'constant': the learning rate throughout; 'cosine': cosine decay from it to a tenth of it over the run."""
+
+TUNING_DEFAULTS = {
+    "tune": None,
+    "freeze": [],
+    "steps": 60,
+    "batch": 32,
+    "validation_batch": 64,
+    "seed": 0,
+    "validation_seed": 1,
+    "resample": False,
+    "learning_rate": 0.05,
+    "schedule": "cosine",
+    "clip_norm": 1.0,
+    "settling_weight": 0.01,
+    "settling_width": 0.25,
+    "divergence_penalty": 10.0,
+    "checkpoint_every": 10,
+    "validate_every": 10,
+    "position": 0.5,
+    "velocity": 0.2,
+    "attitude": 0.3,
+    "rate": 0.5,
+    "estimator_attitude": 0.0,
+    "estimator_rate": 0.0,
+    "mass": 0.0,
+    "inertia": 0.0,
+    "noise": 0.0,
+}
+"""Every [tuning] key with its default (tune = None: every gain in TUNABLE for the controller kind)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningConfig:
+    """A checked [tuning] section (TUNING_DEFAULTS documents the keys; the fields say what each does)."""
+
+    tuned: tuple[str, ...]
+    """The tuned names (tune, minus freeze), in TUNABLE order."""
+    steps: int
+    """Optimiser steps."""
+    batch: int
+    """Training initial conditions per step."""
+    validation_batch: int
+    """Validation initial conditions (drawn with validation_seed, never trained on)."""
+    seed: int
+    """Seed of the training batch."""
+    validation_seed: int
+    """Seed of the validation batch; must differ from seed."""
+    resample: bool
+    """Draw a fresh training batch every step (seed and step number fix it) instead of one for the whole run."""
+    learning_rate: float
+    """Adam's step size on theta (a relative change of each gain: gain_map)."""
+    schedule: str
+    """SCHEDULES."""
+    clip_norm: float
+    """Gradients are clipped to this global norm before adam (optax.clip_by_global_norm)."""
+    settling_weight: float
+    """w [m/s] in J = mean position error + w (settling surrogate)."""
+    settling_width: float
+    """Smoothing of the settling surrogate, in ln(e / band) (objective.settling_surrogate)."""
+    divergence_penalty: float
+    """J of a diverged member [m] (no gradient flows from it)."""
+    checkpoint_every: int
+    """Steps between checkpoints (and one at the end and on interruption)."""
+    validate_every: int
+    """Steps between validation evaluations (and at the start and the end)."""
+    position: float
+    """Initial position offsets: a ball of this radius around [initial] rho [m]."""
+    velocity: float
+    """Initial velocity offsets, a ball [m/s]."""
+    attitude: float
+    """Initial attitudes R exp(S(theta)) with ||theta|| up to this [rad]."""
+    rate: float
+    """Initial rate offsets, a ball [rad/s]."""
+    estimator_attitude: float
+    """Output feedback: R_hat(0) exp(S(theta)) with ||theta|| up to this [rad], beside the mismatch the position,
+    velocity and attitude offsets already make."""
+    estimator_rate: float
+    """Output feedback: omega_hat(0) offsets, a ball [rad/s]."""
+    mass: float
+    """Domain randomisation: each member's plant mass m (1 + u), u uniform in [-mass, mass] (controller keeps m)."""
+    inertia: float
+    """Domain randomisation: each diagonal entry of the plant's J times (1 + u), u uniform in [-inertia, inertia]."""
+    noise: float
+    """Domain randomisation of the sampled-data loop with Mambo sensors: each member's accelerometer and gyro noise
+    sigmas times (1 + u), u uniform in [-noise, noise] (the estimator keeps its nominal calibration)."""
+
+
+def tuning_config(section: dict, kind: str) -> TuningConfig:
+    """A checked TuningConfig from a [tuning] table (missing keys take TUNING_DEFAULTS).
+
+    Raises:
+        ValueError: an unknown key, an unknown gain name, nothing left to tune, a non-positive learning rate, batch,
+            step count or interval, a negative spread or weight, equal training and validation seeds.
+    """
+    unknown = sorted(set(section) - set(TUNING_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown} in [tuning]; allowed: {sorted(TUNING_DEFAULTS)}")
+    v = {**TUNING_DEFAULTS, **section}
+    for key in ("tune", "freeze"):
+        if v[key] is not None and not (isinstance(v[key], list | tuple) and all(isinstance(n, str) for n in v[key])):
+            raise ValueError(f"[tuning] {key} must be a list of gain names, got {v[key]!r}")
+    tune = expand(TUNABLE[kind] if v["tune"] is None else v["tune"], kind)
+    freeze = expand(v["freeze"], kind)
+    tuned = tuple(n for n in tune if n not in freeze)
+    if not tuned:
+        raise ValueError(
+            f"nothing left to tune: tune = {list(tune)} minus freeze = {list(freeze)} is empty; "
+            f"tunable for controller kind {kind!r}: {list(TUNABLE[kind])}"
+        )
+    for key in ("steps", "batch", "validation_batch", "checkpoint_every", "validate_every"):
+        if not (isinstance(v[key], int) and not isinstance(v[key], bool) and v[key] >= 1):
+            raise ValueError(f"[tuning] {key} must be a positive integer, got {v[key]!r}")
+    for key in ("seed", "validation_seed"):
+        if not (isinstance(v[key], int) and not isinstance(v[key], bool) and v[key] >= 0):
+            raise ValueError(f"[tuning] {key} must be a non-negative integer, got {v[key]!r}")
+    if v["seed"] == v["validation_seed"]:
+        raise ValueError(f"[tuning] seed and validation_seed are both {v['seed']}: validation needs its own draws")
+    for key in ("learning_rate", "clip_norm", "settling_width"):
+        if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
+            raise ValueError(f"[tuning] {key} must be positive and finite, got {v[key]!r}")
+    for key in ("settling_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
+                "estimator_attitude", "estimator_rate", "mass", "inertia", "noise"):  # fmt: skip
+        if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 <= v[key] < math.inf):
+            raise ValueError(f"[tuning] {key} must be >= 0 and finite, got {v[key]!r}")
+    for key in ("mass", "inertia", "noise"):
+        if not v[key] < 1:
+            raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive factor), got {v[key]!r}")
+    if kind == "state" and (v["estimator_attitude"] or v["estimator_rate"]):
+        raise ValueError("[tuning] estimator_attitude and estimator_rate apply to output feedback only")
+    if v["schedule"] not in SCHEDULES:
+        raise ValueError(f"[tuning] schedule = {v['schedule']!r} is unknown; choose one of {SCHEDULES}")
+    if not isinstance(v["resample"], bool):
+        raise ValueError(f"[tuning] resample must be true or false, got {v['resample']!r}")
+    fields = {f.name for f in dataclasses.fields(TuningConfig)} - {"tuned"}
+    return TuningConfig(tuned=tuned, **{k: (float(v[k]) if isinstance(TUNING_DEFAULTS[k], float) else v[k]) for k in fields})

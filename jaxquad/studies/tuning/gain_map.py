@@ -1,0 +1,117 @@
+"""Unconstrained parameters theta <-> controller gains: every gain the map produces meets its conditions by construction.
+
+optax sees theta, a dict {name: array} with theta = 0 at the starting gains. A positive gain is g = g0 exp(theta)
+(a step in theta is a relative change of the gain, whatever its size: K_omega ~ 1e-3 N m s beside k_rho ~ 1). The
+observer gains keep L3 > 2 L2 / L1 (Sec. 5.2) by carrying the margin of one of them (observer_gains). k_inf stays
+kinf_factor f_min / m with kinf_factor < 1 fixed, so the thrust stays positive (4.14).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.control.output_feedback import OutputFeedbackGains
+from jaxquad.control.state_feedback import StateFeedbackGains
+
+Array = jax.Array
+
+TUNABLE = {
+    "state": ("k_rho", "k_nu", "k0", "k1", "k2", "k3", "K_omega", "K_R"),
+    "output": ("k_rho", "k_nu", "k0", "L1", "L2", "L3", "k1", "k2", "k3", "K_omega", "C_omega", "c_R", "c_omega"),
+}
+"""The names a tuning run may tune, by controller kind. K_omega, K_R, C_omega are diagonals: three parameters each."""
+
+GROUPS = {"L": ("L1", "L2", "L3"), "k": ("k1", "k2", "k3")}
+"""Shorthands accepted in `tune` and `freeze`."""
+
+ELEMENTS = {"L1": ("L", 0), "L2": ("L", 1), "L3": ("L", 2), "k1": ("k", 0), "k2": ("k", 1), "k3": ("k", 2)}
+"""Names that are one entry of a gain vector: (field, index)."""
+
+
+def expand(names, kind: str) -> tuple[str, ...]:
+    """Names with the shorthands L, k expanded, checked against TUNABLE[kind], in TUNABLE order.
+
+    Raises:
+        ValueError: an unknown name (the message lists the tunable ones).
+    """
+    out = set()
+    for name in names:
+        members = GROUPS.get(name, (name,))
+        unknown = [m for m in members if m not in TUNABLE[kind]]
+        if unknown:
+            raise ValueError(
+                f"unknown gain {name!r} for controller kind {kind!r}; tunable: {list(TUNABLE[kind])} (or the groups "
+                f"{[g for g in GROUPS if set(GROUPS[g]) <= set(TUNABLE[kind])]})"
+            )
+        out.update(members)
+    return tuple(n for n in TUNABLE[kind] if n in out)
+
+
+def gain_value(gains, name: str) -> Array:
+    """The value of one tunable name (a scalar, or a 3-vector for a diagonal)."""
+    if name in ELEMENTS:
+        field, i = ELEMENTS[name]
+        return getattr(gains, field)[i]
+    return getattr(gains, name)
+
+
+def observer_gains(L0: Array, theta: dict, tuned: tuple[str, ...]) -> Array:
+    """(L1, L2, L3) from their starting values L0 and theta, with L3 > 2 L2 / L1 whatever theta is.
+
+    If L3 is tuned it carries the margin: L3 = 2 L2/L1 + (L3_0 - 2 L2_0/L1_0) exp(theta_L3), and L1, L2 are free.
+    If L3 is fixed but L2 is tuned, L2 = (L1 L3 / 2) s with s in (0, 1) a logistic function of theta_L2. If only L1 is
+    tuned, L1 = 2 L2/L3 + (L1_0 - 2 L2/L3) exp(theta_L1). theta = 0 gives L0 in every case.
+    """
+    L1_0, L2_0, L3_0 = L0[0], L0[1], L0[2]
+    th = {n: theta.get(n, jnp.zeros((), L0.dtype)) for n in ("L1", "L2", "L3")}
+    if "L3" in tuned:
+        L1 = L1_0 * jnp.exp(th["L1"])
+        L2 = L2_0 * jnp.exp(th["L2"])
+        L3 = 2.0 * L2 / L1 + (L3_0 - 2.0 * L2_0 / L1_0) * jnp.exp(th["L3"])
+    elif "L2" in tuned:
+        L1 = L1_0 * jnp.exp(th["L1"])
+        s0 = 2.0 * L2_0 / (L1_0 * L3_0)
+        L2 = 0.5 * L1 * L3_0 * jax.nn.sigmoid(th["L2"] + jnp.log(s0 / (1.0 - s0)))
+        L3 = L3_0
+    else:
+        L1 = 2.0 * L2_0 / L3_0 + (L1_0 - 2.0 * L2_0 / L3_0) * jnp.exp(th["L1"])
+        L2, L3 = L2_0, L3_0
+    return jnp.stack([L1, L2, L3])
+
+
+class GainMap(eqx.Module):
+    """theta -> gains: the starting gains with the tuned names replaced, every condition kept (module docstring)."""
+
+    initial: StateFeedbackGains | OutputFeedbackGains
+    """The gains at theta = 0."""
+    tuned: tuple[str, ...] = eqx.field(static=True)
+    """The tuned names, in TUNABLE order."""
+
+    def __check_init__(self):
+        if not self.tuned:
+            raise ValueError("nothing left to tune: every gain is frozen; name at least one in [tuning] tune")
+
+    def theta0(self) -> dict[str, Array]:
+        """theta at the starting gains: zeros shaped like each tuned value."""
+        return {n: jnp.zeros_like(gain_value(self.initial, n)) for n in self.tuned}
+
+    def __call__(self, theta: dict[str, Array]):
+        g = self.initial
+        fields = {}
+        for name in self.tuned:
+            if name in ELEMENTS or name not in theta:
+                continue
+            fields[name] = getattr(g, name) * jnp.exp(theta[name])
+        if {"k1", "k2", "k3"} & set(self.tuned):
+            fields["k"] = g.k * jnp.exp(jnp.stack([theta.get(n, jnp.zeros((), g.k.dtype)) for n in ("k1", "k2", "k3")]))
+        if {"L1", "L2", "L3"} & set(self.tuned):
+            fields["L"] = observer_gains(g.L, theta, self.tuned)
+        return eqx.tree_at(lambda gg: [getattr(gg, f) for f in fields], g, list(fields.values()))
+
+
+def gain_table(gains) -> dict[str, float | list[float]]:
+    """The gains as [gains] keys of a scenario file (k_inf's factor lives under [controller]): paste-able TOML values."""
+    return {name: np.asarray(getattr(gains, name)).tolist() for name in gains.__dataclass_fields__ if name != "kinf_factor"}

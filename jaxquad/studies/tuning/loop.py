@@ -1,0 +1,270 @@
+"""The tuning run: batches of initial conditions, the jitted optax step, validation, checkpoints and resume.
+
+optax.adam (constant or cosine-decayed rate) after optax.clip_by_global_norm, inside optax.apply_if_finite: an update
+whose gradient is not finite is skipped and counted, never applied. Deterministic for a given seed: the batches come
+from the seeds (and the step number with resample), and a resumed run continues from the exact saved optimiser state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxquad.control.output_feedback import EstimatorState, OutputFeedback
+from jaxquad.core import so3
+from jaxquad.core.files import atomic
+from jaxquad.core.parallel import batch_mesh
+from jaxquad.model.initial_conditions import BatchSpec, ball, sample_initial_states
+from jaxquad.model.params import QuadrotorModel
+from jaxquad.studies.problem import Problem
+from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.gain_map import GainMap, gain_table
+from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch
+
+Array = jax.Array
+
+
+def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> TuningBatch:
+    """size initial conditions around the scenario's [initial] (and estimator start), with per-member plants if the
+    configuration randomises mass or inertia, per-member noise keys for the sampled-data loop and noise factors if it
+    randomises the sensor noise; reproducible from seed."""
+    spec = BatchSpec(size=size, seed=seed, position=cfg.position, velocity=cfg.velocity, attitude=cfg.attitude, rate=cfg.rate)
+    x0 = sample_initial_states(scenario.initial, spec)
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
+    k_att, k_rate, k_m, k_J = jax.random.split(key, 4)
+    c0 = None
+    if isinstance(scenario.controller, OutputFeedback):
+        c = scenario.controller_initial
+        dt = c.R_hat.dtype
+        c0 = EstimatorState(
+            rho_e_hat=jnp.broadcast_to(c.rho_e_hat, (size, 3)),
+            nu_e_hat=jnp.broadcast_to(c.nu_e_hat, (size, 3)),
+            z=jnp.broadcast_to(c.z, (size, 3)),
+            R_hat=c.R_hat[None] @ so3.exp(ball(k_att, size, cfg.estimator_attitude, dt)),
+            omega_hat=c.omega_hat[None] + ball(k_rate, size, cfg.estimator_rate, dt),
+        )
+    plant = None
+    if cfg.mass > 0 or cfg.inertia > 0:
+        p = scenario.params.plant
+        m = p.m * (1.0 + jax.random.uniform(k_m, (size,), p.m.dtype, -cfg.mass, cfg.mass))
+        scale = 1.0 + jax.random.uniform(k_J, (size, 3), p.J.dtype, -cfg.inertia, cfg.inertia)
+        J = p.J[None] * scale[:, :, None] ** 0.5 * scale[:, None, :] ** 0.5
+        plant = QuadrotorModel(m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J))
+    keys = noise_scale = None
+    if scenario.sampling is not None:
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 11), size)
+    if cfg.noise > 0:
+        k_noise = jax.random.fold_in(jax.random.PRNGKey(seed), 13)
+        noise_scale = 1.0 + jax.random.uniform(k_noise, (size,), x0.rho.dtype, -cfg.noise, cfg.noise)
+    return TuningBatch(x0=x0, c0=c0, plant=plant, keys=keys, noise_scale=noise_scale)
+
+
+def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
+    return Objective(
+        loop=scenario.loop, params=scenario.params, gain_map=GainMap(initial=scenario.params.gains, tuned=cfg.tuned),
+        settling_weight=cfg.settling_weight, settling_width=cfg.settling_width,
+        divergence_penalty=cfg.divergence_penalty,
+    )  # fmt: skip
+
+
+def learning_rate(cfg: TuningConfig) -> optax.Schedule:
+    if cfg.schedule == "constant":
+        return optax.constant_schedule(cfg.learning_rate)
+    return optax.cosine_decay_schedule(cfg.learning_rate, decay_steps=cfg.steps, alpha=0.1)
+
+
+def make_optimizer(cfg: TuningConfig) -> optax.GradientTransformation:
+    chain = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adam(learning_rate(cfg)))
+    return optax.apply_if_finite(chain, max_consecutive_errors=cfg.steps + 1)
+
+
+def summarize(per_member: dict) -> dict:
+    """Batch figures: the mean objective over all members; position error, settling times and largest error over the
+    members that did not diverge; the diverged count."""
+    m = {k: np.asarray(v) for k, v in per_member.items()}
+    ok = ~m["diverged"]
+    mean = lambda k: float(np.mean(m[k][ok])) if ok.any() else None  # noqa: E731
+    return {
+        "objective": float(np.mean(m["objective"])),
+        "mean_position_error": mean("mean_position_error"),
+        "settling_time": mean("settling_time"),
+        "settling_surrogate": mean("settling_surrogate"),
+        "max_position_error": float(np.max(m["max_position_error"][ok])) if ok.any() else None,
+        "diverged": int(np.sum(~ok)),
+    }
+
+
+@eqx.filter_jit
+def evaluate(objective: Objective, theta: dict, batch: TuningBatch) -> dict:
+    """Per-member metrics at theta (no gradient)."""
+    return objective.members(theta, batch)
+
+
+@functools.cache
+def make_train_step(cfg: TuningConfig) -> Callable:
+    """The jitted update for cfg's optimiser: value_and_grad of the objective, then adam (one compiled program per
+    configuration and shape, reused by every run with them)."""
+    optimizer = make_optimizer(cfg)
+
+    @eqx.filter_jit
+    def train_step(objective: Objective, theta: dict, opt_state, batch: TuningBatch):
+        (loss, per_member), grads = jax.value_and_grad(objective, has_aux=True)(theta, batch)
+        updates, opt_state = optimizer.update(grads, opt_state, theta)
+        return optax.apply_updates(theta, updates), opt_state, per_member, optax.tree.norm(grads)
+
+    return train_step
+
+
+@dataclasses.dataclass
+class TuningResult:
+    """What a finished (or interrupted) run has: the gains, the history, validation before and after."""
+
+    theta: dict
+    steps_done: int
+    initial_gains: dict
+    tuned_gains: dict
+    history: list[dict]
+    """One record per step: {"step", "learning_rate", "grad_norm", "train": summarize(...)}, with "validation"
+    at the start, every validate_every steps and at the end."""
+    validation: dict
+    """{"initial": summarize(...) at the starting gains, "tuned": at the tuned gains} on the validation batch."""
+    skipped_updates: int
+    """Updates skipped because their gradient was not finite (optax.apply_if_finite)."""
+    timing: dict
+    per_member: dict
+    """Per-member validation metrics {"initial": {...}, "tuned": {...}} (lists)."""
+
+
+class Checkpoint:
+    """A .npz holding theta, the optimiser state, the step and the history; written atomically (temp file, rename)."""
+
+    def __init__(self, path: str | os.PathLike, fingerprint: str):
+        self.path = Path(path)
+        self.fingerprint = fingerprint
+
+    def save(self, step: int, theta: dict, opt_state, history: list[dict]) -> None:
+        arrays = {f"theta/{k}": np.asarray(v) for k, v in theta.items()}
+        arrays |= {f"opt/{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(opt_state))}
+        with atomic(self.path, "wb") as fh:
+            np.savez(fh, step=step, fingerprint=self.fingerprint, history=json.dumps(history), **arrays)
+
+    def load(self, theta0: dict, opt_state0) -> tuple[int, dict, object, list[dict]]:
+        """(step, theta, optimiser state, history), with the structures of theta0 and opt_state0.
+
+        Raises:
+            ValueError: no checkpoint at the path, or one written by a different scenario or [tuning] section.
+        """
+        if not self.path.is_file():
+            raise ValueError(f"--resume: no checkpoint at {self.path}; run without --resume to start, or pass --checkpoint")
+        with np.load(self.path) as z:
+            if str(z["fingerprint"]) != self.fingerprint:
+                raise ValueError(
+                    f"the checkpoint {self.path} was written by a different scenario or [tuning] section; "
+                    "resume with the same settings, or start afresh without --resume"
+                )
+            theta = {k: jnp.asarray(z[f"theta/{k}"]) for k in theta0}
+            leaves, treedef = jax.tree.flatten(opt_state0)
+            opt_state = jax.tree.unflatten(treedef, [jnp.asarray(z[f"opt/{i}"]) for i in range(len(leaves))])
+            return int(z["step"]), theta, opt_state, json.loads(str(z["history"]))
+
+
+def _step_seed(cfg: TuningConfig, step: int) -> int:
+    """The seed of step's training batch with resample (a function of seed and step only, so resume redraws it)."""
+    return int(jax.random.randint(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step), (), 0, 2**31 - 1))
+
+
+def fingerprint(scenario: Problem, cfg: TuningConfig) -> str:
+    """A hash of everything that decides the run's numbers (the resolved scenario with [tuning]), for resume."""
+    doc = json.dumps({"scenario": scenario.resolved, "tuning": dataclasses.asdict(cfg)}, sort_keys=True, default=str)
+    return hashlib.sha256(doc.encode()).hexdigest()
+
+
+def tune(
+    scenario: Problem, cfg: TuningConfig | dict | None = None, checkpoint: str | os.PathLike | None = None,
+    resume: bool = False, progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
+) -> TuningResult:  # fmt: skip
+    """Tune the scenario's gains by cfg; checkpoint every cfg.checkpoint_every steps (and when interrupted).
+
+    cfg: a TuningConfig, or a dict of [tuning] keys laid over the scenario's own [tuning] (None: that section as it
+    is), checked as in a scenario file. on_step(step, record) runs after every step (a KeyboardInterrupt raised there,
+    or by the user, saves a checkpoint and propagates: resume=True continues from it and ends where an uninterrupted
+    run ends).
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(cfg, TuningConfig):
+        cfg = scenario.tuning(cfg)
+    objective = make_objective(scenario, cfg)
+    optimizer = make_optimizer(cfg)
+    train_step = make_train_step(cfg)
+    schedule = learning_rate(cfg)
+    theta0 = objective.gain_map.theta0()
+    theta, opt_state, history, start = theta0, optimizer.init(theta0), [], 0
+    ckpt = Checkpoint(checkpoint, fingerprint(scenario, cfg)) if checkpoint is not None else None
+    if resume:
+        if ckpt is None:
+            raise ValueError("resume needs a checkpoint path")
+        start, theta, opt_state, history = ckpt.load(theta0, opt_state)
+    # Replicated over the batch mesh from the start, as train_step returns them: one compile, not one per placement.
+    replicated = jax.sharding.NamedSharding(batch_mesh(), jax.sharding.PartitionSpec())
+    theta0, theta, opt_state = jax.device_put((theta0, theta, opt_state), replicated)
+    validation = draw_batch(scenario, cfg, cfg.validation_batch, cfg.validation_seed)
+    fixed_train = None if cfg.resample else draw_batch(scenario, cfg, cfg.batch, cfg.seed)
+    t_start = time.perf_counter()
+    validation_initial = evaluate(objective, theta0, validation)
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"tune {scenario.name}", disable=not progress, unit="step")
+    step = start
+    try:
+        for step in range(start, cfg.steps):
+            train = fixed_train if fixed_train is not None else draw_batch(scenario, cfg, cfg.batch, _step_seed(cfg, step))
+            record: dict = {"step": step, "learning_rate": float(schedule(step))}
+            if step % cfg.validate_every == 0:
+                record["validation"] = summarize(evaluate(objective, theta, validation))
+            theta, opt_state, per_member, grad_norm = train_step(objective, theta, opt_state, train)
+            record["grad_norm"] = float(grad_norm) if np.isfinite(grad_norm) else None
+            record["train"] = summarize(per_member)
+            history.append(record)
+            bar.update(1)
+            bar.set_postfix(loss=f"{record['train']['objective']:.4g}", err=record["train"]["mean_position_error"],
+                            diverged=record["train"]["diverged"])  # fmt: skip
+            if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0:
+                ckpt.save(step + 1, theta, opt_state, history)
+            if on_step is not None:
+                on_step(step, record)
+        step = cfg.steps
+    except KeyboardInterrupt:
+        if ckpt is not None:
+            ckpt.save(len(history), theta, opt_state, history)
+        raise
+    finally:
+        bar.close()
+    if ckpt is not None:
+        ckpt.save(cfg.steps, theta, opt_state, history)
+    validation_tuned = evaluate(objective, theta, validation)
+    summary = {"initial": summarize(validation_initial), "tuned": summarize(validation_tuned)}
+    history.append({"step": cfg.steps, "validation": summary["tuned"]})
+    return TuningResult(
+        theta=theta,
+        steps_done=step,
+        initial_gains=gain_table(scenario.params.gains),
+        tuned_gains=gain_table(objective.gain_map(theta)),
+        history=history,
+        validation=summary,
+        skipped_updates=int(opt_state.total_notfinite),
+        timing={"wall_s": time.perf_counter() - t_start, "steps_this_session": cfg.steps - start,
+                "devices": len(jax.devices())},  # fmt: skip
+        per_member={k: {n: np.asarray(v[n]).tolist() for n in MEMBER_METRICS} for k, v in
+                    (("initial", validation_initial), ("tuned", validation_tuned))},  # fmt: skip
+    )

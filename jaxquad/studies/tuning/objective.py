@@ -1,0 +1,122 @@
+"""The tuning objective: the thesis' two criteria, time-averaged tracking error and settling time, over a batch.
+
+Per member: J = mean ||rho - rho_r|| + w S, with S a smooth surrogate of the 2 % settling time (settling_surrogate);
+the true settling time is reported beside it. A member that diverged scores the finite divergence_penalty instead,
+with zero gradient (its rollout is frozen at finite values: jaxquad.sim.loop.escape_guard), so it never turns the batch's
+gradient into NaN. The loss is the batch mean of J.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from jaxquad.core.parallel import per_member, sharded_vmap
+from jaxquad.model.dynamics import PlantState
+from jaxquad.model.params import QuadrotorModel
+from jaxquad.sim.loop import Loop
+from jaxquad.sim.metrics import time_average
+from jaxquad.sim.rollout import rollout
+from jaxquad.sim.settings import LoopParams, Sampling
+from jaxquad.studies.tuning.gain_map import GainMap
+
+Array = jax.Array
+
+MEMBER_METRICS = ("objective", "mean_position_error", "settling_time", "settling_surrogate", "max_position_error", "diverged")
+"""What the objective reports per member (and, averaged, per batch)."""
+
+
+def settling_surrogate(ts: Array, e: Array, fraction: float = 0.02, width: float = 0.25) -> Array:
+    """The time the error spends outside the 2 % band, smoothed: integral of sigmoid(ln(e / (fraction e(0))) / width).
+
+    For an error that leaves the band once, as a settling error does, the unsmoothed integral (width -> 0) is the
+    settling time of metrics.settling_time; width spreads the step over e within about exp(+-width) of the band edge,
+    so the surrogate has a gradient wherever the error crosses it. Differentiable in e; e(0) sets the band only.
+    """
+    band = fraction * jax.lax.stop_gradient(e[0])
+    tiny = jnp.finfo(e.dtype).tiny
+    outside = jax.nn.sigmoid(jnp.log((e + tiny) / (band + tiny)) / width)
+    return time_average(ts, outside) * (ts[-1] - ts[0])
+
+
+class TuningBatch(eqx.Module):
+    """The initial conditions of one batch (leading axis: member), and the plant each member flies."""
+
+    x0: PlantState
+    """Initial plant states."""
+    c0: Any
+    """Initial controller states (the output-feedback estimator), or None for the controller's own init."""
+    plant: QuadrotorModel | None
+    """Per-member plants (domain randomisation), or None for the scenario's plant."""
+    keys: Array | None = None
+    """Per-member sensor-noise keys of the sampled-data loop, or None in continuous time."""
+    noise_scale: Array | None = None
+    """Per-member factors on the sensor noise sigmas (domain randomisation), or None for the nominal noise."""
+
+    @property
+    def size(self) -> int:
+        return int(self.x0.rho.shape[0])
+
+
+class Objective(eqx.Module):
+    """theta -> (loss, per-member metrics) on a batch; pure, so jit, grad and vmap apply."""
+
+    loop: Loop
+    """The closed loop flown (continuous or sampled-data)."""
+    params: LoopParams
+    """The nominal loop: its gains are replaced by gain_map(theta), its plant by the batch's plants if given."""
+    gain_map: GainMap
+    settling_weight: float = eqx.field(static=True)
+    """w [m/s]: the weight of the settling-time surrogate [s] beside the mean position error [m]."""
+    settling_width: float = eqx.field(static=True)
+    """Width of the surrogate's smoothing, in ln(e / band) (settling_surrogate)."""
+    divergence_penalty: float = eqx.field(static=True)
+    """J of a member that diverged [m]."""
+
+    @property
+    def sampling(self) -> Sampling | None:
+        """The sampled-data loop's settings, or None for the continuous-time loop."""
+        return getattr(self.loop, "sampling", None)
+
+    def member(self, gains, x0: PlantState, c0, plant: QuadrotorModel | None, key: Array | None,
+               noise_scale: Array | None = None) -> dict[str, Array]:  # fmt: skip
+        """The metrics of one member's rollout (MEMBER_METRICS); key draws its sensor noise in the sampled loop, with
+        the sigmas times noise_scale if given."""
+        params = LoopParams(gains=gains, plant=self.params.plant if plant is None else plant, model=self.params.model,
+                            reference=self.params.reference)  # fmt: skip
+        loop = self.loop
+        if noise_scale is not None:
+            loop = eqx.tree_at(lambda lp: lp.hardware.sensors, loop, loop.hardware.sensors.noise_scaled(noise_scale))
+        run = rollout(loop, params, x0, c0, key, keep_states=False)
+        m = run.metrics
+        surrogate = settling_surrogate(run.ts, run.series.position_error, width=self.settling_width)
+        raw = m.mean_position_error + self.settling_weight * surrogate
+        penalty = jnp.asarray(self.divergence_penalty, raw.dtype)
+        return {
+            "objective": jnp.where(m.diverged, penalty, raw),
+            "mean_position_error": m.mean_position_error,
+            "settling_time": m.settling_time,
+            "settling_surrogate": surrogate,
+            "max_position_error": m.max_position_error,
+            "diverged": m.diverged,
+        }
+
+    def members(self, theta: dict[str, Array], batch: TuningBatch) -> dict[str, Array]:
+        """Per-member metrics, the batch split over all devices (parallel.sharded_vmap).
+
+        Every member gets its own copy of the gains: their cotangents then add up once, after the rollouts, instead
+        of across the devices at every solver step (which made value_and_grad ten times slower on 2 devices).
+        """
+        gains = per_member(self.gain_map(theta), batch.size)
+        optional = lambda leaf: None if leaf is None else 0  # noqa: E731
+        return sharded_vmap(self.member, (gains, batch.x0, batch.c0, batch.plant, batch.keys, batch.noise_scale),
+                            (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys),
+                             optional(batch.noise_scale)))  # fmt: skip
+
+    def __call__(self, theta: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
+        """(the batch mean of J, per-member metrics)."""
+        per_member = self.members(theta, batch)
+        return jnp.mean(per_member["objective"]), per_member
