@@ -76,6 +76,44 @@ def section(name: str, doc: dict) -> list[str]:
     return lines
 
 
+def key_figures(results: dict) -> dict[str, float]:
+    """The figures compared from run to run, by label: jaxquad's rates and compile times, the tuning step, the
+    sampled loop and the sweeps."""
+    bench, out = results.get("benchmarks", {}), {}
+    for r in bench.get("rollout", {}).get("rows", []):
+        if r["peer"].startswith("jaxquad"):
+            loop = "output" if "output" in r["peer"] else "state"
+            label = f"rollout {loop} {r['mode']} {r['dtype']} B={r['batch']} {r['duration_s']:g} s"
+            out[f"{label}: sim s / wall s"] = r["sim_s_per_wall_s"]
+            out[f"{label}: compile s"] = r["compile_s"]
+    for r in bench.get("tuning", {}).get("rows", []):
+        label = f"tuning step B={r['batch']} {r['horizon_s']:g} s{'' if r['checkpoint_steps'] else ' no checkpoint'}"
+        out[f"{label}: step s"] = r["step_s"]
+        out[f"{label}: value_and_grad / forward"] = r["grad_over_forward"]
+        out[f"{label}: step compile s"] = r["step_compile_s"]
+    for r in bench.get("sampled", {}).get("throughput", []):
+        label = f"sampled {r['sensors']} sensors B={r['batch']}"
+        out[f"{label}: sim s / wall s"] = r["sim_seconds_per_wall_second"]
+        out[f"{label}: compile s"] = r["compile_s"]
+    for r in bench.get("sweep", {}).get("rows", []):
+        out[f"sweep chunk {r['chunk']}: rollouts per hour"] = r["rollouts_per_hour"]
+    return {k: v for k, v in out.items() if isinstance(v, int | float)}
+
+
+def against_previous(results: dict) -> list[str]:
+    """A table of this run's key figures beside those of the run it replaced (run_all.py keeps them as "previous")."""
+    previous = results.get("previous")
+    if not previous:
+        return []
+    now, before = key_figures(results), previous["figures"]
+    rows = [{"figure": k, "previous": before[k], "this run": v, "this / previous": v / before[k] if before[k] else None}
+            for k, v in now.items() if k in before]  # fmt: skip
+    return ["## Against the previous run", "",
+            f"The run this one replaced: {previous.get('note') or 'no note'} ({previous.get('date', 'undated')}). Rates "
+            "are better when higher, seconds when lower; the machine's run-to-run spread is up to 2x.", "",
+            *table(rows), ""]  # fmt: skip
+
+
 def markdown(results: dict) -> str:
     lines = [
         "# Benchmarks",
@@ -97,6 +135,7 @@ def markdown(results: dict) -> str:
                   "same run (the work per simulated second differs: RotorPy also models rotor speeds and "
                   "aerodynamics; the steps differ, see each row's mode).", "",
                   *table(results["comparison"]), ""]  # fmt: skip
+    lines += against_previous(results)
     for name, doc in results.get("benchmarks", {}).items():
         lines += section(name, doc)
     return "\n".join(lines).rstrip() + "\n"

@@ -97,6 +97,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--resume", action="store_true", help="reuse each benchmark's JSON that an earlier run of the "
                     "same size wrote, run the others")  # fmt: skip
     ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
+    ap.add_argument("--note", default="", help="what changed since the previous results file (shown beside its figures)")
     args = ap.parse_args(argv)
     out_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), "results")
     os.makedirs(out_dir, exist_ok=True)
@@ -117,8 +118,15 @@ def main(argv=None) -> dict:
 
     sys.path.insert(0, HERE)  # the shared helpers beside this script
     import common
+    import report
+
     rows = comparison(results)
     doc = {"quick": args.quick, "benchmarks": results, "comparison": rows}
+    if not args.quick and os.path.exists(args.out):  # the run this one replaces, kept beside it
+        with open(args.out) as fh:
+            old = json.load(fh)
+        if not old.get("quick"):
+            doc["previous"] = {"date": old.get("date"), "note": args.note, "figures": report.key_figures(old)}
     common.write_results(doc, args.out)
     device = common.device_description()
     md = markdown(rows, device, results.get("sweep", {}).get("rows", []))

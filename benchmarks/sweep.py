@@ -20,7 +20,8 @@ import time
 import jax
 
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
-from jaxquad.app.scenario import build, resolve
+from jaxquad.app.scenario import build
+from jaxquad.app.schema import resolve
 
 sweep_module = sys.modules["jaxquad.studies.sweep"]
 

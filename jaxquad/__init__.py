@@ -15,8 +15,10 @@ from jaxquad.runtime import configure  # noqa: E402
 
 configure()
 
+from jaxquad.app.presets import PRESETS  # noqa: E402
 from jaxquad.app.report import ScenarioRun, run_scenario  # noqa: E402
-from jaxquad.app.scenario import PRESETS, Scenario, ScenarioError, load  # noqa: E402
+from jaxquad.app.scenario import Scenario, load  # noqa: E402
+from jaxquad.app.schema import ScenarioError  # noqa: E402
 from jaxquad.control.output_feedback import (  # noqa: E402
     EstimatorState,
     OutputFeedback,
@@ -48,7 +50,7 @@ from jaxquad.studies.sweep import sweep  # noqa: E402
 from jaxquad.studies.tuning import TuningResult, tune  # noqa: E402
 
 _PLOTTING = ("plot_run", "plot_tuning", "plot_sweep", "plot_sample_time", "plot_saturation_comparison", "save_figure")
-"""jaxquad.plotting's functions, imported (with matplotlib) on first use: `import jaxquad` stays light."""
+"""jaxquad.app.plotting's functions, imported (with matplotlib) on first use: `import jaxquad` stays light."""
 
 
 def __getattr__(name: str):

@@ -114,3 +114,14 @@ def test_the_checks_see_a_violation():
 def test_the_graph_sees_function_level_imports():
     """cli.py imports most of what it runs inside its functions: those imports are in the graph."""
     assert {"jaxquad.studies.tuning", "jaxquad.app.report"} <= GRAPH["jaxquad.app.cli"]
+
+
+def test_a_setting_becomes_a_loop_in_one_place():
+    """The continuous-vs-sampled dispatch is make_loop's alone: no other module constructs a loop class."""
+    loops = {"ContinuousLoop", "SampledLoop"}
+    sites = []
+    for name, path in modules().items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) in loops:
+                sites.append(name)
+    assert sites == ["jaxquad.sim.rollout", "jaxquad.sim.rollout"]

@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from jaxquad.app import keys, scenario
+from jaxquad.app import keys, schema
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -33,7 +33,7 @@ def test_generated_documents_are_current():
 def test_every_scenario_key_is_described(monkeypatch):
     assert keys.undocumented() == []
     # ... and a new key without a description is caught
-    monkeypatch.setitem(scenario.SAMPLING_KEYS, "new_key", 1.0)
+    monkeypatch.setitem(schema.SAMPLING_KEYS, "new_key", 1.0)
     assert keys.undocumented() == ["[sampling] new_key"]
     with pytest.raises(ValueError, match=r"\[sampling\] new_key"):
         keys.markdown()

@@ -3,6 +3,7 @@ written are refused before any work, unreadable scenario files are named."""
 
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -88,3 +89,41 @@ def test_an_unwritable_output_is_an_error_not_a_traceback(tmp_path, capsys, monk
                  "--json", str(tmp_path / "run.json")]) == 3  # fmt: skip
     err = capsys.readouterr().err
     assert f"cannot use {tmp_path / 'run.json'}: Permission denied" in err and "Traceback" not in err
+
+
+def _save_foreign(path, **arrays):
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda p: p.write_bytes(b"PK\x03\x04 truncated"), r"is not a readable checkpoint \(BadZipFile"),
+    (lambda p: p.write_bytes(b""), r"is not a readable checkpoint"),
+    (lambda p: _save_foreign(p, theta=np.zeros(3)), r"is not a jaxquad checkpoint \(it has no fingerprint\)"),
+    (lambda p: _save_foreign(p, fingerprint="0" * 64), r"was written by a different scenario or \[tuning\] section"),
+    (lambda p: _save_foreign(p, fingerprint=np.array([{"a": 1}], dtype=object)), r"is not a readable checkpoint"),
+])  # fmt: skip
+def test_a_corrupt_or_foreign_checkpoint_is_named_and_never_unpickled(tmp_path, capsys, make, message):
+    """tune --resume on a truncated, empty, foreign or pickled file: one line naming it, exit status 2, file kept."""
+    path = tmp_path / "t.checkpoint.npz"
+    make(path)
+    before = path.read_bytes()
+    code = main(["tune", "tune-sf", "--steps", "1", "--checkpoint", str(path), "--resume"])
+    err = capsys.readouterr().err
+    assert code == 2 and str(path) in err and "Traceback" not in err
+    assert re.search(message, err), err
+    assert path.read_bytes() == before
+
+
+def test_a_corrupt_sweep_progress_file_is_named(tmp_path, capsys):
+    from jaxquad.app.scenario import load
+    from jaxquad.studies.sweep import run_sweep
+
+    out = tmp_path / "sweep"
+    out.mkdir()
+    (out / "progress.npz").write_bytes(b"not a zip file")
+    sc = load({"sweep": {"gains": {"k_rho": [1.0, 1.8]}}, "simulation": {"duration": 1.0, "solver": "rk4",
+                                                                         "dt": 0.05, "output_dt": 0.05}})  # fmt: skip
+    with pytest.raises(ValueError, match=r"progress.npz is not a readable progress file"):
+        run_sweep(sc, sc.sweep(), str(out), resume=True, progress=False)
+    assert (out / "progress.npz").read_bytes() == b"not a zip file"

@@ -1,5 +1,6 @@
 """Lyapunov functions of the output-feedback controller: V of (5.9) with the coefficients of B.1 and its derivative
-(B.1), V of (5.27) and its derivative (B.2), and a monotonicity summary of a sampled V(t).
+(B.1), V of (5.27) and its derivative (B.2), a monotonicity summary of a sampled V(t), and `diagnostics`, the rollout
+observer that samples them along a run from the controller's own terms (jaxquad.sim.rollout).
 
 (5.11) as printed is off by a factor k0^2 (docs/model.md section 9.1): V_sigma here is the integral that makes
 grad V_sigma = sigma, and the printed form is kept as `v_sigma_printed` for comparison only.

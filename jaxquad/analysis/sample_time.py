@@ -154,3 +154,19 @@ def _eig_summary(eigs: np.ndarray, Ts: float) -> dict:
     mu = complex(eigs[0])
     s = np.log(mu) / Ts if mu != 0 else complex(-np.inf)
     return {"Ts": float(Ts), "modulus": abs(mu), "mu": [mu.real, mu.imag], "log_mu_over_Ts": [s.real, s.imag]}
+
+
+TABLE_HEADER = (f"{'integrator':<10} {'sensors':<7} {'max stable Ts [s]':>18} {'bound in [s]':>24} {'radius at 5 ms':>15}"
+                "  dominant mode at the bound, log(mu)/Ts [1/s]")  # fmt: skip
+"""The header of table_row's lines."""
+
+
+def table_row(row: dict, grid=GRID) -> str:
+    """One line of the study's table: the largest stable Ts, the bracket of the bound, the spectral radius at 5 ms
+    and the dominant mode at the bound."""
+    at_5ms = int(np.argmin(np.abs(np.asarray(grid) - 0.005)))
+    ts, bound = row["max_stable_Ts"], row.get("stability_bound_Ts")
+    mode = row.get("at_bound", {}).get("log_mu_over_Ts")
+    return (f"{row['controller_integrator']:<10} {row['sensors']:<7} {'none' if ts is None else f'{ts:.3g}':>18} "
+            f"{'-' if bound is None else f'{bound[0]:.3g} .. {bound[1]:.3g}':>24} "
+            f"{row['spectral_radius'][at_5ms]:>15.6g}  {'-' if mode is None else f'{mode[0]:.4g} {mode[1]:+.4g}i'}")

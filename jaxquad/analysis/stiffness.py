@@ -98,3 +98,12 @@ def stiffness_table(reports: list[dict]) -> str:
     w = max(len(k) for k, _ in rows)
     cw = max(len(v) for _, vs in rows for v in vs)
     return "\n".join(f"{k:<{w}}  " + "  ".join(f"{v:>{cw}}" for v in vs) for k, vs in rows)
+
+
+def rollout_stiffness(controller, params: LoopParams, sim, rollout, member: int = 0) -> list[dict]:
+    """stiffness() of one member of a batched rollout (states kept) at its first and its last output time."""
+    at = lambda tree, i: jax.tree.map(lambda a: a[member, i], tree)  # noqa: E731
+    no_state = jnp.zeros((0,))  # a controller without state keeps none
+    c = lambda i: no_state if rollout.controller_state is None else at(rollout.controller_state, i)  # noqa: E731
+    return [stiffness(controller, params, rollout.ts[member, i], at(rollout.x, i), c(i), ros2_dt=sim.dt,
+                      stiff_states=sim.stiff_states) for i in (0, -1)]  # fmt: skip

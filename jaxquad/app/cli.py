@@ -87,16 +87,10 @@ def _simulate(args) -> int:
 
 def _stiffness(run) -> list[dict]:
     """Eigen-analysis of the first member's closed loop at t = 0 and at the end of the run, printed as a table."""
-    from jaxquad.analysis.stiffness import stiffness, stiffness_table
+    from jaxquad.analysis.stiffness import rollout_stiffness, stiffness_table
 
-    r, p, sim = run.rollout, run.scenario.params, run.scenario.simulation
-    at = lambda tree, i: jax.tree.map(lambda a: a[0, i], tree)  # noqa: E731  (first member, sample i)
-    no_state = jax.numpy.zeros((0,))  # state feedback keeps no controller state
-    reports = [
-        stiffness(run.scenario.controller, p, r.ts[0, i], at(r.x, i), no_state if r.controller_state is None else at(r.controller_state, i),
-                  ros2_dt=sim.dt, stiff_states=sim.stiff_states)  # fmt: skip
-        for i in (0, -1)
-    ]
+    sc = run.scenario
+    reports = rollout_stiffness(sc.controller, sc.params, sc.simulation, run.rollout)
     print("\nclosed-loop Jacobian (jax.jacfwd), first member")
     print(stiffness_table(reports))
     return reports
@@ -138,9 +132,7 @@ def _tune(args) -> int:
 
 
 def _study_sample_time(args) -> int:
-    import numpy as np
-
-    from jaxquad.analysis.sample_time import GRID, study
+    from jaxquad.analysis.sample_time import TABLE_HEADER, study, table_row
     from jaxquad.app.plotting import plot_sample_time, save_figure
     from jaxquad.app.scenario import load
     from jaxquad.sim.settings import Sampling
@@ -151,17 +143,10 @@ def _study_sample_time(args) -> int:
         print("the study linearises on the reference: [batch] is ignored")
     print(f"sample-time study of {scenario.name} ({scenario.resolved['controller']['kind']} feedback): spectral radius "
           "of the one-sample map on the reference, Ts from 1e-6 to 1e-2 s")  # fmt: skip
-    print(f"{'integrator':<10} {'sensors':<7} {'max stable Ts [s]':>18} {'bound in [s]':>24} {'radius at 5 ms':>15}"
-          "  dominant mode at the bound, log(mu)/Ts [1/s]")  # fmt: skip
-    at_5ms = int(np.argmin(np.abs(GRID - 0.005)))
+    print(TABLE_HEADER)
 
     def show(row):
-        ts, bound = row["max_stable_Ts"], row.get("stability_bound_Ts")
-        mode = row.get("at_bound", {}).get("log_mu_over_Ts")
-        print(f"{row['controller_integrator']:<10} {row['sensors']:<7} {'none' if ts is None else f'{ts:.3g}':>18} "
-              f"{'-' if bound is None else f'{bound[0]:.3g} .. {bound[1]:.3g}':>24} "
-              f"{row['spectral_radius'][at_5ms]:>15.6g}  {'-' if mode is None else f'{mode[0]:.4g} {mode[1]:+.4g}i'}",
-              flush=True)  # fmt: skip
+        print(table_row(row), flush=True)
 
     t0 = time.perf_counter()
     doc = study(scenario.controller, scenario.params, scenario.sampling or Sampling(), integrators=args.integrators,
@@ -178,7 +163,7 @@ def _study_sample_time(args) -> int:
 def _sweep(args) -> int:
     from jaxquad.app.plotting import plot_sweep, save_figure
     from jaxquad.app.scenario import load
-    from jaxquad.studies.sweep import run_sweep, write_table
+    from jaxquad.studies.sweep import best_point, run_sweep, write_table
 
     scenario = load(args.scenario, args.set)
     spec = scenario.sweep()
@@ -197,8 +182,7 @@ def _sweep(args) -> int:
     write_table(doc, f"{out}/sweep.csv")
     print(f"wrote {out}/sweep.csv")
     print(f"wrote {save_figure(plot_sweep(doc), f'{out}/sweep.png')}")
-    best = min((r for r in doc["points"] if r["mean_position_error_mean"] is not None),
-               key=lambda r: r["mean_position_error_mean"], default=None)  # fmt: skip
+    best = best_point(doc)
     if best is not None:
         print("lowest mean position error: " + ", ".join(f"{n} = {best[n]:.4g}" for n in spec.names)
               + f" -> {best['mean_position_error_mean']:.4g} m (settling {best['settling_time_mean']:.3g} s)")
@@ -207,38 +191,16 @@ def _sweep(args) -> int:
 
 
 def _compare_saturation(args) -> int:
-    from jaxquad.app.compare import (
-        comparison_table,
-        sweep_comparison,
-        thesis_comparison,
-        tuned_comparison,
-        tuned_table,
-        wins_table,
-    )
-    from jaxquad.app.plotting import plot_saturation_comparison, save_figure
+    from jaxquad.app.compare import compare_saturation
+    from jaxquad.app.plotting import save_figure
 
     _check_outputs(folders={"--out": args.out})
     t0 = time.perf_counter()
-    thesis = thesis_comparison(output=args.output)
-    print("the thesis' scenarios (the scenarios' own start and solver):")
-    print(comparison_table(thesis))
-    doc = {"thesis": thesis, "sweep": sweep_comparison(args.scenario, f"{args.out}/state")}
-    print("state feedback: " + wins_table(doc["sweep"]))
-    if args.output:
-        doc["output_sweep"] = sweep_comparison("output", f"{args.out}/output")
-        print("output feedback (mambo-6.2-scaled, 5 ms): " + wins_table(doc["output_sweep"]))
-        save_figure(plot_saturation_comparison(doc["output_sweep"]), f"{args.out}/compare-saturation-output.png")
-    if args.tuned:
-        doc["tuned"] = tuned_comparison(args.out)
-        print("each variant tuned first (tune-sf's [tuning]), then validated on the same starts:")
-        print(tuned_table(doc["tuned"]))
-        if args.output:
-            doc["tuned_output"] = tuned_comparison(f"{args.out}/output", preset="tune-of")
-            print("output feedback, each variant tuned first (tune-of's [tuning]), then validated on the same starts:")
-            print(tuned_table(doc["tuned_output"]))
+    doc, figures = compare_saturation(args.scenario, args.out, output=args.output, tuned=args.tuned)
     doc["wall_s"] = time.perf_counter() - t0
     _write_json(doc, f"{args.out}/compare-saturation.json")
-    save_figure(plot_saturation_comparison(doc["sweep"]), f"{args.out}/compare-saturation.png")
+    for name, fig in figures.items():
+        save_figure(fig, f"{args.out}/{name}")
     print(f"wrote {args.out}/compare-saturation.png ({doc['wall_s']:.0f} s)")
     return 0
 
@@ -253,7 +215,7 @@ def _reproduce(args) -> int:
 
 
 def _presets(args) -> int:
-    from jaxquad.app.scenario import PRESETS
+    from jaxquad.app.presets import PRESETS
 
     w = max(map(len, PRESETS))
     for name, (description, _) in PRESETS.items():

@@ -10,8 +10,10 @@ import copy
 import tomllib
 from pathlib import Path
 
+from jaxquad.app.presets import PRESETS
 from jaxquad.app.report import run_scenario
-from jaxquad.app.scenario import PRESETS, build, load, merge, resolve
+from jaxquad.app.scenario import build, load
+from jaxquad.app.schema import merge, resolve
 from jaxquad.control.saturation import SATURATIONS
 from jaxquad.studies.sweep import run_sweep
 
@@ -110,6 +112,34 @@ def tuned_comparison(out: str, preset: str = "tune-sf", steps: int | None = None
             f"{when}_{k}": result.validation[when][k] for when in ("initial", "tuned")
             for k in ("objective", "mean_position_error", "settling_time", "diverged")}})  # fmt: skip
     return rows
+
+
+def compare_saturation(source: str | None, out: str, output: bool = False, tuned: bool = False,
+                       say=print) -> tuple[dict, dict]:  # fmt: skip
+    """The whole comparison of `jaxquad compare-saturation`: the thesis' scenarios, the sweep of `source` (state
+    feedback), with `output` the output-feedback sweep, with `tuned` each variant tuned first; tables go to `say`.
+    Returns (the JSON document, {file name: Figure})."""
+    from jaxquad.app.plotting import plot_saturation_comparison
+
+    thesis = thesis_comparison(output=output)
+    say("the thesis' scenarios (the scenarios' own start and solver):")
+    say(comparison_table(thesis))
+    doc = {"thesis": thesis, "sweep": sweep_comparison(source, f"{out}/state")}
+    say("state feedback: " + wins_table(doc["sweep"]))
+    figures = {"compare-saturation.png": plot_saturation_comparison(doc["sweep"])}
+    if output:
+        doc["output_sweep"] = sweep_comparison("output", f"{out}/output")
+        say("output feedback (mambo-6.2-scaled, 5 ms): " + wins_table(doc["output_sweep"]))
+        figures["compare-saturation-output.png"] = plot_saturation_comparison(doc["output_sweep"])
+    if tuned:
+        doc["tuned"] = tuned_comparison(out)
+        say("each variant tuned first (tune-sf's [tuning]), then validated on the same starts:")
+        say(tuned_table(doc["tuned"]))
+        if output:
+            doc["tuned_output"] = tuned_comparison(f"{out}/output", preset="tune-of")
+            say("output feedback, each variant tuned first (tune-of's [tuning]), then validated on the same starts:")
+            say(tuned_table(doc["tuned_output"]))
+    return doc, figures
 
 
 def tuned_table(rows: list[dict]) -> str:

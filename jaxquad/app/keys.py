@@ -1,6 +1,6 @@
 """What every scenario key means: its type, unit and meaning, beside the defaults that the schema holds.
 
-The defaults and the set of keys come from jaxquad.scenario.schema() (the tables resolve() checks against);
+The defaults and the set of keys come from jaxquad.app.schema.schema() (the tables resolve() checks against);
 markdown() joins them with KEY_DOCS into docs/scenarios.md and refuses a key without a description, or a
 description of a key that does not exist.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 
-from jaxquad.app.scenario import NO_DEFAULT, schema
+from jaxquad.app.schema import NO_DEFAULT, schema
 
 SECTIONS = {
     "": "Top-level keys of a scenario file.",
@@ -261,8 +261,8 @@ def markdown() -> str:
         "# Scenario keys",
         "",
         "Every key a scenario accepts, as a TOML file, a preset or a Python dict (`jaxquad.load({...})`): the same "
-        "keys, checks and defaults. Generated from the schema in code (`jaxquad.scenario.schema`, "
-        "`jaxquad.keys`) by `python docs/generate.py`; a test fails when it is out of date or a key lacks a "
+        "keys, checks and defaults. Generated from the schema in code (`jaxquad.app.schema.schema`, "
+        "`jaxquad.app.keys`) by `python docs/generate.py`; a test fails when it is out of date or a key lacks a "
         "description. Where a default depends on the controller or trajectory kind, each kind's is given. "
         "\"–\": no default (the key is optional, or computed as its description says).",
         "",

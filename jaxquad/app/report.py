@@ -13,6 +13,7 @@ import numpy as np
 from jaxquad.analysis.lyapunov import monotonicity, observer_for
 from jaxquad.app.scenario import Scenario
 from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.metrics import over_survivors
 from jaxquad.sim.rollout import Rollout
 
 
@@ -70,8 +71,8 @@ def batch_metrics(rollout: Rollout) -> dict:
     ok = ~np.asarray(m.diverged)
     out: dict = {}
     for k in METRIC_KEYS:
-        v = np.asarray(getattr(m, k), dtype=np.float64)
-        out[k] = _finite_or_none(float(np.mean(v[ok]))) if ok.any() else None
+        mean = over_survivors(getattr(m, k), m.diverged)
+        out[k] = None if mean is None else _finite_or_none(mean)
     out["settled"] = int(np.sum(np.asarray(m.settled) & ok))
     out["diverged"] = int(np.sum(~ok))
     out["per_member"] = {

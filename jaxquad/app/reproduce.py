@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from matplotlib.figure import Figure
 
-from jaxquad.analysis.error_systems import AltitudeErrorState, simulate_altitude_error
+from jaxquad.analysis.error_systems import simulate_altitude_error
 from jaxquad.analysis.lyapunov import monotonicity, observer_for
 from jaxquad.analysis.stiffness import stiffness
 from jaxquad.app.scenario import load
@@ -19,9 +19,6 @@ from jaxquad.core import so3
 from jaxquad.core.files import atomic, write_json, write_text
 from jaxquad.model.reference import reference_state
 from jaxquad.sim.batch import simulate
-
-TABLE_5_1 = {"rho_e": [0.84, 0.0, 1.59], "nu_e": [-0.10, 0.0, 0.99]}
-"""Table 5.1: the initial errors of the reduced altitude system (estimates start at zero)."""
 
 RUNS = ("thesis-4.2", "thesis-4.2-separate", "thesis-6.1", "thesis-6.2", "thesis-6.2-exact")
 
@@ -72,8 +69,7 @@ def reproduce(out: str, progress=print) -> dict:
     s62 = runs["thesis-6.2"][0]
     g, model, reference = s62.params.gains, s62.params.model, s62.params.reference
     progress("simulating the reduced altitude system of Sec. 5.2 ...")
-    s0 = AltitudeErrorState(rho_e=jnp.asarray(TABLE_5_1["rho_e"]), nu_e=jnp.asarray(TABLE_5_1["nu_e"]),
-                            rho_e_hat=jnp.zeros(3), nu_e_hat=jnp.zeros(3), z=jnp.zeros(3))  # fmt: skip
+    s0 = load("thesis-5.2").altitude_initial  # Table 5.1, the estimates at zero
     alt = simulate_altitude_error(g, model, reference, s0, jnp.linspace(0.0, 30.0, 6001))
     progress("closed-loop eigenvalues ...")
     stiff = stiffness(s62.controller, s62.params, 0.0, s62.initial, s62.controller_initial)

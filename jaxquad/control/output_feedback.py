@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import Controller, TrackingErrors, checked_gains
-from jaxquad.control.saturation import SATURATIONS, k_inf, virtual_control
+from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, virtual_control
 from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import newton_schulz, skew, vee
 from jaxquad.model.dynamics import E3
@@ -81,12 +81,16 @@ def output_feedback_gains(k_rho, k_nu, k0, kinf_factor, L, k, K_omega, C_omega, 
     return OutputFeedbackGains(**out)
 
 
+THESIS_OUTPUT_GAINS = {
+    "k_rho": 0.5, "k_nu": 1.0, "k0": 10.0, "L": [1.0, 1.0, 3.0],  # Table 5.2
+    "k": [2.0, 3.0, 4.0], "K_omega": [1.0, 1.0, 1.0], "C_omega": [1.0, 1.0, 1.0], "c_R": 1.0, "c_omega": 2.0,  # (5.26)
+}  # fmt: skip
+"""The thesis' output-feedback gains, as plain values (the scenario defaults of the output kind)."""
+
+
 def thesis_output_gains() -> OutputFeedbackGains:
     """Table 5.2 (k_rho = 0.5, k_nu = 1, k0 = 10, L = (1, 1, 3)), (5.26), and k_inf = 0.9 f_min / m (4.14)."""
-    return output_feedback_gains(
-        k_rho=0.5, k_nu=1.0, k0=10.0, kinf_factor=0.9, L=(1.0, 1.0, 3.0), k=(2.0, 3.0, 4.0),
-        K_omega=(1.0, 1.0, 1.0), C_omega=(1.0, 1.0, 1.0), c_R=1.0, c_omega=2.0,
-    )  # fmt: skip
+    return output_feedback_gains(**THESIS_OUTPUT_GAINS, kinf_factor=DEFAULT_KINF_FACTOR["joint"])
 
 
 class EstimatorState(eqx.Module):

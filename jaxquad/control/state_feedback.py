@@ -16,7 +16,7 @@ from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, 
 from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import vee
 from jaxquad.model.dynamics import E3
-from jaxquad.model.params import QuadrotorModel
+from jaxquad.model.params import QuadrotorModel, mambo
 from jaxquad.model.reference import Reference, ReferenceState, minimal_rotation, reference_state
 from jaxquad.model.sensors import Measurement
 
@@ -54,18 +54,26 @@ def state_feedback_gains(k_rho, k_nu, k0, kinf_factor, k, K_omega, K_R) -> State
     return StateFeedbackGains(**out)
 
 
+TABLE_4_2 = {"k_rho": 1.8, "k_nu": 1.0, "k0": 10.0}
+"""Table 4.2 (Section 6.1 flies k0 = 1)."""
+ATTITUDE_4_32 = {"k": [0.9, 1.0, 1.1], "K_omega": 30.0, "K_R": 70.0}
+"""(4.32): k, and K_omega, K_R as factors on the inertia J."""
+
+
+def thesis_gain_values(J) -> dict:
+    """Table 4.2 with (4.32) for the inertia diagonal J, as plain values (the scenario defaults of the state kind)."""
+    J = np.asarray(J, dtype=np.float64)
+    return {**TABLE_4_2, "k": list(ATTITUDE_4_32["k"]), "K_omega": (ATTITUDE_4_32["K_omega"] * J).tolist(),
+            "K_R": (ATTITUDE_4_32["K_R"] * J).tolist()}  # fmt: skip
+
+
 def thesis_gains(k0: float = 10.0, saturation: str = "joint", model: QuadrotorModel | None = None) -> StateFeedbackGains:
     """Table 4.2 (k_rho = 1.8, k_nu = 1, k0 = 10) with (4.32): k = (0.9, 1, 1.1), K_omega = 30 J, K_R = 70 J.
 
     Section 6.1 uses k0 = 1. J is the diagonal of the model's inertia (default: the thesis' Mambo).
     """
-    from jaxquad.model.params import mambo
-
-    J = np.diag(np.asarray((model or mambo()).J))
-    return state_feedback_gains(
-        k_rho=1.8, k_nu=1.0, k0=k0, kinf_factor=DEFAULT_KINF_FACTOR[saturation], k=(0.9, 1.0, 1.1),
-        K_omega=30.0 * J, K_R=70.0 * J,
-    )  # fmt: skip
+    values = thesis_gain_values(np.diag(np.asarray((model or mambo()).J))) | {"k0": k0}
+    return state_feedback_gains(**values, kinf_factor=DEFAULT_KINF_FACTOR[saturation])
 
 
 class StateFeedbackTerms(eqx.Module):

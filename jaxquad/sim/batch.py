@@ -47,15 +47,17 @@ def simulate(controller, sim: Simulation, params: LoopParams, x0: PlantState, c0
     return rollout(make_loop(controller, sim), params, x0, c0, observer=observer)
 
 
+@eqx.filter_jit
 def simulate_batch(controller, sim: Simulation, params: LoopParams, x0: PlantState, params_batched: bool = False,
                    keep_states: bool = False, c0: Any = None, observer: Observer | None = None) -> Rollout:  # fmt: skip
-    """A batch of continuous-time rollouts, jit-compiled (run_batch)."""
-    return run_batch(make_loop(controller, sim), params, x0, None, c0, params_batched, keep_states, observer)
+    """A batch of continuous-time rollouts (batch_rollout), jit-compiled."""
+    return batch_rollout(make_loop(controller, sim), params, x0, None, c0, params_batched, keep_states, observer)
 
 
+@eqx.filter_jit
 def simulate_sampled_batch(controller, sim: Simulation, sampling: Sampling, params: LoopParams, hardware: Hardware,
                            x0: PlantState, keys: Array, params_batched: bool = False, keep_states: bool = False,
                            c0: Any = None, observer: Observer | None = None) -> Rollout:  # fmt: skip
-    """A batch of sampled-data runs (one noise stream per member in keys), jit-compiled (run_batch)."""
-    return run_batch(make_loop(controller, sim, sampling, hardware), params, x0, keys, c0, params_batched, keep_states,
-                     observer)  # fmt: skip
+    """A batch of sampled-data runs (one noise stream per member in keys; batch_rollout), jit-compiled."""
+    return batch_rollout(make_loop(controller, sim, sampling, hardware), params, x0, keys, c0, params_batched,
+                         keep_states, observer)  # fmt: skip

@@ -5,6 +5,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxquad.core.so3 import orthonormality_defect, rotation_angle
 
@@ -127,3 +128,9 @@ def summarize(ts: Array, s: Series, solver_failed: Array, divergence_bound: floa
         max_rotation_defect=jnp.max(s.rotation_defect),
         diverged=diverged,
     )
+
+
+def over_survivors(values, diverged, stat=np.mean) -> float | None:
+    """stat (host-side) of per-member values over the members that did not diverge; None if every member did."""
+    v = np.asarray(values, dtype=np.float64)[~np.asarray(diverged, dtype=bool)]
+    return float(stat(v)) if v.size else None

@@ -39,7 +39,7 @@ class Simulation:
     solver: str = "dopri5"
     """'dopri5' (adaptive explicit), 'kvaerno5' or 'kvaerno3' (adaptive implicit, for stiff loops), or at the fixed step
     dt, with R and the controller's rotations projected back onto SO(3) after each step: 'rk4' (explicit) or 'ros2'
-    (linearly implicit in stiff_states, for stiff loops: jaxquad.rosenbrock)."""
+    (linearly implicit in stiff_states, for stiff loops: jaxquad.sim.integrators)."""
     rtol: float = 1e-8
     """Relative tolerance of the adaptive solver."""
     atol: float = 1e-10
@@ -59,7 +59,7 @@ class Simulation:
     divergence_bound: float = 100.0
     """A run whose position error exceeds this [m] is reported as diverged."""
     escape_bound: float = 1e4
-    """A state entry beyond this magnitude (or non-finite) freezes the run where it is (unless_escaped), reported as
+    """A state entry beyond this magnitude (or non-finite) freezes the run where it is (jaxquad.sim.loop.escape_guard), reported as
     diverged (SI units: 10 km, 10 km/s, 1e4 rad/s)."""
 
     def __post_init__(self):
@@ -147,7 +147,7 @@ class Sampling:
     sensors: str = "ideal"
     """'ideal' or 'mambo' (SENSOR_KINDS)."""
     rotors: bool = False
-    """Mix (f, tau) to the four rotors and limit each to [0, max thrust] (jaxquad.rotors)."""
+    """Mix (f, tau) to the four rotors and limit each to [0, max thrust] (jaxquad.model.rotors)."""
     noise_scale: float = 1.0
     """Factor on the Mambo's sensor noise sigmas (0: noise-free Mambo sensors)."""
 

@@ -15,7 +15,7 @@ A sweep file is a scenario TOML with a [sweep] section:
     [sweep.initial]
     attitude = [0.1, 0.3, 0.6] # a spread of [batch]: position, velocity, attitude, rate
 
-Gain names are those of jaxquad.tuning.gain_map.TUNABLE. A diagonal (K_omega, K_R, C_omega) sweeps a factor on the
+Gain names are those of jaxquad.studies.tuning.gain_map.TUNABLE. A diagonal (K_omega, K_R, C_omega) sweeps a factor on the
 scenario's diagonal; every other name sets the value itself. The table's columns name the trajectory and initial
 parameters "trajectory.NAME" and "initial.NAME". A trajectory point gets its own f_min (so k_inf follows it, (4.14))
 and, for output feedback, its own estimator start; an initial spread scales the batch's unit offsets, so every spread
@@ -25,9 +25,7 @@ flies the same directions.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import itertools
-import json
 from pathlib import Path
 from typing import Any
 
@@ -51,8 +49,10 @@ from jaxquad.model.reference import (
 )
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.loop import Loop
+from jaxquad.sim.metrics import over_survivors
 from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams
+from jaxquad.studies import checkpoints
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.gain_map import ELEMENTS, TUNABLE, expand, gain_value
 
@@ -281,9 +281,8 @@ def sweep_chunk(base: SweepBase, names: tuple[str, ...], rows, offsets, keys, me
 
 def _fingerprint(resolved: dict, spec: SweepSpec, chunk: int) -> str:
     """A hash of what decides a sweep's numbers and their order: the scenario, the points and the chunk size."""
-    doc = json.dumps({"scenario": resolved, "kind": spec.kind, "names": spec.names, "chunk": chunk}, sort_keys=True,
-                     default=str)  # fmt: skip
-    return hashlib.sha256(doc.encode() + np.ascontiguousarray(spec.values).tobytes()).hexdigest()[:16]
+    settings = {"scenario": resolved, "kind": spec.kind, "names": spec.names, "chunk": chunk}
+    return checkpoints.fingerprint(settings, spec.values)[:16]
 
 
 def sweep_base(scenario: Problem) -> SweepBase:
@@ -333,13 +332,14 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
     results = {k: np.full(total, np.nan) for k in METRICS} | {"diverged": np.zeros(total, bool)}
     done = 0
     if resume:
-        if not path.is_file():
-            raise ValueError(f"--resume: no progress file {path}; run without --resume to start the sweep")
-        saved = np.load(path)
-        if str(saved["fingerprint"]) != fingerprint:
-            raise ValueError(f"--resume: {path} belongs to another sweep (its scenario or [sweep] differ)")
-        done = int(saved["chunks_done"])
-        results = {k: saved[k].copy() for k in results}
+        saved = checkpoints.load(path, fingerprint, "progress file", "run without --resume to start the sweep",
+                              "belongs to another sweep (its scenario or [sweep] differ)")  # fmt: skip
+        try:
+            done = int(saved["chunks_done"])
+            results = {k: saved[k].copy() for k in results}
+        except KeyError as e:
+            raise ValueError(f"the progress file {path} is incomplete (no {e}); delete it and start afresh without "
+                             "--resume") from None  # fmt: skip
     base = sweep_base(scenario)
     available = jax.devices()  # every process's, once jax.distributed is initialised
     if devices is not None and not 1 <= devices <= len(available):
@@ -356,11 +356,10 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
         for k in results:
             results[k][flat[:n]] = np.asarray(m[k])[:n]
         if writer and path is not None:
-            with atomic(path, "wb") as fh:
-                np.savez(fh, fingerprint=fingerprint, chunks_done=c + 1, **results)
+            checkpoints.save(path, fingerprint, chunks_done=c + 1, **results)
         bar.update(1)
     bar.close()
-    return summarize(scenario, spec, results, B)
+    return point_rows(scenario, spec, results, B)
 
 
 def base_point(scenario, spec: SweepSpec) -> dict[str, float]:
@@ -377,21 +376,27 @@ def base_point(scenario, spec: SweepSpec) -> dict[str, float]:
     return out
 
 
-def summarize(scenario, spec: SweepSpec, results: dict, B: int) -> dict:
+def point_rows(scenario, spec: SweepSpec, results: dict, B: int) -> dict:
     """One row per point: its values, mean, max and percentiles of each metric over the members that did not
     diverge, and the diverged count."""
     rows = []
     stats = {"mean": np.mean, "max": np.max} | {f"p{q}": (lambda a, q=q: np.percentile(a, q)) for q in PERCENTILES}
     for p, values in enumerate(spec.values):
         sl = slice(p * B, (p + 1) * B)
-        ok = ~results["diverged"][sl]
-        row = {"point": p, **dict(zip(spec.names, values.tolist())), "members": B, "diverged": int(np.sum(~ok))}
+        d = results["diverged"][sl]
+        row = {"point": p, **dict(zip(spec.names, values.tolist())), "members": B, "diverged": int(np.sum(d))}
         for k in METRICS:
-            v = results[k][sl][ok]
-            row |= {f"{k}_{s}": (float(f(v)) if v.size else None) for s, f in stats.items()}
+            row |= {f"{k}_{s}": over_survivors(results[k][sl], d, f) for s, f in stats.items()}
         rows.append(row)
     return {"scenario": scenario.resolved | {"name": scenario.name}, "names": list(spec.names), "kind": spec.kind,
             "base_point": base_point(scenario, spec), "points": rows}  # fmt: skip
+
+
+def best_point(doc: dict) -> dict | None:
+    """The row of run_sweep's document with the lowest mean position error over its surviving members (None if every
+    point's members all diverged)."""
+    rows = (r for r in doc["points"] if r["mean_position_error_mean"] is not None)
+    return min(rows, key=lambda r: r["mean_position_error_mean"], default=None)
 
 
 def write_table(doc: dict, path: str) -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 import os
 import time
@@ -24,10 +23,11 @@ import optax
 
 from jaxquad.control.output_feedback import EstimatorState, OutputFeedback
 from jaxquad.core import so3
-from jaxquad.core.files import atomic
 from jaxquad.core.parallel import batch_mesh
 from jaxquad.model.initial_conditions import BatchSpec, ball, sample_initial_states
 from jaxquad.model.params import QuadrotorModel
+from jaxquad.sim.metrics import over_survivors
+from jaxquad.studies import checkpoints
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import GainMap, gain_table
@@ -90,19 +90,18 @@ def make_optimizer(cfg: TuningConfig) -> optax.GradientTransformation:
     return optax.apply_if_finite(chain, max_consecutive_errors=cfg.steps + 1)
 
 
-def summarize(per_member: dict) -> dict:
+def batch_figures(per_member: dict) -> dict:
     """Batch figures: the mean objective over all members; position error, settling times and largest error over the
     members that did not diverge; the diverged count."""
     m = {k: np.asarray(v) for k, v in per_member.items()}
-    ok = ~m["diverged"]
-    mean = lambda k: float(np.mean(m[k][ok])) if ok.any() else None  # noqa: E731
+    d = m["diverged"]
     return {
         "objective": float(np.mean(m["objective"])),
-        "mean_position_error": mean("mean_position_error"),
-        "settling_time": mean("settling_time"),
-        "settling_surrogate": mean("settling_surrogate"),
-        "max_position_error": float(np.max(m["max_position_error"][ok])) if ok.any() else None,
-        "diverged": int(np.sum(~ok)),
+        "mean_position_error": over_survivors(m["mean_position_error"], d),
+        "settling_time": over_survivors(m["settling_time"], d),
+        "settling_surrogate": over_survivors(m["settling_surrogate"], d),
+        "max_position_error": over_survivors(m["max_position_error"], d, np.max),
+        "diverged": int(np.sum(d)),
     }
 
 
@@ -136,10 +135,10 @@ class TuningResult:
     initial_gains: dict
     tuned_gains: dict
     history: list[dict]
-    """One record per step: {"step", "learning_rate", "grad_norm", "train": summarize(...)}, with "validation"
+    """One record per step: {"step", "learning_rate", "grad_norm", "train": batch_figures(...)}, with "validation"
     at the start, every validate_every steps and at the end."""
     validation: dict
-    """{"initial": summarize(...) at the starting gains, "tuned": at the tuned gains} on the validation batch."""
+    """{"initial": batch_figures(...) at the starting gains, "tuned": at the tuned gains} on the validation batch."""
     skipped_updates: int
     """Updates skipped because their gradient was not finite (optax.apply_if_finite)."""
     timing: dict
@@ -157,8 +156,7 @@ class Checkpoint:
     def save(self, step: int, theta: dict, opt_state, history: list[dict]) -> None:
         arrays = {f"theta/{k}": np.asarray(v) for k, v in theta.items()}
         arrays |= {f"opt/{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(opt_state))}
-        with atomic(self.path, "wb") as fh:
-            np.savez(fh, step=step, fingerprint=self.fingerprint, history=json.dumps(history), **arrays)
+        checkpoints.save(self.path, self.fingerprint, step=step, history=json.dumps(history), **arrays)
 
     def load(self, theta0: dict, opt_state0) -> tuple[int, dict, object, list[dict]]:
         """(step, theta, optimiser state, history), with the structures of theta0 and opt_state0.
@@ -166,18 +164,18 @@ class Checkpoint:
         Raises:
             ValueError: no checkpoint at the path, or one written by a different scenario or [tuning] section.
         """
-        if not self.path.is_file():
-            raise ValueError(f"--resume: no checkpoint at {self.path}; run without --resume to start, or pass --checkpoint")
-        with np.load(self.path) as z:
-            if str(z["fingerprint"]) != self.fingerprint:
-                raise ValueError(
-                    f"the checkpoint {self.path} was written by a different scenario or [tuning] section; "
-                    "resume with the same settings, or start afresh without --resume"
-                )
+        z = checkpoints.load(self.path, self.fingerprint, "checkpoint", "run without --resume to start, or pass --checkpoint",
+                          "was written by a different scenario or [tuning] section; resume with the same settings, or "
+                          "start afresh without --resume")  # fmt: skip
+        try:
             theta = {k: jnp.asarray(z[f"theta/{k}"]) for k in theta0}
             leaves, treedef = jax.tree.flatten(opt_state0)
             opt_state = jax.tree.unflatten(treedef, [jnp.asarray(z[f"opt/{i}"]) for i in range(len(leaves))])
-            return int(z["step"]), theta, opt_state, json.loads(str(z["history"]))
+            step, history = int(z["step"]), json.loads(str(z["history"]))
+        except (KeyError, ValueError) as e:
+            raise ValueError(f"the checkpoint {self.path} is incomplete ({e}); delete it and start afresh without "
+                             "--resume") from None  # fmt: skip
+        return step, theta, opt_state, history
 
 
 def _step_seed(cfg: TuningConfig, step: int) -> int:
@@ -187,8 +185,7 @@ def _step_seed(cfg: TuningConfig, step: int) -> int:
 
 def fingerprint(scenario: Problem, cfg: TuningConfig) -> str:
     """A hash of everything that decides the run's numbers (the resolved scenario with [tuning]), for resume."""
-    doc = json.dumps({"scenario": scenario.resolved, "tuning": dataclasses.asdict(cfg)}, sort_keys=True, default=str)
-    return hashlib.sha256(doc.encode()).hexdigest()
+    return checkpoints.fingerprint({"scenario": scenario.resolved, "tuning": dataclasses.asdict(cfg)})
 
 
 def tune(
@@ -231,10 +228,10 @@ def tune(
             train = fixed_train if fixed_train is not None else draw_batch(scenario, cfg, cfg.batch, _step_seed(cfg, step))
             record: dict = {"step": step, "learning_rate": float(schedule(step))}
             if step % cfg.validate_every == 0:
-                record["validation"] = summarize(evaluate(objective, theta, validation))
+                record["validation"] = batch_figures(evaluate(objective, theta, validation))
             theta, opt_state, per_member, grad_norm = train_step(objective, theta, opt_state, train)
             record["grad_norm"] = float(grad_norm) if np.isfinite(grad_norm) else None
-            record["train"] = summarize(per_member)
+            record["train"] = batch_figures(per_member)
             history.append(record)
             bar.update(1)
             bar.set_postfix(loss=f"{record['train']['objective']:.4g}", err=record["train"]["mean_position_error"],
@@ -253,7 +250,7 @@ def tune(
     if ckpt is not None:
         ckpt.save(cfg.steps, theta, opt_state, history)
     validation_tuned = evaluate(objective, theta, validation)
-    summary = {"initial": summarize(validation_initial), "tuned": summarize(validation_tuned)}
+    summary = {"initial": batch_figures(validation_initial), "tuned": batch_figures(validation_tuned)}
     history.append({"step": cfg.steps, "validation": summary["tuned"]})
     return TuningResult(
         theta=theta,

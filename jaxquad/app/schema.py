@@ -1,0 +1,250 @@
+"""The scenario schema: every section and key a scenario may hold, its default (by controller and trajectory kind
+where it depends on them), and resolve(), which fills in the defaults and checks every key, giving plain values only
+(the "resolved scenario" that every JSON output records). The [tuning] and [sweep] sections are checked by the
+studies' own parsers."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import inspect
+from typing import Any
+
+from jaxquad.control.output_feedback import NUHAT_INPUTS, THESIS_DIRECTIONS, THESIS_OUTPUT_GAINS, TORQUES
+from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
+from jaxquad.control.state_feedback import thesis_gain_values
+from jaxquad.model.initial_conditions import SPREADS
+from jaxquad.model.params import MAMBO_THESIS
+from jaxquad.model.reference import circle, hover, lemniscate
+from jaxquad.sim.settings import Simulation, plant_steps
+from jaxquad.studies.sweep import SWEEP_DEFAULTS, TRAJECTORY_PARAMETERS, sweep_spec
+from jaxquad.studies.tuning.config import TUNING_DEFAULTS, tuning_config
+from jaxquad.studies.tuning.gain_map import TUNABLE
+
+
+class ScenarioError(ValueError):
+    """A scenario file or preset that cannot be run: the message names the key and the fix."""
+
+
+def _defaults(path_function, rename: dict[str, str] | None = None) -> dict[str, Any]:
+    """A path function's keyword defaults as [trajectory] keys (tuples as lists), keys renamed by `rename`."""
+    rename = rename or {}
+    out = {}
+    for name, p in inspect.signature(path_function).parameters.items():
+        out[rename.get(name, name)] = list(p.default) if isinstance(p.default, tuple) else p.default
+    return out
+
+
+TRAJECTORY_KINDS = {"circle": _defaults(circle), "hover": _defaults(hover, {"point": "position"}),
+                    "lemniscate": _defaults(lemniscate)}  # fmt: skip
+"""[trajectory] keys and defaults by kind: those of jaxquad.model.reference's path functions."""
+
+CONTROLLER_KINDS = ("state", "output")
+"""'state': Section 4 (measures the full state); 'output': Section 5 (measures rho, R, omega)."""
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "trajectory": {"kind": "circle"},
+    "controller": {"kind": "state", "saturation": "joint"},
+    "gains": {},
+    "initial": {"rho": [0.0, 0.0, 0.0], "nu": [0.0, 0.0, 0.0], "omega": [0.0, 0.0, 0.0]},
+    "simulation": {"duration": 30.0, "rtol": 1e-8, "atol": 1e-10, "dt": 0.005, "output_dt": 0.01},
+    "model": {"source": "thesis"},
+    "plant": {},
+}
+"""Every section and key a scenario may hold, with its default ([batch] is optional and has its own keys; [gains],
+the solver and some [controller] and [initial] keys depend on the controller kind: KIND_DEFAULTS)."""
+
+KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
+    "state": {
+        "gains": thesis_gain_values(MAMBO_THESIS["J"]),  # Table 4.2 with (4.32) for the thesis' J
+        "controller": {},
+        "simulation": {"solver": "dopri5"},
+    },
+    "output": {
+        "gains": dict(THESIS_OUTPUT_GAINS),  # Table 5.2 and (5.26)
+        "controller": {
+            "torque": "thesis", "nuhat_input": "u", "directions": [list(v) for v in THESIS_DIRECTIONS], "loop": "full",
+        },  # fmt: skip
+        # The thesis gains are stiff (docs/model.md section 9.7): ROS2 at 5 ms is within 1e-4 relative of the reference
+        # on thesis-6.2, 28 times faster than kvaerno5 for one flight and 85 times batched (benchmarks/rollout.py).
+        "simulation": {"solver": "ros2"},
+    },
+}
+
+ESTIMATOR_KEYS = ("rho_e_hat", "nu_e_hat", "z", "R_hat", "omega_hat")
+"""[initial] keys of the output-feedback estimator (5.25b)/(5.25c); by default the estimator starts at zero
+translational estimates, R_hat = R_r(0)^T R(0) and omega_hat = omega(0) - R(0)^T R_r(0) omega_r(0)."""
+
+LOOPS = ("full", "altitude")
+"""[controller] loop of the output-feedback kind: 'full', plant (3.24) and the whole controller; 'altitude', the reduced
+error system (4.6) with (5.3) and (5.5) of Sec. 5.2, from [initial] rho_e and nu_e (by default those of the drone's
+initial state)."""
+
+OPTIONAL_KEYS = {
+    "controller": {"kinf_factor"},
+    "initial": {"R", "euler"},
+    "model": {"mass", "inertia", "gravity"},
+    "plant": {"source", "mass", "inertia", "gravity"},
+    "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound", "checkpoint_steps", "jacobian_dt",
+                   "stiff_states"},
+}
+SAMPLING_KEYS = {
+    "Ts": 0.005, "plant_substeps": 4, "controller_integrator": "euler", "sensors": "ideal", "rotors": False,
+    "noise_scale": 1.0, "seed": 0,
+}  # fmt: skip
+"""[sampling] (optional; present, the run is the sampled-data flight loop of jaxquad.sim.sampled): Ts [s], plant_substeps
+(or plant_dt [s], a divisor of Ts), controller_integrator 'euler' | 'rk4' | 'exact', sensors 'ideal' | 'mambo', rotors,
+noise_scale (factor on the Mambo's noise sigmas) and seed (of the per-member noise streams)."""
+BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitude": 0.0, "rate": 0.0}
+"""[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and
+velocity [m/s] in balls, attitude R exp(S(theta)) with ||theta|| up to it [rad], rate [rad/s] in a ball."""
+
+NO_DEFAULT = "(none)"
+"""schema()'s default of a key that is absent unless given (an optional key, or a required one: [batch] size)."""
+
+
+def schema() -> dict[str, dict[str, dict[str, Any]]]:
+    """Every key a scenario accepts: {section: {key: {variant: default}}}, from the same tables resolve() checks
+    against. variant is "" where the default holds throughout, else the controller kind ("state", "output") or the
+    trajectory kind it belongs to. Top-level keys are in section "" and sub-tables of [sweep] in "sweep.NAME"."""
+    out: dict[str, dict[str, dict[str, Any]]] = {"": {"name": {"": NO_DEFAULT}, "description": {"": NO_DEFAULT}}}
+
+    def add(section, key, default, variant=""):
+        out.setdefault(section, {}).setdefault(key, {})[variant] = default
+
+    add("trajectory", "kind", DEFAULTS["trajectory"]["kind"])
+    for kind, keys in TRAJECTORY_KINDS.items():
+        for key, default in keys.items():
+            add("trajectory", key, default, kind)
+    for section in ("controller", "gains", "initial", "simulation", "model", "plant"):
+        for key, default in DEFAULTS[section].items():
+            add(section, key, default)
+        for kind in CONTROLLER_KINDS:
+            for key, default in KIND_DEFAULTS[kind].get(section, {}).items():
+                add(section, key, default, kind)
+    sim_defaults = {f.name: f.default for f in dataclasses.fields(Simulation)}
+    for section, keys in OPTIONAL_KEYS.items():
+        for key in sorted(keys):
+            if key not in out.get(section, {}):
+                add(section, key, sim_defaults.get(key, NO_DEFAULT) if section == "simulation" else NO_DEFAULT)
+    for key in (*ESTIMATOR_KEYS, "rho_e", "nu_e"):
+        add("initial", key, NO_DEFAULT, "output")
+    for key, default in BATCH_KEYS.items():
+        add("batch", key, NO_DEFAULT if default is None else default)
+    for key, default in SAMPLING_KEYS.items():
+        add("sampling", key, default)
+    add("sampling", "plant_dt", NO_DEFAULT)
+    for key, default in TUNING_DEFAULTS.items():
+        add("tuning", key, NO_DEFAULT if default is None else default)
+    for key, default in SWEEP_DEFAULTS.items():
+        if isinstance(default, dict):
+            out.setdefault(f"sweep.{key}", {})
+        else:
+            add("sweep", key, default)
+    for kind in CONTROLLER_KINDS:
+        for name in TUNABLE[kind]:
+            add("sweep.gains", name, NO_DEFAULT, kind)
+    for kind, names in TRAJECTORY_PARAMETERS.items():
+        for name in names:
+            add("sweep.trajectory", name, NO_DEFAULT, kind)
+    for name in SPREADS:
+        add("sweep.initial", name, NO_DEFAULT)
+    return out
+
+
+def merge(base: dict, over: dict) -> dict:
+    """base with over laid on it, table by table (nested tables merged, everything else replaced); copies."""
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
+
+
+def _check_keys(section: str, given: dict, allowed: set[str], note: str = "") -> None:
+    unknown = sorted(set(given) - allowed)
+    if unknown:
+        raise ScenarioError(f"unknown key(s) {unknown} in [{section}]{note}; allowed: {sorted(allowed)}")
+
+
+def resolve(raw: dict) -> dict:
+    """Fill in defaults and check every key; returns plain values only (TOML/JSON-compatible)."""
+    if not isinstance(raw, dict):
+        raise ScenarioError(f"a scenario is a table of sections, got {type(raw).__name__}")
+    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "tuning", "sampling", "sweep", "name", "description"})
+    out = merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
+    for section, given in raw.items():
+        if section in DEFAULTS and not isinstance(given, dict):
+            raise ScenarioError(f"[{section}] must be a table, got {given!r}")
+    traj = out["trajectory"]
+    kind = traj.get("kind")
+    if kind not in TRAJECTORY_KINDS:
+        raise ScenarioError(f"[trajectory] kind = {kind!r} is unknown; choose one of {sorted(TRAJECTORY_KINDS)}")
+    _check_keys("trajectory", traj, {"kind"} | set(TRAJECTORY_KINDS[kind]))
+    out["trajectory"] = {"kind": kind} | merge(TRAJECTORY_KINDS[kind], traj)
+    ctrl = out["controller"]
+    kind = ctrl["kind"]
+    if kind not in CONTROLLER_KINDS:
+        raise ScenarioError(f"[controller] kind = {kind!r} is unknown; choose one of {CONTROLLER_KINDS}")
+    for section, defaults in KIND_DEFAULTS[kind].items():
+        out[section] = merge(defaults, out[section])
+    ctrl = out["controller"]
+    allowed = {
+        "controller": set(DEFAULTS["controller"]) | set(KIND_DEFAULTS[kind]["controller"]) | OPTIONAL_KEYS["controller"],
+        "gains": set(KIND_DEFAULTS[kind]["gains"]),
+        "initial": set(DEFAULTS["initial"]) | OPTIONAL_KEYS["initial"]
+        | ({*ESTIMATOR_KEYS, "rho_e", "nu_e"} if kind == "output" else set()),
+    }
+    for section in ("controller", "gains", "initial", "simulation", "model", "plant"):
+        keys = allowed.get(section, set(DEFAULTS[section]) | OPTIONAL_KEYS.get(section, set()))
+        _check_keys(section, out[section], keys, f" for controller kind {kind!r}" if section in allowed else "")
+    if ctrl["saturation"] not in SATURATIONS:
+        raise ScenarioError(f"[controller] saturation = {ctrl['saturation']!r} is unknown; choose one of {SATURATIONS}")
+    if kind == "output":
+        for key, choices in (("torque", TORQUES), ("nuhat_input", NUHAT_INPUTS), ("loop", LOOPS)):
+            if ctrl[key] not in choices:
+                raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
+    ctrl.setdefault("kinf_factor", DEFAULT_KINF_FACTOR[ctrl["saturation"]])
+    ini = out["initial"]
+    if "R" in ini and "euler" in ini:
+        raise ScenarioError("[initial] give either R (3x3) or euler = [roll, pitch, yaw], not both")
+    if "batch" in raw:
+        b = raw["batch"]
+        if not isinstance(b, dict):
+            raise ScenarioError(f"[batch] must be a table, got {b!r}")
+        _check_keys("batch", b, set(BATCH_KEYS))
+        if "size" not in b:
+            raise ScenarioError("[batch] needs size = the number of initial conditions")
+        out["batch"] = {**BATCH_KEYS, **b}
+    if "sampling" in raw:
+        smp = raw["sampling"]
+        if not isinstance(smp, dict):
+            raise ScenarioError(f"[sampling] must be a table, got {smp!r}")
+        _check_keys("sampling", smp, set(SAMPLING_KEYS) | {"plant_dt"})
+        if "plant_dt" in smp and "plant_substeps" in smp:
+            raise ScenarioError("[sampling] give either plant_substeps or plant_dt, not both")
+        out["sampling"] = {**SAMPLING_KEYS, **smp}
+        if "plant_dt" in smp:
+            try:
+                out["sampling"]["plant_substeps"] = plant_steps(out["sampling"]["Ts"], smp["plant_dt"])
+            except (TypeError, ValueError) as e:
+                raise ScenarioError(f"[sampling] {e}") from None
+    if "tuning" in raw:
+        if not isinstance(raw["tuning"], dict):
+            raise ScenarioError(f"[tuning] must be a table, got {raw['tuning']!r}")
+        out["tuning"] = {**copy.deepcopy(TUNING_DEFAULTS), **raw["tuning"]}
+        try:
+            tuning_config(out["tuning"], kind)
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
+    if "sweep" in raw:
+        if not isinstance(raw["sweep"], dict):
+            raise ScenarioError(f"[sweep] must be a table, got {raw['sweep']!r}")
+        try:
+            sweep_spec(raw["sweep"], kind, out["trajectory"]["kind"], batch="batch" in raw)
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
+        out["sweep"] = copy.deepcopy(raw["sweep"])
+    for key in ("name", "description"):
+        if key in raw:
+            out[key] = raw[key]
+    return out
