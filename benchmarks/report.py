@@ -109,8 +109,9 @@ def against_previous(results: dict) -> list[str]:
     rows = [{"figure": k, "previous": before[k], "this run": v, "this / previous": v / before[k] if before[k] else None}
             for k, v in now.items() if k in before]  # fmt: skip
     return ["## Against the previous run", "",
-            f"The run this one replaced: {previous.get('note') or 'no note'} ({previous.get('date', 'undated')}). Rates "
-            "are better when higher, seconds when lower; the machine's run-to-run spread is up to 2x.", "",
+            f"This run beside the one it replaced ({previous.get('date') or 'undated'})"
+            + (f"; what changed in between: {previous['note']}" if previous.get("note") else "")
+            + ". Rates are better when higher, seconds when lower; identical runs here differ by up to 2x.", "",
             *table(rows), ""]  # fmt: skip
 
 

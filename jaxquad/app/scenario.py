@@ -16,7 +16,7 @@ import numpy as np
 
 from jaxquad.analysis.error_systems import AltitudeErrorState
 from jaxquad.app.presets import PRESETS
-from jaxquad.app.schema import ESTIMATOR_KEYS, ScenarioError, resolve
+from jaxquad.app.schema import ESTIMATOR_KEYS, STUDY_SECTIONS, ScenarioError, resolve
 from jaxquad.control.output_feedback import (
     EstimatorState,
     OutputFeedback,
@@ -33,8 +33,8 @@ from jaxquad.sim.batch import run_batch
 from jaxquad.sim.loop import Loop
 from jaxquad.sim.rollout import make_loop
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation, mambo_hardware
-from jaxquad.studies.sweep import SweepSpec, sweep_spec
-from jaxquad.studies.tuning.config import TuningConfig, tuning_config
+from jaxquad.studies.sweep import SweepSpec
+from jaxquad.studies.tuning.config import TuningConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,9 +69,17 @@ class Scenario:
             if "sweep" not in r:
                 raise ScenarioError(f"{self.name} has no [sweep] section: add one with [sweep.gains] (see `jaxquad sweep -h`)")
             section = r["sweep"]
+        return self.study_section("sweep", _plain(section))
+
+    def study_section(self, name: str, section: dict):
+        """A study's section checked by the study's own check (jaxquad.app.schema.STUDY_SECTIONS) against this
+        scenario: the study's settings object.
+
+        Raises:
+            ScenarioError: a bad key or value (the message names it).
+        """
         try:
-            section = _plain(section)
-            return sweep_spec(section, r["controller"]["kind"], r["trajectory"]["kind"], batch="batch" in r)
+            return STUDY_SECTIONS[name].check(section, self.resolved)
         except ValueError as e:
             raise ScenarioError(str(e)) from None
 
@@ -99,11 +107,7 @@ class Scenario:
         Raises:
             ScenarioError: a bad [tuning] key or value (the message names it).
         """
-        section = {**self.resolved.get("tuning", {}), **_plain(overrides or {})}
-        try:
-            cfg = tuning_config(section, self.resolved["controller"]["kind"])
-        except ValueError as e:
-            raise ScenarioError(str(e)) from None
+        cfg = self.study_section("tuning", {**self.resolved.get("tuning", {}), **_plain(overrides or {})})
         if cfg.noise and (self.sampling is None or self.sampling.sensors != "mambo"):
             raise ScenarioError(f"[tuning] noise = {cfg.noise} randomises sensor noise: it needs [sampling] sensors = "
                                 f"'mambo'")  # fmt: skip

@@ -1,7 +1,8 @@
 """The scenario schema: every section and key a scenario may hold, its default (by controller and trajectory kind
 where it depends on them), and resolve(), which fills in the defaults and checks every key, giving plain values only
-(the "resolved scenario" that every JSON output records). The [tuning] and [sweep] sections are checked by the
-studies' own parsers."""
+(the "resolved scenario" that every JSON output records). The sections a study reads ([tuning], [sweep]) are the
+studies' own: each declares its keys, defaults and check (jaxquad.studies.problem.Section), and the schema only lists
+them (STUDY_SECTIONS)."""
 
 from __future__ import annotations
 
@@ -13,13 +14,12 @@ from typing import Any
 from jaxquad.control.output_feedback import NUHAT_INPUTS, THESIS_DIRECTIONS, THESIS_OUTPUT_GAINS, TORQUES
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
 from jaxquad.control.state_feedback import thesis_gain_values
-from jaxquad.model.initial_conditions import SPREADS
 from jaxquad.model.params import MAMBO_THESIS
 from jaxquad.model.reference import circle, hover, lemniscate
 from jaxquad.sim.settings import Simulation, plant_steps
-from jaxquad.studies.sweep import SWEEP_DEFAULTS, TRAJECTORY_PARAMETERS, sweep_spec
-from jaxquad.studies.tuning.config import TUNING_DEFAULTS, tuning_config
-from jaxquad.studies.tuning.gain_map import TUNABLE
+from jaxquad.studies import sweep
+from jaxquad.studies.problem import Section
+from jaxquad.studies.tuning import config as tuning
 
 
 class ScenarioError(ValueError):
@@ -99,6 +99,9 @@ BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitu
 """[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and
 velocity [m/s] in balls, attitude R exp(S(theta)) with ||theta|| up to it [rad], rate [rad/s] in a ball."""
 
+STUDY_SECTIONS: dict[str, Section] = {"tuning": tuning.SECTION, "sweep": sweep.SECTION}
+"""The optional sections that studies read, each as its study declares it."""
+
 NO_DEFAULT = "(none)"
 """schema()'s default of a key that is absent unless given (an optional key, or a required one: [batch] size)."""
 
@@ -134,21 +137,16 @@ def schema() -> dict[str, dict[str, dict[str, Any]]]:
     for key, default in SAMPLING_KEYS.items():
         add("sampling", key, default)
     add("sampling", "plant_dt", NO_DEFAULT)
-    for key, default in TUNING_DEFAULTS.items():
-        add("tuning", key, NO_DEFAULT if default is None else default)
-    for key, default in SWEEP_DEFAULTS.items():
-        if isinstance(default, dict):
-            out.setdefault(f"sweep.{key}", {})
-        else:
-            add("sweep", key, default)
-    for kind in CONTROLLER_KINDS:
-        for name in TUNABLE[kind]:
-            add("sweep.gains", name, NO_DEFAULT, kind)
-    for kind, names in TRAJECTORY_PARAMETERS.items():
-        for name in names:
-            add("sweep.trajectory", name, NO_DEFAULT, kind)
-    for name in SPREADS:
-        add("sweep.initial", name, NO_DEFAULT)
+    for section, study in STUDY_SECTIONS.items():
+        for key, default in study.defaults.items():
+            if isinstance(default, dict):
+                out.setdefault(f"{section}.{key}", {})
+            else:
+                add(section, key, NO_DEFAULT if default is None else default)
+        for table, by_variant in study.names().items():
+            for variant, names in by_variant.items():
+                for name in names:
+                    add(f"{section}.{table}", name, NO_DEFAULT, variant)
     return out
 
 
@@ -170,7 +168,7 @@ def resolve(raw: dict) -> dict:
     """Fill in defaults and check every key; returns plain values only (TOML/JSON-compatible)."""
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario is a table of sections, got {type(raw).__name__}")
-    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "tuning", "sampling", "sweep", "name", "description"})
+    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "sampling", *STUDY_SECTIONS, "name", "description"})
     out = merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
     for section, given in raw.items():
         if section in DEFAULTS and not isinstance(given, dict):
@@ -228,22 +226,17 @@ def resolve(raw: dict) -> dict:
                 out["sampling"]["plant_substeps"] = plant_steps(out["sampling"]["Ts"], smp["plant_dt"])
             except (TypeError, ValueError) as e:
                 raise ScenarioError(f"[sampling] {e}") from None
-    if "tuning" in raw:
-        if not isinstance(raw["tuning"], dict):
-            raise ScenarioError(f"[tuning] must be a table, got {raw['tuning']!r}")
-        out["tuning"] = {**copy.deepcopy(TUNING_DEFAULTS), **raw["tuning"]}
+    for section, study in STUDY_SECTIONS.items():
+        if section not in raw:
+            continue
+        if not isinstance(raw[section], dict):
+            raise ScenarioError(f"[{section}] must be a table, got {raw[section]!r}")
+        given = copy.deepcopy(raw[section])
         try:
-            tuning_config(out["tuning"], kind)
+            study.check(given, out)
         except ValueError as e:
             raise ScenarioError(str(e)) from None
-    if "sweep" in raw:
-        if not isinstance(raw["sweep"], dict):
-            raise ScenarioError(f"[sweep] must be a table, got {raw['sweep']!r}")
-        try:
-            sweep_spec(raw["sweep"], kind, out["trajectory"]["kind"], batch="batch" in raw)
-        except ValueError as e:
-            raise ScenarioError(str(e)) from None
-        out["sweep"] = copy.deepcopy(raw["sweep"])
+        out[section] = {**copy.deepcopy(study.defaults), **given} if study.fill_defaults else given
     for key in ("name", "description"):
         if key in raw:
             out[key] = raw[key]

@@ -1,8 +1,11 @@
-"""What a study is given: a built problem (jaxquad.app.scenario.Scenario is one), described here as a Protocol so
-that the studies never import the configuration that builds it."""
+"""What a study is given and what it declares: a built problem (jaxquad.app.scenario.Scenario is one), described here
+as a Protocol so that the studies never import the configuration that builds it; and the scenario section a study
+reads (Section), which the configuration checks without knowing the study."""
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import jax
@@ -44,3 +47,18 @@ class Problem(Protocol):
     def sweep(self, section: dict | None = None) -> Any:
         """The checked [sweep] settings (a SweepSpec), `section` instead of the problem's own if given."""
         ...
+
+
+@dataclasses.dataclass(frozen=True)
+class Section:
+    """An optional scenario section that a study reads, as the study declares it."""
+
+    defaults: dict[str, Any]
+    """Every key with its default (None: none; a dict: a sub-table of names, listed by `names`)."""
+    check: Callable[[dict, dict], Any]
+    """(the section as given, the scenario resolved so far) -> the study's checked settings; raises ValueError
+    naming the key and the fix."""
+    fill_defaults: bool = True
+    """Whether the resolved scenario records the section with every default filled in (else as given)."""
+    names: Callable[[], dict[str, dict[str, tuple[str, ...]]]] = lambda: {}
+    """{sub-table: {variant: names it accepts}}, variant a controller or trajectory kind, or "" for all."""

@@ -53,7 +53,7 @@ from jaxquad.sim.metrics import over_survivors
 from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams
 from jaxquad.studies import checkpoints
-from jaxquad.studies.problem import Problem
+from jaxquad.studies.problem import Problem, Section
 from jaxquad.studies.tuning.gain_map import ELEMENTS, TUNABLE, expand, gain_value
 
 SWEEP_DEFAULTS = {"kind": "grid", "chunk": 4096, "points": 64, "seed": 0, "gains": {}, "trajectory": {}, "initial": {}}
@@ -165,6 +165,18 @@ def sweep_spec(section: dict, controller_kind: str, trajectory_kind: str = "circ
     axes = [_axis(t, n, s[t][n], s["kind"], bound, rng, s["points"]) for t, n, _, bound in entries]
     values = np.array(list(itertools.product(*axes)) if s["kind"] == "grid" else np.stack(axes, -1), dtype=np.float64)
     return SweepSpec(kind=s["kind"], names=tuple(col for _, _, col, _ in entries), values=values, chunk=s["chunk"])
+
+
+def _check_section(given: dict, resolved: dict) -> SweepSpec:
+    return sweep_spec(given, resolved["controller"]["kind"], resolved["trajectory"]["kind"], batch="batch" in resolved)
+
+
+SECTION = Section(
+    defaults=SWEEP_DEFAULTS, check=_check_section, fill_defaults=False,
+    names=lambda: {"gains": dict(TUNABLE), "trajectory": {k: tuple(v) for k, v in TRAJECTORY_PARAMETERS.items()},
+                   "initial": {"": SPREADS}},
+)  # fmt: skip
+"""[sweep] as the configuration sees it (jaxquad.app.schema): recorded as given, its sub-tables' names by kind."""
 
 
 def with_gains(gains, names: tuple[str, ...], row: jax.Array):

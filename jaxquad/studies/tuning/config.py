@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from jaxquad.studies.problem import Section
 from jaxquad.studies.tuning.gain_map import TUNABLE, expand
 
 SCHEDULES = ("constant", "cosine")
@@ -144,3 +145,7 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
         raise ValueError(f"[tuning] resample must be true or false, got {v['resample']!r}")
     fields = {f.name for f in dataclasses.fields(TuningConfig)} - {"tuned"}
     return TuningConfig(tuned=tuned, **{k: (float(v[k]) if isinstance(TUNING_DEFAULTS[k], float) else v[k]) for k in fields})
+
+
+SECTION = Section(defaults=TUNING_DEFAULTS, check=lambda given, resolved: tuning_config(given, resolved["controller"]["kind"]))
+"""[tuning] as the configuration sees it (jaxquad.app.schema)."""
