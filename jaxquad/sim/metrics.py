@@ -7,26 +7,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.control.base import TrackingErrors
 from jaxquad.core.so3 import orthonormality_defect, rotation_angle
 
 Array = jax.Array
-
-
-class TrackingErrors(eqx.Module):
-    """The errors of (4.3) at one instant, as a controller defines them, plus its commands."""
-
-    rho_e: Array
-    """Position error in the reference body frame (4.4) [m]."""
-    nu_e: Array
-    """Velocity error (4.4) [m/s] (true, never estimated)."""
-    R_e: Array
-    """Attitude error (4.24) or (5.12)."""
-    omega_e: Array
-    """Rate error (4.26) or (5.14) [rad/s]."""
-    f: Array
-    """Thrust command [N]."""
-    tau: Array
-    """Torque command [N m]."""
 
 
 class Series(eqx.Module):
