@@ -127,3 +127,14 @@ def test_a_corrupt_sweep_progress_file_is_named(tmp_path, capsys):
     with pytest.raises(ValueError, match=r"progress.npz is not a readable progress file"):
         run_sweep(sc, sc.sweep(), str(out), resume=True, progress=False)
     assert (out / "progress.npz").read_bytes() == b"not a zip file"
+
+
+def test_a_closed_stdout_stops_quietly():
+    """`jaxquad presets | head -1`: the reader goes away; jaxquad stops without an error message or a traceback."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "jaxquad", "presets"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # before jaxquad has written a line
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) in (0, 141) and err == "", err

@@ -303,6 +303,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:  # ScenarioError, InfeasiblePathError and every other checked input
         print(f"jaxquad: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # stdout closed early (`jaxquad presets | head`): stop quietly, as other tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as e:  # a path that cannot be read or written (earlier output files are left as they were)
         where = f" {e.filename}" if e.filename else ""
         print(f"jaxquad: error: cannot use{where}: {e.strerror or e}; check that the folder exists and is writable, "
