@@ -58,15 +58,14 @@ class ContinuousLoop(Loop):
         prepared = jax.lax.cond(i % sim.jacobian_every == 0, lambda: prepare(t_out, y), lambda: prepared)
         project = escape_guard(lambda z: (project_plant(z[0]), self.controller.project(z[1])), y0, sim.escape_bound,
                                lambda z: z)  # fmt: skip
-        substeps = round(sim.output_dt / sim.dt)
-        return fixed_steps(step, y, prepared, t_out, substeps, sim.dt, project, sim.checkpoint_steps), prepared
+        return fixed_steps(step, y, prepared, t_out, sim.steps_per_output, sim.dt, project, sim.checkpoint_steps), prepared
 
     def observe(self, carry):
         (x, c), _ = carry
         return Observation(x=x, c=c)
 
     def steps_taken(self, last):
-        return jnp.asarray(round(self.sim.output_dt / self.sim.dt) * (self.sim.n_outputs - 1))
+        return jnp.asarray(self.sim.steps_per_output * (self.sim.n_outputs - 1))
 
     def rate(self, params, t, obs):
         return closed_loop_field(self.controller, params)(t, (obs.x, obs.c))

@@ -56,9 +56,9 @@ class Loop(eqx.Module):
     def observe(self, carry: Any) -> Observation:
         """The observation at the carry's time."""
 
+    @abc.abstractmethod
     def steps_taken(self, last: Any) -> Array:
-        """Solver steps (or samples) of the whole run, from its last carry."""
-        return jnp.asarray(0)
+        """Solver steps (or samples) of the whole run, from the last carry of the time scan."""
 
     def extras(self, last: Any) -> dict[str, Array]:
         """Rollout fields beyond the common ones, from the last carry (e.g. the rotors' saturated fraction)."""

@@ -126,8 +126,13 @@ class SampledLoop(Loop):
     sampling: Sampling = eqx.field(static=True)
     hardware: Hardware
 
+    @property
+    def samples_per_output(self) -> int:
+        """Samples between consecutive output times (a ValueError if output_dt is not a whole number of Ts)."""
+        return self.sampling.samples_per(self.sim.output_dt, "output_dt")
+
     def init(self, params, x0, c0, key):
-        self.sampling.samples_per(self.sim.output_dt, "output_dt")
+        self.samples_per_output  # output_dt and duration whole numbers of samples, else a ValueError naming them
         self.sampling.samples_per(self.sim.duration, "duration")
         if key is None:
             key = jax.random.key(0)
@@ -136,20 +141,21 @@ class SampledLoop(Loop):
     def step(self, params, start, carry, i):
         Ts = jnp.asarray(self.sampling.Ts, start.x.rho.dtype)
         sample = sample_step(self.controller, self.sampling, params, self.hardware, Ts)
+
         def one(cy: Carry, k) -> Carry:  # an escaped (x, c) stays where it is
             return escape_guard(lambda z: sample(z, k), start, self.sim.escape_bound, lambda z: z,
                                 watched=lambda z: (z.x, z.c))(cy)  # fmt: skip
 
         if self.sim.checkpoint_steps:  # reverse mode recomputes each sample instead of storing its intermediates
             one = jax.checkpoint(one)
-        per_output = self.sampling.samples_per(self.sim.output_dt, "output_dt")
+        per_output = self.samples_per_output
         return jax.lax.fori_loop(0, per_output, lambda j, cy: one(cy, i * per_output + j), carry)
 
     def observe(self, carry):
         return Observation(x=carry.x, c=carry.c, y=carry.y)
 
     def steps_taken(self, last):
-        return jnp.asarray((self.sim.n_outputs - 1) * self.sampling.samples_per(self.sim.output_dt, "output_dt"))
+        return jnp.asarray((self.sim.n_outputs - 1) * self.samples_per_output)
 
     def extras(self, last):
         if not self.sampling.rotors:

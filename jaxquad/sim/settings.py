@@ -87,6 +87,11 @@ class Simulation:
                 )
 
     @property
+    def steps_per_output(self) -> int:
+        """Fixed-step solver steps between consecutive output times."""
+        return round(self.output_dt / self.dt)
+
+    @property
     def jacobian_every(self) -> int:
         """ROS2 refreshes its Jacobian at every jacobian_every-th output time."""
         return max(1, round(self.jacobian_dt / self.output_dt))
