@@ -16,11 +16,12 @@ import os
 import sys
 import time
 
+import equinox as eqx
 import jax
 
 from jaxquad.app.scenario import load
 from jaxquad.studies.tuning import draw_batch, evaluate, make_objective, make_optimizer
-from jaxquad.studies.tuning.loop import make_train_step
+from jaxquad.studies.tuning.loop import OptimizerSettings, train_step
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import time_best, write_results  # noqa: E402
@@ -30,20 +31,19 @@ def bench(B: int, horizon: float, repeats: int, checkpoint_steps: bool = True) -
     scenario = load("tune-sf", [f"simulation.duration={horizon}", f"simulation.checkpoint_steps={str(checkpoint_steps).lower()}"])
     cfg = scenario.tuning({"batch": B})
     objective = make_objective(scenario, cfg)
-    optimizer = make_optimizer(cfg)
-    step = make_train_step(cfg)
+    settings = OptimizerSettings.of(cfg)
     theta = objective.gain_map.theta0()
-    state = optimizer.init(theta)
+    state = make_optimizer(settings).init(theta)
     batch = draw_batch(scenario, cfg, B, cfg.seed)
     t0 = time.perf_counter()
-    compiled = step.lower(objective, theta, state, batch).compile()
+    compiled = eqx.filter_jit(train_step).lower(objective, settings, theta, state, batch).compile()
     step_compile_s = time.perf_counter() - t0
     memory = compiled.compiled.memory_analysis()  # the jax.stages.Compiled inside equinox's wrapper
     t0 = time.perf_counter()
     jax.block_until_ready(evaluate(objective, theta, batch))
     forward_compile_s = time.perf_counter() - t0
     forward_s = time_best(lambda: evaluate(objective, theta, batch), repeats)
-    step_s = time_best(lambda: compiled(objective, theta, state, batch), repeats)
+    step_s = time_best(lambda: compiled(objective, settings, theta, state, batch), repeats)
     step_bytes = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
     return dict(
         batch=B, horizon_s=horizon, checkpoint_steps=checkpoint_steps, forward_s=forward_s, step_s=step_s,

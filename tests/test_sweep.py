@@ -76,7 +76,7 @@ def test_sweep_resumes_after_an_interruption(sweep_file, tmp_path, monkeypatch):
     spec = sc.sweep()
     whole = run_sweep(sc, spec, str(tmp_path / "whole"), progress=False)
     calls = {"n": 0}
-    real = sweep_module.sweep_chunk
+    real = sweep_module.gather  # called once per chunk, on its results
 
     def interrupted(*args):
         calls["n"] += 1
@@ -84,10 +84,10 @@ def test_sweep_resumes_after_an_interruption(sweep_file, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(*args)
 
-    monkeypatch.setattr(sweep_module, "sweep_chunk", interrupted)
+    monkeypatch.setattr(sweep_module, "gather", interrupted)
     with pytest.raises(KeyboardInterrupt):
         run_sweep(sc, spec, str(tmp_path / "part"), progress=False)
-    monkeypatch.setattr(sweep_module, "sweep_chunk", real)
+    monkeypatch.setattr(sweep_module, "gather", real)
     assert int(np.load(tmp_path / "part" / "progress.npz")["chunks_done"]) == 2
     resumed = run_sweep(sc, spec, str(tmp_path / "part"), resume=True, progress=False)
     assert resumed["points"] == whole["points"]

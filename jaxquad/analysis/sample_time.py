@@ -11,6 +11,7 @@ measurement updates). One compiled program per (integrator, sensors) serves the 
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import equinox as eqx
 import jax
@@ -96,10 +97,19 @@ def _jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Har
     return jax.vmap(at)(Ts_grid)
 
 
-def one_sample_jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid) -> np.ndarray:
-    """(len(Ts_grid), n, n): the one-sample Jacobian at the reference for each Ts (noise off)."""
-    dtype = params.reference.f_min.dtype
-    return np.asarray(_jacobians(controller, sampling, params, hardware, jnp.asarray(Ts_grid, dtype=dtype)))
+def one_sample_jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid,
+                         timing: dict | None = None) -> np.ndarray:  # fmt: skip
+    """(len(Ts_grid), n, n): the one-sample Jacobian at the reference for each Ts (noise off). timing, if given,
+    gets the seconds spent compiling (compile_s) and running (run_s) added to it."""
+    args = (controller, sampling, params, hardware, jnp.asarray(Ts_grid, dtype=params.reference.f_min.dtype))
+    t0 = time.perf_counter()
+    compiled = _jacobians.lower(*args).compile()  # compiled once per settings and grid length, then kept in memory
+    t1 = time.perf_counter()
+    out = np.asarray(compiled(*args))
+    if timing is not None:
+        timing["compile_s"] = timing.get("compile_s", 0.0) + t1 - t0
+        timing["run_s"] = timing.get("run_s", 0.0) + time.perf_counter() - t1
+    return out
 
 
 def spectral_radii(jacobians: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -122,12 +132,12 @@ def study(controller, params: LoopParams, base: Sampling, grid=GRID, integrators
     so the compiled program is reused). The 'exact' integrator needs a controller state; state feedback has none, so
     all three integrators coincide there."""
     grid = np.asarray(grid, dtype=np.float64)
-    results = []
+    results, timing = [], {"compile_s": 0.0, "run_s": 0.0}
     for integrator in integrators:
         for kind in sensors:
             sampling = dataclasses.replace(base, controller_integrator=integrator, sensors=kind, noise_scale=0.0)
             hardware = mambo_hardware(sampling)
-            radii, eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, grid))
+            radii, eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, grid, timing))
             ts_max = largest_stable(grid, radii)
             row = {
                 "controller_integrator": integrator,
@@ -139,14 +149,14 @@ def study(controller, params: LoopParams, base: Sampling, grid=GRID, integrators
             }
             if refine and ts_max is not None and ts_max < grid[-1]:
                 fine = np.linspace(ts_max, grid[np.searchsorted(grid, ts_max) + 1], len(grid))
-                fine_radii, fine_eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, fine))
+                fine_radii, fine_eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, fine, timing))
                 k = np.flatnonzero(fine_radii > 1.0 + STABILITY_TOL)[0]
                 row["stability_bound_Ts"] = [float(fine[k - 1]), float(fine[k])]
                 row["at_bound"] = _eig_summary(fine_eigs[k], fine[k])
             results.append(row)
             if progress is not None:
                 progress(row)
-    return {"grid": grid.tolist(), "stability_tol": STABILITY_TOL, "results": results}
+    return {"grid": grid.tolist(), "stability_tol": STABILITY_TOL, "results": results, "timing": timing}
 
 
 def _eig_summary(eigs: np.ndarray, Ts: float) -> dict:

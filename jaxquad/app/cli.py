@@ -24,6 +24,13 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _program_folder() -> str | None:
+    """Where lowered programs are kept across invocations (jaxquad.core.programs): JAXQUAD_PROGRAM_DIR, by default
+    ~/.cache/jaxquad/programs; None (trace every time) with JAXQUAD_PROGRAM_DIR=off or JAXQUAD_CACHE_DIR=off."""
+    folder = os.environ.get("JAXQUAD_PROGRAM_DIR", str(Path.home() / ".cache" / "jaxquad" / "programs"))
+    return None if "off" in (folder, os.environ.get("JAXQUAD_CACHE_DIR")) else folder
+
+
 def _writable_folder(folder: Path, what: str) -> None:
     """ValueError unless folder exists as a writable folder or can be made one."""
     existing = next(p for p in (folder, *folder.parents) if p.exists())
@@ -60,7 +67,6 @@ def _write_json(doc: dict, path: str | None) -> None:
 
 
 def _simulate(args) -> int:
-    from jaxquad.app.plotting import plot_altitude, plot_run, save_figure
     from jaxquad.app.report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
     from jaxquad.app.scenario import load
 
@@ -71,17 +77,19 @@ def _simulate(args) -> int:
             raise ValueError("--stiffness analyses the full closed loop; this scenario has [controller] loop = 'altitude'")
         doc = altitude_document(scenario)
         print(altitude_summary(doc))
-        plot = lambda: plot_altitude(doc)  # noqa: E731
+        plot = lambda plotting: plotting.plot_altitude(doc)  # noqa: E731
     else:
-        run = run_scenario(scenario, keep_states=args.plot is not None or args.stiffness)
+        run = run_scenario(scenario, keep_states=args.plot is not None or args.stiffness, program_folder=_program_folder())
         doc = to_json(run)
         print(summary_table(doc))
         if args.stiffness:
             doc["stiffness"] = _stiffness(run)
-        plot = lambda: plot_run(run)  # noqa: E731
+        plot = lambda plotting: plotting.plot_run(run)  # noqa: E731
     _write_json(doc, args.json)
-    if args.plot:
-        print(f"wrote {save_figure(plot(), args.plot, dpi=110)}")
+    if args.plot:  # matplotlib is imported only when a figure is asked for
+        from jaxquad.app import plotting
+
+        print(f"wrote {plotting.save_figure(plot(plotting), args.plot, dpi=110)}")
     return 0
 
 
@@ -114,7 +122,7 @@ def _tune(args) -> int:
     print(f"tuning {', '.join(cfg.tuned)} of {scenario.name}: {cfg.steps} steps, batch {cfg.batch}, "
           f"validation {cfg.validation_batch}; checkpoint {checkpoint}")  # fmt: skip
     try:
-        result = tune(scenario, cfg, checkpoint=checkpoint, resume=args.resume)
+        result = tune(scenario, cfg, checkpoint=checkpoint, resume=args.resume, program_folder=_program_folder())
     except KeyboardInterrupt:
         print(f"\ninterrupted: progress saved in {checkpoint}; run the same command with --resume to continue",
               file=sys.stderr)  # fmt: skip

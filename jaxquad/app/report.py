@@ -12,9 +12,15 @@ import numpy as np
 
 from jaxquad.analysis.lyapunov import monotonicity, observer_for
 from jaxquad.app.scenario import Scenario
+from jaxquad.control.base import TrackingErrors
+from jaxquad.core.programs import ProgramTiming, compile_program
+from jaxquad.model.dynamics import PlantState
 from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.batch import batch_rollout
+from jaxquad.sim.loop import Loop
 from jaxquad.sim.metrics import over_survivors
 from jaxquad.sim.rollout import Rollout
+from jaxquad.sim.settings import LoopParams
 
 
 @dataclasses.dataclass
@@ -22,37 +28,45 @@ class ScenarioRun:
     scenario: Scenario
     rollout: Rollout
     """Batched rollout (leading axis: batch member; a single run is a batch of one)."""
+    initial_errors: TrackingErrors
+    """The tracking errors at t = 0 from the nominal start ([initial])."""
     compile_s: float
+    """Everything before the first result: trace, lower and compile, or load a saved program and compile."""
     run_s: float
+    program: ProgramTiming | None = None
+    """Where compile_s went, and whether the program was loaded from the program folder."""
 
     @property
     def batch_size(self) -> int:
         return int(self.rollout.metrics.diverged.shape[0])
 
 
-def run_scenario(scenario: Scenario, keep_states: bool = True) -> ScenarioRun:
-    """Compile, then run, the scenario's batch (a batch of one without [batch])."""
-    x0 = scenario.initial_batch()
-    kwargs = {"keep_states": keep_states, "c0": scenario.controller_initial_batch(),
-              "observer": observer_for(scenario.controller)}
-    fn, args = scenario.rollout_program(scenario.params, x0)
+def run_scenario(scenario: Scenario, keep_states: bool = True, program_folder: str | None = None) -> ScenarioRun:
+    """Compile, then run, the scenario's batch (a batch of one without [batch]).
+
+    program_folder: where lowered programs are kept across processes (jaxquad.core.programs); a later process that
+    flies the same program (any values, same shapes and settings) loads it instead of tracing it. None: trace here.
+    """
+    args = (*scenario.rollout_arguments(scenario.params, scenario.initial_batch()), scenario.controller_initial_batch(),
+            scenario.initial, scenario.controller_initial)  # fmt: skip
+    kwargs = {"keep_states": keep_states, "observer": observer_for(scenario.controller)}
+    compiled = compile_program(fly, args, kwargs, program_folder)
     t0 = time.perf_counter()
-    compiled = fn.lower(*args, **kwargs).compile()
-    t1 = time.perf_counter()
-    rollout = jax.block_until_ready(compiled(*args, **kwargs))
-    t2 = time.perf_counter()
-    return ScenarioRun(scenario=scenario, rollout=rollout, compile_s=t1 - t0, run_s=t2 - t1)
+    rollout, errors = compiled()
+    run_s = time.perf_counter() - t0
+    return ScenarioRun(scenario=scenario, rollout=rollout, initial_errors=errors, compile_s=compiled.timing.compile_s,
+                       run_s=run_s, program=compiled.timing)  # fmt: skip
 
 
-def initial_errors(scenario: Scenario) -> dict[str, list]:
-    """rho_e, nu_e, R_e, omega_e at t = 0 for the nominal initial state."""
-    y = exact_measurement(jnp.zeros(()), scenario.initial)
-    p = scenario.params
-    c0 = scenario.controller_initial
-    if c0 is None:
-        c0 = scenario.controller.init(p.gains, p.model, p.reference, y)
-    e = scenario.controller.errors(p.gains, p.model, p.reference, y, c0)
-    return {k: np.asarray(getattr(e, k)).tolist() for k in ("rho_e", "nu_e", "R_e", "omega_e")}
+def fly(loop: Loop, params: LoopParams, x0: PlantState, keys, c0, initial: PlantState, c_initial, keep_states: bool,
+        observer) -> tuple[Rollout, TrackingErrors]:  # fmt: skip
+    """The program of run_scenario: the batch's rollouts (jaxquad.sim.batch.batch_rollout), and the tracking errors
+    at t = 0 from the nominal start (initial, with controller state c_initial or the controller's own init)."""
+    rollout = batch_rollout(loop, params, x0, keys, c0, keep_states=keep_states, observer=observer)
+    y = exact_measurement(jnp.zeros((), initial.rho.dtype), initial)
+    g, m, r = params.gains, params.model, params.reference
+    c = loop.controller.init(g, m, r, y) if c_initial is None else c_initial
+    return rollout, loop.controller.errors(g, m, r, y, c)
 
 
 METRIC_KEYS = (
@@ -97,7 +111,7 @@ def to_json(run: ScenarioRun) -> dict:
         "position_error": series(r.series.position_error),
         "error_measure": series(r.series.error_measure),
         "metrics": batch_metrics(r),
-        "initial_errors": initial_errors(run.scenario),
+        "initial_errors": {k: np.asarray(getattr(run.initial_errors, k)).tolist() for k in ("rho_e", "nu_e", "R_e", "omega_e")},
         "timing": {
             "compile_s": run.compile_s,
             "run_s": run.run_s,
@@ -108,6 +122,8 @@ def to_json(run: ScenarioRun) -> dict:
             "solver_steps_max": int(np.max(np.asarray(r.num_steps))),
         },
     }
+    if run.program is not None:
+        doc["timing"] |= {"program": run.program.as_dict()}
     if r.rotor_saturation is not None:
         doc["metrics"]["rotor_saturated_fraction"] = np.asarray(r.rotor_saturation).tolist()
     if r.diagnostics:
@@ -204,7 +220,7 @@ def summary_table(doc: dict) -> str:
         ("mean error measure (4.3)", _fmt(m["mean_error_measure"], "")),
         ("largest ||R^T R - I||", _fmt(m["max_rotation_defect"], "")),
         ("solver", f"{t['solver']}, {t['solver_steps_max']} steps"),
-        ("compile / run", f"{t['compile_s']:.2f} s / {t['run_s']:.3f} s"),
+        ("compile / run", f"{t['compile_s']:.2f} s{_program_line(t.get('program'))} / {t['run_s']:.3f} s"),
         ("simulated s per wall s", f"{t['sim_seconds_per_wall_second']:.0f}"),
     ]
     for name, v in doc.get("lyapunov", {}).items():
@@ -213,6 +229,14 @@ def summary_table(doc: dict) -> str:
         rows.append((f"{name} (above floor)", f"{v['V0']:.4g} -> {v['V_end']:.3g}, {trend}, min {v['V_min']:.3g} at {v['t_V_min']:.4g} s"))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def _program_line(p: dict | None) -> str:
+    if p is None:
+        return ""
+    if p["program"] == "loaded":
+        return f" (saved program loaded in {p['load_s']:.2f} s, its executable in {p['xla_compile_s']:.2f} s)"
+    return f" (traced in {p['trace_s']:.2f} s, compiled in {p['xla_compile_s']:.2f} s; program cache: {p['cache']})"
 
 
 def _controller_line(c: dict) -> str:

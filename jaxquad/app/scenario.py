@@ -88,13 +88,17 @@ class Scenario:
         """The closed loop: the sampled-data loop with [sampling], else the continuous-time one (make_loop)."""
         return make_loop(self.controller, self.simulation, self.sampling, self.hardware)
 
-    def rollout_program(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None):
-        """(the jitted batch function, its positional arguments) that fly the batch x0 with params on this loop
-        (jaxquad.sim.batch.run_batch; noise keys by default from noise_keys where the loop has noise). It takes
-        keep_states, c0 and observer by keyword."""
+    def rollout_arguments(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None) -> tuple:
+        """The positional arguments of jaxquad.sim.batch.batch_rollout that fly the batch x0 with params on this loop
+        (noise keys by default from noise_keys where the loop has noise). It takes keep_states, c0 and observer by
+        keyword."""
         if self.sampling is not None and keys is None:
             keys = self.noise_keys()
-        return run_batch, (self.loop, params, x0, keys)
+        return self.loop, params, x0, keys
+
+    def rollout_program(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None):
+        """(the jitted batch function jaxquad.sim.batch.run_batch, its positional arguments: rollout_arguments)."""
+        return run_batch, self.rollout_arguments(params, x0, keys)
 
     def noise_keys(self) -> jax.Array:
         """One noise key per batch member, from [sampling] seed."""

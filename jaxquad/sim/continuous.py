@@ -47,8 +47,11 @@ class ContinuousLoop(Loop):
         y0 = (x0, c0)
         if self.sim.solver not in FIXED_STEP_SOLVERS:
             return y0, ()
+        # step refreshes what the solver prepares at the first output interval (i % jacobian_every == 0 at i = 0), so
+        # the start holds zeros of its shape: preparing here too would put a second copy of it in the program.
         prepare, _ = self._method(params, y0)
-        return y0, prepare(jnp.zeros((), x0.rho.dtype), y0)
+        shapes = jax.eval_shape(prepare, jnp.zeros((), x0.rho.dtype), y0)
+        return y0, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
     def step(self, params, start, carry, i):
         sim, (y0, _) = self.sim, start

@@ -121,8 +121,16 @@ def stage_map(f, t, v: Array, h, S: np.ndarray) -> StageMap:
 
 def ros2_step(f, t: Array, y: Array, h, M: StageMap, S: np.ndarray) -> Array:
     """One ROS2 step of y' = f(t, y) (flat y) from t over h with the stage map M."""
-    k1 = M(f(t, y), S)
-    k2 = M(f(t + h, y + h * k1) - 2.0 * k1, S)
+    # Stage i is k_i = M(f(t + c_i h, y + c_i h k_{i-1}) - s_i k_{i-1}) with (c, s) = (0, 0), then (1, 2): a scan over
+    # the two stages keeps one copy of the vector field in the program (and in its derivative) instead of two.
+    dtype = y.dtype
+
+    def stage(k_prev, cs):
+        c, sub = cs
+        ch = c * h
+        return (k := M(f(t + ch, y + ch * k_prev) - sub * k_prev, S)), k
+
+    _, (k1, k2) = jax.lax.scan(stage, jnp.zeros_like(y), (jnp.array([0.0, 1.0], dtype), jnp.array([0.0, 2.0], dtype)))
     return y + h * (1.5 * k1 + 0.5 * k2)
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import time
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,7 @@ import numpy as np
 
 from jaxquad.core.files import atomic
 from jaxquad.core.parallel import batch_mesh, gather, sharded_vmap
+from jaxquad.core.programs import compile_program
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import SPREADS, perturb, unit_offsets
 from jaxquad.model.reference import (
@@ -358,12 +360,18 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
         raise ValueError(f"devices = {devices}: there are {len(available)} JAX devices; choose 1 to {len(available)}")
     mesh = batch_mesh(available[:devices])
     writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
-    bar = tqdm(total=n_chunks, initial=done, desc=f"sweep {scenario.name}", unit="chunk", disable=not progress)
-    for c in range(done, n_chunks):
+    def chunk_arguments(c):
         flat = np.arange(c * chunk, (c + 1) * chunk) % total  # the last chunk wraps: same shape, same program
         point, member = flat // B, flat % B
         keys = None if keys_all is None else keys_all[member]
-        m = gather(sweep_chunk(base, spec.names, jnp.asarray(spec.values[point]), offsets_all[member], keys, mesh))
+        return flat, (base, spec.names, jnp.asarray(spec.values[point]), offsets_all[member], keys, mesh)
+
+    program = compile_program(sweep_chunk, chunk_arguments(done)[1]) if done < n_chunks else None
+    t0 = time.perf_counter()
+    bar = tqdm(total=n_chunks, initial=done, desc=f"sweep {scenario.name}", unit="chunk", disable=not progress)
+    for c in range(done, n_chunks):
+        flat, arguments = chunk_arguments(c)
+        m = gather(program.run(sweep_chunk, arguments))
         n = min(chunk, total - c * chunk)
         for k in results:
             results[k][flat[:n]] = np.asarray(m[k])[:n]
@@ -371,7 +379,10 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
             checkpoints.save(path, fingerprint, chunks_done=c + 1, **results)
         bar.update(1)
     bar.close()
-    return point_rows(scenario, spec, results, B)
+    doc = point_rows(scenario, spec, results, B)
+    doc["timing"] = {"compile_s": 0.0 if program is None else program.timing.compile_s,
+                     "run_s": time.perf_counter() - t0, "chunks_this_session": n_chunks - done}  # fmt: skip
+    return doc
 
 
 def base_point(scenario, spec: SweepSpec) -> dict[str, float]:

@@ -8,7 +8,6 @@ from the seeds (and the step number with resample), and a resumed run continues 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 import time
@@ -24,6 +23,7 @@ import optax
 from jaxquad.control.output_feedback import EstimatorState, OutputFeedback
 from jaxquad.core import so3
 from jaxquad.core.parallel import batch_mesh
+from jaxquad.core.programs import compile_program
 from jaxquad.model.initial_conditions import BatchSpec, ball, sample_initial_states
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.sim.metrics import over_survivors
@@ -79,13 +79,28 @@ def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
     )  # fmt: skip
 
 
-def learning_rate(cfg: TuningConfig) -> optax.Schedule:
+@dataclasses.dataclass(frozen=True)
+class OptimizerSettings:
+    """What the optimiser depends on, of a [tuning] section (and nothing else, so that one compiled update serves
+    every seed and batch)."""
+
+    learning_rate: float
+    schedule: str
+    steps: int
+    clip_norm: float
+
+    @classmethod
+    def of(cls, cfg: TuningConfig) -> OptimizerSettings:
+        return cls(cfg.learning_rate, cfg.schedule, cfg.steps, cfg.clip_norm)
+
+
+def learning_rate(cfg: TuningConfig | OptimizerSettings) -> optax.Schedule:
     if cfg.schedule == "constant":
         return optax.constant_schedule(cfg.learning_rate)
     return optax.cosine_decay_schedule(cfg.learning_rate, decay_steps=cfg.steps, alpha=0.1)
 
 
-def make_optimizer(cfg: TuningConfig) -> optax.GradientTransformation:
+def make_optimizer(cfg: TuningConfig | OptimizerSettings) -> optax.GradientTransformation:
     chain = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adam(learning_rate(cfg)))
     return optax.apply_if_finite(chain, max_consecutive_errors=cfg.steps + 1)
 
@@ -105,25 +120,21 @@ def batch_figures(per_member: dict) -> dict:
     }
 
 
-@eqx.filter_jit
-def evaluate(objective: Objective, theta: dict, batch: TuningBatch) -> dict:
+def per_member_metrics(objective: Objective, theta: dict, batch: TuningBatch) -> dict:
     """Per-member metrics at theta (no gradient)."""
     return objective.members(theta, batch)
 
 
-@functools.cache
-def make_train_step(cfg: TuningConfig) -> Callable:
-    """The jitted update for cfg's optimiser: value_and_grad of the objective, then adam (one compiled program per
-    configuration and shape, reused by every run with them)."""
-    optimizer = make_optimizer(cfg)
+evaluate = eqx.filter_jit(per_member_metrics)
+"""per_member_metrics, jit-compiled."""
 
-    @eqx.filter_jit
-    def train_step(objective: Objective, theta: dict, opt_state, batch: TuningBatch):
-        (loss, per_member), grads = jax.value_and_grad(objective, has_aux=True)(theta, batch)
-        updates, opt_state = optimizer.update(grads, opt_state, theta)
-        return optax.apply_updates(theta, updates), opt_state, per_member, optax.tree.norm(grads)
 
-    return train_step
+def train_step(objective: Objective, settings: OptimizerSettings, theta: dict, opt_state, batch: TuningBatch):
+    """One update: value_and_grad of the objective, then the optimiser of settings. (theta, opt_state, per-member
+    metrics, gradient norm) after it."""
+    (loss, per_member), grads = jax.value_and_grad(objective, has_aux=True)(theta, batch)
+    updates, opt_state = make_optimizer(settings).update(grads, opt_state, theta)
+    return optax.apply_updates(theta, updates), opt_state, per_member, optax.tree.norm(grads)
 
 
 @dataclasses.dataclass
@@ -191,22 +202,24 @@ def fingerprint(scenario: Problem, cfg: TuningConfig) -> str:
 def tune(
     scenario: Problem, cfg: TuningConfig | dict | None = None, checkpoint: str | os.PathLike | None = None,
     resume: bool = False, progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
+    program_folder: str | os.PathLike | None = None,
 ) -> TuningResult:  # fmt: skip
     """Tune the scenario's gains by cfg; checkpoint every cfg.checkpoint_every steps (and when interrupted).
 
     cfg: a TuningConfig, or a dict of [tuning] keys laid over the scenario's own [tuning] (None: that section as it
     is), checked as in a scenario file. on_step(step, record) runs after every step (a KeyboardInterrupt raised there,
     or by the user, saves a checkpoint and propagates: resume=True continues from it and ends where an uninterrupted
-    run ends).
+    run ends). program_folder: where the update and the validation programs are kept across processes
+    (jaxquad.core.programs; None: compiled in this process only).
     """
     from tqdm.auto import tqdm
 
     if not isinstance(cfg, TuningConfig):
         cfg = scenario.tuning(cfg)
     objective = make_objective(scenario, cfg)
-    optimizer = make_optimizer(cfg)
-    train_step = make_train_step(cfg)
-    schedule = learning_rate(cfg)
+    settings = OptimizerSettings.of(cfg)
+    optimizer = make_optimizer(settings)
+    schedule = learning_rate(settings)
     theta0 = objective.gain_map.theta0()
     theta, opt_state, history, start = theta0, optimizer.init(theta0), [], 0
     ckpt = Checkpoint(checkpoint, fingerprint(scenario, cfg)) if checkpoint is not None else None
@@ -219,8 +232,11 @@ def tune(
     theta0, theta, opt_state = jax.device_put((theta0, theta, opt_state), replicated)
     validation = draw_batch(scenario, cfg, cfg.validation_batch, cfg.validation_seed)
     fixed_train = None if cfg.resample else draw_batch(scenario, cfg, cfg.batch, cfg.seed)
+    first_train = fixed_train if fixed_train is not None else draw_batch(scenario, cfg, cfg.batch, _step_seed(cfg, start))
+    update = compile_program(train_step, (objective, settings, theta, opt_state, first_train), folder=program_folder)
+    validate = compile_program(per_member_metrics, (objective, theta0, validation), folder=program_folder)
     t_start = time.perf_counter()
-    validation_initial = evaluate(objective, theta0, validation)
+    validation_initial = validate.run(per_member_metrics, (objective, theta0, validation))
     bar = tqdm(total=cfg.steps, initial=start, desc=f"tune {scenario.name}", disable=not progress, unit="step")
     step = start
     try:
@@ -228,8 +244,8 @@ def tune(
             train = fixed_train if fixed_train is not None else draw_batch(scenario, cfg, cfg.batch, _step_seed(cfg, step))
             record: dict = {"step": step, "learning_rate": float(schedule(step))}
             if step % cfg.validate_every == 0:
-                record["validation"] = batch_figures(evaluate(objective, theta, validation))
-            theta, opt_state, per_member, grad_norm = train_step(objective, theta, opt_state, train)
+                record["validation"] = batch_figures(validate.run(per_member_metrics, (objective, theta, validation)))
+            theta, opt_state, per_member, grad_norm = update.run(train_step, (objective, settings, theta, opt_state, train))
             record["grad_norm"] = float(grad_norm) if np.isfinite(grad_norm) else None
             record["train"] = batch_figures(per_member)
             history.append(record)
@@ -249,7 +265,7 @@ def tune(
         bar.close()
     if ckpt is not None:
         ckpt.save(cfg.steps, theta, opt_state, history)
-    validation_tuned = evaluate(objective, theta, validation)
+    validation_tuned = validate.run(per_member_metrics, (objective, theta, validation))
     summary = {"initial": batch_figures(validation_initial), "tuned": batch_figures(validation_tuned)}
     history.append({"step": cfg.steps, "validation": summary["tuned"]})
     return TuningResult(
@@ -261,7 +277,8 @@ def tune(
         validation=summary,
         skipped_updates=int(opt_state.total_notfinite),
         timing={"wall_s": time.perf_counter() - t_start, "steps_this_session": cfg.steps - start,
-                "devices": len(jax.devices())},  # fmt: skip
+                "devices": len(jax.devices()), "compile_s": update.timing.compile_s + validate.timing.compile_s,
+                "programs": {"update": update.timing.as_dict(), "validation": validate.timing.as_dict()}},  # fmt: skip
         per_member={k: {n: np.asarray(v[n]).tolist() for n in MEMBER_METRICS} for k, v in
                     (("initial", validation_initial), ("tuned", validation_tuned))},  # fmt: skip
     )
