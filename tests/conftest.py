@@ -25,6 +25,16 @@ def _mappings() -> tuple[int, int]:
         return 0, 1
 
 
+SLOWEST_FIRST = ("test_tuning", "test_sampled", "test_benchmarks", "test_output_feedback", "test_examples")
+"""Modules that take the longest (pytest's durations list), run first: the suite runs in two processes (pytest-xdist,
+one module to a process at a time), and a long module started last would leave the other process idle."""
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__.rsplit(".", 1)[-1], len(rank)))  # stable: order kept within
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Keep compiled programs across test modules (many fly the same loops), but drop them all once the process
