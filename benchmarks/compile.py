@@ -7,7 +7,8 @@ the sample-time study's Jacobians), in a process of its own:
 - the process's peak resident memory while compiling, and the growth over what it held before;
 - the command's time to first result, as a user meets it: the whole CLI command in a fresh process with empty
   caches (cold), then again in another fresh process (warm: JAX's persistent cache and jaxquad's saved programs),
-  with the compile_s the command's own JSON reports.
+  with the compile_s the command's own JSON reports (tune runs one step; sample-time compiles one program per
+  integrator and sensor kind, the measured program being one of them).
 
     python benchmarks/compile.py [--quick] [--only NAME ...] [--out benchmarks/results/compile.json]
 """
@@ -184,7 +185,8 @@ def command_times(name: str, folder: str) -> dict:
         doc_path = os.path.join(files, "sweep", "sweep.json") if command[0] == "sweep" else os.path.join(files, "out.json")
         with open(doc_path) as fh:
             timing = json.load(fh).get("timing", {})
-        out[run] = {"wall_s": wall, "compile_s": timing.get("compile_s")}
+        out[f"command_{run}_s"] = wall
+        out[f"command_{run}_compile_s"] = timing.get("compile_s")
     return out
 
 
@@ -195,7 +197,7 @@ def one(name: str, cli: bool) -> dict:
     if cli:
         folder = tempfile.mkdtemp(prefix="jaxquad-compile-")
         try:
-            row["command"] = command_times(name, folder)
+            row |= command_times(name, folder)
         finally:
             shutil.rmtree(folder, ignore_errors=True)
     return row
@@ -206,12 +208,11 @@ def table(rows: list[dict]) -> str:
             "command cold [s] | command warm [s] | warm compile_s [s] |")  # fmt: skip
     lines = [head, "|---|" + "---:|" * 9]
     for r in rows:
-        c = r.get("command", {})
-        cold, warm = c.get("cold", {}), c.get("warm", {})
         fmt = lambda x: "–" if x is None else f"{x:.1f}"  # noqa: E731
         lines.append(f"| {r['program']} | {r['trace_s']:.1f} | {r['lower_s']:.1f} | {r['compile_s']:.1f} | "
-                     f"{r['stablehlo_ops']:,} | {r['jaxpr_eqns']:,} | {r['peak_rss_mib']:,.0f} | {fmt(cold.get('wall_s'))} | "
-                     f"{fmt(warm.get('wall_s'))} | {fmt(warm.get('compile_s'))} |")  # fmt: skip
+                     f"{r['stablehlo_ops']:,} | {r['jaxpr_eqns']:,} | {r['peak_rss_mib']:,.0f} | "
+                     f"{fmt(r.get('command_cold_s'))} | {fmt(r.get('command_warm_s'))} | "
+                     f"{fmt(r.get('command_warm_compile_s'))} |")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -23,6 +23,7 @@ TITLES = {
     "sampled": "The 5 ms sampled-data loop (`sampled.py`)",
     "sweep": "Sweep throughput (`sweep.py`)",
     "rotorpy": "RotorPy, the peer simulator (`rotorpy_peer.py`)",
+    "compile": "Compile time and time to first result (`compile.py`)",
 }
 PROVENANCE = ("date", "machine", "device", "device_count", "jax")
 """What common.provenance() adds to every document."""
@@ -97,6 +98,10 @@ def key_figures(results: dict) -> dict[str, float]:
         out[f"{label}: compile s"] = r["compile_s"]
     for r in bench.get("sweep", {}).get("rows", []):
         out[f"sweep chunk {r['chunk']}: rollouts per hour"] = r["rollouts_per_hour"]
+    for r in bench.get("compile", {}).get("rows", []):
+        out[f"{r['program']}: trace + lower + compile s"] = r["total_s"]
+        out[f"{r['program']}: StableHLO ops"] = r["stablehlo_ops"]
+        out[f"{r['program']}: command warm s"] = r.get("command_warm_s")
     return {k: v for k, v in out.items() if isinstance(v, int | float)}
 
 

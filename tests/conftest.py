@@ -2,6 +2,8 @@
 
 import gc
 import os
+import shutil
+import tempfile
 
 import jax
 import pytest
@@ -9,9 +11,21 @@ import pytest
 import jaxquad  # noqa: F401  (turns on x64 and the CPU devices before any computation)
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
-# No persistent compilation cache in the tests (the CLI's included): a suite run compiles each program once in
-# memory anyway, and nothing is written to ~/.cache.
+# The CLI's caches are off in the tests (nothing is written to ~/.cache; tests/test_programs.py turns them on in a
+# folder of its own). The suite's processes share one persistent compilation cache instead, in a temporary folder
+# that lives as long as the run: a program that one process compiled, another loads (pytest_configure makes it).
 os.environ["JAXQUAD_CACHE_DIR"] = "off"
+SHARED_CACHE = "JAXQUAD_TEST_XLA_CACHE"
+
+
+def pytest_configure(config):
+    if not hasattr(config, "workerinput") and SHARED_CACHE not in os.environ:  # the first process of the run
+        folder = tempfile.mkdtemp(prefix="jaxquad-test-xla-")
+        os.environ[SHARED_CACHE] = folder  # the worker processes, started after this, inherit it
+        config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
+    jax.config.update("jax_compilation_cache_dir", os.environ[SHARED_CACHE])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
 
 
 def _mappings() -> tuple[int, int]:

@@ -74,3 +74,14 @@ def test_run_all_composes_the_results(composed):
     text = _script("report").markdown(results)
     assert "A quick (smoke-test) run" in text and "## The 5 ms sampled-data loop" in text and "## Sweep throughput" in text
     assert f"({results['device_count']} devices)" in text and results["date"] in text
+
+
+def test_compile_benchmark_quick(tmp_path):
+    """One small program traced, lowered and compiled in a process of its own, its size and memory measured."""
+    module = _script("compile")
+    out = tmp_path / "compile.json"
+    rows = module.main(["--quick", "--no-commands", "--out", str(out)])
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row == json.loads(json.dumps(rows[0]))
+    assert row["trace_s"] > 0 and row["compile_s"] > 0 and row["total_s"] >= row["trace_s"] + row["compile_s"]
+    assert row["stablehlo_ops"] > 100 and row["jaxpr_eqns"] > 100 and row["peak_rss_mib"] >= row["rss_before_mib"]

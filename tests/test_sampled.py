@@ -22,9 +22,16 @@ from jaxquad.sim.rollout import make_loop, rollout
 from jaxquad.sim.settings import Sampling, Simulation, mambo_hardware, plant_steps
 
 
+@eqx.filter_jit
+def _sampled_rollout(controller, sim, sampling, params, hardware, x0, c0, key):
+    return rollout(make_loop(controller, sim, sampling, hardware), params, x0, c0, key)
+
+
 def sampled(scenario, sampling, sim, key=0):
-    fn = eqx.filter_jit(lambda p, h, x, c, k: rollout(make_loop(scenario.controller, sim, sampling, h), p, x, c, k))
-    return fn(scenario.params, mambo_hardware(sampling), scenario.initial, scenario.controller_initial, jax.random.key(key))
+    """One sampled-data rollout of the scenario (one compiled program per controller, settings and shapes, kept for
+    every test that flies the same)."""
+    return _sampled_rollout(scenario.controller, sim, sampling, scenario.params, mambo_hardware(sampling),
+                            scenario.initial, scenario.controller_initial, jax.random.key(key))  # fmt: skip
 
 
 def observed_orders(errors, steps):
@@ -45,8 +52,10 @@ def test_state_feedback_converges_to_continuous_time_at_first_order():
 @pytest.mark.slow
 @pytest.mark.parametrize("integrator", ["euler", "rk4", "exact"])
 def test_output_feedback_converges_to_continuous_time(integrator):
-    """thesis-6.2 with ideal sensors over 20 ms, below the forward-Euler bound: first order for every integrator."""
-    sc = load("thesis-6.2", ["simulation.duration=0.02", "simulation.output_dt=0.01", "simulation.solver='kvaerno5'",
+    """thesis-6.2 with ideal sensors over 20 ms, below the forward-Euler bound: first order for every integrator. The
+    continuous-time reference is dopri5 at rtol 1e-11: over 20 ms the stiff modes (-1.7e4 +- 2.4e4i s^-1) cost it a
+    few hundred steps, and it compiles in a fraction of an implicit solver's time."""
+    sc = load("thesis-6.2", ["simulation.duration=0.02", "simulation.output_dt=0.01", "simulation.solver='dopri5'",
                              "simulation.rtol=1e-11", "simulation.atol=1e-13"])  # fmt: skip
     reference = simulate(sc.controller, sc.simulation, sc.params, sc.initial, sc.controller_initial)
     sim = Simulation(duration=0.02, output_dt=0.01)
@@ -57,6 +66,7 @@ def test_output_feedback_converges_to_continuous_time(integrator):
         errors.append(float(jnp.max(jnp.abs(r.x.omega - reference.x.omega))))
     (order,) = observed_orders(errors, steps)
     assert 0.9 < order < 1.1, (errors, order)
+    assert int(reference.num_steps) < 5000
 
 
 def test_forward_euler_bound_of_the_thesis_gains():
@@ -148,6 +158,7 @@ def test_study_sample_time_cli_contract(tmp_path, capsys):
     assert main(["study", "sample-time", "thesis-6.2", "--integrators", "euler", "--sensors", "ideal",
                  "--json", str(out), "--plot", str(tmp_path / "st.png")]) == 0  # fmt: skip
     doc = json.loads(out.read_text())
+    assert doc["timing"]["compile_s"] > 0 and doc["timing"]["run_s"] > 0
     (row,) = doc["results"]
     assert {"controller_integrator", "sensors", "max_stable_Ts"} <= set(row)
     assert row["controller_integrator"] == "euler" and row["sensors"] == "ideal"

@@ -235,6 +235,7 @@ def test_sweep_cli_writes_table_json_and_heatmap(tmp_path):
     out = tmp_path / "out"
     assert main(["sweep", str(path), "--out", str(out)]) == 0
     doc = json.loads((out / "sweep.json").read_text())
+    assert doc["timing"]["compile_s"] > 0 and doc["timing"]["chunks_this_session"] >= 1
     assert doc["names"] == ["k_rho", "k_nu"] and len(doc["points"]) == 4
     header = (out / "sweep.csv").read_text().splitlines()[0].split(",")
     assert {"k_rho", "k_nu", "mean_position_error_mean", "mean_position_error_p90", "settling_time_mean", "diverged"} <= set(header)
@@ -264,6 +265,7 @@ def test_saturation_sweep_compares_point_by_point(sweep_file, tmp_path):
         j, s = r["joint_mean_position_error"], r["separate_mean_position_error"]
         assert r["error_winner"] == ("joint" if j < s else "separate")
     assert sum(doc["wins"]["error_winner"].values()) == 8
+    assert doc["compile_s"] > 0  # both variants' sweep programs (compare-saturation's timing.compile_s adds them up)
 
 
 def test_tuned_comparison_tunes_each_variant_alike(tmp_path, monkeypatch):

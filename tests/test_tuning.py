@@ -200,6 +200,8 @@ def test_cli_tune_writes_the_json_contract_and_plots(tmp_path, capsys):
     for which in ("initial", "tuned"):
         assert {"objective", "mean_position_error", "settling_time", "diverged"} <= set(doc["validation"][which])
     assert doc["initial_gains"]["k_rho"] == 1.8 and doc["tuning"]["steps"] == 4 and len(doc["history"]) == 5
+    programs = doc["timing"]["programs"]
+    assert doc["timing"]["compile_s"] == programs["update"]["compile_s"] + programs["validation"]["compile_s"] > 0
     assert {p.name for p in plots.iterdir()} == {"loss.png", "trajectories.png", "errors.png"}
     assert (tmp_path / "t.checkpoint.npz").is_file()
     assert main([*argv, "--resume"]) == 0  # a finished run resumes to the same result

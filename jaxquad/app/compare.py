@@ -49,10 +49,11 @@ def thesis_comparison(output: bool = False) -> list[dict]:
     cases = THESIS_CASES | ({"thesis-6.2": 10.0} if output else {})
     for preset, k0 in cases.items():
         for saturation in SATURATIONS:
-            m = run_scenario(load(preset, [f"controller.saturation='{saturation}'"]), keep_states=False).rollout.metrics
+            run = run_scenario(load(preset, [f"controller.saturation='{saturation}'"]), keep_states=False)
+            m = run.rollout.metrics
             rows.append({"scenario": preset, "k0": k0, "saturation": saturation,
                          "settling_time": float(m.settling_time[0]), "mean_position_error": float(m.mean_position_error[0]),
-                         "diverged": bool(m.diverged[0])})  # fmt: skip
+                         "diverged": bool(m.diverged[0]), "compile_s": run.compile_s})  # fmt: skip
     return rows
 
 
@@ -84,7 +85,7 @@ def sweep_comparison(source: str | None, out: str, progress: bool = True) -> dic
     wins = {k: {w: sum(r[k] == w for r in rows) for w in ("joint", "separate", "tie", "neither")}
             for k in ("error_winner", "settling_winner")}  # fmt: skip
     return {"names": names, "members": docs["joint"]["points"][0]["members"], "points": rows, "wins": wins,
-            "scenario": docs["joint"]["scenario"]}  # fmt: skip
+            "scenario": docs["joint"]["scenario"], "compile_s": sum(d["timing"]["compile_s"] for d in docs.values())}  # fmt: skip
 
 
 def _scenario(raw: dict, saturation: str):
@@ -110,7 +111,8 @@ def tuned_comparison(out: str, preset: str = "tune-sf", steps: int | None = None
         result = tune(scenario, cfg, checkpoint=f"{out}/tuned-{saturation}.checkpoint.npz", progress=progress)
         rows.append({"saturation": saturation, "tuned_gains": result.tuned_gains, **{
             f"{when}_{k}": result.validation[when][k] for when in ("initial", "tuned")
-            for k in ("objective", "mean_position_error", "settling_time", "diverged")}})  # fmt: skip
+            for k in ("objective", "mean_position_error", "settling_time", "diverged")},
+            "compile_s": result.timing["compile_s"]})  # fmt: skip
     return rows
 
 
@@ -139,6 +141,10 @@ def compare_saturation(source: str | None, out: str, output: bool = False, tuned
             doc["tuned_output"] = tuned_comparison(f"{out}/output", preset="tune-of")
             say("output feedback, each variant tuned first (tune-of's [tuning]), then validated on the same starts:")
             say(tuned_table(doc["tuned_output"]))
+    compile_s = sum(r["compile_s"] for r in thesis) + doc["sweep"]["compile_s"]
+    compile_s += doc.get("output_sweep", {}).get("compile_s", 0.0)
+    compile_s += sum(r["compile_s"] for r in doc.get("tuned", []) + doc.get("tuned_output", []))
+    doc["timing"] = {"compile_s": compile_s}
     return doc, figures
 
 

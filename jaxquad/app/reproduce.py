@@ -23,10 +23,14 @@ from jaxquad.sim.batch import simulate
 RUNS = ("thesis-4.2", "thesis-4.2-separate", "thesis-6.1", "thesis-6.2", "thesis-6.2-exact")
 
 
-def _run(preset: str):
+def _run(preset: str, timing: dict):
+    """(the scenario, its rollout with diagnostics); the compile seconds are added to timing["compile_s"]."""
     s = load(preset)
-    run = simulate(s.controller, s.simulation, s.params, s.initial, s.controller_initial, observer_for(s.controller))
-    return s, jax.block_until_ready(run)
+    args = (s.controller, s.simulation, s.params, s.initial, s.controller_initial, observer_for(s.controller))
+    t0 = time.perf_counter()
+    compiled = simulate.lower(*args).compile()
+    timing["compile_s"] += time.perf_counter() - t0
+    return s, jax.block_until_ready(compiled(*args))
 
 
 def _log_axes(ax, ylabel):
@@ -62,10 +66,10 @@ def reproduce(out: str, progress=print) -> dict:
     """Write the figures and report.md (and numbers.json) into `out`; returns the numbers."""
     os.makedirs(out, exist_ok=True)
     t_start = time.perf_counter()
-    runs = {}
+    runs, timing = {}, {"compile_s": 0.0}
     for preset in RUNS:
         progress(f"simulating {preset} ...")
-        runs[preset] = _run(preset)
+        runs[preset] = _run(preset, timing)
     s62 = runs["thesis-6.2"][0]
     g, model, reference = s62.params.gains, s62.params.model, s62.params.reference
     progress("simulating the reduced altitude system of Sec. 5.2 ...")
@@ -171,6 +175,7 @@ def reproduce(out: str, progress=print) -> dict:
     numbers = _numbers(runs, alt, stiff)
     numbers["figures"] = figs
     numbers["wall_s"] = time.perf_counter() - t_start
+    numbers["timing"] = timing | {"wall_s": numbers["wall_s"]}
     write_json(numbers, os.path.join(out, "numbers.json"))
     write_text(_report(numbers), os.path.join(out, "report.md"))
     return numbers
