@@ -280,7 +280,8 @@ def test_tuned_comparison_tunes_each_variant_alike(tmp_path, monkeypatch):
     def fake_tune(scenario, cfg, checkpoint, progress):
         calls.append((scenario.resolved["controller"], cfg, checkpoint))
         figures = {"objective": 1.0, "mean_position_error": 0.5, "settling_time": 2.0, "diverged": 0}
-        return types.SimpleNamespace(tuned_gains={"k_rho": 2.0}, validation={"initial": figures, "tuned": figures})
+        return types.SimpleNamespace(tuned_gains={"k_rho": 2.0}, validation={"initial": figures, "tuned": figures},
+                                     timing={"compile_s": 1.0})
 
     monkeypatch.setattr(jaxquad.studies.tuning, "tune", fake_tune)
     rows = tuned_comparison(str(tmp_path), preset="tune-of", steps=3, progress=False)

@@ -70,8 +70,13 @@ class ContinuousLoop(Loop):
     def steps_taken(self, last):
         return jnp.asarray(self.sim.steps_per_output * (self.sim.n_outputs - 1))
 
-    def rate(self, params, t, obs):
-        return closed_loop_field(self.controller, params)(t, (obs.x, obs.c))
+    @property
+    def is_vector_field(self) -> bool:
+        return True
+
+    def rate(self, params, obs, terms):
+        f, tau, dc = self.controller.commands(terms, obs.c)
+        return plant_vector_field(params.plant, obs.x, f, tau), dc
 
     def trajectory(self, params, start):
         if self.sim.solver in FIXED_STEP_SOLVERS:

@@ -64,10 +64,15 @@ class Loop(eqx.Module):
         """Rollout fields beyond the common ones, from the last carry (e.g. the rotors' saturated fraction)."""
         return {}
 
-    def rate(self, params: LoopParams, t: Array, obs: Observation) -> tuple | None:
-        """d/dt (x, c) at an observation, where the loop is a vector field (an observer's V' is taken along it), or
-        None (the sampled-data loop)."""
-        return None
+    @property
+    def is_vector_field(self) -> bool:
+        """Whether the loop is one vector field, so that rate gives d/dt (x, c) (not the sampled-data loop)."""
+        return False
+
+    def rate(self, params: LoopParams, obs: Observation, terms: Any) -> tuple:
+        """d/dt (x, c) at an observation, from the control law's evaluation there (terms): the direction along which
+        an observer's V' is taken. Only where is_vector_field."""
+        raise NotImplementedError(f"{type(self).__name__} is not one vector field: it has no rate")
 
     def trajectory(self, params: LoopParams, start: Any) -> tuple[Observation, Any, Array, Array]:
         """(observations at sim.ts with a leading time axis, the last carry, solver failed, steps taken): the time

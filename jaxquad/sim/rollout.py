@@ -82,14 +82,14 @@ def rollout(loop: Loop, params: LoopParams, x0: PlantState, c0: Any = None, key:
     def evaluate(t, x, c):
         y = exact_measurement(t, x)
         terms = controller.terms(g, m, r, y, c)
-        return controller.tracking_errors(terms, y), ({} if observer is None else observer(controller, params, y, c, terms))
+        return (controller.tracking_errors(terms, y), ({} if observer is None else observer(controller, params, y, c, terms))), terms
 
     def at(t, o):
-        rate = None if observer is None else loop.rate(params, t, o)
-        if rate is None:
-            err, diag = evaluate(t, o.x, o.c)
-        else:
-            (err, diag), (_, rates) = jax.jvp(evaluate, (t, o.x, o.c), (jnp.ones_like(t), *rate))
+        if observer is None or not loop.is_vector_field:
+            (err, diag), _ = evaluate(t, o.x, o.c)
+        else:  # the observer's V_* along the loop: evaluate once, linearised, then its tangent along the loop's rate
+            ((err, diag), terms), tangent = jax.linearize(evaluate, t, o.x, o.c)
+            (_, rates), _ = tangent(jnp.ones_like(t), *loop.rate(params, o, terms))
             diag |= {"d" + k: v for k, v in rates.items() if k.startswith("V_")}
         return series_at(err, o.x.R), diag, r.path.position(t)
 
