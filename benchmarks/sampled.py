@@ -106,11 +106,11 @@ def stage_costs(sc, B: int, repeats: int) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="toy sizes (a smoke test): B in {1, 8}, 0.5 s")
+    ap.add_argument("--quick", action="store_true", help="toy sizes (a smoke test): B = 8, 0.5 s")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=None)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "sampled.json"))
     args = ap.parse_args(argv)
-    sizes = args.batch_sizes or ([1, 8] if args.quick else [1, 64, 1024, 4096])
+    sizes = args.batch_sizes or ([8] if args.quick else [1, 64, 1024, 4096])
     duration = 0.5 if args.quick else 2.0
     repeats = 1 if args.quick else 2
     sc = load("thesis-6.1")

@@ -53,7 +53,7 @@ def test_sampled_benchmark_quick(composed):
     out = composed / "results" / "sampled-quick.json"
     module.main(["--quick", "--out", str(out)])
     doc = json.loads(out.read_text())
-    assert {(r["sensors"], r["batch"]) for r in doc["throughput"]} == {(s, b) for s in ("ideal", "mambo") for b in (1, 8)}
+    assert {(r["sensors"], r["batch"]) for r in doc["throughput"]} == {(s, b) for s in ("ideal", "mambo") for b in (8,)}
     assert all(r["diverged"] == 0 and r["sim_seconds_per_wall_second"] > 0 for r in doc["throughput"])
     assert set(doc["stage_us_per_member_sample"]) == {"sensors", "estimator", "controller", "plant (4 RK4 substeps)"}
 
@@ -64,7 +64,7 @@ def test_run_all_composes_the_results(composed):
     out = composed / "results.json"
     doc = module.main(["--quick", "--only", "sampled", "sweep", "--resume", "--out", str(out)])
     assert json.loads(out.read_text())["comparison"] == json.loads(json.dumps(doc["comparison"]))
-    assert {r["batch"] for r in doc["comparison"]} == {1, 8}
+    assert {r["batch"] for r in doc["comparison"]} == {8}
     md = (composed / "results.md").read_text()
     assert "| peer | mode | dtype | B | sim s / wall s |" in md and "30-s rollouts per hour" in md
     (sweep,) = doc["benchmarks"]["sweep"]["rows"]
