@@ -13,7 +13,7 @@ import scipy.linalg
 
 from jaxquad.analysis.sample_time import one_sample_jacobians, spectral_radii
 from jaxquad.app.cli import main
-from jaxquad.app.report import run_scenario
+from jaxquad.app.report import run_scenario, to_json
 from jaxquad.app.scenario import ScenarioError, load
 from jaxquad.core.so3 import exp, skew
 from jaxquad.sim.batch import simulate
@@ -88,6 +88,9 @@ def test_scaled_attitude_gains_fly_at_5ms_where_the_thesis_gains_diverge():
     assert bool(thesis.rollout.metrics.diverged[0])
     assert not bool(scaled.rollout.metrics.diverged[0]) and bool(scaled.rollout.metrics.settled[0])
     assert float(scaled.rollout.metrics.final_position_error[0]) < 0.05
+    doc = to_json(scaled)  # the 5 ms loop reports V_5_9 and V_5_27 with the claimed B.1, B.2, but no dV/dt
+    assert set(doc["lyapunov"]) == {"V_5_9", "V_5_27"} and "B_2" in doc["diagnostics"]
+    assert not any(k.startswith("dV") for k in doc["diagnostics"]) and "max_abs_dV_minus_B_2" not in doc["lyapunov"]["V_5_27"]
 
 
 def test_state_feedback_flies_at_5ms_with_the_mambo_sensors():

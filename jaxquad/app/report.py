@@ -143,7 +143,7 @@ def lyapunov_summary(r: Rollout) -> dict:
         V = np.asarray(r.diagnostics[name])
         per = [monotonicity(ts, v) for v in V]
         entry = per[0] | {"members_monotone_above_floor": sum(p["above_floor"]["monotone_nonincreasing"] for p in per)}
-        if claimed.get(name) in r.diagnostics:
+        if claimed.get(name) in r.diagnostics and "d" + name in r.diagnostics:  # dV_*: continuous time only
             gap = np.abs(np.asarray(r.diagnostics["d" + name]) - np.asarray(r.diagnostics[claimed[name]]))
             entry[f"max_abs_dV_minus_{claimed[name]}"] = _finite_or_none(float(np.max(gap)))
         out[name] = entry
