@@ -227,6 +227,8 @@ def main(argv=None) -> list[dict]:
     if args.program:
         print(json.dumps(measure_program(args.program)))
         return []
+    import jaxquad  # noqa: F401  (the devices the measuring processes have, for the provenance)
+
     sys.path.insert(0, HERE)  # the shared helpers beside this script
     from common import write_results
 

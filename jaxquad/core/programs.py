@@ -107,14 +107,10 @@ def compile_program(fn: Callable, args: tuple, kwargs: dict | None = None, folde
     dynamic, static = eqx.partition((fn, args, kwargs), eqx.is_array)
     leaves, in_tree = jax.tree.flatten(dynamic)
     key, unstable = _key(static, leaves)
+    if jax.process_count() > 1:
+        unstable = "a program of several processes"
     if folder is None or unstable:
-        t0 = time.perf_counter()
-        lowered = _in_memory.lower(fn, args, kwargs)
-        t1 = time.perf_counter()
-        compiled = lowered.compile()
-        timing = ProgramTiming(t1 - t0, 0.0, time.perf_counter() - t1, "traced",
-                               "off" if folder is None else f"not saved: {unstable}")  # fmt: skip
-        return Compiled(compiled, (fn, args, kwargs), timing)
+        return _compile_here(fn, args, kwargs, "off" if folder is None else f"not saved: {unstable}")
 
     path = Path(folder) / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}.program"
     cache = "miss"
@@ -139,13 +135,25 @@ def compile_program(fn: Callable, args: tuple, kwargs: dict | None = None, folde
         return out_leaves
 
     t0 = time.perf_counter()
-    exported = jax.export.export(jax.jit(flat))(*(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves))
+    try:
+        exported = jax.export.export(jax.jit(flat))(*(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves))
+    except Exception as e:  # a program jax.export cannot serialise is compiled here, never a crash
+        return _compile_here(fn, args, kwargs, f"not saved: jax.export refused it ({type(e).__name__}: {str(e)[:120]})")
     t1 = time.perf_counter()
     _write(path, key, exported, out_trees[0])
     t2 = time.perf_counter()
     executable = jax.jit(exported.call).lower(*leaves).compile()
     timing = ProgramTiming(t1 - t0, 0.0, time.perf_counter() - t2, "traced", cache)
     return Compiled(_flat_call(executable, in_tree, static, out_trees[0]), (fn, args, kwargs), timing)
+
+
+def _compile_here(fn, args, kwargs, cache: str) -> Compiled:
+    """fn compiled in this process only (jit's in-memory cache)."""
+    t0 = time.perf_counter()
+    lowered = _in_memory.lower(fn, args, kwargs)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    return Compiled(compiled, (fn, args, kwargs), ProgramTiming(t1 - t0, 0.0, time.perf_counter() - t1, "traced", cache))
 
 
 def _flat_call(executable, in_tree, static, out_tree) -> Callable:
