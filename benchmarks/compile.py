@@ -63,15 +63,12 @@ def program_of(what: str, source: str, overrides: list[str]):
     """(fn, args, kwargs) of the program the command compiles (the same function and arguments it builds)."""
     import jax.numpy as jnp
 
-    from jaxquad.analysis.lyapunov import observer_for
-    from jaxquad.app.report import fly
+    from jaxquad.app.report import scenario_program
     from jaxquad.app.scenario import load
 
     scenario = load(source, overrides)
     if what == "simulate":
-        args = (*scenario.rollout_arguments(scenario.params, scenario.initial_batch()), scenario.controller_initial_batch(),
-                scenario.initial, scenario.controller_initial)  # fmt: skip
-        return fly, args, {"keep_states": False, "observer": observer_for(scenario.controller)}
+        return scenario_program(scenario, keep_states=False)  # the CLI's program without --plot
     if what == "tune":
         from jaxquad.studies.tuning.loop import (
             OptimizerSettings,
@@ -118,7 +115,6 @@ def measure_program(name: str) -> dict:
 
     what, source, overrides, _ = {**PROGRAMS, **QUICK}[name]
     fn, args, kwargs = program_of(what, source, overrides)
-    fn = getattr(fn, "__wrapped__", fn)  # an equinox jit wrapper: its function
     dynamic, static = eqx.partition((fn, args, kwargs), eqx.is_array)
     leaves, tree = jax.tree.flatten(dynamic)
 

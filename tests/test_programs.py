@@ -3,7 +3,6 @@ it, gets the same numbers, and never trusts a stale, damaged or foreign entry.""
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 
@@ -104,4 +103,3 @@ def test_a_second_process_skips_tracing_and_a_damaged_entry_is_traced_again(tmp_
     entry.write_bytes(entry.read_bytes()[:1000])
     rebuilt = _simulate(tmp_path, tmp_path / "rebuilt.json")
     assert rebuilt["timing"]["program"]["cache"].startswith("stale") and rebuilt["metrics"] == cold["metrics"]
-    shutil.rmtree(tmp_path / "programs")

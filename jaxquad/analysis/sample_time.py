@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.programs import compile_program
 from jaxquad.core.so3 import exp as so3_exp
 from jaxquad.core.so3 import vee
 from jaxquad.model.dynamics import PlantState
@@ -81,9 +82,9 @@ def tangent_jacobian(step, carry: Carry) -> Array:
     return jax.jacfwd(lambda d: coordinates(step(perturb(d))))(jnp.zeros(int(sum(sizes)), leaves[0].dtype))
 
 
-@eqx.filter_jit
 def _jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid: Array) -> Array:
-    """one_sample_jacobians, compiled once per controller, settings and grid length (params are its inputs)."""
+    """one_sample_jacobians' program (compiled once per controller, settings and grid length; params are its
+    inputs)."""
     x_ref = reference_point(params)
 
     def at(Ts):
@@ -102,13 +103,12 @@ def one_sample_jacobians(controller, sampling: Sampling, params: LoopParams, har
     """(len(Ts_grid), n, n): the one-sample Jacobian at the reference for each Ts (noise off). timing, if given,
     gets the seconds spent compiling (compile_s) and running (run_s) added to it."""
     args = (controller, sampling, params, hardware, jnp.asarray(Ts_grid, dtype=params.reference.f_min.dtype))
+    compiled = compile_program(_jacobians, args)  # kept in memory: the refined grid reuses it
     t0 = time.perf_counter()
-    compiled = _jacobians.lower(*args).compile()  # compiled once per settings and grid length, then kept in memory
-    t1 = time.perf_counter()
-    out = np.asarray(compiled(*args))
+    out = np.asarray(compiled())
     if timing is not None:
-        timing["compile_s"] = timing.get("compile_s", 0.0) + t1 - t0
-        timing["run_s"] = timing.get("run_s", 0.0) + time.perf_counter() - t1
+        timing["compile_s"] = timing.get("compile_s", 0.0) + compiled.timing.compile_s
+        timing["run_s"] = timing.get("run_s", 0.0) + time.perf_counter() - t0
     return out
 
 

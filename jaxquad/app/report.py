@@ -47,15 +47,19 @@ def run_scenario(scenario: Scenario, keep_states: bool = True, program_folder: s
     program_folder: where lowered programs are kept across processes (jaxquad.core.programs); a later process that
     flies the same program (any values, same shapes and settings) loads it instead of tracing it. None: trace here.
     """
-    args = (*scenario.rollout_arguments(scenario.params, scenario.initial_batch()), scenario.controller_initial_batch(),
-            scenario.initial, scenario.controller_initial)  # fmt: skip
-    kwargs = {"keep_states": keep_states, "observer": observer_for(scenario.controller)}
-    compiled = compile_program(fly, args, kwargs, program_folder)
+    compiled = compile_program(*scenario_program(scenario, keep_states), program_folder)
     t0 = time.perf_counter()
     rollout, errors = compiled()
     run_s = time.perf_counter() - t0
     return ScenarioRun(scenario=scenario, rollout=rollout, initial_errors=errors, compile_s=compiled.timing.compile_s,
                        run_s=run_s, program=compiled.timing)  # fmt: skip
+
+
+def scenario_program(scenario: Scenario, keep_states: bool) -> tuple:
+    """(fly, its arguments, its keyword arguments) for the scenario's batch: the program run_scenario compiles."""
+    args = (*scenario.rollout_arguments(scenario.params, scenario.initial_batch()), scenario.controller_initial_batch(),
+            scenario.initial, scenario.controller_initial)  # fmt: skip
+    return fly, args, {"keep_states": keep_states, "observer": observer_for(scenario.controller)}
 
 
 def fly(loop: Loop, params: LoopParams, x0: PlantState, keys, c0, initial: PlantState, c_initial, keep_states: bool,

@@ -17,6 +17,7 @@ from jaxquad.analysis.stiffness import stiffness
 from jaxquad.app.scenario import load
 from jaxquad.core import so3
 from jaxquad.core.files import atomic, write_json, write_text
+from jaxquad.core.programs import compile_program
 from jaxquad.model.reference import reference_state
 from jaxquad.sim.batch import simulate
 
@@ -26,11 +27,10 @@ RUNS = ("thesis-4.2", "thesis-4.2-separate", "thesis-6.1", "thesis-6.2", "thesis
 def _run(preset: str, timing: dict):
     """(the scenario, its rollout with diagnostics); the compile seconds are added to timing["compile_s"]."""
     s = load(preset)
-    args = (s.controller, s.simulation, s.params, s.initial, s.controller_initial, observer_for(s.controller))
-    t0 = time.perf_counter()
-    compiled = simulate.lower(*args).compile()
-    timing["compile_s"] += time.perf_counter() - t0
-    return s, jax.block_until_ready(compiled(*args))
+    compiled = compile_program(simulate, (s.controller, s.simulation, s.params, s.initial, s.controller_initial,
+                                          observer_for(s.controller)))  # fmt: skip
+    timing["compile_s"] += compiled.timing.compile_s
+    return s, compiled()
 
 
 def _log_axes(ax, ylabel):

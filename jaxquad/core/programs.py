@@ -17,8 +17,9 @@ name, or a program this JAX cannot load. Arguments whose static part holds somet
 (e.g. a function defined outside jaxquad, such as a user's own path) are never saved. Their source could change
 without changing the key.
 
-The output structure is stored by pickle beside the program (as an object of that structure with integer leaves). That asks the same trust as JAX's own cache folder, which
-holds executable machine code: both are the user's own folders (made with mode 0700).
+The output structure is stored by pickle beside the program (as an object of that structure with integer leaves).
+That asks the same trust as JAX's own cache folder, which holds executable machine code: both are the user's own
+folders (made with mode 0700).
 """
 
 from __future__ import annotations
@@ -70,23 +71,24 @@ class ProgramTiming:
 
 
 class Compiled:
-    """A compiled program, bound to the arguments it was compiled for: call it to run on them, or run it on others of
-    the same structure, shapes and static values."""
+    """A compiled program of one function, bound to the arguments it was compiled for: call it to run on them, or run
+    it on others of the same structure, shapes and static values."""
 
     def __init__(self, call: Callable, bound: tuple, timing: ProgramTiming):
         self._call, self._bound, self.timing = call, bound, timing
 
     def __call__(self):
         """The program's result on the arguments it was compiled for (waited for)."""
-        return self.run(*self._bound)
+        _, args, kwargs = self._bound
+        return self.run(args, kwargs)
 
-    def run(self, fn: Callable, args: tuple, kwargs: dict | None = None):
-        """The program's result on these arguments (waited for).
+    def run(self, args: tuple, kwargs: dict | None = None):
+        """The program's result on these arguments of its function (waited for).
 
         Raises:
             ValueError: arguments of another structure or static value than those compiled for.
         """
-        return jax.block_until_ready(self._call(fn, args, kwargs or {}))
+        return jax.block_until_ready(self._call(self._bound[0], args, kwargs or {}))
 
 
 @eqx.filter_jit
@@ -104,13 +106,15 @@ def compile_program(fn: Callable, args: tuple, kwargs: dict | None = None, folde
     own cache, so that a second call with the same structure and static values compiles nothing.
     """
     kwargs = kwargs or {}
+    if folder is None:
+        return _compile_here(fn, args, kwargs, "off")
+    if jax.process_count() > 1:
+        return _compile_here(fn, args, kwargs, "not saved: a program of several processes")
     dynamic, static = eqx.partition((fn, args, kwargs), eqx.is_array)
     leaves, in_tree = jax.tree.flatten(dynamic)
     key, unstable = _key(static, leaves)
-    if jax.process_count() > 1:
-        unstable = "a program of several processes"
-    if folder is None or unstable:
-        return _compile_here(fn, args, kwargs, "off" if folder is None else f"not saved: {unstable}")
+    if unstable:
+        return _compile_here(fn, args, kwargs, f"not saved: {unstable}")
 
     path = Path(folder) / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}.program"
     cache = "miss"

@@ -371,7 +371,7 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
     bar = tqdm(total=n_chunks, initial=done, desc=f"sweep {scenario.name}", unit="chunk", disable=not progress)
     for c in range(done, n_chunks):
         flat, arguments = chunk_arguments(c)
-        m = gather(program.run(sweep_chunk, arguments))
+        m = gather(program.run(arguments))
         n = min(chunk, total - c * chunk)
         for k in results:
             results[k][flat[:n]] = np.asarray(m[k])[:n]

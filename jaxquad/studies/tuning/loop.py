@@ -236,7 +236,7 @@ def tune(
     update = compile_program(train_step, (objective, settings, theta, opt_state, first_train), folder=program_folder)
     validate = compile_program(per_member_metrics, (objective, theta0, validation), folder=program_folder)
     t_start = time.perf_counter()
-    validation_initial = validate.run(per_member_metrics, (objective, theta0, validation))
+    validation_initial = validate.run((objective, theta0, validation))
     bar = tqdm(total=cfg.steps, initial=start, desc=f"tune {scenario.name}", disable=not progress, unit="step")
     step = start
     try:
@@ -244,8 +244,8 @@ def tune(
             train = fixed_train if fixed_train is not None else draw_batch(scenario, cfg, cfg.batch, _step_seed(cfg, step))
             record: dict = {"step": step, "learning_rate": float(schedule(step))}
             if step % cfg.validate_every == 0:
-                record["validation"] = batch_figures(validate.run(per_member_metrics, (objective, theta, validation)))
-            theta, opt_state, per_member, grad_norm = update.run(train_step, (objective, settings, theta, opt_state, train))
+                record["validation"] = batch_figures(validate.run((objective, theta, validation)))
+            theta, opt_state, per_member, grad_norm = update.run((objective, settings, theta, opt_state, train))
             record["grad_norm"] = float(grad_norm) if np.isfinite(grad_norm) else None
             record["train"] = batch_figures(per_member)
             history.append(record)
@@ -265,7 +265,7 @@ def tune(
         bar.close()
     if ckpt is not None:
         ckpt.save(cfg.steps, theta, opt_state, history)
-    validation_tuned = validate.run(per_member_metrics, (objective, theta, validation))
+    validation_tuned = validate.run((objective, theta, validation))
     summary = {"initial": batch_figures(validation_initial), "tuned": batch_figures(validation_tuned)}
     history.append({"step": cfg.steps, "validation": summary["tuned"]})
     return TuningResult(
