@@ -24,6 +24,7 @@ TITLES = {
     "sweep": "Sweep throughput (`sweep.py`)",
     "rotorpy": "RotorPy, the peer simulator (`rotorpy_peer.py`)",
     "compile": "Compile time and time to first result (`compile.py`)",
+    "jets": "Derivative chains: nested jvp against Taylor mode (`jets.py`)",
 }
 PROVENANCE = ("date", "machine", "device", "device_count", "jax")
 """What common.provenance() adds to every document."""

@@ -23,7 +23,7 @@ import subprocess
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SCRIPTS = ("rollout", "tuning", "sampled", "sweep", "compile")
+SCRIPTS = ("rollout", "tuning", "sampled", "sweep", "compile", "jets")
 PEER_ENV = os.path.join(HERE, ".peers")
 PEER_PACKAGES = ("torch==2.13.0", "rotorpy==3.0.0", "roma==1.8.0", "torchdiffeq==0.2.5")
 """RotorPy 3.0.0 imports roma and torchdiffeq without requiring them: they are installed beside it."""

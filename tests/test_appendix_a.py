@@ -125,3 +125,48 @@ def test_plant_coordinate_chain_agrees_for_any_omega_dot():
         w, wd = rates(omega_dot)
         np.testing.assert_allclose(w, terms.omega_d, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(wd, terms.omega_d_dot, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("preset", ["thesis-6.1-separate", "thesis-6.2"])
+def test_taylor_mode_reproduces_the_nested_jvp_chains(preset, monkeypatch):
+    """The whole control law (reference to 4th order, omega_d chain to 2nd) with every chain by Taylor mode
+    (jax.experimental.jet) instead of nested jax.jvp, at random states with omega != 0: the same to 1e-12."""
+    from jaxquad import load
+    from jaxquad.control import output_feedback, state_feedback
+    from jaxquad.core import jets
+    from jaxquad.model import reference
+    from jaxquad.model.dynamics import PlantState
+    from jaxquad.model.sensors import exact_measurement
+
+    s = load(preset)
+    p = s.params
+    rng = np.random.default_rng(7)
+    c0 = s.controller_initial
+    if c0 is None:
+        c0 = s.controller.init(p.gains, p.model, p.reference, exact_measurement(jnp.zeros(()), s.initial))
+
+    def draw():
+        x = PlantState(rho=jnp.asarray(rng.normal(size=3)), nu=jnp.asarray(0.5 * rng.normal(size=3)),
+                       R=so3.exp(jnp.asarray(0.5 * rng.normal(size=3))), omega=jnp.asarray(rng.normal(size=3)))  # fmt: skip
+        c = jax.tree.map(lambda a: so3.exp(jnp.asarray(0.3 * rng.normal(size=3))) @ a if a.shape == (3, 3)
+                         else a + 0.2 * rng.normal(size=a.shape), c0)  # fmt: skip
+        return jnp.asarray(rng.uniform(0.0, 30.0)), x, c
+
+    cases = [draw() for _ in range(16)]
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    t, x, c = stack([cs[0] for cs in cases]), stack([cs[1] for cs in cases]), stack([cs[2] for cs in cases])
+
+    def law(t_, x_, c_):
+        return s.controller.terms(p.gains, p.model, p.reference, exact_measurement(t_, x_), c_)
+
+    nested = jax.jit(jax.vmap(law))(t, x, c)
+    for module in (reference, state_feedback, output_feedback):
+        for name, taylor in (("flow_derivatives", jets.taylor_flow_derivatives), ("time_derivatives", jets.taylor_time_derivatives)):
+            if hasattr(module, name):
+                monkeypatch.setattr(module, name, taylor)
+    taylor = jax.jit(jax.vmap(lambda *a: law(*a)))(t, x, c)  # a new function: traced again, with Taylor mode
+    leaves, tree = jax.tree_util.tree_flatten_with_path(nested)
+    assert jax.tree.structure(taylor) == tree
+    for (path, a), b in zip(leaves, jax.tree.leaves(taylor)):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.max(np.abs(a - b) / np.maximum(np.abs(a), 1.0)) < 1e-12, jax.tree_util.keystr(path)

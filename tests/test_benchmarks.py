@@ -85,3 +85,13 @@ def test_compile_benchmark_quick(tmp_path):
     assert row == json.loads(json.dumps(rows[0]))
     assert row["trace_s"] > 0 and row["compile_s"] > 0 and row["total_s"] >= row["trace_s"] + row["compile_s"]
     assert row["stablehlo_ops"] > 100 and row["jaxpr_eqns"] > 100 and row["peak_rss_mib"] >= row["rss_before_mib"]
+
+
+def test_jets_benchmark_quick(tmp_path):
+    """Both derivative chains measured on the state-feedback law, forward and under reverse mode."""
+    module = _script("jets")
+    out = tmp_path / "jets.json"
+    module.main(["--quick", "--out", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert {(r["chains"], r["pass"]) for r in rows} == {(c, p) for c in module.MODES for p in ("forward", "gradient")}
+    assert all(r["stablehlo_ops"] > 100 and r["compile_s"] > 0 and r["ns_per_member_evaluation"] > 0 for r in rows)

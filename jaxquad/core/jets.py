@@ -1,4 +1,10 @@
-"""Time derivatives along a flow by nested forward-mode autodiff (jax.jvp): what Appendix A derives by hand."""
+"""Time derivatives along a flow, what Appendix A derives by hand: by nested forward-mode autodiff (jax.jvp), which
+the model and the controllers use, and by Taylor mode (jax.experimental.jet), its independent oracle.
+
+Nested jvp gives smaller and faster programs here: on the controllers' whole law (the reference to 4th order, the
+omega_d chain to 2nd), Taylor mode lowers to 30-45 % more HLO and runs 20-40 % slower, forward and under reverse
+mode (benchmarks/jets.py measures both).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax.experimental.jet import jet as _jet
 
 
 def flow_derivatives(fn: Callable[[Any], Any], x: Any, flow: Callable[[Any], Any], order: int) -> tuple:
@@ -39,3 +46,37 @@ def flow_derivatives(fn: Callable[[Any], Any], x: Any, flow: Callable[[Any], Any
 def time_derivatives(fn: Callable[[jax.Array], Any], t: jax.Array, order: int) -> tuple:
     """(fn(t), fn'(t), ..., fn^(order)(t)) of a function of time alone."""
     return flow_derivatives(fn, t, jnp.ones_like, order)
+
+
+def _taylor(fn: Callable[[Any], Any], x: Any, series: list[list[jax.Array]]) -> tuple:
+    """(fn(x), its derivatives 1..k) along the curve through x whose leaves have the derivatives `series` (one list
+    of k per leaf), by jax.experimental.jet (which takes arrays, not pytrees: the leaves go in one by one)."""
+    leaves, treedef = jax.tree.flatten(x)
+    out_tree = []
+
+    def flat(*args):
+        out, tree = jax.tree.flatten(fn(jax.tree.unflatten(treedef, list(args))))
+        out_tree.append(tree)
+        return out
+
+    primals, terms = _jet(flat, leaves, series)
+    k = len(series[0]) if series else 0
+    return (jax.tree.unflatten(out_tree[0], primals),
+            *(jax.tree.unflatten(out_tree[0], [t[j] for t in terms]) for j in range(k)))  # fmt: skip
+
+
+def taylor_flow_derivatives(fn: Callable[[Any], Any], x: Any, flow: Callable[[Any], Any], order: int) -> tuple:
+    """flow_derivatives by Taylor mode: x's derivatives x^(k) = d^(k-1)/dt^(k-1) flow(x(t)) one order at a time
+    (jet of flow on the k - 1 known ones), then fn's by one jet of order `order`."""
+    leaves = jax.tree.leaves(x)
+    series: list[list[jax.Array]] = [[] for _ in leaves]
+    for k in range(order):
+        rate = jax.tree.leaves(flow(x)) if k == 0 else jax.tree.leaves(_taylor(flow, x, series)[k])
+        for s, leaf, r in zip(series, leaves, rate):
+            s.append(jnp.broadcast_to(r, jnp.shape(leaf)).astype(jnp.result_type(leaf)))
+    return _taylor(fn, x, series)
+
+
+def taylor_time_derivatives(fn: Callable[[jax.Array], Any], t: jax.Array, order: int) -> tuple:
+    """time_derivatives by Taylor mode: t's own series is (1, 0, ..., 0)."""
+    return _taylor(fn, t, [[jnp.ones_like(t)] + [jnp.zeros_like(t)] * (order - 1)])

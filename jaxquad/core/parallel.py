@@ -87,12 +87,14 @@ against 128 gave +8 % (RK4 state feedback), +0 % (ROS2 output feedback) and +10 
 def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = None, chunk: int = DEFAULT_CHUNK):
     """vmap(fn, in_axes)(*args) with the batch split over mesh's devices; results keep the batch leading axis.
 
-    in_axes holds 0 (batched along the leading axis) or None (shared) for each positional argument. The batch is
-    padded to a multiple of the device count, reshaped to (devices, members per device) with the first axis sharded
-    over the mesh, and trimmed after; each device runs its members in vmapped chunks of `chunk` one after the other
-    (lax.map), so that memory and cache use stay bounded. XLA's SPMD partitioner splits the program along that axis.
-    (jax.shard_map would do the same by hand, but lineax's linear solves, which the implicit solvers use, refuse the
-    shardings it attaches: lineax issue #185.) Call it under jax.jit.
+    in_axes holds 0 (batched along the leading axis) or None (shared) for each positional argument. The batch runs
+    in rounds (lax.map; one round where it fits): each round vmaps n_dev x c members (c <= chunk, so that memory and
+    cache use stay bounded), split over the mesh by a sharding constraint, c to a device; the batch is padded to
+    rounds x n_dev x c by repeating its last member, and trimmed after. XLA's SPMD partitioner splits the program
+    along that axis. There is one vmap level: a vmap over the devices around vmapped chunks batched every loop body
+    twice, and took 12 s of the tune-of update's 43 s trace. (jax.shard_map would split by hand, but lineax's linear
+    solves, which the implicit solvers use, refuse the shardings it attaches: lineax issue #185.) One member on one
+    device is called as it is, with no vmap. Call it under jax.jit.
     """
     if chunk < 1:
         raise ValueError(f"chunk must be a positive number of batch members, got {chunk}")
@@ -102,25 +104,44 @@ def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = 
         # no device gets padding only: the devices of an adaptive solver's while loop wait on each other every step
         mesh = batch_mesh(mesh.devices.ravel()[:B])
     n_dev = mesh.devices.size
-    padded_B = -(-B // n_dev) * n_dev
-    per_device = padded_B // n_dev
+
+    def call(members):
+        it = iter(members)
+        return fn(*(next(it) if ax is not None else a for a, ax in zip(args, in_axes)))
+
+    batched = tuple(a for a, ax in zip(args, in_axes) if ax is not None)
+    if B == 1 and n_dev == 1:
+        return jax.tree.map(lambda leaf: leaf[None], call(jax.tree.map(lambda leaf: leaf[0], batched)))
+    per_device = -(-B // n_dev)
+    rounds = -(-per_device // chunk)
+    c = -(-per_device // rounds)
+    padded_B = rounds * n_dev * c
     split = NamedSharding(mesh, PartitionSpec(BATCH))
 
-    def by_device(leaf):
-        leaf = _pad(leaf, padded_B).reshape(n_dev, per_device, *leaf.shape[1:])
-        return jax.lax.with_sharding_constraint(leaf, split)
+    def one_round(members):
+        members = jax.tree.map(lambda leaf: jax.lax.with_sharding_constraint(leaf, split), members)
+        return jax.tree.map(lambda leaf: jax.lax.with_sharding_constraint(leaf, split), jax.vmap(call)(members))
 
-    args = tuple(jax.tree.map(by_device, a) if ax is not None else a for a, ax in zip(args, in_axes))
-
-    def on_device(*local):
-        batched = tuple(a for a, ax in zip(local, in_axes) if ax is not None)
-
-        def one(members):
-            it = iter(members)
-            return fn(*(next(it) if ax is not None else a for a, ax in zip(local, in_axes)))
-
-        return jax.lax.map(one, batched, batch_size=min(chunk, per_device))
-
-    out = jax.vmap(on_device, in_axes=tuple(0 if ax is not None else None for ax in in_axes))(*args)
-    out = jax.tree.map(lambda leaf: jax.lax.with_sharding_constraint(leaf, split), out)
+    batched = jax.tree.map(lambda leaf: _pad(leaf, padded_B).reshape(rounds, n_dev * c, *leaf.shape[1:]), batched)
+    if rounds == 1:
+        out = jax.tree.map(lambda leaf: leaf[None], one_round(jax.tree.map(lambda leaf: leaf[0], batched)))
+    else:
+        out = jax.lax.map(one_round, batched)
     return jax.tree.map(lambda leaf: leaf.reshape(padded_B, *leaf.shape[2:])[:B], out)
+
+
+def varying_with(tree, anchor):
+    """tree, unchanged in value, but batched wherever any leaf of `anchor` is (under vmap).
+
+    A loop whose carry starts from constants (zeros) and turns batched in its body costs jax's scan and while
+    batching rules a second trace of the body, and nested loops multiply those passes. Carries made to vary with the
+    batch from the start are traced once. XLA folds the select away (select(true, a, b) = a)."""
+    probes = [jnp.ravel(leaf)[0] for leaf in jax.tree.leaves(anchor) if _numeric(leaf) and jnp.size(leaf)]
+    if not probes:
+        return tree
+    probe = sum(p.astype(probes[0].dtype) for p in probes)
+    return jax.tree.map(lambda leaf: jnp.where(True, leaf, probe.astype(leaf.dtype)) if _numeric(leaf) else leaf, tree)
+
+
+def _numeric(leaf) -> bool:
+    return not jax.dtypes.issubdtype(jnp.result_type(leaf), jax.dtypes.prng_key)

@@ -33,6 +33,7 @@ import numpy as np
 import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
+from jaxquad.core.parallel import varying_with
 from jaxquad.core.so3 import exp as so3_exp
 from jaxquad.core.so3 import vee
 
@@ -130,7 +131,8 @@ def ros2_step(f, t: Array, y: Array, h, M: StageMap, S: np.ndarray) -> Array:
         ch = c * h
         return (k := M(f(t + ch, y + ch * k_prev) - sub * k_prev, S)), k
 
-    _, (k1, k2) = jax.lax.scan(stage, jnp.zeros_like(y), (jnp.array([0.0, 1.0], dtype), jnp.array([0.0, 2.0], dtype)))
+    k0 = varying_with(jnp.zeros_like(y), y)
+    _, (k1, k2) = jax.lax.scan(stage, k0, (jnp.array([0.0, 1.0], dtype), jnp.array([0.0, 2.0], dtype)))
     return y + h * (1.5 * k1 + 0.5 * k2)
 
 
@@ -172,7 +174,7 @@ def rk4_step(field, t: Array, y, dt):
         k = field(t + ci * dt, _axpy(ci * dt, k_prev, y))
         return (k, _axpy(bi, k, acc)), None
 
-    zeros = jax.tree.map(jnp.zeros_like, y)
+    zeros = varying_with(jax.tree.map(jnp.zeros_like, y), y)
     (_, incr), _ = jax.lax.scan(stage, (zeros, zeros), (c, b))
     return _axpy(dt, incr, y)
 

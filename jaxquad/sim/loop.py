@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.control.base import Controller
+from jaxquad.core.parallel import varying_with
 from jaxquad.core.so3 import newton_schulz
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.sensors import Measurement
@@ -82,7 +83,7 @@ class Loop(eqx.Module):
             carry = self.step(params, start, carry, i)
             return carry, self.observe(carry)
 
-        last, obs = jax.lax.scan(interval, start, jnp.arange(self.sim.n_outputs - 1))
+        last, obs = jax.lax.scan(interval, varying_with(start, start), jnp.arange(self.sim.n_outputs - 1))
         first = self.observe(start)
         obs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, obs)
         return obs, last, jnp.asarray(False), self.steps_taken(last)
