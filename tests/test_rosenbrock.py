@@ -11,7 +11,7 @@ from jaxquad import load, simulate
 from jaxquad.analysis.stiffness import ros2_amplification
 from jaxquad.model.dynamics import PlantState
 from jaxquad.sim.batch import simulate_batch
-from jaxquad.sim.integrators import GAMMA, inverse, ros2_step, ros2_stepper, stage_map, stiff_indices
+from jaxquad.sim.integrators import GAMMA, StageMap, inverse, ros2_step, ros2_stepper, stage_map, stiff_indices
 
 
 def test_inverse_matches_numpy_and_its_derivative_matches_finite_differences():
@@ -115,12 +115,26 @@ def test_a_sharded_batch_runs_through_ros2():
 
 
 def test_ros2_amplification_is_one_step_on_a_linear_field():
-    """stiffness.ros2_amplification (numpy) against one ros2_step of y' = A y (jnp, the StageMap by jvps)."""
+    """stiffness.ros2_amplification (numpy) against one ros2_step of y' = A y (jnp) with the StageMap of A itself."""
     rng = np.random.default_rng(3)
     A = rng.normal(size=(7, 7)) - 30.0 * np.eye(7)
     S = np.array([1, 4, 5])
     h = 0.02
     f = lambda t, y: jnp.asarray(A) @ y  # noqa: E731
     y = jnp.asarray(rng.normal(size=7))
-    step = ros2_step(f, 0.0, y, h, stage_map(f, 0.0, y, h, S), S)
-    np.testing.assert_allclose(ros2_amplification(A, h, S) @ np.asarray(y), step, rtol=1e-13, atol=1e-14)
+    U = GAMMA * h * jnp.asarray(A[:, S])
+    M = StageMap(U=U, N=inverse(jnp.eye(S.size) - U[S]))
+    np.testing.assert_allclose(ros2_amplification(A, h, S) @ np.asarray(y), ros2_step(f, 0.0, y, h, M, S), rtol=1e-13,
+                               atol=1e-14)  # fmt: skip
+
+
+def test_stage_map_columns_are_the_jacobians_to_forward_difference_accuracy():
+    """stage_map's forward differences against jax.jacfwd on a nonlinear field with entries from 1e-2 to 1e4."""
+    rng = np.random.default_rng(4)
+    A = jnp.asarray(rng.normal(size=(6, 6)) * np.logspace(-2, 4, 6)[:, None])
+    f = lambda t, y: A @ jnp.sin(y) + jnp.cos(t) * y**2  # noqa: E731
+    y, S, h = jnp.asarray(rng.normal(size=6) * 3.0), np.array([0, 2, 3]), 0.01
+    M = stage_map(f, 0.3, y, h, S)
+    J = jax.jacfwd(lambda v: f(0.3, v))(y)
+    np.testing.assert_allclose(M.U, GAMMA * h * J[:, S], rtol=1e-6, atol=1e-8 * GAMMA * h * float(jnp.max(jnp.abs(J))))
+    np.testing.assert_allclose(M.N @ (jnp.eye(3) - M.U[S]), jnp.eye(3), atol=1e-12)
