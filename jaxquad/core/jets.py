@@ -1,9 +1,9 @@
 """Time derivatives along a flow, what Appendix A derives by hand: by nested forward-mode autodiff (jax.jvp), which
 the model and the controllers use, and by Taylor mode (jax.experimental.jet), its independent oracle.
 
-Nested jvp gives smaller and faster programs here: on the controllers' whole law (the reference to 4th order, the
-omega_d chain to 2nd), Taylor mode lowers to 30-45 % more HLO and runs 20-40 % slower, forward and under reverse
-mode (benchmarks/jets.py measures both).
+Nested jvp gives the smaller programs here: on each controller's whole law (the reference to 4th order, the omega_d
+chain to 2nd), Taylor mode lowers to 11-47 % more StableHLO, compiles in about the same time, and runs between 17 %
+faster and 19 % slower, forward and under reverse mode (benchmarks/jets.py measures both).
 """
 
 from __future__ import annotations

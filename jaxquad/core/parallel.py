@@ -92,7 +92,7 @@ def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = 
     cache use stay bounded), split over the mesh by a sharding constraint, c to a device; the batch is padded to
     rounds x n_dev x c by repeating its last member, and trimmed after. XLA's SPMD partitioner splits the program
     along that axis. There is one vmap level: a vmap over the devices around vmapped chunks batched every loop body
-    twice, and took 12 s of the tune-of update's 43 s trace. (jax.shard_map would split by hand, but lineax's linear
+    twice (the tune-of update: 31 -> 24 s of tracing, 57k -> 45k StableHLO ops). (jax.shard_map would split by hand, but lineax's linear
     solves, which the implicit solvers use, refuse the shardings it attaches: lineax issue #185.) One member on one
     device is called as it is, with no vmap. Call it under jax.jit.
     """
