@@ -114,14 +114,15 @@ class StageMap(NamedTuple):
 
 
 def stage_map(f, t, v: Array, h, S: np.ndarray) -> StageMap:
-    """The StageMap of df/dv at (t, v), its columns S by forward differences (f at v and at v + eps_i e_i, vmapped).
+    """The StageMap of df/dv at (t, v), its columns S by forward differences (f at v and each v + eps_i e_i, one vmap).
 
     Differences, not jax.jvp: the W-method needs no exact A, differences cost one field evaluation per column, and
     reverse mode through them is first order where through jvp columns it is second order (the tune-of update's
-    program: 44.6k -> 35.1k StableHLO ops, its compile 91 -> 69 s)."""
+    program: 44.6k -> 25.2k StableHLO ops with f(v) in the same vmap)."""
     eps = jnp.sqrt(jnp.finfo(v.dtype).eps) * jnp.maximum(1.0, jnp.abs(v[S]))
-    steps = jnp.eye(v.shape[0], dtype=v.dtype)[S] * eps[:, None]
-    columns = (jax.vmap(lambda e: f(t, v + e))(steps) - f(t, v)[None, :]) / eps[:, None]  # (s, n): rows are J[:, i]
+    steps = jnp.concatenate([jnp.zeros((1, v.shape[0]), v.dtype), jnp.eye(v.shape[0], dtype=v.dtype)[S] * eps[:, None]])
+    F = jax.vmap(lambda e: f(t, v + e))(steps)  # f(v) in the same vmap: one copy of the field in the program
+    columns = (F[1:] - F[:1]) / eps[:, None]  # (s, n): rows are J[:, i]
     U = GAMMA * h * columns.T
     return StageMap(U=U, N=inverse(jnp.eye(S.size, dtype=v.dtype) - U[S]))
 
