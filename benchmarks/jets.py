@@ -28,6 +28,7 @@ from jaxquad.model.sensors import exact_measurement
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import time_best, write_results  # noqa: E402
 from compile import _count_eqns  # noqa: E402
+from report import table  # noqa: E402
 
 MODES = {"nested jvp": (jets.flow_derivatives, jets.time_derivatives),
          "taylor (jet)": (jets.taylor_flow_derivatives, jets.taylor_time_derivatives)}  # fmt: skip
@@ -96,15 +97,6 @@ def measure(scenario: str, mode: str, gradient: bool, B: int, evaluations: int, 
             "trace_lower_s": trace_s, "compile_s": compile_s, "ns_per_member_evaluation": run_s / (evaluations * B) * 1e9}
 
 
-def table(rows: list[dict]) -> str:
-    head = f"{'scenario':12s} {'chains':13s} {'pass':15s} {'eqns':>6s} {'HLO ops':>8s} {'trace s':>8s} {'compile s':>9s} {'ns/eval':>8s}"
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        lines.append(f"{r['scenario']:12s} {r['chains']:13s} {r['pass']:15s} {r['jaxpr_equations']:6d} {r['stablehlo_ops']:8d} "
-                     f"{r['trace_lower_s']:8.2f} {r['compile_s']:9.2f} {r['ns_per_member_evaluation']:8.0f}")  # fmt: skip
-    return "\n".join(lines)
-
-
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a smoke test: state feedback only, few evaluations")
@@ -117,9 +109,9 @@ def main(argv=None) -> list[dict]:
         for gradient in (False, True):
             for mode in MODES:
                 rows.append(measure(scenario, mode, gradient, B, evaluations // (4 if gradient else 1), repeats))
-                print(table(rows[-1:]).splitlines()[-1], flush=True)
+                print(table(rows[-1:])[-1], flush=True)
     print()
-    print(table(rows))
+    print("\n".join(table(rows)))
     write_results({"benchmark": "jets", "devices_used": 1, "rows": rows}, args.out)
     return rows
 

@@ -160,11 +160,17 @@ def test_taylor_mode_reproduces_the_nested_jvp_chains(preset, monkeypatch):
         return s.controller.terms(p.gains, p.model, p.reference, exact_measurement(t_, x_), c_)
 
     nested = jax.jit(jax.vmap(law))(t, x, c)
+    calls = []
+
+    def counted(fn):
+        return lambda *a: calls.append(fn.__name__) or fn(*a)
+
     for module in (reference, state_feedback, output_feedback):
         for name, taylor in (("flow_derivatives", jets.taylor_flow_derivatives), ("time_derivatives", jets.taylor_time_derivatives)):
             if hasattr(module, name):
-                monkeypatch.setattr(module, name, taylor)
-    taylor = jax.jit(jax.vmap(lambda *a: law(*a)))(t, x, c)  # a new function: traced again, with Taylor mode
+                monkeypatch.setattr(module, name, counted(taylor))
+    taylor = jax.jit(jax.vmap(law))(t, x, c)  # a new jit of a new vmap: traced again, with Taylor mode
+    assert {"taylor_flow_derivatives", "taylor_time_derivatives"} <= set(calls), "the Taylor-mode chains were traced"
     leaves, tree = jax.tree_util.tree_flatten_with_path(nested)
     assert jax.tree.structure(taylor) == tree
     for (path, a), b in zip(leaves, jax.tree.leaves(taylor)):
