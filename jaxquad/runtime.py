@@ -6,6 +6,9 @@
 - JAXQUAD_COORDINATOR=host:port, JAXQUAD_NUM_PROCESSES, JAXQUAD_PROCESS_ID: join the other processes first
   (jax.distributed), so that batches are split over the devices of all of them;
 - XLA_FLAGS with --xla_force_host_platform_device_count: left as it is;
+- XLA_FLAGS gets --xla_cpu_use_fusion_emitters=false unless it names that flag: XLA:CPU's loop fusions are then
+  compiled by its classic emitters, which compile jaxquad's programs 20-40 % faster and run them as fast or faster
+  (benchmarks/compile.py; docs/architecture.md);
 - EQX_ON_ERROR (set to "nan" unless given): equinox's runtime checks inside compiled programs return NaN, which a
   rollout reports as divergence, instead of calling back to the host; only programs without host callbacks can be
   kept in JAX's persistent compilation cache.
@@ -44,6 +47,7 @@ def configure(x64: bool = True, cpu_devices: int | None = None, coordinator: str
     warns (naming the fix) and goes on with the devices there are.
     """
     jax.config.update("jax_enable_x64", x64)
+    _classic_cpu_fusion()
     coordinator = coordinator or os.environ.get("JAXQUAD_COORDINATOR")
     if coordinator and not jax.distributed.is_initialized():
         n_proc = num_processes if num_processes is not None else _env_int("JAXQUAD_NUM_PROCESSES")
@@ -67,6 +71,19 @@ def configure(x64: bool = True, cpu_devices: int | None = None, coordinator: str
                 f"computation, or set JAXQUAD_CPU_DEVICES={have} to make this the intended count",
                 RuntimeWarning, stacklevel=2,
             )  # fmt: skip
+
+
+CLASSIC_FUSION = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _classic_cpu_fusion() -> None:
+    """Add CLASSIC_FUSION to XLA_FLAGS before JAX's backends start (XLA reads its flags once, then), unless XLA_FLAGS
+    already names the flag."""
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags and not xla_bridge.backends_are_initialized():
+        os.environ["XLA_FLAGS"] = f"{flags} {CLASSIC_FUSION}".strip()
 
 
 def _has_cpu() -> bool:
