@@ -10,7 +10,8 @@ RK45 over a shorter span (its ~2e6 right-hand-side evaluations for 30 s take min
 the adaptive ones at rtol 1e-8, atol 1e-10.
 Compile time is measured apart; run times are the best of repeats.
 
-    python benchmarks/rollout.py [--quick] [--loops state output] [--out benchmarks/results/rollout.json]
+    python benchmarks/rollout.py [--quick] [--loops state output] [--modes dopri5 rk4] [--dtypes float64 float32]
+                                 [--out benchmarks/results/rollout.json]
 """
 
 from __future__ import annotations
@@ -165,6 +166,8 @@ def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="toy sizes (a smoke test): B in {1, 4}, 2 s")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=None)
+    ap.add_argument("--modes", nargs="+", choices=list(MODES), default=list(MODES), help="solvers of the state loop")
+    ap.add_argument("--dtypes", nargs="+", choices=("float64", "float32"), default=["float64", "float32"])
     ap.add_argument("--loops", nargs="+", choices=("state", "output"), default=["state", "output"])
     ap.add_argument("--output-batch-sizes", type=int, nargs="+", default=None, help="batch sizes of the output loop under ROS2 (kvaerno5: 1 and 8)")
     ap.add_argument("--rk45-duration", type=float, default=None, help="span of scipy RK45 on the stiff loop [s]")
@@ -176,8 +179,8 @@ def main(argv=None) -> list[dict]:
     rows = []
     if "state" in args.loops:
         rows.append(bench_scipy(duration))
-        for mode in MODES:
-            for dtype in ("float64", "float32"):
+        for mode in args.modes:
+            for dtype in args.dtypes:
                 for B in sizes:
                     if args.quick and dtype == "float32" and mode == "dopri5":
                         continue

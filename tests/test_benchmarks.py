@@ -20,12 +20,14 @@ def _script(name: str):
 def test_rollout_benchmark_quick(tmp_path):
     module = _script("rollout")
     out = tmp_path / "rollout.json"
-    rows = module.main(["--quick", "--batch-sizes", "2", "--out", str(out)])
+    # One state-loop program (the solvers and dtypes share bench_jaxquad; each would be a compile of its own).
+    rows = module.main(["--quick", "--batch-sizes", "2", "--modes", "rk4", "--dtypes", "float64", "--out", str(out)])
     doc = json.loads(out.read_text())
     assert doc["rows"] == json.loads(json.dumps(rows))
     peers = {r["peer"] for r in rows}
     assert peers == {"jaxquad", "jaxquad (output)", "scipy solve_ivp RK45", "scipy solve_ivp Radau", "scipy solve_ivp LSODA"}
     assert all(r["diverged"] == 0 and r["sim_s_per_wall_s"] > 0 for r in rows)
+    assert {(r["mode"], r["dtype"]) for r in rows if r["peer"] == "jaxquad"} == {("rk4", "float64")}
 
 
 @pytest.mark.slow
