@@ -5,12 +5,15 @@ the sample-time study's Jacobians), in a process of its own:
 - trace, lower and compile seconds (jax.jit(...).trace, .lower, .compile, with no cache);
 - the size of the lowered program: StableHLO text size and op count, and the jaxpr's equation count;
 - the process's peak resident memory while compiling, and the growth over what it held before;
+- for three of them, the XLA compile with XLA:CPU's newer fusion emitters beside the classic ones jaxquad uses
+  (`emitters`);
 - the command's time to first result, as a user meets it: the whole CLI command in a fresh process with empty
   caches (cold), then again in another fresh process (warm: JAX's persistent cache and jaxquad's saved programs),
   with the compile_s the command's own JSON reports (tune runs one step; sample-time compiles one program per
   integrator and sensor kind, the measured program being one of them).
 
-    python benchmarks/compile.py [--quick] [--only NAME ...] [--out benchmarks/results/compile.json]
+    python benchmarks/compile.py [--quick] [--only NAME ...] [--no-commands] [--no-emitters]
+                                 [--out benchmarks/results/compile.json]
 """
 
 from __future__ import annotations
@@ -43,6 +46,11 @@ PROGRAMS = {
     "sweep k-rho-k-nu (chunk)": ("sweep", SWEEP_FILE, [], ["sweep", SWEEP_FILE]),
     "study sample-time thesis-6.2": ("sample-time", "thesis-6.2", [], ["study", "sample-time", "thesis-6.2"]),
 }
+EMITTERS = ("simulate thesis-6.1 (dopri5)", "simulate thesis-6.2 (ros2)", "tune tune-of (update)")
+"""Programs measured a second time, back to back, with XLA:CPU's newer fusion emitters (XLA's own default), beside
+jaxquad's default of the classic ones (jaxquad.runtime): the evidence for that default, in the same run."""
+NEW_EMITTERS = "--xla_cpu_use_fusion_emitters=true"
+
 QUICK = {
     "simulate thesis-6.1 (rk4)": ("simulate", "thesis-6.1", ["simulation.solver='rk4'", "simulation.duration=2.0"],
                                   ["simulate", "thesis-6.1", "--set", "simulation.solver='rk4'", "--set",
@@ -186,10 +194,17 @@ def command_times(name: str, folder: str) -> dict:
     return out
 
 
+def measured(name: str, xla_flags: str | None = None) -> dict:
+    """measure_program in a fresh process (with XLA_FLAGS = xla_flags if given)."""
+    env = {**os.environ, **({"XLA_FLAGS": xla_flags} if xla_flags else {})}
+    res = subprocess.run([sys.executable, __file__, "--program", name], check=True, capture_output=True, text=True,
+                         env=env)  # fmt: skip
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
 def one(name: str, cli: bool) -> dict:
     """measure_program in a fresh process, then the command's cold and warm starts."""
-    res = subprocess.run([sys.executable, __file__, "--program", name], check=True, capture_output=True, text=True)
-    row = json.loads(res.stdout.strip().splitlines()[-1])
+    row = measured(name)
     if cli:
         folder = tempfile.mkdtemp(prefix="jaxquad-compile-")
         try:
@@ -217,6 +232,7 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--quick", action="store_true", help="one small program (a smoke test)")
     ap.add_argument("--only", nargs="+", choices=list(PROGRAMS), help="a subset of the programs")
     ap.add_argument("--no-commands", action="store_true", help="the programs only, not the CLI commands' times")
+    ap.add_argument("--no-emitters", action="store_true", help="skip the comparison of XLA:CPU's fusion emitters")
     ap.add_argument("--program", help=argparse.SUPPRESS)  # the child process: measure one program, print its JSON
     ap.add_argument("--out", default=os.path.join(HERE, "results", "compile.json"))
     args = ap.parse_args(argv)
@@ -235,7 +251,22 @@ def main(argv=None) -> list[dict]:
         print(table(rows[-1:]).splitlines()[-1], flush=True)
     print()
     print(table(rows))
-    write_results({"benchmark": "compile", "dtype": "float64", "rows": rows}, args.out)
+    doc = {"benchmark": "compile", "dtype": "float64", "rows": rows}
+    if not args.quick and not args.no_emitters:
+        doc["emitters"] = emitter_rows([n for n in names if n in EMITTERS])
+    write_results(doc, args.out)
+    return rows
+
+
+def emitter_rows(names: list[str]) -> list[dict]:
+    """Each program with the classic fusion emitters (jaxquad's default) and the new ones (XLA's), back to back."""
+    rows = []
+    for name in names:
+        for emitters, flags in (("classic (jaxquad)", None), ("new (XLA default)", NEW_EMITTERS)):
+            r = measured(name, flags)
+            rows.append({"program": name, "fusion_emitters": emitters, "trace_s": r["trace_s"], "lower_s": r["lower_s"],
+                         "compile_s": r["compile_s"], "peak_rss_mib": r["peak_rss_mib"], "first_run_s": r["first_run_s"]})  # fmt: skip
+            print(f"{name} [{emitters}]: compile {r['compile_s']:.1f} s, peak {r['peak_rss_mib']:,.0f} MiB", flush=True)
     return rows
 
 

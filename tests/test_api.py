@@ -89,11 +89,14 @@ def test_the_gradient_over_shared_gains_matches_finite_differences():
 
 def test_plots_are_figures_and_leave_the_backend_alone():
     """In a fresh process: `import jaxquad` imports no matplotlib and starts no JAX backend (so configure can still
-    choose the devices), and plotting returns Figures without importing pyplot (which would pick a backend)."""
+    choose the devices), asks XLA for its classic CPU fusion emitters unless XLA_FLAGS names them, and plotting
+    returns Figures without importing pyplot (which would pick a backend)."""
     code = (
         "import sys, jaxquad as jq\n"
         "from jax._src import xla_bridge\n"
         "assert 'matplotlib' not in sys.modules and not xla_bridge.backends_are_initialized()\n"
+        "import os\n"
+        "assert os.environ['XLA_FLAGS'] == '--xla_cpu_use_fusion_emitters=false', os.environ['XLA_FLAGS']\n"
         "jq.configure(cpu_devices=1)\n"
         "import jax\n"
         "assert jax.local_device_count() == 1  # configure after import still takes effect\n"
@@ -108,6 +111,12 @@ def test_plots_are_figures_and_leave_the_backend_alone():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"},
                          timeout=120)  # fmt: skip
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+    # A user's own choice of fusion emitters is left as it is.
+    given = "--xla_cpu_use_fusion_emitters=true --xla_cpu_enable_fast_math=false"
+    code = "import os, jaxquad\nprint(os.environ['XLA_FLAGS'])\n"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={"PATH": "/usr/bin:/bin", "XLA_FLAGS": given}, timeout=120)  # fmt: skip
+    assert out.returncode == 0 and out.stdout.strip() == given, out.stderr
 
 
 @pytest.mark.skipif("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""),
