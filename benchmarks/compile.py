@@ -50,6 +50,8 @@ EMITTERS = ("simulate thesis-6.1 (dopri5)", "simulate thesis-6.2 (ros2)", "tune 
 """Programs measured a second time, back to back, with XLA:CPU's newer fusion emitters (XLA's own default), beside
 jaxquad's default of the classic ones (jaxquad.runtime): the evidence for that default, in the same run."""
 NEW_EMITTERS = "--xla_cpu_use_fusion_emitters=true"
+EMITTER_FIELDS = ("trace_s", "lower_s", "compile_s", "peak_rss_mib", "first_run_s")
+"""What the emitter comparison keeps of each measure_program row."""
 
 QUICK = {
     "simulate thesis-6.1 (rk4)": ("simulate", "thesis-6.1", ["simulation.solver='rk4'", "simulation.duration=2.0"],
@@ -264,8 +266,7 @@ def emitter_rows(names: list[str]) -> list[dict]:
     for name in names:
         for emitters, flags in (("classic (jaxquad)", None), ("new (XLA default)", NEW_EMITTERS)):
             r = measured(name, flags)
-            rows.append({"program": name, "fusion_emitters": emitters, "trace_s": r["trace_s"], "lower_s": r["lower_s"],
-                         "compile_s": r["compile_s"], "peak_rss_mib": r["peak_rss_mib"], "first_run_s": r["first_run_s"]})  # fmt: skip
+            rows.append({"program": name, "fusion_emitters": emitters, **{k: r[k] for k in EMITTER_FIELDS}})
             print(f"{name} [{emitters}]: compile {r['compile_s']:.1f} s, peak {r['peak_rss_mib']:,.0f} MiB", flush=True)
     return rows
 

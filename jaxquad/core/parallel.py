@@ -92,9 +92,9 @@ def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = 
     cache use stay bounded), split over the mesh by a sharding constraint, c to a device; the batch is padded to
     rounds x n_dev x c by repeating its last member, and trimmed after. XLA's SPMD partitioner splits the program
     along that axis. There is one vmap level: a vmap over the devices around vmapped chunks batched every loop body
-    twice (the tune-of update: 31 -> 24 s of tracing, 57k -> 45k StableHLO ops). (jax.shard_map would split by hand, but lineax's linear
-    solves, which the implicit solvers use, refuse the shardings it attaches: lineax issue #185.) One member on one
-    device is called as it is, with no vmap. Call it under jax.jit.
+    twice (the tune-of update: 31 -> 24 s of tracing, 57k -> 45k StableHLO ops). (jax.shard_map would split by hand,
+    but lineax's linear solves, which the implicit solvers use, refuse the shardings it attaches: lineax issue #185.)
+    One member on one device is called as it is, with no vmap. Call it under jax.jit.
     """
     if chunk < 1:
         raise ValueError(f"chunk must be a positive number of batch members, got {chunk}")
