@@ -48,7 +48,7 @@ def test_a_dict_scenario_is_the_toml_scenario(tmp_path):
 @pytest.mark.parametrize("source, message", [
     ({"gains": {"k_rh": 1.0}}, r"unknown key\(s\) \['k_rh'\] in \[gains\]"),
     ({"batch": {"position": 0.5}}, r"\[batch\] needs size"),
-    ({"simulation": {"duration": -1.0}}, r"duration must be positive"),
+    ({"simulation": {"duration": -1.0}}, r"duration must be a positive, finite number"),
     (42, r"a preset name, a TOML file path or a dict of sections, got int"),
 ])  # fmt: skip
 def test_a_bad_dict_scenario_names_the_key(source, message):

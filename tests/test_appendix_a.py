@@ -8,8 +8,9 @@ import pytest
 from jaxquad.control.state_feedback import StateFeedback, state_feedback_gains
 from jaxquad.core import so3
 from jaxquad.core.jets import flow_derivatives, time_derivatives
+from jaxquad.model.dynamics import thrust_direction_and_magnitude
 from jaxquad.model.params import mambo
-from jaxquad.model.reference import Circle, Reference, reference_state, thrust_direction_and_magnitude
+from jaxquad.model.reference import Circle, Reference, reference_state, thrust_min
 from jaxquad.model.sensors import Measurement
 
 from . import appendix_a
@@ -66,7 +67,7 @@ def test_autodiff_reproduces_appendix_a(saturation):
     paths, gains, ys, f_mins, hand = [], [], [], [], []
     for p, gn, st in cases:
         path = Circle(jnp.array([p["cx"], p["cy"]]), *(jnp.asarray(p[k]) for k in ("a", "w", "h", "b", "zs")))
-        f_min = float(path.thrust_min(model, 30.0))
+        f_min = float(thrust_min(path, model, 30.0))
         gains.append(state_feedback_gains(k=(1.0, 1.0, 1.0), K_omega=(1.0, 1.0, 1.0), K_R=(1.0, 1.0, 1.0), **gn))
         paths.append(path)
         f_mins.append(f_min)

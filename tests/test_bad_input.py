@@ -45,7 +45,7 @@ def test_bad_model():
         (["controller.saturation='both'"], ScenarioError, "saturation = 'both' is unknown"),
         (["simulation.solver='euler'"], ScenarioError, "unknown solver 'euler'"),
         (["simulation.stiff_states=[3]"], ScenarioError, "stiff_states must be 'all' or state leaf names, got \\[3\\]"),
-        (["simulation.solver='ros2'", "simulation.jacobian_dt=0.0"], ScenarioError, "jacobian_dt must be positive"),
+        (["simulation.solver='ros2'", "simulation.jacobian_dt=0.0"], ScenarioError, "jacobian_dt must be a positive, finite number"),
         (["simulation.solver='ros2'", "simulation.dt=0.003"], ScenarioError, "not a whole number of ros2 steps"),
         (["batch.size=0"], ScenarioError, "size must be a positive integer"),
         (["batch.size=4", "batch.position=-1.0"], ScenarioError, "position is a spread and must be >= 0"),
@@ -54,8 +54,9 @@ def test_bad_model():
         (["batch.size=4", "batch.seed=1.5"], ScenarioError, r"\[batch\] seed must be an integer, got 1.5"),
         (["tuning.learning_rate=inf"], ScenarioError, r"learning_rate must be positive and finite, got inf"),
         (["tuning.position=nan"], ScenarioError, r"\[tuning\] position must be >= 0 and finite, got nan"),
-        # A vertical bob of 1 m at 4 rad/s accelerates downwards at 16 m/s^2 > g: it needs upside-down flight.
-        (["trajectory.radius=0.0", "trajectory.rate=4.0"], InfeasiblePathError, "r33 = -1"),
+        # A vertical bob of 1 m at 4 rad/s accelerates downwards at up to 16 m/s^2 > g: its thrust reaches 0 where
+        # the downward acceleration passes g, first at 4 t = arcsin(g / 16), and it then needs upside-down flight.
+        (["trajectory.radius=0.0", "trajectory.rate=4.0"], InfeasiblePathError, r"f_r = 0 N <= 0 at t = 0.165003 s"),
     ],
 )
 def test_bad_scenarios(overrides, error, match):

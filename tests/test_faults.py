@@ -10,7 +10,7 @@ import pytest
 
 from jaxquad.app.cli import main
 from jaxquad.app.plotting import save_figure
-from jaxquad.core.files import atomic, write_json
+from jaxquad.core.files import atomic, finite, write_json
 
 
 def test_a_failed_write_keeps_the_earlier_file(tmp_path):
@@ -138,3 +138,173 @@ def test_a_closed_stdout_stops_quietly():
     p.stdout.close()  # before jaxquad has written a line
     err = p.stderr.read().decode()
     assert p.wait(timeout=120) in (0, 141) and err == "", err
+
+
+SWEEP = '[sweep.gains]\nk_rho = [1.0, 2.0]\n[simulation]\nduration = 1.0\nsolver = "rk4"\ndt = 0.05\noutput_dt = 0.05\n'
+FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder of the test's own
+    # Oversize work, refused on a memory estimate before anything is drawn or compiled.
+    "oversize batch": (["simulate", "thesis-6.1", "--set", "batch.size=1000000000"], 2, r"needs at least [\d.e+]+ GiB"),
+    "oversize duration": (["simulate", "thesis-6.1", "--set", "simulation.duration=1e9"], 2, r"more than this machine has free"),
+    "oversize tuning batch": (["tune", "tune-sf", "--batch", "1000000000"], 2, r"training batch of 1000000000 needs"),
+    "oversize validation": (["tune", "tune-sf", "--set", "tuning.validation_batch=1000000000"], 2, r"validation batch of 1000000000 needs"),
+    "oversize chunk": (["sweep", "{tmp}/s.toml", "--set", "sweep.chunk=100000000", "--set", "batch.size=100000000"], 2, r"a chunk of 100000000 rollouts needs .* lower \[sweep\] chunk"),
+    # Non-finite and absurd values.
+    "infinite duration": (["simulate", "thesis-6.1", "--set", "simulation.duration=inf"], 2, r"duration must be a positive, finite number, got inf"),
+    "absurd duration": (["simulate", "thesis-6.1", "--set", "simulation.duration=1e308"], 2, r"output samples, more than 1e\+12"),
+    "nan output_dt": (["simulate", "thesis-6.1", "--set", "simulation.output_dt=nan"], 2, r"output_dt must be a positive, finite number, got nan"),
+    "hanging tolerance": (["simulate", "thesis-6.1", "--set", "simulation.rtol=1e-300", "--set", "simulation.max_steps=1000000000000"], 2, r"rtol = 1e-300.*float64 cannot meet"),
+    "huge max_steps": (["simulate", "thesis-6.1", "--set", "simulation.max_steps=1000000000000"], 2, r"max_steps must be an integer from 1 to 1e\+08"),
+    "fractional max_steps": (["simulate", "thesis-6.1", "--set", "simulation.max_steps=1.5"], 2, r"max_steps must be an integer .* got 1.5"),
+    "infinite gain": (["simulate", "thesis-6.1", "--set", "gains.k0=inf"], 2, r"k0 must be positive and finite"),
+    "absurd path": (["simulate", "thesis-6.1", "--set", "trajectory.rate=1e300"], 2, r"the path or its derivatives are not finite"),
+    "nan start": (["simulate", "thesis-6.1", "--set", "initial.rho=[nan, 0.0, 0.0]"], 2, r"\[initial\] rho must be finite"),
+    "fractional steps": (["tune", "tune-sf", "--set", "tuning.steps=2.5"], 2, r"\[tuning\] steps must be a positive integer, got 2.5"),
+    "fractional noise seed": (["simulate", "mambo-6.1", "--set", "sampling.seed=1.5"], 2, r"\[sampling\] seed must be an integer, got 1.5"),
+    "zero sample time": (["study", "sample-time", "thesis-6.2", "--set", "sampling.Ts=0"], 2, r"Ts must be a positive number"),
+    "negative learning rate": (["tune", "tune-sf", "--set", "tuning.learning_rate=-1"], 2, r"learning_rate must be positive and finite, got -1"),
+    # Names and types.
+    "text gain": (["simulate", "thesis-6.1", "--set", "gains.k0='ten'"], 2, r"\[gains\] k0 = 'ten' must be a number"),
+    "boolean radius": (["simulate", "thesis-6.1", "--set", "trajectory.radius=true"], 2, r"\[trajectory\] radius = True must be a number"),
+    "misspelt stiff state": (["simulate", "thesis-6.2", "--set", "simulation.stiff_states=['omega', 'omgea_hat']"], 2, r"unknown state name\(s\) \['omgea_hat'\]"),
+    "misspelt tuned gain": (["tune", "tune-sf", "--set", "tuning.tune=['k_rho', 'kp']"], 2, r"'kp'"),
+    "misspelt key": (["simulate", "thesis-6.1", "--set", "gains.kp=1.0"], 2, r"unknown key\(s\) \['kp'\] in \[gains\]"),
+    "override without value": (["simulate", "thesis-6.1", "--set", "simulation"], 2, r"--set takes section.key=value"),
+    "unknown integrator": (["study", "sample-time", "thesis-6.2", "--integrators", "heun"], 2, r"invalid choice: 'heun'"),
+    "unknown command": (["fly", "thesis-6.1"], 2, r"invalid choice: 'fly'"),
+    "unknown preset": (["simulate", "thesis-9.9"], 2, r"'thesis-9.9' is neither a preset nor a file"),
+    # Paths.
+    "scenario is a folder": (["simulate", "{tmp}"], 2, r"is a folder; give a scenario TOML file"),
+    "missing comparison file": (["compare-saturation", "{tmp}/none.toml", "--out", "{tmp}/cmp"], 2, r"none.toml' is neither a preset nor a file"),
+    "unwritable folder": (["simulate", "thesis-6.1", "--json", "/proc/jaxquad/run.json"], 2, r"the folder /proc is not writable"),
+    "resume without checkpoint": (["tune", "tune-sf", "--resume", "--checkpoint", "{tmp}/none.npz"], 2, r"no checkpoint at .*none.npz"),
+    "resume without progress": (["sweep", "{tmp}/s.toml", "--resume", "--out", "{tmp}/none"], 2, r"no progress file at .*none/progress.npz"),
+    "sweep without [sweep]": (["sweep", "thesis-6.1"], 2, r"has no \[sweep\] section"),
+    "no such devices": (["sweep", "{tmp}/s.toml", "--devices", "0"], 2, r"devices = 0: there are \d+ JAX devices"),
+}  # fmt: skip
+DRIVER = """
+import contextlib, io, json, sys, time
+from jaxquad.app.cli import main
+for name, argv in json.load(sys.stdin).items():
+    err, t0 = io.StringIO(), time.perf_counter()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            code = main(argv)
+        except SystemExit as e:  # argparse
+            code = e.code
+    print(json.dumps({"name": name, "code": code, "err": err.getvalue(), "s": time.perf_counter() - t0}), flush=True)
+"""
+
+
+@pytest.fixture(scope="module")
+def fault_results(tmp_path_factory):
+    """Every FAULTS case through the command line, in one fresh process (so nothing an earlier test compiled or
+    set helps): {name: (exit status, stderr, seconds)}."""
+    import subprocess
+    import sys
+
+    tmp = tmp_path_factory.mktemp("faults")
+    (tmp / "s.toml").write_text(SWEEP)
+    argvs = {name: [a.format(tmp=tmp) for a in argv] for name, (argv, _, _) in FAULTS.items()}
+    env = os.environ | {"JAXQUAD_CACHE_DIR": "off"}
+    p = subprocess.run([sys.executable, "-c", DRIVER], input=json.dumps(argvs), capture_output=True, text=True,
+                       env=env, cwd=tmp, timeout=300)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    rows = [json.loads(line) for line in p.stdout.splitlines()]
+    assert sorted(os.listdir(tmp)) == ["s.toml"]  # nothing written: every case failed before any output
+    return {r["name"]: (r["code"], r["err"], r["s"]) for r in rows}
+
+
+@pytest.mark.parametrize("name", FAULTS)
+def test_every_fault_is_one_clear_line_before_any_work(fault_results, name):
+    """Exit status 2 and one line that names the value (and the key or flag), no traceback, in under 10 s: each
+    case fails on its checks, before any program is compiled."""
+    _, code, message = FAULTS[name]
+    got, err, seconds = fault_results[name]
+    assert got == code and "Traceback" not in err, err
+    assert re.search(message, err), err
+    assert seconds < 10.0, seconds
+    lines = err.strip().splitlines()
+    assert lines[-1].startswith("jaxquad") and "error: " in lines[-1], err
+    assert len(lines) == 1 or lines[0].startswith("usage: "), err  # argparse puts its usage first
+
+
+@pytest.mark.parametrize("fault, code, message", [
+    (RuntimeError("boom"), 1, r"internal error, RuntimeError: boom; .* --debug"),
+    (RuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 9 GiB"), 4, r"out of memory .*reduce the batch"),
+    (MemoryError(), 4, r"out of memory \(MemoryError"),
+    (KeyboardInterrupt(), 130, r"jaxquad: interrupted"),
+    (OverflowError("cannot convert float infinity to integer"), 1, r"internal error, OverflowError"),
+])  # fmt: skip
+def test_unexpected_faults_are_one_line_and_debug_shows_the_traceback(monkeypatch, capsys, fault, code, message):
+    import jaxquad.app.cli as cli
+
+    def fail(args):
+        raise fault
+
+    monkeypatch.setattr(cli, "_presets", fail)
+    assert main(["presets"]) == code
+    err = capsys.readouterr().err
+    assert re.search(message, err) and "Traceback" not in err, err
+    with pytest.raises(type(fault)):
+        main(["presets", "--debug"])
+    with pytest.raises(type(fault)):
+        main(["--debug", "presets"])
+
+
+def test_a_failing_run_leaves_the_earlier_outputs_byte_for_byte(tmp_path, capsys):
+    """Yesterday's results, then a run into the same files that fails (an infeasible path found after the outputs
+    were checked): every byte stays."""
+    out = {name: tmp_path / name for name in ("run.json", "run.png")}
+    out["run.json"].write_text('{"metrics": {"mean_position_error": 0.1}}\n')
+    out["run.png"].write_bytes(b"\x89PNG yesterday")
+    before = {name: p.read_bytes() for name, p in out.items()}
+    argv = ["simulate", "thesis-6.1", "--json", str(out["run.json"]), "--plot", str(out["run.png"]),
+            "--set", "trajectory.radius=0.0", "--set", "trajectory.rate=4.0"]  # fmt: skip
+    assert main(argv) == 2
+    assert "infeasible path" in capsys.readouterr().err
+    assert {name: p.read_bytes() for name, p in out.items()} == before
+    assert sorted(os.listdir(tmp_path)) == sorted(out)
+
+
+SIGNAL_SWEEP = ('[sweep]\nchunk = 1\n[sweep.gains]\nk_rho = [1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2, 2.4]\nk_nu = [0.8, 1.0, '
+                '1.2, 1.4, 1.6, 1.8, 2.0, 2.2]\n[simulation]\nduration = 2.0\nsolver = "rk4"\ndt = 0.01\n'
+                'output_dt = 0.01\n')  # fmt: skip
+
+
+def _sweep_until_progress(toml, out, sig):
+    """A fresh `jaxquad sweep` sent `sig` once its first chunks are saved; (exit status, stderr)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = os.environ | {"JAXQUAD_CACHE_DIR": os.environ["JAXQUAD_TEST_XLA_CACHE"], "JAXQUAD_PROGRAM_DIR": "off"}
+    p = subprocess.Popen([sys.executable, "-m", "jaxquad", "sweep", str(toml), "--out", str(out)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)  # fmt: skip
+    progress = out / "progress.npz"
+    deadline = time.monotonic() + 120
+    while not progress.exists() and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    p.send_signal(getattr(signal, sig))
+    return p.wait(timeout=120), p.stderr.read()
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGKILL"])
+def test_an_interrupted_or_killed_sweep_resumes_to_the_same_numbers(tmp_path, sig):
+    """64 chunks of one rollout: stopped by Ctrl-C (SIGINT: a message naming the progress file and --resume, exit
+    130) or killed (SIGKILL) after the first chunks, then `--resume`: the same numbers as a sweep never stopped."""
+    from jaxquad.app.scenario import load
+    from jaxquad.studies.sweep import run_sweep
+
+    toml = tmp_path / "s.toml"
+    toml.write_text(SIGNAL_SWEEP)
+    code, err = _sweep_until_progress(toml, tmp_path / "out", sig)
+    if code == 0:
+        pytest.skip("the sweep finished before the signal arrived")
+    if sig == "SIGINT":
+        assert code == 130 and "progress.npz; run the same command with --resume" in err and "Traceback" not in err, err
+    assert main(["sweep", str(toml), "--out", str(tmp_path / "out"), "--resume"]) == 0
+    resumed = json.loads((tmp_path / "out" / "sweep.json").read_text())
+    sc = load(str(toml))
+    whole = run_sweep(sc, sc.sweep(), None, progress=False)
+    assert resumed["points"] == json.loads(json.dumps(finite(whole["points"])))

@@ -15,6 +15,7 @@ from jaxquad.model.reference import (
     hover,
     lemniscate,
     make_reference,
+    reference_kinematics,
     reference_state,
     reference_torque,
 )
@@ -82,9 +83,46 @@ def test_f_min_and_k_inf():
     np.testing.assert_allclose(float(ref.f_min), 0.558594039441883, rtol=1e-14)  # docs/model.md section 3
     np.testing.assert_allclose(0.9 * float(ref.f_min) / float(model.m), 7.97991, atol=5e-6)
     np.testing.assert_allclose(float(make_reference(hover(), model, 5.0).f_min), 0.063 * 9.81, rtol=1e-15)
-    # Grid minimum (user paths) agrees with the analytic one of the circle.
+    # The sampled minimum (user paths: a resolving grid, minima refined) agrees with the circle's closed form.
     fn = lambda t: jnp.stack([jnp.cos(t), jnp.sin(t), -1.5 - jnp.sin(t)])  # noqa: E731  (3.8)
-    np.testing.assert_allclose(float(make_reference(UserPath(fn), model, 30.0).f_min), float(ref.f_min), rtol=1e-6)
+    np.testing.assert_allclose(float(make_reference(UserPath(fn), model, 30.0).f_min), float(ref.f_min), rtol=1e-13)
+
+
+@pytest.mark.parametrize("path, horizon", [
+    (circle(center=(0.3, -0.2), radius=1.2, rate=2.9, altitude=1.0, z_amplitude=1.4, z_sign=1.0), 9.8),
+    (circle(radius=0.01, rate=3.5, z_amplitude=1.1, z_sign=1.0), 10.4),  # q = g + c sin dips near 0: r33 near -1
+    (circle(radius=1.3, rate=1.2, z_amplitude=0.6), 1.2),  # w horizon < pi/2: the minimum is at the horizon's end
+    (circle(radius=0.7, rate=2.4, z_amplitude=0.9, z_sign=1.0), 1.6),  # pi < w horizon < 3 pi/2
+    (lemniscate(radius=0.9, rate=2.9), 6.2),
+    (lemniscate(radius=1.9, rate=1.5), 0.5),  # w horizon < pi/2: F's minimum at the end, its maximum inside
+])  # fmt: skip
+def test_closed_form_extremes_equal_the_sampled_ones(path, horizon):
+    """The circle's and the lemniscate's closed forms against autodiff samples of the same path with their minima
+    refined (jaxquad.model.feasibility), over whole and partial periods."""
+    model = mambo()
+    closed, sampled = path.extremes(model, horizon), UserPath(lambda t: path.position(t)).extremes(model, horizon)
+    np.testing.assert_allclose(float(closed.f_min), sampled.f_min, rtol=1e-12)
+    np.testing.assert_allclose(float(closed.tilt_min), sampled.tilt_min, rtol=1e-12)
+    assert 0.0 <= float(closed.t_f) <= horizon and 0.0 <= float(closed.t_tilt) <= horizon
+    _, _, R_r, f_r = reference_kinematics(path, model, closed.t_f)  # the minima are where they are said to be
+    np.testing.assert_allclose(float(f_r), float(closed.f_min), rtol=1e-12)
+    _, _, R_r, _ = reference_kinematics(path, model, closed.t_tilt)
+    np.testing.assert_allclose(1.0 + float(R_r[2, 2]), float(closed.tilt_min), rtol=1e-12)
+
+
+def test_feasibility_cannot_be_aliased():
+    """A vertical shake at 100 Hz, sampled 0.01 s apart, looks still: on a fixed grid of 3001 times over 30 s every
+    sample sits at sin(w t) = 0. The check resolves it: an amplitude with b w^2 > g is refused, one below gets the
+    exact f_min = m sqrt(1 + (g - b w^2)^2)."""
+    model, w = mambo(), 2.0 * np.pi * 100.0
+    shake = lambda b: lambda t: jnp.stack([jnp.cos(t), jnp.sin(t), -1.5 - b * jnp.sin(w * t)])  # noqa: E731
+    with pytest.raises(InfeasiblePathError, match="infeasible path"):
+        make_reference(UserPath(lambda t: jnp.stack([0.0 * t, 0.0 * t, -1.5 - 1e-4 * jnp.sin(w * t)])), model, 30.0)
+    with pytest.raises(InfeasiblePathError, match="f_r = 0"):  # its closed form, at w t = 3 pi / 2 + arcsin(...)
+        make_reference(circle(radius=0.0, rate=w, z_amplitude=1e-4, z_sign=1.0), model, 30.0)
+    b = 2e-5
+    expected = float(model.m) * np.sqrt(1.0 + (float(model.g) - b * w**2) ** 2)
+    np.testing.assert_allclose(float(make_reference(UserPath(shake(b)), model, 30.0).f_min), expected, rtol=1e-12)
 
 
 def test_infeasible_paths_are_refused():

@@ -74,7 +74,7 @@ def test_simulation_settings_are_checked():
         Simulation(solver="rk4", dt=0.003, output_dt=0.01)
     with pytest.raises(ValueError, match="unknown solver"):
         Simulation(solver="euler")
-    with pytest.raises(ValueError, match="duration must be positive"):
+    with pytest.raises(ValueError, match="duration must be a positive, finite number"):
         Simulation(duration=-1.0)
 
 

@@ -12,7 +12,7 @@ import pytest
 
 import jaxquad
 from jaxquad.app.cli import main
-from jaxquad.app.compare import sweep_comparison, thesis_comparison, tuned_comparison, tuned_table
+from jaxquad.app.compare import comparison_scenarios, sweep_comparison, thesis_comparison, tuned_comparison, tuned_table
 from jaxquad.app.plotting import plot_sweep, save_figure
 from jaxquad.app.scenario import ScenarioError, load
 from jaxquad.model.reference import InfeasiblePathError
@@ -259,7 +259,7 @@ def test_saturation_comparison_reproduces_sec_4_2(thesis_reference):
 
 
 def test_saturation_sweep_compares_point_by_point(sweep_file, tmp_path):
-    doc = sweep_comparison(sweep_file, str(tmp_path), progress=False)
+    doc = sweep_comparison(comparison_scenarios(sweep_file), str(tmp_path), progress=False)
     assert len(doc["points"]) == 8 and doc["members"] == 3
     for r in doc["points"]:
         j, s = r["joint_mean_position_error"], r["separate_mean_position_error"]

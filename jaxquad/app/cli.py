@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -36,8 +37,11 @@ def _writable_folder(folder: Path, what: str) -> None:
     existing = next(p for p in (folder, *folder.parents) if p.exists())
     if not existing.is_dir():
         raise ValueError(f"{what}: {existing} is a file, so {folder} cannot be a folder; choose another path")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise ValueError(f"{what}: the folder {existing} is not writable; choose another path")
+    try:  # a real probe: permissions alone do not tell (root, read-only mounts, /proc)
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as e:
+        raise ValueError(f"{what}: the folder {existing} is not writable ({e.strerror}); choose another path") from None
 
 
 def _check_outputs(files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None) -> None:
@@ -66,12 +70,21 @@ def _write_json(doc: dict, path: str | None) -> None:
         print(f"wrote {path}")
 
 
+def _members(scenario) -> int:
+    return 1 if scenario.batch is None else scenario.batch.size
+
+
 def _simulate(args) -> int:
+    from jaxquad.app.limits import check_memory, rollout_numbers
     from jaxquad.app.report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
     from jaxquad.app.scenario import load
 
     _check_outputs({"--json": args.json, "--plot": args.plot})
     scenario = load(args.scenario, args.set)
+    keep_states = args.plot is not None or args.stiffness
+    check_memory(f"simulate {scenario.name} with a batch of {_members(scenario)}", _members(scenario),
+                 rollout_numbers(scenario.simulation, keep_states), "reduce [batch] size or the duration, raise "
+                 "output_dt, or fly the starts in chunks with `jaxquad sweep` ([sweep] chunk)")  # fmt: skip
     if scenario.altitude_initial is not None:  # [controller] loop = 'altitude': the reduced system of Sec. 5.2
         if args.stiffness:
             raise ValueError("--stiffness analyses the full closed loop; this scenario has [controller] loop = 'altitude'")
@@ -79,7 +92,7 @@ def _simulate(args) -> int:
         print(altitude_summary(doc))
         plot = lambda plotting: plotting.plot_altitude(doc)  # noqa: E731
     else:
-        run = run_scenario(scenario, keep_states=args.plot is not None or args.stiffness, program_folder=_program_folder())
+        run = run_scenario(scenario, keep_states=keep_states, program_folder=_program_folder())
         doc = to_json(run)
         print(summary_table(doc))
         if args.stiffness:
@@ -105,6 +118,7 @@ def _stiffness(run) -> list[dict]:
 
 
 def _tune(args) -> int:
+    from jaxquad.app.limits import check_memory, gradient_numbers, rollout_numbers
     from jaxquad.app.plotting import plot_tuning, save_figure
     from jaxquad.app.scenario import load
     from jaxquad.app.tuning_report import comparison_flights, gains_table, to_json, validation_table
@@ -119,6 +133,11 @@ def _tune(args) -> int:
         str(Path(args.json).with_suffix(".checkpoint.npz")) if args.json else f"out/tune/{scenario.name}.checkpoint.npz"
     )
     _check_outputs({"--json": args.json, "--checkpoint": checkpoint}, {"--plot": args.plot})
+    sim = scenario.simulation
+    check_memory(f"tune {scenario.name}: the training batch of {cfg.batch}", cfg.batch,
+                 gradient_numbers(sim, scenario.sampling), "reduce [tuning] batch (--batch) or the duration")
+    check_memory(f"tune {scenario.name}: the validation batch of {cfg.validation_batch}", cfg.validation_batch,
+                 rollout_numbers(sim, False), "reduce [tuning] validation_batch or the duration")  # fmt: skip
     print(f"tuning {', '.join(cfg.tuned)} of {scenario.name}: {cfg.steps} steps, batch {cfg.batch}, "
           f"validation {cfg.validation_batch}; checkpoint {checkpoint}")  # fmt: skip
     try:
@@ -157,8 +176,13 @@ def _study_sample_time(args) -> int:
         print(table_row(row), flush=True)
 
     t0 = time.perf_counter()
-    doc = study(scenario.controller, scenario.params, scenario.sampling or Sampling(), integrators=args.integrators,
-                sensors=args.sensors, progress=show)  # fmt: skip
+    try:
+        doc = study(scenario.controller, scenario.params, scenario.sampling or Sampling(),
+                    integrators=args.integrators, sensors=args.sensors, progress=show)  # fmt: skip
+    except KeyboardInterrupt:
+        print("\ninterrupted: the rows above are all this study keeps (it saves no progress: each row takes seconds); "
+              "narrow it with --integrators and --sensors", file=sys.stderr)  # fmt: skip
+        return 130
     doc |= {"scenario": scenario.resolved | {"name": scenario.name}, "wall_s": time.perf_counter() - t0,
             "title": f"{scenario.name}: one-sample map on the reference"}  # fmt: skip
     print(f"{doc['wall_s']:.0f} s")
@@ -169,6 +193,7 @@ def _study_sample_time(args) -> int:
 
 
 def _sweep(args) -> int:
+    from jaxquad.app.limits import check_memory, rollout_numbers
     from jaxquad.app.plotting import plot_sweep, save_figure
     from jaxquad.app.scenario import load
     from jaxquad.studies.sweep import best_point, run_sweep, write_table
@@ -177,11 +202,19 @@ def _sweep(args) -> int:
     spec = scenario.sweep()
     out = args.out or f"out/sweep/{scenario.name}"
     _check_outputs(folders={"--out": out})
-    B = 1 if scenario.batch is None else scenario.batch.size
+    B = _members(scenario)
+    chunk = min(spec.chunk, spec.values.shape[0] * B)
+    check_memory(f"sweep {scenario.name}: a chunk of {chunk} rollouts", chunk,
+                 rollout_numbers(scenario.simulation, False), "lower [sweep] chunk")  # fmt: skip
     print(f"sweep of {', '.join(spec.names)} on {scenario.name}: {spec.values.shape[0]} points x {B} starts = "
-          f"{spec.values.shape[0] * B} rollouts in chunks of {spec.chunk}; progress in {out}/progress.npz")  # fmt: skip
+          f"{spec.values.shape[0] * B} rollouts in chunks of {chunk}; progress in {out}/progress.npz")  # fmt: skip
     t0 = time.perf_counter()
-    doc = run_sweep(scenario, spec, out, resume=args.resume, devices=args.devices)
+    try:
+        doc = run_sweep(scenario, spec, out, resume=args.resume, devices=args.devices)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
+              "continue", file=sys.stderr)  # fmt: skip
+        return 130
     doc["wall_s"] = time.perf_counter() - t0
     if jax.process_index() != 0:
         return 0  # one of several processes (JAXQUAD_COORDINATOR): the first one writes the results
@@ -232,9 +265,13 @@ def _presets(args) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="jaxquad", description=__doc__)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the Python traceback of an error")  # before or after the command
+    p = argparse.ArgumentParser(prog="jaxquad", description=__doc__, parents=[common])
     sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("simulate", help="run a scenario (a preset name or a TOML file) and print its metrics")
+    s = sub.add_parser("simulate", parents=[common],
+                       help="run a scenario (a preset name or a TOML file) and print its metrics")
     s.add_argument("scenario", help="a preset (see `jaxquad presets`) or a scenario TOML file")
     s.add_argument("--json", metavar="OUT.json", help="write the run as JSON")
     s.add_argument("--plot", metavar="OUT.png", help="plot reference and actual position and the error norms")
@@ -248,7 +285,8 @@ def parser() -> argparse.ArgumentParser:
         help="override a scenario key with a TOML value, e.g. --set gains.k0=1 --set controller.saturation=separate",
     )  # fmt: skip
     s.set_defaults(run=_simulate)
-    t = sub.add_parser("tune", help="tune the gains by gradient descent over batches of initial conditions ([tuning])")
+    t = sub.add_parser("tune", parents=[common],
+                       help="tune the gains by gradient descent over batches of initial conditions ([tuning])")
     t.add_argument("scenario", help="a preset (e.g. tune-sf) or a scenario TOML file; its [tuning] section, if any, "
                    "over the defaults")
     t.add_argument("--steps", type=int, metavar="N", help="optimiser steps (overrides [tuning] steps)")
@@ -262,8 +300,10 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a scenario key, e.g. --set tuning.learning_rate=0.02")  # fmt: skip
     t.set_defaults(run=_tune)
-    st = sub.add_parser("study", help="studies of a scenario's closed loop").add_subparsers(dest="study", required=True)
-    sst = st.add_parser("sample-time", help="the largest stable sample time of the sampled-data loop per controller "
+    st = sub.add_parser("study", parents=[common], help="studies of a scenario's closed loop")
+    st = st.add_subparsers(dest="study", required=True)
+    sst = st.add_parser("sample-time", parents=[common],
+                         help="the largest stable sample time of the sampled-data loop per controller "
                         "integrator, ideal and Mambo sensors, with the eigenvalues that explain it")  # fmt: skip
     sst.add_argument("scenario", help="a preset or a scenario TOML file ([sampling] gives plant_substeps and rotors)")
     sst.add_argument("--json", metavar="OUT.json", help="write {'results': [{controller_integrator, sensors, "
@@ -276,7 +316,8 @@ def parser() -> argparse.ArgumentParser:
     sst.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                      help="override a scenario key, e.g. --set gains.K_omega=[0.0017,0.0022,0.003]")  # fmt: skip
     sst.set_defaults(run=_study_sample_time)
-    sw = sub.add_parser("sweep", help="fly a grid or random set of gains, trajectory parameters and [batch] spreads "
+    sw = sub.add_parser("sweep", parents=[common],
+                        help="fly a grid or random set of gains, trajectory parameters and [batch] spreads "
                         "([sweep]) from a batch of starts ([batch])")  # fmt: skip
     sw.add_argument("scenario", help="a scenario TOML file with a [sweep] section")
     sw.add_argument("--out", metavar="DIR", help="folder for sweep.json, sweep.csv, sweep.png (default out/sweep/NAME)")
@@ -285,7 +326,8 @@ def parser() -> argparse.ArgumentParser:
                     "(default: all; on a CPU host one device per core)")  # fmt: skip
     sw.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a scenario key")
     sw.set_defaults(run=_sweep)
-    cs = sub.add_parser("compare-saturation", help="the PD saturated at once (4.11) against P and D separately (4.12) "
+    cs = sub.add_parser("compare-saturation", parents=[common],
+                        help="the PD saturated at once (4.11) against P and D separately (4.12) "
                         "on the thesis' scenarios and over a sweep of gains x starts")  # fmt: skip
     cs.add_argument("scenario", nargs="?", help="a scenario TOML file with [sweep] and [batch] (default: a built-in "
                     "grid of k_rho, k_nu, k0 x 32 starts)")  # fmt: skip
@@ -296,8 +338,9 @@ def parser() -> argparse.ArgumentParser:
                     "with tune-sf's [tuning], then validate both on the same starts (about 8 minutes); with --output, "
                     "each output-feedback variant with tune-of's too (about 12 minutes more)")  # fmt: skip
     cs.set_defaults(run=_compare_saturation)
-    sub.add_parser("presets", help="list the built-in scenarios").set_defaults(run=_presets)
-    r = sub.add_parser("reproduce", help="regenerate the thesis' figures and a report of its claims beside ours")
+    sub.add_parser("presets", parents=[common], help="list the built-in scenarios").set_defaults(run=_presets)
+    r = sub.add_parser("reproduce", parents=[common],
+                       help="regenerate the thesis' figures and a report of its claims beside ours")
     r.add_argument("--out", default="out/reproduce", metavar="DIR", help="folder for the PNGs, report.md, numbers.json")
     r.set_defaults(run=_reproduce)
     return p
@@ -308,17 +351,43 @@ def main(argv: list[str] | None = None) -> int:
     _enable_compilation_cache()
     try:
         return args.run(args)
-    except ValueError as e:  # ScenarioError, InfeasiblePathError and every other checked input
-        print(f"jaxquad: error: {e}", file=sys.stderr)
-        return 2
-    except BrokenPipeError:  # stdout closed early (`jaxquad presets | head`): stop quietly, as other tools do
+    except Exception as e:
+        if getattr(args, "debug", False):
+            raise
+        return _report(e)
+    except KeyboardInterrupt:  # commands that save progress (tune, sweep) say where themselves
+        if getattr(args, "debug", False):
+            raise
+        print("\njaxquad: interrupted", file=sys.stderr)
+        return 130
+
+
+def _report(e: Exception) -> int:
+    """One line on stderr for an error, and the exit status: 2 bad input, 3 a path, 4 out of memory, 1 a fault of
+    jaxquad's own (with how to get its traceback)."""
+    if isinstance(e, BrokenPipeError):  # stdout closed early (`jaxquad presets | head`): stop quietly, like others
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
-    except OSError as e:  # a path that cannot be read or written (earlier output files are left as they were)
+    if isinstance(e, ValueError):  # ScenarioError, InfeasiblePathError and every other checked input
+        print(f"jaxquad: error: {e}", file=sys.stderr)
+        return 2
+    if isinstance(e, OSError):  # a path that cannot be read or written (earlier output files are left as they were)
         where = f" {e.filename}" if e.filename else ""
         print(f"jaxquad: error: cannot use{where}: {e.strerror or e}; check that the folder exists and is writable, "
               f"and that a file is not given where a folder is expected (or the reverse)", file=sys.stderr)  # fmt: skip
         return 3
+    if isinstance(e, MemoryError) or "RESOURCE_EXHAUSTED" in str(e):
+        print(f"jaxquad: error: out of memory ({type(e).__name__}: {_first_line(e)}); reduce the batch, the "
+              f"duration or the sweep's chunk, or raise output_dt", file=sys.stderr)  # fmt: skip
+        return 4
+    print(f"jaxquad: error: internal error, {type(e).__name__}: {_first_line(e)}; this is a fault in jaxquad: "
+          f"please report it with the traceback that --debug shows", file=sys.stderr)  # fmt: skip
+    return 1
+
+
+def _first_line(e: Exception) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else "(no message)"
 
 
 if __name__ == "__main__":

@@ -7,12 +7,10 @@ Each variant keeps its own k_inf (0.9 and 0.45 f_min / m, (4.14)/(4.15)); everyt
 from __future__ import annotations
 
 import copy
-import tomllib
-from pathlib import Path
 
 from jaxquad.app.presets import PRESETS
 from jaxquad.app.report import run_scenario
-from jaxquad.app.scenario import build, load
+from jaxquad.app.scenario import build, load, read_toml
 from jaxquad.app.schema import merge, resolve
 from jaxquad.control.saturation import SATURATIONS
 from jaxquad.studies.sweep import run_sweep
@@ -63,15 +61,20 @@ def _winner(a, b) -> str:
     return "joint" if a < b else "separate" if b < a else "tie"
 
 
-def sweep_comparison(source: str | None, out: str, progress: bool = True) -> dict:
-    """Both variants over the [sweep] x [batch] of `source` (a TOML file; None: DEFAULT_SWEEP; "output":
-    DEFAULT_OUTPUT_SWEEP), point by point: the batch means and which variant wins on mean position error and on
-    settling time."""
-    raw = DEFAULT_SWEEP if source is None else DEFAULT_OUTPUT_SWEEP if source == "output" else tomllib.loads(Path(source).read_text())
-    docs = {}
-    for saturation in SATURATIONS:
-        scenario = _scenario(raw, saturation)
-        docs[saturation] = run_sweep(scenario, scenario.sweep(), f"{out}/{saturation}", progress=progress)
+def comparison_scenarios(source: str | None) -> dict:
+    """{saturation: the sweep scenario of that variant}, built (and so checked) before anything flies: `source` a
+    TOML file with [sweep] and [batch], None DEFAULT_SWEEP, "output" DEFAULT_OUTPUT_SWEEP."""
+    raw = DEFAULT_SWEEP if source is None else DEFAULT_OUTPUT_SWEEP if source == "output" else read_toml(source)
+    scenarios = {saturation: _scenario(raw, saturation) for saturation in SATURATIONS}
+    for scenario in scenarios.values():
+        scenario.sweep()
+    return scenarios
+
+
+def sweep_comparison(scenarios: dict, out: str, progress: bool = True) -> dict:
+    """Both variants (comparison_scenarios) over their [sweep] x [batch], point by point: the batch means and which
+    variant wins on mean position error and on settling time."""
+    docs = {s: run_sweep(sc, sc.sweep(), f"{out}/{s}", progress=progress) for s, sc in scenarios.items()}
     names = docs["joint"]["names"]
     rows = []
     for j, s in zip(docs["joint"]["points"], docs["separate"]["points"]):
@@ -123,14 +126,16 @@ def compare_saturation(source: str | None, out: str, output: bool = False, tuned
     Returns (the JSON document, {file name: Figure})."""
     from jaxquad.app.plotting import plot_saturation_comparison
 
+    state = comparison_scenarios(source)
+    output_scenarios = comparison_scenarios("output") if output else None
     thesis = thesis_comparison(output=output)
     say("the thesis' scenarios (the scenarios' own start and solver):")
     say(comparison_table(thesis))
-    doc = {"thesis": thesis, "sweep": sweep_comparison(source, f"{out}/state")}
+    doc = {"thesis": thesis, "sweep": sweep_comparison(state, f"{out}/state")}
     say("state feedback: " + wins_table(doc["sweep"]))
     figures = {"compare-saturation.png": plot_saturation_comparison(doc["sweep"])}
     if output:
-        doc["output_sweep"] = sweep_comparison("output", f"{out}/output")
+        doc["output_sweep"] = sweep_comparison(output_scenarios, f"{out}/output")
         say("output feedback (mambo-6.2-scaled, 5 ms): " + wins_table(doc["output_sweep"]))
         figures["compare-saturation-output.png"] = plot_saturation_comparison(doc["output_sweep"])
     if tuned:

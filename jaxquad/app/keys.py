@@ -98,13 +98,13 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "duration": ("number", "s", "End time; the run starts at t = 0. The path is checked and f_min taken over it."),
         "solver": ("string", "", '"dopri5" (adaptive explicit, ode45\'s method), "kvaerno5" | "kvaerno3" (adaptive '
                    'implicit), "rk4" (fixed step dt), "ros2" (fixed step, linearly implicit in stiff_states).'),
-        "rtol": ("number", "", "Relative tolerance of the adaptive solvers."),
-        "atol": ("number", "", "Absolute tolerance of the adaptive solvers."),
+        "rtol": ("number", "", "Relative tolerance of the adaptive solvers; at least 1e-14 (float64 resolves no less)."),
+        "atol": ("number", "", "Absolute tolerance of the adaptive solvers; at least 1e-20."),
         "dt": ("number", "s", "Step of rk4 and ros2; must divide output_dt."),
         "output_dt": ("number", "s", "Spacing of the saved samples; metrics are computed on them. Must divide "
                       "duration."),
-        "max_steps": ("integer", "", "Step budget of the adaptive solvers; a run that needs more is reported as "
-                      "diverged."),
+        "max_steps": ("integer", "", "Step budget of the adaptive solvers, at most 1e8; a run that needs more is "
+                      "reported as diverged."),
         "divergence_bound": ("number", "m", "A run whose position error exceeds it is reported as diverged."),
         "escape_bound": ("number", "SI", "A state entry beyond it (or non-finite) freezes the run there, reported as "
                          "diverged (10 km, 10 km/s, 1e4 rad/s)."),

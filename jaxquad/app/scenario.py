@@ -131,6 +131,13 @@ class Scenario:
         return jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), self.controller_initial)
 
 
+def _numbers(value) -> bool:
+    """Whether value is a number (not a bool) or a (nested) list of them."""
+    if isinstance(value, list):
+        return all(_numbers(v) for v in value)
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
 def _vector(section: str, key: str, value, shape) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64)
@@ -234,6 +241,10 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
     plant, _ = _model("plant", resolved["plant"], nominal)
     g = resolved["gains"]
     ctrl = resolved["controller"]
+    for section, values in (("gains", g), ("trajectory", resolved["trajectory"])):
+        for key, value in values.items():
+            if key != "kind" and not _numbers(value):
+                raise ScenarioError(f"[{section}] {key} = {value!r} must be a number or a list of numbers")
     try:
         if ctrl["kind"] == "state":
             controller = StateFeedback(saturation=ctrl["saturation"])
@@ -304,6 +315,27 @@ def _plain(value):
     return value
 
 
+def read_toml(source: str | os.PathLike) -> dict:
+    """A scenario file's sections and keys.
+
+    Raises:
+        ScenarioError: not a file (nor a preset), a folder, not UTF-8 text, or a TOML syntax error.
+    """
+    path = FilePath(source)
+    if path.is_dir():
+        raise ScenarioError(f"{source} is a folder; give a scenario TOML file or a preset (see `jaxquad presets`)")
+    if not path.is_file():
+        raise ScenarioError(f"{str(source)!r} is neither a preset nor a file; presets: {sorted(PRESETS)} (see "
+                            f"`jaxquad presets`)")  # fmt: skip
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{source}: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{source} is not a text file (byte {e.start}: {e.reason}): a scenario file is TOML "
+                            f"text in UTF-8") from None  # fmt: skip
+
+
 def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
     """A preset by name, a TOML file by path, or a dict with a TOML file's sections and keys (the same checks and
     defaults), with optional 'section.key=value' overrides (TOML values).
@@ -320,19 +352,8 @@ def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Sce
     elif source in PRESETS:
         raw, name = copy.deepcopy(PRESETS[source][1]), source
     else:
-        path = FilePath(source)
-        if not path.is_file():
-            raise ScenarioError(
-                f"{source!r} is neither a preset nor a file; presets: {sorted(PRESETS)} (see `jaxquad presets`)"
-            )
-        try:
-            raw = tomllib.loads(path.read_text(encoding="utf-8"))
-        except tomllib.TOMLDecodeError as e:
-            raise ScenarioError(f"{source}: {e}") from None
-        except UnicodeDecodeError as e:
-            raise ScenarioError(f"{source} is not a text file (byte {e.start}: {e.reason}): a scenario file is TOML "
-                                f"text in UTF-8") from None  # fmt: skip
-        name = raw.get("name", path.stem)
+        raw = read_toml(source)
+        name = raw.get("name", FilePath(source).stem)
     for item in overrides:
         keys, value = _parse_override(item)
         node = raw

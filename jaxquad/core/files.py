@@ -19,7 +19,10 @@ def atomic(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     on an exception the temporary file is removed and path is left as it was."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix + ".tmp")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix + ".tmp")
+    except OSError as e:  # named as the file asked for, not the temporary one
+        raise type(e)(e.errno, e.strerror, str(path)) from None
     os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes it private; the file gets the mode open() would give it
     try:
         with os.fdopen(fd, mode) as fh:

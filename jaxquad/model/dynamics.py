@@ -47,3 +47,11 @@ def plant_vector_field(model: QuadrotorModel, x: PlantState, f: Array, tau: Arra
         R=x.R @ skew(x.omega),
         omega=model.J_inv @ (jnp.cross(Jw, x.omega) + tau),
     )
+
+
+def thrust_direction_and_magnitude(model: QuadrotorModel, rho_ddot: Array) -> tuple[Array, Array]:
+    """(3.10), (3.12): the thrust that gives the acceleration rho'', f = m ||g e3 - rho''||, along
+    r = R e3 = (g e3 - rho'') / ||g e3 - rho''||."""
+    B = model.g * E3.astype(rho_ddot.dtype) - rho_ddot
+    nB = jnp.linalg.norm(B)
+    return B / nB, model.m * nB

@@ -6,16 +6,17 @@ differentiated by hand.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxquad.core.jets import flow_derivatives, time_derivatives
 from jaxquad.core.so3 import skew, vee
-from jaxquad.model.dynamics import E3
+from jaxquad.model.dynamics import thrust_direction_and_magnitude
+from jaxquad.model.feasibility import MARGIN, Extremes, sampled_extremes
 from jaxquad.model.params import QuadrotorModel
 
 Array = jax.Array
@@ -51,10 +52,30 @@ class Circle(eqx.Module):
             ]
         )
 
-    def thrust_min(self, model: QuadrotorModel, horizon: float) -> Array:
-        """min_t f_r = m sqrt(a^2 w^4 + max(g - |b| w^2, 0)^2), over all t."""
-        w2 = self.rate**2
-        return model.m * jnp.sqrt((self.radius * w2) ** 2 + jnp.maximum(model.g - jnp.abs(self.z_amplitude) * w2, 0.0) ** 2)
+    def extremes(self, model: QuadrotorModel, horizon: float) -> Extremes:
+        """Closed forms over [0, horizon]. g e3 - rho_r'' = [A cos, A sin, q] with A = a w^2 and q = g + c sin(w t),
+        c = z_sign b w^2: f_r = m sqrt(A^2 + q^2) and r33 = q / sqrt(A^2 + q^2), which grows with q. So both follow
+        from the range [q_lo, q_hi] of q, that is of sin(w t) over [0, w horizon]."""
+        w = self.rate
+        w2 = w**2
+        A = self.radius * w2
+        c = self.z_sign * self.z_amplitude * w2
+        theta = w * horizon
+        s_hi = jnp.where(theta >= 0.5 * jnp.pi, 1.0, jnp.sin(theta))
+        t_hi = jnp.where(theta >= 0.5 * jnp.pi, 0.5 * jnp.pi / w, horizon)
+        s_lo = jnp.where(theta >= 1.5 * jnp.pi, -1.0, jnp.minimum(0.0, jnp.sin(theta)))
+        t_lo = jnp.where(theta >= 1.5 * jnp.pi, 1.5 * jnp.pi / w, jnp.where(jnp.sin(theta) < 0.0, horizon, 0.0))
+        rising = c >= 0.0
+        q_lo, t_q_lo = jnp.where(rising, model.g + c * s_lo, model.g + c * s_hi), jnp.where(rising, t_lo, t_hi)
+        q_hi, t_q_hi = jnp.where(rising, model.g + c * s_hi, model.g + c * s_lo), jnp.where(rising, t_hi, t_lo)
+        distance = jnp.maximum(jnp.maximum(q_lo, -q_hi), 0.0)  # of 0 from [q_lo, q_hi]: 0 where q crosses zero
+        c_abs = jnp.where(c != 0.0, jnp.abs(c), 1.0)
+        crossing = jnp.arcsin(jnp.minimum(model.g / c_abs, 1.0))  # the first w t with q = 0 (when it has one)
+        t_cross = jnp.where(rising, jnp.pi + crossing, crossing) / w
+        t_f = jnp.where(q_lo > 0.0, t_q_lo, jnp.where(q_hi < 0.0, t_q_hi, t_cross))
+        norm = jnp.sqrt(A**2 + q_lo**2)
+        tilt = jnp.where(norm > 0.0, 1.0 + q_lo / jnp.where(norm > 0.0, norm, 1.0), 0.0)
+        return Extremes(model.m * jnp.sqrt(A**2 + distance**2), t_f, tilt, t_q_lo, None)
 
 
 class Hover(eqx.Module):
@@ -66,8 +87,9 @@ class Hover(eqx.Module):
     def position(self, t: Array) -> Array:
         return self.point + 0.0 * t
 
-    def thrust_min(self, model: QuadrotorModel, horizon: float) -> Array:
-        return model.m * model.g
+    def extremes(self, model: QuadrotorModel, horizon: float) -> Extremes:
+        """f_r = m g and r33 = 1 at every t."""
+        return Extremes(model.m * model.g, jnp.zeros(()), jnp.full((), 2.0), jnp.zeros(()), None)
 
 
 class Lemniscate(eqx.Module):
@@ -94,9 +116,24 @@ class Lemniscate(eqx.Module):
             ]
         )
 
-    def thrust_min(self, model: QuadrotorModel, horizon: float) -> Array:
-        period = 2.0 * jnp.pi / self.rate
-        return _grid_thrust_min(self, model, jnp.linspace(0.0, period, 4097))
+    def extremes(self, model: QuadrotorModel, horizon: float) -> Extremes:
+        """Closed forms over [0, horizon]. With A = a w^2 and u = sin^2(w t), ||rho_r''||^2 = A^2 F(u) with
+        F(u) = cos^2 (1 + 16 sin^2) = (1 - u)(1 + 16 u): f_r = m sqrt(g^2 + A^2 F), r33 = g / sqrt(g^2 + A^2 F) > 0.
+        F is concave in u, and u runs over [0, u_end], u_end = sin^2(min(w horizon, pi/2)): F's minimum is at an end
+        (0 at w t = pi/2), its maximum 289/64 at u = 15/32 or at u_end."""
+        A = self.radius * self.rate**2
+        theta = jnp.minimum(self.rate * horizon, 0.5 * jnp.pi)
+        u_end = jnp.sin(theta) ** 2
+        F = lambda u: (1.0 - u) * (1.0 + 16.0 * u)  # noqa: E731
+        F_min = jnp.minimum(1.0, F(u_end))
+        u_max = jnp.minimum(u_end, 15.0 / 32.0)
+        return Extremes(
+            model.m * jnp.sqrt(model.g**2 + A**2 * F_min),
+            jnp.where(F(u_end) < 1.0, theta / self.rate, 0.0),
+            1.0 + model.g / jnp.sqrt(model.g**2 + A**2 * F(u_max)),
+            jnp.arcsin(jnp.sqrt(u_max)) / self.rate,
+            None,
+        )
 
 
 class UserPath(eqx.Module):
@@ -107,11 +144,17 @@ class UserPath(eqx.Module):
     def position(self, t: Array) -> Array:
         return self.fn(t)
 
-    def thrust_min(self, model: QuadrotorModel, horizon: float) -> Array:
-        return _grid_thrust_min(self, model, jnp.linspace(0.0, horizon, 20001))
+    def extremes(self, model: QuadrotorModel, horizon: float) -> Extremes:
+        """Sampled on a grid that resolves the path's minima (jaxquad.model.feasibility; host-side, not traceable)."""
+        return sampled_extremes(self, model, horizon)
 
 
 Path = Circle | Hover | Lemniscate | UserPath
+
+
+def thrust_min(path: Path, model: QuadrotorModel, horizon: float) -> Array:
+    """f_min = min over [0, horizon] of f_r [N] (for k_inf, (4.14)/(4.15))."""
+    return path.extremes(model, horizon).f_min
 
 
 def circle(center=(0.0, 0.0), radius=1.0, rate=1.0, altitude=1.5, z_amplitude=1.0, z_sign=-1.0) -> Circle:
@@ -149,13 +192,6 @@ class Reference(eqx.Module):
                 f"only: build it with make_reference(path, model, horizon={duration}) (or load the scenario with "
                 f"simulation.duration = {duration})"
             )
-
-
-def thrust_direction_and_magnitude(model: QuadrotorModel, rho_r_ddot: Array) -> tuple[Array, Array]:
-    """(3.10), (3.12): f_r = m ||g e3 - rho_r''|| and r = R_r e3 = (g e3 - rho_r'')/||g e3 - rho_r''||."""
-    B = model.g * E3.astype(rho_r_ddot.dtype) - rho_r_ddot
-    nB = jnp.linalg.norm(B)
-    return B / nB, model.m * nB
 
 
 def minimal_rotation(b: Array) -> Array:
@@ -243,63 +279,29 @@ def reference_torque(model: QuadrotorModel, ref: ReferenceState) -> Array:
     return model.J @ ref.omega_r_dot - skew(model.J @ ref.omega_r) @ ref.omega_r
 
 
-@jax.jit
-def _feasibility_samples(path: Path, model: QuadrotorModel, ts: Array):
-    """(rho_r, r33, f_r) at each of ts."""
-
-    def at(t):
-        p0, _, R_r, f_r = reference_kinematics(path, model, t)
-        return p0, R_r[2, 2], f_r
-
-    return jax.vmap(at)(ts)
-
-
-@jax.jit
-def feasibility_margins(paths: Path, model: QuadrotorModel, ts: Array) -> tuple[Array, Array, Array]:
-    """For a batch of paths (leading axis on every leaf): min over ts of f_r / (m g) and of 1 + r33, and whether
-    the path is finite at every t; check_feasible's tests for many paths at once, 64 paths at a time."""
-
-    def one(path):
-        p0, r33, f_r = _feasibility_samples(path, model, ts)
-        finite = jnp.all(jnp.isfinite(p0)) & jnp.all(jnp.isfinite(f_r))
-        return jnp.min(f_r) / (model.m * model.g), jnp.min(1.0 + r33), finite
-
-    return jax.lax.map(one, paths, batch_size=64)
-
-
-def _grid_thrust_min(path: Path, model: QuadrotorModel, ts: Array) -> Array:
-    return jnp.min(_feasibility_samples(path, model, ts)[2])
-
-
-def check_feasible(path: Path, model: QuadrotorModel, horizon: float, n: int = 3001, margin: float = 1e-6) -> None:
-    """Raise InfeasiblePathError unless f_r > 0 and r33 > -1 on a grid of n times over [0, horizon].
+def check_feasible(path: Path, model: QuadrotorModel, horizon: float) -> None:
+    """Raise InfeasiblePathError unless f_r > 0 and r33 > -1 at every t in [0, horizon] (from the path's extremes:
+    closed forms, or a grid that resolves its minima).
 
     Also raises ValueError if the path does not return a finite NED position of shape (3,).
     """
     out = jax.eval_shape(path.position, jnp.zeros(()))
     if out.shape != (3,):
         raise ValueError(f"the path must return a position of shape (3,) for a scalar t, got shape {out.shape}")
-    ts = jnp.linspace(0.0, float(horizon), n)
-    p0, r33, f_r = (np.asarray(a) for a in _feasibility_samples(path, model, ts))
-    ts = np.asarray(ts)
-    scale = float(model.m * model.g)
-    bad = ~np.isfinite(p0).all(axis=1) | ~np.isfinite(f_r)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise InfeasiblePathError(f"the path or its derivatives are not finite at t = {ts[i]:.6g} s")
-    low = f_r <= margin * scale
-    if low.any():
-        i = int(np.argmax(low))
+    ex = path.extremes(model, horizon)
+    f_min, t_f, tilt, t_tilt = (float(v) for v in ex[:4])
+    if ex.t_not_finite is not None or not (math.isfinite(f_min) and math.isfinite(tilt)):
+        where = "" if ex.t_not_finite is None else f" at t = {ex.t_not_finite:.6g} s"
+        raise InfeasiblePathError(f"the path or its derivatives are not finite{where}")
+    if f_min <= MARGIN * float(model.m * model.g):
         raise InfeasiblePathError(
-            f"infeasible path: f_r = {f_r[i]:.3g} N <= 0 at t = {ts[i]:.6g} s (the path accelerates downwards at g "
+            f"infeasible path: f_r = {f_min:.3g} N <= 0 at t = {t_f:.6g} s (the path accelerates downwards at g "
             f"or more: free fall cannot be tracked with positive thrust). Slow the path down."
         )
-    flipped = 1.0 + r33 <= margin
-    if flipped.any():
-        i = int(np.argmax(flipped))
+    if tilt <= MARGIN:
         raise InfeasiblePathError(
-            f"infeasible path: r33 = {r33[i]:.6g} <= -1 at t = {ts[i]:.6g} s (a descent faster than free fall needs "
-            f"the drone upside down, where (3.11) is singular). Slow the path's descent below g."
+            f"infeasible path: r33 = {tilt - 1.0:.6g} <= -1 at t = {t_tilt:.6g} s (a descent faster than free fall "
+            f"needs the drone upside down, where (3.11) is singular). Slow the path's descent below g."
         )
 
 
@@ -310,4 +312,4 @@ def make_reference(path: Path, model: QuadrotorModel, horizon: float) -> Referen
         InfeasiblePathError: f_r <= 0 or r33 <= -1 somewhere on the horizon.
     """
     check_feasible(path, model, horizon)
-    return Reference(path=path, f_min=jnp.asarray(path.thrust_min(model, horizon)), horizon=float(horizon))
+    return Reference(path=path, f_min=jnp.asarray(thrust_min(path, model, horizon)), horizon=float(horizon))

@@ -5,6 +5,7 @@ and controller (Hardware)."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import equinox as eqx
@@ -19,6 +20,15 @@ from jaxquad.model.sensors import SensorModel, mambo_sensors, sensor_model
 from jaxquad.sim.integrators import FIXED_STEP_SOLVERS, SOLVERS
 
 Array = jax.Array
+
+RTOL_MIN = 1e-14
+"""The smallest relative tolerance: about 50 float64 roundings (eps = 2.2e-16)."""
+ATOL_MIN = 1e-20
+"""The smallest absolute tolerance (positions and rates far below it are rounding noise in float64)."""
+MAX_STEPS = 10**8
+"""The largest step budget of the adaptive solver."""
+MAX_OUTPUTS = 1e12
+"""The most output samples a flight can ask for (jaxquad.app.limits refuses far fewer on memory)."""
 
 INTEGRATORS = ("euler", "rk4", "exact")
 """How the sampled-data loop advances the controller's own state over a sample (jaxquad.sim.sampled)."""
@@ -71,11 +81,21 @@ class Simulation:
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {SOLVERS}")
         for name in ("duration", "output_dt", "rtol", "atol", "dt", "jacobian_dt", "divergence_bound", "escape_bound"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"simulation {name} must be positive, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and 0 < value < math.inf):
+                raise ValueError(f"simulation {name} must be a positive, finite number, got {value!r}")
+        if self.rtol < RTOL_MIN or self.atol < ATOL_MIN:
+            raise ValueError(f"simulation rtol = {self.rtol:g}, atol = {self.atol:g}: below rtol {RTOL_MIN:g} or atol "
+                             f"{ATOL_MIN:g} float64 cannot meet the tolerance, and the adaptive solver would shrink its "
+                             f"step until max_steps; raise them")  # fmt: skip
+        if not (isinstance(self.max_steps, int) and 1 <= self.max_steps <= MAX_STEPS):
+            raise ValueError(f"simulation max_steps must be an integer from 1 to {MAX_STEPS:.0e}, got {self.max_steps!r}")
         if self.output_dt > self.duration:
             raise ValueError(f"output_dt = {self.output_dt} s exceeds the duration {self.duration} s")
         n = self.duration / self.output_dt
+        if not n <= MAX_OUTPUTS:
+            raise ValueError(f"duration / output_dt = {n:.3g} output samples, more than {MAX_OUTPUTS:.0e}; raise "
+                             f"output_dt or shorten the duration")  # fmt: skip
         if abs(n - round(n)) > 1e-9 * n:
             raise ValueError(f"duration {self.duration} s is not a whole number of output_dt = {self.output_dt} s")
         if self.solver in FIXED_STEP_SOLVERS:

@@ -39,6 +39,7 @@ from jaxquad.core.files import atomic
 from jaxquad.core.parallel import batch_mesh, gather, sharded_vmap
 from jaxquad.core.programs import compile_program
 from jaxquad.model.dynamics import PlantState
+from jaxquad.model.feasibility import MARGIN
 from jaxquad.model.initial_conditions import SPREADS, perturb, unit_offsets
 from jaxquad.model.reference import (
     Circle,
@@ -47,7 +48,7 @@ from jaxquad.model.reference import (
     Lemniscate,
     Reference,
     check_feasible,
-    feasibility_margins,
+    thrust_min,
 )
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.loop import Loop
@@ -217,7 +218,7 @@ def with_point(params: LoopParams, names: tuple[str, ...], row: jax.Array, horiz
     trajectory = columns(names, "trajectory")
     if trajectory:
         path = with_path(reference.path, trajectory, row)
-        reference = Reference(path=path, f_min=jnp.asarray(path.thrust_min(params.model, horizon)), horizon=horizon)
+        reference = Reference(path=path, f_min=jnp.asarray(thrust_min(path, params.model, horizon)), horizon=horizon)
     return LoopParams(gains=with_gains(params.gains, names, row), plant=params.plant, model=params.model,
                       reference=reference)  # fmt: skip
 
@@ -237,9 +238,9 @@ def check_points(scenario: Problem, spec: SweepSpec) -> None:
     if not trajectory:
         return
     path, model, horizon = scenario.params.reference.path, scenario.params.model, scenario.simulation.duration
-    paths = jax.vmap(lambda row: with_path(path, trajectory, row))(jnp.asarray(spec.values))
-    thrust, tilt, finite = (np.asarray(a) for a in feasibility_margins(paths, model, jnp.linspace(0.0, horizon, 3001)))
-    bad = np.flatnonzero(~finite | (thrust <= 1e-6) | (tilt <= 1e-6))
+    ex = jax.vmap(lambda row: with_path(path, trajectory, row).extremes(model, horizon))(jnp.asarray(spec.values))
+    thrust, tilt = np.asarray(ex.f_min) / float(model.m * model.g), np.asarray(ex.tilt_min)
+    bad = np.flatnonzero(~np.isfinite(thrust) | ~np.isfinite(tilt) | (thrust <= MARGIN) | (tilt <= MARGIN))
     if bad.size:
         row = spec.values[bad[0]]
         try:
