@@ -35,6 +35,20 @@ def test_circle_jet_equals_hand_derivatives():
             np.testing.assert_allclose(np.asarray(a), h, rtol=1e-13, atol=1e-14)
 
 
+def test_lemniscate_jet_equals_hand_derivatives():
+    """[cx + a cos(w t), cy + (a/2) sin(2 w t), z_sign h]: the k-th derivative of cos(w t) is w^k cos(w t + k pi/2)."""
+    cx, cy, a, w, h, zs = 0.4, -0.3, 1.7, 0.6, 2.2, -1.0
+    path = lemniscate(center=(cx, cy), radius=a, rate=w, altitude=h, z_sign=zs)
+    for t in np.asarray(TS):
+        auto = time_derivatives(path.position, jnp.asarray(t), 4)
+        for k, got in enumerate(auto):
+            hand = [a * w**k * np.cos(w * t + k * np.pi / 2) + (cx if k == 0 else 0.0),
+                    0.5 * a * (2 * w) ** k * np.sin(2 * w * t + k * np.pi / 2) + (cy if k == 0 else 0.0),
+                    zs * h if k == 0 else 0.0]  # fmt: skip
+            np.testing.assert_allclose(np.asarray(got), hand, rtol=1e-13, atol=1e-14)
+    assert float(path.position(jnp.zeros(()))[2]) == -2.2  # NED: 2.2 m above the origin
+
+
 @pytest.mark.parametrize("path", [circle(), circle(z_sign=1.0), lemniscate(), circle(rate=1.7, radius=0.5)])
 def test_omega_r_is_3_14_and_vee_of_R_r_dot(path):
     model = mambo()

@@ -26,11 +26,15 @@ def test_inverse_matches_numpy_and_its_derivative_matches_finite_differences():
 
 
 def test_gamma_makes_the_method_l_stable():
-    """The stability function R(z) = 1 + z d (2 - d + z d / 2), d = 1 / (1 - gamma z), tends to 0 as z -> -inf."""
+    """The stability function R(z) = 1 + z d (2 - d + z d / 2), d = 1 / (1 - gamma z), tends to 0 as z -> -inf for
+    both roots of 2 gamma^2 - 4 gamma + 1 = 0; only the larger, 1 + 1/sqrt(2), keeps R in (0, 1] on the whole
+    negative axis (the other root's R dips to -0.21: stiff modes would flip sign at every step)."""
+    assert GAMMA == pytest.approx(1.0 + 1.0 / np.sqrt(2.0), rel=1e-15)
     assert 2 * GAMMA**2 - 4 * GAMMA + 1 == pytest.approx(0.0, abs=1e-14)
-    z = -1e8
+    z = -np.logspace(-3, 8, 2001)
     d = 1 / (1 - GAMMA * z)
-    assert abs(1 + z * d * (2 - d + z * d / 2)) < 1e-7
+    R = 1 + z * d * (2 - d + z * d / 2)
+    assert abs(R[-1]) < 1e-7 and np.all((R > 0) & (R <= 1))
 
 
 A_LIN = np.array([[-1.0, 2.0, 0.0], [-2.0, -1.0, 0.5], [0.0, 0.3, -0.4]])

@@ -169,3 +169,22 @@ def test_study_sample_time_cli_contract(tmp_path, capsys):
     assert 3.5e-5 <= lo < hi <= 4.2e-5
     assert (tmp_path / "st.png").stat().st_size > 0
     assert "3.87e-05" in capsys.readouterr().out
+
+
+def test_the_mambo_sensors_reach_the_controller_exactly_one_sample_late():
+    """An impulse in the true state at sample k (the drone moved 10 cm down between samples): what the estimator
+    gives the controller at sample k is unchanged, and at sample k + 1 it has moved (Sensors.sensorDelay = 1)."""
+    from jaxquad.sim.sampled import initial_carry, sample_step
+
+    sc = load("mambo-6.1", ["sampling.noise_scale=0.0"])
+    loop, params = sc.loop, sc.params
+    Ts = jnp.asarray(loop.sampling.Ts)
+    step = jax.jit(sample_step(sc.controller, loop.sampling, params, loop.hardware, Ts))
+    carry = initial_carry(sc.controller, loop.sampling, params, loop.hardware, sc.initial, jax.random.key(0))
+    for k in range(3):
+        carry = step(carry, k)
+    kicked = eqx.tree_at(lambda c: c.x.rho, carry, carry.x.rho + jnp.array([0.0, 0.0, 0.1]))
+    same, moved = step(carry, 3), step(kicked, 3)
+    np.testing.assert_array_equal(np.asarray(moved.y.rho), np.asarray(same.y.rho))  # sample k: not yet seen
+    later, seen = step(same, 4), step(moved, 4)
+    assert abs(float(seen.y.rho[2] - later.y.rho[2])) > 1e-4  # sample k + 1: the altitude filters have it

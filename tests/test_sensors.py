@@ -11,8 +11,10 @@ from jaxquad.core.so3 import exp, from_euler
 from jaxquad.model.dynamics import E3, PlantState
 from jaxquad.model.estimators import (
     ACCEL_FIR,
+    ACCEL_WEIGHT,
     ALTITUDE_BUTTER,
     GYRO_CHEBY2,
+    accel_tilt,
     complementary_filter,
     make_filter,
     mambo_kalman_filters,
@@ -121,18 +123,26 @@ def test_kalman_steady_state_gain_is_the_riccati_solution(name):
 
 
 def test_complementary_filter_recovers_a_static_tilt():
-    """At rest on a tilted surface the accelerometer reads -g R^T e3; from level, roll and pitch converge to the
-    tilt with the time constant Ts / w = 5 s."""
+    """At rest on a tilted surface the accelerometer reads -g R^T e3, whose tilt accel_tilt recovers exactly. With
+    the gyro at 0 each sample is tilt' = (1 - w) tilt + w tilt_acc (3.23), so from level after N samples roll and
+    pitch are exactly tilt_acc (1 - (1 - w)^N), w = 0.001 (gyroAngleUpdateAccWeight); yaw stays."""
     tilt = jnp.array([0.12, -0.07, 0.3])
     a = -9.81 * from_euler(*tilt).T @ E3
+    np.testing.assert_allclose(np.asarray(accel_tilt(a)), np.asarray(tilt[:2]), rtol=1e-14)
+    assert ACCEL_WEIGHT == 0.001
 
     def step(euler, _):
         return complementary_filter(euler, jnp.zeros(3), a, TS, 9.81)[0], None
 
-    euler, _ = jax.lax.scan(step, jnp.array([0.0, 0.0, 0.3]), None, length=round(60.0 / TS))
-    expected_error = np.abs(np.asarray(tilt[:2])) * np.exp(-60.0 * 0.001 / TS)
-    np.testing.assert_allclose(np.asarray(euler[:2]), np.asarray(tilt[:2]), atol=2 * float(expected_error.max()))
-    assert float(euler[2]) == pytest.approx(0.3)  # the accelerometer says nothing of yaw
+    N = 1000  # (1 - w)^N = 0.368: a weight of 2 w would give 0.135
+    euler, _ = jax.lax.scan(step, jnp.array([0.0, 0.0, 0.3]), None, length=N)
+    expected = np.asarray(tilt[:2]) * (1.0 - (1.0 - ACCEL_WEIGHT) ** N)
+    np.testing.assert_allclose(np.asarray(euler[:2]), expected, rtol=1e-12)
+    assert float(euler[2]) == 0.3  # the accelerometer says nothing of yaw
+    # Outside the gate (| |a| - g | >= 0.002 g) the accelerometer is ignored: the tilt stays where it is.
+    held = complementary_filter(jnp.array([0.01, 0.02, 0.3]), jnp.zeros(3), 1.01 * a, TS, 9.81)
+    np.testing.assert_array_equal(np.asarray(held[0]), [0.01, 0.02, 0.3])
+    assert not bool(held[1])
 
 
 def test_rotor_constants_and_mixing():

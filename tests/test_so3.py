@@ -109,3 +109,20 @@ def test_distance_2_3_is_the_angle_between_rotations():
     expected = (Rotation.from_rotvec(a) * Rotation.from_rotvec(b).inv()).magnitude()
     np.testing.assert_allclose(float(so3.distance(R1, R2)), expected, rtol=1e-12)
     np.testing.assert_allclose(float(so3.distance(R1, R1)), 0.0, atol=1e-14)
+
+
+@pytest.mark.parametrize("side", [1.0 - 1e-6, 1.0 + 1e-6])
+def test_taylor_branches_equal_the_closed_forms_at_their_threshold(side):
+    """exp and log switch to Taylor coefficients below a squared angle of sqrt(eps) (1.5e-8). Just inside and just
+    outside that threshold both agree with scipy's closed forms to rounding: a wrong coefficient of the first Taylor
+    term would move exp by ~6e-14 and log by ~2e-12 there."""
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(16, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    small = float(np.finfo(np.float64).eps) ** 0.5
+    theta = axes * np.sqrt(side * small)  # exp's threshold: ||theta||^2 = small
+    R = np.asarray(jax.vmap(so3.exp)(jnp.asarray(theta)))
+    np.testing.assert_allclose(R, Rotation.from_rotvec(theta).as_matrix(), rtol=0, atol=4e-16)
+    phi = axes * 2.0 * np.arcsin(np.sqrt(side * small))  # log's threshold: ||q_v||^2 = sin^2(angle / 2) = small
+    back = np.asarray(jax.vmap(so3.log)(jnp.asarray(Rotation.from_rotvec(phi).as_matrix())))
+    np.testing.assert_allclose(back, phi, rtol=0, atol=1e-18 + 1e-12 * float(np.linalg.norm(phi[0])))
