@@ -59,15 +59,37 @@ def test_virtual_control_is_bounded_by_k_inf(rho_e, nu_e, k_rho, k_nu, k0, kinf)
     assert np.linalg.norm(u) <= 2 * kinf * (1 + 1e-12)  # (4.15): two terms of k_inf,sep each
 
 
-def test_thrust_stays_positive_under_saturation():
-    """With k_inf = 0.9 f_min / m, f_r e3 + m u keeps a third entry >= 0.1 f_r for any error (4.14)."""
+def test_joint_and_separate_saturation_are_4_11_and_4_12():
+    """Each form against (4.13) written out in numpy, at random errors; far out along one direction the joint form
+    tends to k_inf, the separate one to 2 k_inf (a bound alone cannot tell them apart)."""
+    rng = np.random.default_rng(5)
+    k_rho, k_nu, k0, kinf = 1.8, 1.0, 10.0, 4.0
+    sig = lambda e: k0 * kinf * e / np.sqrt(kinf**2 + k0**2 * e @ e)  # noqa: E731
+    for _ in range(10):
+        rho_e, nu_e = rng.normal(size=3), rng.normal(size=3)
+        args = (k_rho, k_nu, k0, kinf, jnp.asarray(rho_e), jnp.asarray(nu_e))
+        np.testing.assert_allclose(np.asarray(virtual_control("joint", *args)), -sig(k_rho * rho_e + k_nu * nu_e),
+                                   rtol=1e-14)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(virtual_control("separate", *args)),
+                                   -sig(k_rho * rho_e) - sig(k_nu * nu_e), rtol=1e-14)  # fmt: skip
+    far = jnp.array([1e6, 0.0, 0.0])
+    assert np.linalg.norm(virtual_control("joint", k_rho, k_nu, k0, kinf, far, far)) == pytest.approx(kinf, rel=1e-9)
+    assert np.linalg.norm(virtual_control("separate", k_rho, k_nu, k0, kinf, far, far)) == pytest.approx(2 * kinf, rel=1e-9)
+
+
+@pytest.mark.parametrize("saturation", ["joint", "separate"])
+def test_thrust_stays_positive_under_saturation(saturation):
+    """With k_inf = 0.9 f_min / m (joint, (4.14)) or 0.45 f_min / m per term (separate, (4.15)), f_r e3 + m u keeps a
+    third entry >= 0.1 f_r for any error, at any attitude and rate."""
     ref = make_reference(circle(), MODEL, 30.0)
-    ctrl = StateFeedback()
+    ctrl = StateFeedback(saturation=saturation)
+    gains = thesis_gains(saturation=saturation)
     rng = np.random.default_rng(0)
     for _ in range(20):
         y = Measurement(t=jnp.asarray(rng.uniform(0, 30)), rho=jnp.asarray(100 * rng.normal(size=3)),
-                        nu=jnp.asarray(100 * rng.normal(size=3)), R=jnp.eye(3), omega=jnp.zeros(3))  # fmt: skip
-        t = ctrl.terms(thesis_gains(), MODEL, ref, y)
+                        nu=jnp.asarray(100 * rng.normal(size=3)), R=so3.exp(jnp.asarray(rng.normal(size=3))),
+                        omega=jnp.asarray(3.0 * rng.normal(size=3)))  # fmt: skip
+        t = ctrl.terms(gains, MODEL, ref, y)
         assert float(t.f * t.f_d[2]) >= 0.1 * float(t.ref.f_r) - 1e-12
 
 

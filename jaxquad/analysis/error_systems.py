@@ -13,8 +13,9 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.analysis.lyapunov import v_5_9, vdot_b1
-from jaxquad.control.output_feedback import OutputFeedbackGains
-from jaxquad.control.saturation import k_inf, sigma
+from jaxquad.control.output_feedback import FilterState, OutputFeedback, OutputFeedbackGains
+from jaxquad.control.saturation import k_inf
+from jaxquad.model.dynamics import E3
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.model.reference import Reference, reference_state
 from jaxquad.sim.metrics import settling_time, time_average
@@ -32,20 +33,27 @@ class AltitudeErrorState(eqx.Module):
     z: Array
 
 
+REDUCED = OutputFeedback()
+"""The controller of the reduced system: the joint saturation (5.3) and nuhat_input 'u' (5.5b), the law (B.1) is
+derived for."""
+
+
 def altitude_error_field(gains: OutputFeedbackGains, model: QuadrotorModel, reference: Reference):
-    """(t, s) -> s' of (4.6) with (5.3) and (5.5); omega_r(t) of the reference path."""
-    kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-    L1, L2, L3 = gains.L
+    """(t, s) -> s' of (4.6) with (5.3) and (5.5), the last two by the controller's own code (REDUCED's
+    virtual_control and translational_filter); omega_r(t) and f_r(t) of the reference path."""
 
     def field(t, s: AltitudeErrorState, args=None) -> AltitudeErrorState:
-        w_r = reference_state(reference.path, model, t).omega_r
-        u = -sigma(gains.k_rho * s.rho_e_hat + gains.k_nu * s.nu_e_hat, gains.k0, kinf)
+        ref = reference_state(reference.path, model, t)
+        u = REDUCED.virtual_control(gains, model, reference, s.rho_e_hat, s.nu_e_hat)
+        filtered = FilterState(rho_e_hat=s.rho_e_hat, nu_e_hat=s.nu_e_hat, z=s.z, rho_e=s.rho_e,
+                               q3=E3.astype(u.dtype), omega_r=ref.omega_r, f_r=ref.f_r, f_r_dot=ref.f_r_dot)  # fmt: skip
+        rho_e_hat_dot, nu_e_hat_dot, z_dot = REDUCED.translational_filter(gains, model, reference, filtered, ref.omega_r)
         return AltitudeErrorState(
-            rho_e=-jnp.cross(w_r, s.rho_e) + s.nu_e,
-            nu_e=-jnp.cross(w_r, s.nu_e) + u,
-            rho_e_hat=-jnp.cross(w_r, s.rho_e_hat) + s.nu_e_hat + L1 * s.z,
-            nu_e_hat=-jnp.cross(w_r, s.nu_e_hat) + u + L2 * s.z,
-            z=-jnp.cross(w_r, s.z) - (L1 + L3) * s.z + (L1 + L3) * (s.rho_e - s.rho_e_hat),
+            rho_e=-jnp.cross(ref.omega_r, s.rho_e) + s.nu_e,
+            nu_e=-jnp.cross(ref.omega_r, s.nu_e) + u,
+            rho_e_hat=rho_e_hat_dot,
+            nu_e_hat=nu_e_hat_dot,
+            z=z_dot,
         )
 
     return field

@@ -16,9 +16,10 @@ VALIDATION_KEYS = ("objective", "mean_position_error", "settling_time", "max_pos
 
 
 def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict:
-    """The run as JSON: initial_gains, tuned_gains, validation {initial, tuned}, history, and what produced them."""
+    """The run as JSON: initial_gains, tuned_gains, validation {initial, tuned}, history, and what produced them: the
+    scenario without its [tuning] section, and the tuning settings once, as run (overrides applied)."""
     return {
-        "scenario": scenario.resolved,
+        "scenario": {k: v for k, v in scenario.resolved.items() if k != "tuning"},
         "tuning": dataclasses.asdict(cfg),
         "initial_gains": result.initial_gains,
         "tuned_gains": result.tuned_gains,
