@@ -1,6 +1,7 @@
 """Mutation testing of the numerical modules: small deliberate errors, one at a time, against the fast tier.
 
     .venv/bin/python -m tests.mutation [--per-module N] [--seed S] [--modules PATH ...] [--json OUT.json]
+    .venv/bin/python -m tests.mutation --rerun OUT.json --json AGAIN.json   # the survivors, after new tests
 
 Each mutant changes one operator or constant inside a function body of a numerical module (+ and -, * and /, a
 comparison's boundary or direction, a unary minus dropped, a number changed), never a docstring, a message, a
@@ -41,7 +42,7 @@ TESTS = {
                                           "tests/test_lyapunov.py"],  # fmt: skip
     "jaxquad/control/output_feedback.py": ["tests/test_output_feedback.py", "tests/test_appendix_a.py",
                                            "tests/test_lyapunov.py"],  # fmt: skip
-    "jaxquad/sim/integrators.py": ["tests/test_rosenbrock.py", "tests/test_simulate.py"],
+    "jaxquad/sim/integrators.py": ["tests/test_rosenbrock.py", "tests/test_simulate.py", "tests/test_sampled.py"],
     "jaxquad/sim/metrics.py": ["tests/test_simulate.py", "tests/test_thesis_scenarios.py"],
     "jaxquad/sim/sampled.py": ["tests/test_sampled.py"],
 }
@@ -137,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per mutant's tests")
     ap.add_argument("--jobs", type=int, default=2, help="mutants tested at once, each in a clone of its own")
     ap.add_argument("--json", default="out/mutation.json")
+    ap.add_argument("--rerun", metavar="OUT.json", help="test again the survivors of an earlier run (after new tests)")
+    ap.add_argument("--skip-baseline", action="store_true",
+                    help="do not first run the tests unmutated (when the suite has just passed on this tree)")
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
     scratch = Path(tempfile.mkdtemp(prefix="jaxquad-mutation-"))
@@ -145,7 +149,12 @@ def main(argv: list[str] | None = None) -> int:
     for j in range(args.jobs):
         clones.put(_clone(scratch / f"tree{j}"))
     tasks = []
-    for module in args.modules:
+    if args.rerun:
+        survivors = [r for r in json.loads(Path(args.rerun).read_text())["rows"] if r["outcome"] == "survived"]
+        for r in survivors:
+            original = (ROOT / r["module"]).read_text()
+            tasks += [(r["module"], original, i, what) for i, what in candidates(original) if what == r["mutant"]]
+    for module in [] if args.rerun else args.modules:
         original = (ROOT / module).read_text()
         sites = candidates(original)
         tasks += [(module, original, i, what) for i, what in sorted(rng.sample(sites, min(args.per_module, len(sites))))]
@@ -160,17 +169,19 @@ def main(argv: list[str] | None = None) -> int:
             (clone / module).write_text(original)
             clones.put(clone)
         line = original.splitlines()[int(what.split()[1].rstrip(":")) - 1].strip()
-        row = {"module": module, "mutant": what, "source": line, "outcome": outcome, "s": round(seconds, 1)}
+        row = {"module": module, "mutant": what, "index": index, "source": line, "outcome": outcome,
+               "s": round(seconds, 1)}
         print(f"{outcome:8s} {seconds:6.0f} s  {module} {what}  | {line[:70]}", flush=True)
         return row
 
     try:
-        union = sorted({t for m in args.modules for t in TESTS[m]})
-        print(f"baseline: {len(union)} test files unmutated, then {len(tasks)} mutants", flush=True)
-        outcome, seconds = run_tests(scratch / "tree0", union, 4 * args.timeout, cache, workers=args.jobs)
-        if outcome != "survived":
-            raise SystemExit(f"the tests do not pass unmutated ({outcome}); fix that first")
-        print(f"baseline passed in {seconds:.0f} s", flush=True)
+        union = sorted({t for task in tasks for t in TESTS[task[0]]})
+        if not args.skip_baseline:
+            print(f"baseline: {len(union)} test files unmutated, then {len(tasks)} mutants", flush=True)
+            outcome, seconds = run_tests(scratch / "tree0", union, 4 * args.timeout, cache, workers=args.jobs)
+            if outcome != "survived":
+                raise SystemExit(f"the tests do not pass unmutated ({outcome}); fix that first")
+            print(f"baseline passed in {seconds:.0f} s", flush=True)
         with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
             rows = list(pool.map(attempt, tasks))
     finally:

@@ -143,8 +143,10 @@ def test_infeasible_paths_are_refused():
     model = mambo()
     with pytest.raises(InfeasiblePathError, match=r"r33 = -1 .*t = 0 s"):  # a descent at 2 g needs upside-down flight
         make_reference(UserPath(lambda t: jnp.array([0.0, 0.0, 9.81 * t**2])), model, 2.0)
-    with pytest.raises(InfeasiblePathError, match="f_r = 0"):  # free fall
-        make_reference(UserPath(lambda t: jnp.array([0.0, 0.0, 0.5 * 9.81 * t**2])), model, 2.0)
+    free_fall = UserPath(lambda t: jnp.array([0.0, 0.0, 0.5 * 9.81 * t**2]))
+    with pytest.raises(InfeasiblePathError, match="f_r = 0"):
+        make_reference(free_fall, model, 2.0)
+    assert free_fall.extremes(model, 2.0).tilt_min == 0.0  # no thrust, no attitude: counted as upside down
     with pytest.raises(ValueError, match=r"shape \(3,\)"):
         make_reference(UserPath(lambda t: jnp.array([t, t])), model, 2.0)
     with pytest.raises(ValueError, match="z_sign"):

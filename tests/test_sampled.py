@@ -188,3 +188,27 @@ def test_the_mambo_sensors_reach_the_controller_exactly_one_sample_late():
     np.testing.assert_array_equal(np.asarray(moved.y.rho), np.asarray(same.y.rho))  # sample k: not yet seen
     later, seen = step(same, 4), step(moved, 4)
     assert abs(float(seen.y.rho[2] - later.y.rho[2])) > 1e-4  # sample k + 1: the altitude filters have it
+
+
+def test_controller_integrators_against_the_held_measurement_flow():
+    """Over one sample with the measurement held, the controller state follows c' = rate(t, c) (controller_rate).
+    scipy's solve_ivp of that flow (rtol 1e-12) is the reference: RK4 (then projected) is within 1e-3 of Euler's
+    error of it, and so is the exact integrator, for thesis-6.2's output feedback at Ts = 1e-5."""
+    from jax.flatten_util import ravel_pytree
+    from scipy.integrate import solve_ivp
+
+    from jaxquad.model.sensors import exact_measurement
+    from jaxquad.sim.sampled import advance_controller, controller_rate
+
+    sc = load("thesis-6.2")
+    ctrl, p, Ts = sc.controller, sc.params, 1e-5
+    y = exact_measurement(jnp.asarray(0.3), sc.initial)
+    c = sc.controller_initial
+    flat, unravel = ravel_pytree(c)
+    rate = jax.jit(lambda t, v: ravel_pytree(controller_rate(ctrl, p, y)(t, unravel(v)))[0])
+    ref = solve_ivp(lambda t, v: np.asarray(rate(t, jnp.asarray(v))), (0.3, 0.3 + Ts), np.asarray(flat),
+                    method="DOP853", rtol=1e-12, atol=1e-14).y[:, -1]  # fmt: skip
+    dc = ctrl(p.gains, p.model, p.reference, y, c)[2]
+    step = jax.jit(lambda c, dc, integrator: advance_controller(ctrl, integrator, p, y, c, dc, Ts), static_argnums=2)
+    error = {k: np.abs(np.asarray(ravel_pytree(step(c, dc, k))[0]) - ref).max() for k in ("euler", "rk4", "exact")}
+    assert error["rk4"] < 1e-3 * error["euler"] and error["exact"] < 1e-3 * error["euler"], error

@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
-from jaxquad.core.so3 import exp, from_euler
+from jaxquad.core.so3 import exp, from_euler, to_euler
 from jaxquad.model.dynamics import E3, PlantState
 from jaxquad.model.estimators import (
     ACCEL_FIR,
@@ -16,6 +16,7 @@ from jaxquad.model.estimators import (
     GYRO_CHEBY2,
     accel_tilt,
     complementary_filter,
+    euler_rates,
     make_filter,
     mambo_kalman_filters,
 )
@@ -109,6 +110,9 @@ def test_negative_sigma_is_refused():
         sensor_model(TS, accel_sigma=[-0.1, 0.2, 0.2])
     with pytest.raises(ValueError, match="noise_scale"):
         sensor_model(TS, noise_scale=-1.0)
+    sensor_model(TS, accel_sigma=0.0)  # noise-free is allowed; a zero scale or limit is not
+    with pytest.raises(ValueError, match=r"sensor constant gyro_limit must be positive, got \[0.0, 0.0, 0.0\]"):
+        sensor_model(TS, gyro_limit=0.0)
 
 
 @pytest.mark.parametrize("name", ["altitude", "velocity", "position"])
@@ -145,8 +149,34 @@ def test_complementary_filter_recovers_a_static_tilt():
     assert not bool(held[1])
 
 
+def test_euler_rates_are_the_derivative_of_the_euler_angles():
+    """(2.5): the rates euler_rates gives equal central differences of to_euler along R' = R S(omega), at random
+    attitudes and rates (roll, pitch and yaw all nonzero)."""
+    rng = np.random.default_rng(7)
+    h = 1e-6
+    for _ in range(5):
+        angles, omega = rng.uniform(-0.6, 0.6, size=3), rng.normal(size=3)
+        R = from_euler(*jnp.asarray(angles))
+        at = lambda s: np.asarray(to_euler(R @ exp(jnp.asarray(s * omega))))  # noqa: E731
+        fd = (at(h) - at(-h)) / (2 * h)
+        np.testing.assert_allclose(np.asarray(euler_rates(jnp.asarray(angles), jnp.asarray(omega))), fd, rtol=1e-7,
+                                   atol=1e-9)  # fmt: skip
+
+
+def test_kalman_filter_constants_are_estimatorvars():
+    """estimatorVars.m's noise constants (G, Q, R) of the three filters, by value: the Riccati test holds whatever
+    they are, and the position filter's R is unused in flight (its vision update is off)."""
+    kf = mambo_kalman_filters(TS)
+    for name, G, Q, R in (("altitude", [[0.0], [1.0]], [[0.0005]], [[0.1]]), ("velocity", np.eye(2), 0.09 * np.eye(2),
+                          5 * np.eye(2)), ("position", 0.1 * np.eye(2), 0.001 * np.eye(2), 0.3 * np.eye(2))):  # fmt: skip
+        for got, want in ((kf[name].G, G), (kf[name].Q, Q), (kf[name].R, R)):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=name)
+
+
 def test_rotor_constants_and_mixing():
     assert MAX_THRUST == pytest.approx(0.3266, rel=1e-3)
+    # Each rotor sits ARM = 0.0624 m from the centre: its thrust's roll and pitch arms (-y_i, x_i) have that length.
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(mambo_rotors().mixer)[1:3], axis=0), 0.0624, rtol=1e-15)
     assert TORQUE_TO_THRUST == pytest.approx(2.41e-3, rel=2e-3)
     rotors = mambo_rotors()
     T = np.linalg.solve(np.asarray(rotors.mixer), [0.063 * 9.81, 0, 0, 0])

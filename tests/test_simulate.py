@@ -89,3 +89,42 @@ def test_a_member_is_settled_or_diverged_never_both():
     ok, failed = summarize(ts, series, jnp.array(False), 100.0), summarize(ts, series, jnp.array(True), 100.0)
     assert bool(ok.settled) and not bool(ok.diverged) and float(ok.settling_time) == pytest.approx(float(np.log(50.0)), abs=0.05)
     assert bool(failed.diverged) and not bool(failed.settled) and float(failed.settling_time) == 10.0
+
+
+@pytest.mark.parametrize("checkpoint", [False, True])
+def test_fixed_steps_advance_the_time_of_each_substep(checkpoint):
+    """Three substeps of dt from t_out are taken at t_out, t_out + dt, t_out + 2 dt: with the step y <- y + dt t
+    (forward Euler of y' = t) the result is y0 + dt (3 t_out + 3 dt), and the projection runs after every step."""
+    from jaxquad.sim.integrators import fixed_steps
+
+    dt, t_out = 0.25, 2.0
+    step = lambda t, y, aux: y + dt * t * aux  # noqa: E731
+    y = fixed_steps(step, jnp.asarray(1.0), jnp.asarray(1.0), jnp.asarray(t_out), 3, dt, lambda y: y, checkpoint)
+    assert float(y) == 1.0 + dt * (3 * t_out + 3 * dt)
+    halved = fixed_steps(step, jnp.asarray(1.0), jnp.asarray(1.0), jnp.asarray(t_out), 3, dt, lambda y: y / 2, checkpoint)
+    expected = 1.0
+    for j in range(3):
+        expected = (expected + dt * (t_out + j * dt)) / 2
+    assert float(halved) == pytest.approx(expected, rel=1e-15)
+
+
+def test_metrics_of_a_known_series():
+    """summarize on e(t) = exp(-t) over [0, 10] (1001 samples): the mean is (1 - e^-10) / 10 (trapezoidal error
+    ~1e-6), the 2 % settling time ln 50 (linear interpolation between samples 0.01 apart), the final error e(10), the
+    largest e(0) = 1; a run past the divergence bound is diverged and never settled."""
+    import dataclasses
+
+    from jaxquad.sim.metrics import Series, summarize
+
+    ts = jnp.linspace(0.0, 10.0, 1001)
+    e = jnp.exp(-ts)
+    s = Series(position_error=e, error_measure=2 * e, rho_e_norm=e, nu_e_norm=e, angle_R_e=0 * e, omega_e_norm=0 * e,
+               f=0 * e + 0.6, tau_norm=0 * e, rotation_defect=0 * e)  # fmt: skip
+    m = summarize(ts, s, jnp.asarray(False), 100.0)
+    assert float(m.mean_position_error) == pytest.approx((1 - np.exp(-10.0)) / 10.0, rel=1e-5)
+    assert float(m.mean_error_measure) == pytest.approx(2 * (1 - np.exp(-10.0)) / 10.0, rel=1e-5)
+    assert float(m.settling_time) == pytest.approx(np.log(50.0), abs=1e-4) and bool(m.settled)
+    assert float(m.final_position_error) == float(e[-1]) and float(m.max_position_error) == 1.0
+    assert not bool(m.diverged)
+    far = summarize(ts, dataclasses.replace(s, position_error=e * 200.0), jnp.asarray(False), 100.0)
+    assert bool(far.diverged) and not bool(far.settled) and float(far.settling_time) == 10.0
