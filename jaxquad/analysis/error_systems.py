@@ -33,21 +33,19 @@ class AltitudeErrorState(eqx.Module):
     z: Array
 
 
-REDUCED = OutputFeedback()
-"""The controller of the reduced system: the joint saturation (5.3) and nuhat_input 'u' (5.5b), the law (B.1) is
-derived for."""
-
-
 def altitude_error_field(gains: OutputFeedbackGains, model: QuadrotorModel, reference: Reference):
-    """(t, s) -> s' of (4.6) with (5.3) and (5.5), the last two by the controller's own code (REDUCED's
-    virtual_control and translational_filter); omega_r(t) and f_r(t) of the reference path."""
+    """(t, s) -> s' of (4.6) with (5.3) and (5.5), the last two by the controller's own code (virtual_control and
+    translational_filter of the output-feedback controller with the joint saturation and nuhat_input 'u', the law
+    (B.1) is derived for); omega_r(t) and f_r(t) of the reference path."""
+    controller = OutputFeedback()  # built here, not at import: its constants are JAX arrays
 
     def field(t, s: AltitudeErrorState, args=None) -> AltitudeErrorState:
         ref = reference_state(reference.path, model, t)
-        u = REDUCED.virtual_control(gains, model, reference, s.rho_e_hat, s.nu_e_hat)
+        u = controller.virtual_control(gains, model, reference, s.rho_e_hat, s.nu_e_hat)
         filtered = FilterState(rho_e_hat=s.rho_e_hat, nu_e_hat=s.nu_e_hat, z=s.z, rho_e=s.rho_e,
                                q3=E3.astype(u.dtype), omega_r=ref.omega_r, f_r=ref.f_r, f_r_dot=ref.f_r_dot)  # fmt: skip
-        rho_e_hat_dot, nu_e_hat_dot, z_dot = REDUCED.translational_filter(gains, model, reference, filtered, ref.omega_r)
+        rho_e_hat_dot, nu_e_hat_dot, z_dot = controller.translational_filter(gains, model, reference, filtered,
+                                                                           ref.omega_r)  # fmt: skip
         return AltitudeErrorState(
             rho_e=-jnp.cross(ref.omega_r, s.rho_e) + s.nu_e,
             nu_e=-jnp.cross(ref.omega_r, s.nu_e) + u,
