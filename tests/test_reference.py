@@ -151,3 +151,16 @@ def test_infeasible_paths_are_refused():
         make_reference(UserPath(lambda t: jnp.array([t, t])), model, 2.0)
     with pytest.raises(ValueError, match="z_sign"):
         circle(z_sign=2.0)
+
+
+def test_a_path_the_grid_cannot_resolve_is_refused(monkeypatch):
+    """The grid stops doubling at LARGEST_GRID (2^21 times); a path whose minima still move there is refused rather
+    than passed. Here the limit is lowered to 8192 times, below the 65,536 that the 100 Hz shake needs."""
+    from jaxquad.model import feasibility
+
+    monkeypatch.setattr(feasibility, "LARGEST_GRID", 8192)
+    w = 2.0 * np.pi * 100.0
+    shake = UserPath(lambda t: jnp.stack([jnp.cos(t), jnp.sin(t), -1.5 - 2e-5 * jnp.sin(w * t)]))
+    with pytest.raises(ValueError, match=r"still gains minima at 8192 samples over \[0, 30\] s"):
+        make_reference(shake, mambo(), 30.0)
+
