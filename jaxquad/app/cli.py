@@ -70,10 +70,6 @@ def _write_json(doc: dict, path: str | None) -> None:
         print(f"wrote {path}")
 
 
-def _members(scenario) -> int:
-    return 1 if scenario.batch is None else scenario.batch.size
-
-
 def _simulate(args) -> int:
     from jaxquad.app.limits import check_memory, rollout_numbers
     from jaxquad.app.report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
@@ -82,7 +78,7 @@ def _simulate(args) -> int:
     _check_outputs({"--json": args.json, "--plot": args.plot})
     scenario = load(args.scenario, args.set)
     keep_states = args.plot is not None or args.stiffness
-    check_memory(f"simulate {scenario.name} with a batch of {_members(scenario)}", _members(scenario),
+    check_memory(f"simulate {scenario.name} with a batch of {scenario.members}", scenario.members,
                  rollout_numbers(scenario.simulation, keep_states), "reduce [batch] size or the duration, raise "
                  "output_dt, or fly the starts in chunks with `jaxquad sweep` ([sweep] chunk)")  # fmt: skip
     if scenario.altitude_initial is not None:  # [controller] loop = 'altitude': the reduced system of Sec. 5.2
@@ -202,7 +198,7 @@ def _sweep(args) -> int:
     spec = scenario.sweep()
     out = args.out or f"out/sweep/{scenario.name}"
     _check_outputs(folders={"--out": out})
-    B = _members(scenario)
+    B = scenario.members
     chunk = min(spec.chunk, spec.values.shape[0] * B)
     check_memory(f"sweep {scenario.name}: a chunk of {chunk} rollouts", chunk,
                  rollout_numbers(scenario.simulation, False), "lower [sweep] chunk")  # fmt: skip

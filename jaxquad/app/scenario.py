@@ -100,10 +100,14 @@ class Scenario:
         """(the jitted batch function jaxquad.sim.batch.run_batch, its positional arguments: rollout_arguments)."""
         return run_batch, self.rollout_arguments(params, x0, keys)
 
+    @property
+    def members(self) -> int:
+        """The size of the batch ([batch] size; 1 without [batch])."""
+        return 1 if self.batch is None else self.batch.size
+
     def noise_keys(self) -> jax.Array:
         """One noise key per batch member, from [sampling] seed."""
-        n = 1 if self.batch is None else self.batch.size
-        return jax.random.split(jax.random.key(self.resolved["sampling"]["seed"]), n)
+        return jax.random.split(jax.random.key(self.resolved["sampling"]["seed"]), self.members)
 
     def tuning(self, overrides: dict | None = None) -> TuningConfig:
         """The [tuning] section (TUNING_DEFAULTS where absent), with overrides (e.g. from the command line) over it.
@@ -127,8 +131,7 @@ class Scenario:
         """The estimator start, the same for every member of the batch (None for state feedback)."""
         if self.controller_initial is None:
             return None
-        n = 1 if self.batch is None else self.batch.size
-        return jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *a.shape)), self.controller_initial)
+        return jax.tree.map(lambda a: jnp.broadcast_to(a, (self.members, *a.shape)), self.controller_initial)
 
 
 def _numbers(value) -> bool:
