@@ -1,6 +1,7 @@
 """Faults that must lose nothing and say what went wrong: failed writes keep earlier files, outputs that cannot be
 written are refused before any work, unreadable scenario files are named."""
 
+import io
 import json
 import os
 import re
@@ -48,35 +49,6 @@ def test_a_figure_onto_a_folder_fails_and_leaves_it(tmp_path):
     assert sorted(os.listdir(folder)) == ["keep.txt"] and os.listdir(tmp_path) == ["plots"]
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["simulate", "thesis-6.1", "--json", "{dir}"], r"--json {dir} is a folder; give a file name"),
-    (["simulate", "thesis-6.1", "--plot", "{file}/run.png"], r"--plot {file}/run.png: {file} is a file"),
-    (["tune", "tune-sf", "--plot", "{file}"], r"--plot {file}: {file} is a file, so {file} cannot be a folder"),
-    (["sweep", "{toml}", "--out", "{file}"], r"--out {file}: {file} is a file"),
-    (["reproduce", "--out", "{file}/sub"], r"--out {file}/sub: {file} is a file"),
-])  # fmt: skip
-def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path, capsys, argv, message):
-    folder, file = tmp_path / "a-folder", tmp_path / "a-file"
-    folder.mkdir()
-    file.write_text("not a folder")
-    toml = tmp_path / "s.toml"
-    toml.write_text("[sweep.gains]\nk_rho = [1.0, 2.0]\n")
-    fill = {"dir": str(folder), "file": str(file), "toml": str(toml)}
-    assert main([a.format(**fill) for a in argv]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("jaxquad: error: ") and "Traceback" not in err
-    assert __import__("re").search(message.format(**fill), err), err
-    assert file.read_text() == "not a folder" and os.listdir(folder) == []
-
-
-def test_a_binary_scenario_file_is_named(tmp_path, capsys):
-    path = tmp_path / "scenario.toml"
-    path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff")
-    assert main(["simulate", str(path)]) == 2
-    err = capsys.readouterr().err
-    assert f"{path} is not a text file" in err and "UTF-8" in err
-
-
 def test_an_unwritable_output_is_an_error_not_a_traceback(tmp_path, capsys, monkeypatch):
     """An OSError that only shows when writing (here: the JSON writer refused by the system) is one line, exit 3."""
     import jaxquad.core.files
@@ -91,44 +63,6 @@ def test_an_unwritable_output_is_an_error_not_a_traceback(tmp_path, capsys, monk
     assert f"cannot use {tmp_path / 'run.json'}: Permission denied" in err and "Traceback" not in err
 
 
-def _save_foreign(path, **arrays):
-    with open(path, "wb") as fh:
-        np.savez(fh, **arrays)
-
-
-@pytest.mark.parametrize("make, message", [
-    (lambda p: p.write_bytes(b"PK\x03\x04 truncated"), r"is not a readable checkpoint \(BadZipFile"),
-    (lambda p: p.write_bytes(b""), r"is not a readable checkpoint"),
-    (lambda p: _save_foreign(p, theta=np.zeros(3)), r"is not a jaxquad checkpoint \(it has no fingerprint\)"),
-    (lambda p: _save_foreign(p, fingerprint="0" * 64), r"was written by a different scenario or \[tuning\] section"),
-    (lambda p: _save_foreign(p, fingerprint=np.array([{"a": 1}], dtype=object)), r"is not a readable checkpoint"),
-])  # fmt: skip
-def test_a_corrupt_or_foreign_checkpoint_is_named_and_never_unpickled(tmp_path, capsys, make, message):
-    """tune --resume on a truncated, empty, foreign or pickled file: one line naming it, exit status 2, file kept."""
-    path = tmp_path / "t.checkpoint.npz"
-    make(path)
-    before = path.read_bytes()
-    code = main(["tune", "tune-sf", "--steps", "1", "--checkpoint", str(path), "--resume"])
-    err = capsys.readouterr().err
-    assert code == 2 and str(path) in err and "Traceback" not in err
-    assert re.search(message, err), err
-    assert path.read_bytes() == before
-
-
-def test_a_corrupt_sweep_progress_file_is_named(tmp_path, capsys):
-    from jaxquad.app.scenario import load
-    from jaxquad.studies.sweep import run_sweep
-
-    out = tmp_path / "sweep"
-    out.mkdir()
-    (out / "progress.npz").write_bytes(b"not a zip file")
-    sc = load({"sweep": {"gains": {"k_rho": [1.0, 1.8]}}, "simulation": {"duration": 1.0, "solver": "rk4",
-                                                                         "dt": 0.05, "output_dt": 0.05}})  # fmt: skip
-    with pytest.raises(ValueError, match=r"progress.npz is not a readable progress file"):
-        run_sweep(sc, sc.sweep(), str(out), resume=True, progress=False)
-    assert (out / "progress.npz").read_bytes() == b"not a zip file"
-
-
 def test_a_closed_stdout_stops_quietly():
     """`jaxquad presets | head -1`: the reader goes away; jaxquad stops without an error message or a traceback."""
     import subprocess
@@ -138,6 +72,10 @@ def test_a_closed_stdout_stops_quietly():
     p.stdout.close()  # before jaxquad has written a line
     err = p.stderr.read().decode()
     assert p.wait(timeout=120) in (0, 141) and err == "", err
+
+
+def _resume(checkpoint):
+    return ["tune", "tune-sf", "--steps", "1", "--checkpoint", "{tmp}/" + checkpoint, "--resume"]
 
 
 SWEEP = '[sweep.gains]\nk_rho = [1.0, 2.0]\n[simulation]\nduration = 1.0\nsolver = "rk4"\ndt = 0.05\noutput_dt = 0.05\n'
@@ -172,45 +110,100 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
     "unknown integrator": (["study", "sample-time", "thesis-6.2", "--integrators", "heun"], 2, r"invalid choice: 'heun'"),
     "unknown command": (["fly", "thesis-6.1"], 2, r"invalid choice: 'fly'"),
     "unknown preset": (["simulate", "thesis-9.9"], 2, r"'thesis-9.9' is neither a preset nor a file"),
-    # Paths.
+    # Paths, and outputs that cannot be written: refused before any work.
     "scenario is a folder": (["simulate", "{tmp}"], 2, r"is a folder; give a scenario TOML file"),
+    "binary scenario": (["simulate", "{tmp}/binary.toml"], 2, r"binary.toml is not a text file .*UTF-8"),
+    "json onto a folder": (["simulate", "thesis-6.1", "--json", "{tmp}/a-folder"], 2, r"--json \S+/a-folder is a folder; give a file name"),
+    "plot under a file": (["simulate", "thesis-6.1", "--plot", "{tmp}/a-file/run.png"], 2, r"--plot \S+/a-file/run.png: \S+/a-file is a file"),
+    "tune plots onto a file": (["tune", "tune-sf", "--plot", "{tmp}/a-file"], 2, r"--plot \S+/a-file: \S+/a-file is a file, so \S+ cannot be a folder"),
+    "sweep onto a file": (["sweep", "{tmp}/s.toml", "--out", "{tmp}/a-file"], 2, r"--out \S+/a-file: \S+/a-file is a file"),
+    "reproduce under a file": (["reproduce", "--out", "{tmp}/a-file/sub"], 2, r"--out \S+/a-file/sub: \S+/a-file is a file"),
     "missing comparison file": (["compare-saturation", "{tmp}/none.toml", "--out", "{tmp}/cmp"], 2, r"none.toml' is neither a preset nor a file"),
     "unwritable folder": (["simulate", "thesis-6.1", "--json", "/proc/jaxquad/run.json"], 2, r"the folder /proc is not writable"),
     "resume without checkpoint": (["tune", "tune-sf", "--resume", "--checkpoint", "{tmp}/none.npz"], 2, r"no checkpoint at .*none.npz"),
     "resume without progress": (["sweep", "{tmp}/s.toml", "--resume", "--out", "{tmp}/none"], 2, r"no progress file at .*none/progress.npz"),
     "sweep without [sweep]": (["sweep", "thesis-6.1"], 2, r"has no \[sweep\] section"),
     "no such devices": (["sweep", "{tmp}/s.toml", "--devices", "0"], 2, r"devices = 0: there are \d+ JAX devices"),
+    # Checkpoint and progress files that are truncated, foreign or pickled: named, never unpickled, kept.
+    "truncated checkpoint": (_resume("truncated.npz"), 2, r"truncated.npz is not a readable checkpoint \(BadZipFile"),
+    "empty checkpoint": (_resume("empty.npz"), 2, r"empty.npz is not a readable checkpoint"),
+    "foreign checkpoint": (_resume("foreign.npz"), 2, r"foreign.npz is not a jaxquad checkpoint \(it has no fingerprint\)"),
+    "another run's checkpoint": (_resume("other.npz"), 2, r"other.npz was written by a different scenario or \[tuning\] section"),
+    "pickled checkpoint": (_resume("pickled.npz"), 2, r"pickled.npz is not a readable checkpoint"),
+    "corrupt sweep progress": (["sweep", "{tmp}/s.toml", "--resume", "--out", "{tmp}/bad-sweep"], 2, r"bad-sweep/progress.npz is not a readable progress file"),
 }  # fmt: skip
+
+
+def _npz(**arrays):
+    with io.BytesIO() as fh:
+        np.savez(fh, **arrays)
+        return fh.getvalue()
+
+
+FILES = {  # what the fault cases find in their folder; every byte must be there, unchanged, when they are done
+    "s.toml": SWEEP.encode(),
+    "a-file": b"not a folder",
+    "binary.toml": b"\x89PNG\r\n\x1a\n\x00\xff",
+    "truncated.npz": b"PK\x03\x04 truncated",
+    "empty.npz": b"",
+    "foreign.npz": _npz(theta=np.zeros(3)),
+    "other.npz": _npz(fingerprint="0" * 64),
+    "pickled.npz": _npz(fingerprint=np.array([{"a": 1}], dtype=object)),
+    "bad-sweep/progress.npz": b"not a zip file",
+}
 DRIVER = """
-import contextlib, io, json, sys, time
+import contextlib, io, json, multiprocessing, sys, threading, time
+import importlib, pkgutil, jaxquad
 from jaxquad.app.cli import main
-for name, argv in json.load(sys.stdin).items():
-    err, t0 = io.StringIO(), time.perf_counter()
+
+for module in pkgutil.walk_packages(jaxquad.__path__, "jaxquad."):  # imported once, here: every case runs in a
+    if module.name != "jaxquad.__main__":                            # process of its own, forked from this one
+        importlib.import_module(module.name)
+
+def case(argv, conn):
+    err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         try:
             code = main(argv)
         except SystemExit as e:  # argparse
             code = e.code
-    print(json.dumps({"name": name, "code": code, "err": err.getvalue(), "s": time.perf_counter() - t0}), flush=True)
+    conn.send((code, err.getvalue()))
+
+fork = multiprocessing.get_context("fork")
+for name, argv in json.load(sys.stdin).items():
+    assert threading.active_count() == 1  # nothing runs beside the fork: no JAX backend, no compiled program
+    t0 = time.perf_counter()
+    receive, send = fork.Pipe(duplex=False)
+    p = fork.Process(target=case, args=(argv, send))
+    p.start()
+    code, err = receive.recv()
+    p.join()
+    assert p.exitcode == 0, (name, p.exitcode)
+    print(json.dumps({"name": name, "code": code, "err": err, "s": time.perf_counter() - t0}), flush=True)
 """
 
 
 @pytest.fixture(scope="module")
 def fault_results(tmp_path_factory):
-    """Every FAULTS case through the command line, in one fresh process (so nothing an earlier test compiled or
-    set helps): {name: (exit status, stderr, seconds)}."""
+    """Every FAULTS case through the command line, each in a fresh process (forked from one that has imported
+    jaxquad and done nothing else, so nothing an earlier case compiled, set or wrote helps): {name: (exit status,
+    stderr, seconds)}. Afterwards the folder holds FILES, byte for byte, and nothing else."""
     import subprocess
     import sys
 
     tmp = tmp_path_factory.mktemp("faults")
-    (tmp / "s.toml").write_text(SWEEP)
+    (tmp / "a-folder").mkdir()
+    (tmp / "bad-sweep").mkdir()
+    for name, data in FILES.items():
+        (tmp / name).write_bytes(data)
     argvs = {name: [a.format(tmp=tmp) for a in argv] for name, (argv, _, _) in FAULTS.items()}
     env = os.environ | {"JAXQUAD_CACHE_DIR": "off"}
     p = subprocess.run([sys.executable, "-c", DRIVER], input=json.dumps(argvs), capture_output=True, text=True,
                        env=env, cwd=tmp, timeout=300)  # fmt: skip
     assert p.returncode == 0, p.stderr
     rows = [json.loads(line) for line in p.stdout.splitlines()]
-    assert sorted(os.listdir(tmp)) == ["s.toml"]  # nothing written: every case failed before any output
+    found = {str(f.relative_to(tmp)): f.read_bytes() for f in tmp.rglob("*") if f.is_file()}
+    assert found == FILES and os.listdir(tmp / "a-folder") == []  # nothing written, nothing changed
     return {r["name"]: (r["code"], r["err"], r["s"]) for r in rows}
 
 

@@ -152,9 +152,20 @@ class UserPath(eqx.Module):
 Path = Circle | Hover | Lemniscate | UserPath
 
 
+_closed_form_extremes = jax.jit(lambda path, model, horizon: path.extremes(model, horizon))
+
+
+def extremes(path: Path, model: QuadrotorModel, horizon: float) -> Extremes:
+    """The path's extremes over [0, horizon]: a user path's from its grid (host-side), the closed forms as one
+    compiled program (run op by op, their few dozen operations would each compile on a command's first call)."""
+    if isinstance(path, UserPath):
+        return path.extremes(model, horizon)
+    return _closed_form_extremes(path, model, horizon)
+
+
 def thrust_min(path: Path, model: QuadrotorModel, horizon: float) -> Array:
     """f_min = min over [0, horizon] of f_r [N] (for k_inf, (4.14)/(4.15))."""
-    return path.extremes(model, horizon).f_min
+    return extremes(path, model, horizon).f_min
 
 
 def circle(center=(0.0, 0.0), radius=1.0, rate=1.0, altitude=1.5, z_amplitude=1.0, z_sign=-1.0) -> Circle:
@@ -279,16 +290,16 @@ def reference_torque(model: QuadrotorModel, ref: ReferenceState) -> Array:
     return model.J @ ref.omega_r_dot - skew(model.J @ ref.omega_r) @ ref.omega_r
 
 
-def check_feasible(path: Path, model: QuadrotorModel, horizon: float) -> None:
+def check_feasible(path: Path, model: QuadrotorModel, horizon: float) -> Extremes:
     """Raise InfeasiblePathError unless f_r > 0 and r33 > -1 at every t in [0, horizon] (from the path's extremes:
-    closed forms, or a grid that resolves its minima).
+    closed forms, or a grid that resolves its minima); else return those extremes.
 
     Also raises ValueError if the path does not return a finite NED position of shape (3,).
     """
     out = jax.eval_shape(path.position, jnp.zeros(()))
     if out.shape != (3,):
         raise ValueError(f"the path must return a position of shape (3,) for a scalar t, got shape {out.shape}")
-    ex = path.extremes(model, horizon)
+    ex = extremes(path, model, horizon)
     f_min, t_f, tilt, t_tilt = (float(v) for v in ex[:4])
     if ex.t_not_finite is not None or not (math.isfinite(f_min) and math.isfinite(tilt)):
         where = "" if ex.t_not_finite is None else f" at t = {ex.t_not_finite:.6g} s"
@@ -303,6 +314,7 @@ def check_feasible(path: Path, model: QuadrotorModel, horizon: float) -> None:
             f"infeasible path: r33 = {tilt - 1.0:.6g} <= -1 at t = {t_tilt:.6g} s (a descent faster than free fall "
             f"needs the drone upside down, where (3.11) is singular). Slow the path's descent below g."
         )
+    return ex
 
 
 def make_reference(path: Path, model: QuadrotorModel, horizon: float) -> Reference:
@@ -311,5 +323,5 @@ def make_reference(path: Path, model: QuadrotorModel, horizon: float) -> Referen
     Raises:
         InfeasiblePathError: f_r <= 0 or r33 <= -1 somewhere on the horizon.
     """
-    check_feasible(path, model, horizon)
-    return Reference(path=path, f_min=jnp.asarray(thrust_min(path, model, horizon)), horizon=float(horizon))
+    f_min = check_feasible(path, model, horizon).f_min
+    return Reference(path=path, f_min=jnp.asarray(f_min), horizon=float(horizon))

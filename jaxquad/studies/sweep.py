@@ -238,7 +238,7 @@ def check_points(scenario: Problem, spec: SweepSpec) -> None:
     if not trajectory:
         return
     path, model, horizon = scenario.params.reference.path, scenario.params.model, scenario.simulation.duration
-    ex = jax.vmap(lambda row: with_path(path, trajectory, row).extremes(model, horizon))(jnp.asarray(spec.values))
+    ex = jax.jit(jax.vmap(lambda row: with_path(path, trajectory, row).extremes(model, horizon)))(spec.values)
     thrust, tilt = np.asarray(ex.f_min) / float(model.m * model.g), np.asarray(ex.tilt_min)
     bad = np.flatnonzero(~np.isfinite(thrust) | ~np.isfinite(tilt) | (thrust <= MARGIN) | (tilt <= MARGIN))
     if bad.size:
