@@ -1,4 +1,4 @@
-"""The command line: `jaxquad simulate | tune | study sample-time (PRESET | FILE.toml)`, `jaxquad sweep FILE.toml`,
+"""The command line: `jaxquad simulate | tune | study sample-time | study convergence (PRESET | FILE.toml)`, `jaxquad sweep FILE.toml`,
 `jaxquad compare-saturation [FILE.toml]`, `jaxquad presets`, `jaxquad reproduce` (docs/cli.md)."""
 
 from __future__ import annotations
@@ -188,6 +188,60 @@ def _study_sample_time(args) -> int:
     return 0
 
 
+def _study_convergence(args) -> int:
+    from jaxquad.app.limits import check_memory, rollout_numbers
+    from jaxquad.app.plotting import plot_convergence, save_figure
+    from jaxquad.app.scenario import load
+    from jaxquad.studies.convergence import OUTCOMES, run_convergence, write_starts
+
+    overrides = list(args.set)
+    if args.horizon is not None:
+        if not args.horizon > 0:
+            raise ValueError(f"--horizon {args.horizon} must be a positive number of seconds")
+        overrides.append(f"simulation.duration={args.horizon!r}")
+    scenario = load(args.scenario, overrides)
+    if args.horizon is not None and args.horizon < scenario.simulation.output_dt:
+        raise ValueError(f"--horizon {args.horizon} is shorter than the output step [simulation] output_dt = "
+                         f"{scenario.simulation.output_dt}: give a horizon of at least one output step")  # fmt: skip
+    given = {k: v for k, v in (("samples", args.samples), ("seed", args.seed)) if v is not None}
+    spec = scenario.convergence(given)
+    out = args.out or f"out/convergence/{scenario.name}"
+    json_path, plot_path = args.json or f"{out}/convergence.json", args.plot or f"{out}/convergence.png"
+    _check_outputs({"--json": json_path, "--plot": plot_path}, {"--out": out})
+    chunk = min(spec.chunk, spec.samples)
+    check_memory(f"study convergence {scenario.name}: a chunk of {chunk} starts", chunk,
+                 rollout_numbers(scenario.simulation, False), "lower [convergence] chunk")  # fmt: skip
+    print(f"convergence of {scenario.name}: {spec.samples} starts over {scenario.simulation.duration:g} s in chunks "
+          f"of {chunk}; progress in {out}/progress.npz")  # fmt: skip
+    t0 = time.perf_counter()
+    try:
+        doc = run_convergence(scenario, spec, out, resume=args.resume)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
+              "continue", file=sys.stderr)  # fmt: skip
+        return 130
+    doc["wall_s"] = time.perf_counter() - t0
+    if jax.process_index() != 0:
+        return 0
+    counts, t = doc["counts"], doc["time_to_converge"]
+    print(", ".join(f"{o} {counts[o]} ({100 * doc['fractions'][o]:.3f} %)" for o in OUTCOMES))
+    if t["p50"] is not None:
+        print(f"time to converge: p50 {t['p50']:.3g} s, p90 {t['p90']:.3g} s, p99 {t['p99']:.3g} s, max {t['max']:.3g} s")
+    for e in doc["equilibria"]:
+        near = e["near"]
+        print(f"{e['equilibrium']}: held for {e['start']['time_at_start_angle']:.3g} s, then "
+              f"{e['start']['outcome']}; the {near['samples']} starts near it: "
+              + ", ".join(f"{o} {n}" for o, n in near["outcomes"].items())
+              + f" (attitude converged in {near['attitude_converged']}; position error up to "
+              f"{near['largest_position_error_m']:.3g} m)")  # fmt: skip
+    Path(out).mkdir(parents=True, exist_ok=True)
+    print(f"wrote {write_starts(doc, f'{out}/starts.csv')}")
+    print(f"wrote {save_figure(plot_convergence(doc), plot_path)}")
+    _write_json({k: v for k, v in doc.items() if k != "per_start"}, json_path)
+    print(f"{doc['wall_s']:.0f} s")
+    return 0
+
+
 def _sweep(args) -> int:
     from jaxquad.app.limits import check_memory, rollout_numbers
     from jaxquad.app.plotting import plot_sweep, save_figure
@@ -312,6 +366,23 @@ def parser() -> argparse.ArgumentParser:
     sst.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                      help="override a scenario key, e.g. --set gains.K_omega=[0.0017,0.0022,0.003]")  # fmt: skip
     sst.set_defaults(run=_study_sample_time)
+    sc = st.add_parser("convergence", parents=[common],
+                       help="fly many starts around the reference (attitudes uniform on SO(3), the undesired "
+                       "equilibria and their neighbours) and map which converge, how fast, and which do not")  # fmt: skip
+    sc.add_argument("scenario", help="a preset (convergence-sf, convergence-of, convergence-5ms) or a scenario TOML "
+                    "file; its [convergence] section, if any, over the defaults")  # fmt: skip
+    sc.add_argument("--samples", type=int, metavar="N", help="starts ([convergence] samples, default 100000)")
+    sc.add_argument("--seed", type=int, metavar="S", help="seed of the starts ([convergence] seed)")
+    sc.add_argument("--horizon", type=float, metavar="T", help="seconds flown from each start ([simulation] duration)")
+    sc.add_argument("--out", metavar="DIR", help="folder for progress.npz, starts.csv and, by default, the JSON and "
+                    "the plot (default out/convergence/NAME)")  # fmt: skip
+    sc.add_argument("--json", metavar="OUT.json", help="write the study (default DIR/convergence.json)")
+    sc.add_argument("--plot", metavar="OUT.png", help="the convergence map and the time-to-converge distribution "
+                    "(default DIR/convergence.png)")  # fmt: skip
+    sc.add_argument("--resume", action="store_true", help="continue an interrupted study from DIR/progress.npz")
+    sc.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a scenario key, e.g. --set convergence.position=2.0")  # fmt: skip
+    sc.set_defaults(run=_study_convergence)
     sw = sub.add_parser("sweep", parents=[common],
                         help="fly a grid or random set of gains, trajectory parameters and [batch] spreads "
                         "([sweep]) from a batch of starts ([batch])")  # fmt: skip

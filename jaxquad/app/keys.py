@@ -25,6 +25,8 @@ SECTIONS = {
     "batch": "Optional: `size` initial conditions drawn around [initial] (unit-ball offsets scaled by the spreads).",
     "sampling": "Optional: present, the run is the Mambo's sampled-data flight loop instead of continuous time.",
     "tuning": "Optional: gradient-based gain tuning (`jaxquad tune`, `jaxquad.tune`).",
+    "convergence": "Optional: the convergence study (`jaxquad study convergence`): its starts around the reference "
+                   "at t = 0 and its criterion (docs/convergence.md).",
     "sweep": "Optional: a grid or random set of points (`jaxquad sweep`, `jaxquad.sweep`); at least one of the "
              "sub-tables below must name something.",
     "sweep.gains": "Gains to sweep: a list of values (grid) or {low, high, log} (random). A diagonal (K_omega, K_R, "
@@ -183,6 +185,23 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "chunk": ("integer", "", "Rollouts per compiled call: memory stays bounded whatever the sweep's size."),
         "points": ("integer", "", "kind = \"random\": number of points."),
         "seed": ("integer", "", "kind = \"random\": seed of the draws."),
+    },
+    "convergence": {
+        "samples": ("integer", "", "Starts flown (> 27: the undesired equilibria and the 24 starts near them come "
+                    "first)."),
+        "seed": ("integer", "", "Seed of the random starts."),
+        "position": ("number", "m", "Radius of the ball of position errors."),
+        "velocity": ("number", "m/s", "Radius of the ball of velocity errors."),
+        "rate": ("number", "rad/s", "Radius of the ball of rate errors omega_e."),
+        "stratified": ("number", "", "Fraction of the starts whose attitude-error angles are evenly spaced from 0 to "
+                       "pi (the rest: uniform on SO(3))."),
+        "perturbation": ("number", "rad", "How far the starts near each undesired equilibrium are turned from it."),
+        "tolerance": ("number", "m", "Floor of the position band of the convergence criterion."),
+        "relative_tolerance": ("number", "", "Position band as a fraction of the initial position error."),
+        "attitude_tolerance": ("number", "rad", "Band of the attitude error angle ||log R_e||."),
+        "window": ("number", "", "Fraction of the horizon, at its end, over which a converged start stays in the "
+                   "band."),
+        "chunk": ("integer", "", "Starts per compiled call: memory stays bounded whatever the number of samples."),
     },
     "sweep.gains": {
         **{n: ("list | {low, high, log}", "", f"Values of the gain {n} ([gains])." ) for n in

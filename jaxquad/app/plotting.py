@@ -248,3 +248,40 @@ def plot_saturation_comparison(doc: dict) -> Figure:
     fig.suptitle(f"{len(doc['points'])} gain points x {doc['members']} starts: above the diagonal, 'at once' wins")
     fig.tight_layout()
     return fig
+
+
+def plot_convergence(doc: dict) -> Figure:
+    """`jaxquad study convergence`: the convergence map over (initial attitude-error angle, initial position error),
+    coloured by time to converge, with the diverged and undecided starts marked; and the distribution of the time
+    to converge."""
+    s = doc["per_start"]
+    angle, position, t, outcome = (np.asarray(s[k]) for k in ("initial_angle", "initial_position_error",
+                                                              "time_to_converge", "outcome"))  # fmt: skip
+    fig = Figure(figsize=(13, 5))
+    ax, hist = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1]})
+    ok = outcome == 0
+    points = ax.scatter(angle[ok], position[ok], c=t[ok], s=3, cmap="viridis", rasterized=True)
+    fig.colorbar(points, ax=ax, label="time to converge [s]")
+    for code, marker, colour, name in ((1, "x", "red", "diverged"), (2, "o", "orange", "undecided")):
+        sel = outcome == code
+        if sel.any():
+            ax.scatter(angle[sel], position[sel], marker=marker, s=18, color=colour, label=f"{name} ({sel.sum()})")
+    ax.axvline(np.pi, color="k", ls=":", lw=1)
+    ax.set_xlabel("initial attitude error ||log R_e|| [rad]")
+    ax.set_ylabel("initial position error [m]")
+    f = doc["fractions"]
+    ax.set_title(f"{doc['scenario']['name']}: {doc['samples']} starts, {100 * f['converged']:.2f} % converged")
+    if (~ok).any():
+        ax.legend(loc="upper left", fontsize=8)
+    if ok.any():
+        hist.hist(t[ok], bins=60, color="C0")
+    for q in ("p50", "p90", "p99"):
+        if doc["time_to_converge"][q] is not None:
+            hist.axvline(doc["time_to_converge"][q], color="k", ls="--", lw=1)
+            hist.text(doc["time_to_converge"][q], hist.get_ylim()[1] * 0.95, f" {q}", fontsize=8, va="top")
+    hist.set_xlabel("time to converge [s]")
+    hist.set_ylabel("starts")
+    hist.set_yscale("log")
+    hist.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig

@@ -33,6 +33,7 @@ from jaxquad.sim.batch import run_batch
 from jaxquad.sim.loop import Loop
 from jaxquad.sim.rollout import make_loop
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation, mambo_hardware
+from jaxquad.studies.convergence import ConvergenceSpec
 from jaxquad.studies.sweep import SweepSpec
 from jaxquad.studies.tuning.config import TuningConfig
 
@@ -70,6 +71,15 @@ class Scenario:
                 raise ScenarioError(f"{self.name} has no [sweep] section: add one with [sweep.gains] (see `jaxquad sweep -h`)")
             section = r["sweep"]
         return self.study_section("sweep", _plain(section))
+
+    def convergence(self, overrides: dict | None = None) -> ConvergenceSpec:
+        """The [convergence] section (CONVERGENCE_DEFAULTS where absent), with overrides (e.g. from the command
+        line) over it.
+
+        Raises:
+            ScenarioError: a bad [convergence] key or value (the message names it).
+        """
+        return self.study_section("convergence", {**self.resolved.get("convergence", {}), **_plain(overrides or {})})
 
     def study_section(self, name: str, section: dict):
         """A study's section checked by the study's own check (jaxquad.app.schema.STUDY_SECTIONS) against this

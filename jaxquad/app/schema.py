@@ -17,7 +17,7 @@ from jaxquad.control.state_feedback import thesis_gain_values
 from jaxquad.model.params import MAMBO_THESIS
 from jaxquad.model.reference import circle, hover, lemniscate
 from jaxquad.sim.settings import Simulation, plant_steps
-from jaxquad.studies import sweep
+from jaxquad.studies import convergence, sweep
 from jaxquad.studies.problem import Section
 from jaxquad.studies.tuning import config as tuning
 
@@ -99,7 +99,8 @@ BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitu
 """[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and
 velocity [m/s] in balls, attitude R exp(S(theta)) with ||theta|| up to it [rad], rate [rad/s] in a ball."""
 
-STUDY_SECTIONS: dict[str, Section] = {"tuning": tuning.SECTION, "sweep": sweep.SECTION}
+STUDY_SECTIONS: dict[str, Section] = {"tuning": tuning.SECTION, "sweep": sweep.SECTION,
+                                      "convergence": convergence.SECTION}
 """The optional sections that studies read, each as its study declares it."""
 
 NO_DEFAULT = "(none)"

@@ -48,6 +48,11 @@ class Problem(Protocol):
         """The checked [sweep] settings (a SweepSpec), `section` instead of the problem's own if given."""
         ...
 
+    def convergence(self, overrides: dict | None = None) -> Any:
+        """The checked [convergence] settings (a ConvergenceSpec): the defaults, the problem's own section over
+        them, and overrides over both."""
+        ...
+
 
 @dataclasses.dataclass(frozen=True)
 class Section:

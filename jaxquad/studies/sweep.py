@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import time
-from pathlib import Path
 from typing import Any
 
 import equinox as eqx
@@ -36,8 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.core.files import atomic
-from jaxquad.core.parallel import batch_mesh, gather, sharded_vmap
-from jaxquad.core.programs import compile_program
+from jaxquad.core.parallel import batch_mesh, sharded_vmap
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.feasibility import MARGIN
 from jaxquad.model.initial_conditions import SPREADS, perturb, unit_offsets
@@ -56,6 +53,7 @@ from jaxquad.sim.metrics import over_survivors
 from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams
 from jaxquad.studies import checkpoints
+from jaxquad.studies.chunks import fly_in_chunks
 from jaxquad.studies.problem import Problem, Section
 from jaxquad.studies.tuning.gain_map import ELEMENTS, TUNABLE, expand, gain_value
 
@@ -329,61 +327,29 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
     (default: all, of every process after jax.distributed); progress (per-rollout metrics, chunks done) is saved to
     OUT/progress.npz after each chunk (out = None: nowhere), and `resume` continues from it. Returns the per-point
     summary document."""
-    from tqdm.auto import tqdm
-
-    if resume and out is None:
-        raise ValueError("resume continues from OUT/progress.npz: give the folder of the interrupted sweep as out")
     check_points(scenario, spec)
     B = 1 if scenario.batch is None else scenario.batch.size
     dtype = scenario.initial.rho.dtype
     offsets_all = unit_offsets(scenario.batch.seed, B, dtype) if scenario.batch else jnp.zeros((1, len(SPREADS), 3), dtype)
     keys_all = None if scenario.sampling is None else scenario.noise_keys()
-    P = spec.values.shape[0]
-    total = P * B
+    total = spec.values.shape[0] * B
     chunk = min(spec.chunk, total)  # a sweep smaller than one chunk flies no padding
-    n_chunks = -(-total // chunk)
-    path = None if out is None else Path(out) / "progress.npz"
-    fingerprint = _fingerprint(scenario.resolved, spec, chunk)
     results = {k: np.full(total, np.nan) for k in METRICS} | {"diverged": np.zeros(total, bool)}
-    done = 0
-    if resume:
-        saved = checkpoints.load(path, fingerprint, "progress file", "run without --resume to start the sweep",
-                              "belongs to another sweep (its scenario or [sweep] differ)")  # fmt: skip
-        try:
-            done = int(saved["chunks_done"])
-            results = {k: saved[k].copy() for k in results}
-        except KeyError as e:
-            raise ValueError(f"the progress file {path} is incomplete (no {e}); delete it and start afresh without "
-                             "--resume") from None  # fmt: skip
     base = sweep_base(scenario)
     available = jax.devices()  # every process's, once jax.distributed is initialised
     if devices is not None and not 1 <= devices <= len(available):
         raise ValueError(f"devices = {devices}: there are {len(available)} JAX devices; choose 1 to {len(available)}")
     mesh = batch_mesh(available[:devices])
-    writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
+
     def chunk_arguments(c):
-        flat = np.arange(c * chunk, (c + 1) * chunk) % total  # the last chunk wraps: same shape, same program
+        flat = np.arange(c * chunk, (c + 1) * chunk) % total
         point, member = flat // B, flat % B
         keys = None if keys_all is None else keys_all[member]
         return flat, (base, spec.names, jnp.asarray(spec.values[point]), offsets_all[member], keys, mesh)
 
-    program = compile_program(sweep_chunk, chunk_arguments(done)[1]) if done < n_chunks else None
-    t0 = time.perf_counter()
-    bar = tqdm(total=n_chunks, initial=done, desc=f"sweep {scenario.name}", unit="chunk", disable=not progress)
-    for c in range(done, n_chunks):
-        flat, arguments = chunk_arguments(c)
-        m = gather(program.run(arguments))
-        n = min(chunk, total - c * chunk)
-        for k in results:
-            results[k][flat[:n]] = np.asarray(m[k])[:n]
-        if writer and path is not None:
-            checkpoints.save(path, fingerprint, chunks_done=c + 1, **results)
-        bar.update(1)
-    bar.close()
-    doc = point_rows(scenario, spec, results, B)
-    doc["timing"] = {"compile_s": 0.0 if program is None else program.timing.compile_s,
-                     "run_s": time.perf_counter() - t0, "chunks_this_session": n_chunks - done}  # fmt: skip
-    return doc
+    timing = fly_in_chunks(sweep_chunk, chunk_arguments, total, chunk, results, out,
+                           _fingerprint(scenario.resolved, spec, chunk), resume, f"sweep {scenario.name}", progress)
+    return point_rows(scenario, spec, results, B) | {"timing": timing}
 
 
 def base_point(scenario, spec: SweepSpec) -> dict[str, float]:

@@ -1,0 +1,64 @@
+"""Studies flown in chunks of a fixed size (a sweep, the convergence study): one compiled program for every chunk,
+bounded memory, the per-rollout results saved to a progress file after each chunk, and `--resume` from it."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxquad.core.parallel import gather
+from jaxquad.core.programs import compile_program
+from jaxquad.studies import checkpoints
+
+
+def fly_in_chunks(fn: Callable, arguments: Callable[[int], tuple[np.ndarray, tuple]], total: int, chunk: int,
+                  results: dict[str, np.ndarray], out: str | None, fingerprint: str, resume: bool, what: str,
+                  progress: bool) -> dict:  # fmt: skip
+    """Fill results[k][i] for every rollout i < total, chunk by chunk, and return the timing.
+
+    arguments(c) gives chunk c's rollout indices (chunk of them; the last chunk wraps round, so that every chunk
+    has the same shapes and the same program) and fn's arguments; fn returns {k: (chunk,) array} for every key of
+    results. After each chunk the results so far go to OUT/progress.npz (out = None: nowhere), from process 0 alone;
+    `resume` starts from that file, which must carry this fingerprint. `what` names the study in the progress bar
+    and in messages.
+
+    Raises:
+        ValueError: resume without out, or a progress file that is missing, unreadable, incomplete or another run's.
+    """
+    from tqdm.auto import tqdm
+
+    if resume and out is None:
+        raise ValueError("resume continues from OUT/progress.npz: give the folder of the interrupted run as out")
+    n_chunks = -(-total // chunk)
+    path = None if out is None else Path(out) / "progress.npz"
+    done = 0
+    if resume:
+        saved = checkpoints.load(path, fingerprint, "progress file", f"run without --resume to start the {what}",
+                                 f"belongs to another {what} (its scenario or settings differ)")  # fmt: skip
+        try:
+            done = int(saved["chunks_done"])
+            for k in results:
+                results[k][...] = saved[k]
+        except (KeyError, ValueError) as e:
+            raise ValueError(f"the progress file {path} is incomplete ({type(e).__name__}: {e}); delete it and start "
+                             "afresh without --resume") from None  # fmt: skip
+    program = compile_program(fn, arguments(done)[1]) if done < n_chunks else None
+    writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
+    t0 = time.perf_counter()
+    bar = tqdm(total=n_chunks, initial=done, desc=what, unit="chunk", disable=not progress)
+    for c in range(done, n_chunks):
+        flat, args = arguments(c)
+        m = gather(program.run(args))
+        n = min(chunk, total - c * chunk)
+        for k in results:
+            results[k][flat[:n]] = np.asarray(m[k])[:n]
+        if writer and path is not None:
+            checkpoints.save(path, fingerprint, chunks_done=c + 1, **results)
+        bar.update(1)
+    bar.close()
+    return {"compile_s": 0.0 if program is None else program.timing.compile_s, "run_s": time.perf_counter() - t0,
+            "chunks_this_session": n_chunks - done}  # fmt: skip

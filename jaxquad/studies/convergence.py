@@ -1,0 +1,367 @@
+"""Almost-global convergence, measured: many starts around the reference at t = 0, each flown over the horizon and
+classed converged, diverged or undecided.
+
+The starts (`starts`), in this order:
+* the three undesired equilibria of the attitude potential of (4.29), sum_i k_i (1 - e_i^T R_e e_i): R_e the
+  rotation by pi about e1, e2 or e3, omega_e = 0, no position or velocity error;
+* `PERTURBED` starts near each of them, R_e turned further by `perturbation` rad about a random axis;
+* a stratified set: attitude-error angles evenly spaced from 0 to pi (both included), random axes;
+* the rest with attitudes uniform on SO(3) (the Haar measure: a uniform unit quaternion).
+Except at the equilibria, the position, velocity and rate errors are uniform in balls of the [convergence] radii.
+
+A start converges when, over the last `window` of the horizon, its position error stays within max(tolerance,
+relative_tolerance x its initial value) and its attitude error angle ||log R_e|| within attitude_tolerance (so the
+run ends inside the band and does not grow out of it). It diverges on the rollout's own test (a solver failure, a
+non-finite state, or a position error past [simulation] divergence_bound). Otherwise it is undecided. Its time to
+converge is the first output time from which it stays inside the band; its time at the start angle, the first
+output time at which its attitude error angle is `perturbation` or more from where it began (the horizon if never):
+for a start at an undesired equilibrium, how long the closed loop held it there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.core import so3
+from jaxquad.core.files import atomic
+from jaxquad.core.parallel import batch_mesh, sharded_vmap
+from jaxquad.model.dynamics import PlantState
+from jaxquad.model.initial_conditions import ball
+from jaxquad.model.reference import reference_state
+from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.loop import Loop
+from jaxquad.sim.rollout import rollout
+from jaxquad.sim.settings import LoopParams
+from jaxquad.studies import checkpoints
+from jaxquad.studies.chunks import fly_in_chunks
+from jaxquad.studies.problem import Problem, Section
+
+CONVERGENCE_DEFAULTS = {"samples": 100_000, "seed": 0, "position": 1.0, "velocity": 1.0, "rate": 1.0,
+                        "stratified": 0.1, "perturbation": 1e-3, "tolerance": 0.01, "relative_tolerance": 0.01,
+                        "attitude_tolerance": 1e-3, "window": 0.1, "chunk": 4096}  # fmt: skip
+EQUILIBRIA = ("pi about e1", "pi about e2", "pi about e3")
+PERTURBED = 8
+"""Perturbed starts per equilibrium."""
+CLASSES = (*EQUILIBRIA, *(f"near {e}" for e in EQUILIBRIA), "stratified", "haar")
+"""Each start's class, by index (the `kind` of a start)."""
+OUTCOMES = ("converged", "diverged", "undecided")
+RESULTS = ("initial_position_error", "initial_angle", "final_position_error", "final_angle", "max_position_error",
+           "time_to_converge", "time_at_start_angle", "converged", "diverged")  # fmt: skip
+"""What each start's rollout reports (per-start arrays of the progress file)."""
+PERCENTILES = (50, 90, 99)
+ANGLE_BINS = 12
+POSITION_BINS = 10
+WORST = 20
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvergenceSpec:
+    """A checked [convergence] section."""
+
+    samples: int
+    seed: int
+    position: float
+    """Radius of the ball of position errors [m]."""
+    velocity: float
+    """Radius of the ball of velocity errors [m/s]."""
+    rate: float
+    """Radius of the ball of rate errors omega_e [rad/s]."""
+    stratified: float
+    """The fraction of the samples in the stratified set."""
+    perturbation: float
+    """How far the starts near an equilibrium are turned from it [rad]."""
+    tolerance: float
+    """Position band floor [m]."""
+    relative_tolerance: float
+    """Position band as a fraction of the initial position error."""
+    attitude_tolerance: float
+    """Attitude band [rad]."""
+    window: float
+    """The fraction of the horizon at its end over which a converged run stays in the band."""
+    chunk: int
+
+    @property
+    def special(self) -> int:
+        """The equilibria and the starts near them."""
+        return len(EQUILIBRIA) * (1 + PERTURBED)
+
+    @property
+    def n_stratified(self) -> int:
+        return int(round(self.stratified * (self.samples - self.special)))
+
+    def criterion(self) -> dict:
+        """The convergence criterion, in words and numbers (the output's `criterion`)."""
+        return {"rule": "converged: over the last `window` of the horizon, the position error stays within "
+                        "max(tolerance, relative_tolerance x its initial value) and the attitude error angle "
+                        "||log R_e|| within attitude_tolerance; diverged: the rollout's divergence test; else "
+                        "undecided. time_to_converge: the first output time from which the run stays in the band.",
+                "tolerance_m": self.tolerance, "relative_tolerance": self.relative_tolerance,
+                "attitude_tolerance_rad": self.attitude_tolerance, "window": self.window}  # fmt: skip
+
+
+def _positive(name: str, value, integer: bool = False, upper: float | None = None):
+    kind = int if integer else (int, float)
+    if isinstance(value, bool) or not isinstance(value, kind) or not (0 < value < float("inf")):
+        what = "a positive integer" if integer else "a positive, finite number"
+        raise ValueError(f"[convergence] {name} must be {what}, got {value!r}")
+    if upper is not None and not value <= upper:
+        raise ValueError(f"[convergence] {name} must be at most {upper}, got {value!r}")
+    return value
+
+
+def convergence_spec(section: dict) -> ConvergenceSpec:
+    """ConvergenceSpec from a [convergence] table (CONVERGENCE_DEFAULTS where absent).
+
+    Raises:
+        ValueError: an unknown key, or a value out of range (named, with what it must be).
+    """
+    unknown = sorted(set(section) - set(CONVERGENCE_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown} in [convergence]; allowed: {sorted(CONVERGENCE_DEFAULTS)}")
+    s = {**CONVERGENCE_DEFAULTS, **section}
+    special = len(EQUILIBRIA) * (1 + PERTURBED)
+    if isinstance(s["samples"], bool) or not isinstance(s["samples"], int) or s["samples"] <= special:
+        raise ValueError(f"[convergence] samples must be an integer above {special} (the {special} starts at and "
+                         f"near the undesired equilibria come first), got {s['samples']!r}")  # fmt: skip
+    if isinstance(s["seed"], bool) or not isinstance(s["seed"], int):
+        raise ValueError(f"[convergence] seed must be an integer, got {s['seed']!r}")
+    for name in ("position", "velocity", "rate"):
+        v = s[name]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v < float("inf"):
+            raise ValueError(f"[convergence] {name} is a radius and must be >= 0 and finite, got {v!r}")
+    stratified = s["stratified"]
+    if isinstance(stratified, bool) or not isinstance(stratified, int | float) or not 0.0 <= stratified <= 1.0:
+        raise ValueError(f"[convergence] stratified is a fraction of the samples, from 0 to 1, got {stratified!r}")
+    _positive("perturbation", s["perturbation"], upper=0.5)
+    for name in ("tolerance", "relative_tolerance", "attitude_tolerance"):
+        _positive(name, s[name])
+    _positive("window", s["window"], upper=1.0)
+    _positive("chunk", s["chunk"], integer=True)
+    return ConvergenceSpec(**{k: (float(v) if isinstance(CONVERGENCE_DEFAULTS[k], float) else v) for k, v in s.items()})
+
+
+SECTION = Section(defaults=CONVERGENCE_DEFAULTS, check=lambda given, resolved: convergence_spec(given))
+"""[convergence] as the configuration sees it (jaxquad.app.schema)."""
+
+
+def _rotations_by(angles: jax.Array, key) -> jax.Array:
+    """Rotations by the given angles about uniformly random axes."""
+    axis = jax.random.normal(key, (angles.shape[0], 3), angles.dtype)
+    axis = axis / jnp.linalg.norm(axis, axis=1, keepdims=True)
+    return jax.vmap(so3.exp)(axis * angles[:, None])
+
+
+def haar(key, n: int, dtype=jnp.float64) -> jax.Array:
+    """n rotations uniform on SO(3) (the Haar measure): unit quaternions uniform on S^3, as matrices."""
+    q = jax.random.normal(key, (n, 4), dtype)
+    w, x, y, z = (q / jnp.linalg.norm(q, axis=1, keepdims=True)).T
+    return jnp.stack([
+        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], axis=1)  # fmt: skip
+
+
+def error_starts(spec: ConvergenceSpec, dtype=jnp.float64) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, np.ndarray]:
+    """The starts as errors: (R_e (N, 3, 3), position offsets (N, 3) [m], velocity offsets (N, 3) [m/s], omega_e
+    (N, 3) [rad/s], class index (N,)), reproducible from spec.seed (see the module's docstring for the order)."""
+    N, n_strat = spec.samples, spec.n_stratified
+    k = jax.random.split(jax.random.PRNGKey(spec.seed), 7)
+    flips = jnp.stack([jnp.diag(jnp.asarray(d, dtype)) for d in ((1, -1, -1), (-1, 1, -1), (-1, -1, 1))])
+    near = flips[:, None] @ _rotations_by(jnp.full(3 * PERTURBED, spec.perturbation, dtype), k[0]).reshape(3, PERTURBED, 3, 3)
+    strat = _rotations_by(jnp.linspace(0.0, jnp.pi, n_strat, dtype=dtype), k[1])
+    n_haar = N - spec.special - n_strat
+    R_e = jnp.concatenate([flips, near.reshape(-1, 3, 3), strat, haar(k[2], n_haar, dtype)])
+    kind = np.concatenate([np.arange(3), np.repeat(np.arange(3, 6), PERTURBED), np.full(n_strat, 6), np.full(n_haar, 7)])
+    random = N - len(EQUILIBRIA)
+    zeros = jnp.zeros((len(EQUILIBRIA), 3), dtype)
+    offsets = [jnp.concatenate([zeros, ball(key, random, radius, dtype)]) for key, radius in
+               zip(k[3:6], (spec.position, spec.velocity, spec.rate))]  # fmt: skip
+    return R_e, *offsets, kind
+
+
+def plant_start(controller, params: LoopParams, R_e, d_rho, d_v, omega_e) -> PlantState:
+    """The plant state at t = 0 whose errors, as the controller computes them at its first measurement, are these:
+    rho = rho_r + d_rho, velocity rho_r' + d_v, Q = R_r^T R = R_d R_e (R_d of these translational errors), and
+    omega such that the controller's omega_e is the one given (two corrections, exact where omega_e is affine in
+    omega with unit slope, as (4.25)/(5.14) are)."""
+    ref = reference_state(params.reference.path, params.model, jnp.zeros((), R_e.dtype))
+    rho, velocity = ref.rho_r + d_rho, ref.rho_r_dot + d_v
+
+    def errors(R, omega):
+        x = PlantState(rho=rho, nu=R.T @ velocity, R=R, omega=omega)
+        y = exact_measurement(jnp.zeros((), R.dtype), x)
+        c = controller.init(params.gains, params.model, params.reference, y)
+        return controller.errors(params.gains, params.model, params.reference, y, c)
+
+    zero = jnp.zeros(3, R_e.dtype)
+    R_d = errors(ref.R_r, zero).R_e.T  # at Q = I the controller's R_e is R_d^T
+    R = ref.R_r @ R_d @ R_e
+    omega = zero
+    for _ in range(2):
+        omega = omega - (errors(R, omega).omega_e - omega_e)
+    return PlantState(rho=rho, nu=R.T @ velocity, R=R, omega=omega)
+
+
+class ConvergenceBase(eqx.Module):
+    """What every start of the study shares."""
+
+    loop: Loop
+    params: LoopParams
+    tolerance: float = eqx.field(static=True)
+    relative_tolerance: float = eqx.field(static=True)
+    attitude_tolerance: float = eqx.field(static=True)
+    window: float = eqx.field(static=True)
+    perturbation: float = eqx.field(static=True)
+
+
+@eqx.filter_jit
+def convergence_chunk(base: ConvergenceBase, R_e, d_rho, d_v, omega_e, keys, mesh=None) -> dict:
+    """RESULTS of one chunk of starts (the error starts of error_starts, with keys[i] member i's noise key if given),
+    split over mesh's devices."""
+    loop, params = base.loop, base.params
+
+    def one(R_e, d_rho, d_v, omega_e, key):
+        x0 = plant_start(loop.controller, params, R_e, d_rho, d_v, omega_e)
+        r = rollout(loop, params, x0, None, key, keep_states=False)
+        ts, s = r.ts, r.series
+        band = jnp.maximum(base.tolerance, base.relative_tolerance * s.position_error[0])
+        inside = (s.position_error <= band) & (s.angle_R_e <= base.attitude_tolerance)
+        outside_last = jnp.max(jnp.where(~inside, jnp.arange(ts.shape[0]), -1))
+        since = ts[jnp.clip(outside_last + 1, 0, ts.shape[0] - 1)]
+        stays = outside_last + 1 < ts.shape[0]
+        converged = stays & (since <= ts[-1] - base.window * (ts[-1] - ts[0])) & ~r.metrics.diverged
+        left = jnp.abs(s.angle_R_e - s.angle_R_e[0]) > base.perturbation
+        return {"initial_position_error": s.position_error[0], "initial_angle": s.angle_R_e[0],
+                "time_at_start_angle": jnp.where(jnp.any(left), ts[jnp.argmax(left)], ts[-1]),
+                "final_position_error": s.position_error[-1], "final_angle": s.angle_R_e[-1],
+                "max_position_error": r.metrics.max_position_error,
+                "time_to_converge": jnp.where(converged, since, jnp.nan), "converged": converged,
+                "diverged": r.metrics.diverged}  # fmt: skip
+
+    return sharded_vmap(one, (R_e, d_rho, d_v, omega_e, keys), (0, 0, 0, 0, None if keys is None else 0), mesh=mesh)
+
+
+def _fingerprint(resolved: dict, spec: ConvergenceSpec, chunk: int) -> str:
+    settings = {"scenario": resolved, "convergence": dataclasses.asdict(spec), "chunk": chunk}
+    return checkpoints.fingerprint(settings)[:16]
+
+
+def run_convergence(problem: Problem, spec: ConvergenceSpec, out: str | None = None, resume: bool = False,
+                    progress: bool = True) -> dict:  # fmt: skip
+    """Fly every start of spec over the problem's horizon, in chunks (progress to OUT/progress.npz after each;
+    `resume` continues from it), and return the study's document (summarize)."""
+    dtype = problem.initial.rho.dtype
+    R_e, d_rho, d_v, omega_e, kind = error_starts(spec, dtype)
+    N = spec.samples
+    keys_all = None
+    if problem.sampling is not None:
+        keys_all = jax.random.split(jax.random.key(problem.resolved["sampling"]["seed"]), N)
+    chunk = min(spec.chunk, N)
+    results = {k: np.full(N, np.nan) for k in RESULTS} | {"converged": np.zeros(N, bool), "diverged": np.zeros(N, bool)}
+    base = ConvergenceBase(loop=problem.loop, params=problem.params, tolerance=spec.tolerance,
+                           relative_tolerance=spec.relative_tolerance, attitude_tolerance=spec.attitude_tolerance,
+                           window=spec.window, perturbation=spec.perturbation)  # fmt: skip
+    mesh = batch_mesh()
+
+    def chunk_arguments(c):
+        flat = np.arange(c * chunk, (c + 1) * chunk) % N
+        keys = None if keys_all is None else keys_all[flat]
+        return flat, (base, R_e[flat], d_rho[flat], d_v[flat], omega_e[flat], keys, mesh)
+
+    timing = fly_in_chunks(convergence_chunk, chunk_arguments, N, chunk, results, out,
+                           _fingerprint(problem.resolved, spec, chunk), resume, f"convergence {problem.name}", progress)
+    starts = {"R_e_rotation_vector": np.asarray(jax.vmap(so3.log)(R_e)), "position_offset": np.asarray(d_rho),
+              "velocity_offset": np.asarray(d_v), "omega_e": np.asarray(omega_e)}  # fmt: skip
+    doc = summarize(problem, spec, results, kind, starts)
+    doc["timing"] = timing | {"starts_per_second": N / timing["run_s"] if timing["chunks_this_session"] else None}
+    return doc
+
+
+def outcome(results: dict) -> np.ndarray:
+    """Each start's outcome index into OUTCOMES."""
+    return np.where(results["diverged"], 1, np.where(results["converged"], 0, 2))
+
+
+def _percentiles(t: np.ndarray) -> dict[str, float | None]:
+    t = t[np.isfinite(t)]
+    if not t.size:
+        return {f"p{q}": None for q in PERCENTILES} | {"max": None}
+    return {f"p{q}": float(np.percentile(t, q)) for q in PERCENTILES} | {"max": float(np.max(t))}
+
+
+def _bins(values: np.ndarray, edges: np.ndarray, outcomes: np.ndarray, times: np.ndarray, name: str) -> list[dict]:
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        inside = (values >= lo) & ((values < hi) | (hi == edges[-1]) & (values <= hi))
+        n = int(inside.sum())
+        fractions = {o: (float(np.mean(outcomes[inside] == i)) if n else None) for i, o in enumerate(OUTCOMES)}
+        rows.append({f"{name}_low": float(lo), f"{name}_high": float(hi), "samples": n, "fractions": fractions,
+                     "time_to_converge": _percentiles(times[inside])})  # fmt: skip
+    return rows
+
+
+def summarize(problem: Problem, spec: ConvergenceSpec, results: dict, kind: np.ndarray, starts: dict) -> dict:
+    """The study's document: counts, fractions, time percentiles, bins by initial attitude angle and position
+    error, each undesired equilibrium and its neighbours, and the worst starts."""
+    o = outcome(results)
+    t = results["time_to_converge"]
+    angle, position = results["initial_angle"], results["initial_position_error"]
+    p_edges = np.linspace(0.0, max(float(np.max(position)), 1e-12), POSITION_BINS + 1)
+
+    def start(i: int) -> dict:
+        return {"index": int(i), "class": CLASSES[kind[i]], "outcome": OUTCOMES[o[i]],
+                **{k: float(results[k][i]) if k not in ("converged", "diverged") else bool(results[k][i]) for k in RESULTS},
+                **{k: v[i].tolist() for k, v in starts.items()}}  # fmt: skip
+
+    # the worst: not converged first, then the slowest, then the largest final error
+    order = np.lexsort((-results["final_position_error"], -np.nan_to_num(t, nan=np.inf), o == 0))
+    equilibria = []
+    for e, name in enumerate(EQUILIBRIA):
+        near = np.flatnonzero(kind == len(EQUILIBRIA) + e)
+        equilibria.append({"equilibrium": name, "start": start(e), "near": {
+            "samples": int(near.size), "outcomes": {out: int(np.sum(o[near] == i)) for i, out in enumerate(OUTCOMES)},
+            "attitude_converged": int(np.sum(results["final_angle"][near] <= spec.attitude_tolerance)),
+            "largest_position_error_m": float(np.max(results["max_position_error"][near]))}})  # fmt: skip
+    return {
+        "scenario": problem.resolved | {"name": problem.name},
+        "samples": spec.samples,
+        "settings": dataclasses.asdict(spec),
+        "criterion": spec.criterion(),
+        "counts": {out: int(np.sum(o == i)) for i, out in enumerate(OUTCOMES)},
+        "fractions": {out: float(np.mean(o == i)) for i, out in enumerate(OUTCOMES)},
+        "time_to_converge": _percentiles(t),
+        "by_attitude_angle": _bins(angle, np.linspace(0.0, np.pi, ANGLE_BINS + 1), o, t, "angle"),
+        "by_position_error": _bins(position, p_edges, o, t, "position_error"),
+        "by_class": {c: {out: int(np.sum(o[kind == k] == i)) for i, out in enumerate(OUTCOMES)}
+                     for k, c in enumerate(CLASSES)},  # fmt: skip
+        "equilibria": equilibria,
+        "worst": [start(i) for i in order[:WORST]],
+        "per_start": {"class": kind, "outcome": o, **results},
+    }
+
+
+def write_starts(doc: dict, path: str) -> str:
+    """Every start's class, outcome and RESULTS as CSV (one row per start, in the order of error_starts)."""
+    s = doc["per_start"]
+    cols = ("class", "outcome", *RESULTS)
+    with atomic(path) as fh:
+        fh.write("index," + ",".join(cols) + "\n")
+        for i in range(len(s["outcome"])):
+            cells = [CLASSES[s["class"][i]], OUTCOMES[s["outcome"][i]]]
+            cells += [str(bool(s[k][i])) if k in ("converged", "diverged") else f"{s[k][i]:.10g}" for k in RESULTS]
+            fh.write(f"{i}," + ",".join(cells) + "\n")
+    return path
+
+
+def convergence(problem: Problem, section: dict | None = None, out: str | None = None, resume: bool = False,
+                progress: bool = True) -> dict:  # fmt: skip
+    """The convergence study of problem from Python: section is a [convergence] table (its keys and checks as in a
+    scenario file; None: the problem's own, or the defaults). Returns the document of run_convergence, whose
+    `per_start` holds every start's arrays."""
+    return run_convergence(problem, problem.convergence(section), out, resume=resume, progress=progress)
