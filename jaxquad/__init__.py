@@ -46,10 +46,12 @@ from jaxquad.model.sensors import Measurement
 from jaxquad.sim.batch import simulate, simulate_batch, simulate_sampled_batch
 from jaxquad.sim.rollout import Rollout, rollout
 from jaxquad.sim.settings import LoopParams, Sampling, Simulation
+from jaxquad.studies.convergence import convergence  # noqa: E402
 from jaxquad.studies.sweep import sweep  # noqa: E402
 from jaxquad.studies.tuning import TuningResult, tune  # noqa: E402
 
-_PLOTTING = ("plot_run", "plot_tuning", "plot_sweep", "plot_sample_time", "plot_saturation_comparison", "save_figure")
+_PLOTTING = ("plot_run", "plot_tuning", "plot_sweep", "plot_sample_time", "plot_saturation_comparison", "plot_convergence",
+             "save_figure")
 """jaxquad.app.plotting's functions, imported (with matplotlib) on first use: `import jaxquad` stays light."""
 
 
@@ -69,7 +71,7 @@ __all__ = [
     "PRESETS", "BatchSpec", "EstimatorState", "InfeasiblePathError", "LoopParams", "Measurement", "OutputFeedback",
     "OutputFeedbackGains", "PlantState", "QuadrotorModel", "Reference", "Rollout", "Sampling", "Scenario",
     "ScenarioError", "ScenarioRun", "Simulation", "StateFeedback", "StateFeedbackGains", "TuningResult", "UserPath",
-    "circle", "configure", "hover", "lemniscate", "load", "make_model", "make_reference", "mambo",
+    "circle", "configure", "convergence", "hover", "lemniscate", "load", "make_model", "make_reference", "mambo",
     "output_feedback_gains", "plant_vector_field", "reference_state", "rollout", "run_scenario",
     "sample_initial_states", "simulate", "simulate_batch", "simulate_sampled_batch", "so3", "state_feedback_gains",
     "sweep", "thesis_gains", "thesis_output_gains", "tune", "use_all_cpu_cores", *_PLOTTING,

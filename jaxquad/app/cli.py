@@ -192,17 +192,16 @@ def _study_convergence(args) -> int:
     from jaxquad.app.limits import check_memory, rollout_numbers
     from jaxquad.app.plotting import plot_convergence, save_figure
     from jaxquad.app.scenario import load
-    from jaxquad.studies.convergence import OUTCOMES, run_convergence, write_starts
+    from jaxquad.studies.convergence import OUTCOMES, adversarial_search, run_convergence, write_starts
 
     overrides = list(args.set)
     if args.horizon is not None:
         if not args.horizon > 0:
             raise ValueError(f"--horizon {args.horizon} must be a positive number of seconds")
         overrides.append(f"simulation.duration={args.horizon!r}")
-    scenario = load(args.scenario, overrides)
-    if args.horizon is not None and args.horizon < scenario.simulation.output_dt:
-        raise ValueError(f"--horizon {args.horizon} is shorter than the output step [simulation] output_dt = "
-                         f"{scenario.simulation.output_dt}: give a horizon of at least one output step")  # fmt: skip
+    if args.adversarial is not None and args.adversarial < 1:
+        raise ValueError(f"--adversarial {args.adversarial} must be a positive number of searches (or leave it out)")
+    scenario = load(args.scenario, overrides)  # a horizon shorter than output_dt is refused here
     given = {k: v for k, v in (("samples", args.samples), ("seed", args.seed)) if v is not None}
     spec = scenario.convergence(given)
     out = args.out or f"out/convergence/{scenario.name}"
@@ -220,6 +219,14 @@ def _study_convergence(args) -> int:
         print(f"\ninterrupted: the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
               "continue", file=sys.stderr)  # fmt: skip
         return 130
+    if args.adversarial:
+        print(f"adversarial search from the {args.adversarial} worst starts that did not diverge")
+        try:
+            doc["adversarial"] = adversarial_search(scenario, spec, doc, args.adversarial)
+        except KeyboardInterrupt:
+            print(f"\ninterrupted: the study is saved in {out}/progress.npz (--resume skips it); the search keeps "
+                  "nothing", file=sys.stderr)  # fmt: skip
+            return 130
     doc["wall_s"] = time.perf_counter() - t0
     if jax.process_index() != 0:
         return 0
@@ -234,6 +241,11 @@ def _study_convergence(args) -> int:
               + ", ".join(f"{o} {n}" for o, n in near["outcomes"].items())
               + f" (attitude converged in {near['attitude_converged']}; position error up to "
               f"{near['largest_position_error_m']:.3g} m)")  # fmt: skip
+    for r in doc.get("adversarial", {}).get("searches", []):
+        a, b = r["start"], r["end"]
+        print(f"  start {r['index']}: J {a['J']:.3g} ({a['outcome']}) -> {b['J']:.3g} ({b['outcome']}, final position "
+              f"error {b['final_position_error']:.3g} m); {r['failure_class']}, {r['distance_to_nearest']:.3g} rad "
+              f"from {r['nearest_equilibrium']}")  # fmt: skip
     Path(out).mkdir(parents=True, exist_ok=True)
     print(f"wrote {write_starts(doc, f'{out}/starts.csv')}")
     print(f"wrote {save_figure(plot_convergence(doc), plot_path)}")
@@ -379,6 +391,8 @@ def parser() -> argparse.ArgumentParser:
     sc.add_argument("--json", metavar="OUT.json", help="write the study (default DIR/convergence.json)")
     sc.add_argument("--plot", metavar="OUT.png", help="the convergence map and the time-to-converge distribution "
                     "(default DIR/convergence.png)")  # fmt: skip
+    sc.add_argument("--adversarial", type=int, metavar="K", help="then search by gradient ascent, from the K worst "
+                    "starts that did not diverge, for starts that converge slowest or not at all")  # fmt: skip
     sc.add_argument("--resume", action="store_true", help="continue an interrupted study from DIR/progress.npz")
     sc.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a scenario key, e.g. --set convergence.position=2.0")  # fmt: skip

@@ -257,8 +257,10 @@ def plot_convergence(doc: dict) -> Figure:
     s = doc["per_start"]
     angle, position, t, outcome = (np.asarray(s[k]) for k in ("initial_angle", "initial_position_error",
                                                               "time_to_converge", "outcome"))  # fmt: skip
-    fig = Figure(figsize=(13, 5))
-    ax, hist = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1]})
+    searches = doc.get("adversarial", {}).get("searches", [])
+    fig = Figure(figsize=(19 if searches else 13, 5))
+    axes = fig.subplots(1, 3 if searches else 2, gridspec_kw={"width_ratios": [1.4, 1, 1][: 3 if searches else 2]})
+    ax, hist = axes[0], axes[1]
     ok = outcome == 0
     points = ax.scatter(angle[ok], position[ok], c=t[ok], s=3, cmap="viridis", rasterized=True)
     fig.colorbar(points, ax=ax, label="time to converge [s]")
@@ -283,5 +285,16 @@ def plot_convergence(doc: dict) -> Figure:
     hist.set_ylabel("starts")
     hist.set_yscale("log")
     hist.grid(alpha=0.3)
+    for i, r in enumerate(searches):  # each search: its start and end on the map, its objective against the step
+        a, b = r["start"], r["end"]
+        ax.annotate("", (b["initial_angle"], b["initial_position_error"]), (a["initial_angle"], a["initial_position_error"]),
+                    arrowprops={"arrowstyle": "->", "color": f"C{i % 10}"})  # fmt: skip
+        axes[2].plot(r["J_history"], color=f"C{i % 10}", label=f"start {r['index']}: {r['failure_class']}")
+    if searches:
+        axes[2].set_xlabel("ascent step")
+        axes[2].set_ylabel("J = log(late error measure (4.3))")
+        axes[2].set_title("adversarial search")
+        axes[2].legend(fontsize=6)
+        axes[2].grid(alpha=0.3)
     fig.tight_layout()
     return fig

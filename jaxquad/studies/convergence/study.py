@@ -1,5 +1,5 @@
-"""Almost-global convergence, measured: many starts around the reference at t = 0, each flown over the horizon and
-classed converged, diverged or undecided.
+"""The convergence study's starts, criterion and chunked run: many starts around the reference at t = 0, each flown
+over the horizon and classed converged, diverged or undecided.
 
 The starts (`starts`), in this order:
 * the three undesired equilibria of the attitude potential of (4.29), sum_i k_i (1 - e_i^T R_e e_i): R_e the
@@ -53,6 +53,8 @@ OUTCOMES = ("converged", "diverged", "undecided")
 RESULTS = ("initial_position_error", "initial_angle", "final_position_error", "final_angle", "max_position_error",
            "time_to_converge", "time_at_start_angle", "converged", "diverged")  # fmt: skip
 """What each start's rollout reports (per-start arrays of the progress file)."""
+STARTING_ROUNDS = 3
+"""Newton steps of a start's attitude and rate towards the errors asked for (plant_start)."""
 PERCENTILES = (50, 90, 99)
 ANGLE_BINS = 12
 POSITION_BINS = 10
@@ -186,25 +188,42 @@ def error_starts(spec: ConvergenceSpec, dtype=jnp.float64) -> tuple[jax.Array, j
 
 
 def plant_start(controller, params: LoopParams, R_e, d_rho, d_v, omega_e) -> PlantState:
-    """The plant state at t = 0 whose errors, as the controller computes them at its first measurement, are these:
-    rho = rho_r + d_rho, velocity rho_r' + d_v, Q = R_r^T R = R_d R_e (R_d of these translational errors), and
-    omega such that the controller's omega_e is the one given (two corrections, exact where omega_e is affine in
-    omega with unit slope, as (4.25)/(5.14) are)."""
+    """The plant state at t = 0 whose errors, as the controller computes them at its first measurement (from its
+    default start, init), are these: rho = rho_r + d_rho, velocity rho_r' + d_v, and the attitude and rate errors
+    R_e and omega_e.
+
+    Whatever the controller's conventions ((4.24) R_e = R_d^T Q, (5.12) R_e = R_d Q^T; (4.26) and (5.14) for
+    omega_e), Q = R_r^T R starts from the one of R_d^T Q = R_e and R_d Q^T = R_e that fits, with R_d read at Q = I,
+    and (Q, omega) then take STARTING_ROUNDS Newton steps on the errors (Q exp(S(phi)), jax.jacfwd): the
+    output-feedback law's R_d follows its estimates, which start at the measurement."""
     ref = reference_state(params.reference.path, params.model, jnp.zeros((), R_e.dtype))
     rho, velocity = ref.rho_r + d_rho, ref.rho_r_dot + d_v
 
-    def errors(R, omega):
+    def errors(Q, omega):
+        R = ref.R_r @ Q
         x = PlantState(rho=rho, nu=R.T @ velocity, R=R, omega=omega)
         y = exact_measurement(jnp.zeros((), R.dtype), x)
         c = controller.init(params.gains, params.model, params.reference, y)
         return controller.errors(params.gains, params.model, params.reference, y, c)
 
-    zero = jnp.zeros(3, R_e.dtype)
-    R_d = errors(ref.R_r, zero).R_e.T  # at Q = I the controller's R_e is R_d^T
-    R = ref.R_r @ R_d @ R_e
-    omega = zero
-    for _ in range(2):
-        omega = omega - (errors(R, omega).omega_e - omega_e)
+    def residual(Q, omega):
+        err = errors(Q, omega)
+        return jnp.concatenate([so3.log(R_e.T @ err.R_e), err.omega_e - omega_e])
+
+    eye, zero = jnp.eye(3, dtype=R_e.dtype), jnp.zeros(3, R_e.dtype)
+    M = errors(eye, zero).R_e  # R_d^T or R_d
+    guesses = (M.T @ R_e, R_e.T @ M)
+    Q = jnp.where(jnp.linalg.norm(residual(guesses[0], zero)[:3]) <= jnp.linalg.norm(residual(guesses[1], zero)[:3]),
+                  guesses[0], guesses[1])  # fmt: skip
+
+    def newton(_, start):
+        Q, omega = start
+        step = lambda v: residual(Q @ so3.exp(v[:3]), omega + v[3:])  # noqa: E731
+        v = -jnp.linalg.solve(jax.jacfwd(step)(jnp.zeros(6, R_e.dtype)), step(jnp.zeros(6, R_e.dtype)))
+        return Q @ so3.exp(v[:3]), omega + v[3:]
+
+    Q, omega = jax.lax.fori_loop(0, STARTING_ROUNDS, newton, (Q, zero))
+    R = ref.R_r @ Q
     return PlantState(rho=rho, nu=R.T @ velocity, R=R, omega=omega)
 
 
@@ -220,31 +239,49 @@ class ConvergenceBase(eqx.Module):
     perturbation: float = eqx.field(static=True)
 
 
+def fly(base: ConvergenceBase, R_e, d_rho, d_v, omega_e, key):
+    """(the rollout, its RESULTS) of one start given by its errors (plant_start)."""
+    return fly_from(base, plant_start(base.loop.controller, base.params, R_e, d_rho, d_v, omega_e), key)
+
+
+def fly_from(base: ConvergenceBase, x0: PlantState, key):
+    """(the rollout, its RESULTS) of one start given by its plant state: the criterion read from the series."""
+    r = rollout(base.loop, base.params, x0, None, key, keep_states=False)
+    ts, s = r.ts, r.series
+    band = jnp.maximum(base.tolerance, base.relative_tolerance * s.position_error[0])
+    inside = (s.position_error <= band) & (s.angle_R_e <= base.attitude_tolerance)
+    outside_last = jnp.max(jnp.where(~inside, jnp.arange(ts.shape[0]), -1))
+    since = ts[jnp.clip(outside_last + 1, 0, ts.shape[0] - 1)]
+    stays = outside_last + 1 < ts.shape[0]
+    converged = stays & (since <= ts[-1] - base.window * (ts[-1] - ts[0])) & ~r.metrics.diverged
+    left = jnp.abs(s.angle_R_e - s.angle_R_e[0]) > base.perturbation
+    return r, {"initial_position_error": s.position_error[0], "initial_angle": s.angle_R_e[0],
+               "time_at_start_angle": jnp.where(jnp.any(left), ts[jnp.argmax(left)], ts[-1]),
+               "final_position_error": s.position_error[-1], "final_angle": s.angle_R_e[-1],
+               "max_position_error": r.metrics.max_position_error,
+               "time_to_converge": jnp.where(converged, since, jnp.nan), "converged": converged,
+               "diverged": r.metrics.diverged}  # fmt: skip
+
+
 @eqx.filter_jit
 def convergence_chunk(base: ConvergenceBase, R_e, d_rho, d_v, omega_e, keys, mesh=None) -> dict:
     """RESULTS of one chunk of starts (the error starts of error_starts, with keys[i] member i's noise key if given),
     split over mesh's devices."""
-    loop, params = base.loop, base.params
-
-    def one(R_e, d_rho, d_v, omega_e, key):
-        x0 = plant_start(loop.controller, params, R_e, d_rho, d_v, omega_e)
-        r = rollout(loop, params, x0, None, key, keep_states=False)
-        ts, s = r.ts, r.series
-        band = jnp.maximum(base.tolerance, base.relative_tolerance * s.position_error[0])
-        inside = (s.position_error <= band) & (s.angle_R_e <= base.attitude_tolerance)
-        outside_last = jnp.max(jnp.where(~inside, jnp.arange(ts.shape[0]), -1))
-        since = ts[jnp.clip(outside_last + 1, 0, ts.shape[0] - 1)]
-        stays = outside_last + 1 < ts.shape[0]
-        converged = stays & (since <= ts[-1] - base.window * (ts[-1] - ts[0])) & ~r.metrics.diverged
-        left = jnp.abs(s.angle_R_e - s.angle_R_e[0]) > base.perturbation
-        return {"initial_position_error": s.position_error[0], "initial_angle": s.angle_R_e[0],
-                "time_at_start_angle": jnp.where(jnp.any(left), ts[jnp.argmax(left)], ts[-1]),
-                "final_position_error": s.position_error[-1], "final_angle": s.angle_R_e[-1],
-                "max_position_error": r.metrics.max_position_error,
-                "time_to_converge": jnp.where(converged, since, jnp.nan), "converged": converged,
-                "diverged": r.metrics.diverged}  # fmt: skip
-
+    one = lambda *start: fly(base, *start)[1]  # noqa: E731
     return sharded_vmap(one, (R_e, d_rho, d_v, omega_e, keys), (0, 0, 0, 0, None if keys is None else 0), mesh=mesh)
+
+
+def convergence_base(problem: Problem, spec: ConvergenceSpec) -> ConvergenceBase:
+    return ConvergenceBase(loop=problem.loop, params=problem.params, tolerance=spec.tolerance,
+                           relative_tolerance=spec.relative_tolerance, attitude_tolerance=spec.attitude_tolerance,
+                           window=spec.window, perturbation=spec.perturbation)  # fmt: skip
+
+
+def noise_keys(problem: Problem, n: int) -> jax.Array | None:
+    """Start i's noise key, from [sampling] seed (None for the continuous loop, which has no noise)."""
+    if problem.sampling is None:
+        return None
+    return jax.random.split(jax.random.key(problem.resolved["sampling"]["seed"]), n)
 
 
 def _fingerprint(resolved: dict, spec: ConvergenceSpec, chunk: int) -> str:
@@ -259,14 +296,10 @@ def run_convergence(problem: Problem, spec: ConvergenceSpec, out: str | None = N
     dtype = problem.initial.rho.dtype
     R_e, d_rho, d_v, omega_e, kind = error_starts(spec, dtype)
     N = spec.samples
-    keys_all = None
-    if problem.sampling is not None:
-        keys_all = jax.random.split(jax.random.key(problem.resolved["sampling"]["seed"]), N)
+    keys_all = noise_keys(problem, N)
     chunk = min(spec.chunk, N)
     results = {k: np.full(N, np.nan) for k in RESULTS} | {"converged": np.zeros(N, bool), "diverged": np.zeros(N, bool)}
-    base = ConvergenceBase(loop=problem.loop, params=problem.params, tolerance=spec.tolerance,
-                           relative_tolerance=spec.relative_tolerance, attitude_tolerance=spec.attitude_tolerance,
-                           window=spec.window, perturbation=spec.perturbation)  # fmt: skip
+    base = convergence_base(problem, spec)
     mesh = batch_mesh()
 
     def chunk_arguments(c):
@@ -357,11 +390,3 @@ def write_starts(doc: dict, path: str) -> str:
             cells += [str(bool(s[k][i])) if k in ("converged", "diverged") else f"{s[k][i]:.10g}" for k in RESULTS]
             fh.write(f"{i}," + ",".join(cells) + "\n")
     return path
-
-
-def convergence(problem: Problem, section: dict | None = None, out: str | None = None, resume: bool = False,
-                progress: bool = True) -> dict:  # fmt: skip
-    """The convergence study of problem from Python: section is a [convergence] table (its keys and checks as in a
-    scenario file; None: the problem's own, or the defaults). Returns the document of run_convergence, whose
-    `per_start` holds every start's arrays."""
-    return run_convergence(problem, problem.convergence(section), out, resume=resume, progress=progress)

@@ -1,0 +1,64 @@
+"""Almost-global convergence, measured (`jaxquad study convergence`): where each controller converges from starts all
+over SO(3) and the undesired equilibria of its attitude potential (study), and a gradient search for the starts
+where it converges slowest or not at all (adversarial)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from jaxquad.studies.convergence.adversarial import FAILURE_CLASSES, STEPS, search, worst_starts
+from jaxquad.studies.convergence.study import (
+    CLASSES,
+    CONVERGENCE_DEFAULTS,
+    EQUILIBRIA,
+    OUTCOMES,
+    RESULTS,
+    SECTION,
+    ConvergenceSpec,
+    convergence_base,
+    convergence_spec,
+    error_starts,
+    haar,
+    noise_keys,
+    plant_start,
+    run_convergence,
+    write_starts,
+)
+from jaxquad.studies.problem import Problem
+
+
+def adversarial_search(problem: Problem, spec: ConvergenceSpec, doc: dict, K: int, steps: int = STEPS) -> dict:
+    """The adversarial search (`steps` steps) from the K worst starts of a study's document
+    (adversarial.worst_starts): the document's `adversarial` entry."""
+    if isinstance(K, bool) or not isinstance(K, int) or K < 1:
+        raise ValueError(f"--adversarial {K!r} must be a positive number of searches")
+    idx = worst_starts(doc, K)
+    t0 = time.perf_counter()
+    R_e, d_rho, d_v, omega_e, _ = error_starts(spec, problem.initial.rho.dtype)
+    keys = noise_keys(problem, spec.samples)
+    starts = tuple(np.asarray(a)[idx] for a in (R_e, d_rho, d_v, omega_e))
+    reports = search(convergence_base(problem, spec), spec, starts, None if keys is None else keys[idx], steps)
+    for i, r in zip(idx, reports):
+        r["index"] = int(i)
+    return {"searches": reports, "steps": steps, "failure_classes": FAILURE_CLASSES, "wall_s": time.perf_counter() - t0}
+
+
+def convergence(problem: Problem, section: dict | None = None, out: str | None = None, resume: bool = False,
+                progress: bool = True, adversarial_searches: int = 0) -> dict:  # fmt: skip
+    """The convergence study of problem from Python: section is a [convergence] table (its keys and checks as in a
+    scenario file) over the problem's own; with adversarial_searches = K, then the search from its K worst starts.
+    Returns the study's document, whose `per_start` holds every start's arrays."""
+    spec = problem.convergence(section)
+    doc = run_convergence(problem, spec, out, resume=resume, progress=progress)
+    if adversarial_searches:
+        doc["adversarial"] = adversarial_search(problem, spec, doc, adversarial_searches)
+    return doc
+
+
+__all__ = [
+    "CLASSES", "CONVERGENCE_DEFAULTS", "EQUILIBRIA", "FAILURE_CLASSES", "OUTCOMES", "RESULTS", "SECTION",
+    "ConvergenceSpec", "adversarial_search", "convergence", "convergence_spec", "error_starts", "haar", "plant_start",
+    "run_convergence", "write_starts",
+]  # fmt: skip
