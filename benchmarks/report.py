@@ -25,6 +25,7 @@ TITLES = {
     "rotorpy": "RotorPy, the peer simulator (`rotorpy_peer.py`)",
     "compile": "Compile time and time to first result (`compile.py`)",
     "jets": "Derivative chains: nested jvp against Taylor mode (`jets.py`)",
+    "convergence": "The convergence study (`convergence.py`)",
 }
 PROVENANCE = ("date", "machine", "device", "device_count", "jax")
 """What common.provenance() adds to every document."""
@@ -99,6 +100,8 @@ def key_figures(results: dict) -> dict[str, float]:
         out[f"{label}: compile s"] = r["compile_s"]
     for r in bench.get("sweep", {}).get("rows", []):
         out[f"sweep chunk {r['chunk']}: rollouts per hour"] = r["rollouts_per_hour"]
+    for r in bench.get("convergence", {}).get("rows", []):
+        out[f"{r['what']}: starts per s"] = r["starts_per_s"]
     for r in bench.get("compile", {}).get("rows", []):
         out[f"{r['program']}: trace + lower + compile s"] = r["total_s"]
         out[f"{r['program']}: StableHLO ops"] = r["stablehlo_ops"]
@@ -182,6 +185,11 @@ def headline(results: dict) -> str:
         best = max(sweeps, key=lambda r: r["rollouts_per_hour"])
         lines.append(f"* Sweeps: {best['rollouts_per_hour'] / 1e6:.1f} million 30-s rollouts an hour in chunks of "
                      f"{best['chunk']:,} {link}.")  # fmt: skip
+    study = _pick(bench.get("convergence", {}).get("rows", []), what="study convergence convergence-sf")
+    if study and study["horizon_s"] == 30.0:
+        lines.append(f"* The convergence study: {study['starts']:,} thirty-second starts of the state-feedback loop in "
+                     f"{(study['compile_s'] + study['run_s']) / 60:.1f} minutes, compile included "
+                     f"({study['starts_per_s']:,.0f} starts per second) {link}.")  # fmt: skip
     if lines:
         lines.append(f"* {provenance(results)}")
     return "\n".join(lines)

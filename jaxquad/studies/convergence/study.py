@@ -53,8 +53,6 @@ OUTCOMES = ("converged", "diverged", "undecided")
 RESULTS = ("initial_position_error", "initial_angle", "final_position_error", "final_angle", "max_position_error",
            "time_to_converge", "time_at_start_angle", "converged", "diverged")  # fmt: skip
 """What each start's rollout reports (per-start arrays of the progress file)."""
-STARTING_ROUNDS = 3
-"""Newton steps of a start's attitude and rate towards the errors asked for (plant_start)."""
 PERCENTILES = (50, 90, 99)
 ANGLE_BINS = 12
 POSITION_BINS = 10
@@ -192,10 +190,11 @@ def plant_start(controller, params: LoopParams, R_e, d_rho, d_v, omega_e) -> Pla
     default start, init), are these: rho = rho_r + d_rho, velocity rho_r' + d_v, and the attitude and rate errors
     R_e and omega_e.
 
-    Whatever the controller's conventions ((4.24) R_e = R_d^T Q, (5.12) R_e = R_d Q^T; (4.26) and (5.14) for
-    omega_e), Q = R_r^T R starts from the one of R_d^T Q = R_e and R_d Q^T = R_e that fits, with R_d read at Q = I,
-    and (Q, omega) then take STARTING_ROUNDS Newton steps on the errors (Q exp(S(phi)), jax.jacfwd): the
-    output-feedback law's R_d follows its estimates, which start at the measurement."""
+    The two controllers define them differently: (4.24) R_e = R_d^T Q against (5.12) R_e = R_d Q^T (Q = R_r^T R), and
+    (4.26) omega_e = omega - ... against (5.14) omega_e = omega_d - w. So Q is the one of R_d R_e and R_e^T R_d (R_d
+    read at Q = I) that gives R_e, and omega the one of the two unit slopes that gives omega_e. Both are exact where
+    R_d does not depend on Q nor omega_d on omega, as in both laws at their first measurement (a test checks every
+    start to 1e-12)."""
     ref = reference_state(params.reference.path, params.model, jnp.zeros((), R_e.dtype))
     rho, velocity = ref.rho_r + d_rho, ref.rho_r_dot + d_v
 
@@ -206,23 +205,15 @@ def plant_start(controller, params: LoopParams, R_e, d_rho, d_v, omega_e) -> Pla
         c = controller.init(params.gains, params.model, params.reference, y)
         return controller.errors(params.gains, params.model, params.reference, y, c)
 
-    def residual(Q, omega):
-        err = errors(Q, omega)
-        return jnp.concatenate([so3.log(R_e.T @ err.R_e), err.omega_e - omega_e])
-
-    eye, zero = jnp.eye(3, dtype=R_e.dtype), jnp.zeros(3, R_e.dtype)
-    M = errors(eye, zero).R_e  # R_d^T or R_d
-    guesses = (M.T @ R_e, R_e.T @ M)
-    Q = jnp.where(jnp.linalg.norm(residual(guesses[0], zero)[:3]) <= jnp.linalg.norm(residual(guesses[1], zero)[:3]),
-                  guesses[0], guesses[1])  # fmt: skip
-
-    def newton(_, start):
-        Q, omega = start
-        step = lambda v: residual(Q @ so3.exp(v[:3]), omega + v[3:])  # noqa: E731
-        v = -jnp.linalg.solve(jax.jacfwd(step)(jnp.zeros(6, R_e.dtype)), step(jnp.zeros(6, R_e.dtype)))
-        return Q @ so3.exp(v[:3]), omega + v[3:]
-
-    Q, omega = jax.lax.fori_loop(0, STARTING_ROUNDS, newton, (Q, zero))
+    zero = jnp.zeros(3, R_e.dtype)
+    M = errors(jnp.eye(3, dtype=R_e.dtype), zero).R_e  # R_d^T or R_d
+    Q_a, Q_b = M.T @ R_e, R_e.T @ M
+    miss = lambda Q: jnp.sum((errors(Q, zero).R_e - R_e) ** 2)  # noqa: E731
+    Q = jnp.where(miss(Q_a) <= miss(Q_b), Q_a, Q_b)
+    at_rest = errors(Q, zero).omega_e  # omega_e(omega) = at_rest + s omega with s = +1 or -1
+    up, down = omega_e - at_rest, at_rest - omega_e
+    omega = jnp.where(jnp.sum((errors(Q, up).omega_e - omega_e) ** 2) <= jnp.sum((errors(Q, down).omega_e - omega_e) ** 2),
+                      up, down)  # fmt: skip
     R = ref.R_r @ Q
     return PlantState(rho=rho, nu=R.T @ velocity, R=R, omega=omega)
 
