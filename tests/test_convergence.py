@@ -190,3 +190,26 @@ def test_the_adversarial_search_only_climbs_and_its_gradient_is_right(study):
     J_plus, J_minus = (adv_module.evaluate(base, start, radii, th, None)[0] for th in (plus, minus))
     fd = (np.asarray(J_plus) - np.asarray(J_minus)) / (2 * h)
     np.testing.assert_allclose(sum(np.sum(np.asarray(g[k]) * d[k], axis=1) for k in d), fd, rtol=1e-5)
+
+
+def test_a_comparison_counts_every_start_once(study, tmp_path):
+    """compare() of a study with itself changes nothing; with two starts' outcomes swapped, exactly those two, each
+    in its transition; and a tune JSON's gains reach the scenario they are compared on."""
+    sc, doc = study
+    same = cv.compare(doc, doc, "itself")
+    assert same["changed"] == 0 and same["time_difference"]["max"] == 0.0
+    assert sum(sum(row.values()) for row in same["transitions"].values()) == doc["samples"]
+    other = {**doc, "per_start": {k: v.copy() for k, v in doc["per_start"].items()}}
+    o = other["per_start"]["outcome"]
+    i, j = int(np.flatnonzero(o == 0)[0]), int(np.flatnonzero(o != 0)[0])
+    o[i], o[j] = o[j], o[i]
+    got = cv.compare(doc, other, "swapped")
+    assert got["changed"] == 2 and {s["index"] for s in got["changed_starts"]} == {i, j}
+    assert got["transitions"]["converged"][cv.OUTCOMES[o[i]]] == 1
+    tuned = tmp_path / "tuned.json"
+    tuned.write_text(json.dumps({"scenario": {"controller": {"kind": "state"}}, "tuned_gains": {"k_rho": 2.5, "K_R": [1e-3, 2e-3, 3e-3]}}))
+    from jaxquad.app.scenario import load_with_gains
+
+    flown = load_with_gains("convergence-sf", SHORT, str(tuned))
+    assert flown.resolved["gains"]["k_rho"] == 2.5 and flown.resolved["gains"]["K_R"] == [1e-3, 2e-3, 3e-3]
+    assert flown.name == "convergence-sf with the gains of tuned.json"

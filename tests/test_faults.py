@@ -102,6 +102,9 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
     "too few convergence samples": (["study", "convergence", "convergence-sf", "--samples", "0"], 2, r"\[convergence\] samples must be an integer above 27 .*got 0"),
     "horizon below the output step": (["study", "convergence", "convergence-sf", "--horizon", "0.001"], 2, r"output_dt = 0.05 s exceeds the duration 0.001 s"),
     "no adversarial searches": (["study", "convergence", "convergence-sf", "--adversarial", "0"], 2, r"--adversarial 0 must be a positive number of searches"),
+    "unknown compare target": (["study", "convergence", "convergence-sf", "--compare", "thesis-9.9"], 2, r"'thesis-9.9' is neither a preset nor a file"),
+    "compare with a foreign JSON": (["study", "convergence", "convergence-sf", "--compare", "{tmp}/not-tune.json"], 2, r"not-tune.json is not the JSON of `jaxquad tune` \(it has no tuned_gains\)"),
+    "compare with the other kind's gains": (["study", "convergence", "convergence-sf", "--compare", "{tmp}/tune-of.json"], 2, r"tune-of.json holds gains tuned for 'output' feedback, but convergence-sf flies 'state' feedback"),
     "negative horizon": (["study", "convergence", "convergence-sf", "--horizon", "-1"], 2, r"--horizon -1.0 must be a positive number"),
     "convergence window past the horizon": (["study", "convergence", "convergence-sf", "--set", "convergence.window=2"], 2, r"\[convergence\] window must be at most 1.0, got 2"),
     "negative learning rate": (["tune", "tune-sf", "--set", "tuning.learning_rate=-1"], 2, r"learning_rate must be positive and finite, got -1"),
@@ -157,6 +160,8 @@ FILES = {  # what the fault cases find in their folder; every byte must be there
     "other.npz": _npz(fingerprint="0" * 64),
     "pickled.npz": _npz(fingerprint=np.array([{"a": 1}], dtype=object)),
     "bad-sweep/progress.npz": b"not a zip file",
+    "not-tune.json": b'{"a": 1}',
+    "tune-of.json": b'{"scenario": {"controller": {"kind": "output"}}, "tuned_gains": {"k_rho": 1.0}}',
 }
 DRIVER = """
 import contextlib, io, json, multiprocessing, sys, threading, time

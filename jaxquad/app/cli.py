@@ -191,8 +191,8 @@ def _study_sample_time(args) -> int:
 def _study_convergence(args) -> int:
     from jaxquad.app.limits import check_memory, rollout_numbers
     from jaxquad.app.plotting import plot_convergence, save_figure
-    from jaxquad.app.scenario import load
-    from jaxquad.studies.convergence import OUTCOMES, adversarial_search, run_convergence, write_starts
+    from jaxquad.app.scenario import load, load_with_gains
+    from jaxquad.studies.convergence import OUTCOMES, adversarial_search, compare, run_convergence, write_starts
 
     overrides = list(args.set)
     if args.horizon is not None:
@@ -204,6 +204,9 @@ def _study_convergence(args) -> int:
     scenario = load(args.scenario, overrides)  # a horizon shorter than output_dt is refused here
     given = {k: v for k, v in (("samples", args.samples), ("seed", args.seed)) if v is not None}
     spec = scenario.convergence(given)
+    horizon = overrides[len(args.set):]
+    targets = [load_with_gains(args.scenario, args.set + horizon, t) if t.endswith(".json") else load(t, horizon)
+               for t in args.compare or []]  # each flies the same starts (the base's [convergence])
     out = args.out or f"out/convergence/{scenario.name}"
     json_path, plot_path = args.json or f"{out}/convergence.json", args.plot or f"{out}/convergence.png"
     _check_outputs({"--json": json_path, "--plot": plot_path}, {"--out": out})
@@ -219,6 +222,17 @@ def _study_convergence(args) -> int:
         print(f"\ninterrupted: the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
               "continue", file=sys.stderr)  # fmt: skip
         return 130
+    others = []
+    for i, target in enumerate(targets):
+        print(f"the same starts flown by {target.name}")
+        try:
+            others.append(run_convergence(target, spec, f"{out}/compare-{i + 1}", resume=args.resume))
+        except KeyboardInterrupt:
+            print(f"\ninterrupted: the chunks done are saved under {out}; run the same command with --resume to "
+                  "continue", file=sys.stderr)  # fmt: skip
+            return 130
+    if targets:
+        doc["compare"] = [compare(doc, other, t.name) for t, other in zip(targets, others)]
     if args.adversarial:
         print(f"adversarial search from the {args.adversarial} worst starts that did not diverge")
         try:
@@ -241,6 +255,12 @@ def _study_convergence(args) -> int:
               + ", ".join(f"{o} {n}" for o, n in near["outcomes"].items())
               + f" (attitude converged in {near['attitude_converged']}; position error up to "
               f"{near['largest_position_error_m']:.3g} m)")  # fmt: skip
+    for c in doc.get("compare", []):
+        moved = "; ".join(f"{a} -> {b}: {n}" for a, row in c["transitions"].items() for b, n in row.items() if a != b and n)
+        dt = c["time_difference"]
+        print(f"{c['target']}: converged {100 * c['fractions']['converged']:.3f} %, {c['changed']} starts changed "
+              f"outcome ({moved or 'none'})" + (f"; time to converge {dt['mean']:+.3g} s on average over the "
+              f"{dt['starts']} starts both converge" if dt["starts"] else ""))  # fmt: skip
     for r in doc.get("adversarial", {}).get("searches", []):
         a, b = r["start"], r["end"]
         print(f"  start {r['index']}: J {a['J']:.3g} ({a['outcome']}) -> {b['J']:.3g} ({b['outcome']}, final position "
@@ -393,6 +413,9 @@ def parser() -> argparse.ArgumentParser:
                     "(default DIR/convergence.png)")  # fmt: skip
     sc.add_argument("--adversarial", type=int, metavar="K", help="then search by gradient ascent, from the K worst "
                     "starts that did not diverge, for starts that converge slowest or not at all")  # fmt: skip
+    sc.add_argument("--compare", nargs="+", metavar="TARGET", help="fly the same starts with other scenarios (presets or "
+                    "TOML files, e.g. thesis-6.1-separate) or other gains (a `jaxquad tune` JSON on this scenario), "
+                    "and report the differences start by start")  # fmt: skip
     sc.add_argument("--resume", action="store_true", help="continue an interrupted study from DIR/progress.npz")
     sc.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a scenario key, e.g. --set convergence.position=2.0")  # fmt: skip

@@ -376,3 +376,29 @@ def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Sce
                 raise ScenarioError(f"--set {item!r}: {k} is not a section")
         node[keys[-1]] = value
     return build(resolve(raw), name=name)
+
+
+def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], gains_file: str) -> Scenario:
+    """load(source, overrides) with its [gains] replaced by the tuned gains of a `jaxquad tune` JSON.
+
+    Raises:
+        ScenarioError: a file that is not a tune JSON, or one tuned for the other controller kind.
+    """
+    import json
+
+    try:
+        with open(gains_file, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ScenarioError(f"{gains_file} is not a readable JSON file ({type(e).__name__}: {e})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("tuned_gains"), dict):
+        raise ScenarioError(f"{gains_file} is not the JSON of `jaxquad tune` (it has no tuned_gains)")
+    base = load(source, overrides)
+    kind = doc.get("scenario", {}).get("controller", {}).get("kind")
+    if kind != base.resolved["controller"]["kind"]:
+        raise ScenarioError(f"{gains_file} holds gains tuned for {kind!r} feedback, but {base.name} flies "
+                            f"{base.resolved['controller']['kind']!r} feedback")  # fmt: skip
+    gains = [f"gains.{k}={json.dumps(v)}" for k, v in doc["tuned_gains"].items()]
+    tuned = load(source, [*overrides, *gains])
+    return dataclasses.replace(tuned, name=f"{base.name} with the gains of {FilePath(gains_file).name}")
+

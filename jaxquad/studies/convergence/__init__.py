@@ -45,6 +45,29 @@ def adversarial_search(problem: Problem, spec: ConvergenceSpec, doc: dict, K: in
     return {"searches": reports, "steps": steps, "failure_classes": FAILURE_CLASSES, "wall_s": time.perf_counter() - t0}
 
 
+def compare(base: dict, other: dict, name: str) -> dict:
+    """Two studies of the same starts start by start (other flown by `name`): its counts and times, how each
+    outcome of base became one of other's, and the starts whose outcome changed."""
+    if base["samples"] != other["samples"] or base["settings"]["seed"] != other["settings"]["seed"]:
+        raise ValueError(f"{name} flew other starts than the study it is compared with (samples or seed differ)")
+    a, b = base["per_start"], other["per_start"]
+    both = a["converged"] & b["converged"]
+    dt = b["time_to_converge"][both] - a["time_to_converge"][both]
+    changed = np.flatnonzero(a["outcome"] != b["outcome"])
+    return {"target": name, "counts": other["counts"], "fractions": other["fractions"],
+            "time_to_converge": other["time_to_converge"],
+            "transitions": {o: {p: int(np.sum((a["outcome"] == i) & (b["outcome"] == j))) for j, p in enumerate(OUTCOMES)}
+                            for i, o in enumerate(OUTCOMES)},
+            "changed": int(changed.size),
+            "time_difference": {"starts": int(both.sum()), **({} if not both.any() else {
+                "mean": float(np.mean(dt)), "p50": float(np.percentile(dt, 50)), "p90": float(np.percentile(dt, 90)),
+                "min": float(np.min(dt)), "max": float(np.max(dt))})},
+            "changed_starts": [{"index": int(i), "class": CLASSES[a["class"][i]], "base": OUTCOMES[a["outcome"][i]],
+                                "target": OUTCOMES[b["outcome"][i]], "initial_angle": float(a["initial_angle"][i]),
+                                "initial_position_error": float(a["initial_position_error"][i])}
+                               for i in changed[:20]]}  # fmt: skip
+
+
 def convergence(problem: Problem, section: dict | None = None, out: str | None = None, resume: bool = False,
                 progress: bool = True, adversarial_searches: int = 0) -> dict:  # fmt: skip
     """The convergence study of problem from Python: section is a [convergence] table (its keys and checks as in a
@@ -59,6 +82,6 @@ def convergence(problem: Problem, section: dict | None = None, out: str | None =
 
 __all__ = [
     "CLASSES", "CONVERGENCE_DEFAULTS", "EQUILIBRIA", "FAILURE_CLASSES", "OUTCOMES", "RESULTS", "SECTION",
-    "ConvergenceSpec", "adversarial_search", "convergence", "convergence_spec", "error_starts", "haar", "plant_start",
+    "ConvergenceSpec", "adversarial_search", "compare", "convergence", "convergence_spec", "error_starts", "haar", "plant_start",
     "run_convergence", "write_starts",
 ]  # fmt: skip
