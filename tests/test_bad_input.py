@@ -90,6 +90,7 @@ def test_bad_toml(tmp_path):
         (["controller.nuhat_input='nu'"], r"nuhat_input = 'nu' is unknown"),
         (["controller.saturation='per-term'"], r"saturation = 'per-term' is unknown"),
         (["controller.directions=[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]"], "all parallel"),
+        (["controller.directions=[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, -1.0]]"], "all parallel"),
         (["controller.directions=[[0.0, 0.0, 2.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]"], "unit vectors"),
         (["initial.omega_hat=[0.1, 0.2]"], r"\[initial\] omega_hat must have shape \(3,\)"),
         # (5.25c) as printed is not orthonormal: refused, with the projection named as the fix.
@@ -100,6 +101,13 @@ def test_bad_toml(tmp_path):
 def test_bad_output_feedback_scenarios(overrides, match):
     with pytest.raises(ScenarioError, match=match):
         load("thesis-6.2", overrides)
+
+
+def test_two_directions_that_are_not_parallel_are_enough():
+    """(5.20a) needs two directions that are not parallel, not three independent ones: a rank-2 set is accepted."""
+    from jaxquad.control.output_feedback import OutputFeedback
+
+    OutputFeedback(directions=[[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
 def test_estimator_keys_need_the_output_controller():

@@ -173,8 +173,16 @@ def test_kalman_filter_constants_are_estimatorvars():
             np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=name)
 
 
+def test_gyro_saturates_at_the_simulink_limit():
+    """sensorsVars' gyroLimits = [-10, 10] rad/s: the Mambo's gyro limit, by value."""
+    np.testing.assert_array_equal(np.asarray(mambo_sensors(TS).gyro_limit), [10.0, 10.0, 10.0])
+
+
 def test_rotor_constants_and_mixing():
     assert MAX_THRUST == pytest.approx(0.3266, rel=1e-3)
+    for bad in ({"arm": 0.0}, {"max_thrust": 0.0}, {"smoothing_fraction": 0.0}):  # each must be > 0, 0 included
+        with pytest.raises(ValueError, match="must be positive"):
+            mambo_rotors(**bad)
     # Each rotor sits ARM = 0.0624 m from the centre: its thrust's roll and pitch arms (-y_i, x_i) have that length.
     np.testing.assert_allclose(np.linalg.norm(np.asarray(mambo_rotors().mixer)[1:3], axis=0), 0.0624, rtol=1e-15)
     assert TORQUE_TO_THRUST == pytest.approx(2.41e-3, rel=2e-3)

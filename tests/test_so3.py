@@ -102,6 +102,14 @@ def test_check_rotation_refuses_non_orthonormal_matrices():
     np.testing.assert_allclose(np.arctan2(R[0, 2], R[0, 0]), np.arctan2(0.101, 0.995), atol=1e-15)
 
 
+def test_orthonormality_defect_is_zero_on_so3_and_the_frobenius_norm_off_it():
+    """||R^T R - I||_F: 0 for a rotation, 3 sqrt(3) for 2 I (4 I - I), 3 for diag(2, 1, 1)."""
+    R = so3.exp(jnp.array([0.3, -1.2, 2.0]))
+    assert float(so3.orthonormality_defect(R)) < 1e-15
+    assert float(so3.orthonormality_defect(2.0 * jnp.eye(3))) == pytest.approx(3.0 * np.sqrt(3.0), rel=1e-15)
+    assert float(so3.orthonormality_defect(jnp.diag(jnp.array([2.0, 1.0, 1.0])))) == pytest.approx(3.0, rel=1e-15)
+
+
 def test_distance_2_3_is_the_angle_between_rotations():
     rng = np.random.default_rng(4)
     a, b = rng.normal(size=3), rng.normal(size=3)
