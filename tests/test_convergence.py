@@ -15,8 +15,8 @@ from jaxquad.core import so3
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.studies import convergence as cv
 
-SMALL = {"samples": 60, "chunk": 32, "seed": 3}
-"""A study of 60 starts in two chunks of 32 (the second wraps round)."""
+SMALL = {"samples": 160, "chunk": 64, "seed": 3}
+"""A study of 160 starts in three chunks of 64 (the last wraps round)."""
 SHORT = ["simulation.duration=12.0", "simulation.dt=0.02", "simulation.output_dt=0.1"]
 """convergence-sf over 12 s at RK4 20 ms: every test here flies this program."""
 
@@ -91,23 +91,28 @@ def _criterion(ts, position, angle, diverged, spec):
 
 
 def test_outcomes_agree_with_simulate_flying_each_start(study):
-    """Every start of the study flown alone through the simulate command's pipeline (its plant state given as
-    [initial], the run read back from its series): the same outcome and time to converge."""
+    """100 random starts of the study (and the three equilibria) flown one by one through the simulate command's
+    pipeline (the plant state given as [initial], the run read back from its series): the same outcome and time to
+    converge, and so the same counts."""
     sc, doc = study
     spec = sc.convergence(SMALL)
     R_e, d_rho, d_v, omega_e, _ = cv.error_starts(spec)
     x0 = jax.jit(jax.vmap(lambda *a: cv.plant_start(sc.controller, sc.params, *a)))(R_e, d_rho, d_v, omega_e)
     s = doc["per_start"]
-    for i in range(spec.samples):
+    subset = [0, 1, 2, *np.random.default_rng(1).choice(np.arange(3, spec.samples), 100, replace=False).tolist()]
+    counts = dict.fromkeys(cv.OUTCOMES, 0)
+    for i in subset:
         initial = [f"initial.{k}={np.asarray(getattr(x0, k)[i]).tolist()!r}" for k in ("rho", "nu", "R", "omega")]
         run = run_scenario(load("convergence-sf", SHORT + initial))
         r = run.rollout
         ts, position, angle = (np.asarray(a[0]) for a in (r.ts, r.series.position_error, r.series.angle_R_e))
         outcome, since = _criterion(ts, position, angle, bool(r.metrics.diverged[0]), spec)
         assert outcome == cv.OUTCOMES[s["outcome"][i]], (i, outcome)
+        counts[outcome] += 1
         assert (since is None and np.isnan(s["time_to_converge"][i])) or since == pytest.approx(s["time_to_converge"][i])
         np.testing.assert_allclose(position[-1], s["final_position_error"][i], rtol=1e-9, atol=1e-12)
-    assert sum(doc["counts"].values()) == spec.samples and len(set(s["outcome"].tolist())) >= 2  # not all alike
+    assert counts == {o: int(np.sum(s["outcome"][subset] == k)) for k, o in enumerate(cv.OUTCOMES)}
+    assert sum(doc["counts"].values()) == spec.samples and len([n for n in counts.values() if n]) >= 2  # not all alike
 
 
 def test_the_equilibria_are_held_then_left(study):
@@ -125,8 +130,19 @@ def test_the_equilibria_are_held_then_left(study):
     assert np.all(doc["per_start"]["final_angle"][near] < spec.attitude_tolerance)  # every neighbour leaves pi
 
 
+def test_on_a_hover_the_equilibria_are_held_for_the_whole_horizon():
+    """Hovering, R_r = I and nothing moves the attitude off pi: all three equilibria stay there exactly and none
+    converges (about e1 and e2 the drone falls, upside down, past the divergence bound)."""
+    sc = load("convergence-sf", [*SHORT, "trajectory.kind='hover'", "trajectory.position=[0.0, 0.0, -1.5]"])
+    doc = cv.convergence(sc, {"samples": 28, "chunk": 28}, progress=False)
+    for e in doc["equilibria"]:
+        assert e["start"]["time_at_start_angle"] == 12.0 and e["start"]["final_angle"] == pytest.approx(np.pi, abs=1e-12)
+        assert e["start"]["outcome"] != "converged"
+    assert [e["start"]["outcome"] for e in doc["equilibria"]] == ["diverged", "diverged", "undecided"]
+
+
 def test_a_resumed_study_gives_the_same_numbers(study, tmp_path):
-    """Stopped after its first chunk (its progress file cut back to one chunk), then resumed: the same document."""
+    """Stopped after its first chunk (its progress file cut back to one of three), then resumed: the same document."""
     sc, doc = study
     spec = sc.convergence(SMALL)
     cv.run_convergence(sc, spec, str(tmp_path), progress=False)
@@ -139,7 +155,7 @@ def test_a_resumed_study_gives_the_same_numbers(study, tmp_path):
     cut["chunks_done"] = np.asarray(1)
     np.savez(path, **cut)
     resumed = cv.run_convergence(sc, spec, str(tmp_path), resume=True, progress=False)
-    assert resumed["timing"]["chunks_this_session"] == 1
+    assert resumed["timing"]["chunks_this_session"] == 2
     for k in cv.RESULTS:
         np.testing.assert_array_equal(resumed["per_start"][k], doc["per_start"][k])
     assert resumed["counts"] == doc["counts"]
@@ -149,18 +165,18 @@ def test_a_resumed_study_gives_the_same_numbers(study, tmp_path):
 def test_the_command_writes_its_json_csv_and_plot(study, tmp_path, capsys):
     """`jaxquad study convergence` on the same starts: the JSON holds the issue's keys and the same counts."""
     sc, doc = study
-    argv = ["study", "convergence", "convergence-sf", "--samples", "60", "--seed", "3", "--out", str(tmp_path),
-            "--horizon", "12", "--set", "convergence.chunk=32", *[a for kv in SHORT[1:] for a in ("--set", kv)]]
+    argv = ["study", "convergence", "convergence-sf", "--samples", "160", "--seed", "3", "--out", str(tmp_path),
+            "--horizon", "12", "--set", "convergence.chunk=64", *[a for kv in SHORT[1:] for a in ("--set", kv)]]
     assert main(argv) == 0
     got = json.loads((tmp_path / "convergence.json").read_text())
     for key in ("samples", "criterion", "fractions", "time_to_converge", "by_attitude_angle", "by_position_error",
                 "worst", "timing", "equilibria"):  # fmt: skip
         assert key in got, key
-    assert got["counts"] == doc["counts"] and got["samples"] == 60
-    assert sum(b["samples"] for b in got["by_attitude_angle"]) == 60
+    assert got["counts"] == doc["counts"] and got["samples"] == 160
+    assert sum(b["samples"] for b in got["by_attitude_angle"]) == 160
     assert (tmp_path / "convergence.png").read_bytes()[:4] == b"\x89PNG"
-    assert len((tmp_path / "starts.csv").read_text().splitlines()) == 61
-    assert "pi about e3: held for" in capsys.readouterr().out
+    assert len((tmp_path / "starts.csv").read_text().splitlines()) == 161
+    assert "pi about e3: held for" in capsys.readouterr().out  # on the circle, rounding grows out of it
 
 
 def test_the_adversarial_search_only_climbs_and_its_gradient_is_right(study):
@@ -210,6 +226,8 @@ def test_a_comparison_counts_every_start_once(study, tmp_path):
     tuned.write_text(json.dumps({"scenario": {"controller": {"kind": "state"}}, "tuned_gains": {"k_rho": 2.5, "K_R": [1e-3, 2e-3, 3e-3]}}))
     from jaxquad.app.scenario import load_with_gains
 
+    five = cv.criterion_of(load("convergence-5ms"), sc.convergence(SMALL))  # the base's starts, the 5 ms bands
+    assert (five.samples, five.seed, five.chunk, five.tolerance, five.attitude_tolerance) == (160, 3, 64, 0.05, 0.05)
     flown = load_with_gains("convergence-sf", SHORT, str(tuned))
     assert flown.resolved["gains"]["k_rho"] == 2.5 and flown.resolved["gains"]["K_R"] == [1e-3, 2e-3, 3e-3]
     assert flown.name == "convergence-sf with the gains of tuned.json"

@@ -192,7 +192,14 @@ def _study_convergence(args) -> int:
     from jaxquad.app.limits import check_memory, rollout_numbers
     from jaxquad.app.plotting import plot_convergence, save_figure
     from jaxquad.app.scenario import load, load_with_gains
-    from jaxquad.studies.convergence import OUTCOMES, adversarial_search, compare, run_convergence, write_starts
+    from jaxquad.studies.convergence import (
+        OUTCOMES,
+        adversarial_search,
+        compare,
+        criterion_of,
+        run_convergence,
+        write_starts,
+    )
 
     overrides = list(args.set)
     if args.horizon is not None:
@@ -226,7 +233,7 @@ def _study_convergence(args) -> int:
     for i, target in enumerate(targets):
         print(f"the same starts flown by {target.name}")
         try:
-            others.append(run_convergence(target, spec, f"{out}/compare-{i + 1}", resume=args.resume))
+            others.append(run_convergence(target, criterion_of(target, spec), f"{out}/compare-{i + 1}", resume=args.resume))
         except KeyboardInterrupt:
             print(f"\ninterrupted: the chunks done are saved under {out}; run the same command with --resume to "
                   "continue", file=sys.stderr)  # fmt: skip
@@ -250,8 +257,9 @@ def _study_convergence(args) -> int:
         print(f"time to converge: p50 {t['p50']:.3g} s, p90 {t['p90']:.3g} s, p99 {t['p99']:.3g} s, max {t['max']:.3g} s")
     for e in doc["equilibria"]:
         near = e["near"]
-        print(f"{e['equilibrium']}: held for {e['start']['time_at_start_angle']:.3g} s, then "
-              f"{e['start']['outcome']}; the {near['samples']} starts near it: "
+        held = e["start"]["time_at_start_angle"]
+        print(f"{e['equilibrium']}: " + ("held for the whole horizon, " if held >= scenario.simulation.duration else
+              f"held for {held:.3g} s, then ") + f"{e['start']['outcome']}; the {near['samples']} starts near it: "
               + ", ".join(f"{o} {n}" for o, n in near["outcomes"].items())
               + f" (attitude converged in {near['attitude_converged']}; position error up to "
               f"{near['largest_position_error_m']:.3g} m)")  # fmt: skip

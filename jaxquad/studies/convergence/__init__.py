@@ -4,6 +4,7 @@ where it converges slowest or not at all (adversarial)."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -12,6 +13,7 @@ from jaxquad.studies.convergence.adversarial import FAILURE_CLASSES, STEPS, sear
 from jaxquad.studies.convergence.study import (
     CLASSES,
     CONVERGENCE_DEFAULTS,
+    CRITERION_KEYS,
     EQUILIBRIA,
     OUTCOMES,
     RESULTS,
@@ -43,6 +45,14 @@ def adversarial_search(problem: Problem, spec: ConvergenceSpec, doc: dict, K: in
     for i, r in zip(idx, reports):
         r["index"] = int(i)
     return {"searches": reports, "steps": steps, "failure_classes": FAILURE_CLASSES, "wall_s": time.perf_counter() - t0}
+
+
+def criterion_of(problem: Problem, starts: ConvergenceSpec) -> ConvergenceSpec:
+    """The starts of `starts` (samples, seed, radii, the stratified share, the perturbation, the chunk) judged by
+    problem's own criterion (its [convergence] bands and window): how a comparison target flies the base's starts,
+    e.g. the 5 ms loop with bands above its sensor noise."""
+    own = problem.convergence()
+    return dataclasses.replace(starts, **{k: getattr(own, k) for k in CRITERION_KEYS})
 
 
 def compare(base: dict, other: dict, name: str) -> dict:
@@ -82,6 +92,6 @@ def convergence(problem: Problem, section: dict | None = None, out: str | None =
 
 __all__ = [
     "CLASSES", "CONVERGENCE_DEFAULTS", "EQUILIBRIA", "FAILURE_CLASSES", "OUTCOMES", "RESULTS", "SECTION",
-    "ConvergenceSpec", "adversarial_search", "compare", "convergence", "convergence_spec", "error_starts", "haar", "plant_start",
+    "ConvergenceSpec", "adversarial_search", "compare", "convergence", "criterion_of", "convergence_spec", "error_starts", "haar", "plant_start",
     "run_convergence", "write_starts",
 ]  # fmt: skip

@@ -44,6 +44,8 @@ from jaxquad.studies.problem import Problem, Section
 CONVERGENCE_DEFAULTS = {"samples": 100_000, "seed": 0, "position": 1.0, "velocity": 1.0, "rate": 1.0,
                         "stratified": 0.1, "perturbation": 1e-3, "tolerance": 0.01, "relative_tolerance": 0.01,
                         "attitude_tolerance": 1e-3, "window": 0.1, "chunk": 4096}  # fmt: skip
+CRITERION_KEYS = ("tolerance", "relative_tolerance", "attitude_tolerance", "window")
+"""The [convergence] keys of the criterion (the others decide the starts)."""
 EQUILIBRIA = ("pi about e1", "pi about e2", "pi about e3")
 PERTURBED = 8
 """Perturbed starts per equilibrium."""
