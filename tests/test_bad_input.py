@@ -103,13 +103,6 @@ def test_bad_output_feedback_scenarios(overrides, match):
         load("thesis-6.2", overrides)
 
 
-def test_two_directions_that_are_not_parallel_are_enough():
-    """(5.20a) needs two directions that are not parallel, not three independent ones: a rank-2 set is accepted."""
-    from jaxquad.control.output_feedback import OutputFeedback
-
-    OutputFeedback(directions=[[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-
-
 def test_estimator_keys_need_the_output_controller():
     with pytest.raises(ScenarioError, match=r"unknown key\(s\) \['R_hat'\] in \[initial\] for controller kind 'state'"):
         load("thesis-6.1", ["initial.R_hat=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]"])

@@ -68,7 +68,8 @@ def test_every_start_has_the_errors_it_claims(preset):
     np.testing.assert_allclose(rho_e, np.linalg.norm(d_rho, axis=1), atol=1e-12)
     np.testing.assert_allclose(nu_e, np.linalg.norm(d_v, axis=1), atol=1e-12)
     np.testing.assert_array_equal(np.asarray(R_e[:3]), [np.diag(d) for d in ((1, -1, -1), (-1, 1, -1), (-1, -1, 1))])
-    assert np.all(np.asarray(d_rho[:3]) == 0) and np.all(np.asarray(omega_e[:3]) == 0)
+    for offsets in (d_rho, d_v, omega_e):  # the equilibria and their neighbours have no other error
+        assert np.all(np.asarray(offsets[:27]) == 0) and np.all(np.linalg.norm(offsets[27:], axis=1) > 0)
     assert list(kind[:27]) == [0, 1, 2] + [3] * 8 + [4] * 8 + [5] * 8 and set(kind[27:]) == {6, 7}
     flips = jnp.repeat(R_e[:3], 8, axis=0)
     off = np.asarray(jax.vmap(lambda F, R: so3.rotation_angle(F.T @ R))(flips, R_e[3:27]))
@@ -189,7 +190,7 @@ def test_the_adversarial_search_only_climbs_and_its_gradient_is_right(study):
     adv = cv.adversarial_search(sc, spec, doc, 2, steps=3)
     for r in adv["searches"]:
         assert np.all(np.diff(r["J_history"]) >= 0) and r["end"]["J"] >= r["start"]["J"]
-        assert r["failure_class"] in cv.FAILURE_CLASSES and r["skipped_steps"] == 0
+        assert r["failure_class"] in cv.FAILURE_CLASSES and r["nonfinite_gradients"] == 0
         assert (r["failure_class"] == "near an undesired equilibrium") == (r["distance_to_nearest"] <= adv_module.NEAR)
     idx = adv_module.worst_starts(doc, 2)
     assert [r["index"] for r in adv["searches"]] == idx.tolist()

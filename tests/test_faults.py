@@ -164,8 +164,9 @@ FILES = {  # what the fault cases find in their folder; every byte must be there
     "tune-of.json": b'{"scenario": {"controller": {"kind": "output"}}, "tuned_gains": {"k_rho": 1.0}}',
 }
 DRIVER = """
-import contextlib, io, json, multiprocessing, sys, threading, time
+import contextlib, io, json, multiprocessing, sys, time
 import importlib, pkgutil, jaxquad
+import jax._src.xla_bridge as xla_bridge
 from jaxquad.app.cli import main
 
 for module in pkgutil.walk_packages(jaxquad.__path__, "jaxquad."):  # imported once, here: every case runs in a
@@ -183,11 +184,12 @@ def case(argv, conn):
 
 fork = multiprocessing.get_context("fork")
 for name, argv in json.load(sys.stdin).items():
-    assert threading.active_count() == 1  # nothing runs beside the fork: no JAX backend, no compiled program
+    assert not xla_bridge.backends_are_initialized()  # no JAX backend here: each case starts its own
     t0 = time.perf_counter()
     receive, send = fork.Pipe(duplex=False)
     p = fork.Process(target=case, args=(argv, send))
     p.start()
+    send.close()  # so that a case that dies before it answers ends recv() with EOFError, not a hang
     code, err = receive.recv()
     p.join()
     assert p.exitcode == 0, (name, p.exitcode)

@@ -164,3 +164,13 @@ def test_separately_saturated_output_feedback_pd():
                     else -sig(float(g.k_rho) * rho + float(g.k_nu) * nu))  # fmt: skip
         u = sc.controller.virtual_control(g, sc.params.model, ref, rho, nu)
         np.testing.assert_allclose(np.asarray(u), expected, rtol=1e-14, atol=1e-15)  # entries O(1): round-off
+
+
+def test_two_directions_that_are_not_parallel_are_enough():
+    """(5.20a) needs two directions that are not parallel, not three independent ones: a rank-2 set is accepted, a
+    rank-1 set refused."""
+    from jaxquad.control.output_feedback import OutputFeedback
+
+    OutputFeedback(directions=[[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    with pytest.raises(ValueError, match="all parallel"):
+        OutputFeedback(directions=[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])

@@ -21,6 +21,7 @@ from jaxquad.sim.settings import LoopParams
 from jaxquad.studies.sweep import run_sweep, with_gains
 
 sweep_module = sys.modules["jaxquad.studies.sweep"]
+chunks_module = sys.modules["jaxquad.studies.chunks"]
 
 SWEEP_TOML = """
 name = "small-sweep"
@@ -76,7 +77,7 @@ def test_sweep_resumes_after_an_interruption(sweep_file, tmp_path, monkeypatch):
     spec = sc.sweep()
     whole = run_sweep(sc, spec, str(tmp_path / "whole"), progress=False)
     calls = {"n": 0}
-    real = sweep_module.gather  # called once per chunk, on its results
+    real = chunks_module.gather  # called once per chunk, on its results
 
     def interrupted(*args):
         calls["n"] += 1
@@ -84,10 +85,10 @@ def test_sweep_resumes_after_an_interruption(sweep_file, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(*args)
 
-    monkeypatch.setattr(sweep_module, "gather", interrupted)
+    monkeypatch.setattr(chunks_module, "gather", interrupted)
     with pytest.raises(KeyboardInterrupt):
         run_sweep(sc, spec, str(tmp_path / "part"), progress=False)
-    monkeypatch.setattr(sweep_module, "gather", real)
+    monkeypatch.setattr(chunks_module, "gather", real)
     assert int(np.load(tmp_path / "part" / "progress.npz")["chunks_done"]) == 2
     resumed = run_sweep(sc, spec, str(tmp_path / "part"), resume=True, progress=False)
     assert resumed["points"] == whole["points"]

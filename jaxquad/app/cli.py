@@ -189,7 +189,7 @@ def _study_sample_time(args) -> int:
 
 
 def _study_convergence(args) -> int:
-    from jaxquad.app.limits import check_memory, rollout_numbers
+    from jaxquad.app.limits import check_memory, gradient_numbers, rollout_numbers
     from jaxquad.app.plotting import plot_convergence, save_figure
     from jaxquad.app.scenario import load, load_with_gains
     from jaxquad.studies.convergence import (
@@ -214,12 +214,16 @@ def _study_convergence(args) -> int:
     horizon = overrides[len(args.set):]
     targets = [load_with_gains(args.scenario, args.set + horizon, t) if t.endswith(".json") else load(t, horizon)
                for t in args.compare or []]  # each flies the same starts (the base's [convergence])
+    target_specs = [criterion_of(t, spec) for t in targets]  # each by its own criterion (checked before any work)
     out = args.out or f"out/convergence/{scenario.name}"
     json_path, plot_path = args.json or f"{out}/convergence.json", args.plot or f"{out}/convergence.png"
     _check_outputs({"--json": json_path, "--plot": plot_path}, {"--out": out})
     chunk = min(spec.chunk, spec.samples)
     check_memory(f"study convergence {scenario.name}: a chunk of {chunk} starts", chunk,
                  rollout_numbers(scenario.simulation, False), "lower [convergence] chunk")  # fmt: skip
+    if args.adversarial:
+        check_memory(f"study convergence {scenario.name}: {args.adversarial} adversarial searches", args.adversarial,
+                     gradient_numbers(scenario.simulation, scenario.sampling), "lower --adversarial")  # fmt: skip
     print(f"convergence of {scenario.name}: {spec.samples} starts over {scenario.simulation.duration:g} s in chunks "
           f"of {chunk}; progress in {out}/progress.npz")  # fmt: skip
     t0 = time.perf_counter()
@@ -233,7 +237,9 @@ def _study_convergence(args) -> int:
     for i, target in enumerate(targets):
         print(f"the same starts flown by {target.name}")
         try:
-            others.append(run_convergence(target, criterion_of(target, spec), f"{out}/compare-{i + 1}", resume=args.resume))
+            folder = f"{out}/compare-{i + 1}"  # an interrupted run may not have reached this target yet
+            resume = args.resume and (Path(folder) / "progress.npz").exists()
+            others.append(run_convergence(target, target_specs[i], folder, resume=resume))
         except KeyboardInterrupt:
             print(f"\ninterrupted: the chunks done are saved under {out}; run the same command with --resume to "
                   "continue", file=sys.stderr)  # fmt: skip

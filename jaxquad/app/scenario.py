@@ -394,11 +394,12 @@ def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], 
     if not isinstance(doc, dict) or not isinstance(doc.get("tuned_gains"), dict):
         raise ScenarioError(f"{gains_file} is not the JSON of `jaxquad tune` (it has no tuned_gains)")
     base = load(source, overrides)
-    kind = doc.get("scenario", {}).get("controller", {}).get("kind")
+    scenario = doc.get("scenario")
+    controller = scenario.get("controller") if isinstance(scenario, dict) else None
+    kind = controller.get("kind") if isinstance(controller, dict) else None
     if kind != base.resolved["controller"]["kind"]:
         raise ScenarioError(f"{gains_file} holds gains tuned for {kind!r} feedback, but {base.name} flies "
                             f"{base.resolved['controller']['kind']!r} feedback")  # fmt: skip
     gains = [f"gains.{k}={json.dumps(v)}" for k, v in doc["tuned_gains"].items()]
     tuned = load(source, [*overrides, *gains])
     return dataclasses.replace(tuned, name=f"{base.name} with the gains of {FilePath(gains_file).name}")
-

@@ -17,14 +17,14 @@ from jaxquad.studies import checkpoints
 
 def fly_in_chunks(fn: Callable, arguments: Callable[[int], tuple[np.ndarray, tuple]], total: int, chunk: int,
                   results: dict[str, np.ndarray], out: str | None, fingerprint: str, resume: bool, what: str,
-                  progress: bool) -> dict:  # fmt: skip
+                  name: str, progress: bool) -> dict:  # fmt: skip
     """Fill results[k][i] for every rollout i < total, chunk by chunk, and return the timing.
 
     arguments(c) gives chunk c's rollout indices (chunk of them; the last chunk wraps round, so that every chunk
     has the same shapes and the same program) and fn's arguments; fn returns {k: (chunk,) array} for every key of
     results. After each chunk the results so far go to OUT/progress.npz (out = None: nowhere), from process 0 alone;
-    `resume` starts from that file, which must carry this fingerprint. `what` names the study in the progress bar
-    and in messages.
+    `resume` starts from that file, which must carry this fingerprint. `what` is the kind of study (in messages),
+    `name` its scenario (in the progress bar).
 
     Raises:
         ValueError: resume without out, or a progress file that is missing, unreadable, incomplete or another run's.
@@ -49,7 +49,7 @@ def fly_in_chunks(fn: Callable, arguments: Callable[[int], tuple[np.ndarray, tup
     program = compile_program(fn, arguments(done)[1]) if done < n_chunks else None
     writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
     t0 = time.perf_counter()
-    bar = tqdm(total=n_chunks, initial=done, desc=what, unit="chunk", disable=not progress)
+    bar = tqdm(total=n_chunks, initial=done, desc=f"{what} {name}", unit="chunk", disable=not progress)
     for c in range(done, n_chunks):
         flat, args = arguments(c)
         m = gather(program.run(args))

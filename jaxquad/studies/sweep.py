@@ -348,7 +348,7 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
         return flat, (base, spec.names, jnp.asarray(spec.values[point]), offsets_all[member], keys, mesh)
 
     timing = fly_in_chunks(sweep_chunk, chunk_arguments, total, chunk, results, out,
-                           _fingerprint(scenario.resolved, spec, chunk), resume, f"sweep {scenario.name}", progress)
+                           _fingerprint(scenario.resolved, spec, chunk), resume, "sweep", scenario.name, progress)
     return point_rows(scenario, spec, results, B) | {"timing": timing}
 
 

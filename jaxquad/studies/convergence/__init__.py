@@ -38,6 +38,8 @@ def adversarial_search(problem: Problem, spec: ConvergenceSpec, doc: dict, K: in
         raise ValueError(f"--adversarial {K!r} must be a positive number of searches")
     idx = worst_starts(doc, K)
     t0 = time.perf_counter()
+    if not idx.size:  # every start diverged or is an equilibrium: nothing to search from
+        return {"searches": [], "steps": steps, "failure_classes": FAILURE_CLASSES, "wall_s": 0.0}
     R_e, d_rho, d_v, omega_e, _ = error_starts(spec, problem.initial.rho.dtype)
     keys = noise_keys(problem, spec.samples)
     starts = tuple(np.asarray(a)[idx] for a in (R_e, d_rho, d_v, omega_e))

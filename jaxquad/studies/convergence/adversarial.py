@@ -46,7 +46,7 @@ FAILURE_CLASSES = {
                                    "for a while and the position error grows past what the horizon brings back",
     "slow translational recovery": "not converged, attitude error below pi/2: the position error is still in its "
                                    "saturated recovery at the horizon",
-    "slowest converging": "converged, later than its starting point",
+    "slowest converging": "still converged: the search raised its late error but found no failure",
 }  # fmt: skip
 """How the end of a search is classed, in this order."""
 FLIPS = np.stack([np.diag(d) for d in ((1.0, -1.0, -1.0), (-1.0, 1.0, -1.0), (-1.0, -1.0, 1.0))])
@@ -125,14 +125,14 @@ def search(base: ConvergenceBase, spec: ConvergenceSpec, starts: tuple, keys, st
     radii = jnp.asarray([spec.position, spec.velocity, spec.rate], dtype)
     theta = {k: np.zeros((K, 3)) for k in ("phi", "d_rho", "d_v", "d_omega")}
     here = jax.tree.map(np.asarray, evaluate(base, start, radii, theta, keys))
-    first, eta, skipped, history = (theta, *here), np.full(K, STEP), np.asarray(here[3], int), [here[0]]
+    first, eta, nonfinite, history = (theta, *here), np.full(K, STEP), np.asarray(here[3], int), [here[0]]
     for _ in range(steps):
         J, results, g, bad = here
         norm = np.sqrt(sum(np.sum(v**2, axis=1) for v in g.values()))
         direction = {k: v / np.where(norm > 0, norm, 1.0)[:, None] for k, v in g.items()}
         proposal = {k: theta[k] + eta[:, None] * direction[k] for k in theta}
         there = jax.tree.map(np.asarray, evaluate(base, start, radii, proposal, keys))
-        skipped += there[3]
+        nonfinite += there[3]
         up = there[0] > J
         pick = lambda new, old: np.where(up.reshape((-1,) + (1,) * (np.ndim(new) - 1)), new, old)  # noqa: E731
         theta, here = jax.tree.map(pick, proposal, theta), jax.tree.map(pick, there, here)
@@ -143,7 +143,7 @@ def search(base: ConvergenceBase, spec: ConvergenceSpec, starts: tuple, keys, st
     ends = {"theta": theta, "J": here[0], "results": here[1]}
     starts_ = {"theta": first[0], "J": first[1], "results": first[2]}
     history = np.stack(history, axis=1)
-    return [_report(k, starts_, ends, R_e, history[k], int(skipped[k])) for k in range(K)]
+    return [_report(k, starts_, ends, R_e, history[k], int(nonfinite[k])) for k in range(K)]
 
 
 def _state(s: dict, R_e: np.ndarray, k: int) -> dict:
@@ -156,7 +156,7 @@ def _state(s: dict, R_e: np.ndarray, k: int) -> dict:
                                        for e, F in zip(EQUILIBRIA, FLIPS)}}  # fmt: skip
 
 
-def _report(k: int, first: dict, best: dict, R_e: dict, history: np.ndarray, skipped: int) -> dict:
+def _report(k: int, first: dict, best: dict, R_e: dict, history: np.ndarray, nonfinite: int) -> dict:
     start, end = _state(first, R_e["start"], k), _state(best, R_e["end"], k)
     nearest = min(end["distance_to_equilibria"], key=end["distance_to_equilibria"].get)
     if end["distance_to_equilibria"][nearest] <= NEAR:
@@ -165,7 +165,7 @@ def _report(k: int, first: dict, best: dict, R_e: dict, history: np.ndarray, ski
         kind = "inverted, position runs off" if end["initial_angle"] > np.pi / 2 else "slow translational recovery"
     else:
         kind = "slowest converging"
-    return {"start": start, "end": end, "J_history": history.tolist(), "skipped_steps": skipped,
+    return {"start": start, "end": end, "J_history": history.tolist(), "nonfinite_gradients": nonfinite,
             "nearest_equilibrium": nearest, "distance_to_nearest": end["distance_to_equilibria"][nearest],
             "failure_class": kind}  # fmt: skip
 

@@ -4,17 +4,18 @@ over the horizon and classed converged, diverged or undecided.
 The starts (`starts`), in this order:
 * the three undesired equilibria of the attitude potential of (4.29), sum_i k_i (1 - e_i^T R_e e_i): R_e the
   rotation by pi about e1, e2 or e3, omega_e = 0, no position or velocity error;
-* `PERTURBED` starts near each of them, R_e turned further by `perturbation` rad about a random axis;
+* `PERTURBED` starts near each of them, R_e turned further by `perturbation` rad about a random axis, with no other
+  error;
 * a stratified set: attitude-error angles evenly spaced from 0 to pi (both included), random axes;
 * the rest with attitudes uniform on SO(3) (the Haar measure: a uniform unit quaternion).
-Except at the equilibria, the position, velocity and rate errors are uniform in balls of the [convergence] radii.
+Elsewhere, the position, velocity and rate errors are uniform in balls of the [convergence] radii.
 
 A start converges when, over the last `window` of the horizon, its position error stays within max(tolerance,
 relative_tolerance x its initial value) and its attitude error angle ||log R_e|| within attitude_tolerance (so the
 run ends inside the band and does not grow out of it). It diverges on the rollout's own test (a solver failure, a
 non-finite state, or a position error past [simulation] divergence_bound). Otherwise it is undecided. Its time to
 converge is the first output time from which it stays inside the band; its time at the start angle, the first
-output time at which its attitude error angle is `perturbation` or more from where it began (the horizon if never):
+output time at which its attitude error angle is more than `perturbation` from where it began (the horizon if never):
 for a start at an undesired equilibrium, how long the closed loop held it there.
 """
 
@@ -173,17 +174,18 @@ def error_starts(spec: ConvergenceSpec, dtype=jnp.float64) -> tuple[jax.Array, j
     """The starts as errors: (R_e (N, 3, 3), position offsets (N, 3) [m], velocity offsets (N, 3) [m/s], omega_e
     (N, 3) [rad/s], class index (N,)), reproducible from spec.seed (see the module's docstring for the order)."""
     N, n_strat = spec.samples, spec.n_stratified
-    k = jax.random.split(jax.random.PRNGKey(spec.seed), 7)
+    k = jax.random.split(jax.random.PRNGKey(spec.seed), 6)
     flips = jnp.stack([jnp.diag(jnp.asarray(d, dtype)) for d in ((1, -1, -1), (-1, 1, -1), (-1, -1, 1))])
     near = flips[:, None] @ _rotations_by(jnp.full(3 * PERTURBED, spec.perturbation, dtype), k[0]).reshape(3, PERTURBED, 3, 3)
     strat = _rotations_by(jnp.linspace(0.0, jnp.pi, n_strat, dtype=dtype), k[1])
     n_haar = N - spec.special - n_strat
     R_e = jnp.concatenate([flips, near.reshape(-1, 3, 3), strat, haar(k[2], n_haar, dtype)])
     kind = np.concatenate([np.arange(3), np.repeat(np.arange(3, 6), PERTURBED), np.full(n_strat, 6), np.full(n_haar, 7)])
-    random = N - len(EQUILIBRIA)
-    zeros = jnp.zeros((len(EQUILIBRIA), 3), dtype)
-    offsets = [jnp.concatenate([zeros, ball(key, random, radius, dtype)]) for key, radius in
-               zip(k[3:6], (spec.position, spec.velocity, spec.rate))]  # fmt: skip
+    # the equilibria and their neighbours have no other error: the neighbours differ from them by the turn alone
+    pure = jnp.arange(N) < spec.special
+    offsets = [jnp.where(pure[:, None], 0.0, jnp.concatenate([jnp.zeros((len(EQUILIBRIA), 3), dtype),
+                                                              ball(key, N - len(EQUILIBRIA), radius, dtype)]))
+               for key, radius in zip(k[3:6], (spec.position, spec.velocity, spec.rate))]  # fmt: skip
     return R_e, *offsets, kind
 
 
@@ -195,8 +197,8 @@ def plant_start(controller, params: LoopParams, R_e, d_rho, d_v, omega_e) -> Pla
     The two controllers define them differently: (4.24) R_e = R_d^T Q against (5.12) R_e = R_d Q^T (Q = R_r^T R), and
     (4.26) omega_e = omega - ... against (5.14) omega_e = omega_d - w. So Q is the one of R_d R_e and R_e^T R_d (R_d
     read at Q = I) that gives R_e, and omega the one of the two unit slopes that gives omega_e. Both are exact where
-    R_d does not depend on Q nor omega_d on omega, as in both laws at their first measurement (a test checks every
-    start to 1e-12)."""
+    R_d does not depend on Q nor omega_d on omega, as in both laws at their first measurement (a test checks 64
+    starts of each law to 1e-12)."""
     ref = reference_state(params.reference.path, params.model, jnp.zeros((), R_e.dtype))
     rho, velocity = ref.rho_r + d_rho, ref.rho_r_dot + d_v
 
@@ -301,11 +303,13 @@ def run_convergence(problem: Problem, spec: ConvergenceSpec, out: str | None = N
         return flat, (base, R_e[flat], d_rho[flat], d_v[flat], omega_e[flat], keys, mesh)
 
     timing = fly_in_chunks(convergence_chunk, chunk_arguments, N, chunk, results, out,
-                           _fingerprint(problem.resolved, spec, chunk), resume, f"convergence {problem.name}", progress)
+                           _fingerprint(problem.resolved, spec, chunk), resume, "convergence study", problem.name,
+                           progress)  # fmt: skip
     starts = {"R_e_rotation_vector": np.asarray(jax.vmap(so3.log)(R_e)), "position_offset": np.asarray(d_rho),
               "velocity_offset": np.asarray(d_v), "omega_e": np.asarray(omega_e)}  # fmt: skip
     doc = summarize(problem, spec, results, kind, starts)
-    doc["timing"] = timing | {"starts_per_second": N / timing["run_s"] if timing["chunks_this_session"] else None}
+    flown = min(timing["chunks_this_session"] * chunk, N)
+    doc["timing"] = timing | {"starts_per_second": flown / timing["run_s"] if flown else None}
     return doc
 
 
@@ -346,7 +350,8 @@ def summarize(problem: Problem, spec: ConvergenceSpec, results: dict, kind: np.n
                 **{k: v[i].tolist() for k, v in starts.items()}}  # fmt: skip
 
     # the worst: not converged first, then the slowest, then the largest final error
-    order = np.lexsort((-results["final_position_error"], -np.nan_to_num(t, nan=np.inf), o == 0))
+    final = np.nan_to_num(results["final_position_error"], nan=np.inf)  # a non-finite end is the worst of all
+    order = np.lexsort((-final, -np.nan_to_num(t, nan=np.inf), o == 0))
     equilibria = []
     for e, name in enumerate(EQUILIBRIA):
         near = np.flatnonzero(kind == len(EQUILIBRIA) + e)
