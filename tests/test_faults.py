@@ -274,8 +274,10 @@ def test_a_failing_run_leaves_the_earlier_outputs_byte_for_byte(tmp_path, capsys
 
 
 SIGNAL_SWEEP = ('[sweep]\nchunk = 1\n[sweep.gains]\nk_rho = [1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2, 2.4]\nk_nu = [0.8, 1.0, '
-                '1.2, 1.4, 1.6, 1.8, 2.0, 2.2]\n[simulation]\nduration = 2.0\nsolver = "rk4"\ndt = 0.01\n'
+                '1.2, 1.4, 1.6, 1.8, 2.0, 2.2]\n[simulation]\nduration = 10.0\nsolver = "rk4"\ndt = 0.01\n'
                 'output_dt = 0.01\n')  # fmt: skip
+"""64 chunks of one 10-s flight: seconds of work after the first chunk is saved, so that a loaded machine still
+signals the sweep before it ends."""
 
 
 def _sweep_until_progress(toml, out, sig):
@@ -286,7 +288,11 @@ def _sweep_until_progress(toml, out, sig):
     import time
 
     env = os.environ | {"JAXQUAD_CACHE_DIR": os.environ["JAXQUAD_TEST_XLA_CACHE"], "JAXQUAD_PROGRAM_DIR": "off"}
-    p = subprocess.Popen([sys.executable, "-m", "jaxquad", "sweep", str(toml), "--out", str(out)],
+    # A run started in the background (CI under nohup, a shell's `&`) inherits SIGINT ignored, and Python then keeps
+    # it ignored: the child puts Ctrl-C's KeyboardInterrupt back first, as an interactive shell would have it.
+    start = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+             "sys.argv[0] = 'jaxquad'; runpy.run_module('jaxquad', run_name='__main__')")  # fmt: skip
+    p = subprocess.Popen([sys.executable, "-c", start, "sweep", str(toml), "--out", str(out)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)  # fmt: skip
     progress = out / "progress.npz"
     deadline = time.monotonic() + 120
