@@ -288,9 +288,10 @@ def _sweep_until_progress(toml, out, sig):
     import time
 
     env = os.environ | {"JAXQUAD_CACHE_DIR": os.environ["JAXQUAD_TEST_XLA_CACHE"], "JAXQUAD_PROGRAM_DIR": "off"}
-    # A run started in the background (CI under nohup, a shell's `&`) inherits SIGINT ignored, and Python then keeps
-    # it ignored: the child puts Ctrl-C's KeyboardInterrupt back first, as an interactive shell would have it.
-    start = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    # A run started in the background (CI under nohup, a shell's `&`) can inherit SIGINT ignored, which Python keeps,
+    # or blocked in the signal mask, which exec keeps: the child puts Ctrl-C back first, as an interactive shell has it.
+    start = ("import runpy, signal, sys; signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT}); "
+             "signal.signal(signal.SIGINT, signal.default_int_handler); "
              "sys.argv[0] = 'jaxquad'; runpy.run_module('jaxquad', run_name='__main__')")  # fmt: skip
     p = subprocess.Popen([sys.executable, "-c", start, "sweep", str(toml), "--out", str(out)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)  # fmt: skip
@@ -312,8 +313,7 @@ def test_an_interrupted_or_killed_sweep_resumes_to_the_same_numbers(tmp_path, si
     toml = tmp_path / "s.toml"
     toml.write_text(SIGNAL_SWEEP)
     code, err = _sweep_until_progress(toml, tmp_path / "out", sig)
-    if code == 0:
-        pytest.skip("the sweep finished before the signal arrived")
+    assert code != 0, f"the sweep finished before {sig} arrived: {err}"
     if sig == "SIGINT":
         assert code == 130 and "progress.npz; run the same command with --resume" in err and "Traceback" not in err, err
     assert main(["sweep", str(toml), "--out", str(tmp_path / "out"), "--resume"]) == 0
