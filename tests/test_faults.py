@@ -107,6 +107,11 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
     "compare with the other kind's gains": (["study", "convergence", "convergence-sf", "--compare", "{tmp}/tune-of.json"], 2, r"tune-of.json holds gains tuned for 'output' feedback, but convergence-sf flies 'state' feedback"),
     "negative horizon": (["study", "convergence", "convergence-sf", "--horizon", "-1"], 2, r"--horizon -1.0 must be a positive number"),
     "convergence window past the horizon": (["study", "convergence", "convergence-sf", "--set", "convergence.window=2"], 2, r"\[convergence\] window must be at most 1.0, got 2"),
+    "unknown tuning method": (["tune", "tune-sf", "--method", "nelder-mead"], 2, r"method = 'nelder-mead' is unknown; choose one of \('adam', 'cmaes', 'bo', 'random'\)"),
+    "zero rollout budget": (["tune", "tune-sf", "--method", "cmaes", "--set", "tuning.budget_rollouts=0"], 2, r"budget_rollouts must be a positive integer \(rollouts\), got 0"),
+    "negative time budget": (["tune", "tune-sf", "--method", "random", "--set", "tuning.budget_seconds=-5"], 2, r"budget_seconds must be positive and finite \(seconds\), got -5"),
+    "population of one": (["tune", "tune-sf", "--method", "cmaes", "--set", "tuning.population=1"], 2, r"population must be an integer >= 2"),
+    "adam on the true objective": (["tune", "tune-sf", "--set", "tuning.objective='true'"], 2, r"adam needs 'surrogate', or choose method cmaes, bo or random"),
     "negative learning rate": (["tune", "tune-sf", "--set", "tuning.learning_rate=-1"], 2, r"learning_rate must be positive and finite, got -1"),
     # Names and types.
     "text gain": (["simulate", "thesis-6.1", "--set", "gains.k0='ten'"], 2, r"\[gains\] k0 = 'ten' must be a number"),

@@ -121,7 +121,8 @@ def _tune(args) -> int:
     from jaxquad.studies.tuning import tune
 
     scenario = load(args.scenario, args.set)
-    overrides = {k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("seed", args.seed)) if v is not None}
+    overrides = {k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("seed", args.seed),
+                                   ("method", args.method)) if v is not None}  # fmt: skip
     if "seed" in overrides and overrides["seed"] == scenario.tuning().validation_seed:
         overrides["validation_seed"] = overrides["seed"] + 1  # keep validation apart from the chosen training seed
     cfg = scenario.tuning(overrides)
@@ -134,8 +135,12 @@ def _tune(args) -> int:
                  gradient_numbers(sim, scenario.sampling), "reduce [tuning] batch (--batch) or the duration")
     check_memory(f"tune {scenario.name}: the validation batch of {cfg.validation_batch}", cfg.validation_batch,
                  rollout_numbers(sim, False), "reduce [tuning] validation_batch or the duration")  # fmt: skip
-    print(f"tuning {', '.join(cfg.tuned)} of {scenario.name}: {cfg.steps} steps, batch {cfg.batch}, "
-          f"validation {cfg.validation_batch}; checkpoint {checkpoint}")  # fmt: skip
+    budget = "".join(f", at most {v:g} {unit}" for v, unit in ((cfg.budget_rollouts, "rollouts"),
+                                                              (cfg.budget_seconds, "s")) if v is not None)  # fmt: skip
+    what = "steps" if cfg.method == "adam" else f"steps of population {cfg.population}" if cfg.method != "bo" else \
+        f"suggestions after {cfg.population} initial points"
+    print(f"tuning {', '.join(cfg.tuned)} of {scenario.name} by {cfg.method} ({cfg.objective} objective): {cfg.steps} "
+          f"{what}{budget}, batch {cfg.batch}, validation {cfg.validation_batch}; checkpoint {checkpoint}")  # fmt: skip
     try:
         result = tune(scenario, cfg, checkpoint=checkpoint, resume=args.resume, program_folder=_program_folder())
     except KeyboardInterrupt:
@@ -146,7 +151,10 @@ def _tune(args) -> int:
     print(gains_table(doc))
     print()
     print(validation_table(doc))
-    print(f"skipped updates (non-finite gradient): {result.skipped_updates}; {result.timing['wall_s']:.0f} s")
+    p, b = result.proposals, result.budget
+    print(f"{p['candidates']} gain sets flown, {p['infeasible']} infeasible, {p['nan']} with a NaN objective; "
+          f"{b['rollouts']} training rollouts in {b['seconds']:.1f} s (stopped by {b['stopped_by']}); skipped updates "
+          f"(non-finite gradient): {result.skipped_updates}; {result.timing['wall_s']:.0f} s in all")  # fmt: skip
     _write_json(doc, args.json)
     if args.plot:
         for name, fig in plot_tuning(doc, comparison_flights(scenario, cfg, result)).items():
@@ -382,12 +390,15 @@ def parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     s.set_defaults(run=_simulate)
     t = sub.add_parser("tune", parents=[common],
-                       help="tune the gains by gradient descent over batches of initial conditions ([tuning])")
+                       help="tune the gains over batches of initial conditions: by gradient descent, CMA-ES, Bayesian "
+                       "optimisation or random search ([tuning])")
     t.add_argument("scenario", help="a preset (e.g. tune-sf) or a scenario TOML file; its [tuning] section, if any, "
                    "over the defaults")
     t.add_argument("--steps", type=int, metavar="N", help="optimiser steps (overrides [tuning] steps)")
     t.add_argument("--batch", type=int, metavar="B", help="training initial conditions per step ([tuning] batch)")
-    t.add_argument("--seed", type=int, metavar="S", help="seed of the training batch ([tuning] seed)")
+    t.add_argument("--seed", type=int, metavar="S", help="seed of the training batch and of a search ([tuning] seed)")
+    t.add_argument("--method", metavar="METHOD", help="adam (gradient descent, the default), cmaes, bo or random "
+                   "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)")  # fmt: skip
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
     t.add_argument("--checkpoint", metavar="FILE.npz",
                    help="where progress is saved (default: beside --json, else out/tune/NAME.checkpoint.npz)")

@@ -153,10 +153,20 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "tune": ("list of strings", "", "Gains to tune (default: every tunable gain of the kind; the groups \"L\" "
                  "and \"k\" expand)."),
         "freeze": ("list of strings", "", "Gains left as they are."),
-        "steps": ("integer", "", "Optimiser steps."),
+        "method": ("string", "", '"adam" (gradient descent) | "cmaes" | "bo" (Bayesian optimisation) | "random".'),
+        "objective": ("string", "", '"surrogate" (w times the smooth settling surrogate) | "true" (w times the true '
+                      "2 % settling time; gradient-free methods only)."),
+        "budget_rollouts": ("integer", "", "Stop before a step would fly more training rollouts (default: none)."),
+        "budget_seconds": ("number", "s", "Stop once training has taken this long, validation and compiling "
+                           "excluded (default: none)."),
+        "population": ("integer", "", "cmaes, random: candidates per step, flown as one batch; bo: its initial "
+                       "design."),
+        "box": ("number", "", "Gradient-free search space: theta = ln(gain / starting gain) in [-box, box]."),
+        "sigma": ("number", "", "CMA-ES' initial step size in theta."),
+        "steps": ("integer", "", "Iterations: adam steps, cmaes generations, random rounds, bo suggestions."),
         "batch": ("integer", "", "Training initial conditions."),
         "validation_batch": ("integer", "", "Validation initial conditions, never trained on."),
-        "seed": ("integer", "", "Seed of the training batch."),
+        "seed": ("integer", "", "Seed of the training batch and of a gradient-free search."),
         "validation_seed": ("integer", "", "Seed of the validation batch; must differ from seed."),
         "resample": ("boolean", "", "A fresh training batch every step (fixed by seed and step)."),
         "learning_rate": ("number", "", "Adam's step on theta = ln(gain / starting gain)."),

@@ -12,13 +12,15 @@ from jaxquad.sim.settings import LoopParams
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.loop import TuningResult, draw_batch, make_objective
 
-VALIDATION_KEYS = ("objective", "mean_position_error", "settling_time", "max_position_error", "diverged")
+VALIDATION_KEYS = ("objective", "true_objective", "mean_position_error", "settling_time", "max_position_error", "diverged")
 
 
 def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict:
-    """The run as JSON: initial_gains, tuned_gains, validation {initial, tuned}, history, and what produced them: the
+    """The run as JSON: the method, initial_gains, tuned_gains, validation {initial, tuned}, history, the
+    per-evaluation records, the proposals' feasibility and NaN counts, the budget spent, and what produced them: the
     scenario without its [tuning] section, and the tuning settings once, as run (overrides applied)."""
     return {
+        "method": result.method,
         "scenario": {k: v for k, v in scenario.resolved.items() if k != "tuning"},
         "tuning": dataclasses.asdict(cfg),
         "initial_gains": result.initial_gains,
@@ -28,6 +30,9 @@ def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict
         "skipped_updates": result.skipped_updates,
         "per_member": result.per_member,
         "timing": result.timing,
+        "evaluations": result.evaluations,
+        "proposals": result.proposals,
+        "budget": result.budget,
     }
 
 

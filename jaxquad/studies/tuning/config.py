@@ -1,4 +1,4 @@
-"""The [tuning] section of a scenario: which gains, the objective's weights, the optimiser and the batches."""
+"""The [tuning] section of a scenario: which gains, the objective's weights, the method, its budget and the batches."""
 
 from __future__ import annotations
 
@@ -8,12 +8,25 @@ import math
 from jaxquad.studies.problem import Section
 from jaxquad.studies.tuning.gain_map import TUNABLE, expand
 
+METHODS = ("adam", "cmaes", "bo", "random")
+"""'adam': gradient descent through the rollouts (loop.py); 'cmaes', 'bo', 'random': gradient-free search (search.py)."""
+
+OBJECTIVES = ("surrogate", "true")
+"""What a method minimises: the smooth settling surrogate, or the true 2 % settling time (gradient-free methods only)."""
+
 SCHEDULES = ("constant", "cosine")
 """'constant': the learning rate throughout; 'cosine': cosine decay from it to a tenth of it over the run."""
 
 TUNING_DEFAULTS = {
     "tune": None,
     "freeze": [],
+    "method": "adam",
+    "objective": "surrogate",
+    "budget_rollouts": None,
+    "budget_seconds": None,
+    "population": 16,
+    "box": 2.0,
+    "sigma": 0.5,
     "steps": 60,
     "batch": 32,
     "validation_batch": 64,
@@ -47,8 +60,24 @@ class TuningConfig:
 
     tuned: tuple[str, ...]
     """The tuned names (tune, minus freeze), in TUNABLE order."""
+    method: str
+    """METHODS."""
+    objective: str
+    """OBJECTIVES: J's settling term is w times the surrogate, or w times the true settling time."""
+    budget_rollouts: int | None
+    """Stop before the iteration that would fly more training rollouts than this (None: steps decide)."""
+    budget_seconds: float | None
+    """Stop after the iteration that reaches this much training wall time [s], validation and compiling excluded
+    (None: steps decide). A run it stops depends on the machine's speed, so it is not reproducible."""
+    population: int
+    """Candidates per iteration of cmaes and random (one batched rollout of population x batch members); the initial
+    random design of bo."""
+    box: float
+    """The gradient-free search space: every theta entry in [-box, box], each gain within exp(+-box) of its start."""
+    sigma: float
+    """CMA-ES' initial step size, in theta."""
     steps: int
-    """Optimiser steps."""
+    """Iterations: adam steps, cmaes generations, random rounds, bo suggestions after the initial design."""
     batch: int
     """Training initial conditions per step."""
     validation_batch: int
@@ -58,7 +87,8 @@ class TuningConfig:
     validation_seed: int
     """Seed of the validation batch; must differ from seed."""
     resample: bool
-    """Draw a fresh training batch every step (seed and step number fix it) instead of one for the whole run."""
+    """Draw a fresh training batch every step (seed and step number fix it) instead of one for the whole run (adam
+    only: the gradient-free methods rank candidates on one batch)."""
     learning_rate: float
     """Adam's step size on theta (a relative change of each gain: gain_map)."""
     schedule: str
@@ -139,12 +169,38 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
             raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive factor), got {v[key]!r}")
     if kind == "state" and (v["estimator_attitude"] or v["estimator_rate"]):
         raise ValueError("[tuning] estimator_attitude and estimator_rate apply to output feedback only")
+    if v["method"] not in METHODS:
+        raise ValueError(f"[tuning] method = {v['method']!r} is unknown; choose one of {METHODS} (--method)")
+    if v["objective"] not in OBJECTIVES:
+        raise ValueError(f"[tuning] objective = {v['objective']!r} is unknown; choose one of {OBJECTIVES}")
+    if v["method"] == "adam" and v["objective"] == "true":
+        raise ValueError("[tuning] objective = 'true' has no gradient (the settling time is piecewise constant in the "
+                         "gains); adam needs 'surrogate', or choose method cmaes, bo or random")  # fmt: skip
+    if v["method"] != "adam" and v["resample"] is True:
+        raise ValueError(f"[tuning] resample = true applies to adam; method {v['method']!r} ranks its candidates on "
+                         "one training batch: set resample = false")  # fmt: skip
+    if v["budget_rollouts"] is not None and not (isinstance(v["budget_rollouts"], int)
+                                                 and not isinstance(v["budget_rollouts"], bool)
+                                                 and v["budget_rollouts"] >= 1):  # fmt: skip
+        raise ValueError(f"[tuning] budget_rollouts must be a positive integer (rollouts), got {v['budget_rollouts']!r}")
+    if v["budget_seconds"] is not None and (isinstance(v["budget_seconds"], bool) or not (
+            isinstance(v["budget_seconds"], int | float) and 0 < v["budget_seconds"] < math.inf)):  # fmt: skip
+        raise ValueError(f"[tuning] budget_seconds must be positive and finite (seconds), got {v['budget_seconds']!r}")
+    if not (isinstance(v["population"], int) and not isinstance(v["population"], bool) and v["population"] >= 2):
+        raise ValueError(f"[tuning] population must be an integer >= 2 (a search compares candidates), "
+                         f"got {v['population']!r}")  # fmt: skip
+    for key in ("box", "sigma"):
+        if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
+            raise ValueError(f"[tuning] {key} must be positive and finite, got {v[key]!r}")
+    if not v["box"] <= 20:
+        raise ValueError(f"[tuning] box = {v['box']!r} lets a gain grow by exp({v['box']}); keep box <= 20")
     if v["schedule"] not in SCHEDULES:
         raise ValueError(f"[tuning] schedule = {v['schedule']!r} is unknown; choose one of {SCHEDULES}")
     if not isinstance(v["resample"], bool):
         raise ValueError(f"[tuning] resample must be true or false, got {v['resample']!r}")
     fields = {f.name for f in dataclasses.fields(TuningConfig)} - {"tuned"}
-    return TuningConfig(tuned=tuned, **{k: (float(v[k]) if isinstance(TUNING_DEFAULTS[k], float) else v[k]) for k in fields})
+    floats = {k for k in fields if isinstance(TUNING_DEFAULTS[k], float)} | {"budget_seconds"}
+    return TuningConfig(tuned=tuned, **{k: (float(v[k]) if k in floats and v[k] is not None else v[k]) for k in fields})
 
 
 SECTION = Section(defaults=TUNING_DEFAULTS, check=lambda given, resolved: tuning_config(given, resolved["controller"]["kind"]))

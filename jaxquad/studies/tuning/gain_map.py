@@ -112,6 +112,17 @@ class GainMap(eqx.Module):
         return eqx.tree_at(lambda gg: [getattr(gg, f) for f in fields], g, list(fields.values()))
 
 
+def gains_feasible(gains) -> Array:
+    """Whether gains meet the conditions the checked constructors demand (state_feedback_gains,
+    output_feedback_gains): every entry positive and finite, kinf_factor < 1, and L3 > 2 L2 / L1 where there is an
+    observer. The map gives such gains for every finite theta; this counts what a search proposed."""
+    leaves = [jnp.ravel(getattr(gains, n)) for n in gains.__dataclass_fields__]
+    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x) & (x > 0)) for x in leaves])) & (gains.kinf_factor < 1)
+    if hasattr(gains, "L"):
+        ok = ok & (gains.L[2] > 2.0 * gains.L[1] / gains.L[0])
+    return ok
+
+
 def gain_table(gains) -> dict[str, float | list[float]]:
     """The gains as [gains] keys of a scenario file (k_inf's factor lives under [controller]): paste-able TOML values."""
     return {name: np.asarray(getattr(gains, name)).tolist() for name in gains.__dataclass_fields__ if name != "kinf_factor"}

@@ -1,4 +1,5 @@
-"""The tuning run: batches of initial conditions, the jitted optax step, validation, checkpoints and resume.
+"""The adam run: batches of initial conditions, the jitted optax step, validation, checkpoints and resume; and what
+every method's run shares (the batches, the objective, the batch figures, the budget spent, the result).
 
 optax.adam (constant or cosine-decayed rate) after optax.clip_by_global_norm, inside optax.apply_if_finite: an update
 whose gradient is not finite is skipped and counted, never applied. Deterministic for a given seed: the batches come
@@ -30,7 +31,7 @@ from jaxquad.sim.metrics import over_survivors
 from jaxquad.studies import checkpoints
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
-from jaxquad.studies.tuning.gain_map import GainMap, gain_table
+from jaxquad.studies.tuning.gain_map import GainMap, gain_table, gains_feasible
 from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch
 
 Array = jax.Array
@@ -112,6 +113,7 @@ def batch_figures(per_member: dict) -> dict:
     d = m["diverged"]
     return {
         "objective": float(np.mean(m["objective"])),
+        "true_objective": float(np.mean(m["true_objective"])),
         "mean_position_error": over_survivors(m["mean_position_error"], d),
         "settling_time": over_survivors(m["settling_time"], d),
         "settling_surrogate": over_survivors(m["settling_surrogate"], d),
@@ -131,10 +133,11 @@ evaluate = eqx.filter_jit(per_member_metrics)
 
 def train_step(objective: Objective, settings: OptimizerSettings, theta: dict, opt_state, batch: TuningBatch):
     """One update: value_and_grad of the objective, then the optimiser of settings. (theta, opt_state, per-member
-    metrics, gradient norm) after it."""
+    metrics, gradient norm, whether the gains flown met their conditions) after it."""
     (loss, per_member), grads = jax.value_and_grad(objective, has_aux=True)(theta, batch)
     updates, opt_state = make_optimizer(settings).update(grads, opt_state, theta)
-    return optax.apply_updates(theta, updates), opt_state, per_member, optax.tree.norm(grads)
+    feasible = gains_feasible(objective.gain_map(theta))
+    return optax.apply_updates(theta, updates), opt_state, per_member, optax.tree.norm(grads), feasible
 
 
 @dataclasses.dataclass
@@ -155,6 +158,17 @@ class TuningResult:
     timing: dict
     per_member: dict
     """Per-member validation metrics {"initial": {...}, "tuned": {...}} (lists)."""
+    method: str = "adam"
+    """[tuning] method."""
+    evaluations: list[dict] = dataclasses.field(default_factory=list)
+    """One record per candidate flown on the training batch: {"evaluation", "step", "rollouts", "wall_s",
+    "objective", "true_objective", "diverged"}, rollouts and wall_s cumulative (training only)."""
+    proposals: dict = dataclasses.field(default_factory=dict)
+    """{"candidates": gains sets flown in training, "infeasible": of them violating their conditions, "nan": of them
+    with a NaN objective}."""
+    budget: dict = dataclasses.field(default_factory=dict)
+    """{"budget_rollouts", "budget_seconds" (as configured), "rollouts", "seconds" (spent), "stopped_by": "steps",
+    "budget_rollouts" or "budget_seconds"}."""
 
 
 class Checkpoint:
@@ -195,27 +209,21 @@ def _step_seed(cfg: TuningConfig, step: int) -> int:
 
 
 def fingerprint(scenario: Problem, cfg: TuningConfig) -> str:
-    """A hash of everything that decides the run's numbers (the resolved scenario with [tuning]), for resume."""
-    return checkpoints.fingerprint({"scenario": scenario.resolved, "tuning": dataclasses.asdict(cfg)})
+    """A hash of everything that decides the run's numbers (the resolved scenario with [tuning]), for resume. The
+    budgets decide only where a run stops: a run they stopped resumes with a larger one."""
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("budget_rollouts", "budget_seconds")}
+    scenario_only = {k: v for k, v in scenario.resolved.items() if k != "tuning"}
+    return checkpoints.fingerprint({"scenario": scenario_only, "tuning": settings})
 
 
-def tune(
-    scenario: Problem, cfg: TuningConfig | dict | None = None, checkpoint: str | os.PathLike | None = None,
-    resume: bool = False, progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
+def descend(
+    scenario: Problem, cfg: TuningConfig, checkpoint: str | os.PathLike | None = None, resume: bool = False,
+    progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
     program_folder: str | os.PathLike | None = None,
 ) -> TuningResult:  # fmt: skip
-    """Tune the scenario's gains by cfg; checkpoint every cfg.checkpoint_every steps (and when interrupted).
-
-    cfg: a TuningConfig, or a dict of [tuning] keys laid over the scenario's own [tuning] (None: that section as it
-    is), checked as in a scenario file. on_step(step, record) runs after every step (a KeyboardInterrupt raised there,
-    or by the user, saves a checkpoint and propagates: resume=True continues from it and ends where an uninterrupted
-    run ends). program_folder: where the update and the validation programs are kept across processes
-    (jaxquad.core.programs; None: compiled in this process only).
-    """
+    """Tune by adam for cfg.steps steps or its budget (run.tune's contract; it calls this for method adam)."""
     from tqdm.auto import tqdm
 
-    if not isinstance(cfg, TuningConfig):
-        cfg = scenario.tuning(cfg)
     objective = make_objective(scenario, cfg)
     settings = OptimizerSettings.of(cfg)
     optimizer = make_optimizer(settings)
@@ -237,17 +245,22 @@ def tune(
     validate = compile_program(per_member_metrics, (objective, theta0, validation), folder=program_folder)
     t_start = time.perf_counter()
     validation_initial = validate.run((objective, theta0, validation))
+    spent = Spent.of(history)
     bar = tqdm(total=cfg.steps, initial=start, desc=f"tune {scenario.name}", disable=not progress, unit="step")
     step = start
     try:
         for step in range(start, cfg.steps):
-            train = fixed_train if fixed_train is not None else draw_batch(scenario, cfg, cfg.batch, _step_seed(cfg, step))
+            if spent.stop(cfg, cfg.batch):
+                break
             record: dict = {"step": step, "learning_rate": float(schedule(step))}
             if step % cfg.validate_every == 0:
                 record["validation"] = batch_figures(validate.run((objective, theta, validation)))
-            theta, opt_state, per_member, grad_norm = update.run((objective, settings, theta, opt_state, train))
+            t0 = time.perf_counter()
+            train = fixed_train if fixed_train is not None else draw_batch(scenario, cfg, cfg.batch, _step_seed(cfg, step))
+            theta, opt_state, per_member, grad_norm, feasible = update.run((objective, settings, theta, opt_state, train))
             record["grad_norm"] = float(grad_norm) if np.isfinite(grad_norm) else None
             record["train"] = batch_figures(per_member)
+            spent.add(record, cfg.batch, time.perf_counter() - t0, bool(feasible))
             history.append(record)
             bar.update(1)
             bar.set_postfix(loss=f"{record['train']['objective']:.4g}", err=record["train"]["mean_position_error"],
@@ -256,7 +269,8 @@ def tune(
                 ckpt.save(step + 1, theta, opt_state, history)
             if on_step is not None:
                 on_step(step, record)
-        step = cfg.steps
+        else:
+            step = cfg.steps
     except KeyboardInterrupt:
         if ckpt is not None:
             ckpt.save(len(history), theta, opt_state, history)
@@ -264,10 +278,13 @@ def tune(
     finally:
         bar.close()
     if ckpt is not None:
-        ckpt.save(cfg.steps, theta, opt_state, history)
+        ckpt.save(step, theta, opt_state, history)
     validation_tuned = validate.run((objective, theta, validation))
     summary = {"initial": batch_figures(validation_initial), "tuned": batch_figures(validation_tuned)}
-    history.append({"step": cfg.steps, "validation": summary["tuned"]})
+    history.append({"step": step, "validation": summary["tuned"]})
+    evaluations = [{"evaluation": i, "step": r["step"], "rollouts": r["rollouts"], "wall_s": r["wall_s"],
+                    "objective": r["train"]["objective"], "true_objective": r["train"]["true_objective"],
+                    "diverged": r["train"]["diverged"]} for i, r in enumerate(h for h in history if "train" in h)]  # fmt: skip
     return TuningResult(
         theta=theta,
         steps_done=step,
@@ -276,9 +293,64 @@ def tune(
         history=history,
         validation=summary,
         skipped_updates=int(opt_state.total_notfinite),
-        timing={"wall_s": time.perf_counter() - t_start, "steps_this_session": cfg.steps - start,
+        timing={"wall_s": time.perf_counter() - t_start, "steps_this_session": step - start,
                 "devices": len(jax.devices()), "compile_s": update.timing.compile_s + validate.timing.compile_s,
                 "programs": {"update": update.timing.as_dict(), "validation": validate.timing.as_dict()}},  # fmt: skip
         per_member={k: {n: np.asarray(v[n]).tolist() for n in MEMBER_METRICS} for k, v in
                     (("initial", validation_initial), ("tuned", validation_tuned))},  # fmt: skip
+        method="adam",
+        evaluations=evaluations,
+        proposals=spent.proposals(),
+        budget=spent.budget(cfg),
     )
+
+
+@dataclasses.dataclass
+class Spent:
+    """What a run has spent on training so far (restored from its history on resume), and whether its budget is up."""
+
+    rollouts: int = 0
+    seconds: float = 0.0
+    candidates: int = 0
+    infeasible: int = 0
+    nan: int = 0
+    stopped_by: str = "steps"
+
+    @classmethod
+    def of(cls, history: list[dict]) -> Spent:
+        trained = [r for r in history if "rollouts" in r]
+        if not trained:
+            return cls()
+        last = trained[-1]
+        return cls(rollouts=last["rollouts"], seconds=last["wall_s"], candidates=sum(r["candidates"] for r in trained),
+                   infeasible=sum(r["infeasible"] for r in trained), nan=sum(r["nan"] for r in trained))  # fmt: skip
+
+    def stop(self, cfg: TuningConfig, next_rollouts: int) -> bool:
+        """Whether the budget forbids the next iteration, of next_rollouts rollouts (and why, in stopped_by)."""
+        if cfg.budget_rollouts is not None and self.rollouts + next_rollouts > cfg.budget_rollouts:
+            self.stopped_by = "budget_rollouts"
+        elif cfg.budget_seconds is not None and self.seconds >= cfg.budget_seconds:
+            self.stopped_by = "budget_seconds"
+        else:
+            return False
+        return True
+
+    def add(self, record: dict, rollouts: int, seconds: float, feasible, objectives=None) -> None:
+        """Count an iteration of rollouts rollouts and seconds of training into record: "rollouts" and "wall_s"
+        (cumulative), "candidates", "infeasible" and "nan" (this iteration's)."""
+        feasible = np.atleast_1d(np.asarray(feasible))
+        objectives = np.atleast_1d(np.asarray(record["train"]["objective"] if objectives is None else objectives))
+        self.rollouts += rollouts
+        self.seconds += seconds
+        record |= {"rollouts": self.rollouts, "wall_s": self.seconds, "candidates": int(feasible.size),
+                   "infeasible": int(np.sum(~feasible)), "nan": int(np.sum(np.isnan(objectives)))}  # fmt: skip
+        self.candidates += record["candidates"]
+        self.infeasible += record["infeasible"]
+        self.nan += record["nan"]
+
+    def proposals(self) -> dict:
+        return {"candidates": self.candidates, "infeasible": self.infeasible, "nan": self.nan}
+
+    def budget(self, cfg: TuningConfig) -> dict:
+        return {"budget_rollouts": cfg.budget_rollouts, "budget_seconds": cfg.budget_seconds, "rollouts": self.rollouts,
+                "seconds": self.seconds, "stopped_by": self.stopped_by}  # fmt: skip

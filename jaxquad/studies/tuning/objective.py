@@ -1,7 +1,8 @@
 """The tuning objective: the thesis' two criteria, time-averaged tracking error and settling time, over a batch.
 
 Per member: J = mean ||rho - rho_r|| + w S, with S a smooth surrogate of the 2 % settling time (settling_surrogate);
-the true settling time is reported beside it. A member that diverged scores the finite divergence_penalty instead,
+the true objective, with the true settling time in place of S, is reported beside it (and is what a gradient-free
+method minimises with [tuning] objective = "true"). A member that diverged scores the finite divergence_penalty instead,
 with zero gradient (its rollout is frozen at finite values: jaxquad.sim.loop.escape_guard), so it never turns the batch's
 gradient into NaN. The loss is the batch mean of J.
 """
@@ -21,11 +22,12 @@ from jaxquad.sim.loop import Loop
 from jaxquad.sim.metrics import time_average
 from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams, Sampling
-from jaxquad.studies.tuning.gain_map import GainMap
+from jaxquad.studies.tuning.gain_map import GainMap, gains_feasible
 
 Array = jax.Array
 
-MEMBER_METRICS = ("objective", "mean_position_error", "settling_time", "settling_surrogate", "max_position_error", "diverged")
+MEMBER_METRICS = ("objective", "true_objective", "mean_position_error", "settling_time", "settling_surrogate",
+                  "max_position_error", "diverged")  # fmt: skip
 """What the objective reports per member (and, averaged, per batch)."""
 
 
@@ -94,9 +96,11 @@ class Objective(eqx.Module):
         m = run.metrics
         surrogate = settling_surrogate(run.ts, run.series.position_error, width=self.settling_width)
         raw = m.mean_position_error + self.settling_weight * surrogate
+        true = m.mean_position_error + self.settling_weight * m.settling_time
         penalty = jnp.asarray(self.divergence_penalty, raw.dtype)
         return {
             "objective": jnp.where(m.diverged, penalty, raw),
+            "true_objective": jnp.where(m.diverged, penalty, jax.lax.stop_gradient(true)),
             "mean_position_error": m.mean_position_error,
             "settling_time": m.settling_time,
             "settling_surrogate": surrogate,
@@ -110,7 +114,21 @@ class Objective(eqx.Module):
         Every member gets its own copy of the gains: their cotangents then add up once, after the rollouts, instead
         of across the devices at every solver step (which made value_and_grad ten times slower on 2 devices).
         """
-        gains = per_member(self.gain_map(theta), batch.size)
+        return self._fly(per_member(self.gain_map(theta), batch.size), batch)
+
+    def population(self, thetas: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
+        """(whether each candidate's gains meet their conditions (P,), per-member metrics (P, B)) of P candidates
+        (thetas: leading axis P) on the same batch: P x B members in one batched rollout, split over all devices."""
+        gains = jax.vmap(self.gain_map)(thetas)
+        P, B = jax.tree.leaves(thetas)[0].shape[0], batch.size
+        tile = lambda tree: jax.tree.map(lambda a: jnp.tile(a, (P,) + (1,) * (a.ndim - 1)), tree)  # noqa: E731
+        flat = TuningBatch(x0=tile(batch.x0), c0=tile(batch.c0), plant=tile(batch.plant), keys=tile(batch.keys),
+                           noise_scale=tile(batch.noise_scale))  # fmt: skip
+        metrics = self._fly(jax.tree.map(lambda a: jnp.repeat(a, B, axis=0), gains), flat)
+        return jax.vmap(gains_feasible)(gains), jax.tree.map(lambda a: a.reshape(P, B), metrics)
+
+    def _fly(self, gains, batch: TuningBatch) -> dict[str, Array]:
+        """Per-member metrics with per-member gains (leading axis: member)."""
         optional = lambda leaf: None if leaf is None else 0  # noqa: E731
         return sharded_vmap(self.member, (gains, batch.x0, batch.c0, batch.plant, batch.keys, batch.noise_scale),
                             (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys),

@@ -1,0 +1,30 @@
+"""`tune`: a run of the [tuning] section's method, adam (loop.descend) or a gradient-free search (search.search)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+from jaxquad.studies.problem import Problem
+from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.loop import TuningResult, descend
+from jaxquad.studies.tuning.search import search
+
+
+def tune(
+    scenario: Problem, cfg: TuningConfig | dict | None = None, checkpoint: str | os.PathLike | None = None,
+    resume: bool = False, progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
+    program_folder: str | os.PathLike | None = None,
+) -> TuningResult:  # fmt: skip
+    """Tune the scenario's gains by cfg; checkpoint every cfg.checkpoint_every steps (and when interrupted).
+
+    cfg: a TuningConfig, or a dict of [tuning] keys laid over the scenario's own [tuning] (None: that section as it
+    is), checked as in a scenario file. Its method picks the run; every method stops at cfg.steps or at its budget.
+    on_step(step, record) runs after every step (a KeyboardInterrupt raised there, or by the user, saves a checkpoint
+    and propagates: resume=True continues from it and ends where an uninterrupted run ends). program_folder: where
+    the compiled programs are kept across processes (jaxquad.core.programs; None: compiled in this process only).
+    """
+    if not isinstance(cfg, TuningConfig):
+        cfg = scenario.tuning(cfg)
+    run = descend if cfg.method == "adam" else search
+    return run(scenario, cfg, checkpoint, resume, progress, on_step, program_folder)
