@@ -26,6 +26,7 @@ TITLES = {
     "compile": "Compile time and time to first result (`compile.py`)",
     "jets": "Derivative chains: nested jvp against Taylor mode (`jets.py`)",
     "convergence": "The convergence study (`convergence.py`)",
+    "tuners": "The tuners side by side (`tuners.py`)",
 }
 PROVENANCE = ("date", "machine", "device", "device_count", "jax")
 """What common.provenance() adds to every document."""
@@ -67,9 +68,36 @@ def provenance(doc: dict) -> str:
             f"{got['device'] or '?'} ({got['device_count'] or '?'} devices), {software}.")  # fmt: skip
 
 
+def tuner_verdicts(doc: dict) -> list[str]:
+    """What the tuners' benchmark shows, in sentences: per preset, whether adam reaches CMA-ES' final validation
+    objective in at most a third of CMA-ES' training time, and which method is best at adam's time and at the end."""
+    lines = []
+    for c in doc.get("claims", []):
+        k, n = c["adam_reaches_cmaes_final_in_a_third_of_its_time"], c["seeds"]
+        verdict = "does" if k == n else "does not" if k == 0 else f"does in {k} of {n} seeds (not in the others)"
+        rows = [r for r in doc.get("summary", []) if r["preset"] == c["preset"]]
+        at_T = min(rows, key=lambda r: r["objective_at_adam_time_mean"])
+        final = min(rows, key=lambda r: r["final_objective_mean"])
+        true = min(rows, key=lambda r: r["final_true_objective_mean"])
+        lines.append(
+            f"* **{c['preset']}**: adam {verdict} reach CMA-ES' final objective in a third of CMA-ES' training time "
+            f"(adam {c['adam_final_mean']:.4g} after {c['adam_train_s_mean']:.0f} s; CMA-ES {c['cmaes_final_mean']:.4g} "
+            f"after {c['cmaes_train_s_mean']:.0f} s; means over {n} seeds). At adam's training time the best is "
+            f"{at_T['method']} ({at_T['objective_at_adam_time_mean']:.4g}); at the end of each budget, {final['method']} "
+            f"({final['final_objective_mean']:.4g}); on the true objective, {true['method']} "
+            f"({true['final_true_objective_mean']:.4g}). Infeasible proposals: "
+            f"{sum(r['infeasible'] for r in rows)}; NaN objectives: {sum(r['nan'] for r in rows)}.")  # fmt: skip
+    if lines:
+        lines += ["", "The curves, validation objective against training time and rollouts with the seeds' range: "
+                  "[tuning/results/tuners.png](../tuning/results/tuners.png).", ""]  # fmt: skip
+    return lines
+
+
 def section(name: str, doc: dict) -> list[str]:
     """One benchmark's document: its provenance, its settings, then each list of rows as a table."""
     lines = [f"## {TITLES.get(name, name)}", "", provenance(doc), ""]
+    if name == "tuners":
+        lines += tuner_verdicts(doc)
     settings = {k: v for k, v in doc.items() if k not in PROVENANCE and not (isinstance(v, list) and v and isinstance(v[0], dict))}
     if settings:
         lines += ["Settings: " + "; ".join(f"{k} = {_fmt(v)}" for k, v in settings.items()) + ".", ""]
@@ -190,6 +218,10 @@ def headline(results: dict) -> str:
         lines.append(f"* The convergence study: {study['starts']:,} thirty-second starts of the state-feedback loop in "
                      f"{(study['compile_s'] + study['run_s']) / 60:.1f} minutes, compile included "
                      f"({study['starts_per_s']:,.0f} starts per second) {link}.")  # fmt: skip
+    tuners = bench.get("tuners", {})
+    verdict = next((line for line in tuner_verdicts(tuners) if line.startswith("* **tune-sf**")), None)
+    if verdict and not results.get("quick"):
+        lines.append(verdict.split(". At adam")[0].replace("* **tune-sf**:", "* Tuners, tune-sf:") + f" {link}.")
     if lines:
         lines.append(f"* {provenance(results)}")
     return "\n".join(lines)

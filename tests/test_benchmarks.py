@@ -97,3 +97,21 @@ def test_jets_benchmark_quick(tmp_path):
     rows = json.loads(out.read_text())["rows"]
     assert {(r["chains"], r["pass"]) for r in rows} == {(c, p) for c in module.MODES for p in ("forward", "gradient")}
     assert all(r["stablehlo_ops"] > 100 and r["compile_s"] > 0 and r["ns_per_member_evaluation"] > 0 for r in rows)
+
+
+def test_tuners_benchmark_quick(tmp_path):
+    """Every method on two seeds of the short thesis-4.2 loop: the runs, the summary, the claim and the curves."""
+    module = _script("tuners")
+    out = tmp_path / "tuners.json"
+    module.main(["--quick", "--out", str(out)])
+    doc = json.loads(out.read_text())
+    assert {(r["method"], r["seed"]) for r in doc["runs"]} == {(m, s) for m in module.METHODS for s in (0, 2)}
+    assert all(r["infeasible"] == 0 and r["nan"] == 0 and r["candidates"] > 0 for r in doc["runs"])
+    cmaes = [r for r in doc["runs"] if r["method"] == "cmaes"]
+    assert all(r["stopped_by"] in ("budget_seconds", "cmaes: tolx") for r in cmaes)
+    (claim,) = doc["claims"]
+    assert claim["seeds"] == 2 and 0 <= claim["adam_reaches_cmaes_final_in_a_third_of_its_time"] <= 2
+    assert {r["method"] for r in doc["summary"]} == set(module.METHODS)
+    assert (tmp_path / "tuners.png").stat().st_size > 10_000 and (tmp_path / "tuners-curves.json").exists()
+    text = "\n".join(_script("report").tuner_verdicts(doc))
+    assert "* **thesis-4.2**: adam" in text and "Infeasible proposals: 0; NaN objectives: 0." in text

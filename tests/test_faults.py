@@ -110,6 +110,7 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
     "unknown tuning method": (["tune", "tune-sf", "--method", "nelder-mead"], 2, r"method = 'nelder-mead' is unknown; choose one of \('adam', 'cmaes', 'bo', 'random'\)"),
     "zero rollout budget": (["tune", "tune-sf", "--method", "cmaes", "--set", "tuning.budget_rollouts=0"], 2, r"budget_rollouts must be a positive integer \(rollouts\), got 0"),
     "negative time budget": (["tune", "tune-sf", "--method", "random", "--set", "tuning.budget_seconds=-5"], 2, r"budget_seconds must be positive and finite \(seconds\), got -5"),
+    "oversize population": (["tune", "tune-sf", "--method", "cmaes", "--set", "tuning.population=100000000"], 2, r"100000000 candidates x the training batch of 32 needs"),
     "population of one": (["tune", "tune-sf", "--method", "cmaes", "--set", "tuning.population=1"], 2, r"population must be an integer >= 2"),
     "adam on the true objective": (["tune", "tune-sf", "--set", "tuning.objective='true'"], 2, r"adam needs 'surrogate', or choose method cmaes, bo or random"),
     "negative learning rate": (["tune", "tune-sf", "--set", "tuning.learning_rate=-1"], 2, r"learning_rate must be positive and finite, got -1"),

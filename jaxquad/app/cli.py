@@ -113,6 +113,12 @@ def _stiffness(run) -> list[dict]:
     return reports
 
 
+def _interrupted(what: str) -> int:
+    """Ctrl-C's exit status, 130, after a line saying what was kept and how to go on."""
+    print(f"\ninterrupted: {what}", file=sys.stderr)
+    return 130
+
+
 def _tune(args) -> int:
     from jaxquad.app.limits import check_memory, gradient_numbers, rollout_numbers
     from jaxquad.app.plotting import plot_tuning, save_figure
@@ -131,8 +137,13 @@ def _tune(args) -> int:
     )
     _check_outputs({"--json": args.json, "--checkpoint": checkpoint}, {"--plot": args.plot})
     sim = scenario.simulation
-    check_memory(f"tune {scenario.name}: the training batch of {cfg.batch}", cfg.batch,
-                 gradient_numbers(sim, scenario.sampling), "reduce [tuning] batch (--batch) or the duration")
+    if cfg.method == "adam":
+        check_memory(f"tune {scenario.name}: the training batch of {cfg.batch}", cfg.batch,
+                     gradient_numbers(sim, scenario.sampling), "reduce [tuning] batch (--batch) or the duration")
+    else:
+        width = cfg.population if cfg.method != "bo" else 1
+        check_memory(f"tune {scenario.name}: {width} candidates x the training batch of {cfg.batch}", width * cfg.batch,
+                     rollout_numbers(sim, False), "reduce [tuning] population or batch (--batch), or the duration")
     check_memory(f"tune {scenario.name}: the validation batch of {cfg.validation_batch}", cfg.validation_batch,
                  rollout_numbers(sim, False), "reduce [tuning] validation_batch or the duration")  # fmt: skip
     budget = "".join(f", at most {v:g} {unit}" for v, unit in ((cfg.budget_rollouts, "rollouts"),
@@ -144,9 +155,7 @@ def _tune(args) -> int:
     try:
         result = tune(scenario, cfg, checkpoint=checkpoint, resume=args.resume, program_folder=_program_folder())
     except KeyboardInterrupt:
-        print(f"\ninterrupted: progress saved in {checkpoint}; run the same command with --resume to continue",
-              file=sys.stderr)  # fmt: skip
-        return 130
+        return _interrupted(f"progress saved in {checkpoint}; run the same command with --resume to continue")
     doc = to_json(result, scenario, cfg)
     print(gains_table(doc))
     print()
@@ -184,9 +193,8 @@ def _study_sample_time(args) -> int:
         doc = study(scenario.controller, scenario.params, scenario.sampling or Sampling(),
                     integrators=args.integrators, sensors=args.sensors, progress=show)  # fmt: skip
     except KeyboardInterrupt:
-        print("\ninterrupted: the rows above are all this study keeps (it saves no progress: each row takes seconds); "
-              "narrow it with --integrators and --sensors", file=sys.stderr)  # fmt: skip
-        return 130
+        return _interrupted("the rows above are all this study keeps (it saves no progress: each row takes seconds); "
+                            "narrow it with --integrators and --sensors")
     doc |= {"scenario": scenario.resolved | {"name": scenario.name}, "wall_s": time.perf_counter() - t0,
             "title": f"{scenario.name}: one-sample map on the reference"}  # fmt: skip
     print(f"{doc['wall_s']:.0f} s")
@@ -238,9 +246,8 @@ def _study_convergence(args) -> int:
     try:
         doc = run_convergence(scenario, spec, out, resume=args.resume)
     except KeyboardInterrupt:
-        print(f"\ninterrupted: the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
-              "continue", file=sys.stderr)  # fmt: skip
-        return 130
+        return _interrupted(f"the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
+                            "continue")
     others = []
     for i, target in enumerate(targets):
         print(f"the same starts flown by {target.name}")
@@ -249,9 +256,8 @@ def _study_convergence(args) -> int:
             resume = args.resume and (Path(folder) / "progress.npz").exists()
             others.append(run_convergence(target, target_specs[i], folder, resume=resume))
         except KeyboardInterrupt:
-            print(f"\ninterrupted: the chunks done are saved under {out}; run the same command with --resume to "
-                  "continue", file=sys.stderr)  # fmt: skip
-            return 130
+            return _interrupted(f"the chunks done are saved under {out}; run the same command with --resume to "
+                                "continue")
     if targets:
         doc["compare"] = [compare(doc, other, t.name) for t, other in zip(targets, others)]
     if args.adversarial:
@@ -259,9 +265,8 @@ def _study_convergence(args) -> int:
         try:
             doc["adversarial"] = adversarial_search(scenario, spec, doc, args.adversarial)
         except KeyboardInterrupt:
-            print(f"\ninterrupted: the study is saved in {out}/progress.npz (--resume skips it); the search keeps "
-                  "nothing", file=sys.stderr)  # fmt: skip
-            return 130
+            return _interrupted(f"the study is saved in {out}/progress.npz (--resume skips it); the search keeps "
+                                "nothing")
     doc["wall_s"] = time.perf_counter() - t0
     if jax.process_index() != 0:
         return 0
@@ -316,9 +321,8 @@ def _sweep(args) -> int:
     try:
         doc = run_sweep(scenario, spec, out, resume=args.resume, devices=args.devices)
     except KeyboardInterrupt:
-        print(f"\ninterrupted: the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
-              "continue", file=sys.stderr)  # fmt: skip
-        return 130
+        return _interrupted(f"the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
+                            "continue")
     doc["wall_s"] = time.perf_counter() - t0
     if jax.process_index() != 0:
         return 0  # one of several processes (JAXQUAD_COORDINATOR): the first one writes the results
