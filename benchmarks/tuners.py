@@ -10,7 +10,7 @@ validation objective against training rollouts and wall time come from those poi
 tuning/results/tuners.png and kept beside --out as tuners-curves.json.
 
     python benchmarks/tuners.py [--quick] [--presets tune-sf tune-of tune-of-5ms] [--seeds 0 2 3] [--factor 3]
-                                [--others-factor 1] [--add]
+                                [--others-factor 1] [--add] [--summarize]
                                 [--out benchmarks/results/tuners.json] [--plot tuning/results/tuners.png]
 """
 
@@ -111,7 +111,7 @@ def summarize(runs: list[dict], factor: float) -> tuple[list[dict], list[dict]]:
                          "final_true_objective_mean": float(np.mean(true)),
                          "train_s_mean": float(np.mean([get[m, s]["train_s"] for s in seeds])),
                          "rollouts_mean": float(np.mean([get[m, s]["rollouts"] for s in seeds])),
-                         "compile_s_mean": float(np.mean([get[m, s]["compile_s"] for s in seeds])),
+                         "compile_s_first": max(get[m, s]["compile_s"] for s in seeds),
                          "s_to_best_gradient_free": None if None in times else float(np.mean(times)),
                          "reached_best_gradient_free": sum(t is not None for t in times),
                          "infeasible": sum(get[m, s]["infeasible"] for s in seeds),
@@ -176,14 +176,17 @@ def main(argv=None) -> dict:
                     "docs/benchmarks.md shows; with --quick, beside --out)")  # fmt: skip
     ap.add_argument("--add", action="store_true", help="keep the runs already in --out (and its curves file) of "
                     "other presets, and summarise them with these")  # fmt: skip
+    ap.add_argument("--summarize", action="store_true", help="fly nothing: summarise and plot the runs in --out again")
     args = ap.parse_args(argv)
+    if args.summarize:
+        args.add, args.presets = True, ["(none)"]
     presets = args.presets or (["thesis-4.2"] if args.quick else ["tune-sf", "tune-of", "tune-of-5ms"])
     seeds = args.seeds or ([0, 2] if args.quick else [0, 2, 3])
     extra = QUICK if args.quick else []
     runs, adam_s = [], 0.0
     print(f"{'preset':<12} {'method':<7} {'seed':>4} {'steps':>6} {'rollouts':>9} {'train s':>8} {'compile s':>9} "
           f"{'start':>8} {'final':>8} {'true':>8} {'infeas':>6} {'nan':>4}")  # fmt: skip
-    for preset in presets:
+    for preset in presets if not args.summarize else []:
         for seed in seeds:
             for m in METHODS:
                 factor = args.factor if RUNS[m][0] == "cmaes" else args.others_factor
