@@ -279,26 +279,36 @@ def descend(
         bar.close()
     if ckpt is not None:
         ckpt.save(step, theta, opt_state, history)
-    validation_tuned = validate.run((objective, theta, validation))
-    summary = {"initial": batch_figures(validation_initial), "tuned": batch_figures(validation_tuned)}
-    history.append({"step": step, "validation": summary["tuned"]})
     evaluations = [{"evaluation": i, "step": r["step"], "rollouts": r["rollouts"], "wall_s": r["wall_s"],
                     "objective": r["train"]["objective"], "true_objective": r["train"]["true_objective"],
                     "diverged": r["train"]["diverged"]} for i, r in enumerate(h for h in history if "train" in h)]  # fmt: skip
+    return finish(scenario, cfg, objective, theta, step, start, history, evaluations, spent, int(opt_state.total_notfinite),
+                  validate, validation, validation_initial, t_start, {"update": update})  # fmt: skip
+
+
+def finish(scenario: Problem, cfg: TuningConfig, objective: Objective, theta: dict, step: int, start: int,
+           history: list[dict], evaluations: list[dict], spent: Spent, skipped_updates: int, validate, validation,
+           validation_initial: dict, t_start: float, programs: dict) -> TuningResult:  # fmt: skip
+    """The result of any method's run at its tuned theta after `step` steps (`start` of them done by an earlier
+    session): validation of theta beside validation_initial, the history's last record, the timing of the training
+    programs (name -> compiled) and the validation program."""
+    validation_tuned = validate.run((objective, theta, validation))
+    summary = {"initial": batch_figures(validation_initial), "tuned": batch_figures(validation_tuned)}
+    programs = {**programs, "validation": validate}
     return TuningResult(
         theta=theta,
         steps_done=step,
         initial_gains=gain_table(scenario.params.gains),
         tuned_gains=gain_table(objective.gain_map(theta)),
-        history=history,
+        history=[*history, {"step": step, "validation": summary["tuned"]}],
         validation=summary,
-        skipped_updates=int(opt_state.total_notfinite),
+        skipped_updates=skipped_updates,
         timing={"wall_s": time.perf_counter() - t_start, "steps_this_session": step - start,
-                "devices": len(jax.devices()), "compile_s": update.timing.compile_s + validate.timing.compile_s,
-                "programs": {"update": update.timing.as_dict(), "validation": validate.timing.as_dict()}},  # fmt: skip
+                "devices": len(jax.devices()), "compile_s": sum(p.timing.compile_s for p in programs.values()),
+                "programs": {name: p.timing.as_dict() for name, p in programs.items()}},  # fmt: skip
         per_member={k: {n: np.asarray(v[n]).tolist() for n in MEMBER_METRICS} for k, v in
                     (("initial", validation_initial), ("tuned", validation_tuned))},  # fmt: skip
-        method="adam",
+        method=cfg.method,
         evaluations=evaluations,
         proposals=spent.proposals(),
         budget=spent.budget(cfg),

@@ -32,13 +32,13 @@ from jaxquad.core.programs import compile_program
 from jaxquad.studies import checkpoints
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
-from jaxquad.studies.tuning.gain_map import gain_table
 from jaxquad.studies.tuning.loop import (
     Spent,
     TuningResult,
     batch_figures,
     draw_batch,
     fingerprint,
+    finish,
     make_objective,
     per_member_metrics,
 )
@@ -275,28 +275,8 @@ def search(scenario: Problem, cfg: TuningConfig, checkpoint: str | os.PathLike |
         bar.close()
     if ckpt is not None:
         ckpt.save(step, trail)
-    theta = incumbent()
-    validation_tuned = validate.run((objective, theta, validation))
-    summary = {"initial": batch_figures(validation_initial), "tuned": batch_figures(validation_tuned)}
-    history = list(trail.history) + [{"step": step, "validation": summary["tuned"]}]
-    return TuningResult(
-        theta=theta,
-        steps_done=step,
-        initial_gains=gain_table(scenario.params.gains),
-        tuned_gains=gain_table(objective.gain_map(theta)),
-        history=history,
-        validation=summary,
-        skipped_updates=0,
-        timing={"wall_s": time.perf_counter() - t_start, "steps_this_session": step - start,
-                "devices": len(jax.devices()), "compile_s": fly.timing.compile_s + validate.timing.compile_s,
-                "programs": {"population": fly.timing.as_dict(), "validation": validate.timing.as_dict()}},  # fmt: skip
-        per_member={k: {n: np.asarray(v[n]).tolist() for n in MEMBER_METRICS} for k, v in
-                    (("initial", validation_initial), ("tuned", validation_tuned))},  # fmt: skip
-        method=cfg.method,
-        evaluations=list(trail.evaluations),
-        proposals=spent.proposals(),
-        budget=spent.budget(cfg),
-    )
+    return finish(scenario, cfg, objective, incumbent(), step, start, list(trail.history), list(trail.evaluations),
+                  spent, 0, validate, validation, validation_initial, t_start, {"population": fly})
 
 
 def _replay(proposer, trail: Trail, path) -> None:
