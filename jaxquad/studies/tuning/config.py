@@ -157,7 +157,7 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
             raise ValueError(f"[tuning] {key} must be a non-negative integer, got {v[key]!r}")
     if v["seed"] == v["validation_seed"]:
         raise ValueError(f"[tuning] seed and validation_seed are both {v['seed']}: validation needs its own draws")
-    for key in ("learning_rate", "clip_norm", "settling_width"):
+    for key in ("learning_rate", "clip_norm", "settling_width", "box", "sigma"):
         if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
             raise ValueError(f"[tuning] {key} must be positive and finite, got {v[key]!r}")
     for key in ("settling_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
@@ -189,9 +189,6 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
     if not (isinstance(v["population"], int) and not isinstance(v["population"], bool) and v["population"] >= 2):
         raise ValueError(f"[tuning] population must be an integer >= 2 (a search compares candidates), "
                          f"got {v['population']!r}")  # fmt: skip
-    for key in ("box", "sigma"):
-        if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
-            raise ValueError(f"[tuning] {key} must be positive and finite, got {v[key]!r}")
     if not v["box"] <= 20:
         raise ValueError(f"[tuning] box = {v['box']!r} lets a gain grow by exp({v['box']}); keep box <= 20")
     if v["schedule"] not in SCHEDULES:
