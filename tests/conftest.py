@@ -71,3 +71,39 @@ def thesis_reference():
 
     with open(REFERENCE) as fh:
         return json.load(fh)
+
+
+@pytest.fixture
+def swallowed_ctrl_c():
+    """Ctrl-C as the command line has it (catching_ctrl_c, even where the run was started with SIGINT ignored or
+    blocked), and a function that sends one inside a garbage-collector callback: Python raises the KeyboardInterrupt
+    there and drops it ("Exception ignored in"), as it does when JAX's own callback is running. The function
+    asserts that it was dropped."""
+    import signal
+    import sys
+
+    from jaxquad.core.interrupts import catching_ctrl_c
+
+    def callback(phase, info):
+        if phase == "start":
+            signal.raise_signal(signal.SIGINT)  # the handler runs before raise_signal returns
+
+    def send():
+        dropped, hook = [], sys.unraisablehook
+        sys.unraisablehook = dropped.append
+        gc.callbacks.append(callback)
+        try:
+            gc.collect()
+        finally:
+            gc.callbacks.remove(callback)
+            sys.unraisablehook = hook
+        assert [type(d.exc_value) for d in dropped] == [KeyboardInterrupt], dropped
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    try:
+        with catching_ctrl_c():
+            yield send
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        signal.signal(signal.SIGINT, previous)

@@ -97,6 +97,26 @@ def test_sweep_resumes_after_an_interruption(sweep_file, tmp_path, monkeypatch):
         run_sweep(other, other.sweep(), str(tmp_path / "part"), resume=True, progress=False)
 
 
+def test_a_ctrl_c_dropped_inside_a_callback_stops_the_sweep_at_the_next_chunk(sweep_file, tmp_path, monkeypatch,
+                                                                              swallowed_ctrl_c):  # fmt: skip
+    """A Ctrl-C that Python raised inside a callback and dropped, during the second chunk: that chunk is saved, and
+    the sweep stops before the third (before the mend it flew on to the end)."""
+    sc = load(sweep_file)
+    calls = {"n": 0}
+    real = chunks_module.gather
+
+    def dropped_on_the_second(*args):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            swallowed_ctrl_c()
+        return real(*args)
+
+    monkeypatch.setattr(chunks_module, "gather", dropped_on_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(sc, sc.sweep(), str(tmp_path / "part"), progress=False)
+    assert calls["n"] == 2 and int(np.load(tmp_path / "part" / "progress.npz")["chunks_done"]) == 2
+
+
 def test_sweep_over_two_devices_equals_one(sweep_file, tmp_path):
     """The same sweep with each chunk split over both CPU devices or kept on one: the same numbers to round-off.
 

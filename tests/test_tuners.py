@@ -106,10 +106,13 @@ def test_budgets_stop_a_run_and_it_resumes_with_a_larger_one(scenario, tmp_path)
 
 
 @pytest.mark.parametrize("method", ["cmaes", "bo"])
-def test_an_interrupted_search_resumes_by_replay_to_the_same_result(scenario, runs, tmp_path, method):
+def test_an_interrupted_search_resumes_by_replay_to_the_same_result(scenario, runs, tmp_path, method, swallowed_ctrl_c):
+    """Stopped by a Ctrl-C that a callback dropped during step 1 (the search stops before step 2), then resumed."""
+
     def stop(step, record):
         if step == 1:
-            raise KeyboardInterrupt
+            swallowed_ctrl_c()
+        assert step < 2, "the search went on after the Ctrl-C"
 
     section = {**SMALL, "method": method, "checkpoint_every": 1}
     with pytest.raises(KeyboardInterrupt):

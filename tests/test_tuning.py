@@ -125,7 +125,8 @@ def test_divergent_member_is_penalised_counted_and_keeps_gradients_finite():
     assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.max(jnp.abs(g))) > 0
 
 
-def test_resumed_run_ends_with_the_same_gains(tmp_path):
+def test_resumed_run_ends_with_the_same_gains(tmp_path, swallowed_ctrl_c):
+    """Stopped by a Ctrl-C that a callback dropped during step 1 (the run stops before step 2), then resumed."""
     s = load("thesis-4.2", SHORT_SF)
     section = {"steps": 4, "batch": 2, "validation_batch": 2, "checkpoint_every": 1, "validate_every": 2}
     cfg = s.tuning(section)
@@ -133,7 +134,8 @@ def test_resumed_run_ends_with_the_same_gains(tmp_path):
 
     def stop(step, record):
         if step == 1:
-            raise KeyboardInterrupt
+            swallowed_ctrl_c()
+        assert step < 2, "the run went on after the Ctrl-C"
 
     with pytest.raises(KeyboardInterrupt):
         tune(s, cfg, checkpoint=tmp_path / "half.npz", progress=False, on_step=stop)

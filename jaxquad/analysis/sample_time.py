@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.core.programs import compile_program
 from jaxquad.core.so3 import exp as so3_exp
 from jaxquad.core.so3 import vee
@@ -135,6 +136,7 @@ def study(controller, params: LoopParams, base: Sampling, grid=GRID, integrators
     results, timing = [], {"compile_s": 0.0, "run_s": 0.0}
     for integrator in integrators:
         for kind in sensors:
+            stop_if_interrupted()
             sampling = dataclasses.replace(base, controller_integrator=integrator, sensors=kind, noise_scale=0.0)
             hardware = mambo_hardware(sampling)
             radii, eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, grid, timing))

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import jax
 
+from jaxquad.core.interrupts import catching_ctrl_c
 from jaxquad.sim.settings import INTEGRATORS, SENSOR_KINDS
 
 
@@ -483,7 +484,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     _enable_compilation_cache()
     try:
-        return args.run(args)
+        with catching_ctrl_c():
+            return args.run(args)
     except Exception as e:
         if getattr(args, "debug", False):
             raise

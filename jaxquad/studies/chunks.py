@@ -10,6 +10,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.core.parallel import gather
 from jaxquad.core.programs import compile_program
 from jaxquad.studies import checkpoints
@@ -51,6 +52,7 @@ def fly_in_chunks(fn: Callable, arguments: Callable[[int], tuple[np.ndarray, tup
     t0 = time.perf_counter()
     bar = tqdm(total=n_chunks, initial=done, desc=f"{what} {name}", unit="chunk", disable=not progress)
     for c in range(done, n_chunks):
+        stop_if_interrupted()
         flat, args = arguments(c)
         m = gather(program.run(args))
         n = min(chunk, total - c * chunk)

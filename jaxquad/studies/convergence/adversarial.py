@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.core import so3
+from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.reference import reference_state
 from jaxquad.model.sensors import exact_measurement
@@ -127,6 +128,7 @@ def search(base: ConvergenceBase, spec: ConvergenceSpec, starts: tuple, keys, st
     here = jax.tree.map(np.asarray, evaluate(base, start, radii, theta, keys))
     first, eta, nonfinite, history = (theta, *here), np.full(K, STEP), np.asarray(here[3], int), [here[0]]
     for _ in range(steps):
+        stop_if_interrupted()
         J, results, g, bad = here
         norm = np.sqrt(sum(np.sum(v**2, axis=1) for v in g.values()))
         direction = {k: v / np.where(norm > 0, norm, 1.0)[:, None] for k, v in g.items()}

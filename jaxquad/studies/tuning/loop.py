@@ -23,6 +23,7 @@ import optax
 
 from jaxquad.control.output_feedback import EstimatorState, OutputFeedback
 from jaxquad.core import so3
+from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.core.parallel import batch_mesh
 from jaxquad.core.programs import compile_program
 from jaxquad.model.initial_conditions import BatchSpec, ball, sample_initial_states
@@ -250,6 +251,7 @@ def descend(
     step = start
     try:
         for step in range(start, cfg.steps):
+            stop_if_interrupted()
             if spent.stop(cfg, cfg.batch):
                 break
             record: dict = {"step": step, "learning_rate": float(schedule(step))}

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.core.parallel import batch_mesh
 from jaxquad.core.programs import compile_program
 from jaxquad.studies import checkpoints
@@ -228,6 +229,7 @@ def search(scenario: Problem, cfg: TuningConfig, checkpoint: str | os.PathLike |
     step = start
     try:
         for step in range(start, cfg.steps):
+            stop_if_interrupted()
             stop = proposer.stopped()
             if stop is not None:
                 spent.stopped_by = f"{cfg.method}: {stop}"
