@@ -68,6 +68,10 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "directions": ("3 x 3 numbers", "", "The directions v1, v2, v3 of the attitude observer (5.24), inertial."),
         "loop": ("string", "", '"full": plant (3.24) and the whole controller; "altitude": the reduced error system '
                  "(4.6) with (5.3), (5.5) of Sec. 5.2."),
+        "integral": ("string", "", '"none": the thesis\' PD law; "altitude" or "position": integral action on the z '
+                     "entry or all of rho_e (a PID law; needs [gains] k_int; docs/model.md, Integral action)."),
+        "integral_limit": ("number", "m s", "xi_max: each entry of the integral xi stays below it (anti-windup); "
+                           "default 10 with integral action, not allowed without."),
     },
     "gains": {
         "k_rho": ("number", "1/s^2", "Position gain of the PD virtual control (4.11)/(5.3)."),
@@ -77,6 +81,8 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
               "(5.20a), (5.22) [N m]."),
         "K_omega": (_V3, "N m s", "diag(K_omega), the rate gain of (4.29) or (5.20b), (5.22)."),
         "K_R": (_V3, "N m", "diag(K_R), the attitude gain of (4.29)."),
+        "k_int": ("number", "1/s^3", "Integral gain: k_int xi joins the position term inside the saturation; only "
+                  "with [controller] integral. Routh-Hurwitz at hover: k_int < k0 k_nu k_rho."),
         "L": (_V3, "1/s", "(L1, L2, L3) of the translational observer (5.5), with L3 > 2 L2 / L1."),
         "C_omega": (_V3, "N m s", "diag(C_omega), the rate-observer gain (5.20b)."),
         "c_R": ("number", "1/(N m s)", "Attitude innovation gain (5.20a)."),
@@ -215,7 +221,7 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
     },
     "sweep.gains": {
         **{n: ("list | {low, high, log}", "", f"Values of the gain {n} ([gains])." ) for n in
-           ("k_rho", "k_nu", "k0", "c_R", "c_omega")},
+           ("k_rho", "k_nu", "k0", "c_R", "c_omega", "k_int")},
         **{f"k{i}": ("list | {low, high, log}", "", f"Values of the entry k{i} of k.") for i in (1, 2, 3)},
         **{f"L{i}": ("list | {low, high, log}", "", f"Values of the entry L{i} of L.") for i in (1, 2, 3)},
         **{n: ("list | {low, high, log}", "", f"Factors on the diagonal {n}.") for n in ("K_omega", "K_R", "C_omega")},

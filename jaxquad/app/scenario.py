@@ -260,7 +260,8 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
                 raise ScenarioError(f"[{section}] {key} = {value!r} must be a number or a list of numbers")
     try:
         if ctrl["kind"] == "state":
-            controller = StateFeedback(saturation=ctrl["saturation"])
+            controller = StateFeedback(saturation=ctrl["saturation"], integral=ctrl["integral"],
+                                       **({"integral_limit": ctrl["integral_limit"]} if "integral_limit" in ctrl else {}))
             gains = state_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         else:
             controller = OutputFeedback(torque=ctrl["torque"], nuhat_input=ctrl["nuhat_input"], directions=ctrl["directions"],

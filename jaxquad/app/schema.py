@@ -11,6 +11,7 @@ import dataclasses
 import inspect
 from typing import Any
 
+from jaxquad.control.integral import DEFAULT_INTEGRAL_LIMIT, INTEGRALS, check_integral
 from jaxquad.control.output_feedback import NUHAT_INPUTS, THESIS_DIRECTIONS, THESIS_OUTPUT_GAINS, TORQUES
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
 from jaxquad.control.state_feedback import thesis_gain_values
@@ -44,7 +45,7 @@ CONTROLLER_KINDS = ("state", "output")
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "trajectory": {"kind": "circle"},
-    "controller": {"kind": "state", "saturation": "joint"},
+    "controller": {"kind": "state", "saturation": "joint", "integral": "none"},
     "gains": {},
     "initial": {"rho": [0.0, 0.0, 0.0], "nu": [0.0, 0.0, 0.0], "omega": [0.0, 0.0, 0.0]},
     "simulation": {"duration": 30.0, "rtol": 1e-8, "atol": 1e-10, "dt": 0.005, "output_dt": 0.01},
@@ -81,7 +82,8 @@ error system (4.6) with (5.3) and (5.5) of Sec. 5.2, from [initial] rho_e and nu
 initial state)."""
 
 OPTIONAL_KEYS = {
-    "controller": {"kinf_factor"},
+    "controller": {"kinf_factor", "integral_limit"},
+    "gains": {"k_int"},
     "initial": {"R", "euler"},
     "model": {"mass", "inertia", "gravity"},
     "plant": {"source", "mass", "inertia", "gravity"},
@@ -165,6 +167,29 @@ def _check_keys(section: str, given: dict, allowed: set[str], note: str = "") ->
         raise ScenarioError(f"unknown key(s) {unknown} in [{section}]{note}; allowed: {sorted(allowed)}")
 
 
+def _check_integral(ctrl: dict, gains: dict) -> None:
+    """[controller] integral and integral_limit, and [gains] k_int, which go together (integral_limit filled in)."""
+    if ctrl["integral"] not in INTEGRALS:
+        raise ScenarioError(f"[controller] integral = {ctrl['integral']!r} is unknown; choose one of {INTEGRALS}")
+    if ctrl["integral"] == "none":
+        for section, key, values in (("controller", "integral_limit", ctrl), ("gains", "k_int", gains)):
+            if key in values:
+                raise ScenarioError(f"[{section}] {key} = {values[key]!r} is given, but [controller] integral = 'none': "
+                                    f"set integral = 'altitude' or 'position', or drop {key}")  # fmt: skip
+        return
+    if ctrl["kind"] != "state":
+        raise ScenarioError(f"[controller] integral = {ctrl['integral']!r}: integral action is built for the state "
+                            "kind so far; set integral = 'none' for output feedback")  # fmt: skip
+    ctrl.setdefault("integral_limit", DEFAULT_INTEGRAL_LIMIT)
+    try:
+        check_integral(ctrl["integral"], ctrl["integral_limit"])
+    except ValueError as e:
+        raise ScenarioError(f"[controller] {e}") from None
+    if "k_int" not in gains:
+        raise ScenarioError(f"[controller] integral = {ctrl['integral']!r} needs the integral gain: add [gains] k_int "
+                            "(e.g. k_int = 0.3)")  # fmt: skip
+
+
 def resolve(raw: dict) -> dict:
     """Fill in defaults and check every key; returns plain values only (TOML/JSON-compatible)."""
     if not isinstance(raw, dict):
@@ -189,7 +214,7 @@ def resolve(raw: dict) -> dict:
     ctrl = out["controller"]
     allowed = {
         "controller": set(DEFAULTS["controller"]) | set(KIND_DEFAULTS[kind]["controller"]) | OPTIONAL_KEYS["controller"],
-        "gains": set(KIND_DEFAULTS[kind]["gains"]),
+        "gains": set(KIND_DEFAULTS[kind]["gains"]) | OPTIONAL_KEYS["gains"],
         "initial": set(DEFAULTS["initial"]) | OPTIONAL_KEYS["initial"]
         | ({*ESTIMATOR_KEYS, "rho_e", "nu_e"} if kind == "output" else set()),
     }
@@ -203,6 +228,7 @@ def resolve(raw: dict) -> dict:
             if ctrl[key] not in choices:
                 raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
     ctrl.setdefault("kinf_factor", DEFAULT_KINF_FACTOR[ctrl["saturation"]])
+    _check_integral(ctrl, out["gains"])
     ini = out["initial"]
     if "R" in ini and "euler" in ini:
         raise ScenarioError("[initial] give either R (3x3) or euler = [roll, pitch, yaw], not both")

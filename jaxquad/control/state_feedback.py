@@ -1,4 +1,5 @@
-"""The state-feedback tracking controller of Section 4: thrust (4.17), desired attitude (4.19)-(4.22), torque (4.29).
+"""The state-feedback tracking controller of Section 4: thrust (4.17), desired attitude (4.19)-(4.22), torque (4.29),
+optionally with integral action on the position error (jaxquad.control.integral).
 
 The feed-forward omega_d, omega_d' needs f_d' and f_d'' (Appendix A, (A.3)-(A.19)); here they are total time
 derivatives by jax.jvp of the controller's own R_d along its own nominal model (3.24) evaluated at what it measures.
@@ -12,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import Controller, TrackingErrors, attitude_restoring_term, checked_gains
+from jaxquad.control.integral import DEFAULT_INTEGRAL_LIMIT, check_integral, integral_rate, integral_start
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, virtual_control
 from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import vee
@@ -40,16 +42,20 @@ class StateFeedbackGains(eqx.Module):
     """diag(K_omega), rate gain of (4.29), (3,) [N m s]."""
     K_R: Array
     """diag(K_R), attitude gain of (4.29), (3,) [N m]."""
+    k_int: Array | None = None
+    """Integral gain of the PID virtual control [1/s^3]; None without integral action."""
 
 
-def state_feedback_gains(k_rho, k_nu, k0, kinf_factor, k, K_omega, K_R) -> StateFeedbackGains:
-    """Checked StateFeedbackGains from numbers.
+def state_feedback_gains(k_rho, k_nu, k0, kinf_factor, k, K_omega, K_R, k_int=None) -> StateFeedbackGains:
+    """Checked StateFeedbackGains from numbers (k_int None: no integral gain).
 
     Raises:
         ValueError: a gain that is not positive and finite, a wrong shape, or kinf_factor outside (0, 1).
     """
     shapes = {"k_rho": (), "k_nu": (), "k0": (), "kinf_factor": (), "k": (3,), "K_omega": (3,), "K_R": (3,)}
     values = dict(k_rho=k_rho, k_nu=k_nu, k0=k0, kinf_factor=kinf_factor, k=k, K_omega=K_omega, K_R=K_R)
+    if k_int is not None:
+        shapes["k_int"], values["k_int"] = (), k_int
     out = checked_gains({n: (values[n], shape) for n, shape in shapes.items()}, "(4.11)-(4.29)")
     return StateFeedbackGains(**out)
 
@@ -120,27 +126,37 @@ class ErrorState(eqx.Module):
     """Reference thrust (3.10) [N]."""
     f_r_dot: Array
     """f_r' [N/s]."""
+    xi: Array | None = None
+    """Integral of rho_e (jaxquad.control.integral) [m s]; None without integral action."""
 
 
 class StateFeedback(Controller):
-    """The state-feedback controller of Section 4 (jaxquad.control.base.Controller), a pure function with no
-    internal state."""
+    """The state-feedback controller of Section 4 (jaxquad.control.base.Controller): a pure function with no
+    internal state, or with integral action the integral xi of the position error as its state."""
 
     saturation: str = eqx.field(static=True, default="joint")
     """'joint' (4.11) or 'separate' (4.12)."""
+    integral: str = eqx.field(static=True, default="none")
+    """'none' (the thesis' PD law), 'altitude' or 'position' (jaxquad.control.integral.INTEGRALS)."""
+    integral_limit: float = eqx.field(static=True, default=DEFAULT_INTEGRAL_LIMIT)
+    """xi_max, the anti-windup bound on each entry of xi [m s]."""
 
     def __check_init__(self):
         if self.saturation not in SATURATIONS:
             raise ValueError(f"unknown saturation {self.saturation!r}; choose one of {SATURATIONS}")
+        check_integral(self.integral, self.integral_limit)
 
     def init(self, gains, model, reference, measurement) -> Array:
-        """The controller state at t0: state feedback has none (an empty array, so that solvers can carry it)."""
-        return jnp.zeros((0,), measurement.rho.dtype)
+        """The controller state at t0: xi = 0, or without integral action an empty array (so that solvers can carry
+        it)."""
+        return integral_start(self.integral, measurement.rho.dtype)
 
-    def thrust_vector(self, gains, model: QuadrotorModel, reference: Reference, rho_e, nu_e, f_r):
-        """(u, f_r e3 + m u): the virtual control (4.11)/(4.12) and the thrust vector whose norm is f (4.17)."""
+    def thrust_vector(self, gains, model: QuadrotorModel, reference: Reference, rho_e, nu_e, f_r, xi=None):
+        """(u, f_r e3 + m u): the virtual control (4.11)/(4.12), with k_int xi where there is integral action, and
+        the thrust vector whose norm is f (4.17)."""
         kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-        u = virtual_control(self.saturation, gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e, nu_e)
+        integral = None if xi is None else gains.k_int * xi
+        u = virtual_control(self.saturation, gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e, nu_e, integral)
         return u, f_r * E3.astype(u.dtype) + model.m * u
 
     def error_flow(self, gains, model: QuadrotorModel, reference: Reference, ref: ReferenceState, Q, omega):
@@ -154,7 +170,7 @@ class StateFeedback(Controller):
         q3_rate_body = Q @ jnp.cross(omega, e3)  # Q S(omega) e3
 
         def flow(z: ErrorState) -> ErrorState:
-            f = jnp.linalg.norm(self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r)[1])
+            f = jnp.linalg.norm(self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi)[1])
             return ErrorState(
                 rho_e=-jnp.cross(z.omega_r, z.rho_e) + z.nu_e,
                 nu_e=-jnp.cross(z.omega_r, z.nu_e) + (f / model.m) * z.q3 - (z.f_r / model.m) * e3,
@@ -162,17 +178,18 @@ class StateFeedback(Controller):
                 omega_r=ref.omega_r_dot,
                 f_r=z.f_r_dot,
                 f_r_dot=ref.f_r_ddot,
+                xi=None if z.xi is None else integral_rate(self.integral, z.xi, z.rho_e, self.integral_limit),
             )
 
         return flow
 
     def desired_rotation(self, gains, model, reference, z: ErrorState) -> Array:
         """(4.19)/(4.20): R_d = (3.11) with r replaced by f_d = (f_r e3 + m u)/f."""
-        F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r)[1]
+        F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi)[1]
         return minimal_rotation(F / jnp.linalg.norm(F))
 
-    def error_state(self, ref: ReferenceState, y: Measurement) -> ErrorState:
-        """(4.4) and the thrust axis Q e3 at a measurement."""
+    def error_state(self, ref: ReferenceState, y: Measurement, xi: Array | None = None) -> ErrorState:
+        """(4.4), the thrust axis Q e3 and the integral xi (None without integral action) at a measurement."""
         return ErrorState(
             rho_e=ref.position_error(y.rho),
             nu_e=ref.velocity_error(y.R, y.nu),
@@ -180,15 +197,19 @@ class StateFeedback(Controller):
             omega_r=ref.omega_r,
             f_r=ref.f_r,
             f_r_dot=ref.f_r_dot,
+            xi=xi,
         )
 
     def terms(self, gains: StateFeedbackGains, model: QuadrotorModel, reference: Reference, y: Measurement,
               c: Array | None = None) -> StateFeedbackTerms:  # fmt: skip
-        """All quantities of the control law at one measurement (c, the empty state, is not read)."""
+        """All quantities of the control law at one measurement and state c (xi; without integral action the empty
+        state, not read)."""
+        if self.integral != "none" and gains.k_int is None:
+            raise ValueError(f"integral = {self.integral!r} needs the integral gain k_int (e.g. [gains] k_int = 0.3)")
         ref = reference_state(reference.path, model, y.t)
-        z = self.error_state(ref, y)
+        z = self.error_state(ref, y, None if self.integral == "none" else c)
         Q = ref.R_r.T @ y.R
-        u, F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r)
+        u, F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi)
         f = jnp.linalg.norm(F)
         R_d, dR_d, ddR_d = flow_derivatives(
             lambda z_: self.desired_rotation(gains, model, reference, z_),
@@ -220,5 +241,7 @@ class StateFeedback(Controller):
         return TrackingErrors(rho_e=t.rho_e, nu_e=t.nu_e, R_e=t.R_e, omega_e=t.omega_e, f=t.f, tau=t.tau)
 
     def commands(self, terms: StateFeedbackTerms, c: Array):
-        """(f, tau, d/dt state): state feedback has no state (an empty array)."""
-        return terms.f, terms.tau, jnp.zeros_like(c)
+        """(f, tau, xi'): without integral action the state is empty, and so is its rate."""
+        if self.integral == "none":
+            return terms.f, terms.tau, jnp.zeros_like(c)
+        return terms.f, terms.tau, integral_rate(self.integral, c, terms.rho_e, self.integral_limit)

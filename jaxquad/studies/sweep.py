@@ -15,8 +15,8 @@ A sweep file is a scenario TOML with a [sweep] section:
     [sweep.initial]
     attitude = [0.1, 0.3, 0.6] # a spread of [batch]: position, velocity, attitude, rate
 
-Gain names are those of jaxquad.studies.tuning.gain_map.TUNABLE. A diagonal (K_omega, K_R, C_omega) sweeps a factor on the
-scenario's diagonal; every other name sets the value itself. The table's columns name the trajectory and initial
+Gain names are those of jaxquad.studies.tuning.gain_map.tunable (k_int with integral action). A diagonal (K_omega,
+K_R, C_omega) sweeps a factor on the scenario's diagonal; every other name sets the value itself. The table's columns name the trajectory and initial
 parameters "trajectory.NAME" and "initial.NAME". A trajectory point gets its own f_min (so k_inf follows it, (4.14))
 and, for output feedback, its own estimator start; an initial spread scales the batch's unit offsets, so every spread
 flies the same directions.
@@ -55,7 +55,7 @@ from jaxquad.sim.settings import LoopParams
 from jaxquad.studies import checkpoints
 from jaxquad.studies.chunks import fly_in_chunks
 from jaxquad.studies.problem import Problem, Section
-from jaxquad.studies.tuning.gain_map import ELEMENTS, TUNABLE, expand, gain_value
+from jaxquad.studies.tuning.gain_map import ELEMENTS, TUNABLE, expand, gain_value, tunable
 
 SWEEP_DEFAULTS = {"kind": "grid", "chunk": 4096, "points": 64, "seed": 0, "gains": {}, "trajectory": {}, "initial": {}}
 KINDS = ("grid", "random")
@@ -122,8 +122,8 @@ def _axis(table: str, name: str, value, kind: str, bound: str, rng, points: int)
     return v
 
 
-def sweep_spec(section: dict, controller_kind: str, trajectory_kind: str = "circle", batch: bool = True) -> SweepSpec:
-    """SweepSpec from a [sweep] table, for a scenario of the given controller and trajectory kinds, with or without
+def sweep_spec(section: dict, controller: dict, trajectory_kind: str = "circle", batch: bool = True) -> SweepSpec:
+    """SweepSpec from a [sweep] table, for a scenario of the given resolved [controller] and trajectory kind, with or without
     a [batch] (whose spreads [sweep.initial] sweeps).
 
     Raises:
@@ -146,9 +146,10 @@ def sweep_spec(section: dict, controller_kind: str, trajectory_kind: str = "circ
         raise ValueError("[sweep.gains] is empty (and so are [sweep.trajectory] and [sweep.initial]): give at least "
                          "one name and its values, e.g. k_rho = [1.0, 1.8]")  # fmt: skip
     for name in s["gains"]:
-        if name not in TUNABLE[controller_kind]:
-            raise ValueError(f"unknown gain {name!r} in [sweep.gains] for controller kind {controller_kind!r}; "
-                             f"sweepable: {list(TUNABLE[controller_kind])}")  # fmt: skip
+        if name not in tunable(controller):
+            raise ValueError(f"unknown gain {name!r} in [sweep.gains] for controller kind {controller['kind']!r}"
+                             + (" (k_int needs [controller] integral)" if name == "k_int" else "")
+                             + f"; sweepable: {list(tunable(controller))}")  # fmt: skip
     allowed = TRAJECTORY_PARAMETERS[trajectory_kind]
     for name in s["trajectory"]:
         if name not in allowed:
@@ -159,7 +160,7 @@ def sweep_spec(section: dict, controller_kind: str, trajectory_kind: str = "circ
             raise ValueError(f"unknown parameter {name!r} in [sweep.initial]; sweepable: the [batch] spreads {list(SPREADS)}")
     if s["initial"] and not batch:
         raise ValueError("[sweep.initial] sweeps the spreads of [batch]: add a [batch] section (size = ...)")
-    entries = [("gains", n, n, "positive") for n in expand(s["gains"], controller_kind)]
+    entries = [("gains", n, n, "positive") for n in expand(s["gains"], controller)]
     entries += [("trajectory", n, PREFIXES["trajectory"] + n, allowed[n][2]) for n in s["trajectory"]]
     entries += [("initial", n, PREFIXES["initial"] + n, "nonnegative") for n in s["initial"]]
     rng = np.random.default_rng(s["seed"])
@@ -169,12 +170,12 @@ def sweep_spec(section: dict, controller_kind: str, trajectory_kind: str = "circ
 
 
 def _check_section(given: dict, resolved: dict) -> SweepSpec:
-    return sweep_spec(given, resolved["controller"]["kind"], resolved["trajectory"]["kind"], batch="batch" in resolved)
+    return sweep_spec(given, resolved["controller"], resolved["trajectory"]["kind"], batch="batch" in resolved)
 
 
 SECTION = Section(
     defaults=SWEEP_DEFAULTS, check=_check_section, fill_defaults=False,
-    names=lambda: {"gains": dict(TUNABLE), "trajectory": {k: tuple(v) for k, v in TRAJECTORY_PARAMETERS.items()},
+    names=lambda: {"gains": {kind: tunable({"kind": kind, "integral": "position"}) for kind in TUNABLE}, "trajectory": {k: tuple(v) for k, v in TRAJECTORY_PARAMETERS.items()},
                    "initial": {"": SPREADS}},
 )  # fmt: skip
 """[sweep] as the configuration sees it (jaxquad.app.schema): recorded as given, its sub-tables' names by kind."""

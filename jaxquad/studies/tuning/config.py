@@ -6,7 +6,7 @@ import dataclasses
 import math
 
 from jaxquad.studies.problem import Section
-from jaxquad.studies.tuning.gain_map import TUNABLE, expand
+from jaxquad.studies.tuning.gain_map import expand, tunable
 
 METHODS = ("adam", "cmaes", "bo", "random")
 """'adam': gradient descent through the rollouts (loop.py); 'cmaes', 'bo', 'random': gradient-free search (search.py)."""
@@ -51,7 +51,7 @@ TUNING_DEFAULTS = {
     "inertia": 0.0,
     "noise": 0.0,
 }
-"""Every [tuning] key with its default (tune = None: every gain in TUNABLE for the controller kind)."""
+"""Every [tuning] key with its default (tune = None: every tunable gain, gain_map.tunable)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,8 +127,8 @@ class TuningConfig:
     sigmas times (1 + u), u uniform in [-noise, noise] (the estimator keeps its nominal calibration)."""
 
 
-def tuning_config(section: dict, kind: str) -> TuningConfig:
-    """A checked TuningConfig from a [tuning] table (missing keys take TUNING_DEFAULTS).
+def tuning_config(section: dict, controller: dict) -> TuningConfig:
+    """A checked TuningConfig from a [tuning] table (missing keys take TUNING_DEFAULTS) under a resolved [controller].
 
     Raises:
         ValueError: an unknown key, an unknown gain name, nothing left to tune, a non-positive learning rate, batch,
@@ -141,13 +141,13 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
     for key in ("tune", "freeze"):
         if v[key] is not None and not (isinstance(v[key], list | tuple) and all(isinstance(n, str) for n in v[key])):
             raise ValueError(f"[tuning] {key} must be a list of gain names, got {v[key]!r}")
-    tune = expand(TUNABLE[kind] if v["tune"] is None else v["tune"], kind)
-    freeze = expand(v["freeze"], kind)
+    tune = expand(tunable(controller) if v["tune"] is None else v["tune"], controller)
+    freeze = expand(v["freeze"], controller)
     tuned = tuple(n for n in tune if n not in freeze)
     if not tuned:
         raise ValueError(
             f"nothing left to tune: tune = {list(tune)} minus freeze = {list(freeze)} is empty; "
-            f"tunable for controller kind {kind!r}: {list(TUNABLE[kind])}"
+            f"tunable for controller kind {controller['kind']!r}: {list(tunable(controller))}"
         )
     for key in ("steps", "batch", "validation_batch", "checkpoint_every", "validate_every"):
         if not (isinstance(v[key], int) and not isinstance(v[key], bool) and v[key] >= 1):
@@ -167,7 +167,7 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
     for key in ("mass", "inertia", "noise"):
         if not v[key] < 1:
             raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive factor), got {v[key]!r}")
-    if kind == "state" and (v["estimator_attitude"] or v["estimator_rate"]):
+    if controller["kind"] == "state" and (v["estimator_attitude"] or v["estimator_rate"]):
         raise ValueError("[tuning] estimator_attitude and estimator_rate apply to output feedback only")
     if v["method"] not in METHODS:
         raise ValueError(f"[tuning] method = {v['method']!r} is unknown; choose one of {METHODS} (--method)")
@@ -200,5 +200,5 @@ def tuning_config(section: dict, kind: str) -> TuningConfig:
     return TuningConfig(tuned=tuned, **{k: (float(v[k]) if k in floats and v[k] is not None else v[k]) for k in fields})
 
 
-SECTION = Section(defaults=TUNING_DEFAULTS, check=lambda given, resolved: tuning_config(given, resolved["controller"]["kind"]))
+SECTION = Section(defaults=TUNING_DEFAULTS, check=lambda given, resolved: tuning_config(given, resolved["controller"]))
 """[tuning] as the configuration sees it (jaxquad.app.schema)."""

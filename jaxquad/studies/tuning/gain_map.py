@@ -22,7 +22,10 @@ TUNABLE = {
     "state": ("k_rho", "k_nu", "k0", "k1", "k2", "k3", "K_omega", "K_R"),
     "output": ("k_rho", "k_nu", "k0", "L1", "L2", "L3", "k1", "k2", "k3", "K_omega", "C_omega", "c_R", "c_omega"),
 }
-"""The names a tuning run may tune, by controller kind. K_omega, K_R, C_omega are diagonals: three parameters each."""
+"""The names a tuning run may tune, by controller kind. K_omega, K_R, C_omega are diagonals: three parameters each.
+With integral action ([controller] integral) k_int joins them (tunable)."""
+
+INTEGRAL_GAIN = "k_int"
 
 GROUPS = {"L": ("L1", "L2", "L3"), "k": ("k1", "k2", "k3")}
 """Shorthands accepted in `tune` and `freeze`."""
@@ -31,23 +34,34 @@ ELEMENTS = {"L1": ("L", 0), "L2": ("L", 1), "L3": ("L", 2), "k1": ("k", 0), "k2"
 """Names that are one entry of a gain vector: (field, index)."""
 
 
-def expand(names, kind: str) -> tuple[str, ...]:
-    """Names with the shorthands L, k expanded, checked against TUNABLE[kind], in TUNABLE order.
+def tunable(controller: dict) -> tuple[str, ...]:
+    """The names a tuning run or a sweep may change under a resolved [controller]: TUNABLE[kind], then k_int where
+    there is integral action."""
+    names = TUNABLE[controller["kind"]]
+    return names + (INTEGRAL_GAIN,) if controller.get("integral", "none") != "none" else names
+
+
+def expand(names, controller: dict) -> tuple[str, ...]:
+    """Names with the shorthands L, k expanded, checked against tunable(controller), in that order.
 
     Raises:
         ValueError: an unknown name (the message lists the tunable ones).
     """
+    allowed, kind = tunable(controller), controller["kind"]
     out = set()
     for name in names:
         members = GROUPS.get(name, (name,))
-        unknown = [m for m in members if m not in TUNABLE[kind]]
+        unknown = [m for m in members if m not in allowed]
+        if unknown == [INTEGRAL_GAIN]:
+            raise ValueError(f"gain {INTEGRAL_GAIN!r} needs integral action: set [controller] integral = 'altitude' "
+                             "or 'position'")  # fmt: skip
         if unknown:
             raise ValueError(
-                f"unknown gain {name!r} for controller kind {kind!r}; tunable: {list(TUNABLE[kind])} (or the groups "
-                f"{[g for g in GROUPS if set(GROUPS[g]) <= set(TUNABLE[kind])]})"
+                f"unknown gain {name!r} for controller kind {kind!r}; tunable: {list(allowed)} (or the groups "
+                f"{[g for g in GROUPS if set(GROUPS[g]) <= set(allowed)]})"
             )
         out.update(members)
-    return tuple(n for n in TUNABLE[kind] if n in out)
+    return tuple(n for n in allowed if n in out)
 
 
 def gain_value(gains, name: str) -> Array:
@@ -116,7 +130,7 @@ def gains_feasible(gains) -> Array:
     """Whether gains meet the conditions the checked constructors demand (state_feedback_gains,
     output_feedback_gains): every entry positive and finite, kinf_factor < 1, and L3 > 2 L2 / L1 where there is an
     observer. The map gives such gains for every finite theta; this counts what a search proposed."""
-    leaves = [jnp.ravel(getattr(gains, n)) for n in gains.__dataclass_fields__]
+    leaves = [jnp.ravel(getattr(gains, n)) for n in gains.__dataclass_fields__ if getattr(gains, n) is not None]
     ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x) & (x > 0)) for x in leaves])) & (gains.kinf_factor < 1)
     if hasattr(gains, "L"):
         ok = ok & (gains.L[2] > 2.0 * gains.L[1] / gains.L[0])
@@ -125,4 +139,5 @@ def gains_feasible(gains) -> Array:
 
 def gain_table(gains) -> dict[str, float | list[float]]:
     """The gains as [gains] keys of a scenario file (k_inf's factor lives under [controller]): paste-able TOML values."""
-    return {name: np.asarray(getattr(gains, name)).tolist() for name in gains.__dataclass_fields__ if name != "kinf_factor"}
+    return {name: np.asarray(getattr(gains, name)).tolist() for name in gains.__dataclass_fields__
+            if name != "kinf_factor" and getattr(gains, name) is not None}  # fmt: skip
