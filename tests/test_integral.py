@@ -203,9 +203,73 @@ def test_bad_integral_settings_are_named(overrides, match):
         s.tuning()
 
 
-def test_output_feedback_refuses_integral_action_for_now():
-    with pytest.raises(ScenarioError, match="integral action is built for the state kind so far"):
-        load("thesis-6.2", ["controller.integral='position'", "gains.k_int=0.5"])
+def test_the_reduced_altitude_loop_refuses_integral_action():
+    with pytest.raises(ScenarioError, match="the reduced error system of loop = 'altitude' .* has no integral"):
+        load("thesis-5.2", ["controller.integral='position'", "gains.k_int=0.5"])
+
+
+def _output_feedback_hover(extra):
+    """The output-feedback loop (thesis-6.2's gains) hovering at POINT with the heavier plant, as a map of
+    (d rho, nu, d theta, omega, rho_e_hat, nu_e_hat, z, d theta_hat, omega_hat[, xi]) -> (its Jacobian, its rate),
+    jit-compiled, and the state's length."""
+    from jaxquad.control.output_feedback import EstimatorState
+
+    sc = load("thesis-6.2", HOVER + extra)
+    field = closed_loop_field(sc.controller, sc.params)
+    n = 27 if sc.controller.integral == "none" else 30
+
+    def f(z):
+        x = PlantState(rho=POINT + z[0:3], nu=z[3:6], R=so3.exp(z[6:9]), omega=z[9:12])
+        c = EstimatorState(rho_e_hat=z[12:15], nu_e_hat=z[15:18], z=z[18:21], R_hat=so3.exp(z[21:24]),
+                           omega_hat=z[24:27], xi=z[27:30] if n == 30 else None)  # fmt: skip
+        dx, dc = field(jnp.asarray(1.0), (x, c))
+        rates = [dx.rho, dx.nu, so3.vee(x.R.T @ dx.R), dx.omega, dc.rho_e_hat, dc.nu_e_hat, dc.z,
+                 so3.vee(c.R_hat.T @ dc.R_hat), dc.omega_hat]  # fmt: skip
+        rate = jnp.concatenate(rates + ([dc.xi] if n == 30 else []))
+        return rate, rate
+
+    return jax.jit(jax.jacfwd(f, has_aux=True)), n
+
+
+def of_pd_steady_error(s=9.81 * (HEAVY - 0.063) / 0.063, k_rho=0.5, k_nu=1.0, k0=10.0, L1=1.0, L2=1.0):
+    """The hover equilibrium of the output-feedback PD law by hand. At rest the observer (5.5) fed with u believes
+    the drone accelerates by u: nu_e_hat' = u + L2 z = 0 gives |z| = s / L2, rho_e_hat' = nu_e_hat + L1 z = 0 gives
+    nu_e_hat = -L1 z, z' = 0 gives rho_e = rho_e_hat + z; and |sigma(e)| = s with e = k_rho rho_e_hat + k_nu
+    nu_e_hat. So k_rho |rho_e_hat| = |e| + k_nu L1 s / L2, with k0 |e| = s k_inf / sqrt(k_inf^2 - s^2)."""
+    kinf = 0.9 * 9.81
+    e = s * kinf / np.sqrt(kinf**2 - s**2) / k0
+    return (e + k_nu * L1 * s / L2) / k_rho + s / L2
+
+
+def test_output_feedback_hover_equilibria_with_and_without_the_integral():
+    """Newton on the whole output-feedback loop (plant, translational and attitude observers, xi) with the heavier
+    plant: the PD law rests 6.288 m low, the equilibrium worked out by hand (the u-driven observer's bias makes it
+    5.6 times the state-feedback sag); with integral = 'position' (k_int = 0.5) the equilibrium has rho_e = 0 and
+    xi carrying the PD term's k_rho rho_e. Both are stable: every eigenvalue of the linearisation is in the open left
+    half-plane."""
+    for extra in ([], PID):
+        linearised, n = _output_feedback_hover(extra)
+        z = np.zeros(n)
+        for _ in range(20):
+            A, rate = linearised(z)
+            z = z - np.linalg.solve(np.asarray(A), np.asarray(rate))
+        A, rate = linearised(z)
+        assert np.max(np.abs(np.asarray(rate))) < 1e-12
+        if not extra:
+            assert of_pd_steady_error() == pytest.approx(6.2884632, rel=1e-7)
+            np.testing.assert_allclose(z[0:3], [0.0, 0.0, of_pd_steady_error()], rtol=1e-10, atol=1e-12)
+        else:
+            np.testing.assert_allclose(z[0:3], 0.0, atol=1e-12)
+            np.testing.assert_allclose(0.5 * z[27:30], [0.0, 0.0, -0.5 * of_pd_steady_error()], rtol=1e-10, atol=1e-12)
+        assert np.max(np.linalg.eigvals(np.asarray(A)).real) < -0.1
+
+
+def test_output_feedback_with_the_integral_holds_a_heavier_drone():
+    """Flown (ROS2, 40 s from the hover point): the PID output-feedback loop ends within 1 cm of the hover point
+    (its slowest pole at the equilibrium is about -0.10/s), where the PD law rests 6.29 m low."""
+    pid = run_scenario(load("thesis-6.2", HOVER + PID)).rollout
+    assert not bool(pid.metrics.diverged[0])
+    assert np.linalg.norm(np.asarray(pid.x.rho[0, -1]) - POINT) < 1e-2
 
 
 def test_k_int_is_tunable_only_with_integral_action():

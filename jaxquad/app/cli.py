@@ -364,6 +364,49 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _evaluate(args) -> int:
+    import dataclasses
+
+    from jaxquad.app.limits import check_memory, rollout_numbers
+    from jaxquad.app.scenario import load, load_with_gains
+    from jaxquad.app.tuning_report import evaluation_table
+    from jaxquad.studies.tuning.evaluation import evaluate_gains
+
+    _check_outputs({"--json": args.json})
+    base = load(args.scenario, args.set)
+    other = load_with_gains(args.scenario, args.set, args.gains)
+    cfg = base.tuning()
+    check_memory(f"evaluate on {base.name}: the validation batch of {cfg.validation_batch}", cfg.validation_batch,
+                 rollout_numbers(base.simulation, False), "lower [tuning] validation_batch (--set "
+                 "tuning.validation_batch=N)")  # fmt: skip
+    spread = ", ".join(f"{k} {getattr(cfg, k):g}" for k in ("position", "velocity", "attitude", "rate", "mass",
+                                                              "inertia", "noise") if getattr(cfg, k))  # fmt: skip
+    print(f"the gains of {args.gains} beside {base.name}'s own, on {cfg.validation_batch} validation starts (seed "
+          f"{cfg.validation_seed}; {spread or 'no spread'})")  # fmt: skip
+    doc = evaluate_gains({"scenario": base, "evaluated": other}, cfg, program_folder=_program_folder())
+    print(evaluation_table(doc))
+    print(f"compile {doc['timing']['compile_s']:.1f} s, {2 * cfg.validation_batch} rollouts in "
+          f"{doc['timing']['run_s']:.1f} s")  # fmt: skip
+    _write_json({"scenario": base.resolved | {"name": base.name}, "gains_file": args.gains,
+                 "tuning": dataclasses.asdict(cfg), **doc}, args.json)  # fmt: skip
+    return 0
+
+
+def _export(args) -> int:
+    from jaxquad.app.export import gains_toml, matlab_script, read_tune_json
+    from jaxquad.core.files import write_text
+
+    if not (args.matlab or args.toml):
+        raise ValueError("export writes nothing without --matlab FILE.m or --toml FILE.toml (or both)")
+    _check_outputs({"--matlab": args.matlab, "--toml": args.toml})
+    doc = read_tune_json(args.tune_json)
+    for path, text in ((args.matlab, matlab_script), (args.toml, gains_toml)):
+        if path:
+            write_text(text(doc), path)
+            print(f"wrote {path}")
+    return 0
+
+
 def _presets(args) -> int:
     from jaxquad.app.presets import PRESETS
 
@@ -412,6 +455,22 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a scenario key, e.g. --set tuning.learning_rate=0.02")  # fmt: skip
     t.set_defaults(run=_tune)
+    ev = sub.add_parser("evaluate", parents=[common],
+                        help="fly a gain set (a tune JSON or a [gains] TOML) beside a scenario's own gains on its "
+                        "validation batch, and print both")  # fmt: skip
+    ev.add_argument("gains", metavar="GAINS", help="the JSON of `jaxquad tune`, or a TOML file with a [gains] table")
+    ev.add_argument("scenario", help="a preset or a scenario TOML file: its [tuning] validation batch (validation_batch "
+                    "starts from validation_seed, with its spreads and randomised plants) is flown")  # fmt: skip
+    ev.add_argument("--json", metavar="OUT.json", help="write both gain sets, their figures and per-start metrics")
+    ev.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a scenario key, e.g. --set plant.mass=0.0756 --set tuning.validation_batch=256")  # fmt: skip
+    ev.set_defaults(run=_evaluate)
+    ex = sub.add_parser("export", parents=[common],
+                        help="write tuned gains for the Simulink model (a MATLAB script) or a scenario file ([gains])")
+    ex.add_argument("tune_json", metavar="TUNE.json", help="the JSON of `jaxquad tune`")
+    ex.add_argument("--matlab", metavar="FILE.m", help="a MATLAB script assigning the gains under the thesis' names")
+    ex.add_argument("--toml", metavar="FILE.toml", help="a [gains] block (for a scenario file or `jaxquad evaluate`)")
+    ex.set_defaults(run=_export)
     st = sub.add_parser("study", parents=[common], help="studies of a scenario's closed loop")
     st = st.add_subparsers(dest="study", required=True)
     sst = st.add_parser("sample-time", parents=[common],

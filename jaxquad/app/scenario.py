@@ -211,7 +211,7 @@ def _controller_initial(controller, params: LoopParams, x0: PlantState, ini: dic
                     raise ScenarioError(str(err)) from None
             else:
                 given[key] = jnp.asarray(_vector("initial", key, ini[key], (3,)))
-    return EstimatorState(**{k: given.get(k, getattr(c0, k)) for k in ESTIMATOR_KEYS})
+    return EstimatorState(**{k: given.get(k, getattr(c0, k)) for k in ESTIMATOR_KEYS}, xi=c0.xi)
 
 
 def _altitude_initial(params: LoopParams, x0: PlantState, c0: EstimatorState, resolved: dict) -> AltitudeErrorState:
@@ -265,7 +265,8 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
             gains = state_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         else:
             controller = OutputFeedback(torque=ctrl["torque"], nuhat_input=ctrl["nuhat_input"], directions=ctrl["directions"],
-                                        saturation=ctrl["saturation"])  # fmt: skip
+                                        saturation=ctrl["saturation"], integral=ctrl["integral"],
+                                        **({"integral_limit": ctrl["integral_limit"]} if "integral_limit" in ctrl else {}))  # fmt: skip
             gains = output_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         path = _path(resolved["trajectory"])
     except (ValueError, TypeError) as e:
@@ -380,27 +381,41 @@ def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Sce
 
 
 def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], gains_file: str) -> Scenario:
-    """load(source, overrides) with its [gains] replaced by the tuned gains of a `jaxquad tune` JSON.
+    """load(source, overrides) with its [gains] replaced by those of gains_file: the tuned gains of a `jaxquad tune`
+    JSON, or the [gains] table of a TOML file (a scenario file, or what `jaxquad export --toml` writes).
 
     Raises:
-        ScenarioError: a file that is not a tune JSON, or one tuned for the other controller kind.
+        ScenarioError: a file that is neither, a tune JSON tuned for the other controller kind, or a gain the
+            scenario does not take.
     """
     import json
+    import tomllib
 
-    try:
-        with open(gains_file, encoding="utf-8") as fh:
-            doc = json.load(fh)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ScenarioError(f"{gains_file} is not a readable JSON file ({type(e).__name__}: {e})") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("tuned_gains"), dict):
-        raise ScenarioError(f"{gains_file} is not the JSON of `jaxquad tune` (it has no tuned_gains)")
     base = load(source, overrides)
-    scenario = doc.get("scenario")
-    controller = scenario.get("controller") if isinstance(scenario, dict) else None
-    kind = controller.get("kind") if isinstance(controller, dict) else None
-    if kind != base.resolved["controller"]["kind"]:
-        raise ScenarioError(f"{gains_file} holds gains tuned for {kind!r} feedback, but {base.name} flies "
-                            f"{base.resolved['controller']['kind']!r} feedback")  # fmt: skip
-    gains = [f"gains.{k}={json.dumps(v)}" for k, v in doc["tuned_gains"].items()]
-    tuned = load(source, [*overrides, *gains])
+    if FilePath(gains_file).suffix == ".toml":
+        try:
+            with open(gains_file, "rb") as fh:
+                table = tomllib.load(fh)
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ScenarioError(f"{gains_file} is not a readable TOML file ({type(e).__name__}: {e})") from None
+        gains = table.get("gains")
+        if not isinstance(gains, dict) or not gains:
+            raise ScenarioError(f"{gains_file} has no [gains] table: give the gains as [gains] k_rho = ..., or a "
+                                "`jaxquad tune` JSON")  # fmt: skip
+    else:
+        try:
+            with open(gains_file, encoding="utf-8") as fh:
+                doc = json.load(fh)
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ScenarioError(f"{gains_file} is not a readable JSON file ({type(e).__name__}: {e})") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("tuned_gains"), dict):
+            raise ScenarioError(f"{gains_file} is not the JSON of `jaxquad tune` (it has no tuned_gains)")
+        scenario = doc.get("scenario")
+        controller = scenario.get("controller") if isinstance(scenario, dict) else None
+        kind = controller.get("kind") if isinstance(controller, dict) else None
+        if kind != base.resolved["controller"]["kind"]:
+            raise ScenarioError(f"{gains_file} holds gains tuned for {kind!r} feedback, but {base.name} flies "
+                                f"{base.resolved['controller']['kind']!r} feedback")  # fmt: skip
+        gains = doc["tuned_gains"]
+    tuned = load(source, [*overrides, *(f"gains.{k}={json.dumps(v)}" for k, v in gains.items())])
     return dataclasses.replace(tuned, name=f"{base.name} with the gains of {FilePath(gains_file).name}")

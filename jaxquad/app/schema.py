@@ -177,9 +177,9 @@ def _check_integral(ctrl: dict, gains: dict) -> None:
                 raise ScenarioError(f"[{section}] {key} = {values[key]!r} is given, but [controller] integral = 'none': "
                                     f"set integral = 'altitude' or 'position', or drop {key}")  # fmt: skip
         return
-    if ctrl["kind"] != "state":
-        raise ScenarioError(f"[controller] integral = {ctrl['integral']!r}: integral action is built for the state "
-                            "kind so far; set integral = 'none' for output feedback")  # fmt: skip
+    if ctrl.get("loop") == "altitude":
+        raise ScenarioError(f"[controller] integral = {ctrl['integral']!r}: the reduced error system of loop = "
+                            "'altitude' (Sec. 5.2) has no integral; fly loop = 'full' or set integral = 'none'")  # fmt: skip
     ctrl.setdefault("integral_limit", DEFAULT_INTEGRAL_LIMIT)
     try:
         check_integral(ctrl["integral"], ctrl["integral_limit"])

@@ -21,7 +21,7 @@ def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict
     scenario without its [tuning] section, and the tuning settings once, as run (overrides applied)."""
     return {
         "method": result.method,
-        "scenario": {k: v for k, v in scenario.resolved.items() if k != "tuning"},
+        "scenario": {k: v for k, v in scenario.resolved.items() if k != "tuning"} | {"name": scenario.name},
         "tuning": dataclasses.asdict(cfg),
         "initial_gains": result.initial_gains,
         "tuned_gains": result.tuned_gains,
@@ -59,6 +59,21 @@ def validation_table(doc: dict) -> str:
         rows.append((k, _fmt(a), _fmt(b), change))
     w = [max(len(r[i]) for r in rows) for i in range(4)]
     return "\n".join(f"{r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]:>{w[3]}}" for r in rows)
+
+
+def evaluation_table(doc: dict) -> str:
+    """`jaxquad evaluate`: the scenario's gains beside the evaluated ones, then their validation figures and the
+    relative change."""
+    g, v = doc["gains"], doc["validation"]
+    rows = [("gain", "scenario", "evaluated")]
+    rows += [(k, _fmt(a), _fmt(g["evaluated"].get(k))) for k, a in g["scenario"].items()]
+    rows += [("", "", ""), ("validation", "scenario", "evaluated")]
+    for k in VALIDATION_KEYS:
+        a, b = v["scenario"][k], v["evaluated"][k]
+        change = f" ({100.0 * (b - a) / a:+.1f} %)" if isinstance(a, float) and isinstance(b, float) and a else ""
+        rows.append((k, _fmt(a), _fmt(b) + change))
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    return "\n".join(f"{a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}".rstrip() for a, b, c in rows)
 
 
 def comparison_flights(scenario: Scenario, cfg: TuningConfig, result: TuningResult, members: int = 4) -> dict:

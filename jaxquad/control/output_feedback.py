@@ -4,6 +4,7 @@ Translation (5.3)-(5.8): a saturated PD on the estimates rho_e_hat, nu_e_hat of 
 Attitude (5.12)-(5.24): a combined controller/observer on SO(3) whose estimates R_hat, omega_hat track Q = R_r^T R and
 w = omega - Q^T omega_r; the torque (5.22) uses omega_hat, never the gyro directly.
 omega_d and omega_d' are total time derivatives by jax.jvp of R_d along the estimator ODE the controller integrates.
+Optionally with integral action on the measured position error (jaxquad.control.integral).
 Readings of the thesis follow docs/model.md sections 5 and 9.
 """
 
@@ -15,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import Controller, TrackingErrors, checked_gains
+from jaxquad.control.integral import DEFAULT_INTEGRAL_LIMIT, check_integral, integral_rate, integral_start
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, virtual_control
 from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import newton_schulz, skew, vee
@@ -58,10 +60,13 @@ class OutputFeedbackGains(eqx.Module):
     """Attitude innovation gain (5.20a) [1/(N m s)]."""
     c_omega: Array
     """Rate innovation gain (5.20b) [-]."""
+    k_int: Array | None = None
+    """Integral gain of the PID virtual control [1/s^3]; None without integral action."""
 
 
-def output_feedback_gains(k_rho, k_nu, k0, kinf_factor, L, k, K_omega, C_omega, c_R, c_omega) -> OutputFeedbackGains:
-    """Checked OutputFeedbackGains from numbers.
+def output_feedback_gains(k_rho, k_nu, k0, kinf_factor, L, k, K_omega, C_omega, c_R, c_omega,
+                          k_int=None) -> OutputFeedbackGains:  # fmt: skip
+    """Checked OutputFeedbackGains from numbers (k_int None: no integral gain).
 
     Raises:
         ValueError: a gain that is not positive and finite, a wrong shape, kinf_factor outside (0, 1), or
@@ -71,6 +76,8 @@ def output_feedback_gains(k_rho, k_nu, k0, kinf_factor, L, k, K_omega, C_omega, 
               "C_omega": (3,), "c_R": (), "c_omega": ()}  # fmt: skip
     values = dict(k_rho=k_rho, k_nu=k_nu, k0=k0, kinf_factor=kinf_factor, L=L, k=k, K_omega=K_omega, C_omega=C_omega,
                   c_R=c_R, c_omega=c_omega)  # fmt: skip
+    if k_int is not None:
+        shapes["k_int"], values["k_int"] = (), k_int
     out = checked_gains({n: (values[n], shape) for n, shape in shapes.items()}, "(5.3)-(5.22)")
     L1, L2, L3 = (float(x) for x in out["L"])
     if not L3 > 2.0 * L2 / L1:
@@ -106,6 +113,8 @@ class EstimatorState(eqx.Module):
     """Estimate of Q = R_r^T R (5.19a)."""
     omega_hat: Array
     """Estimate of w = omega - R^T R_r omega_r (5.19b) [rad/s]."""
+    xi: Array | None = None
+    """Integral of the measured rho_e (jaxquad.control.integral) [m s]; None without integral action."""
 
 
 class FilterState(eqx.Module):
@@ -122,6 +131,8 @@ class FilterState(eqx.Module):
     omega_r: Array
     f_r: Array
     f_r_dot: Array
+    xi: Array | None = None
+    """The integral of rho_e; None without integral action."""
 
 
 class OutputFeedbackTerms(eqx.Module):
@@ -178,9 +189,14 @@ class OutputFeedback(Controller):
     separate_saturation: Array
     """True: P and D saturated separately, as (4.12) for state feedback (not in the thesis: for the comparison of
     Sec. 4.2; (5.9) and (B.1) are derived for the joint (5.3)); False: the joint (5.3)."""
+    integral: str = eqx.field(static=True)
+    """'none' (the thesis' PD law), 'altitude' or 'position' (jaxquad.control.integral.INTEGRALS): static, as the
+    estimator state has xi only with integral action."""
+    integral_limit: float = eqx.field(static=True)
+    """xi_max, the anti-windup bound on each entry of xi [m s]."""
 
     def __init__(self, torque: str = "thesis", nuhat_input: str = "u", directions=THESIS_DIRECTIONS,
-                 saturation: str = "joint"):  # fmt: skip
+                 saturation: str = "joint", integral: str = "none", integral_limit: float = DEFAULT_INTEGRAL_LIMIT):  # fmt: skip
         if torque not in TORQUES:
             raise ValueError(f"unknown torque variant {torque!r}; choose one of {TORQUES}")
         if nuhat_input not in NUHAT_INPUTS:
@@ -194,26 +210,32 @@ class OutputFeedback(Controller):
             raise ValueError(f"directions v_i must be unit vectors, got norms {np.linalg.norm(V, axis=1).tolist()}")
         if np.linalg.matrix_rank(V, tol=1e-6) < 2:
             raise ValueError(f"directions {V.tolist()} are all parallel: (5.20a) needs two that are not")
+        check_integral(integral, integral_limit)
+        self.integral, self.integral_limit = integral, integral_limit
         self.exact_torque = jnp.asarray(torque == "exact")
         self.actual_nuhat_input = jnp.asarray(nuhat_input == "actual")
         self.directions = jnp.asarray(V)
         self.separate_saturation = jnp.asarray(saturation == "separate")
 
     def init(self, gains, model, reference, measurement) -> EstimatorState:
-        """Default estimator start: zero translational estimates, R_hat = Q(0) and omega_hat = w(0) as measured."""
+        """Default estimator start: zero translational estimates, R_hat = Q(0) and omega_hat = w(0) as measured, and
+        xi = 0 with integral action."""
         ref = reference_state(reference.path, model, measurement.t)
         Q = ref.R_r.T @ measurement.R
         zero = jnp.zeros(3, measurement.rho.dtype)
-        return EstimatorState(zero, zero, zero, Q, measurement.omega - Q.T @ ref.omega_r)
+        xi = None if self.integral == "none" else integral_start(self.integral, measurement.rho.dtype)
+        return EstimatorState(zero, zero, zero, Q, measurement.omega - Q.T @ ref.omega_r, xi)
 
-    def virtual_control(self, gains: OutputFeedbackGains, model, reference: Reference, rho_e_hat, nu_e_hat) -> Array:
-        """(5.3)/(5.4): u = -sigma(k_rho rho_e_hat + k_nu nu_e_hat) [m/s^2]; separately saturated, the (4.12) form."""
+    def virtual_control(self, gains: OutputFeedbackGains, model, reference: Reference, rho_e_hat, nu_e_hat,
+                        xi=None) -> Array:  # fmt: skip
+        """(5.3)/(5.4): u = -sigma(k_rho rho_e_hat + k_nu nu_e_hat) [m/s^2]; separately saturated, the (4.12) form;
+        with integral action k_int xi joins the position term."""
         kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-        args = (gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e_hat, nu_e_hat)
+        args = (gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e_hat, nu_e_hat, None if xi is None else gains.k_int * xi)
         return jnp.where(self.separate_saturation, virtual_control("separate", *args), virtual_control("joint", *args))
 
     def _thrust_vector(self, gains, model, reference, s: FilterState) -> tuple[Array, Array]:
-        u = self.virtual_control(gains, model, reference, s.rho_e_hat, s.nu_e_hat)
+        u = self.virtual_control(gains, model, reference, s.rho_e_hat, s.nu_e_hat, s.xi)
         return u, s.f_r * E3.astype(u.dtype) + model.m * u
 
     def translational_filter(self, gains, model, reference, s: FilterState, omega_r) -> tuple[Array, Array, Array]:
@@ -233,7 +255,8 @@ class OutputFeedback(Controller):
 
         R_d depends on (rho_e_hat, nu_e_hat, f_r); its second derivative needs z' (hence rho_e) and q3' but never
         rho_e' or q3'', so rho_e moves with the estimated velocity and q3 with the measured gyro: neither choice can
-        reach omega_d'.
+        reach omega_d'. With integral action R_d depends on xi too, and omega_d' needs xi'', hence rho_e': the
+        controller, which never measures the velocity, takes it from nu_e_hat.
         """
         e3 = E3.astype(ref.f_r.dtype)
         q3_rate_body = Q @ jnp.cross(omega, e3)
@@ -249,6 +272,7 @@ class OutputFeedback(Controller):
                 omega_r=ref.omega_r_dot,
                 f_r=s.f_r_dot,
                 f_r_dot=ref.f_r_ddot,
+                xi=None if s.xi is None else integral_rate(self.integral, s.xi, s.rho_e, self.integral_limit),
             )
 
         return flow
@@ -260,13 +284,15 @@ class OutputFeedback(Controller):
 
     def terms(self, gains: OutputFeedbackGains, model: QuadrotorModel, reference: Reference, y: Measurement, c: EstimatorState) -> OutputFeedbackTerms:
         """All quantities of the control law from a measurement (rho, R, omega; y.nu is never read)."""
+        if self.integral != "none" and gains.k_int is None:
+            raise ValueError(f"integral = {self.integral!r} needs the integral gain k_int (e.g. [gains] k_int = 0.3)")
         ref = reference_state(reference.path, model, y.t)
         rho_e = ref.position_error(y.rho)
         Q = ref.R_r.T @ y.R
         w = y.omega - Q.T @ ref.omega_r
         s = FilterState(
             rho_e_hat=c.rho_e_hat, nu_e_hat=c.nu_e_hat, z=c.z, rho_e=rho_e, q3=Q[:, 2], omega_r=ref.omega_r,
-            f_r=ref.f_r, f_r_dot=ref.f_r_dot,
+            f_r=ref.f_r, f_r_dot=ref.f_r_dot, xi=c.xi,
         )  # fmt: skip
         u, F = self._thrust_vector(gains, model, reference, s)
         f = jnp.linalg.norm(F)
@@ -307,6 +333,7 @@ class OutputFeedback(Controller):
             z=z_dot,
             R_hat=c.R_hat @ skew(w + delta_R),  # (5.19a)
             omega_hat=model.J_inv @ (jnp.cross(J @ w, w) + tau_obs + delta_omega),  # (5.19b)
+            xi=None if c.xi is None else integral_rate(self.integral, c.xi, rho_e, self.integral_limit),
         )
         return OutputFeedbackTerms(
             ref=ref, rho_e=rho_e, Q=Q, w=w, u=u, f=f, R_d=R_d, omega_d=omega_d, omega_d_dot=omega_d_dot, R_e=R_e,

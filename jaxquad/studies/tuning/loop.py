@@ -56,6 +56,7 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
             z=jnp.broadcast_to(c.z, (size, 3)),
             R_hat=c.R_hat[None] @ so3.exp(ball(k_att, size, cfg.estimator_attitude, dt)),
             omega_hat=c.omega_hat[None] + ball(k_rate, size, cfg.estimator_rate, dt),
+            xi=None if c.xi is None else jnp.broadcast_to(c.xi, (size, 3)),
         )
     plant = None
     if cfg.mass > 0 or cfg.inertia > 0:

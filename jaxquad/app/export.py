@@ -1,0 +1,85 @@
+"""Tuned gains carried out of jaxquad: a MATLAB script for the Mambo's Simulink model, or a [gains] block for a
+scenario file, from the JSON of `jaxquad tune`.
+
+Names are the thesis' (Table 4.2, (4.32), Table 5.2, (5.26)): k_rho, k_nu, k0, k = [k1 k2 k3], the diagonal gains
+as diag([...]) (K_omega, K_R, C_omega), L = [L1 L2 L3], c_R, c_omega, k_int with integral action, and kinf_factor
+(k_inf = kinf_factor f_min / m, (4.14)). Every number is written with 17 significant digits, so that it reads back
+to the same float64.
+"""
+
+from __future__ import annotations
+
+import json
+
+DIAGONALS = ("K_omega", "K_R", "C_omega")
+"""Gains that are diagonal matrices (kept as 3-vectors in jaxquad)."""
+
+
+def read_tune_json(path: str) -> dict:
+    """The JSON of `jaxquad tune`.
+
+    Raises:
+        ValueError: a file that cannot be read or is not such a JSON (the message names it).
+    """
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path} is not a readable JSON file ({type(e).__name__}: {e})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("tuned_gains"), dict) or "scenario" not in doc:
+        raise ValueError(f"{path} is not the JSON of `jaxquad tune` (it has no tuned_gains): export reads a tune output")
+    return doc
+
+
+def _number(x: float) -> str:
+    return f"{float(x):.17g}"
+
+
+def _matlab_value(name: str, value) -> str:
+    if isinstance(value, list):
+        row = "[" + " ".join(_number(v) for v in value) + "]"
+        return f"diag({row})" if name in DIAGONALS else row
+    return _number(value)
+
+
+def _summary_lines(doc: dict) -> list[str]:
+    """What the gains were tuned on, and the validation figures before and after."""
+    sc, cfg = doc["scenario"], doc.get("tuning", {})
+    ctrl = sc["controller"]
+    lines = [f"scenario: {sc.get('name', '(unnamed)')}; {ctrl['kind']} feedback, saturation {ctrl['saturation']}, "
+             f"integral {ctrl.get('integral', 'none')}; trajectory {json.dumps(sc['trajectory'])}",
+             f"tuned by {doc.get('method', 'adam')}: {', '.join(cfg.get('tuned', []) or doc['tuned_gains'])}; "
+             f"validation on {cfg.get('validation_batch', '?')} held-out starts (seed {cfg.get('validation_seed', '?')})"]  # fmt: skip
+    v = doc.get("validation", {})
+    for key in ("objective", "mean_position_error", "settling_time", "max_position_error", "diverged"):
+        a, b = v.get("initial", {}).get(key), v.get("tuned", {}).get(key)
+        if a is not None or b is not None:
+            fmt = lambda x: "-" if x is None else f"{x:.6g}"  # noqa: E731
+            lines.append(f"  {key}: {fmt(a)} at the starting gains, {fmt(b)} tuned")
+    return lines
+
+
+def matlab_script(doc: dict) -> str:
+    """A MATLAB script assigning the tuned gains (and kinf_factor) under the thesis' names, with the scenario and
+    the validation figures in comments."""
+    lines = ["% Gains tuned by jaxquad (`jaxquad tune`), exported by `jaxquad export`.",
+             "% Run this script before the Simulink model; the names follow the thesis (Table 4.2, (4.32), Table 5.2).",
+             *(f"% {line}" for line in _summary_lines(doc)), ""]  # fmt: skip
+    for name, value in doc["tuned_gains"].items():
+        lines.append(f"{name} = {_matlab_value(name, value)};")
+    ctrl = doc["scenario"]["controller"]
+    if "kinf_factor" in ctrl:
+        lines.append(f"kinf_factor = {_number(ctrl['kinf_factor'])};  % k_inf = kinf_factor f_min / m (4.14)")
+    if "integral_limit" in ctrl:
+        lines.append(f"integral_limit = {_number(ctrl['integral_limit'])};  % anti-windup bound on xi [m s]")
+    return "\n".join(lines) + "\n"
+
+
+def gains_toml(doc: dict) -> str:
+    """A [gains] block of the tuned gains, for a scenario file (or `jaxquad evaluate`)."""
+    lines = ["# Gains tuned by jaxquad (`jaxquad tune`), exported by `jaxquad export`.",
+             *(f"# {line}" for line in _summary_lines(doc)), "", "[gains]"]  # fmt: skip
+    for name, value in doc["tuned_gains"].items():
+        text = "[" + ", ".join(_number(v) for v in value) + "]" if isinstance(value, list) else _number(value)
+        lines.append(f"{name} = {text}")
+    return "\n".join(lines) + "\n"
