@@ -22,6 +22,7 @@ SECTIONS = {
     "model": "The controller's nominal model of the vehicle (and the plant's, unless [plant] says otherwise).",
     "plant": "Optional: a simulated vehicle that differs from the controller's model. Without `source`, each key "
              "changes the nominal model's value.",
+    "wind": "The air the plant flies in (the controller does not know it): still, or a constant wind.",
     "batch": "Optional: `size` initial conditions drawn around [initial] (unit-ball offsets scaled by the spreads).",
     "sampling": "Optional: present, the run is the Mambo's sampled-data flight loop instead of continuous time.",
     "tuning": "Optional: gradient-based gain tuning (`jaxquad tune`, `jaxquad.tune`).",
@@ -134,6 +135,14 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "mass": ("number", "kg", "The simulated m."),
         "inertia": (_V3, "kg m^2", "The simulated diag(J)."),
         "gravity": ("number", "m/s^2", "The simulated g."),
+        "rotor_drag": (_V3, "N s/m", "diag(D) of the rotor drag -D v_air in body axes (Faessler et al. 2018; "
+                       "docs/model.md, Air); default 0. The controller does not know it."),
+        "body_drag": (_V3, "N s^2/m^2", "diag(c_D) of the body drag -||v_air|| c_D v_air (RotorPy's form); default "
+                      "0."),
+    },
+    "wind": {
+        "kind": ("string", "", '"none" (still air) or "constant" (the wind of velocity).'),
+        "velocity": (_V3, "m/s", "The wind in the inertial NED frame (kind = \"constant\")."),
     },
     "batch": {
         "size": ("integer", "", "Number of initial conditions (required)."),

@@ -24,6 +24,7 @@ from jaxquad.control.output_feedback import (
 )
 from jaxquad.control.state_feedback import StateFeedback, state_feedback_gains
 from jaxquad.core import so3
+from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
 from jaxquad.model.params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
@@ -179,6 +180,16 @@ def _model(section: str, spec: dict, base: dict) -> tuple[QuadrotorModel, dict]:
         raise ScenarioError(f"[{section}] {e}") from None
 
 
+def _with_air(plant: QuadrotorModel, spec: dict, wind: dict) -> QuadrotorModel:
+    """The plant with its drag and wind (jaxquad.model.aerodynamics); unchanged in still air without drag."""
+    drag = {k: np.asarray(spec.get(k, [0.0, 0.0, 0.0]), dtype=np.float64) for k in ("rotor_drag", "body_drag")}
+    if wind["kind"] == "none" and not any(np.any(d) for d in drag.values()):
+        return plant
+    aero = Aerodynamics(rotor_drag=jnp.asarray(drag["rotor_drag"]), body_drag=jnp.asarray(drag["body_drag"]),
+                        wind=jnp.asarray(np.asarray(wind["velocity"], dtype=np.float64)))  # fmt: skip
+    return dataclasses.replace(plant, aero=aero)
+
+
 def _initial_state(ini: dict) -> PlantState:
     rho = _vector("initial", "rho", ini["rho"], (3,))
     nu = _vector("initial", "nu", ini["nu"], (3,))
@@ -252,6 +263,7 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
                                 f"{sorted(known)}, or give \"all\"")  # fmt: skip
     model, nominal = _model("model", resolved["model"], MAMBO_THESIS)
     plant, _ = _model("plant", resolved["plant"], nominal)
+    plant = _with_air(plant, resolved["plant"], resolved["wind"])
     g = resolved["gains"]
     ctrl = resolved["controller"]
     for section, values in (("gains", g), ("trajectory", resolved["trajectory"])):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import inspect
+import math
 from typing import Any
 
 from jaxquad.control.integral import DEFAULT_INTEGRAL_LIMIT, INTEGRALS, check_integral
@@ -51,6 +52,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "simulation": {"duration": 30.0, "rtol": 1e-8, "atol": 1e-10, "dt": 0.005, "output_dt": 0.01},
     "model": {"source": "thesis"},
     "plant": {},
+    "wind": {"kind": "none", "velocity": [0.0, 0.0, 0.0]},
 }
 """Every section and key a scenario may hold, with its default ([batch] is optional and has its own keys; [gains],
 the solver and some [controller] and [initial] keys depend on the controller kind: KIND_DEFAULTS)."""
@@ -86,7 +88,7 @@ OPTIONAL_KEYS = {
     "gains": {"k_int"},
     "initial": {"R", "euler"},
     "model": {"mass", "inertia", "gravity"},
-    "plant": {"source", "mass", "inertia", "gravity"},
+    "plant": {"source", "mass", "inertia", "gravity", "rotor_drag", "body_drag"},
     "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound", "checkpoint_steps", "jacobian_dt",
                    "stiff_states"},
 }
@@ -122,7 +124,7 @@ def schema() -> dict[str, dict[str, dict[str, Any]]]:
     for kind, keys in TRAJECTORY_KINDS.items():
         for key, default in keys.items():
             add("trajectory", key, default, kind)
-    for section in ("controller", "gains", "initial", "simulation", "model", "plant"):
+    for section in ("controller", "gains", "initial", "simulation", "model", "plant", "wind"):
         for key, default in DEFAULTS[section].items():
             add(section, key, default)
         for kind in CONTROLLER_KINDS:
@@ -165,6 +167,33 @@ def _check_keys(section: str, given: dict, allowed: set[str], note: str = "") ->
     unknown = sorted(set(given) - allowed)
     if unknown:
         raise ScenarioError(f"unknown key(s) {unknown} in [{section}]{note}; allowed: {sorted(allowed)}")
+
+
+WIND_KINDS = ("none", "constant")
+"""[wind] kind: still air, or a constant wind of [wind] velocity."""
+
+
+def _three(section: str, key: str, value, low: float | None = None) -> None:
+    ok = isinstance(value, list) and len(value) == 3 and all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and (low is None or v >= low)
+        for v in value)  # fmt: skip
+    if not ok:
+        want = "three finite numbers" + ("" if low is None else f" >= {low:g}")
+        raise ScenarioError(f"[{section}] {key} = {value!r} must be {want} (body x, y, z)" if section == "plant" else
+                            f"[{section}] {key} = {value!r} must be {want} (north, east, down)")  # fmt: skip
+
+
+def _check_air(plant: dict, wind: dict) -> None:
+    """[plant] rotor_drag and body_drag (three numbers >= 0 each) and [wind] (kind, velocity)."""
+    for key in ("rotor_drag", "body_drag"):
+        if key in plant:
+            _three("plant", key, plant[key], 0.0)
+    if wind["kind"] not in WIND_KINDS:
+        raise ScenarioError(f"[wind] kind = {wind['kind']!r} is unknown; choose one of {WIND_KINDS}")
+    _three("wind", "velocity", wind["velocity"])
+    if wind["kind"] == "none" and any(wind["velocity"]):
+        raise ScenarioError(f"[wind] velocity = {wind['velocity']!r} is given, but [wind] kind = 'none': set kind = "
+                            "'constant'")  # fmt: skip
 
 
 def _check_integral(ctrl: dict, gains: dict) -> None:
@@ -218,7 +247,7 @@ def resolve(raw: dict) -> dict:
         "initial": set(DEFAULTS["initial"]) | OPTIONAL_KEYS["initial"]
         | ({*ESTIMATOR_KEYS, "rho_e", "nu_e"} if kind == "output" else set()),
     }
-    for section in ("controller", "gains", "initial", "simulation", "model", "plant"):
+    for section in ("controller", "gains", "initial", "simulation", "model", "plant", "wind"):
         keys = allowed.get(section, set(DEFAULTS[section]) | OPTIONAL_KEYS.get(section, set()))
         _check_keys(section, out[section], keys, f" for controller kind {kind!r}" if section in allowed else "")
     if ctrl["saturation"] not in SATURATIONS:
@@ -229,6 +258,7 @@ def resolve(raw: dict) -> dict:
                 raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
     ctrl.setdefault("kinf_factor", DEFAULT_KINF_FACTOR[ctrl["saturation"]])
     _check_integral(ctrl, out["gains"])
+    _check_air(out["plant"], out["wind"])
     ini = out["initial"]
     if "R" in ini and "euler" in ini:
         raise ScenarioError("[initial] give either R (3x3) or euler = [roll, pitch, yaw], not both")

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.core.so3 import skew
+from jaxquad.model.aerodynamics import aerodynamic_force
 from jaxquad.model.params import QuadrotorModel
 
 Array = jax.Array
@@ -34,16 +35,20 @@ def plant_vector_field(model: QuadrotorModel, x: PlantState, f: Array, tau: Arra
     """(3.24): rho' = R nu, nu' = -S(omega) nu + g R^T e3 - (f/m) e3, R' = R S(omega), J omega' = S(J omega) omega + tau.
 
     Args:
-        model: mass, inertia, gravity of the plant.
+        model: mass, inertia, gravity of the plant, and its air (model.aero: drag and wind add
+            aerodynamic_force / m to nu').
         x: the state.
         f: total thrust [N], acting along -e3 in body axes.
         tau: torque in body axes, (3,) [N m].
     """
     e3 = E3.astype(x.nu.dtype)
     Jw = model.J @ x.omega
+    nu_dot = -jnp.cross(x.omega, x.nu) + model.g * (x.R.T @ e3) - (f / model.m) * e3
+    if model.aero is not None:
+        nu_dot = nu_dot + aerodynamic_force(model.aero, x.nu, x.R) / model.m
     return PlantState(
         rho=x.R @ x.nu,
-        nu=-jnp.cross(x.omega, x.nu) + model.g * (x.R.T @ e3) - (f / model.m) * e3,
+        nu=nu_dot,
         R=x.R @ skew(x.omega),
         omega=model.J_inv @ (jnp.cross(Jw, x.omega) + tau),
     )

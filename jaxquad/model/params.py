@@ -7,11 +7,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.model.aerodynamics import Aerodynamics
+
 Array = jax.Array
 
 
 class QuadrotorModel(eqx.Module):
-    """Mass, inertia and gravity of a rigid-body quadrotor (3.24).
+    """Mass, inertia and gravity of a rigid-body quadrotor (3.24), and for a plant the air acting on it.
 
     The same class describes the plant and the controller's nominal model, so that the two can differ
     (domain randomisation, model mismatch).
@@ -25,6 +27,9 @@ class QuadrotorModel(eqx.Module):
     """Gravitational acceleration along +e3 (NED, down) [m/s^2]."""
     J_inv: Array
     """J^-1, (3, 3) [1/(kg m^2)]: kept beside J so that the vector field does no solve."""
+    aero: Aerodynamics | None = None
+    """Drag and wind acting on the plant (jaxquad.model.aerodynamics); None for the rigid body in still air, and
+    always for the controller's model."""
 
 
 def make_model(m: float, J, g: float) -> QuadrotorModel:

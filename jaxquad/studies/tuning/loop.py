@@ -64,7 +64,8 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
         m = p.m * (1.0 + jax.random.uniform(k_m, (size,), p.m.dtype, -cfg.mass, cfg.mass))
         scale = 1.0 + jax.random.uniform(k_J, (size, 3), p.J.dtype, -cfg.inertia, cfg.inertia)
         J = p.J[None] * scale[:, :, None] ** 0.5 * scale[:, None, :] ** 0.5
-        plant = QuadrotorModel(m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J))
+        aero = jax.tree.map(lambda a: jnp.broadcast_to(a, (size, *a.shape)), p.aero)
+        plant = QuadrotorModel(m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J), aero=aero)
     keys = noise_scale = None
     if scenario.sampling is not None:
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 11), size)
