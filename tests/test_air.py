@@ -104,3 +104,26 @@ def test_the_integral_holds_the_hover_point_in_a_side_wind():
 def test_bad_air_is_named(overrides, match):
     with pytest.raises(ScenarioError, match=match):
         load("thesis-6.1", overrides)
+
+
+def test_tuning_draws_each_member_its_own_drag_and_wind():
+    """[tuning] drag and wind: each member's drags scaled by one factor in [1 - drag, 1 + drag], its wind the
+    scenario's plus a horizontal wind inside the disc, the same draws from the same seed, other draws from another."""
+    from jaxquad.studies.tuning import draw_batch
+
+    sc = load("tune-sf", ["plant.rotor_drag=[0.0154, 0.0154, 0.0113]", "plant.body_drag=[0.001, 0.002, 0.003]",
+                          "wind.kind='constant'", "wind.velocity=[1.0, 0.0, 0.5]"])  # fmt: skip
+    cfg = sc.tuning({"drag": 0.5, "wind": 2.0, "mass": 0.1})
+    air = draw_batch(sc, cfg, 512, 3).plant.aero
+    factor = np.asarray(air.rotor_drag) / np.array([0.0154, 0.0154, 0.0113])
+    np.testing.assert_allclose(factor, factor[:, :1] * np.ones(3), rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(air.body_drag) / np.array([0.001, 0.002, 0.003]), factor, rtol=1e-14)
+    assert 0.5 <= factor.min() < 0.55 and 1.45 < factor.max() <= 1.5
+    gust = np.asarray(air.wind) - np.array([1.0, 0.0, 0.5])
+    assert np.all(gust[:, 2] == 0.0) and np.linalg.norm(gust, axis=1).max() <= 2.0
+    assert np.mean(np.linalg.norm(gust, axis=1) < 2.0 / np.sqrt(2)) == pytest.approx(0.5, abs=0.07)  # uniform area
+    again = draw_batch(sc, cfg, 512, 3).plant.aero
+    assert np.array_equal(np.asarray(again.wind), np.asarray(air.wind))
+    assert not np.allclose(np.asarray(draw_batch(sc, cfg, 512, 4).plant.aero.wind), np.asarray(air.wind))
+    with pytest.raises(ScenarioError, match=r"\[tuning\] wind = 2.0 randomises the plant's air, .* give \[plant\] rotor_drag"):
+        load("tune-sf").tuning({"wind": 2.0})

@@ -10,6 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxquad.core.jets import time_derivatives
 from jaxquad.core.programs import compile_program
@@ -69,6 +70,24 @@ def test_damaged_or_foreign_entries_are_rebuilt_never_trusted(tmp_path):
         assert run.timing.program == "traced" and run.timing.cache.startswith("stale") and why.strip() in run.timing.cache
         assert jax.tree.all(jax.tree.map(np.array_equal, run(), expected))
         assert compile_program(*derivatives(CIRCLE, 2), folder=own).timing.cache == "hit"  # rewritten whole
+
+
+def test_a_program_split_over_the_devices_takes_arguments_on_one(tmp_path):
+    """A batch split over the devices (sharding constraints inside) exports for every device; called with arguments
+    that sit on one device (not placed on the mesh, as a caller that did not place them), it is traced, saved,
+    loaded and run, with the same numbers as jit, instead of jax.export refusing the call."""
+    from jaxquad.core import so3
+    from jaxquad.core.parallel import sharded_vmap
+
+    if len(jax.devices()) < 2:
+        pytest.skip("needs 2 JAX devices (jax_num_cpu_devices)")
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(4, 3)))
+    args = (so3.exp, (x,), (0,))
+    want = np.asarray(jax.jit(sharded_vmap, static_argnums=(0, 2))(*args))
+    for program in ("traced", "loaded"):
+        c = compile_program(sharded_vmap, args, folder=tmp_path)
+        assert c.timing.program == program
+        np.testing.assert_array_equal(np.asarray(c.run(args)), want)
 
 
 def test_arguments_without_a_stable_description_are_never_saved(tmp_path):

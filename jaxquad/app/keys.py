@@ -204,6 +204,10 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "inertia": ("number", "", "Each J_ii (1 + u), u in [-inertia, inertia]."),
         "noise": ("number", "", "[sampling] sensors = \"mambo\": accelerometer and gyro noise sigmas (1 + u) per "
                   "member, u in [-noise, noise]."),
+        "drag": ("number", "", "Each member's [plant] rotor_drag and body_drag times (1 + u), u in [-drag, drag]; "
+                 "needs a drag."),
+        "wind": ("number", "m/s", "Each member's wind: [wind] velocity plus a horizontal wind uniform in a disc of "
+                 "this radius; needs a drag."),
     },
     "sweep": {
         "kind": ("string", "", '"grid" (the product of all axes) | "random" (`points` draws of all ranges).'),

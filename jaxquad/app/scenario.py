@@ -127,6 +127,10 @@ class Scenario:
             ScenarioError: a bad [tuning] key or value (the message names it).
         """
         cfg = self.study_section("tuning", {**self.resolved.get("tuning", {}), **_plain(overrides or {})})
+        if (cfg.drag or cfg.wind) and self.params.plant.aero is None:
+            key = "drag" if cfg.drag else "wind"
+            raise ScenarioError(f"[tuning] {key} = {getattr(cfg, key)} randomises the plant's air, which acts through its "
+                                "drag: give [plant] rotor_drag (or body_drag)")  # fmt: skip
         if cfg.noise and (self.sampling is None or self.sampling.sensors != "mambo"):
             raise ScenarioError(f"[tuning] noise = {cfg.noise} randomises sensor noise: it needs [sampling] sensors = "
                                 f"'mambo'")  # fmt: skip

@@ -37,6 +37,8 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxquad.core.files import atomic
 
@@ -122,11 +124,14 @@ def compile_program(fn: Callable, args: tuple, kwargs: dict | None = None, folde
         t0 = time.perf_counter()
         try:
             exported, out_tree = _read(path, key)
+            t1 = time.perf_counter()
+            try:
+                executable = jax.jit(exported.call).lower(*_spread(leaves, exported.nr_devices)).compile()
+            except ValueError as e:  # e.g. exported for arguments spread over 2 devices, called with them on one
+                raise _Stale(f"it does not fit these arguments ({str(e)[:120]})") from None
         except _Stale as why:
             cache = f"stale: {why}"
         else:
-            t1 = time.perf_counter()
-            executable = jax.jit(exported.call).lower(*leaves).compile()
             timing = ProgramTiming(0.0, t1 - t0, time.perf_counter() - t1, "loaded", "hit")
             return Compiled(_flat_call(executable, in_tree, static, out_tree), (fn, args, kwargs), timing)
 
@@ -146,9 +151,19 @@ def compile_program(fn: Callable, args: tuple, kwargs: dict | None = None, folde
     t1 = time.perf_counter()
     _write(path, key, exported, out_trees[0])
     t2 = time.perf_counter()
-    executable = jax.jit(exported.call).lower(*leaves).compile()
+    executable = jax.jit(exported.call).lower(*_spread(leaves, exported.nr_devices)).compile()
     timing = ProgramTiming(t1 - t0, 0.0, time.perf_counter() - t2, "traced", cache)
     return Compiled(_flat_call(executable, in_tree, static, out_trees[0]), (fn, args, kwargs), timing)
+
+
+def _spread(leaves: list, n: int) -> list:
+    """jax.export refuses to call a program exported for n > 1 devices (one with sharding constraints over the batch
+    mesh) on arguments that all sit on one device: such arguments are replicated over the first n devices, the batch
+    mesh's, as the tuning loop places its parameters."""
+    if n <= 1 or any(isinstance(x, jax.Array) and len(x.sharding.device_set) == n for x in leaves):
+        return leaves
+    replicated = NamedSharding(Mesh(np.asarray(jax.devices()[:n]), ("batch",)), PartitionSpec())
+    return [jax.device_put(x, replicated) for x in leaves]
 
 
 def _compile_here(fn, args, kwargs, cache: str) -> Compiled:

@@ -50,6 +50,8 @@ TUNING_DEFAULTS = {
     "mass": 0.0,
     "inertia": 0.0,
     "noise": 0.0,
+    "drag": 0.0,
+    "wind": 0.0,
 }
 """Every [tuning] key with its default (tune = None: every tunable gain, gain_map.tunable)."""
 
@@ -125,6 +127,11 @@ class TuningConfig:
     noise: float
     """Domain randomisation of the sampled-data loop with Mambo sensors: each member's accelerometer and gyro noise
     sigmas times (1 + u), u uniform in [-noise, noise] (the estimator keeps its nominal calibration)."""
+    drag: float
+    """Domain randomisation: each member's [plant] rotor_drag and body_drag times (1 + u), u uniform in [-drag, drag]."""
+    wind: float
+    """Domain randomisation: each member's wind is [wind] velocity plus a horizontal wind uniform in a disc of this
+    radius [m/s]."""
 
 
 def tuning_config(section: dict, controller: dict) -> TuningConfig:
@@ -161,10 +168,10 @@ def tuning_config(section: dict, controller: dict) -> TuningConfig:
         if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
             raise ValueError(f"[tuning] {key} must be positive and finite, got {v[key]!r}")
     for key in ("settling_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
-                "estimator_attitude", "estimator_rate", "mass", "inertia", "noise"):  # fmt: skip
+                "estimator_attitude", "estimator_rate", "mass", "inertia", "noise", "drag", "wind"):  # fmt: skip
         if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 <= v[key] < math.inf):
             raise ValueError(f"[tuning] {key} must be >= 0 and finite, got {v[key]!r}")
-    for key in ("mass", "inertia", "noise"):
+    for key in ("mass", "inertia", "noise", "drag"):
         if not v[key] < 1:
             raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive factor), got {v[key]!r}")
     if controller["kind"] == "state" and (v["estimator_attitude"] or v["estimator_rate"]):

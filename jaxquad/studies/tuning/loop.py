@@ -26,6 +26,7 @@ from jaxquad.core import so3
 from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.core.parallel import batch_mesh
 from jaxquad.core.programs import compile_program
+from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.initial_conditions import BatchSpec, ball, sample_initial_states
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.sim.metrics import over_survivors
@@ -36,6 +37,19 @@ from jaxquad.studies.tuning.gain_map import GainMap, gain_table, gains_feasible
 from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch
 
 Array = jax.Array
+
+
+def random_air(aero: Aerodynamics, cfg: TuningConfig, key: Array, size: int) -> Aerodynamics:
+    """size draws of the plant's air: both drags times (1 + u), u uniform in [-drag, drag], and the wind plus a
+    horizontal wind uniform in a disc of radius `wind` (keys folded from `key`, apart from the other draws)."""
+    k_drag, k_wind = jax.random.fold_in(key, 17), jax.random.fold_in(key, 19)
+    factor = 1.0 + jax.random.uniform(k_drag, (size, 1), aero.wind.dtype, -cfg.drag, cfg.drag)
+    k_angle, k_radius = jax.random.split(k_wind)
+    angle = jax.random.uniform(k_angle, (size,), aero.wind.dtype, 0.0, 2.0 * jnp.pi)
+    radius = cfg.wind * jnp.sqrt(jax.random.uniform(k_radius, (size,), aero.wind.dtype))  # uniform in the disc
+    gust = jnp.stack([radius * jnp.cos(angle), radius * jnp.sin(angle), jnp.zeros_like(angle)], axis=1)
+    return Aerodynamics(rotor_drag=factor * aero.rotor_drag[None], body_drag=factor * aero.body_drag[None],
+                        wind=aero.wind[None] + gust)  # fmt: skip
 
 
 def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> TuningBatch:
@@ -59,13 +73,13 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
             xi=None if c.xi is None else jnp.broadcast_to(c.xi, (size, 3)),
         )
     plant = None
-    if cfg.mass > 0 or cfg.inertia > 0:
+    if cfg.mass > 0 or cfg.inertia > 0 or cfg.drag > 0 or cfg.wind > 0:
         p = scenario.params.plant
         m = p.m * (1.0 + jax.random.uniform(k_m, (size,), p.m.dtype, -cfg.mass, cfg.mass))
         scale = 1.0 + jax.random.uniform(k_J, (size, 3), p.J.dtype, -cfg.inertia, cfg.inertia)
         J = p.J[None] * scale[:, :, None] ** 0.5 * scale[:, None, :] ** 0.5
-        aero = jax.tree.map(lambda a: jnp.broadcast_to(a, (size, *a.shape)), p.aero)
-        plant = QuadrotorModel(m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J), aero=aero)
+        plant = QuadrotorModel(m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J),
+                               aero=None if p.aero is None else random_air(p.aero, cfg, key, size))  # fmt: skip
     keys = noise_scale = None
     if scenario.sampling is not None:
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 11), size)
