@@ -127,3 +127,22 @@ def test_tuning_draws_each_member_its_own_drag_and_wind():
     assert not np.allclose(np.asarray(draw_batch(sc, cfg, 512, 4).plant.aero.wind), np.asarray(air.wind))
     with pytest.raises(ScenarioError, match=r"\[tuning\] wind = 2.0 randomises the plant's air, .* give \[plant\] rotor_drag"):
         load("tune-sf").tuning({"wind": 2.0})
+
+
+def test_the_gradient_through_drag_matches_central_differences():
+    """d(mean position error)/d k_rho through 2 s of flight with rotor and body drag, from rest in still air (where
+    the body drag's ||v_air|| starts at 0), RK4: finite, and equal to central differences."""
+    from jaxquad.sim.batch import simulate
+
+    sc = load("thesis-6.1", ["simulation.solver='rk4'", "simulation.dt=0.02", "simulation.duration=2.0",
+                             "simulation.output_dt=0.04", f"plant.rotor_drag={[D, D, D]}",
+                             "plant.body_drag=[0.002, 0.002, 0.004]"])  # fmt: skip
+
+    def error(k_rho):
+        params = sc.params.with_gains(dataclasses.replace(sc.params.gains, k_rho=k_rho))
+        return simulate(sc.controller, sc.simulation, params, sc.initial).metrics.mean_position_error
+
+    k, h = jnp.asarray(1.8), 1e-5
+    grad = float(jax.grad(error)(k))
+    assert np.isfinite(grad) and abs(grad) > 1e-4
+    assert grad == pytest.approx((float(error(k + h)) - float(error(k - h))) / (2 * h), rel=1e-6)
