@@ -43,11 +43,12 @@ def plant_vector_field(model: QuadrotorModel, x: PlantState, f: Array, tau: Arra
     """
     e3 = E3.astype(x.nu.dtype)
     Jw = model.J @ x.omega
+    rho_dot = x.R @ x.nu  # before nu': the order of the operations fixes the order reverse mode adds cotangents in
     nu_dot = -jnp.cross(x.omega, x.nu) + model.g * (x.R.T @ e3) - (f / model.m) * e3
     if model.aero is not None:
         nu_dot = nu_dot + aerodynamic_force(model.aero, x.nu, x.R) / model.m
     return PlantState(
-        rho=x.R @ x.nu,
+        rho=rho_dot,
         nu=nu_dot,
         R=x.R @ skew(x.omega),
         omega=model.J_inv @ (jnp.cross(Jw, x.omega) + tau),
