@@ -95,9 +95,9 @@ def test_the_integral_holds_the_hover_point_in_a_side_wind():
 @pytest.mark.parametrize("overrides, match", [
     (["wind.kind='gusty'"], r"\[wind\] kind = 'gusty' is unknown; choose one of \('none', 'constant'\)"),
     (["wind.velocity=[1.0, 0.0, 0.0]"], r"\[wind\] velocity = \[1.0, 0.0, 0.0\] is given, but \[wind\] kind = 'none'"),
-    (["wind.kind='constant'", "wind.velocity=[1.0, 0.0]"], r"velocity = \[1.0, 0.0\] must be three finite numbers"),
-    (["plant.rotor_drag=[0.01, -0.01, 0.01]"], r"\[plant\] rotor_drag = .* must be three finite numbers >= 0"),
-    (["plant.body_drag=0.01"], r"\[plant\] body_drag = 0.01 must be three finite numbers >= 0"),
+    (["wind.kind='constant'", "wind.velocity=[1.0, 0.0]"], r"\[wind\] velocity must have shape \(3,\), got \(2,\) \(\[1.0, 0.0\]\)"),
+    (["plant.rotor_drag=[0.01, -0.01, 0.01]"], r"\[plant\] rotor_drag = \[0.01, -0.01, 0.01\] must be >= 0"),
+    (["plant.body_drag=0.01"], r"\[plant\] body_drag must have shape \(3,\), got \(\) \(0.01\)"),
     (["model.rotor_drag=[0.01, 0.01, 0.01]"], r"unknown key\(s\) \['rotor_drag'\] in \[model\]"),
     (["wind.speed=3.0"], r"unknown key\(s\) \['speed'\] in \[wind\]"),
 ])  # fmt: skip

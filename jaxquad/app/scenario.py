@@ -185,12 +185,24 @@ def _model(section: str, spec: dict, base: dict) -> tuple[QuadrotorModel, dict]:
 
 
 def _with_air(plant: QuadrotorModel, spec: dict, wind: dict) -> QuadrotorModel:
-    """The plant with its drag and wind (jaxquad.model.aerodynamics); unchanged in still air without drag."""
-    drag = {k: np.asarray(spec.get(k, [0.0, 0.0, 0.0]), dtype=np.float64) for k in ("rotor_drag", "body_drag")}
+    """The plant with its drag and wind (jaxquad.model.aerodynamics); unchanged in still air without drag.
+
+    Raises:
+        ScenarioError: a drag that is not three numbers >= 0, a wind velocity that is not three numbers, or one given
+            with [wind] kind = 'none'.
+    """
+    drag = {k: _vector("plant", k, spec.get(k, [0.0, 0.0, 0.0]), (3,)) for k in ("rotor_drag", "body_drag")}
+    for key, d in drag.items():
+        if np.any(d < 0):
+            raise ScenarioError(f"[plant] {key} = {spec[key]!r} must be >= 0 (a drag coefficient per body axis)")
+    velocity = _vector("wind", "velocity", wind["velocity"], (3,))
+    if wind["kind"] == "none" and np.any(velocity):
+        raise ScenarioError(f"[wind] velocity = {wind['velocity']!r} is given, but [wind] kind = 'none': set kind = "
+                            "'constant'")  # fmt: skip
     if wind["kind"] == "none" and not any(np.any(d) for d in drag.values()):
         return plant
     aero = Aerodynamics(rotor_drag=jnp.asarray(drag["rotor_drag"]), body_drag=jnp.asarray(drag["body_drag"]),
-                        wind=jnp.asarray(np.asarray(wind["velocity"], dtype=np.float64)))  # fmt: skip
+                        wind=jnp.asarray(velocity))  # fmt: skip
     return dataclasses.replace(plant, aero=aero)
 
 
@@ -274,15 +286,14 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         for key, value in values.items():
             if key != "kind" and not _numbers(value):
                 raise ScenarioError(f"[{section}] {key} = {value!r} must be a number or a list of numbers")
+    integral = {k: ctrl[k] for k in ("integral", "integral_limit") if k in ctrl}  # the limit only with an integral
     try:
         if ctrl["kind"] == "state":
-            controller = StateFeedback(saturation=ctrl["saturation"], integral=ctrl["integral"],
-                                       **({"integral_limit": ctrl["integral_limit"]} if "integral_limit" in ctrl else {}))
+            controller = StateFeedback(saturation=ctrl["saturation"], **integral)
             gains = state_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         else:
             controller = OutputFeedback(torque=ctrl["torque"], nuhat_input=ctrl["nuhat_input"], directions=ctrl["directions"],
-                                        saturation=ctrl["saturation"], integral=ctrl["integral"],
-                                        **({"integral_limit": ctrl["integral_limit"]} if "integral_limit" in ctrl else {}))  # fmt: skip
+                                        saturation=ctrl["saturation"], **integral)  # fmt: skip
             gains = output_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         path = _path(resolved["trajectory"])
     except (ValueError, TypeError) as e:

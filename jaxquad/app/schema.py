@@ -9,7 +9,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import inspect
-import math
 from typing import Any
 
 from jaxquad.control.integral import DEFAULT_INTEGRAL_LIMIT, INTEGRALS, check_integral
@@ -173,29 +172,6 @@ WIND_KINDS = ("none", "constant")
 """[wind] kind: still air, or a constant wind of [wind] velocity."""
 
 
-def _three(section: str, key: str, value, low: float | None = None) -> None:
-    ok = isinstance(value, list) and len(value) == 3 and all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and (low is None or v >= low)
-        for v in value)  # fmt: skip
-    if not ok:
-        want = "three finite numbers" + ("" if low is None else f" >= {low:g}")
-        raise ScenarioError(f"[{section}] {key} = {value!r} must be {want} (body x, y, z)" if section == "plant" else
-                            f"[{section}] {key} = {value!r} must be {want} (north, east, down)")  # fmt: skip
-
-
-def _check_air(plant: dict, wind: dict) -> None:
-    """[plant] rotor_drag and body_drag (three numbers >= 0 each) and [wind] (kind, velocity)."""
-    for key in ("rotor_drag", "body_drag"):
-        if key in plant:
-            _three("plant", key, plant[key], 0.0)
-    if wind["kind"] not in WIND_KINDS:
-        raise ScenarioError(f"[wind] kind = {wind['kind']!r} is unknown; choose one of {WIND_KINDS}")
-    _three("wind", "velocity", wind["velocity"])
-    if wind["kind"] == "none" and any(wind["velocity"]):
-        raise ScenarioError(f"[wind] velocity = {wind['velocity']!r} is given, but [wind] kind = 'none': set kind = "
-                            "'constant'")  # fmt: skip
-
-
 def _check_integral(ctrl: dict, gains: dict) -> None:
     """[controller] integral and integral_limit, and [gains] k_int, which go together (integral_limit filled in)."""
     if ctrl["integral"] not in INTEGRALS:
@@ -258,7 +234,8 @@ def resolve(raw: dict) -> dict:
                 raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
     ctrl.setdefault("kinf_factor", DEFAULT_KINF_FACTOR[ctrl["saturation"]])
     _check_integral(ctrl, out["gains"])
-    _check_air(out["plant"], out["wind"])
+    if out["wind"]["kind"] not in WIND_KINDS:  # the drag and wind values are checked where they are built
+        raise ScenarioError(f"[wind] kind = {out['wind']['kind']!r} is unknown; choose one of {WIND_KINDS}")
     ini = out["initial"]
     if "R" in ini and "euler" in ini:
         raise ScenarioError("[initial] give either R (3x3) or euler = [roll, pitch, yaw], not both")

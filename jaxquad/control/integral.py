@@ -38,6 +38,19 @@ def integral_start(kind: str, dtype) -> Array:
     return jnp.zeros((0,) if kind == "none" else (3,), dtype)
 
 
+def integral_term(xi: Array | None, k_int: Array | None) -> Array | None:
+    """k_int xi, the integral's share of the position term; None without integral action (xi None).
+
+    Raises:
+        ValueError: an integral without its gain k_int.
+    """
+    if xi is None:
+        return None
+    if k_int is None:
+        raise ValueError("integral action needs the integral gain k_int (e.g. [gains] k_int = 0.3)")
+    return k_int * xi
+
+
 def integral_rate(kind: str, xi: Array, rho_e: Array, limit: float) -> Array:
     """xi' = P rho_e with the anti-windup gate of the module docstring; P keeps the z entry ('altitude') or all."""
     grows = xi * rho_e > 0

@@ -16,7 +16,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import Controller, TrackingErrors, checked_gains
-from jaxquad.control.integral import DEFAULT_INTEGRAL_LIMIT, check_integral, integral_rate, integral_start
+from jaxquad.control.integral import (
+    DEFAULT_INTEGRAL_LIMIT,
+    check_integral,
+    integral_rate,
+    integral_start,
+    integral_term,
+)
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, virtual_control
 from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import newton_schulz, skew, vee
@@ -231,7 +237,7 @@ class OutputFeedback(Controller):
         """(5.3)/(5.4): u = -sigma(k_rho rho_e_hat + k_nu nu_e_hat) [m/s^2]; separately saturated, the (4.12) form;
         with integral action k_int xi joins the position term."""
         kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-        args = (gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e_hat, nu_e_hat, None if xi is None else gains.k_int * xi)
+        args = (gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e_hat, nu_e_hat, integral_term(xi, gains.k_int))
         return jnp.where(self.separate_saturation, virtual_control("separate", *args), virtual_control("joint", *args))
 
     def _thrust_vector(self, gains, model, reference, s: FilterState) -> tuple[Array, Array]:
@@ -284,8 +290,6 @@ class OutputFeedback(Controller):
 
     def terms(self, gains: OutputFeedbackGains, model: QuadrotorModel, reference: Reference, y: Measurement, c: EstimatorState) -> OutputFeedbackTerms:
         """All quantities of the control law from a measurement (rho, R, omega; y.nu is never read)."""
-        if self.integral != "none" and gains.k_int is None:
-            raise ValueError(f"integral = {self.integral!r} needs the integral gain k_int (e.g. [gains] k_int = 0.3)")
         ref = reference_state(reference.path, model, y.t)
         rho_e = ref.position_error(y.rho)
         Q = ref.R_r.T @ y.R

@@ -13,7 +13,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import Controller, TrackingErrors, attitude_restoring_term, checked_gains
-from jaxquad.control.integral import DEFAULT_INTEGRAL_LIMIT, check_integral, integral_rate, integral_start
+from jaxquad.control.integral import (
+    DEFAULT_INTEGRAL_LIMIT,
+    check_integral,
+    integral_rate,
+    integral_start,
+    integral_term,
+)
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, virtual_control
 from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import vee
@@ -155,8 +161,8 @@ class StateFeedback(Controller):
         """(u, f_r e3 + m u): the virtual control (4.11)/(4.12), with k_int xi where there is integral action, and
         the thrust vector whose norm is f (4.17)."""
         kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-        integral = None if xi is None else gains.k_int * xi
-        u = virtual_control(self.saturation, gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e, nu_e, integral)
+        u = virtual_control(self.saturation, gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e, nu_e,
+                            integral_term(xi, gains.k_int))  # fmt: skip
         return u, f_r * E3.astype(u.dtype) + model.m * u
 
     def error_flow(self, gains, model: QuadrotorModel, reference: Reference, ref: ReferenceState, Q, omega):
@@ -204,8 +210,6 @@ class StateFeedback(Controller):
               c: Array | None = None) -> StateFeedbackTerms:  # fmt: skip
         """All quantities of the control law at one measurement and state c (xi; without integral action the empty
         state, not read)."""
-        if self.integral != "none" and gains.k_int is None:
-            raise ValueError(f"integral = {self.integral!r} needs the integral gain k_int (e.g. [gains] k_int = 0.3)")
         ref = reference_state(reference.path, model, y.t)
         z = self.error_state(ref, y, None if self.integral == "none" else c)
         Q = ref.R_r.T @ y.R

@@ -4,9 +4,9 @@ Python's own SIGINT handler raises KeyboardInterrupt wherever the interpreter is
 callback or a __del__ (JAX registers a callback that runs on most collections), Python prints "Exception ignored"
 and the interrupt is gone: a sweep told to stop flies on to its end. `catching_ctrl_c()`, around every command of
 the command line, installs a handler that also records the signal (and keeps Python from printing the dropped
-interrupt's traceback); every long loop (the chunks of a sweep or a
-convergence study, the steps of a tuning run or a search, the rows of the sample-time study) calls
-`stop_if_interrupted()` between its chunks or steps, so an interrupt swallowed inside one stops the run at the next.
+interrupt's traceback); every long loop (the chunks of a sweep or a convergence study, the steps of a tuning run or a
+search, the rows of the sample-time study) calls `stop_if_interrupted()` between its chunks or steps, so an interrupt
+swallowed inside one stops the run at the next.
 """
 
 from __future__ import annotations

@@ -124,14 +124,11 @@ def compile_program(fn: Callable, args: tuple, kwargs: dict | None = None, folde
         t0 = time.perf_counter()
         try:
             exported, out_tree = _read(path, key)
-            t1 = time.perf_counter()
-            try:
-                executable = jax.jit(exported.call).lower(*_spread(leaves, exported.nr_devices)).compile()
-            except ValueError as e:  # e.g. exported for arguments spread over 2 devices, called with them on one
-                raise _Stale(f"it does not fit these arguments ({str(e)[:120]})") from None
         except _Stale as why:
             cache = f"stale: {why}"
         else:
+            t1 = time.perf_counter()
+            executable = jax.jit(exported.call).lower(*_spread(leaves, exported.nr_devices)).compile()
             timing = ProgramTiming(0.0, t1 - t0, time.perf_counter() - t1, "loaded", "hit")
             return Compiled(_flat_call(executable, in_tree, static, out_tree), (fn, args, kwargs), timing)
 

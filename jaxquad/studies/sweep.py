@@ -16,10 +16,10 @@ A sweep file is a scenario TOML with a [sweep] section:
     attitude = [0.1, 0.3, 0.6] # a spread of [batch]: position, velocity, attitude, rate
 
 Gain names are those of jaxquad.studies.tuning.gain_map.tunable (k_int with integral action). A diagonal (K_omega,
-K_R, C_omega) sweeps a factor on the scenario's diagonal; every other name sets the value itself. The table's columns name the trajectory and initial
-parameters "trajectory.NAME" and "initial.NAME". A trajectory point gets its own f_min (so k_inf follows it, (4.14))
-and, for output feedback, its own estimator start; an initial spread scales the batch's unit offsets, so every spread
-flies the same directions.
+K_R, C_omega) sweeps a factor on the scenario's diagonal; every other name sets the value itself. The table's columns
+name the trajectory and initial parameters "trajectory.NAME" and "initial.NAME". A trajectory point gets its own
+f_min (so k_inf follows it, (4.14)) and, for output feedback, its own estimator start; an initial spread scales the
+batch's unit offsets, so every spread flies the same directions.
 """
 
 from __future__ import annotations
@@ -123,8 +123,8 @@ def _axis(table: str, name: str, value, kind: str, bound: str, rng, points: int)
 
 
 def sweep_spec(section: dict, controller: dict, trajectory_kind: str = "circle", batch: bool = True) -> SweepSpec:
-    """SweepSpec from a [sweep] table, for a scenario of the given resolved [controller] and trajectory kind, with or without
-    a [batch] (whose spreads [sweep.initial] sweeps).
+    """SweepSpec from a [sweep] table, for a scenario of the given resolved [controller] and trajectory kind, with or
+    without a [batch] (whose spreads [sweep.initial] sweeps).
 
     Raises:
         ValueError: an unknown key, gain or parameter, an empty sweep or grid axis, a value out of range, a bad
@@ -175,8 +175,8 @@ def _check_section(given: dict, resolved: dict) -> SweepSpec:
 
 SECTION = Section(
     defaults=SWEEP_DEFAULTS, check=_check_section, fill_defaults=False,
-    names=lambda: {"gains": {kind: tunable({"kind": kind, "integral": "position"}) for kind in TUNABLE}, "trajectory": {k: tuple(v) for k, v in TRAJECTORY_PARAMETERS.items()},
-                   "initial": {"": SPREADS}},
+    names=lambda: {"gains": {kind: tunable({"kind": kind, "integral": "position"}) for kind in TUNABLE},
+                   "trajectory": {k: tuple(v) for k, v in TRAJECTORY_PARAMETERS.items()}, "initial": {"": SPREADS}},
 )  # fmt: skip
 """[sweep] as the configuration sees it (jaxquad.app.schema): recorded as given, its sub-tables' names by kind."""
 
