@@ -380,7 +380,7 @@ def _evaluate(args) -> int:
                  rollout_numbers(base.simulation, False), "lower [tuning] validation_batch (--set "
                  "tuning.validation_batch=N)")  # fmt: skip
     spread = ", ".join(f"{k} {getattr(cfg, k):g}" for k in ("position", "velocity", "attitude", "rate", "mass",
-                                                              "inertia", "noise") if getattr(cfg, k))  # fmt: skip
+                                                              "inertia", "noise", "drag", "wind") if getattr(cfg, k))  # fmt: skip
     print(f"the gains of {args.gains} beside {base.name}'s own, on {cfg.validation_batch} validation starts (seed "
           f"{cfg.validation_seed}; {spread or 'no spread'})")  # fmt: skip
     doc = evaluate_gains({"scenario": base, "evaluated": other}, cfg, program_folder=_program_folder())
