@@ -63,9 +63,9 @@ def stage_costs(sc, B: int, repeats: int) -> dict:
     keys = jax.random.split(jax.random.key(0), B)
     f, tau = jnp.asarray(0.6), jnp.zeros(3)
     est = MamboEstimator(calibration=hw.calibration, Ts=jnp.asarray(smp.Ts))
-    r0 = read_sensors(hw.sensors, p.plant, x, f, tau, keys[0])
+    r0 = read_sensors(hw.sensors, p.plant, jnp.zeros(()), x, f, tau, keys[0])
     e0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (B, *a.shape)), est.init(r0, x.rho, x.R))
-    readings = jax.vmap(lambda z, k: read_sensors(hw.sensors, p.plant, z, f, tau, k))(xs, keys)
+    readings = jax.vmap(lambda z, k: read_sensors(hw.sensors, p.plant, jnp.zeros(()), z, f, tau, k))(xs, keys)
     y = jax.vmap(lambda z: exact_measurement(jnp.zeros(()), z))(xs)
     c = jnp.zeros((B, 0))
     h = smp.Ts / smp.plant_substeps
@@ -74,7 +74,7 @@ def stage_costs(sc, B: int, repeats: int) -> dict:
         return jax.lax.scan(lambda s, i: (step(s, i), None), carry, jnp.arange(STAGE_SAMPLES))[0]
 
     def sensors(acc, i):
-        r = jax.vmap(lambda z, k: read_sensors(hw.sensors, p.plant, z, f, tau, jax.random.fold_in(k, i)))(xs, keys)
+        r = jax.vmap(lambda z, k: read_sensors(hw.sensors, p.plant, jnp.zeros(()), z, f, tau, jax.random.fold_in(k, i)))(xs, keys)
         return acc + r.accel
 
     def estimator(e, i):

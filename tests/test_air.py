@@ -12,7 +12,7 @@ import pytest
 from jaxquad.app.report import run_scenario
 from jaxquad.app.scenario import ScenarioError, load
 from jaxquad.core import so3
-from jaxquad.model.aerodynamics import Aerodynamics, aerodynamic_force
+from jaxquad.model.aerodynamics import Aerodynamics, aerodynamic_force, air_velocity
 from jaxquad.model.dynamics import PlantState, plant_vector_field
 from jaxquad.model.params import mambo
 from jaxquad.model.sensors import specific_force
@@ -30,7 +30,7 @@ def test_the_drag_force_is_the_lumped_rotor_drag_plus_the_quadratic_body_drag():
     nu, R = jnp.array([0.3, 0.4, -0.2]), so3.exp(jnp.array([0.2, -0.1, 0.4]))
     v = np.asarray(nu) - np.asarray(R).T @ np.array([2.0, -1.0, 0.5])
     want = -np.array([0.01, 0.02, 0.03]) * v - np.linalg.norm(v) * np.array([0.004, 0.005, 0.006]) * v
-    np.testing.assert_allclose(np.asarray(aerodynamic_force(aero, nu, R)), want, rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(aerodynamic_force(aero, air_velocity(aero, nu, R, None))), want, rtol=1e-14)
     # nu' gains F / m, and the accelerometer (specific force, (3.20)) reads it
     model = mambo()
     x = PlantState(rho=jnp.zeros(3), nu=nu, R=R, omega=jnp.array([0.1, 0.2, -0.3]))
@@ -45,9 +45,9 @@ def test_the_drag_force_is_the_lumped_rotor_drag_plus_the_quadratic_body_drag():
 def test_still_air_has_a_finite_derivative():
     """Hovering in still air v_air = 0, where ||v_air|| has no derivative: the body drag's is taken as 0, not NaN."""
     aero = Aerodynamics(rotor_drag=jnp.full(3, 0.01), body_drag=jnp.full(3, 0.005), wind=jnp.zeros(3))
-    jac = jax.jacfwd(lambda nu: aerodynamic_force(aero, nu, jnp.eye(3)))(jnp.zeros(3))
+    jac = jax.jacfwd(lambda nu: aerodynamic_force(aero, air_velocity(aero, nu, jnp.eye(3), None)))(jnp.zeros(3))
     np.testing.assert_allclose(np.asarray(jac), -0.01 * np.eye(3), rtol=1e-15)
-    g = jax.grad(lambda c: jnp.sum(aerodynamic_force(dataclasses.replace(aero, body_drag=c), jnp.zeros(3), jnp.eye(3))))(jnp.full(3, 0.005))
+    g = jax.grad(lambda c: jnp.sum(aerodynamic_force(dataclasses.replace(aero, body_drag=c), jnp.zeros(3))))(jnp.full(3, 0.005))
     assert np.all(np.isfinite(np.asarray(g)))
 
 
@@ -93,7 +93,7 @@ def test_the_integral_holds_the_hover_point_in_a_side_wind():
 
 
 @pytest.mark.parametrize("overrides, match", [
-    (["wind.kind='gusty'"], r"\[wind\] kind = 'gusty' is unknown; choose one of \('none', 'constant'\)"),
+    (["wind.kind='gusty'"], r"\[wind\] kind = 'gusty' is unknown; choose one of \('none', 'constant', 'turbulence'\)"),
     (["wind.velocity=[1.0, 0.0, 0.0]"], r"\[wind\] velocity = \[1.0, 0.0, 0.0\] is given, but \[wind\] kind = 'none'"),
     (["wind.kind='constant'", "wind.velocity=[1.0, 0.0]"], r"\[wind\] velocity must have shape \(3,\), got \(2,\) \(\[1.0, 0.0\]\)"),
     (["plant.rotor_drag=[0.01, -0.01, 0.01]"], r"\[plant\] rotor_drag = \[0.01, -0.01, 0.01\] must be >= 0"),

@@ -25,6 +25,8 @@ from jaxquad.model.rotors import MAX_THRUST, TORQUE_TO_THRUST, apply_rotors, mam
 from jaxquad.model.sensors import mambo_sensors, read_sensors, sensor_model, specific_force
 
 PLANT = mambo()
+T0 = jnp.zeros(())
+"""The time of a reading (it matters only in a turbulent wind)."""
 TS = 0.005
 
 
@@ -69,10 +71,10 @@ def test_imu_scale_bias_and_saturation_match_the_table():
     np.testing.assert_allclose(np.asarray(s.gyro_scale), [0.99861, 1.00644, 0.99997])
     np.testing.assert_allclose(np.asarray(s.gyro_bias), [-0.0095, -0.0075, 0.0015])
     x = state()
-    r = read_sensors(s, PLANT, x, jnp.asarray(0.5), jnp.zeros(3), jax.random.key(0))
+    r = read_sensors(s, PLANT, T0, x, jnp.asarray(0.5), jnp.zeros(3), jax.random.key(0))
     np.testing.assert_allclose(np.asarray(r.accel), np.asarray(s.accel_scale) * [0, 0, -0.5 / 0.063] + np.asarray(s.accel_bias))
     np.testing.assert_allclose(np.asarray(r.gyro), np.asarray(s.gyro_scale * x.omega + s.gyro_bias))
-    fast = read_sensors(s, PLANT, state(omega=(20.0, -15.0, 0.1)), jnp.asarray(4.0), jnp.zeros(3), jax.random.key(0))
+    fast = read_sensors(s, PLANT, T0, state(omega=(20.0, -15.0, 0.1)), jnp.asarray(4.0), jnp.zeros(3), jax.random.key(0))
     assert fast.gyro[0] == 10.0 and fast.gyro[1] == -10.0  # gyroLimits +-10 rad/s
     assert fast.accel[2] == -50.0  # accLimits +-50 m/s^2: 4 N / 0.063 kg = 63 m/s^2
 
@@ -80,12 +82,12 @@ def test_imu_scale_bias_and_saturation_match_the_table():
 def test_optical_flow_sonar_and_pressure():
     s = noiseless()
     x = state()
-    r = read_sensors(s, PLANT, x, jnp.asarray(0.6), jnp.zeros(3), jax.random.key(0))
+    r = read_sensors(s, PLANT, T0, x, jnp.asarray(0.6), jnp.zeros(3), jax.random.key(0))
     h = 1.2
     np.testing.assert_allclose(np.asarray(r.flow), [0.4 + 0.8 * (-0.7) * h, -0.3 - 0.8 * 0.5 * h, 0.2])
     assert float(r.sonar) == pytest.approx(1.2)
     assert float(r.pressure) == pytest.approx(9.81 * 1.225 * -1.2 + 101270.95)
-    low = read_sensors(s, PLANT, state(rho=(0.0, 0.0, -0.1)), jnp.asarray(0.6), jnp.zeros(3), jax.random.key(0))
+    low = read_sensors(s, PLANT, T0, state(rho=(0.0, 0.0, -0.1)), jnp.asarray(0.6), jnp.zeros(3), jax.random.key(0))
     assert float(low.sonar) == 0.44  # altSensorMin
 
 
@@ -96,8 +98,8 @@ def test_noise_sigma_per_sample_and_statistics():
     np.testing.assert_allclose(np.asarray(s.gyro_sigma), [1.46e-3, 1.61e-3, 1.54e-3], rtol=5e-3)
     x = state()
     keys = jax.random.split(jax.random.key(1), 20000)
-    r = jax.vmap(lambda k: read_sensors(s, PLANT, x, jnp.asarray(0.6), jnp.zeros(3), k))(keys)
-    clean = read_sensors(noiseless(), PLANT, x, jnp.asarray(0.6), jnp.zeros(3), keys[0])
+    r = jax.vmap(lambda k: read_sensors(s, PLANT, T0, x, jnp.asarray(0.6), jnp.zeros(3), k))(keys)
+    clean = read_sensors(noiseless(), PLANT, T0, x, jnp.asarray(0.6), jnp.zeros(3), keys[0])
     n = keys.shape[0]
     for got, mean, sigma in ((r.accel, clean.accel, s.accel_sigma), (r.gyro, clean.gyro, s.gyro_sigma)):
         got, sigma = np.asarray(got), np.asarray(sigma)

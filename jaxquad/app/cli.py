@@ -370,6 +370,7 @@ def _evaluate(args) -> int:
     from jaxquad.app.limits import check_memory, rollout_numbers
     from jaxquad.app.scenario import load, load_with_gains
     from jaxquad.app.tuning_report import evaluation_table
+    from jaxquad.studies.tuning.config import PLANT_SPREADS
     from jaxquad.studies.tuning.evaluation import evaluate_gains
 
     _check_outputs({"--json": args.json})
@@ -379,8 +380,8 @@ def _evaluate(args) -> int:
     check_memory(f"evaluate on {base.name}: the validation batch of {cfg.validation_batch}", cfg.validation_batch,
                  rollout_numbers(base.simulation, False), "lower [tuning] validation_batch (--set "
                  "tuning.validation_batch=N)")  # fmt: skip
-    spread = ", ".join(f"{k} {getattr(cfg, k):g}" for k in ("position", "velocity", "attitude", "rate", "mass",
-                                                              "inertia", "noise", "drag", "wind") if getattr(cfg, k))  # fmt: skip
+    spread = ", ".join(f"{k} {getattr(cfg, k):g}" for k in ("position", "velocity", "attitude", "rate", *PLANT_SPREADS)
+                       if getattr(cfg, k))  # fmt: skip
     print(f"the gains of {args.gains} beside {base.name}'s own, on {cfg.validation_batch} validation starts (seed "
           f"{cfg.validation_seed}; {spread or 'no spread'})")  # fmt: skip
     doc = evaluate_gains({"scenario": base, "evaluated": other}, cfg, program_folder=_program_folder())

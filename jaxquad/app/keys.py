@@ -21,8 +21,8 @@ SECTIONS = {
     "simulation": "The rollout: horizon, solver and output grid (part of the compiled program).",
     "model": "The controller's nominal model of the vehicle (and the plant's, unless [plant] says otherwise).",
     "plant": "Optional: a simulated vehicle that differs from the controller's model. Without `source`, each key "
-             "changes the nominal model's value.",
-    "wind": "The air the plant flies in (the controller does not know it): still, or a constant wind.",
+             "changes the nominal model's value; drag and rotor dynamics are the plant's alone.",
+    "wind": "The air the plant flies in (the controller does not know it): still, a constant wind, or Dryden gusts.",
     "batch": "Optional: `size` initial conditions drawn around [initial] (unit-ball offsets scaled by the spreads).",
     "sampling": "Optional: present, the run is the Mambo's sampled-data flight loop instead of continuous time.",
     "tuning": "Optional: gradient-based gain tuning (`jaxquad tune`, `jaxquad.tune`).",
@@ -139,10 +139,20 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
                        "docs/model.md, Air); default 0. The controller does not know it."),
         "body_drag": (_V3, "N s^2/m^2", "diag(c_D) of the body drag -||v_air|| c_D v_air (RotorPy's form); default "
                       "0."),
+        "motor_time_constant": ("number", "s", "tau_m of a first-order lag from rotor speed command to rotor speed "
+                                "(docs/model.md, Rotors); default 0, the instant rotors of the Simulink model."),
+        "blade_flapping": ("boolean", "", "The Simulink rotor block's blade flapping (its thrust tilts with the hub's "
+                           "air speed and the body rates); default false."),
     },
     "wind": {
-        "kind": ("string", "", '"none" (still air) or "constant" (the wind of velocity).'),
-        "velocity": (_V3, "m/s", "The wind in the inertial NED frame (kind = \"constant\")."),
+        "kind": ("string", "", '"none" (still air), "constant" (the wind of velocity) or "turbulence" (Dryden gusts '
+                 'about velocity).'),
+        "velocity": (_V3, "m/s", "The (mean) wind in the inertial NED frame."),
+        "intensity": ("number", "m/s", "kind = \"turbulence\": sigma, the standard deviation of each gust component "
+                      "(default 0.5)."),
+        "length_scale": ("number", "m", "kind = \"turbulence\": the Dryden length scale L (default 5)."),
+        "seed": ("integer", "", "kind = \"turbulence\": the seed of the gusts (default 0; every member of a batch "
+                 "flies the same gusts, a tuning batch draws its own per member)."),
     },
     "batch": {
         "size": ("integer", "", "Number of initial conditions (required)."),
@@ -208,6 +218,10 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
                  "needs a drag."),
         "wind": ("number", "m/s", "Each member's wind: [wind] velocity plus a horizontal wind uniform in a disc of "
                  "this radius; needs a drag."),
+        "motor_time_constant": ("number", "", "Each member's [plant] motor_time_constant times (1 + u), u in [-it, it]; "
+                                "needs a motor lag."),
+        "turbulence": ("number", "", "Each member's [wind] intensity times (1 + u), u in [-it, it]; needs [wind] kind "
+                       "= \"turbulence\" (each member flies its own gusts in any case)."),
     },
     "sweep": {
         "kind": ("string", "", '"grid" (the product of all axes) | "random" (`points` draws of all ranges).'),

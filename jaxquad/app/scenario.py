@@ -28,8 +28,10 @@ from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
 from jaxquad.model.params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
+from jaxquad.model.propulsion import mambo_propulsion
 from jaxquad.model.reference import Reference, circle, hover, lemniscate, make_reference, reference_state
 from jaxquad.model.sensors import exact_measurement
+from jaxquad.model.turbulence import Turbulence
 from jaxquad.sim.batch import run_batch
 from jaxquad.sim.loop import Loop
 from jaxquad.sim.rollout import make_loop
@@ -131,6 +133,13 @@ class Scenario:
             key = "drag" if cfg.drag else "wind"
             raise ScenarioError(f"[tuning] {key} = {getattr(cfg, key)} randomises the plant's air, which acts through its "
                                 "drag: give [plant] rotor_drag (or body_drag)")  # fmt: skip
+        plant = self.params.plant
+        if cfg.motor_time_constant and (plant.propulsion is None or not plant.propulsion.lag):
+            raise ScenarioError(f"[tuning] motor_time_constant = {cfg.motor_time_constant} randomises the motor lag: "
+                                "give [plant] motor_time_constant > 0")  # fmt: skip
+        if cfg.turbulence and (plant.aero is None or plant.aero.turbulence is None):
+            raise ScenarioError(f"[tuning] turbulence = {cfg.turbulence} randomises the gusts' intensity: set [wind] "
+                                "kind = 'turbulence'")  # fmt: skip
         if cfg.noise and (self.sampling is None or self.sampling.sensors != "mambo"):
             raise ScenarioError(f"[tuning] noise = {cfg.noise} randomises sensor noise: it needs [sampling] sensors = "
                                 f"'mambo'")  # fmt: skip
@@ -189,7 +198,7 @@ def _with_air(plant: QuadrotorModel, spec: dict, wind: dict) -> QuadrotorModel:
 
     Raises:
         ScenarioError: a drag that is not three numbers >= 0, a wind velocity that is not three numbers, or one given
-            with [wind] kind = 'none'.
+            with [wind] kind = 'none'; a turbulence intensity < 0 or length scale <= 0, or an integer seed.
     """
     drag = {k: _vector("plant", k, spec.get(k, [0.0, 0.0, 0.0]), (3,)) for k in ("rotor_drag", "body_drag")}
     for key, d in drag.items():
@@ -201,9 +210,37 @@ def _with_air(plant: QuadrotorModel, spec: dict, wind: dict) -> QuadrotorModel:
                             "'constant'")  # fmt: skip
     if wind["kind"] == "none" and not any(np.any(d) for d in drag.values()):
         return plant
+    turbulence = None
+    if wind["kind"] == "turbulence":
+        sigma, L, seed = (wind[k] for k in ("intensity", "length_scale", "seed"))
+        if not (_numbers(sigma) and np.ndim(sigma) == 0 and sigma >= 0):
+            raise ScenarioError(f"[wind] intensity = {sigma!r} must be a number >= 0 [m/s]")
+        if not (_numbers(L) and np.ndim(L) == 0 and L > 0):
+            raise ScenarioError(f"[wind] length_scale = {L!r} must be a number > 0 [m]")
+        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+            raise ScenarioError(f"[wind] seed = {seed!r} must be an integer >= 0")
+        turbulence = Turbulence(intensity=jnp.asarray(float(sigma)), length_scale=jnp.asarray(float(L)),
+                                key=jax.random.PRNGKey(seed))  # fmt: skip
     aero = Aerodynamics(rotor_drag=jnp.asarray(drag["rotor_drag"]), body_drag=jnp.asarray(drag["body_drag"]),
-                        wind=jnp.asarray(velocity))  # fmt: skip
+                        wind=jnp.asarray(velocity), turbulence=turbulence)  # fmt: skip
     return dataclasses.replace(plant, aero=aero)
+
+
+def _with_propulsion(plant: QuadrotorModel, spec: dict) -> QuadrotorModel:
+    """The plant with its rotors (jaxquad.model.propulsion) where [plant] gives a motor lag or blade flapping;
+    unchanged (ideal rotors) otherwise.
+
+    Raises:
+        ScenarioError: a motor_time_constant that is not a number >= 0, or a blade_flapping that is not a boolean.
+    """
+    tau_m, flapping = spec.get("motor_time_constant", 0.0), spec.get("blade_flapping", False)
+    if not (_numbers(tau_m) and np.ndim(tau_m) == 0 and tau_m >= 0):
+        raise ScenarioError(f"[plant] motor_time_constant = {tau_m!r} must be a number >= 0 [s] (0: no motor lag)")
+    if not isinstance(flapping, bool):
+        raise ScenarioError(f"[plant] blade_flapping = {flapping!r} must be true or false")
+    if tau_m == 0 and not flapping:
+        return plant
+    return dataclasses.replace(plant, propulsion=mambo_propulsion(float(tau_m), flapping))
 
 
 def _initial_state(ini: dict) -> PlantState:
@@ -279,7 +316,7 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
                                 f"{sorted(known)}, or give \"all\"")  # fmt: skip
     model, nominal = _model("model", resolved["model"], MAMBO_THESIS)
     plant, _ = _model("plant", resolved["plant"], nominal)
-    plant = _with_air(plant, resolved["plant"], resolved["wind"])
+    plant = _with_propulsion(_with_air(plant, resolved["plant"], resolved["wind"]), resolved["plant"])
     g = resolved["gains"]
     ctrl = resolved["controller"]
     for section, values in (("gains", g), ("trajectory", resolved["trajectory"])):

@@ -87,7 +87,8 @@ OPTIONAL_KEYS = {
     "gains": {"k_int"},
     "initial": {"R", "euler"},
     "model": {"mass", "inertia", "gravity"},
-    "plant": {"source", "mass", "inertia", "gravity", "rotor_drag", "body_drag"},
+    "plant": {"source", "mass", "inertia", "gravity", "rotor_drag", "body_drag", "motor_time_constant", "blade_flapping"},
+    "wind": {"intensity", "length_scale", "seed"},
     "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound", "checkpoint_steps", "jacobian_dt",
                    "stiff_states"},
 }
@@ -168,8 +169,24 @@ def _check_keys(section: str, given: dict, allowed: set[str], note: str = "") ->
         raise ScenarioError(f"unknown key(s) {unknown} in [{section}]{note}; allowed: {sorted(allowed)}")
 
 
-WIND_KINDS = ("none", "constant")
-"""[wind] kind: still air, or a constant wind of [wind] velocity."""
+WIND_KINDS = ("none", "constant", "turbulence")
+"""[wind] kind: still air, a constant wind of [wind] velocity, or Dryden gusts about it."""
+TURBULENCE_DEFAULTS = {"intensity": 0.5, "length_scale": 5.0, "seed": 0}
+"""[wind] keys of kind = "turbulence" (filled in only there): sigma [m/s], L [m] and the seed of the gusts."""
+
+
+def _check_wind(wind: dict) -> None:
+    """[wind] kind, and the turbulence keys, which go with kind = "turbulence" only (filled in there)."""
+    if wind["kind"] not in WIND_KINDS:  # the values are checked where the plant is built
+        raise ScenarioError(f"[wind] kind = {wind['kind']!r} is unknown; choose one of {WIND_KINDS}")
+    if wind["kind"] == "turbulence":
+        for key, default in TURBULENCE_DEFAULTS.items():
+            wind.setdefault(key, default)
+        return
+    for key in TURBULENCE_DEFAULTS:
+        if key in wind:
+            raise ScenarioError(f"[wind] {key} = {wind[key]!r} is given, but [wind] kind = {wind['kind']!r}: set kind = "
+                                "'turbulence', or drop it")  # fmt: skip
 
 
 def _check_integral(ctrl: dict, gains: dict) -> None:
@@ -234,8 +251,7 @@ def resolve(raw: dict) -> dict:
                 raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
     ctrl.setdefault("kinf_factor", DEFAULT_KINF_FACTOR[ctrl["saturation"]])
     _check_integral(ctrl, out["gains"])
-    if out["wind"]["kind"] not in WIND_KINDS:  # the drag and wind values are checked where they are built
-        raise ScenarioError(f"[wind] kind = {out['wind']['kind']!r} is unknown; choose one of {WIND_KINDS}")
+    _check_wind(out["wind"])
     ini = out["initial"]
     if "R" in ini and "euler" in ini:
         raise ScenarioError("[initial] give either R (3x3) or euler = [roll, pitch, yaw], not both")

@@ -8,12 +8,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.model.aerodynamics import Aerodynamics
+from jaxquad.model.propulsion import Propulsion
 
 Array = jax.Array
 
 
 class QuadrotorModel(eqx.Module):
-    """Mass, inertia and gravity of a rigid-body quadrotor (3.24), and for a plant the air acting on it.
+    """Mass, inertia and gravity of a rigid-body quadrotor (3.24), and for a plant the air acting on it and its
+    rotors.
 
     The same class describes the plant and the controller's nominal model, so that the two can differ
     (domain randomisation, model mismatch).
@@ -30,6 +32,9 @@ class QuadrotorModel(eqx.Module):
     aero: Aerodynamics | None = None
     """Drag and wind acting on the plant (jaxquad.model.aerodynamics); None for the rigid body in still air, and
     always for the controller's model."""
+    propulsion: Propulsion | None = None
+    """The plant's rotors (jaxquad.model.propulsion: motor lag, blade flapping); None for ideal rotors, which deliver
+    (f, tau) as commanded, and always for the controller's model."""
 
 
 def make_model(m: float, J, g: float) -> QuadrotorModel:

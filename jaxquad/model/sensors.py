@@ -146,21 +146,23 @@ class SensorReadings(eqx.Module):
     """Barometer gain * z + bias [Pa]."""
 
 
-def specific_force(plant: QuadrotorModel, x: PlantState, f: Array, tau: Array) -> Array:
-    """(3.20) A_b - g in body axes: the body-axes inertial acceleration nu' + omega x nu minus R^T g e3 [m/s^2]."""
-    dx = plant_vector_field(plant, x, f, tau)
+def specific_force(plant: QuadrotorModel, x: PlantState, f: Array, tau: Array, t: Array | None = None) -> Array:
+    """(3.20) A_b - g in body axes: the body-axes inertial acceleration nu' + omega x nu minus R^T g e3 [m/s^2] (t:
+    the time, needed in a turbulent wind only)."""
+    dx = plant_vector_field(plant, x, f, tau, t)
     return dx.nu + jnp.cross(x.omega, x.nu) - plant.g * (x.R.T @ E3.astype(x.nu.dtype))
 
 
-def read_sensors(sensors: SensorModel, plant: QuadrotorModel, x: PlantState, f: Array, tau: Array, key: Array) -> SensorReadings:
-    """Every sensor at state x under the thrust f and torque tau acting on the plant; `key` draws this sample's noise.
+def read_sensors(sensors: SensorModel, plant: QuadrotorModel, t: Array, x: PlantState, f: Array, tau: Array,
+                 key: Array) -> SensorReadings:  # fmt: skip
+    """Every sensor at time t and state x under the thrust f and torque tau acting on the plant; `key` draws this sample's noise.
 
     (3.18) A_meas = sat(A_SFCC (A_b - g) + A_bias + noise); (3.21) omega_meas = sat(omega_SFCC omega + omega_bias +
     noise); (3.22) flow = gain [u + 0.8 q h, v - 0.8 p h, w] with h = -z; sonar max(h, floor); pressure gain z + bias.
     """
     ka, kg = jax.random.split(key)
     dtype = x.nu.dtype
-    accel = sensors.accel_scale * specific_force(plant, x, f, tau) + sensors.accel_bias
+    accel = sensors.accel_scale * specific_force(plant, x, f, tau, t) + sensors.accel_bias
     accel = accel + sensors.accel_sigma * jax.random.normal(ka, (3,), dtype)
     gyro = sensors.gyro_scale * x.omega + sensors.gyro_bias + sensors.gyro_sigma * jax.random.normal(kg, (3,), dtype)
     h = -x.rho[2]

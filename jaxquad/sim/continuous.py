@@ -7,7 +7,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxquad.model.dynamics import plant_vector_field
+from jaxquad.model.dynamics import plant_vector_field, with_rotor_state
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.integrators import FIXED_STEP_SOLVERS, fixed_step_method, fixed_steps, solve_adaptive
 from jaxquad.sim.loop import Loop, Observation, escape_guard, project_plant
@@ -22,7 +22,7 @@ def closed_loop_field(controller, params: LoopParams):
     def field(t, state, args=None):
         x, c = state
         f, tau, dc = controller(params.gains, params.model, params.reference, exact_measurement(t, x), c)
-        return plant_vector_field(params.plant, x, f, tau), dc
+        return plant_vector_field(params.plant, x, f, tau, t), dc
 
     return field
 
@@ -41,6 +41,7 @@ class ContinuousLoop(Loop):
         return fixed_step_method(self.sim.solver, self._field(params, y0), y0, self.sim.dt, self.sim.stiff_states)
 
     def init(self, params, x0, c0, key):
+        x0 = with_rotor_state(params.plant, x0)
         if c0 is None:
             c0 = self.controller.init(params.gains, params.model, params.reference,
                                       exact_measurement(jnp.zeros((), x0.rho.dtype), x0))  # fmt: skip
@@ -74,9 +75,9 @@ class ContinuousLoop(Loop):
     def is_vector_field(self) -> bool:
         return True
 
-    def rate(self, params, obs, terms):
+    def rate(self, params, t, obs, terms):
         f, tau, dc = self.controller.commands(terms, obs.c)
-        return plant_vector_field(params.plant, obs.x, f, tau), dc
+        return plant_vector_field(params.plant, obs.x, f, tau, t), dc
 
     def trajectory(self, params, start):
         if self.sim.solver in FIXED_STEP_SOLVERS:

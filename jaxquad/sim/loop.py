@@ -70,8 +70,8 @@ class Loop(eqx.Module):
         """Whether the loop is one vector field, so that rate gives d/dt (x, c) (not the sampled-data loop)."""
         return False
 
-    def rate(self, params: LoopParams, obs: Observation, terms: Any) -> tuple:
-        """d/dt (x, c) at an observation, from the control law's evaluation there (terms): the direction along which
+    def rate(self, params: LoopParams, t: Array, obs: Observation, terms: Any) -> tuple:
+        """d/dt (x, c) at an observation at time t, from the control law's evaluation there (terms): the direction along which
         an observer's V' is taken. Only where is_vector_field."""
         raise NotImplementedError(f"{type(self).__name__} is not one vector field: it has no rate")
 
@@ -112,4 +112,4 @@ def escape_guard(fn, anchor, bound: float, otherwise, watched=lambda y: y):
 
 def project_plant(x: PlantState) -> PlantState:
     """The plant state with one Newton-Schulz step R <- R (3 I - R^T R) / 2 towards SO(3)."""
-    return PlantState(rho=x.rho, nu=x.nu, R=newton_schulz(x.R), omega=x.omega)
+    return PlantState(rho=x.rho, nu=x.nu, R=newton_schulz(x.R), omega=x.omega, w=x.w)

@@ -9,6 +9,7 @@ named V_* also gets its total time derivative, by jax.jvp, as dV_*.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -17,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.control.base import has_state
+from jaxquad.model.aerodynamics import with_gusts
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.sensors import Measurement, exact_measurement
 from jaxquad.sim.continuous import ContinuousLoop
@@ -73,6 +75,8 @@ def rollout(loop: Loop, params: LoopParams, x0: PlantState, c0: Any = None, key:
     """
     sim, controller = loop.sim, loop.controller
     params.reference.check_covers(sim.duration)
+    if params.plant.aero is not None:  # the run's gusts, drawn once
+        params = dataclasses.replace(params, plant=dataclasses.replace(params.plant, aero=with_gusts(params.plant.aero, sim.duration)))
     start = loop.init(params, x0, c0, key)
     obs, last, failed, steps = loop.trajectory(params, start)
     failed = failed | jnp.any(jax.vmap(lambda x, c: escaped((x, c), sim.escape_bound))(obs.x, obs.c))
@@ -89,7 +93,7 @@ def rollout(loop: Loop, params: LoopParams, x0: PlantState, c0: Any = None, key:
             (err, diag), _ = evaluate(t, o.x, o.c)
         else:  # the observer's V_* along the loop: evaluate once, linearised, then its tangent along the loop's rate
             ((err, diag), terms), tangent = jax.linearize(evaluate, t, o.x, o.c)
-            (_, rates), _ = tangent(jnp.ones_like(t), *loop.rate(params, o, terms))
+            (_, rates), _ = tangent(jnp.ones_like(t), *loop.rate(params, t, o, terms))
             diag |= {"d" + k: v for k, v in rates.items() if k.startswith("V_")}
         return series_at(err, o.x.R), diag, r.path.position(t)
 

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.control.base import has_state
-from jaxquad.model.dynamics import PlantState, plant_vector_field
+from jaxquad.model.dynamics import PlantState, plant_vector_field, with_rotor_state
 from jaxquad.model.estimators import MamboEstimator
 from jaxquad.model.rotors import apply_rotors
 from jaxquad.model.sensors import Measurement, exact_measurement, read_sensors
@@ -75,6 +75,7 @@ def initial_carry(controller, sampling: Sampling, params: LoopParams, hardware: 
                   c0: Any = None) -> Carry:  # fmt: skip
     """The loop at t = 0 (the drone at rest: the ground holds its weight), with the key of the samples' noise."""
     dtype = x0.rho.dtype
+    x0 = with_rotor_state(params.plant, x0)
     y0 = exact_measurement(jnp.zeros((), dtype), x0)
     if c0 is None:
         c0 = controller.init(params.gains, params.model, params.reference, y0)
@@ -83,7 +84,7 @@ def initial_carry(controller, sampling: Sampling, params: LoopParams, hardware: 
     est0, pending0 = empty, empty
     if sampling.sensors == "mambo":
         key, key0 = jax.random.split(key)
-        pending0 = read_sensors(hardware.sensors, params.plant, x0, f0, tau0, key0)
+        pending0 = read_sensors(hardware.sensors, params.plant, jnp.zeros((), dtype), x0, f0, tau0, key0)
         est0 = MamboEstimator(calibration=hardware.calibration, Ts=jnp.asarray(sampling.Ts, dtype)).init(
             pending0, x0.rho, x0.R
         )
@@ -101,7 +102,7 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
         t = k * Ts
         x = carry.x
         if sampling.sensors == "mambo":
-            r = read_sensors(hardware.sensors, params.plant, x, carry.f, carry.tau, jax.random.fold_in(carry.key, k))
+            r = read_sensors(hardware.sensors, params.plant, t, x, carry.f, carry.tau, jax.random.fold_in(carry.key, k))
             y, est = estimator.update(carry.estimator, carry.pending, t)  # last sample's readings: one late
             pending = r
         else:
@@ -111,7 +112,7 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
         out = jnp.asarray(False)
         if sampling.rotors:
             f, tau, out = apply_rotors(hardware.rotors, f, tau)
-        field = lambda s, z: plant_vector_field(params.plant, z, f, tau)  # noqa: E731
+        field = lambda s, z: plant_vector_field(params.plant, z, f, tau, s)  # noqa: E731
         x = jax.lax.fori_loop(0, sampling.plant_substeps, lambda i, z: project_plant(rk4_step(field, t + i * h, z, h)), x)
         return Carry(x=x, c=c, estimator=est, pending=pending, f=f, tau=tau, y=y, saturated=carry.saturated + out,
                      key=carry.key)  # fmt: skip

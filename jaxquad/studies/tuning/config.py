@@ -52,8 +52,12 @@ TUNING_DEFAULTS = {
     "noise": 0.0,
     "drag": 0.0,
     "wind": 0.0,
+    "motor_time_constant": 0.0,
+    "turbulence": 0.0,
 }
 """Every [tuning] key with its default (tune = None: every tunable gain, gain_map.tunable)."""
+PLANT_SPREADS = ("mass", "inertia", "noise", "drag", "wind", "motor_time_constant", "turbulence")
+"""The [tuning] keys of domain randomisation: each member's plant (and sensor noise) drawn around the scenario's."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,6 +136,11 @@ class TuningConfig:
     wind: float
     """Domain randomisation: each member's wind is [wind] velocity plus a horizontal wind uniform in a disc of this
     radius [m/s]."""
+    motor_time_constant: float
+    """Domain randomisation: each member's [plant] motor_time_constant times (1 + u), u uniform in [-it, it]."""
+    turbulence: float
+    """Domain randomisation: each member's [wind] intensity times (1 + u), u uniform in [-it, it] (each member
+    flies its own gusts in any case)."""
 
 
 def tuning_config(section: dict, controller: dict) -> TuningConfig:
@@ -168,10 +177,10 @@ def tuning_config(section: dict, controller: dict) -> TuningConfig:
         if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
             raise ValueError(f"[tuning] {key} must be positive and finite, got {v[key]!r}")
     for key in ("settling_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
-                "estimator_attitude", "estimator_rate", "mass", "inertia", "noise", "drag", "wind"):  # fmt: skip
+                "estimator_attitude", "estimator_rate", *PLANT_SPREADS):  # fmt: skip
         if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 <= v[key] < math.inf):
             raise ValueError(f"[tuning] {key} must be >= 0 and finite, got {v[key]!r}")
-    for key in ("mass", "inertia", "noise", "drag"):
+    for key in ("mass", "inertia", "noise", "drag", "motor_time_constant", "turbulence"):
         if not v[key] < 1:
             raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive factor), got {v[key]!r}")
     if controller["kind"] == "state" and (v["estimator_attitude"] or v["estimator_rate"]):

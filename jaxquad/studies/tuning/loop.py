@@ -29,6 +29,8 @@ from jaxquad.core.programs import compile_program
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.initial_conditions import BatchSpec, ball, sample_initial_states
 from jaxquad.model.params import QuadrotorModel
+from jaxquad.model.propulsion import Propulsion
+from jaxquad.model.turbulence import Turbulence
 from jaxquad.sim.metrics import over_survivors
 from jaxquad.studies import checkpoints
 from jaxquad.studies.problem import Problem
@@ -39,17 +41,42 @@ from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBa
 Array = jax.Array
 
 
+def _spread(value: Array, spread: float, key: Array, size: int) -> Array:
+    """size draws of value (1 + u), u uniform in [-spread, spread] (one u per member)."""
+    u = jax.random.uniform(key, (size,), value.dtype, -spread, spread)
+    return value[None] * (1.0 + u).reshape((size,) + (1,) * value.ndim)
+
+
+def _members(tree, size: int):
+    """Every leaf of tree repeated for size members (a leading axis)."""
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (size, *a.shape)), tree)
+
+
+def random_propulsion(p: Propulsion, cfg: TuningConfig, key: Array, size: int) -> Propulsion:
+    """size draws of the plant's rotors: the motor time constant times (1 + u), u uniform in
+    [-motor_time_constant, motor_time_constant] (key folded from `key`, apart from the other draws)."""
+    tau_m = _spread(p.time_constant, cfg.motor_time_constant, jax.random.fold_in(key, 29), size)
+    return dataclasses.replace(_members(p, size), time_constant=tau_m)
+
+
 def random_air(aero: Aerodynamics, cfg: TuningConfig, key: Array, size: int) -> Aerodynamics:
-    """size draws of the plant's air: both drags times (1 + u), u uniform in [-drag, drag], and the wind plus a
-    horizontal wind uniform in a disc of radius `wind` (keys folded from `key`, apart from the other draws)."""
+    """size draws of the plant's air: both drags times (1 + u), u uniform in [-drag, drag], the wind plus a
+    horizontal wind uniform in a disc of radius `wind`, and under turbulence the intensity times (1 + u), u uniform in
+    [-turbulence, turbulence], with each member's own gusts (keys folded from `key`, apart from the other draws)."""
     k_drag, k_wind = jax.random.fold_in(key, 17), jax.random.fold_in(key, 19)
     factor = 1.0 + jax.random.uniform(k_drag, (size, 1), aero.wind.dtype, -cfg.drag, cfg.drag)
     k_angle, k_radius = jax.random.split(k_wind)
     angle = jax.random.uniform(k_angle, (size,), aero.wind.dtype, 0.0, 2.0 * jnp.pi)
     radius = cfg.wind * jnp.sqrt(jax.random.uniform(k_radius, (size,), aero.wind.dtype))  # uniform in the disc
     gust = jnp.stack([radius * jnp.cos(angle), radius * jnp.sin(angle), jnp.zeros_like(angle)], axis=1)
+    turbulence = None
+    if aero.turbulence is not None:
+        tb = aero.turbulence
+        turbulence = Turbulence(intensity=_spread(tb.intensity, cfg.turbulence, jax.random.fold_in(key, 23), size),
+                                length_scale=jnp.broadcast_to(tb.length_scale, (size,)),
+                                key=jax.random.split(jax.random.fold_in(key, 31), size))  # fmt: skip
     return Aerodynamics(rotor_drag=factor * aero.rotor_drag[None], body_drag=factor * aero.body_drag[None],
-                        wind=aero.wind[None] + gust)  # fmt: skip
+                        wind=aero.wind[None] + gust, turbulence=turbulence)  # fmt: skip
 
 
 def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> TuningBatch:
@@ -73,13 +100,15 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
             xi=None if c.xi is None else jnp.broadcast_to(c.xi, (size, 3)),
         )
     plant = None
-    if cfg.mass > 0 or cfg.inertia > 0 or cfg.drag > 0 or cfg.wind > 0:
-        p = scenario.params.plant
+    p = scenario.params.plant
+    turbulent = p.aero is not None and p.aero.turbulence is not None
+    if cfg.mass > 0 or cfg.inertia > 0 or cfg.drag > 0 or cfg.wind > 0 or cfg.motor_time_constant > 0 or turbulent:
         m = p.m * (1.0 + jax.random.uniform(k_m, (size,), p.m.dtype, -cfg.mass, cfg.mass))
         scale = 1.0 + jax.random.uniform(k_J, (size, 3), p.J.dtype, -cfg.inertia, cfg.inertia)
         J = p.J[None] * scale[:, :, None] ** 0.5 * scale[:, None, :] ** 0.5
         plant = QuadrotorModel(m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J),
-                               aero=None if p.aero is None else random_air(p.aero, cfg, key, size))  # fmt: skip
+                               aero=None if p.aero is None else random_air(p.aero, cfg, key, size),
+                               propulsion=None if p.propulsion is None else random_propulsion(p.propulsion, cfg, key, size))  # fmt: skip
     keys = noise_scale = None
     if scenario.sampling is not None:
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 11), size)
