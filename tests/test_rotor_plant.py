@@ -193,6 +193,12 @@ def test_each_effect_switches_on_alone():
     (["wind.kind='turbulence'", "wind.intensity=-1.0"], "[wind] intensity = -1.0 must be a number >= 0"),
     (["wind.kind='turbulence'", "wind.length_scale=0.0"], "[wind] length_scale = 0.0 must be a number > 0"),
     (["wind.kind='turbulence'", "wind.seed=1.5"], "[wind] seed = 1.5 must be an integer >= 0"),
+    (["plant.motor_time_constant=0.004", "simulation.solver='rk4'", "simulation.dt=0.005"],
+     "[simulation] dt = 0.005 s is coarser than the motor lag's time constant 0.004 s ([plant] motor_time_constant): "
+     "the RK4 step cannot follow it; set simulation.dt <= 0.004, or fly an adaptive solver (dopri5)"),
+    (["plant.motor_time_constant=0.001", "sampling.rotors=true"],
+     "[sampling] Ts / plant_substeps = 0.00125 s is coarser than the motor lag's time constant 0.001 s ([plant] "
+     "motor_time_constant): the RK4 step cannot follow it; raise sampling.plant_substeps to at least 5"),
 ])  # fmt: skip
 def test_bad_rotor_and_turbulence_values_are_refused_by_name(overrides, message):
     with pytest.raises(ScenarioError) as err:
@@ -205,6 +211,11 @@ def test_tuning_spreads_need_their_effect():
         load("tune-sf", ["tuning.motor_time_constant=0.2"]).tuning()
     with pytest.raises(ScenarioError, match=r"\[tuning\] turbulence = 0.5 randomises the gusts' intensity"):
         load("tune-sf", ["tuning.turbulence=0.5"]).tuning()
+    # the least draw of the lag must be followed by the step too: tune-sf-robust's 10 ms steps and 20 ms lag allow 0.5
+    load("tune-sf-robust").tuning()
+    with pytest.raises(ScenarioError, match=r"0.01 s is coarser than the motor lag's time constant 0.008 s \(its least "
+                       r"draw under \[tuning\] motor_time_constant = 0.6\)"):  # fmt: skip
+        load("tune-sf-robust", ["tuning.motor_time_constant=0.6"]).tuning()
 
 
 def test_gradients_pass_through_the_lag_the_flapping_and_the_gusts():

@@ -137,6 +137,10 @@ class Scenario:
         if cfg.motor_time_constant and (plant.propulsion is None or not plant.propulsion.lag):
             raise ScenarioError(f"[tuning] motor_time_constant = {cfg.motor_time_constant} randomises the motor lag: "
                                 "give [plant] motor_time_constant > 0")  # fmt: skip
+        if cfg.motor_time_constant:
+            tau_min = float(plant.propulsion.time_constant) * (1.0 - cfg.motor_time_constant)
+            check_lag_step(self.simulation, self.sampling, tau_min, f"its least draw under [tuning] "
+                           f"motor_time_constant = {cfg.motor_time_constant}")  # fmt: skip
         if cfg.turbulence and (plant.aero is None or plant.aero.turbulence is None):
             raise ScenarioError(f"[tuning] turbulence = {cfg.turbulence} randomises the gusts' intensity: set [wind] "
                                 "kind = 'turbulence'")  # fmt: skip
@@ -224,6 +228,26 @@ def _with_air(plant: QuadrotorModel, spec: dict, wind: dict) -> QuadrotorModel:
     aero = Aerodynamics(rotor_drag=jnp.asarray(drag["rotor_drag"]), body_drag=jnp.asarray(drag["body_drag"]),
                         wind=jnp.asarray(velocity), turbulence=turbulence)  # fmt: skip
     return dataclasses.replace(plant, aero=aero)
+
+
+def check_lag_step(sim: Simulation, sampling: Sampling | None, tau_m: float, where: str) -> None:
+    """An explicit fixed step must resolve the motor lag: step <= tau_m (RK4 is unstable past 2.79 tau_m, and 2 %
+    off the lag's decay per step at step = tau_m). The sampled loop's plant substeps are RK4; ros2 with w in
+    stiff_states and the adaptive solvers need nothing.
+
+    Raises:
+        ScenarioError: a coarser step, naming both values and the fixes.
+    """
+    if sampling is not None:
+        step, name = sampling.Ts / sampling.plant_substeps, "[sampling] Ts / plant_substeps"
+        fix = f"raise sampling.plant_substeps to at least {int(np.ceil(sampling.Ts / tau_m))}"
+    elif sim.solver == "rk4" or (sim.solver == "ros2" and sim.stiff_states != "all" and "w" not in sim.stiff_states):
+        step, name, fix = sim.dt, "[simulation] dt", f"set simulation.dt <= {tau_m:g}, or fly an adaptive solver (dopri5)"
+    else:
+        return
+    if step > tau_m:
+        raise ScenarioError(f"{name} = {step:g} s is coarser than the motor lag's time constant {tau_m:g} s ({where}): "
+                            f"the RK4 step cannot follow it; {fix}")  # fmt: skip
 
 
 def _with_propulsion(plant: QuadrotorModel, spec: dict) -> QuadrotorModel:
@@ -357,6 +381,8 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         except (TypeError, ValueError) as e:
             raise ScenarioError(f"[sampling] {e}") from None
         hardware = mambo_hardware(sampling)
+    if plant.propulsion is not None and plant.propulsion.lag:
+        check_lag_step(sim, sampling, resolved["plant"]["motor_time_constant"], "[plant] motor_time_constant")
     return Scenario(
         name=name,
         resolved=resolved,
