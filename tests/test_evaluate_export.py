@@ -105,3 +105,24 @@ def test_evaluate_names_a_gains_file_it_cannot_use(tmp_path, capsys):
     (tmp_path / "h.toml").write_text("[model]\nmass = 0.07\n")
     assert main(["evaluate", str(tmp_path / "h.toml"), "tune-sf"]) == 2
     assert "has no [gains] table" in capsys.readouterr().err
+
+
+def test_a_run_on_plants_the_controller_does_not_know_is_also_validated_on_the_nominal_plant():
+    """tune-sf-robust's report flies both gain sets on the nominal rigid-body plant too: no [plant], still air, no
+    plant spreads (the sensor noise of the 5 ms loop is not the plant's, and stays); tune-sf, nominal already, has none."""
+    from types import SimpleNamespace
+
+    from jaxquad.app.tuning_report import NOMINAL_SPREADS, nominal_scenario, nominal_validation
+    from jaxquad.studies.tuning.loop import make_objective
+
+    assert nominal_scenario(load("tune-sf"), load("tune-sf").tuning()) is None
+    robust = load("tune-sf-robust", ["simulation.duration=2.0", "tuning.validation_batch=2"])
+    cfg = robust.tuning()
+    base, cfg0 = nominal_scenario(robust, cfg)
+    assert base.params.plant.aero is None and base.params.plant.propulsion is None
+    assert float(base.params.plant.m) == float(base.params.model.m)
+    assert all(getattr(cfg0, k) == 0 for k in NOMINAL_SPREADS) and "noise" not in NOMINAL_SPREADS
+    assert base.params.gains == robust.params.gains and base.controller == robust.controller
+    start = make_objective(robust, cfg).gain_map.theta0()
+    v = nominal_validation(robust, cfg, SimpleNamespace(theta=start))
+    assert v["initial"] == v["tuned"] and v["initial"]["diverged"] == 0

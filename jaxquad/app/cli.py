@@ -124,7 +124,7 @@ def _tune(args) -> int:
     from jaxquad.app.limits import check_memory, gradient_numbers, rollout_numbers
     from jaxquad.app.plotting import plot_tuning, save_figure
     from jaxquad.app.scenario import load
-    from jaxquad.app.tuning_report import comparison_flights, gains_table, to_json, validation_table
+    from jaxquad.app.tuning_report import comparison_flights, gains_table, nominal_validation, to_json, validation_table
     from jaxquad.studies.tuning import tune
 
     scenario = load(args.scenario, args.set)
@@ -158,9 +158,15 @@ def _tune(args) -> int:
     except KeyboardInterrupt:
         return _interrupted(f"progress saved in {checkpoint}; run the same command with --resume to continue")
     doc = to_json(result, scenario, cfg)
+    nominal = nominal_validation(scenario, cfg, result, program_folder=_program_folder())
+    if nominal is not None:
+        doc["nominal_validation"] = nominal
     print(gains_table(doc))
     print()
     print(validation_table(doc))
+    if nominal is not None:
+        print()
+        print(validation_table(doc, "nominal_validation"))
     p, b = result.proposals, result.budget
     print(f"{p['candidates']} gain sets flown, {p['infeasible']} infeasible, {p['nan']} with a NaN objective; "
           f"{b['rollouts']} training rollouts in {b['seconds']:.1f} s (stopped by {b['stopped_by']}); skipped updates "

@@ -1,4 +1,5 @@
-"""A tuning run as tables (starting gains beside tuned gains, validation before and after) and as JSON."""
+"""A tuning run as tables (starting gains beside tuned gains, validation before and after, and on the nominal
+rigid-body plant where the run's plants differ from it) and as JSON."""
 
 from __future__ import annotations
 
@@ -7,12 +8,38 @@ import dataclasses
 import jax
 import numpy as np
 
-from jaxquad.app.scenario import Scenario
+from jaxquad.app.scenario import Scenario, load
 from jaxquad.sim.settings import LoopParams
-from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.config import PLANT_SPREADS, TuningConfig
+from jaxquad.studies.tuning.evaluation import evaluate_gains
 from jaxquad.studies.tuning.loop import TuningResult, draw_batch, make_objective
 
 VALIDATION_KEYS = ("objective", "true_objective", "mean_position_error", "settling_time", "max_position_error", "diverged")
+NOMINAL_SPREADS = tuple(k for k in PLANT_SPREADS if k != "noise")
+"""The [tuning] spreads of the plant (the sensor noise is the loop's, and stays)."""
+
+
+def nominal_scenario(scenario: Scenario, cfg: TuningConfig) -> tuple[Scenario, TuningConfig] | None:
+    """The scenario on the nominal rigid-body plant (no [plant]: the controller's model flies; still air) with cfg's
+    plant spreads at 0; None where its plants are that already."""
+    r = scenario.resolved
+    if not r["plant"] and r["wind"]["kind"] == "none" and not any(getattr(cfg, k) for k in NOMINAL_SPREADS):
+        return None
+    raw = {k: v for k, v in r.items() if k not in ("plant", "wind", "tuning")} | {"name": f"{scenario.name}, nominal plant"}
+    return load(raw), dataclasses.replace(cfg, **{k: 0.0 for k in NOMINAL_SPREADS})
+
+
+def nominal_validation(scenario: Scenario, cfg: TuningConfig, result: TuningResult,
+                       program_folder: str | None = None) -> dict | None:  # fmt: skip
+    """{initial, tuned}: the validation figures of the starting and the tuned gains on the nominal rigid-body plant
+    (nominal_scenario; the same validation starts), or None where the run's plants are nominal."""
+    nominal = nominal_scenario(scenario, cfg)
+    if nominal is None:
+        return None
+    base, cfg0 = nominal
+    gains = make_objective(base, cfg0).gain_map(result.theta)
+    tuned = dataclasses.replace(base, params=dataclasses.replace(base.params, gains=gains))
+    return evaluate_gains({"initial": base, "tuned": tuned}, cfg0, program_folder)["validation"]
 
 
 def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict:
@@ -49,10 +76,11 @@ def gains_table(doc: dict) -> str:
     return "\n".join(f"{a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}" for a, b, c in rows)
 
 
-def validation_table(doc: dict) -> str:
-    """The validation batch's figures at the starting and at the tuned gains, and the relative change."""
-    v = doc["validation"]
-    rows = [("validation", "start", "tuned", "change")]
+def validation_table(doc: dict, key: str = "validation") -> str:
+    """The validation batch's figures at the starting and at the tuned gains, and the relative change (key
+    "nominal_validation": those on the nominal rigid-body plant)."""
+    v = doc[key]
+    rows = [("validation" if key == "validation" else "nominal plant", "start", "tuned", "change")]
     for k in VALIDATION_KEYS:
         a, b = v["initial"][k], v["tuned"][k]
         change = f"{100.0 * (b - a) / a:+.1f} %" if isinstance(a, float) and isinstance(b, float) and a else "-"
