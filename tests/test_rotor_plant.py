@@ -150,7 +150,8 @@ def test_the_dryden_filters_have_the_dryden_autocovariances():
 def test_drawn_gusts_have_the_intensity_and_turn_with_the_mean_wind():
     """400 independent 30 s draws (a mean wind of 3 m/s to the east-south-east, T = L/V = 2/3 s): each component's
     sample variance is sigma^2 (to 3 %, ~6 standard errors), the lag-one autocorrelation of the longitudinal gust is
-    exp(-GUST_STEP/T) (to 1e-3), the longitudinal axis is along the mean wind, and gust_at interpolates."""
+    exp(-GUST_STEP/T) (to 1e-3), the longitudinal axis is along the mean wind, and gust_at interpolates with a
+    continuous slope."""
     sigma, L, wind = 0.4, 2.0, jnp.array([1.5, 2.598076211353316, 0.3])  # ||w|| = 3.015
     base = Turbulence(intensity=jnp.asarray(sigma), length_scale=jnp.asarray(L), key=jax.random.PRNGKey(0))
     keys = jax.random.split(jax.random.PRNGKey(3), 400)
@@ -166,8 +167,12 @@ def test_drawn_gusts_have_the_intensity_and_turn_with_the_mean_wind():
     assert rho1 == pytest.approx(np.exp(-GUST_STEP / T), abs=1e-3)
     one = draw_gusts(base, wind, 1.0)
     np.testing.assert_allclose(np.asarray(gust_at(one, jnp.asarray(0.35))), np.asarray(one.gusts[35]), rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(gust_at(one, jnp.asarray(0.355))),
-                               np.asarray(one.gusts[35] + one.gusts[36]) / 2, rtol=1e-12)  # fmt: skip
+    mid = (-one.gusts[34] + 9 * one.gusts[35] + 9 * one.gusts[36] - one.gusts[37]) / 16  # Catmull-Rom at a = 1/2
+    np.testing.assert_allclose(np.asarray(gust_at(one, jnp.asarray(0.355))), np.asarray(mid), rtol=1e-12)
+    slope = jax.jacfwd(lambda t: gust_at(one, t))
+    left, right = slope(jnp.asarray(0.35 - 1e-12)), slope(jnp.asarray(0.35 + 1e-12))  # no kink at a grid point
+    np.testing.assert_allclose(np.asarray(left), np.asarray(right), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(right), np.asarray(one.gusts[36] - one.gusts[34]) / (2 * GUST_STEP), rtol=1e-6)
 
 
 def test_each_effect_switches_on_alone():

@@ -23,7 +23,7 @@ Array = jax.Array
 
 
 class Aerodynamics(eqx.Module):
-    """The plant's air: rotor drag D, body drag c_D (both body-axes diagonals) and a constant wind."""
+    """The plant's air: rotor drag D, body drag c_D (both body-axes diagonals) and the wind, constant or gusty."""
 
     rotor_drag: Array
     """diag(D), (3,) [N s/m] ([plant] rotor_drag)."""

@@ -11,8 +11,8 @@ the longitudinal axis along the mean wind's horizontal direction (north in a cal
 its right, the vertical axis down. Each filter is sampled exactly on the grid t_k = k GUST_STEP: its state is a
 Gauss-Markov chain x_{k+1} = Phi x_k + n_k with Phi = exp(A GUST_STEP) and the covariance of n_k that keeps the
 stationary covariance P (A P + P A^T + B q B^T = 0), Q = P - Phi P Phi^T, from a stationary start. So every gust
-component has the variance sigma^2 exactly, whatever GUST_STEP is. Between grid points the gust is interpolated
-linearly. The draw is a pure function of (key, sigma, L, w_mean): batchable per member and differentiable in sigma
+component has the variance sigma^2 exactly, whatever GUST_STEP is. Between grid points the gust is the Catmull-Rom
+cubic through the samples. The draw is a pure function of (key, sigma, L, w_mean): batchable per member and differentiable in sigma
 and L.
 """
 
@@ -108,10 +108,14 @@ def draw_gusts(turbulence: Turbulence, mean_wind: Array, duration: float) -> Tur
 
 
 def gust_at(turbulence: Turbulence, t: Array) -> Array:
-    """The gust at time t [m/s], linear between grid points (held past the last)."""
+    """The gust at time t [m/s]: the Catmull-Rom cubic through the grid samples (through every sample, with a
+    continuous first derivative, so that an adaptive solver meets no kink at the grid points; held past the ends)."""
     if turbulence.gusts is None:
         raise ValueError("the turbulence has not been drawn for this run (jaxquad.model.turbulence.draw_gusts)")
-    s = jnp.clip(t / GUST_STEP, 0.0, turbulence.gusts.shape[0] - 1.0)
-    k = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, turbulence.gusts.shape[0] - 2)
+    g = turbulence.gusts
+    n = g.shape[0]
+    s = jnp.clip(t / GUST_STEP, 0.0, n - 1.0)
+    k = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, n - 2)
     a = s - k
-    return (1.0 - a) * turbulence.gusts[k] + a * turbulence.gusts[k + 1]
+    p0, p1, p2, p3 = (g[jnp.clip(k + i, 0, n - 1)] for i in (-1, 0, 1, 2))
+    return p1 + 0.5 * a * ((p2 - p0) + a * ((2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) + a * (3.0 * (p1 - p2) + p3 - p0)))
