@@ -149,7 +149,7 @@ def test_the_dryden_filters_have_the_dryden_autocovariances():
 
 def test_drawn_gusts_have_the_intensity_and_turn_with_the_mean_wind():
     """400 independent 30 s draws (a mean wind of 3 m/s to the east-south-east, T = L/V = 2/3 s): each component's
-    sample variance is sigma^2 (to 3 %, ~6 standard errors), the lag-one autocorrelation of the longitudinal gust is
+    sample variance is sigma^2 (to 3 %, about 3 standard errors), the lag-one autocorrelation of the longitudinal gust is
     exp(-GUST_STEP/T) (to 1e-3), the longitudinal axis is along the mean wind, and gust_at interpolates with a
     continuous slope."""
     sigma, L, wind = 0.4, 2.0, jnp.array([1.5, 2.598076211353316, 0.3])  # ||w|| = 3.015
@@ -200,7 +200,11 @@ def test_each_effect_switches_on_alone():
     (["wind.kind='turbulence'", "wind.seed=1.5"], "[wind] seed = 1.5 must be an integer >= 0"),
     (["plant.motor_time_constant=0.004", "simulation.solver='rk4'", "simulation.dt=0.005"],
      "[simulation] dt = 0.005 s is coarser than the motor lag's time constant 0.004 s ([plant] motor_time_constant): "
-     "the RK4 step cannot follow it; set simulation.dt <= 0.004, or fly an adaptive solver (dopri5)"),
+     "the RK4 step cannot follow it; set simulation.dt <= 0.004, fly an adaptive solver (dopri5), or add \"w\" to "
+     "ros2's stiff_states"),
+    (["plant.motor_time_constant=0.02", "simulation.escape_bound=2000.0"],
+     "[simulation] escape_bound = 2000 would take the lagged rotor speeds (up to 2631 rad/s) for an escape"),
+    (["plant.motor_time_constant=inf"], "motor_time_constant = inf must be a number >= 0"),
     (["plant.motor_time_constant=0.001", "sampling.rotors=true"],
      "[sampling] Ts / plant_substeps = 0.00125 s is coarser than the motor lag's time constant 0.001 s ([plant] "
      "motor_time_constant): the RK4 step cannot follow it; raise sampling.plant_substeps to at least 5"),
@@ -251,3 +255,23 @@ def test_a_tuning_batch_draws_each_members_motors_and_gusts():
     assert sigma.shape == (6,) and np.all((sigma >= 0.1) & (sigma <= 0.3)) and np.ptp(sigma) > 0
     assert len({tuple(k) for k in np.asarray(batch.plant.aero.turbulence.key)}) == 6
 
+
+
+def test_the_linearisations_take_the_gusts_as_the_rollout_flew_them_or_the_mean_wind(tmp_path):
+    """`simulate --stiffness` linearises along the gusts the rollout drew; the sample-time study's one-sample
+    Jacobian on the mean wind (both failed on a turbulent plant before: its gusts are drawn by the rollout)."""
+    import json
+
+    from jaxquad.analysis.sample_time import one_sample_jacobians
+    from jaxquad.app.cli import main
+    from jaxquad.sim.rollout import on_mean_wind, with_drawn_gusts
+
+    gusty = ["wind.kind='turbulence'", "plant.rotor_drag=[0.01, 0.01, 0.01]", "simulation.duration=1.0"]
+    out = tmp_path / "run.json"
+    assert main(["simulate", "thesis-6.1", "--stiffness", "--json", str(out)] + [a for g in gusty for a in ("--set", g)]) == 0
+    assert len(json.loads(out.read_text())["stiffness"]) == 2
+    real = load("mambo-real-6.1")
+    assert with_drawn_gusts(real.params, 1.0).plant.aero.turbulence.gusts.shape == (102, 3)
+    assert on_mean_wind(real.params).plant.aero.turbulence is None
+    J = one_sample_jacobians(real.controller, real.sampling, real.params, real.hardware, [0.005])
+    assert J.shape[0] == 1 and np.all(np.isfinite(J))

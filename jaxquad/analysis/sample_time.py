@@ -25,6 +25,7 @@ from jaxquad.core.so3 import vee
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.estimators import MamboEstimator
 from jaxquad.model.reference import reference_state
+from jaxquad.sim.rollout import on_mean_wind
 from jaxquad.sim.sampled import Carry, initial_carry, sample_step
 from jaxquad.sim.settings import INTEGRATORS, SENSOR_KINDS, Hardware, LoopParams, Sampling, mambo_hardware
 
@@ -101,9 +102,10 @@ def _jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Har
 
 def one_sample_jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid,
                          timing: dict | None = None) -> np.ndarray:  # fmt: skip
-    """(len(Ts_grid), n, n): the one-sample Jacobian at the reference for each Ts (noise off). timing, if given,
-    gets the seconds spent compiling (compile_s) and running (run_s) added to it."""
-    args = (controller, sampling, params, hardware, jnp.asarray(Ts_grid, dtype=params.reference.f_min.dtype))
+    """(len(Ts_grid), n, n): the one-sample Jacobian at the reference for each Ts (noise off, and the gusts: the loop
+    on its mean wind). timing, if given, gets the seconds spent compiling (compile_s) and running (run_s) added to
+    it."""
+    args = (controller, sampling, on_mean_wind(params), hardware, jnp.asarray(Ts_grid, dtype=params.reference.f_min.dtype))
     compiled = compile_program(_jacobians, args)  # kept in memory: the refined grid reuses it
     t0 = time.perf_counter()
     out = np.asarray(compiled())

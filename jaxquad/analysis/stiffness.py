@@ -12,6 +12,7 @@ from jax.flatten_util import ravel_pytree
 
 from jaxquad.sim.continuous import closed_loop_field
 from jaxquad.sim.integrators import GAMMA, stiff_indices
+from jaxquad.sim.rollout import with_drawn_gusts
 from jaxquad.sim.settings import LoopParams
 
 NEUTRAL_FRACTION = 1e-6
@@ -101,7 +102,9 @@ def stiffness_table(reports: list[dict]) -> str:
 
 
 def rollout_stiffness(controller, params: LoopParams, sim, rollout, member: int = 0) -> list[dict]:
-    """stiffness() of one member of a batched rollout (states kept) at its first and its last output time."""
+    """stiffness() of one member of a batched rollout (states kept) at its first and its last output time (under the
+    gusts the rollout flew)."""
+    params = with_drawn_gusts(params, sim.duration)
     at = lambda tree, i: jax.tree.map(lambda a: a[member, i], tree)  # noqa: E731
     no_state = jnp.zeros((0,))  # a controller without state keeps none
     c = lambda i: no_state if rollout.controller_state is None else at(rollout.controller_state, i)  # noqa: E731

@@ -28,7 +28,7 @@ from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
 from jaxquad.model.params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
-from jaxquad.model.propulsion import mambo_propulsion
+from jaxquad.model.propulsion import MAX_ROTOR_SPEED, mambo_propulsion
 from jaxquad.model.reference import Reference, circle, hover, lemniscate, make_reference, reference_state
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.model.turbulence import Turbulence
@@ -202,7 +202,8 @@ def _with_air(plant: QuadrotorModel, spec: dict, wind: dict) -> QuadrotorModel:
 
     Raises:
         ScenarioError: a drag that is not three numbers >= 0, a wind velocity that is not three numbers, or one given
-            with [wind] kind = 'none'; a turbulence intensity < 0 or length scale <= 0, or an integer seed.
+            with [wind] kind = 'none'; a turbulence intensity < 0, a length scale <= 0 (either not finite), or a seed that
+            is not an integer >= 0.
     """
     drag = {k: _vector("plant", k, spec.get(k, [0.0, 0.0, 0.0]), (3,)) for k in ("rotor_drag", "body_drag")}
     for key, d in drag.items():
@@ -217,9 +218,9 @@ def _with_air(plant: QuadrotorModel, spec: dict, wind: dict) -> QuadrotorModel:
     turbulence = None
     if wind["kind"] == "turbulence":
         sigma, L, seed = (wind[k] for k in ("intensity", "length_scale", "seed"))
-        if not (_numbers(sigma) and np.ndim(sigma) == 0 and sigma >= 0):
+        if not (_numbers(sigma) and np.ndim(sigma) == 0 and 0 <= sigma < np.inf):
             raise ScenarioError(f"[wind] intensity = {sigma!r} must be a number >= 0 [m/s]")
-        if not (_numbers(L) and np.ndim(L) == 0 and L > 0):
+        if not (_numbers(L) and np.ndim(L) == 0 and 0 < L < np.inf):
             raise ScenarioError(f"[wind] length_scale = {L!r} must be a number > 0 [m]")
         if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
             raise ScenarioError(f"[wind] seed = {seed!r} must be an integer >= 0")
@@ -242,7 +243,8 @@ def check_lag_step(sim: Simulation, sampling: Sampling | None, tau_m: float, whe
         step, name = sampling.Ts / sampling.plant_substeps, "[sampling] Ts / plant_substeps"
         fix = f"raise sampling.plant_substeps to at least {int(np.ceil(sampling.Ts / tau_m))}"
     elif sim.solver == "rk4" or (sim.solver == "ros2" and sim.stiff_states != "all" and "w" not in sim.stiff_states):
-        step, name, fix = sim.dt, "[simulation] dt", f"set simulation.dt <= {tau_m:g}, or fly an adaptive solver (dopri5)"
+        step, name = sim.dt, "[simulation] dt"
+        fix = f"set simulation.dt <= {tau_m:g}, fly an adaptive solver (dopri5), or add \"w\" to ros2's stiff_states"
     else:
         return
     if step > tau_m:
@@ -258,7 +260,7 @@ def _with_propulsion(plant: QuadrotorModel, spec: dict) -> QuadrotorModel:
         ScenarioError: a motor_time_constant that is not a number >= 0, or a blade_flapping that is not a boolean.
     """
     tau_m, flapping = spec.get("motor_time_constant", 0.0), spec.get("blade_flapping", False)
-    if not (_numbers(tau_m) and np.ndim(tau_m) == 0 and tau_m >= 0):
+    if not (_numbers(tau_m) and np.ndim(tau_m) == 0 and 0 <= tau_m < np.inf):
         raise ScenarioError(f"[plant] motor_time_constant = {tau_m!r} must be a number >= 0 [s] (0: no motor lag)")
     if not isinstance(flapping, bool):
         raise ScenarioError(f"[plant] blade_flapping = {flapping!r} must be true or false")
@@ -383,6 +385,9 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         hardware = mambo_hardware(sampling)
     if plant.propulsion is not None and plant.propulsion.lag:
         check_lag_step(sim, sampling, resolved["plant"]["motor_time_constant"], "[plant] motor_time_constant")
+        if sim.escape_bound <= MAX_ROTOR_SPEED:  # the rotor speeds are plant states: the escape guard watches them
+            raise ScenarioError(f"[simulation] escape_bound = {sim.escape_bound:g} would take the lagged rotor speeds "
+                                f"(up to {MAX_ROTOR_SPEED:.0f} rad/s) for an escape: raise it above that")  # fmt: skip
     return Scenario(
         name=name,
         resolved=resolved,

@@ -186,7 +186,8 @@ def _check_wind(wind: dict) -> None:
     for key in TURBULENCE_DEFAULTS:
         if key in wind:
             raise ScenarioError(f"[wind] {key} = {wind[key]!r} is given, but [wind] kind = {wind['kind']!r}: set kind = "
-                                "'turbulence', or drop it")  # fmt: skip
+                                "'turbulence', or drop it (on a preset that has gusts, keep its kind and set "
+                                "wind.intensity = 0.0 for none)")  # fmt: skip
 
 
 def _check_integral(ctrl: dict, gains: dict) -> None:

@@ -105,7 +105,8 @@ def evaluation_table(doc: dict) -> str:
 
 
 def comparison_flights(scenario: Scenario, cfg: TuningConfig, result: TuningResult, members: int = 4) -> dict:
-    """The first validation members flown (on the nominal plant) with the starting and with the tuned gains, states kept:
+    """The first validation members flown (on the scenario's own plant, without the [tuning] spreads) with the starting
+    and with the tuned gains, states kept:
     {"ts", "rho_r", "start": {"rho", "position_error"}, "tuned": {...}} as arrays, for the before/after plots."""
     batch = draw_batch(scenario, cfg, min(members, cfg.validation_batch), cfg.validation_seed)
     gain_map = make_objective(scenario, cfg).gain_map

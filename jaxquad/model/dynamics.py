@@ -50,6 +50,7 @@ def plant_vector_field(model: QuadrotorModel, x: PlantState, f: Array, tau: Arra
     Jw = model.J @ x.omega
     rho_dot = x.R @ x.nu  # before nu': the order of the operations fixes the order reverse mode adds cotangents in
     w_dot = None
+    v_air = None if model.aero is None and model.propulsion is None else air_velocity(model.aero, x.nu, x.R, t)
     if model.propulsion is None:
         nu_dot = -jnp.cross(x.omega, x.nu) + model.g * (x.R.T @ e3) - (f / model.m) * e3
     else:
@@ -57,10 +58,10 @@ def plant_vector_field(model: QuadrotorModel, x: PlantState, f: Array, tau: Arra
         w_c = speed_command(p, f, tau)
         w = x.w if p.lag else w_c
         w_dot = motor_rate(p, x.w, w_c) if p.lag else None
-        F, tau = rotor_wrench(p, w, air_velocity(model.aero, x.nu, x.R, t), x.omega)
+        F, tau = rotor_wrench(p, w, v_air, x.omega)
         nu_dot = -jnp.cross(x.omega, x.nu) + model.g * (x.R.T @ e3) + F / model.m
     if model.aero is not None:
-        nu_dot = nu_dot + aerodynamic_force(model.aero, air_velocity(model.aero, x.nu, x.R, t)) / model.m
+        nu_dot = nu_dot + aerodynamic_force(model.aero, v_air) / model.m
     return PlantState(
         rho=rho_dot,
         nu=nu_dot,

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.model.rotors import (
+    AIR_DENSITY,
     ARM,
     COMMAND_RANGE,
     COMMAND_TO_W2,
@@ -49,8 +50,8 @@ THETA_1 = np.deg2rad(6.8) - THETA_0
 """Blade twist theta_1 = theta_tip - theta_0 [rad] (Rotor.thetaTip 6.8 deg)."""
 LIFT_SLOPE, CHORD, BLADE_MASS = 5.5, 0.008, 3.75e-4
 """Blade lift slope a [1/rad], chord c [m] and mass [kg] (Rotor.a, Rotor.chord, Rotor.bladeMass)."""
-AIR_DENSITY = 1.184
-"""rho [kg/m^3] (the model's environment)."""
+MAX_ROTOR_SPEED = float(np.sqrt(COMMAND_RANGE[1] * COMMAND_TO_W2))
+"""The rotor speed of the highest motor command [rad/s] (2631)."""
 LOCK_NUMBER = AIR_DENSITY * LIFT_SLOPE * CHORD * RADIUS**4 / (BLADE_MASS * RADIUS**2 / 4.0)
 """gamma = rho a c R^4 / I_b with I_b = m_b R^2 / 4 (Rotor.lock; hub inertia 0): 0.605."""
 

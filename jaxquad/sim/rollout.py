@@ -57,6 +57,21 @@ class Rollout(eqx.Module):
     """Sampled-data loop with rotors: the fraction of samples at which a rotor command was out of its range."""
 
 
+def with_drawn_gusts(params: LoopParams, duration: float) -> LoopParams:
+    """params with the plant's gusts drawn over [0, duration] (jaxquad.model.turbulence; once per run, from the
+    turbulence's key, so every call draws the same); unchanged without gusts."""
+    if params.plant.aero is None or params.plant.aero.turbulence is None:
+        return params
+    return dataclasses.replace(params, plant=dataclasses.replace(params.plant, aero=with_gusts(params.plant.aero, duration)))
+
+
+def on_mean_wind(params: LoopParams) -> LoopParams:
+    """params with the plant's gusts left out (the mean wind alone): where a loop is linearised about a point."""
+    if params.plant.aero is None or params.plant.aero.turbulence is None:
+        return params
+    return dataclasses.replace(params, plant=dataclasses.replace(params.plant, aero=dataclasses.replace(params.plant.aero, turbulence=None)))
+
+
 def make_loop(controller, sim: Simulation, sampling: Sampling | None = None, hardware: Hardware | None = None) -> Loop:
     """The closed loop of these settings: the sampled-data loop with `sampling` (and its hardware), else the
     continuous-time one."""
@@ -75,8 +90,7 @@ def rollout(loop: Loop, params: LoopParams, x0: PlantState, c0: Any = None, key:
     """
     sim, controller = loop.sim, loop.controller
     params.reference.check_covers(sim.duration)
-    if params.plant.aero is not None:  # the run's gusts, drawn once
-        params = dataclasses.replace(params, plant=dataclasses.replace(params.plant, aero=with_gusts(params.plant.aero, sim.duration)))
+    params = with_drawn_gusts(params, sim.duration)
     start = loop.init(params, x0, c0, key)
     obs, last, failed, steps = loop.trajectory(params, start)
     failed = failed | jnp.any(jax.vmap(lambda x, c: escaped((x, c), sim.escape_bound))(obs.x, obs.c))

@@ -81,8 +81,9 @@ def random_air(aero: Aerodynamics, cfg: TuningConfig, key: Array, size: int) -> 
 
 def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> TuningBatch:
     """size initial conditions around the scenario's [initial] (and estimator start), with per-member plants if the
-    configuration randomises mass or inertia, per-member noise keys for the sampled-data loop and noise factors if it
-    randomises the sensor noise; reproducible from seed."""
+    configuration randomises the plant (mass, inertia, drag, wind, motor lag, gust intensity) or the plant has gusts
+    (each member its own), per-member noise keys for the sampled-data loop and noise factors if it randomises the
+    sensor noise; reproducible from seed."""
     spec = BatchSpec(size=size, seed=seed, position=cfg.position, velocity=cfg.velocity, attitude=cfg.attitude, rate=cfg.rate)
     x0 = sample_initial_states(scenario.initial, spec)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
