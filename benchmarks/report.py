@@ -123,7 +123,8 @@ def key_figures(results: dict) -> dict[str, float]:
         out[f"{label}: value_and_grad / forward"] = r["grad_over_forward"]
         out[f"{label}: step compile s"] = r["step_compile_s"]
     for r in bench.get("sampled", {}).get("throughput", []):
-        label = f"sampled {r['sensors']} sensors B={r['batch']}"
+        plant = "" if r.get("plant", "rigid") == "rigid" else f", {r['plant']} plant"
+        label = f"sampled {r['sensors']} sensors{plant} B={r['batch']}"
         out[f"{label}: sim s / wall s"] = r["sim_seconds_per_wall_second"]
         out[f"{label}: compile s"] = r["compile_s"]
     for r in bench.get("sweep", {}).get("rows", []):

@@ -63,7 +63,8 @@ def comparison(results: dict) -> list[dict]:
             rows.append({"peer": r["peer"], "mode": r["mode"], "dtype": r["dtype"], "batch": r["batch"],
                          "duration_s": r["duration_s"], "sim_s_per_wall_s": r["sim_s_per_wall_s"]})  # fmt: skip
     for r in results.get("sampled", {}).get("throughput", []):
-        rows.append({"peer": "jaxquad (5 ms sampled loop)", "mode": f"{r['sensors']} sensors", "dtype": "float64",
+        plant = "" if r.get("plant", "rigid") == "rigid" else f", {r['plant']} plant"
+        rows.append({"peer": "jaxquad (5 ms sampled loop)", "mode": f"{r['sensors']} sensors{plant}", "dtype": "float64",
                      "batch": r["batch"], "duration_s": r["duration_s"],
                      "sim_s_per_wall_s": r["sim_seconds_per_wall_second"]})  # fmt: skip
     for r in results.get("rotorpy", {}).get("rows", []):

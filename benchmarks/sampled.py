@@ -1,5 +1,6 @@
 """Sampled-data loop throughput: simulated seconds per wall second against batch size, ideal against Mambo sensors,
-and the cost per sample of each stage (sensors, estimator chain, controller, plant substeps).
+the rigid body against the richer plant of mambo-real-6.1 (rotor block with flapping, motor lag, drag, gusts), and the
+cost per sample of each stage (sensors, estimator chain, controller, plant substeps).
 
 State feedback thesis-6.1 over 2 s at Ts = 5 ms, 4 RK4 plant substeps, float64; batch split over all CPU cores as JAX devices,
 members drawn around the thesis' start, one noise stream each. Stage costs: each stage alone, vmapped over the batch
@@ -35,7 +36,7 @@ from common import time_best, write_results  # noqa: E402
 STAGE_SAMPLES = 200
 
 
-def throughput(sc, sensors: str, B: int, duration: float, repeats: int) -> dict:
+def throughput(sc, sensors: str, B: int, duration: float, repeats: int, plant: str = "rigid") -> dict:
     smp = Sampling(sensors=sensors, rotors=sensors == "mambo")
     sim = Simulation(duration=duration, output_dt=0.05)
     sc_b = load("thesis-6.1", [f"batch.size={B}", "batch.position=0.5", "batch.velocity=0.5", "batch.attitude=0.3"])
@@ -48,7 +49,7 @@ def throughput(sc, sensors: str, B: int, duration: float, repeats: int) -> dict:
     out = compiled(*args)
     samples = duration / smp.Ts
     return {
-        "sensors": sensors, "batch": B, "duration_s": duration, "compile_s": compile_s, "run_s": run_s,
+        "sensors": sensors, "plant": plant, "batch": B, "duration_s": duration, "compile_s": compile_s, "run_s": run_s,
         "sim_seconds_per_wall_second": B * duration / run_s, "member_samples_per_second": B * samples / run_s,
         "diverged": int(jnp.sum(out.metrics.diverged)),
     }  # fmt: skip
@@ -115,12 +116,13 @@ def main(argv: list[str] | None = None) -> None:
     repeats = 1 if args.quick else 2
     sc = load("thesis-6.1")
     rows = []
-    print(f"{'sensors':<7} {'B':>5} {'compile s':>9} {'run s':>8} {'sim s / wall s':>15} {'member-samples/s':>17}")
-    for sensors in ("ideal", "mambo"):
+    real = load("mambo-real-6.1")
+    print(f"{'sensors':<7} {'plant':<6} {'B':>5} {'compile s':>9} {'run s':>8} {'sim s / wall s':>15} {'member-samples/s':>17}")
+    for sensors, plant, scenario in (("ideal", "rigid", sc), ("mambo", "rigid", sc), ("mambo", "richer", real)):
         for B in sizes:
-            row = throughput(sc, sensors, B, duration, repeats)
+            row = throughput(scenario, sensors, B, duration, repeats, plant)
             rows.append(row)
-            print(f"{sensors:<7} {B:>5} {row['compile_s']:>9.2f} {row['run_s']:>8.3f} "
+            print(f"{sensors:<7} {plant:<6} {B:>5} {row['compile_s']:>9.2f} {row['run_s']:>8.3f} "
                   f"{row['sim_seconds_per_wall_second']:>15.1f} {row['member_samples_per_second']:>17.0f}", flush=True)  # fmt: skip
     B_stage = 8 if args.quick else 1024
     costs = stage_costs(sc, B_stage, repeats)

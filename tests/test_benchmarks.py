@@ -55,7 +55,8 @@ def test_sampled_benchmark_quick(composed):
     out = composed / "results" / "sampled-quick.json"
     module.main(["--quick", "--out", str(out)])
     doc = json.loads(out.read_text())
-    assert {(r["sensors"], r["batch"]) for r in doc["throughput"]} == {(s, b) for s in ("ideal", "mambo") for b in (8,)}
+    assert {(r["sensors"], r["plant"], r["batch"]) for r in doc["throughput"]} == {
+        ("ideal", "rigid", 8), ("mambo", "rigid", 8), ("mambo", "richer", 8)}
     assert all(r["diverged"] == 0 and r["sim_seconds_per_wall_second"] > 0 for r in doc["throughput"])
     assert set(doc["stage_us_per_member_sample"]) == {"sensors", "estimator", "controller", "plant (4 RK4 substeps)"}
 
