@@ -134,10 +134,10 @@ class Scenario:
             raise ScenarioError(f"[tuning] {key} = {getattr(cfg, key)} randomises the plant's air, which acts through its "
                                 "drag: give [plant] rotor_drag (or body_drag)")  # fmt: skip
         plant = self.params.plant
-        if cfg.motor_time_constant and (plant.propulsion is None or not plant.propulsion.lag):
-            raise ScenarioError(f"[tuning] motor_time_constant = {cfg.motor_time_constant} randomises the motor lag: "
-                                "give [plant] motor_time_constant > 0")  # fmt: skip
         if cfg.motor_time_constant:
+            if plant.propulsion is None or not plant.propulsion.lag:
+                raise ScenarioError(f"[tuning] motor_time_constant = {cfg.motor_time_constant} randomises the motor "
+                                    "lag: give [plant] motor_time_constant > 0")  # fmt: skip
             tau_min = float(plant.propulsion.time_constant) * (1.0 - cfg.motor_time_constant)
             check_lag_step(self.simulation, self.sampling, tau_min, f"its least draw under [tuning] "
                            f"motor_time_constant = {cfg.motor_time_constant}")  # fmt: skip

@@ -18,6 +18,8 @@ and L.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -104,7 +106,7 @@ def draw_gusts(turbulence: Turbulence, mean_wind: Array, duration: float) -> Tur
     v = _filtered(k_v, A_v, C_v, q_v, steps)
     w = _filtered(k_w, A_v, C_v, q_v, steps)
     gusts = u[:, None] * e_u[None] + v[:, None] * e_v[None] + w[:, None] * e_w[None]
-    return Turbulence(intensity=sigma, length_scale=L, key=turbulence.key, gusts=gusts)
+    return dataclasses.replace(turbulence, gusts=gusts)
 
 
 def gust_at(turbulence: Turbulence, t: Array) -> Array:

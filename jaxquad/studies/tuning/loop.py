@@ -64,7 +64,6 @@ def random_air(aero: Aerodynamics, cfg: TuningConfig, key: Array, size: int) -> 
     horizontal wind uniform in a disc of radius `wind`, and under turbulence the intensity times (1 + u), u uniform in
     [-turbulence, turbulence], with each member's own gusts (keys folded from `key`, apart from the other draws)."""
     k_drag, k_wind = jax.random.fold_in(key, 17), jax.random.fold_in(key, 19)
-    factor = 1.0 + jax.random.uniform(k_drag, (size, 1), aero.wind.dtype, -cfg.drag, cfg.drag)
     k_angle, k_radius = jax.random.split(k_wind)
     angle = jax.random.uniform(k_angle, (size,), aero.wind.dtype, 0.0, 2.0 * jnp.pi)
     radius = cfg.wind * jnp.sqrt(jax.random.uniform(k_radius, (size,), aero.wind.dtype))  # uniform in the disc
@@ -75,7 +74,8 @@ def random_air(aero: Aerodynamics, cfg: TuningConfig, key: Array, size: int) -> 
         turbulence = Turbulence(intensity=_spread(tb.intensity, cfg.turbulence, jax.random.fold_in(key, 23), size),
                                 length_scale=jnp.broadcast_to(tb.length_scale, (size,)),
                                 key=jax.random.split(jax.random.fold_in(key, 31), size))  # fmt: skip
-    return Aerodynamics(rotor_drag=factor * aero.rotor_drag[None], body_drag=factor * aero.body_drag[None],
+    return Aerodynamics(rotor_drag=_spread(aero.rotor_drag, cfg.drag, k_drag, size),
+                        body_drag=_spread(aero.body_drag, cfg.drag, k_drag, size),  # the same u: one factor on both
                         wind=aero.wind[None] + gust, turbulence=turbulence)  # fmt: skip
 
 
@@ -104,7 +104,7 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
     p = scenario.params.plant
     turbulent = p.aero is not None and p.aero.turbulence is not None
     if cfg.mass > 0 or cfg.inertia > 0 or cfg.drag > 0 or cfg.wind > 0 or cfg.motor_time_constant > 0 or turbulent:
-        m = p.m * (1.0 + jax.random.uniform(k_m, (size,), p.m.dtype, -cfg.mass, cfg.mass))
+        m = _spread(p.m, cfg.mass, k_m, size)
         scale = 1.0 + jax.random.uniform(k_J, (size, 3), p.J.dtype, -cfg.inertia, cfg.inertia)
         J = p.J[None] * scale[:, :, None] ** 0.5 * scale[:, None, :] ** 0.5
         plant = QuadrotorModel(m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J),
