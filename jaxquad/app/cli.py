@@ -76,9 +76,11 @@ def _simulate(args) -> int:
     from jaxquad.app.report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
     from jaxquad.app.scenario import load
 
-    _check_outputs({"--json": args.json, "--plot": args.plot})
+    _check_outputs({"--json": args.json, "--plot": args.plot, "--animation": args.animation})
+    if args.animation and not args.animation.lower().endswith((".gif", ".mp4")):
+        raise ValueError(f"--animation {args.animation}: an animation is written as .gif or .mp4; name it so")
     scenario = load(args.scenario, args.set)
-    keep_states = args.plot is not None or args.stiffness
+    keep_states = args.plot is not None or args.stiffness or args.animation is not None
     check_memory(f"simulate {scenario.name} with a batch of {scenario.members}", scenario.members,
                  rollout_numbers(scenario.simulation, keep_states), "reduce [batch] size or the duration, raise "
                  "output_dt, or fly the starts in chunks with `jaxquad sweep` ([sweep] chunk)")  # fmt: skip
@@ -100,6 +102,14 @@ def _simulate(args) -> int:
         from jaxquad.app import plotting
 
         print(f"wrote {plotting.save_figure(plot(plotting), args.plot, dpi=110)}")
+    if args.animation:
+        if scenario.altitude_initial is not None:
+            raise ValueError("--animation shows the drones flying; this scenario has [controller] loop = 'altitude'")
+        from jaxquad.app.plotting import animate_top_view
+
+        written = animate_top_view(run, args.animation)
+        if written:
+            print(f"wrote {written}")
     return 0
 
 
@@ -433,7 +443,10 @@ def parser() -> argparse.ArgumentParser:
                        help="run a scenario (a preset name or a TOML file) and print its metrics")
     s.add_argument("scenario", help="a preset (see `jaxquad presets`) or a scenario TOML file")
     s.add_argument("--json", metavar="OUT.json", help="write the run as JSON")
-    s.add_argument("--plot", metavar="OUT.png", help="plot reference and actual position and the error norms")
+    s.add_argument("--plot", metavar="OUT.png", help="plot reference and actual position and the error norms (a "
+                   "formation: its paths in 3-D, the formation error, every drone's error, the least distance)")
+    s.add_argument("--animation", metavar="OUT.gif", help="a top-view animation of the first member's flight, as "
+                   ".gif (Pillow) or .mp4 (where ffmpeg is installed; skipped with a message otherwise)")
     s.add_argument(
         "--stiffness", action="store_true",
         help="print the closed-loop eigenvalues, fastest time constant, the largest stable forward-Euler and RK4 "

@@ -22,8 +22,10 @@ def save_figure(fig: Figure, path: str, dpi: int = 120) -> str:
 
 def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
     """Per axis rho_r against rho (first member), and ||rho_e||, (4.3), ||log R_e||, ||omega_e|| over time for up to
-    max_members members."""
+    max_members members; a formation's run as plot_formation."""
     r = run.rollout
+    if r.formation is not None:
+        return plot_formation(run)
     ts = np.asarray(r.ts[0])
     fig = Figure(figsize=(12, 10))
     axes = fig.subplots(4, 2, sharex=True)
@@ -59,6 +61,104 @@ def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
     fig.suptitle(f"{run.scenario.name}: {run.batch_size} run(s), {run.scenario.simulation.solver}")
     fig.tight_layout()
     return fig
+
+
+def plot_formation(run: ScenarioRun) -> Figure:
+    """A formation's first member: every drone's path against its reference in 3-D (NED drawn with up as up), and
+    over time the formation error, every drone's ||rho - rho_r|| and the least distance between two drones."""
+    r, f = run.rollout, run.scenario.resolved["formation"]
+    ts = np.asarray(r.ts[0])
+    fig = Figure(figsize=(14, 6.5))
+    grid = fig.add_gridspec(3, 2, width_ratios=(1.2, 1.0))
+    ax3 = fig.add_subplot(grid[:, 0], projection="3d")
+    if r.x is not None:
+        rho, rho_r = np.asarray(r.x.rho[0]), np.asarray(r.rho_r[0])
+        for i in range(rho.shape[1]):
+            ax3.plot(rho_r[:, i, 0], rho_r[:, i, 1], -rho_r[:, i, 2], "--", color=f"C{i}", lw=0.8)
+            ax3.plot(rho[:, i, 0], rho[:, i, 1], -rho[:, i, 2], color=f"C{i}", label=f"drone {i}")
+            ax3.scatter(*rho[0, i, :2], -rho[0, i, 2], color=f"C{i}", marker="o")
+        ax3.set_xlabel("x north [m]")
+        ax3.set_ylabel("y east [m]")
+        ax3.set_zlabel("altitude -z [m]")
+        ax3.legend(loc="upper left")
+        ax3.set_title("paths (dashed: references; dots: starts)")
+    fm = r.formation
+    axes = [fig.add_subplot(grid[k, 1]) for k in range(3)]
+    axes[0].semilogy(ts, np.maximum(np.asarray(fm.formation_error[0]), 1e-16), "k")
+    axes[0].set_ylabel("formation error [m]")
+    errors = np.asarray(r.series.position_error[0])
+    for i in range(errors.shape[1]):
+        axes[1].semilogy(ts, np.maximum(errors[:, i], 1e-16), color=f"C{i}", label=f"drone {i}")
+    axes[1].set_ylabel("||rho - rho_r|| [m]")
+    axes[1].legend(fontsize=8, ncol=2)
+    if r.x is not None:
+        rho = np.asarray(r.x.rho[0])
+        i, j = np.triu_indices(rho.shape[1], 1)
+        axes[2].plot(ts, np.min(np.linalg.norm(rho[:, i] - rho[:, j], axis=-1), axis=1), "k")
+    axes[2].axhline(f["collision_distance"], color="r", ls=":", label="collision_distance")
+    axes[2].set_ylabel("least distance [m]")
+    axes[2].set_xlabel("time [s]")
+    axes[2].legend(fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3, which="both")
+    fig.suptitle(f"{run.scenario.name}: {f['drones']} drones, graph {f.get('graph', 'edges')}, "
+                 f"feedforward {f['feedforward']}")  # fmt: skip
+    fig.tight_layout()
+    return fig
+
+
+def animate_top_view(run: ScenarioRun, path: str, fps: int = 15, seconds_per_frame: float = 0.2) -> str | None:
+    """A top view (north up, east right) of the first member's drones and references flying, written to path as GIF
+    (Pillow) or MP4 (ffmpeg) by its suffix; returns path, or None (with the reason printed) where that writer is
+    missing. Needs the run's states (keep_states)."""
+    from matplotlib import animation
+
+    suffix = str(path).rsplit(".", 1)[-1].lower()
+    writers = {"gif": "pillow", "mp4": "ffmpeg"}
+    if suffix not in writers:
+        raise ValueError(f"an animation is written as .gif or .mp4, got {path!r}")
+    if not animation.writers.is_available(writers[suffix]):
+        print(f"skipped {path}: matplotlib's {writers[suffix]} writer is not installed here")
+        return None
+    r = run.rollout
+    rho, rho_r, ts = np.asarray(r.x.rho[0]), np.asarray(r.rho_r[0]), np.asarray(r.ts[0])
+    if rho.ndim == 2:  # one drone
+        rho, rho_r = rho[:, None], rho_r[:, None]
+    every = max(1, round(seconds_per_frame / float(ts[1] - ts[0])))
+    frames = range(0, len(ts), every)
+    fig = Figure(figsize=(5, 5))
+    ax = fig.subplots()
+    n = rho.shape[1]
+    for i in range(n):
+        ax.plot(rho_r[:, i, 1], rho_r[:, i, 0], "--", color=f"C{i}", lw=0.6)
+    trails = [ax.plot([], [], color=f"C{i}", lw=1.0)[0] for i in range(n)]
+    drones = ax.scatter(rho[0, :, 1], rho[0, :, 0], c=[f"C{i}" for i in range(n)], s=40, zorder=3)
+    targets = ax.scatter(rho_r[0, :, 1], rho_r[0, :, 0], facecolors="none", edgecolors=[f"C{i}" for i in range(n)],
+                         s=60, zorder=3)  # fmt: skip
+    clock = ax.set_title("")
+    lo = np.minimum(rho.min(axis=(0, 1)), rho_r.min(axis=(0, 1))) - 0.2
+    hi = np.maximum(rho.max(axis=(0, 1)), rho_r.max(axis=(0, 1))) + 0.2
+    ax.set_xlim(lo[1], hi[1])
+    ax.set_ylim(lo[0], hi[0])
+    ax.set_aspect("equal")
+    ax.set_xlabel("y east [m]")
+    ax.set_ylabel("x north [m]")
+    ax.grid(alpha=0.3)
+
+    def draw(k):
+        for i, line in enumerate(trails):
+            line.set_data(rho[: k + 1, i, 1], rho[: k + 1, i, 0])
+        drones.set_offsets(rho[k, :, [1, 0]].T)
+        targets.set_offsets(rho_r[k, :, [1, 0]].T)
+        clock.set_text(f"{run.scenario.name}: t = {ts[k]:.1f} s (circles: references)")
+        return [*trails, drones, targets, clock]
+
+    anim = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
+    from pathlib import Path
+
+    Path(path).absolute().parent.mkdir(parents=True, exist_ok=True)
+    anim.save(str(path), writer=writers[suffix], fps=fps, dpi=72)
+    return str(path)
 
 
 def plot_altitude(doc: dict) -> Figure:

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.analysis.lyapunov import monotonicity, observer_for
+from jaxquad.app.formation_report import formation_rows, formation_section, pooled
 from jaxquad.app.scenario import Scenario
 from jaxquad.control.base import TrackingErrors
 from jaxquad.core.programs import ProgramTiming, compile_program
@@ -84,8 +85,9 @@ def _finite_or_none(x: float):
 
 
 def batch_metrics(rollout: Rollout) -> dict:
-    """Batch means of the metrics over the members that did not diverge, with the per-member lists beside them."""
-    m = rollout.metrics
+    """Batch means of the metrics over the members that did not diverge, with the per-member lists beside them (a
+    formation's drones pooled per member: formation_report.pooled)."""
+    m = rollout.metrics if rollout.formation is None else pooled(rollout.metrics)
     ok = ~np.asarray(m.diverged)
     out: dict = {}
     for k in METRIC_KEYS:
@@ -104,9 +106,12 @@ def batch_metrics(rollout: Rollout) -> dict:
 def to_json(run: ScenarioRun) -> dict:
     """The JSON document of `jaxquad simulate --json` (keys are a contract: extend, never rename)."""
     r = run.rollout
-    ok = ~np.asarray(r.metrics.diverged)
+    formation = r.formation is not None
+    ok = ~np.asarray(r.metrics.diverged if not formation else pooled(r.metrics).diverged)
     members = ok if ok.any() else np.ones_like(ok)
-    series = lambda a: [_finite_or_none(float(x)) for x in np.mean(np.asarray(a)[members], axis=0)]  # noqa: E731
+    # a formation's series are the means over its drones
+    drones_mean = (lambda a: np.mean(np.asarray(a), axis=-1)) if formation else np.asarray  # noqa: E731
+    series = lambda a: [_finite_or_none(float(x)) for x in np.mean(drones_mean(a)[members], axis=0)]  # noqa: E731
     sim = run.scenario.simulation
     B = run.batch_size
     doc = {
@@ -128,6 +133,8 @@ def to_json(run: ScenarioRun) -> dict:
     }
     if run.program is not None:
         doc["timing"] |= {"program": run.program.as_dict()}
+    if formation:
+        doc["formation"] = formation_section(r, run.scenario.resolved)
     if r.rotor_saturation is not None:
         doc["metrics"]["rotor_saturated_fraction"] = np.asarray(r.rotor_saturation).tolist()
     if r.diagnostics:
@@ -227,6 +234,8 @@ def summary_table(doc: dict) -> str:
         ("compile / run", f"{t['compile_s']:.2f} s{_program_line(t.get('program'))} / {t['run_s']:.3f} s"),
         ("simulated s per wall s", f"{t['sim_seconds_per_wall_second']:.0f}"),
     ]
+    if "formation" in doc:
+        rows[3:3] = formation_rows(doc)
     for name, v in doc.get("lyapunov", {}).items():
         a = v["above_floor"]
         trend = "monotone" if a["monotone_nonincreasing"] else f"rises first at t = {a['first_increase_t']:.4g} s"

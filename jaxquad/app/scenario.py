@@ -17,6 +17,7 @@ import numpy as np
 from jaxquad.analysis.error_systems import AltitudeErrorState
 from jaxquad.app.presets import PRESETS
 from jaxquad.app.schema import ESTIMATOR_KEYS, STUDY_SECTIONS, ScenarioError, resolve
+from jaxquad.control.formation import FormationController, adjacency
 from jaxquad.control.output_feedback import (
     EstimatorState,
     OutputFeedback,
@@ -26,10 +27,19 @@ from jaxquad.control.state_feedback import StateFeedback, state_feedback_gains
 from jaxquad.core import so3
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
-from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
+from jaxquad.model.initial_conditions import BatchSpec, sample_formation_states, sample_initial_states
 from jaxquad.model.params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
 from jaxquad.model.propulsion import MAX_ROTOR_SPEED, mambo_propulsion
-from jaxquad.model.reference import Reference, circle, hover, lemniscate, make_reference, reference_state
+from jaxquad.model.reference import (
+    InfeasiblePathError,
+    Reference,
+    circle,
+    hover,
+    lemniscate,
+    make_reference,
+    offset_path,
+    reference_state,
+)
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.model.turbulence import Turbulence
 from jaxquad.sim.batch import run_batch
@@ -48,7 +58,7 @@ class Scenario:
     name: str
     resolved: dict
     """The scenario as plain values with every default filled in (what a JSON output records)."""
-    controller: StateFeedback | OutputFeedback
+    controller: StateFeedback | OutputFeedback | FormationController
     params: LoopParams
     initial: PlantState
     controller_initial: EstimatorState | None
@@ -153,6 +163,8 @@ class Scenario:
         """The batch of initial states drawn around [initial] (a batch of one without [batch])."""
         if self.batch is None:
             return jax.tree.map(lambda a: a[None], self.initial)
+        if self.controller.drones:
+            return sample_formation_states(self.initial, self.batch)
         return sample_initial_states(self.initial, self.batch)
 
     def controller_initial_batch(self) -> EstimatorState | None:
@@ -361,9 +373,12 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         path = _path(resolved["trajectory"])
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"[gains]/[controller]/[trajectory]: {e}") from None
-    reference: Reference = make_reference(path, model, sim.duration)
-    params = LoopParams(gains=gains, plant=plant, model=model, reference=reference)
     initial = _initial_state(resolved["initial"])
+    if "formation" in resolved:
+        controller, params, initial = _formation(resolved, controller, path, sim, initial)
+    else:
+        reference: Reference = make_reference(path, model, sim.duration)
+        params = LoopParams(gains=gains, plant=plant, model=model, reference=reference)
     batch = None
     if "batch" in resolved:
         try:
@@ -401,6 +416,40 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         sampling=sampling,
         hardware=hardware,
     )
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def _formation(resolved: dict, drone: StateFeedback, path, sim: Simulation, initial: PlantState):
+    """(the FormationController, the drones' stacked LoopParams, their stacked start) of a resolved [formation]:
+    drone i flies the path moved by its offset (jaxquad.model.reference.OffsetPath) with its own model, plant,
+    gains and start.
+
+    Raises:
+        ScenarioError: a drone's gains or numbers that cannot be used; InfeasiblePathError (naming the drone) for a
+            drone whose path needs f_r <= 0 or upside-down flight at its mass.
+    """
+    f, g = resolved["formation"], resolved["model"].get("gravity", MAMBO_THESIS["g"])
+    models, plants, gains, references, starts = [], [], [], [], []
+    for i, (d, spec) in enumerate(zip(f["offsets"], f["drone"])):
+        try:
+            model = make_model(spec["mass"], spec["inertia"], g)
+            gains.append(state_feedback_gains(kinf_factor=resolved["controller"]["kinf_factor"], **spec["gains"]))
+        except (ValueError, TypeError) as e:
+            raise ScenarioError(f"[[formation.drone]] {i}: {e}") from None
+        models.append(model)
+        plants.append(_with_propulsion(_with_air(model, resolved["plant"], resolved["wind"]), resolved["plant"]))
+        try:
+            references.append(make_reference(offset_path(path, d, g), model, sim.duration))
+        except InfeasiblePathError as e:
+            raise InfeasiblePathError(f"drone {i} (offset {d}, mass {spec['mass']} kg): {e}") from None
+        starts.append(PlantState(rho=jnp.asarray(spec["rho"]), nu=jnp.asarray(spec["nu"]), R=initial.R, omega=initial.omega))
+    A = adjacency(f["drones"], edges=f["edges"]) if "edges" in f else adjacency(f["drones"], graph=f["graph"])
+    controller = FormationController(drone=drone, A=jnp.asarray(A), feedforward=f["feedforward"])
+    params = LoopParams(gains=_stack(gains), plant=_stack(plants), model=_stack(models), reference=_stack(references))
+    return controller, params, _stack(starts)
 
 
 def _parse_override(item: str) -> tuple[list[str], Any]:

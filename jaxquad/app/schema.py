@@ -11,11 +11,14 @@ import dataclasses
 import inspect
 from typing import Any
 
+import numpy as np
+
+from jaxquad.control.formation import FEEDFORWARDS, adjacency
 from jaxquad.control.integral import DEFAULT_INTEGRAL_LIMIT, INTEGRALS, check_integral
 from jaxquad.control.output_feedback import NUHAT_INPUTS, THESIS_DIRECTIONS, THESIS_OUTPUT_GAINS, TORQUES
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
-from jaxquad.control.state_feedback import thesis_gain_values
-from jaxquad.model.params import MAMBO_THESIS
+from jaxquad.control.state_feedback import ATTITUDE_4_32, thesis_gain_values
+from jaxquad.model.params import MAMBO_SIMULINK, MAMBO_THESIS
 from jaxquad.model.reference import circle, hover, lemniscate
 from jaxquad.sim.settings import Simulation, plant_steps
 from jaxquad.studies import convergence, sweep
@@ -103,6 +106,17 @@ BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitu
 """[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and
 velocity [m/s] in balls, attitude R exp(S(theta)) with ||theta|| up to it [rad], rate [rad/s] in a ball."""
 
+FORMATION_KEYS = {"drones": None, "offsets": None, "graph": "complete", "edges": None, "feedforward": "exact",
+                  "collision_distance": 0.2, "drone": None}  # fmt: skip
+"""[formation] (optional; present, the scenario flies N drones: jaxquad.control.formation): drones N (required),
+offsets (N x 3, required) in the reference's body frame [m], graph 'none' | 'ring' | 'complete' or edges [[i, j], ...],
+feedforward 'exact' | 'states', collision_distance [m], and [[formation.drone]] tables (none, or one per drone)."""
+DRONE_KEYS = ("source", "mass", "inertia", "gains", "rho", "nu")
+"""[[formation.drone]]: the drone's Mambo parameter source and mass [kg] and inertia diagonal [kg m^2] (default: the
+nominal inertia scaled by the mass), gains over [gains], and its start rho [m], nu [m/s] (default [initial] + offset)."""
+COUPLING_GAINS = {"k_c": 1.0, "k_cv": 1.0}
+"""[gains] of a formation's coupling (jaxquad.control.coupling), filled in only with [formation]."""
+
 STUDY_SECTIONS: dict[str, Section] = {"tuning": tuning.SECTION, "sweep": sweep.SECTION,
                                       "convergence": convergence.SECTION}
 """The optional sections that studies read, each as its study declares it."""
@@ -142,6 +156,13 @@ def schema() -> dict[str, dict[str, dict[str, Any]]]:
     for key, default in SAMPLING_KEYS.items():
         add("sampling", key, default)
     add("sampling", "plant_dt", NO_DEFAULT)
+    for key, default in FORMATION_KEYS.items():
+        if key != "drone":
+            add("formation", key, NO_DEFAULT if default is None else default)
+    for key in DRONE_KEYS:
+        add("formation.drone", key, NO_DEFAULT)
+    for key, default in COUPLING_GAINS.items():
+        add("gains", key, default, "formation")
     for section, study in STUDY_SECTIONS.items():
         for key, default in study.defaults.items():
             if isinstance(default, dict):
@@ -213,11 +234,110 @@ def _check_integral(ctrl: dict, gains: dict) -> None:
                             "(e.g. k_int = 0.3)")  # fmt: skip
 
 
+def _drone_vector(where: str, value, shape=(3,)) -> list:
+    """A list of finite numbers of the shape, or a ScenarioError naming where."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{where} must be numbers of shape {shape}, got {value!r}") from None
+    if a.shape != shape or not np.all(np.isfinite(a)) or isinstance(value, str):
+        raise ScenarioError(f"{where} must be finite numbers of shape {shape}, got {value!r}")
+    return a.tolist()
+
+
+def _formation(raw: dict, out: dict) -> dict:
+    """[formation] checked, and every drone's numbers filled in: its mass, inertia (the nominal one scaled by the
+    mass unless given), gains ([gains], with (4.32)'s K_omega = 30 J, K_R = 70 J on the drone's own inertia unless
+    [gains] gives them, and the drone's own over them) and start ([initial] moved by the drone's offset)."""
+    f = raw["formation"]
+    if not isinstance(f, dict):
+        raise ScenarioError(f"[formation] must be a table, got {f!r}")
+    _check_keys("formation", f, set(FORMATION_KEYS))
+    if out["controller"]["kind"] != "state":
+        raise ScenarioError("[formation] flies every drone under state feedback (Sec. 4): set [controller] kind = 'state'")
+    if out["wind"]["kind"] == "turbulence":
+        raise ScenarioError("[formation] with [wind] kind = 'turbulence' is not supported (the drones would share one "
+                            "gust history); fly kind = 'constant' or 'none'")  # fmt: skip
+    for key in ("source", "mass", "inertia", "gravity"):
+        if key in out["plant"]:
+            raise ScenarioError(f"[plant] {key} is per drone in a formation: give it under [[formation.drone]] "
+                                "(mass, inertia, source), or leave [plant] to the drag and the rotors")  # fmt: skip
+    n = f.get("drones")
+    if not isinstance(n, int) or isinstance(n, bool) or n < 2:
+        raise ScenarioError(f"[formation] drones = {n!r} must be an integer >= 2 (the number of drones)")
+    offsets = f.get("offsets")
+    if not isinstance(offsets, list) or len(offsets) != n:
+        got = f"{len(offsets)} offsets" if isinstance(offsets, list) else repr(offsets)
+        raise ScenarioError(f"[formation] offsets must list one [dx, dy, dz] per drone, {n} in all; got {got}")
+    offsets = [_drone_vector(f"[formation] offsets[{i}]", d) for i, d in enumerate(offsets)]
+    res = {"drones": n, "offsets": offsets}
+    if "edges" in f and "graph" in f:
+        raise ScenarioError("[formation] give either graph or edges, not both")
+    try:
+        if "edges" in f:
+            adjacency(n, edges=f["edges"])
+            res["edges"] = [list(e) for e in f["edges"]]
+        else:
+            res["graph"] = f.get("graph", FORMATION_KEYS["graph"])
+            adjacency(n, graph=res["graph"])
+    except ValueError as e:
+        raise ScenarioError(f"[formation] {e}") from None
+    res["feedforward"] = f.get("feedforward", FORMATION_KEYS["feedforward"])
+    if res["feedforward"] not in FEEDFORWARDS:
+        raise ScenarioError(f"[formation] feedforward = {res['feedforward']!r} is unknown; choose one of {FEEDFORWARDS}")
+    d = f.get("collision_distance", FORMATION_KEYS["collision_distance"])
+    if not (isinstance(d, int | float) and not isinstance(d, bool) and 0 <= d < float("inf")):
+        raise ScenarioError(f"[formation] collision_distance = {d!r} must be a number >= 0 [m]")
+    res["collision_distance"] = d
+    drones = f.get("drone", [])
+    if not isinstance(drones, list) or len(drones) not in (0, n) or not all(isinstance(t, dict) for t in drones):
+        got = f"{len(drones)} tables" if isinstance(drones, list) else repr(drones)
+        raise ScenarioError(f"[[formation.drone]] must be none or one table per drone, {n} in all; got {got}")
+    given_gains = raw.get("gains", {})
+    allowed_gains = set(out["gains"])
+    nominal = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}.get(out["model"]["source"], MAMBO_THESIS)
+    m0 = out["model"].get("mass", nominal["m"])
+    J0 = out["model"].get("inertia", list(nominal["J"]))
+    res["drone"] = []
+    for i in range(n):
+        t = drones[i] if drones else {}
+        where = f"[[formation.drone]] {i}"
+        _check_keys(f"formation.drone {i}", t, set(DRONE_KEYS))
+        if "source" in t:
+            if t["source"] not in ("thesis", "simulink"):
+                raise ScenarioError(f"{where}: source = {t['source']!r} is unknown; choose 'thesis' or 'simulink'")
+            src = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}[t["source"]]
+            m_base, J_base = src["m"], list(src["J"])
+        else:
+            m_base, J_base = m0, J0
+        m = t.get("mass", m_base)
+        if not (isinstance(m, int | float) and not isinstance(m, bool) and 0 < m < float("inf")):
+            raise ScenarioError(f"{where}: mass = {m!r} must be a positive number [kg]")
+        J = t["inertia"] if "inertia" in t else [j * m / m_base for j in _drone_vector(f"{where}: inertia", J_base)]
+        J = _drone_vector(f"{where}: inertia", J)
+        gains = dict(out["gains"])
+        for key, factor in (("K_omega", ATTITUDE_4_32["K_omega"]), ("K_R", ATTITUDE_4_32["K_R"])):
+            if key not in given_gains:
+                gains[key] = [factor * j for j in J]
+        own = t.get("gains", {})
+        if not isinstance(own, dict):
+            raise ScenarioError(f"{where}: gains must be a table of gains, got {own!r}")
+        _check_keys(f"formation.drone {i}: gains", own, allowed_gains)
+        gains |= own
+        ini = out["initial"]
+        rho = _drone_vector(f"{where}: rho", t["rho"]) if "rho" in t else [
+            a + b for a, b in zip(_drone_vector("[initial] rho", ini["rho"]), offsets[i])]  # fmt: skip
+        nu = _drone_vector(f"{where}: nu", t.get("nu", ini["nu"]))
+        res["drone"].append({"mass": m, "inertia": J, "gains": gains, "rho": rho, "nu": nu})
+    return res
+
+
 def resolve(raw: dict) -> dict:
     """Fill in defaults and check every key; returns plain values only (TOML/JSON-compatible)."""
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario is a table of sections, got {type(raw).__name__}")
-    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "sampling", *STUDY_SECTIONS, "name", "description"})
+    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "sampling", "formation", *STUDY_SECTIONS, "name",
+                                                  "description"})  # fmt: skip
     out = merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
     for section, given in raw.items():
         if section in DEFAULTS and not isinstance(given, dict):
@@ -237,10 +357,13 @@ def resolve(raw: dict) -> dict:
     ctrl = out["controller"]
     allowed = {
         "controller": set(DEFAULTS["controller"]) | set(KIND_DEFAULTS[kind]["controller"]) | OPTIONAL_KEYS["controller"],
-        "gains": set(KIND_DEFAULTS[kind]["gains"]) | OPTIONAL_KEYS["gains"],
+        "gains": set(KIND_DEFAULTS[kind]["gains"]) | OPTIONAL_KEYS["gains"] | (set(COUPLING_GAINS) if "formation" in raw else set()),
         "initial": set(DEFAULTS["initial"]) | OPTIONAL_KEYS["initial"]
         | ({*ESTIMATOR_KEYS, "rho_e", "nu_e"} if kind == "output" else set()),
     }
+    coupling = sorted(set(COUPLING_GAINS) & set(out["gains"]))
+    if coupling and "formation" not in raw:
+        raise ScenarioError(f"[gains] {coupling[0]} couples a formation's drones: add a [formation] section, or drop it")
     for section in ("controller", "gains", "initial", "simulation", "model", "plant", "wind"):
         keys = allowed.get(section, set(DEFAULTS[section]) | OPTIONAL_KEYS.get(section, set()))
         _check_keys(section, out[section], keys, f" for controller kind {kind!r}" if section in allowed else "")
@@ -251,6 +374,8 @@ def resolve(raw: dict) -> dict:
             if ctrl[key] not in choices:
                 raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
     ctrl.setdefault("kinf_factor", DEFAULT_KINF_FACTOR[ctrl["saturation"]])
+    if "formation" in raw:
+        out["gains"] = COUPLING_GAINS | out["gains"]
     _check_integral(ctrl, out["gains"])
     _check_wind(out["wind"])
     ini = out["initial"]
@@ -277,6 +402,8 @@ def resolve(raw: dict) -> dict:
                 out["sampling"]["plant_substeps"] = plant_steps(out["sampling"]["Ts"], smp["plant_dt"])
             except (TypeError, ValueError) as e:
                 raise ScenarioError(f"[sampling] {e}") from None
+    if "formation" in raw:
+        out["formation"] = _formation(raw, out)
     for section, study in STUDY_SECTIONS.items():
         if section not in raw:
             continue

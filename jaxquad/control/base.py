@@ -69,6 +69,12 @@ class Controller(eqx.Module):
         """c with its rotations moved back towards SO(3) (after a fixed-step solver step); the identity here."""
         return c
 
+    @property
+    def drones(self) -> int:
+        """The number of drones of a formation (jaxquad.control.formation), whose states and commands carry a
+        leading drone axis; 0 for one drone."""
+        return 0
+
     def __call__(self, gains, model, reference, y: Measurement, c):
         """(f, tau, c') for a measurement."""
         return self.commands(self.terms(gains, model, reference, y, c), c)

@@ -19,14 +19,19 @@ def sigma(e: Array, k0: Array, k_inf: Array) -> Array:
     return k0 * k_inf * e / jnp.sqrt(k_inf**2 + k0**2 * jnp.dot(e, e))
 
 
-def virtual_control(saturation: str, k_rho, k_nu, k0, k_inf, rho_e: Array, nu_e: Array, integral=None) -> Array:
+def virtual_control(saturation: str, k_rho, k_nu, k0, k_inf, rho_e: Array, nu_e: Array, integral=None,
+                    coupling=None) -> Array:  # fmt: skip
     """u of (4.11)/(4.16) ('joint') or (4.12) ('separate'), in the reference body frame [m/s^2]; `integral`, the
-    term k_int xi of integral action (jaxquad.control.integral), joins the position term inside the saturation."""
+    term k_int xi of integral action (jaxquad.control.integral), joins the position term inside the saturation, and
+    `coupling`, a formation's (position, velocity) terms (jaxquad.control.coupling), join theirs."""
     position = k_rho * rho_e if integral is None else k_rho * rho_e + integral
+    velocity = k_nu * nu_e
+    if coupling is not None:
+        position, velocity = position + coupling[0], velocity + coupling[1]
     if saturation == "joint":
-        return -sigma(position + k_nu * nu_e, k0, k_inf)
+        return -sigma(position + velocity, k0, k_inf)
     if saturation == "separate":
-        return -sigma(position, k0, k_inf) - sigma(k_nu * nu_e, k0, k_inf)
+        return -sigma(position, k0, k_inf) - sigma(velocity, k0, k_inf)
     raise ValueError(f"unknown saturation {saturation!r}; choose one of {SATURATIONS}")
 
 

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import Controller, TrackingErrors, attitude_restoring_term, checked_gains
+from jaxquad.control.coupling import Coupling, coupling_flow, coupling_terms
 from jaxquad.control.integral import (
     DEFAULT_INTEGRAL_LIMIT,
     check_integral,
@@ -50,18 +51,26 @@ class StateFeedbackGains(eqx.Module):
     """diag(K_R), attitude gain of (4.29), (3,) [N m]."""
     k_int: Array | None = None
     """Integral gain of the PID virtual control [1/s^3]; None without integral action."""
+    k_c: Array | None = None
+    """Formation coupling on the neighbours' position errors [1/s^2] (jaxquad.control.coupling); None alone."""
+    k_cv: Array | None = None
+    """Formation coupling on the neighbours' velocity errors [1/s]; None alone."""
 
 
-def state_feedback_gains(k_rho, k_nu, k0, kinf_factor, k, K_omega, K_R, k_int=None) -> StateFeedbackGains:
-    """Checked StateFeedbackGains from numbers (k_int None: no integral gain).
+def state_feedback_gains(k_rho, k_nu, k0, kinf_factor, k, K_omega, K_R, k_int=None, k_c=None,
+                         k_cv=None) -> StateFeedbackGains:  # fmt: skip
+    """Checked StateFeedbackGains from numbers (k_int None: no integral gain; k_c, k_cv None: no formation).
 
     Raises:
         ValueError: a gain that is not positive and finite, a wrong shape, or kinf_factor outside (0, 1).
     """
     shapes = {"k_rho": (), "k_nu": (), "k0": (), "kinf_factor": (), "k": (3,), "K_omega": (3,), "K_R": (3,)}
     values = dict(k_rho=k_rho, k_nu=k_nu, k0=k0, kinf_factor=kinf_factor, k=k, K_omega=K_omega, K_R=K_R)
-    if k_int is not None:
-        shapes["k_int"], values["k_int"] = (), k_int
+    for name, value in (("k_int", k_int), ("k_c", k_c), ("k_cv", k_cv)):
+        if value is not None:
+            shapes[name], values[name] = (), value
+    if (k_c is None) != (k_cv is None):
+        raise ValueError(f"a formation's coupling takes both gains k_c and k_cv, got k_c = {k_c}, k_cv = {k_cv}")
     out = checked_gains({n: (values[n], shape) for n, shape in shapes.items()}, "(4.11)-(4.29)")
     return StateFeedbackGains(**out)
 
@@ -134,6 +143,8 @@ class ErrorState(eqx.Module):
     """f_r' [N/s]."""
     xi: Array | None = None
     """Integral of rho_e (jaxquad.control.integral) [m s]; None without integral action."""
+    coupling: Coupling | None = None
+    """A formation member's view of its neighbours (jaxquad.control.coupling); None for a drone alone."""
 
 
 class StateFeedback(Controller):
@@ -157,12 +168,14 @@ class StateFeedback(Controller):
         it)."""
         return integral_start(self.integral, measurement.rho.dtype)
 
-    def thrust_vector(self, gains, model: QuadrotorModel, reference: Reference, rho_e, nu_e, f_r, xi=None):
-        """(u, f_r e3 + m u): the virtual control (4.11)/(4.12), with k_int xi where there is integral action, and
-        the thrust vector whose norm is f (4.17)."""
+    def thrust_vector(self, gains, model: QuadrotorModel, reference: Reference, rho_e, nu_e, f_r, xi=None,
+                      coupling: Coupling | None = None):  # fmt: skip
+        """(u, f_r e3 + m u): the virtual control (4.11)/(4.12), with k_int xi where there is integral action and a
+        formation's coupling terms where there are neighbours, and the thrust vector whose norm is f (4.17)."""
         kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
+        terms = None if coupling is None else coupling_terms(coupling, gains.k_c, gains.k_cv, rho_e, nu_e)
         u = virtual_control(self.saturation, gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e, nu_e,
-                            integral_term(xi, gains.k_int))  # fmt: skip
+                            integral_term(xi, gains.k_int), terms)  # fmt: skip
         return u, f_r * E3.astype(u.dtype) + model.m * u
 
     def error_flow(self, gains, model: QuadrotorModel, reference: Reference, ref: ReferenceState, Q, omega):
@@ -176,7 +189,7 @@ class StateFeedback(Controller):
         q3_rate_body = Q @ jnp.cross(omega, e3)  # Q S(omega) e3
 
         def flow(z: ErrorState) -> ErrorState:
-            f = jnp.linalg.norm(self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi)[1])
+            f = jnp.linalg.norm(self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)[1])
             return ErrorState(
                 rho_e=-jnp.cross(z.omega_r, z.rho_e) + z.nu_e,
                 nu_e=-jnp.cross(z.omega_r, z.nu_e) + (f / model.m) * z.q3 - (z.f_r / model.m) * e3,
@@ -185,17 +198,20 @@ class StateFeedback(Controller):
                 f_r=z.f_r_dot,
                 f_r_dot=ref.f_r_ddot,
                 xi=None if z.xi is None else integral_rate(self.integral, z.xi, z.rho_e, self.integral_limit),
+                coupling=None if z.coupling is None else coupling_flow(z.coupling, z.omega_r),
             )
 
         return flow
 
     def desired_rotation(self, gains, model, reference, z: ErrorState) -> Array:
         """(4.19)/(4.20): R_d = (3.11) with r replaced by f_d = (f_r e3 + m u)/f."""
-        F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi)[1]
+        F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)[1]
         return minimal_rotation(F / jnp.linalg.norm(F))
 
-    def error_state(self, ref: ReferenceState, y: Measurement, xi: Array | None = None) -> ErrorState:
-        """(4.4), the thrust axis Q e3 and the integral xi (None without integral action) at a measurement."""
+    def error_state(self, ref: ReferenceState, y: Measurement, xi: Array | None = None,
+                    coupling: Coupling | None = None) -> ErrorState:  # fmt: skip
+        """(4.4), the thrust axis Q e3, the integral xi (None without integral action) and a formation's coupling
+        (None alone) at a measurement."""
         return ErrorState(
             rho_e=ref.position_error(y.rho),
             nu_e=ref.velocity_error(y.R, y.nu),
@@ -204,16 +220,29 @@ class StateFeedback(Controller):
             f_r=ref.f_r,
             f_r_dot=ref.f_r_dot,
             xi=xi,
+            coupling=coupling,
         )
 
     def terms(self, gains: StateFeedbackGains, model: QuadrotorModel, reference: Reference, y: Measurement,
               c: Array | None = None) -> StateFeedbackTerms:  # fmt: skip
         """All quantities of the control law at one measurement and state c (xi; without integral action the empty
         state, not read)."""
-        ref = reference_state(reference.path, model, y.t)
-        z = self.error_state(ref, y, None if self.integral == "none" else c)
+        return self.terms_at(gains, model, reference, reference_state(reference.path, model, y.t), y, c)
+
+    def thrust_rate(self, gains, model, reference, ref: ReferenceState, y: Measurement, c, coupling: Coupling):
+        """(f, f'): the thrust (4.17) and its derivative along the error flow (4.5), at the reference state ref (what
+        a formation member tells its neighbours, jaxquad.control.formation)."""
+        z = self.error_state(ref, y, None if self.integral == "none" else c, coupling)
+        thrust = lambda z_: jnp.linalg.norm(self.thrust_vector(gains, model, reference, z_.rho_e, z_.nu_e, z_.f_r, z_.xi,
+                                                                z_.coupling)[1])  # noqa: E731
+        return flow_derivatives(thrust, z, self.error_flow(gains, model, reference, ref, ref.R_r.T @ y.R, y.omega), 1)
+
+    def terms_at(self, gains: StateFeedbackGains, model: QuadrotorModel, reference: Reference, ref: ReferenceState,
+                 y: Measurement, c: Array | None = None, coupling: Coupling | None = None) -> StateFeedbackTerms:  # fmt: skip
+        """terms at the reference state ref (computed once by the caller), with a formation's coupling if given."""
+        z = self.error_state(ref, y, None if self.integral == "none" else c, coupling)
         Q = ref.R_r.T @ y.R
-        u, F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi)
+        u, F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)
         f = jnp.linalg.norm(F)
         R_d, dR_d, ddR_d = flow_derivatives(
             lambda z_: self.desired_rotation(gains, model, reference, z_),

@@ -77,3 +77,13 @@ def sample_initial_states(nominal: PlantState, spec: BatchSpec) -> PlantState:
     spec.seed."""
     offsets = unit_offsets(spec.seed, spec.size, nominal.rho.dtype)
     return jax.vmap(perturb, (None, 0, None))(nominal, offsets, jnp.asarray(spec.spreads, nominal.rho.dtype))
+
+
+def sample_formation_states(nominal: PlantState, spec: BatchSpec) -> PlantState:
+    """spec.size formations around nominal (a leading drone axis N): every drone of every member perturbed on its own
+    (the offsets of sample_initial_states for spec.size * N members); leading axes (member, drone)."""
+    n, dtype = nominal.rho.shape[0], nominal.rho.dtype
+    offsets = unit_offsets(spec.seed, spec.size * n, dtype)
+    offsets = offsets.reshape(spec.size, n, *offsets.shape[1:])
+    spreads = jnp.asarray(spec.spreads, dtype)
+    return jax.vmap(jax.vmap(perturb, (0, 0, None)), (None, 0, None))(nominal, offsets, spreads)

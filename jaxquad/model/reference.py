@@ -149,7 +149,33 @@ class UserPath(eqx.Module):
         return sampled_extremes(self, model, horizon)
 
 
-Path = Circle | Hover | Lemniscate | UserPath
+class OffsetPath(eqx.Module):
+    """A formation member's path: rho_r(t) + R_r(t) d, the base path with the offset d fixed in the base reference's
+    body frame R_r (3.11). R_r is the minimal rotation of e3 onto the base's thrust direction (g e3 - rho_r'') / ||.||:
+    the offset tilts with the thrust but keeps its heading (R_r never yaws)."""
+
+    base: Circle | Hover | Lemniscate | UserPath
+    offset: Array
+    """d, in the base reference's body frame (3,) [m]."""
+    g: Array
+    """Gravity of (3.10) for the base's R_r [m/s^2]."""
+
+    def position(self, t: Array) -> Array:
+        p2 = time_derivatives(self.base.position, t, 2)[2]
+        B = self.g * jnp.array([0.0, 0.0, 1.0], dtype=p2.dtype) - p2
+        return self.base.position(t) + minimal_rotation(B / jnp.linalg.norm(B)) @ self.offset
+
+    def extremes(self, model: QuadrotorModel, horizon: float) -> Extremes:
+        """Sampled on a grid that resolves the path's minima (jaxquad.model.feasibility; host-side, not traceable)."""
+        return sampled_extremes(self, model, horizon)
+
+
+def offset_path(base, offset, g: float) -> OffsetPath:
+    """The base path moved by the offset d (3,) [m] in its reference body frame (OffsetPath)."""
+    return OffsetPath(base=base, offset=jnp.asarray(offset, dtype=jnp.float64), g=jnp.asarray(float(g)))
+
+
+Path = Circle | Hover | Lemniscate | UserPath | OffsetPath
 
 
 _closed_form_extremes = jax.jit(lambda path, model, horizon: path.extremes(model, horizon))
@@ -158,7 +184,7 @@ _closed_form_extremes = jax.jit(lambda path, model, horizon: path.extremes(model
 def extremes(path: Path, model: QuadrotorModel, horizon: float) -> Extremes:
     """The path's extremes over [0, horizon]: a user path's from its grid (host-side), the closed forms as one
     compiled program (run op by op, their few dozen operations would each compile on a command's first call)."""
-    if isinstance(path, UserPath):
+    if isinstance(path, UserPath | OffsetPath):
         return path.extremes(model, horizon)
     return _closed_form_extremes(path, model, horizon)
 

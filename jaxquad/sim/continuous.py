@@ -17,12 +17,14 @@ Array = jax.Array
 
 
 def closed_loop_field(controller, params: LoopParams):
-    """The closed-loop vector field (t, (x, c)) -> (x', c') of plant (3.24) and controller."""
+    """The closed-loop vector field (t, (x, c)) -> (x', c') of plant (3.24) and controller (every drone's plant, for
+    a formation)."""
+    plant = jax.vmap(plant_vector_field, (0, 0, 0, 0, None)) if controller.drones else plant_vector_field
 
     def field(t, state, args=None):
         x, c = state
         f, tau, dc = controller(params.gains, params.model, params.reference, exact_measurement(t, x), c)
-        return plant_vector_field(params.plant, x, f, tau, t), dc
+        return plant(params.plant, x, f, tau, t), dc
 
     return field
 
@@ -41,7 +43,7 @@ class ContinuousLoop(Loop):
         return fixed_step_method(self.sim.solver, self._field(params, y0), y0, self.sim.dt, self.sim.stiff_states)
 
     def init(self, params, x0, c0, key):
-        x0 = with_rotor_state(params.plant, x0)
+        x0 = self.each(with_rotor_state)(params.plant, x0)
         if c0 is None:
             c0 = self.controller.init(params.gains, params.model, params.reference,
                                       exact_measurement(jnp.zeros((), x0.rho.dtype), x0))  # fmt: skip
@@ -60,7 +62,7 @@ class ContinuousLoop(Loop):
         prepare, step = self._method(params, y0)
         t_out = jnp.asarray(i, y0[0].rho.dtype) * sim.output_dt
         prepared = jax.lax.cond(i % sim.jacobian_every == 0, lambda: prepare(t_out, y), lambda: prepared)
-        project = escape_guard(lambda z: (project_plant(z[0]), self.controller.project(z[1])), y0, sim.escape_bound,
+        project = escape_guard(lambda z: (self.each(project_plant)(z[0]), self.controller.project(z[1])), y0, sim.escape_bound,
                                lambda z: z)  # fmt: skip
         return fixed_steps(step, y, prepared, t_out, sim.steps_per_output, sim.dt, project, sim.checkpoint_steps), prepared
 
@@ -77,7 +79,7 @@ class ContinuousLoop(Loop):
 
     def rate(self, params, t, obs, terms):
         f, tau, dc = self.controller.commands(terms, obs.c)
-        return plant_vector_field(params.plant, obs.x, f, tau, t), dc
+        return self.each(plant_vector_field, (0, 0, 0, 0, None))(params.plant, obs.x, f, tau, t), dc
 
     def trajectory(self, params, start):
         if self.sim.solver in FIXED_STEP_SOLVERS:

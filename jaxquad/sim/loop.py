@@ -66,6 +66,15 @@ class Loop(eqx.Module):
         return {}
 
     @property
+    def drones(self) -> int:
+        """The formation's size (the plant state and the commands carry a leading drone axis), 0 for one drone."""
+        return self.controller.drones
+
+    def each(self, fn, in_axes=0):
+        """fn vmapped over the drone axis of a formation (in_axes as jax.vmap's); fn itself for one drone."""
+        return jax.vmap(fn, in_axes=in_axes) if self.drones else fn
+
+    @property
     def is_vector_field(self) -> bool:
         """Whether the loop is one vector field, so that rate gives d/dt (x, c) (not the sampled-data loop)."""
         return False

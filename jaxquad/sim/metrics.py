@@ -114,6 +114,39 @@ def summarize(ts: Array, s: Series, solver_failed: Array, divergence_bound: floa
     )
 
 
+class FormationMetrics(eqx.Module):
+    """A formation's own measures over one rollout, over every pair of drones i < j (whatever the communication
+    graph, so that graphs compare, "none" included)."""
+
+    formation_error: Array
+    """Series (T,): the mean over pairs of ||(rho_i - rho_j) - (rho_r,i - rho_r,j)|| [m]."""
+    mean_formation_error: Array
+    """Its time average [m]."""
+    final_formation_error: Array
+    """Its last value [m]."""
+    formation_settling_time: Array
+    """The last time the formation error exceeds 2 % of its t0 value [s] (the duration if it never settles)."""
+    formation_settled: Array
+    """Whether the formation error ends below that band."""
+    min_distance: Array
+    """The least distance between two drones over the flight [m] (a collision indicator)."""
+    min_distance_time: Array
+    """When it occurs [s]."""
+
+
+def formation_metrics(ts: Array, rho: Array, rho_r: Array) -> FormationMetrics:
+    """FormationMetrics from the drones' positions rho and references rho_r, each (T, N, 3)."""
+    i, j = np.triu_indices(rho.shape[1], 1)
+    relative = (rho[:, i] - rho[:, j]) - (rho_r[:, i] - rho_r[:, j])
+    error = jnp.mean(jnp.linalg.norm(relative, axis=-1), axis=1)
+    distance = jnp.min(jnp.linalg.norm(rho[:, i] - rho[:, j], axis=-1), axis=1)
+    t_settle, settled = settling_time(ts, error)
+    k = jnp.argmin(distance)
+    return FormationMetrics(formation_error=error, mean_formation_error=time_average(ts, error),
+                            final_formation_error=error[-1], formation_settling_time=t_settle, formation_settled=settled,
+                            min_distance=distance[k], min_distance_time=ts[k])  # fmt: skip
+
+
 def over_survivors(values, diverged, stat=np.mean) -> float | None:
     """stat (host-side) of per-member values over the members that did not diverge; None if every member did."""
     v = np.asarray(values, dtype=np.float64)[~np.asarray(diverged, dtype=bool)]

@@ -23,7 +23,7 @@ from jaxquad.model.dynamics import PlantState
 from jaxquad.model.sensors import Measurement, exact_measurement
 from jaxquad.sim.continuous import ContinuousLoop
 from jaxquad.sim.loop import Loop, escaped
-from jaxquad.sim.metrics import Metrics, Series, series_at, summarize
+from jaxquad.sim.metrics import FormationMetrics, Metrics, Series, formation_metrics, series_at, summarize
 from jaxquad.sim.sampled import SampledLoop
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation
 
@@ -55,6 +55,9 @@ class Rollout(eqx.Module):
     """Sampled-data loop: what the controller measured at the last sample before each of ts, if kept."""
     rotor_saturation: Array | None = None
     """Sampled-data loop with rotors: the fraction of samples at which a rotor command was out of its range."""
+    formation: FormationMetrics | None = None
+    """A formation's own measures (jaxquad.sim.metrics.formation_metrics); None for one drone, whose series,
+    metrics, states and reference then carry a drone axis after the time axis."""
 
 
 def with_drawn_gusts(params: LoopParams, duration: float) -> LoopParams:
@@ -109,12 +112,17 @@ def rollout(loop: Loop, params: LoopParams, x0: PlantState, c0: Any = None, key:
             ((err, diag), terms), tangent = jax.linearize(evaluate, t, o.x, o.c)
             (_, rates), _ = tangent(jnp.ones_like(t), *loop.rate(params, t, o, terms))
             diag |= {"d" + k: v for k, v in rates.items() if k.startswith("V_")}
-        return series_at(err, o.x.R), diag, r.path.position(t)
+        return loop.each(series_at)(err, o.x.R), diag, loop.each(lambda p: p.position(t))(r.path)
 
     series, diag, rho_r = jax.vmap(at)(ts, obs)
-    metrics = summarize(ts, series, failed, sim.divergence_bound)
+    formation = None
+    if loop.drones:  # every drone's metrics, and the formation's
+        metrics = jax.vmap(summarize, (None, 1, None, None))(ts, series, failed, sim.divergence_bound)
+        formation = formation_metrics(ts, obs.x.rho, rho_r)
+    else:
+        metrics = summarize(ts, series, failed, sim.divergence_bound)
     xs, cs, ys = obs.x, (obs.c if has_state(obs.c) else None), obs.y
     if not keep_states:
         xs, cs, rho_r, ys = None, None, None, None
     return Rollout(ts=ts, series=series, metrics=metrics, diagnostics=diag, x=xs, controller_state=cs, rho_r=rho_r,
-                   num_steps=steps, measured=ys, **loop.extras(last))  # fmt: skip
+                   num_steps=steps, measured=ys, formation=formation, **loop.extras(last))  # fmt: skip

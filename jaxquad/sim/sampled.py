@@ -73,23 +73,43 @@ def advance_controller(controller, integrator: str, params: LoopParams, y: Measu
 
 def initial_carry(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, x0: PlantState, key: Array,
                   c0: Any = None) -> Carry:  # fmt: skip
-    """The loop at t = 0 (the drone at rest: the ground holds its weight), with the key of the samples' noise."""
+    """The loop at t = 0 (the drone at rest: the ground holds its weight), with the key of the samples' noise; a
+    formation's drones each with their own sensors and estimator (a leading drone axis, noise keys folded by drone)."""
     dtype = x0.rho.dtype
-    x0 = with_rotor_state(params.plant, x0)
-    y0 = exact_measurement(jnp.zeros((), dtype), x0)
+    each = per_drone(controller.drones)
+    x0 = each(with_rotor_state)(params.plant, x0)
+    y0 = per_drone_time(exact_measurement(jnp.zeros((), dtype), x0), controller.drones)
     if c0 is None:
         c0 = controller.init(params.gains, params.model, params.reference, y0)
-    f0, tau0 = jnp.asarray(params.plant.m * params.plant.g, dtype), jnp.zeros(3, dtype)
+    f0 = jnp.asarray(params.plant.m * params.plant.g, dtype)
+    tau0 = jnp.zeros((*f0.shape, 3), dtype)
     empty = jnp.zeros((0,), dtype)
     est0, pending0 = empty, empty
     if sampling.sensors == "mambo":
         key, key0 = jax.random.split(key)
-        pending0 = read_sensors(hardware.sensors, params.plant, jnp.zeros((), dtype), x0, f0, tau0, key0)
-        est0 = MamboEstimator(calibration=hardware.calibration, Ts=jnp.asarray(sampling.Ts, dtype)).init(
-            pending0, x0.rho, x0.R
-        )
-    return Carry(x=x0, c=c0, estimator=est0, pending=pending0, f=f0, tau=tau0, y=y0, saturated=jnp.zeros((), jnp.int32),
-                 key=key)  # fmt: skip
+        estimator = MamboEstimator(calibration=hardware.calibration, Ts=jnp.asarray(sampling.Ts, dtype))
+        read = lambda plant, x, f, tau, k: read_sensors(hardware.sensors, plant, jnp.zeros((), dtype), x, f, tau, k)  # noqa: E731
+        pending0 = each(read)(params.plant, x0, f0, tau0, drone_keys(key0, controller.drones))
+        est0 = each(estimator.init)(pending0, x0.rho, x0.R)
+    return Carry(x=x0, c=c0, estimator=est0, pending=pending0, f=f0, tau=tau0, y=y0,
+                 saturated=jnp.zeros(f0.shape, jnp.int32), key=key)  # fmt: skip
+
+
+def per_drone(drones: int):
+    """fn -> fn vmapped over a formation's drone axis (every argument mapped); the identity for one drone."""
+    return (lambda fn: jax.vmap(fn)) if drones else (lambda fn: fn)
+
+
+def per_drone_time(y: Measurement, drones: int) -> Measurement:
+    """y with its time given per drone in a formation (as each drone's estimator stamps it); y for one drone."""
+    if not drones:
+        return y
+    return Measurement(t=jnp.broadcast_to(y.t, (drones,)), rho=y.rho, nu=y.nu, R=y.R, omega=y.omega)
+
+
+def drone_keys(key: Array, drones: int) -> Array:
+    """One noise key per drone of a formation (fold_in by drone index); the key itself for one drone."""
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(drones)) if drones else key
 
 
 def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts: Array):
@@ -97,22 +117,24 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
     the plant under the held (f, tau). Ts is an argument (not sampling.Ts) so that a study can vmap over it."""
     estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts)
     h = Ts / sampling.plant_substeps
+    each = per_drone(controller.drones)
 
     def sample(carry: Carry, k) -> Carry:
         t = k * Ts
         x = carry.x
         if sampling.sensors == "mambo":
-            r = read_sensors(hardware.sensors, params.plant, t, x, carry.f, carry.tau, jax.random.fold_in(carry.key, k))
-            y, est = estimator.update(carry.estimator, carry.pending, t)  # last sample's readings: one late
+            read = lambda plant, x_, f_, tau_, key: read_sensors(hardware.sensors, plant, t, x_, f_, tau_, key)  # noqa: E731
+            r = each(read)(params.plant, x, carry.f, carry.tau, drone_keys(jax.random.fold_in(carry.key, k), controller.drones))
+            y, est = each(lambda e, p: estimator.update(e, p, t))(carry.estimator, carry.pending)  # last sample's readings: one late
             pending = r
         else:
-            y, est, pending = exact_measurement(t, x), carry.estimator, carry.pending
+            y, est, pending = per_drone_time(exact_measurement(t, x), controller.drones), carry.estimator, carry.pending
         f, tau, dc = controller(params.gains, params.model, params.reference, y, carry.c)
         c = advance_controller(controller, sampling.controller_integrator, params, y, carry.c, dc, Ts)
-        out = jnp.asarray(False)
+        out = jnp.zeros(jnp.shape(f), bool)
         if sampling.rotors:
-            f, tau, out = apply_rotors(hardware.rotors, f, tau)
-        field = lambda s, z: plant_vector_field(params.plant, z, f, tau, s)  # noqa: E731
+            f, tau, out = each(lambda f_, tau_: apply_rotors(hardware.rotors, f_, tau_))(f, tau)
+        field = lambda s, z: each(lambda p, z_, f_, tau_: plant_vector_field(p, z_, f_, tau_, s))(params.plant, z, f, tau)  # noqa: E731
         x = jax.lax.fori_loop(0, sampling.plant_substeps, lambda i, z: project_plant(rk4_step(field, t + i * h, z, h)), x)
         return Carry(x=x, c=c, estimator=est, pending=pending, f=f, tau=tau, y=y, saturated=carry.saturated + out,
                      key=carry.key)  # fmt: skip

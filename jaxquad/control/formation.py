@@ -1,0 +1,137 @@
+"""A formation: N drones, each under its own state-feedback controller (Sec. 4) on its own path, coupled to its
+neighbours on a communication graph through its virtual control (jaxquad.control.coupling; docs/model.md section 13).
+
+The drones are a leading axis of the gains, the nominal models, the references and the measurements, and every
+drone's law is one vmap over it. What drone i needs of its neighbours j (a_ij > 0):
+
+* their measured positions and velocities, for e_j and e_j' (every feed-forward);
+* feedforward = "exact": also their thrust accelerations T_j = (f_j / m_j) R_j e3 and the rates T_j', communicated.
+  Then e_j'' = T_j - T_r,j and e_j''' = T_j' - T_r,j' (T_r,j the same of j's reference), and drone i's omega_d and
+  omega_d' are the derivatives of its R_d along the nominal motion of the whole formation. T_j' takes f_j', which
+  takes T_k of j's neighbours: the law is evaluated in three rounds (thrusts, thrust rates, the full law);
+* feedforward = "states": nothing more; drone i takes its neighbours' errors as moving at constant velocity
+  (e_j'' = e_j''' = 0) in its feed-forward. One round, and only states cross the graph.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad.control.base import Controller
+from jaxquad.control.coupling import Coupling
+from jaxquad.control.state_feedback import StateFeedback, StateFeedbackTerms
+from jaxquad.core.so3 import skew
+from jaxquad.model.dynamics import E3
+from jaxquad.model.reference import ReferenceState, reference_state
+from jaxquad.model.sensors import Measurement
+
+Array = jax.Array
+
+FEEDFORWARDS = ("exact", "states")
+"""What a drone's feed-forward knows of its neighbours (module docstring)."""
+GRAPHS = ("none", "ring", "complete")
+"""The named communication graphs of [formation] graph."""
+
+
+def adjacency(n: int, graph: str | None = None, edges=None) -> np.ndarray:
+    """The symmetric 0/1 adjacency matrix (n, n) of a named graph or of undirected edges [[i, j], ...] (0-based).
+
+    Raises:
+        ValueError: an unknown graph name, an edge that is not two distinct drone indices below n, or both given.
+    """
+    if (graph is None) == (edges is None):
+        raise ValueError("give either a named graph or a list of edges, not both")
+    A = np.zeros((n, n))
+    if edges is not None:
+        for edge in edges:
+            if (not isinstance(edge, list | tuple) or len(edge) != 2
+                    or not all(isinstance(i, int) and not isinstance(i, bool) for i in edge)):  # fmt: skip
+                raise ValueError(f"edge {edge!r} must be a pair of drone indices [i, j]")
+            i, j = edge
+            if not (0 <= i < n and 0 <= j < n):
+                raise ValueError(f"edge {list(edge)} names a drone that does not exist: the formation has drones 0 to {n - 1}")
+            if i == j:
+                raise ValueError(f"edge {list(edge)} joins drone {i} to itself; an edge joins two drones")
+            A[i, j] = A[j, i] = 1.0
+        return A
+    if graph not in GRAPHS:
+        raise ValueError(f"unknown graph {graph!r}; choose one of {GRAPHS}, or give edges = [[i, j], ...]")
+    if graph == "complete":
+        return np.ones((n, n)) - np.eye(n)
+    if graph == "ring" and n > 1:
+        for i in range(n):
+            A[i, (i + 1) % n] = A[(i + 1) % n, i] = 1.0
+    return A
+
+
+def thrust_acceleration(f: Array, R: Array, f_dot: Array, omega: Array, m: Array) -> tuple[Array, Array]:
+    """(T, T') with T = (f / m) R e3, the acceleration the thrust gives (inertial, NED: rho'' = g e3 - T), and its
+    rate with R' = R S(omega)."""
+    e3 = E3.astype(R.dtype)
+    return (f / m) * R @ e3, (f_dot / m) * R @ e3 + (f / m) * R @ (skew(omega) @ e3)
+
+
+class FormationController(Controller):
+    """N state-feedback drones coupled on a graph (module docstring). Gains, models, references, measurements and
+    states carry a leading drone axis; terms are every drone's StateFeedbackTerms, stacked."""
+
+    drone: StateFeedback
+    """Every drone's law (its saturation and integral action)."""
+    A: Array
+    """Adjacency of the communication graph (N, N), symmetric, zero diagonal."""
+    feedforward: str = eqx.field(static=True, default="exact")
+    """'exact' or 'states' (FEEDFORWARDS)."""
+
+    def __check_init__(self):
+        if self.feedforward not in FEEDFORWARDS:
+            raise ValueError(f"unknown feedforward {self.feedforward!r}; choose one of {FEEDFORWARDS}")
+
+    @property
+    def drones(self) -> int:
+        return int(self.A.shape[0])
+
+    def _per_drone(self, y: Measurement) -> Measurement:
+        """y with its time given per drone (the continuous loop measures every drone at one t)."""
+        t = jnp.broadcast_to(y.t, y.rho.shape[:1])
+        return Measurement(t=t, rho=y.rho, nu=y.nu, R=y.R, omega=y.omega)
+
+    def init(self, gains, model, reference, y):
+        return jax.vmap(self.drone.init)(gains, model, reference, self._per_drone(y))
+
+    def couplings(self, gains, model, reference, refs: ReferenceState, y: Measurement, c) -> Coupling:
+        """Every drone's Coupling at one instant, from the measured states (and, feedforward = 'exact', the thrusts
+        and their rates of two rounds of the law)."""
+        A = self.A.astype(y.rho.dtype)
+        e = refs.rho_r - y.rho
+        e_dot = refs.rho_r_dot - jnp.einsum("nij,nj->ni", y.R, y.nu)
+        zero = jnp.zeros_like(e)
+        cp = Coupling(degree=jnp.sum(A, axis=1), n=A @ e, n_dot=A @ e_dot, n_ddot=zero, n_dddot=zero, R_r=refs.R_r)
+        if self.feedforward == "states":
+            return cp
+        drone = self.drone
+        ref_T = jax.vmap(thrust_acceleration)(refs.f_r, refs.R_r, refs.f_r_dot, refs.omega_r, model.m)
+        thrust = lambda g, m, r, ref, y_, c_, cp_: drone.thrust_vector(  # noqa: E731
+            g, m, r, ref.position_error(y_.rho), ref.velocity_error(y_.R, y_.nu), ref.f_r,
+            None if drone.integral == "none" else c_, cp_)[1]  # fmt: skip
+        f = jnp.linalg.norm(jax.vmap(thrust)(gains, model, reference, refs, y, c, cp), axis=-1)
+        T, _ = jax.vmap(thrust_acceleration)(f, y.R, jnp.zeros_like(f), y.omega, model.m)
+        cp = Coupling(degree=cp.degree, n=cp.n, n_dot=cp.n_dot, n_ddot=A @ (T - ref_T[0]), n_dddot=zero, R_r=cp.R_r)
+        f, f_dot = jax.vmap(drone.thrust_rate)(gains, model, reference, refs, y, c, cp)
+        T, T_dot = jax.vmap(thrust_acceleration)(f, y.R, f_dot, y.omega, model.m)
+        return Coupling(degree=cp.degree, n=cp.n, n_dot=cp.n_dot, n_ddot=cp.n_ddot, n_dddot=A @ (T_dot - ref_T[1]),
+                        R_r=cp.R_r)  # fmt: skip
+
+    def terms(self, gains, model, reference, y, c=None) -> StateFeedbackTerms:
+        y = self._per_drone(y)
+        refs = jax.vmap(lambda r, m, t: reference_state(r.path, m, t))(reference, model, y.t)
+        cp = self.couplings(gains, model, reference, refs, y, c)
+        return jax.vmap(self.drone.terms_at)(gains, model, reference, refs, y, c, cp)
+
+    def commands(self, terms, c):
+        return jax.vmap(self.drone.commands)(terms, c)
+
+    def tracking_errors(self, terms, y):
+        return jax.vmap(self.drone.tracking_errors)(terms, self._per_drone(y))
