@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.sim.metrics import Metrics, over_survivors
+from jaxquad.sim.metrics import over_survivors
 from jaxquad.sim.rollout import Rollout
 
 FORMATION_KEYS = ("mean_formation_error", "final_formation_error", "formation_settling_time", "min_distance")
@@ -17,17 +17,6 @@ FORMATION_KEYS = ("mean_formation_error", "final_formation_error", "formation_se
 min_distance, the least over them."""
 DRONE_KEYS = ("mean_position_error", "final_position_error", "max_position_error", "settling_time")
 """The per-drone numbers of the JSON (batch means over the formations that did not diverge)."""
-
-
-def pooled(m: Metrics) -> Metrics:
-    """Each formation's drone metrics (leading axes member, drone) pooled into one member's: the means of the
-    time-averaged errors, the largest of the largest and of the settling times, the mean final error; settled if
-    every drone is, diverged if any is."""
-    mean, top = lambda a: jnp.mean(a, axis=-1), lambda a: jnp.max(a, axis=-1)  # noqa: E731
-    return Metrics(mean_position_error=mean(m.mean_position_error), settling_time=top(m.settling_time),
-                   settled=jnp.all(m.settled, axis=-1), final_position_error=mean(m.final_position_error),
-                   max_position_error=top(m.max_position_error), mean_error_measure=mean(m.mean_error_measure),
-                   max_rotation_defect=top(m.max_rotation_defect), diverged=jnp.any(m.diverged, axis=-1))  # fmt: skip
 
 
 def _number(x) -> float | None:

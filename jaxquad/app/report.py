@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.analysis.lyapunov import monotonicity, observer_for
-from jaxquad.app.formation_report import formation_rows, formation_section, pooled
+from jaxquad.app.formation_report import formation_rows, formation_section
 from jaxquad.app.scenario import Scenario
 from jaxquad.control.base import TrackingErrors
 from jaxquad.core.programs import ProgramTiming, compile_program
@@ -19,7 +19,7 @@ from jaxquad.model.dynamics import PlantState
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.batch import batch_rollout
 from jaxquad.sim.loop import Loop
-from jaxquad.sim.metrics import over_survivors
+from jaxquad.sim.metrics import over_survivors, pooled
 from jaxquad.sim.rollout import Rollout
 from jaxquad.sim.settings import LoopParams
 
@@ -86,7 +86,7 @@ def _finite_or_none(x: float):
 
 def batch_metrics(rollout: Rollout) -> dict:
     """Batch means of the metrics over the members that did not diverge, with the per-member lists beside them (a
-    formation's drones pooled per member: formation_report.pooled)."""
+    formation's drones pooled per member: jaxquad.sim.metrics.pooled)."""
     m = rollout.metrics if rollout.formation is None else pooled(rollout.metrics)
     ok = ~np.asarray(m.diverged)
     out: dict = {}

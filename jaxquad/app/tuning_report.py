@@ -64,8 +64,9 @@ def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict
 
 
 def _fmt(v) -> str:
+    """A gain or figure for a table: a list (a diagonal, or a formation's per-drone values) in brackets."""
     if isinstance(v, list):
-        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
     return "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
 
 

@@ -114,6 +114,17 @@ def summarize(ts: Array, s: Series, solver_failed: Array, divergence_bound: floa
     )
 
 
+def pooled(m: Metrics) -> Metrics:
+    """A formation's drone metrics (a trailing drone axis) pooled into one member's: the means of the time-averaged
+    and final errors, the largest of the largest errors, defects and settling times; settled if every drone is,
+    diverged if any is."""
+    mean, top = lambda a: jnp.mean(a, axis=-1), lambda a: jnp.max(a, axis=-1)  # noqa: E731
+    return Metrics(mean_position_error=mean(m.mean_position_error), settling_time=top(m.settling_time),
+                   settled=jnp.all(m.settled, axis=-1), final_position_error=mean(m.final_position_error),
+                   max_position_error=top(m.max_position_error), mean_error_measure=mean(m.mean_error_measure),
+                   max_rotation_defect=top(m.max_rotation_defect), diverged=jnp.any(m.diverged, axis=-1))  # fmt: skip
+
+
 class FormationMetrics(eqx.Module):
     """A formation's own measures over one rollout, over every pair of drones i < j (whatever the communication
     graph, so that graphs compare, "none" included)."""

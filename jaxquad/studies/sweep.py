@@ -49,13 +49,13 @@ from jaxquad.model.reference import (
 )
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.loop import Loop
-from jaxquad.sim.metrics import over_survivors
+from jaxquad.sim.metrics import over_survivors, pooled
 from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams
 from jaxquad.studies import checkpoints
 from jaxquad.studies.chunks import fly_in_chunks
 from jaxquad.studies.problem import Problem, Section
-from jaxquad.studies.tuning.gain_map import ELEMENTS, TUNABLE, expand, gain_value, tunable
+from jaxquad.studies.tuning.gain_map import COUPLING_GAINS, ELEMENTS, TUNABLE, expand, gain_value, tunable
 
 SWEEP_DEFAULTS = {"kind": "grid", "chunk": 4096, "points": 64, "seed": 0, "gains": {}, "trajectory": {}, "initial": {}}
 KINDS = ("grid", "random")
@@ -77,6 +77,8 @@ BOUNDS = {"positive": (lambda v: v > 0, "> 0"), "nonnegative": (lambda v: v >= 0
 PREFIXES = {"trajectory": "trajectory.", "initial": "initial."}
 PERCENTILES = (50, 90)
 METRICS = ("mean_position_error", "settling_time", "max_position_error")
+FORMATION_METRICS = ("mean_formation_error", "min_distance")
+"""What a formation's sweep reports besides METRICS (of its drones pooled: jaxquad.sim.metrics.pooled)."""
 
 
 def columns(names: tuple[str, ...], group: str) -> tuple[tuple[int, str], ...]:
@@ -122,9 +124,10 @@ def _axis(table: str, name: str, value, kind: str, bound: str, rng, points: int)
     return v
 
 
-def sweep_spec(section: dict, controller: dict, trajectory_kind: str = "circle", batch: bool = True) -> SweepSpec:
+def sweep_spec(section: dict, controller: dict, trajectory_kind: str = "circle", batch: bool = True,
+               formation: bool = False) -> SweepSpec:  # fmt: skip
     """SweepSpec from a [sweep] table, for a scenario of the given resolved [controller] and trajectory kind, with or
-    without a [batch] (whose spreads [sweep.initial] sweeps).
+    without a [batch] (whose spreads [sweep.initial] sweeps), a formation or one drone.
 
     Raises:
         ValueError: an unknown key, gain or parameter, an empty sweep or grid axis, a value out of range, a bad
@@ -146,10 +149,14 @@ def sweep_spec(section: dict, controller: dict, trajectory_kind: str = "circle",
         raise ValueError("[sweep.gains] is empty (and so are [sweep.trajectory] and [sweep.initial]): give at least "
                          "one name and its values, e.g. k_rho = [1.0, 1.8]")  # fmt: skip
     for name in s["gains"]:
-        if name not in tunable(controller):
+        if name not in tunable(controller, formation):
             raise ValueError(f"unknown gain {name!r} in [sweep.gains] for controller kind {controller['kind']!r}"
                              + (" (k_int needs [controller] integral)" if name == "k_int" else "")
-                             + f"; sweepable: {list(tunable(controller))}")  # fmt: skip
+                             + (" (it couples a formation: it needs [formation])" if name in COUPLING_GAINS else "")
+                             + f"; sweepable: {list(tunable(controller, formation))}")  # fmt: skip
+    if formation and s["trajectory"]:
+        raise ValueError("[sweep.trajectory] moves one drone's path; a formation's drones each fly their own offset "
+                         "path: sweep gains or [sweep.initial] instead")  # fmt: skip
     allowed = TRAJECTORY_PARAMETERS[trajectory_kind]
     for name in s["trajectory"]:
         if name not in allowed:
@@ -160,7 +167,7 @@ def sweep_spec(section: dict, controller: dict, trajectory_kind: str = "circle",
             raise ValueError(f"unknown parameter {name!r} in [sweep.initial]; sweepable: the [batch] spreads {list(SPREADS)}")
     if s["initial"] and not batch:
         raise ValueError("[sweep.initial] sweeps the spreads of [batch]: add a [batch] section (size = ...)")
-    entries = [("gains", n, n, "positive") for n in expand(s["gains"], controller)]
+    entries = [("gains", n, n, "positive") for n in expand(s["gains"], controller, formation)]
     entries += [("trajectory", n, PREFIXES["trajectory"] + n, allowed[n][2]) for n in s["trajectory"]]
     entries += [("initial", n, PREFIXES["initial"] + n, "nonnegative") for n in s["initial"]]
     rng = np.random.default_rng(s["seed"])
@@ -170,12 +177,14 @@ def sweep_spec(section: dict, controller: dict, trajectory_kind: str = "circle",
 
 
 def _check_section(given: dict, resolved: dict) -> SweepSpec:
-    return sweep_spec(given, resolved["controller"], resolved["trajectory"]["kind"], batch="batch" in resolved)
+    return sweep_spec(given, resolved["controller"], resolved["trajectory"]["kind"], batch="batch" in resolved,
+                      formation="formation" in resolved)  # fmt: skip
 
 
 SECTION = Section(
     defaults=SWEEP_DEFAULTS, check=_check_section, fill_defaults=False,
-    names=lambda: {"gains": {kind: tunable({"kind": kind, "integral": "position"}) for kind in TUNABLE},
+    names=lambda: {"gains": {kind: tunable({"kind": kind, "integral": "position"}) for kind in TUNABLE}
+                   | {"formation": COUPLING_GAINS},
                    "trajectory": {k: tuple(v) for k, v in TRAJECTORY_PARAMETERS.items()}, "initial": {"": SPREADS}},
 )  # fmt: skip
 """[sweep] as the configuration sees it (jaxquad.app.schema): recorded as given, its sub-tables' names by kind."""
@@ -193,7 +202,7 @@ def with_gains(gains, names: tuple[str, ...], row: jax.Array):
         elif name in DIAGONALS:
             updates[name] = gain_value(gains, name) * v
         else:
-            updates[name] = v
+            updates[name] = jnp.broadcast_to(v, jnp.shape(getattr(gains, name)))  # every drone's, in a formation
     if not updates:
         return gains
     return eqx.tree_at(lambda g: [getattr(g, f) for f in updates], gains, list(updates.values()))
@@ -280,7 +289,7 @@ def sweep_chunk(base: SweepBase, names: tuple[str, ...], rows, offsets, keys, me
 
     def one(row, offset, key):
         p = with_point(base.params, names, row, base.loop.sim.duration)
-        x = perturb(base.nominal, offset, spreads_at(base.spreads, names, row))
+        x = base.loop.each(perturb, (0, 0, None))(base.nominal, offset, spreads_at(base.spreads, names, row))
         c = c0
         if c0 is not None and new_path:  # build()'s estimator start, for this point's path
             c = controller.init(p.gains, p.model, p.reference, exact_measurement(jnp.zeros(()), base.nominal))
@@ -288,7 +297,10 @@ def sweep_chunk(base: SweepBase, names: tuple[str, ...], rows, offsets, keys, me
                 given = base.c0_given
                 c = eqx.tree_at(lambda e: [getattr(e, k) for k in given], c, [getattr(c0, k) for k in given])
         r = rollout(base.loop, p, x, c, key, keep_states=False)
-        return {k: getattr(r.metrics, k) for k in (*METRICS, "diverged")}
+        if r.formation is None:
+            return {k: getattr(r.metrics, k) for k in (*METRICS, "diverged")}
+        m = pooled(r.metrics)  # a formation's drones pooled, and its own measures
+        return {k: getattr(m, k) for k in (*METRICS, "diverged")} | {k: getattr(r.formation, k) for k in FORMATION_METRICS}
 
     return sharded_vmap(one, (rows, offsets, keys), (0, 0, None if keys is None else 0), mesh=mesh)
 
@@ -331,11 +343,16 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
     check_points(scenario, spec)
     B = 1 if scenario.batch is None else scenario.batch.size
     dtype = scenario.initial.rho.dtype
-    offsets_all = unit_offsets(scenario.batch.seed, B, dtype) if scenario.batch else jnp.zeros((1, len(SPREADS), 3), dtype)
+    n = scenario.controller.drones  # a formation's drones are each moved on their own
+    offsets_all = (unit_offsets(scenario.batch.seed, B * max(n, 1), dtype) if scenario.batch
+                   else jnp.zeros((max(n, 1), len(SPREADS), 3), dtype))  # fmt: skip
+    if n:
+        offsets_all = offsets_all.reshape(-1, n, len(SPREADS), 3)
     keys_all = None if scenario.sampling is None else scenario.noise_keys()
     total = spec.values.shape[0] * B
     chunk = min(spec.chunk, total)  # a sweep smaller than one chunk flies no padding
-    results = {k: np.full(total, np.nan) for k in METRICS} | {"diverged": np.zeros(total, bool)}
+    metrics = METRICS + (FORMATION_METRICS if n else ())
+    results = {k: np.full(total, np.nan) for k in metrics} | {"diverged": np.zeros(total, bool)}
     base = sweep_base(scenario)
     available = jax.devices()  # every process's, once jax.distributed is initialised
     if devices is not None and not 1 <= devices <= len(available):
@@ -376,7 +393,7 @@ def point_rows(scenario, spec: SweepSpec, results: dict, B: int) -> dict:
         sl = slice(p * B, (p + 1) * B)
         d = results["diverged"][sl]
         row = {"point": p, **dict(zip(spec.names, values.tolist())), "members": B, "diverged": int(np.sum(d))}
-        for k in METRICS:
+        for k in (k for k in (*METRICS, *FORMATION_METRICS) if k in results):
             row |= {f"{k}_{s}": over_survivors(results[k][sl], d, f) for s, f in stats.items()}
         rows.append(row)
     return {"scenario": scenario.resolved | {"name": scenario.name}, "names": list(spec.names), "kind": spec.kind,

@@ -54,6 +54,7 @@ TUNING_DEFAULTS = {
     "wind": 0.0,
     "motor_time_constant": 0.0,
     "turbulence": 0.0,
+    "formation_weight": 0.0,
 }
 """Every [tuning] key with its default (tune = None: every tunable gain, gain_map.tunable)."""
 PLANT_SPREADS = ("mass", "inertia", "noise", "drag", "wind", "motor_time_constant", "turbulence")
@@ -141,10 +142,14 @@ class TuningConfig:
     turbulence: float
     """Domain randomisation: each member's [wind] intensity times (1 + u), u uniform in [-it, it] (each member
     flies its own gusts in any case)."""
+    formation_weight: float
+    """A formation's J: the mean over its drones of theirs plus formation_weight times its time-averaged formation
+    error (jaxquad.sim.metrics.FormationMetrics) [-]."""
 
 
-def tuning_config(section: dict, controller: dict) -> TuningConfig:
-    """A checked TuningConfig from a [tuning] table (missing keys take TUNING_DEFAULTS) under a resolved [controller].
+def tuning_config(section: dict, controller: dict, formation: bool = False) -> TuningConfig:
+    """A checked TuningConfig from a [tuning] table (missing keys take TUNING_DEFAULTS) under a resolved [controller],
+    of a formation or one drone.
 
     Raises:
         ValueError: an unknown key, an unknown gain name, nothing left to tune, a non-positive learning rate, batch,
@@ -157,13 +162,13 @@ def tuning_config(section: dict, controller: dict) -> TuningConfig:
     for key in ("tune", "freeze"):
         if v[key] is not None and not (isinstance(v[key], list | tuple) and all(isinstance(n, str) for n in v[key])):
             raise ValueError(f"[tuning] {key} must be a list of gain names, got {v[key]!r}")
-    tune = expand(tunable(controller) if v["tune"] is None else v["tune"], controller)
-    freeze = expand(v["freeze"], controller)
+    tune = expand(tunable(controller, formation) if v["tune"] is None else v["tune"], controller, formation)
+    freeze = expand(v["freeze"], controller, formation)
     tuned = tuple(n for n in tune if n not in freeze)
     if not tuned:
         raise ValueError(
             f"nothing left to tune: tune = {list(tune)} minus freeze = {list(freeze)} is empty; "
-            f"tunable for controller kind {controller['kind']!r}: {list(tunable(controller))}"
+            f"tunable for controller kind {controller['kind']!r}: {list(tunable(controller, formation))}"
         )
     for key in ("steps", "batch", "validation_batch", "checkpoint_every", "validate_every"):
         if not (isinstance(v[key], int) and not isinstance(v[key], bool) and v[key] >= 1):
@@ -176,7 +181,14 @@ def tuning_config(section: dict, controller: dict) -> TuningConfig:
     for key in ("learning_rate", "clip_norm", "settling_width", "box", "sigma"):
         if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
             raise ValueError(f"[tuning] {key} must be positive and finite, got {v[key]!r}")
-    for key in ("settling_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
+    if v["formation_weight"] and not formation:
+        raise ValueError(f"[tuning] formation_weight = {v['formation_weight']!r} weighs a formation's error: it needs "
+                         "a [formation] section")  # fmt: skip
+    if formation and any(v[k] for k in PLANT_SPREADS):
+        spread = next(k for k in PLANT_SPREADS if v[k])
+        raise ValueError(f"[tuning] {spread} = {v[spread]!r}: a formation's drones keep their own plants; domain "
+                         "randomisation of formations is not supported, set it to 0")  # fmt: skip
+    for key in ("settling_weight", "formation_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
                 "estimator_attitude", "estimator_rate", *PLANT_SPREADS):  # fmt: skip
         if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 <= v[key] < math.inf):
             raise ValueError(f"[tuning] {key} must be >= 0 and finite, got {v[key]!r}")
@@ -216,5 +228,6 @@ def tuning_config(section: dict, controller: dict) -> TuningConfig:
     return TuningConfig(tuned=tuned, **{k: (float(v[k]) if k in floats and v[k] is not None else v[k]) for k in fields})
 
 
-SECTION = Section(defaults=TUNING_DEFAULTS, check=lambda given, resolved: tuning_config(given, resolved["controller"]))
+SECTION = Section(defaults=TUNING_DEFAULTS,
+                  check=lambda given, resolved: tuning_config(given, resolved["controller"], "formation" in resolved))
 """[tuning] as the configuration sees it (jaxquad.app.schema)."""

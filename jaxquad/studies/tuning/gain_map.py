@@ -26,6 +26,8 @@ TUNABLE = {
 With integral action ([controller] integral) k_int joins them (tunable)."""
 
 INTEGRAL_GAIN = "k_int"
+COUPLING_GAINS = ("k_c", "k_cv")
+"""A formation's coupling gains (jaxquad.control.coupling): tunable where the scenario has a [formation]."""
 
 GROUPS = {"L": ("L1", "L2", "L3"), "k": ("k1", "k2", "k3")}
 """Shorthands accepted in `tune` and `freeze`."""
@@ -34,20 +36,21 @@ ELEMENTS = {"L1": ("L", 0), "L2": ("L", 1), "L3": ("L", 2), "k1": ("k", 0), "k2"
 """Names that are one entry of a gain vector: (field, index)."""
 
 
-def tunable(controller: dict) -> tuple[str, ...]:
+def tunable(controller: dict, formation: bool = False) -> tuple[str, ...]:
     """The names a tuning run or a sweep may change under a resolved [controller]: TUNABLE[kind], then k_int where
-    there is integral action."""
+    there is integral action, then k_c, k_cv in a formation."""
     names = TUNABLE[controller["kind"]]
-    return names + (INTEGRAL_GAIN,) if controller.get("integral", "none") != "none" else names
+    names = names + (INTEGRAL_GAIN,) if controller.get("integral", "none") != "none" else names
+    return names + COUPLING_GAINS if formation else names
 
 
-def expand(names, controller: dict) -> tuple[str, ...]:
-    """Names with the shorthands L, k expanded, checked against tunable(controller), in that order.
+def expand(names, controller: dict, formation: bool = False) -> tuple[str, ...]:
+    """Names with the shorthands L, k expanded, checked against tunable(controller, formation), in that order.
 
     Raises:
         ValueError: an unknown name (the message lists the tunable ones).
     """
-    allowed, kind = tunable(controller), controller["kind"]
+    allowed, kind = tunable(controller, formation), controller["kind"]
     out = set()
     for name in names:
         members = GROUPS.get(name, (name,))
@@ -55,6 +58,8 @@ def expand(names, controller: dict) -> tuple[str, ...]:
         if unknown == [INTEGRAL_GAIN]:
             raise ValueError(f"gain {INTEGRAL_GAIN!r} needs integral action: set [controller] integral = 'altitude' "
                              "or 'position'")  # fmt: skip
+        if len(unknown) == 1 and unknown[0] in COUPLING_GAINS:
+            raise ValueError(f"gain {unknown[0]!r} couples a formation's drones: it needs a [formation] section")
         if unknown:
             raise ValueError(
                 f"unknown gain {name!r} for controller kind {kind!r}; tunable: {list(allowed)} (or the groups "
@@ -65,10 +70,11 @@ def expand(names, controller: dict) -> tuple[str, ...]:
 
 
 def gain_value(gains, name: str) -> Array:
-    """The value of one tunable name (a scalar, or a 3-vector for a diagonal)."""
+    """The value of one tunable name (a scalar, or a 3-vector for a diagonal; with a leading drone axis in a
+    formation's gains)."""
     if name in ELEMENTS:
         field, i = ELEMENTS[name]
-        return getattr(gains, field)[i]
+        return getattr(gains, field)[..., i]
     return getattr(gains, name)
 
 
@@ -100,9 +106,11 @@ class GainMap(eqx.Module):
     """theta -> gains: the starting gains with the tuned names replaced, every condition kept (module docstring)."""
 
     initial: StateFeedbackGains | OutputFeedbackGains
-    """The gains at theta = 0."""
+    """The gains at theta = 0 (a formation's: every drone's, a leading drone axis)."""
     tuned: tuple[str, ...] = eqx.field(static=True)
     """The tuned names, in TUNABLE order."""
+    drones: int = eqx.field(static=True, default=0)
+    """A formation's size: theta then scales every drone's gain by one factor (0: one drone)."""
 
     def __check_init__(self):
         if not self.tuned:
@@ -110,7 +118,8 @@ class GainMap(eqx.Module):
 
     def theta0(self) -> dict[str, Array]:
         """theta at the starting gains: zeros shaped like each tuned value."""
-        return {n: jnp.zeros_like(gain_value(self.initial, n)) for n in self.tuned}
+        one = (lambda a: a[0]) if self.drones else (lambda a: a)  # noqa: E731
+        return {n: jnp.zeros_like(one(gain_value(self.initial, n))) for n in self.tuned}
 
     def __call__(self, theta: dict[str, Array]):
         g = self.initial
@@ -131,7 +140,7 @@ def gains_feasible(gains) -> Array:
     output_feedback_gains): every entry positive and finite, kinf_factor < 1, and L3 > 2 L2 / L1 where there is an
     observer. The map gives such gains for every finite theta; this counts what a search proposed."""
     leaves = [jnp.ravel(getattr(gains, n)) for n in gains.__dataclass_fields__ if getattr(gains, n) is not None]
-    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x) & (x > 0)) for x in leaves])) & (gains.kinf_factor < 1)
+    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x) & (x > 0)) for x in leaves])) & jnp.all(gains.kinf_factor < 1)
     if hasattr(gains, "L"):
         ok = ok & (gains.L[2] > 2.0 * gains.L[1] / gains.L[0])
     return ok

@@ -27,7 +27,7 @@ from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.core.parallel import batch_mesh
 from jaxquad.core.programs import compile_program
 from jaxquad.model.aerodynamics import Aerodynamics
-from jaxquad.model.initial_conditions import BatchSpec, ball, sample_initial_states
+from jaxquad.model.initial_conditions import BatchSpec, ball, sample_formation_states, sample_initial_states
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.model.propulsion import Propulsion
 from jaxquad.model.turbulence import Turbulence
@@ -85,7 +85,7 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
     (each member its own), per-member noise keys for the sampled-data loop and noise factors if it randomises the
     sensor noise; reproducible from seed."""
     spec = BatchSpec(size=size, seed=seed, position=cfg.position, velocity=cfg.velocity, attitude=cfg.attitude, rate=cfg.rate)
-    x0 = sample_initial_states(scenario.initial, spec)
+    x0 = (sample_formation_states if scenario.controller.drones else sample_initial_states)(scenario.initial, spec)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
     k_att, k_rate, k_m, k_J = jax.random.split(key, 4)
     c0 = None
@@ -121,9 +121,10 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
 
 def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
     return Objective(
-        loop=scenario.loop, params=scenario.params, gain_map=GainMap(initial=scenario.params.gains, tuned=cfg.tuned),
+        loop=scenario.loop, params=scenario.params,
+        gain_map=GainMap(initial=scenario.params.gains, tuned=cfg.tuned, drones=scenario.controller.drones),
         settling_weight=cfg.settling_weight, settling_width=cfg.settling_width,
-        divergence_penalty=cfg.divergence_penalty,
+        divergence_penalty=cfg.divergence_penalty, formation_weight=cfg.formation_weight,
     )  # fmt: skip
 
 

@@ -19,7 +19,7 @@ from jaxquad.core.parallel import per_member, sharded_vmap
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.sim.loop import Loop
-from jaxquad.sim.metrics import time_average
+from jaxquad.sim.metrics import pooled, time_average
 from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams, Sampling
 from jaxquad.studies.tuning.gain_map import GainMap, gains_feasible
@@ -77,6 +77,8 @@ class Objective(eqx.Module):
     """Width of the surrogate's smoothing, in ln(e / band) (settling_surrogate)."""
     divergence_penalty: float = eqx.field(static=True)
     """J of a member that diverged [m]."""
+    formation_weight: float = eqx.field(static=True, default=0.0)
+    """A formation's weight on its time-averaged formation error beside its drones' mean J [-]."""
 
     @property
     def sampling(self) -> Sampling | None:
@@ -94,9 +96,16 @@ class Objective(eqx.Module):
             loop = eqx.tree_at(lambda lp: lp.hardware.sensors, loop, loop.hardware.sensors.noise_scaled(noise_scale))
         run = rollout(loop, params, x0, c0, key, keep_states=False)
         m = run.metrics
-        surrogate = settling_surrogate(run.ts, run.series.position_error, width=self.settling_width)
-        raw = m.mean_position_error + self.settling_weight * surrogate
-        true = m.mean_position_error + self.settling_weight * m.settling_time
+        if run.formation is None:
+            surrogate = settling_surrogate(run.ts, run.series.position_error, width=self.settling_width)
+            raw = m.mean_position_error + self.settling_weight * surrogate
+            true = m.mean_position_error + self.settling_weight * m.settling_time
+        else:  # the mean over the drones of their J, and the weighted formation error
+            surrogate = jax.vmap(lambda e: settling_surrogate(run.ts, e, width=self.settling_width), 1)(run.series.position_error)
+            shape = self.formation_weight * run.formation.mean_formation_error
+            raw = jnp.mean(m.mean_position_error + self.settling_weight * surrogate) + shape
+            true = jnp.mean(m.mean_position_error + self.settling_weight * m.settling_time) + shape
+            m, surrogate = pooled(m), jnp.max(surrogate)
         penalty = jnp.asarray(self.divergence_penalty, raw.dtype)
         return {
             "objective": jnp.where(m.diverged, penalty, raw),
