@@ -27,6 +27,7 @@ TITLES = {
     "jets": "Derivative chains: nested jvp against Taylor mode (`jets.py`)",
     "convergence": "The convergence study (`convergence.py`)",
     "tuners": "The tuners side by side (`tuners.py`)",
+    "formation": "Formations (`formation.py`)",
 }
 PROVENANCE = ("date", "machine", "device", "device_count", "jax")
 """What common.provenance() adds to every document."""
@@ -131,6 +132,10 @@ def key_figures(results: dict) -> dict[str, float]:
         out[f"sweep chunk {r['chunk']}: rollouts per hour"] = r["rollouts_per_hour"]
     for r in bench.get("convergence", {}).get("rows", []):
         out[f"{r['what']}: starts per s"] = r["starts_per_s"]
+    for r in bench.get("formation", {}).get("rows", []):
+        label = f"{r['peer']} {r['solver']} {r['feedforward']} B={r['batch']}"
+        out[f"{label}: sim s / wall s"] = r["sim_s_per_wall_s"]
+        out[f"{label}: compile s"] = r["compile_s"]
     for r in bench.get("compile", {}).get("rows", []):
         out[f"{r['program']}: trace + lower + compile s"] = r["total_s"]
         out[f"{r['program']}: StableHLO ops"] = r["stablehlo_ops"]
@@ -219,6 +224,13 @@ def headline(results: dict) -> str:
         lines.append(f"* The convergence study: {study['starts']:,} thirty-second starts of the state-feedback loop in "
                      f"{(study['compile_s'] + study['run_s']) / 60:.1f} minutes, compile included "
                      f"({study['starts_per_s']:,.0f} starts per second) {link}.")  # fmt: skip
+    formations = bench.get("formation", {}).get("rows", [])
+    flock = _pick(formations, peer="jaxquad formation", solver="rk4", feedforward="exact", batch=256)
+    alone = _pick(formations, peer="jaxquad, drones alone", solver="rk4", batch=1024)
+    if flock and alone:
+        lines.append(f"* Formations: 256 formations of four distinct coupled drones over 30 s, RK4 at 10 ms, "
+                     f"{flock['sim_s_per_wall_s']:,.0f} formation-seconds per wall second ({flock['drone_sim_s_per_wall_s']:,.0f} "
+                     f"drone-seconds; the same 1,024 drones flown alone: {alone['sim_s_per_wall_s']:,.0f}) {link}.")  # fmt: skip
     tuners = bench.get("tuners", {})
     verdict = next((line for line in tuner_verdicts(tuners) if line.startswith("* **tune-sf**")), None)
     if verdict and not results.get("quick"):

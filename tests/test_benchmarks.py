@@ -116,3 +116,15 @@ def test_tuners_benchmark_quick(tmp_path):
     assert (tmp_path / "tuners.png").stat().st_size > 10_000 and (tmp_path / "tuners-curves.json").exists()
     text = "\n".join(_script("report").tuner_verdicts(doc))
     assert "* **thesis-4.2**: adam" in text and "Infeasible proposals: 0; NaN objectives: 0." in text
+
+
+@pytest.mark.slow
+def test_formation_benchmark_quick(tmp_path):
+    """Formations of four against the same drones alone, in one run."""
+    module = _script("formation")
+    out = tmp_path / "formation.json"
+    rows = module.main(["--quick", "--out", str(out)])
+    assert json.loads(out.read_text())["rows"] == json.loads(json.dumps(rows))
+    assert [(r["peer"], r["batch"], r["drones"]) for r in rows] == [("jaxquad formation", 2, 8), ("jaxquad, drones alone", 8, 8)]
+    assert all(r["diverged"] == 0 and r["sim_s_per_wall_s"] > 0 and r["compile_s"] > 0 for r in rows)
+    assert rows[0]["drone_sim_s_per_wall_s"] == 4 * rows[0]["sim_s_per_wall_s"] and rows[0]["mean_formation_error"] > 0

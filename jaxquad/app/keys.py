@@ -34,6 +34,10 @@ SECTIONS = {
                    "C_omega) sweeps a factor on the scenario's diagonal; every other name sets the value.",
     "sweep.trajectory": "Scalars of [trajectory] to sweep (table columns `trajectory.NAME`); each point is checked "
                         "for feasibility and gets its own f_min.",
+    "formation": "Optional: present, the scenario flies N drones on one path, each on its offset and under its own "
+                 "state feedback, coupled on a communication graph (docs/model.md, Formations).",
+    "formation.drone": "Optional [[formation.drone]] tables, none or one per drone, in drone order: each drone's own "
+                       "numbers (the rest as the scenario's).",
     "sweep.initial": "Spreads of [batch] to sweep (columns `initial.NAME`); needs a [batch].",
 }
 """One line per section."""
@@ -88,6 +92,10 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "C_omega": (_V3, "N m s", "diag(C_omega), the rate-observer gain (5.20b)."),
         "c_R": ("number", "1/(N m s)", "Attitude innovation gain (5.20a)."),
         "c_omega": ("number", "", "Rate innovation gain (5.20b)."),
+        "k_c": ("number", "1/s^2", "Formation coupling on the neighbours' position errors: k_c sum_j a_ij (e_i - e_j) "
+                "joins the position term inside the saturation; only with [formation]."),
+        "k_cv": ("number", "1/s", "Formation coupling on the neighbours' velocity errors, joining the velocity term; "
+                 "only with [formation]."),
     },
     "initial": {
         "rho": (_V3, "m", "Position, NED."),
@@ -222,6 +230,30 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
                                 "needs a motor lag."),
         "turbulence": ("number", "", "Each member's [wind] intensity times (1 + u), u in [-it, it]; needs [wind] kind "
                        "= \"turbulence\" (each member flies its own gusts in any case)."),
+        "formation_weight": ("number", "", "A formation's J: the mean of its drones' J plus formation_weight times its "
+                             "time-averaged formation error; needs [formation]."),
+    },
+    "formation": {
+        "drones": ("integer", "", "N, the number of drones (at least 2)."),
+        "offsets": ("N x 3 numbers", "m", "Drone i flies rho_r + R_r d_i: its offset d_i in the reference's body frame "
+                    "R_r (3.11), which tilts with the thrust but never yaws."),
+        "graph": ("string", "", '"none" (no coupling: every drone alone) | "ring" | "complete"; or give edges.'),
+        "edges": ("list of [i, j]", "", "Undirected edges of the communication graph, drones numbered from 0 (instead "
+                  "of graph)."),
+        "feedforward": ("string", "", '"exact": neighbours send their thrust accelerations and rates, and omega_d, '
+                        "omega_d' follow the whole formation's nominal motion; \"states\": only their measured states "
+                        "cross the graph (their errors taken at constant velocity)."),
+        "collision_distance": ("number", "m", "A formation whose least distance between two drones falls below it "
+                               "counts as a collision in the reports."),
+    },
+    "formation.drone": {
+        "source": ("string", "", 'The drone\'s Mambo parameters: "thesis" | "simulink" (default: [model]\'s).'),
+        "mass": ("number", "kg", "Its mass (plant and its controller's model)."),
+        "inertia": (_V3, "kg m^2", "Its inertia diagonal; default the nominal inertia times mass / nominal mass."),
+        "gains": ("table", "", "Its gains over [gains]; K_omega, K_R default to (4.32) on its own inertia unless "
+                  "[gains] gives them."),
+        "rho": (_V3, "m", "Its start; default [initial] rho + its offset."),
+        "nu": (_V3, "m/s", "Its start velocity; default [initial] nu."),
     },
     "sweep": {
         "kind": ("string", "", '"grid" (the product of all axes) | "random" (`points` draws of all ranges).'),
@@ -248,7 +280,7 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
     },
     "sweep.gains": {
         **{n: ("list | {low, high, log}", "", f"Values of the gain {n} ([gains])." ) for n in
-           ("k_rho", "k_nu", "k0", "c_R", "c_omega", "k_int")},
+           ("k_rho", "k_nu", "k0", "c_R", "c_omega", "k_int", "k_c", "k_cv")},
         **{f"k{i}": ("list | {low, high, log}", "", f"Values of the entry k{i} of k.") for i in (1, 2, 3)},
         **{f"L{i}": ("list | {low, high, log}", "", f"Values of the entry L{i} of L.") for i in (1, 2, 3)},
         **{n: ("list | {low, high, log}", "", f"Factors on the diagonal {n}.") for n in ("K_omega", "K_R", "C_omega")},

@@ -135,7 +135,7 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
         if sampling.rotors:
             f, tau, out = each(lambda f_, tau_: apply_rotors(hardware.rotors, f_, tau_))(f, tau)
         field = lambda s, z: each(lambda p, z_, f_, tau_: plant_vector_field(p, z_, f_, tau_, s))(params.plant, z, f, tau)  # noqa: E731
-        x = jax.lax.fori_loop(0, sampling.plant_substeps, lambda i, z: project_plant(rk4_step(field, t + i * h, z, h)), x)
+        x = jax.lax.fori_loop(0, sampling.plant_substeps, lambda i, z: each(project_plant)(rk4_step(field, t + i * h, z, h)), x)
         return Carry(x=x, c=c, estimator=est, pending=pending, f=f, tau=tau, y=y, saturated=carry.saturated + out,
                      key=carry.key)  # fmt: skip
 

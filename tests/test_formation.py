@@ -1,0 +1,223 @@
+"""Formations (jaxquad.control.formation): with no graph every drone is the single-drone loop on its offset path, in
+continuous time and in the 5 ms loop; the exact feed-forward is the time derivative of R_d along the flight; coupling
+lowers the formation error of formation-distinct-4; the formation objective's gradient in k_c; sweeps, the CLI's
+outputs and the bad inputs."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxquad.app.cli import main
+from jaxquad.app.scenario import ScenarioError, load
+from jaxquad.control.formation import adjacency
+from jaxquad.control.state_feedback import StateFeedback
+from jaxquad.core.so3 import vee
+from jaxquad.model.dynamics import PlantState
+from jaxquad.model.reference import InfeasiblePathError, OffsetPath, circle, offset_path
+from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.batch import run_batch
+from jaxquad.sim.rollout import make_loop, rollout
+from jaxquad.sim.settings import LoopParams
+from jaxquad.studies.sweep import sweep
+from jaxquad.studies.tuning.loop import draw_batch, make_objective
+
+RK4 = ["simulation.solver='rk4'", "simulation.dt=0.01", "simulation.output_dt=0.05"]
+
+
+def drone(tree, i):
+    return jax.tree.map(lambda a: a[i], tree)
+
+
+def alone(scenario, i) -> tuple[LoopParams, PlantState]:
+    """Drone i of a formation scenario as a drone alone: its own gains (no coupling), model, plant and offset path."""
+    p = scenario.params
+    gains = dataclasses.replace(drone(p.gains, i), k_c=None, k_cv=None)
+    return LoopParams(gains=gains, plant=drone(p.plant, i), model=drone(p.model, i), reference=drone(p.reference, i)), drone(scenario.initial, i)
+
+
+def test_offsets_turn_with_the_reference_attitude():
+    """rho_r,i = rho_r + R_r d with the base reference's own R_r (3.11); a zero offset is the base path bit for bit."""
+    base = circle()
+    d = jnp.array([0.3, -0.2, 0.1])
+    from jaxquad.model.params import mambo
+    from jaxquad.model.reference import reference_state
+
+    ref = reference_state(base, mambo(), jnp.asarray(0.7))
+    np.testing.assert_allclose(np.asarray(offset_path(base, d, 9.81).position(jnp.asarray(0.7))),
+                               np.asarray(ref.rho_r + ref.R_r @ d), rtol=0, atol=1e-15)  # fmt: skip
+    zero = OffsetPath(base=base, offset=jnp.zeros(3), g=jnp.asarray(9.81))
+    assert np.array_equal(np.asarray(zero.position(jnp.asarray(0.7))), np.asarray(base.position(jnp.asarray(0.7))))
+
+
+def test_adjacency_of_the_named_graphs_and_edges():
+    np.testing.assert_array_equal(adjacency(4, "ring"), [[0, 1, 0, 1], [1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]])
+    np.testing.assert_array_equal(adjacency(3, "complete"), np.ones((3, 3)) - np.eye(3))
+    np.testing.assert_array_equal(adjacency(3, "none"), np.zeros((3, 3)))
+    np.testing.assert_array_equal(adjacency(3, edges=[[0, 2]]), [[0, 0, 1], [0, 0, 0], [1, 0, 0]])
+
+
+def test_graph_none_is_every_drone_alone_in_continuous_time():
+    sc = load("formation-distinct-4", [*RK4, "simulation.duration=3.0", "formation.graph='none'"])
+    run = run_batch(*sc.rollout_arguments(sc.params, sc.initial_batch()), keep_states=True)
+    single = make_loop(StateFeedback(), sc.simulation)
+    fly = jax.jit(lambda p, x: rollout(single, p, x))
+    for i in range(sc.controller.drones):
+        r = fly(*alone(sc, i))
+        np.testing.assert_allclose(np.asarray(run.x.rho[0, :, i]), np.asarray(r.x.rho), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(run.x.R[0, :, i]), np.asarray(r.x.R), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(run.series.f[0, :, i]), np.asarray(r.series.f), rtol=1e-12)
+
+
+def test_graph_none_is_every_drone_alone_in_the_5ms_loop_and_each_has_its_own_noise():
+    """Mambo sensors and estimator per drone: without noise each drone is its single-drone sampled loop; with noise,
+    the drones' estimation errors differ (each its own noise stream)."""
+    over = ["simulation.duration=1.0", "simulation.output_dt=0.05", "sampling.sensors='mambo'", "formation.graph='none'"]
+    quiet = load("formation-3", [*over, "sampling.noise_scale=0.0"])
+    run = run_batch(*quiet.rollout_arguments(quiet.params, quiet.initial_batch()), keep_states=True)
+    single = make_loop(StateFeedback(), quiet.simulation, quiet.sampling, quiet.hardware)
+    fly = jax.jit(lambda p, x, k: rollout(single, p, x, key=k))
+    for i in range(3):
+        r = fly(*alone(quiet, i), quiet.noise_keys()[0])
+        np.testing.assert_allclose(np.asarray(run.x.rho[0, :, i]), np.asarray(r.x.rho), rtol=0, atol=1e-12)
+    noisy = load("formation-3", over)
+    run = run_batch(*noisy.rollout_arguments(noisy.params, noisy.initial_batch()), keep_states=True)
+    error = np.asarray(run.measured.rho[0] - run.x.rho[0])  # (T, drone, 3)
+    assert np.max(np.abs(error[:, 0] - error[:, 1])) > 1e-6 and np.max(np.abs(error[:, 1] - error[:, 2])) > 1e-6
+
+
+def _omega_d_errors(feedforward: str) -> tuple[float, float]:
+    """The largest gap between omega_d (and omega_d') of the law and the derivative of R_d (and omega_d) along a
+    flight of formation-distinct-4 on its nominal plant, relative to the largest |omega_d| (|omega_d'|). The
+    derivative: central differences at h and 2h on the same samples, Richardson-extrapolated (error O(h^4))."""
+    h = 5e-4
+    sc = load("formation-distinct-4", ["simulation.solver='rk4'", f"simulation.dt={h}", f"simulation.output_dt={h}",
+                                       "simulation.duration=0.4", f"formation.feedforward='{feedforward}'"])  # fmt: skip
+    run = run_batch(*sc.rollout_arguments(sc.params, sc.initial_batch()), keep_states=True)
+    p, ctrl = sc.params, sc.controller
+    terms = jax.jit(jax.vmap(lambda t, x: ctrl.terms(p.gains, p.model, p.reference, exact_measurement(t, x),
+                                                     jnp.zeros((4, 0)))))(run.ts[0], drone(run.x, 0))  # fmt: skip
+    R_d, w, dw = np.asarray(terms.R_d), np.asarray(terms.omega_d), np.asarray(terms.omega_d_dot)
+    k = np.arange(20, 780, 40)
+    rate = lambda X: (4 * (X[k + 1] - X[k - 1]) / (2 * h) - (X[k + 2] - X[k - 2]) / (4 * h)) / 3  # noqa: E731
+    w_fd = np.asarray(jax.vmap(jax.vmap(lambda a, b: vee(a.T @ b)))(R_d[k], rate(R_d)))
+    return (float(np.max(np.abs(w[k] - w_fd)) / np.max(np.abs(w[k]))),
+            float(np.max(np.abs(dw[k] - rate(w))) / np.max(np.abs(dw[k]))))  # fmt: skip
+
+
+def test_the_exact_feedforward_is_the_derivative_of_R_d_along_the_formation_and_states_is_not():
+    """Plain central differences at h = 0.5 ms leave 6e-6 and 4e-5 (and a quarter of that at h / 2: the O(h^2)
+    truncation, as for the drones flown alone); extrapolated they leave what the checks below allow. The states
+    feed-forward is off by 66 % while the neighbours accelerate."""
+    exact, states = _omega_d_errors("exact"), _omega_d_errors("states")
+    assert exact[0] < 1e-8 and exact[1] < 1e-7, exact
+    assert states[0] > 0.1 and states[1] > 0.1, states
+
+
+def test_coupling_lowers_the_formation_error_of_distinct_drones():
+    coupled = load("formation-distinct-4")
+    runs = {}
+    for graph in ("complete", "none"):
+        sc = load("formation-distinct-4", [f"formation.graph='{graph}'"])
+        runs[graph] = run_batch(*sc.rollout_arguments(sc.params, sc.initial_batch()))
+    c, n = runs["complete"], runs["none"]
+    assert float(c.formation.mean_formation_error[0]) < 0.7 * float(n.formation.mean_formation_error[0])
+    for r in (c, n):
+        assert not np.any(np.asarray(r.metrics.diverged))
+        assert np.all(np.asarray(r.metrics.final_position_error) < 1e-5)  # every drone converges
+    assert float(c.formation.min_distance[0]) > coupled.resolved["formation"]["collision_distance"]
+    assert float(c.formation.final_formation_error[0]) < 1e-8
+
+
+def test_the_formation_objective_gradient_in_k_c_matches_central_differences():
+    sc = load("formation-distinct-4", [*RK4, "simulation.duration=3.0"])
+    cfg = sc.tuning({"tune": ["k_c", "k_cv"], "formation_weight": 1.0, "batch": 2})
+    objective, batch = make_objective(sc, cfg), draw_batch(sc, cfg, 2, 0)
+    loss = jax.jit(lambda theta: objective(theta, batch)[0])
+    theta = objective.gain_map.theta0()
+    grad = jax.grad(loss)(theta)["k_c"]
+    h = 1e-5
+    up, down = (loss({**theta, "k_c": theta["k_c"] + s}) for s in (h, -h))
+    fd = (up - down) / (2 * h)
+    assert np.isfinite(float(grad)) and abs(float(grad)) > 1e-4
+    np.testing.assert_allclose(float(grad), float(fd), rtol=1e-6)
+
+
+def test_a_sweep_over_k_c_reports_the_formation_columns():
+    sc = load("formation-3", [*RK4, "simulation.duration=2.0"])
+    doc = sweep(sc, {"gains": {"k_c": [0.5, 2.0]}}, progress=False)
+    rows = doc["points"]
+    assert [r["k_c"] for r in rows] == [0.5, 2.0]
+    assert all(r["mean_formation_error_mean"] > 0 and r["min_distance_mean"] > 0 for r in rows)
+    assert rows[1]["mean_formation_error_mean"] < rows[0]["mean_formation_error_mean"]
+
+
+def test_simulate_writes_the_formation_section_its_plot_and_animation(tmp_path, capsys):
+    out = tmp_path / "f3"
+    assert main(["simulate", "formation-3", "--set", "simulation.duration=2.0", "--json", f"{out}.json",
+                 "--plot", f"{out}.png", "--animation", f"{out}.gif"]) == 0  # fmt: skip
+    doc = json.loads(out.with_suffix(".json").read_text())
+    f = doc["formation"]
+    assert f["drones"] == 3 and f["graph"] == "ring" and f["feedforward"] == "exact"
+    assert len(f["per_drone"]["mean_position_error"]) == 3 and len(f["formation_error"]) == len(doc["t"])
+    assert f["min_distance"] > 0.5 and f["collisions"] == 0
+    assert out.with_suffix(".png").stat().st_size > 0 and out.with_suffix(".gif").stat().st_size > 0
+    assert "mean formation error" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "overrides, error, match",
+    [
+        (["formation.offsets=[[0.0, 0.0, 0.0]]"], ScenarioError, r"offsets must list one \[dx, dy, dz\] per drone, 3 in all; got 1"),
+        (["formation.edges=[[0, 3]]", "formation.graph='ring'"], ScenarioError, "either graph or edges"),
+        (["formation.graph='star'"], ScenarioError, "unknown graph 'star'"),
+        (["formation.drones=1"], ScenarioError, r"drones = 1 must be an integer >= 2"),
+        (["formation.feedforward='guess'"], ScenarioError, "feedforward = 'guess' is unknown"),
+        (["formation.collision_distance=-1.0"], ScenarioError, "collision_distance = -1.0"),
+        (["controller.kind='output'"], ScenarioError, "state feedback"),
+        (["wind.kind='turbulence'"], ScenarioError, "turbulence"),
+        (["plant.mass=0.07"], ScenarioError, r"\[plant\] mass is per drone"),
+        (["gains.k_c=0.0"], ScenarioError, "gain k_c must be positive"),
+        (["tuning.mass=0.1"], ScenarioError, "domain randomisation of formations"),
+        (["sweep.trajectory.radius=[1.0, 2.0]"], ScenarioError, r"\[sweep.trajectory\] moves one drone's path"),
+    ],
+)
+def test_bad_formations(overrides, error, match):
+    with pytest.raises(error, match=match):
+        load("formation-3", overrides)
+
+
+def test_an_edge_to_a_missing_drone_and_bad_drone_tables():
+    raw = load("formation-3").resolved
+    edges = {**raw, "formation": {k: v for k, v in raw["formation"].items() if k not in ("graph", "drone")}}
+    with pytest.raises(ScenarioError, match=r"edge \[0, 3\] names a drone that does not exist: the formation has drones 0 to 2"):
+        load({**edges, "formation": {**edges["formation"], "edges": [[0, 1], [0, 3]]}})
+    with pytest.raises(ScenarioError, match=r"must be none or one table per drone, 3 in all; got 2 tables"):
+        load({**edges, "formation": {**edges["formation"], "drone": [{}, {}]}})
+    with pytest.raises(ScenarioError, match=r"\[\[formation.drone\]\] 1: mass = -0.05 must be a positive number"):
+        load({**edges, "formation": {**edges["formation"], "drone": [{}, {"mass": -0.05}, {}]}})
+
+
+def test_coupling_keys_need_a_formation():
+    with pytest.raises(ScenarioError, match=r"\[gains\] k_c couples a formation's drones: add a \[formation\] section"):
+        load("thesis-6.1", ["gains.k_c=1.0"])
+    with pytest.raises(ScenarioError, match="formation_weight = 1.0 weighs a formation's error"):
+        load("thesis-6.1", ["tuning.formation_weight=1.0"])
+    with pytest.raises(ScenarioError, match="'k_c' couples a formation's drones: it needs a \\[formation\\] section"):
+        load("thesis-6.1", ["tuning.tune=['k_c']"])
+
+
+def test_an_infeasible_drone_is_named():
+    """On the lemniscate [a cos wt, (a/2) sin 2wt, -h] the base path crosses its centre at w t = pi/2 without
+    acceleration, and R_r e3 = r, the thrust direction, bends there with r3'' = -|rho_r'''|^2 / g^2 = -17 a^2 w^6 / g^2.
+    An offset d = (0, 0, dz) moves by dz r: its downward acceleration -dz r3'' exceeds g for dz < -g^3 / (17 a^2 w^6),
+    -4.88 m at w = 1.5 rad/s. Drone 1 at dz = -8 m would have to fly upside down there (t = pi / 3 s); at -4 m every
+    drone is feasible."""
+    over = ["trajectory.kind='lemniscate'", "trajectory.rate=1.5"]
+    load("formation-3", [*over, "formation.offsets=[[0.0, 0.0, 0.0], [0.0, 0.0, -4.0], [0.3, 0.0, 0.0]]"])
+    with pytest.raises(InfeasiblePathError, match=r"drone 1 \(offset \[0.0, 0.0, -8.0\], mass 0.063 kg\): infeasible "
+                                                  r"path: r33 = -1 <= -1 at t = 1.0472 s"):  # fmt: skip
+        load("formation-3", [*over, "formation.offsets=[[0.0, 0.0, 0.0], [0.0, 0.0, -8.0], [0.3, 0.0, 0.0]]"])
