@@ -21,8 +21,9 @@ from jaxquad.model.reference import InfeasiblePathError, OffsetPath, circle, off
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.batch import run_batch
 from jaxquad.sim.rollout import make_loop, rollout
+from jaxquad.sim.sampled import initial_carry
 from jaxquad.sim.settings import LoopParams
-from jaxquad.studies.sweep import sweep
+from jaxquad.studies.sweep import sweep, with_gains
 from jaxquad.studies.tuning.loop import draw_batch, make_objective
 
 RK4 = ["simulation.solver='rk4'", "simulation.dt=0.01", "simulation.output_dt=0.05"]
@@ -83,10 +84,14 @@ def test_graph_none_is_every_drone_alone_in_the_5ms_loop_and_each_has_its_own_no
     for i in range(3):
         r = fly(*alone(quiet, i), quiet.noise_keys()[0])
         np.testing.assert_allclose(np.asarray(run.x.rho[0, :, i]), np.asarray(r.x.rho), rtol=0, atol=1e-12)
-    noisy = load("formation-3", over)
-    run = run_batch(*noisy.rollout_arguments(noisy.params, noisy.initial_batch()), keep_states=True)
-    error = np.asarray(run.measured.rho[0] - run.x.rho[0])  # (T, drone, 3)
-    assert np.max(np.abs(error[:, 0] - error[:, 1])) > 1e-6 and np.max(np.abs(error[:, 1] - error[:, 2])) > 1e-6
+    # At rest on the ground the three drones (same mass, level, z = 0) read the same without noise: only their own
+    # noise streams tell their first readings apart.
+    for scale, differ in ((0.0, False), (1.0, True)):
+        sc = load("formation-3", [*over, f"sampling.noise_scale={scale}"])
+        first = initial_carry(sc.controller, sc.sampling, sc.params, sc.hardware, sc.initial, sc.noise_keys()[0]).pending
+        for reading in (first.accel, first.gyro):
+            r = np.asarray(reading)
+            assert (np.min(np.abs(r[0] - r[1])) > 0 and np.min(np.abs(r[1] - r[2])) > 0) if differ else np.array_equal(r[0], r[1])
 
 
 def _omega_d_errors(feedforward: str) -> tuple[float, float]:
@@ -132,18 +137,45 @@ def test_coupling_lowers_the_formation_error_of_distinct_drones():
     assert float(c.formation.final_formation_error[0]) < 1e-8
 
 
-def test_the_formation_objective_gradient_in_k_c_matches_central_differences():
-    sc = load("formation-distinct-4", [*RK4, "simulation.duration=3.0"])
+def test_the_formation_objective_gradient_in_k_c_and_k_cv_matches_central_differences():
+    sc = load("formation-distinct-4", [*RK4, "simulation.duration=2.0"])
     cfg = sc.tuning({"tune": ["k_c", "k_cv"], "formation_weight": 1.0, "batch": 2})
     objective, batch = make_objective(sc, cfg), draw_batch(sc, cfg, 2, 0)
-    loss = jax.jit(lambda theta: objective(theta, batch)[0])
+    value_and_grad = jax.jit(jax.value_and_grad(lambda theta: objective(theta, batch)[0]))  # one program for all
     theta = objective.gain_map.theta0()
-    grad = jax.grad(loss)(theta)["k_c"]
+    _, grad = value_and_grad(theta)
     h = 1e-5
-    up, down = (loss({**theta, "k_c": theta["k_c"] + s}) for s in (h, -h))
-    fd = (up - down) / (2 * h)
-    assert np.isfinite(float(grad)) and abs(float(grad)) > 1e-4
-    np.testing.assert_allclose(float(grad), float(fd), rtol=1e-6)
+    for name in ("k_c", "k_cv"):
+        up, down = (value_and_grad({**theta, name: theta[name] + s})[0] for s in (h, -h))
+        assert np.isfinite(float(grad[name])) and abs(float(grad[name])) > 1e-4
+        np.testing.assert_allclose(float(grad[name]), float((up - down) / (2 * h)), rtol=1e-6)
+
+
+def test_integral_action_and_the_separate_saturation_fly_in_a_formation():
+    """PID drones saturated per term: with no graph each is its drone alone (its integral state per drone), and the
+    coupled ring flies."""
+    over = [*RK4, "simulation.duration=2.0", "controller.saturation='separate'", "controller.integral='position'",
+            "gains.k_int=0.3"]  # fmt: skip
+    sc = load("formation-3", [*over, "formation.graph='none'"])
+    run = run_batch(*sc.rollout_arguments(sc.params, sc.initial_batch()), keep_states=True)
+    assert run.controller_state.shape == (1, sc.simulation.n_outputs, 3, 3)  # (member, time, drone, xi)
+    fly = jax.jit(lambda p, x: rollout(make_loop(sc.controller.drone, sc.simulation), p, x))
+    for i in range(3):
+        r = fly(*alone(sc, i))
+        np.testing.assert_allclose(np.asarray(run.x.rho[0, :, i]), np.asarray(r.x.rho), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(run.controller_state[0, :, i]), np.asarray(r.controller_state), atol=1e-12)
+    ring = load("formation-3", over)
+    run = run_batch(*ring.rollout_arguments(ring.params, ring.initial_batch()))
+    assert not np.any(np.asarray(run.metrics.diverged)) and float(run.formation.mean_formation_error[0]) > 0
+
+
+def test_a_swept_gain_sets_every_drones_value():
+    gains = load("formation-distinct-4").params.gains
+    out = with_gains(gains, ("k1", "k_c", "K_omega"), jnp.array([0.5, 3.0, 2.0]))
+    np.testing.assert_array_equal(np.asarray(out.k[:, 0]), [0.5] * 4)
+    np.testing.assert_array_equal(np.asarray(out.k[:, 1:]), np.asarray(gains.k[:, 1:]))
+    np.testing.assert_array_equal(np.asarray(out.k_c), [3.0] * 4)
+    np.testing.assert_allclose(np.asarray(out.K_omega), 2.0 * np.asarray(gains.K_omega), rtol=1e-15)  # each its own J
 
 
 def test_a_sweep_over_k_c_reports_the_formation_columns():
@@ -183,6 +215,9 @@ def test_simulate_writes_the_formation_section_its_plot_and_animation(tmp_path, 
         (["gains.k_c=0.0"], ScenarioError, "gain k_c must be positive"),
         (["tuning.mass=0.1"], ScenarioError, "domain randomisation of formations"),
         (["sweep.trajectory.radius=[1.0, 2.0]"], ScenarioError, r"\[sweep.trajectory\] moves one drone's path"),
+        (["convergence.samples=100"], ScenarioError, r"\[convergence\] studies one drone's closed loop"),
+        (["model.inertia=[1.0, 2.0]"], ScenarioError, r"\[model\] inertia \(a formation's drones scale its diagonal\)"),
+        (["model.mass=0.0"], ScenarioError, r"\[model\] mass = 0.0 must be a positive number"),
     ],
 )
 def test_bad_formations(overrides, error, match):
@@ -195,10 +230,23 @@ def test_an_edge_to_a_missing_drone_and_bad_drone_tables():
     edges = {**raw, "formation": {k: v for k, v in raw["formation"].items() if k not in ("graph", "drone")}}
     with pytest.raises(ScenarioError, match=r"edge \[0, 3\] names a drone that does not exist: the formation has drones 0 to 2"):
         load({**edges, "formation": {**edges["formation"], "edges": [[0, 1], [0, 3]]}})
+    with pytest.raises(ScenarioError, match=r"edges = 3 must be a list of pairs"):
+        load({**edges, "formation": {**edges["formation"], "edges": 3}})
     with pytest.raises(ScenarioError, match=r"must be none or one table per drone, 3 in all; got 2 tables"):
         load({**edges, "formation": {**edges["formation"], "drone": [{}, {}]}})
     with pytest.raises(ScenarioError, match=r"\[\[formation.drone\]\] 1: mass = -0.05 must be a positive number"):
         load({**edges, "formation": {**edges["formation"], "drone": [{}, {"mass": -0.05}, {}]}})
+
+
+def test_one_drone_work_refuses_a_formation(tmp_path):
+    with pytest.raises(ValueError, match="--stiffness studies one drone's closed loop; formation-3 flies a formation of 3"):
+        main(["--debug", "simulate", "formation-3", "--stiffness"])
+    with pytest.raises(ValueError, match="study sample-time studies one drone's closed loop"):
+        main(["--debug", "study", "sample-time", "formation-3"])
+    tune = tmp_path / "tune.json"
+    tune.write_text(json.dumps({"scenario": load("formation-3").resolved, "tuned_gains": {"k_rho": [1.8, 1.8, 1.8]}}))
+    with pytest.raises(ValueError, match="holds a formation's gains, one set per drone"):
+        main(["--debug", "export", str(tune), "--toml", str(tmp_path / "g.toml")])
 
 
 def test_coupling_keys_need_a_formation():

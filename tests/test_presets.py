@@ -22,7 +22,8 @@ def test_every_file_is_a_preset_with_a_description():
     for name in names:
         assert _file(name)["description"].strip()
         assert set(_file(name)) <= {"description", "extends", "controller", "gains", "initial", "simulation",
-                                    "sampling", "tuning", "trajectory", "model", "plant", "wind", "batch", "convergence"}  # fmt: skip
+                                    "sampling", "tuning", "trajectory", "model", "plant", "wind", "batch", "convergence",
+                                    "formation"}  # fmt: skip
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

@@ -80,6 +80,8 @@ def _simulate(args) -> int:
     if args.animation and not args.animation.lower().endswith((".gif", ".mp4")):
         raise ValueError(f"--animation {args.animation}: an animation is written as .gif or .mp4; name it so")
     scenario = load(args.scenario, args.set)
+    if args.stiffness:
+        _one_drone(scenario, "--stiffness")
     keep_states = args.plot is not None or args.stiffness or args.animation is not None
     check_memory(f"simulate {scenario.name} with a batch of {scenario.members}", scenario.members,
                  rollout_numbers(scenario.simulation, keep_states), "reduce [batch] size or the duration, raise "
@@ -111,6 +113,13 @@ def _simulate(args) -> int:
         if written:
             print(f"wrote {written}")
     return 0
+
+
+def _one_drone(scenario, what: str) -> None:
+    """A ValueError for work that studies one drone's closed loop, asked of a formation."""
+    if scenario.controller.drones:
+        raise ValueError(f"{what} studies one drone's closed loop; {scenario.name} flies a formation of "
+                         f"{scenario.controller.drones} drones: drop its [formation] section")  # fmt: skip
 
 
 def _stiffness(run) -> list[dict]:
@@ -196,6 +205,7 @@ def _study_sample_time(args) -> int:
 
     _check_outputs({"--json": args.json, "--plot": args.plot})
     scenario = load(args.scenario, args.set)
+    _one_drone(scenario, "study sample-time")
     if scenario.batch is not None:
         print("the study linearises on the reference: [batch] is ignored")
     print(f"sample-time study of {scenario.name} ({scenario.resolved['controller']['kind']} feedback): spectral radius "
@@ -242,6 +252,7 @@ def _study_convergence(args) -> int:
     if args.adversarial is not None and args.adversarial < 1:
         raise ValueError(f"--adversarial {args.adversarial} must be a positive number of searches (or leave it out)")
     scenario = load(args.scenario, overrides)  # a horizon shorter than output_dt is refused here
+    _one_drone(scenario, "study convergence")
     given = {k: v for k, v in (("samples", args.samples), ("seed", args.seed)) if v is not None}
     spec = scenario.convergence(given)
     horizon = overrides[len(args.set):]
@@ -391,6 +402,7 @@ def _evaluate(args) -> int:
 
     _check_outputs({"--json": args.json})
     base = load(args.scenario, args.set)
+    _one_drone(base, "evaluate")
     other = load_with_gains(args.scenario, args.set, args.gains)
     cfg = base.tuning()
     check_memory(f"evaluate on {base.name}: the validation batch of {cfg.validation_batch}", cfg.validation_batch,

@@ -28,6 +28,9 @@ def read_tune_json(path: str) -> dict:
         raise ValueError(f"{path} is not a readable JSON file ({type(e).__name__}: {e})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("tuned_gains"), dict) or "scenario" not in doc:
         raise ValueError(f"{path} is not the JSON of `jaxquad tune` (it has no tuned_gains): export reads a tune output")
+    if isinstance(doc["scenario"], dict) and "formation" in doc["scenario"]:
+        raise ValueError(f"{path} holds a formation's gains, one set per drone: export writes one drone's; take each "
+                         "drone's from tuned_gains (per-drone lists) into its [[formation.drone]] gains")  # fmt: skip
     return doc
 
 

@@ -14,7 +14,7 @@ from jaxquad.sim.rollout import Rollout
 
 FORMATION_KEYS = ("mean_formation_error", "final_formation_error", "formation_settling_time", "min_distance")
 """The formation-wide numbers of the JSON, each a batch mean over the formations that did not diverge but
-min_distance, the least over them."""
+min_distance, the least over every formation (a diverged one's too: its drones may have met before it diverged)."""
 DRONE_KEYS = ("mean_position_error", "final_position_error", "max_position_error", "settling_time")
 """The per-drone numbers of the JSON (batch means over the formations that did not diverge)."""
 
@@ -35,6 +35,7 @@ def formation_section(r: Rollout, resolved: dict) -> dict:
     out = {
         "drones": f["drones"],
         "graph": f.get("graph", "edges"),
+        "edges": f.get("edges"),
         "feedforward": f["feedforward"],
         "mean_formation_error": over_survivors(fm.mean_formation_error, diverged),
         "final_formation_error": over_survivors(fm.final_formation_error, diverged),

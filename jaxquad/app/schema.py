@@ -295,9 +295,14 @@ def _formation(raw: dict, out: dict) -> dict:
         raise ScenarioError(f"[[formation.drone]] must be none or one table per drone, {n} in all; got {got}")
     given_gains = raw.get("gains", {})
     allowed_gains = set(out["gains"])
+    if "convergence" in raw:
+        raise ScenarioError("[convergence] studies one drone's closed loop; a formation has none: drop [convergence] "
+                            "or [formation]")  # fmt: skip
     nominal = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}.get(out["model"]["source"], MAMBO_THESIS)
     m0 = out["model"].get("mass", nominal["m"])
-    J0 = out["model"].get("inertia", list(nominal["J"]))
+    if not (isinstance(m0, int | float) and not isinstance(m0, bool) and 0 < m0 < float("inf")):
+        raise ScenarioError(f"[model] mass = {m0!r} must be a positive number [kg]")
+    J0 = _drone_vector("[model] inertia (a formation's drones scale its diagonal)", out["model"].get("inertia", list(nominal["J"])))
     res["drone"] = []
     for i in range(n):
         t = drones[i] if drones else {}
@@ -328,7 +333,8 @@ def _formation(raw: dict, out: dict) -> dict:
         rho = _drone_vector(f"{where}: rho", t["rho"]) if "rho" in t else [
             a + b for a, b in zip(_drone_vector("[initial] rho", ini["rho"]), offsets[i])]  # fmt: skip
         nu = _drone_vector(f"{where}: nu", t.get("nu", ini["nu"]))
-        res["drone"].append({"mass": m, "inertia": J, "gains": gains, "rho": rho, "nu": nu})
+        res["drone"].append({**({"source": t["source"]} if "source" in t else {}), "mass": m, "inertia": J,
+                             "gains": gains, "rho": rho, "nu": nu})  # fmt: skip
     return res
 
 

@@ -26,7 +26,7 @@ from jaxquad.control.state_feedback import StateFeedback, StateFeedbackTerms
 from jaxquad.core.so3 import skew
 from jaxquad.model.dynamics import E3
 from jaxquad.model.reference import ReferenceState, reference_state
-from jaxquad.model.sensors import Measurement
+from jaxquad.model.sensors import Measurement, timed_per_drone
 
 Array = jax.Array
 
@@ -46,6 +46,8 @@ def adjacency(n: int, graph: str | None = None, edges=None) -> np.ndarray:
         raise ValueError("give either a named graph or a list of edges, not both")
     A = np.zeros((n, n))
     if edges is not None:
+        if not isinstance(edges, list | tuple):
+            raise ValueError(f"edges = {edges!r} must be a list of pairs [[i, j], ...]")
         for edge in edges:
             if (not isinstance(edge, list | tuple) or len(edge) != 2
                     or not all(isinstance(i, int) and not isinstance(i, bool) for i in edge)):  # fmt: skip
@@ -93,13 +95,8 @@ class FormationController(Controller):
     def drones(self) -> int:
         return int(self.A.shape[0])
 
-    def _per_drone(self, y: Measurement) -> Measurement:
-        """y with its time given per drone (the continuous loop measures every drone at one t)."""
-        t = jnp.broadcast_to(y.t, y.rho.shape[:1])
-        return Measurement(t=t, rho=y.rho, nu=y.nu, R=y.R, omega=y.omega)
-
     def init(self, gains, model, reference, y):
-        return jax.vmap(self.drone.init)(gains, model, reference, self._per_drone(y))
+        return jax.vmap(self.drone.init)(gains, model, reference, timed_per_drone(y, self.drones))
 
     def couplings(self, gains, model, reference, refs: ReferenceState, y: Measurement, c) -> Coupling:
         """Every drone's Coupling at one instant, from the measured states (and, feedforward = 'exact', the thrusts
@@ -125,7 +122,7 @@ class FormationController(Controller):
                         R_r=cp.R_r)  # fmt: skip
 
     def terms(self, gains, model, reference, y, c=None) -> StateFeedbackTerms:
-        y = self._per_drone(y)
+        y = timed_per_drone(y, self.drones)
         refs = jax.vmap(lambda r, m, t: reference_state(r.path, m, t))(reference, model, y.t)
         cp = self.couplings(gains, model, reference, refs, y, c)
         return jax.vmap(self.drone.terms_at)(gains, model, reference, refs, y, c, cp)
@@ -134,4 +131,4 @@ class FormationController(Controller):
         return jax.vmap(self.drone.commands)(terms, c)
 
     def tracking_errors(self, terms, y):
-        return jax.vmap(self.drone.tracking_errors)(terms, self._per_drone(y))
+        return jax.vmap(self.drone.tracking_errors)(terms, timed_per_drone(y, self.drones))

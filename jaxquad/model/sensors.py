@@ -45,6 +45,14 @@ def exact_measurement(t: Array, x: PlantState) -> Measurement:
     return Measurement(t=t, rho=x.rho, nu=x.nu, R=x.R, omega=x.omega)
 
 
+def timed_per_drone(y: Measurement, drones: int) -> Measurement:
+    """A formation's measurement with its time given per drone (as each drone's estimator stamps it), from one
+    taken at one time for all; y itself for one drone (drones = 0)."""
+    if not drones:
+        return y
+    return Measurement(t=jnp.broadcast_to(y.t, (drones,)), rho=y.rho, nu=y.nu, R=y.R, omega=y.omega)
+
+
 class SensorModel(eqx.Module):
     """Constants of the Mambo's sensor suite; every field an array, so a batch may vary them."""
 

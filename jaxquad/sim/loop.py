@@ -71,8 +71,8 @@ class Loop(eqx.Module):
         return self.controller.drones
 
     def each(self, fn, in_axes=0):
-        """fn vmapped over the drone axis of a formation (in_axes as jax.vmap's); fn itself for one drone."""
-        return jax.vmap(fn, in_axes=in_axes) if self.drones else fn
+        """per_drone for this loop's controller."""
+        return per_drone(self.drones, fn, in_axes)
 
     @property
     def is_vector_field(self) -> bool:
@@ -96,6 +96,12 @@ class Loop(eqx.Module):
         first = self.observe(start)
         obs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, obs)
         return obs, last, jnp.asarray(False), self.steps_taken(last)
+
+
+def per_drone(drones: int, fn, in_axes=0):
+    """fn vmapped over the drone axis of a formation of `drones` (in_axes as jax.vmap's); fn itself for one drone
+    (drones = 0)."""
+    return jax.vmap(fn, in_axes=in_axes) if drones else fn
 
 
 def escaped(state, bound: float) -> Array:

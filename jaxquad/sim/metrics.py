@@ -57,12 +57,12 @@ def time_average(ts: Array, x: Array) -> Array:
     return jnp.trapezoid(x, ts) / (ts[-1] - ts[0])
 
 
-def settling_time(ts: Array, err: Array, fraction: float = 0.02) -> tuple[Array, Array]:
-    """(the last time err exceeds fraction * err(t0), linearly interpolated between samples; settled).
+def settling_time(ts: Array, err: Array, fraction: float = 0.02, scale: Array | None = None) -> tuple[Array, Array]:
+    """(the last time err exceeds fraction * scale (default err(t0)), linearly interpolated between samples; settled).
 
     If err still exceeds the threshold at the last sample, the run has not settled and the time returned is t_N.
     """
-    thr = fraction * err[0]
+    thr = fraction * (err[0] if scale is None else scale)
     above = err > thr
     n = err.shape[0]
     i = n - 1 - jnp.argmax(above[::-1])
@@ -136,7 +136,8 @@ class FormationMetrics(eqx.Module):
     final_formation_error: Array
     """Its last value [m]."""
     formation_settling_time: Array
-    """The last time the formation error exceeds 2 % of its t0 value [s] (the duration if it never settles)."""
+    """The last time the formation error exceeds 2 % of its largest value [s] (the duration if it never settles): a
+    formation that starts in shape has no error at t0 to measure against."""
     formation_settled: Array
     """Whether the formation error ends below that band."""
     min_distance: Array
@@ -151,7 +152,7 @@ def formation_metrics(ts: Array, rho: Array, rho_r: Array) -> FormationMetrics:
     relative = (rho[:, i] - rho[:, j]) - (rho_r[:, i] - rho_r[:, j])
     error = jnp.mean(jnp.linalg.norm(relative, axis=-1), axis=1)
     distance = jnp.min(jnp.linalg.norm(rho[:, i] - rho[:, j], axis=-1), axis=1)
-    t_settle, settled = settling_time(ts, error)
+    t_settle, settled = settling_time(ts, error, scale=jnp.max(error))
     k = jnp.argmin(distance)
     return FormationMetrics(formation_error=error, mean_formation_error=time_average(ts, error),
                             final_formation_error=error[-1], formation_settling_time=t_settle, formation_settled=settled,

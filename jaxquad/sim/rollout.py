@@ -56,8 +56,8 @@ class Rollout(eqx.Module):
     rotor_saturation: Array | None = None
     """Sampled-data loop with rotors: the fraction of samples at which a rotor command was out of its range."""
     formation: FormationMetrics | None = None
-    """A formation's own measures (jaxquad.sim.metrics.formation_metrics); None for one drone, whose series,
-    metrics, states and reference then carry a drone axis after the time axis."""
+    """A formation's own measures (jaxquad.sim.metrics.formation_metrics), None for one drone. A formation's
+    series, metrics, states and reference carry a drone axis (after the time axis where there is one)."""
 
 
 def with_drawn_gusts(params: LoopParams, duration: float) -> LoopParams:

@@ -19,9 +19,9 @@ from jaxquad.control.base import has_state
 from jaxquad.model.dynamics import PlantState, plant_vector_field, with_rotor_state
 from jaxquad.model.estimators import MamboEstimator
 from jaxquad.model.rotors import apply_rotors
-from jaxquad.model.sensors import Measurement, exact_measurement, read_sensors
+from jaxquad.model.sensors import Measurement, exact_measurement, read_sensors, timed_per_drone
 from jaxquad.sim.integrators import exact_step, rk4_step
-from jaxquad.sim.loop import Loop, Observation, escape_guard, project_plant
+from jaxquad.sim.loop import Loop, Observation, escape_guard, per_drone, project_plant
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling
 
 Array = jax.Array
@@ -76,9 +76,9 @@ def initial_carry(controller, sampling: Sampling, params: LoopParams, hardware: 
     """The loop at t = 0 (the drone at rest: the ground holds its weight), with the key of the samples' noise; a
     formation's drones each with their own sensors and estimator (a leading drone axis, noise keys folded by drone)."""
     dtype = x0.rho.dtype
-    each = per_drone(controller.drones)
+    each = lambda fn: per_drone(controller.drones, fn)  # noqa: E731
     x0 = each(with_rotor_state)(params.plant, x0)
-    y0 = per_drone_time(exact_measurement(jnp.zeros((), dtype), x0), controller.drones)
+    y0 = timed_per_drone(exact_measurement(jnp.zeros((), dtype), x0), controller.drones)
     if c0 is None:
         c0 = controller.init(params.gains, params.model, params.reference, y0)
     f0 = jnp.asarray(params.plant.m * params.plant.g, dtype)
@@ -95,18 +95,6 @@ def initial_carry(controller, sampling: Sampling, params: LoopParams, hardware: 
                  saturated=jnp.zeros(f0.shape, jnp.int32), key=key)  # fmt: skip
 
 
-def per_drone(drones: int):
-    """fn -> fn vmapped over a formation's drone axis (every argument mapped); the identity for one drone."""
-    return (lambda fn: jax.vmap(fn)) if drones else (lambda fn: fn)
-
-
-def per_drone_time(y: Measurement, drones: int) -> Measurement:
-    """y with its time given per drone in a formation (as each drone's estimator stamps it); y for one drone."""
-    if not drones:
-        return y
-    return Measurement(t=jnp.broadcast_to(y.t, (drones,)), rho=y.rho, nu=y.nu, R=y.R, omega=y.omega)
-
-
 def drone_keys(key: Array, drones: int) -> Array:
     """One noise key per drone of a formation (fold_in by drone index); the key itself for one drone."""
     return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(drones)) if drones else key
@@ -117,7 +105,7 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
     the plant under the held (f, tau). Ts is an argument (not sampling.Ts) so that a study can vmap over it."""
     estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts)
     h = Ts / sampling.plant_substeps
-    each = per_drone(controller.drones)
+    each = lambda fn: per_drone(controller.drones, fn)  # noqa: E731
 
     def sample(carry: Carry, k) -> Carry:
         t = k * Ts
@@ -128,7 +116,7 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
             y, est = each(lambda e, p: estimator.update(e, p, t))(carry.estimator, carry.pending)  # last sample's readings: one late
             pending = r
         else:
-            y, est, pending = per_drone_time(exact_measurement(t, x), controller.drones), carry.estimator, carry.pending
+            y, est, pending = timed_per_drone(exact_measurement(t, x), controller.drones), carry.estimator, carry.pending
         f, tau, dc = controller(params.gains, params.model, params.reference, y, carry.c)
         c = advance_controller(controller, sampling.controller_integrator, params, y, carry.c, dc, Ts)
         out = jnp.zeros(jnp.shape(f), bool)

@@ -198,7 +198,7 @@ def with_gains(gains, names: tuple[str, ...], row: jax.Array):
             continue
         if name in ELEMENTS:
             field, i = ELEMENTS[name]
-            updates[field] = updates.get(field, getattr(gains, field)).at[i].set(v)
+            updates[field] = updates.get(field, getattr(gains, field)).at[..., i].set(v)  # every drone's, in a formation
         elif name in DIAGONALS:
             updates[name] = gain_value(gains, name) * v
         else:
