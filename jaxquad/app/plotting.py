@@ -199,12 +199,17 @@ def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
     ax.legend()
 
     ts, rho_r = flights["ts"], flights["rho_r"]
+    start, tuned = flights["start"]["rho"][0], flights["tuned"]["rho"][0]
+    if rho_r.ndim == 2:  # one drone; a formation has a drone axis after the time axis, and every drone is drawn
+        rho_r, start, tuned = rho_r[:, None], start[:, None], tuned[:, None]
     trajectories = Figure(figsize=(9, 8))
     axes = trajectories.subplots(3, 1, sharex=True)
     for i, (ax, label) in enumerate(zip(axes, ("x (north)", "y (east)", "z (down)"))):
-        ax.plot(ts, rho_r[:, i], "k--", label="reference")
-        ax.plot(ts, flights["start"]["rho"][0, :, i], label="starting gains")
-        ax.plot(ts, flights["tuned"]["rho"][0, :, i], label="tuned gains")
+        for d in range(rho_r.shape[1]):
+            first = lambda text: text if d == 0 else None  # noqa: E731
+            ax.plot(ts, rho_r[:, d, i], "k--", label=first("reference"))
+            ax.plot(ts, start[:, d, i], color="C0", label=first("starting gains"))
+            ax.plot(ts, tuned[:, d, i], color="C1", label=first("tuned gains"))
         ax.set_ylabel(f"{label} [m]")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right")
@@ -213,7 +218,8 @@ def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
     errors = Figure(figsize=(9, 4.5))
     ax = errors.subplots()
     for label, style in (("start", "--"), ("tuned", "-")):
-        for j, e in enumerate(flights[label]["position_error"]):
+        for j, e in enumerate(flights[label]["position_error"]):  # a formation's: the mean over its drones
+            e = e if e.ndim == 1 else e.mean(axis=-1)
             ax.semilogy(ts, np.maximum(e, 1e-12), style, color=f"C{j}", label=f"member {j}, {label}")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("||rho - rho_r|| [m]")
