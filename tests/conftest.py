@@ -39,7 +39,8 @@ def _mappings() -> tuple[int, int]:
         return 0, 1
 
 
-SLOWEST_FIRST = ("test_tuning", "test_sampled", "test_benchmarks", "test_output_feedback", "test_examples")
+SLOWEST_FIRST = ("test_tuning", "test_sampled", "test_benchmarks", "test_output_feedback", "test_formation",
+                 "test_examples")
 """Modules that take the longest (pytest's durations list), run first: the suite runs in two processes (pytest-xdist,
 one module to a process at a time), and a long module started last would leave the other process idle."""
 

@@ -84,7 +84,7 @@ def _simulate(args) -> int:
         _one_drone(scenario, "--stiffness")
     keep_states = args.plot is not None or args.stiffness or args.animation is not None
     check_memory(f"simulate {scenario.name} with a batch of {scenario.members}", scenario.members,
-                 rollout_numbers(scenario.simulation, keep_states), "reduce [batch] size or the duration, raise "
+                 rollout_numbers(scenario.simulation, keep_states, scenario.controller.drones), "reduce [batch] size or the duration, raise "
                  "output_dt, or fly the starts in chunks with `jaxquad sweep` ([sweep] chunk)")  # fmt: skip
     if scenario.altitude_initial is not None:  # [controller] loop = 'altitude': the reduced system of Sec. 5.2
         if args.stiffness:
@@ -159,13 +159,13 @@ def _tune(args) -> int:
     sim = scenario.simulation
     if cfg.method == "adam":
         check_memory(f"tune {scenario.name}: the training batch of {cfg.batch}", cfg.batch,
-                     gradient_numbers(sim, scenario.sampling), "reduce [tuning] batch (--batch) or the duration")
+                     gradient_numbers(sim, scenario.sampling, scenario.controller.drones), "reduce [tuning] batch (--batch) or the duration")
     else:
         width = cfg.population if cfg.method != "bo" else 1
         check_memory(f"tune {scenario.name}: {width} candidates x the training batch of {cfg.batch}", width * cfg.batch,
-                     rollout_numbers(sim, False), "reduce [tuning] population or batch (--batch), or the duration")
+                     rollout_numbers(sim, False, scenario.controller.drones), "reduce [tuning] population or batch (--batch), or the duration")
     check_memory(f"tune {scenario.name}: the validation batch of {cfg.validation_batch}", cfg.validation_batch,
-                 rollout_numbers(sim, False), "reduce [tuning] validation_batch or the duration")  # fmt: skip
+                 rollout_numbers(sim, False, scenario.controller.drones), "reduce [tuning] validation_batch or the duration")  # fmt: skip
     budget = "".join(f", at most {v:g} {unit}" for v, unit in ((cfg.budget_rollouts, "rollouts"),
                                                               (cfg.budget_seconds, "s")) if v is not None)  # fmt: skip
     what = "steps" if cfg.method == "adam" else f"steps of population {cfg.population}" if cfg.method != "bo" else \
@@ -342,7 +342,7 @@ def _sweep(args) -> int:
     B = scenario.members
     chunk = min(spec.chunk, spec.values.shape[0] * B)
     check_memory(f"sweep {scenario.name}: a chunk of {chunk} rollouts", chunk,
-                 rollout_numbers(scenario.simulation, False), "lower [sweep] chunk")  # fmt: skip
+                 rollout_numbers(scenario.simulation, False, scenario.controller.drones), "lower [sweep] chunk")  # fmt: skip
     print(f"sweep of {', '.join(spec.names)} on {scenario.name}: {spec.values.shape[0]} points x {B} starts = "
           f"{spec.values.shape[0] * B} rollouts in chunks of {chunk}; progress in {out}/progress.npz")  # fmt: skip
     t0 = time.perf_counter()

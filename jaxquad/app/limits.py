@@ -50,14 +50,15 @@ def solver_steps(simulation: Simulation, sampling: Sampling | None) -> int:
     return simulation.n_outputs
 
 
-def rollout_numbers(simulation: Simulation, keep_states: bool) -> int:
-    """Numbers one member's rollout returns."""
-    return simulation.n_outputs * (SERIES_NUMBERS + (STATE_NUMBERS if keep_states else 0))
+def rollout_numbers(simulation: Simulation, keep_states: bool, drones: int = 0) -> int:
+    """Numbers one member's rollout returns (a formation's: every drone's)."""
+    return max(drones, 1) * simulation.n_outputs * (SERIES_NUMBERS + (STATE_NUMBERS if keep_states else 0))
 
 
-def gradient_numbers(simulation: Simulation, sampling: Sampling | None) -> int:
-    """Numbers one member stores for value_and_grad: its series and, per solver step, its carry."""
-    return rollout_numbers(simulation, False) + STEP_NUMBERS * solver_steps(simulation, sampling)
+def gradient_numbers(simulation: Simulation, sampling: Sampling | None, drones: int = 0) -> int:
+    """Numbers one member stores for value_and_grad: its series and, per solver step, its carry (a formation's:
+    every drone's)."""
+    return rollout_numbers(simulation, False, drones) + max(drones, 1) * STEP_NUMBERS * solver_steps(simulation, sampling)
 
 
 def check_memory(what: str, members: int, numbers_per_member: int, fix: str, free: int | None = None) -> None:
