@@ -1,5 +1,5 @@
 """Formations (jaxquad.control.formation): with no graph every drone is the single-drone loop on its offset path, in
-continuous time and in the 5 ms loop; the exact feed-forward is the time derivative of R_d along the flight; coupling
+continuous time (PID drones saturated per term) and in the 5 ms loop; the exact feed-forward is the time derivative of R_d along the flight; coupling
 lowers the formation error of formation-distinct-4; the formation objective's gradient in k_c; sweeps, the CLI's
 outputs and the bad inputs."""
 
@@ -62,15 +62,23 @@ def test_adjacency_of_the_named_graphs_and_edges():
 
 
 def test_graph_none_is_every_drone_alone_in_continuous_time():
-    sc = load("formation-distinct-4", [*RK4, "simulation.duration=3.0", "formation.graph='none'"])
+    """PID drones saturated per term (the formation's integral states per drone): with no graph each is its drone
+    alone; the same drones coupled on a ring (the same program: the graph is an array leaf) fly."""
+    over = [*RK4, "simulation.duration=3.0", "controller.saturation='separate'", "controller.integral='position'",
+            "gains.k_int=0.3"]  # fmt: skip
+    sc = load("formation-distinct-4", [*over, "formation.graph='none'"])
     run = run_batch(*sc.rollout_arguments(sc.params, sc.initial_batch()), keep_states=True)
-    single = make_loop(StateFeedback(), sc.simulation)
-    fly = jax.jit(lambda p, x: rollout(single, p, x))
+    assert run.controller_state.shape == (1, sc.simulation.n_outputs, 4, 3)  # (member, time, drone, xi)
+    fly = jax.jit(lambda p, x: rollout(make_loop(sc.controller.drone, sc.simulation), p, x))
     for i in range(sc.controller.drones):
         r = fly(*alone(sc, i))
         np.testing.assert_allclose(np.asarray(run.x.rho[0, :, i]), np.asarray(r.x.rho), rtol=0, atol=1e-12)
         np.testing.assert_allclose(np.asarray(run.x.R[0, :, i]), np.asarray(r.x.R), rtol=0, atol=1e-12)
         np.testing.assert_allclose(np.asarray(run.series.f[0, :, i]), np.asarray(r.series.f), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(run.controller_state[0, :, i]), np.asarray(r.controller_state), atol=1e-12)
+    ring = load("formation-distinct-4", [*over, "formation.graph='ring'"])
+    run = run_batch(*ring.rollout_arguments(ring.params, ring.initial_batch()))
+    assert not np.any(np.asarray(run.metrics.diverged)) and float(run.formation.mean_formation_error[0]) > 0
 
 
 def test_graph_none_is_every_drone_alone_in_the_5ms_loop_and_each_has_its_own_noise():
@@ -94,30 +102,30 @@ def test_graph_none_is_every_drone_alone_in_the_5ms_loop_and_each_has_its_own_no
             assert (np.min(np.abs(r[0] - r[1])) > 0 and np.min(np.abs(r[1] - r[2])) > 0) if differ else np.array_equal(r[0], r[1])
 
 
-def _omega_d_errors(feedforward: str) -> tuple[float, float]:
-    """The largest gap between omega_d (and omega_d') of the law and the derivative of R_d (and omega_d) along a
-    flight of formation-distinct-4 on its nominal plant, relative to the largest |omega_d| (|omega_d'|). The
-    derivative: central differences at h and 2h on the same samples, Richardson-extrapolated (error O(h^4))."""
+def test_the_exact_feedforward_is_the_derivative_of_R_d_along_the_formation_and_states_is_not():
+    """Along a flight of formation-distinct-4 on its nominal plant (exact feed-forward), omega_d and omega_d' of each
+    law against the derivatives of R_d and omega_d: central differences at h and 2h on the same samples,
+    Richardson-extrapolated (error O(h^4)); relative to the largest |omega_d|, |omega_d'|. R_d is the same for both
+    laws. Plain central differences at h = 0.5 ms leave 6e-6 and 4e-5 for the exact law (a quarter of that at h / 2:
+    the O(h^2) truncation, as for the drones flown alone); the states law is off by 66 % and 24 % while the
+    neighbours accelerate."""
     h = 5e-4
     sc = load("formation-distinct-4", ["simulation.solver='rk4'", f"simulation.dt={h}", f"simulation.output_dt={h}",
-                                       "simulation.duration=0.4", f"formation.feedforward='{feedforward}'"])  # fmt: skip
+                                       "simulation.duration=0.4"])  # fmt: skip
     run = run_batch(*sc.rollout_arguments(sc.params, sc.initial_batch()), keep_states=True)
-    p, ctrl = sc.params, sc.controller
-    terms = jax.jit(jax.vmap(lambda t, x: ctrl.terms(p.gains, p.model, p.reference, exact_measurement(t, x),
-                                                     jnp.zeros((4, 0)))))(run.ts[0], drone(run.x, 0))  # fmt: skip
-    R_d, w, dw = np.asarray(terms.R_d), np.asarray(terms.omega_d), np.asarray(terms.omega_d_dot)
-    k = np.arange(20, 780, 40)
+    p, k = sc.params, np.arange(20, 780, 40)
     rate = lambda X: (4 * (X[k + 1] - X[k - 1]) / (2 * h) - (X[k + 2] - X[k - 2]) / (4 * h)) / 3  # noqa: E731
-    w_fd = np.asarray(jax.vmap(jax.vmap(lambda a, b: vee(a.T @ b)))(R_d[k], rate(R_d)))
-    return (float(np.max(np.abs(w[k] - w_fd)) / np.max(np.abs(w[k]))),
-            float(np.max(np.abs(dw[k] - rate(w))) / np.max(np.abs(dw[k]))))  # fmt: skip
 
+    def errors(ctrl) -> tuple[float, float]:
+        terms = jax.jit(jax.vmap(lambda t, x: ctrl.terms(p.gains, p.model, p.reference, exact_measurement(t, x),
+                                                         jnp.zeros((4, 0)))))(run.ts[0], drone(run.x, 0))  # fmt: skip
+        R_d, w, dw = np.asarray(terms.R_d), np.asarray(terms.omega_d), np.asarray(terms.omega_d_dot)
+        w_fd = np.asarray(jax.vmap(jax.vmap(lambda a, b: vee(a.T @ b)))(R_d[k], rate(R_d)))
+        return (float(np.max(np.abs(w[k] - w_fd)) / np.max(np.abs(w[k]))),
+                float(np.max(np.abs(dw[k] - rate(w))) / np.max(np.abs(dw[k]))))  # fmt: skip
 
-def test_the_exact_feedforward_is_the_derivative_of_R_d_along_the_formation_and_states_is_not():
-    """Plain central differences at h = 0.5 ms leave 6e-6 and 4e-5 (and a quarter of that at h / 2: the O(h^2)
-    truncation, as for the drones flown alone); extrapolated they leave what the checks below allow. The states
-    feed-forward is off by 66 % while the neighbours accelerate."""
-    exact, states = _omega_d_errors("exact"), _omega_d_errors("states")
+    exact = errors(sc.controller)
+    states = errors(dataclasses.replace(sc.controller, feedforward="states"))
     assert exact[0] < 1e-8 and exact[1] < 1e-7, exact
     assert states[0] > 0.1 and states[1] > 0.1, states
 
@@ -151,24 +159,6 @@ def test_the_formation_objective_gradient_in_k_c_and_k_cv_matches_central_differ
         np.testing.assert_allclose(float(grad[name]), float((up - down) / (2 * h)), rtol=1e-6)
 
 
-def test_integral_action_and_the_separate_saturation_fly_in_a_formation():
-    """PID drones saturated per term: with no graph each is its drone alone (its integral state per drone), and the
-    coupled ring flies."""
-    over = [*RK4, "simulation.duration=2.0", "controller.saturation='separate'", "controller.integral='position'",
-            "gains.k_int=0.3"]  # fmt: skip
-    sc = load("formation-3", [*over, "formation.graph='none'"])
-    run = run_batch(*sc.rollout_arguments(sc.params, sc.initial_batch()), keep_states=True)
-    assert run.controller_state.shape == (1, sc.simulation.n_outputs, 3, 3)  # (member, time, drone, xi)
-    fly = jax.jit(lambda p, x: rollout(make_loop(sc.controller.drone, sc.simulation), p, x))
-    for i in range(3):
-        r = fly(*alone(sc, i))
-        np.testing.assert_allclose(np.asarray(run.x.rho[0, :, i]), np.asarray(r.x.rho), rtol=0, atol=1e-12)
-        np.testing.assert_allclose(np.asarray(run.controller_state[0, :, i]), np.asarray(r.controller_state), atol=1e-12)
-    ring = load("formation-3", over)
-    run = run_batch(*ring.rollout_arguments(ring.params, ring.initial_batch()))
-    assert not np.any(np.asarray(run.metrics.diverged)) and float(run.formation.mean_formation_error[0]) > 0
-
-
 def test_a_swept_gain_sets_every_drones_value():
     gains = load("formation-distinct-4").params.gains
     out = with_gains(gains, ("k1", "k_c", "K_omega"), jnp.array([0.5, 3.0, 2.0]))
@@ -189,7 +179,8 @@ def test_a_sweep_over_k_c_reports_the_formation_columns():
 
 def test_simulate_writes_the_formation_section_its_plot_and_animation(tmp_path, capsys):
     out = tmp_path / "f3"
-    assert main(["simulate", "formation-3", "--set", "simulation.duration=2.0", "--json", f"{out}.json",
+    rk4 = [a for o in RK4 for a in ("--set", o)]
+    assert main(["simulate", "formation-3", *rk4, "--set", "simulation.duration=2.0", "--json", f"{out}.json",
                  "--plot", f"{out}.png", "--animation", f"{out}.gif"]) == 0  # fmt: skip
     doc = json.loads(out.with_suffix(".json").read_text())
     f = doc["formation"]
