@@ -16,7 +16,7 @@ import numpy as np
 
 from jaxquad.analysis.error_systems import AltitudeErrorState
 from jaxquad.app.presets import PRESETS
-from jaxquad.app.schema import ESTIMATOR_KEYS, STUDY_SECTIONS, ScenarioError, resolve
+from jaxquad.app.schema import ESTIMATOR_KEYS, STUDY_SECTIONS, ScenarioError, checked_vector, resolve
 from jaxquad.control.formation import FormationController, adjacency
 from jaxquad.control.output_feedback import (
     EstimatorState,
@@ -182,15 +182,7 @@ def _numbers(value) -> bool:
 
 
 def _vector(section: str, key: str, value, shape) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ScenarioError(f"[{section}] {key} must be numbers of shape {shape}, got {value!r}") from None
-    if a.shape != tuple(shape):
-        raise ScenarioError(f"[{section}] {key} must have shape {tuple(shape)}, got {a.shape} ({value!r})")
-    if not np.all(np.isfinite(a)):
-        raise ScenarioError(f"[{section}] {key} must be finite, got {value!r}")
-    return a
+    return checked_vector(f"[{section}] {key}", value, shape)
 
 
 def _model(section: str, spec: dict, base: dict) -> tuple[QuadrotorModel, dict]:

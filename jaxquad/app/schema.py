@@ -234,15 +234,17 @@ def _check_integral(ctrl: dict, gains: dict) -> None:
                             "(e.g. k_int = 0.3)")  # fmt: skip
 
 
-def _drone_vector(where: str, value, shape=(3,)) -> list:
-    """A list of finite numbers of the shape, or a ScenarioError naming where."""
+def checked_vector(where: str, value, shape) -> np.ndarray:
+    """value as float64 numbers of the shape, every one finite, or a ScenarioError naming where (e.g. "[initial] rho")."""
     try:
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise ScenarioError(f"{where} must be numbers of shape {shape}, got {value!r}") from None
-    if a.shape != shape or not np.all(np.isfinite(a)) or isinstance(value, str):
-        raise ScenarioError(f"{where} must be finite numbers of shape {shape}, got {value!r}")
-    return a.tolist()
+    if a.shape != tuple(shape):
+        raise ScenarioError(f"{where} must have shape {tuple(shape)}, got {a.shape} ({value!r})")
+    if not np.all(np.isfinite(a)):
+        raise ScenarioError(f"{where} must be finite, got {value!r}")
+    return a
 
 
 def _formation(raw: dict, out: dict) -> dict:
@@ -269,7 +271,7 @@ def _formation(raw: dict, out: dict) -> dict:
     if not isinstance(offsets, list) or len(offsets) != n:
         got = f"{len(offsets)} offsets" if isinstance(offsets, list) else repr(offsets)
         raise ScenarioError(f"[formation] offsets must list one [dx, dy, dz] per drone, {n} in all; got {got}")
-    offsets = [_drone_vector(f"[formation] offsets[{i}]", d) for i, d in enumerate(offsets)]
+    offsets = [checked_vector(f"[formation] offsets[{i}]", d, (3,)).tolist() for i, d in enumerate(offsets)]
     res = {"drones": n, "offsets": offsets}
     if "edges" in f and "graph" in f:
         raise ScenarioError("[formation] give either graph or edges, not both")
@@ -302,7 +304,8 @@ def _formation(raw: dict, out: dict) -> dict:
     m0 = out["model"].get("mass", nominal["m"])
     if not (isinstance(m0, int | float) and not isinstance(m0, bool) and 0 < m0 < float("inf")):
         raise ScenarioError(f"[model] mass = {m0!r} must be a positive number [kg]")
-    J0 = _drone_vector("[model] inertia (a formation's drones scale its diagonal)", out["model"].get("inertia", list(nominal["J"])))
+    J0 = checked_vector("[model] inertia (a formation's drones scale its diagonal)",
+                        out["model"].get("inertia", list(nominal["J"])), (3,)).tolist()  # fmt: skip
     res["drone"] = []
     for i in range(n):
         t = drones[i] if drones else {}
@@ -318,8 +321,8 @@ def _formation(raw: dict, out: dict) -> dict:
         m = t.get("mass", m_base)
         if not (isinstance(m, int | float) and not isinstance(m, bool) and 0 < m < float("inf")):
             raise ScenarioError(f"{where}: mass = {m!r} must be a positive number [kg]")
-        J = t["inertia"] if "inertia" in t else [j * m / m_base for j in _drone_vector(f"{where}: inertia", J_base)]
-        J = _drone_vector(f"{where}: inertia", J)
+        J = checked_vector(f"{where}: inertia", t["inertia"], (3,)).tolist() if "inertia" in t else [
+            j * m / m_base for j in J_base]  # fmt: skip
         gains = dict(out["gains"])
         for key, factor in (("K_omega", ATTITUDE_4_32["K_omega"]), ("K_R", ATTITUDE_4_32["K_R"])):
             if key not in given_gains:
@@ -330,9 +333,9 @@ def _formation(raw: dict, out: dict) -> dict:
         _check_keys(f"formation.drone {i}: gains", own, allowed_gains)
         gains |= own
         ini = out["initial"]
-        rho = _drone_vector(f"{where}: rho", t["rho"]) if "rho" in t else [
-            a + b for a, b in zip(_drone_vector("[initial] rho", ini["rho"]), offsets[i])]  # fmt: skip
-        nu = _drone_vector(f"{where}: nu", t.get("nu", ini["nu"]))
+        rho = checked_vector(f"{where}: rho", t["rho"], (3,)).tolist() if "rho" in t else [
+            a + b for a, b in zip(checked_vector("[initial] rho", ini["rho"], (3,)).tolist(), offsets[i])]  # fmt: skip
+        nu = checked_vector(f"{where}: nu", t.get("nu", ini["nu"]), (3,)).tolist()
         res["drone"].append({**({"source": t["source"]} if "source" in t else {}), "mass": m, "inertia": J,
                              "gains": gains, "rho": rho, "nu": nu})  # fmt: skip
     return res

@@ -110,9 +110,10 @@ class FormationController(Controller):
             return cp
         drone = self.drone
         ref_T = jax.vmap(thrust_acceleration)(refs.f_r, refs.R_r, refs.f_r_dot, refs.omega_r, model.m)
-        thrust = lambda g, m, r, ref, y_, c_, cp_: drone.thrust_vector(  # noqa: E731
-            g, m, r, ref.position_error(y_.rho), ref.velocity_error(y_.R, y_.nu), ref.f_r,
-            None if drone.integral == "none" else c_, cp_)[1]  # fmt: skip
+
+        def thrust(g, m, r, ref, y_, c_, cp_):
+            return drone.thrust_at(g, m, r, drone.error_state(ref, y_, drone.integral_state(c_), cp_))[1]
+
         f = jnp.linalg.norm(jax.vmap(thrust)(gains, model, reference, refs, y, c, cp), axis=-1)
         T, _ = jax.vmap(thrust_acceleration)(f, y.R, jnp.zeros_like(f), y.omega, model.m)
         cp = Coupling(degree=cp.degree, n=cp.n, n_dot=cp.n_dot, n_ddot=A @ (T - ref_T[0]), n_dddot=zero, R_r=cp.R_r)

@@ -178,6 +178,14 @@ class StateFeedback(Controller):
                             integral_term(xi, gains.k_int), terms)  # fmt: skip
         return u, f_r * E3.astype(u.dtype) + model.m * u
 
+    def thrust_at(self, gains, model: QuadrotorModel, reference: Reference, z: ErrorState):
+        """thrust_vector at an error state: (u, f_r e3 + m u) with its integral and coupling."""
+        return self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)
+
+    def integral_state(self, c: Array | None) -> Array | None:
+        """The integral xi in the controller state c; None without integral action (c is then empty, not read)."""
+        return None if self.integral == "none" else c
+
     def error_flow(self, gains, model: QuadrotorModel, reference: Reference, ref: ReferenceState, Q, omega):
         """z -> z': the nominal error dynamics (4.5) under this controller's own thrust, with the actual thrust
         direction q3 = Q e3, q3' = Q S(omega) e3 - S(omega_r) q3, and the reference's omega_r', f_r'' at this instant.
@@ -189,7 +197,7 @@ class StateFeedback(Controller):
         q3_rate_body = Q @ jnp.cross(omega, e3)  # Q S(omega) e3
 
         def flow(z: ErrorState) -> ErrorState:
-            f = jnp.linalg.norm(self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)[1])
+            f = jnp.linalg.norm(self.thrust_at(gains, model, reference, z)[1])
             return ErrorState(
                 rho_e=-jnp.cross(z.omega_r, z.rho_e) + z.nu_e,
                 nu_e=-jnp.cross(z.omega_r, z.nu_e) + (f / model.m) * z.q3 - (z.f_r / model.m) * e3,
@@ -205,7 +213,7 @@ class StateFeedback(Controller):
 
     def desired_rotation(self, gains, model, reference, z: ErrorState) -> Array:
         """(4.19)/(4.20): R_d = (3.11) with r replaced by f_d = (f_r e3 + m u)/f."""
-        F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)[1]
+        F = self.thrust_at(gains, model, reference, z)[1]
         return minimal_rotation(F / jnp.linalg.norm(F))
 
     def error_state(self, ref: ReferenceState, y: Measurement, xi: Array | None = None,
@@ -232,17 +240,16 @@ class StateFeedback(Controller):
     def thrust_rate(self, gains, model, reference, ref: ReferenceState, y: Measurement, c, coupling: Coupling):
         """(f, f'): the thrust (4.17) and its derivative along the error flow (4.5), at the reference state ref (what
         a formation member tells its neighbours, jaxquad.control.formation)."""
-        z = self.error_state(ref, y, None if self.integral == "none" else c, coupling)
-        thrust = lambda z_: jnp.linalg.norm(self.thrust_vector(gains, model, reference, z_.rho_e, z_.nu_e, z_.f_r, z_.xi,
-                                                                z_.coupling)[1])  # noqa: E731
+        z = self.error_state(ref, y, self.integral_state(c), coupling)
+        thrust = lambda z_: jnp.linalg.norm(self.thrust_at(gains, model, reference, z_)[1])  # noqa: E731
         return flow_derivatives(thrust, z, self.error_flow(gains, model, reference, ref, ref.R_r.T @ y.R, y.omega), 1)
 
     def terms_at(self, gains: StateFeedbackGains, model: QuadrotorModel, reference: Reference, ref: ReferenceState,
                  y: Measurement, c: Array | None = None, coupling: Coupling | None = None) -> StateFeedbackTerms:  # fmt: skip
         """terms at the reference state ref (computed once by the caller), with a formation's coupling if given."""
-        z = self.error_state(ref, y, None if self.integral == "none" else c, coupling)
+        z = self.error_state(ref, y, self.integral_state(c), coupling)
         Q = ref.R_r.T @ y.R
-        u, F = self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)
+        u, F = self.thrust_at(gains, model, reference, z)
         f = jnp.linalg.norm(F)
         R_d, dR_d, ddR_d = flow_derivatives(
             lambda z_: self.desired_rotation(gains, model, reference, z_),
