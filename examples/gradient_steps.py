@@ -28,7 +28,8 @@ def problem(duration: float):
         run = jq.simulate_batch(sc.controller, sc.simulation, sc.params.with_gains(gains), x0)
         return jnp.mean(run.metrics.mean_position_error)
 
-    return jax.jit(jax.value_and_grad(loss)), {n: jnp.zeros_like(getattr(gains0, n)) for n in NAMES}
+    # theta placed on every device, as the compiled program returns its gradient: one compile for every step
+    return jax.jit(jax.value_and_grad(loss)), jq.replicated({n: jnp.zeros_like(getattr(gains0, n)) for n in NAMES})
 
 
 def descend(value_and_grad, theta, steps: int) -> list[float]:

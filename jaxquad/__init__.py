@@ -28,7 +28,7 @@ from jaxquad.control.output_feedback import (  # noqa: E402
 )
 from jaxquad.control.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains, thesis_gains  # noqa: E402
 from jaxquad.core import so3  # noqa: E402
-from jaxquad.core.parallel import use_all_cpu_cores  # noqa: E402
+from jaxquad.core.parallel import replicated, use_all_cpu_cores  # noqa: E402
 from jaxquad.model.dynamics import PlantState, plant_vector_field  # noqa: E402
 from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states  # noqa: E402
 from jaxquad.model.params import QuadrotorModel, make_model, mambo  # noqa: E402
@@ -72,7 +72,7 @@ __all__ = [
     "OutputFeedbackGains", "PlantState", "QuadrotorModel", "Reference", "Rollout", "Sampling", "Scenario",
     "ScenarioError", "ScenarioRun", "Simulation", "StateFeedback", "StateFeedbackGains", "TuningResult", "UserPath",
     "circle", "configure", "convergence", "hover", "lemniscate", "load", "make_model", "make_reference", "mambo",
-    "output_feedback_gains", "plant_vector_field", "reference_state", "rollout", "run_scenario",
+    "output_feedback_gains", "plant_vector_field", "reference_state", "replicated", "rollout", "run_scenario",
     "sample_initial_states", "simulate", "simulate_batch", "simulate_sampled_batch", "so3", "state_feedback_gains",
     "sweep", "thesis_gains", "thesis_output_gains", "tune", "use_all_cpu_cores", *_PLOTTING,
 ]  # fmt: skip

@@ -142,7 +142,9 @@ def test_the_gradient_through_drag_matches_central_differences():
         params = sc.params.with_gains(dataclasses.replace(sc.params.gains, k_rho=k_rho))
         return simulate(sc.controller, sc.simulation, params, sc.initial).metrics.mean_position_error
 
+    value_and_grad = jax.jit(jax.value_and_grad(error))  # one program for the gradient and the differences
     k, h = jnp.asarray(1.8), 1e-5
-    grad = float(jax.grad(error)(k))
+    grad = float(value_and_grad(k)[1])
     assert np.isfinite(grad) and abs(grad) > 1e-4
-    assert grad == pytest.approx((float(error(k + h)) - float(error(k - h))) / (2 * h), rel=1e-6)
+    fd = (float(value_and_grad(k + h)[0]) - float(value_and_grad(k - h)[0])) / (2 * h)
+    assert grad == pytest.approx(fd, rel=1e-6)

@@ -27,10 +27,13 @@ def test_batch_and_plot(tmp_path):
 
 
 def test_gradient_steps():
-    """The adam steps on the gradient lower the batch's mean position error at every step."""
+    """The adam steps on the gradient lower the batch's mean position error at every step, and the program compiles
+    once: theta starts placed as the gradient comes back (jq.replicated), not once more at the second step."""
     ex = _example("gradient_steps")
-    history = ex.descend(*ex.problem(duration=2.0), steps=3)
+    value_and_grad, theta = ex.problem(duration=2.0)
+    history = ex.descend(value_and_grad, theta, steps=3)
     assert all(b < a for a, b in zip(history, history[1:])), history
+    assert value_and_grad._cache_size() == 1  # 2 with theta left on one device
 
 
 def test_custom_path_with_a_mismatched_plant():

@@ -237,10 +237,11 @@ def test_gradients_pass_through_the_lag_the_flapping_and_the_gusts():
         p = dataclasses.replace(params, gains=dataclasses.replace(params.gains, k_rho=k_rho))
         return jnp.mean(run(loop, p, x0, keys, keep_states=False).metrics.mean_position_error)
 
+    value_and_grad = jax.jit(jax.value_and_grad(J))  # one program for the gradient and the differences
     k = params.gains.k_rho
-    value, grad = jax.value_and_grad(J)(k)
+    value, grad = value_and_grad(k)
     h = 1e-5
-    fd = (J(k + h) - J(k - h)) / (2 * h)
+    fd = (value_and_grad(k + h)[0] - value_and_grad(k - h)[0]) / (2 * h)
     assert np.isfinite(float(grad)) and float(grad) == pytest.approx(float(fd), rel=1e-5)
 
 

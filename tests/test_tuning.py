@@ -52,8 +52,9 @@ def test_gradient_equals_central_differences():
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-4, atol=1e-6 * np.max(np.abs(fd)))
 
 
-def _central_differences(objective, theta, batch, h=1e-5):
-    loss = lambda th: float(jnp.mean(evaluate(objective, th, batch)["objective"]))  # noqa: E731
+def _central_differences(objective, theta, batch, h=1e-5, loss=None):
+    """Central differences of the batch loss (by default its forward program, evaluate) in every tuned direction."""
+    loss = loss or (lambda th: float(jnp.mean(evaluate(objective, th, batch)["objective"])))
     flat, unravel = jax.flatten_util.ravel_pytree(theta)
     return np.array([(loss(unravel(flat.at[i].add(h))) - loss(unravel(flat.at[i].add(-h)))) / (2 * h) for i in range(flat.size)])
 
@@ -74,7 +75,8 @@ def test_gradient_through_the_sampled_mambo_loop():
     (_, per_member), grad = loss_and_grad(objective, theta, batch)
     assert not np.any(np.asarray(per_member["diverged"]))
     g = jax.flatten_util.ravel_pytree(grad)[0]
-    fd = _central_differences(objective, theta, batch)
+    loss = lambda th: float(loss_and_grad(objective, th, batch)[0][0])  # noqa: E731  (the same program's value)
+    fd = _central_differences(objective, theta, batch, loss=loss)
     assert np.all(np.abs(fd) > 1e-8), "every tuned gain moves the objective"
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-4)
 

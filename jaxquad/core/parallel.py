@@ -43,6 +43,16 @@ def batch_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
     return Mesh(np.asarray(devices if devices is not None else jax.devices()), (BATCH,))
 
 
+def replicated(tree, mesh: Mesh | None = None):
+    """tree's arrays placed whole on every device of the batch mesh (default: batch_mesh()).
+
+    That is how a jitted program that splits a batch over the mesh returns its unbatched results (a loss, a
+    gradient). jax.jit keys its compiled programs by the placement of their arguments, so parameters fed back from
+    those results (an optimiser's loop) compile the program a second time unless they start out placed this way too.
+    """
+    return jax.device_put(tree, NamedSharding(mesh or batch_mesh(), PartitionSpec()))
+
+
 def gather(tree):
     """A pytree of (possibly multi-process) arrays as host numpy arrays, whole on every process."""
     if jax.process_count() == 1:

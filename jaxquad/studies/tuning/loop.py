@@ -24,7 +24,7 @@ import optax
 from jaxquad.control.output_feedback import EstimatorState, OutputFeedback
 from jaxquad.core import so3
 from jaxquad.core.interrupts import stop_if_interrupted
-from jaxquad.core.parallel import batch_mesh
+from jaxquad.core.parallel import replicated
 from jaxquad.core.programs import compile_program
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.initial_conditions import BatchSpec, ball, sample_formation_states, sample_initial_states
@@ -283,9 +283,7 @@ def descend(
         if ckpt is None:
             raise ValueError("resume needs a checkpoint path")
         start, theta, opt_state, history = ckpt.load(theta0, opt_state)
-    # Replicated over the batch mesh from the start, as train_step returns them: one compile, not one per placement.
-    replicated = jax.sharding.NamedSharding(batch_mesh(), jax.sharding.PartitionSpec())
-    theta0, theta, opt_state = jax.device_put((theta0, theta, opt_state), replicated)
+    theta0, theta, opt_state = replicated((theta0, theta, opt_state))  # as train_step returns them: one compile
     validation = draw_batch(scenario, cfg, cfg.validation_batch, cfg.validation_seed)
     fixed_train = None if cfg.resample else draw_batch(scenario, cfg, cfg.batch, cfg.seed)
     first_train = fixed_train if fixed_train is not None else draw_batch(scenario, cfg, cfg.batch, _step_seed(cfg, start))
