@@ -247,6 +247,12 @@ def checked_vector(where: str, value, shape) -> np.ndarray:
     return a
 
 
+def _check_mass(where: str, m) -> None:
+    """A ScenarioError unless m is a finite positive number (a formation's mass, [kg])."""
+    if not (isinstance(m, int | float) and not isinstance(m, bool) and 0 < m < float("inf")):
+        raise ScenarioError(f"{where} = {m!r} must be a positive number [kg]")
+
+
 def _formation(raw: dict, out: dict) -> dict:
     """[formation] checked, and every drone's numbers filled in: its mass, inertia (the nominal one scaled by the
     mass unless given), gains ([gains], with (4.32)'s K_omega = 30 J, K_R = 70 J on the drone's own inertia unless
@@ -302,8 +308,7 @@ def _formation(raw: dict, out: dict) -> dict:
                             "or [formation]")  # fmt: skip
     nominal = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}.get(out["model"]["source"], MAMBO_THESIS)
     m0 = out["model"].get("mass", nominal["m"])
-    if not (isinstance(m0, int | float) and not isinstance(m0, bool) and 0 < m0 < float("inf")):
-        raise ScenarioError(f"[model] mass = {m0!r} must be a positive number [kg]")
+    _check_mass("[model] mass", m0)
     J0 = checked_vector("[model] inertia (a formation's drones scale its diagonal)",
                         out["model"].get("inertia", list(nominal["J"])), (3,)).tolist()  # fmt: skip
     res["drone"] = []
@@ -319,8 +324,7 @@ def _formation(raw: dict, out: dict) -> dict:
         else:
             m_base, J_base = m0, J0
         m = t.get("mass", m_base)
-        if not (isinstance(m, int | float) and not isinstance(m, bool) and 0 < m < float("inf")):
-            raise ScenarioError(f"{where}: mass = {m!r} must be a positive number [kg]")
+        _check_mass(f"{where}: mass", m)
         J = checked_vector(f"{where}: inertia", t["inertia"], (3,)).tolist() if "inertia" in t else [
             j * m / m_base for j in J_base]  # fmt: skip
         gains = dict(out["gains"])

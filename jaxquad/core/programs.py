@@ -37,10 +37,9 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
-import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxquad.core.files import atomic
+from jaxquad.core.parallel import batch_mesh, replicated
 
 FORMAT = b"jaxquad-program 1\n"
 LIBRARIES = ("jax", "jaxlib", "equinox", "diffrax", "lineax", "optimistix", "optax", "numpy", "flatbuffers")
@@ -159,8 +158,7 @@ def _spread(leaves: list, n: int) -> list:
     mesh's, as the tuning loop places its parameters."""
     if n <= 1 or any(isinstance(x, jax.Array) and len(x.sharding.device_set) == n for x in leaves):
         return leaves
-    replicated = NamedSharding(Mesh(np.asarray(jax.devices()[:n]), ("batch",)), PartitionSpec())
-    return [jax.device_put(x, replicated) for x in leaves]
+    return list(replicated(tuple(leaves), batch_mesh(jax.devices()[:n])))
 
 
 def _compile_here(fn, args, kwargs, cache: str) -> Compiled:
