@@ -119,7 +119,8 @@ def key_figures(results: dict) -> dict[str, float]:
             out[f"{label}: sim s / wall s"] = r["sim_s_per_wall_s"]
             out[f"{label}: compile s"] = r["compile_s"]
     for r in bench.get("tuning", {}).get("rows", []):
-        label = f"tuning step B={r['batch']} {r['horizon_s']:g} s{'' if r['checkpoint_steps'] else ' no checkpoint'}"
+        loop = "" if r.get("scenario", "tune-sf") == "tune-sf" else f" {r['scenario']}"
+        label = f"tuning step{loop} B={r['batch']} {r['horizon_s']:g} s{'' if r['checkpoint_steps'] else ' no checkpoint'}"
         out[f"{label}: step s"] = r["step_s"]
         out[f"{label}: value_and_grad / forward"] = r["grad_over_forward"]
         out[f"{label}: step compile s"] = r["step_compile_s"]

@@ -91,17 +91,16 @@ def test_a_member_is_settled_or_diverged_never_both():
     assert bool(failed.diverged) and not bool(failed.settled) and float(failed.settling_time) == 10.0
 
 
-@pytest.mark.parametrize("checkpoint", [False, True])
-def test_fixed_steps_advance_the_time_of_each_substep(checkpoint):
+def test_fixed_steps_advance_the_time_of_each_substep():
     """Three substeps of dt from t_out are taken at t_out, t_out + dt, t_out + 2 dt: with the step y <- y + dt t
     (forward Euler of y' = t) the result is y0 + dt (3 t_out + 3 dt), and the projection runs after every step."""
     from jaxquad.sim.integrators import fixed_steps
 
     dt, t_out = 0.25, 2.0
     step = lambda t, y, aux: y + dt * t * aux  # noqa: E731
-    y = fixed_steps(step, jnp.asarray(1.0), jnp.asarray(1.0), jnp.asarray(t_out), 3, dt, lambda y: y, checkpoint)
+    y = fixed_steps(step, jnp.asarray(1.0), jnp.asarray(1.0), jnp.asarray(t_out), 3, dt, lambda y: y)
     assert float(y) == 1.0 + dt * (3 * t_out + 3 * dt)
-    halved = fixed_steps(step, jnp.asarray(1.0), jnp.asarray(1.0), jnp.asarray(t_out), 3, dt, lambda y: y / 2, checkpoint)
+    halved = fixed_steps(step, jnp.asarray(1.0), jnp.asarray(1.0), jnp.asarray(t_out), 3, dt, lambda y: y / 2)
     expected = 1.0
     for j in range(3):
         expected = (expected + dt * (t_out + j * dt)) / 2

@@ -229,7 +229,7 @@ def test_tuning_cuts_the_state_feedback_validation_objective_by_30_percent():
 def test_tuning_cuts_the_output_feedback_validation_objective_by_30_percent():
     """tune-of from the thesis gains (Table 5.2, (5.26)) in continuous time, through the stiff loop's ROS2, at a
     quarter of its steps and half its batches (the full preset: -76.0 %, tuning/README.md). Most of its time is the
-    update step's compile (about a minute)."""
+    update step's compile (about 40 s alone)."""
     s = load("tune-of")
     cfg = s.tuning({"steps": 10, "batch": 8, "validation_batch": 16})
     result = tune(s, cfg, progress=False)

@@ -125,8 +125,9 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "divergence_bound": ("number", "m", "A run whose position error exceeds it is reported as diverged."),
         "escape_bound": ("number", "SI", "A state entry beyond it (or non-finite) freezes the run there, reported as "
                          "diverged (10 km, 10 km/s, 1e4 rad/s)."),
-        "checkpoint_steps": ("boolean", "", "Fixed steps (rk4, ros2, the sampled loop) under reverse mode: "
-                             "recompute each step's stages (jax.checkpoint) instead of storing them."),
+        "checkpoint_steps": ("boolean", "", "Reverse mode through fixed steps: rk4 and ros2 recompute each "
+                             "evaluation of the field, the sampled loop each sample (jax.checkpoint), instead of "
+                             "storing their intermediates."),
         "jacobian_dt": ("number", "s", "ros2: time between Jacobian refreshes (a whole number of output_dt)."),
         "stiff_states": ("list of strings | \"all\"", "", "ros2: the state leaves treated implicitly (their Jacobian "
                          "columns); the rest explicitly."),

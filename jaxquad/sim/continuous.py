@@ -40,7 +40,10 @@ class ContinuousLoop(Loop):
         return lambda t, y, args=None: escape_guard(lambda z: field(t, z), anchor, self.sim.escape_bound, at_rest)(y)
 
     def _method(self, params: LoopParams, y0):
-        return fixed_step_method(self.sim.solver, self._field(params, y0), y0, self.sim.dt, self.sim.stiff_states)
+        field = self._field(params, y0)
+        if self.sim.checkpoint_steps:  # reverse mode recomputes each evaluation of the field instead of storing it
+            field = jax.checkpoint(field)
+        return fixed_step_method(self.sim.solver, field, y0, self.sim.dt, self.sim.stiff_states)
 
     def init(self, params, x0, c0, key):
         x0 = self.each(with_rotor_state)(params.plant, x0)
@@ -64,7 +67,7 @@ class ContinuousLoop(Loop):
         prepared = jax.lax.cond(i % sim.jacobian_every == 0, lambda: prepare(t_out, y), lambda: prepared)
         project = escape_guard(lambda z: (self.each(project_plant)(z[0]), self.controller.project(z[1])), y0, sim.escape_bound,
                                lambda z: z)  # fmt: skip
-        return fixed_steps(step, y, prepared, t_out, sim.steps_per_output, sim.dt, project, sim.checkpoint_steps), prepared
+        return fixed_steps(step, y, prepared, t_out, sim.steps_per_output, sim.dt, project), prepared
 
     def observe(self, carry):
         (x, c), _ = carry

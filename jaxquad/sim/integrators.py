@@ -194,16 +194,9 @@ def fixed_step_method(solver: str, field, y0, dt: float, stiff):
     return (lambda t, y: ()), (lambda t, y, _: rk4_step(field, t, y, dt))
 
 
-def fixed_steps(step, y, aux, t_out: Array, substeps: int, dt: float, project, checkpoint: bool):
-    """y after `substeps` steps y <- project(step(t, y, aux)) of dt from t_out; with `checkpoint`, reverse mode
-    recomputes each step instead of storing its stages."""
-
-    def one(y, t, aux):
-        return project(step(t, y, aux))
-
-    if checkpoint:
-        one = jax.checkpoint(one)
-    return jax.lax.fori_loop(0, substeps, lambda j, yj: one(yj, t_out + j * dt, aux), y)
+def fixed_steps(step, y, aux, t_out: Array, substeps: int, dt: float, project):
+    """y after `substeps` steps y <- project(step(t, y, aux)) of dt from t_out."""
+    return jax.lax.fori_loop(0, substeps, lambda j, yj: project(step(t_out + j * dt, yj, aux)), y)
 
 
 def solve_adaptive(solver: str, field, y0, ts: Array, rtol: float, atol: float, max_steps: int):

@@ -62,8 +62,9 @@ class Simulation:
     jacobian_dt: float = 0.1
     """Time between ROS2's Jacobian refreshes [s], rounded to a whole number (at least one) of output_dt."""
     checkpoint_steps: bool = True
-    """RK4 under reverse mode: recompute each step's stages from its start (jax.checkpoint) instead of storing them;
-    less memory and, measured, faster value_and_grad (benchmarks/tuning.py)."""
+    """Reverse mode through fixed steps: rk4 and ros2 recompute each evaluation of the closed-loop field
+    (jax.checkpoint) from its stored input, the sampled loop each sample from its start, instead of storing every
+    intermediate; less memory and, measured, faster value_and_grad and compile (benchmarks/tuning.py)."""
     max_steps: int = 1_000_000
     """Step budget of the adaptive solver; a run that needs more is reported as diverged."""
     divergence_bound: float = 100.0
