@@ -42,7 +42,7 @@ class ContinuousLoop(Loop):
     def _method(self, params: LoopParams, y0):
         field = self._field(params, y0)
         if self.sim.checkpoint_steps:  # reverse mode recomputes each evaluation of the field instead of storing it
-            field = jax.checkpoint(field)
+            field = jax.checkpoint(field, prevent_cse=False)  # inside the time loop CSE cannot undo the recompute
         return fixed_step_method(self.sim.solver, field, y0, self.sim.dt, self.sim.stiff_states)
 
     def init(self, params, x0, c0, key):

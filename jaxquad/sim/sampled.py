@@ -158,7 +158,7 @@ class SampledLoop(Loop):
                                 watched=lambda z: (z.x, z.c))(cy)  # fmt: skip
 
         if self.sim.checkpoint_steps:  # reverse mode recomputes each sample instead of storing its intermediates
-            one = jax.checkpoint(one)
+            one = jax.checkpoint(one, prevent_cse=False)  # inside the time loop CSE cannot undo the recompute
         per_output = self.samples_per_output
         return jax.lax.fori_loop(0, per_output, lambda j, cy: one(cy, i * per_output + j), carry)
 
