@@ -17,6 +17,8 @@ from jaxquad.model.dynamics import PlantState, plant_vector_field
 from jaxquad.model.params import mambo
 from jaxquad.model.sensors import specific_force
 
+from .gradients import gradient_and_central_difference
+
 POINT = [0.5, -0.5, -1.2]
 D = 0.0154
 """An isotropic rotor drag [N s/m] (the Mambo-like value of docs/model.md)."""
@@ -142,9 +144,6 @@ def test_the_gradient_through_drag_matches_central_differences():
         params = sc.params.with_gains(dataclasses.replace(sc.params.gains, k_rho=k_rho))
         return simulate(sc.controller, sc.simulation, params, sc.initial).metrics.mean_position_error
 
-    value_and_grad = jax.jit(jax.value_and_grad(error))  # one program for the gradient and the differences
-    k, h = jnp.asarray(1.8), 1e-5
-    grad = float(value_and_grad(k)[1])
+    grad, fd = gradient_and_central_difference(error, jnp.asarray(1.8))
     assert np.isfinite(grad) and abs(grad) > 1e-4
-    fd = (float(value_and_grad(k + h)[0]) - float(value_and_grad(k - h)[0])) / (2 * h)
     assert grad == pytest.approx(fd, rel=1e-6)

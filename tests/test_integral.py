@@ -22,6 +22,8 @@ from jaxquad.model.sensors import Measurement
 from jaxquad.sim.continuous import closed_loop_field
 from jaxquad.sim.settings import LoopParams
 
+from .gradients import gradient_and_central_difference
+
 MODEL = mambo()
 POINT = np.array([0.5, -0.5, -1.2])
 HEAVY = 0.0756
@@ -304,9 +306,6 @@ def test_k_int_is_tuned_through_the_gain_map_and_its_gradient_matches_central_di
         params = eqx.tree_at(lambda p: p.gains.k_int, sc.params, k_int)
         return simulate(sc.controller, sc.simulation, params, sc.initial).metrics.mean_position_error
 
-    value_and_grad = jax.jit(jax.value_and_grad(error))  # one program for the gradient and the differences
-    k, h = jnp.asarray(0.5), 1e-5
-    grad = float(value_and_grad(k)[1])
-    fd = (float(value_and_grad(k + h)[0]) - float(value_and_grad(k - h)[0])) / (2 * h)
+    grad, fd = gradient_and_central_difference(error, jnp.asarray(0.5))
     assert grad == pytest.approx(fd, rel=1e-6)
     assert abs(grad) > 1e-4  # k_int matters over these 2 s

@@ -29,6 +29,8 @@ from jaxquad.model.propulsion import (
 from jaxquad.model.rotors import ARM, COMMAND_TO_W2, CQ, CT, RADIUS
 from jaxquad.model.turbulence import GUST_STEP, Turbulence, draw_gusts, dryden_filters, gust_at
 
+from .gradients import gradient_and_central_difference
+
 RHO_AIR = 1.184
 HOVER = ["trajectory.kind='hover'", "trajectory.position=[0.5, -0.5, -1.2]", "initial.rho=[0.0, 0.0, 0.0]",
          "simulation.duration=3.0", "simulation.output_dt=0.05", "simulation.solver='rk4'", "simulation.dt=0.0005"]  # fmt: skip
@@ -237,12 +239,8 @@ def test_gradients_pass_through_the_lag_the_flapping_and_the_gusts():
         p = dataclasses.replace(params, gains=dataclasses.replace(params.gains, k_rho=k_rho))
         return jnp.mean(run(loop, p, x0, keys, keep_states=False).metrics.mean_position_error)
 
-    value_and_grad = jax.jit(jax.value_and_grad(J))  # one program for the gradient and the differences
-    k = params.gains.k_rho
-    value, grad = value_and_grad(k)
-    h = 1e-5
-    fd = (value_and_grad(k + h)[0] - value_and_grad(k - h)[0]) / (2 * h)
-    assert np.isfinite(float(grad)) and float(grad) == pytest.approx(float(fd), rel=1e-5)
+    grad, fd = gradient_and_central_difference(J, params.gains.k_rho)
+    assert np.isfinite(grad) and grad == pytest.approx(fd, rel=1e-5)
 
 
 def test_a_tuning_batch_draws_each_members_motors_and_gusts():
