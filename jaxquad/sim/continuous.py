@@ -18,7 +18,9 @@ Array = jax.Array
 
 def closed_loop_field(controller, params: LoopParams):
     """The closed-loop vector field (t, (x, c)) -> (x', c') of plant (3.24) and controller (every drone's plant, for
-    a formation)."""
+    a formation), as one jitted function: a solver that transforms it again and again (the implicit methods linearise
+    it at every stage) then reuses its traced jaxpr and JAX's cached jvp of it instead of re-interpreting the field
+    each time (kvaerno5 on thesis-6.2: tracing 21.5 -> 10.0 s)."""
     plant = jax.vmap(plant_vector_field, (0, 0, 0, 0, None)) if controller.drones else plant_vector_field
 
     def field(t, state, args=None):
@@ -26,7 +28,7 @@ def closed_loop_field(controller, params: LoopParams):
         f, tau, dc = controller(params.gains, params.model, params.reference, exact_measurement(t, x), c)
         return plant(params.plant, x, f, tau, t), dc
 
-    return field
+    return jax.jit(field)
 
 
 class ContinuousLoop(Loop):
