@@ -8,7 +8,16 @@ import tempfile
 import jax
 import pytest
 
-import jaxquad  # noqa: F401  (turns on x64 and the CPU devices before any computation)
+TEST_OPTIMIZATION = "--xla_backend_optimization_level=0"
+"""The suite compiles a few hundred programs and runs most of them for well under a second, so XLA:CPU's LLVM
+optimisation costs it more than it gains: at level 0 the compiles take about half as long and the runs about twice
+as long (the whole suite: 791 -> 638 s on 2 cores). The tests' processes, and the commands they start, inherit it
+(XLA reads XLA_FLAGS once, when the backend starts); users' programs keep XLA's default. A level already named in
+XLA_FLAGS is left as it is."""
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_OPTIMIZATION}".strip()
+
+import jaxquad  # noqa: E402,F401  (turns on x64 and the CPU devices before any computation)
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 # The CLI's caches are off in the tests (nothing is written to ~/.cache; tests/test_programs.py turns them on in a
