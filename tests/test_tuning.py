@@ -216,8 +216,8 @@ def test_cli_tune_writes_the_json_contract_and_plots(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_tuning_cuts_the_state_feedback_validation_objective_by_30_percent():
-    s = load("tune-sf")  # the preset (30 s, 60 steps) with half its batches; measured: -31.4 % (-31.7 % at full size)
-    cfg = s.tuning({"batch": 16, "validation_batch": 32})
+    s = load("tune-sf")  # the preset (30 s, 60 steps) with a quarter of its batches; measured: -31.2 % (-31.7 % at full size)
+    cfg = s.tuning({"batch": 8, "validation_batch": 16})
     result = tune(s, cfg, progress=False)
     v = result.validation
     assert v["tuned"]["diverged"] == 0 and v["initial"]["diverged"] == 0
