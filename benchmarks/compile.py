@@ -38,6 +38,8 @@ PROGRAMS = {
     "simulate thesis-6.1 (rk4)": ("simulate", "thesis-6.1", ["simulation.solver='rk4'"],
                                   ["simulate", "thesis-6.1", "--set", "simulation.solver='rk4'"]),  # fmt: skip
     "simulate thesis-6.2 (ros2)": ("simulate", "thesis-6.2", [], ["simulate", "thesis-6.2"]),
+    "simulate thesis-6.2 (kvaerno5)": ("simulate", "thesis-6.2", ["simulation.solver='kvaerno5'"],
+                                       ["simulate", "thesis-6.2", "--set", "simulation.solver='kvaerno5'"]),  # fmt: skip
     "simulate mambo-6.1 (5 ms, state feedback)": ("simulate", "mambo-6.1", [], ["simulate", "mambo-6.1"]),
     "simulate mambo-6.2 (5 ms, output feedback)": ("simulate", "mambo-6.2", [], ["simulate", "mambo-6.2"]),
     "tune tune-sf (update)": ("tune", "tune-sf", [], ["tune", "tune-sf", "--steps", "1"]),
