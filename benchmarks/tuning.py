@@ -59,7 +59,7 @@ def table(rows: list[dict]) -> str:
     lines = [head, "|---|" + "---:|" * 8]
     for r in rows:
         lines.append(
-            f"| {r.get('scenario', 'tune-sf')} | {r['batch']} | {r['horizon_s']:g} | {'yes' if r['checkpoint_steps'] else 'no'} | {r['forward_s']:.3f} | "
+            f"| {r['scenario']} | {r['batch']} | {r['horizon_s']:g} | {'yes' if r['checkpoint_steps'] else 'no'} | {r['forward_s']:.3f} | "
             f"{r['step_s']:.3f} | {r['grad_over_forward']:.1f} | {r['step_compile_s']:.1f} | {r['step_memory_mib']:.1f} |"
         )
     return "\n".join(lines)
