@@ -200,20 +200,26 @@ def fixed_steps(step, y, aux, t_out: Array, substeps: int, dt: float, project):
 
 
 def solve_adaptive(solver: str, field, y0, ts: Array, rtol: float, atol: float, max_steps: int):
-    """(states at ts, solver failed, steps) of y' = field(t, y) from y0 = y(ts[0]) by an ADAPTIVE_SOLVERS method."""
+    """(states at ts, solver failed, steps) of y' = field(t, y) from y0 = y(ts[0]) by an ADAPTIVE_SOLVERS method.
+
+    diffrax integrates the flat vector of y's leaves, as ROS2 does: its arithmetic per step (stages, error norm, step
+    control, interpolation at ts) is then one array operation where it was one per leaf (thesis-6.1 under dopri5:
+    7,183 -> 6,393 StableHLO ops, trace, lower and compile 5.1 -> 4.6 s; thesis-6.2 under kvaerno5: 19,513 -> 16,531
+    ops, tracing 12.2 -> 10.1 s). The error norm, an RMS over every entry, is the same either way."""
+    v0, unravel = ravel_pytree(y0)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field),
+        diffrax.ODETerm(lambda t, v, args: ravel_pytree(field(t, unravel(v)))[0]),
         ADAPTIVE_SOLVERS[solver](rtol, atol),
         t0=ts[0],
         t1=ts[-1],
         dt0=None,
-        y0=y0,
+        y0=v0,
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
         max_steps=max_steps,
         throw=False,
     )
-    return sol.ys, sol.result != diffrax.RESULTS.successful, sol.stats["num_steps"]
+    return jax.vmap(unravel)(sol.ys), sol.result != diffrax.RESULTS.successful, sol.stats["num_steps"]
 
 
 def exact_step(rate, t: Array, c, dc, Ts: float):
