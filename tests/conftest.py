@@ -13,7 +13,7 @@ TEST_OPTIMIZATION = "--xla_backend_optimization_level=0"
 optimisation costs it more than it gains: at level 0 the compiles take about half as long and the runs about twice
 as long (the whole suite: 791 -> 638 s on 2 cores). The tests' processes, and the commands they start, inherit it
 (XLA reads XLA_FLAGS once, when the backend starts); users' programs keep XLA's default. A level already named in
-XLA_FLAGS is left as it is."""
+XLA_FLAGS is left as it is. A test whose runs outweigh its compiles starts its command with default_optimization_env."""
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_OPTIMIZATION}".strip()
 
@@ -81,6 +81,13 @@ def thesis_reference():
 
     with open(REFERENCE) as fh:
         return json.load(fh)
+
+
+@pytest.fixture
+def default_optimization_env() -> dict:
+    """The environment for a command started at XLA's default optimisation level instead of TEST_OPTIMIZATION: for
+    a test whose runs outweigh its compiles."""
+    return {**os.environ, "XLA_FLAGS": os.environ["XLA_FLAGS"].replace(TEST_OPTIMIZATION, "").strip()}
 
 
 @pytest.fixture

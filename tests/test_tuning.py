@@ -1,6 +1,8 @@
 """Gradient-based tuning: exact gradients, constraints kept by construction, divergence without NaN, resume, bad input."""
 
 import json
+import subprocess
+import sys
 
 import equinox as eqx
 import jax
@@ -215,14 +217,19 @@ def test_cli_tune_writes_the_json_contract_and_plots(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_tuning_cuts_the_state_feedback_validation_objective_by_30_percent():
-    s = load("tune-sf")  # the preset (30 s, 60 steps) with a quarter of its batches; measured: -31.2 % (-31.7 % at full size)
-    cfg = s.tuning({"batch": 8, "validation_batch": 16})
-    result = tune(s, cfg, progress=False)
-    v = result.validation
+def test_tuning_cuts_the_state_feedback_validation_objective_by_30_percent(tmp_path, default_optimization_env):
+    """tune-sf (30 s, 60 steps) with a quarter of its batches (measured: -31.2 %; -31.7 % at full size), by the
+    command line in a process of its own at XLA's default optimisation level: its 60 updates outweigh their compile,
+    so level 0 (tests/conftest.py) would cost it more than it saves (alone: 59.3 s at level 0, 37.0 s here)."""
+    out = tmp_path / "tune-sf.json"
+    subprocess.run([sys.executable, "-m", "jaxquad", "tune", "tune-sf", "--set", "tuning.batch=8", "--set",
+                    "tuning.validation_batch=16", "--json", str(out)], check=True, capture_output=True,
+                   env=default_optimization_env)  # fmt: skip
+    doc = json.loads(out.read_text())
+    v = doc["validation"]
     assert v["tuned"]["diverged"] == 0 and v["initial"]["diverged"] == 0
     assert v["tuned"]["objective"] < 0.7 * v["initial"]["objective"], v
-    assert result.skipped_updates == 0
+    assert doc["skipped_updates"] == 0
 
 
 @pytest.mark.slow
