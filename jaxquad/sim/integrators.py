@@ -143,15 +143,19 @@ def ros2_step(f, t: Array, y: Array, h, M: StageMap, S: np.ndarray) -> Array:
     return y + h * (1.5 * k1 + 0.5 * k2)
 
 
+def flat_field(field, y0):
+    """(v0, f, unravel): y0 as one flat vector, the field y' = field(t, y) as f(t, v) on such vectors, and the map
+    from a vector back to y0's pytree."""
+    v0, unravel = ravel_pytree(y0)
+    return v0, (lambda t, v: ravel_pytree(field(t, unravel(v)))[0]), unravel
+
+
 def ros2_stepper(field, y0, h: float, stiff="all"):
     """(prepare, step) of ROS2 on the pytree field y' = field(t, y) shaped like y0: prepare(t, y) gives the stage map
     from the Jacobian's columns of the leaves named in `stiff` (stiff_indices) at (t, y); step(t, y, M) takes one step
     of h with it. With no stiff leaf, A = 0 and ROS2 is Heun's explicit method."""
-    _, unravel = ravel_pytree(y0)
+    _, f, unravel = flat_field(field, y0)
     S = stiff_indices(y0, stiff)
-
-    def f(t, v):
-        return ravel_pytree(field(t, unravel(v)))[0]
 
     def prepare(t, y):
         return stage_map(f, t, ravel_pytree(y)[0], h, S)
@@ -206,9 +210,9 @@ def solve_adaptive(solver: str, field, y0, ts: Array, rtol: float, atol: float, 
     control, interpolation at ts) is then one array operation where it was one per leaf (thesis-6.1 under dopri5:
     7,183 -> 6,393 StableHLO ops, trace, lower and compile 5.1 -> 4.6 s; thesis-6.2 under kvaerno5: 19,513 -> 16,531
     ops, tracing 12.2 -> 10.1 s). The error norm, an RMS over every entry, is the same either way."""
-    v0, unravel = ravel_pytree(y0)
+    v0, f, unravel = flat_field(field, y0)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(lambda t, v, args: ravel_pytree(field(t, unravel(v)))[0]),
+        diffrax.ODETerm(lambda t, v, args: f(t, v)),
         ADAPTIVE_SOLVERS[solver](rtol, atol),
         t0=ts[0],
         t1=ts[-1],
