@@ -82,13 +82,8 @@ def program_of(what: str, source: str, overrides: list[str]):
     if what == "simulate":
         return scenario_program(scenario, keep_states=False)  # the CLI's program without --plot
     if what == "tune":
-        from jaxquad.studies.tuning.loop import (
-            OptimizerSettings,
-            draw_batch,
-            make_objective,
-            make_optimizer,
-            train_step,
-        )
+        from jaxquad.studies.tuning import draw_batch, make_objective
+        from jaxquad.studies.tuning.adam import OptimizerSettings, make_optimizer, train_step
 
         cfg = scenario.tuning()
         objective, settings = make_objective(scenario, cfg), OptimizerSettings.of(cfg)

@@ -23,7 +23,7 @@ import jax
 
 from jaxquad.app.scenario import load
 from jaxquad.studies.tuning import draw_batch, evaluate, make_objective, make_optimizer
-from jaxquad.studies.tuning.loop import OptimizerSettings, train_step
+from jaxquad.studies.tuning.adam import OptimizerSettings, train_step
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import time_best, write_results  # noqa: E402

@@ -113,7 +113,7 @@ def test_a_run_on_plants_the_controller_does_not_know_is_also_validated_on_the_n
     from types import SimpleNamespace
 
     from jaxquad.app.tuning_report import NOMINAL_SPREADS, nominal_scenario, nominal_validation
-    from jaxquad.studies.tuning.loop import make_objective
+    from jaxquad.studies.tuning import make_objective
 
     assert nominal_scenario(load("tune-sf"), load("tune-sf").tuning()) is None
     robust = load("tune-sf-robust", ["simulation.duration=2.0", "tuning.validation_batch=2"])

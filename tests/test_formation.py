@@ -24,7 +24,7 @@ from jaxquad.sim.rollout import make_loop, rollout
 from jaxquad.sim.sampled import initial_carry
 from jaxquad.sim.settings import LoopParams
 from jaxquad.studies.sweep import sweep, with_gains
-from jaxquad.studies.tuning.loop import draw_batch, make_objective
+from jaxquad.studies.tuning import draw_batch, make_objective
 
 RK4 = ["simulation.solver='rk4'", "simulation.dt=0.01", "simulation.output_dt=0.05"]
 

@@ -244,7 +244,7 @@ def test_gradients_pass_through_the_lag_the_flapping_and_the_gusts():
 
 
 def test_a_tuning_batch_draws_each_members_motors_and_gusts():
-    from jaxquad.studies.tuning.loop import draw_batch
+    from jaxquad.studies.tuning import draw_batch
 
     scenario = load("mambo-real-6.1", ["tuning.motor_time_constant=0.5", "tuning.turbulence=0.5"])
     batch = draw_batch(scenario, scenario.tuning(), 6, seed=1)

@@ -12,7 +12,9 @@ from jaxquad.app.scenario import Scenario, load
 from jaxquad.sim.settings import LoopParams
 from jaxquad.studies.tuning.config import PLANT_SPREADS, TuningConfig
 from jaxquad.studies.tuning.evaluation import evaluate_gains
-from jaxquad.studies.tuning.loop import TuningResult, draw_batch, make_objective
+from jaxquad.studies.tuning.batches import draw_batch
+from jaxquad.studies.tuning.objective import make_objective
+from jaxquad.studies.tuning.result import TuningResult
 
 VALIDATION_KEYS = ("objective", "true_objective", "mean_position_error", "settling_time", "max_position_error", "diverged")
 NOMINAL_SPREADS = tuple(k for k in PLANT_SPREADS if k != "noise")

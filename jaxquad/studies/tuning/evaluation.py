@@ -16,7 +16,9 @@ from jaxquad.core.programs import compile_program
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import gain_table
-from jaxquad.studies.tuning.loop import batch_figures, draw_batch, make_objective, per_member_metrics
+from jaxquad.studies.tuning.batches import draw_batch
+from jaxquad.studies.tuning.objective import make_objective, per_member_metrics
+from jaxquad.studies.tuning.result import batch_figures
 
 
 def evaluate_gains(scenarios: dict[str, Problem], cfg: TuningConfig, program_folder: str | None = None) -> dict:

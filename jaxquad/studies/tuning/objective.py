@@ -22,6 +22,8 @@ from jaxquad.sim.loop import Loop
 from jaxquad.sim.metrics import pooled, time_average
 from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams, Sampling
+from jaxquad.studies.problem import Problem
+from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import GainMap, gains_feasible
 
 Array = jax.Array
@@ -147,3 +149,22 @@ class Objective(eqx.Module):
         """(the batch mean of J, per-member metrics)."""
         per_member = self.members(theta, batch)
         return jnp.mean(per_member["objective"]), per_member
+
+
+def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
+    """The objective of a scenario's loop under a [tuning] section: its tuned gains, weights and penalty."""
+    return Objective(
+        loop=scenario.loop, params=scenario.params,
+        gain_map=GainMap(initial=scenario.params.gains, tuned=cfg.tuned, drones=scenario.controller.drones),
+        settling_weight=cfg.settling_weight, settling_width=cfg.settling_width,
+        divergence_penalty=cfg.divergence_penalty, formation_weight=cfg.formation_weight,
+    )  # fmt: skip
+
+
+def per_member_metrics(objective: Objective, theta: dict, batch: TuningBatch) -> dict:
+    """Per-member metrics at theta (no gradient)."""
+    return objective.members(theta, batch)
+
+
+evaluate_members = eqx.filter_jit(per_member_metrics)
+"""per_member_metrics, jit-compiled (exported as jaxquad.studies.tuning.evaluate too)."""

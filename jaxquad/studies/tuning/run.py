@@ -1,4 +1,4 @@
-"""`tune`: a run of the [tuning] section's method, adam (loop.descend) or a gradient-free search (search.search)."""
+"""`tune`: a run of the [tuning] section's method (adam, cmaes, bo or random) by the one driver."""
 
 from __future__ import annotations
 
@@ -6,13 +6,13 @@ import os
 from collections.abc import Callable
 
 from jaxquad.studies.problem import Problem
+from jaxquad.studies.tuning import driver
 from jaxquad.studies.tuning.config import TuningConfig
-from jaxquad.studies.tuning.loop import TuningResult, descend
-from jaxquad.studies.tuning.search import search
+from jaxquad.studies.tuning.result import TuningResult
 
 
 def tune(
-    scenario: Problem, cfg: TuningConfig | dict | None = None, checkpoint: str | os.PathLike | None = None,
+    scenario: Problem, cfg: TuningConfig | dict | None = None, *, checkpoint: str | os.PathLike | None = None,
     resume: bool = False, progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
     program_folder: str | os.PathLike | None = None,
 ) -> TuningResult:  # fmt: skip
@@ -26,5 +26,5 @@ def tune(
     """
     if not isinstance(cfg, TuningConfig):
         cfg = scenario.tuning(cfg)
-    run = descend if cfg.method == "adam" else search
-    return run(scenario, cfg, checkpoint, resume, progress, on_step, program_folder)
+    return driver.run(scenario, cfg, checkpoint=checkpoint, resume=resume, progress=progress, on_step=on_step,
+                      program_folder=program_folder)  # fmt: skip

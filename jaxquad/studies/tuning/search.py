@@ -17,9 +17,7 @@ budget are those of adam's run. A checkpoint holds every candidate and its value
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import time
 from collections.abc import Callable
 
 import jax
@@ -27,23 +25,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from jaxquad.core.interrupts import stop_if_interrupted
-from jaxquad.core.parallel import batch_mesh
-from jaxquad.core.programs import compile_program
-from jaxquad.studies import checkpoints
-from jaxquad.studies.problem import Problem
+from jaxquad.core.parallel import replicated
+from jaxquad.core.programs import Compiled, compile_program
 from jaxquad.studies.tuning.config import TuningConfig
-from jaxquad.studies.tuning.loop import (
-    Spent,
-    TuningResult,
-    batch_figures,
-    draw_batch,
-    fingerprint,
-    finish,
-    make_objective,
-    per_member_metrics,
-)
+from jaxquad.studies.tuning.method import Method, Outcome
 from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch
+from jaxquad.studies.tuning.result import batch_figures
 
 
 class RandomSearch:
@@ -143,151 +130,96 @@ def population_metrics(objective: Objective, thetas: dict, batch: TuningBatch):
 
 @dataclasses.dataclass(frozen=True)
 class Trail:
-    """Everything a search has flown, by whole steps: rows X of flat theta and their values f, the rows per step, the
-    best candidate's per-member training metrics, the step records and the per-evaluation records."""
+    """Everything a search has flown, by whole steps: rows X of flat theta, their values f, the rows per step and the
+    best candidate's per-member training metrics."""
 
     X: tuple = ()
     f: tuple = ()
     sizes: tuple = ()
     best: dict | None = None
-    history: tuple = ()
-    evaluations: tuple = ()
 
-    def extended(self, X, f, best: dict, record: dict, flown: list) -> Trail:
-        return Trail(self.X + tuple(X), self.f + tuple(float(v) for v in f), self.sizes + (len(X),), best,
-                     self.history + (record,), self.evaluations + tuple(flown))  # fmt: skip
+    def extended(self, X, f, best: dict) -> Trail:
+        return Trail(self.X + tuple(X), self.f + tuple(float(v) for v in f), self.sizes + (len(X),), best)
 
 
-class SearchCheckpoint:
-    """A .npz holding a search's Trail; written atomically, checked against the run's fingerprint."""
+class Search(Method):
+    """A proposer's candidates, flown as batched populations on the fixed training batch; the state is the Trail (the
+    proposer itself is replayed from it on resume)."""
 
-    def __init__(self, path: str | os.PathLike, fingerprint: str):
-        self.path, self.fingerprint = path, fingerprint
+    def __init__(self, objective, cfg, batches):
+        super().__init__(objective, cfg, batches)
+        self.label = f" ({cfg.method})"
+        self.theta0 = objective.gain_map.theta0()
+        self.flat0, self.unravel = ravel_pytree(self.theta0)
+        self.proposer = PROPOSERS[cfg.method](int(self.flat0.size), cfg)
+        self.width = cfg.population if cfg.method != "bo" else 1  # rows per program call: a generation, or one suggestion
+        self.key = "objective" if cfg.objective == "surrogate" else "true_objective"
 
-    def save(self, step: int, trail: Trail) -> None:
-        arrays = {f"best/{k}": np.asarray(v) for k, v in (trail.best or {}).items()}
-        checkpoints.save(self.path, self.fingerprint, step=step, X=np.asarray(trail.X, np.float64).reshape(len(trail.X), -1),
-                         f=np.asarray(trail.f, np.float64), sizes=np.asarray(trail.sizes, np.int64),
-                         history=json.dumps(list(trail.history)), evaluations=json.dumps(list(trail.evaluations)),
-                         **arrays)  # fmt: skip
+    def _rows(self, X) -> dict:
+        return replicated(jax.vmap(self.unravel)(jnp.asarray(X, self.flat0.dtype)))
 
-    def load(self) -> tuple[int, Trail]:
-        """(step, trail).
+    def compile(self, program_folder: str | os.PathLike | None, start: int) -> dict[str, Compiled]:
+        args = (self.objective, self._rows(np.zeros((self.width, self.flat0.size))), self.batches.train(start))
+        self.program = compile_program(population_metrics, args, folder=program_folder)
+        return {"population": self.program}
 
-        Raises:
-            ValueError: no checkpoint at the path, one from other settings, or an incomplete one.
-        """
-        z = checkpoints.load(self.path, self.fingerprint, "checkpoint", "run without --resume to start, or pass --checkpoint",
-                          "was written by a different scenario or [tuning] section; resume with the same settings, or "
-                          "start afresh without --resume")  # fmt: skip
-        try:
-            best = {k: z[f"best/{k}"] for k in MEMBER_METRICS} if "best/objective" in z else None
-            trail = Trail(tuple(z["X"]), tuple(float(v) for v in z["f"]), tuple(int(n) for n in z["sizes"]), best,
-                          tuple(json.loads(str(z["history"]))), tuple(json.loads(str(z["evaluations"]))))  # fmt: skip
-            return int(z["step"]), trail
-        except (KeyError, ValueError) as e:
-            raise ValueError(f"the checkpoint {self.path} is incomplete ({e}); delete it and start afresh without "
-                             "--resume") from None  # fmt: skip
+    def init(self) -> Trail:
+        return Trail()
 
+    def rollouts(self, state: Trail) -> int:
+        return self.proposer.size() * self.cfg.batch
 
-def search(scenario: Problem, cfg: TuningConfig, checkpoint: str | os.PathLike | None = None, resume: bool = False,
-           progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
-           program_folder: str | os.PathLike | None = None) -> TuningResult:  # fmt: skip
-    """Tune by cfg.method (cmaes, bo or random) for cfg.steps steps or its budget (run.tune's contract; it calls this
-    for those methods)."""
-    from tqdm.auto import tqdm
+    def stopped(self, state: Trail) -> str | None:
+        stop = self.proposer.stopped()
+        return None if stop is None else f"{self.cfg.method}: {stop}"
 
-    objective = make_objective(scenario, cfg)
-    theta0 = objective.gain_map.theta0()
-    flat0, unravel = ravel_pytree(theta0)
-    proposer = PROPOSERS[cfg.method](int(flat0.size), cfg)
-    width = cfg.population if cfg.method != "bo" else 1  # rows per program call: a generation, or one suggestion
-    replicated = jax.sharding.NamedSharding(batch_mesh(), jax.sharding.PartitionSpec())
-    rows = lambda X: jax.device_put(jax.vmap(unravel)(jnp.asarray(X, flat0.dtype)), replicated)  # noqa: E731
-    validation = draw_batch(scenario, cfg, cfg.validation_batch, cfg.validation_seed)
-    train = draw_batch(scenario, cfg, cfg.batch, cfg.seed)
-    theta0 = jax.device_put(theta0, replicated)
-    fly = compile_program(population_metrics, (objective, rows(np.zeros((width, flat0.size))), train), folder=program_folder)
-    validate = compile_program(per_member_metrics, (objective, theta0, validation), folder=program_folder)
-    key = "objective" if cfg.objective == "surrogate" else "true_objective"
-    ckpt = SearchCheckpoint(checkpoint, fingerprint(scenario, cfg)) if checkpoint is not None else None
-    trail, start = Trail(), 0
-    if resume:
-        if ckpt is None:
-            raise ValueError("resume needs a checkpoint path")
-        start, trail = ckpt.load()
-        _replay(proposer, trail, ckpt.path)
-    spent = Spent.of(trail.history)
+    def update(self, state: Trail, step: int):
+        X = self.proposer.ask()
+        feasible, metrics = [], []
+        for i in range(0, len(X), self.width):
+            ok, m = self.program.run((self.objective, self._rows(X[i:i + self.width]), self.batches.train(step)))
+            feasible.append(np.asarray(ok))
+            metrics.append(jax.device_get(m))
+        feasible = np.concatenate(feasible)
+        metrics = {k: np.concatenate([m[k] for m in metrics]) for k in MEMBER_METRICS}
+        means = {k: np.mean(metrics[k], axis=1) for k in ("objective", "true_objective")}
+        f = np.where(np.isnan(means[self.key]), self.cfg.divergence_penalty, means[self.key])
+        self.proposer.tell(X, f)
+        j = int(np.argmin(f))
+        best = state.best if state.f and min(state.f) <= f[j] else {k: v[j] for k, v in metrics.items()}
+        state = state.extended(X, f, best)
+        flown = [{"objective": float(means["objective"][i]), "true_objective": float(means["true_objective"][i]),
+                  "diverged": int(np.sum(metrics["diverged"][i])), "theta": X[i].tolist()} for i in range(len(X))]  # fmt: skip
+        train = batch_figures(best)
+        return state, Outcome(train=train, feasible=feasible, objectives=means[self.key], flown=flown,
+                              rollouts=len(X) * self.cfg.batch,
+                              postfix={"best": f"{min(state.f):.4g}", "err": train["mean_position_error"]})  # fmt: skip
 
-    def incumbent() -> dict:
-        return theta0 if not trail.f else jax.device_put(unravel(jnp.asarray(trail.X[int(np.argmin(trail.f))])), replicated)
+    def theta(self, state: Trail) -> dict:
+        if not state.f:
+            return replicated(self.theta0)
+        return replicated(self.unravel(jnp.asarray(state.X[int(np.argmin(state.f))])))
 
-    t_start = time.perf_counter()
-    validation_initial = validate.run((objective, theta0, validation))
-    bar = tqdm(total=cfg.steps, initial=start, desc=f"tune {scenario.name} ({cfg.method})", disable=not progress,
-               unit="step")  # fmt: skip
-    step = start
-    try:
-        for step in range(start, cfg.steps):
-            stop_if_interrupted()
-            stop = proposer.stopped()
-            if stop is not None:
-                spent.stopped_by = f"{cfg.method}: {stop}"
-                break
-            if spent.stop(cfg, proposer.size() * cfg.batch):
-                break
-            record: dict = {"step": step}
-            if step % cfg.validate_every == 0:
-                record["validation"] = batch_figures(validate.run((objective, incumbent(), validation)))
-            t0 = time.perf_counter()
-            X = proposer.ask()
-            feasible, metrics = [], []
-            for i in range(0, len(X), width):
-                ok, m = fly.run((objective, rows(X[i:i + width]), train))
-                feasible.append(np.asarray(ok))
-                metrics.append(jax.device_get(m))
-            feasible = np.concatenate(feasible)
-            metrics = {k: np.concatenate([m[k] for m in metrics]) for k in MEMBER_METRICS}
-            means = {k: np.mean(metrics[k], axis=1) for k in ("objective", "true_objective")}
-            f = np.where(np.isnan(means[key]), cfg.divergence_penalty, means[key])
-            proposer.tell(X, f)
-            seconds = time.perf_counter() - t0
-            j = int(np.argmin(f))
-            best = trail.best if trail.f and min(trail.f) <= f[j] else {k: v[j] for k, v in metrics.items()}
-            record["train"] = batch_figures(best)
-            spent.add(record, len(X) * cfg.batch, seconds, feasible, means[key])
-            flown = [{"evaluation": len(trail.f) + i, "step": step, "rollouts": record["rollouts"],
-                      "wall_s": record["wall_s"], "objective": float(means["objective"][i]),
-                      "true_objective": float(means["true_objective"][i]),
-                      "diverged": int(np.sum(metrics["diverged"][i])), "theta": X[i].tolist()} for i in range(len(X))]  # fmt: skip
-            trail = trail.extended(X, f, best, record, flown)  # one assignment: an interruption keeps whole steps
-            bar.update(1)
-            bar.set_postfix(best=f"{min(trail.f):.4g}", err=record["train"]["mean_position_error"])
-            if ckpt is not None and (step + 1) % cfg.checkpoint_every == 0:
-                ckpt.save(step + 1, trail)
-            if on_step is not None:
-                on_step(step, record)
-        else:
-            step = cfg.steps
-    except KeyboardInterrupt:
-        if ckpt is not None:
-            ckpt.save(len(trail.sizes), trail)
-        raise
-    finally:
-        bar.close()
-    if ckpt is not None:
-        ckpt.save(step, trail)
-    return finish(scenario, cfg, objective, incumbent(), step, start, list(trail.history), list(trail.evaluations),
-                  spent, 0, validate, validation, validation_initial, t_start, {"population": fly})
+    def arrays(self, state: Trail) -> dict[str, np.ndarray]:
+        arrays = {f"best/{k}": np.asarray(v) for k, v in (state.best or {}).items()}
+        return arrays | {"X": np.asarray(state.X, np.float64).reshape(len(state.X), -1),
+                         "f": np.asarray(state.f, np.float64), "sizes": np.asarray(state.sizes, np.int64)}  # fmt: skip
 
+    def restore(self, arrays, where) -> Trail:
+        best = {k: arrays[f"best/{k}"] for k in MEMBER_METRICS} if "best/objective" in arrays else None
+        state = Trail(tuple(arrays["X"]), tuple(float(v) for v in arrays["f"]), tuple(int(n) for n in arrays["sizes"]),
+                      best)  # fmt: skip
+        self._replay(state, where)
+        return state
 
-def _replay(proposer, trail: Trail, path) -> None:
-    """Bring a fresh proposer to the checkpoint's state: ask, check the rows are the saved ones, tell their values."""
-    done = 0
-    for n in trail.sizes:
-        asked = proposer.ask()
-        if asked.shape != (n, len(trail.X[0])) or not np.array_equal(asked, np.asarray(trail.X[done:done + n])):
-            raise ValueError(f"the checkpoint {path} does not replay: the method proposes other candidates than it "
-                             "saved (another library version?); start afresh without --resume")  # fmt: skip
-        proposer.tell(asked, np.asarray(trail.f[done:done + n]))
-        done += n
+    def _replay(self, state: Trail, where) -> None:
+        """Bring the fresh proposer to the checkpoint's state: ask, check the rows are the saved ones, tell their
+        values."""
+        done = 0
+        for n in state.sizes:
+            asked = self.proposer.ask()
+            if asked.shape != (n, len(state.X[0])) or not np.array_equal(asked, np.asarray(state.X[done:done + n])):
+                raise ValueError(f"the checkpoint {where} does not replay: the method proposes other candidates than "
+                                 "it saved (another library version?); start afresh without --resume")  # fmt: skip
+            self.proposer.tell(asked, np.asarray(state.f[done:done + n]))
+            done += n

@@ -1,0 +1,108 @@
+"""Gradient descent through the rollouts: optax.adam (constant or cosine-decayed rate) after
+optax.clip_by_global_norm, inside optax.apply_if_finite, so that an update whose gradient is not finite is skipped and
+counted, never applied. Deterministic for a given seed: a resumed run continues from the exact saved optimiser
+state."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxquad.core.parallel import replicated
+from jaxquad.core.programs import Compiled, compile_program
+from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.gain_map import gains_feasible
+from jaxquad.studies.tuning.method import Method, Outcome
+from jaxquad.studies.tuning.objective import Objective, TuningBatch
+from jaxquad.studies.tuning.result import batch_figures
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerSettings:
+    """What the optimiser depends on, of a [tuning] section (and nothing else, so that one compiled update serves
+    every seed and batch)."""
+
+    learning_rate: float
+    schedule: str
+    steps: int
+    clip_norm: float
+
+    @classmethod
+    def of(cls, cfg: TuningConfig) -> OptimizerSettings:
+        return cls(cfg.learning_rate, cfg.schedule, cfg.steps, cfg.clip_norm)
+
+
+def learning_rate(cfg: TuningConfig | OptimizerSettings) -> optax.Schedule:
+    if cfg.schedule == "constant":
+        return optax.constant_schedule(cfg.learning_rate)
+    return optax.cosine_decay_schedule(cfg.learning_rate, decay_steps=cfg.steps, alpha=0.1)
+
+
+def make_optimizer(cfg: TuningConfig | OptimizerSettings) -> optax.GradientTransformation:
+    chain = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adam(learning_rate(cfg)))
+    return optax.apply_if_finite(chain, max_consecutive_errors=cfg.steps + 1)
+
+
+def train_step(objective: Objective, settings: OptimizerSettings, theta: dict, opt_state, batch: TuningBatch):
+    """One update: value_and_grad of the objective, then the optimiser of settings. (theta, opt_state, per-member
+    metrics, gradient norm, whether the gains flown met their conditions) after it."""
+    (loss, per_member), grads = jax.value_and_grad(objective, has_aux=True)(theta, batch)
+    updates, opt_state = make_optimizer(settings).update(grads, opt_state, theta)
+    feasible = gains_feasible(objective.gain_map(theta))
+    return optax.apply_updates(theta, updates), opt_state, per_member, optax.tree.norm(grads), feasible
+
+
+class Adam(Method):
+    """adam on theta; its state is (theta, optimiser state), placed on every device as the update returns them."""
+
+    def __init__(self, objective, cfg, batches):
+        super().__init__(objective, cfg, batches)
+        self.settings = OptimizerSettings.of(cfg)
+        self.optimizer = make_optimizer(self.settings)
+        self.schedule = learning_rate(self.settings)
+        self.theta0 = objective.gain_map.theta0()
+
+    def compile(self, program_folder: str | os.PathLike | None, start: int) -> dict[str, Compiled]:
+        theta, opt_state = self.init()
+        args = (self.objective, self.settings, theta, opt_state, self.batches.train(start))
+        self.program = compile_program(train_step, args, folder=program_folder)
+        return {"update": self.program}
+
+    def init(self):
+        return replicated((self.theta0, self.optimizer.init(self.theta0)))
+
+    def record(self, step: int) -> dict:
+        return {"learning_rate": float(self.schedule(step))}
+
+    def update(self, state, step):
+        theta, opt_state, per_member, grad_norm, feasible = self.program.run(
+            (self.objective, self.settings, *state, self.batches.train(step)))
+        train = batch_figures(per_member)
+        flown = [{k: train[k] for k in ("objective", "true_objective", "diverged")}]
+        postfix = {"loss": f"{train['objective']:.4g}", "err": train["mean_position_error"], "diverged": train["diverged"]}
+        return (theta, opt_state), Outcome(
+            train=train, feasible=bool(feasible), objectives=train["objective"], flown=flown, rollouts=self.cfg.batch,
+            fields={"grad_norm": float(grad_norm) if np.isfinite(grad_norm) else None}, postfix=postfix,
+        )  # fmt: skip
+
+    def theta(self, state) -> dict:
+        return state[0]
+
+    def skipped_updates(self, state) -> int:
+        return int(state[1].total_notfinite)
+
+    def arrays(self, state) -> dict[str, np.ndarray]:
+        theta, opt_state = state
+        arrays = {f"theta/{k}": np.asarray(v) for k, v in theta.items()}
+        return arrays | {f"opt/{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(opt_state))}
+
+    def restore(self, arrays, where):
+        theta = {k: jnp.asarray(arrays[f"theta/{k}"]) for k in self.theta0}
+        leaves, treedef = jax.tree.flatten(self.optimizer.init(self.theta0))
+        opt_state = jax.tree.unflatten(treedef, [jnp.asarray(arrays[f"opt/{i}"]) for i in range(len(leaves))])
+        return replicated((theta, opt_state))

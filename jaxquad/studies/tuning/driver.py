@@ -1,0 +1,97 @@
+"""The one run of every tuning method: steps until the step count, the budget or the method stops it, with
+validation, progress, step records, checkpoints, interruption and the result done the same way for each.
+
+A step's state, record and candidates are committed together once the step is whole, so that an interruption at any
+point keeps whole steps: the checkpoint it writes resumes to the result an uninterrupted run ends with.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+
+from jaxquad.core.interrupts import stop_if_interrupted
+from jaxquad.core.parallel import replicated
+from jaxquad.core.programs import compile_program
+from jaxquad.studies.problem import Problem
+from jaxquad.studies.tuning.adam import Adam
+from jaxquad.studies.tuning.batches import Batches
+from jaxquad.studies.tuning.checkpoint import Checkpoint, fingerprint
+from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.method import Method
+from jaxquad.studies.tuning.objective import make_objective, per_member_metrics
+from jaxquad.studies.tuning.result import Spent, Trained, TuningResult, Validation, batch_figures
+from jaxquad.studies.tuning.search import Search
+
+METHOD_CLASSES: dict[str, type[Method]] = {"adam": Adam, "cmaes": Search, "bo": Search, "random": Search}
+"""[tuning] method -> the Method that runs it."""
+
+
+def run(
+    scenario: Problem, cfg: TuningConfig, *, checkpoint: str | os.PathLike | None = None, resume: bool = False,
+    progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
+    program_folder: str | os.PathLike | None = None,
+) -> TuningResult:  # fmt: skip
+    """Tune by cfg.method for cfg.steps steps or its budget (jaxquad.studies.tuning.tune's contract)."""
+    from tqdm.auto import tqdm
+
+    objective = make_objective(scenario, cfg)
+    batches = Batches.of(scenario, cfg)
+    method = METHOD_CLASSES[cfg.method](objective, cfg, batches)
+    ckpt = Checkpoint(checkpoint, fingerprint(scenario, cfg)) if checkpoint is not None else None
+    state, history, evaluations = method.init(), [], []
+    if resume:
+        if ckpt is None:
+            raise ValueError("resume needs a checkpoint path")
+        saved = ckpt.load()
+        try:
+            state = method.restore(saved.arrays, ckpt.path)
+        except KeyError as e:
+            raise ckpt.incomplete(e) from None
+        history, evaluations = saved.history, saved.evaluations
+    start = len(history)
+    theta0 = replicated(objective.gain_map.theta0())
+    programs = method.compile(program_folder, start)
+    validate = compile_program(per_member_metrics, (objective, theta0, batches.validation), folder=program_folder)
+    t_start = time.perf_counter()
+    validation = Validation(validate, batches.validation, validate.run((objective, theta0, batches.validation)))
+    spent = Spent.of(history)
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"tune {scenario.name}{method.label}", disable=not progress,
+               unit="step")  # fmt: skip
+    try:
+        for step in range(start, cfg.steps):
+            stop_if_interrupted()
+            reason = method.stopped(state)
+            if reason is not None:
+                spent.stopped_by = reason
+                break
+            if spent.stop(cfg, method.rollouts(state)):
+                break
+            record: dict = {"step": step, **method.record(step)}
+            if step % cfg.validate_every == 0:
+                record["validation"] = batch_figures(validation.members(objective, method.theta(state)))
+            t0 = time.perf_counter()
+            next_state, outcome = method.update(state, step)
+            record |= {**outcome.fields, "train": outcome.train}
+            spent.add(record, outcome.rollouts, time.perf_counter() - t0, outcome.feasible, outcome.objectives)
+            flown = [{"evaluation": len(evaluations) + i, "step": step, "rollouts": record["rollouts"],
+                      "wall_s": record["wall_s"], **candidate} for i, candidate in enumerate(outcome.flown)]  # fmt: skip
+            state, history, evaluations = next_state, [*history, record], [*evaluations, *flown]  # the step, whole
+            bar.update(1)
+            bar.set_postfix(outcome.postfix)
+            if ckpt is not None and len(history) % cfg.checkpoint_every == 0:
+                ckpt.save(history, evaluations, method.arrays(state))
+            if on_step is not None:
+                on_step(step, record)
+    except KeyboardInterrupt:
+        if ckpt is not None:
+            ckpt.save(history, evaluations, method.arrays(state))
+        raise
+    finally:
+        bar.close()
+    if ckpt is not None:
+        ckpt.save(history, evaluations, method.arrays(state))
+    trained = Trained(theta=method.theta(state), history=history, evaluations=evaluations, spent=spent,
+                      skipped_updates=method.skipped_updates(state), start=start, programs=programs)  # fmt: skip
+    return TuningResult.of(scenario, cfg, objective, trained, validation, t_start)

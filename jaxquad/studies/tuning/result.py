@@ -1,0 +1,172 @@
+"""What a tuning run spends and returns: the batch figures, the budget spent, and the result that every method's run
+ends in (gains, history, validation before and after, timing)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import numpy as np
+
+from jaxquad.core.programs import Compiled
+from jaxquad.sim.metrics import over_survivors
+from jaxquad.studies.problem import Problem
+from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.gain_map import gain_table
+from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch
+
+
+def batch_figures(per_member: dict) -> dict:
+    """Batch figures: the mean objective over all members; position error, settling times and largest error over the
+    members that did not diverge; the diverged count."""
+    m = {k: np.asarray(v) for k, v in per_member.items()}
+    d = m["diverged"]
+    return {
+        "objective": float(np.mean(m["objective"])),
+        "true_objective": float(np.mean(m["true_objective"])),
+        "mean_position_error": over_survivors(m["mean_position_error"], d),
+        "settling_time": over_survivors(m["settling_time"], d),
+        "settling_surrogate": over_survivors(m["settling_surrogate"], d),
+        "max_position_error": over_survivors(m["max_position_error"], d, np.max),
+        "diverged": int(np.sum(d)),
+    }
+
+
+@dataclasses.dataclass
+class Spent:
+    """What a run has spent on training so far (restored from its history on resume), and whether its budget is up."""
+
+    rollouts: int = 0
+    seconds: float = 0.0
+    candidates: int = 0
+    infeasible: int = 0
+    nan: int = 0
+    stopped_by: str = "steps"
+
+    @classmethod
+    def of(cls, history: list[dict]) -> Spent:
+        trained = [r for r in history if "rollouts" in r]
+        if not trained:
+            return cls()
+        last = trained[-1]
+        return cls(rollouts=last["rollouts"], seconds=last["wall_s"], candidates=sum(r["candidates"] for r in trained),
+                   infeasible=sum(r["infeasible"] for r in trained), nan=sum(r["nan"] for r in trained))  # fmt: skip
+
+    def stop(self, cfg: TuningConfig, next_rollouts: int) -> bool:
+        """Whether the budget forbids the next iteration, of next_rollouts rollouts (and why, in stopped_by)."""
+        if cfg.budget_rollouts is not None and self.rollouts + next_rollouts > cfg.budget_rollouts:
+            self.stopped_by = "budget_rollouts"
+        elif cfg.budget_seconds is not None and self.seconds >= cfg.budget_seconds:
+            self.stopped_by = "budget_seconds"
+        else:
+            return False
+        return True
+
+    def add(self, record: dict, rollouts: int, seconds: float, feasible, objectives) -> None:
+        """Count an iteration of rollouts rollouts and seconds of training into record: "rollouts" and "wall_s"
+        (cumulative), "candidates", "infeasible" and "nan" (this iteration's)."""
+        feasible = np.atleast_1d(np.asarray(feasible))
+        objectives = np.atleast_1d(np.asarray(objectives))
+        self.rollouts += rollouts
+        self.seconds += seconds
+        record |= {"rollouts": self.rollouts, "wall_s": self.seconds, "candidates": int(feasible.size),
+                   "infeasible": int(np.sum(~feasible)), "nan": int(np.sum(np.isnan(objectives)))}  # fmt: skip
+        self.candidates += record["candidates"]
+        self.infeasible += record["infeasible"]
+        self.nan += record["nan"]
+
+    def proposals(self) -> dict:
+        return {"candidates": self.candidates, "infeasible": self.infeasible, "nan": self.nan}
+
+    def budget(self, cfg: TuningConfig) -> dict:
+        return {"budget_rollouts": cfg.budget_rollouts, "budget_seconds": cfg.budget_seconds, "rollouts": self.rollouts,
+                "seconds": self.seconds, "stopped_by": self.stopped_by}  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class Validation:
+    """The validation batch (never trained on), its compiled program and the starting gains' metrics on it."""
+
+    program: Compiled
+    batch: TuningBatch
+    initial: dict
+    """Per-member metrics at the starting gains."""
+
+    def members(self, objective: Objective, theta: dict) -> dict:
+        return self.program.run((objective, theta, self.batch))
+
+
+@dataclasses.dataclass(frozen=True)
+class Trained:
+    """What the training steps left: the tuned theta, the step records, the candidates flown, the budget spent."""
+
+    theta: dict
+    history: list[dict]
+    evaluations: list[dict]
+    spent: Spent
+    skipped_updates: int
+    start: int
+    """Steps an earlier session had done (resume)."""
+    programs: dict[str, Compiled]
+    """The training programs by name."""
+
+
+@dataclasses.dataclass
+class TuningResult:
+    """What a finished (or interrupted) run has: the gains, the history, validation before and after."""
+
+    theta: dict
+    steps_done: int
+    initial_gains: dict
+    tuned_gains: dict
+    history: list[dict]
+    """One record per step: {"step", "train": batch_figures(...), "rollouts", "wall_s", ...} (adam adds
+    "learning_rate" and "grad_norm"), with "validation" at the start, every validate_every steps and at the end."""
+    validation: dict
+    """{"initial": batch_figures(...) at the starting gains, "tuned": at the tuned gains} on the validation batch."""
+    skipped_updates: int
+    """Updates skipped because their gradient was not finite (optax.apply_if_finite)."""
+    timing: dict
+    per_member: dict
+    """Per-member validation metrics {"initial": {...}, "tuned": {...}} (lists)."""
+    method: str = "adam"
+    """[tuning] method."""
+    evaluations: list[dict] = dataclasses.field(default_factory=list)
+    """One record per candidate flown on the training batch: {"evaluation", "step", "rollouts", "wall_s",
+    "objective", "true_objective", "diverged"} (and its "theta" for a search), rollouts and wall_s cumulative
+    (training only)."""
+    proposals: dict = dataclasses.field(default_factory=dict)
+    """{"candidates": gains sets flown in training, "infeasible": of them violating their conditions, "nan": of them
+    with a NaN objective}."""
+    budget: dict = dataclasses.field(default_factory=dict)
+    """{"budget_rollouts", "budget_seconds" (as configured), "rollouts", "seconds" (spent), "stopped_by": "steps",
+    "budget_rollouts", "budget_seconds" or the method's own reason}."""
+
+    @classmethod
+    def of(cls, scenario: Problem, cfg: TuningConfig, objective: Objective, trained: Trained, validation: Validation,
+           t_start: float) -> TuningResult:  # fmt: skip
+        """The result at the tuned theta: its validation beside the start's, the history closed by it, the timing of
+        the training and validation programs since t_start."""
+        tuned = validation.members(objective, trained.theta)
+        summary = {"initial": batch_figures(validation.initial), "tuned": batch_figures(tuned)}
+        programs = {**trained.programs, "validation": validation.program}
+        steps = len(trained.history)
+        return cls(
+            theta=trained.theta,
+            steps_done=steps,
+            initial_gains=gain_table(scenario.params.gains),
+            tuned_gains=gain_table(objective.gain_map(trained.theta)),
+            history=[*trained.history, {"step": steps, "validation": summary["tuned"]}],
+            validation=summary,
+            skipped_updates=trained.skipped_updates,
+            timing={"wall_s": time.perf_counter() - t_start, "steps_this_session": steps - trained.start,
+                    "devices": len(jax.devices()), "compile_s": sum(p.timing.compile_s for p in programs.values()),
+                    "programs": {name: p.timing.as_dict() for name, p in programs.items()}},  # fmt: skip
+            per_member={k: {n: np.asarray(v[n]).tolist() for n in MEMBER_METRICS} for k, v in
+                        (("initial", validation.initial), ("tuned", tuned))},  # fmt: skip
+            method=cfg.method,
+            evaluations=trained.evaluations,
+            proposals=trained.spent.proposals(),
+            budget=trained.spent.budget(cfg),
+        )
