@@ -24,14 +24,16 @@ def time_best(fn, repeats: int) -> float:
 
 def device_description() -> str:
     """e.g. '2 x cpu (x86_64, 2 cores)': JAX's devices and the host."""
-    return (f"{len(jax.devices())} x {jax.devices()[0].device_kind} ({platform.processor() or platform.machine()}, "
-            f"{os.cpu_count()} cores)")  # fmt: skip
+    return (
+        f"{len(jax.devices())} x {jax.devices()[0].device_kind} ({platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores)"
+    )
 
 
 def provenance() -> dict:
     """When and where a benchmark ran: UTC date, host, JAX devices and version."""
     return {
-        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": f"{platform.system()} {platform.machine()}, {os.cpu_count()} cores",
         "device": device_description(),
         "device_count": len(jax.devices()),

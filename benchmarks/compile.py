@@ -35,11 +35,19 @@ SWEEP_FILE = os.path.join(HERE, "..", "tuning", "sweeps", "k-rho-k-nu.toml")
 PROGRAMS = {
     # name: (what, preset or file, --set overrides, the CLI command after `jaxquad`)
     "simulate thesis-6.1 (dopri5)": ("simulate", "thesis-6.1", [], ["simulate", "thesis-6.1"]),
-    "simulate thesis-6.1 (rk4)": ("simulate", "thesis-6.1", ["simulation.solver='rk4'"],
-                                  ["simulate", "thesis-6.1", "--set", "simulation.solver='rk4'"]),  # fmt: skip
+    "simulate thesis-6.1 (rk4)": (
+        "simulate",
+        "thesis-6.1",
+        ["simulation.solver='rk4'"],
+        ["simulate", "thesis-6.1", "--set", "simulation.solver='rk4'"],
+    ),
     "simulate thesis-6.2 (ros2)": ("simulate", "thesis-6.2", [], ["simulate", "thesis-6.2"]),
-    "simulate thesis-6.2 (kvaerno5)": ("simulate", "thesis-6.2", ["simulation.solver='kvaerno5'"],
-                                       ["simulate", "thesis-6.2", "--set", "simulation.solver='kvaerno5'"]),  # fmt: skip
+    "simulate thesis-6.2 (kvaerno5)": (
+        "simulate",
+        "thesis-6.2",
+        ["simulation.solver='kvaerno5'"],
+        ["simulate", "thesis-6.2", "--set", "simulation.solver='kvaerno5'"],
+    ),
     "simulate mambo-6.1 (5 ms, state feedback)": ("simulate", "mambo-6.1", [], ["simulate", "mambo-6.1"]),
     "simulate mambo-6.2 (5 ms, output feedback)": ("simulate", "mambo-6.2", [], ["simulate", "mambo-6.2"]),
     "tune tune-sf (update)": ("tune", "tune-sf", [], ["tune", "tune-sf", "--steps", "1"]),
@@ -56,9 +64,12 @@ EMITTER_FIELDS = ("trace_s", "lower_s", "compile_s", "peak_rss_mib", "first_run_
 """What the emitter comparison keeps of each measure_program row."""
 
 QUICK = {
-    "simulate thesis-6.1 (rk4)": ("simulate", "thesis-6.1", ["simulation.solver='rk4'", "simulation.duration=2.0"],
-                                  ["simulate", "thesis-6.1", "--set", "simulation.solver='rk4'", "--set",
-                                   "simulation.duration=2.0"]),  # fmt: skip
+    "simulate thesis-6.1 (rk4)": (
+        "simulate",
+        "thesis-6.1",
+        ["simulation.solver='rk4'", "simulation.duration=2.0"],
+        ["simulate", "thesis-6.1", "--set", "simulation.solver='rk4'", "--set", "simulation.duration=2.0"],
+    ),
 }
 
 
@@ -143,11 +154,19 @@ def measure_program(name: str) -> dict:
     jax.block_until_ready(compiled(*leaves))
     run_s = time.perf_counter() - t4
     return {
-        "program": name, "trace_s": t1 - t0, "lower_s": t2 - t1, "compile_s": t3 - t2, "total_s": t3 - t0,
-        "stablehlo_chars": len(text), "stablehlo_ops": len(re.findall(r"\bstablehlo\.\w+", text)),
-        "jaxpr_eqns": _count_eqns(traced.jaxpr.jaxpr), "rss_before_mib": rss0, "peak_rss_mib": peak,
-        "compile_growth_mib": peak - rss0, "first_run_s": run_s,
-    }  # fmt: skip
+        "program": name,
+        "trace_s": t1 - t0,
+        "lower_s": t2 - t1,
+        "compile_s": t3 - t2,
+        "total_s": t3 - t0,
+        "stablehlo_chars": len(text),
+        "stablehlo_ops": len(re.findall(r"\bstablehlo\.\w+", text)),
+        "jaxpr_eqns": _count_eqns(traced.jaxpr.jaxpr),
+        "rss_before_mib": rss0,
+        "peak_rss_mib": peak,
+        "compile_growth_mib": peak - rss0,
+        "first_run_s": run_s,
+    }
 
 
 def _count_eqns(jaxpr) -> int:
@@ -169,8 +188,11 @@ def _count_eqns(jaxpr) -> int:
 def command_times(name: str, folder: str) -> dict:
     """The CLI command, cold (empty caches in folder) then warm (the same caches), each in a fresh process."""
     command = {**PROGRAMS, **QUICK}[name][3]
-    env = {**os.environ, "JAXQUAD_CACHE_DIR": os.path.join(folder, "xla"),
-           "JAXQUAD_PROGRAM_DIR": os.path.join(folder, "programs")}  # fmt: skip
+    env = {
+        **os.environ,
+        "JAXQUAD_CACHE_DIR": os.path.join(folder, "xla"),
+        "JAXQUAD_PROGRAM_DIR": os.path.join(folder, "programs"),
+    }
     out = {}
     for run in ("cold", "warm"):
         files = os.path.join(folder, run)
@@ -185,7 +207,9 @@ def command_times(name: str, folder: str) -> dict:
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "jaxquad", *argv], env=env, check=True, capture_output=True)
         wall = time.perf_counter() - t0
-        doc_path = os.path.join(files, "sweep", "sweep.json") if command[0] == "sweep" else os.path.join(files, "out.json")
+        doc_path = (
+            os.path.join(files, "sweep", "sweep.json") if command[0] == "sweep" else os.path.join(files, "out.json")
+        )
         with open(doc_path) as fh:
             timing = json.load(fh).get("timing", {})
         out[f"command_{run}_s"] = wall
@@ -196,8 +220,9 @@ def command_times(name: str, folder: str) -> dict:
 def measured(name: str, xla_flags: str | None = None) -> dict:
     """measure_program in a fresh process (with XLA_FLAGS = xla_flags if given)."""
     env = {**os.environ, **({"XLA_FLAGS": xla_flags} if xla_flags else {})}
-    res = subprocess.run([sys.executable, __file__, "--program", name], check=True, capture_output=True, text=True,
-                         env=env)  # fmt: skip
+    res = subprocess.run(
+        [sys.executable, __file__, "--program", name], check=True, capture_output=True, text=True, env=env
+    )
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
@@ -214,15 +239,19 @@ def one(name: str, cli: bool) -> dict:
 
 
 def table(rows: list[dict]) -> str:
-    head = ("| program | trace [s] | lower [s] | compile [s] | StableHLO ops | jaxpr eqns | peak RSS [MiB] | "
-            "command cold [s] | command warm [s] | warm compile_s [s] |")  # fmt: skip
+    head = (
+        "| program | trace [s] | lower [s] | compile [s] | StableHLO ops | jaxpr eqns | peak RSS [MiB] | "
+        "command cold [s] | command warm [s] | warm compile_s [s] |"
+    )
     lines = [head, "|---|" + "---:|" * 9]
     for r in rows:
         fmt = lambda x: "–" if x is None else f"{x:.1f}"  # noqa: E731
-        lines.append(f"| {r['program']} | {r['trace_s']:.1f} | {r['lower_s']:.1f} | {r['compile_s']:.1f} | "
-                     f"{r['stablehlo_ops']:,} | {r['jaxpr_eqns']:,} | {r['peak_rss_mib']:,.0f} | "
-                     f"{fmt(r.get('command_cold_s'))} | {fmt(r.get('command_warm_s'))} | "
-                     f"{fmt(r.get('command_warm_compile_s'))} |")  # fmt: skip
+        lines.append(
+            f"| {r['program']} | {r['trace_s']:.1f} | {r['lower_s']:.1f} | {r['compile_s']:.1f} | "
+            f"{r['stablehlo_ops']:,} | {r['jaxpr_eqns']:,} | {r['peak_rss_mib']:,.0f} | "
+            f"{fmt(r.get('command_cold_s'))} | {fmt(r.get('command_warm_s'))} | "
+            f"{fmt(r.get('command_warm_compile_s'))} |"
+        )
     return "\n".join(lines)
 
 

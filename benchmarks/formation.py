@@ -40,10 +40,20 @@ def measure(scenario, B: int, repeats: int) -> dict:
 
 def row(peer: str, solver: str, feedforward: str, B: int, drones: int, duration: float, m: dict) -> dict:
     r = m["rollout"]
-    out = {"peer": peer, "solver": solver, "feedforward": feedforward, "batch": B, "drones": drones * B,
-           "duration_s": duration, "compile_s": m["compile_s"], "run_s": m["run_s"],
-           "sim_s_per_wall_s": B * duration / m["run_s"], "drone_sim_s_per_wall_s": drones * B * duration / m["run_s"],
-           "diverged": int(np.sum(np.asarray(r.metrics.diverged))), "steps_max": int(np.max(np.asarray(r.num_steps)))}  # fmt: skip
+    out = {
+        "peer": peer,
+        "solver": solver,
+        "feedforward": feedforward,
+        "batch": B,
+        "drones": drones * B,
+        "duration_s": duration,
+        "compile_s": m["compile_s"],
+        "run_s": m["run_s"],
+        "sim_s_per_wall_s": B * duration / m["run_s"],
+        "drone_sim_s_per_wall_s": drones * B * duration / m["run_s"],
+        "diverged": int(np.sum(np.asarray(r.metrics.diverged))),
+        "steps_max": int(np.max(np.asarray(r.num_steps))),
+    }
     if r.formation is not None:
         out["mean_formation_error"] = float(np.mean(np.asarray(r.formation.mean_formation_error)))
     return out
@@ -53,7 +63,9 @@ def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a smoke test: B = 2, 2 s, RK4 and the exact feed-forward")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=None)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "formation.json"))
+    ap.add_argument(
+        "--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "formation.json")
+    )
     args = ap.parse_args(argv)
     sizes = args.batch_sizes or ([2] if args.quick else [1, 256])
     duration = 2.0 if args.quick else 30.0
@@ -67,13 +79,24 @@ def main(argv=None) -> list[dict]:
             repeats = 3 if B <= 16 else 2
             for ff in feedforwards:
                 sc = load("formation-distinct-4", common + SOLVERS[solver] + batch + [f"formation.feedforward='{ff}'"])
-                rows.append(row("jaxquad formation", solver, ff, B, sc.controller.drones, duration, measure(sc, B, repeats)))
+                rows.append(
+                    row("jaxquad formation", solver, ff, B, sc.controller.drones, duration, measure(sc, B, repeats))
+                )
                 print(rows[-1], flush=True)
             alone = load("thesis-6.1", common + SOLVERS[solver] + [f"batch.size={4 * B}", "batch.position=0.2"])
             rows.append(row("jaxquad, drones alone", solver, "-", 4 * B, 1, duration, measure(alone, 4 * B, repeats)))
             print(rows[-1], flush=True)
-    cols = ("peer", "solver", "feedforward", "batch", "drones", "compile_s", "run_s", "sim_s_per_wall_s",
-            "drone_sim_s_per_wall_s")  # fmt: skip
+    cols = (
+        "peer",
+        "solver",
+        "feedforward",
+        "batch",
+        "drones",
+        "compile_s",
+        "run_s",
+        "sim_s_per_wall_s",
+        "drone_sim_s_per_wall_s",
+    )
     print(" | ".join(cols))
     for r in rows:
         print(" | ".join(f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in cols))

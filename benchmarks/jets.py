@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from jaxquad.app.scenario import load
 from jaxquad.control import output_feedback, state_feedback
+from jaxquad.control.base import ControlArgs
 from jaxquad.core import jets
 from jaxquad.model import reference
 from jaxquad.model.sensors import exact_measurement
@@ -30,8 +31,10 @@ from common import time_best, write_results  # noqa: E402
 from compile import _count_eqns  # noqa: E402
 from report import table  # noqa: E402
 
-MODES = {"nested jvp": (jets.flow_derivatives, jets.time_derivatives),
-         "taylor (jet)": (jets.taylor_flow_derivatives, jets.taylor_time_derivatives)}  # fmt: skip
+MODES = {
+    "nested jvp": (jets.flow_derivatives, jets.time_derivatives),
+    "taylor (jet)": (jets.taylor_flow_derivatives, jets.taylor_time_derivatives),
+}
 USERS = (reference, state_feedback, output_feedback)
 """The modules that take the chains by name."""
 
@@ -39,7 +42,12 @@ USERS = (reference, state_feedback, output_feedback)
 @contextlib.contextmanager
 def chains(mode: str):
     """The model and the controllers with the derivative chains of `mode`, for the duration of the block."""
-    saved = [(m, name, getattr(m, name)) for m in USERS for name in ("flow_derivatives", "time_derivatives") if hasattr(m, name)]
+    saved = [
+        (m, name, getattr(m, name))
+        for m in USERS
+        for name in ("flow_derivatives", "time_derivatives")
+        if hasattr(m, name)
+    ]
     flow, time_ = MODES[mode]
     for m, name, _ in saved:
         setattr(m, name, flow if name == "flow_derivatives" else time_)
@@ -57,10 +65,10 @@ def law(scenario: str):
     x0 = s.initial
     c0 = s.controller_initial
     if c0 is None:
-        c0 = s.controller.init(p.gains, p.model, p.reference, exact_measurement(jnp.zeros(()), x0))
+        c0 = s.controller.init(ControlArgs(p.gains, p.model, p.reference), exact_measurement(jnp.zeros(()), x0))
 
     def commands(gains, t, x, c):
-        return s.controller.commands(s.controller.terms(gains, p.model, p.reference, exact_measurement(t, x), c), c)
+        return s.controller(ControlArgs(gains, p.model, p.reference), exact_measurement(t, x), c)
 
     return commands, p.gains, x0, c0
 
@@ -80,6 +88,7 @@ def measure(scenario: str, mode: str, gradient: bool, B: int, evaluations: int, 
     def run(g, ts, xs, cs):
         def body(i, acc):
             return acc + sum(jnp.sum(leaf) for leaf in jax.tree.leaves(batched(g, ts + i * 1e-4, xs, cs)))
+
         return jax.lax.fori_loop(0, evaluations, body, jnp.zeros((), ts.dtype))
 
     with chains(mode):
@@ -92,9 +101,17 @@ def measure(scenario: str, mode: str, gradient: bool, B: int, evaluations: int, 
         jaxpr = jax.make_jaxpr(one)(gains, ts[0], x0, c0)
     run_s = time_best(lambda: compiled(gains, ts, xs, cs), repeats)
     text = lowered.as_text()
-    return {"scenario": scenario, "chains": mode, "pass": "gradient" if gradient else "forward", "batch": B,
-            "jaxpr_equations": _count_eqns(jaxpr.jaxpr), "stablehlo_ops": len(re.findall(r"\bstablehlo\.\w+", text)),
-            "trace_lower_s": trace_s, "compile_s": compile_s, "ns_per_member_evaluation": run_s / (evaluations * B) * 1e9}
+    return {
+        "scenario": scenario,
+        "chains": mode,
+        "pass": "gradient" if gradient else "forward",
+        "batch": B,
+        "jaxpr_equations": _count_eqns(jaxpr.jaxpr),
+        "stablehlo_ops": len(re.findall(r"\bstablehlo\.\w+", text)),
+        "trace_lower_s": trace_s,
+        "compile_s": compile_s,
+        "ns_per_member_evaluation": run_s / (evaluations * B) * 1e9,
+    }
 
 
 def main(argv=None) -> list[dict]:

@@ -64,9 +64,13 @@ def table(rows: list[dict]) -> list[str]:
 
 def provenance(doc: dict) -> str:
     got = {k: doc.get(k) for k in PROVENANCE}
-    software = f"JAX {got['jax']}" if got["jax"] else f"torch {doc['torch']}" if doc.get("torch") else "software unrecorded"
-    return (f"Measured {got['date'] or 'on an unrecorded date'} on {got['machine'] or 'an unrecorded machine'}: "
-            f"{got['device'] or '?'} ({got['device_count'] or '?'} devices), {software}.")  # fmt: skip
+    software = (
+        f"JAX {got['jax']}" if got["jax"] else f"torch {doc['torch']}" if doc.get("torch") else "software unrecorded"
+    )
+    return (
+        f"Measured {got['date'] or 'on an unrecorded date'} on {got['machine'] or 'an unrecorded machine'}: "
+        f"{got['device'] or '?'} ({got['device_count'] or '?'} devices), {software}."
+    )
 
 
 def tuner_verdicts(doc: dict) -> list[str]:
@@ -82,15 +86,22 @@ def tuner_verdicts(doc: dict) -> list[str]:
         true = min(rows, key=lambda r: r["final_true_objective_mean"])
         lines.append(
             f"* **{c['preset']}**: adam {verdict} reach CMA-ES' final objective in a third of CMA-ES' training time "
-            f"(adam {c['adam_final_mean']:.4g} after {c['adam_train_s_mean']:.0f} s; CMA-ES {c['cmaes_final_mean']:.4g} "
+            f"(adam {c['adam_final_mean']:.4g} after {c['adam_train_s_mean']:.0f} s; "
+            f"CMA-ES {c['cmaes_final_mean']:.4g} "
             f"after {c['cmaes_train_s_mean']:.0f} s; means over {n} seeds). At adam's training time the best is "
-            f"{at_T['method']} ({at_T['objective_at_adam_time_mean']:.4g}); at the end of each budget, {final['method']} "
+            f"{at_T['method']} ({at_T['objective_at_adam_time_mean']:.4g}); "
+            f"at the end of each budget, {final['method']} "
             f"({final['final_objective_mean']:.4g}); on the true objective, {true['method']} "
             f"({true['final_true_objective_mean']:.4g}). Infeasible proposals: "
-            f"{sum(r['infeasible'] for r in rows)}; NaN objectives: {sum(r['nan'] for r in rows)}.")  # fmt: skip
+            f"{sum(r['infeasible'] for r in rows)}; NaN objectives: {sum(r['nan'] for r in rows)}."
+        )
     if lines:
-        lines += ["", "The curves, validation objective against training time and rollouts with the seeds' range: "
-                  "[tuning/results/tuners.png](../tuning/results/tuners.png).", ""]  # fmt: skip
+        lines += [
+            "",
+            "The curves, validation objective against training time and rollouts with the seeds' range: "
+            "[tuning/results/tuners.png](../tuning/results/tuners.png).",
+            "",
+        ]
     return lines
 
 
@@ -99,7 +110,11 @@ def section(name: str, doc: dict) -> list[str]:
     lines = [f"## {TITLES.get(name, name)}", "", provenance(doc), ""]
     if name == "tuners":
         lines += tuner_verdicts(doc)
-    settings = {k: v for k, v in doc.items() if k not in PROVENANCE and not (isinstance(v, list) and v and isinstance(v[0], dict))}
+    settings = {
+        k: v
+        for k, v in doc.items()
+        if k not in PROVENANCE and not (isinstance(v, list) and v and isinstance(v[0], dict))
+    }
     if settings:
         lines += ["Settings: " + "; ".join(f"{k} = {_fmt(v)}" for k, v in settings.items()) + ".", ""]
     for key, value in doc.items():
@@ -120,7 +135,9 @@ def key_figures(results: dict) -> dict[str, float]:
             out[f"{label}: compile s"] = r["compile_s"]
     for r in bench.get("tuning", {}).get("rows", []):
         loop = "" if r.get("scenario", "tune-sf") == "tune-sf" else f" {r['scenario']}"
-        label = f"tuning step{loop} B={r['batch']} {r['horizon_s']:g} s{'' if r['checkpoint_steps'] else ' no checkpoint'}"
+        label = (
+            f"tuning step{loop} B={r['batch']} {r['horizon_s']:g} s{'' if r['checkpoint_steps'] else ' no checkpoint'}"
+        )
         out[f"{label}: step s"] = r["step_s"]
         out[f"{label}: value_and_grad / forward"] = r["grad_over_forward"]
         out[f"{label}: step compile s"] = r["step_compile_s"]
@@ -150,13 +167,21 @@ def against_previous(results: dict) -> list[str]:
     if not previous:
         return []
     now, before = key_figures(results), previous["figures"]
-    rows = [{"figure": k, "previous": before[k], "this run": v, "this / previous": v / before[k] if before[k] else None}
-            for k, v in now.items() if k in before]  # fmt: skip
-    return ["## Against the previous run", "",
-            f"This run beside the one it replaced ({previous.get('date') or 'undated'})"
-            + (f"; what changed in between: {previous['note']}" if previous.get("note") else "")
-            + ". Rates are better when higher, seconds when lower; identical runs here differ by up to 2x.", "",
-            *table(rows), ""]  # fmt: skip
+    rows = [
+        {"figure": k, "previous": before[k], "this run": v, "this / previous": v / before[k] if before[k] else None}
+        for k, v in now.items()
+        if k in before
+    ]
+    return [
+        "## Against the previous run",
+        "",
+        f"This run beside the one it replaced ({previous.get('date') or 'undated'})"
+        + (f"; what changed in between: {previous['note']}" if previous.get("note") else "")
+        + ". Rates are better when higher, seconds when lower; identical runs here differ by up to 2x.",
+        "",
+        *table(rows),
+        "",
+    ]
 
 
 def markdown(results: dict) -> str:
@@ -171,15 +196,21 @@ def markdown(results: dict) -> str:
         "the independent reference values (tests/data/thesis_reference.json). What each script measures: "
         "[benchmarks/README.md](../benchmarks/README.md).",
         "",
-        provenance(results) + (" A quick (smoke-test) run: these figures are not representative." if results.get("quick") else ""),
+        provenance(results)
+        + (" A quick (smoke-test) run: these figures are not representative." if results.get("quick") else ""),
         "",
     ]
     if results.get("comparison"):
-        lines += ["## All simulators side by side", "",
-                  "The state-feedback loop on a circle, each rate with its ratio to RotorPy's best batched rate in the "
-                  "same run (the work per simulated second differs: RotorPy also models rotor speeds and "
-                  "aerodynamics; the steps differ, see each row's mode).", "",
-                  *table(results["comparison"]), ""]  # fmt: skip
+        lines += [
+            "## All simulators side by side",
+            "",
+            "The state-feedback loop on a circle, each rate with its ratio to RotorPy's best batched rate in the "
+            "same run (the work per simulated second differs: RotorPy also models rotor speeds and "
+            "aerodynamics; the steps differ, see each row's mode).",
+            "",
+            *table(results["comparison"]),
+            "",
+        ]
     lines += against_previous(results)
     for name, doc in results.get("benchmarks", {}).items():
         lines += section(name, doc)
@@ -201,37 +232,51 @@ def headline(results: dict) -> str:
     rk4 = _pick(rows, peer="jaxquad", mode="rk4", dtype="float64", batch=1024)
     ros2 = _pick(rows, peer="jaxquad (output)", mode="ros2", batch=1024)
     if dopri and rk4 and ros2:
-        lines.append(f"* Accuracy: the mean position error of the thesis' Sec. 6.1 flight is within "
-                     f"{dopri['rel_error_vs_thesis']:.1e} (relative) of the independent reference with dopri5, "
-                     f"{rk4['rel_error_vs_thesis']:.1e} with RK4 at 25 ms; Sec. 6.2's output feedback within "
-                     f"{ros2['rel_error_vs_thesis']:.1e} with ROS2 at 5 ms {link}.")  # fmt: skip
+        lines.append(
+            f"* Accuracy: the mean position error of the thesis' Sec. 6.1 flight is within "
+            f"{dopri['rel_error_vs_thesis']:.1e} (relative) of the independent reference with dopri5, "
+            f"{rk4['rel_error_vs_thesis']:.1e} with RK4 at 25 ms; Sec. 6.2's output feedback within "
+            f"{ros2['rel_error_vs_thesis']:.1e} with ROS2 at 5 ms {link}."
+        )
     if rk4:
         rotorpy = _pick(results.get("comparison", []), peer="jaxquad", mode="rk4", dtype="float64", batch=1024)
         ratio = rotorpy and rotorpy.get("ratio_to_rotorpy_best")
-        lines.append(f"* Throughput, state feedback, RK4 in float64 at B = 1,024: {rk4['sim_s_per_wall_s']:,.0f} "
-                     f"simulated seconds per wall second, {rk4['speedup_vs_scipy']:,.0f} times scipy's RK45 on the "
-                     f"same vector field" + (f" and {ratio:.0f} times RotorPy's best batched rate per simulated second" if ratio else "")
-                     + f" {link}.")  # fmt: skip
+        lines.append(
+            f"* Throughput, state feedback, RK4 in float64 at B = 1,024: {rk4['sim_s_per_wall_s']:,.0f} "
+            f"simulated seconds per wall second, {rk4['speedup_vs_scipy']:,.0f} times scipy's RK45 on the "
+            f"same vector field"
+            + (f" and {ratio:.0f} times RotorPy's best batched rate per simulated second" if ratio else "")
+            + f" {link}."
+        )
     if ros2:
-        lines.append(f"* The stiff output-feedback loop, ROS2 at B = 1,024: {ros2['sim_s_per_wall_s']:,.0f} simulated "
-                     f"seconds per wall second, {ros2['speedup_vs_scipy_radau']:,.0f} times scipy's Radau {link}.")
+        lines.append(
+            f"* The stiff output-feedback loop, ROS2 at B = 1,024: {ros2['sim_s_per_wall_s']:,.0f} simulated "
+            f"seconds per wall second, {ros2['speedup_vs_scipy_radau']:,.0f} times scipy's Radau {link}."
+        )
     sweeps = bench.get("sweep", {}).get("rows", [])
     if sweeps:
         best = max(sweeps, key=lambda r: r["rollouts_per_hour"])
-        lines.append(f"* Sweeps: {best['rollouts_per_hour'] / 1e6:.1f} million 30-s rollouts an hour in chunks of "
-                     f"{best['chunk']:,} {link}.")  # fmt: skip
+        lines.append(
+            f"* Sweeps: {best['rollouts_per_hour'] / 1e6:.1f} million 30-s rollouts an hour in chunks of "
+            f"{best['chunk']:,} {link}."
+        )
     study = _pick(bench.get("convergence", {}).get("rows", []), what="study convergence convergence-sf")
     if study and study["horizon_s"] == 30.0:
-        lines.append(f"* The convergence study: {study['starts']:,} thirty-second starts of the state-feedback loop in "
-                     f"{(study['compile_s'] + study['run_s']) / 60:.1f} minutes, compile included "
-                     f"({study['starts_per_s']:,.0f} starts per second) {link}.")  # fmt: skip
+        lines.append(
+            f"* The convergence study: {study['starts']:,} thirty-second starts of the state-feedback loop in "
+            f"{(study['compile_s'] + study['run_s']) / 60:.1f} minutes, compile included "
+            f"({study['starts_per_s']:,.0f} starts per second) {link}."
+        )
     formations = bench.get("formation", {}).get("rows", [])
     flock = _pick(formations, peer="jaxquad formation", solver="rk4", feedforward="exact", batch=256)
     alone = _pick(formations, peer="jaxquad, drones alone", solver="rk4", batch=1024)
     if flock and alone:
-        lines.append(f"* Formations: 256 formations of four distinct coupled drones over 30 s, RK4 at 10 ms, "
-                     f"{flock['sim_s_per_wall_s']:,.0f} formation-seconds per wall second ({flock['drone_sim_s_per_wall_s']:,.0f} "
-                     f"drone-seconds; the same 1,024 drones flown alone: {alone['sim_s_per_wall_s']:,.0f}) {link}.")  # fmt: skip
+        lines.append(
+            f"* Formations: 256 formations of four distinct coupled drones over 30 s, RK4 at 10 ms, "
+            f"{flock['sim_s_per_wall_s']:,.0f} formation-seconds per wall second "
+            f"({flock['drone_sim_s_per_wall_s']:,.0f} "
+            f"drone-seconds; the same 1,024 drones flown alone: {alone['sim_s_per_wall_s']:,.0f}) {link}."
+        )
     tuners = bench.get("tuners", {})
     verdict = next((line for line in tuner_verdicts(tuners) if line.startswith("* **tune-sf**")), None)
     if verdict and not results.get("quick"):

@@ -79,12 +79,19 @@ def bench_jaxquad(mode: str, dtype: str, B: int, duration: float, repeats: int) 
     steps = float(np.sum(np.asarray(out.num_steps)))
     mean0 = float(out.metrics.mean_position_error[0])
     return dict(
-        peer="jaxquad", mode=mode, dtype=dtype, batch=B, duration_s=duration, compile_s=compile_s, run_s=run_s,
-        sim_s_per_wall_s=B * duration / run_s, steps_per_s=steps / run_s,
+        peer="jaxquad",
+        mode=mode,
+        dtype=dtype,
+        batch=B,
+        duration_s=duration,
+        compile_s=compile_s,
+        run_s=run_s,
+        sim_s_per_wall_s=B * duration / run_s,
+        steps_per_s=steps / run_s,
         mean_position_error=mean0,
         rel_error_vs_thesis=abs(mean0 / THESIS_MEAN["thesis-6.1"] - 1) if duration == 30.0 else None,
         diverged=int(np.sum(np.asarray(out.metrics.diverged))),
-    )  # fmt: skip
+    )
 
 
 def bench_output_feedback(solver: str, B: int, duration: float, repeats: int) -> dict:
@@ -101,12 +108,20 @@ def bench_output_feedback(solver: str, B: int, duration: float, repeats: int) ->
     steps = float(np.sum(np.asarray(out.num_steps)))
     mean0 = float(out.metrics.mean_position_error[0])
     return dict(
-        peer="jaxquad (output)", mode=solver, dtype="float64", batch=B, duration_s=duration, compile_s=compile_s,
-        run_s=run_s, sim_s_per_wall_s=B * duration / run_s, steps_per_s=steps / run_s, steps_per_member=steps / B,
+        peer="jaxquad (output)",
+        mode=solver,
+        dtype="float64",
+        batch=B,
+        duration_s=duration,
+        compile_s=compile_s,
+        run_s=run_s,
+        sim_s_per_wall_s=B * duration / run_s,
+        steps_per_s=steps / run_s,
+        steps_per_member=steps / B,
         mean_position_error=mean0,
         rel_error_vs_thesis=abs(mean0 / THESIS_MEAN["thesis-6.2"] - 1) if duration == 30.0 else None,
         diverged=int(np.sum(np.asarray(out.metrics.diverged))),
-    )  # fmt: skip
+    )
 
 
 @functools.cache
@@ -134,23 +149,44 @@ def bench_scipy(duration: float, preset: str = "thesis-6.1", method: str = "RK45
     if implicit:
         jac(0.0, np.asarray(flat0))
     t0 = time.perf_counter()
-    sol = solve_ivp(rhs, (0.0, duration), np.asarray(flat0), method=method, rtol=1e-8, atol=1e-10, dense_output=True,
-                    **({"jac": jac} if implicit else {}))  # fmt: skip
+    sol = solve_ivp(
+        rhs,
+        (0.0, duration),
+        np.asarray(flat0),
+        method=method,
+        rtol=1e-8,
+        atol=1e-10,
+        dense_output=True,
+        **({"jac": jac} if implicit else {}),
+    )
     wall = time.perf_counter() - t0
     ts = np.linspace(0.0, duration, round(duration / 0.01) + 1)
     rho = sol.sol(ts)[:3].T
     rho_r = np.asarray(jax.vmap(scenario.params.reference.path.position)(jnp.asarray(ts)))
     mean = float(np.trapezoid(np.linalg.norm(rho - rho_r, axis=1), ts) / duration)
     return dict(
-        peer=f"scipy solve_ivp {method}", mode="adaptive", dtype="float64", batch=1, duration_s=duration,
-        compile_s=None, run_s=wall, sim_s_per_wall_s=duration / wall, steps_per_s=(len(sol.t) - 1) / wall,
-        rhs_evaluations=int(sol.nfev), jacobian_evaluations=int(sol.njev), mean_position_error=mean,
-        rel_error_vs_thesis=abs(mean / THESIS_MEAN[preset] - 1) if duration == 30.0 else None, diverged=int(sol.status < 0),
-    )  # fmt: skip
+        peer=f"scipy solve_ivp {method}",
+        mode="adaptive",
+        dtype="float64",
+        batch=1,
+        duration_s=duration,
+        compile_s=None,
+        run_s=wall,
+        sim_s_per_wall_s=duration / wall,
+        steps_per_s=(len(sol.t) - 1) / wall,
+        rhs_evaluations=int(sol.nfev),
+        jacobian_evaluations=int(sol.njev),
+        mean_position_error=mean,
+        rel_error_vs_thesis=abs(mean / THESIS_MEAN[preset] - 1) if duration == 30.0 else None,
+        diverged=int(sol.status < 0),
+    )
 
 
 def table(rows: list[dict]) -> str:
-    head = f"{'peer':<26}{'mode':<9}{'dtype':<9}{'B':>6}{'compile s':>11}{'run s':>9}{'sim s/wall s':>14}{'steps/s':>12}{'rel err':>10}"
+    head = (
+        f"{'peer':<26}{'mode':<9}{'dtype':<9}{'B':>6}{'compile s':>11}{'run s':>9}"
+        f"{'sim s/wall s':>14}{'steps/s':>12}{'rel err':>10}"
+    )
     lines = [head, "-" * len(head)]
     for r in rows:
         comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
@@ -169,7 +205,13 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--modes", nargs="+", choices=list(MODES), default=list(MODES), help="solvers of the state loop")
     ap.add_argument("--dtypes", nargs="+", choices=("float64", "float32"), default=["float64", "float32"])
     ap.add_argument("--loops", nargs="+", choices=("state", "output"), default=["state", "output"])
-    ap.add_argument("--output-batch-sizes", type=int, nargs="+", default=None, help="batch sizes of the output loop under ROS2 (kvaerno5: 1 and 8)")
+    ap.add_argument(
+        "--output-batch-sizes",
+        type=int,
+        nargs="+",
+        default=None,
+        help="batch sizes of the output loop under ROS2 (kvaerno5: 1 and 8)",
+    )
     ap.add_argument("--rk45-duration", type=float, default=None, help="span of scipy RK45 on the stiff loop [s]")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "rollout.json"))
     args = ap.parse_args(argv)
@@ -192,11 +234,17 @@ def main(argv=None) -> list[dict]:
     if "output" in args.loops:
         of_duration = 1.0 if args.quick else 30.0  # quick: the program of the CLI test of thesis-5.3 (one compile)
         first = len(rows)
-        for method, span in (("Radau", of_duration), ("LSODA", of_duration), ("RK45", args.rk45_duration or (0.05 if args.quick else 1.0))):
+        for method, span in (
+            ("Radau", of_duration),
+            ("LSODA", of_duration),
+            ("RK45", args.rk45_duration or (0.05 if args.quick else 1.0)),
+        ):
             rows.append(bench_scipy(span, "thesis-6.2", method))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
-        solver_sizes = {"ros2": args.output_batch_sizes or ([1] if args.quick else [1, 64, 1024]),
-                        "kvaerno5": [] if args.quick else [1, 8]}  # fmt: skip
+        solver_sizes = {
+            "ros2": args.output_batch_sizes or ([1] if args.quick else [1, 64, 1024]),
+            "kvaerno5": [] if args.quick else [1, 8],
+        }
         for solver, sizes_of in solver_sizes.items():
             for B in sizes_of:
                 rows.append(bench_output_feedback(solver, B, of_duration, repeats))

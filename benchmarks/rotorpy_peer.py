@@ -41,21 +41,52 @@ class Circles(BatchedThreeDCircularTraj):
 
 def initial_state(n_rotors: int = 4) -> dict:
     hover = 1788.53  # rad/s, the Crazyflie's hover speed
-    return {"x": np.zeros(3), "v": np.zeros(3), "q": np.array([0.0, 0.0, 0.0, 1.0]), "w": np.zeros(3),
-            "wind": np.zeros(3), "rotor_speeds": np.full(n_rotors, hover)}  # fmt: skip
+    return {
+        "x": np.zeros(3),
+        "v": np.zeros(3),
+        "q": np.array([0.0, 0.0, 0.0, 1.0]),
+        "w": np.zeros(3),
+        "wind": np.zeros(3),
+        "rotor_speeds": np.full(n_rotors, hover),
+    }
 
 
 def sequential(duration: float) -> dict:
     world = World.empty([-5, 5, -5, 5, -5, 5])
     vehicle = Multirotor(quad_params, initial_state=initial_state())
-    traj = ThreeDCircularTraj(center=np.zeros(3), radius=np.array([RADIUS, RADIUS, 0.0]), freq=np.array([FREQ, FREQ, 0.0]))
-    mocap = MotionCapture(sampling_rate=int(1 / DT), mocap_params={"pos_noise_density": np.zeros(3),
-                          "vel_noise_density": np.zeros(3), "att_noise_density": np.zeros(3),
-                          "rate_noise_density": np.zeros(3), "vel_artifact_max": 0, "vel_artifact_prob": 0,
-                          "rate_artifact_max": 0, "rate_artifact_prob": 0})  # fmt: skip
+    traj = ThreeDCircularTraj(
+        center=np.zeros(3), radius=np.array([RADIUS, RADIUS, 0.0]), freq=np.array([FREQ, FREQ, 0.0])
+    )
+    mocap = MotionCapture(
+        sampling_rate=int(1 / DT),
+        mocap_params={
+            "pos_noise_density": np.zeros(3),
+            "vel_noise_density": np.zeros(3),
+            "att_noise_density": np.zeros(3),
+            "rate_noise_density": np.zeros(3),
+            "vel_artifact_max": 0,
+            "vel_artifact_prob": 0,
+            "rate_artifact_max": 0,
+            "rate_artifact_prob": 0,
+        },
+    )
     t0 = time.perf_counter()
-    simulate(world, initial_state(), vehicle, SE3Control(quad_params), traj, NoWind(), Imu(), mocap, NullEstimator(),
-             duration, DT, 0.25, use_mocap=False, terminate=False)  # fmt: skip
+    simulate(
+        world,
+        initial_state(),
+        vehicle,
+        SE3Control(quad_params),
+        traj,
+        NoWind(),
+        Imu(),
+        mocap,
+        NullEstimator(),
+        duration,
+        DT,
+        0.25,
+        use_mocap=False,
+        terminate=False,
+    )
     wall = time.perf_counter() - t0
     return {"mode": "sequential (numpy)", "batch": 1, "run_s": wall, "sim_seconds_per_wall_second": duration / wall}
 
@@ -63,18 +94,41 @@ def sequential(duration: float) -> dict:
 def batched(duration: float, B: int) -> dict:
     device = torch.device("cpu")
     params = BatchedMultirotorParams([quad_params] * B, B, device)
-    x0 = {k: torch.tensor(np.broadcast_to(v, (B, *v.shape)).copy(), dtype=torch.double, device=device)
-          for k, v in initial_state().items()}  # fmt: skip
+    x0 = {
+        k: torch.tensor(np.broadcast_to(v, (B, *v.shape)).copy(), dtype=torch.double, device=device)
+        for k, v in initial_state().items()
+    }
     vehicles = BatchedMultirotor(params, B, x0, device, integrator="rk4")
-    trajs = Circles(np.zeros((B, 3)), np.tile([RADIUS, RADIUS, 0.0], (B, 1)), np.tile([FREQ, FREQ, 0.0], (B, 1)),
-                    np.zeros(B, bool), device=device)  # fmt: skip
+    trajs = Circles(
+        np.zeros((B, 3)),
+        np.tile([RADIUS, RADIUS, 0.0], (B, 1)),
+        np.tile([FREQ, FREQ, 0.0], (B, 1)),
+        np.zeros(B, bool),
+        device=device,
+    )
     world = World.empty([-5, 5, -5, 5, -5, 5])
     t0 = time.perf_counter()
-    simulate_batch(world, x0, vehicles, BatchedSE3Control(params, B, device), trajs, BatchedNoWind(B),
-                   BatchedImu(B, device=device), np.full(B, duration), DT, 0.25, terminate=False,
-                   check_collisions=False)  # fmt: skip
+    simulate_batch(
+        world,
+        x0,
+        vehicles,
+        BatchedSE3Control(params, B, device),
+        trajs,
+        BatchedNoWind(B),
+        BatchedImu(B, device=device),
+        np.full(B, duration),
+        DT,
+        0.25,
+        terminate=False,
+        check_collisions=False,
+    )
     wall = time.perf_counter() - t0
-    return {"mode": "batched (torch, rk4)", "batch": B, "run_s": wall, "sim_seconds_per_wall_second": B * duration / wall}
+    return {
+        "mode": "batched (torch, rk4)",
+        "batch": B,
+        "run_s": wall,
+        "sim_seconds_per_wall_second": B * duration / wall,
+    }
 
 
 def main() -> None:
@@ -87,12 +141,17 @@ def main() -> None:
     for r in rows:
         r |= {"peer": "RotorPy 3.0.0", "duration_s": args.duration, "dtype": "float64", "dt_s": DT}
         print(f"{r['mode']:<22} B = {r['batch']:>5}  {r['sim_seconds_per_wall_second']:10.1f} sim s / wall s")
-    doc = {"rows": rows, "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-           "host": platform.processor() or platform.machine(),
-           # the provenance common.provenance() gives the JAX benchmarks (this environment has no JAX)
-           "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-           "machine": f"{platform.system()} {platform.machine()}, {os.cpu_count()} cores",
-           "device": f"torch {torch.__version__} on the CPU, {torch.get_num_threads()} threads", "device_count": 1}  # fmt: skip
+    doc = {
+        "rows": rows,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "host": platform.processor() or platform.machine(),
+        # the provenance common.provenance() gives the JAX benchmarks (this environment has no JAX)
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": f"{platform.system()} {platform.machine()}, {os.cpu_count()} cores",
+        "device": f"torch {torch.__version__} on the CPU, {torch.get_num_threads()} threads",
+        "device_count": 1,
+    }
     tmp = args.out + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(doc, fh, indent=1)

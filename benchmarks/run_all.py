@@ -45,13 +45,26 @@ def peer_python() -> str:
 
 def rotorpy(quick: bool, out: str, duration: float) -> None:
     sizes = ["10"] if quick else ["1", "100", "1000"]
-    subprocess.run([peer_python(), os.path.join(HERE, "rotorpy_peer.py"), "--duration", str(2.0 if quick else duration),
-                    "--batch-sizes", *sizes, "--out", out], check=True)  # fmt: skip
+    subprocess.run(
+        [
+            peer_python(),
+            os.path.join(HERE, "rotorpy_peer.py"),
+            "--duration",
+            str(2.0 if quick else duration),
+            "--batch-sizes",
+            *sizes,
+            "--out",
+            out,
+        ],
+        check=True,
+    )
 
 
 def benchmark(name: str, quick: bool, out: str) -> None:
     """benchmarks/NAME.py in a process of its own, its JSON to out."""
-    subprocess.run([sys.executable, os.path.join(HERE, f"{name}.py"), *(["--quick"] if quick else []), "--out", out], check=True)
+    subprocess.run(
+        [sys.executable, os.path.join(HERE, f"{name}.py"), *(["--quick"] if quick else []), "--out", out], check=True
+    )
 
 
 def comparison(results: dict) -> list[dict]:
@@ -60,16 +73,39 @@ def comparison(results: dict) -> list[dict]:
     rows = []
     for r in results.get("rollout", {}).get("rows", []):
         if r["peer"] in ("jaxquad", "scipy solve_ivp RK45") and r.get("duration_s") in (2.0, 30.0):
-            rows.append({"peer": r["peer"], "mode": r["mode"], "dtype": r["dtype"], "batch": r["batch"],
-                         "duration_s": r["duration_s"], "sim_s_per_wall_s": r["sim_s_per_wall_s"]})  # fmt: skip
+            rows.append(
+                {
+                    "peer": r["peer"],
+                    "mode": r["mode"],
+                    "dtype": r["dtype"],
+                    "batch": r["batch"],
+                    "duration_s": r["duration_s"],
+                    "sim_s_per_wall_s": r["sim_s_per_wall_s"],
+                }
+            )
     for r in results.get("sampled", {}).get("throughput", []):
         plant = "" if r.get("plant", "rigid") == "rigid" else f", {r['plant']} plant"
-        rows.append({"peer": "jaxquad (5 ms sampled loop)", "mode": f"{r['sensors']} sensors{plant}", "dtype": "float64",
-                     "batch": r["batch"], "duration_s": r["duration_s"],
-                     "sim_s_per_wall_s": r["sim_seconds_per_wall_second"]})  # fmt: skip
+        rows.append(
+            {
+                "peer": "jaxquad (5 ms sampled loop)",
+                "mode": f"{r['sensors']} sensors{plant}",
+                "dtype": "float64",
+                "batch": r["batch"],
+                "duration_s": r["duration_s"],
+                "sim_s_per_wall_s": r["sim_seconds_per_wall_second"],
+            }
+        )
     for r in results.get("rotorpy", {}).get("rows", []):
-        rows.append({"peer": r["peer"], "mode": r["mode"], "dtype": r["dtype"], "batch": r["batch"],
-                     "duration_s": r["duration_s"], "sim_s_per_wall_s": r["sim_seconds_per_wall_second"]})  # fmt: skip
+        rows.append(
+            {
+                "peer": r["peer"],
+                "mode": r["mode"],
+                "dtype": r["dtype"],
+                "batch": r["batch"],
+                "duration_s": r["duration_s"],
+                "sim_s_per_wall_s": r["sim_seconds_per_wall_second"],
+            }
+        )
     rotorpy_best = max((r["sim_s_per_wall_s"] for r in rows if r["peer"].startswith("RotorPy")), default=None)
     for r in rows:
         r["ratio_to_rotorpy_best"] = r["sim_s_per_wall_s"] / rotorpy_best if rotorpy_best else None
@@ -77,15 +113,29 @@ def comparison(results: dict) -> list[dict]:
 
 
 def markdown(rows: list[dict], device: str, sweeps: list[dict]) -> str:
-    lines = [f"State-feedback loop on a circle, simulated seconds per wall second ({device}).", "",
-             "| peer | mode | dtype | B | sim s / wall s | ratio to RotorPy's best |", "|---|---|---|---:|---:|---:|"]  # fmt: skip
+    lines = [
+        f"State-feedback loop on a circle, simulated seconds per wall second ({device}).",
+        "",
+        "| peer | mode | dtype | B | sim s / wall s | ratio to RotorPy's best |",
+        "|---|---|---|---:|---:|---:|",
+    ]
     for r in rows:
         ratio = "–" if r["ratio_to_rotorpy_best"] is None else f"{r['ratio_to_rotorpy_best']:.3g}"
-        lines.append(f"| {r['peer']} | {r['mode']} | {r['dtype']} | {r['batch']} | {r['sim_s_per_wall_s']:,.1f} | {ratio} |")
+        lines.append(
+            f"| {r['peer']} | {r['mode']} | {r['dtype']} | {r['batch']} | {r['sim_s_per_wall_s']:,.1f} | {ratio} |"
+        )
     if sweeps:
-        lines += ["", "Sweeps (benchmarks/sweep.py), 30-s rollouts per hour:", "", "| chunk | rollouts | per hour | peak RSS [MiB] |",
-                  "|---:|---:|---:|---:|"]  # fmt: skip
-        lines += [f"| {r['chunk']} | {r['rollouts']} | {r['rollouts_per_hour']:,.0f} | {r['peak_rss_mib']:.0f} |" for r in sweeps]
+        lines += [
+            "",
+            "Sweeps (benchmarks/sweep.py), 30-s rollouts per hour:",
+            "",
+            "| chunk | rollouts | per hour | peak RSS [MiB] |",
+            "|---:|---:|---:|---:|",
+        ]
+        lines += [
+            f"| {r['chunk']} | {r['rollouts']} | {r['rollouts_per_hour']:,.0f} | {r['peak_rss_mib']:.0f} |"
+            for r in sweeps
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -94,12 +144,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true", help="every benchmark at its smoke-test size")
     ap.add_argument("--peers", action="store_true", help="also run RotorPy (makes benchmarks/.peers on first use)")
     ap.add_argument("--only", nargs="+", choices=SCRIPTS, default=list(SCRIPTS), help="a subset of the benchmarks")
-    ap.add_argument("--peer-duration", type=float, default=30.0, help="RotorPy's flight length [s] (B = 1000 at "
-                    "30 s takes about 20 minutes here)")  # fmt: skip
-    ap.add_argument("--resume", action="store_true", help="reuse each benchmark's JSON that an earlier run of the "
-                    "same size wrote, run the others")  # fmt: skip
+    ap.add_argument(
+        "--peer-duration",
+        type=float,
+        default=30.0,
+        help="RotorPy's flight length [s] (B = 1000 at 30 s takes about 20 minutes here)",
+    )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse each benchmark's JSON that an earlier run of the same size wrote, run the others",
+    )
     ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
-    ap.add_argument("--note", default="", help="what changed since the previous results file (shown beside its figures)")
+    ap.add_argument(
+        "--note", default="", help="what changed since the previous results file (shown beside its figures)"
+    )
     args = ap.parse_args(argv)
     out_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), "results")
     os.makedirs(out_dir, exist_ok=True)

@@ -2,10 +2,10 @@
 the rigid body against the richer plant of mambo-real-6.1 (rotor block with flapping, motor lag, drag, gusts), and the
 cost per sample of each stage (sensors, estimator chain, controller, plant substeps).
 
-State feedback thesis-6.1 over 2 s at Ts = 5 ms, 4 RK4 plant substeps, float64; batch split over all CPU cores as JAX devices,
-members drawn around the thesis' start, one noise stream each. Stage costs: each stage alone, vmapped over the batch
-and repeated over 200 samples in a lax.scan, per member and sample. Compile time is measured apart; run times are the
-best of repeats.
+State feedback thesis-6.1 over 2 s at Ts = 5 ms, 4 RK4 plant substeps, float64; batch split over all CPU cores as JAX
+devices, members drawn around the thesis' start, one noise stream each. Stage costs: each stage alone, vmapped over the
+batch and repeated over 200 samples in a lax.scan, per member and sample. Compile time is measured apart; run times are
+the best of repeats.
 
     python benchmarks/sampled.py [--quick] [--batch-sizes 1 64 1024 4096] [--out benchmarks/results/sampled.json]
 """
@@ -23,6 +23,7 @@ import jax.numpy as jnp
 
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
 from jaxquad.app.scenario import load
+from jaxquad.control.base import ControlArgs
 from jaxquad.model.dynamics import plant_vector_field
 from jaxquad.model.estimators import MamboEstimator
 from jaxquad.model.sensors import exact_measurement, read_sensors
@@ -40,8 +41,15 @@ def throughput(sc, sensors: str, B: int, duration: float, repeats: int, plant: s
     smp = Sampling(sensors=sensors, rotors=sensors == "mambo")
     sim = Simulation(duration=duration, output_dt=0.05)
     sc_b = load("thesis-6.1", [f"batch.size={B}", "batch.position=0.5", "batch.velocity=0.5", "batch.attitude=0.3"])
-    args = (sc.controller, sim, smp, sc.params, mambo_hardware(smp), sc_b.initial_batch(),
-            jax.random.split(jax.random.key(0), B))  # fmt: skip
+    args = (
+        sc.controller,
+        sim,
+        smp,
+        sc.params,
+        mambo_hardware(smp),
+        sc_b.initial_batch(),
+        jax.random.split(jax.random.key(0), B),
+    )
     t0 = time.perf_counter()
     compiled = simulate_sampled_batch.lower(*args).compile()
     compile_s = time.perf_counter() - t0
@@ -49,10 +57,16 @@ def throughput(sc, sensors: str, B: int, duration: float, repeats: int, plant: s
     out = compiled(*args)
     samples = duration / smp.Ts
     return {
-        "sensors": sensors, "plant": plant, "batch": B, "duration_s": duration, "compile_s": compile_s, "run_s": run_s,
-        "sim_seconds_per_wall_second": B * duration / run_s, "member_samples_per_second": B * samples / run_s,
+        "sensors": sensors,
+        "plant": plant,
+        "batch": B,
+        "duration_s": duration,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "sim_seconds_per_wall_second": B * duration / run_s,
+        "member_samples_per_second": B * samples / run_s,
         "diverged": int(jnp.sum(out.metrics.diverged)),
-    }  # fmt: skip
+    }
 
 
 def stage_costs(sc, B: int, repeats: int) -> dict:
@@ -75,7 +89,9 @@ def stage_costs(sc, B: int, repeats: int) -> dict:
         return jax.lax.scan(lambda s, i: (step(s, i), None), carry, jnp.arange(STAGE_SAMPLES))[0]
 
     def sensors(acc, i):
-        r = jax.vmap(lambda z, k: read_sensors(hw.sensors, p.plant, jnp.zeros(()), z, f, tau, jax.random.fold_in(k, i)))(xs, keys)
+        r = jax.vmap(
+            lambda z, k: read_sensors(hw.sensors, p.plant, jnp.zeros(()), z, f, tau, jax.random.fold_in(k, i))
+        )(xs, keys)
         return acc + r.accel
 
     def estimator(e, i):
@@ -83,7 +99,7 @@ def stage_costs(sc, B: int, repeats: int) -> dict:
 
     def controller(acc, i):
         y_i = eqx.tree_at(lambda m: m.t, y, jnp.full((B,), i * smp.Ts))  # a new time each sample: nothing to hoist
-        f_i, tau_i, _ = jax.vmap(lambda m, s: sc.controller(p.gains, p.model, p.reference, m, s))(y_i, c)
+        f_i, tau_i, _ = jax.vmap(lambda m, s: sc.controller(ControlArgs(p.gains, p.model, p.reference), m, s))(y_i, c)
         return acc + f_i + jnp.sum(tau_i, axis=-1)  # both outputs used: no part of the law is dead code
 
     def plant(z, i):
@@ -101,7 +117,7 @@ def stage_costs(sc, B: int, repeats: int) -> dict:
     for name, (step, carry) in stages.items():
         fn = eqx.filter_jit(lambda carry, step=step: repeat(step, carry))
         jax.block_until_ready(fn(carry))
-        out[name] = 1e6 * time_best(lambda: fn(carry), repeats) / (B * STAGE_SAMPLES)
+        out[name] = 1e6 * time_best(lambda fn=fn, carry=carry: fn(carry), repeats) / (B * STAGE_SAMPLES)
     return out
 
 
@@ -117,20 +133,34 @@ def main(argv: list[str] | None = None) -> None:
     sc = load("thesis-6.1")
     rows = []
     real = load("mambo-real-6.1")
-    print(f"{'sensors':<7} {'plant':<6} {'B':>5} {'compile s':>9} {'run s':>8} {'sim s / wall s':>15} {'member-samples/s':>17}")
+    print(
+        f"{'sensors':<7} {'plant':<6} {'B':>5} {'compile s':>9} {'run s':>8} "
+        f"{'sim s / wall s':>15} {'member-samples/s':>17}"
+    )
     for sensors, plant, scenario in (("ideal", "rigid", sc), ("mambo", "rigid", sc), ("mambo", "richer", real)):
         for B in sizes:
             row = throughput(scenario, sensors, B, duration, repeats, plant)
             rows.append(row)
-            print(f"{sensors:<7} {plant:<6} {B:>5} {row['compile_s']:>9.2f} {row['run_s']:>8.3f} "
-                  f"{row['sim_seconds_per_wall_second']:>15.1f} {row['member_samples_per_second']:>17.0f}", flush=True)  # fmt: skip
+            print(
+                f"{sensors:<7} {plant:<6} {B:>5} {row['compile_s']:>9.2f} {row['run_s']:>8.3f} "
+                f"{row['sim_seconds_per_wall_second']:>15.1f} {row['member_samples_per_second']:>17.0f}",
+                flush=True,
+            )
     B_stage = 8 if args.quick else 1024
     costs = stage_costs(sc, B_stage, repeats)
     print(f"\ncost per member and sample, B = {B_stage} (microseconds)")
     for name, us in costs.items():
         print(f"  {name:<24} {us:8.2f}")
-    write_results({"throughput": rows, "stage_us_per_member_sample": costs, "stage_batch": B_stage,
-                   "Ts": 0.005, "plant_substeps": 4}, args.out)  # fmt: skip
+    write_results(
+        {
+            "throughput": rows,
+            "stage_us_per_member_sample": costs,
+            "stage_batch": B_stage,
+            "Ts": 0.005,
+            "plant_substeps": 4,
+        },
+        args.out,
+    )
 
 
 if __name__ == "__main__":

@@ -2,8 +2,9 @@
 memory (the process's high-water mark so far: chunk sizes run in increasing order), against the chunk size.
 
 State feedback on thesis-4.2's loop (RK4 at 25 ms, 30 s, float64), a 4 x 4 grid of (k_rho, k_nu) times 1,024 starts
-around rest at the origin (16,384 rollouts), every chunk split over all CPU cores as JAX devices. The first chunk (which compiles) is
-timed apart; the rate is that of the chunks after it, in 30-s rollouts (a --quick run's 2-s flights count 2/30).
+around rest at the origin (16,384 rollouts), every chunk split over all CPU cores as JAX devices. The first chunk
+(which compiles) is timed apart; the rate is that of the chunks after it, in 30-s rollouts (a --quick run's 2-s
+flights count 2/30).
 
     python benchmarks/sweep.py [--quick] [--chunks 1024 4096] [--out benchmarks/results/sweep.json]
 """
@@ -32,11 +33,12 @@ from common import write_results  # noqa: E402
 def sweep_scenario(points_per_axis: int, starts: int, chunk: int, duration: float):
     grid = [0.6 + 2.4 * i / max(points_per_axis - 1, 1) for i in range(points_per_axis)]
     raw = {
-        "name": "bench-sweep", "gains": {"k0": 10.0},
+        "name": "bench-sweep",
+        "gains": {"k0": 10.0},
         "simulation": {"solver": "rk4", "dt": 0.025, "output_dt": 0.05, "duration": duration},
         "batch": {"size": starts, "position": 0.5, "velocity": 0.2, "attitude": 0.3, "rate": 0.5},
         "sweep": {"kind": "grid", "chunk": chunk, "gains": {"k_rho": grid, "k_nu": [g / 1.8 for g in grid]}},
-    }  # fmt: skip
+    }
     return build(resolve(raw), name="bench-sweep")
 
 
@@ -65,11 +67,16 @@ def bench(chunk: int, points_per_axis: int, starts: int, duration: float) -> dic
     steady = times[1:] or times
     rate = chunk * len(steady) / sum(steady)
     return {
-        "chunk": chunk, "rollouts": total, "duration_s": duration, "wall_s": wall, "first_chunk_s": times[0],
-        "chunk_s": sum(steady) / len(steady), "rollouts_per_hour": 3600.0 * rate * duration / 30.0,
+        "chunk": chunk,
+        "rollouts": total,
+        "duration_s": duration,
+        "wall_s": wall,
+        "first_chunk_s": times[0],
+        "chunk_s": sum(steady) / len(steady),
+        "rollouts_per_hour": 3600.0 * rate * duration / 30.0,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "diverged": sum(p["diverged"] for p in doc["points"]),
-    }  # fmt: skip
+    }
 
 
 def main(argv=None) -> list[dict]:
@@ -81,12 +88,18 @@ def main(argv=None) -> list[dict]:
     chunks = args.chunks or ([64] if args.quick else [1024, 4096])
     duration = 2.0 if args.quick else 30.0
     rows = []
-    print(f"{'chunk':>6} {'rollouts':>9} {'first chunk s':>14} {'chunk s':>8} {'30-s rollouts / hour':>21} {'peak RSS MiB':>13}")
+    print(
+        f"{'chunk':>6} {'rollouts':>9} {'first chunk s':>14} {'chunk s':>8} "
+        f"{'30-s rollouts / hour':>21} {'peak RSS MiB':>13}"
+    )
     for chunk in chunks:
         r = bench(chunk, 4, 32 if args.quick else 1024, duration)
         rows.append(r)
-        print(f"{chunk:>6} {r['rollouts']:>9} {r['first_chunk_s']:>14.2f} {r['chunk_s']:>8.2f} "
-              f"{r['rollouts_per_hour']:>21,.0f} {r['peak_rss_mib']:>13.0f}", flush=True)  # fmt: skip
+        print(
+            f"{chunk:>6} {r['rollouts']:>9} {r['first_chunk_s']:>14.2f} {r['chunk_s']:>8.2f} "
+            f"{r['rollouts_per_hour']:>21,.0f} {r['peak_rss_mib']:>13.0f}",
+            flush=True,
+        )
     write_results({"benchmark": "sweep", "rows": rows}, args.out)
     return rows
 

@@ -4,9 +4,10 @@ each evaluation of the closed-loop field).
 
 Loops: tune-sf (state feedback from Table 4.2 on (3.8), RK4 at 25 ms, output every 50 ms) over a grid of batch sizes
 and horizons, and tune-of at its preset size (output feedback, the stiff loop's ROS2 at 10 ms, B = 16, 10 s);
-float64, the batch split over all CPU cores as JAX devices. "forward" is the batch objective alone (jaxquad.studies.tuning.evaluate), "step" the jitted
-update (value_and_grad, clipping, adam); both best of repeats after a compile measured apart. Memory: XLA's buffer
-assignment of the compiled step (arguments, outputs and temporaries: Compiled.memory_analysis()).
+float64, the batch split over all CPU cores as JAX devices. "forward" is the batch objective alone
+(jaxquad.studies.tuning.evaluate), "step" the jitted update (value_and_grad, clipping, adam); both best of repeats
+after a compile measured apart. Memory: XLA's buffer assignment of the compiled step (arguments, outputs and
+temporaries: Compiled.memory_analysis()).
 
     python benchmarks/tuning.py [--quick] [--out benchmarks/results/tuning.json]
 """
@@ -30,7 +31,9 @@ from common import time_best, write_results  # noqa: E402
 
 
 def bench(B: int, horizon: float, repeats: int, checkpoint_steps: bool = True, preset: str = "tune-sf") -> dict:
-    scenario = load(preset, [f"simulation.duration={horizon}", f"simulation.checkpoint_steps={str(checkpoint_steps).lower()}"])
+    scenario = load(
+        preset, [f"simulation.duration={horizon}", f"simulation.checkpoint_steps={str(checkpoint_steps).lower()}"]
+    )
     cfg = scenario.tuning({"batch": B})
     objective = make_objective(scenario, cfg)
     settings = OptimizerSettings.of(cfg)
@@ -48,19 +51,31 @@ def bench(B: int, horizon: float, repeats: int, checkpoint_steps: bool = True, p
     step_s = time_best(lambda: compiled(objective, settings, theta, state, batch), repeats)
     step_bytes = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
     return dict(
-        scenario=preset, batch=B, horizon_s=horizon, checkpoint_steps=checkpoint_steps, forward_s=forward_s, step_s=step_s,
-        grad_over_forward=step_s / forward_s, step_compile_s=step_compile_s, forward_compile_s=forward_compile_s,
-        step_memory_mib=step_bytes / 2**20, sim_s_per_wall_s_in_step=B * horizon / step_s,
-    )  # fmt: skip
+        scenario=preset,
+        batch=B,
+        horizon_s=horizon,
+        checkpoint_steps=checkpoint_steps,
+        forward_s=forward_s,
+        step_s=step_s,
+        grad_over_forward=step_s / forward_s,
+        step_compile_s=step_compile_s,
+        forward_compile_s=forward_compile_s,
+        step_memory_mib=step_bytes / 2**20,
+        sim_s_per_wall_s_in_step=B * horizon / step_s,
+    )
 
 
 def table(rows: list[dict]) -> str:
-    head = "| loop | B | horizon [s] | checkpointed | forward [s] | step [s] | step / forward | step compile [s] | step memory [MiB] |"
+    head = (
+        "| loop | B | horizon [s] | checkpointed | forward [s] | step [s] | step / forward | step compile [s] "
+        "| step memory [MiB] |"
+    )
     lines = [head, "|---|" + "---:|" * 8]
     for r in rows:
         lines.append(
-            f"| {r['scenario']} | {r['batch']} | {r['horizon_s']:g} | {'yes' if r['checkpoint_steps'] else 'no'} | {r['forward_s']:.3f} | "
-            f"{r['step_s']:.3f} | {r['grad_over_forward']:.1f} | {r['step_compile_s']:.1f} | {r['step_memory_mib']:.1f} |"
+            f"| {r['scenario']} | {r['batch']} | {r['horizon_s']:g} | {'yes' if r['checkpoint_steps'] else 'no'} "
+            f"| {r['forward_s']:.3f} | {r['step_s']:.3f} | {r['grad_over_forward']:.1f} | {r['step_compile_s']:.1f} "
+            f"| {r['step_memory_mib']:.1f} |"
         )
     return "\n".join(lines)
 

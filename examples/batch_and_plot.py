@@ -12,17 +12,21 @@ import jaxquad as jq
 
 
 def main(duration: float = 30.0, out: str = "out/examples") -> dict:
-    scenario = jq.load({
-        "name": "circle-batch",
-        "gains": {"k0": 1.0},                                        # Section 6.1's gains
-        "batch": {"size": 64, "position": 0.5, "attitude": 0.3},     # starts around rest at the origin
-        "simulation": {"duration": duration, "solver": "rk4", "dt": 0.025, "output_dt": 0.05},
-    })  # fmt: skip
-    run = jq.run_scenario(scenario)                                  # one compiled program, split over all cores
+    scenario = jq.load(
+        {
+            "name": "circle-batch",
+            "gains": {"k0": 1.0},  # Section 6.1's gains
+            "batch": {"size": 64, "position": 0.5, "attitude": 0.3},  # starts around rest at the origin
+            "simulation": {"duration": duration, "solver": "rk4", "dt": 0.025, "output_dt": 0.05},
+        }
+    )
+    run = jq.run_scenario(scenario)  # one compiled program, split over all cores
     m = run.rollout.metrics
     print(f"{run.batch_size} flights of {duration} s in {run.run_s:.3f} s (compiled in {run.compile_s:.1f} s)")
-    print(f"mean position error {np.mean(m.mean_position_error):.4f} m, settled {int(np.sum(m.settled))}, "
-          f"diverged {int(np.sum(m.diverged))}")  # fmt: skip
+    print(
+        f"mean position error {np.mean(m.mean_position_error):.4f} m, settled {int(np.sum(m.settled))}, "
+        f"diverged {int(np.sum(m.diverged))}"
+    )
     path = jq.save_figure(jq.plot_run(run), f"{out}/batch.png")
     print(f"wrote {path}")
     return {"mean_position_error": m.mean_position_error, "diverged": m.diverged, "plot": path}

@@ -19,7 +19,7 @@ def path(t):
 
 
 def main(duration: float = 20.0) -> dict:
-    model = jq.mambo()                                            # what the controller assumes
+    model = jq.mambo()  # what the controller assumes
     plant = jq.make_model(m=1.2 * model.m, J=1.1 * model.J, g=model.g)  # what actually flies
     reference = jq.make_reference(jq.UserPath(path), model, duration)  # checks f_r > 0, finds f_min for k_inf
     x0 = jq.PlantState(rho=jnp.array([1.0, 0.0, 0.0]), nu=jnp.zeros(3), R=jnp.eye(3), omega=jnp.zeros(3))
@@ -30,8 +30,10 @@ def main(duration: float = 20.0) -> dict:
         run = jq.simulate(jq.StateFeedback("joint"), sim, params, x0)
         e = np.asarray(run.series.position_error)
         results[name] = {"mean_position_error": float(run.metrics.mean_position_error), "final_error": float(e[-1])}
-        print(f"{name:>14}: mean position error {results[name]['mean_position_error']:.4f} m, "
-              f"final {results[name]['final_error']:.4f} m")  # fmt: skip
+        print(
+            f"{name:>14}: mean position error {results[name]['mean_position_error']:.4f} m, "
+            f"final {results[name]['final_error']:.4f} m"
+        )
     return results
 
 

@@ -28,6 +28,7 @@ from jaxquad.control.output_feedback import (  # noqa: E402
 )
 from jaxquad.control.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains, thesis_gains  # noqa: E402
 from jaxquad.core import so3  # noqa: E402
+from jaxquad.core.errors import JaxquadError  # noqa: E402
 from jaxquad.core.parallel import replicated, use_all_cpu_cores  # noqa: E402
 from jaxquad.model.dynamics import PlantState, plant_vector_field  # noqa: E402
 from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states  # noqa: E402
@@ -42,16 +43,23 @@ from jaxquad.model.reference import (  # noqa: E402
     make_reference,
     reference_state,
 )
-from jaxquad.model.sensors import Measurement
-from jaxquad.sim.batch import simulate, simulate_batch, simulate_sampled_batch
-from jaxquad.sim.rollout import Rollout, rollout
-from jaxquad.sim.settings import LoopParams, Sampling, Simulation
+from jaxquad.model.sensors import Measurement  # noqa: E402
+from jaxquad.sim.batch import simulate, simulate_batch, simulate_sampled_batch  # noqa: E402
+from jaxquad.sim.rollout import Rollout, rollout  # noqa: E402
+from jaxquad.sim.settings import LoopParams, Sampling, Simulation  # noqa: E402
 from jaxquad.studies.convergence import convergence  # noqa: E402
 from jaxquad.studies.sweep import sweep  # noqa: E402
 from jaxquad.studies.tuning import TuningResult, tune  # noqa: E402
 
-_PLOTTING = ("plot_run", "plot_tuning", "plot_sweep", "plot_sample_time", "plot_saturation_comparison", "plot_convergence",
-             "save_figure")
+_PLOTTING = (
+    "plot_run",
+    "plot_tuning",
+    "plot_sweep",
+    "plot_sample_time",
+    "plot_saturation_comparison",
+    "plot_convergence",
+    "save_figure",
+)
 """jaxquad.app.plotting's functions, imported (with matplotlib) on first use: `import jaxquad` stays light."""
 
 
@@ -68,11 +76,53 @@ def __dir__():
 
 
 __all__ = [
-    "PRESETS", "BatchSpec", "EstimatorState", "InfeasiblePathError", "LoopParams", "Measurement", "OutputFeedback",
-    "OutputFeedbackGains", "PlantState", "QuadrotorModel", "Reference", "Rollout", "Sampling", "Scenario",
-    "ScenarioError", "ScenarioRun", "Simulation", "StateFeedback", "StateFeedbackGains", "TuningResult", "UserPath",
-    "circle", "configure", "convergence", "hover", "lemniscate", "load", "make_model", "make_reference", "mambo",
-    "output_feedback_gains", "plant_vector_field", "reference_state", "replicated", "rollout", "run_scenario",
-    "sample_initial_states", "simulate", "simulate_batch", "simulate_sampled_batch", "so3", "state_feedback_gains",
-    "sweep", "thesis_gains", "thesis_output_gains", "tune", "use_all_cpu_cores", *_PLOTTING,
-]  # fmt: skip
+    "PRESETS",
+    "BatchSpec",
+    "EstimatorState",
+    "InfeasiblePathError",
+    "JaxquadError",
+    "LoopParams",
+    "Measurement",
+    "OutputFeedback",
+    "OutputFeedbackGains",
+    "PlantState",
+    "QuadrotorModel",
+    "Reference",
+    "Rollout",
+    "Sampling",
+    "Scenario",
+    "ScenarioError",
+    "ScenarioRun",
+    "Simulation",
+    "StateFeedback",
+    "StateFeedbackGains",
+    "TuningResult",
+    "UserPath",
+    "circle",
+    "configure",
+    "convergence",
+    "hover",
+    "lemniscate",
+    "load",
+    "make_model",
+    "make_reference",
+    "mambo",
+    "output_feedback_gains",
+    "plant_vector_field",
+    "reference_state",
+    "replicated",
+    "rollout",
+    "run_scenario",
+    "sample_initial_states",
+    "simulate",
+    "simulate_batch",
+    "simulate_sampled_batch",
+    "so3",
+    "state_feedback_gains",
+    "sweep",
+    "thesis_gains",
+    "thesis_output_gains",
+    "tune",
+    "use_all_cpu_cores",
+    *_PLOTTING,
+]

@@ -21,6 +21,7 @@ import warnings
 
 import jax
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.parallel import join_processes, use_all_cpu_cores
 
 
@@ -31,11 +32,16 @@ def _env_int(name: str) -> int | None:
     try:
         return int(value)
     except ValueError:
-        raise ValueError(f"{name}={value!r} must be a whole number (e.g. {name}=2)") from None
+        raise JaxquadError(f"{name}={value!r} must be a whole number (e.g. {name}=2)") from None
 
 
-def configure(x64: bool = True, cpu_devices: int | None = None, coordinator: str | None = None,
-              num_processes: int | None = None, process_id: int | None = None) -> None:  # fmt: skip
+def configure(
+    x64: bool = True,
+    cpu_devices: int | None = None,
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+) -> None:
     """Set float64 and the devices batches are split over.
 
     x64: float64 throughout (what every comparison with the thesis and scipy needs). cpu_devices: CPU devices to
@@ -53,12 +59,14 @@ def configure(x64: bool = True, cpu_devices: int | None = None, coordinator: str
         n_proc = num_processes if num_processes is not None else _env_int("JAXQUAD_NUM_PROCESSES")
         index = process_id if process_id is not None else _env_int("JAXQUAD_PROCESS_ID")
         if n_proc is None or index is None:
-            raise ValueError(f"joining the processes at {coordinator} needs num_processes and process_id (or "
-                             "JAXQUAD_NUM_PROCESSES and JAXQUAD_PROCESS_ID)")  # fmt: skip
+            raise JaxquadError(
+                f"joining the processes at {coordinator} needs num_processes and process_id (or "
+                "JAXQUAD_NUM_PROCESSES and JAXQUAD_PROCESS_ID)"
+            )
         join_processes(coordinator, n_proc, index)
     wanted = cpu_devices if cpu_devices is not None else _env_int("JAXQUAD_CPU_DEVICES")
     if wanted is not None and wanted < 1:
-        raise ValueError(f"cpu_devices = {wanted}: give at least 1 (or leave it unset for one per core)")
+        raise JaxquadError(f"cpu_devices = {wanted}: give at least 1 (or leave it unset for one per core)")
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return
     if not use_all_cpu_cores(wanted):
@@ -69,8 +77,9 @@ def configure(x64: bool = True, cpu_devices: int | None = None, coordinator: str
                 f"jaxquad: JAX was already running with {have} CPU device(s), so {target} cannot be set now; batches "
                 f"run on {have}. Import jaxquad (or call jaxquad.configure(cpu_devices={target})) before any JAX "
                 f"computation, or set JAXQUAD_CPU_DEVICES={have} to make this the intended count",
-                RuntimeWarning, stacklevel=2,
-            )  # fmt: skip
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
 
 CLASSIC_FUSION = "--xla_cpu_use_fusion_emitters=false"

@@ -70,9 +70,9 @@ def sigma_derivatives(Au, Du, Fu, k0, kinf):
     k = kinf * k0
     u = -k * Au / Bu
     u1 = (-k * Du * Bu + k * Au * Cu) / Bu**2
-    u2 = (-k * Fu * Bu + k * Au * Gu) / Bu**2 + (k * Au * Hu * Bu**2 + k0**2 * (k * Du * Bu - k * Au * Cu) * (
-        Du @ Au + Au @ Du
-    )) / Bu**4  # fmt: skip
+    u2 = (-k * Fu * Bu + k * Au * Gu) / Bu**2 + (
+        k * Au * Hu * Bu**2 + k0**2 * (k * Du * Bu - k * Au * Cu) * (Du @ Au + Au @ Du)
+    ) / Bu**4
     return u, u1, u2
 
 
@@ -96,9 +96,10 @@ def chain(p, m, g, rho, nu, R, omega, k_rho, k_nu, k0, kinf, saturation):
     if saturation == "joint":
         u0 = sigma_derivatives(k_rho * rho_e + k_nu * nu_e, 0 * rho_e, 0 * rho_e, k0, kinf)[0]
     else:
-        u0 = sigma_derivatives(k_rho * rho_e, 0 * rho_e, 0 * rho_e, k0, kinf)[0] + sigma_derivatives(
-            k_nu * nu_e, 0 * rho_e, 0 * rho_e, k0, kinf
-        )[0]
+        u0 = (
+            sigma_derivatives(k_rho * rho_e, 0 * rho_e, 0 * rho_e, k0, kinf)[0]
+            + sigma_derivatives(k_nu * nu_e, 0 * rho_e, 0 * rho_e, k0, kinf)[0]
+        )
     Fvec = f_r * E3 + m * u0
     f = np.sqrt(Fvec @ Fvec)
     rho_e1 = -S(w_r) @ rho_e + nu_e
@@ -106,10 +107,12 @@ def chain(p, m, g, rho, nu, R, omega, k_rho, k_nu, k0, kinf, saturation):
 
     def u_derivatives(d_rho, dd_rho, d_nu, dd_nu):
         if saturation == "joint":
-            return sigma_derivatives(k_rho * rho_e + k_nu * nu_e, k_rho * d_rho + k_nu * d_nu, k_rho * dd_rho + k_nu * dd_nu, k0, kinf)
+            return sigma_derivatives(
+                k_rho * rho_e + k_nu * nu_e, k_rho * d_rho + k_nu * d_nu, k_rho * dd_rho + k_nu * dd_nu, k0, kinf
+            )
         a = sigma_derivatives(k_rho * rho_e, k_rho * d_rho, k_rho * dd_rho, k0, kinf)
         b = sigma_derivatives(k_nu * nu_e, k_nu * d_nu, k_nu * dd_nu, k0, kinf)
-        return tuple(x + y for x, y in zip(a, b))
+        return tuple(x + y for x, y in zip(a, b, strict=True))
 
     u, u1, _ = u_derivatives(rho_e1, 0 * rho_e, nu_e1, 0 * nu_e)
     # (A.17)
@@ -119,15 +122,42 @@ def chain(p, m, g, rho, nu, R, omega, k_rho, k_nu, k0, kinf, saturation):
     # (A.5)/(A.6)
     rho_e2 = -S(w_r1) @ rho_e - S(w_r) @ rho_e1 + nu_e1
     nu_e2 = (
-        -S(w_r1) @ nu_e - S(w_r) @ nu_e1 + (f1 / m) * Q @ E3 - (f / m) * S(w_r) @ Q @ E3
-        + (f / m) * Q @ S(omega) @ E3 - (f_r1 / m) * E3
-    )  # fmt: skip
+        -S(w_r1) @ nu_e
+        - S(w_r) @ nu_e1
+        + (f1 / m) * Q @ E3
+        - (f / m) * S(w_r) @ Q @ E3
+        + (f / m) * Q @ S(omega) @ E3
+        - (f_r1 / m) * E3
+    )
     u, u1, u2 = u_derivatives(rho_e1, rho_e2, nu_e1, nu_e2)
     # (A.18)/(A.19), then (4.22)/(4.30).
     f_d, f_d1, f_d2 = unit_vector_derivatives(f_r * E3 + m * u, f_r1 * E3 + m * u1, f_r2 * E3 + m * u2)
     w_d, w_d1 = minimal_rotation_rate(f_d, f_d1, f_d2)
     return dict(
-        r=r, r1=r1, r2=r2, f_r=f_r, f_r1=f_r1, f_r2=f_r2, R_r=R_r, omega_r=w_r, omega_r1=w_r1, rho_e=rho_e,
-        nu_e=nu_e, rho_e1=rho_e1, nu_e1=nu_e1, rho_e2=rho_e2, nu_e2=nu_e2, u=u, u1=u1, u2=u2, f=f, f1=f1, f_d=f_d,
-        f_d1=f_d1, f_d2=f_d2, R_d=minimal_rotation(f_d), omega_d=w_d, omega_d1=w_d1,
-    )  # fmt: skip
+        r=r,
+        r1=r1,
+        r2=r2,
+        f_r=f_r,
+        f_r1=f_r1,
+        f_r2=f_r2,
+        R_r=R_r,
+        omega_r=w_r,
+        omega_r1=w_r1,
+        rho_e=rho_e,
+        nu_e=nu_e,
+        rho_e1=rho_e1,
+        nu_e1=nu_e1,
+        rho_e2=rho_e2,
+        nu_e2=nu_e2,
+        u=u,
+        u1=u1,
+        u2=u2,
+        f=f,
+        f1=f1,
+        f_d=f_d,
+        f_d1=f_d1,
+        f_d2=f_d2,
+        R_d=minimal_rotation(f_d),
+        omega_d=w_d,
+        omega_d1=w_d1,
+    )

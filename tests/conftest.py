@@ -36,7 +36,6 @@ def pytest_configure(config):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-
 def _mappings() -> tuple[int, int]:
     """(memory mappings this process holds, the kernel's limit vm.max_map_count); (0, 1) where /proc has neither."""
     try:
@@ -48,15 +47,22 @@ def _mappings() -> tuple[int, int]:
         return 0, 1
 
 
-SLOWEST_FIRST = ("test_tuning", "test_sampled", "test_benchmarks", "test_output_feedback", "test_formation",
-                 "test_examples")
+SLOWEST_FIRST = (
+    "test_tuning",
+    "test_sampled",
+    "test_benchmarks",
+    "test_output_feedback",
+    "test_formation",
+    "test_examples",
+)
 """Modules that take the longest (pytest's durations list), run first: the suite runs in two processes (pytest-xdist,
 one module to a process at a time), and a long module started last would leave the other process idle."""
 
 
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.module.__name__.rsplit(".", 1)[-1], len(rank)))  # stable: order kept within
+    # stable: order kept within
+    items.sort(key=lambda item: rank.get(item.module.__name__.rsplit(".", 1)[-1], len(rank)))
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -69,6 +75,7 @@ def _release_compiled_programs():
     if held > limit // 2:
         jax.clear_caches()
         gc.collect()
+
 
 REFERENCE = os.path.join(os.path.dirname(__file__), "data", "thesis_reference.json")
 """Independent reference values (numpy, sympy, scipy; no JAX): how they were computed is in its "about" entry."""

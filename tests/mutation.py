@@ -38,18 +38,32 @@ TESTS = {
     "jaxquad/model/estimators.py": ["tests/test_sensors.py", "tests/test_sampled.py"],
     "jaxquad/model/rotors.py": ["tests/test_sensors.py", "tests/test_sampled.py"],
     "jaxquad/control/saturation.py": ["tests/test_controller.py", "tests/test_appendix_a.py"],
-    "jaxquad/control/state_feedback.py": ["tests/test_controller.py", "tests/test_appendix_a.py",
-                                          "tests/test_lyapunov.py"],  # fmt: skip
-    "jaxquad/control/output_feedback.py": ["tests/test_output_feedback.py", "tests/test_appendix_a.py",
-                                           "tests/test_lyapunov.py"],  # fmt: skip
+    "jaxquad/control/state_feedback.py": [
+        "tests/test_controller.py",
+        "tests/test_appendix_a.py",
+        "tests/test_lyapunov.py",
+    ],
+    "jaxquad/control/output_feedback.py": [
+        "tests/test_output_feedback.py",
+        "tests/test_appendix_a.py",
+        "tests/test_lyapunov.py",
+    ],
     "jaxquad/sim/integrators.py": ["tests/test_rosenbrock.py", "tests/test_simulate.py", "tests/test_sampled.py"],
     "jaxquad/sim/metrics.py": ["tests/test_simulate.py", "tests/test_thesis_scenarios.py"],
     "jaxquad/sim/sampled.py": ["tests/test_sampled.py"],
 }
 """Each numerical module and the test files of the fast tier that cover it."""
 
-SWAPS = {ast.Add: ast.Sub, ast.Sub: ast.Add, ast.Mult: ast.Div, ast.Div: ast.Mult, ast.Lt: ast.LtE, ast.LtE: ast.Lt,
-         ast.Gt: ast.GtE, ast.GtE: ast.Gt}  # fmt: skip
+SWAPS = {
+    ast.Add: ast.Sub,
+    ast.Sub: ast.Add,
+    ast.Mult: ast.Div,
+    ast.Div: ast.Mult,
+    ast.Lt: ast.LtE,
+    ast.LtE: ast.Lt,
+    ast.Gt: ast.GtE,
+    ast.GtE: ast.Gt,
+}
 
 
 def _skipped(tree: ast.AST) -> set[int]:
@@ -117,9 +131,27 @@ def run_tests(clone: Path, tests: list[str], timeout: float, cache: str, workers
     spread = ["-n", str(workers)] if workers else ["-p", "no:xdist"]
     t0 = time.perf_counter()
     try:
-        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-m", "not slow", "-p", "no:cacheprovider",
-                            "-o", "addopts=", *spread, *tests], cwd=clone, env=env, capture_output=True,
-                           timeout=timeout)  # fmt: skip
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pytest",
+                "-q",
+                "-x",
+                "-m",
+                "not slow",
+                "-p",
+                "no:cacheprovider",
+                "-o",
+                "addopts=",
+                *spread,
+                *tests,
+            ],
+            cwd=clone,
+            env=env,
+            capture_output=True,
+            timeout=timeout,
+        )
     except subprocess.TimeoutExpired:
         return "timeout", time.perf_counter() - t0
     return ("survived" if p.returncode == 0 else "caught"), time.perf_counter() - t0
@@ -139,8 +171,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="mutants tested at once, each in a clone of its own")
     ap.add_argument("--json", default="out/mutation.json")
     ap.add_argument("--rerun", metavar="OUT.json", help="test again the survivors of an earlier run (after new tests)")
-    ap.add_argument("--skip-baseline", action="store_true",
-                    help="do not first run the tests unmutated (when the suite has just passed on this tree)")
+    ap.add_argument(
+        "--skip-baseline",
+        action="store_true",
+        help="do not first run the tests unmutated (when the suite has just passed on this tree)",
+    )
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
     scratch = Path(tempfile.mkdtemp(prefix="jaxquad-mutation-"))
@@ -157,7 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     for module in [] if args.rerun else args.modules:
         original = (ROOT / module).read_text()
         sites = candidates(original)
-        tasks += [(module, original, i, what) for i, what in sorted(rng.sample(sites, min(args.per_module, len(sites))))]
+        tasks += [
+            (module, original, i, what) for i, what in sorted(rng.sample(sites, min(args.per_module, len(sites))))
+        ]
 
     def attempt(task) -> dict:
         module, original, index, what = task
@@ -169,8 +206,14 @@ def main(argv: list[str] | None = None) -> int:
             (clone / module).write_text(original)
             clones.put(clone)
         line = original.splitlines()[int(what.split()[1].rstrip(":")) - 1].strip()
-        row = {"module": module, "mutant": what, "index": index, "source": line, "outcome": outcome,
-               "s": round(seconds, 1)}
+        row = {
+            "module": module,
+            "mutant": what,
+            "index": index,
+            "source": line,
+            "outcome": outcome,
+            "s": round(seconds, 1),
+        }
         print(f"{outcome:8s} {seconds:6.0f} s  {module} {what}  | {line[:70]}", flush=True)
         return row
 
@@ -189,8 +232,13 @@ def main(argv: list[str] | None = None) -> int:
     caught = sum(r["outcome"] != "survived" for r in rows)
     print(f"\n{caught} of {len(rows)} mutants caught ({100 * caught / max(len(rows), 1):.0f} %)")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"seed": args.seed, "per_module": args.per_module, "caught": caught,
-                                           "mutants": len(rows), "rows": rows}, indent=1) + "\n")  # fmt: skip
+    Path(args.json).write_text(
+        json.dumps(
+            {"seed": args.seed, "per_module": args.per_module, "caught": caught, "mutants": len(rows), "rows": rows},
+            indent=1,
+        )
+        + "\n"
+    )
     print(f"wrote {args.json}")
     return 0
 

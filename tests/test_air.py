@@ -27,8 +27,11 @@ AIR = ["wind.kind='constant'", f"wind.velocity={WIND}", f"plant.rotor_drag={[D, 
 
 
 def test_the_drag_force_is_the_lumped_rotor_drag_plus_the_quadratic_body_drag():
-    aero = Aerodynamics(rotor_drag=jnp.array([0.01, 0.02, 0.03]), body_drag=jnp.array([0.004, 0.005, 0.006]),
-                        wind=jnp.array([2.0, -1.0, 0.5]))  # fmt: skip
+    aero = Aerodynamics(
+        rotor_drag=jnp.array([0.01, 0.02, 0.03]),
+        body_drag=jnp.array([0.004, 0.005, 0.006]),
+        wind=jnp.array([2.0, -1.0, 0.5]),
+    )
     nu, R = jnp.array([0.3, 0.4, -0.2]), so3.exp(jnp.array([0.2, -0.1, 0.4]))
     v = np.asarray(nu) - np.asarray(R).T @ np.array([2.0, -1.0, 0.5])
     want = -np.array([0.01, 0.02, 0.03]) * v - np.linalg.norm(v) * np.array([0.004, 0.005, 0.006]) * v
@@ -40,8 +43,9 @@ def test_the_drag_force_is_the_lumped_rotor_drag_plus_the_quadratic_body_drag():
     windy = dataclasses.replace(model, aero=aero)
     dnu = np.asarray(plant_vector_field(windy, x, f, tau).nu - plant_vector_field(model, x, f, tau).nu)
     np.testing.assert_allclose(dnu, want / 0.063, rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(specific_force(windy, x, f, tau) - specific_force(model, x, f, tau)),
-                               want / 0.063, rtol=1e-13)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(specific_force(windy, x, f, tau) - specific_force(model, x, f, tau)), want / 0.063, rtol=1e-13
+    )
 
 
 def test_still_air_has_a_finite_derivative():
@@ -49,7 +53,9 @@ def test_still_air_has_a_finite_derivative():
     aero = Aerodynamics(rotor_drag=jnp.full(3, 0.01), body_drag=jnp.full(3, 0.005), wind=jnp.zeros(3))
     jac = jax.jacfwd(lambda nu: aerodynamic_force(aero, air_velocity(aero, nu, jnp.eye(3), None)))(jnp.zeros(3))
     np.testing.assert_allclose(np.asarray(jac), -0.01 * np.eye(3), rtol=1e-15)
-    g = jax.grad(lambda c: jnp.sum(aerodynamic_force(dataclasses.replace(aero, body_drag=c), jnp.zeros(3))))(jnp.full(3, 0.005))
+    g = jax.grad(lambda c: jnp.sum(aerodynamic_force(dataclasses.replace(aero, body_drag=c), jnp.zeros(3))))(
+        jnp.full(3, 0.005)
+    )
     assert np.all(np.isfinite(np.asarray(g)))
 
 
@@ -69,8 +75,13 @@ def sag_in_a_downdraft(d=D, wind=3.0, m=0.063, g=9.81, k_rho=1.8, k0=1.0):
     return s * kinf / np.sqrt(kinf**2 - s**2) / (k0 * k_rho)
 
 
-HOVER = ["trajectory.kind='hover'", f"trajectory.position={POINT}", f"initial.rho={POINT}", "simulation.duration=40.0",
-         "simulation.output_dt=0.05"]  # fmt: skip
+HOVER = [
+    "trajectory.kind='hover'",
+    f"trajectory.position={POINT}",
+    f"initial.rho={POINT}",
+    "simulation.duration=40.0",
+    "simulation.output_dt=0.05",
+]
 DOWNDRAFT = ["wind.kind='constant'", "wind.velocity=[0.0, 0.0, 3.0]", f"plant.rotor_drag={[D, D, D]}"]
 
 
@@ -79,8 +90,9 @@ def test_a_downdraft_sinks_the_pd_law_by_the_hand_value():
     0.4088 m low (the hand value)."""
     pd = run_scenario(load("thesis-6.1", HOVER + DOWNDRAFT + ["simulation.solver='rk4'"])).rollout
     assert sag_in_a_downdraft() == pytest.approx(0.40882005, rel=1e-7)
-    np.testing.assert_allclose(np.asarray(pd.x.rho[0, -1]) - POINT, [0.0, 0.0, sag_in_a_downdraft()], rtol=1e-6,
-                               atol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(pd.x.rho[0, -1]) - POINT, [0.0, 0.0, sag_in_a_downdraft()], rtol=1e-6, atol=1e-9
+    )
 
 
 def test_the_integral_holds_the_hover_point_in_a_side_wind():
@@ -94,15 +106,27 @@ def test_the_integral_holds_the_hover_point_in_a_side_wind():
         assert np.linalg.norm(np.asarray(r.x.rho[0, -1]) - POINT) < 1e-3, preset
 
 
-@pytest.mark.parametrize("overrides, match", [
-    (["wind.kind='gusty'"], r"\[wind\] kind = 'gusty' is unknown; choose one of \('none', 'constant', 'turbulence'\)"),
-    (["wind.velocity=[1.0, 0.0, 0.0]"], r"\[wind\] velocity = \[1.0, 0.0, 0.0\] is given, but \[wind\] kind = 'none'"),
-    (["wind.kind='constant'", "wind.velocity=[1.0, 0.0]"], r"\[wind\] velocity must have shape \(3,\), got \(2,\) \(\[1.0, 0.0\]\)"),
-    (["plant.rotor_drag=[0.01, -0.01, 0.01]"], r"\[plant\] rotor_drag = \[0.01, -0.01, 0.01\] must be >= 0"),
-    (["plant.body_drag=0.01"], r"\[plant\] body_drag must have shape \(3,\), got \(\) \(0.01\)"),
-    (["model.rotor_drag=[0.01, 0.01, 0.01]"], r"unknown key\(s\) \['rotor_drag'\] in \[model\]"),
-    (["wind.speed=3.0"], r"unknown key\(s\) \['speed'\] in \[wind\]"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (
+            ["wind.kind='gusty'"],
+            r"\[wind\] kind = 'gusty' is unknown; choose one of \('none', 'constant', 'turbulence'\)",
+        ),
+        (
+            ["wind.velocity=[1.0, 0.0, 0.0]"],
+            r"\[wind\] velocity = \[1.0, 0.0, 0.0\] is given, but \[wind\] kind = 'none'",
+        ),
+        (
+            ["wind.kind='constant'", "wind.velocity=[1.0, 0.0]"],
+            r"\[wind\] velocity must have shape \(3,\), got \(2,\) \(\[1.0, 0.0\]\)",
+        ),
+        (["plant.rotor_drag=[0.01, -0.01, 0.01]"], r"\[plant\] rotor_drag = \[0.01, -0.01, 0.01\] must be >= 0"),
+        (["plant.body_drag=0.01"], r"\[plant\] body_drag must have shape \(3,\), got \(\) \(0.01\)"),
+        (["model.rotor_drag=[0.01, 0.01, 0.01]"], r"unknown key\(s\) \['rotor_drag'\] in \[model\]"),
+        (["wind.speed=3.0"], r"unknown key\(s\) \['speed'\] in \[wind\]"),
+    ],
+)
 def test_bad_air_is_named(overrides, match):
     with pytest.raises(ScenarioError, match=match):
         load("thesis-6.1", overrides)
@@ -113,8 +137,15 @@ def test_tuning_draws_each_member_its_own_drag_and_wind():
     scenario's plus a horizontal wind inside the disc, the same draws from the same seed, other draws from another."""
     from jaxquad.studies.tuning import draw_batch
 
-    sc = load("tune-sf", ["plant.rotor_drag=[0.0154, 0.0154, 0.0113]", "plant.body_drag=[0.001, 0.002, 0.003]",
-                          "wind.kind='constant'", "wind.velocity=[1.0, 0.0, 0.5]"])  # fmt: skip
+    sc = load(
+        "tune-sf",
+        [
+            "plant.rotor_drag=[0.0154, 0.0154, 0.0113]",
+            "plant.body_drag=[0.001, 0.002, 0.003]",
+            "wind.kind='constant'",
+            "wind.velocity=[1.0, 0.0, 0.5]",
+        ],
+    )
     cfg = sc.tuning({"drag": 0.5, "wind": 2.0, "mass": 0.1})
     air = draw_batch(sc, cfg, 512, 3).plant.aero
     factor = np.asarray(air.rotor_drag) / np.array([0.0154, 0.0154, 0.0113])
@@ -127,7 +158,9 @@ def test_tuning_draws_each_member_its_own_drag_and_wind():
     again = draw_batch(sc, cfg, 512, 3).plant.aero
     assert np.array_equal(np.asarray(again.wind), np.asarray(air.wind))
     assert not np.allclose(np.asarray(draw_batch(sc, cfg, 512, 4).plant.aero.wind), np.asarray(air.wind))
-    with pytest.raises(ScenarioError, match=r"\[tuning\] wind = 2.0 randomises the plant's air, .* give \[plant\] rotor_drag"):
+    with pytest.raises(
+        ScenarioError, match=r"\[tuning\] wind = 2.0 randomises the plant's air, .* give \[plant\] rotor_drag"
+    ):
         load("tune-sf").tuning({"wind": 2.0})
 
 
@@ -136,9 +169,17 @@ def test_the_gradient_through_drag_matches_central_differences():
     the body drag's ||v_air|| starts at 0), RK4: finite, and equal to central differences."""
     from jaxquad.sim.batch import simulate
 
-    sc = load("thesis-6.1", ["simulation.solver='rk4'", "simulation.dt=0.02", "simulation.duration=2.0",
-                             "simulation.output_dt=0.04", f"plant.rotor_drag={[D, D, D]}",
-                             "plant.body_drag=[0.002, 0.002, 0.004]"])  # fmt: skip
+    sc = load(
+        "thesis-6.1",
+        [
+            "simulation.solver='rk4'",
+            "simulation.dt=0.02",
+            "simulation.duration=2.0",
+            "simulation.output_dt=0.04",
+            f"plant.rotor_drag={[D, D, D]}",
+            "plant.body_drag=[0.002, 0.002, 0.004]",
+        ],
+    )
 
     def error(k_rho):
         params = sc.params.with_gains(dataclasses.replace(sc.params.gains, k_rho=k_rho))

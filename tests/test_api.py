@@ -28,9 +28,11 @@ output_dt = 0.05
 duration = 2.0
 """
 CIRCLE_DICT = {
-    "name": "dict-or-toml", "gains": {"k0": 1.0}, "batch": {"size": 3, "position": 0.5},
+    "name": "dict-or-toml",
+    "gains": {"k0": 1.0},
+    "batch": {"size": 3, "position": 0.5},
     "simulation": {"solver": "rk4", "dt": 0.025, "output_dt": 0.05, "duration": 2.0},
-}  # fmt: skip
+}
 
 
 def test_a_dict_scenario_is_the_toml_scenario(tmp_path):
@@ -45,12 +47,15 @@ def test_a_dict_scenario_is_the_toml_scenario(tmp_path):
     assert CIRCLE_DICT["batch"] == {"size": 3, "position": 0.5}  # the caller's dict is not changed
 
 
-@pytest.mark.parametrize("source, message", [
-    ({"gains": {"k_rh": 1.0}}, r"unknown key\(s\) \['k_rh'\] in \[gains\]"),
-    ({"batch": {"position": 0.5}}, r"\[batch\] needs size"),
-    ({"simulation": {"duration": -1.0}}, r"duration must be a positive, finite number"),
-    (42, r"a preset name, a TOML file path or a dict of sections, got int"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "source, message",
+    [
+        ({"gains": {"k_rh": 1.0}}, r"unknown key\(s\) \['k_rh'\] in \[gains\]"),
+        ({"batch": {"position": 0.5}}, r"\[batch\] needs size"),
+        ({"simulation": {"duration": -1.0}}, r"duration must be a positive, finite number"),
+        (42, r"a preset name, a TOML file path or a dict of sections, got int"),
+    ],
+)
 def test_a_bad_dict_scenario_names_the_key(source, message):
     with pytest.raises(jq.ScenarioError, match=message):
         jq.load(source)
@@ -108,23 +113,33 @@ def test_plots_are_figures_and_leave_the_backend_alone():
         "assert 'matplotlib.pyplot' not in sys.modules\n"
         "print('ok')\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"},
-                         timeout=120)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"}, timeout=120
+    )
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
     # A user's own choice of fusion emitters is left as it is.
     given = "--xla_cpu_use_fusion_emitters=true --xla_cpu_enable_fast_math=false"
     code = "import os, jaxquad\nprint(os.environ['XLA_FLAGS'])\n"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env={"PATH": "/usr/bin:/bin", "XLA_FLAGS": given}, timeout=120)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={"PATH": "/usr/bin:/bin", "XLA_FLAGS": given},
+        timeout=120,
+    )
     assert out.returncode == 0 and out.stdout.strip() == given, out.stderr
 
 
-@pytest.mark.skipif("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""),
-                    reason="XLA_FLAGS sets the device count: configure leaves it alone")
+@pytest.mark.skipif(
+    "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""),
+    reason="XLA_FLAGS sets the device count: configure leaves it alone",
+)
 def test_configure_warns_when_the_device_count_cannot_change():
     """JAX is running in this process: a different CPU device count cannot take effect, and configure says so."""
     have = jax.local_device_count()
-    with pytest.warns(RuntimeWarning, match=rf"already running with {have} CPU device\(s\).*configure\(cpu_devices={have + 1}\)"):
+    with pytest.warns(
+        RuntimeWarning, match=rf"already running with {have} CPU device\(s\).*configure\(cpu_devices={have + 1}\)"
+    ):
         jq.configure(cpu_devices=have + 1)
     assert jax.local_device_count() == have
     with warnings.catch_warnings():
@@ -137,7 +152,9 @@ def test_configure_warns_when_the_device_count_cannot_change():
 def test_batch_spec_defaults_and_checks():
     spec = jq.BatchSpec(size=4, position=0.5)
     assert (spec.seed, spec.velocity, spec.attitude, spec.rate) == (0, 0.0, 0.0, 0.0)
-    x0 = jq.sample_initial_states(jq.PlantState(rho=jnp.zeros(3), nu=jnp.zeros(3), R=jnp.eye(3), omega=jnp.zeros(3)), spec)
+    x0 = jq.sample_initial_states(
+        jq.PlantState(rho=jnp.zeros(3), nu=jnp.zeros(3), R=jnp.eye(3), omega=jnp.zeros(3)), spec
+    )
     assert x0.rho.shape == (4, 3) and float(jnp.max(jnp.linalg.norm(x0.rho, axis=1))) <= 0.5
     with pytest.raises(ValueError, match="batch size must be a positive integer, got 0"):
         jq.BatchSpec(size=0)

@@ -22,13 +22,28 @@ def modules() -> dict[str, pathlib.Path]:
     return {module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
 
 
-def imports(path: pathlib.Path, name: str) -> set[str]:
+def type_only(tree: ast.AST) -> set[ast.AST]:
+    """The import nodes under `if TYPE_CHECKING:`, which the type checker follows and the interpreter never runs."""
+    return {
+        n
+        for block in ast.walk(tree)
+        if isinstance(block, ast.If) and getattr(block.test, "id", "") == "TYPE_CHECKING"
+        for stmt in block.body
+        for n in ast.walk(stmt)
+    }
+
+
+def imports(path: pathlib.Path, name: str, typing: bool = True) -> set[str]:
     """The jaxquad modules `path` imports anywhere in it (absolute or relative, `from pkg import module` as the
-    module)."""
+    module); without typing, leaving out the imports for the type checker alone."""
     known = modules()
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     out = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    skipped = set() if typing else type_only(tree)
+    for node in ast.walk(tree):
+        if node in skipped:
+            continue
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names if a.name.split(".")[0] == "jaxquad"}
         elif isinstance(node, ast.ImportFrom):
@@ -53,6 +68,8 @@ def layer(name: str) -> int:
 
 
 GRAPH = {name: imports(path, name) for name, path in modules().items()}
+RUNTIME_GRAPH = {name: imports(path, name, typing=False) for name, path in modules().items()}
+"""The imports the interpreter runs: a cycle through type-only imports is no cycle at import time."""
 
 
 def test_few_modules_sit_directly_in_the_package():
@@ -77,7 +94,7 @@ def cycle(graph: dict[str, set[str]]) -> list[str] | None:
         path.append(m)
         for n in sorted(graph.get(m, ())):
             if state.get(n) == 1:
-                return path[path.index(n):] + [n]
+                return path[path.index(n) :] + [n]
             if n in graph and not state.get(n):
                 found = visit(n)
                 if found:
@@ -100,7 +117,8 @@ def test_imports_point_down_the_layers(name):
 
 
 def test_no_import_cycles():
-    assert cycle(GRAPH) is None, " -> ".join(cycle(GRAPH))
+    assert cycle(RUNTIME_GRAPH) is None, " -> ".join(cycle(RUNTIME_GRAPH))
+    assert "jaxquad.studies.sweep" in GRAPH["jaxquad.studies.problem"] - RUNTIME_GRAPH["jaxquad.studies.problem"]
 
 
 def test_the_checks_see_a_violation():
@@ -118,10 +136,47 @@ def test_the_graph_sees_function_level_imports():
 
 def test_a_setting_becomes_a_loop_in_one_place():
     """The continuous-vs-sampled dispatch is make_loop's alone: no other module constructs a loop class."""
-    loops = {"ContinuousLoop", "SampledLoop"}
+    loops = {"ContinuousLoop", "AdaptiveLoop", "SampledLoop"}
     sites = []
     for name, path in modules().items():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) in loops:
                 sites.append(name)
-    assert sites == ["jaxquad.sim.rollout", "jaxquad.sim.rollout"]
+    assert sites == ["jaxquad.sim.rollout"] * 3
+
+
+def identifiers(path: pathlib.Path) -> set[str]:
+    """Every name a module binds or reads: variables, attributes, functions, classes, arguments, imported names."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        for field in ("id", "attr", "name", "arg", "asname"):
+            value = getattr(node, field, None)
+            if isinstance(value, str):
+                out.add(value)
+    return out
+
+
+def test_no_module_below_control_names_drones_or_formations():
+    """A formation wraps single-drone pieces from control/ up: core/ and model/ know one vehicle."""
+    below = [(n, p) for n, p in modules().items() if layer(n) < LAYERS.index("control")]
+    named = {n: sorted(i for i in identifiers(p) if "drone" in i.lower() or "formation" in i.lower()) for n, p in below}
+    assert below and not {n: ids for n, ids in named.items() if ids}
+
+
+def test_only_app_prints():
+    """Output to the terminal is app/'s: below it a module returns what it found (progress bars aside)."""
+    printing = []
+    for name, path in modules().items():
+        if layer(name) == LAYERS.index("app") and name.split(".")[1] == "app":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            func = node.func if isinstance(node, ast.Call) else None
+            if isinstance(func, ast.Name) and func.id == "print":
+                printing.append(f"{name}:{node.lineno}")
+            elif (
+                isinstance(func, ast.Attribute)
+                and func.attr == "write"
+                and getattr(func.value, "attr", "") in ("stdout", "stderr")
+            ):
+                printing.append(f"{name}:{node.lineno}")
+    assert not printing, printing

@@ -7,7 +7,9 @@ from jaxquad.control.state_feedback import state_feedback_gains
 from jaxquad.model.params import make_model
 from jaxquad.model.reference import InfeasiblePathError
 
-GOOD = dict(k_rho=1.8, k_nu=1.0, k0=10.0, kinf_factor=0.9, k=(0.9, 1.0, 1.1), K_omega=(1.0, 1.0, 1.0), K_R=(1.0, 1.0, 1.0))
+GOOD = dict(
+    k_rho=1.8, k_nu=1.0, k0=10.0, kinf_factor=0.9, k=(0.9, 1.0, 1.1), K_omega=(1.0, 1.0, 1.0), K_R=(1.0, 1.0, 1.0)
+)
 
 
 @pytest.mark.parametrize(
@@ -45,12 +47,19 @@ def test_bad_model():
         (["controller.saturation='both'"], ScenarioError, "saturation = 'both' is unknown"),
         (["simulation.solver='euler'"], ScenarioError, "unknown solver 'euler'"),
         (["simulation.stiff_states=[3]"], ScenarioError, "stiff_states must be 'all' or state leaf names, got \\[3\\]"),
-        (["simulation.solver='ros2'", "simulation.jacobian_dt=0.0"], ScenarioError, "jacobian_dt must be a positive, finite number"),
+        (
+            ["simulation.solver='ros2'", "simulation.jacobian_dt=0.0"],
+            ScenarioError,
+            "jacobian_dt must be a positive, finite number",
+        ),
         (["simulation.solver='ros2'", "simulation.dt=0.003"], ScenarioError, "not a whole number of ros2 steps"),
         (["batch.size=0"], ScenarioError, "size must be a positive integer"),
         (["batch.size=4", "batch.position=-1.0"], ScenarioError, "position is a spread and must be >= 0"),
-        (["simulation.solver='ros2'", "simulation.stiff_states=['omega', 'omgea_hat']"], ScenarioError,
-         r"stiff_states: unknown state name\(s\) \['omgea_hat'\]; choose among"),
+        (
+            ["simulation.solver='ros2'", "simulation.stiff_states=['omega', 'omgea_hat']"],
+            ScenarioError,
+            r"stiff_states: unknown state name\(s\) \['omgea_hat'\]; choose among",
+        ),
         (["batch.size=4", "batch.seed=1.5"], ScenarioError, r"\[batch\] seed must be an integer, got 1.5"),
         (["tuning.learning_rate=inf"], ScenarioError, r"learning_rate must be positive and finite, got inf"),
         (["tuning.position=nan"], ScenarioError, r"\[tuning\] position must be >= 0 and finite, got nan"),
@@ -86,7 +95,10 @@ def test_bad_toml(tmp_path):
         (["gains.c_R=-1.0"], r"c_R must be positive .*-1.0"),
         (["gains.C_omega=[1.0, 0.0, 1.0]"], r"C_omega must be positive"),
         (["gains.K_R=[1.0, 1.0, 1.0]"], r"unknown key\(s\) \['K_R'\] in \[gains\] for controller kind 'output'"),
-        (["controller.torque='approximate'"], r"torque = 'approximate' is unknown; choose one of \('thesis', 'exact'\)"),
+        (
+            ["controller.torque='approximate'"],
+            r"torque = 'approximate' is unknown; choose one of \('thesis', 'exact'\)",
+        ),
         (["controller.nuhat_input='nu'"], r"nuhat_input = 'nu' is unknown"),
         (["controller.saturation='per-term'"], r"saturation = 'per-term' is unknown"),
         (["controller.directions=[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]"], "all parallel"),
@@ -94,10 +106,12 @@ def test_bad_toml(tmp_path):
         (["controller.directions=[[0.0, 0.0, 2.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]"], "unit vectors"),
         (["initial.omega_hat=[0.1, 0.2]"], r"\[initial\] omega_hat must have shape \(3,\)"),
         # (5.25c) as printed is not orthonormal: refused, with the projection named as the fix.
-        (["initial.R_hat=[[0.995, 0.0, 0.101], [0.0, 1.0, 0.0], [-0.101, 0.0, 0.995]]"],
-         r"\[initial\] R_hat is not a rotation matrix: .* project it with jaxquad.so3.project"),
+        (
+            ["initial.R_hat=[[0.995, 0.0, 0.101], [0.0, 1.0, 0.0], [-0.101, 0.0, 0.995]]"],
+            r"\[initial\] R_hat is not a rotation matrix: .* project it with jaxquad.so3.project",
+        ),
     ],
-)  # fmt: skip
+)
 def test_bad_output_feedback_scenarios(overrides, match):
     with pytest.raises(ScenarioError, match=match):
         load("thesis-6.2", overrides)

@@ -25,7 +25,13 @@ def test_rollout_benchmark_quick(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["rows"] == json.loads(json.dumps(rows))
     peers = {r["peer"] for r in rows}
-    assert peers == {"jaxquad", "jaxquad (output)", "scipy solve_ivp RK45", "scipy solve_ivp Radau", "scipy solve_ivp LSODA"}
+    assert peers == {
+        "jaxquad",
+        "jaxquad (output)",
+        "scipy solve_ivp RK45",
+        "scipy solve_ivp Radau",
+        "scipy solve_ivp LSODA",
+    }
     assert all(r["diverged"] == 0 and r["sim_s_per_wall_s"] > 0 for r in rows)
     assert {(r["mode"], r["dtype"]) for r in rows if r["peer"] == "jaxquad"} == {("rk4", "float64")}
 
@@ -56,7 +62,10 @@ def test_sampled_benchmark_quick(composed):
     module.main(["--quick", "--out", str(out)])
     doc = json.loads(out.read_text())
     assert {(r["sensors"], r["plant"], r["batch"]) for r in doc["throughput"]} == {
-        ("ideal", "rigid", 8), ("mambo", "rigid", 8), ("mambo", "richer", 8)}
+        ("ideal", "rigid", 8),
+        ("mambo", "rigid", 8),
+        ("mambo", "richer", 8),
+    }
     assert all(r["diverged"] == 0 and r["sim_seconds_per_wall_second"] > 0 for r in doc["throughput"])
     assert set(doc["stage_us_per_member_sample"]) == {"sensors", "estimator", "controller", "plant (4 RK4 substeps)"}
 
@@ -75,7 +84,9 @@ def test_run_all_composes_the_results(composed):
     # docs/benchmarks.md's generator renders what run_all wrote: every benchmark, with its provenance
     results = json.loads(out.read_text())
     text = _script("report").markdown(results)
-    assert "A quick (smoke-test) run" in text and "## The 5 ms sampled-data loop" in text and "## Sweep throughput" in text
+    assert (
+        "A quick (smoke-test) run" in text and "## The 5 ms sampled-data loop" in text and "## Sweep throughput" in text
+    )
     assert f"({results['device_count']} devices)" in text and results["date"] in text
 
 
@@ -125,6 +136,9 @@ def test_formation_benchmark_quick(tmp_path):
     out = tmp_path / "formation.json"
     rows = module.main(["--quick", "--out", str(out)])
     assert json.loads(out.read_text())["rows"] == json.loads(json.dumps(rows))
-    assert [(r["peer"], r["batch"], r["drones"]) for r in rows] == [("jaxquad formation", 2, 8), ("jaxquad, drones alone", 8, 8)]
+    assert [(r["peer"], r["batch"], r["drones"]) for r in rows] == [
+        ("jaxquad formation", 2, 8),
+        ("jaxquad, drones alone", 8, 8),
+    ]
     assert all(r["diverged"] == 0 and r["sim_s_per_wall_s"] > 0 and r["compile_s"] > 0 for r in rows)
     assert rows[0]["drone_sim_s_per_wall_s"] == 4 * rows[0]["sim_s_per_wall_s"] and rows[0]["mean_formation_error"] > 0

@@ -38,7 +38,9 @@ def test_simulate_writes_the_json_contract_and_a_plot(tmp_path, capsys):
     assert "mean position error" in printed and "short-batch" in printed and "forward Euler step bound" in printed
     doc = json.loads(out.read_text())
     assert {"scenario", "t", "position_error", "error_measure", "metrics", "initial_errors", "timing"} <= set(doc)
-    assert {"mean_position_error", "settling_time", "final_position_error", "max_rotation_defect"} <= set(doc["metrics"])
+    assert {"mean_position_error", "settling_time", "final_position_error", "max_rotation_defect"} <= set(
+        doc["metrics"]
+    )
     assert set(doc["initial_errors"]) == {"rho_e", "nu_e", "R_e", "omega_e"}
     assert {"compile_s", "run_s", "sim_seconds_per_wall_second"} <= set(doc["timing"])
     assert doc["scenario"]["controller"]["kinf_factor"] == 0.45  # the per-term default (4.15)

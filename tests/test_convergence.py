@@ -11,6 +11,7 @@ import pytest
 from jaxquad.app.cli import main
 from jaxquad.app.report import run_scenario
 from jaxquad.app.scenario import load
+from jaxquad.control.base import ControlArgs
 from jaxquad.core import so3
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.studies import convergence as cv
@@ -59,7 +60,8 @@ def test_every_start_has_the_errors_it_claims(preset):
     def check(R_e, d_rho, d_v, omega_e):
         x = cv.plant_start(ctrl, p, R_e, d_rho, d_v, omega_e)
         y = exact_measurement(jnp.zeros(()), x)
-        err = ctrl.errors(p.gains, p.model, p.reference, y, ctrl.init(p.gains, p.model, p.reference, y))
+        args = ControlArgs(p.gains, p.model, p.reference)
+        err = ctrl.errors(args, y, ctrl.init(args, y))
         return err.R_e, err.omega_e, jnp.linalg.norm(err.rho_e), jnp.linalg.norm(err.nu_e)
 
     got_R, got_w, rho_e, nu_e = jax.jit(jax.vmap(check))(R_e, d_rho, d_v, omega_e)
@@ -110,7 +112,9 @@ def test_outcomes_agree_with_simulate_flying_each_start(study):
         outcome, since = _criterion(ts, position, angle, bool(r.metrics.diverged[0]), spec)
         assert outcome == cv.OUTCOMES[s["outcome"][i]], (i, outcome)
         counts[outcome] += 1
-        assert (since is None and np.isnan(s["time_to_converge"][i])) or since == pytest.approx(s["time_to_converge"][i])
+        assert (since is None and np.isnan(s["time_to_converge"][i])) or since == pytest.approx(
+            s["time_to_converge"][i]
+        )
         np.testing.assert_allclose(position[-1], s["final_position_error"][i], rtol=1e-9, atol=1e-12)
     assert counts == {o: int(np.sum(s["outcome"][subset] == k)) for k, o in enumerate(cv.OUTCOMES)}
     assert sum(doc["counts"].values()) == spec.samples and len([n for n in counts.values() if n]) >= 2  # not all alike
@@ -137,7 +141,9 @@ def test_on_a_hover_the_equilibria_are_held_for_the_whole_horizon():
     sc = load("convergence-sf", [*SHORT, "trajectory.kind='hover'", "trajectory.position=[0.0, 0.0, -1.5]"])
     doc = cv.convergence(sc, {"samples": 28, "chunk": 28}, progress=False)
     for e in doc["equilibria"]:
-        assert e["start"]["time_at_start_angle"] == 12.0 and e["start"]["final_angle"] == pytest.approx(np.pi, abs=1e-12)
+        assert e["start"]["time_at_start_angle"] == 12.0 and e["start"]["final_angle"] == pytest.approx(
+            np.pi, abs=1e-12
+        )
         assert e["start"]["outcome"] != "converged"
     assert [e["start"]["outcome"] for e in doc["equilibria"]] == ["diverged", "diverged", "undecided"]
 
@@ -152,7 +158,7 @@ def test_a_resumed_study_gives_the_same_numbers(study, tmp_path):
         saved = {k: z[k] for k in z.files}
     cut = {k: (v.copy() if v.ndim else v) for k, v in saved.items()}
     for k in cv.RESULTS:
-        cut[k][SMALL["chunk"]:] = False if cut[k].dtype == bool else np.nan
+        cut[k][SMALL["chunk"] :] = False if cut[k].dtype == bool else np.nan
     cut["chunks_done"] = np.asarray(1)
     np.savez(path, **cut)
     resumed = cv.run_convergence(sc, spec, str(tmp_path), resume=True, progress=False)
@@ -166,12 +172,35 @@ def test_a_resumed_study_gives_the_same_numbers(study, tmp_path):
 def test_the_command_writes_its_json_csv_and_plot(study, tmp_path, capsys):
     """`jaxquad study convergence` on the same starts: the JSON holds the issue's keys and the same counts."""
     sc, doc = study
-    argv = ["study", "convergence", "convergence-sf", "--samples", "160", "--seed", "3", "--out", str(tmp_path),
-            "--horizon", "12", "--set", "convergence.chunk=64", *[a for kv in SHORT[1:] for a in ("--set", kv)]]
+    argv = [
+        "study",
+        "convergence",
+        "convergence-sf",
+        "--samples",
+        "160",
+        "--seed",
+        "3",
+        "--out",
+        str(tmp_path),
+        "--horizon",
+        "12",
+        "--set",
+        "convergence.chunk=64",
+        *[a for kv in SHORT[1:] for a in ("--set", kv)],
+    ]
     assert main(argv) == 0
     got = json.loads((tmp_path / "convergence.json").read_text())
-    for key in ("samples", "criterion", "fractions", "time_to_converge", "by_attitude_angle", "by_position_error",
-                "worst", "timing", "equilibria"):  # fmt: skip
+    for key in (
+        "samples",
+        "criterion",
+        "fractions",
+        "time_to_converge",
+        "by_attitude_angle",
+        "by_position_error",
+        "worst",
+        "timing",
+        "equilibria",
+    ):
         assert key in got, key
     assert got["counts"] == doc["counts"] and got["samples"] == 160
     assert sum(b["samples"] for b in got["by_attitude_angle"]) == 160
@@ -224,7 +253,11 @@ def test_a_comparison_counts_every_start_once(study, tmp_path):
     assert got["changed"] == 2 and {s["index"] for s in got["changed_starts"]} == {i, j}
     assert got["transitions"]["converged"][cv.OUTCOMES[o[i]]] == 1
     tuned = tmp_path / "tuned.json"
-    tuned.write_text(json.dumps({"scenario": {"controller": {"kind": "state"}}, "tuned_gains": {"k_rho": 2.5, "K_R": [1e-3, 2e-3, 3e-3]}}))
+    tuned.write_text(
+        json.dumps(
+            {"scenario": {"controller": {"kind": "state"}}, "tuned_gains": {"k_rho": 2.5, "K_R": [1e-3, 2e-3, 3e-3]}}
+        )
+    )
     from jaxquad.app.scenario import load_with_gains
 
     five = cv.criterion_of(load("convergence-5ms"), sc.convergence(SMALL))  # the base's starts, the 5 ms bands

@@ -14,8 +14,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _tracked() -> list[str]:
     """The repository's files: committed, and new ones git does not ignore."""
-    out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                         capture_output=True, text=True, check=True).stdout.splitlines()  # fmt: skip
+    out = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.splitlines()
     return [f for f in out if os.path.isfile(os.path.join(ROOT, f))]
 
 
@@ -39,8 +44,14 @@ def test_every_scenario_key_is_described(monkeypatch):
         keys.markdown()
 
 
-OUTSIDE = [re.escape(".." + "/shared"), "shared/" + "(spec|reference|seed)", r"equations\." + "md",
-           r"appendix_a\." + "md", r"mambo_parameters\." + "md", r"thesis_scenarios\." + "json"]  # fmt: skip
+OUTSIDE = [
+    re.escape(".." + "/shared"),
+    "shared/" + "(spec|reference|seed)",
+    r"equations\." + "md",
+    r"appendix_a\." + "md",
+    r"mambo_parameters\." + "md",
+    r"thesis_scenarios\." + "json",
+]
 """Names of the sources beside the repository (written in pieces, so that this file does not match itself)."""
 
 
@@ -60,7 +71,10 @@ def test_nothing_names_a_file_outside_the_repository():
 
 def test_links_in_the_docs_resolve():
     broken = []
-    for f in ["README.md", *(os.path.join("docs", d) for d in os.listdir(os.path.join(ROOT, "docs")) if d.endswith(".md"))]:
+    for f in [
+        "README.md",
+        *(os.path.join("docs", d) for d in os.listdir(os.path.join(ROOT, "docs")) if d.endswith(".md")),
+    ]:
         text = open(os.path.join(ROOT, f)).read()
         for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text):
             if "://" in target:

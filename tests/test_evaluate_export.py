@@ -11,10 +11,15 @@ import pytest
 from jaxquad.app.cli import main
 from jaxquad.app.scenario import load, load_with_gains
 
-TUNED = {"k_rho": 2.952336365298136, "k_nu": 0.875857207271589, "k0": 16.53030114203701,
-         "k": [2.8038335558337204, 2.8590430787786385, 3.3384901383514034],
-         "K_omega": [0.0007734316105939021, 0.0008295498742862065, 0.005204793199844051],
-         "K_R": [0.011722743170607834, 0.015620480751330818, 0.003585477292151365], "k_int": 0.31415926535897931}  # fmt: skip
+TUNED = {
+    "k_rho": 2.952336365298136,
+    "k_nu": 0.875857207271589,
+    "k0": 16.53030114203701,
+    "k": [2.8038335558337204, 2.8590430787786385, 3.3384901383514034],
+    "K_omega": [0.0007734316105939021, 0.0008295498742862065, 0.005204793199844051],
+    "K_R": [0.011722743170607834, 0.015620480751330818, 0.003585477292151365],
+    "k_int": 0.31415926535897931,
+}
 """Gains as `jaxquad tune` writes them (tune-sf's tuned gains, and a k_int)."""
 
 SHORT = ["simulation.duration=3.0", "tuning.validation_batch=4", "controller.integral='position'", "gains.k_int=0.5"]
@@ -23,10 +28,14 @@ SHORT = ["simulation.duration=3.0", "tuning.validation_batch=4", "controller.int
 def tune_json(tmp_path) -> str:
     """A tune JSON for thesis-4.2 with integral action: the keys export and evaluate read."""
     sc = load("tune-sf", SHORT)
-    doc = {"method": "adam", "scenario": {k: v for k, v in sc.resolved.items() if k != "tuning"} | {"name": sc.name},
-           "tuning": {"tuned": list(TUNED), "validation_batch": 64, "validation_seed": 1},
-           "initial_gains": {}, "tuned_gains": TUNED,
-           "validation": {"initial": {"objective": 0.0728, "diverged": 0}, "tuned": {"objective": 0.0497, "diverged": 0}}}  # fmt: skip
+    doc = {
+        "method": "adam",
+        "scenario": {k: v for k, v in sc.resolved.items() if k != "tuning"} | {"name": sc.name},
+        "tuning": {"tuned": list(TUNED), "validation_batch": 64, "validation_seed": 1},
+        "initial_gains": {},
+        "tuned_gains": TUNED,
+        "validation": {"initial": {"objective": 0.0728, "diverged": 0}, "tuned": {"objective": 0.0497, "diverged": 0}},
+    }
     path = tmp_path / "tune.json"
     path.write_text(json.dumps(doc))
     return str(path)
@@ -44,7 +53,11 @@ def read_matlab(text: str) -> dict:
         if m["s"] is not None:
             out[m[1]] = float(m["s"])
         else:
-            out[m[1]] = ("diag", [float(x) for x in m["d"].split()]) if m["d"] is not None else [float(x) for x in m["v"].split()]
+            out[m[1]] = (
+                ("diag", [float(x) for x in m["d"].split()])
+                if m["d"] is not None
+                else [float(x) for x in m["v"].split()]
+            )
     return out
 
 
@@ -94,7 +107,8 @@ def test_evaluate_flies_both_gain_sets_on_the_validation_batch(tmp_path, capsys)
     for column, sc in (("scenario", base), ("evaluated", load_with_gains("tune-sf", SHORT, src))):
         r = simulate(sc.controller, sc.simulation, sc.params, x0)
         assert a["per_member"][column]["mean_position_error"][0] == pytest.approx(
-            float(r.metrics.mean_position_error), rel=1e-12)
+            float(r.metrics.mean_position_error), rel=1e-12
+        )
     assert np.all(np.isfinite(a["per_member"]["evaluated"]["objective"]))
 
 
@@ -109,7 +123,8 @@ def test_evaluate_names_a_gains_file_it_cannot_use(tmp_path, capsys):
 
 def test_a_run_on_plants_the_controller_does_not_know_is_also_validated_on_the_nominal_plant():
     """tune-sf-robust's report flies both gain sets on the nominal rigid-body plant too: no [plant], still air, no
-    plant spreads (the sensor noise of the 5 ms loop is not the plant's, and stays); tune-sf, nominal already, has none."""
+    plant spreads (the sensor noise of the 5 ms loop is not the plant's, and stays); tune-sf, nominal already, has
+    none."""
     from types import SimpleNamespace
 
     from jaxquad.app.tuning_report import NOMINAL_SPREADS, nominal_scenario, nominal_validation

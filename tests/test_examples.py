@@ -32,7 +32,7 @@ def test_gradient_steps():
     ex = _example("gradient_steps")
     value_and_grad, theta = ex.problem(duration=2.0)
     history = ex.descend(value_and_grad, theta, steps=3)
-    assert all(b < a for a, b in zip(history, history[1:])), history
+    assert all(b < a for a, b in zip(history, history[1:], strict=False)), history
     assert value_and_grad._cache_size() == 1  # 2 with theta left on one device
 
 

@@ -1,7 +1,7 @@
 """Formations (jaxquad.control.formation): with no graph every drone is the single-drone loop on its offset path, in
-continuous time (PID drones saturated per term) and in the 5 ms loop; the exact feed-forward is the time derivative of R_d along the flight; coupling
-lowers the formation error of formation-distinct-4; the formation objective's gradient in k_c; sweeps, the CLI's
-outputs and the bad inputs."""
+continuous time (PID drones saturated per term) and in the 5 ms loop; the exact feed-forward is the time derivative of
+R_d along the flight; coupling lowers the formation error of formation-distinct-4; the formation objective's gradient
+in k_c; sweeps, the CLI's outputs and the bad inputs."""
 
 import dataclasses
 import json
@@ -13,6 +13,7 @@ import pytest
 
 from jaxquad.app.cli import main
 from jaxquad.app.scenario import ScenarioError, load
+from jaxquad.control.base import ControlArgs
 from jaxquad.control.formation import adjacency
 from jaxquad.control.state_feedback import StateFeedback
 from jaxquad.core.so3 import vee
@@ -37,7 +38,9 @@ def alone(scenario, i) -> tuple[LoopParams, PlantState]:
     """Drone i of a formation scenario as a drone alone: its own gains (no coupling), model, plant and offset path."""
     p = scenario.params
     gains = dataclasses.replace(drone(p.gains, i), k_c=None, k_cv=None)
-    return LoopParams(gains=gains, plant=drone(p.plant, i), model=drone(p.model, i), reference=drone(p.reference, i)), drone(scenario.initial, i)
+    return LoopParams(
+        gains=gains, plant=drone(p.plant, i), model=drone(p.model, i), reference=drone(p.reference, i)
+    ), drone(scenario.initial, i)
 
 
 def test_offsets_turn_with_the_reference_attitude():
@@ -48,8 +51,12 @@ def test_offsets_turn_with_the_reference_attitude():
     from jaxquad.model.reference import reference_state
 
     ref = reference_state(base, mambo(), jnp.asarray(0.7))
-    np.testing.assert_allclose(np.asarray(offset_path(base, d, 9.81).position(jnp.asarray(0.7))),
-                               np.asarray(ref.rho_r + ref.R_r @ d), rtol=0, atol=1e-15)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(offset_path(base, d, 9.81).position(jnp.asarray(0.7))),
+        np.asarray(ref.rho_r + ref.R_r @ d),
+        rtol=0,
+        atol=1e-15,
+    )
     zero = OffsetPath(base=base, offset=jnp.zeros(3), g=jnp.asarray(9.81))
     assert np.array_equal(np.asarray(zero.position(jnp.asarray(0.7))), np.asarray(base.position(jnp.asarray(0.7))))
 
@@ -64,8 +71,13 @@ def test_adjacency_of_the_named_graphs_and_edges():
 def test_graph_none_is_every_drone_alone_in_continuous_time():
     """PID drones saturated per term (the formation's integral states per drone): with no graph each is its drone
     alone; the same drones coupled on a ring (the same program: the graph is an array leaf) fly."""
-    over = [*RK4, "simulation.duration=3.0", "controller.saturation='separate'", "controller.integral='position'",
-            "gains.k_int=0.3"]  # fmt: skip
+    over = [
+        *RK4,
+        "simulation.duration=3.0",
+        "controller.saturation='separate'",
+        "controller.integral='position'",
+        "gains.k_int=0.3",
+    ]
     sc = load("formation-distinct-4", [*over, "formation.graph='none'"])
     run = run_batch(*sc.rollout_arguments(sc.params, sc.initial_batch()), keep_states=True)
     assert run.controller_state.shape == (1, sc.simulation.n_outputs, 4, 3)  # (member, time, drone, xi)
@@ -75,7 +87,9 @@ def test_graph_none_is_every_drone_alone_in_continuous_time():
         np.testing.assert_allclose(np.asarray(run.x.rho[0, :, i]), np.asarray(r.x.rho), rtol=0, atol=1e-12)
         np.testing.assert_allclose(np.asarray(run.x.R[0, :, i]), np.asarray(r.x.R), rtol=0, atol=1e-12)
         np.testing.assert_allclose(np.asarray(run.series.f[0, :, i]), np.asarray(r.series.f), rtol=1e-12)
-        np.testing.assert_allclose(np.asarray(run.controller_state[0, :, i]), np.asarray(r.controller_state), atol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(run.controller_state[0, :, i]), np.asarray(r.controller_state), atol=1e-12
+        )
     ring = load("formation-distinct-4", [*over, "formation.graph='ring'"])
     run = run_batch(*ring.rollout_arguments(ring.params, ring.initial_batch()))
     assert not np.any(np.asarray(run.metrics.diverged)) and float(run.formation.mean_formation_error[0]) > 0
@@ -84,7 +98,12 @@ def test_graph_none_is_every_drone_alone_in_continuous_time():
 def test_graph_none_is_every_drone_alone_in_the_5ms_loop_and_each_has_its_own_noise():
     """Mambo sensors and estimator per drone: without noise each drone is its single-drone sampled loop; with noise,
     the drones' estimation errors differ (each its own noise stream)."""
-    over = ["simulation.duration=1.0", "simulation.output_dt=0.05", "sampling.sensors='mambo'", "formation.graph='none'"]
+    over = [
+        "simulation.duration=1.0",
+        "simulation.output_dt=0.05",
+        "sampling.sensors='mambo'",
+        "formation.graph='none'",
+    ]
     quiet = load("formation-3", [*over, "sampling.noise_scale=0.0"])
     run = run_batch(*quiet.rollout_arguments(quiet.params, quiet.initial_batch()), keep_states=True)
     single = make_loop(StateFeedback(), quiet.simulation, quiet.sampling, quiet.hardware)
@@ -96,10 +115,16 @@ def test_graph_none_is_every_drone_alone_in_the_5ms_loop_and_each_has_its_own_no
     # noise streams tell their first readings apart.
     for scale, differ in ((0.0, False), (1.0, True)):
         sc = load("formation-3", [*over, f"sampling.noise_scale={scale}"])
-        first = initial_carry(sc.controller, sc.sampling, sc.params, sc.hardware, sc.initial, sc.noise_keys()[0]).pending
+        first = initial_carry(
+            sc.controller, sc.sampling, sc.params, sc.hardware, sc.initial, sc.noise_keys()[0]
+        ).pending
         for reading in (first.accel, first.gyro):
             r = np.asarray(reading)
-            assert (np.min(np.abs(r[0] - r[1])) > 0 and np.min(np.abs(r[1] - r[2])) > 0) if differ else np.array_equal(r[0], r[1])
+            assert (
+                (np.min(np.abs(r[0] - r[1])) > 0 and np.min(np.abs(r[1] - r[2])) > 0)
+                if differ
+                else np.array_equal(r[0], r[1])
+            )
 
 
 def test_the_exact_feedforward_is_the_derivative_of_R_d_along_the_formation_and_states_is_not():
@@ -110,19 +135,25 @@ def test_the_exact_feedforward_is_the_derivative_of_R_d_along_the_formation_and_
     the O(h^2) truncation, as for the drones flown alone); the states law is off by 66 % and 24 % while the
     neighbours accelerate."""
     h = 5e-4
-    sc = load("formation-distinct-4", ["simulation.solver='rk4'", f"simulation.dt={h}", f"simulation.output_dt={h}",
-                                       "simulation.duration=0.4"])  # fmt: skip
+    sc = load(
+        "formation-distinct-4",
+        ["simulation.solver='rk4'", f"simulation.dt={h}", f"simulation.output_dt={h}", "simulation.duration=0.4"],
+    )
     run = run_batch(*sc.rollout_arguments(sc.params, sc.initial_batch()), keep_states=True)
     p, k = sc.params, np.arange(20, 780, 40)
     rate = lambda X: (4 * (X[k + 1] - X[k - 1]) / (2 * h) - (X[k + 2] - X[k - 2]) / (4 * h)) / 3  # noqa: E731
 
     def errors(ctrl) -> tuple[float, float]:
-        terms = jax.jit(jax.vmap(lambda t, x: ctrl.terms(p.gains, p.model, p.reference, exact_measurement(t, x),
-                                                         jnp.zeros((4, 0)))))(run.ts[0], drone(run.x, 0))  # fmt: skip
+        args = ControlArgs(p.gains, p.model, p.reference)
+        terms = jax.jit(jax.vmap(lambda t, x: ctrl.law(args, exact_measurement(t, x), jnp.zeros((4, 0)))))(
+            run.ts[0], drone(run.x, 0)
+        )
         R_d, w, dw = np.asarray(terms.R_d), np.asarray(terms.omega_d), np.asarray(terms.omega_d_dot)
         w_fd = np.asarray(jax.vmap(jax.vmap(lambda a, b: vee(a.T @ b)))(R_d[k], rate(R_d)))
-        return (float(np.max(np.abs(w[k] - w_fd)) / np.max(np.abs(w[k]))),
-                float(np.max(np.abs(dw[k] - rate(w))) / np.max(np.abs(dw[k]))))  # fmt: skip
+        return (
+            float(np.max(np.abs(w[k] - w_fd)) / np.max(np.abs(w[k]))),
+            float(np.max(np.abs(dw[k] - rate(w))) / np.max(np.abs(dw[k]))),
+        )
 
     exact = errors(sc.controller)
     states = errors(dataclasses.replace(sc.controller, feedforward="states"))
@@ -180,8 +211,24 @@ def test_a_sweep_over_k_c_reports_the_formation_columns():
 def test_simulate_writes_the_formation_section_its_plot_and_animation(tmp_path, capsys):
     out = tmp_path / "f3"
     rk4 = [a for o in RK4 for a in ("--set", o)]
-    assert main(["simulate", "formation-3", *rk4, "--set", "simulation.duration=2.0", "--json", f"{out}.json",
-                 "--plot", f"{out}.png", "--animation", f"{out}.gif"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "simulate",
+                "formation-3",
+                *rk4,
+                "--set",
+                "simulation.duration=2.0",
+                "--json",
+                f"{out}.json",
+                "--plot",
+                f"{out}.png",
+                "--animation",
+                f"{out}.gif",
+            ]
+        )
+        == 0
+    )
     doc = json.loads(out.with_suffix(".json").read_text())
     f = doc["formation"]
     assert f["drones"] == 3 and f["graph"] == "ring" and f["feedforward"] == "exact"
@@ -194,7 +241,11 @@ def test_simulate_writes_the_formation_section_its_plot_and_animation(tmp_path, 
 @pytest.mark.parametrize(
     "overrides, error, match",
     [
-        (["formation.offsets=[[0.0, 0.0, 0.0]]"], ScenarioError, r"offsets must list one \[dx, dy, dz\] per drone, 3 in all; got 1"),
+        (
+            ["formation.offsets=[[0.0, 0.0, 0.0]]"],
+            ScenarioError,
+            r"offsets must list one \[dx, dy, dz\] per drone, 3 in all; got 1",
+        ),
         (["formation.edges=[[0, 3]]", "formation.graph='ring'"], ScenarioError, "either graph or edges"),
         (["formation.graph='star'"], ScenarioError, "unknown graph 'star'"),
         (["formation.drones=1"], ScenarioError, r"drones = 1 must be an integer >= 2"),
@@ -219,7 +270,9 @@ def test_bad_formations(overrides, error, match):
 def test_an_edge_to_a_missing_drone_and_bad_drone_tables():
     raw = load("formation-3").resolved
     edges = {**raw, "formation": {k: v for k, v in raw["formation"].items() if k not in ("graph", "drone")}}
-    with pytest.raises(ScenarioError, match=r"edge \[0, 3\] names a drone that does not exist: the formation has drones 0 to 2"):
+    with pytest.raises(
+        ScenarioError, match=r"edge \[0, 3\] names a drone that does not exist: the formation has drones 0 to 2"
+    ):
         load({**edges, "formation": {**edges["formation"], "edges": [[0, 1], [0, 3]]}})
     with pytest.raises(ScenarioError, match=r"edges = 3 must be a list of pairs"):
         load({**edges, "formation": {**edges["formation"], "edges": 3}})
@@ -230,7 +283,9 @@ def test_an_edge_to_a_missing_drone_and_bad_drone_tables():
 
 
 def test_one_drone_work_refuses_a_formation(tmp_path):
-    with pytest.raises(ValueError, match="--stiffness studies one drone's closed loop; formation-3 flies a formation of 3"):
+    with pytest.raises(
+        ValueError, match="--stiffness studies one drone's closed loop; formation-3 flies a formation of 3"
+    ):
         main(["--debug", "simulate", "formation-3", "--stiffness"])
     with pytest.raises(ValueError, match="study sample-time studies one drone's closed loop"):
         main(["--debug", "study", "sample-time", "formation-3"])
@@ -257,6 +312,9 @@ def test_an_infeasible_drone_is_named():
     drone is feasible."""
     over = ["trajectory.kind='lemniscate'", "trajectory.rate=1.5"]
     load("formation-3", [*over, "formation.offsets=[[0.0, 0.0, 0.0], [0.0, 0.0, -4.0], [0.3, 0.0, 0.0]]"])
-    with pytest.raises(InfeasiblePathError, match=r"drone 1 \(offset \[0.0, 0.0, -8.0\], mass 0.063 kg\): infeasible "
-                                                  r"path: r33 = -1 <= -1 at t = 1.0472 s"):  # fmt: skip
+    with pytest.raises(
+        InfeasiblePathError,
+        match=r"drone 1 \(offset \[0.0, 0.0, -8.0\], mass 0.063 kg\): infeasible "
+        r"path: r33 = -1 <= -1 at t = 1.0472 s",
+    ):
         load("formation-3", [*over, "formation.offsets=[[0.0, 0.0, 0.0], [0.0, 0.0, -8.0], [0.3, 0.0, 0.0]]"])

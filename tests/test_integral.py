@@ -2,6 +2,8 @@
 linearised PID loop against Routh-Hurwitz, the feed-forward chain through xi, and a drone 20 % heavier than its model
 hovering with and without the integral, in continuous time and in the 5 ms loop."""
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,8 +13,9 @@ from hypothesis import strategies as st
 
 from jaxquad.app.report import run_scenario
 from jaxquad.app.scenario import ScenarioError, load
+from jaxquad.control.base import ControlArgs
 from jaxquad.control.integral import integral_rate
-from jaxquad.control.saturation import virtual_control
+from jaxquad.control.saturation import pd_terms, virtual_control
 from jaxquad.control.state_feedback import StateFeedback, state_feedback_gains, thesis_gain_values
 from jaxquad.core import so3
 from jaxquad.model.dynamics import PlantState
@@ -43,8 +46,9 @@ def test_the_gate_integrates_at_full_rate_inwards_and_stops_at_the_limit():
     np.testing.assert_allclose(np.asarray(integral_rate("position", xi, rho_e, limit)), [1.0, 0.84, -2.0], rtol=1e-15)
     np.testing.assert_allclose(np.asarray(integral_rate("altitude", xi, rho_e, limit)), [0.0, 0.0, -2.0], rtol=1e-15)
     at_limit = jnp.array([limit, -limit, 0.0])
-    np.testing.assert_allclose(np.asarray(integral_rate("position", at_limit, jnp.array([3.0, -3.0, 3.0]), limit)),
-                               [0.0, 0.0, 3.0], atol=1e-15)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(integral_rate("position", at_limit, jnp.array([3.0, -3.0, 3.0]), limit)), [0.0, 0.0, 3.0], atol=1e-15
+    )
     # continuous where xi rho_e changes sign (a Lipschitz vector field): the two sides of rho_e = 0 and of xi = 0 meet
     rate = lambda xi, e: float(integral_rate("position", jnp.array([xi]), jnp.array([e]), limit)[0])  # noqa: E731
     assert abs(rate(5.0, 1e-12) - rate(5.0, -1e-12)) < 1e-11
@@ -75,7 +79,8 @@ positive = st.floats(1e-3, 1e3)
 @given(vec3, vec3, vec3, positive, positive, positive, st.floats(0.1, 20.0))
 def test_the_bound_on_u_holds_with_the_integral_term(rho_e, nu_e, integral, k_rho, k_nu, k0, kinf):
     """(4.14)/(4.15) with k_int xi inside the position term: ||u|| < k_inf (joint), < 2 k_inf (separate)."""
-    args = (k_rho, k_nu, k0, kinf, jnp.asarray(rho_e), jnp.asarray(nu_e), jnp.asarray(integral))
+    gains = SimpleNamespace(k_rho=k_rho, k_nu=k_nu)
+    args = (*pd_terms(gains, jnp.asarray(rho_e), jnp.asarray(nu_e), jnp.asarray(integral)), k0, kinf)
     assert np.linalg.norm(np.asarray(virtual_control("joint", *args))) <= kinf * (1 + 1e-12)
     assert np.linalg.norm(np.asarray(virtual_control("separate", *args))) <= 2 * kinf * (1 + 1e-12)
 
@@ -86,12 +91,16 @@ def test_the_thrust_stays_positive_with_any_integral(saturation):
     ref = make_reference(circle(), MODEL, 30.0)
     ctrl = StateFeedback(saturation=saturation, integral="position", integral_limit=1e4)
     gains = pid_gains(0.5, k0=10.0, saturation=saturation)
-    terms = jax.jit(lambda y, xi: ctrl.terms(gains, MODEL, ref, y, xi))
+    terms = jax.jit(lambda y, xi: ctrl.law(ControlArgs(gains, MODEL, ref), y, xi))
     rng = np.random.default_rng(1)
     for _ in range(20):
-        y = Measurement(t=jnp.asarray(rng.uniform(0, 30)), rho=jnp.asarray(100 * rng.normal(size=3)),
-                        nu=jnp.asarray(100 * rng.normal(size=3)), R=so3.exp(jnp.asarray(rng.normal(size=3))),
-                        omega=jnp.asarray(3.0 * rng.normal(size=3)))  # fmt: skip
+        y = Measurement(
+            t=jnp.asarray(rng.uniform(0, 30)),
+            rho=jnp.asarray(100 * rng.normal(size=3)),
+            nu=jnp.asarray(100 * rng.normal(size=3)),
+            R=so3.exp(jnp.asarray(rng.normal(size=3))),
+            omega=jnp.asarray(3.0 * rng.normal(size=3)),
+        )
         t = terms(y, jnp.asarray(1e4 * rng.uniform(-1, 1, size=3)))
         assert float(t.f * t.f_d[2]) >= 0.1 * float(t.ref.f_r) - 1e-12
 
@@ -137,27 +146,40 @@ def test_the_feed_forward_sees_the_integral():
     gains = pid_gains(0.8, k0=10.0)
     params = LoopParams(gains, MODEL, MODEL, make_reference(circle(), MODEL, 30.0))
     field = closed_loop_field(ctrl, params)
-    x = PlantState(rho=jnp.array([0.3, -0.2, -0.4]), nu=jnp.array([0.2, -0.1, 0.3]),
-                   R=so3.exp(jnp.array([0.1, -0.05, 0.2])), omega=jnp.array([0.3, -0.2, 0.1]))  # fmt: skip
+    x = PlantState(
+        rho=jnp.array([0.3, -0.2, -0.4]),
+        nu=jnp.array([0.2, -0.1, 0.3]),
+        R=so3.exp(jnp.array([0.1, -0.05, 0.2])),
+        omega=jnp.array([0.3, -0.2, 0.1]),
+    )
     xi, t = jnp.array([1.5, -2.0, 0.7]), jnp.asarray(2.0)
     dx, dxi = field(t, (x, xi))
 
     def along(h):
-        moved = PlantState(rho=x.rho + h * dx.rho, nu=x.nu + h * dx.nu, R=x.R @ so3.exp(h * x.omega),
-                           omega=x.omega + h * dx.omega)  # fmt: skip
+        moved = PlantState(
+            rho=x.rho + h * dx.rho, nu=x.nu + h * dx.nu, R=x.R @ so3.exp(h * x.omega), omega=x.omega + h * dx.omega
+        )
         y = Measurement(t=t + h, rho=moved.rho, nu=moved.nu, R=moved.R, omega=moved.omega)
-        return ctrl.terms(gains, MODEL, params.reference, y, xi + h * dxi)
+        return ctrl.law(ControlArgs(gains, MODEL, params.reference), y, xi + h * dxi)
 
     here, h = along(0.0), 1e-5
     R_d_dot = (along(h).R_d - along(-h).R_d) / (2 * h)
-    np.testing.assert_allclose(np.asarray(so3.vee(here.R_d.T @ R_d_dot)), np.asarray(here.omega_d), rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(
+        np.asarray(so3.vee(here.R_d.T @ R_d_dot)), np.asarray(here.omega_d), rtol=1e-7, atol=1e-9
+    )
     omega_d_dot = (along(h).omega_d - along(-h).omega_d) / (2 * h)
     np.testing.assert_allclose(np.asarray(omega_d_dot), np.asarray(here.omega_d_dot), rtol=1e-6, atol=1e-8)
     assert float(jnp.linalg.norm(dxi)) > 0.1  # the integral moves here, so the check covers xi'
 
 
-HOVER = ["trajectory.kind='hover'", f"trajectory.position={POINT.tolist()}", f"initial.rho={POINT.tolist()}",
-         f"plant.mass={HEAVY}", "simulation.duration=40.0", "simulation.output_dt=0.05"]  # fmt: skip
+HOVER = [
+    "trajectory.kind='hover'",
+    f"trajectory.position={POINT.tolist()}",
+    f"initial.rho={POINT.tolist()}",
+    f"plant.mass={HEAVY}",
+    "simulation.duration=40.0",
+    "simulation.output_dt=0.05",
+]
 PID = ["controller.integral='position'", "gains.k_int=0.5"]
 
 
@@ -170,8 +192,9 @@ def pd_steady_error(m_model=0.063, m_plant=HEAVY, g=9.81, k_rho=1.8, k0=1.0, kin
     return s * kinf / np.sqrt(kinf**2 - s**2) / (k0 * k_rho)
 
 
-@pytest.mark.parametrize("preset, extra", [("thesis-6.1", ["simulation.solver='rk4'"]),
-                                           ("mambo-6.1", ["sampling.sensors='ideal'"])])  # fmt: skip
+@pytest.mark.parametrize(
+    "preset, extra", [("thesis-6.1", ["simulation.solver='rk4'"]), ("mambo-6.1", ["sampling.sensors='ideal'"])]
+)
 def test_a_heavier_drone_sags_under_pd_and_holds_with_the_integral(preset, extra):
     """Hover at (0.5, -0.5, -1.2) with the plant 20 % heavier than the model, 40 s, in continuous time (RK4) and in
     the 5 ms loop (ideal sensors, rotors): the PD law settles 1.118 m low, the equilibrium worked out by hand; with
@@ -188,17 +211,25 @@ def test_a_heavier_drone_sags_under_pd_and_holds_with_the_integral(preset, extra
     assert 0.5 * abs(xi[2]) == pytest.approx(1.8 * pd_steady_error(), rel=1e-3)
 
 
-@pytest.mark.parametrize("overrides, match", [
-    (["controller.integral='pid'"], r"integral = 'pid' is unknown; choose one of \('none', 'altitude', 'position'\)"),
-    (["controller.integral='position'"], r"integral = 'position' needs the integral gain: add \[gains\] k_int"),
-    (["gains.k_int=0.5"], r"\[gains\] k_int = 0.5 is given, but \[controller\] integral = 'none'"),
-    (["controller.integral_limit=2.0"], r"\[controller\] integral_limit = 2.0 is given, but"),
-    (["controller.integral='altitude'", "gains.k_int=0.5", "controller.integral_limit=0.0"],
-     r"integral_limit = 0.0 must be a positive number of metre-seconds"),
-    (["controller.integral='altitude'", "gains.k_int=-0.5"], r"gain k_int must be positive and finite, got -0.5"),
-    (["controller.integral='position'", "gains.k_int=0.5", "tuning.tune=['k_int', 'L1']"], r"unknown gain 'L1'"),
-    (["tuning.tune=['k_int']"], r"gain 'k_int' needs integral action: set \[controller\] integral"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (
+            ["controller.integral='pid'"],
+            r"integral = 'pid' is unknown; choose one of \('none', 'altitude', 'position'\)",
+        ),
+        (["controller.integral='position'"], r"integral = 'position' needs the integral gain: add \[gains\] k_int"),
+        (["gains.k_int=0.5"], r"\[gains\] k_int = 0.5 is given, but \[controller\] integral = 'none'"),
+        (["controller.integral_limit=2.0"], r"\[controller\] integral_limit = 2.0 is given, but"),
+        (
+            ["controller.integral='altitude'", "gains.k_int=0.5", "controller.integral_limit=0.0"],
+            r"integral_limit = 0.0 must be a positive number of metre-seconds",
+        ),
+        (["controller.integral='altitude'", "gains.k_int=-0.5"], r"gain k_int must be positive and finite, got -0.5"),
+        (["controller.integral='position'", "gains.k_int=0.5", "tuning.tune=['k_int', 'L1']"], r"unknown gain 'L1'"),
+        (["tuning.tune=['k_int']"], r"gain 'k_int' needs integral action: set \[controller\] integral"),
+    ],
+)
 def test_bad_integral_settings_are_named(overrides, match):
     with pytest.raises(ScenarioError, match=match):
         s = load("thesis-6.1", overrides)
@@ -222,11 +253,26 @@ def _output_feedback_hover(extra):
 
     def f(z):
         x = PlantState(rho=POINT + z[0:3], nu=z[3:6], R=so3.exp(z[6:9]), omega=z[9:12])
-        c = EstimatorState(rho_e_hat=z[12:15], nu_e_hat=z[15:18], z=z[18:21], R_hat=so3.exp(z[21:24]),
-                           omega_hat=z[24:27], xi=z[27:30] if n == 30 else None)  # fmt: skip
+        c = EstimatorState(
+            rho_e_hat=z[12:15],
+            nu_e_hat=z[15:18],
+            z=z[18:21],
+            R_hat=so3.exp(z[21:24]),
+            omega_hat=z[24:27],
+            xi=z[27:30] if n == 30 else None,
+        )
         dx, dc = field(jnp.asarray(1.0), (x, c))
-        rates = [dx.rho, dx.nu, so3.vee(x.R.T @ dx.R), dx.omega, dc.rho_e_hat, dc.nu_e_hat, dc.z,
-                 so3.vee(c.R_hat.T @ dc.R_hat), dc.omega_hat]  # fmt: skip
+        rates = [
+            dx.rho,
+            dx.nu,
+            so3.vee(x.R.T @ dx.R),
+            dx.omega,
+            dc.rho_e_hat,
+            dc.nu_e_hat,
+            dc.z,
+            so3.vee(c.R_hat.T @ dc.R_hat),
+            dc.omega_hat,
+        ]
         rate = jnp.concatenate(rates + ([dc.xi] if n == 30 else []))
         return rate, rate
 
@@ -297,8 +343,16 @@ def test_k_int_is_tuned_through_the_gain_map_and_its_gradient_matches_central_di
     from jaxquad.sim.batch import simulate
     from jaxquad.studies.tuning import GainMap, gain_table
 
-    sc = load("thesis-6.1-pid", ["simulation.solver='rk4'", "simulation.dt=0.02", "simulation.duration=2.0",
-                                 "simulation.output_dt=0.04", f"plant.mass={HEAVY}"])  # fmt: skip
+    sc = load(
+        "thesis-6.1-pid",
+        [
+            "simulation.solver='rk4'",
+            "simulation.dt=0.02",
+            "simulation.duration=2.0",
+            "simulation.output_dt=0.04",
+            f"plant.mass={HEAVY}",
+        ],
+    )
     gains = GainMap(initial=sc.params.gains, tuned=sc.tuning({"tune": ["k_int"]}).tuned)({"k_int": jnp.log(3.0)})
     assert float(gains.k_int) == pytest.approx(1.5, rel=1e-15) and gain_table(gains)["k_int"] == pytest.approx(1.5)
 

@@ -19,9 +19,12 @@ from jaxquad.control.output_feedback import thesis_output_gains
 from jaxquad.control.saturation import k_inf
 
 TABLE_5_1 = AltitudeErrorState(
-    rho_e=jnp.array([0.84, 0.0, 1.59]), nu_e=jnp.array([-0.10, 0.0, 0.99]),
-    rho_e_hat=jnp.zeros(3), nu_e_hat=jnp.zeros(3), z=jnp.zeros(3),
-)  # fmt: skip
+    rho_e=jnp.array([0.84, 0.0, 1.59]),
+    nu_e=jnp.array([-0.10, 0.0, 0.99]),
+    rho_e_hat=jnp.zeros(3),
+    nu_e_hat=jnp.zeros(3),
+    z=jnp.zeros(3),
+)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,9 @@ def test_b1_coefficients(thesis_reference):
     """Table 5.2: beta = 2/3, gamma = 11/9, delta = 1/3 and alpha = 2.25 / ((5 - sqrt 17)/6) = 15.39524."""
     g = thesis_output_gains()
     got = [float(v) for v in b1_coefficients(g.k_rho, g.k_nu, g.L)]
-    np.testing.assert_allclose(got, thesis_reference["error_systems"]["err_of_table_5_1"]["alpha_beta_gamma_delta"], rtol=1e-14)
+    np.testing.assert_allclose(
+        got, thesis_reference["error_systems"]["err_of_table_5_1"]["alpha_beta_gamma_delta"], rtol=1e-14
+    )
     assert got[0] == pytest.approx(2.25 / ((5.0 - np.sqrt(17.0)) / 6.0), rel=1e-15)
 
 
@@ -63,7 +68,9 @@ def test_printed_5_11_is_k0_squared_times_the_integral(loop):
 
     e = jnp.array([0.3, -1.2, 0.7])
     np.testing.assert_allclose(jax.grad(v_sigma)(e, gains.k0, kinf), sigma(e, gains.k0, kinf), rtol=1e-13)
-    np.testing.assert_allclose(jax.grad(v_sigma_printed)(e, gains.k0, kinf), gains.k0**2 * sigma(e, gains.k0, kinf), rtol=1e-13)
+    np.testing.assert_allclose(
+        jax.grad(v_sigma_printed)(e, gains.k0, kinf), gains.k0**2 * sigma(e, gains.k0, kinf), rtol=1e-13
+    )
 
 
 def test_reduced_system_from_table_5_1_matches_the_reference(loop, thesis_reference):

@@ -8,6 +8,7 @@ import pytest
 
 from jaxquad import load, simulate, so3
 from jaxquad.analysis.lyapunov import diagnostics
+from jaxquad.control.base import ControlArgs
 from jaxquad.control.output_feedback import OutputFeedback
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.continuous import closed_loop_field
@@ -30,8 +31,9 @@ def runs():
     for preset in VARIANTS:
         s = load(preset, ["simulation.solver='kvaerno5'"])
         before = COMPILES.count
-        r = jax.block_until_ready(simulate(s.controller, s.simulation, s.params, s.initial, s.controller_initial,
-                                           observer=diagnostics))
+        r = jax.block_until_ready(
+            simulate(s.controller, s.simulation, s.params, s.initial, c0=s.controller_initial, observer=diagnostics)
+        )
         out[preset] = (s, r, COMPILES.count - before)
     return out
 
@@ -67,8 +69,12 @@ def test_the_estimates_converge_to_what_they_estimate(runs, thesis_reference):
     _, r, _ = runs["thesis-6.2"]
     s = thesis_reference["runs"]["of_circle"]["samples"]
     d = r.diagnostics
-    pairs = [("rho_e_tilde_norm", "rho_e_tilde_norm"), ("nu_e_tilde_norm", "nu_e_tilde_norm"),
-             ("angle_R_tilde", "logRt"), ("omega_tilde_norm", "omega_t_norm")]  # fmt: skip
+    pairs = [
+        ("rho_e_tilde_norm", "rho_e_tilde_norm"),
+        ("nu_e_tilde_norm", "nu_e_tilde_norm"),
+        ("angle_R_tilde", "logRt"),
+        ("omega_tilde_norm", "omega_t_norm"),
+    ]
     for ours, theirs in pairs:  # both solvers run at rtol 1e-8: near the floor, differences of 1e-8 absolute remain
         for i, t in enumerate(s["t"]):
             assert float(d[ours][_at(r, t)]) == pytest.approx(s[theirs][i], rel=1e-3, abs=1e-7), (ours, t)
@@ -99,7 +105,9 @@ def test_lyapunov_monotonicity_matches_the_reference(runs, thesis_reference):
     ref = thesis_reference["runs"]["of_circle"]
     m59 = monotonicity(r.ts, r.diagnostics["V_5_9"])
     assert not m59["above_floor"]["monotone_nonincreasing"]
-    assert m59["above_floor"]["first_increase_t"] == pytest.approx(ref["lyapunov_5_9"]["above_floor"]["first_increase_t"], abs=0.011)
+    assert m59["above_floor"]["first_increase_t"] == pytest.approx(
+        ref["lyapunov_5_9"]["above_floor"]["first_increase_t"], abs=0.011
+    )
     m527 = monotonicity(r.ts, r.diagnostics["V_5_27"])
     assert m527["above_floor"]["monotone_nonincreasing"]
     assert m527["V_min"] == pytest.approx(ref["lyapunov_5_27"]["V_min"], rel=0.05)
@@ -116,11 +124,11 @@ def test_observer_error_dynamics_and_delta(torque):
     y0 = (s.initial, s.controller_initial)
 
     def omega_tilde(t, y):
-        return ctrl.terms(p.gains, p.model, p.reference, exact_measurement(t, y[0]), y[1]).omega_tilde
+        return ctrl.law(ControlArgs(p.gains, p.model, p.reference), exact_measurement(t, y[0]), y[1]).omega_tilde
 
     t0 = jnp.asarray(0.5)
     _, d = jax.jvp(omega_tilde, (t0, y0), (jnp.ones(()), field(t0, y0)))
-    terms = ctrl.terms(p.gains, p.model, p.reference, exact_measurement(t0, y0[0]), y0[1])
+    terms = ctrl.law(ControlArgs(p.gains, p.model, p.reference), exact_measurement(t0, y0[0]), y0[1])
     residual = p.model.J @ d - terms.delta_omega
     delta = terms.tau - terms.tau_observer if torque == "exact" else None
     if torque == "exact":
@@ -135,8 +143,8 @@ def test_the_controller_never_reads_the_velocity():
     p, c0 = s.params, s.controller_initial
     y = exact_measurement(jnp.asarray(0.3), s.initial)
     blind = type(y)(t=y.t, rho=y.rho, nu=jnp.full(3, jnp.nan), R=y.R, omega=y.omega)
-    f, tau, dc = s.controller(p.gains, p.model, p.reference, y, c0)
-    f2, tau2, dc2 = s.controller(p.gains, p.model, p.reference, blind, c0)
+    f, tau, dc = s.controller(ControlArgs(p.gains, p.model, p.reference), y, c0)
+    f2, tau2, dc2 = s.controller(ControlArgs(p.gains, p.model, p.reference), blind, c0)
     assert np.isfinite(float(f2)) and np.all(np.isfinite(tau2))
     np.testing.assert_array_equal(tau, tau2)
     for a, b in zip(jax.tree.leaves(dc), jax.tree.leaves(dc2), strict=True):
@@ -159,10 +167,16 @@ def test_separately_saturated_output_feedback_pd():
     for sc in (joint, separate):
         g, ref = sc.params.gains, sc.params.reference
         kinf = float(g.kinf_factor) * float(ref.f_min) / float(sc.params.model.m)
-        sig = lambda e: float(g.k0) * kinf * np.asarray(e) / np.sqrt(kinf**2 + float(g.k0) ** 2 * np.dot(e, e))  # noqa: E731
-        expected = (-sig(float(g.k_rho) * rho) - sig(float(g.k_nu) * nu) if sc is separate
-                    else -sig(float(g.k_rho) * rho + float(g.k_nu) * nu))  # fmt: skip
-        u = sc.controller.virtual_control(g, sc.params.model, ref, rho, nu)
+
+        def sig(e, g=g, kinf=kinf):
+            return float(g.k0) * kinf * np.asarray(e) / np.sqrt(kinf**2 + float(g.k0) ** 2 * np.dot(e, e))
+
+        expected = (
+            -sig(float(g.k_rho) * rho) - sig(float(g.k_nu) * nu)
+            if sc is separate
+            else -sig(float(g.k_rho) * rho + float(g.k_nu) * nu)
+        )
+        u = sc.controller.virtual_control(ControlArgs(g, sc.params.model, ref), rho, nu)
         np.testing.assert_allclose(np.asarray(u), expected, rtol=1e-14, atol=1e-15)  # entries O(1): round-off
 
 

@@ -21,9 +21,23 @@ def test_every_file_is_a_preset_with_a_description():
     assert names == sorted(PRESETS) and len(names) >= 15
     for name in names:
         assert _file(name)["description"].strip()
-        assert set(_file(name)) <= {"description", "extends", "controller", "gains", "initial", "simulation",
-                                    "sampling", "tuning", "trajectory", "model", "plant", "wind", "batch", "convergence",
-                                    "formation"}  # fmt: skip
+        assert set(_file(name)) <= {
+            "description",
+            "extends",
+            "controller",
+            "gains",
+            "initial",
+            "simulation",
+            "sampling",
+            "tuning",
+            "trajectory",
+            "model",
+            "plant",
+            "wind",
+            "batch",
+            "convergence",
+            "formation",
+        }
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

@@ -67,7 +67,9 @@ def test_damaged_or_foreign_entries_are_rebuilt_never_trusted(tmp_path):
     for why, content in cases.items():
         entry.write_bytes(content)
         run = compile_program(*derivatives(CIRCLE, 2), folder=own)
-        assert run.timing.program == "traced" and run.timing.cache.startswith("stale") and why.strip() in run.timing.cache
+        assert (
+            run.timing.program == "traced" and run.timing.cache.startswith("stale") and why.strip() in run.timing.cache
+        )
         assert jax.tree.all(jax.tree.map(np.array_equal, run(), expected))
         assert compile_program(*derivatives(CIRCLE, 2), folder=own).timing.cache == "hit"  # rewritten whole
 
@@ -103,8 +105,19 @@ def test_arguments_without_a_stable_description_are_never_saved(tmp_path):
 
 def _simulate(tmp_path, out):
     env = {**os.environ, "JAXQUAD_CACHE_DIR": str(tmp_path / "xla"), "JAXQUAD_PROGRAM_DIR": str(tmp_path / "programs")}
-    cmd = [sys.executable, "-m", "jaxquad", "simulate", "thesis-4.2", "--set", "simulation.duration=1.0",
-           "--set", "simulation.output_dt=0.05", "--json", str(out)]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "jaxquad",
+        "simulate",
+        "thesis-4.2",
+        "--set",
+        "simulation.duration=1.0",
+        "--set",
+        "simulation.output_dt=0.05",
+        "--json",
+        str(out),
+    ]
     subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=300)
     return json.loads(out.read_text())
 

@@ -27,11 +27,13 @@ TS = jnp.linspace(0.0, 30.0, 37)
 
 def test_circle_jet_equals_hand_derivatives():
     p = dict(cx=0.3, cy=-0.7, a=1.3, w=0.8, h=2.0, b=0.6, zs=-1.0)
-    path = circle(center=(p["cx"], p["cy"]), radius=p["a"], rate=p["w"], altitude=p["h"], z_amplitude=p["b"], z_sign=p["zs"])
+    path = circle(
+        center=(p["cx"], p["cy"]), radius=p["a"], rate=p["w"], altitude=p["h"], z_amplitude=p["b"], z_sign=p["zs"]
+    )
     for t in np.asarray(TS):
         auto = time_derivatives(path.position, jnp.asarray(t), 4)
         hand = appendix_a.circle_jet(t, *p.values())
-        for a, h in zip(auto, hand):
+        for a, h in zip(auto, hand, strict=True):
             np.testing.assert_allclose(np.asarray(a), h, rtol=1e-13, atol=1e-14)
 
 
@@ -42,9 +44,11 @@ def test_lemniscate_jet_equals_hand_derivatives():
     for t in np.asarray(TS):
         auto = time_derivatives(path.position, jnp.asarray(t), 4)
         for k, got in enumerate(auto):
-            hand = [a * w**k * np.cos(w * t + k * np.pi / 2) + (cx if k == 0 else 0.0),
-                    0.5 * a * (2 * w) ** k * np.sin(2 * w * t + k * np.pi / 2) + (cy if k == 0 else 0.0),
-                    zs * h if k == 0 else 0.0]  # fmt: skip
+            hand = [
+                a * w**k * np.cos(w * t + k * np.pi / 2) + (cx if k == 0 else 0.0),
+                0.5 * a * (2 * w) ** k * np.sin(2 * w * t + k * np.pi / 2) + (cy if k == 0 else 0.0),
+                zs * h if k == 0 else 0.0,
+            ]
             np.testing.assert_allclose(np.asarray(got), hand, rtol=1e-13, atol=1e-14)
     assert float(path.position(jnp.zeros(()))[2]) == -2.2  # NED: 2.2 m above the origin
 
@@ -68,7 +72,7 @@ def test_omega_r_is_3_14_and_vee_of_R_r_dot(path):
     S = np.einsum("tji,tjk->tik", R_r, dR_r)
     np.testing.assert_allclose(S + np.swapaxes(S, 1, 2), 0.0, atol=1e-14)  # R_r^T R_r' is skew
     np.testing.assert_allclose(np.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]], 1), ref.omega_r, atol=1e-13)  # (3.13)
-    hand = [appendix_a.minimal_rotation_rate(*v) for v in zip(r, r1, r2)]
+    hand = [appendix_a.minimal_rotation_rate(*v) for v in zip(r, r1, r2, strict=True)]
     np.testing.assert_allclose(ref.omega_r, [h[0] for h in hand], atol=1e-13)  # (3.14)
     np.testing.assert_allclose(ref.omega_r_dot, [h[1] for h in hand], atol=1e-12)  # (3.15)
     np.testing.assert_allclose(ref.omega_r_dot, d_omega, atol=1e-12)
@@ -102,14 +106,17 @@ def test_f_min_and_k_inf():
     np.testing.assert_allclose(float(make_reference(UserPath(fn), model, 30.0).f_min), float(ref.f_min), rtol=1e-13)
 
 
-@pytest.mark.parametrize("path, horizon", [
-    (circle(center=(0.3, -0.2), radius=1.2, rate=2.9, altitude=1.0, z_amplitude=1.4, z_sign=1.0), 9.8),
-    (circle(radius=0.01, rate=3.5, z_amplitude=1.1, z_sign=1.0), 10.4),  # q = g + c sin dips near 0: r33 near -1
-    (circle(radius=1.3, rate=1.2, z_amplitude=0.6), 1.2),  # w horizon < pi/2: the minimum is at the horizon's end
-    (circle(radius=0.7, rate=2.4, z_amplitude=0.9, z_sign=1.0), 1.6),  # pi < w horizon < 3 pi/2
-    (lemniscate(radius=0.9, rate=2.9), 6.2),
-    (lemniscate(radius=1.9, rate=1.5), 0.5),  # w horizon < pi/2: F's minimum at the end, its maximum inside
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "path, horizon",
+    [
+        (circle(center=(0.3, -0.2), radius=1.2, rate=2.9, altitude=1.0, z_amplitude=1.4, z_sign=1.0), 9.8),
+        (circle(radius=0.01, rate=3.5, z_amplitude=1.1, z_sign=1.0), 10.4),  # q = g + c sin dips near 0: r33 near -1
+        (circle(radius=1.3, rate=1.2, z_amplitude=0.6), 1.2),  # w horizon < pi/2: the minimum is at the horizon's end
+        (circle(radius=0.7, rate=2.4, z_amplitude=0.9, z_sign=1.0), 1.6),  # pi < w horizon < 3 pi/2
+        (lemniscate(radius=0.9, rate=2.9), 6.2),
+        (lemniscate(radius=1.9, rate=1.5), 0.5),  # w horizon < pi/2: F's minimum at the end, its maximum inside
+    ],
+)
 def test_closed_form_extremes_equal_the_sampled_ones(path, horizon):
     """The circle's and the lemniscate's closed forms against autodiff samples of the same path with their minima
     refined (jaxquad.model.feasibility), over whole and partial periods."""
@@ -163,4 +170,3 @@ def test_a_path_the_grid_cannot_resolve_is_refused(monkeypatch):
     shake = UserPath(lambda t: jnp.stack([jnp.cos(t), jnp.sin(t), -1.5 - 2e-5 * jnp.sin(w * t)]))
     with pytest.raises(ValueError, match=r"still gains minima at 8192 samples over \[0, 30\] s"):
         make_reference(shake, mambo(), 30.0)
-

@@ -1,5 +1,5 @@
-"""ROS2 (jaxquad.sim.integrators): its pivoted inverse, its order for any Jacobian (the W-property), its L-stability, and
-the stiff thesis-6.2 loop at the default 5 ms step against the independent reference."""
+"""ROS2 (jaxquad.sim.integrators): its pivoted inverse, its order for any Jacobian (the W-property), its L-stability,
+and the stiff thesis-6.2 loop at the default 5 ms step against the independent reference."""
 
 import jax
 import jax.numpy as jnp
@@ -42,8 +42,13 @@ A_LIN = np.array([[-1.0, 2.0, 0.0], [-2.0, -1.0, 0.5], [0.0, 0.3, -0.4]])
 
 def _solve_linear(h, stiff):
     """y' = A y + (sin t, cos 2t, 1) over [0, 1] with steps h; returns y(1)."""
-    field = lambda t, y: {"a": A_LIN[:2] @ jnp.concatenate([y["a"], y["b"]]) + jnp.stack([jnp.sin(t), jnp.cos(2 * t)]),  # noqa: E731
-                          "b": A_LIN[2:] @ jnp.concatenate([y["a"], y["b"]]) + 1.0}  # fmt: skip
+
+    def field(t, y):
+        return {
+            "a": A_LIN[:2] @ jnp.concatenate([y["a"], y["b"]]) + jnp.stack([jnp.sin(t), jnp.cos(2 * t)]),
+            "b": A_LIN[2:] @ jnp.concatenate([y["a"], y["b"]]) + 1.0,
+        }
+
     y0 = {"a": jnp.array([1.0, 0.0]), "b": jnp.array([0.5])}
     prepare, step = ros2_stepper(field, y0, h, stiff)
     M = prepare(0.0, y0)  # one Jacobian for the whole run: the order must not depend on it (W-method)
@@ -101,7 +106,8 @@ def test_thesis_6_2_at_the_default_step_matches_the_reference(thesis_reference):
     s = load("thesis-6.2")
     assert s.simulation.solver == "ros2" and s.simulation.dt == 0.005
     ref = thesis_reference["runs"]["of_circle"]
-    m = jax.block_until_ready(simulate(s.controller, s.simulation, s.params, s.initial, s.controller_initial)).metrics
+    run = simulate(s.controller, s.simulation, s.params, s.initial, c0=s.controller_initial)
+    m = jax.block_until_ready(run).metrics
     assert not bool(m.diverged)
     assert float(m.mean_position_error) == pytest.approx(ref["mean_pos_err"], rel=1e-3)
     assert float(m.settling_time) == pytest.approx(ref["settling_time_2pct"], rel=1e-3)
@@ -128,8 +134,9 @@ def test_ros2_amplification_is_one_step_on_a_linear_field():
     y = jnp.asarray(rng.normal(size=7))
     U = GAMMA * h * jnp.asarray(A[:, S])
     M = StageMap(U=U, N=inverse(jnp.eye(S.size) - U[S]))
-    np.testing.assert_allclose(ros2_amplification(A, h, S) @ np.asarray(y), ros2_step(f, 0.0, y, h, M, S), rtol=1e-13,
-                               atol=1e-14)  # fmt: skip
+    np.testing.assert_allclose(
+        ros2_amplification(A, h, S) @ np.asarray(y), ros2_step(f, 0.0, y, h, M, S), rtol=1e-13, atol=1e-14
+    )
 
 
 def test_stage_map_columns_are_the_jacobians_to_forward_difference_accuracy():

@@ -32,8 +32,15 @@ from jaxquad.model.turbulence import GUST_STEP, Turbulence, draw_gusts, dryden_f
 from .gradients import gradient_and_central_difference
 
 RHO_AIR = 1.184
-HOVER = ["trajectory.kind='hover'", "trajectory.position=[0.5, -0.5, -1.2]", "initial.rho=[0.0, 0.0, 0.0]",
-         "simulation.duration=3.0", "simulation.output_dt=0.05", "simulation.solver='rk4'", "simulation.dt=0.0005"]  # fmt: skip
+HOVER = [
+    "trajectory.kind='hover'",
+    "trajectory.position=[0.5, -0.5, -1.2]",
+    "initial.rho=[0.0, 0.0, 0.0]",
+    "simulation.duration=3.0",
+    "simulation.output_dt=0.05",
+    "simulation.solver='rk4'",
+    "simulation.dt=0.0005",
+]
 
 
 def simulink_rotor_block(w, D, Vb, pqr):
@@ -63,8 +70,12 @@ def test_the_rotor_wrench_is_the_simulink_block():
     xy = ARM * np.sqrt(2) / 2
     # the block's rotors: front-left (d = +1), front-right (-1), rear-right (+1), rear-left (-1); jaxquad's order is
     # front-right, rear-right, rear-left, front-left with spin s = (1, -1, 1, -1) exerting s kappa T about z
-    block_D = [np.array([xy, -xy, ROTOR_HEIGHT]), np.array([xy, xy, ROTOR_HEIGHT]),
-               np.array([-xy, xy, ROTOR_HEIGHT]), np.array([-xy, -xy, ROTOR_HEIGHT])]  # fmt: skip
+    block_D = [
+        np.array([xy, -xy, ROTOR_HEIGHT]),
+        np.array([xy, xy, ROTOR_HEIGHT]),
+        np.array([-xy, xy, ROTOR_HEIGHT]),
+        np.array([-xy, -xy, ROTOR_HEIGHT]),
+    ]
     ours = [3, 0, 1, 2]  # our index of each block rotor
     w = np.array([1750.0, 1820.0, 1905.0, 1690.0])  # ours
     Vb, pqr = np.array([1.3, -0.7, 0.4]), np.array([0.8, -1.1, 0.3])
@@ -81,8 +92,12 @@ def test_the_rotor_wrench_is_the_simulink_block():
 
 def test_without_flapping_the_rotors_deliver_the_command_and_hover_has_finite_derivatives():
     plant = mambo()
-    x = PlantState(rho=jnp.zeros(3), nu=jnp.array([0.4, -0.2, 0.1]), R=so3.exp(jnp.array([0.1, 0.2, -0.3])),
-                   omega=jnp.array([0.3, -0.5, 0.2]))  # fmt: skip
+    x = PlantState(
+        rho=jnp.zeros(3),
+        nu=jnp.array([0.4, -0.2, 0.1]),
+        R=so3.exp(jnp.array([0.1, 0.2, -0.3])),
+        omega=jnp.array([0.3, -0.5, 0.2]),
+    )
     f, tau = jnp.asarray(0.7), jnp.array([2e-4, -1e-4, 3e-5])  # every rotor inside its range
     rotors = dataclasses.replace(plant, propulsion=mambo_propulsion())
     a, b = plant_vector_field(plant, x, f, tau), plant_vector_field(rotors, x, f, tau)
@@ -112,7 +127,9 @@ def test_the_motor_lag_is_first_order_and_starts_at_the_weight():
     np.testing.assert_allclose(np.asarray(plant.propulsion.rotors.mixer @ T), [0.063 * 9.81, 0, 0, 0], atol=1e-15)
     f, tau = jnp.asarray(0.8), jnp.array([1e-4, 2e-4, -1e-5])
     dx = plant_vector_field(plant, x, f, tau)
-    np.testing.assert_allclose(np.asarray(dx.w), (np.asarray(speed_command(plant.propulsion, f, tau)) - np.asarray(x.w)) / 0.02, rtol=1e-13)
+    np.testing.assert_allclose(
+        np.asarray(dx.w), (np.asarray(speed_command(plant.propulsion, f, tau)) - np.asarray(x.w)) / 0.02, rtol=1e-13
+    )
     # at the weight the plant does not yet feel the new command: nu' is gravity minus the weight's thrust, zero
     np.testing.assert_allclose(np.asarray(dx.nu), 0.0, atol=1e-14)
 
@@ -151,8 +168,8 @@ def test_the_dryden_filters_have_the_dryden_autocovariances():
 
 def test_drawn_gusts_have_the_intensity_and_turn_with_the_mean_wind():
     """400 independent 30 s draws (a mean wind of 3 m/s to the east-south-east, T = L/V = 2/3 s): each component's
-    sample variance is sigma^2 (to 3 %, about 3 standard errors), the lag-one autocorrelation of the longitudinal gust is
-    exp(-GUST_STEP/T) (to 1e-3), the longitudinal axis is along the mean wind, and gust_at interpolates with a
+    sample variance is sigma^2 (to 3 %, about 3 standard errors), the lag-one autocorrelation of the longitudinal gust
+    is exp(-GUST_STEP/T) (to 1e-3), the longitudinal axis is along the mean wind, and gust_at interpolates with a
     continuous slope."""
     sigma, L, wind = 0.4, 2.0, jnp.array([1.5, 2.598076211353316, 0.3])  # ||w|| = 3.015
     base = Turbulence(intensity=jnp.asarray(sigma), length_scale=jnp.asarray(L), key=jax.random.PRNGKey(0))
@@ -174,7 +191,9 @@ def test_drawn_gusts_have_the_intensity_and_turn_with_the_mean_wind():
     slope = jax.jacfwd(lambda t: gust_at(one, t))
     left, right = slope(jnp.asarray(0.35 - 1e-12)), slope(jnp.asarray(0.35 + 1e-12))  # no kink at a grid point
     np.testing.assert_allclose(np.asarray(left), np.asarray(right), rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(right), np.asarray(one.gusts[36] - one.gusts[34]) / (2 * GUST_STEP), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(right), np.asarray(one.gusts[36] - one.gusts[34]) / (2 * GUST_STEP), rtol=1e-6
+    )
 
 
 def test_each_effect_switches_on_alone():
@@ -189,28 +208,43 @@ def test_each_effect_switches_on_alone():
     assert gusts.propulsion is None and gusts.aero.turbulence is not None
     real = load("mambo-real-6.1")
     assert real.params.model.propulsion is None and real.params.model.aero is None  # the controller does not know
-    assert real.resolved["wind"] == {"kind": "turbulence", "velocity": [0.0, 0.0, 0.0], "intensity": 0.2,
-                                     "length_scale": 2.0, "seed": 0}  # fmt: skip
+    assert real.resolved["wind"] == {
+        "kind": "turbulence",
+        "velocity": [0.0, 0.0, 0.0],
+        "intensity": 0.2,
+        "length_scale": 2.0,
+        "seed": 0,
+    }
 
 
-@pytest.mark.parametrize("overrides, message", [
-    (["plant.motor_time_constant=-0.01"], "motor_time_constant = -0.01 must be a number >= 0"),
-    (["plant.blade_flapping=1"], "blade_flapping = 1 must be true or false"),
-    (["wind.intensity=0.3"], "[wind] intensity = 0.3 is given, but [wind] kind = 'none'"),
-    (["wind.kind='turbulence'", "wind.intensity=-1.0"], "[wind] intensity = -1.0 must be a number >= 0"),
-    (["wind.kind='turbulence'", "wind.length_scale=0.0"], "[wind] length_scale = 0.0 must be a number > 0"),
-    (["wind.kind='turbulence'", "wind.seed=1.5"], "[wind] seed = 1.5 must be an integer >= 0"),
-    (["plant.motor_time_constant=0.004", "simulation.solver='rk4'", "simulation.dt=0.005"],
-     "[simulation] dt = 0.005 s is coarser than the motor lag's time constant 0.004 s ([plant] motor_time_constant): "
-     "the RK4 step cannot follow it; set simulation.dt <= 0.004, fly an adaptive solver (dopri5), or add \"w\" to "
-     "ros2's stiff_states"),
-    (["plant.motor_time_constant=0.02", "simulation.escape_bound=2000.0"],
-     "[simulation] escape_bound = 2000 would take the lagged rotor speeds (up to 2631 rad/s) for an escape"),
-    (["plant.motor_time_constant=inf"], "motor_time_constant = inf must be a number >= 0"),
-    (["plant.motor_time_constant=0.001", "sampling.rotors=true"],
-     "[sampling] Ts / plant_substeps = 0.00125 s is coarser than the motor lag's time constant 0.001 s ([plant] "
-     "motor_time_constant): the RK4 step cannot follow it; raise sampling.plant_substeps to at least 5"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["plant.motor_time_constant=-0.01"], "motor_time_constant = -0.01 must be a number >= 0"),
+        (["plant.blade_flapping=1"], "blade_flapping = 1 must be true or false"),
+        (["wind.intensity=0.3"], "[wind] intensity = 0.3 is given, but [wind] kind = 'none'"),
+        (["wind.kind='turbulence'", "wind.intensity=-1.0"], "[wind] intensity = -1.0 must be a number >= 0"),
+        (["wind.kind='turbulence'", "wind.length_scale=0.0"], "[wind] length_scale = 0.0 must be a number > 0"),
+        (["wind.kind='turbulence'", "wind.seed=1.5"], "[wind] seed = 1.5 must be an integer >= 0"),
+        (
+            ["plant.motor_time_constant=0.004", "simulation.solver='rk4'", "simulation.dt=0.005"],
+            "[simulation] dt = 0.005 s is coarser than the motor lag's time constant 0.004 s "
+            "([plant] motor_time_constant): "
+            'the RK4 step cannot follow it; set simulation.dt <= 0.004, fly an adaptive solver (dopri5), or add "w" to '
+            "ros2's stiff_states",
+        ),
+        (
+            ["plant.motor_time_constant=0.02", "simulation.escape_bound=2000.0"],
+            "[simulation] escape_bound = 2000 would take the lagged rotor speeds (up to 2631 rad/s) for an escape",
+        ),
+        (["plant.motor_time_constant=inf"], "motor_time_constant = inf must be a number >= 0"),
+        (
+            ["plant.motor_time_constant=0.001", "sampling.rotors=true"],
+            "[sampling] Ts / plant_substeps = 0.00125 s is coarser than the motor lag's time constant 0.001 s ([plant] "
+            "motor_time_constant): the RK4 step cannot follow it; raise sampling.plant_substeps to at least 5",
+        ),
+    ],
+)
 def test_bad_rotor_and_turbulence_values_are_refused_by_name(overrides, message):
     with pytest.raises(ScenarioError) as err:
         load("thesis-6.1", overrides)
@@ -224,8 +258,11 @@ def test_tuning_spreads_need_their_effect():
         load("tune-sf", ["tuning.turbulence=0.5"]).tuning()
     # the least draw of the lag must be followed by the step too: tune-sf-robust's 10 ms steps and 20 ms lag allow 0.5
     load("tune-sf-robust").tuning()
-    with pytest.raises(ScenarioError, match=r"0.01 s is coarser than the motor lag's time constant 0.008 s \(its least "
-                       r"draw under \[tuning\] motor_time_constant = 0.6\)"):  # fmt: skip
+    with pytest.raises(
+        ScenarioError,
+        match=r"0.01 s is coarser than the motor lag's time constant 0.008 s \(its least "
+        r"draw under \[tuning\] motor_time_constant = 0.6\)",
+    ):
         load("tune-sf-robust", ["tuning.motor_time_constant=0.6"]).tuning()
 
 
@@ -255,7 +292,6 @@ def test_a_tuning_batch_draws_each_members_motors_and_gusts():
     assert len({tuple(k) for k in np.asarray(batch.plant.aero.turbulence.key)}) == 6
 
 
-
 def test_the_linearisations_take_the_gusts_as_the_rollout_flew_them_or_the_mean_wind(tmp_path):
     """`simulate --stiffness` linearises along the gusts the rollout drew; the sample-time study's one-sample
     Jacobian on the mean wind (both failed on a turbulent plant before: its gusts are drawn by the rollout)."""
@@ -267,7 +303,10 @@ def test_the_linearisations_take_the_gusts_as_the_rollout_flew_them_or_the_mean_
 
     gusty = ["wind.kind='turbulence'", "plant.rotor_drag=[0.01, 0.01, 0.01]", "simulation.duration=1.0"]
     out = tmp_path / "run.json"
-    assert main(["simulate", "thesis-6.1", "--stiffness", "--json", str(out)] + [a for g in gusty for a in ("--set", g)]) == 0
+    assert (
+        main(["simulate", "thesis-6.1", "--stiffness", "--json", str(out)] + [a for g in gusty for a in ("--set", g)])
+        == 0
+    )
     assert len(json.loads(out.read_text())["stiffness"]) == 2
     real = load("mambo-real-6.1")
     assert with_drawn_gusts(real.params, 1.0).plant.aero.turbulence.gusts.shape == (102, 3)

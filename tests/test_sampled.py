@@ -15,6 +15,7 @@ from jaxquad.analysis.sample_time import one_sample_jacobians, spectral_radii
 from jaxquad.app.cli import main
 from jaxquad.app.report import run_scenario, to_json
 from jaxquad.app.scenario import ScenarioError, load
+from jaxquad.control.base import ControlArgs
 from jaxquad.core.so3 import exp, skew
 from jaxquad.sim.batch import simulate
 from jaxquad.sim.integrators import exact_step
@@ -24,18 +25,28 @@ from jaxquad.sim.settings import Sampling, Simulation, mambo_hardware, plant_ste
 
 @eqx.filter_jit
 def _sampled_rollout(controller, sim, sampling, params, hardware, x0, c0, key):
-    return rollout(make_loop(controller, sim, sampling, hardware), params, x0, c0, key)
+    return rollout(make_loop(controller, sim, sampling, hardware), params, x0, c0=c0, key=key)
 
 
 def sampled(scenario, sampling, sim, key=0):
     """One sampled-data rollout of the scenario (one compiled program per controller, settings and shapes, kept for
     every test that flies the same)."""
-    return _sampled_rollout(scenario.controller, sim, sampling, scenario.params, mambo_hardware(sampling),
-                            scenario.initial, scenario.controller_initial, jax.random.key(key))  # fmt: skip
+    return _sampled_rollout(
+        scenario.controller,
+        sim,
+        sampling,
+        scenario.params,
+        mambo_hardware(sampling),
+        scenario.initial,
+        scenario.controller_initial,
+        jax.random.key(key),
+    )
 
 
 def observed_orders(errors, steps):
-    return [np.log(e0 / e1) / np.log(h0 / h1) for e0, e1, h0, h1 in zip(errors, errors[1:], steps, steps[1:])]
+    return [
+        np.log(e0 / e1) / np.log(h0 / h1) for e0, e1, h0, h1 in zip(errors, errors[1:], steps, steps[1:], strict=False)
+    ]
 
 
 def test_state_feedback_converges_to_continuous_time_at_first_order():
@@ -55,9 +66,17 @@ def test_output_feedback_converges_to_continuous_time(integrator):
     """thesis-6.2 with ideal sensors over 20 ms, below the forward-Euler bound: first order for every integrator. The
     continuous-time reference is dopri5 at rtol 1e-11: over 20 ms the stiff modes (-1.7e4 +- 2.4e4i s^-1) cost it a
     few hundred steps, and it compiles in a fraction of an implicit solver's time."""
-    sc = load("thesis-6.2", ["simulation.duration=0.02", "simulation.output_dt=0.01", "simulation.solver='dopri5'",
-                             "simulation.rtol=1e-11", "simulation.atol=1e-13"])  # fmt: skip
-    reference = simulate(sc.controller, sc.simulation, sc.params, sc.initial, sc.controller_initial)
+    sc = load(
+        "thesis-6.2",
+        [
+            "simulation.duration=0.02",
+            "simulation.output_dt=0.01",
+            "simulation.solver='dopri5'",
+            "simulation.rtol=1e-11",
+            "simulation.atol=1e-13",
+        ],
+    )
+    reference = simulate(sc.controller, sc.simulation, sc.params, sc.initial, c0=sc.controller_initial)
     sim = Simulation(duration=0.02, output_dt=0.01)
     steps = [1e-5, 5e-6]
     errors = []
@@ -74,7 +93,9 @@ def test_forward_euler_bound_of_the_thesis_gains():
     eigenvalues of the one-sample map and by simulation over 0.1 s."""
     sc = load("thesis-6.2")
     smp = Sampling(controller_integrator="euler")
-    radii, _ = spectral_radii(one_sample_jacobians(sc.controller, smp, sc.params, mambo_hardware(smp), [3.5e-5, 4.2e-5]))
+    radii, _ = spectral_radii(
+        one_sample_jacobians(sc.controller, smp, sc.params, mambo_hardware(smp), [3.5e-5, 4.2e-5])
+    )
     assert radii[0] <= 1.0 + 1e-7 < radii[1]
     sim = Simulation(duration=0.1, output_dt=0.1 / 4)
     stable = sampled(sc, Sampling(Ts=0.1 / 4 / 714, plant_substeps=1), sim)  # 3.50e-5 s
@@ -90,7 +111,10 @@ def test_scaled_attitude_gains_fly_at_5ms_where_the_thesis_gains_diverge():
     assert float(scaled.rollout.metrics.final_position_error[0]) < 0.05
     doc = to_json(scaled)  # the 5 ms loop reports V_5_9 and V_5_27 with the claimed B.1, B.2, but no dV/dt
     assert set(doc["lyapunov"]) == {"V_5_9", "V_5_27"} and "B_2" in doc["diagnostics"]
-    assert not any(k.startswith("dV") for k in doc["diagnostics"]) and "max_abs_dV_minus_B_2" not in doc["lyapunov"]["V_5_27"]
+    assert (
+        not any(k.startswith("dV") for k in doc["diagnostics"])
+        and "max_abs_dV_minus_B_2" not in doc["lyapunov"]["V_5_27"]
+    )
 
 
 def test_state_feedback_flies_at_5ms_with_the_mambo_sensors():
@@ -130,7 +154,9 @@ def test_exact_integrator_is_exact_for_linear_states_and_constant_rates():
     E = scipy.linalg.expm(np.asarray(A) * Ts)
     v_exact = E @ np.asarray(c[0]) + np.linalg.solve(np.asarray(A), (E - np.eye(2)) @ np.asarray(b))
     np.testing.assert_allclose(np.asarray(v1), v_exact, rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(R1), np.asarray(c[1]) @ scipy.linalg.expm(np.asarray(skew(w)) * Ts), atol=1e-14)
+    np.testing.assert_allclose(
+        np.asarray(R1), np.asarray(c[1]) @ scipy.linalg.expm(np.asarray(skew(w)) * Ts), atol=1e-14
+    )
 
 
 @pytest.mark.parametrize(
@@ -158,8 +184,24 @@ def test_plant_dt_resolves_to_substeps():
 
 def test_study_sample_time_cli_contract(tmp_path, capsys):
     out = tmp_path / "st.json"
-    assert main(["study", "sample-time", "thesis-6.2", "--integrators", "euler", "--sensors", "ideal",
-                 "--json", str(out), "--plot", str(tmp_path / "st.png")]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "study",
+                "sample-time",
+                "thesis-6.2",
+                "--integrators",
+                "euler",
+                "--sensors",
+                "ideal",
+                "--json",
+                str(out),
+                "--plot",
+                str(tmp_path / "st.png"),
+            ]
+        )
+        == 0
+    )
     doc = json.loads(out.read_text())
     assert doc["timing"]["compile_s"] > 0 and doc["timing"]["run_s"] > 0
     (row,) = doc["results"]
@@ -206,9 +248,15 @@ def test_controller_integrators_against_the_held_measurement_flow():
     c = sc.controller_initial
     flat, unravel = ravel_pytree(c)
     rate = jax.jit(lambda t, v: ravel_pytree(controller_rate(ctrl, p, y)(t, unravel(v)))[0])
-    ref = solve_ivp(lambda t, v: np.asarray(rate(t, jnp.asarray(v))), (0.3, 0.3 + Ts), np.asarray(flat),
-                    method="DOP853", rtol=1e-12, atol=1e-14).y[:, -1]  # fmt: skip
-    dc = ctrl(p.gains, p.model, p.reference, y, c)[2]
+    ref = solve_ivp(
+        lambda t, v: np.asarray(rate(t, jnp.asarray(v))),
+        (0.3, 0.3 + Ts),
+        np.asarray(flat),
+        method="DOP853",
+        rtol=1e-12,
+        atol=1e-14,
+    ).y[:, -1]
+    dc = ctrl(ControlArgs(p.gains, p.model, p.reference), y, c)[2]
     step = jax.jit(lambda c, dc, integrator: advance_controller(ctrl, integrator, p, y, c, dc, Ts), static_argnums=2)
     error = {k: np.abs(np.asarray(ravel_pytree(step(c, dc, k))[0]) - ref).max() for k in ("euler", "rk4", "exact")}
     assert error["rk4"] < 1e-3 * error["euler"] and error["exact"] < 1e-3 * error["euler"], error

@@ -42,7 +42,10 @@ def noiseless(Ts=TS):
 def test_filter_coefficients_are_matlab_designs():
     """designfilt lowpassfir order 5 cutoff 0.1 (Hamming window), cheby2(5, 40, 0.8), butter(3, 0.01)."""
     np.testing.assert_allclose(ACCEL_FIR[0], scipy.signal.firwin(6, 0.1), rtol=1e-14)
-    for (b, a), design in ((GYRO_CHEBY2, scipy.signal.cheby2(5, 40, 0.8)), (ALTITUDE_BUTTER, scipy.signal.butter(3, 0.01))):
+    for (b, a), design in (
+        (GYRO_CHEBY2, scipy.signal.cheby2(5, 40, 0.8)),
+        (ALTITUDE_BUTTER, scipy.signal.butter(3, 0.01)),
+    ):
         np.testing.assert_allclose(b, design[0], rtol=1e-12)
         np.testing.assert_allclose(a, design[1], rtol=1e-12)
 
@@ -72,9 +75,13 @@ def test_imu_scale_bias_and_saturation_match_the_table():
     np.testing.assert_allclose(np.asarray(s.gyro_bias), [-0.0095, -0.0075, 0.0015])
     x = state()
     r = read_sensors(s, PLANT, T0, x, jnp.asarray(0.5), jnp.zeros(3), jax.random.key(0))
-    np.testing.assert_allclose(np.asarray(r.accel), np.asarray(s.accel_scale) * [0, 0, -0.5 / 0.063] + np.asarray(s.accel_bias))
+    np.testing.assert_allclose(
+        np.asarray(r.accel), np.asarray(s.accel_scale) * [0, 0, -0.5 / 0.063] + np.asarray(s.accel_bias)
+    )
     np.testing.assert_allclose(np.asarray(r.gyro), np.asarray(s.gyro_scale * x.omega + s.gyro_bias))
-    fast = read_sensors(s, PLANT, T0, state(omega=(20.0, -15.0, 0.1)), jnp.asarray(4.0), jnp.zeros(3), jax.random.key(0))
+    fast = read_sensors(
+        s, PLANT, T0, state(omega=(20.0, -15.0, 0.1)), jnp.asarray(4.0), jnp.zeros(3), jax.random.key(0)
+    )
     assert fast.gyro[0] == 10.0 and fast.gyro[1] == -10.0  # gyroLimits +-10 rad/s
     assert fast.accel[2] == -50.0  # accLimits +-50 m/s^2: 4 N / 0.063 kg = 63 m/s^2
 
@@ -121,7 +128,9 @@ def test_negative_sigma_is_refused():
 def test_kalman_steady_state_gain_is_the_riccati_solution(name):
     """The filter's gain after its covariance recursion from P0 equals the one of scipy's discrete Riccati solution."""
     kf = mambo_kalman_filters(TS)[name]
-    P = jax.lax.fori_loop(0, 20000, lambda i, P: kf.covariance_step(P, kf.innovation_gain(P)), 10.0 * jnp.eye(kf.A.shape[0]))
+    P = jax.lax.fori_loop(
+        0, 20000, lambda i, P: kf.covariance_step(P, kf.innovation_gain(P)), 10.0 * jnp.eye(kf.A.shape[0])
+    )
     A, C, G, Q, R = (np.asarray(m) for m in (kf.A, kf.C, kf.G, kf.Q, kf.R))
     P_are = scipy.linalg.solve_discrete_are(A.T, C.T, G @ Q @ G.T, R)
     M_are = P_are @ C.T @ np.linalg.inv(C @ P_are @ C.T + R)
@@ -159,18 +168,22 @@ def test_euler_rates_are_the_derivative_of_the_euler_angles():
     for _ in range(5):
         angles, omega = rng.uniform(-0.6, 0.6, size=3), rng.normal(size=3)
         R = from_euler(*jnp.asarray(angles))
-        at = lambda s: np.asarray(to_euler(R @ exp(jnp.asarray(s * omega))))  # noqa: E731
+        at = lambda s, R=R, omega=omega: np.asarray(to_euler(R @ exp(jnp.asarray(s * omega))))  # noqa: E731
         fd = (at(h) - at(-h)) / (2 * h)
-        np.testing.assert_allclose(np.asarray(euler_rates(jnp.asarray(angles), jnp.asarray(omega))), fd, rtol=1e-7,
-                                   atol=1e-9)  # fmt: skip
+        np.testing.assert_allclose(
+            np.asarray(euler_rates(jnp.asarray(angles), jnp.asarray(omega))), fd, rtol=1e-7, atol=1e-9
+        )
 
 
 def test_kalman_filter_constants_are_estimatorvars():
     """estimatorVars.m's noise constants (G, Q, R) of the three filters, by value: the Riccati test holds whatever
     they are, and the position filter's R is unused in flight (its vision update is off)."""
     kf = mambo_kalman_filters(TS)
-    for name, G, Q, R in (("altitude", [[0.0], [1.0]], [[0.0005]], [[0.1]]), ("velocity", np.eye(2), 0.09 * np.eye(2),
-                          5 * np.eye(2)), ("position", 0.1 * np.eye(2), 0.001 * np.eye(2), 0.3 * np.eye(2))):  # fmt: skip
+    for name, G, Q, R in (
+        ("altitude", [[0.0], [1.0]], [[0.0005]], [[0.1]]),
+        ("velocity", np.eye(2), 0.09 * np.eye(2), 5 * np.eye(2)),
+        ("position", 0.1 * np.eye(2), 0.001 * np.eye(2), 0.3 * np.eye(2)),
+    ):
         for got, want in ((kf[name].G, G), (kf[name].Q, Q), (kf[name].R, R)):
             np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=name)
 

@@ -13,9 +13,18 @@ from jaxquad.sim.settings import Simulation
 
 from .compiles import COMPILES
 
-OVERRIDES = ["simulation.duration=2.0", "simulation.solver='rk4'", "simulation.dt=0.01", "simulation.output_dt=0.05",
-             "batch.size=5", "batch.seed=7", "batch.position=0.5", "batch.velocity=0.3", "batch.attitude=0.4",
-             "batch.rate=0.5"]  # fmt: skip
+OVERRIDES = [
+    "simulation.duration=2.0",
+    "simulation.solver='rk4'",
+    "simulation.dt=0.01",
+    "simulation.output_dt=0.05",
+    "batch.size=5",
+    "batch.seed=7",
+    "batch.position=0.5",
+    "batch.velocity=0.3",
+    "batch.attitude=0.4",
+    "batch.rate=0.5",
+]
 
 
 @pytest.fixture(scope="module")
@@ -27,12 +36,15 @@ def test_batch_equals_loop_of_single_runs(scenario):
     x0 = scenario.initial_batch()
     batch = simulate_batch(scenario.controller, scenario.simulation, scenario.params, x0, keep_states=True)
     for i in range(scenario.batch.size):
-        xi = jax.tree.map(lambda a: a[i], x0)
+        xi = jax.tree.map(lambda a, i=i: a[i], x0)
         single = simulate(scenario.controller, scenario.simulation, scenario.params, xi)
         np.testing.assert_allclose(np.asarray(batch.x.rho[i]), np.asarray(single.x.rho), rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(np.asarray(batch.series.error_measure[i]), np.asarray(single.series.error_measure),
-                                   rtol=1e-12, atol=1e-14)  # fmt: skip
-        np.testing.assert_allclose(float(batch.metrics.settling_time[i]), float(single.metrics.settling_time), rtol=1e-12)
+        np.testing.assert_allclose(
+            np.asarray(batch.series.error_measure[i]), np.asarray(single.series.error_measure), rtol=1e-12, atol=1e-14
+        )
+        np.testing.assert_allclose(
+            float(batch.metrics.settling_time[i]), float(single.metrics.settling_time), rtol=1e-12
+        )
 
 
 def test_second_call_does_not_compile(scenario):
@@ -56,8 +68,9 @@ def test_two_devices_give_identical_numbers(scenario):
     one = jax.jit(lambda x: sharded_vmap(fn, (x,), (0,), mesh=batch_mesh(jax.devices()[:1]), chunk=2))(x0)
     two = jax.jit(lambda x: sharded_vmap(fn, (x,), (0,), mesh=batch_mesh(jax.devices()[:2]), chunk=2))(x0)
     np.testing.assert_allclose(np.asarray(one.series.position_error), np.asarray(two.series.position_error), rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(one.metrics.mean_position_error), np.asarray(two.metrics.mean_position_error),
-                               rtol=1e-13)  # fmt: skip
+    np.testing.assert_allclose(
+        np.asarray(one.metrics.mean_position_error), np.asarray(two.metrics.mean_position_error), rtol=1e-13
+    )
 
 
 def test_diverging_run_is_reported_not_raised(scenario):
@@ -84,10 +97,28 @@ def test_a_member_is_settled_or_diverged_never_both():
 
     ts = jnp.linspace(0.0, 10.0, 101)
     e = jnp.exp(-ts)
-    series = Series(**{name: e for name in ("position_error", "error_measure", "rho_e_norm", "nu_e_norm", "angle_R_e",
-                                            "omega_e_norm", "f", "tau_norm")}, rotation_defect=jnp.zeros_like(ts))  # fmt: skip
+    series = Series(
+        **{
+            name: e
+            for name in (
+                "position_error",
+                "error_measure",
+                "rho_e_norm",
+                "nu_e_norm",
+                "angle_R_e",
+                "omega_e_norm",
+                "f",
+                "tau_norm",
+            )
+        },
+        rotation_defect=jnp.zeros_like(ts),
+    )
     ok, failed = summarize(ts, series, jnp.array(False), 100.0), summarize(ts, series, jnp.array(True), 100.0)
-    assert bool(ok.settled) and not bool(ok.diverged) and float(ok.settling_time) == pytest.approx(float(np.log(50.0)), abs=0.05)
+    assert (
+        bool(ok.settled)
+        and not bool(ok.diverged)
+        and float(ok.settling_time) == pytest.approx(float(np.log(50.0)), abs=0.05)
+    )
     assert bool(failed.diverged) and not bool(failed.settled) and float(failed.settling_time) == 10.0
 
 
@@ -117,8 +148,17 @@ def test_metrics_of_a_known_series():
 
     ts = jnp.linspace(0.0, 10.0, 1001)
     e = jnp.exp(-ts)
-    s = Series(position_error=e, error_measure=2 * e, rho_e_norm=e, nu_e_norm=e, angle_R_e=0 * e, omega_e_norm=0 * e,
-               f=0 * e + 0.6, tau_norm=0 * e, rotation_defect=0 * e)  # fmt: skip
+    s = Series(
+        position_error=e,
+        error_measure=2 * e,
+        rho_e_norm=e,
+        nu_e_norm=e,
+        angle_R_e=0 * e,
+        omega_e_norm=0 * e,
+        f=0 * e + 0.6,
+        tau_norm=0 * e,
+        rotation_defect=0 * e,
+    )
     m = summarize(ts, s, jnp.asarray(False), 100.0)
     assert float(m.mean_position_error) == pytest.approx((1 - np.exp(-10.0)) / 10.0, rel=1e-5)
     assert float(m.mean_error_measure) == pytest.approx(2 * (1 - np.exp(-10.0)) / 10.0, rel=1e-5)

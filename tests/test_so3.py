@@ -1,4 +1,5 @@
-"""SO(3) tools: the skew identities (2.11a-d), exp/log round trips at the edges, finite gradients, Euler angles (2.4)."""
+"""SO(3) tools: the skew identities (2.11a-d), exp/log round trips at the edges, finite gradients, Euler angles
+(2.4)."""
 
 import jax
 import jax.numpy as jnp
@@ -35,8 +36,13 @@ def test_skew_identities_2_11(a, b, c, v):
 def edge_vectors(rng, n=50):
     axes = rng.normal(size=(n, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    angles = np.concatenate([rng.uniform(0, np.pi - 1e-3, n // 2), 10.0 ** rng.uniform(-9, -4, n // 4),
-                             np.pi - 10.0 ** rng.uniform(-9, -4, n - n // 2 - n // 4)])  # fmt: skip
+    angles = np.concatenate(
+        [
+            rng.uniform(0, np.pi - 1e-3, n // 2),
+            10.0 ** rng.uniform(-9, -4, n // 4),
+            np.pi - 10.0 ** rng.uniform(-9, -4, n - n // 2 - n // 4),
+        ]
+    )
     return axes * angles[:, None]
 
 
@@ -78,7 +84,9 @@ def test_exp_jacobian_matches_finite_differences():
     th = jnp.array([0.3, -0.2, 0.5])
     J = np.asarray(jax.jacfwd(so3.exp)(th))
     h = 1e-6
-    fd = np.stack([(np.asarray(so3.exp(th + h * e)) - np.asarray(so3.exp(th - h * e))) / (2 * h) for e in jnp.eye(3)], -1)
+    fd = np.stack(
+        [(np.asarray(so3.exp(th + h * e)) - np.asarray(so3.exp(th - h * e))) / (2 * h) for e in jnp.eye(3)], -1
+    )
     np.testing.assert_allclose(J, fd, atol=1e-9)
 
 

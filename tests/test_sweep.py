@@ -60,7 +60,7 @@ def test_sweep_points_equal_direct_rollouts(sweep_file, tmp_path):
     assert spec.values.shape == (8, 3) and spec.chunk == 5  # 24 rollouts: 5 chunks, the last one wraps
     doc = run_sweep(sc, spec, str(tmp_path / "out"), progress=False)
     x0 = sc.initial_batch()
-    for row, values in zip(doc["points"], spec.values):
+    for row, values in zip(doc["points"], spec.values, strict=True):
         gains = with_gains(sc.params.gains, spec.names, jax.numpy.asarray(values))
         assert float(gains.K_omega[0]) == pytest.approx(values[2] * float(sc.params.gains.K_omega[0]))
         params = LoopParams(gains=gains, plant=sc.params.plant, model=sc.params.model, reference=sc.params.reference)
@@ -97,8 +97,9 @@ def test_sweep_resumes_after_an_interruption(sweep_file, tmp_path, monkeypatch):
         run_sweep(other, other.sweep(), str(tmp_path / "part"), resume=True, progress=False)
 
 
-def test_a_ctrl_c_dropped_inside_a_callback_stops_the_sweep_at_the_next_chunk(sweep_file, tmp_path, monkeypatch,
-                                                                              swallowed_ctrl_c):  # fmt: skip
+def test_a_ctrl_c_dropped_inside_a_callback_stops_the_sweep_at_the_next_chunk(
+    sweep_file, tmp_path, monkeypatch, swallowed_ctrl_c
+):
     """A Ctrl-C that Python raised inside a callback and dropped, during the second chunk: that chunk is saved, and
     the sweep stops before the third (before the mend it flew on to the end)."""
     sc = load(sweep_file)
@@ -128,7 +129,7 @@ def test_sweep_over_two_devices_equals_one(sweep_file, tmp_path):
     one = jaxquad.sweep(sc, sc.resolved["sweep"], progress=False, devices=1)  # a dict, no progress file
     two = run_sweep(sc, sc.sweep(), str(tmp_path / "two"), progress=False, devices=2)
     assert not (tmp_path / "one").exists()
-    for a, b in zip(one["points"], two["points"]):
+    for a, b in zip(one["points"], two["points"], strict=True):
         assert a.keys() == b.keys()
         for k in a:
             assert a[k] == pytest.approx(b[k], rel=1e-14, abs=0), k
@@ -141,18 +142,28 @@ def test_sweep_over_two_processes_equals_one(sweep_file, tmp_path):
     """Two processes joined by jax.distributed (JAXQUAD_COORDINATOR, one CPU device each, as two hosts would be)
     split every chunk between them; the first writes the result, which equals a one-process run to round-off."""
     port = 20000 + os.getpid() % 20000
-    env = {**os.environ, "JAXQUAD_COORDINATOR": f"127.0.0.1:{port}", "JAXQUAD_NUM_PROCESSES": "2",
-           "JAXQUAD_CPU_DEVICES": "1"}  # fmt: skip
+    env = {
+        **os.environ,
+        "JAXQUAD_COORDINATOR": f"127.0.0.1:{port}",
+        "JAXQUAD_NUM_PROCESSES": "2",
+        "JAXQUAD_CPU_DEVICES": "1",
+    }
     out = tmp_path / "two-processes"
-    procs = [subprocess.Popen([sys.executable, "-m", "jaxquad", "sweep", sweep_file, "--out", str(out)],
-                              env=env | {"JAXQUAD_PROCESS_ID": str(i)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-             for i in (0, 1)]  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "jaxquad", "sweep", sweep_file, "--out", str(out)],
+            env=env | {"JAXQUAD_PROCESS_ID": str(i)},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        for i in (0, 1)
+    ]
     logs = [p.communicate(timeout=600)[0].decode() for p in procs]
     assert all(p.returncode == 0 for p in procs), logs
     sc = load(sweep_file)
     one = run_sweep(sc, sc.sweep(), str(tmp_path / "one"), progress=False)
     two = json.loads((out / "sweep.json").read_text())
-    for a, b in zip(one["points"], two["points"]):
+    for a, b in zip(one["points"], two["points"], strict=True):
         for k in a:
             assert a[k] == pytest.approx(b[k], rel=1e-14, abs=0), k
 
@@ -161,13 +172,19 @@ def test_trajectory_and_spread_points_equal_direct_rollouts(sweep_file, tmp_path
     """A point over a gain, a trajectory parameter and a [batch] spread equals the scenario built with those values
     (its own f_min, so its own k_inf, and the batch drawn at that spread), flown directly; the parallel-coordinates
     plot of the three names is written."""
-    sc = load(sweep_file, ["sweep.gains={k_rho = [1.0, 1.8]}", "sweep.trajectory={rate = [0.7, 1.3]}",
-                           "sweep.initial={attitude = [0.0, 0.4]}"])  # fmt: skip
+    sc = load(
+        sweep_file,
+        [
+            "sweep.gains={k_rho = [1.0, 1.8]}",
+            "sweep.trajectory={rate = [0.7, 1.3]}",
+            "sweep.initial={attitude = [0.0, 0.4]}",
+        ],
+    )
     spec = sc.sweep()
     assert spec.names == ("k_rho", "trajectory.rate", "initial.attitude") and spec.values.shape == (8, 3)
     doc = run_sweep(sc, spec, str(tmp_path / "out"), progress=False)
     assert doc["base_point"] == {"k_rho": 1.8, "trajectory.rate": 1.0, "initial.attitude": 0.2}
-    for row, (k_rho, rate, attitude) in zip(doc["points"], spec.values):
+    for row, (k_rho, rate, attitude) in zip(doc["points"], spec.values, strict=True):
         direct = load(sweep_file, [f"gains.k_rho={k_rho}", f"trajectory.rate={rate}", f"batch.attitude={attitude}"])
         m = simulate_batch(direct.controller, direct.simulation, direct.params, direct.initial_batch()).metrics
         np.testing.assert_allclose(row["mean_position_error_mean"], np.mean(m.mean_position_error), rtol=1e-12)
@@ -259,22 +276,37 @@ def test_sweep_cli_writes_table_json_and_heatmap(tmp_path):
     assert doc["timing"]["compile_s"] > 0 and doc["timing"]["chunks_this_session"] >= 1
     assert doc["names"] == ["k_rho", "k_nu"] and len(doc["points"]) == 4
     header = (out / "sweep.csv").read_text().splitlines()[0].split(",")
-    assert {"k_rho", "k_nu", "mean_position_error_mean", "mean_position_error_p90", "settling_time_mean", "diverged"} <= set(header)
+    assert {
+        "k_rho",
+        "k_nu",
+        "mean_position_error_mean",
+        "mean_position_error_p90",
+        "settling_time_mean",
+        "diverged",
+    } <= set(header)
     assert (out / "sweep.png").stat().st_size > 0
 
 
 def test_saturation_comparison_reproduces_sec_4_2(thesis_reference):
     """At once settles faster and tracks closer than separately: 2.11 s against 2.52 s at k0 = 10 and 8.44 s against
     8.59 s at k0 = 1; every number within 0.5 % of the independent reference."""
-    refs = {("thesis-4.2", "joint"): "sf_circle_k0_10_once", ("thesis-4.2", "separate"): "sf_circle_k0_10_sep",
-            ("thesis-6.1", "joint"): "sf_circle_k0_1_once", ("thesis-6.1", "separate"): "sf_circle_k0_1_sep"}  # fmt: skip
+    refs = {
+        ("thesis-4.2", "joint"): "sf_circle_k0_10_once",
+        ("thesis-4.2", "separate"): "sf_circle_k0_10_sep",
+        ("thesis-6.1", "joint"): "sf_circle_k0_1_once",
+        ("thesis-6.1", "separate"): "sf_circle_k0_1_sep",
+    }
     rows = {(r["scenario"], r["saturation"]): r for r in thesis_comparison()}
     for key, name in refs.items():
         ref = thesis_reference["runs"][name]
         assert rows[key]["settling_time"] == pytest.approx(ref["settling_time_2pct"], rel=5e-3)
         assert rows[key]["mean_position_error"] == pytest.approx(ref["mean_pos_err"], rel=5e-3)
-    thesis = {("thesis-4.2", "joint"): 2.11, ("thesis-4.2", "separate"): 2.52, ("thesis-6.1", "joint"): 8.44,
-              ("thesis-6.1", "separate"): 8.59}  # fmt: skip
+    thesis = {
+        ("thesis-4.2", "joint"): 2.11,
+        ("thesis-4.2", "separate"): 2.52,
+        ("thesis-6.1", "joint"): 8.44,
+        ("thesis-6.1", "separate"): 8.59,
+    }
     for key, claimed in thesis.items():
         assert rows[key]["settling_time"] == pytest.approx(claimed, rel=5e-3)
 
@@ -301,8 +333,9 @@ def test_tuned_comparison_tunes_each_variant_alike(tmp_path, monkeypatch):
     def fake_tune(scenario, cfg, checkpoint, progress):
         calls.append((scenario.resolved["controller"], cfg, checkpoint))
         figures = {"objective": 1.0, "mean_position_error": 0.5, "settling_time": 2.0, "diverged": 0}
-        return types.SimpleNamespace(tuned_gains={"k_rho": 2.0}, validation={"initial": figures, "tuned": figures},
-                                     timing={"compile_s": 1.0})
+        return types.SimpleNamespace(
+            tuned_gains={"k_rho": 2.0}, validation={"initial": figures, "tuned": figures}, timing={"compile_s": 1.0}
+        )
 
     monkeypatch.setattr(jaxquad.studies.tuning, "tune", fake_tune)
     rows = tuned_comparison(str(tmp_path), preset="tune-of", steps=3, progress=False)

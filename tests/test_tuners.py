@@ -31,8 +31,10 @@ def scenario():
 @pytest.fixture(scope="module")
 def runs(scenario):
     """Each gradient-free method run twice with the same seed, and once with another."""
-    return {m: [tune(scenario, {**SMALL, "method": m, **extra}, progress=False) for extra in ({}, {}, {"seed": 5})]
-            for m in ("cmaes", "bo", "random")}  # fmt: skip
+    return {
+        m: [tune(scenario, {**SMALL, "method": m, **extra}, progress=False) for extra in ({}, {}, {"seed": 5})]
+        for m in ("cmaes", "bo", "random")
+    }
 
 
 def test_a_population_flies_as_its_candidates_one_by_one(scenario):
@@ -55,8 +57,9 @@ def test_the_true_objective_is_position_error_plus_w_times_the_settling_time(sce
     objective, batch = make_objective(scenario, cfg), draw_batch(scenario, cfg, 2, cfg.seed)
     m = {k: np.asarray(v) for k, v in evaluate(objective, objective.gain_map.theta0(), batch).items()}
     assert not m["diverged"].any()
-    np.testing.assert_allclose(m["true_objective"], m["mean_position_error"] + cfg.settling_weight * m["settling_time"],
-                               rtol=1e-14)  # fmt: skip
+    np.testing.assert_allclose(
+        m["true_objective"], m["mean_position_error"] + cfg.settling_weight * m["settling_time"], rtol=1e-14
+    )
     assert not np.allclose(m["true_objective"], m["objective"])  # the surrogate is a different number
 
 
@@ -91,14 +94,21 @@ def test_cmaes_population_is_one_program_of_population_times_batch(runs):
 
 def test_budgets_stop_a_run_and_it_resumes_with_a_larger_one(scenario, tmp_path):
     ckpt = tmp_path / "c.npz"
-    short = tune(scenario, {**SMALL, "method": "random", "steps": 10, "budget_rollouts": 13}, checkpoint=ckpt,
-                 progress=False)  # fmt: skip
+    short = tune(
+        scenario, {**SMALL, "method": "random", "steps": 10, "budget_rollouts": 13}, checkpoint=ckpt, progress=False
+    )
     assert short.budget["rollouts"] == 12 and short.budget["stopped_by"] == "budget_rollouts"  # 2 steps of 3 x 2
-    longer = tune(scenario, {**SMALL, "method": "random", "steps": 10, "budget_rollouts": 18}, checkpoint=ckpt,
-                  resume=True, progress=False)  # fmt: skip
+    longer = tune(
+        scenario,
+        {**SMALL, "method": "random", "steps": 10, "budget_rollouts": 18},
+        checkpoint=ckpt,
+        resume=True,
+        progress=False,
+    )
     whole = tune(scenario, {**SMALL, "method": "random", "steps": 3}, progress=False)
     assert longer.budget["rollouts"] == 18 and longer.evaluations == [
-        {**e, "wall_s": longer.evaluations[i]["wall_s"]} for i, e in enumerate(whole.evaluations)]
+        {**e, "wall_s": longer.evaluations[i]["wall_s"]} for i, e in enumerate(whole.evaluations)
+    ]
     timed = tune(scenario, {**SMALL, "method": "random", "steps": 10, "budget_seconds": 1e-9}, progress=False)
     assert timed.budget["stopped_by"] == "budget_seconds" and timed.steps_done == 1
     adam = tune(scenario, {**SMALL, "steps": 10, "budget_rollouts": 5}, progress=False)
@@ -128,13 +138,28 @@ def test_a_search_on_the_true_objective_ranks_by_it(scenario):
     run = tune(scenario, {**SMALL, "method": "random", "objective": "true"}, progress=False)
     best = min(run.evaluations, key=lambda e: e["true_objective"])
     assert run.evaluations[-1]["theta"] is not None and run.history[-2]["train"]["true_objective"] == pytest.approx(
-        best["true_objective"], rel=1e-12)
+        best["true_objective"], rel=1e-12
+    )
 
 
 def test_cli_tune_method_writes_the_json_contract(tmp_path):
     out = tmp_path / "t.json"
-    argv = ["tune", "thesis-4.2", "--method", "cmaes", "--steps", "2", "--batch", "2", "--json", str(out),
-            "--set", "tuning.validation_batch=2", "--set", "tuning.population=3"] + sum([["--set", s] for s in SHORT_SF], [])  # fmt: skip
+    argv = [
+        "tune",
+        "thesis-4.2",
+        "--method",
+        "cmaes",
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--json",
+        str(out),
+        "--set",
+        "tuning.validation_batch=2",
+        "--set",
+        "tuning.population=3",
+    ] + sum([["--set", s] for s in SHORT_SF], [])
     assert main(argv) == 0
     doc = json.loads(out.read_text())
     assert doc["method"] == "cmaes" and doc["tuning"]["method"] == "cmaes"
@@ -144,18 +169,21 @@ def test_cli_tune_method_writes_the_json_contract(tmp_path):
     assert doc["budget"]["rollouts"] == 12
 
 
-@pytest.mark.parametrize("tuning, message", [
-    ({"method": "nelder"}, "method = 'nelder' is unknown"),
-    ({"budget_rollouts": 0}, "budget_rollouts must be a positive integer"),
-    ({"budget_seconds": -1.0}, "budget_seconds must be positive"),
-    ({"budget_seconds": 0}, "budget_seconds must be positive"),
-    ({"method": "cmaes", "population": 1}, "population must be an integer >= 2"),
-    ({"objective": "true"}, "adam needs 'surrogate'"),
-    ({"method": "bo", "resample": True}, "resample = true applies to adam"),
-    ({"method": "random", "box": 0.0}, "box must be positive"),
-    ({"method": "random", "box": 50.0}, "keep box <= 20"),
-    ({"objective": "exact"}, "objective = 'exact' is unknown"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "tuning, message",
+    [
+        ({"method": "nelder"}, "method = 'nelder' is unknown"),
+        ({"budget_rollouts": 0}, "budget_rollouts must be a positive integer"),
+        ({"budget_seconds": -1.0}, "budget_seconds must be positive"),
+        ({"budget_seconds": 0}, "budget_seconds must be positive"),
+        ({"method": "cmaes", "population": 1}, "population must be an integer >= 2"),
+        ({"objective": "true"}, "adam needs 'surrogate'"),
+        ({"method": "bo", "resample": True}, "resample = true applies to adam"),
+        ({"method": "random", "box": 0.0}, "box must be positive"),
+        ({"method": "random", "box": 50.0}, "keep box <= 20"),
+        ({"objective": "exact"}, "objective = 'exact' is unknown"),
+    ],
+)
 def test_bad_tuner_input_is_refused_with_the_reason(tuning, message):
     with pytest.raises((ValueError, ScenarioError), match=message):
         load("thesis-4.2").tuning(tuning)

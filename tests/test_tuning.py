@@ -1,4 +1,5 @@
-"""Gradient-based tuning: exact gradients, constraints kept by construction, divergence without NaN, resume, bad input."""
+"""Gradient-based tuning: exact gradients, constraints kept by construction, divergence without NaN, resume, bad
+input."""
 
 import json
 import subprocess
@@ -58,7 +59,9 @@ def _central_differences(objective, theta, batch, h=1e-5, loss=None):
     """Central differences of the batch loss (by default its forward program, evaluate) in every tuned direction."""
     loss = loss or (lambda th: float(jnp.mean(evaluate(objective, th, batch)["objective"])))
     flat, unravel = jax.flatten_util.ravel_pytree(theta)
-    return np.array([(loss(unravel(flat.at[i].add(h))) - loss(unravel(flat.at[i].add(-h)))) / (2 * h) for i in range(flat.size)])
+    return np.array(
+        [(loss(unravel(flat.at[i].add(h))) - loss(unravel(flat.at[i].add(-h)))) / (2 * h) for i in range(flat.size)]
+    )
 
 
 @pytest.mark.slow
@@ -66,8 +69,10 @@ def test_gradient_through_the_sampled_mambo_loop():
     """The same check through the 5 ms loop: Mambo sensors with noise, one sample of delay, the estimator chain,
     forward-Euler observer, rotors, each member's noise sigmas randomised; output feedback from tune-of-5ms's start
     over 0.5 s."""
-    s = load("tune-of-5ms", ["simulation.duration=0.5", "tuning.tune=['k_rho', 'k_nu', 'L1', 'K_omega', 'c_R']",
-                             "tuning.noise=0.5"])  # fmt: skip
+    s = load(
+        "tune-of-5ms",
+        ["simulation.duration=0.5", "tuning.tune=['k_rho', 'k_nu', 'L1', 'K_omega', 'c_R']", "tuning.noise=0.5"],
+    )
     cfg = s.tuning()
     objective, batch = make_objective(s, cfg), draw_batch(s, cfg, 2, cfg.seed)
     assert batch.keys is not None and objective.sampling.sensors == "mambo" and objective.sampling.rotors
@@ -150,8 +155,13 @@ def test_resumed_run_ends_with_the_same_gains(tmp_path, swallowed_ctrl_c):
     assert [r["step"] for r in resumed.history] == [r["step"] for r in whole.history] == [0, 1, 2, 3, 4]
     other = load("thesis-4.2", [*SHORT_SF, "gains.k_rho=2.0"])
     with pytest.raises(ValueError, match="different scenario"):
-        tune(other, other.tuning({"steps": 4, "batch": 2, "validation_batch": 2}), checkpoint=tmp_path / "half.npz",
-             resume=True, progress=False)  # fmt: skip
+        tune(
+            other,
+            other.tuning({"steps": 4, "batch": 2, "validation_batch": 2}),
+            checkpoint=tmp_path / "half.npz",
+            resume=True,
+            progress=False,
+        )
     with pytest.raises(ValueError, match="no checkpoint"):
         tune(s, cfg, checkpoint=tmp_path / "missing.npz", resume=True, progress=False)
 
@@ -195,8 +205,20 @@ def test_cli_tune_writes_the_json_contract_and_plots(tmp_path, capsys):
     out, plots = tmp_path / "t.json", tmp_path / "plots"
     sets = [a for kv in SHORT_SF for a in ("--set", kv)]
     same = ["tuning.validation_batch=2", "tuning.checkpoint_every=1", "tuning.validate_every=2"]  # as the resume test
-    argv = ["tune", "thesis-4.2", *sets, *[a for kv in same for a in ("--set", kv)], "--steps", "4", "--batch", "2",
-            "--json", str(out), "--plot", str(plots)]  # fmt: skip
+    argv = [
+        "tune",
+        "thesis-4.2",
+        *sets,
+        *[a for kv in same for a in ("--set", kv)],
+        "--steps",
+        "4",
+        "--batch",
+        "2",
+        "--json",
+        str(out),
+        "--plot",
+        str(plots),
+    ]
     assert main(argv) == 0
     printed = capsys.readouterr().out
     assert "k_rho" in printed and "validation" in printed
@@ -222,9 +244,24 @@ def test_tuning_cuts_the_state_feedback_validation_objective_by_30_percent(tmp_p
     command line in a process of its own at XLA's default optimisation level: its 60 updates outweigh their compile,
     so level 0 (tests/conftest.py) would cost it more than it saves (alone: 59.3 s at level 0, 37.0 s here)."""
     out = tmp_path / "tune-sf.json"
-    subprocess.run([sys.executable, "-m", "jaxquad", "tune", "tune-sf", "--set", "tuning.batch=8", "--set",
-                    "tuning.validation_batch=16", "--json", str(out)], check=True, capture_output=True,
-                   env=default_optimization_env)  # fmt: skip
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jaxquad",
+            "tune",
+            "tune-sf",
+            "--set",
+            "tuning.batch=8",
+            "--set",
+            "tuning.validation_batch=16",
+            "--json",
+            str(out),
+        ],
+        check=True,
+        capture_output=True,
+        env=default_optimization_env,
+    )
     doc = json.loads(out.read_text())
     v = doc["validation"]
     assert v["tuned"]["diverged"] == 0 and v["initial"]["diverged"] == 0

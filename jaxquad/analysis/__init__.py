@@ -1,2 +1,2 @@
 """Layer 4, analyses of the closed loop: Lyapunov functions (5.9), (5.27) and their rates, the altitude error
-systems, stiffness and the sample-time study. Imports the layers below."""
+systems, stiffness and one sampled loop's stability over Ts. Imports the layers below."""

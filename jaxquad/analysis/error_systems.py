@@ -7,12 +7,15 @@ is exactly the time derivative of (5.9).
 
 from __future__ import annotations
 
+from typing import cast
+
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from jaxquad.analysis.lyapunov import v_5_9, vdot_b1
+from jaxquad.control.base import ControlArgs
 from jaxquad.control.output_feedback import FilterState, OutputFeedback, OutputFeedbackGains
 from jaxquad.control.saturation import k_inf
 from jaxquad.model.dynamics import E3
@@ -38,14 +41,22 @@ def altitude_error_field(gains: OutputFeedbackGains, model: QuadrotorModel, refe
     translational_filter of the output-feedback controller with the joint saturation and nuhat_input 'u', the law
     (B.1) is derived for); omega_r(t) and f_r(t) of the reference path."""
     controller = OutputFeedback()  # built here, not at import: its constants are JAX arrays
+    args = ControlArgs(gains=gains, model=model, reference=reference)
 
-    def field(t, s: AltitudeErrorState, args=None) -> AltitudeErrorState:
+    def field(t, s: AltitudeErrorState, _=None) -> AltitudeErrorState:
         ref = reference_state(reference.path, model, t)
-        u = controller.virtual_control(gains, model, reference, s.rho_e_hat, s.nu_e_hat)
-        filtered = FilterState(rho_e_hat=s.rho_e_hat, nu_e_hat=s.nu_e_hat, z=s.z, rho_e=s.rho_e,
-                               q3=E3.astype(u.dtype), omega_r=ref.omega_r, f_r=ref.f_r, f_r_dot=ref.f_r_dot)  # fmt: skip
-        rho_e_hat_dot, nu_e_hat_dot, z_dot = controller.translational_filter(gains, model, reference, filtered,
-                                                                           ref.omega_r)  # fmt: skip
+        u = controller.virtual_control(args, s.rho_e_hat, s.nu_e_hat)
+        filtered = FilterState(
+            rho_e_hat=s.rho_e_hat,
+            nu_e_hat=s.nu_e_hat,
+            z=s.z,
+            rho_e=s.rho_e,
+            q3=cast(Array, E3.astype(u.dtype)),
+            omega_r=ref.omega_r,
+            f_r=ref.f_r,
+            f_r_dot=ref.f_r_dot,
+        )
+        rho_e_hat_dot, nu_e_hat_dot, z_dot = controller.translational_filter(args, filtered, ref.omega_r)
         return AltitudeErrorState(
             rho_e=-jnp.cross(ref.omega_r, s.rho_e) + s.nu_e,
             nu_e=-jnp.cross(ref.omega_r, s.nu_e) + u,
@@ -79,13 +90,22 @@ class AltitudeErrorRun(eqx.Module):
 
 
 @eqx.filter_jit
-def simulate_altitude_error(gains, model, reference, s0: AltitudeErrorState, ts: Array, rtol=1e-8, atol=1e-10) -> AltitudeErrorRun:
+def simulate_altitude_error(
+    gains, model, reference, s0: AltitudeErrorState, ts: Array, rtol=1e-8, atol=1e-10
+) -> AltitudeErrorRun:
     """The reduced system from s0, saved at ts (dopri5: the reduced system is not stiff)."""
     field = altitude_error_field(gains, model, reference)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field), diffrax.Dopri5(), t0=ts[0], t1=ts[-1], dt0=None, y0=s0, saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol), max_steps=100_000,
-    )  # fmt: skip
+        diffrax.ODETerm(field),
+        diffrax.Dopri5(),
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=None,
+        y0=s0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        max_steps=100_000,
+    )
     kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
 
     def at(t, s):
@@ -95,6 +115,12 @@ def simulate_altitude_error(gains, model, reference, s0: AltitudeErrorState, ts:
     V, dV, B1 = jax.vmap(at)(ts, sol.ys)
     rho_n = jnp.linalg.norm(sol.ys.rho_e, axis=-1)
     return AltitudeErrorRun(
-        ts=ts, states=sol.ys, V=V, dV=dV, B1=B1, mean_rho_e_norm=time_average(ts, rho_n),
-        mean_nu_e_norm=time_average(ts, jnp.linalg.norm(sol.ys.nu_e, axis=-1)), settling_time=settling_time(ts, rho_n)[0],
-    )  # fmt: skip
+        ts=ts,
+        states=sol.ys,
+        V=V,
+        dV=dV,
+        B1=B1,
+        mean_rho_e_norm=time_average(ts, rho_n),
+        mean_nu_e_norm=time_average(ts, jnp.linalg.norm(sol.ys.nu_e, axis=-1)),
+        settling_time=settling_time(ts, rho_n)[0],
+    )

@@ -1,6 +1,6 @@
 """Lyapunov functions of the output-feedback controller: V of (5.9) with the coefficients of B.1 and its derivative
 (B.1), V of (5.27) and its derivative (B.2), a monotonicity summary of a sampled V(t), and `diagnostics`, the rollout
-observer that samples them along a run from the controller's own terms (jaxquad.sim.rollout).
+observer that samples them along a run from the controller's own law (jaxquad.sim.rollout).
 
 (5.11) as printed is off by a factor k0^2 (docs/model.md section 9.1): V_sigma here is the integral that makes
 grad V_sigma = sigma, and the printed form is kept as `v_sigma_printed` for comparison only.
@@ -8,11 +8,13 @@ grad V_sigma = sigma, and the printed form is kept as `v_sigma_printed` for comp
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.control.output_feedback import OutputFeedback
+from jaxquad.control.output_feedback import EstimatorState
 from jaxquad.control.saturation import k_inf, sigma
 from jaxquad.core.so3 import rotation_angle, skew
 
@@ -36,27 +38,31 @@ def b1_coefficients(k_rho, k_nu, L) -> tuple[Array, Array, Array, Array]:
 
 
 def v_sigma(e: Array, k0, kinf) -> Array:
-    """(5.11), corrected: (1/2) int_0^{e^T e} k0 k_inf / sqrt(k_inf^2 + k0^2 x) dx = (k_inf/k0)(sqrt(k_inf^2 + k0^2 e^T e) - k_inf)."""
+    """(5.11), corrected: (1/2) int_0^{e^T e} k0 k_inf / sqrt(k_inf^2 + k0^2 x) dx
+    = (k_inf/k0)(sqrt(k_inf^2 + k0^2 e^T e) - k_inf)."""
     return (kinf / k0) * (jnp.sqrt(kinf**2 + k0**2 * jnp.dot(e, e)) - kinf)
 
 
 def v_sigma_printed(e: Array, k0, kinf) -> Array:
-    """(5.11) as printed, k0 k_inf sqrt(k_inf^2 + k0^2 e^T e) - k0 k_inf^2: k0^2 times the integral (not a valid V_sigma)."""
+    """(5.11) as printed, k0 k_inf sqrt(k_inf^2 + k0^2 e^T e) - k0 k_inf^2: k0^2 times the integral (not a valid
+    V_sigma)."""
     return k0 * kinf * jnp.sqrt(kinf**2 + k0**2 * jnp.dot(e, e)) - k0 * kinf**2
 
 
 def v_5_9(gains, kinf, rho_e, nu_e, rho_e_hat, nu_e_hat, z) -> Array:
-    """(5.9): V_sigma(e) + k_rho/2 |nu_e|^2 + alpha/2 |rho~ - beta nu~|^2 + alpha gamma/2 |nu~|^2 + alpha delta/2 |z~|^2,
-    e = k_rho rho_e_hat + k_nu nu_e_hat, rho~ = rho_e - rho_e_hat, nu~ = nu_e - nu_e_hat, z~ = z - rho~ (5.6)-(5.8)."""
+    """(5.9): V_sigma(e) + k_rho/2 |nu_e|^2 + alpha/2 |rho~ - beta nu~|^2 + alpha gamma/2 |nu~|^2
+    + alpha delta/2 |z~|^2, e = k_rho rho_e_hat + k_nu nu_e_hat, rho~ = rho_e - rho_e_hat, nu~ = nu_e - nu_e_hat,
+    z~ = z - rho~ (5.6)-(5.8)."""
     alpha, beta, gamma, delta = b1_coefficients(gains.k_rho, gains.k_nu, gains.L)
     rt, nt = rho_e - rho_e_hat, nu_e - nu_e_hat
     zt = z - rt
     p = rt - beta * nt
     e = gains.k_rho * rho_e_hat + gains.k_nu * nu_e_hat
     return (
-        v_sigma(e, gains.k0, kinf) + 0.5 * gains.k_rho * jnp.dot(nu_e, nu_e)
+        v_sigma(e, gains.k0, kinf)
+        + 0.5 * gains.k_rho * jnp.dot(nu_e, nu_e)
         + 0.5 * alpha * (jnp.dot(p, p) + gamma * jnp.dot(nt, nt) + delta * jnp.dot(zt, zt))
-    )  # fmt: skip
+    )
 
 
 def vdot_b1(gains, kinf, rho_e, nu_e, rho_e_hat, nu_e_hat, z) -> Array:
@@ -71,10 +77,18 @@ def vdot_b1(gains, kinf, rho_e, nu_e, rho_e_hat, nu_e_hat, z) -> Array:
     s = sigma(gains.k_rho * rho_e_hat + gains.k_nu * nu_e_hat, gains.k0, kinf)
     c = gains.k_rho * L1 + gains.k_nu * L2
     return (
-        -gains.k_nu * jnp.dot(s, s) + c * jnp.dot(s, rt) - gains.k_rho * jnp.dot(s, nt) + c * jnp.dot(s, zt)
-        + alpha * (-L1 / 3.0 * jnp.dot(rt, rt) - 2.0 * L1 / (3.0 * L2) * jnp.dot(nt, nt) - 4.0 / 3.0 * jnp.dot(nt, zt)
-                   - L3 / 3.0 * jnp.dot(zt, zt))
-    )  # fmt: skip
+        -gains.k_nu * jnp.dot(s, s)
+        + c * jnp.dot(s, rt)
+        - gains.k_rho * jnp.dot(s, nt)
+        + c * jnp.dot(s, zt)
+        + alpha
+        * (
+            -L1 / 3.0 * jnp.dot(rt, rt)
+            - 2.0 * L1 / (3.0 * L2) * jnp.dot(nt, nt)
+            - 4.0 / 3.0 * jnp.dot(nt, zt)
+            - L3 / 3.0 * jnp.dot(zt, zt)
+        )
+    )
 
 
 def v_5_27(gains, J, V, R_d, R_hat, Q, omega_e, omega_tilde) -> Array:
@@ -83,18 +97,22 @@ def v_5_27(gains, J, V, R_d, R_hat, Q, omega_e, omega_tilde) -> Array:
     a = V @ (R_d @ R_hat.T).T - V  # rows (R_d R_hat^T v_i - v_i)^T
     b = V @ (R_hat @ Q.T).T - V
     return (
-        0.5 * gains.k @ jnp.sum(a * a, axis=1) + 0.5 * omega_e @ (J @ omega_e)
-        + 0.5 * gains.k @ jnp.sum(b * b, axis=1) + 0.5 / gains.c_omega * omega_tilde @ (J @ omega_tilde)
-    )  # fmt: skip
+        0.5 * gains.k @ jnp.sum(a * a, axis=1)
+        + 0.5 * omega_e @ (J @ omega_e)
+        + 0.5 * gains.k @ jnp.sum(b * b, axis=1)
+        + 0.5 / gains.c_omega * omega_tilde @ (J @ omega_tilde)
+    )
 
 
 def vdot_b2(gains, V, R_d, R_hat, Q, omega_e, omega_tilde) -> Array:
-    """(B.2): -c_R |sum k_i S(R_hat^T v_i)(R_d^T v_i + Q^T v_i)|^2 - omega_e^T K_omega omega_e - omega~^T (C_omega/c_omega) omega~."""
+    """(B.2): -c_R |sum k_i S(R_hat^T v_i)(R_d^T v_i + Q^T v_i)|^2 - omega_e^T K_omega omega_e
+    - omega~^T (C_omega/c_omega) omega~."""
     m = sum(gains.k[i] * skew(R_hat.T @ V[i]) @ (R_d.T @ V[i] + Q.T @ V[i]) for i in range(3))
     return (
-        -gains.c_R * jnp.dot(m, m) - omega_e @ (gains.K_omega * omega_e)
+        -gains.c_R * jnp.dot(m, m)
+        - omega_e @ (gains.K_omega * omega_e)
         - omega_tilde @ (gains.C_omega / gains.c_omega * omega_tilde)
-    )  # fmt: skip
+    )
 
 
 def monotonicity(ts, V, rel_tol: float = 1e-7, abs_tol: float = 1e-14, floor_fraction: float = 1e-8) -> dict:
@@ -108,7 +126,13 @@ def monotonicity(ts, V, rel_tol: float = 1e-7, abs_tol: float = 1e-14, floor_fra
     inc = dV > rel_tol * V[:-1] + abs_tol
     floor = floor_fraction * V[0]
     i_min = int(np.argmin(V))
-    out = {"V0": float(V[0]), "V_end": float(V[-1]), "V_min": float(V[i_min]), "t_V_min": float(ts[i_min]), "floor": float(floor)}
+    out: dict[str, Any] = {
+        "V0": float(V[0]),
+        "V_end": float(V[-1]),
+        "V_min": float(V[i_min]),
+        "t_V_min": float(ts[i_min]),
+        "floor": float(floor),
+    }
     for name, mask in (("raw", inc), ("above_floor", inc & (V[:-1] > floor))):
         idx = np.flatnonzero(mask)
         rel = np.where(mask, dV / np.maximum(np.abs(V[:-1]), 1e-300), 0.0)
@@ -122,33 +146,34 @@ def monotonicity(ts, V, rel_tol: float = 1e-7, abs_tol: float = 1e-14, floor_fra
     return out
 
 
-def diagnostics(controller, params, y, c, terms) -> dict[str, Array]:
-    """A rollout observer (jaxquad.sim.rollout): for output feedback, (5.9), (5.27), their claimed derivatives (B.1),
-    (B.2) and the estimation errors at one output sample, from the controller's own terms there; nothing for state
-    feedback. Uses the true nu_e (the simulator knows it; the controller never does)."""
-    if not isinstance(controller, OutputFeedback):
+def diagnostics(controller, params, y, c, law) -> dict[str, Array]:
+    """A rollout observer (jaxquad.sim.rollout): for a controller whose estimator is the output-feedback one
+    (EstimatorState, the observers (5.5) and (5.19)), (5.9), (5.27), their claimed derivatives (B.1), (B.2) and the
+    estimation errors at one output sample, from the controller's own law there; nothing for any other controller.
+    Uses the true nu_e (the simulator knows it; the controller never does)."""
+    if controller.estimator is not EstimatorState:
         return {}
     gains, model = params.gains, params.model
-    t = terms
-    nu_e = t.ref.velocity_error(y.R, y.nu)
+    nu_e = law.ref.velocity_error(y.R, y.nu)
     kinf = k_inf(gains.kinf_factor, params.reference.f_min, model.m)
-    V = controller.directions.astype(t.Q.dtype)
-    trans = (gains, kinf, t.rho_e, nu_e, c.rho_e_hat, c.nu_e_hat, c.z)
-    att = (t.R_d, c.R_hat, t.Q, t.omega_e, t.omega_tilde)
+    V = controller.directions.astype(law.Q.dtype)
+    trans = (gains, kinf, law.rho_e, nu_e, c.rho_e_hat, c.nu_e_hat, c.z)
+    att = (law.R_d, c.R_hat, law.Q, law.omega_e, law.omega_tilde)
     return {
         "V_5_9": v_5_9(*trans),
         "B_1": vdot_b1(*trans),
         "V_5_27": v_5_27(gains, model.J, V, *att),
         "B_2": vdot_b2(gains, V, *att),
-        "rho_e_tilde_norm": jnp.linalg.norm(t.rho_e - c.rho_e_hat),
+        "rho_e_tilde_norm": jnp.linalg.norm(law.rho_e - c.rho_e_hat),
         "nu_e_tilde_norm": jnp.linalg.norm(nu_e - c.nu_e_hat),
-        "angle_R_tilde": rotation_angle(t.R_tilde),
-        "omega_tilde_norm": jnp.linalg.norm(t.omega_tilde),
+        "angle_R_tilde": rotation_angle(law.R_tilde),
+        "omega_tilde_norm": jnp.linalg.norm(law.omega_tilde),
         "angle_R_hat": rotation_angle(c.R_hat),
         "omega_hat_norm": jnp.linalg.norm(c.omega_hat),
     }
 
 
 def observer_for(controller):
-    """The rollout observer worth running for this controller: diagnostics for output feedback, else None."""
-    return diagnostics if isinstance(controller, OutputFeedback) else None
+    """The rollout observer worth running for this controller: diagnostics where its estimator is the
+    output-feedback one (EstimatorState), else None."""
+    return diagnostics if controller.estimator is EstimatorState else None

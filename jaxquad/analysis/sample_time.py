@@ -6,6 +6,7 @@ R exp(S(delta)) and read back as vee of the skew part of R_0^T R, so SO(3) adds 
 stable at Ts when every eigenvalue of that Jacobian lies in the closed unit disc (to STABILITY_TOL): the Mambo's
 estimator has modes at exactly 1 (dead-reckoned x, y and yaw, and the covariance of its position filter, which no
 measurement updates). One compiled program per (integrator, sensors) serves the whole grid (vmap over Ts).
+`stability` analyses one loop; the study over integrators and sensors is jaxquad.studies.sample_time.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.core.programs import compile_program
 from jaxquad.core.so3 import exp as so3_exp
 from jaxquad.core.so3 import vee
@@ -27,7 +27,7 @@ from jaxquad.model.estimators import MamboEstimator
 from jaxquad.model.reference import reference_state
 from jaxquad.sim.rollout import on_mean_wind
 from jaxquad.sim.sampled import Carry, initial_carry, sample_step
-from jaxquad.sim.settings import INTEGRATORS, SENSOR_KINDS, Hardware, LoopParams, Sampling, mambo_hardware
+from jaxquad.sim.settings import Hardware, LoopParams, Sampling, mambo_hardware
 
 Array = jax.Array
 
@@ -57,13 +57,13 @@ def tangent_jacobian(step, carry: Carry) -> Array:
     paths, treedef = jax.tree_util.tree_flatten_with_path(carry)
     leaves = [leaf for _, leaf in paths]
     active = [jnp.issubdtype(leaf.dtype, jnp.floating) and not _is_covariance(path) for path, leaf in paths]
-    sizes = [3 if _is_rotation(leaf) else leaf.size for leaf, a in zip(leaves, active) if a]
+    sizes = [3 if _is_rotation(leaf) else leaf.size for leaf, a in zip(leaves, active, strict=True) if a]
     splits = np.cumsum(sizes)[:-1]
 
     def perturb(delta):
         parts = iter(jnp.split(delta, splits))
         out = []
-        for leaf, a in zip(leaves, active):
+        for leaf, a in zip(leaves, active, strict=True):
             if not a:
                 out.append(leaf)
             elif _is_rotation(leaf):
@@ -76,7 +76,7 @@ def tangent_jacobian(step, carry: Carry) -> Array:
 
     def coordinates(new):
         out = []
-        for leaf, ref, a in zip(jax.tree.leaves(new), nominal, active):
+        for leaf, ref, a in zip(jax.tree.leaves(new), nominal, active, strict=True):
             if a:
                 out.append(vee(0.5 * (ref.T @ leaf - leaf.T @ ref)) if _is_rotation(leaf) else (leaf - ref).ravel())
         return jnp.concatenate(out)
@@ -100,12 +100,19 @@ def _jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Har
     return jax.vmap(at)(Ts_grid)
 
 
-def one_sample_jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid,
-                         timing: dict | None = None) -> np.ndarray:  # fmt: skip
+def one_sample_jacobians(
+    controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid, timing: dict | None = None
+) -> np.ndarray:
     """(len(Ts_grid), n, n): the one-sample Jacobian at the reference for each Ts (noise off, and the gusts: the loop
     on its mean wind). timing, if given, gets the seconds spent compiling (compile_s) and running (run_s) added to
     it."""
-    args = (controller, sampling, on_mean_wind(params), hardware, jnp.asarray(Ts_grid, dtype=params.reference.f_min.dtype))
+    args = (
+        controller,
+        sampling,
+        on_mean_wind(params),
+        hardware,
+        jnp.asarray(Ts_grid, dtype=params.reference.f_min.dtype),
+    )
     compiled = compile_program(_jacobians, args)  # kept in memory: the refined grid reuses it
     t0 = time.perf_counter()
     out = np.asarray(compiled())
@@ -128,39 +135,35 @@ def largest_stable(grid: np.ndarray, radii: np.ndarray) -> float | None:
     return float(grid[stable[-1]]) if stable.size else None
 
 
-def study(controller, params: LoopParams, base: Sampling, grid=GRID, integrators=INTEGRATORS, sensors=SENSOR_KINDS,
-          refine: bool = True, progress=None) -> dict:  # fmt: skip
-    """For each (controller_integrator, sensors): the spectral radius over the grid, whether each Ts is stable, the
-    largest stable grid Ts and, with `refine`, the stability bound located between it and the next grid point (a second grid of the same length,
-    so the compiled program is reused). The 'exact' integrator needs a controller state; state feedback has none, so
-    all three integrators coincide there."""
+def stability(
+    controller, params: LoopParams, sampling: Sampling, *, grid=GRID, refine: bool = True, timing: dict | None = None
+) -> dict:
+    """The loop of `sampling` (its controller_integrator and sensors, noise off) over the grid: the spectral radius,
+    whether each Ts is stable, the largest stable grid Ts and, with `refine`, the stability bound located between it
+    and the next grid point (a second grid of the same length, so the compiled program is reused). timing, if given,
+    gets the seconds spent compiling and running added to it."""
     grid = np.asarray(grid, dtype=np.float64)
-    results, timing = [], {"compile_s": 0.0, "run_s": 0.0}
-    for integrator in integrators:
-        for kind in sensors:
-            stop_if_interrupted()
-            sampling = dataclasses.replace(base, controller_integrator=integrator, sensors=kind, noise_scale=0.0)
-            hardware = mambo_hardware(sampling)
-            radii, eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, grid, timing))
-            ts_max = largest_stable(grid, radii)
-            row = {
-                "controller_integrator": integrator,
-                "sensors": kind,
-                "max_stable_Ts": ts_max,
-                "stable": (radii <= 1.0 + STABILITY_TOL).tolist(),
-                "spectral_radius": radii.tolist(),
-                "dominant_eigenvalues": [_eig_summary(e, Ts) for e, Ts in zip(eigs, grid)],
-            }
-            if refine and ts_max is not None and ts_max < grid[-1]:
-                fine = np.linspace(ts_max, grid[np.searchsorted(grid, ts_max) + 1], len(grid))
-                fine_radii, fine_eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, fine, timing))
-                k = np.flatnonzero(fine_radii > 1.0 + STABILITY_TOL)[0]
-                row["stability_bound_Ts"] = [float(fine[k - 1]), float(fine[k])]
-                row["at_bound"] = _eig_summary(fine_eigs[k], fine[k])
-            results.append(row)
-            if progress is not None:
-                progress(row)
-    return {"grid": grid.tolist(), "stability_tol": STABILITY_TOL, "results": results, "timing": timing}
+    sampling = dataclasses.replace(sampling, noise_scale=0.0)
+    hardware = mambo_hardware(sampling)
+    radii, eigs = spectral_radii(one_sample_jacobians(controller, sampling, params, hardware, grid, timing))
+    ts_max = largest_stable(grid, radii)
+    row = {
+        "controller_integrator": sampling.controller_integrator,
+        "sensors": sampling.sensors,
+        "max_stable_Ts": ts_max,
+        "stable": (radii <= 1.0 + STABILITY_TOL).tolist(),
+        "spectral_radius": radii.tolist(),
+        "dominant_eigenvalues": [_eig_summary(e, Ts) for e, Ts in zip(eigs, grid, strict=True)],
+    }
+    if refine and ts_max is not None and ts_max < grid[-1]:
+        fine = np.linspace(ts_max, grid[np.searchsorted(grid, ts_max) + 1], len(grid))
+        fine_radii, fine_eigs = spectral_radii(
+            one_sample_jacobians(controller, sampling, params, hardware, fine, timing)
+        )
+        k = np.flatnonzero(fine_radii > 1.0 + STABILITY_TOL)[0]
+        row["stability_bound_Ts"] = [float(fine[k - 1]), float(fine[k])]
+        row["at_bound"] = _eig_summary(fine_eigs[k], fine[k])
+    return row
 
 
 def _eig_summary(eigs: np.ndarray, Ts: float) -> dict:
@@ -168,19 +171,3 @@ def _eig_summary(eigs: np.ndarray, Ts: float) -> dict:
     mu = complex(eigs[0])
     s = np.log(mu) / Ts if mu != 0 else complex(-np.inf)
     return {"Ts": float(Ts), "modulus": abs(mu), "mu": [mu.real, mu.imag], "log_mu_over_Ts": [s.real, s.imag]}
-
-
-TABLE_HEADER = (f"{'integrator':<10} {'sensors':<7} {'max stable Ts [s]':>18} {'bound in [s]':>24} {'radius at 5 ms':>15}"
-                "  dominant mode at the bound, log(mu)/Ts [1/s]")  # fmt: skip
-"""The header of table_row's lines."""
-
-
-def table_row(row: dict, grid=GRID) -> str:
-    """One line of the study's table: the largest stable Ts, the bracket of the bound, the spectral radius at 5 ms
-    and the dominant mode at the bound."""
-    at_5ms = int(np.argmin(np.abs(np.asarray(grid) - 0.005)))
-    ts, bound = row["max_stable_Ts"], row.get("stability_bound_Ts")
-    mode = row.get("at_bound", {}).get("log_mu_over_Ts")
-    return (f"{row['controller_integrator']:<10} {row['sensors']:<7} {'none' if ts is None else f'{ts:.3g}':>18} "
-            f"{'-' if bound is None else f'{bound[0]:.3g} .. {bound[1]:.3g}':>24} "
-            f"{row['spectral_radius'][at_5ms]:>15.6g}  {'-' if mode is None else f'{mode[0]:.4g} {mode[1]:+.4g}i'}")

@@ -42,7 +42,8 @@ def rk4_step_bound(lam: complex, iters: int = 200) -> float:
 
 
 def ros2_amplification(A: np.ndarray, h: float, S: np.ndarray) -> np.ndarray:
-    """The matrix of one ROS2 step (rosenbrock.ros2_step) of y' = A y over h, its W-matrix A's columns S."""
+    """The matrix of one ROS2 step (jaxquad.sim.integrators.ros2_step) of y' = A y over h, its W-matrix A's columns
+    S."""
     eye = np.eye(A.shape[0])
     W = np.zeros_like(A)
     W[:, S] = A[:, S]
@@ -52,7 +53,9 @@ def ros2_amplification(A: np.ndarray, h: float, S: np.ndarray) -> np.ndarray:
     return eye + h * (1.5 * k1 + 0.5 * k2)
 
 
-def stiffness(controller, params: LoopParams, t, x, c, ros2_dt: float = 0.005, stiff_states=("omega", "omega_hat")) -> dict:
+def stiffness(
+    controller, params: LoopParams, t, x, c, ros2_dt: float = 0.005, stiff_states=("omega", "omega_hat")
+) -> dict:
     """Eigen-analysis of the closed-loop Jacobian at one instant (plain values, JSON-ready).
 
     forward_euler_step_bound_s = min 2 |Re lam| / |lam|^2 over the non-neutral eigenvalues (|1 + h lam| <= 1);
@@ -86,14 +89,22 @@ def stiffness_table(reports: list[dict]) -> str:
     """A plain-text table of stiffness() reports side by side (one column per instant)."""
     rows = [("t [s]", [f"{r['t']:g}" for r in reports])]
     for i in range(6):
-        rows.append((f"eigenvalue {i + 1} (by |lambda|)", [f"{re:.6g} {'+-'[im < 0]} {abs(im):.6g}i" for re, im in (r["eigenvalues_top6"][i] for r in reports)]))
+        rows.append(
+            (
+                f"eigenvalue {i + 1} (by |lambda|)",
+                [f"{re:.6g} {'+-'[im < 0]} {abs(im):.6g}i" for re, im in (r["eigenvalues_top6"][i] for r in reports)],
+            )
+        )
     rows += [
         ("fastest |lambda| [1/s]", [f"{r['fastest_abs']:.6g}" for r in reports]),
         ("fastest time constant [s]", [f"{r['fastest_time_constant_s']:.4g}" for r in reports]),
         ("largest Re lambda [1/s]", [f"{r['max_real_part']:.3g}" for r in reports]),
         ("forward Euler step bound [s]", [f"{r['forward_euler_step_bound_s']:.4g}" for r in reports]),
         ("RK4 step bound [s]", [f"{r['rk4_step_bound_s']:.4g}" for r in reports]),
-        (f"ROS2 spectral radius at {reports[0]['ros2_dt_s']:g} s", [f"{r['ros2_spectral_radius']:.10g}" for r in reports]),
+        (
+            f"ROS2 spectral radius at {reports[0]['ros2_dt_s']:g} s",
+            [f"{r['ros2_spectral_radius']:.10g}" for r in reports],
+        ),
         ("neutral modes (left out)", [str(r["neutral_modes"]) for r in reports]),
     ]
     w = max(len(k) for k, _ in rows)
@@ -108,5 +119,15 @@ def rollout_stiffness(controller, params: LoopParams, sim, rollout, member: int 
     at = lambda tree, i: jax.tree.map(lambda a: a[member, i], tree)  # noqa: E731
     no_state = jnp.zeros((0,))  # a controller without state keeps none
     c = lambda i: no_state if rollout.controller_state is None else at(rollout.controller_state, i)  # noqa: E731
-    return [stiffness(controller, params, rollout.ts[member, i], at(rollout.x, i), c(i), ros2_dt=sim.dt,
-                      stiff_states=sim.stiff_states) for i in (0, -1)]  # fmt: skip
+    return [
+        stiffness(
+            controller,
+            params,
+            rollout.ts[member, i],
+            at(rollout.x, i),
+            c(i),
+            ros2_dt=sim.dt,
+            stiff_states=sim.stiff_states,
+        )
+        for i in (0, -1)
+    ]

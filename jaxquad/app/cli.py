@@ -1,5 +1,7 @@
-"""The command line: `jaxquad simulate | tune | study sample-time | study convergence (PRESET | FILE.toml)`, `jaxquad sweep FILE.toml`,
-`jaxquad compare-saturation [FILE.toml]`, `jaxquad presets`, `jaxquad reproduce` (docs/cli.md)."""
+"""The command line: `jaxquad simulate | tune | study sample-time | study convergence (PRESET | FILE.toml)`,
+`jaxquad evaluate GAINS (PRESET | FILE.toml)`, `jaxquad export TUNE.json`, `jaxquad sweep FILE.toml`,
+`jaxquad compare-saturation [FILE.toml]`, `jaxquad presets`, `jaxquad reproduce` (docs/cli.md). It parses, calls
+and prints."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from pathlib import Path
 
 import jax
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.interrupts import catching_ctrl_c
 from jaxquad.sim.settings import INTEGRATORS, SENSOR_KINDS
 
@@ -34,28 +37,32 @@ def _program_folder() -> str | None:
 
 
 def _writable_folder(folder: Path, what: str) -> None:
-    """ValueError unless folder exists as a writable folder or can be made one."""
+    """JaxquadError unless folder exists as a writable folder or can be made one."""
     existing = next(p for p in (folder, *folder.parents) if p.exists())
     if not existing.is_dir():
-        raise ValueError(f"{what}: {existing} is a file, so {folder} cannot be a folder; choose another path")
+        raise JaxquadError(f"{what}: {existing} is a file, so {folder} cannot be a folder; choose another path")
     try:  # a real probe: permissions alone do not tell (root, read-only mounts, /proc)
         with tempfile.TemporaryFile(dir=existing):
             pass
     except OSError as e:
-        raise ValueError(f"{what}: the folder {existing} is not writable ({e.strerror}); choose another path") from None
+        raise JaxquadError(
+            f"{what}: the folder {existing} is not writable ({e.strerror}); choose another path"
+        ) from None
 
 
 def _check_outputs(files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None) -> None:
     """Before any work: every output file ({flag: path}) can be written as a file, every output folder as a folder.
 
     Raises:
-        ValueError: a file path that is a folder, a folder path that is a file, or a place that cannot be written.
+        JaxquadError: a file path that is a folder, a folder path that is a file, or a place that cannot be written.
     """
     for flag, path in (files or {}).items():
         if path:
             if Path(path).is_dir():
-                raise ValueError(f"{flag} {path} is a folder; give a file name, e.g. {Path(path) / 'out'}"
-                                 f"{'.json' if 'json' in flag else '.png'}")  # fmt: skip
+                raise JaxquadError(
+                    f"{flag} {path} is a folder; give a file name, e.g. {Path(path) / 'out'}"
+                    f"{'.json' if 'json' in flag else '.png'}"
+                )
             _writable_folder(Path(path).absolute().parent, f"{flag} {path}")
     for flag, path in (folders or {}).items():
         if path:
@@ -78,17 +85,23 @@ def _simulate(args) -> int:
 
     _check_outputs({"--json": args.json, "--plot": args.plot, "--animation": args.animation})
     if args.animation and not args.animation.lower().endswith((".gif", ".mp4")):
-        raise ValueError(f"--animation {args.animation}: an animation is written as .gif or .mp4; name it so")
+        raise JaxquadError(f"--animation {args.animation}: an animation is written as .gif or .mp4; name it so")
     scenario = load(args.scenario, args.set)
     if args.stiffness:
         _one_drone(scenario, "--stiffness")
     keep_states = args.plot is not None or args.stiffness or args.animation is not None
-    check_memory(f"simulate {scenario.name} with a batch of {scenario.members}", scenario.members,
-                 rollout_numbers(scenario.simulation, keep_states, scenario.controller.drones), "reduce [batch] size or the duration, raise "
-                 "output_dt, or fly the starts in chunks with `jaxquad sweep` ([sweep] chunk)")  # fmt: skip
+    check_memory(
+        f"simulate {scenario.name} with a batch of {scenario.members}",
+        scenario.members,
+        rollout_numbers(scenario.simulation, keep_states, scenario.controller.drones),
+        "reduce [batch] size or the duration, raise "
+        "output_dt, or fly the starts in chunks with `jaxquad sweep` ([sweep] chunk)",
+    )
     if scenario.altitude_initial is not None:  # [controller] loop = 'altitude': the reduced system of Sec. 5.2
         if args.stiffness:
-            raise ValueError("--stiffness analyses the full closed loop; this scenario has [controller] loop = 'altitude'")
+            raise JaxquadError(
+                "--stiffness analyses the full closed loop; this scenario has [controller] loop = 'altitude'"
+            )
         doc = altitude_document(scenario)
         print(altitude_summary(doc))
         plot = lambda plotting: plotting.plot_altitude(doc)  # noqa: E731
@@ -106,7 +119,7 @@ def _simulate(args) -> int:
         print(f"wrote {plotting.save_figure(plot(plotting), args.plot, dpi=110)}")
     if args.animation:
         if scenario.altitude_initial is not None:
-            raise ValueError("--animation shows the drones flying; this scenario has [controller] loop = 'altitude'")
+            raise JaxquadError("--animation shows the drones flying; this scenario has [controller] loop = 'altitude'")
         from jaxquad.app.plotting import animate_top_view
 
         written = animate_top_view(run, args.animation)
@@ -116,10 +129,12 @@ def _simulate(args) -> int:
 
 
 def _one_drone(scenario, what: str) -> None:
-    """A ValueError for work that studies one drone's closed loop, asked of a formation."""
+    """A JaxquadError for work that studies one drone's closed loop, asked of a formation."""
     if scenario.controller.drones:
-        raise ValueError(f"{what} studies one drone's closed loop; {scenario.name} flies a formation of "
-                         f"{scenario.controller.drones} drones: drop its [formation] section")  # fmt: skip
+        raise JaxquadError(
+            f"{what} studies one drone's closed loop; {scenario.name} flies a formation of "
+            f"{scenario.controller.drones} drones: drop its [formation] section"
+        )
 
 
 def _stiffness(run) -> list[dict]:
@@ -147,8 +162,11 @@ def _tune(args) -> int:
     from jaxquad.studies.tuning import tune
 
     scenario = load(args.scenario, args.set)
-    overrides = {k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("seed", args.seed),
-                                   ("method", args.method)) if v is not None}  # fmt: skip
+    overrides = {
+        k: v
+        for k, v in (("steps", args.steps), ("batch", args.batch), ("seed", args.seed), ("method", args.method))
+        if v is not None
+    }
     if "seed" in overrides and overrides["seed"] == scenario.tuning().validation_seed:
         overrides["validation_seed"] = overrides["seed"] + 1  # keep validation apart from the chosen training seed
     cfg = scenario.tuning(overrides)
@@ -158,20 +176,42 @@ def _tune(args) -> int:
     _check_outputs({"--json": args.json, "--checkpoint": checkpoint}, {"--plot": args.plot})
     sim = scenario.simulation
     if cfg.method == "adam":
-        check_memory(f"tune {scenario.name}: the training batch of {cfg.batch}", cfg.batch,
-                     gradient_numbers(sim, scenario.sampling, scenario.controller.drones), "reduce [tuning] batch (--batch) or the duration")
+        check_memory(
+            f"tune {scenario.name}: the training batch of {cfg.batch}",
+            cfg.batch,
+            gradient_numbers(sim, scenario.sampling, scenario.controller.drones),
+            "reduce [tuning] batch (--batch) or the duration",
+        )
     else:
         width = cfg.population if cfg.method != "bo" else 1
-        check_memory(f"tune {scenario.name}: {width} candidates x the training batch of {cfg.batch}", width * cfg.batch,
-                     rollout_numbers(sim, False, scenario.controller.drones), "reduce [tuning] population or batch (--batch), or the duration")
-    check_memory(f"tune {scenario.name}: the validation batch of {cfg.validation_batch}", cfg.validation_batch,
-                 rollout_numbers(sim, False, scenario.controller.drones), "reduce [tuning] validation_batch or the duration")  # fmt: skip
-    budget = "".join(f", at most {v:g} {unit}" for v, unit in ((cfg.budget_rollouts, "rollouts"),
-                                                              (cfg.budget_seconds, "s")) if v is not None)  # fmt: skip
-    what = "steps" if cfg.method == "adam" else f"steps of population {cfg.population}" if cfg.method != "bo" else \
-        f"suggestions after {cfg.population} initial points"
-    print(f"tuning {', '.join(cfg.tuned)} of {scenario.name} by {cfg.method} ({cfg.objective} objective): {cfg.steps} "
-          f"{what}{budget}, batch {cfg.batch}, validation {cfg.validation_batch}; checkpoint {checkpoint}")  # fmt: skip
+        check_memory(
+            f"tune {scenario.name}: {width} candidates x the training batch of {cfg.batch}",
+            width * cfg.batch,
+            rollout_numbers(sim, False, scenario.controller.drones),
+            "reduce [tuning] population or batch (--batch), or the duration",
+        )
+    check_memory(
+        f"tune {scenario.name}: the validation batch of {cfg.validation_batch}",
+        cfg.validation_batch,
+        rollout_numbers(sim, False, scenario.controller.drones),
+        "reduce [tuning] validation_batch or the duration",
+    )
+    budget = "".join(
+        f", at most {v:g} {unit}"
+        for v, unit in ((cfg.budget_rollouts, "rollouts"), (cfg.budget_seconds, "s"))
+        if v is not None
+    )
+    what = (
+        "steps"
+        if cfg.method == "adam"
+        else f"steps of population {cfg.population}"
+        if cfg.method != "bo"
+        else f"suggestions after {cfg.population} initial points"
+    )
+    print(
+        f"tuning {', '.join(cfg.tuned)} of {scenario.name} by {cfg.method} ({cfg.objective} objective): {cfg.steps} "
+        f"{what}{budget}, batch {cfg.batch}, validation {cfg.validation_batch}; checkpoint {checkpoint}"
+    )
     try:
         result = tune(scenario, cfg, checkpoint=checkpoint, resume=args.resume, program_folder=_program_folder())
     except KeyboardInterrupt:
@@ -187,9 +227,11 @@ def _tune(args) -> int:
         print()
         print(validation_table(doc, "nominal_validation"))
     p, b = result.proposals, result.budget
-    print(f"{p['candidates']} gain sets flown, {p['infeasible']} infeasible, {p['nan']} with a NaN objective; "
-          f"{b['rollouts']} training rollouts in {b['seconds']:.1f} s (stopped by {b['stopped_by']}); skipped updates "
-          f"(non-finite gradient): {result.skipped_updates}; {result.timing['wall_s']:.0f} s in all")  # fmt: skip
+    print(
+        f"{p['candidates']} gain sets flown, {p['infeasible']} infeasible, {p['nan']} with a NaN objective; "
+        f"{b['rollouts']} training rollouts in {b['seconds']:.1f} s (stopped by {b['stopped_by']}); skipped updates "
+        f"(non-finite gradient): {result.skipped_updates}; {result.timing['wall_s']:.0f} s in all"
+    )
     _write_json(doc, args.json)
     if args.plot:
         for name, fig in plot_tuning(doc, comparison_flights(scenario, cfg, result)).items():
@@ -198,32 +240,46 @@ def _tune(args) -> int:
 
 
 def _study_sample_time(args) -> int:
-    from jaxquad.analysis.sample_time import TABLE_HEADER, study, table_row
     from jaxquad.app.plotting import plot_sample_time, save_figure
     from jaxquad.app.scenario import load
+    from jaxquad.app.tables import SAMPLE_TIME_HEADER, sample_time_row
     from jaxquad.sim.settings import Sampling
+    from jaxquad.studies.sample_time import study
 
     _check_outputs({"--json": args.json, "--plot": args.plot})
     scenario = load(args.scenario, args.set)
     _one_drone(scenario, "study sample-time")
     if scenario.batch is not None:
         print("the study linearises on the reference: [batch] is ignored")
-    print(f"sample-time study of {scenario.name} ({scenario.resolved['controller']['kind']} feedback): spectral radius "
-          "of the one-sample map on the reference, Ts from 1e-6 to 1e-2 s")  # fmt: skip
-    print(TABLE_HEADER)
+    print(
+        f"sample-time study of {scenario.name} ({scenario.resolved['controller']['kind']} feedback): spectral radius "
+        "of the one-sample map on the reference, Ts from 1e-6 to 1e-2 s"
+    )
+    print(SAMPLE_TIME_HEADER)
 
     def show(row):
-        print(table_row(row), flush=True)
+        print(sample_time_row(row), flush=True)
 
     t0 = time.perf_counter()
     try:
-        doc = study(scenario.controller, scenario.params, scenario.sampling or Sampling(),
-                    integrators=args.integrators, sensors=args.sensors, progress=show)  # fmt: skip
+        doc = study(
+            scenario.controller,
+            scenario.params,
+            scenario.sampling or Sampling(),
+            integrators=args.integrators,
+            sensors=args.sensors,
+            progress=show,
+        )
     except KeyboardInterrupt:
-        return _interrupted("the rows above are all this study keeps (it saves no progress: each row takes seconds); "
-                            "narrow it with --integrators and --sensors")
-    doc |= {"scenario": scenario.resolved | {"name": scenario.name}, "wall_s": time.perf_counter() - t0,
-            "title": f"{scenario.name}: one-sample map on the reference"}  # fmt: skip
+        return _interrupted(
+            "the rows above are all this study keeps (it saves no progress: each row takes seconds); "
+            "narrow it with --integrators and --sensors"
+        )
+    doc |= {
+        "scenario": scenario.resolved | {"name": scenario.name},
+        "wall_s": time.perf_counter() - t0,
+        "title": f"{scenario.name}: one-sample map on the reference",
+    }
     print(f"{doc['wall_s']:.0f} s")
     _write_json(doc, args.json)
     if args.plot:
@@ -235,92 +291,104 @@ def _study_convergence(args) -> int:
     from jaxquad.app.limits import check_memory, gradient_numbers, rollout_numbers
     from jaxquad.app.plotting import plot_convergence, save_figure
     from jaxquad.app.scenario import load, load_with_gains
-    from jaxquad.studies.convergence import (
-        OUTCOMES,
-        adversarial_search,
-        compare,
-        criterion_of,
-        run_convergence,
-        write_starts,
-    )
+    from jaxquad.studies.convergence import OUTCOMES, Interrupted, convergence_study, criterion_of, write_starts
 
     overrides = list(args.set)
     if args.horizon is not None:
         if not args.horizon > 0:
-            raise ValueError(f"--horizon {args.horizon} must be a positive number of seconds")
+            raise JaxquadError(f"--horizon {args.horizon} must be a positive number of seconds")
         overrides.append(f"simulation.duration={args.horizon!r}")
     if args.adversarial is not None and args.adversarial < 1:
-        raise ValueError(f"--adversarial {args.adversarial} must be a positive number of searches (or leave it out)")
+        raise JaxquadError(f"--adversarial {args.adversarial} must be a positive number of searches (or leave it out)")
     scenario = load(args.scenario, overrides)  # a horizon shorter than output_dt is refused here
     _one_drone(scenario, "study convergence")
     given = {k: v for k, v in (("samples", args.samples), ("seed", args.seed)) if v is not None}
     spec = scenario.convergence(given)
-    horizon = overrides[len(args.set):]
-    targets = [load_with_gains(args.scenario, args.set + horizon, t) if t.endswith(".json") else load(t, horizon)
-               for t in args.compare or []]  # each flies the same starts (the base's [convergence])
-    target_specs = [criterion_of(t, spec) for t in targets]  # each by its own criterion (checked before any work)
+    horizon = overrides[len(args.set) :]
+    compared = [
+        load_with_gains(args.scenario, args.set + horizon, t) if t.endswith(".json") else load(t, horizon)
+        for t in args.compare or []
+    ]  # each flies the same starts (the base's [convergence])
+    targets = [(t, criterion_of(t, spec)) for t in compared]  # each by its own criterion (checked before any work)
     out = args.out or f"out/convergence/{scenario.name}"
     json_path, plot_path = args.json or f"{out}/convergence.json", args.plot or f"{out}/convergence.png"
     _check_outputs({"--json": json_path, "--plot": plot_path}, {"--out": out})
     chunk = min(spec.chunk, spec.samples)
-    check_memory(f"study convergence {scenario.name}: a chunk of {chunk} starts", chunk,
-                 rollout_numbers(scenario.simulation, False), "lower [convergence] chunk")  # fmt: skip
+    check_memory(
+        f"study convergence {scenario.name}: a chunk of {chunk} starts",
+        chunk,
+        rollout_numbers(scenario.simulation, False),
+        "lower [convergence] chunk",
+    )
     if args.adversarial:
-        check_memory(f"study convergence {scenario.name}: {args.adversarial} adversarial searches", args.adversarial,
-                     gradient_numbers(scenario.simulation, scenario.sampling), "lower --adversarial")  # fmt: skip
-    print(f"convergence of {scenario.name}: {spec.samples} starts over {scenario.simulation.duration:g} s in chunks "
-          f"of {chunk}; progress in {out}/progress.npz")  # fmt: skip
-    t0 = time.perf_counter()
+        check_memory(
+            f"study convergence {scenario.name}: {args.adversarial} adversarial searches",
+            args.adversarial,
+            gradient_numbers(scenario.simulation, scenario.sampling),
+            "lower --adversarial",
+        )
+    print(
+        f"convergence of {scenario.name}: {spec.samples} starts over {scenario.simulation.duration:g} s in chunks "
+        f"of {chunk}; progress in {out}/progress.npz"
+    )
     try:
-        doc = run_convergence(scenario, spec, out, resume=args.resume)
-    except KeyboardInterrupt:
-        return _interrupted(f"the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
-                            "continue")
-    others = []
-    for i, target in enumerate(targets):
-        print(f"the same starts flown by {target.name}")
-        try:
-            folder = f"{out}/compare-{i + 1}"  # an interrupted run may not have reached this target yet
-            resume = args.resume and (Path(folder) / "progress.npz").exists()
-            others.append(run_convergence(target, target_specs[i], folder, resume=resume))
-        except KeyboardInterrupt:
-            return _interrupted(f"the chunks done are saved under {out}; run the same command with --resume to "
-                                "continue")
-    if targets:
-        doc["compare"] = [compare(doc, other, t.name) for t, other in zip(targets, others)]
-    if args.adversarial:
-        print(f"adversarial search from the {args.adversarial} worst starts that did not diverge")
-        try:
-            doc["adversarial"] = adversarial_search(scenario, spec, doc, args.adversarial)
-        except KeyboardInterrupt:
-            return _interrupted(f"the study is saved in {out}/progress.npz (--resume skips it); the search keeps "
-                                "nothing")
-    doc["wall_s"] = time.perf_counter() - t0
+        doc = convergence_study(
+            scenario, spec, out, targets=targets, adversarial=args.adversarial or 0, resume=args.resume, say=print
+        )
+    except Interrupted as e:
+        return _interrupted(
+            {
+                "study": f"the chunks done are saved in {out}/progress.npz; "
+                "run the same command with --resume to continue",
+                "compare": f"the chunks done are saved under {out}; run the same command with --resume to continue",
+                "adversarial": f"the study is saved in {out}/progress.npz (--resume skips it); "
+                "the search keeps nothing",
+            }[e.part]
+        )
     if jax.process_index() != 0:
         return 0
     counts, t = doc["counts"], doc["time_to_converge"]
     print(", ".join(f"{o} {counts[o]} ({100 * doc['fractions'][o]:.3f} %)" for o in OUTCOMES))
     if t["p50"] is not None:
-        print(f"time to converge: p50 {t['p50']:.3g} s, p90 {t['p90']:.3g} s, p99 {t['p99']:.3g} s, max {t['max']:.3g} s")
-    for e in doc["equilibria"]:
-        near = e["near"]
-        held = e["start"]["time_at_start_angle"]
-        print(f"{e['equilibrium']}: " + ("held for the whole horizon, " if held >= scenario.simulation.duration else
-              f"held for {held:.3g} s, then ") + f"{e['start']['outcome']}; the {near['samples']} starts near it: "
-              + ", ".join(f"{o} {n}" for o, n in near["outcomes"].items())
-              + f" (attitude converged in {near['attitude_converged']}; position error up to "
-              f"{near['largest_position_error_m']:.3g} m)")  # fmt: skip
+        print(
+            f"time to converge: p50 {t['p50']:.3g} s, p90 {t['p90']:.3g} s, p99 {t['p99']:.3g} s, max {t['max']:.3g} s"
+        )
+    for eq in doc["equilibria"]:
+        near = eq["near"]
+        held = eq["start"]["time_at_start_angle"]
+        print(
+            f"{eq['equilibrium']}: "
+            + (
+                "held for the whole horizon, "
+                if held >= scenario.simulation.duration
+                else f"held for {held:.3g} s, then "
+            )
+            + f"{eq['start']['outcome']}; the {near['samples']} starts near it: "
+            + ", ".join(f"{o} {n}" for o, n in near["outcomes"].items())
+            + f" (attitude converged in {near['attitude_converged']}; position error up to "
+            f"{near['largest_position_error_m']:.3g} m)"
+        )
     for c in doc.get("compare", []):
-        moved = "; ".join(f"{a} -> {b}: {n}" for a, row in c["transitions"].items() for b, n in row.items() if a != b and n)
+        moved = "; ".join(
+            f"{a} -> {b}: {n}" for a, row in c["transitions"].items() for b, n in row.items() if a != b and n
+        )
         dt = c["time_difference"]
-        print(f"{c['target']}: converged {100 * c['fractions']['converged']:.3f} %, {c['changed']} starts changed "
-              f"outcome ({moved or 'none'})" + (f"; time to converge {dt['mean']:+.3g} s on average over the "
-              f"{dt['starts']} starts both converge" if dt["starts"] else ""))  # fmt: skip
+        print(
+            f"{c['target']}: converged {100 * c['fractions']['converged']:.3f} %, {c['changed']} starts changed "
+            f"outcome ({moved or 'none'})"
+            + (
+                f"; time to converge {dt['mean']:+.3g} s on average over the {dt['starts']} starts both converge"
+                if dt["starts"]
+                else ""
+            )
+        )
     for r in doc.get("adversarial", {}).get("searches", []):
         a, b = r["start"], r["end"]
-        print(f"  start {r['index']}: J {a['J']:.3g} ({a['outcome']}) -> {b['J']:.3g} ({b['outcome']}, final position "
-              f"error {b['final_position_error']:.3g} m); {r['failure_class']}, {r['distance_to_nearest']:.3g} rad "
-              f"from {r['nearest_equilibrium']}")  # fmt: skip
+        print(
+            f"  start {r['index']}: J {a['J']:.3g} ({a['outcome']}) -> {b['J']:.3g} ({b['outcome']}, final position "
+            f"error {b['final_position_error']:.3g} m); {r['failure_class']}, {r['distance_to_nearest']:.3g} rad "
+            f"from {r['nearest_equilibrium']}"
+        )
     Path(out).mkdir(parents=True, exist_ok=True)
     print(f"wrote {write_starts(doc, f'{out}/starts.csv')}")
     print(f"wrote {save_figure(plot_convergence(doc), plot_path)}")
@@ -341,16 +409,23 @@ def _sweep(args) -> int:
     _check_outputs(folders={"--out": out})
     B = scenario.members
     chunk = min(spec.chunk, spec.values.shape[0] * B)
-    check_memory(f"sweep {scenario.name}: a chunk of {chunk} rollouts", chunk,
-                 rollout_numbers(scenario.simulation, False, scenario.controller.drones), "lower [sweep] chunk")  # fmt: skip
-    print(f"sweep of {', '.join(spec.names)} on {scenario.name}: {spec.values.shape[0]} points x {B} starts = "
-          f"{spec.values.shape[0] * B} rollouts in chunks of {chunk}; progress in {out}/progress.npz")  # fmt: skip
+    check_memory(
+        f"sweep {scenario.name}: a chunk of {chunk} rollouts",
+        chunk,
+        rollout_numbers(scenario.simulation, False, scenario.controller.drones),
+        "lower [sweep] chunk",
+    )
+    print(
+        f"sweep of {', '.join(spec.names)} on {scenario.name}: {spec.values.shape[0]} points x {B} starts = "
+        f"{spec.values.shape[0] * B} rollouts in chunks of {chunk}; progress in {out}/progress.npz"
+    )
     t0 = time.perf_counter()
     try:
         doc = run_sweep(scenario, spec, out, resume=args.resume, devices=args.devices)
     except KeyboardInterrupt:
-        return _interrupted(f"the chunks done are saved in {out}/progress.npz; run the same command with --resume to "
-                            "continue")
+        return _interrupted(
+            f"the chunks done are saved in {out}/progress.npz; run the same command with --resume to continue"
+        )
     doc["wall_s"] = time.perf_counter() - t0
     if jax.process_index() != 0:
         return 0  # one of several processes (JAXQUAD_COORDINATOR): the first one writes the results
@@ -361,8 +436,11 @@ def _sweep(args) -> int:
     print(f"wrote {save_figure(plot_sweep(doc), f'{out}/sweep.png')}")
     best = best_point(doc)
     if best is not None:
-        print("lowest mean position error: " + ", ".join(f"{n} = {best[n]:.4g}" for n in spec.names)
-              + f" -> {best['mean_position_error_mean']:.4g} m (settling {best['settling_time_mean']:.3g} s)")
+        print(
+            "lowest mean position error: "
+            + ", ".join(f"{n} = {best[n]:.4g}" for n in spec.names)
+            + f" -> {best['mean_position_error_mean']:.4g} m (settling {best['settling_time_mean']:.3g} s)"
+        )
     print(f"{doc['wall_s']:.0f} s")
     return 0
 
@@ -387,7 +465,9 @@ def _reproduce(args) -> int:
 
     _check_outputs(folders={"--out": args.out})
     numbers = reproduce(args.out)
-    print(f"wrote {len(numbers['figures'])} figures, report.md and numbers.json to {args.out} ({numbers['wall_s']:.0f} s)")
+    print(
+        f"wrote {len(numbers['figures'])} figures, report.md and numbers.json to {args.out} ({numbers['wall_s']:.0f} s)"
+    )
     return 0
 
 
@@ -405,19 +485,36 @@ def _evaluate(args) -> int:
     _one_drone(base, "evaluate")
     other = load_with_gains(args.scenario, args.set, args.gains)
     cfg = base.tuning()
-    check_memory(f"evaluate on {base.name}: the validation batch of {cfg.validation_batch}", cfg.validation_batch,
-                 rollout_numbers(base.simulation, False), "lower [tuning] validation_batch (--set "
-                 "tuning.validation_batch=N)")  # fmt: skip
-    spread = ", ".join(f"{k} {getattr(cfg, k):g}" for k in ("position", "velocity", "attitude", "rate", *PLANT_SPREADS)
-                       if getattr(cfg, k))  # fmt: skip
-    print(f"the gains of {args.gains} beside {base.name}'s own, on {cfg.validation_batch} validation starts (seed "
-          f"{cfg.validation_seed}; {spread or 'no spread'})")  # fmt: skip
+    check_memory(
+        f"evaluate on {base.name}: the validation batch of {cfg.validation_batch}",
+        cfg.validation_batch,
+        rollout_numbers(base.simulation, False),
+        "lower [tuning] validation_batch (--set tuning.validation_batch=N)",
+    )
+    spread = ", ".join(
+        f"{k} {getattr(cfg, k):g}"
+        for k in ("position", "velocity", "attitude", "rate", *PLANT_SPREADS)
+        if getattr(cfg, k)
+    )
+    print(
+        f"the gains of {args.gains} beside {base.name}'s own, on {cfg.validation_batch} validation starts (seed "
+        f"{cfg.validation_seed}; {spread or 'no spread'})"
+    )
     doc = evaluate_gains({"scenario": base, "evaluated": other}, cfg, program_folder=_program_folder())
     print(evaluation_table(doc))
-    print(f"compile {doc['timing']['compile_s']:.1f} s, {2 * cfg.validation_batch} rollouts in "
-          f"{doc['timing']['run_s']:.1f} s")  # fmt: skip
-    _write_json({"scenario": base.resolved | {"name": base.name}, "gains_file": args.gains,
-                 "tuning": dataclasses.asdict(cfg), **doc}, args.json)  # fmt: skip
+    print(
+        f"compile {doc['timing']['compile_s']:.1f} s, {2 * cfg.validation_batch} rollouts in "
+        f"{doc['timing']['run_s']:.1f} s"
+    )
+    _write_json(
+        {
+            "scenario": base.resolved | {"name": base.name},
+            "gains_file": args.gains,
+            "tuning": dataclasses.asdict(cfg),
+            **doc,
+        },
+        args.json,
+    )
     return 0
 
 
@@ -426,7 +523,7 @@ def _export(args) -> int:
     from jaxquad.core.files import write_text
 
     if not (args.matlab or args.toml):
-        raise ValueError("export writes nothing without --matlab FILE.m or --toml FILE.toml (or both)")
+        raise JaxquadError("export writes nothing without --matlab FILE.m or --toml FILE.toml (or both)")
     _check_outputs({"--matlab": args.matlab, "--toml": args.toml})
     doc = read_tune_json(args.tune_json)
     for path, text in ((args.matlab, matlab_script), (args.toml, gains_toml)):
@@ -445,127 +542,221 @@ def _presets(args) -> int:
     return 0
 
 
+def _shared(set_example: str | None = None) -> argparse.ArgumentParser:
+    """The parent parser of the options the verbs share: --debug (given before or after the verb) and, with
+    set_example, --set, its help ending in that verb's example."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument(
+        "--debug", action="store_true", default=argparse.SUPPRESS, help="show the Python traceback of an error"
+    )
+    if set_example is not None:
+        p.add_argument(
+            "--set",
+            action="append",
+            default=[],
+            metavar="SECTION.KEY=VALUE",
+            help=f"override a scenario key with a TOML value, e.g. {set_example}",
+        )
+    return p
+
+
 def parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                        help="show the Python traceback of an error")  # before or after the command
-    p = argparse.ArgumentParser(prog="jaxquad", description=__doc__, parents=[common])
+    p = argparse.ArgumentParser(prog="jaxquad", description=__doc__, parents=[_shared()])
     sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("simulate", parents=[common],
-                       help="run a scenario (a preset name or a TOML file) and print its metrics")
+    s = sub.add_parser(
+        "simulate",
+        parents=[_shared("--set gains.k0=1 --set controller.saturation=separate")],
+        help="run a scenario (a preset name or a TOML file) and print its metrics",
+    )
     s.add_argument("scenario", help="a preset (see `jaxquad presets`) or a scenario TOML file")
     s.add_argument("--json", metavar="OUT.json", help="write the run as JSON")
-    s.add_argument("--plot", metavar="OUT.png", help="plot reference and actual position and the error norms (a "
-                   "formation: its paths in 3-D, the formation error, every drone's error, the least distance)")
-    s.add_argument("--animation", metavar="OUT.gif", help="a top-view animation of the first member's flight, as "
-                   ".gif (Pillow) or .mp4 (where ffmpeg is installed; skipped with a message otherwise)")
     s.add_argument(
-        "--stiffness", action="store_true",
+        "--plot",
+        metavar="OUT.png",
+        help="plot reference and actual position and the error norms (a "
+        "formation: its paths in 3-D, the formation error, every drone's error, the least distance)",
+    )
+    s.add_argument(
+        "--animation",
+        metavar="OUT.gif",
+        help="a top-view animation of the first member's flight, as "
+        ".gif (Pillow) or .mp4 (where ffmpeg is installed; skipped with a message otherwise)",
+    )
+    s.add_argument(
+        "--stiffness",
+        action="store_true",
         help="print the closed-loop eigenvalues, fastest time constant, the largest stable forward-Euler and RK4 "
         "steps and ROS2's spectral radius at [simulation] dt, at the start and the end of the run (also into --json)",
-    )  # fmt: skip
-    s.add_argument(
-        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-        help="override a scenario key with a TOML value, e.g. --set gains.k0=1 --set controller.saturation=separate",
-    )  # fmt: skip
+    )
     s.set_defaults(run=_simulate)
-    t = sub.add_parser("tune", parents=[common],
-                       help="tune the gains over batches of initial conditions: by gradient descent, CMA-ES, Bayesian "
-                       "optimisation or random search ([tuning])")
-    t.add_argument("scenario", help="a preset (e.g. tune-sf) or a scenario TOML file; its [tuning] section, if any, "
-                   "over the defaults")
+    t = sub.add_parser(
+        "tune",
+        parents=[_shared("--set tuning.learning_rate=0.02")],
+        help="tune the gains over batches of initial conditions: by gradient descent, CMA-ES, Bayesian "
+        "optimisation or random search ([tuning])",
+    )
+    t.add_argument(
+        "scenario",
+        help="a preset (e.g. tune-sf) or a scenario TOML file; its [tuning] section, if any, over the defaults",
+    )
     t.add_argument("--steps", type=int, metavar="N", help="optimiser steps (overrides [tuning] steps)")
     t.add_argument("--batch", type=int, metavar="B", help="training initial conditions per step ([tuning] batch)")
     t.add_argument("--seed", type=int, metavar="S", help="seed of the training batch and of a search ([tuning] seed)")
-    t.add_argument("--method", metavar="METHOD", help="adam (gradient descent, the default), cmaes, bo or random "
-                   "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)")  # fmt: skip
+    t.add_argument(
+        "--method",
+        metavar="METHOD",
+        help="adam (gradient descent, the default), cmaes, bo or random "
+        "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)",
+    )
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
-    t.add_argument("--checkpoint", metavar="FILE.npz",
-                   help="where progress is saved (default: beside --json, else out/tune/NAME.checkpoint.npz)")
+    t.add_argument(
+        "--checkpoint",
+        metavar="FILE.npz",
+        help="where progress is saved (default: beside --json, else out/tune/NAME.checkpoint.npz)",
+    )
     t.add_argument("--json", metavar="OUT.json", help="write gains, validation metrics and the per-step history")
     t.add_argument("--plot", metavar="DIR", help="write loss.png, trajectories.png and errors.png into DIR")
-    t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a scenario key, e.g. --set tuning.learning_rate=0.02")  # fmt: skip
     t.set_defaults(run=_tune)
-    ev = sub.add_parser("evaluate", parents=[common],
-                        help="fly a gain set (a tune JSON or a [gains] TOML) beside a scenario's own gains on its "
-                        "validation batch, and print both")  # fmt: skip
+    ev = sub.add_parser(
+        "evaluate",
+        parents=[_shared("--set plant.mass=0.0756 --set tuning.validation_batch=256")],
+        help="fly a gain set (a tune JSON or a [gains] TOML) beside a scenario's own gains on its "
+        "validation batch, and print both",
+    )
     ev.add_argument("gains", metavar="GAINS", help="the JSON of `jaxquad tune`, or a TOML file with a [gains] table")
-    ev.add_argument("scenario", help="a preset or a scenario TOML file: its [tuning] validation batch (validation_batch "
-                    "starts from validation_seed, with its spreads and randomised plants) is flown")  # fmt: skip
+    ev.add_argument(
+        "scenario",
+        help="a preset or a scenario TOML file: its [tuning] validation batch (validation_batch "
+        "starts from validation_seed, with its spreads and randomised plants) is flown",
+    )
     ev.add_argument("--json", metavar="OUT.json", help="write both gain sets, their figures and per-start metrics")
-    ev.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="override a scenario key, e.g. --set plant.mass=0.0756 --set tuning.validation_batch=256")  # fmt: skip
     ev.set_defaults(run=_evaluate)
-    ex = sub.add_parser("export", parents=[common],
-                        help="write tuned gains for the Simulink model (a MATLAB script) or a scenario file ([gains])")
+    ex = sub.add_parser(
+        "export",
+        parents=[_shared()],
+        help="write tuned gains for the Simulink model (a MATLAB script) or a scenario file ([gains])",
+    )
     ex.add_argument("tune_json", metavar="TUNE.json", help="the JSON of `jaxquad tune`")
     ex.add_argument("--matlab", metavar="FILE.m", help="a MATLAB script assigning the gains under the thesis' names")
     ex.add_argument("--toml", metavar="FILE.toml", help="a [gains] block (for a scenario file or `jaxquad evaluate`)")
     ex.set_defaults(run=_export)
-    st = sub.add_parser("study", parents=[common], help="studies of a scenario's closed loop")
-    st = st.add_subparsers(dest="study", required=True)
-    sst = st.add_parser("sample-time", parents=[common],
-                         help="the largest stable sample time of the sampled-data loop per controller "
-                        "integrator, ideal and Mambo sensors, with the eigenvalues that explain it")  # fmt: skip
+    study = sub.add_parser("study", parents=[_shared()], help="studies of a scenario's closed loop")
+    st = study.add_subparsers(dest="study", required=True)
+    sst = st.add_parser(
+        "sample-time",
+        parents=[_shared("--set gains.K_omega=[0.0017,0.0022,0.003]")],
+        help="the largest stable sample time of the sampled-data loop per controller "
+        "integrator, ideal and Mambo sensors, with the eigenvalues that explain it",
+    )
     sst.add_argument("scenario", help="a preset or a scenario TOML file ([sampling] gives plant_substeps and rotors)")
-    sst.add_argument("--json", metavar="OUT.json", help="write {'results': [{controller_integrator, sensors, "
-                     "max_stable_Ts, ...}]}")  # fmt: skip
+    sst.add_argument(
+        "--json", metavar="OUT.json", help="write {'results': [{controller_integrator, sensors, max_stable_Ts, ...}]}"
+    )
     sst.add_argument("--plot", metavar="OUT.png", help="plot the spectral radius against Ts")
-    sst.add_argument("--integrators", nargs="+", choices=INTEGRATORS, default=list(INTEGRATORS),
-                     help="controller integrators to study (default: all)")  # fmt: skip
-    sst.add_argument("--sensors", nargs="+", choices=SENSOR_KINDS, default=list(SENSOR_KINDS),
-                     help="sensor models to study (default: both)")  # fmt: skip
-    sst.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                     help="override a scenario key, e.g. --set gains.K_omega=[0.0017,0.0022,0.003]")  # fmt: skip
+    sst.add_argument(
+        "--integrators",
+        nargs="+",
+        choices=INTEGRATORS,
+        default=list(INTEGRATORS),
+        help="controller integrators to study (default: all)",
+    )
+    sst.add_argument(
+        "--sensors",
+        nargs="+",
+        choices=SENSOR_KINDS,
+        default=list(SENSOR_KINDS),
+        help="sensor models to study (default: both)",
+    )
     sst.set_defaults(run=_study_sample_time)
-    sc = st.add_parser("convergence", parents=[common],
-                       help="fly many starts around the reference (attitudes uniform on SO(3), the undesired "
-                       "equilibria and their neighbours) and map which converge, how fast, and which do not")  # fmt: skip
-    sc.add_argument("scenario", help="a preset (convergence-sf, convergence-of, convergence-5ms) or a scenario TOML "
-                    "file; its [convergence] section, if any, over the defaults")  # fmt: skip
+    sc = st.add_parser(
+        "convergence",
+        parents=[_shared("--set convergence.position=2.0")],
+        help="fly many starts around the reference (attitudes uniform on SO(3), the undesired "
+        "equilibria and their neighbours) and map which converge, how fast, and which do not",
+    )
+    sc.add_argument(
+        "scenario",
+        help="a preset (convergence-sf, convergence-of, convergence-5ms) or a scenario TOML "
+        "file; its [convergence] section, if any, over the defaults",
+    )
     sc.add_argument("--samples", type=int, metavar="N", help="starts ([convergence] samples, default 100000)")
     sc.add_argument("--seed", type=int, metavar="S", help="seed of the starts ([convergence] seed)")
     sc.add_argument("--horizon", type=float, metavar="T", help="seconds flown from each start ([simulation] duration)")
-    sc.add_argument("--out", metavar="DIR", help="folder for progress.npz, starts.csv and, by default, the JSON and "
-                    "the plot (default out/convergence/NAME)")  # fmt: skip
+    sc.add_argument(
+        "--out",
+        metavar="DIR",
+        help="folder for progress.npz, starts.csv and, by default, the JSON and "
+        "the plot (default out/convergence/NAME)",
+    )
     sc.add_argument("--json", metavar="OUT.json", help="write the study (default DIR/convergence.json)")
-    sc.add_argument("--plot", metavar="OUT.png", help="the convergence map and the time-to-converge distribution "
-                    "(default DIR/convergence.png)")  # fmt: skip
-    sc.add_argument("--adversarial", type=int, metavar="K", help="then search by gradient ascent, from the K worst "
-                    "starts that did not diverge, for starts that converge slowest or not at all")  # fmt: skip
-    sc.add_argument("--compare", nargs="+", metavar="TARGET", help="fly the same starts with other scenarios (presets or "
-                    "TOML files, e.g. thesis-6.1-separate) or other gains (a `jaxquad tune` JSON on this scenario), "
-                    "and report the differences start by start")  # fmt: skip
+    sc.add_argument(
+        "--plot",
+        metavar="OUT.png",
+        help="the convergence map and the time-to-converge distribution (default DIR/convergence.png)",
+    )
+    sc.add_argument(
+        "--adversarial",
+        type=int,
+        metavar="K",
+        help="then search by gradient ascent, from the K worst "
+        "starts that did not diverge, for starts that converge slowest or not at all",
+    )
+    sc.add_argument(
+        "--compare",
+        nargs="+",
+        metavar="TARGET",
+        help="fly the same starts with other scenarios (presets or "
+        "TOML files, e.g. thesis-6.1-separate) or other gains (a `jaxquad tune` JSON on this scenario), "
+        "and report the differences start by start",
+    )
     sc.add_argument("--resume", action="store_true", help="continue an interrupted study from DIR/progress.npz")
-    sc.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="override a scenario key, e.g. --set convergence.position=2.0")  # fmt: skip
     sc.set_defaults(run=_study_convergence)
-    sw = sub.add_parser("sweep", parents=[common],
-                        help="fly a grid or random set of gains, trajectory parameters and [batch] spreads "
-                        "([sweep]) from a batch of starts ([batch])")  # fmt: skip
+    sw = sub.add_parser(
+        "sweep",
+        parents=[_shared("--set batch.size=16")],
+        help="fly a grid or random set of gains, trajectory parameters and [batch] spreads "
+        "([sweep]) from a batch of starts ([batch])",
+    )
     sw.add_argument("scenario", help="a scenario TOML file with a [sweep] section")
     sw.add_argument("--out", metavar="DIR", help="folder for sweep.json, sweep.csv, sweep.png (default out/sweep/NAME)")
     sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep from DIR/progress.npz")
-    sw.add_argument("--devices", type=int, metavar="N", help="split each chunk over the first N JAX devices "
-                    "(default: all; on a CPU host one device per core)")  # fmt: skip
-    sw.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a scenario key")
+    sw.add_argument(
+        "--devices",
+        type=int,
+        metavar="N",
+        help="split each chunk over the first N JAX devices (default: all; on a CPU host one device per core)",
+    )
     sw.set_defaults(run=_sweep)
-    cs = sub.add_parser("compare-saturation", parents=[common],
-                        help="the PD saturated at once (4.11) against P and D separately (4.12) "
-                        "on the thesis' scenarios and over a sweep of gains x starts")  # fmt: skip
-    cs.add_argument("scenario", nargs="?", help="a scenario TOML file with [sweep] and [batch] (default: a built-in "
-                    "grid of k_rho, k_nu, k0 x 32 starts)")  # fmt: skip
+    cs = sub.add_parser(
+        "compare-saturation",
+        parents=[_shared()],
+        help="the PD saturated at once (4.11) against P and D separately (4.12) "
+        "on the thesis' scenarios and over a sweep of gains x starts",
+    )
+    cs.add_argument(
+        "scenario",
+        nargs="?",
+        help="a scenario TOML file with [sweep] and [batch] (default: a built-in grid of k_rho, k_nu, k0 x 32 starts)",
+    )
     cs.add_argument("--out", default="out/compare-saturation", metavar="DIR", help="folder for the JSON and PNG")
-    cs.add_argument("--output", action="store_true", help="also compare the variants for output feedback: thesis-6.2 "
-                    "(ROS2 at 5 ms) and a sweep of mambo-6.2-scaled in the 5 ms loop")  # fmt: skip
-    cs.add_argument("--tuned", action="store_true", help="also the fair comparison: tune each state-feedback variant "
-                    "with tune-sf's [tuning], then validate both on the same starts (about 8 minutes); with --output, "
-                    "each output-feedback variant with tune-of's too (about 12 minutes more)")  # fmt: skip
+    cs.add_argument(
+        "--output",
+        action="store_true",
+        help="also compare the variants for output feedback: thesis-6.2 "
+        "(ROS2 at 5 ms) and a sweep of mambo-6.2-scaled in the 5 ms loop",
+    )
+    cs.add_argument(
+        "--tuned",
+        action="store_true",
+        help="also the fair comparison: tune each state-feedback variant "
+        "with tune-sf's [tuning], then validate both on the same starts (about 8 minutes); with --output, "
+        "each output-feedback variant with tune-of's too (about 12 minutes more)",
+    )
     cs.set_defaults(run=_compare_saturation)
-    sub.add_parser("presets", parents=[common], help="list the built-in scenarios").set_defaults(run=_presets)
-    r = sub.add_parser("reproduce", parents=[common],
-                       help="regenerate the thesis' figures and a report of its claims beside ours")
+    sub.add_parser("presets", parents=[_shared()], help="list the built-in scenarios").set_defaults(run=_presets)
+    r = sub.add_parser(
+        "reproduce", parents=[_shared()], help="regenerate the thesis' figures and a report of its claims beside ours"
+    )
     r.add_argument("--out", default="out/reproduce", metavar="DIR", help="folder for the PNGs, report.md, numbers.json")
     r.set_defaults(run=_reproduce)
     return p
@@ -589,25 +780,34 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _report(e: Exception) -> int:
-    """One line on stderr for an error, and the exit status: 2 bad input, 3 a path, 4 out of memory, 1 a fault of
-    jaxquad's own (with how to get its traceback)."""
+    """One line on stderr for an error, and the exit status: 2 bad input (a JaxquadError), 3 a path, 4 out of memory,
+    1 any other exception (a ValueError included): a fault of jaxquad's own, with how to get its traceback."""
     if isinstance(e, BrokenPipeError):  # stdout closed early (`jaxquad presets | head`): stop quietly, like others
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
-    if isinstance(e, ValueError):  # ScenarioError, InfeasiblePathError and every other checked input
+    if isinstance(e, JaxquadError):  # ScenarioError, InfeasiblePathError and every other checked input
         print(f"jaxquad: error: {e}", file=sys.stderr)
         return 2
     if isinstance(e, OSError):  # a path that cannot be read or written (earlier output files are left as they were)
         where = f" {e.filename}" if e.filename else ""
-        print(f"jaxquad: error: cannot use{where}: {e.strerror or e}; check that the folder exists and is writable, "
-              f"and that a file is not given where a folder is expected (or the reverse)", file=sys.stderr)  # fmt: skip
+        print(
+            f"jaxquad: error: cannot use{where}: {e.strerror or e}; check that the folder exists and is writable, "
+            f"and that a file is not given where a folder is expected (or the reverse)",
+            file=sys.stderr,
+        )
         return 3
     if isinstance(e, MemoryError) or "RESOURCE_EXHAUSTED" in str(e):
-        print(f"jaxquad: error: out of memory ({type(e).__name__}: {_first_line(e)}); reduce the batch, the "
-              f"duration or the sweep's chunk, or raise output_dt", file=sys.stderr)  # fmt: skip
+        print(
+            f"jaxquad: error: out of memory ({type(e).__name__}: {_first_line(e)}); reduce the batch, the "
+            f"duration or the sweep's chunk, or raise output_dt",
+            file=sys.stderr,
+        )
         return 4
-    print(f"jaxquad: error: internal error, {type(e).__name__}: {_first_line(e)}; this is a fault in jaxquad: "
-          f"please report it with the traceback that --debug shows", file=sys.stderr)  # fmt: skip
+    print(
+        f"jaxquad: error: internal error, {type(e).__name__}: {_first_line(e)}; rerun with --debug to see the "
+        f"traceback, and please report it",
+        file=sys.stderr,
+    )
     return 1
 
 

@@ -1,5 +1,6 @@
 """The saturation-variant comparison of Sec. 4.2: the PD saturated at once (4.11) beside P and D saturated separately
-(4.12), on the thesis' scenarios and across a sweep of (k_rho, k_nu, k0) times a batch of initial conditions.
+(4.12), on the thesis' scenarios and across a sweep of (k_rho, k_nu, k0) times a batch of initial conditions (the
+sweep itself: jaxquad.studies.compare.sweep_comparison, importable from here too).
 
 Each variant keeps its own k_inf (0.9 and 0.45 f_min / m, (4.14)/(4.15)); everything else is shared.
 """
@@ -7,13 +8,14 @@ Each variant keeps its own k_inf (0.9 and 0.45 f_min / m, (4.14)/(4.15)); everyt
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 from jaxquad.app.presets import PRESETS
 from jaxquad.app.report import run_scenario
 from jaxquad.app.scenario import build, load, read_toml
 from jaxquad.app.schema import merge, resolve
 from jaxquad.control.saturation import SATURATIONS
-from jaxquad.studies.sweep import run_sweep
+from jaxquad.studies.compare import sweep_comparison
 
 THESIS_CASES = {"thesis-4.2": 10.0, "thesis-6.1": 1.0}
 """The thesis' two settings of k0 (Table 4.2 and Sec. 6.1), both from rest at the origin on (3.8)."""
@@ -23,9 +25,12 @@ DEFAULT_SWEEP = {
     "gains": {"k0": 10.0},
     "simulation": {"solver": "rk4", "dt": 0.025, "output_dt": 0.05},
     "batch": {"size": 32, "seed": 0, "position": 0.5, "velocity": 0.2, "attitude": 0.3, "rate": 0.5},
-    "sweep": {"kind": "grid", "chunk": 1024,
-              "gains": {"k_rho": [1.0, 1.8, 3.0], "k_nu": [0.5, 1.0, 2.0], "k0": [1.0, 3.0, 10.0]}},
-}  # fmt: skip
+    "sweep": {
+        "kind": "grid",
+        "chunk": 1024,
+        "gains": {"k_rho": [1.0, 1.8, 3.0], "k_nu": [0.5, 1.0, 2.0], "k0": [1.0, 3.0, 10.0]},
+    },
+}
 """The built-in sweep: 27 gain points x 32 starts around rest at the origin, 30 s, RK4 at 25 ms."""
 
 
@@ -34,9 +39,12 @@ DEFAULT_OUTPUT_SWEEP = {
     "base": "mambo-6.2-scaled",
     "simulation": {"duration": 30.0, "output_dt": 0.05},
     "batch": {"size": 16, "seed": 0, "position": 0.5, "velocity": 0.2, "attitude": 0.3, "rate": 0.5},
-    "sweep": {"kind": "grid", "chunk": 1024,
-              "gains": {"k_rho": [0.25, 0.5, 1.0], "k_nu": [0.5, 1.0, 2.0], "k0": [1.0, 3.0, 10.0]}},
-}  # fmt: skip
+    "sweep": {
+        "kind": "grid",
+        "chunk": 1024,
+        "gains": {"k_rho": [0.25, 0.5, 1.0], "k_nu": [0.5, 1.0, 2.0], "k0": [1.0, 3.0, 10.0]},
+    },
+}
 """Output feedback: mambo-6.2-scaled (the 5 ms loop, ideal sensors, forward Euler) over 27 gain points x 16 starts."""
 
 
@@ -49,16 +57,18 @@ def thesis_comparison(output: bool = False) -> list[dict]:
         for saturation in SATURATIONS:
             run = run_scenario(load(preset, [f"controller.saturation='{saturation}'"]), keep_states=False)
             m = run.rollout.metrics
-            rows.append({"scenario": preset, "k0": k0, "saturation": saturation,
-                         "settling_time": float(m.settling_time[0]), "mean_position_error": float(m.mean_position_error[0]),
-                         "diverged": bool(m.diverged[0]), "compile_s": run.compile_s})  # fmt: skip
+            rows.append(
+                {
+                    "scenario": preset,
+                    "k0": k0,
+                    "saturation": saturation,
+                    "settling_time": float(m.settling_time[0]),
+                    "mean_position_error": float(m.mean_position_error[0]),
+                    "diverged": bool(m.diverged[0]),
+                    "compile_s": run.compile_s,
+                }
+            )
     return rows
-
-
-def _winner(a, b) -> str:
-    if a is None or b is None:
-        return "joint" if b is None and a is not None else "separate" if a is None and b is not None else "neither"
-    return "joint" if a < b else "separate" if b < a else "tie"
 
 
 def comparison_scenarios(source: str | None) -> dict:
@@ -69,26 +79,6 @@ def comparison_scenarios(source: str | None) -> dict:
     for scenario in scenarios.values():
         scenario.sweep()
     return scenarios
-
-
-def sweep_comparison(scenarios: dict, out: str, progress: bool = True) -> dict:
-    """Both variants (comparison_scenarios) over their [sweep] x [batch], point by point: the batch means and which
-    variant wins on mean position error and on settling time."""
-    docs = {s: run_sweep(sc, sc.sweep(), f"{out}/{s}", progress=progress) for s, sc in scenarios.items()}
-    names = docs["joint"]["names"]
-    rows = []
-    for j, s in zip(docs["joint"]["points"], docs["separate"]["points"]):
-        row = {n: j[n] for n in names}
-        for label, r in (("joint", j), ("separate", s)):
-            row |= {f"{label}_mean_position_error": r["mean_position_error_mean"],
-                    f"{label}_settling_time": r["settling_time_mean"], f"{label}_diverged": r["diverged"]}  # fmt: skip
-        row["error_winner"] = _winner(j["mean_position_error_mean"], s["mean_position_error_mean"])
-        row["settling_winner"] = _winner(j["settling_time_mean"], s["settling_time_mean"])
-        rows.append(row)
-    wins = {k: {w: sum(r[k] == w for r in rows) for w in ("joint", "separate", "tie", "neither")}
-            for k in ("error_winner", "settling_winner")}  # fmt: skip
-    return {"names": names, "members": docs["joint"]["points"][0]["members"], "points": rows, "wins": wins,
-            "scenario": docs["joint"]["scenario"], "compile_s": sum(d["timing"]["compile_s"] for d in docs.values())}  # fmt: skip
 
 
 def _scenario(raw: dict, saturation: str):
@@ -112,15 +102,24 @@ def tuned_comparison(out: str, preset: str = "tune-sf", steps: int | None = None
         scenario = load(preset, [f"controller.saturation='{saturation}'"])
         cfg = scenario.tuning({} if steps is None else {"steps": steps})
         result = tune(scenario, cfg, checkpoint=f"{out}/tuned-{saturation}.checkpoint.npz", progress=progress)
-        rows.append({"saturation": saturation, "tuned_gains": result.tuned_gains, **{
-            f"{when}_{k}": result.validation[when][k] for when in ("initial", "tuned")
-            for k in ("objective", "mean_position_error", "settling_time", "diverged")},
-            "compile_s": result.timing["compile_s"]})  # fmt: skip
+        rows.append(
+            {
+                "saturation": saturation,
+                "tuned_gains": result.tuned_gains,
+                **{
+                    f"{when}_{k}": result.validation[when][k]
+                    for when in ("initial", "tuned")
+                    for k in ("objective", "mean_position_error", "settling_time", "diverged")
+                },
+                "compile_s": result.timing["compile_s"],
+            }
+        )
     return rows
 
 
-def compare_saturation(source: str | None, out: str, output: bool = False, tuned: bool = False,
-                       say=print) -> tuple[dict, dict]:  # fmt: skip
+def compare_saturation(
+    source: str | None, out: str, output: bool = False, tuned: bool = False, say=print
+) -> tuple[dict, dict]:
     """The whole comparison of `jaxquad compare-saturation`: the thesis' scenarios, the sweep of `source` (state
     feedback), with `output` the output-feedback sweep, with `tuned` each variant tuned first; tables go to `say`.
     Returns (the JSON document, {file name: Figure})."""
@@ -131,10 +130,11 @@ def compare_saturation(source: str | None, out: str, output: bool = False, tuned
     thesis = thesis_comparison(output=output)
     say("the thesis' scenarios (the scenarios' own start and solver):")
     say(comparison_table(thesis))
-    doc = {"thesis": thesis, "sweep": sweep_comparison(state, f"{out}/state")}
+    doc: dict[str, Any] = {"thesis": thesis, "sweep": sweep_comparison(state, f"{out}/state")}
     say("state feedback: " + wins_table(doc["sweep"]))
     figures = {"compare-saturation.png": plot_saturation_comparison(doc["sweep"])}
     if output:
+        assert output_scenarios is not None  # built above whenever output is set
         doc["output_sweep"] = sweep_comparison(output_scenarios, f"{out}/output")
         say("output feedback (mambo-6.2-scaled, 5 ms): " + wins_table(doc["output_sweep"]))
         figures["compare-saturation-output.png"] = plot_saturation_comparison(doc["output_sweep"])
@@ -154,26 +154,35 @@ def compare_saturation(source: str | None, out: str, output: bool = False, tuned
 
 
 def tuned_table(rows: list[dict]) -> str:
-    lines = [f"{'saturation':<10} {'objective':>20} {'mean error [m]':>20} {'settling [s]':>18} {'diverged':>9}",
-             f"{'':<10} {'start -> tuned':>20} {'start -> tuned':>20} {'start -> tuned':>18}"]  # fmt: skip
+    lines = [
+        f"{'saturation':<10} {'objective':>20} {'mean error [m]':>20} {'settling [s]':>18} {'diverged':>9}",
+        f"{'':<10} {'start -> tuned':>20} {'start -> tuned':>20} {'start -> tuned':>18}",
+    ]
     for r in rows:
-        lines.append(f"{r['saturation']:<10} {r['initial_objective']:>9.4f} -> {r['tuned_objective']:<7.4f} "
-                     f"{r['initial_mean_position_error']:>9.4f} -> {r['tuned_mean_position_error']:<7.4f} "
-                     f"{r['initial_settling_time']:>7.3f} -> {r['tuned_settling_time']:<7.3f} {r['tuned_diverged']:>9}")  # fmt: skip
+        lines.append(
+            f"{r['saturation']:<10} {r['initial_objective']:>9.4f} -> {r['tuned_objective']:<7.4f} "
+            f"{r['initial_mean_position_error']:>9.4f} -> {r['tuned_mean_position_error']:<7.4f} "
+            f"{r['initial_settling_time']:>7.3f} -> {r['tuned_settling_time']:<7.3f} {r['tuned_diverged']:>9}"
+        )
     return "\n".join(lines)
 
 
 def comparison_table(thesis: list[dict]) -> str:
     lines = [f"{'scenario':<12} {'k0':>4} {'saturation':<10} {'settling [s]':>12} {'mean error [m]':>15}"]
     for r in thesis:
-        lines.append(f"{r['scenario']:<12} {r['k0']:>4g} {r['saturation']:<10} {r['settling_time']:>12.4f} "
-                     f"{r['mean_position_error']:>15.5f}")  # fmt: skip
+        lines.append(
+            f"{r['scenario']:<12} {r['k0']:>4g} {r['saturation']:<10} {r['settling_time']:>12.4f} "
+            f"{r['mean_position_error']:>15.5f}"
+        )
     return "\n".join(lines)
 
 
 def wins_table(doc: dict) -> str:
     w = doc["wins"]
     n = len(doc["points"])
-    return (f"over {n} gain points x {doc['members']} starts: lower mean position error: joint {w['error_winner']['joint']}, "
-            f"separate {w['error_winner']['separate']}; shorter settling: joint {w['settling_winner']['joint']}, "
-            f"separate {w['settling_winner']['separate']} (ties {w['settling_winner']['tie']})")  # fmt: skip
+    return (
+        f"over {n} gain points x {doc['members']} starts: lower mean position error: "
+        f"joint {w['error_winner']['joint']}, "
+        f"separate {w['error_winner']['separate']}; shorter settling: joint {w['settling_winner']['joint']}, "
+        f"separate {w['settling_winner']['separate']} (ties {w['settling_winner']['tie']})"
+    )

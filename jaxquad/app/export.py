@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 
+from jaxquad.core.errors import JaxquadError
+
 DIAGONALS = ("K_omega", "K_R", "C_omega")
 """Gains that are diagonal matrices (kept as 3-vectors in jaxquad)."""
 
@@ -19,18 +21,22 @@ def read_tune_json(path: str) -> dict:
     """The JSON of `jaxquad tune`.
 
     Raises:
-        ValueError: a file that cannot be read or is not such a JSON (the message names it).
+        JaxquadError: a file that cannot be read or is not such a JSON (the message names it).
     """
     try:
         with open(path, encoding="utf-8") as fh:
             doc = json.load(fh)
     except (OSError, ValueError) as e:
-        raise ValueError(f"{path} is not a readable JSON file ({type(e).__name__}: {e})") from None
+        raise JaxquadError(f"{path} is not a readable JSON file ({type(e).__name__}: {e})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("tuned_gains"), dict) or "scenario" not in doc:
-        raise ValueError(f"{path} is not the JSON of `jaxquad tune` (it has no tuned_gains): export reads a tune output")
+        raise JaxquadError(
+            f"{path} is not the JSON of `jaxquad tune` (it has no tuned_gains): export reads a tune output"
+        )
     if isinstance(doc["scenario"], dict) and "formation" in doc["scenario"]:
-        raise ValueError(f"{path} holds a formation's gains, one set per drone: export writes one drone's; take each "
-                         "drone's from tuned_gains (per-drone lists) into its [[formation.drone]] gains")  # fmt: skip
+        raise JaxquadError(
+            f"{path} holds a formation's gains, one set per drone: export writes one drone's; take each "
+            "drone's from tuned_gains (per-drone lists) into its [[formation.drone]] gains"
+        )
     return doc
 
 
@@ -49,10 +55,12 @@ def _summary_lines(doc: dict) -> list[str]:
     """What the gains were tuned on, and the validation figures before and after."""
     sc, cfg = doc["scenario"], doc.get("tuning", {})
     ctrl = sc["controller"]
-    lines = [f"scenario: {sc.get('name', '(unnamed)')}; {ctrl['kind']} feedback, saturation {ctrl['saturation']}, "
-             f"integral {ctrl.get('integral', 'none')}; trajectory {json.dumps(sc['trajectory'])}",
-             f"tuned by {doc.get('method', 'adam')}: {', '.join(cfg.get('tuned', []) or doc['tuned_gains'])}; "
-             f"validation on {cfg.get('validation_batch', '?')} held-out starts (seed {cfg.get('validation_seed', '?')})"]  # fmt: skip
+    lines = [
+        f"scenario: {sc.get('name', '(unnamed)')}; {ctrl['kind']} feedback, saturation {ctrl['saturation']}, "
+        f"integral {ctrl.get('integral', 'none')}; trajectory {json.dumps(sc['trajectory'])}",
+        f"tuned by {doc.get('method', 'adam')}: {', '.join(cfg.get('tuned', []) or doc['tuned_gains'])}; "
+        f"validation on {cfg.get('validation_batch', '?')} held-out starts (seed {cfg.get('validation_seed', '?')})",
+    ]
     v = doc.get("validation", {})
     for key in ("objective", "mean_position_error", "settling_time", "max_position_error", "diverged"):
         a, b = v.get("initial", {}).get(key), v.get("tuned", {}).get(key)
@@ -65,9 +73,12 @@ def _summary_lines(doc: dict) -> list[str]:
 def matlab_script(doc: dict) -> str:
     """A MATLAB script assigning the tuned gains (and kinf_factor) under the thesis' names, with the scenario and
     the validation figures in comments."""
-    lines = ["% Gains tuned by jaxquad (`jaxquad tune`), exported by `jaxquad export`.",
-             "% Run this script before the Simulink model; the names follow the thesis (Table 4.2, (4.32), Table 5.2).",
-             *(f"% {line}" for line in _summary_lines(doc)), ""]  # fmt: skip
+    lines = [
+        "% Gains tuned by jaxquad (`jaxquad tune`), exported by `jaxquad export`.",
+        "% Run this script before the Simulink model; the names follow the thesis (Table 4.2, (4.32), Table 5.2).",
+        *(f"% {line}" for line in _summary_lines(doc)),
+        "",
+    ]
     for name, value in doc["tuned_gains"].items():
         lines.append(f"{name} = {_matlab_value(name, value)};")
     ctrl = doc["scenario"]["controller"]
@@ -80,8 +91,12 @@ def matlab_script(doc: dict) -> str:
 
 def gains_toml(doc: dict) -> str:
     """A [gains] block of the tuned gains, for a scenario file (or `jaxquad evaluate`)."""
-    lines = ["# Gains tuned by jaxquad (`jaxquad tune`), exported by `jaxquad export`.",
-             *(f"# {line}" for line in _summary_lines(doc)), "", "[gains]"]  # fmt: skip
+    lines = [
+        "# Gains tuned by jaxquad (`jaxquad tune`), exported by `jaxquad export`.",
+        *(f"# {line}" for line in _summary_lines(doc)),
+        "",
+        "[gains]",
+    ]
     for name, value in doc["tuned_gains"].items():
         text = "[" + ", ".join(_number(v) for v in value) + "]" if isinstance(value, list) else _number(value)
         lines.append(f"{name} = {text}")

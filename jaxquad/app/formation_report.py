@@ -64,8 +64,11 @@ def formation_rows(doc: dict) -> list[tuple[str, str]]:
         ("mean formation error", fmt(f["mean_formation_error"], "m")),
         ("final formation error", fmt(f["final_formation_error"], "m")),
         ("formation settling (2 %)", fmt(f["formation_settling_time"], "s")),
-        ("least distance", f"{fmt(f['min_distance'], 'm')} at t = {fmt(f['min_distance_time'], 's')} "
-                           f"({f['collisions']} formation(s) closer than {f['collision_distance']:g} m)"),
+        (
+            "least distance",
+            f"{fmt(f['min_distance'], 'm')} at t = {fmt(f['min_distance_time'], 's')} "
+            f"({f['collisions']} formation(s) closer than {f['collision_distance']:g} m)",
+        ),
         ("mean error per drone", ", ".join(fmt(v, "") for v in per) + " m"),
     ]
     return rows

@@ -1,43 +1,43 @@
 """What every scenario key means: its type, unit and meaning, beside the defaults that the schema holds.
 
-The defaults and the set of keys come from jaxquad.app.schema.schema() (the tables resolve() checks against);
-markdown() joins them with KEY_DOCS into docs/scenarios.md and refuses a key without a description, or a
-description of a key that does not exist.
+The defaults and the set of keys come from jaxquad.app.schema.schema() (the tables resolve() checks against), and so
+do the descriptions of the sections declared key by key (jaxquad.core.keys); markdown() joins them with KEY_DOCS into
+docs/scenarios.md and refuses a key without a description, or a description of a key that does not exist.
 """
 
 from __future__ import annotations
 
 import json
 
-from jaxquad.app.schema import NO_DEFAULT, schema
+from jaxquad.app.schema import DECLARED, NO_DEFAULT, schema
 
 SECTIONS = {
     "": "Top-level keys of a scenario file.",
     "trajectory": "The reference path rho_r(t) (3.7)-(3.16), NED. Its keys depend on `kind`.",
     "controller": "Which controller flies the drone and its variants.",
     "gains": "The controller's gains, SI units; diagonal matrices as 3-vectors. Defaults: Table 4.2 with (4.32) for "
-             "state feedback, Table 5.2 and (5.26) for output feedback.",
+    "state feedback, Table 5.2 and (5.26) for output feedback.",
     "initial": "The drone's state at t = 0 and, for output feedback, the estimator's.",
     "simulation": "The rollout: horizon, solver and output grid (part of the compiled program).",
     "model": "The controller's nominal model of the vehicle (and the plant's, unless [plant] says otherwise).",
     "plant": "Optional: a simulated vehicle that differs from the controller's model. Without `source`, each key "
-             "changes the nominal model's value; drag and rotor dynamics are the plant's alone.",
+    "changes the nominal model's value; drag and rotor dynamics are the plant's alone.",
     "wind": "The air the plant flies in (the controller does not know it): still, a constant wind, or Dryden gusts.",
     "batch": "Optional: `size` initial conditions drawn around [initial] (unit-ball offsets scaled by the spreads).",
     "sampling": "Optional: present, the run is the Mambo's sampled-data flight loop instead of continuous time.",
     "tuning": "Optional: gradient-based gain tuning (`jaxquad tune`, `jaxquad.tune`).",
     "convergence": "Optional: the convergence study (`jaxquad study convergence`): its starts around the reference "
-                   "at t = 0 and its criterion (docs/convergence.md).",
+    "at t = 0 and its criterion (docs/convergence.md).",
     "sweep": "Optional: a grid or random set of points (`jaxquad sweep`, `jaxquad.sweep`); at least one of the "
-             "sub-tables below must name something.",
+    "sub-tables below must name something.",
     "sweep.gains": "Gains to sweep: a list of values (grid) or {low, high, log} (random). A diagonal (K_omega, K_R, "
-                   "C_omega) sweeps a factor on the scenario's diagonal; every other name sets the value.",
+    "C_omega) sweeps a factor on the scenario's diagonal; every other name sets the value.",
     "sweep.trajectory": "Scalars of [trajectory] to sweep (table columns `trajectory.NAME`); each point is checked "
-                        "for feasibility and gets its own f_min.",
+    "for feasibility and gets its own f_min.",
     "formation": "Optional: present, the scenario flies N drones on one path, each on its offset and under its own "
-                 "state feedback, coupled on a communication graph (docs/model.md, Formations).",
+    "state feedback, coupled on a communication graph (docs/model.md, Formations).",
     "formation.drone": "Optional [[formation.drone]] tables, none or one per drone, in drone order: each drone's own "
-                       "numbers (the rest as the scenario's).",
+    "numbers (the rest as the scenario's).",
     "sweep.initial": "Spreads of [batch] to sweep (columns `initial.NAME`); needs a [batch].",
 }
 """One line per section."""
@@ -45,8 +45,11 @@ SECTIONS = {
 _V3 = "3 numbers"
 KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
     "": {
-        "name": ("string", "", "The scenario's name in outputs and plots (default: the file's stem, or `scenario` for "
-                 "a dict)."),
+        "name": (
+            "string",
+            "",
+            "The scenario's name in outputs and plots (default: the file's stem, or `scenario` for a dict).",
+        ),
         "description": ("string", "", "Free text, kept in the resolved scenario."),
     },
     "trajectory": {
@@ -60,42 +63,85 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "position": (_V3, "m", "Hover point, NED."),
     },
     "controller": {
-        "kind": ("string", "", '"state": Section 4, measures the full state; "output": Section 5, measures rho, R '
-                 "and omega only."),
-        "saturation": ("string", "", '"joint": the PD saturated at once (4.11)/(5.3); "separate": P and D saturated '
-                       "per term (4.12)."),
-        "kinf_factor": ("number", "", "k_inf = kinf_factor f_min / m (4.14)/(4.15), in (0, 1); default 0.9 joint, "
-                        "0.45 separate."),
-        "torque": ("string", "", '"thesis": the literal torque (5.22); "exact": (5.22) + Delta, so that (5.16), '
-                   "(5.21b) and (B.2) hold exactly."),
-        "nuhat_input": ("string", "", 'Input of the nu_e observer: "u", the virtual control (5.5b); "actual", '
-                        "Q (f/m) e3 - (f_r/m) e3 (A.8)."),
+        "kind": (
+            "string",
+            "",
+            '"state": Section 4, measures the full state; "output": Section 5, measures rho, R and omega only.',
+        ),
+        "saturation": (
+            "string",
+            "",
+            '"joint": the PD saturated at once (4.11)/(5.3); "separate": P and D saturated per term (4.12).',
+        ),
+        "kinf_factor": (
+            "number",
+            "",
+            "k_inf = kinf_factor f_min / m (4.14)/(4.15), in (0, 1); default 0.9 joint, 0.45 separate.",
+        ),
+        "torque": (
+            "string",
+            "",
+            '"thesis": the literal torque (5.22); "exact": (5.22) + Delta, so that (5.16), '
+            "(5.21b) and (B.2) hold exactly.",
+        ),
+        "nuhat_input": (
+            "string",
+            "",
+            'Input of the nu_e observer: "u", the virtual control (5.5b); "actual", Q (f/m) e3 - (f_r/m) e3 (A.8).',
+        ),
         "directions": ("3 x 3 numbers", "", "The directions v1, v2, v3 of the attitude observer (5.24), inertial."),
-        "loop": ("string", "", '"full": plant (3.24) and the whole controller; "altitude": the reduced error system '
-                 "(4.6) with (5.3), (5.5) of Sec. 5.2."),
-        "integral": ("string", "", '"none": the thesis\' PD law; "altitude" or "position": integral action on the z '
-                     "entry or all of rho_e (a PID law; needs [gains] k_int; docs/model.md, Integral action)."),
-        "integral_limit": ("number", "m s", "xi_max: each entry of the integral xi stays below it (anti-windup); "
-                           "default 10 with integral action, not allowed without."),
+        "loop": (
+            "string",
+            "",
+            '"full": plant (3.24) and the whole controller; "altitude": the reduced error system '
+            "(4.6) with (5.3), (5.5) of Sec. 5.2.",
+        ),
+        "integral": (
+            "string",
+            "",
+            '"none": the thesis\' PD law; "altitude" or "position": integral action on the z '
+            "entry or all of rho_e (a PID law; needs [gains] k_int; docs/model.md, Integral action).",
+        ),
+        "integral_limit": (
+            "number",
+            "m s",
+            "xi_max: each entry of the integral xi stays below it (anti-windup); "
+            "default 10 with integral action, not allowed without.",
+        ),
     },
     "gains": {
         "k_rho": ("number", "1/s^2", "Position gain of the PD virtual control (4.11)/(5.3)."),
         "k_nu": ("number", "1/s", "Velocity gain of the PD virtual control."),
         "k0": ("number", "", "Slope of the saturation sigma at zero (4.13)."),
-        "k": (_V3, "", "(k1, k2, k3): weights of the attitude potential (4.29); output feedback: of the directions "
-              "(5.20a), (5.22) [N m]."),
+        "k": (
+            _V3,
+            "",
+            "(k1, k2, k3): weights of the attitude potential (4.29); output feedback: of the directions "
+            "(5.20a), (5.22) [N m].",
+        ),
         "K_omega": (_V3, "N m s", "diag(K_omega), the rate gain of (4.29) or (5.20b), (5.22)."),
         "K_R": (_V3, "N m", "diag(K_R), the attitude gain of (4.29)."),
-        "k_int": ("number", "1/s^3", "Integral gain: k_int xi joins the position term inside the saturation; only "
-                  "with [controller] integral. Routh-Hurwitz at hover: k_int < k0 k_nu k_rho."),
+        "k_int": (
+            "number",
+            "1/s^3",
+            "Integral gain: k_int xi joins the position term inside the saturation; only "
+            "with [controller] integral. Routh-Hurwitz at hover: k_int < k0 k_nu k_rho.",
+        ),
         "L": (_V3, "1/s", "(L1, L2, L3) of the translational observer (5.5), with L3 > 2 L2 / L1."),
         "C_omega": (_V3, "N m s", "diag(C_omega), the rate-observer gain (5.20b)."),
         "c_R": ("number", "1/(N m s)", "Attitude innovation gain (5.20a)."),
         "c_omega": ("number", "", "Rate innovation gain (5.20b)."),
-        "k_c": ("number", "1/s^2", "Formation coupling on the neighbours' position errors: k_c sum_j a_ij (e_i - e_j) "
-                "joins the position term inside the saturation; only with [formation]."),
-        "k_cv": ("number", "1/s", "Formation coupling on the neighbours' velocity errors, joining the velocity term; "
-                 "only with [formation]."),
+        "k_c": (
+            "number",
+            "1/s^2",
+            "Formation coupling on the neighbours' position errors: k_c sum_j a_ij (e_i - e_j) "
+            "joins the position term inside the saturation; only with [formation].",
+        ),
+        "k_cv": (
+            "number",
+            "1/s",
+            "Formation coupling on the neighbours' velocity errors, joining the velocity term; only with [formation].",
+        ),
     },
     "initial": {
         "rho": (_V3, "m", "Position, NED."),
@@ -108,33 +154,16 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "z": (_V3, "", "Filter state z(0) of (5.3); default zero."),
         "R_hat": ("3 x 3 numbers", "", "Attitude estimate R_hat(0) (5.25c); default R_r(0)^T R(0)."),
         "omega_hat": (_V3, "rad/s", "Rate estimate omega_hat(0); default omega(0) - R(0)^T R_r(0) omega_r(0)."),
-        "rho_e": (_V3, "m", "loop = \"altitude\": rho_e(0) (Table 5.1); default (4.4) at the drone's state."),
-        "nu_e": (_V3, "m/s", "loop = \"altitude\": nu_e(0); default (4.4) at the drone's state."),
-    },
-    "simulation": {
-        "duration": ("number", "s", "End time; the run starts at t = 0. The path is checked and f_min taken over it."),
-        "solver": ("string", "", '"dopri5" (adaptive explicit, ode45\'s method), "kvaerno5" | "kvaerno3" (adaptive '
-                   'implicit), "rk4" (fixed step dt), "ros2" (fixed step, linearly implicit in stiff_states).'),
-        "rtol": ("number", "", "Relative tolerance of the adaptive solvers; at least 1e-14 (float64 resolves no less)."),
-        "atol": ("number", "", "Absolute tolerance of the adaptive solvers; at least 1e-20."),
-        "dt": ("number", "s", "Step of rk4 and ros2; must divide output_dt."),
-        "output_dt": ("number", "s", "Spacing of the saved samples; metrics are computed on them. Must divide "
-                      "duration."),
-        "max_steps": ("integer", "", "Step budget of the adaptive solvers, at most 1e8; a run that needs more is "
-                      "reported as diverged."),
-        "divergence_bound": ("number", "m", "A run whose position error exceeds it is reported as diverged."),
-        "escape_bound": ("number", "SI", "A state entry beyond it (or non-finite) freezes the run there, reported as "
-                         "diverged (10 km, 10 km/s, 1e4 rad/s)."),
-        "checkpoint_steps": ("boolean", "", "Reverse mode through fixed steps: rk4 and ros2 recompute each "
-                             "evaluation of the field, the sampled loop each sample (jax.checkpoint), instead of "
-                             "storing their intermediates."),
-        "jacobian_dt": ("number", "s", "ros2: time between Jacobian refreshes (a whole number of output_dt)."),
-        "stiff_states": ("list of strings | \"all\"", "", "ros2: the state leaves treated implicitly (their Jacobian "
-                         "columns); the rest explicitly."),
+        "rho_e": (_V3, "m", 'loop = "altitude": rho_e(0) (Table 5.1); default (4.4) at the drone\'s state.'),
+        "nu_e": (_V3, "m/s", 'loop = "altitude": nu_e(0); default (4.4) at the drone\'s state.'),
     },
     "model": {
-        "source": ("string", "", '"thesis": m = 0.063 kg, J = diag(5.83e-5, 7.17e-5, 1e-4) as printed (Sec. 3.4); '
-                   '"simulink": the asbQuadcopter model\'s J.'),
+        "source": (
+            "string",
+            "",
+            '"thesis": m = 0.063 kg, J = diag(5.83e-5, 7.17e-5, 1e-4) as printed (Sec. 3.4); '
+            '"simulink": the asbQuadcopter model\'s J.',
+        ),
         "mass": ("number", "kg", "m, replacing the source's."),
         "inertia": (_V3, "kg m^2", "diag(J), replacing the source's."),
         "gravity": ("number", "m/s^2", "g, replacing the source's."),
@@ -144,144 +173,70 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "mass": ("number", "kg", "The simulated m."),
         "inertia": (_V3, "kg m^2", "The simulated diag(J)."),
         "gravity": ("number", "m/s^2", "The simulated g."),
-        "rotor_drag": (_V3, "N s/m", "diag(D) of the rotor drag -D v_air in body axes (Faessler et al. 2018; "
-                       "docs/model.md, Air); default 0. The controller does not know it."),
-        "body_drag": (_V3, "N s^2/m^2", "diag(c_D) of the body drag -||v_air|| c_D v_air (RotorPy's form); default "
-                      "0."),
-        "motor_time_constant": ("number", "s", "tau_m of a first-order lag from rotor speed command to rotor speed "
-                                "(docs/model.md, Rotors); default 0, the instant rotors of the Simulink model."),
-        "blade_flapping": ("boolean", "", "The Simulink rotor block's blade flapping (its thrust tilts with the hub's "
-                           "air speed and the body rates); default false."),
-    },
-    "wind": {
-        "kind": ("string", "", '"none" (still air), "constant" (the wind of velocity) or "turbulence" (Dryden gusts '
-                 'about velocity).'),
-        "velocity": (_V3, "m/s", "The (mean) wind in the inertial NED frame."),
-        "intensity": ("number", "m/s", "kind = \"turbulence\": sigma, the standard deviation of each gust component "
-                      "(default 0.5)."),
-        "length_scale": ("number", "m", "kind = \"turbulence\": the Dryden length scale L (default 5)."),
-        "seed": ("integer", "", "kind = \"turbulence\": the seed of the gusts (default 0; every member of a batch "
-                 "flies the same gusts, a tuning batch draws its own per member)."),
-    },
-    "batch": {
-        "size": ("integer", "", "Number of initial conditions (required)."),
-        "seed": ("integer", "", "Seed of the draws (jax.random)."),
-        "position": ("number", "m", "Radius of the ball of position offsets."),
-        "velocity": ("number", "m/s", "Radius of the ball of velocity offsets."),
-        "attitude": ("number", "rad", "Attitudes R exp(S(theta)) with ||theta|| up to it."),
-        "rate": ("number", "rad/s", "Radius of the ball of body-rate offsets."),
-    },
-    "sampling": {
-        "Ts": ("number", "s", "Sample time of sensors, estimator and controller (the Mambo: 5 ms)."),
-        "plant_substeps": ("integer", "", "RK4 plant steps per sample (or give plant_dt)."),
-        "plant_dt": ("number", "s", "Plant step, a divisor of Ts (instead of plant_substeps)."),
-        "controller_integrator": ("string", "", '"euler" (the Simulink model), "rk4", or "exact" (exp map on SO(3) '
-                                  "for R_hat, exponential Rosenbrock-Euler for the rest)."),
-        "sensors": ("string", "", '"ideal": the exact state each sample; "mambo": the Mambo\'s sensors, one sample '
-                    "late, and its estimator."),
-        "rotors": ("boolean", "", "Mix (f, tau) to the four rotors, each limited to [0, 0.3266 N]."),
-        "noise_scale": ("number", "", "Factor on the Mambo's sensor noise sigmas (0: noise-free)."),
-        "seed": ("integer", "", "Seed of the noise streams, one jax.random key per batch member."),
-    },
-    "tuning": {
-        "tune": ("list of strings", "", "Gains to tune (default: every tunable gain of the kind; the groups \"L\" "
-                 "and \"k\" expand)."),
-        "freeze": ("list of strings", "", "Gains left as they are."),
-        "method": ("string", "", '"adam" (gradient descent) | "cmaes" | "bo" (Bayesian optimisation) | "random".'),
-        "objective": ("string", "", '"surrogate" (w times the smooth settling surrogate) | "true" (w times the true '
-                      "2 % settling time; gradient-free methods only)."),
-        "budget_rollouts": ("integer", "", "Stop before a step would fly more training rollouts (default: none)."),
-        "budget_seconds": ("number", "s", "Stop once training has taken this long, validation and compiling "
-                           "excluded (default: none)."),
-        "population": ("integer", "", "cmaes, random: candidates per step, flown as one batch; bo: its initial "
-                       "design."),
-        "box": ("number", "", "Gradient-free search space: theta = ln(gain / starting gain) in [-box, box]."),
-        "sigma": ("number", "", "CMA-ES' initial step size in theta."),
-        "steps": ("integer", "", "Iterations: adam steps, cmaes generations, random rounds, bo suggestions."),
-        "batch": ("integer", "", "Training initial conditions."),
-        "validation_batch": ("integer", "", "Validation initial conditions, never trained on."),
-        "seed": ("integer", "", "Seed of the training batch and of a gradient-free search."),
-        "validation_seed": ("integer", "", "Seed of the validation batch; must differ from seed."),
-        "resample": ("boolean", "", "A fresh training batch every step (fixed by seed and step)."),
-        "learning_rate": ("number", "", "Adam's step on theta = ln(gain / starting gain)."),
-        "schedule": ("string", "", '"cosine" (decay to a tenth) | "constant".'),
-        "clip_norm": ("number", "", "optax.clip_by_global_norm before adam."),
-        "settling_weight": ("number", "m/s", "w in J = mean ||rho - rho_r|| + w S."),
-        "settling_width": ("number", "", "Smoothing of the settling surrogate S, in ln(e / band)."),
-        "divergence_penalty": ("number", "m", "J of a diverged member (no gradient flows from it)."),
-        "checkpoint_every": ("integer", "", "Steps between checkpoints."),
-        "validate_every": ("integer", "", "Steps between validation evaluations."),
-        "position": ("number", "m", "Initial conditions around [initial]: position ball."),
-        "velocity": ("number", "m/s", "Velocity ball."),
-        "attitude": ("number", "rad", "R exp(S(theta)), ||theta|| up to it."),
-        "rate": ("number", "rad/s", "Rate ball."),
-        "estimator_attitude": ("number", "rad", "Output feedback: R_hat(0) exp(S(theta)) beyond the mismatch the "
-                               "offsets already make."),
-        "estimator_rate": ("number", "rad/s", "Output feedback: omega_hat(0) ball."),
-        "mass": ("number", "", "Domain randomisation of the plant: m (1 + u), u in [-mass, mass]; the controller "
-                 "keeps its model."),
-        "inertia": ("number", "", "Each J_ii (1 + u), u in [-inertia, inertia]."),
-        "noise": ("number", "", "[sampling] sensors = \"mambo\": accelerometer and gyro noise sigmas (1 + u) per "
-                  "member, u in [-noise, noise]."),
-        "drag": ("number", "", "Each member's [plant] rotor_drag and body_drag times (1 + u), u in [-drag, drag]; "
-                 "needs a drag."),
-        "wind": ("number", "m/s", "Each member's wind: [wind] velocity plus a horizontal wind uniform in a disc of "
-                 "this radius; needs a drag."),
-        "motor_time_constant": ("number", "", "Each member's [plant] motor_time_constant times (1 + u), u in [-it, it]; "
-                                "needs a motor lag."),
-        "turbulence": ("number", "", "Each member's [wind] intensity times (1 + u), u in [-it, it]; needs [wind] kind "
-                       "= \"turbulence\" (each member flies its own gusts in any case)."),
-        "formation_weight": ("number", "", "A formation's J: the mean of its drones' J plus formation_weight times its "
-                             "time-averaged formation error; needs [formation]."),
+        "rotor_drag": (
+            _V3,
+            "N s/m",
+            "diag(D) of the rotor drag -D v_air in body axes (Faessler et al. 2018; "
+            "docs/model.md, Air); default 0. The controller does not know it.",
+        ),
+        "body_drag": (_V3, "N s^2/m^2", "diag(c_D) of the body drag -||v_air|| c_D v_air (RotorPy's form); default 0."),
+        "motor_time_constant": (
+            "number",
+            "s",
+            "tau_m of a first-order lag from rotor speed command to rotor speed "
+            "(docs/model.md, Rotors); default 0, the instant rotors of the Simulink model.",
+        ),
+        "blade_flapping": (
+            "boolean",
+            "",
+            "The Simulink rotor block's blade flapping (its thrust tilts with the hub's "
+            "air speed and the body rates); default false.",
+        ),
     },
     "formation": {
         "drones": ("integer", "", "N, the number of drones (at least 2)."),
-        "offsets": ("N x 3 numbers", "m", "Drone i flies rho_r + R_r d_i: its offset d_i in the reference's body frame "
-                    "R_r (3.11), which tilts with the thrust but never yaws."),
+        "offsets": (
+            "N x 3 numbers",
+            "m",
+            "Drone i flies rho_r + R_r d_i: its offset d_i in the reference's body frame "
+            "R_r (3.11), which tilts with the thrust but never yaws.",
+        ),
         "graph": ("string", "", '"none" (no coupling: every drone alone) | "ring" | "complete"; or give edges.'),
-        "edges": ("list of [i, j]", "", "Undirected edges of the communication graph, drones numbered from 0 (instead "
-                  "of graph)."),
-        "feedforward": ("string", "", '"exact": neighbours send their thrust accelerations and rates, and omega_d, '
-                        "omega_d' follow the whole formation's nominal motion; \"states\": only their measured states "
-                        "cross the graph (their errors taken at constant velocity)."),
-        "collision_distance": ("number", "m", "A formation whose least distance between two drones falls below it "
-                               "counts as a collision in the reports."),
+        "edges": (
+            "list of [i, j]",
+            "",
+            "Undirected edges of the communication graph, drones numbered from 0 (instead of graph).",
+        ),
+        "feedforward": (
+            "string",
+            "",
+            '"exact": neighbours send their thrust accelerations and rates, and omega_d, '
+            "omega_d' follow the whole formation's nominal motion; \"states\": only their measured states "
+            "cross the graph (their errors taken at constant velocity).",
+        ),
+        "collision_distance": (
+            "number",
+            "m",
+            "A formation whose least distance between two drones falls below it counts as a collision in the reports.",
+        ),
     },
     "formation.drone": {
         "source": ("string", "", 'The drone\'s Mambo parameters: "thesis" | "simulink" (default: [model]\'s).'),
         "mass": ("number", "kg", "Its mass (plant and its controller's model)."),
         "inertia": (_V3, "kg m^2", "Its inertia diagonal; default the nominal inertia times mass / nominal mass."),
-        "gains": ("table", "", "Its gains over [gains]; K_omega, K_R default to (4.32) on its own inertia unless "
-                  "[gains] gives them."),
+        "gains": (
+            "table",
+            "",
+            "Its gains over [gains]; K_omega, K_R default to (4.32) on its own inertia unless [gains] gives them.",
+        ),
         "rho": (_V3, "m", "Its start; default [initial] rho + its offset."),
         "nu": (_V3, "m/s", "Its start velocity; default [initial] nu."),
     },
-    "sweep": {
-        "kind": ("string", "", '"grid" (the product of all axes) | "random" (`points` draws of all ranges).'),
-        "chunk": ("integer", "", "Rollouts per compiled call: memory stays bounded whatever the sweep's size."),
-        "points": ("integer", "", "kind = \"random\": number of points."),
-        "seed": ("integer", "", "kind = \"random\": seed of the draws."),
-    },
-    "convergence": {
-        "samples": ("integer", "", "Starts flown (> 27: the undesired equilibria and the 24 starts near them come "
-                    "first)."),
-        "seed": ("integer", "", "Seed of the random starts."),
-        "position": ("number", "m", "Radius of the ball of position errors."),
-        "velocity": ("number", "m/s", "Radius of the ball of velocity errors."),
-        "rate": ("number", "rad/s", "Radius of the ball of rate errors omega_e."),
-        "stratified": ("number", "", "Fraction of the starts whose attitude-error angles are evenly spaced from 0 to "
-                       "pi (the rest: uniform on SO(3))."),
-        "perturbation": ("number", "rad", "How far the starts near each undesired equilibrium are turned from it."),
-        "tolerance": ("number", "m", "Floor of the position band of the convergence criterion."),
-        "relative_tolerance": ("number", "", "Position band as a fraction of the initial position error."),
-        "attitude_tolerance": ("number", "rad", "Band of the attitude error angle ||log R_e||."),
-        "window": ("number", "", "Fraction of the horizon, at its end, over which a converged start stays in the "
-                   "band."),
-        "chunk": ("integer", "", "Starts per compiled call: memory stays bounded whatever the number of samples."),
-    },
     "sweep.gains": {
-        **{n: ("list | {low, high, log}", "", f"Values of the gain {n} ([gains])." ) for n in
-           ("k_rho", "k_nu", "k0", "c_R", "c_omega", "k_int", "k_c", "k_cv")},
+        **{
+            n: ("list | {low, high, log}", "", f"Values of the gain {n} ([gains]).")
+            for n in ("k_rho", "k_nu", "k0", "c_R", "c_omega", "k_int", "k_c", "k_cv")
+        },
         **{f"k{i}": ("list | {low, high, log}", "", f"Values of the entry k{i} of k.") for i in (1, 2, 3)},
         **{f"L{i}": ("list | {low, high, log}", "", f"Values of the entry L{i} of L.") for i in (1, 2, 3)},
         **{n: ("list | {low, high, log}", "", f"Factors on the diagonal {n}.") for n in ("K_omega", "K_R", "C_omega")},
@@ -303,16 +258,21 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
         "attitude": ("list | {low, high, log}", "rad", "Values of [batch] attitude."),
         "rate": ("list | {low, high, log}", "rad/s", "Values of [batch] rate."),
     },
-}  # fmt: skip
-"""(type, unit, meaning) of every key, by section."""
+} | {section: {name: (k.type, k.unit, k.doc) for name, k in keys.items()} for section, keys in DECLARED.items()}
+"""(type, unit, meaning) of every key, by section: written here, or those of the sections declared key by key
+(jaxquad.app.schema.DECLARED)."""
 
 
 def undocumented() -> list[str]:
     """'[section] key' of every schema key without a description, and of every description without a key."""
     keys = schema()
     missing = [f"[{s}] {k}" for s, ks in keys.items() for k in ks if k not in KEY_DOCS.get(s, {})]
-    missing += [f"[{s}] {k} (documented, not in the schema)" for s, ks in KEY_DOCS.items() for k in ks
-                if k not in keys.get(s, {})]  # fmt: skip
+    missing += [
+        f"[{s}] {k} (documented, not in the schema)"
+        for s, ks in KEY_DOCS.items()
+        for k in ks
+        if k not in keys.get(s, {})
+    ]
     missing += [f"[{s}] (section without a description)" for s in keys if s not in SECTIONS]
     return missing
 
@@ -359,15 +319,21 @@ def markdown() -> str:
         "keys, checks and defaults. Generated from the schema in code (`jaxquad.app.schema.schema`, "
         "`jaxquad.app.keys`) by `python docs/generate.py`; a test fails when it is out of date or a key lacks a "
         "description. Where a default depends on the controller or trajectory kind, each kind's is given. "
-        "\"–\": no default (the key is optional, or computed as its description says).",
+        '"–": no default (the key is optional, or computed as its description says).',
         "",
         "Override any key from the command line with `--set section.key=value` (a TOML value).",
         "",
     ]
     for section, keys in schema().items():
         title = "Top level" if section == "" else f"[{section}]"
-        lines += [f"## {title}", "", SECTIONS[section], "", "| key | type | default | unit | meaning |",
-                  "|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            f"## {title}",
+            "",
+            SECTIONS[section],
+            "",
+            "| key | type | default | unit | meaning |",
+            "|---|---|---|---|---|",
+        ]
         for key, variants in keys.items():
             typ, unit, meaning = KEY_DOCS[section][key]
             lines.append(f"| `{key}` | {_cell(typ)} | {_cell(_default(variants))} | {unit} | {_cell(meaning)} |")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.sim.settings import FIXED_STEP_SOLVERS, Sampling, Simulation
 
 SERIES_NUMBERS = 20
@@ -58,7 +59,9 @@ def rollout_numbers(simulation: Simulation, keep_states: bool, drones: int = 0) 
 def gradient_numbers(simulation: Simulation, sampling: Sampling | None, drones: int = 0) -> int:
     """Numbers one member stores for value_and_grad: its series and, per solver step, its carry (a formation's:
     every drone's)."""
-    return rollout_numbers(simulation, False, drones) + max(drones, 1) * STEP_NUMBERS * solver_steps(simulation, sampling)
+    return rollout_numbers(simulation, False, drones) + max(drones, 1) * STEP_NUMBERS * solver_steps(
+        simulation, sampling
+    )
 
 
 def check_memory(what: str, members: int, numbers_per_member: int, fix: str, free: int | None = None) -> None:
@@ -72,7 +75,7 @@ def check_memory(what: str, members: int, numbers_per_member: int, fix: str, fre
     free = free_bytes() if free is None else free
     need = members * numbers_per_member * BYTES
     if free is not None and need > SHARE * free:
-        raise ValueError(
+        raise JaxquadError(
             f"{what} needs at least {_gib(need)} ({members} members x {numbers_per_member} numbers x {BYTES} bytes), "
             f"more than this machine has free ({_gib(free)}); {fix}"
         )

@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import matplotlib
 import numpy as np
+from matplotlib.collections import Collection
 from matplotlib.figure import Figure
 
 from jaxquad.app.report import ScenarioRun
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.files import atomic
 
 
@@ -30,6 +32,7 @@ def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
     fig = Figure(figsize=(12, 10))
     axes = fig.subplots(4, 2, sharex=True)
     if r.x is not None:
+        assert r.rho_r is not None  # kept with the states
         rho, rho_r = np.asarray(r.x.rho[0]), np.asarray(r.rho_r[0])
         for i, label in enumerate(("x (north)", "y (east)", "z (down)")):
             ax = axes[i, 0]
@@ -51,7 +54,7 @@ def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
         ("angle_R_e", "||log R_e|| [rad]"),
         ("omega_e_norm", "||omega_e|| [rad/s]"),
     ]
-    for ax, (key, label) in zip(axes[:, 1], panels):
+    for ax, (key, label) in zip(axes[:, 1], panels, strict=True):
         vals = np.asarray(getattr(r.series, key))
         for j in range(n):
             ax.semilogy(ts, np.maximum(vals[j], 1e-16), lw=0.8, alpha=0.6 if n > 1 else 1.0)
@@ -72,6 +75,7 @@ def plot_formation(run: ScenarioRun) -> Figure:
     grid = fig.add_gridspec(3, 2, width_ratios=(1.2, 1.0))
     ax3 = fig.add_subplot(grid[:, 0], projection="3d")
     if r.x is not None:
+        assert r.rho_r is not None  # kept with the states
         rho, rho_r = np.asarray(r.x.rho[0]), np.asarray(r.rho_r[0])
         for i in range(rho.shape[1]):
             ax3.plot(rho_r[:, i, 0], rho_r[:, i, 1], -rho_r[:, i, 2], "--", color=f"C{i}", lw=0.8)
@@ -83,6 +87,7 @@ def plot_formation(run: ScenarioRun) -> Figure:
         ax3.legend(loc="upper left")
         ax3.set_title("paths (dashed: references; dots: starts)")
     fm = r.formation
+    assert fm is not None  # plot_run sends a formation's runs here
     axes = [fig.add_subplot(grid[k, 1]) for k in range(3)]
     axes[0].semilogy(ts, np.maximum(np.asarray(fm.formation_error[0]), 1e-16), "k")
     axes[0].set_ylabel("formation error [m]")
@@ -93,16 +98,17 @@ def plot_formation(run: ScenarioRun) -> Figure:
     axes[1].legend(fontsize=8, ncol=2)
     if r.x is not None:
         rho = np.asarray(r.x.rho[0])
-        i, j = np.triu_indices(rho.shape[1], 1)
-        axes[2].plot(ts, np.min(np.linalg.norm(rho[:, i] - rho[:, j], axis=-1), axis=1), "k")
+        first, second = np.triu_indices(rho.shape[1], 1)
+        axes[2].plot(ts, np.min(np.linalg.norm(rho[:, first] - rho[:, second], axis=-1), axis=1), "k")
     axes[2].axhline(f["collision_distance"], color="r", ls=":", label="collision_distance")
     axes[2].set_ylabel("least distance [m]")
     axes[2].set_xlabel("time [s]")
     axes[2].legend(fontsize=8)
     for ax in axes:
         ax.grid(alpha=0.3, which="both")
-    fig.suptitle(f"{run.scenario.name}: {f['drones']} drones, graph {f.get('graph', 'edges')}, "
-                 f"feedforward {f['feedforward']}")  # fmt: skip
+    fig.suptitle(
+        f"{run.scenario.name}: {f['drones']} drones, graph {f.get('graph', 'edges')}, feedforward {f['feedforward']}"
+    )
     fig.tight_layout()
     return fig
 
@@ -116,11 +122,12 @@ def animate_top_view(run: ScenarioRun, path: str, fps: int = 15, seconds_per_fra
     suffix = str(path).rsplit(".", 1)[-1].lower()
     writers = {"gif": "pillow", "mp4": "ffmpeg"}
     if suffix not in writers:
-        raise ValueError(f"an animation is written as .gif or .mp4, got {path!r}")
+        raise JaxquadError(f"an animation is written as .gif or .mp4, got {path!r}")
     if not animation.writers.is_available(writers[suffix]):
         print(f"skipped {path}: matplotlib's {writers[suffix]} writer is not installed here")
         return None
     r = run.rollout
+    assert r.x is not None and r.rho_r is not None, "animate_top_view needs the run's states (keep_states)"
     rho, rho_r, ts = np.asarray(r.x.rho[0]), np.asarray(r.rho_r[0]), np.asarray(r.ts[0])
     if rho.ndim == 2:  # one drone
         rho, rho_r = rho[:, None], rho_r[:, None]
@@ -133,8 +140,9 @@ def animate_top_view(run: ScenarioRun, path: str, fps: int = 15, seconds_per_fra
         ax.plot(rho_r[:, i, 1], rho_r[:, i, 0], "--", color=f"C{i}", lw=0.6)
     trails = [ax.plot([], [], color=f"C{i}", lw=1.0)[0] for i in range(n)]
     drones = ax.scatter(rho[0, :, 1], rho[0, :, 0], c=[f"C{i}" for i in range(n)], s=40, zorder=3)
-    targets = ax.scatter(rho_r[0, :, 1], rho_r[0, :, 0], facecolors="none", edgecolors=[f"C{i}" for i in range(n)],
-                         s=60, zorder=3)  # fmt: skip
+    targets = ax.scatter(
+        rho_r[0, :, 1], rho_r[0, :, 0], facecolors="none", edgecolors=[f"C{i}" for i in range(n)], s=60, zorder=3
+    )
     clock = ax.set_title("")
     lo = np.minimum(rho.min(axis=(0, 1)), rho_r.min(axis=(0, 1))) - 0.2
     hi = np.maximum(rho.max(axis=(0, 1)), rho_r.max(axis=(0, 1))) + 0.2
@@ -190,8 +198,8 @@ def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
     ax = loss.subplots()
     train = [(r["step"], r["train"]["objective"]) for r in doc["history"] if "train" in r]
     val = [(r["step"], r["validation"]["objective"]) for r in doc["history"] if "validation" in r]
-    ax.plot(*zip(*train), label="training batch")
-    ax.plot(*zip(*val), "o-", label="validation batch")
+    ax.plot(*zip(*train, strict=True), label="training batch")
+    ax.plot(*zip(*val, strict=True), "o-", label="validation batch")
     ax.set_xlabel("step")
     ax.set_ylabel("objective: mean ||rho - rho_r|| + w S [m]")
     ax.set_title(f"tuning {doc['scenario'].get('name', '')}".strip())
@@ -204,12 +212,12 @@ def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
         rho_r, start, tuned = rho_r[:, None], start[:, None], tuned[:, None]
     trajectories = Figure(figsize=(9, 8))
     axes = trajectories.subplots(3, 1, sharex=True)
-    for i, (ax, label) in enumerate(zip(axes, ("x (north)", "y (east)", "z (down)"))):
+    for i, (ax, label) in enumerate(zip(axes, ("x (north)", "y (east)", "z (down)"), strict=True)):
         for d in range(rho_r.shape[1]):
-            first = lambda text: text if d == 0 else None  # noqa: E731
-            ax.plot(ts, rho_r[:, d, i], "k--", label=first("reference"))
-            ax.plot(ts, start[:, d, i], color="C0", label=first("starting gains"))
-            ax.plot(ts, tuned[:, d, i], color="C1", label=first("tuned gains"))
+            first = d == 0  # every drone is drawn, the legend names each line once
+            ax.plot(ts, rho_r[:, d, i], "k--", label="reference" if first else None)
+            ax.plot(ts, start[:, d, i], color="C0", label="starting gains" if first else None)
+            ax.plot(ts, tuned[:, d, i], color="C1", label="tuned gains" if first else None)
         ax.set_ylabel(f"{label} [m]")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right")
@@ -235,8 +243,12 @@ def plot_sample_time(doc: dict) -> Figure:
     ax = fig.subplots()
     grid = np.asarray(doc["grid"])
     for row in doc["results"]:
-        ax.loglog(grid, np.asarray(row["spectral_radius"]) - 1.0 + 1e-12, marker=".",
-                  label=f"{row['controller_integrator']}, {row['sensors']} sensors")  # fmt: skip
+        ax.loglog(
+            grid,
+            np.asarray(row["spectral_radius"]) - 1.0 + 1e-12,
+            marker=".",
+            label=f"{row['controller_integrator']}, {row['sensors']} sensors",
+        )
     ax.axvline(0.005, color="k", ls=":", lw=1, label="Ts = 5 ms (Mambo)")
     ax.axhline(doc["stability_tol"], color="r", ls="--", lw=1, label="stability limit (radius 1)")
     ax.set_xlabel("sample time Ts [s]")
@@ -259,24 +271,34 @@ def plot_sweep(doc: dict, metric: str = "mean_position_error_mean") -> Figure:
     fig = Figure(figsize=(7, 5.5))
     ax = fig.subplots()
     base = doc["base_point"]
+    im: Collection  # a QuadMesh or a PathCollection, either one the colorbar's mappable
     if doc["kind"] == "grid" and len(names) == 2:
         xs, ys = (sorted({r[n] for r in rows}) for n in names)
         grid = np.full((len(ys), len(xs)), np.nan)
-        for r, v in zip(rows, value):
+        for r, v in zip(rows, value, strict=True):
             grid[ys.index(r[names[1]]), xs.index(r[names[0]])] = v
         im = ax.pcolormesh(np.arange(len(xs) + 1) - 0.5, np.arange(len(ys) + 1) - 0.5, grid, shading="flat")
         ax.set_xticks(range(len(xs)), [f"{x:.3g}" for x in xs])
         ax.set_yticks(range(len(ys)), [f"{y:.3g}" for y in ys])
         for r in rows:
             if r["diverged"]:
-                ax.text(xs.index(r[names[0]]), ys.index(r[names[1]]), str(r["diverged"]), color="r", ha="center", va="center")
+                ax.text(
+                    xs.index(r[names[0]]),
+                    ys.index(r[names[1]]),
+                    str(r["diverged"]),
+                    color="r",
+                    ha="center",
+                    va="center",
+                )
         bx, by = np.interp(base[names[0]], xs, range(len(xs))), np.interp(base[names[1]], ys, range(len(ys)))
         ax.plot([bx], [by], "w*", ms=16, mec="k", label=f"scenario ({base[names[0]]:.3g}, {base[names[1]]:.3g})")
     else:
         x = np.array([r[names[0]] for r in rows])
         y = np.array([r[names[1]] for r in rows]) if len(names) > 1 else value
         im = ax.scatter(x, y, c=value, s=30)
-        ax.plot([base[names[0]]], [base[names[1]] if len(names) > 1 else np.nanmin(value)], "k*", ms=14, label="scenario")
+        ax.plot(
+            [base[names[0]]], [base[names[1]] if len(names) > 1 else np.nanmin(value)], "k*", ms=14, label="scenario"
+        )
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1] if len(names) > 1 else metric)
     fig.colorbar(im, ax=ax, label=_metric_label(metric))
@@ -318,16 +340,23 @@ def _plot_parallel(doc: dict, metric: str) -> Figure:
         else:
             ax.plot(xs, y, color=cmap((table[i, -1] - vmin) / max(vmax - vmin, 1e-300)), lw=0.9, alpha=0.8)
     ax.plot(xs[:-1], scaled(base)[:-1], "k--", lw=2)
-    for x, c, a, b, lg in zip(xs, cols, lo, hi, log):
+    for x, _, a, b, lg in zip(xs.tolist(), cols, lo, hi, log, strict=True):
         ax.axvline(x, color="k", lw=0.8)
         ax.text(x, -0.04, f"{a:.3g}", ha="center", va="top", fontsize=8)
         ax.text(x, 1.04, f"{b:.3g}" + (" (log)" if lg else ""), ha="center", va="bottom", fontsize=8)
     ax.set_xticks(xs, [*names, _metric_label(metric)], rotation=20, fontsize=8)
     ax.set_yticks([])
     ax.set_ylim(-0.12, 1.12)
-    fig.colorbar(matplotlib.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(vmin, vmax)), ax=ax, label=_metric_label(metric))
-    ax.set_title(f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (dashed: the "
-                 "scenario's values; dotted red: diverged)", fontsize=10)  # fmt: skip
+    fig.colorbar(
+        matplotlib.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(vmin, vmax)),
+        ax=ax,
+        label=_metric_label(metric),
+    )
+    ax.set_title(
+        f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (dashed: the "
+        "scenario's values; dotted red: diverged)",
+        fontsize=10,
+    )
     fig.tight_layout()
     return fig
 
@@ -337,12 +366,20 @@ def plot_saturation_comparison(doc: dict) -> Figure:
     joint one's (below the diagonal: separate wins)."""
     fig = Figure(figsize=(11, 5))
     axes = fig.subplots(1, 2)
-    for ax, key, unit in zip(axes, ("mean_position_error", "settling_time"), ("m", "s")):
-        pts = [(r[f"joint_{key}"], r[f"separate_{key}"]) for r in doc["points"]
-               if r[f"joint_{key}"] is not None and r[f"separate_{key}"] is not None]  # fmt: skip
+    for ax, key, unit in zip(axes, ("mean_position_error", "settling_time"), ("m", "s"), strict=True):
+        pts = [
+            (r[f"joint_{key}"], r[f"separate_{key}"])
+            for r in doc["points"]
+            if r[f"joint_{key}"] is not None and r[f"separate_{key}"] is not None
+        ]
         j, s = np.array(pts).T
-        k0 = np.array([r.get("k0", np.nan) for r in doc["points"]
-                       if r[f"joint_{key}"] is not None and r[f"separate_{key}"] is not None])  # fmt: skip
+        k0 = np.array(
+            [
+                r.get("k0", np.nan)
+                for r in doc["points"]
+                if r[f"joint_{key}"] is not None and r[f"separate_{key}"] is not None
+            ]
+        )
         sc = ax.scatter(j, s, c=np.log10(k0) if np.all(np.isfinite(k0)) else None, s=25)
         lim = [min(j.min(), s.min()), max(j.max(), s.max())]
         ax.plot(lim, lim, "k--", lw=1)
@@ -361,8 +398,9 @@ def plot_convergence(doc: dict) -> Figure:
     coloured by time to converge, with the diverged and undecided starts marked; and the distribution of the time
     to converge."""
     s = doc["per_start"]
-    angle, position, t, outcome = (np.asarray(s[k]) for k in ("initial_angle", "initial_position_error",
-                                                              "time_to_converge", "outcome"))  # fmt: skip
+    angle, position, t, outcome = (
+        np.asarray(s[k]) for k in ("initial_angle", "initial_position_error", "time_to_converge", "outcome")
+    )
     searches = doc.get("adversarial", {}).get("searches", [])
     fig = Figure(figsize=(19 if searches else 13, 5))
     axes = fig.subplots(1, 3 if searches else 2, gridspec_kw={"width_ratios": [1.4, 1, 1][: 3 if searches else 2]})
@@ -393,8 +431,12 @@ def plot_convergence(doc: dict) -> Figure:
     hist.grid(alpha=0.3)
     for i, r in enumerate(searches):  # each search: its start and end on the map, its objective against the step
         a, b = r["start"], r["end"]
-        ax.annotate("", (b["initial_angle"], b["initial_position_error"]), (a["initial_angle"], a["initial_position_error"]),
-                    arrowprops={"arrowstyle": "->", "color": f"C{i % 10}"})  # fmt: skip
+        ax.annotate(
+            "",
+            (b["initial_angle"], b["initial_position_error"]),
+            (a["initial_angle"], a["initial_position_error"]),
+            arrowprops={"arrowstyle": "->", "color": f"C{i % 10}"},
+        )
         axes[2].plot(r["J_history"], color=f"C{i % 10}", label=f"start {r['index']}: {r['failure_class']}")
     if searches:
         axes[2].set_xlabel("ascent step")

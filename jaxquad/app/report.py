@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +19,7 @@ from jaxquad.core.programs import ProgramTiming, compile_program
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.batch import batch_rollout
-from jaxquad.sim.loop import Loop
+from jaxquad.sim.loop import Loop, control_args
 from jaxquad.sim.metrics import over_survivors, pooled
 from jaxquad.sim.rollout import Rollout
 from jaxquad.sim.settings import LoopParams
@@ -52,32 +53,55 @@ def run_scenario(scenario: Scenario, keep_states: bool = True, program_folder: s
     t0 = time.perf_counter()
     rollout, errors = compiled()
     run_s = time.perf_counter() - t0
-    return ScenarioRun(scenario=scenario, rollout=rollout, initial_errors=errors, compile_s=compiled.timing.compile_s,
-                       run_s=run_s, program=compiled.timing)  # fmt: skip
+    return ScenarioRun(
+        scenario=scenario,
+        rollout=rollout,
+        initial_errors=errors,
+        compile_s=compiled.timing.compile_s,
+        run_s=run_s,
+        program=compiled.timing,
+    )
 
 
-def scenario_program(scenario: Scenario, keep_states: bool) -> tuple:
+def scenario_program(scenario: Scenario, keep_states: bool) -> tuple[Callable, tuple, dict]:
     """(fly, its arguments, its keyword arguments) for the scenario's batch: the program run_scenario compiles."""
-    args = (*scenario.rollout_arguments(scenario.params, scenario.initial_batch()), scenario.controller_initial_batch(),
-            scenario.initial, scenario.controller_initial)  # fmt: skip
+    args = (
+        *scenario.rollout_arguments(scenario.params, scenario.initial_batch()),
+        scenario.controller_initial_batch(),
+        scenario.initial,
+        scenario.controller_initial,
+    )
     return fly, args, {"keep_states": keep_states, "observer": observer_for(scenario.controller)}
 
 
-def fly(loop: Loop, params: LoopParams, x0: PlantState, keys, c0, initial: PlantState, c_initial, keep_states: bool,
-        observer) -> tuple[Rollout, TrackingErrors]:  # fmt: skip
+def fly(
+    loop: Loop,
+    params: LoopParams,
+    x0: PlantState,
+    keys,
+    c0,
+    initial: PlantState,
+    c_initial,
+    keep_states: bool,
+    observer,
+) -> tuple[Rollout, TrackingErrors]:
     """The program of run_scenario: the batch's rollouts (jaxquad.sim.batch.batch_rollout), and the tracking errors
     at t = 0 from the nominal start (initial, with controller state c_initial or the controller's own init)."""
-    rollout = batch_rollout(loop, params, x0, keys, c0, keep_states=keep_states, observer=observer)
+    rollout = batch_rollout(loop, params, x0, keys=keys, c0=c0, keep_states=keep_states, observer=observer)
     y = exact_measurement(jnp.zeros((), initial.rho.dtype), initial)
-    g, m, r = params.gains, params.model, params.reference
-    c = loop.controller.init(g, m, r, y) if c_initial is None else c_initial
-    return rollout, loop.controller.errors(g, m, r, y, c)
+    args = control_args(params)
+    c = loop.controller.init(args, y) if c_initial is None else c_initial
+    return rollout, loop.controller.errors(args, y, c)
 
 
 METRIC_KEYS = (
-    "mean_position_error", "settling_time", "final_position_error", "max_position_error", "mean_error_measure",
+    "mean_position_error",
+    "settling_time",
+    "final_position_error",
+    "max_position_error",
+    "mean_error_measure",
     "max_rotation_defect",
-)  # fmt: skip
+)
 
 
 def _finite_or_none(x: float):
@@ -120,7 +144,9 @@ def to_json(run: ScenarioRun) -> dict:
         "position_error": series(r.series.position_error),
         "error_measure": series(r.series.error_measure),
         "metrics": batch_metrics(r),
-        "initial_errors": {k: np.asarray(getattr(run.initial_errors, k)).tolist() for k in ("rho_e", "nu_e", "R_e", "omega_e")},
+        "initial_errors": {
+            k: np.asarray(getattr(run.initial_errors, k)).tolist() for k in ("rho_e", "nu_e", "R_e", "omega_e")
+        },
         "timing": {
             "compile_s": run.compile_s,
             "run_s": run.run_s,
@@ -167,9 +193,10 @@ def altitude_document(scenario: Scenario) -> dict:
     from jaxquad.analysis.error_systems import simulate_altitude_error
 
     sim, p, s0 = scenario.simulation, scenario.params, scenario.altitude_initial
+    assert s0 is not None, "altitude_document needs a [controller] loop = 'altitude' scenario"
     args = (p.gains, p.model, p.reference, s0, sim.ts, sim.rtol, sim.atol)
     t0 = time.perf_counter()
-    compiled = simulate_altitude_error.lower(*args).compile()
+    compiled = simulate_altitude_error.lower(*args).compile()  # type: ignore[attr-defined]  # equinox's _JitWrapper has .lower
     t1 = time.perf_counter()
     run = jax.block_until_ready(compiled(*args))
     t2 = time.perf_counter()
@@ -182,18 +209,30 @@ def altitude_document(scenario: Scenario) -> dict:
         "t": ts.tolist(),
         "position_error": rho_n.tolist(),
         "metrics": {
-            "mean_position_error": float(run.mean_rho_e_norm), "settling_time": float(run.settling_time),
-            "final_position_error": float(rho_n[-1]), "max_position_error": float(rho_n.max()),
-            "mean_nu_e_norm": float(run.mean_nu_e_norm), "settled": int(rho_n[-1] <= 0.02 * rho_n[0]), "diverged": 0,
-        },  # fmt: skip
+            "mean_position_error": float(run.mean_rho_e_norm),
+            "settling_time": float(run.settling_time),
+            "final_position_error": float(rho_n[-1]),
+            "max_position_error": float(rho_n.max()),
+            "mean_nu_e_norm": float(run.mean_nu_e_norm),
+            "settled": int(rho_n[-1] <= 0.02 * rho_n[0]),
+            "diverged": 0,
+        },
         "initial_errors": {"rho_e": np.asarray(s0.rho_e).tolist(), "nu_e": np.asarray(s0.nu_e).tolist()},
         "diagnostics": {
-            "V_5_9": np.asarray(run.V).tolist(), "dV_5_9": np.asarray(run.dV).tolist(), "B_1": np.asarray(run.B1).tolist(),
-            "nu_e_norm": norm(run.states.nu_e).tolist(), "rho_e_hat_norm": norm(run.states.rho_e_hat).tolist(),
+            "V_5_9": np.asarray(run.V).tolist(),
+            "dV_5_9": np.asarray(run.dV).tolist(),
+            "B_1": np.asarray(run.B1).tolist(),
+            "nu_e_norm": norm(run.states.nu_e).tolist(),
+            "rho_e_hat_norm": norm(run.states.rho_e_hat).tolist(),
             "nu_e_hat_norm": norm(run.states.nu_e_hat).tolist(),
-        },  # fmt: skip
+        },
         "lyapunov": {"V_5_9": lyap},
-        "timing": {"compile_s": t1 - t0, "run_s": t2 - t1, "batch_size": 1, "solver": "dopri5 (the reduced system is not stiff)"},
+        "timing": {
+            "compile_s": t1 - t0,
+            "run_s": t2 - t1,
+            "batch_size": 1,
+            "solver": "dopri5 (the reduced system is not stiff)",
+        },
     }
 
 
@@ -208,7 +247,10 @@ def altitude_summary(doc: dict) -> str:
         ("mean ||nu_e||", _fmt(m["mean_nu_e_norm"], "m/s")),
         ("settling time (2 %)", _fmt(m["settling_time"], "s")),
         ("final ||rho_e||", _fmt(m["final_position_error"], "m")),
-        ("V_5_9", f"{v['V0']:.4g} -> {v['V_end']:.3g}, " + ("monotone" if a["monotone_nonincreasing"] else "not monotone")),
+        (
+            "V_5_9",
+            f"{v['V0']:.4g} -> {v['V_end']:.3g}, " + ("monotone" if a["monotone_nonincreasing"] else "not monotone"),
+        ),
         ("max |dV/dt - (B.1)|", f"{v['max_abs_dV_minus_B_1']:.3g}"),
         ("compile / run", f"{doc['timing']['compile_s']:.2f} s / {doc['timing']['run_s']:.3f} s"),
     ]
@@ -239,7 +281,12 @@ def summary_table(doc: dict) -> str:
     for name, v in doc.get("lyapunov", {}).items():
         a = v["above_floor"]
         trend = "monotone" if a["monotone_nonincreasing"] else f"rises first at t = {a['first_increase_t']:.4g} s"
-        rows.append((f"{name} (above floor)", f"{v['V0']:.4g} -> {v['V_end']:.3g}, {trend}, min {v['V_min']:.3g} at {v['t_V_min']:.4g} s"))
+        rows.append(
+            (
+                f"{name} (above floor)",
+                f"{v['V0']:.4g} -> {v['V_end']:.3g}, {trend}, min {v['V_min']:.3g} at {v['t_V_min']:.4g} s",
+            )
+        )
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +15,7 @@ from matplotlib.figure import Figure
 from jaxquad.analysis.error_systems import simulate_altitude_error
 from jaxquad.analysis.lyapunov import monotonicity, observer_for
 from jaxquad.analysis.stiffness import stiffness
-from jaxquad.app.scenario import load
+from jaxquad.app.scenario import Scenario, load
 from jaxquad.core import so3
 from jaxquad.core.files import atomic, write_json, write_text
 from jaxquad.core.programs import compile_program
@@ -24,11 +25,14 @@ from jaxquad.sim.batch import simulate
 RUNS = ("thesis-4.2", "thesis-4.2-separate", "thesis-6.1", "thesis-6.2", "thesis-6.2-exact")
 
 
-def _run(preset: str, timing: dict):
+def _run(preset: str, timing: dict) -> tuple[Scenario, Any]:
     """(the scenario, its rollout with diagnostics); the compile seconds are added to timing["compile_s"]."""
     s = load(preset)
-    compiled = compile_program(simulate, (s.controller, s.simulation, s.params, s.initial, s.controller_initial,
-                                          observer_for(s.controller)))  # fmt: skip
+    compiled = compile_program(
+        simulate,
+        (s.controller, s.simulation, s.params, s.initial),
+        {"c0": s.controller_initial, "observer": observer_for(s.controller)},
+    )
     timing["compile_s"] += compiled.timing.compile_s
     return s, compiled()
 
@@ -74,6 +78,7 @@ def reproduce(out: str, progress=print) -> dict:
     g, model, reference = s62.params.gains, s62.params.model, s62.params.reference
     progress("simulating the reduced altitude system of Sec. 5.2 ...")
     s0 = load("thesis-5.2").altitude_initial  # Table 5.1, the estimates at zero
+    assert s0 is not None  # thesis-5.2 flies [controller] loop = 'altitude'
     alt = simulate_altitude_error(g, model, reference, s0, jnp.linspace(0.0, 30.0, 6001))
     progress("closed-loop eigenvalues ...")
     stiff = stiffness(s62.controller, s62.params, 0.0, s62.initial, s62.controller_initial)
@@ -182,8 +187,10 @@ def reproduce(out: str, progress=print) -> dict:
 
 
 def _numbers(runs, alt, stiff) -> dict:
-    m = {p: {k: float(getattr(r.metrics, k)) for k in ("mean_position_error", "settling_time", "final_position_error")}
-         for p, (_, r) in runs.items()}  # fmt: skip
+    m = {
+        p: {k: float(getattr(r.metrics, k)) for k in ("mean_position_error", "settling_time", "final_position_error")}
+        for p, (_, r) in runs.items()
+    }
     r62, r62x = runs["thesis-6.2"][1], runs["thesis-6.2-exact"][1]
     return {
         "metrics": m,
@@ -198,16 +205,22 @@ def _numbers(runs, alt, stiff) -> dict:
             "V_5_9": monotonicity(r62.ts, r62.diagnostics["V_5_9"]),
             "V_5_27": monotonicity(r62.ts, r62.diagnostics["V_5_27"]),
             "final_angle_R_e": float(r62.series.angle_R_e[-1]),
-            "final_estimation_errors": {k: float(r62.diagnostics[k][-1]) for k in
-                                        ("rho_e_tilde_norm", "nu_e_tilde_norm", "angle_R_tilde", "omega_tilde_norm")},
-        },  # fmt: skip
+            "final_estimation_errors": {
+                k: float(r62.diagnostics[k][-1])
+                for k in ("rho_e_tilde_norm", "nu_e_tilde_norm", "angle_R_tilde", "omega_tilde_norm")
+            },
+        },
         "thesis-6.2-exact": {
             "V_5_27": monotonicity(r62x.ts, r62x.diagnostics["V_5_27"]),
             "final_angle_R_e": float(r62x.series.angle_R_e[-1]),
             # relative to |(B.2)|, with a floor of 1e-12 |(B.2)(0)| where both are round-off
-            "max_rel_dV_minus_B2": float(jnp.max(jnp.abs(r62x.diagnostics["dV_5_27"] - r62x.diagnostics["B_2"])
-                                             / (jnp.abs(r62x.diagnostics["B_2"]) + 1e-12 * jnp.abs(r62x.diagnostics["B_2"][0])))),
-        },  # fmt: skip
+            "max_rel_dV_minus_B2": float(
+                jnp.max(
+                    jnp.abs(r62x.diagnostics["dV_5_27"] - r62x.diagnostics["B_2"])
+                    / (jnp.abs(r62x.diagnostics["B_2"]) + 1e-12 * jnp.abs(r62x.diagnostics["B_2"][0]))
+                )
+            ),
+        },
         "stiffness": stiff,
     }
 
@@ -216,42 +229,77 @@ def _report(n: dict) -> str:
     m = n["metrics"]
     alt, of, ofx, st = n["reduced_altitude"], n["thesis-6.2"], n["thesis-6.2-exact"], n["stiffness"]
     rows = [
-        ("Sec. 4.2: PD saturated at once settles faster than per term (k0 = 10)",
-         "\"marginally faster, with lower average error\"",
-         f"settling {m['thesis-4.2']['settling_time']:.3f} s vs {m['thesis-4.2-separate']['settling_time']:.3f} s; "
-         f"mean error {m['thesis-4.2']['mean_position_error']:.4f} m vs {m['thesis-4.2-separate']['mean_position_error']:.4f} m"),
-        ("Fig. 6.1: state feedback (k0 = 1) tracks (3.8)", "converges",
-         f"mean error {m['thesis-6.1']['mean_position_error']:.4f} m, settling {m['thesis-6.1']['settling_time']:.2f} s, "
-         f"final {m['thesis-6.1']['final_position_error']:.2e} m"),
-        ("Fig. 5.1: the estimates converge to the errors (reduced system, Table 5.1)", "converge",
-         f"mean ||rho_e|| {alt['mean_rho_e_norm']:.4f} m over 30 s, settling {alt['settling_time']:.2f} s"),
-        ("Fig. 5.2: V (5.9) decreases (reduced system)", "decreasing, UaGAS",
-         "monotone" if alt["V_5_9"]["above_floor"]["monotone_nonincreasing"] else
-         f"rises at {alt['V_5_9']['above_floor']['first_increase_t']} s"),
-        ("Fig. B.1: (B.1) < 0", "negative definite",
-         f"max (B.1) = {alt['max_B1']:.3g}; abs(dV/dt - (B.1)) <= {alt['max_abs_dV_minus_B1']:.2g} (with (5.11) corrected by k0^2)"),
-        ("Fig. 6.2: output feedback tracks (3.8)", "converges",
-         f"mean error {m['thesis-6.2']['mean_position_error']:.5f} m, settling {m['thesis-6.2']['settling_time']:.3f} s"),
-        ("Full loop: V (5.9) decreases", "(plotted for the reduced system only)",
-         f"not monotone: first rise at t = {of['V_5_9']['above_floor']['first_increase_t']:.3f} s (the attitude "
-         "loop has not converged, so the actual thrust differs from u)"),
-        ("Fig. 5.3: attitude and estimation errors converge", "converge",
-         f"||log R_e|| at 30 s: {of['final_angle_R_e']:.2e} rad (literal (5.22)), {ofx['final_angle_R_e']:.2e} rad "
-         f"(with Delta); ||log R_tilde|| {of['final_estimation_errors']['angle_R_tilde']:.2e}"),
-        ("Fig. 5.4 / B.2: V (5.27) decreases, (B.2) is its derivative", "decreasing",
-         f"literal: min {of['V_5_27']['V_min']:.2e} at {of['V_5_27']['t_V_min']:.2f} s, then rises to "
-         f"{of['V_5_27']['V_end']:.2e}; with Delta: monotone to {ofx['V_5_27']['V_end']:.2e}, "
-         f"max abs(dV/dt - (B.2)) / abs(B.2) = {ofx['max_rel_dV_minus_B2']:.1e}"),
-        ("Sec. 6.2: the discrete output-feedback loop diverges at Ts = 5 ms", "diverges; works for Ts <= 1e-5 s",
-         f"fastest eigenvalues {st['eigenvalues_top6'][0][0]:.0f} +- {abs(st['eigenvalues_top6'][0][1]):.0f}i: "
-         f"forward Euler is stable only for h < {st['forward_euler_step_bound_s']:.3g} s, RK4 for h < "
-         f"{st['rk4_step_bound_s']:.3g} s"),
-    ]  # fmt: skip
+        (
+            "Sec. 4.2: PD saturated at once settles faster than per term (k0 = 10)",
+            '"marginally faster, with lower average error"',
+            f"settling {m['thesis-4.2']['settling_time']:.3f} s vs {m['thesis-4.2-separate']['settling_time']:.3f} s; "
+            f"mean error {m['thesis-4.2']['mean_position_error']:.4f} m "
+            f"vs {m['thesis-4.2-separate']['mean_position_error']:.4f} m",
+        ),
+        (
+            "Fig. 6.1: state feedback (k0 = 1) tracks (3.8)",
+            "converges",
+            f"mean error {m['thesis-6.1']['mean_position_error']:.4f} m, "
+            f"settling {m['thesis-6.1']['settling_time']:.2f} s, "
+            f"final {m['thesis-6.1']['final_position_error']:.2e} m",
+        ),
+        (
+            "Fig. 5.1: the estimates converge to the errors (reduced system, Table 5.1)",
+            "converge",
+            f"mean ||rho_e|| {alt['mean_rho_e_norm']:.4f} m over 30 s, settling {alt['settling_time']:.2f} s",
+        ),
+        (
+            "Fig. 5.2: V (5.9) decreases (reduced system)",
+            "decreasing, UaGAS",
+            "monotone"
+            if alt["V_5_9"]["above_floor"]["monotone_nonincreasing"]
+            else f"rises at {alt['V_5_9']['above_floor']['first_increase_t']} s",
+        ),
+        (
+            "Fig. B.1: (B.1) < 0",
+            "negative definite",
+            f"max (B.1) = {alt['max_B1']:.3g}; abs(dV/dt - (B.1)) <= {alt['max_abs_dV_minus_B1']:.2g} "
+            "(with (5.11) corrected by k0^2)",
+        ),
+        (
+            "Fig. 6.2: output feedback tracks (3.8)",
+            "converges",
+            f"mean error {m['thesis-6.2']['mean_position_error']:.5f} m, "
+            f"settling {m['thesis-6.2']['settling_time']:.3f} s",
+        ),
+        (
+            "Full loop: V (5.9) decreases",
+            "(plotted for the reduced system only)",
+            f"not monotone: first rise at t = {of['V_5_9']['above_floor']['first_increase_t']:.3f} s (the attitude "
+            "loop has not converged, so the actual thrust differs from u)",
+        ),
+        (
+            "Fig. 5.3: attitude and estimation errors converge",
+            "converge",
+            f"||log R_e|| at 30 s: {of['final_angle_R_e']:.2e} rad (literal (5.22)), {ofx['final_angle_R_e']:.2e} rad "
+            f"(with Delta); ||log R_tilde|| {of['final_estimation_errors']['angle_R_tilde']:.2e}",
+        ),
+        (
+            "Fig. 5.4 / B.2: V (5.27) decreases, (B.2) is its derivative",
+            "decreasing",
+            f"literal: min {of['V_5_27']['V_min']:.2e} at {of['V_5_27']['t_V_min']:.2f} s, then rises to "
+            f"{of['V_5_27']['V_end']:.2e}; with Delta: monotone to {ofx['V_5_27']['V_end']:.2e}, "
+            f"max abs(dV/dt - (B.2)) / abs(B.2) = {ofx['max_rel_dV_minus_B2']:.1e}",
+        ),
+        (
+            "Sec. 6.2: the discrete output-feedback loop diverges at Ts = 5 ms",
+            "diverges; works for Ts <= 1e-5 s",
+            f"fastest eigenvalues {st['eigenvalues_top6'][0][0]:.0f} +- {abs(st['eigenvalues_top6'][0][1]):.0f}i: "
+            f"forward Euler is stable only for h < {st['forward_euler_step_bound_s']:.3g} s, RK4 for h < "
+            f"{st['rk4_step_bound_s']:.3g} s",
+        ),
+    ]
     lines = [
         "# The thesis reproduced by jaxquad",
         "",
         "Every figure in this folder is regenerated from jaxquad's model; the table sets each claim of the thesis",
-        "beside our number. Known discrepancies with the thesis' printed numbers: docs/model.md, \"Where jaxquad departs\"",
+        "beside our number. Known discrepancies with the thesis' printed numbers: docs/model.md, "
+        '"Where jaxquad departs"',
         "((3.8) vs Table 4.1, (4.31) not reproducible, the k0^2 slip in (5.11), Delta in (5.19b)/(5.22), A.8 vs",
         "(5.5b), the non-orthonormal (5.25c)). Figs. 4.2 and 4.3 show the full closed loop (the thesis plots the",
         "reduced error systems).",

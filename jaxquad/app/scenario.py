@@ -17,17 +17,18 @@ import numpy as np
 from jaxquad.analysis.error_systems import AltitudeErrorState
 from jaxquad.app.presets import PRESETS
 from jaxquad.app.schema import ESTIMATOR_KEYS, STUDY_SECTIONS, ScenarioError, checked_vector, resolve
-from jaxquad.control.formation import FormationController, adjacency
+from jaxquad.control.formation import FormationController, adjacency, sample_formation_states
 from jaxquad.control.output_feedback import (
     EstimatorState,
     OutputFeedback,
+    OutputFeedbackGains,
     output_feedback_gains,
 )
-from jaxquad.control.state_feedback import StateFeedback, state_feedback_gains
+from jaxquad.control.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains
 from jaxquad.core import so3
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
-from jaxquad.model.initial_conditions import BatchSpec, sample_formation_states, sample_initial_states
+from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
 from jaxquad.model.params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
 from jaxquad.model.propulsion import MAX_ROTOR_SPEED, mambo_propulsion
 from jaxquad.model.reference import (
@@ -43,7 +44,7 @@ from jaxquad.model.reference import (
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.model.turbulence import Turbulence
 from jaxquad.sim.batch import run_batch
-from jaxquad.sim.loop import Loop
+from jaxquad.sim.loop import Loop, control_args
 from jaxquad.sim.rollout import make_loop
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation, mambo_hardware
 from jaxquad.studies.convergence import ConvergenceSpec
@@ -81,7 +82,9 @@ class Scenario:
         r = self.resolved
         if section is None:
             if "sweep" not in r:
-                raise ScenarioError(f"{self.name} has no [sweep] section: add one with [sweep.gains] (see `jaxquad sweep -h`)")
+                raise ScenarioError(
+                    f"{self.name} has no [sweep] section: add one with [sweep.gains] (see `jaxquad sweep -h`)"
+                )
             section = r["sweep"]
         return self.study_section("sweep", _plain(section))
 
@@ -141,22 +144,33 @@ class Scenario:
         cfg = self.study_section("tuning", {**self.resolved.get("tuning", {}), **_plain(overrides or {})})
         if (cfg.drag or cfg.wind) and self.params.plant.aero is None:
             key = "drag" if cfg.drag else "wind"
-            raise ScenarioError(f"[tuning] {key} = {getattr(cfg, key)} randomises the plant's air, which acts through its "
-                                "drag: give [plant] rotor_drag (or body_drag)")  # fmt: skip
+            raise ScenarioError(
+                f"[tuning] {key} = {getattr(cfg, key)} randomises the plant's air, which acts through its "
+                "drag: give [plant] rotor_drag (or body_drag)"
+            )
         plant = self.params.plant
         if cfg.motor_time_constant:
             if plant.propulsion is None or not plant.propulsion.lag:
-                raise ScenarioError(f"[tuning] motor_time_constant = {cfg.motor_time_constant} randomises the motor "
-                                    "lag: give [plant] motor_time_constant > 0")  # fmt: skip
+                raise ScenarioError(
+                    f"[tuning] motor_time_constant = {cfg.motor_time_constant} randomises the motor "
+                    "lag: give [plant] motor_time_constant > 0"
+                )
             tau_min = float(plant.propulsion.time_constant) * (1.0 - cfg.motor_time_constant)
-            check_lag_step(self.simulation, self.sampling, tau_min, f"its least draw under [tuning] "
-                           f"motor_time_constant = {cfg.motor_time_constant}")  # fmt: skip
+            check_lag_step(
+                self.simulation,
+                self.sampling,
+                tau_min,
+                f"its least draw under [tuning] motor_time_constant = {cfg.motor_time_constant}",
+            )
         if cfg.turbulence and (plant.aero is None or plant.aero.turbulence is None):
-            raise ScenarioError(f"[tuning] turbulence = {cfg.turbulence} randomises the gusts' intensity: set [wind] "
-                                "kind = 'turbulence'")  # fmt: skip
+            raise ScenarioError(
+                f"[tuning] turbulence = {cfg.turbulence} randomises the gusts' intensity: set [wind] "
+                "kind = 'turbulence'"
+            )
         if cfg.noise and (self.sampling is None or self.sampling.sensors != "mambo"):
-            raise ScenarioError(f"[tuning] noise = {cfg.noise} randomises sensor noise: it needs [sampling] sensors = "
-                                f"'mambo'")  # fmt: skip
+            raise ScenarioError(
+                f"[tuning] noise = {cfg.noise} randomises sensor noise: it needs [sampling] sensors = 'mambo'"
+            )
         return cfg
 
     def initial_batch(self) -> PlantState:
@@ -202,36 +216,31 @@ def _model(section: str, spec: dict, base: dict) -> tuple[QuadrotorModel, dict]:
 
 
 def _with_air(plant: QuadrotorModel, spec: dict, wind: dict) -> QuadrotorModel:
-    """The plant with its drag and wind (jaxquad.model.aerodynamics); unchanged in still air without drag.
+    """The plant with its drag and wind (jaxquad.model.aerodynamics); unchanged in still air without drag. The [wind]
+    values were checked by resolve (jaxquad.app.schema.WIND_KEYS).
 
     Raises:
-        ScenarioError: a drag that is not three numbers >= 0, a wind velocity that is not three numbers, or one given
-            with [wind] kind = 'none'; a turbulence intensity < 0, a length scale <= 0 (either not finite), or a seed that
-            is not an integer >= 0.
+        ScenarioError: a drag that is not three numbers >= 0.
     """
     drag = {k: _vector("plant", k, spec.get(k, [0.0, 0.0, 0.0]), (3,)) for k in ("rotor_drag", "body_drag")}
     for key, d in drag.items():
         if np.any(d < 0):
             raise ScenarioError(f"[plant] {key} = {spec[key]!r} must be >= 0 (a drag coefficient per body axis)")
-    velocity = _vector("wind", "velocity", wind["velocity"], (3,))
-    if wind["kind"] == "none" and np.any(velocity):
-        raise ScenarioError(f"[wind] velocity = {wind['velocity']!r} is given, but [wind] kind = 'none': set kind = "
-                            "'constant'")  # fmt: skip
+    velocity = np.asarray(wind["velocity"], np.float64)
     if wind["kind"] == "none" and not any(np.any(d) for d in drag.values()):
         return plant
     turbulence = None
     if wind["kind"] == "turbulence":
         sigma, L, seed = (wind[k] for k in ("intensity", "length_scale", "seed"))
-        if not (_numbers(sigma) and np.ndim(sigma) == 0 and 0 <= sigma < np.inf):
-            raise ScenarioError(f"[wind] intensity = {sigma!r} must be a number >= 0 [m/s]")
-        if not (_numbers(L) and np.ndim(L) == 0 and 0 < L < np.inf):
-            raise ScenarioError(f"[wind] length_scale = {L!r} must be a number > 0 [m]")
-        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-            raise ScenarioError(f"[wind] seed = {seed!r} must be an integer >= 0")
-        turbulence = Turbulence(intensity=jnp.asarray(float(sigma)), length_scale=jnp.asarray(float(L)),
-                                key=jax.random.PRNGKey(seed))  # fmt: skip
-    aero = Aerodynamics(rotor_drag=jnp.asarray(drag["rotor_drag"]), body_drag=jnp.asarray(drag["body_drag"]),
-                        wind=jnp.asarray(velocity), turbulence=turbulence)  # fmt: skip
+        turbulence = Turbulence(
+            intensity=jnp.asarray(float(sigma)), length_scale=jnp.asarray(float(L)), key=jax.random.PRNGKey(seed)
+        )
+    aero = Aerodynamics(
+        rotor_drag=jnp.asarray(drag["rotor_drag"]),
+        body_drag=jnp.asarray(drag["body_drag"]),
+        wind=jnp.asarray(velocity),
+        turbulence=turbulence,
+    )
     return dataclasses.replace(plant, aero=aero)
 
 
@@ -248,12 +257,14 @@ def check_lag_step(sim: Simulation, sampling: Sampling | None, tau_m: float, whe
         fix = f"raise sampling.plant_substeps to at least {int(np.ceil(sampling.Ts / tau_m))}"
     elif sim.solver == "rk4" or (sim.solver == "ros2" and sim.stiff_states != "all" and "w" not in sim.stiff_states):
         step, name = sim.dt, "[simulation] dt"
-        fix = f"set simulation.dt <= {tau_m:g}, fly an adaptive solver (dopri5), or add \"w\" to ros2's stiff_states"
+        fix = f'set simulation.dt <= {tau_m:g}, fly an adaptive solver (dopri5), or add "w" to ros2\'s stiff_states'
     else:
         return
     if step > tau_m:
-        raise ScenarioError(f"{name} = {step:g} s is coarser than the motor lag's time constant {tau_m:g} s ({where}): "
-                            f"the RK4 step cannot follow it; {fix}")  # fmt: skip
+        raise ScenarioError(
+            f"{name} = {step:g} s is coarser than the motor lag's time constant {tau_m:g} s ({where}): "
+            f"the RK4 step cannot follow it; {fix}"
+        )
 
 
 def _with_propulsion(plant: QuadrotorModel, spec: dict) -> QuadrotorModel:
@@ -290,11 +301,8 @@ def _initial_state(ini: dict) -> PlantState:
 
 
 def _controller_initial(controller, params: LoopParams, x0: PlantState, ini: dict):
-    """The output-feedback estimator at t = 0: controller.init's defaults with the [initial] estimator keys over them;
-    None for state feedback."""
-    if not isinstance(controller, OutputFeedback):
-        return None
-    c0 = controller.init(params.gains, params.model, params.reference, exact_measurement(jnp.zeros(()), x0))
+    """The controller's start at t = 0 with the [initial] estimator keys over init's (controller.start); None where
+    it takes none (the loop then starts from init)."""
     given = {}
     for key in ESTIMATOR_KEYS:
         if key in ini:
@@ -305,7 +313,7 @@ def _controller_initial(controller, params: LoopParams, x0: PlantState, ini: dic
                     raise ScenarioError(str(err)) from None
             else:
                 given[key] = jnp.asarray(_vector("initial", key, ini[key], (3,)))
-    return EstimatorState(**{k: given.get(k, getattr(c0, k)) for k in ESTIMATOR_KEYS}, xi=c0.xi)
+    return controller.start(control_args(params), exact_measurement(jnp.zeros(()), x0), given)
 
 
 def _altitude_initial(params: LoopParams, x0: PlantState, c0: EstimatorState, resolved: dict) -> AltitudeErrorState:
@@ -342,8 +350,10 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         known = {f.name for f in dataclasses.fields(PlantState)} | {f.name for f in dataclasses.fields(EstimatorState)}
         unknown = sorted(set(sim.stiff_states) - known)
         if unknown:
-            raise ScenarioError(f"[simulation] stiff_states: unknown state name(s) {unknown}; choose among "
-                                f"{sorted(known)}, or give \"all\"")  # fmt: skip
+            raise ScenarioError(
+                f"[simulation] stiff_states: unknown state name(s) {unknown}; choose among "
+                f'{sorted(known)}, or give "all"'
+            )
     model, nominal = _model("model", resolved["model"], MAMBO_THESIS)
     plant, _ = _model("plant", resolved["plant"], nominal)
     plant = _with_propulsion(_with_air(plant, resolved["plant"], resolved["wind"]), resolved["plant"])
@@ -354,20 +364,28 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
             if key != "kind" and not _numbers(value):
                 raise ScenarioError(f"[{section}] {key} = {value!r} must be a number or a list of numbers")
     integral = {k: ctrl[k] for k in ("integral", "integral_limit") if k in ctrl}  # the limit only with an integral
+    controller: StateFeedback | OutputFeedback | FormationController
+    gains: StateFeedbackGains | OutputFeedbackGains
     try:
         if ctrl["kind"] == "state":
             controller = StateFeedback(saturation=ctrl["saturation"], **integral)
             gains = state_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         else:
-            controller = OutputFeedback(torque=ctrl["torque"], nuhat_input=ctrl["nuhat_input"], directions=ctrl["directions"],
-                                        saturation=ctrl["saturation"], **integral)  # fmt: skip
+            controller = OutputFeedback(
+                torque=ctrl["torque"],
+                nuhat_input=ctrl["nuhat_input"],
+                directions=ctrl["directions"],
+                saturation=ctrl["saturation"],
+                **integral,
+            )
             gains = output_feedback_gains(kinf_factor=ctrl["kinf_factor"], **g)
         path = _path(resolved["trajectory"])
     except (ValueError, TypeError) as e:
         raise ScenarioError(f"[gains]/[controller]/[trajectory]: {e}") from None
     initial = _initial_state(resolved["initial"])
     if "formation" in resolved:
-        controller, params, initial = _formation(resolved, controller, path, sim, initial)
+        assert isinstance(controller, StateFeedback)  # [formation] requires [controller] kind = 'state' (schema)
+        controller, params, initial = _build_formation(resolved, controller, path, sim, initial)
     else:
         reference: Reference = make_reference(path, model, sim.duration)
         params = LoopParams(gains=gains, plant=plant, model=model, reference=reference)
@@ -393,8 +411,10 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
     if plant.propulsion is not None and plant.propulsion.lag:
         check_lag_step(sim, sampling, resolved["plant"]["motor_time_constant"], "[plant] motor_time_constant")
         if sim.escape_bound <= MAX_ROTOR_SPEED:  # the rotor speeds are plant states: the escape guard watches them
-            raise ScenarioError(f"[simulation] escape_bound = {sim.escape_bound:g} would take the lagged rotor speeds "
-                                f"(up to {MAX_ROTOR_SPEED:.0f} rad/s) for an escape: raise it above that")  # fmt: skip
+            raise ScenarioError(
+                f"[simulation] escape_bound = {sim.escape_bound:g} would take the lagged rotor speeds "
+                f"(up to {MAX_ROTOR_SPEED:.0f} rad/s) for an escape: raise it above that"
+            )
     return Scenario(
         name=name,
         resolved=resolved,
@@ -414,7 +434,7 @@ def _stack(trees):
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
 
 
-def _formation(resolved: dict, drone: StateFeedback, path, sim: Simulation, initial: PlantState):
+def _build_formation(resolved: dict, drone: StateFeedback, path, sim: Simulation, initial: PlantState):
     """(the FormationController, the drones' stacked LoopParams, their stacked start) of a resolved [formation]:
     drone i flies the path moved by its offset (jaxquad.model.reference.OffsetPath) with its own model, plant,
     gains and start.
@@ -425,7 +445,7 @@ def _formation(resolved: dict, drone: StateFeedback, path, sim: Simulation, init
     """
     f, g = resolved["formation"], resolved["model"].get("gravity", MAMBO_THESIS["g"])
     models, plants, gains, references, starts = [], [], [], [], []
-    for i, (d, spec) in enumerate(zip(f["offsets"], f["drone"])):
+    for i, (d, spec) in enumerate(zip(f["offsets"], f["drone"], strict=True)):
         try:
             model = make_model(spec["mass"], spec["inertia"], g)
             gains.append(state_feedback_gains(kinf_factor=resolved["controller"]["kinf_factor"], **spec["gains"]))
@@ -437,7 +457,9 @@ def _formation(resolved: dict, drone: StateFeedback, path, sim: Simulation, init
             references.append(make_reference(offset_path(path, d, g), model, sim.duration))
         except InfeasiblePathError as e:
             raise InfeasiblePathError(f"drone {i} (offset {d}, mass {spec['mass']} kg): {e}") from None
-        starts.append(PlantState(rho=jnp.asarray(spec["rho"]), nu=jnp.asarray(spec["nu"]), R=initial.R, omega=initial.omega))
+        starts.append(
+            PlantState(rho=jnp.asarray(spec["rho"]), nu=jnp.asarray(spec["nu"]), R=initial.R, omega=initial.omega)
+        )
     A = adjacency(f["drones"], edges=f["edges"]) if "edges" in f else adjacency(f["drones"], graph=f["graph"])
     controller = FormationController(drone=drone, A=jnp.asarray(A), feedforward=f["feedforward"])
     params = LoopParams(gains=_stack(gains), plant=_stack(plants), model=_stack(models), reference=_stack(references))
@@ -476,15 +498,17 @@ def read_toml(source: str | os.PathLike) -> dict:
     if path.is_dir():
         raise ScenarioError(f"{source} is a folder; give a scenario TOML file or a preset (see `jaxquad presets`)")
     if not path.is_file():
-        raise ScenarioError(f"{str(source)!r} is neither a preset nor a file; presets: {sorted(PRESETS)} (see "
-                            f"`jaxquad presets`)")  # fmt: skip
+        raise ScenarioError(
+            f"{str(source)!r} is neither a preset nor a file; presets: {sorted(PRESETS)} (see `jaxquad presets`)"
+        )
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{source}: {e}") from None
     except UnicodeDecodeError as e:
-        raise ScenarioError(f"{source} is not a text file (byte {e.start}: {e.reason}): a scenario file is TOML "
-                            f"text in UTF-8") from None  # fmt: skip
+        raise ScenarioError(
+            f"{source} is not a text file (byte {e.start}: {e.reason}): a scenario file is TOML text in UTF-8"
+        ) from None
 
 
 def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
@@ -498,8 +522,9 @@ def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Sce
         raw = _plain(source)
         name = raw.get("name", "scenario")
     elif not isinstance(source, str | os.PathLike):
-        raise ScenarioError(f"a scenario is a preset name, a TOML file path or a dict of sections, got "
-                            f"{type(source).__name__}")  # fmt: skip
+        raise ScenarioError(
+            f"a scenario is a preset name, a TOML file path or a dict of sections, got {type(source).__name__}"
+        )
     elif source in PRESETS:
         raw, name = copy.deepcopy(PRESETS[source][1]), source
     else:
@@ -536,8 +561,9 @@ def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], 
             raise ScenarioError(f"{gains_file} is not a readable TOML file ({type(e).__name__}: {e})") from None
         gains = table.get("gains")
         if not isinstance(gains, dict) or not gains:
-            raise ScenarioError(f"{gains_file} has no [gains] table: give the gains as [gains] k_rho = ..., or a "
-                                "`jaxquad tune` JSON")  # fmt: skip
+            raise ScenarioError(
+                f"{gains_file} has no [gains] table: give the gains as [gains] k_rho = ..., or a `jaxquad tune` JSON"
+            )
     else:
         try:
             with open(gains_file, encoding="utf-8") as fh:
@@ -550,8 +576,10 @@ def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], 
         controller = scenario.get("controller") if isinstance(scenario, dict) else None
         kind = controller.get("kind") if isinstance(controller, dict) else None
         if kind != base.resolved["controller"]["kind"]:
-            raise ScenarioError(f"{gains_file} holds gains tuned for {kind!r} feedback, but {base.name} flies "
-                                f"{base.resolved['controller']['kind']!r} feedback")  # fmt: skip
+            raise ScenarioError(
+                f"{gains_file} holds gains tuned for {kind!r} feedback, but {base.name} flies "
+                f"{base.resolved['controller']['kind']!r} feedback"
+            )
         gains = doc["tuned_gains"]
     tuned = load(source, [*overrides, *(f"gains.{k}={json.dumps(v)}" for k, v in gains.items())])
     return dataclasses.replace(tuned, name=f"{base.name} with the gains of {FilePath(gains_file).name}")

@@ -1,13 +1,13 @@
 """The scenario schema: every section and key a scenario may hold, its default (by controller and trajectory kind
 where it depends on them), and resolve(), which fills in the defaults and checks every key, giving plain values only
-(the "resolved scenario" that every JSON output records). The sections a study reads ([tuning], [sweep]) are the
-studies' own: each declares its keys, defaults and check (jaxquad.studies.problem.Section), and the schema only lists
-them (STUDY_SECTIONS)."""
+(the "resolved scenario" that every JSON output records). [simulation], [sampling] and [batch] are declared key by key
+by the settings they build (Simulation, Sampling, BatchSpec: jaxquad.core.keys), [wind] here (WIND_KEYS); the
+sections a study reads ([tuning], [sweep]) are the studies' own: each declares its keys, defaults and check
+(jaxquad.studies.problem.Section), and the schema only lists them (STUDY_SECTIONS)."""
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import inspect
 from typing import Any
 
@@ -18,15 +18,18 @@ from jaxquad.control.integral import DEFAULT_INTEGRAL_LIMIT, INTEGRALS, check_in
 from jaxquad.control.output_feedback import NUHAT_INPUTS, THESIS_DIRECTIONS, THESIS_OUTPUT_GAINS, TORQUES
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
 from jaxquad.control.state_feedback import ATTITUDE_4_32, thesis_gain_values
+from jaxquad.core.errors import JaxquadError
+from jaxquad.core.keys import MISSING, Key, check, choice, declared, defaults, is_integer, is_number, rule
+from jaxquad.model.initial_conditions import BatchSpec
 from jaxquad.model.params import MAMBO_SIMULINK, MAMBO_THESIS
 from jaxquad.model.reference import circle, hover, lemniscate
-from jaxquad.sim.settings import Simulation, plant_steps
+from jaxquad.sim.settings import Sampling, Simulation, plant_steps
 from jaxquad.studies import convergence, sweep
 from jaxquad.studies.problem import Section
 from jaxquad.studies.tuning import config as tuning
 
 
-class ScenarioError(ValueError):
+class ScenarioError(JaxquadError):
     """A scenario file or preset that cannot be run: the message names the key and the fix."""
 
 
@@ -39,37 +42,95 @@ def _defaults(path_function, rename: dict[str, str] | None = None) -> dict[str, 
     return out
 
 
-TRAJECTORY_KINDS = {"circle": _defaults(circle), "hover": _defaults(hover, {"point": "position"}),
-                    "lemniscate": _defaults(lemniscate)}  # fmt: skip
+TRAJECTORY_KINDS = {
+    "circle": _defaults(circle),
+    "hover": _defaults(hover, {"point": "position"}),
+    "lemniscate": _defaults(lemniscate),
+}
 """[trajectory] keys and defaults by kind: those of jaxquad.model.reference's path functions."""
 
 CONTROLLER_KINDS = ("state", "output")
 """'state': Section 4 (measures the full state); 'output': Section 5 (measures rho, R, omega)."""
+
+SIMULATION = defaults(declared(Simulation))
+"""[simulation] keys and defaults, as jaxquad.sim.settings.Simulation declares them."""
+
+
+def _three(name: str, value) -> None:
+    """A Check: value is 3 finite numbers (checked_vector)."""
+    checked_vector(name, value, (3,))
+
+
+WIND_KINDS = ("none", "constant", "turbulence")
+"""[wind] kind: still air, a constant wind of [wind] velocity, or Dryden gusts about it."""
+WIND_KEYS = {
+    "kind": Key(
+        default="none",
+        type="string",
+        check=choice(WIND_KINDS),
+        doc='"none" (still air), "constant" (the wind of velocity) or "turbulence" (Dryden gusts about velocity).',
+    ),
+    "velocity": Key(
+        default=[0.0, 0.0, 0.0],
+        type="3 numbers",
+        unit="m/s",
+        doc="The (mean) wind in the inertial NED frame.",
+        check=_three,
+    ),
+}
+"""The [wind] keys of every kind (filled in throughout)."""
+TURBULENCE_KEYS = {
+    "intensity": Key(
+        default=0.5,
+        unit="m/s",
+        check=rule(lambda v: is_number(v) and 0 <= v < float("inf"), "{key} = {value!r} must be a number >= 0 [m/s]"),
+        doc='kind = "turbulence": sigma, the standard deviation of each gust component (default 0.5).',
+    ),
+    "length_scale": Key(
+        default=5.0,
+        unit="m",
+        check=rule(lambda v: is_number(v) and 0 < v < float("inf"), "{key} = {value!r} must be a number > 0 [m]"),
+        doc='kind = "turbulence": the Dryden length scale L (default 5).',
+    ),
+    "seed": Key(
+        default=0,
+        type="integer",
+        check=rule(lambda v: is_integer(v) and v >= 0, "{key} = {value!r} must be an integer >= 0"),
+        doc='kind = "turbulence": the seed of the gusts '
+        "(default 0; every member of a batch flies the same gusts, a tuning batch draws its own per member).",
+    ),
+}
+"""[wind] keys of kind = "turbulence" (filled in only there): sigma, L and the seed of the gusts."""
+TURBULENCE_DEFAULTS = defaults(TURBULENCE_KEYS)
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "trajectory": {"kind": "circle"},
     "controller": {"kind": "state", "saturation": "joint", "integral": "none"},
     "gains": {},
     "initial": {"rho": [0.0, 0.0, 0.0], "nu": [0.0, 0.0, 0.0], "omega": [0.0, 0.0, 0.0]},
-    "simulation": {"duration": 30.0, "rtol": 1e-8, "atol": 1e-10, "dt": 0.005, "output_dt": 0.01},
+    "simulation": {k: SIMULATION[k] for k in ("duration", "rtol", "atol", "dt", "output_dt")},
     "model": {"source": "thesis"},
     "plant": {},
-    "wind": {"kind": "none", "velocity": [0.0, 0.0, 0.0]},
+    "wind": defaults(WIND_KEYS),
 }
 """Every section and key a scenario may hold, with its default ([batch] is optional and has its own keys; [gains],
-the solver and some [controller] and [initial] keys depend on the controller kind: KIND_DEFAULTS)."""
+the solver and some [controller] and [initial] keys depend on the controller kind: KIND_DEFAULTS). The keys of
+[simulation] filled in are those listed; the others are filled in by Simulation itself (OPTIONAL_KEYS)."""
 
 KIND_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
     "state": {
         "gains": thesis_gain_values(MAMBO_THESIS["J"]),  # Table 4.2 with (4.32) for the thesis' J
         "controller": {},
-        "simulation": {"solver": "dopri5"},
+        "simulation": {"solver": SIMULATION["solver"]},
     },
     "output": {
         "gains": dict(THESIS_OUTPUT_GAINS),  # Table 5.2 and (5.26)
         "controller": {
-            "torque": "thesis", "nuhat_input": "u", "directions": [list(v) for v in THESIS_DIRECTIONS], "loop": "full",
-        },  # fmt: skip
+            "torque": "thesis",
+            "nuhat_input": "u",
+            "directions": [list(v) for v in THESIS_DIRECTIONS],
+            "loop": "full",
+        },
         # The thesis gains are stiff (docs/model.md section 9.7): ROS2 at 5 ms is within 1e-4 relative of the reference
         # on thesis-6.2, 28 times faster than kvaerno5 for one flight and 85 times batched (benchmarks/rollout.py).
         "simulation": {"solver": "ros2"},
@@ -90,36 +151,66 @@ OPTIONAL_KEYS = {
     "gains": {"k_int"},
     "initial": {"R", "euler"},
     "model": {"mass", "inertia", "gravity"},
-    "plant": {"source", "mass", "inertia", "gravity", "rotor_drag", "body_drag", "motor_time_constant", "blade_flapping"},
-    "wind": {"intensity", "length_scale", "seed"},
-    "simulation": {"solver", "max_steps", "divergence_bound", "escape_bound", "checkpoint_steps", "jacobian_dt",
-                   "stiff_states"},
+    "plant": {
+        "source",
+        "mass",
+        "inertia",
+        "gravity",
+        "rotor_drag",
+        "body_drag",
+        "motor_time_constant",
+        "blade_flapping",
+    },
+    "wind": set(TURBULENCE_KEYS),
+    "simulation": set(SIMULATION) - set(DEFAULTS["simulation"]),
 }
-SAMPLING_KEYS = {
-    "Ts": 0.005, "plant_substeps": 4, "controller_integrator": "euler", "sensors": "ideal", "rotors": False,
-    "noise_scale": 1.0, "seed": 0,
-}  # fmt: skip
-"""[sampling] (optional; present, the run is the sampled-data flight loop of jaxquad.sim.sampled): Ts [s], plant_substeps
-(or plant_dt [s], a divisor of Ts), controller_integrator 'euler' | 'rk4' | 'exact', sensors 'ideal' | 'mambo', rotors,
-noise_scale (factor on the Mambo's noise sigmas) and seed (of the per-member noise streams)."""
-BATCH_KEYS = {"size": None, "seed": 0, "position": 0.0, "velocity": 0.0, "attitude": 0.0, "rate": 0.0}
-"""[batch]: size (required), seed, and the spreads of the initial conditions drawn around [initial]: position [m] and
-velocity [m/s] in balls, attitude R exp(S(theta)) with ||theta|| up to it [rad], rate [rad/s] in a ball."""
+SAMPLING_OWN = {
+    "seed": Key(default=0, type="integer", doc="Seed of the noise streams, one jax.random key per batch member."),
+    "plant_dt": Key(default=MISSING, unit="s", doc="Plant step, a divisor of Ts (instead of plant_substeps)."),
+}
+"""[sampling] keys beside Sampling's: the seed of the noise streams (the scenario's), and plant_dt (absent unless
+given: resolve turns it into plant_substeps)."""
+SAMPLING_KEYS = defaults(declared(Sampling)) | {"seed": SAMPLING_OWN["seed"].default}
+"""[sampling] (optional; present, the run is the sampled-data flight loop of jaxquad.sim.sampled): the keys filled in
+and their defaults, Sampling's and the seed."""
+BATCH_KEYS = defaults(declared(BatchSpec))
+"""[batch]: size (required: None), seed, and the spreads of the initial conditions drawn around [initial], as
+BatchSpec declares them."""
 
-FORMATION_KEYS = {"drones": None, "offsets": None, "graph": "complete", "edges": None, "feedforward": "exact",
-                  "collision_distance": 0.2, "drone": None}  # fmt: skip
+FORMATION_KEYS = {
+    "drones": None,
+    "offsets": None,
+    "graph": "complete",
+    "edges": None,
+    "feedforward": "exact",
+    "collision_distance": 0.2,
+    "drone": None,
+}
 """[formation] (optional; present, the scenario flies N drones: jaxquad.control.formation): drones N (required),
 offsets (N x 3, required) in the reference's body frame [m], graph 'none' | 'ring' | 'complete' or edges [[i, j], ...],
 feedforward 'exact' | 'states', collision_distance [m], and [[formation.drone]] tables (none, or one per drone)."""
 DRONE_KEYS = ("source", "mass", "inertia", "gains", "rho", "nu")
 """[[formation.drone]]: the drone's Mambo parameter source and mass [kg] and inertia diagonal [kg m^2] (default: the
-nominal inertia scaled by the mass), gains over [gains], and its start rho [m], nu [m/s] (default [initial] + offset)."""
+nominal inertia scaled by the mass), gains over [gains], and its start rho [m], nu [m/s] (default [initial] +
+offset)."""
 COUPLING_GAINS = {"k_c": 1.0, "k_cv": 1.0}
 """[gains] of a formation's coupling (jaxquad.control.coupling), filled in only with [formation]."""
 
-STUDY_SECTIONS: dict[str, Section] = {"tuning": tuning.SECTION, "sweep": sweep.SECTION,
-                                      "convergence": convergence.SECTION}
+STUDY_SECTIONS: dict[str, Section] = {
+    "tuning": tuning.SECTION,
+    "sweep": sweep.SECTION,
+    "convergence": convergence.SECTION,
+}
 """The optional sections that studies read, each as its study declares it."""
+
+DECLARED: dict[str, dict[str, Key]] = {
+    "simulation": declared(Simulation),
+    "wind": WIND_KEYS | TURBULENCE_KEYS,
+    "batch": declared(BatchSpec),
+    "sampling": declared(Sampling) | SAMPLING_OWN,
+    **{section: study.keys for section, study in STUDY_SECTIONS.items() if study.keys},
+}
+"""The sections declared key by key (jaxquad.core.keys): the source of their keys' documentation (jaxquad.app.keys)."""
 
 NO_DEFAULT = "(none)"
 """schema()'s default of a key that is absent unless given (an optional key, or a required one: [batch] size)."""
@@ -144,11 +235,10 @@ def schema() -> dict[str, dict[str, dict[str, Any]]]:
         for kind in CONTROLLER_KINDS:
             for key, default in KIND_DEFAULTS[kind].get(section, {}).items():
                 add(section, key, default, kind)
-    sim_defaults = {f.name: f.default for f in dataclasses.fields(Simulation)}
-    for section, keys in OPTIONAL_KEYS.items():
-        for key in sorted(keys):
+    for section, optional in OPTIONAL_KEYS.items():
+        for key in sorted(optional):
             if key not in out.get(section, {}):
-                add(section, key, sim_defaults.get(key, NO_DEFAULT) if section == "simulation" else NO_DEFAULT)
+                add(section, key, SIMULATION.get(key, NO_DEFAULT) if section == "simulation" else NO_DEFAULT)
     for key in (*ESTIMATOR_KEYS, "rho_e", "nu_e"):
         add("initial", key, NO_DEFAULT, "output")
     for key, default in BATCH_KEYS.items():
@@ -190,25 +280,34 @@ def _check_keys(section: str, given: dict, allowed: set[str], note: str = "") ->
         raise ScenarioError(f"unknown key(s) {unknown} in [{section}]{note}; allowed: {sorted(allowed)}")
 
 
-WIND_KINDS = ("none", "constant", "turbulence")
-"""[wind] kind: still air, a constant wind of [wind] velocity, or Dryden gusts about it."""
-TURBULENCE_DEFAULTS = {"intensity": 0.5, "length_scale": 5.0, "seed": 0}
-"""[wind] keys of kind = "turbulence" (filled in only there): sigma [m/s], L [m] and the seed of the gusts."""
+def _checked(keys: dict[str, Key], section: str, values: dict) -> None:
+    """Each declared key's own check (jaxquad.core.keys.check) on the section's values, as a ScenarioError."""
+    try:
+        check(keys, f"[{section}]", values)
+    except ValueError as e:
+        raise ScenarioError(str(e)) from None
 
 
 def _check_wind(wind: dict) -> None:
-    """[wind] kind, and the turbulence keys, which go with kind = "turbulence" only (filled in there)."""
-    if wind["kind"] not in WIND_KINDS:  # the values are checked where the plant is built
-        raise ScenarioError(f"[wind] kind = {wind['kind']!r} is unknown; choose one of {WIND_KINDS}")
+    """[wind]: each key's check; the turbulence keys go with kind = "turbulence" only (filled in there), a velocity
+    with kind = "constant" or "turbulence"."""
+    _checked(WIND_KEYS, "wind", wind)
     if wind["kind"] == "turbulence":
         for key, default in TURBULENCE_DEFAULTS.items():
             wind.setdefault(key, default)
+        _checked(TURBULENCE_KEYS, "wind", wind)
         return
-    for key in TURBULENCE_DEFAULTS:
+    for key in TURBULENCE_KEYS:
         if key in wind:
-            raise ScenarioError(f"[wind] {key} = {wind[key]!r} is given, but [wind] kind = {wind['kind']!r}: set kind = "
-                                "'turbulence', or drop it (on a preset that has gusts, keep its kind and set "
-                                "wind.intensity = 0.0 for none)")  # fmt: skip
+            raise ScenarioError(
+                f"[wind] {key} = {wind[key]!r} is given, but [wind] kind = {wind['kind']!r}: set kind = "
+                "'turbulence', or drop it (on a preset that has gusts, keep its kind and set "
+                "wind.intensity = 0.0 for none)"
+            )
+    if wind["kind"] == "none" and np.any(np.asarray(wind["velocity"], dtype=np.float64)):
+        raise ScenarioError(
+            f"[wind] velocity = {wind['velocity']!r} is given, but [wind] kind = 'none': set kind = 'constant'"
+        )
 
 
 def _check_integral(ctrl: dict, gains: dict) -> None:
@@ -218,24 +317,31 @@ def _check_integral(ctrl: dict, gains: dict) -> None:
     if ctrl["integral"] == "none":
         for section, key, values in (("controller", "integral_limit", ctrl), ("gains", "k_int", gains)):
             if key in values:
-                raise ScenarioError(f"[{section}] {key} = {values[key]!r} is given, but [controller] integral = 'none': "
-                                    f"set integral = 'altitude' or 'position', or drop {key}")  # fmt: skip
+                raise ScenarioError(
+                    f"[{section}] {key} = {values[key]!r} is given, but [controller] integral = 'none': "
+                    f"set integral = 'altitude' or 'position', or drop {key}"
+                )
         return
     if ctrl.get("loop") == "altitude":
-        raise ScenarioError(f"[controller] integral = {ctrl['integral']!r}: the reduced error system of loop = "
-                            "'altitude' (Sec. 5.2) has no integral; fly loop = 'full' or set integral = 'none'")  # fmt: skip
+        raise ScenarioError(
+            f"[controller] integral = {ctrl['integral']!r}: the reduced error system of loop = "
+            "'altitude' (Sec. 5.2) has no integral; fly loop = 'full' or set integral = 'none'"
+        )
     ctrl.setdefault("integral_limit", DEFAULT_INTEGRAL_LIMIT)
     try:
         check_integral(ctrl["integral"], ctrl["integral_limit"])
     except ValueError as e:
         raise ScenarioError(f"[controller] {e}") from None
     if "k_int" not in gains:
-        raise ScenarioError(f"[controller] integral = {ctrl['integral']!r} needs the integral gain: add [gains] k_int "
-                            "(e.g. k_int = 0.3)")  # fmt: skip
+        raise ScenarioError(
+            f"[controller] integral = {ctrl['integral']!r} needs the integral gain: add [gains] k_int "
+            "(e.g. k_int = 0.3)"
+        )
 
 
 def checked_vector(where: str, value, shape) -> np.ndarray:
-    """value as float64 numbers of the shape, every one finite, or a ScenarioError naming where (e.g. "[initial] rho")."""
+    """value as float64 numbers of the shape, every one finite, or a ScenarioError naming where (e.g. "[initial]
+    rho")."""
     try:
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -253,7 +359,7 @@ def _check_mass(where: str, m) -> None:
         raise ScenarioError(f"{where} = {m!r} must be a positive number [kg]")
 
 
-def _formation(raw: dict, out: dict) -> dict:
+def _resolve_formation(raw: dict, out: dict) -> dict:
     """[formation] checked, and every drone's numbers filled in: its mass, inertia (the nominal one scaled by the
     mass unless given), gains ([gains], with (4.32)'s K_omega = 30 J, K_R = 70 J on the drone's own inertia unless
     [gains] gives them, and the drone's own over them) and start ([initial] moved by the drone's offset)."""
@@ -262,14 +368,20 @@ def _formation(raw: dict, out: dict) -> dict:
         raise ScenarioError(f"[formation] must be a table, got {f!r}")
     _check_keys("formation", f, set(FORMATION_KEYS))
     if out["controller"]["kind"] != "state":
-        raise ScenarioError("[formation] flies every drone under state feedback (Sec. 4): set [controller] kind = 'state'")
+        raise ScenarioError(
+            "[formation] flies every drone under state feedback (Sec. 4): set [controller] kind = 'state'"
+        )
     if out["wind"]["kind"] == "turbulence":
-        raise ScenarioError("[formation] with [wind] kind = 'turbulence' is not supported (the drones would share one "
-                            "gust history); fly kind = 'constant' or 'none'")  # fmt: skip
+        raise ScenarioError(
+            "[formation] with [wind] kind = 'turbulence' is not supported (the drones would share one "
+            "gust history); fly kind = 'constant' or 'none'"
+        )
     for key in ("source", "mass", "inertia", "gravity"):
         if key in out["plant"]:
-            raise ScenarioError(f"[plant] {key} is per drone in a formation: give it under [[formation.drone]] "
-                                "(mass, inertia, source), or leave [plant] to the drag and the rotors")  # fmt: skip
+            raise ScenarioError(
+                f"[plant] {key} is per drone in a formation: give it under [[formation.drone]] "
+                "(mass, inertia, source), or leave [plant] to the drag and the rotors"
+            )
     n = f.get("drones")
     if not isinstance(n, int) or isinstance(n, bool) or n < 2:
         raise ScenarioError(f"[formation] drones = {n!r} must be an integer >= 2 (the number of drones)")
@@ -278,7 +390,7 @@ def _formation(raw: dict, out: dict) -> dict:
         got = f"{len(offsets)} offsets" if isinstance(offsets, list) else repr(offsets)
         raise ScenarioError(f"[formation] offsets must list one [dx, dy, dz] per drone, {n} in all; got {got}")
     offsets = [checked_vector(f"[formation] offsets[{i}]", d, (3,)).tolist() for i, d in enumerate(offsets)]
-    res = {"drones": n, "offsets": offsets}
+    res: dict[str, Any] = {"drones": n, "offsets": offsets}
     if "edges" in f and "graph" in f:
         raise ScenarioError("[formation] give either graph or edges, not both")
     try:
@@ -292,7 +404,9 @@ def _formation(raw: dict, out: dict) -> dict:
         raise ScenarioError(f"[formation] {e}") from None
     res["feedforward"] = f.get("feedforward", FORMATION_KEYS["feedforward"])
     if res["feedforward"] not in FEEDFORWARDS:
-        raise ScenarioError(f"[formation] feedforward = {res['feedforward']!r} is unknown; choose one of {FEEDFORWARDS}")
+        raise ScenarioError(
+            f"[formation] feedforward = {res['feedforward']!r} is unknown; choose one of {FEEDFORWARDS}"
+        )
     d = f.get("collision_distance", FORMATION_KEYS["collision_distance"])
     if not (isinstance(d, int | float) and not isinstance(d, bool) and 0 <= d < float("inf")):
         raise ScenarioError(f"[formation] collision_distance = {d!r} must be a number >= 0 [m]")
@@ -304,13 +418,17 @@ def _formation(raw: dict, out: dict) -> dict:
     given_gains = raw.get("gains", {})
     allowed_gains = set(out["gains"])
     if "convergence" in raw:
-        raise ScenarioError("[convergence] studies one drone's closed loop; a formation has none: drop [convergence] "
-                            "or [formation]")  # fmt: skip
+        raise ScenarioError(
+            "[convergence] studies one drone's closed loop; a formation has none: drop [convergence] or [formation]"
+        )
     nominal = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}.get(out["model"]["source"], MAMBO_THESIS)
     m0 = out["model"].get("mass", nominal["m"])
     _check_mass("[model] mass", m0)
-    J0 = checked_vector("[model] inertia (a formation's drones scale its diagonal)",
-                        out["model"].get("inertia", list(nominal["J"])), (3,)).tolist()  # fmt: skip
+    J0 = checked_vector(
+        "[model] inertia (a formation's drones scale its diagonal)",
+        out["model"].get("inertia", list(nominal["J"])),
+        (3,),
+    ).tolist()
     res["drone"] = []
     for i in range(n):
         t = drones[i] if drones else {}
@@ -325,8 +443,11 @@ def _formation(raw: dict, out: dict) -> dict:
             m_base, J_base = m0, J0
         m = t.get("mass", m_base)
         _check_mass(f"{where}: mass", m)
-        J = checked_vector(f"{where}: inertia", t["inertia"], (3,)).tolist() if "inertia" in t else [
-            j * m / m_base for j in J_base]  # fmt: skip
+        J = (
+            checked_vector(f"{where}: inertia", t["inertia"], (3,)).tolist()
+            if "inertia" in t
+            else [j * m / m_base for j in J_base]
+        )
         gains = dict(out["gains"])
         for key, factor in (("K_omega", ATTITUDE_4_32["K_omega"]), ("K_R", ATTITUDE_4_32["K_R"])):
             if key not in given_gains:
@@ -337,11 +458,25 @@ def _formation(raw: dict, out: dict) -> dict:
         _check_keys(f"formation.drone {i}: gains", own, allowed_gains)
         gains |= own
         ini = out["initial"]
-        rho = checked_vector(f"{where}: rho", t["rho"], (3,)).tolist() if "rho" in t else [
-            a + b for a, b in zip(checked_vector("[initial] rho", ini["rho"], (3,)).tolist(), offsets[i])]  # fmt: skip
+        rho = (
+            checked_vector(f"{where}: rho", t["rho"], (3,)).tolist()
+            if "rho" in t
+            else [
+                a + b
+                for a, b in zip(checked_vector("[initial] rho", ini["rho"], (3,)).tolist(), offsets[i], strict=True)
+            ]
+        )
         nu = checked_vector(f"{where}: nu", t.get("nu", ini["nu"]), (3,)).tolist()
-        res["drone"].append({**({"source": t["source"]} if "source" in t else {}), "mass": m, "inertia": J,
-                             "gains": gains, "rho": rho, "nu": nu})  # fmt: skip
+        res["drone"].append(
+            {
+                **({"source": t["source"]} if "source" in t else {}),
+                "mass": m,
+                "inertia": J,
+                "gains": gains,
+                "rho": rho,
+                "nu": nu,
+            }
+        )
     return res
 
 
@@ -349,8 +484,9 @@ def resolve(raw: dict) -> dict:
     """Fill in defaults and check every key; returns plain values only (TOML/JSON-compatible)."""
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario is a table of sections, got {type(raw).__name__}")
-    _check_keys("scenario", raw, set(DEFAULTS) | {"batch", "sampling", "formation", *STUDY_SECTIONS, "name",
-                                                  "description"})  # fmt: skip
+    _check_keys(
+        "scenario", raw, set(DEFAULTS) | {"batch", "sampling", "formation", *STUDY_SECTIONS, "name", "description"}
+    )
     out = merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
     for section, given in raw.items():
         if section in DEFAULTS and not isinstance(given, dict):
@@ -365,18 +501,25 @@ def resolve(raw: dict) -> dict:
     kind = ctrl["kind"]
     if kind not in CONTROLLER_KINDS:
         raise ScenarioError(f"[controller] kind = {kind!r} is unknown; choose one of {CONTROLLER_KINDS}")
-    for section, defaults in KIND_DEFAULTS[kind].items():
-        out[section] = merge(defaults, out[section])
+    for section, kind_defaults in KIND_DEFAULTS[kind].items():
+        out[section] = merge(kind_defaults, out[section])
     ctrl = out["controller"]
     allowed = {
-        "controller": set(DEFAULTS["controller"]) | set(KIND_DEFAULTS[kind]["controller"]) | OPTIONAL_KEYS["controller"],
-        "gains": set(KIND_DEFAULTS[kind]["gains"]) | OPTIONAL_KEYS["gains"] | (set(COUPLING_GAINS) if "formation" in raw else set()),
-        "initial": set(DEFAULTS["initial"]) | OPTIONAL_KEYS["initial"]
+        "controller": set(DEFAULTS["controller"])
+        | set(KIND_DEFAULTS[kind]["controller"])
+        | OPTIONAL_KEYS["controller"],
+        "gains": set(KIND_DEFAULTS[kind]["gains"])
+        | OPTIONAL_KEYS["gains"]
+        | (set(COUPLING_GAINS) if "formation" in raw else set()),
+        "initial": set(DEFAULTS["initial"])
+        | OPTIONAL_KEYS["initial"]
         | ({*ESTIMATOR_KEYS, "rho_e", "nu_e"} if kind == "output" else set()),
     }
     coupling = sorted(set(COUPLING_GAINS) & set(out["gains"]))
     if coupling and "formation" not in raw:
-        raise ScenarioError(f"[gains] {coupling[0]} couples a formation's drones: add a [formation] section, or drop it")
+        raise ScenarioError(
+            f"[gains] {coupling[0]} couples a formation's drones: add a [formation] section, or drop it"
+        )
     for section in ("controller", "gains", "initial", "simulation", "model", "plant", "wind"):
         keys = allowed.get(section, set(DEFAULTS[section]) | OPTIONAL_KEYS.get(section, set()))
         _check_keys(section, out[section], keys, f" for controller kind {kind!r}" if section in allowed else "")
@@ -406,7 +549,7 @@ def resolve(raw: dict) -> dict:
         smp = raw["sampling"]
         if not isinstance(smp, dict):
             raise ScenarioError(f"[sampling] must be a table, got {smp!r}")
-        _check_keys("sampling", smp, set(SAMPLING_KEYS) | {"plant_dt"})
+        _check_keys("sampling", smp, set(SAMPLING_KEYS) | set(SAMPLING_OWN))
         if "plant_dt" in smp and "plant_substeps" in smp:
             raise ScenarioError("[sampling] give either plant_substeps or plant_dt, not both")
         out["sampling"] = {**SAMPLING_KEYS, **smp}
@@ -416,7 +559,7 @@ def resolve(raw: dict) -> dict:
             except (TypeError, ValueError) as e:
                 raise ScenarioError(f"[sampling] {e}") from None
     if "formation" in raw:
-        out["formation"] = _formation(raw, out)
+        out["formation"] = _resolve_formation(raw, out)
     for section, study in STUDY_SECTIONS.items():
         if section not in raw:
             continue

@@ -4,19 +4,27 @@ rigid-body plant where the run's plants differ from it) and as JSON."""
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import numpy as np
 
 from jaxquad.app.scenario import Scenario, load
 from jaxquad.sim.settings import LoopParams
+from jaxquad.studies.tuning.batches import draw_batch
 from jaxquad.studies.tuning.config import PLANT_SPREADS, TuningConfig
 from jaxquad.studies.tuning.evaluation import evaluate_gains
-from jaxquad.studies.tuning.batches import draw_batch
 from jaxquad.studies.tuning.objective import make_objective
 from jaxquad.studies.tuning.result import TuningResult
 
-VALIDATION_KEYS = ("objective", "true_objective", "mean_position_error", "settling_time", "max_position_error", "diverged")
+VALIDATION_KEYS = (
+    "objective",
+    "true_objective",
+    "mean_position_error",
+    "settling_time",
+    "max_position_error",
+    "diverged",
+)
 NOMINAL_SPREADS = tuple(k for k in PLANT_SPREADS if k != "noise")
 """The [tuning] spreads of the plant (the sensor noise is the loop's, and stays)."""
 
@@ -27,12 +35,16 @@ def nominal_scenario(scenario: Scenario, cfg: TuningConfig) -> tuple[Scenario, T
     r = scenario.resolved
     if not r["plant"] and r["wind"]["kind"] == "none" and not any(getattr(cfg, k) for k in NOMINAL_SPREADS):
         return None
-    raw = {k: v for k, v in r.items() if k not in ("plant", "wind", "tuning")} | {"name": f"{scenario.name}, nominal plant"}
-    return load(raw), dataclasses.replace(cfg, **{k: 0.0 for k in NOMINAL_SPREADS})
+    raw = {k: v for k, v in r.items() if k not in ("plant", "wind", "tuning")} | {
+        "name": f"{scenario.name}, nominal plant"
+    }
+    spreads: dict[str, Any] = {k: 0.0 for k in NOMINAL_SPREADS}
+    return load(raw), dataclasses.replace(cfg, **spreads)
 
 
-def nominal_validation(scenario: Scenario, cfg: TuningConfig, result: TuningResult,
-                       program_folder: str | None = None) -> dict | None:  # fmt: skip
+def nominal_validation(
+    scenario: Scenario, cfg: TuningConfig, result: TuningResult, program_folder: str | None = None
+) -> dict | None:
     """{initial, tuned}: the validation figures of the starting and the tuned gains on the nominal rigid-body plant
     (nominal_scenario; the same validation starts), or None where the run's plants are nominal."""
     nominal = nominal_scenario(scenario, cfg)
@@ -74,7 +86,9 @@ def _fmt(v) -> str:
 
 def gains_table(doc: dict) -> str:
     """Starting gains beside tuned gains, one row per gain."""
-    rows = [("gain", "start", "tuned")] + [(k, _fmt(v), _fmt(doc["tuned_gains"][k])) for k, v in doc["initial_gains"].items()]
+    rows = [("gain", "start", "tuned")] + [
+        (k, _fmt(v), _fmt(doc["tuned_gains"][k])) for k, v in doc["initial_gains"].items()
+    ]
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     return "\n".join(f"{a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}" for a, b, c in rows)
 
@@ -115,11 +129,14 @@ def comparison_flights(scenario: Scenario, cfg: TuningConfig, result: TuningResu
     gain_map = make_objective(scenario, cfg).gain_map
     out: dict = {}
     for label, theta in (("start", gain_map.theta0()), ("tuned", result.theta)):
-        params = LoopParams(gains=gain_map(theta), plant=scenario.params.plant, model=scenario.params.model,
-                            reference=scenario.params.reference)  # fmt: skip
+        params = LoopParams(
+            gains=gain_map(theta),
+            plant=scenario.params.plant,
+            model=scenario.params.model,
+            reference=scenario.params.reference,
+        )
         fn, args = scenario.rollout_program(params, batch.x0, batch.keys)
         run = jax.device_get(fn(*args, keep_states=True, c0=batch.c0))
         out["ts"], out["rho_r"] = np.asarray(run.ts[0]), np.asarray(run.rho_r[0])
         out[label] = {"rho": np.asarray(run.x.rho), "position_error": np.asarray(run.series.position_error)}
     return out
-

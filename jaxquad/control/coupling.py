@@ -50,5 +50,11 @@ def coupling_flow(coupling: Coupling, omega_r: Array) -> Coupling:
     """The coupling's time derivative along the error flow: R_r' = R_r S(omega_r), n moves with its derivatives, n'''
     is held."""
     c = coupling
-    return Coupling(degree=jnp.zeros_like(c.degree), n=c.n_dot, n_dot=c.n_ddot, n_ddot=c.n_dddot,
-                    n_dddot=jnp.zeros_like(c.n_dddot), R_r=c.R_r @ skew(omega_r))  # fmt: skip
+    return Coupling(
+        degree=jnp.zeros_like(c.degree),
+        n=c.n_dot,
+        n_dot=c.n_ddot,
+        n_ddot=c.n_dddot,
+        n_dddot=jnp.zeros_like(c.n_dddot),
+        R_r=c.R_r @ skew(omega_r),
+    )

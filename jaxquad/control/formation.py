@@ -20,13 +20,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.control.base import Controller
+from jaxquad.control.base import ControlArgs, Controller
 from jaxquad.control.coupling import Coupling
-from jaxquad.control.state_feedback import StateFeedback, StateFeedbackTerms
+from jaxquad.control.state_feedback import StateFeedback, StateFeedbackLaw
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.so3 import skew
-from jaxquad.model.dynamics import E3
+from jaxquad.model.dynamics import E3, PlantState
+from jaxquad.model.initial_conditions import BatchSpec, perturb, unit_offsets
 from jaxquad.model.reference import ReferenceState, reference_state
-from jaxquad.model.sensors import Measurement, timed_per_drone
+from jaxquad.model.sensors import Measurement
 
 Array = jax.Array
 
@@ -40,33 +42,44 @@ def adjacency(n: int, graph: str | None = None, edges=None) -> np.ndarray:
     """The symmetric 0/1 adjacency matrix (n, n) of a named graph or of undirected edges [[i, j], ...] (0-based).
 
     Raises:
-        ValueError: an unknown graph name, an edge that is not two distinct drone indices below n, or both given.
+        JaxquadError: an unknown graph name, an edge that is not two distinct drone indices below n, or both given.
     """
     if (graph is None) == (edges is None):
-        raise ValueError("give either a named graph or a list of edges, not both")
+        raise JaxquadError("give either a named graph or a list of edges, not both")
     A = np.zeros((n, n))
     if edges is not None:
         if not isinstance(edges, list | tuple):
-            raise ValueError(f"edges = {edges!r} must be a list of pairs [[i, j], ...]")
+            raise JaxquadError(f"edges = {edges!r} must be a list of pairs [[i, j], ...]")
         for edge in edges:
-            if (not isinstance(edge, list | tuple) or len(edge) != 2
-                    or not all(isinstance(i, int) and not isinstance(i, bool) for i in edge)):  # fmt: skip
-                raise ValueError(f"edge {edge!r} must be a pair of drone indices [i, j]")
+            if (
+                not isinstance(edge, list | tuple)
+                or len(edge) != 2
+                or not all(isinstance(i, int) and not isinstance(i, bool) for i in edge)
+            ):
+                raise JaxquadError(f"edge {edge!r} must be a pair of drone indices [i, j]")
             i, j = edge
             if not (0 <= i < n and 0 <= j < n):
-                raise ValueError(f"edge {list(edge)} names a drone that does not exist: the formation has drones 0 to {n - 1}")
+                raise JaxquadError(
+                    f"edge {list(edge)} names a drone that does not exist: the formation has drones 0 to {n - 1}"
+                )
             if i == j:
-                raise ValueError(f"edge {list(edge)} joins drone {i} to itself; an edge joins two drones")
+                raise JaxquadError(f"edge {list(edge)} joins drone {i} to itself; an edge joins two drones")
             A[i, j] = A[j, i] = 1.0
         return A
     if graph not in GRAPHS:
-        raise ValueError(f"unknown graph {graph!r}; choose one of {GRAPHS}, or give edges = [[i, j], ...]")
+        raise JaxquadError(f"unknown graph {graph!r}; choose one of {GRAPHS}, or give edges = [[i, j], ...]")
     if graph == "complete":
         return np.ones((n, n)) - np.eye(n)
     if graph == "ring" and n > 1:
         for i in range(n):
             A[i, (i + 1) % n] = A[(i + 1) % n, i] = 1.0
     return A
+
+
+def timed_per_drone(y: Measurement, drones: int) -> Measurement:
+    """The formation's measurement with its time given per drone (as each drone's estimator stamps it), from one
+    taken at one time for all (or already per drone)."""
+    return Measurement(t=jnp.broadcast_to(y.t, (drones,)), rho=y.rho, nu=y.nu, R=y.R, omega=y.omega)
 
 
 def thrust_acceleration(f: Array, R: Array, f_dot: Array, omega: Array, m: Array) -> tuple[Array, Array]:
@@ -77,8 +90,8 @@ def thrust_acceleration(f: Array, R: Array, f_dot: Array, omega: Array, m: Array
 
 
 class FormationController(Controller):
-    """N state-feedback drones coupled on a graph (module docstring). Gains, models, references, measurements and
-    states carry a leading drone axis; terms are every drone's StateFeedbackTerms, stacked."""
+    """N state-feedback drones coupled on a graph (module docstring). The ControlArgs (gains, models, references),
+    measurements and states carry a leading drone axis; the law is every drone's StateFeedbackLaw, stacked."""
 
     drone: StateFeedback
     """Every drone's law (its saturation and integral action)."""
@@ -89,16 +102,16 @@ class FormationController(Controller):
 
     def __check_init__(self):
         if self.feedforward not in FEEDFORWARDS:
-            raise ValueError(f"unknown feedforward {self.feedforward!r}; choose one of {FEEDFORWARDS}")
+            raise JaxquadError(f"unknown feedforward {self.feedforward!r}; choose one of {FEEDFORWARDS}")
 
     @property
     def drones(self) -> int:
         return int(self.A.shape[0])
 
-    def init(self, gains, model, reference, y):
-        return jax.vmap(self.drone.init)(gains, model, reference, timed_per_drone(y, self.drones))
+    def init(self, args: ControlArgs, y: Measurement):
+        return jax.vmap(self.drone.init)(args, timed_per_drone(y, self.drones))
 
-    def couplings(self, gains, model, reference, refs: ReferenceState, y: Measurement, c) -> Coupling:
+    def couplings(self, args: ControlArgs, refs: ReferenceState, y: Measurement, c) -> Coupling:
         """Every drone's Coupling at one instant, from the measured states (and, feedforward = 'exact', the thrusts
         and their rates of two rounds of the law)."""
         A = self.A.astype(y.rho.dtype)
@@ -108,28 +121,42 @@ class FormationController(Controller):
         cp = Coupling(degree=jnp.sum(A, axis=1), n=A @ e, n_dot=A @ e_dot, n_ddot=zero, n_dddot=zero, R_r=refs.R_r)
         if self.feedforward == "states":
             return cp
-        drone = self.drone
-        ref_T = jax.vmap(thrust_acceleration)(refs.f_r, refs.R_r, refs.f_r_dot, refs.omega_r, model.m)
+        drone, m = self.drone, args.model.m
+        ref_T = jax.vmap(thrust_acceleration)(refs.f_r, refs.R_r, refs.f_r_dot, refs.omega_r, m)
 
-        def thrust(g, m, r, ref, y_, c_, cp_):
-            return drone.thrust_at(g, m, r, drone.error_state(ref, y_, drone.integral_state(c_), cp_))[1]
+        def thrust(a, ref, y_, c_, cp_):
+            return drone.thrust_at(a, drone.error_state(ref, y_, drone.integral_state(c_), cp_))[1]
 
-        f = jnp.linalg.norm(jax.vmap(thrust)(gains, model, reference, refs, y, c, cp), axis=-1)
-        T, _ = jax.vmap(thrust_acceleration)(f, y.R, jnp.zeros_like(f), y.omega, model.m)
+        f = jnp.linalg.norm(jax.vmap(thrust)(args, refs, y, c, cp), axis=-1)
+        T, _ = jax.vmap(thrust_acceleration)(f, y.R, jnp.zeros_like(f), y.omega, m)
         cp = Coupling(degree=cp.degree, n=cp.n, n_dot=cp.n_dot, n_ddot=A @ (T - ref_T[0]), n_dddot=zero, R_r=cp.R_r)
-        f, f_dot = jax.vmap(drone.thrust_rate)(gains, model, reference, refs, y, c, cp)
-        T, T_dot = jax.vmap(thrust_acceleration)(f, y.R, f_dot, y.omega, model.m)
-        return Coupling(degree=cp.degree, n=cp.n, n_dot=cp.n_dot, n_ddot=cp.n_ddot, n_dddot=A @ (T_dot - ref_T[1]),
-                        R_r=cp.R_r)  # fmt: skip
+        f, f_dot = jax.vmap(drone.thrust_rate)(args, refs, y, c, cp)
+        T, T_dot = jax.vmap(thrust_acceleration)(f, y.R, f_dot, y.omega, m)
+        return Coupling(
+            degree=cp.degree, n=cp.n, n_dot=cp.n_dot, n_ddot=cp.n_ddot, n_dddot=A @ (T_dot - ref_T[1]), R_r=cp.R_r
+        )
 
-    def terms(self, gains, model, reference, y, c=None) -> StateFeedbackTerms:
+    def law(self, args: ControlArgs, y: Measurement, c=None) -> StateFeedbackLaw:
         y = timed_per_drone(y, self.drones)
-        refs = jax.vmap(lambda r, m, t: reference_state(r.path, m, t))(reference, model, y.t)
-        cp = self.couplings(gains, model, reference, refs, y, c)
-        return jax.vmap(self.drone.terms_at)(gains, model, reference, refs, y, c, cp)
+        refs = jax.vmap(lambda a, t: reference_state(a.reference.path, a.model, t))(args, y.t)
+        cp = self.couplings(args, refs, y, c)
+        return jax.vmap(self.drone.law_at)(args, refs, y, c, cp)
 
-    def commands(self, terms, c):
-        return jax.vmap(self.drone.commands)(terms, c)
+    def outputs(self, law):
+        return jax.vmap(self.drone.outputs)(law)
 
-    def tracking_errors(self, terms, y):
-        return jax.vmap(self.drone.tracking_errors)(terms, timed_per_drone(y, self.drones))
+    def state_rate(self, law, c):
+        return jax.vmap(self.drone.state_rate)(law, c)
+
+    def tracking_errors(self, law, y):
+        return jax.vmap(self.drone.tracking_errors)(law, timed_per_drone(y, self.drones))
+
+
+def sample_formation_states(nominal: PlantState, spec: BatchSpec) -> PlantState:
+    """spec.size formations around nominal (a leading drone axis N): every drone of every member perturbed on its own
+    (the offsets of sample_initial_states for spec.size * N members); leading axes (member, drone)."""
+    n, dtype = nominal.rho.shape[0], nominal.rho.dtype
+    offsets = unit_offsets(spec.seed, spec.size * n, dtype)
+    offsets = offsets.reshape(spec.size, n, *offsets.shape[1:])
+    spreads = jnp.asarray(spec.spreads, dtype)
+    return jax.vmap(jax.vmap(perturb, (0, 0, None)), (None, 0, None))(nominal, offsets, spreads)

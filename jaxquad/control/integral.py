@@ -14,6 +14,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxquad.core.errors import JaxquadError
+
 Array = jax.Array
 
 INTEGRALS = ("none", "altitude", "position")
@@ -27,10 +29,11 @@ that a drone 20 % heavier than its model needs in hover."""
 def check_integral(kind: str, limit: float) -> None:
     """Raises ValueError for an unknown kind or a limit that is not a positive finite number."""
     if kind not in INTEGRALS:
-        raise ValueError(f"integral = {kind!r} is unknown; choose one of {INTEGRALS}")
+        raise JaxquadError(f"integral = {kind!r} is unknown; choose one of {INTEGRALS}")
     if not (isinstance(limit, (int, float)) and not isinstance(limit, bool) and 0 < limit < float("inf")):
-        raise ValueError(f"integral_limit = {limit!r} must be a positive number of metre-seconds (e.g. "
-                         f"{DEFAULT_INTEGRAL_LIMIT})")  # fmt: skip
+        raise JaxquadError(
+            f"integral_limit = {limit!r} must be a positive number of metre-seconds (e.g. {DEFAULT_INTEGRAL_LIMIT})"
+        )
 
 
 def integral_start(kind: str, dtype) -> Array:
@@ -42,12 +45,12 @@ def integral_term(xi: Array | None, k_int: Array | None) -> Array | None:
     """k_int xi, the integral's share of the position term; None without integral action (xi None).
 
     Raises:
-        ValueError: an integral without its gain k_int.
+        JaxquadError: an integral without its gain k_int.
     """
     if xi is None:
         return None
     if k_int is None:
-        raise ValueError("integral action needs the integral gain k_int (e.g. [gains] k_int = 0.3)")
+        raise JaxquadError("integral action needs the integral gain k_int (e.g. [gains] k_int = 0.3)")
     return k_int * xi
 
 

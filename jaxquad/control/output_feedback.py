@@ -10,12 +10,14 @@ Readings of the thesis follow docs/model.md sections 5 and 9.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.control.base import Controller, TrackingErrors, checked_gains
+from jaxquad.control.base import ControlArgs, Controller, TrackingErrors, checked_gains
 from jaxquad.control.integral import (
     DEFAULT_INTEGRAL_LIMIT,
     check_integral,
@@ -23,18 +25,21 @@ from jaxquad.control.integral import (
     integral_start,
     integral_term,
 )
-from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, virtual_control
+from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, pd_terms, virtual_control
+from jaxquad.core import so3
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import newton_schulz, skew, vee
 from jaxquad.model.dynamics import E3
-from jaxquad.model.params import QuadrotorModel
-from jaxquad.model.reference import Reference, ReferenceState, minimal_rotation, reference_state
+from jaxquad.model.initial_conditions import ball
+from jaxquad.model.reference import ReferenceState, minimal_rotation, reference_state
 from jaxquad.model.sensors import Measurement
 
 Array = jax.Array
 
 TORQUES = ("thesis", "exact")
-"""'thesis': the literal (5.22). 'exact': (5.22) + Delta (docs/model.md section 9.5), so (5.16), (5.21b), (B.2) hold exactly."""
+"""'thesis': the literal (5.22). 'exact': (5.22) + Delta (docs/model.md section 9.5), so (5.16), (5.21b), (B.2) hold
+exactly."""
 
 NUHAT_INPUTS = ("u", "actual")
 """Input of the nu_e_hat observer: 'u', the virtual control (5.5b); 'actual', Q (f/m) e3 - (f_r/m) e3 (A.8)."""
@@ -70,24 +75,45 @@ class OutputFeedbackGains(eqx.Module):
     """Integral gain of the PID virtual control [1/s^3]; None without integral action."""
 
 
-def output_feedback_gains(k_rho, k_nu, k0, kinf_factor, L, k, K_omega, C_omega, c_R, c_omega,
-                          k_int=None) -> OutputFeedbackGains:  # fmt: skip
+def output_feedback_gains(
+    k_rho, k_nu, k0, kinf_factor, L, k, K_omega, C_omega, c_R, c_omega, k_int=None
+) -> OutputFeedbackGains:
     """Checked OutputFeedbackGains from numbers (k_int None: no integral gain).
 
     Raises:
-        ValueError: a gain that is not positive and finite, a wrong shape, kinf_factor outside (0, 1), or
+        JaxquadError: a gain that is not positive and finite, a wrong shape, kinf_factor outside (0, 1), or
             L3 <= 2 L2 / L1 (the observer condition of Sec. 5.2).
     """
-    shapes = {"k_rho": (), "k_nu": (), "k0": (), "kinf_factor": (), "L": (3,), "k": (3,), "K_omega": (3,),
-              "C_omega": (3,), "c_R": (), "c_omega": ()}  # fmt: skip
-    values = dict(k_rho=k_rho, k_nu=k_nu, k0=k0, kinf_factor=kinf_factor, L=L, k=k, K_omega=K_omega, C_omega=C_omega,
-                  c_R=c_R, c_omega=c_omega)  # fmt: skip
+    shapes = {
+        "k_rho": (),
+        "k_nu": (),
+        "k0": (),
+        "kinf_factor": (),
+        "L": (3,),
+        "k": (3,),
+        "K_omega": (3,),
+        "C_omega": (3,),
+        "c_R": (),
+        "c_omega": (),
+    }
+    values = dict(
+        k_rho=k_rho,
+        k_nu=k_nu,
+        k0=k0,
+        kinf_factor=kinf_factor,
+        L=L,
+        k=k,
+        K_omega=K_omega,
+        C_omega=C_omega,
+        c_R=c_R,
+        c_omega=c_omega,
+    )
     if k_int is not None:
         shapes["k_int"], values["k_int"] = (), k_int
     out = checked_gains({n: (values[n], shape) for n, shape in shapes.items()}, "(5.3)-(5.22)")
     L1, L2, L3 = (float(x) for x in out["L"])
     if not L3 > 2.0 * L2 / L1:
-        raise ValueError(
+        raise JaxquadError(
             f"observer gains L = {[L1, L2, L3]} violate L3 > 2 L2 / L1 = {2.0 * L2 / L1:g} (Sec. 5.2, the condition "
             f"for (5.9) to be a Lyapunov function); raise L3 above {2.0 * L2 / L1:g} or lower L2"
         )
@@ -95,9 +121,16 @@ def output_feedback_gains(k_rho, k_nu, k0, kinf_factor, L, k, K_omega, C_omega, 
 
 
 THESIS_OUTPUT_GAINS = {
-    "k_rho": 0.5, "k_nu": 1.0, "k0": 10.0, "L": [1.0, 1.0, 3.0],  # Table 5.2
-    "k": [2.0, 3.0, 4.0], "K_omega": [1.0, 1.0, 1.0], "C_omega": [1.0, 1.0, 1.0], "c_R": 1.0, "c_omega": 2.0,  # (5.26)
-}  # fmt: skip
+    "k_rho": 0.5,
+    "k_nu": 1.0,
+    "k0": 10.0,
+    "L": [1.0, 1.0, 3.0],  # Table 5.2
+    "k": [2.0, 3.0, 4.0],
+    "K_omega": [1.0, 1.0, 1.0],
+    "C_omega": [1.0, 1.0, 1.0],
+    "c_R": 1.0,
+    "c_omega": 2.0,  # (5.26)
+}
 """The thesis' output-feedback gains, as plain values (the scenario defaults of the output kind)."""
 
 
@@ -141,7 +174,7 @@ class FilterState(eqx.Module):
     """The integral of rho_e; None without integral action."""
 
 
-class OutputFeedbackTerms(eqx.Module):
+class OutputFeedbackLaw(eqx.Module):
     """Every intermediate quantity of the output-feedback law at one instant."""
 
     ref: ReferenceState
@@ -179,6 +212,10 @@ class OutputFeedbackTerms(eqx.Module):
     """d/dt of the estimator state (5.5), (5.19)."""
 
 
+OutputFeedbackTerms = OutputFeedbackLaw
+"""The name before issue 37."""
+
+
 class OutputFeedback(Controller):
     """The output-feedback controller of Section 5 (jaxquad.control.base.Controller), state EstimatorState.
 
@@ -201,21 +238,28 @@ class OutputFeedback(Controller):
     integral_limit: float = eqx.field(static=True)
     """xi_max, the anti-windup bound on each entry of xi [m s]."""
 
-    def __init__(self, torque: str = "thesis", nuhat_input: str = "u", directions=THESIS_DIRECTIONS,
-                 saturation: str = "joint", integral: str = "none", integral_limit: float = DEFAULT_INTEGRAL_LIMIT):  # fmt: skip
+    def __init__(
+        self,
+        torque: str = "thesis",
+        nuhat_input: str = "u",
+        directions=THESIS_DIRECTIONS,
+        saturation: str = "joint",
+        integral: str = "none",
+        integral_limit: float = DEFAULT_INTEGRAL_LIMIT,
+    ):
         if torque not in TORQUES:
-            raise ValueError(f"unknown torque variant {torque!r}; choose one of {TORQUES}")
+            raise JaxquadError(f"unknown torque variant {torque!r}; choose one of {TORQUES}")
         if nuhat_input not in NUHAT_INPUTS:
-            raise ValueError(f"unknown nuhat_input {nuhat_input!r}; choose one of {NUHAT_INPUTS}")
+            raise JaxquadError(f"unknown nuhat_input {nuhat_input!r}; choose one of {NUHAT_INPUTS}")
         if saturation not in SATURATIONS:
-            raise ValueError(f"unknown saturation {saturation!r}; choose one of {SATURATIONS}")
+            raise JaxquadError(f"unknown saturation {saturation!r}; choose one of {SATURATIONS}")
         V = np.asarray(directions, dtype=np.float64)
         if V.shape != (3, 3) or not np.all(np.isfinite(V)):
-            raise ValueError(f"directions must be three 3-vectors v1, v2, v3, got {directions!r}")
+            raise JaxquadError(f"directions must be three 3-vectors v1, v2, v3, got {directions!r}")
         if np.max(np.abs(np.linalg.norm(V, axis=1) - 1.0)) > 1e-9:
-            raise ValueError(f"directions v_i must be unit vectors, got norms {np.linalg.norm(V, axis=1).tolist()}")
+            raise JaxquadError(f"directions v_i must be unit vectors, got norms {np.linalg.norm(V, axis=1).tolist()}")
         if np.linalg.matrix_rank(V, tol=1e-6) < 2:
-            raise ValueError(f"directions {V.tolist()} are all parallel: (5.20a) needs two that are not")
+            raise JaxquadError(f"directions {V.tolist()} are all parallel: (5.20a) needs two that are not")
         check_integral(integral, integral_limit)
         self.integral, self.integral_limit = integral, integral_limit
         self.exact_torque = jnp.asarray(torque == "exact")
@@ -223,40 +267,65 @@ class OutputFeedback(Controller):
         self.directions = jnp.asarray(V)
         self.separate_saturation = jnp.asarray(saturation == "separate")
 
-    def init(self, gains, model, reference, measurement) -> EstimatorState:
+    def init(self, args: ControlArgs, y: Measurement) -> EstimatorState:
         """Default estimator start: zero translational estimates, R_hat = Q(0) and omega_hat = w(0) as measured, and
         xi = 0 with integral action."""
-        ref = reference_state(reference.path, model, measurement.t)
-        Q = ref.R_r.T @ measurement.R
-        zero = jnp.zeros(3, measurement.rho.dtype)
-        xi = None if self.integral == "none" else integral_start(self.integral, measurement.rho.dtype)
-        return EstimatorState(zero, zero, zero, Q, measurement.omega - Q.T @ ref.omega_r, xi)
+        ref = reference_state(args.reference.path, args.model, y.t)
+        Q = ref.R_r.T @ y.R
+        zero = jnp.zeros(3, y.rho.dtype)
+        xi = None if self.integral == "none" else integral_start(self.integral, y.rho.dtype)
+        return EstimatorState(zero, zero, zero, Q, y.omega - Q.T @ ref.omega_r, xi)
 
-    def virtual_control(self, gains: OutputFeedbackGains, model, reference: Reference, rho_e_hat, nu_e_hat,
-                        xi=None) -> Array:  # fmt: skip
+    def start(self, args: ControlArgs, y: Measurement, given: dict[str, Array]) -> EstimatorState:
+        """init with the given estimates over it (any of rho_e_hat, nu_e_hat, z, R_hat, omega_hat)."""
+        return dataclasses.replace(self.init(args, y), **given)
+
+    def batch_start(
+        self, c0: EstimatorState, size: int, k_attitude, k_rate, attitude: float, rate: float
+    ) -> EstimatorState:
+        """R_hat = R_hat0 exp(S(a)), omega_hat = omega_hat0 + b with a, b drawn in balls of radii attitude and rate
+        (jaxquad.model.initial_conditions.ball); the other estimates as in c0."""
+        dt = c0.R_hat.dtype
+        return EstimatorState(
+            rho_e_hat=jnp.broadcast_to(c0.rho_e_hat, (size, 3)),
+            nu_e_hat=jnp.broadcast_to(c0.nu_e_hat, (size, 3)),
+            z=jnp.broadcast_to(c0.z, (size, 3)),
+            R_hat=c0.R_hat[None] @ so3.exp(ball(k_attitude, size, attitude, dt)),
+            omega_hat=c0.omega_hat[None] + ball(k_rate, size, rate, dt),
+            xi=None if c0.xi is None else jnp.broadcast_to(c0.xi, (size, 3)),
+        )
+
+    @property
+    def estimator(self) -> type:
+        """EstimatorState: the observers (5.5) and (5.19)."""
+        return EstimatorState
+
+    def virtual_control(self, args: ControlArgs, rho_e_hat, nu_e_hat, xi=None) -> Array:
         """(5.3)/(5.4): u = -sigma(k_rho rho_e_hat + k_nu nu_e_hat) [m/s^2]; separately saturated, the (4.12) form;
         with integral action k_int xi joins the position term."""
-        kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-        args = (gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e_hat, nu_e_hat, integral_term(xi, gains.k_int))
-        return jnp.where(self.separate_saturation, virtual_control("separate", *args), virtual_control("joint", *args))
+        gains = args.gains
+        kinf = k_inf(gains.kinf_factor, args.reference.f_min, args.model.m)
+        pd = (*pd_terms(gains, rho_e_hat, nu_e_hat, integral_term(xi, gains.k_int)), gains.k0, kinf)
+        return jnp.where(self.separate_saturation, virtual_control("separate", *pd), virtual_control("joint", *pd))
 
-    def _thrust_vector(self, gains, model, reference, s: FilterState) -> tuple[Array, Array]:
-        u = self.virtual_control(gains, model, reference, s.rho_e_hat, s.nu_e_hat, s.xi)
-        return u, s.f_r * E3.astype(u.dtype) + model.m * u
+    def _thrust_vector(self, args: ControlArgs, s: FilterState) -> tuple[Array, Array]:
+        u = self.virtual_control(args, s.rho_e_hat, s.nu_e_hat, s.xi)
+        return u, s.f_r * E3.astype(u.dtype) + args.model.m * u
 
-    def translational_filter(self, gains, model, reference, s: FilterState, omega_r) -> tuple[Array, Array, Array]:
+    def translational_filter(self, args: ControlArgs, s: FilterState, omega_r) -> tuple[Array, Array, Array]:
         """(5.5a)-(5.5c): (rho_e_hat', nu_e_hat', z')."""
-        L1, L2, L3 = gains.L
-        u, F = self._thrust_vector(gains, model, reference, s)
+        L1, L2, L3 = args.gains.L
+        m = args.model.m
+        u, F = self._thrust_vector(args, s)
         # A.8: the acceleration the thrust actually gives, Q (f/m) e3 - (f_r/m) e3
-        a_actual = (jnp.linalg.norm(F) / model.m) * s.q3 - (s.f_r / model.m) * E3.astype(u.dtype)
+        a_actual = (jnp.linalg.norm(F) / m) * s.q3 - (s.f_r / m) * E3.astype(u.dtype)
         a = jnp.where(self.actual_nuhat_input, a_actual, u)
         rho_dot = -jnp.cross(omega_r, s.rho_e_hat) + s.nu_e_hat + L1 * s.z
         nu_dot = -jnp.cross(omega_r, s.nu_e_hat) + a + L2 * s.z
         z_dot = -jnp.cross(omega_r, s.z) - (L1 + L3) * s.z + (L1 + L3) * (s.rho_e - s.rho_e_hat)
         return rho_dot, nu_dot, z_dot
 
-    def filter_flow(self, gains, model, reference, ref: ReferenceState, Q, omega):
+    def filter_flow(self, args: ControlArgs, ref: ReferenceState, Q, omega):
         """s -> s': the estimator ODE (5.5) that R_d is differentiated along, with omega_r', f_r'' of the reference.
 
         R_d depends on (rho_e_hat, nu_e_hat, f_r); its second derivative needs z' (hence rho_e) and q3' but never
@@ -268,7 +337,7 @@ class OutputFeedback(Controller):
         q3_rate_body = Q @ jnp.cross(omega, e3)
 
         def flow(s: FilterState) -> FilterState:
-            rho_dot, nu_dot, z_dot = self.translational_filter(gains, model, reference, s, s.omega_r)
+            rho_dot, nu_dot, z_dot = self.translational_filter(args, s, s.omega_r)
             return FilterState(
                 rho_e_hat=rho_dot,
                 nu_e_hat=nu_dot,
@@ -283,27 +352,38 @@ class OutputFeedback(Controller):
 
         return flow
 
-    def desired_rotation(self, gains, model, reference, s: FilterState) -> Array:
+    def desired_rotation(self, args: ControlArgs, s: FilterState) -> Array:
         """(4.19)/(4.20) with u from the estimates: R_d = (3.11) of f_d = (f_r e3 + m u)/f."""
-        F = self._thrust_vector(gains, model, reference, s)[1]
+        F = self._thrust_vector(args, s)[1]
         return minimal_rotation(F / jnp.linalg.norm(F))
 
-    def terms(self, gains: OutputFeedbackGains, model: QuadrotorModel, reference: Reference, y: Measurement, c: EstimatorState) -> OutputFeedbackTerms:
+    def law(self, args: ControlArgs, y: Measurement, c: EstimatorState | None = None) -> OutputFeedbackLaw:
         """All quantities of the control law from a measurement (rho, R, omega; y.nu is never read)."""
-        ref = reference_state(reference.path, model, y.t)
+        assert c is not None, "the output-feedback law needs the estimator state c"
+        gains, model = args.gains, args.model
+        ref = reference_state(args.reference.path, model, y.t)
         rho_e = ref.position_error(y.rho)
         Q = ref.R_r.T @ y.R
         w = y.omega - Q.T @ ref.omega_r
         s = FilterState(
-            rho_e_hat=c.rho_e_hat, nu_e_hat=c.nu_e_hat, z=c.z, rho_e=rho_e, q3=Q[:, 2], omega_r=ref.omega_r,
-            f_r=ref.f_r, f_r_dot=ref.f_r_dot, xi=c.xi,
-        )  # fmt: skip
-        u, F = self._thrust_vector(gains, model, reference, s)
+            rho_e_hat=c.rho_e_hat,
+            nu_e_hat=c.nu_e_hat,
+            z=c.z,
+            rho_e=rho_e,
+            q3=Q[:, 2],
+            omega_r=ref.omega_r,
+            f_r=ref.f_r,
+            f_r_dot=ref.f_r_dot,
+            xi=c.xi,
+        )
+        u, F = self._thrust_vector(args, s)
         f = jnp.linalg.norm(F)
         R_d, dR_d, ddR_d = flow_derivatives(
-            lambda s_: self.desired_rotation(gains, model, reference, s_), s,
-            self.filter_flow(gains, model, reference, ref, Q, y.omega), 2,
-        )  # fmt: skip
+            lambda s_: self.desired_rotation(args, s_),
+            s,
+            self.filter_flow(args, ref, Q, y.omega),
+            2,
+        )
         omega_d = vee(R_d.T @ dR_d)
         omega_d_dot = vee(R_d.T @ ddR_d)
         J = model.J
@@ -317,20 +397,24 @@ class OutputFeedback(Controller):
         Q_v = V @ Q  # rows Q^T v_i = R^T R_r v_i
         delta_R = -gains.c_R * (gains.k @ jnp.cross(Rhat_v, Rd_v + Q_v))  # (5.20a)
         delta_omega = (
-            -gains.c_omega * (J @ jnp.cross(omega_d, omega_e)) - gains.c_omega * gains.K_omega * omega_e
+            -gains.c_omega * (J @ jnp.cross(omega_d, omega_e))
+            - gains.c_omega * gains.K_omega * omega_e
             - gains.C_omega * omega_tilde
-        )  # (5.20b)  # fmt: skip
+        )  # (5.20b)
         tau_d = J @ omega_d_dot - jnp.cross(J @ omega_d, omega_d)  # (5.23)
         tau_obs = (
-            tau_d + jnp.cross(J @ (omega_d - c.omega_hat), omega_d) + gains.K_omega * (omega_d - c.omega_hat)
+            tau_d
+            + jnp.cross(J @ (omega_d - c.omega_hat), omega_d)
+            + gains.K_omega * (omega_d - c.omega_hat)
             + gains.k @ jnp.cross(Rd_v, Rhat_v)
-        )  # (5.22)  # fmt: skip
+        )  # (5.22)
         Delta = (
-            jnp.cross(J @ w, w) - jnp.cross(J @ y.omega, y.omega)
+            jnp.cross(J @ w, w)
+            - jnp.cross(J @ y.omega, y.omega)
             + J @ (Q.T @ ref.omega_r_dot - jnp.cross(y.omega, Q.T @ ref.omega_r))
-        )  # S(J w) w - S(J omega) omega - J S(omega) Q^T omega_r + J Q^T omega_r'  # fmt: skip
+        )  # S(J w) w - S(J omega) omega - J S(omega) Q^T omega_r + J Q^T omega_r'
         tau = jnp.where(self.exact_torque, tau_obs + Delta, tau_obs)
-        rho_dot, nu_dot, z_dot = self.translational_filter(gains, model, reference, s, ref.omega_r)
+        rho_dot, nu_dot, z_dot = self.translational_filter(args, s, ref.omega_r)
         derivative = EstimatorState(
             rho_e_hat=rho_dot,
             nu_e_hat=nu_dot,
@@ -339,22 +423,40 @@ class OutputFeedback(Controller):
             omega_hat=model.J_inv @ (jnp.cross(J @ w, w) + tau_obs + delta_omega),  # (5.19b)
             xi=None if c.xi is None else integral_rate(self.integral, c.xi, rho_e, self.integral_limit),
         )
-        return OutputFeedbackTerms(
-            ref=ref, rho_e=rho_e, Q=Q, w=w, u=u, f=f, R_d=R_d, omega_d=omega_d, omega_d_dot=omega_d_dot, R_e=R_e,
-            omega_e=omega_e, R_tilde=R_tilde, omega_tilde=omega_tilde, delta_R=delta_R, delta_omega=delta_omega,
-            tau_observer=tau_obs, tau=tau, derivative=derivative,
-        )  # fmt: skip
+        return OutputFeedbackLaw(
+            ref=ref,
+            rho_e=rho_e,
+            Q=Q,
+            w=w,
+            u=u,
+            f=f,
+            R_d=R_d,
+            omega_d=omega_d,
+            omega_d_dot=omega_d_dot,
+            R_e=R_e,
+            omega_e=omega_e,
+            R_tilde=R_tilde,
+            omega_tilde=omega_tilde,
+            delta_R=delta_R,
+            delta_omega=delta_omega,
+            tau_observer=tau_obs,
+            tau=tau,
+            derivative=derivative,
+        )
 
-    def tracking_errors(self, terms: OutputFeedbackTerms, y: Measurement) -> TrackingErrors:
+    def tracking_errors(self, law: OutputFeedbackLaw, y: Measurement) -> TrackingErrors:
         """The errors of (4.3) with R_e (5.12) and omega_e (5.14); nu_e is the true one, for metrics only."""
-        t = terms
-        nu_e = t.ref.velocity_error(y.R, y.nu)
-        return TrackingErrors(rho_e=t.rho_e, nu_e=nu_e, R_e=t.R_e, omega_e=t.omega_e, f=t.f, tau=t.tau)
+        nu_e = law.ref.velocity_error(y.R, y.nu)
+        return TrackingErrors(rho_e=law.rho_e, nu_e=nu_e, R_e=law.R_e, omega_e=law.omega_e, f=law.f, tau=law.tau)
 
     def project(self, c: EstimatorState) -> EstimatorState:
         """One Newton-Schulz step of R_hat towards SO(3) (for fixed-step solvers)."""
         return eqx.tree_at(lambda s: s.R_hat, c, newton_schulz(c.R_hat))
 
-    def commands(self, terms: OutputFeedbackTerms, c: EstimatorState):
-        """(f, tau, d/dt estimator state)."""
-        return terms.f, terms.tau, terms.derivative
+    def outputs(self, law: OutputFeedbackLaw) -> tuple[Array, Array]:
+        """(f, tau): the thrust (4.17) and the torque (5.22) (+ Delta with torque 'exact')."""
+        return law.f, law.tau
+
+    def state_rate(self, law: OutputFeedbackLaw, c: EstimatorState) -> EstimatorState:
+        """d/dt of the estimator state, (5.5) and (5.19)."""
+        return law.derivative

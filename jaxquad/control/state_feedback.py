@@ -7,12 +7,14 @@ derivatives by jax.jvp of the controller's own R_d along its own nominal model (
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad.control.base import Controller, TrackingErrors, attitude_restoring_term, checked_gains
+from jaxquad.control.base import ControlArgs, Controller, TrackingErrors, attitude_restoring_term, checked_gains
 from jaxquad.control.coupling import Coupling, coupling_flow, coupling_terms
 from jaxquad.control.integral import (
     DEFAULT_INTEGRAL_LIMIT,
@@ -21,12 +23,13 @@ from jaxquad.control.integral import (
     integral_start,
     integral_term,
 )
-from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, virtual_control
+from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, pd_terms, virtual_control
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import vee
 from jaxquad.model.dynamics import E3
 from jaxquad.model.params import QuadrotorModel, mambo
-from jaxquad.model.reference import Reference, ReferenceState, minimal_rotation, reference_state
+from jaxquad.model.reference import ReferenceState, minimal_rotation, reference_state
 from jaxquad.model.sensors import Measurement
 
 Array = jax.Array
@@ -57,12 +60,13 @@ class StateFeedbackGains(eqx.Module):
     """Formation coupling on the neighbours' velocity errors [1/s]; None alone."""
 
 
-def state_feedback_gains(k_rho, k_nu, k0, kinf_factor, k, K_omega, K_R, k_int=None, k_c=None,
-                         k_cv=None) -> StateFeedbackGains:  # fmt: skip
+def state_feedback_gains(
+    k_rho, k_nu, k0, kinf_factor, k, K_omega, K_R, k_int=None, k_c=None, k_cv=None
+) -> StateFeedbackGains:
     """Checked StateFeedbackGains from numbers (k_int None: no integral gain; k_c, k_cv None: no formation).
 
     Raises:
-        ValueError: a gain that is not positive and finite, a wrong shape, or kinf_factor outside (0, 1).
+        JaxquadError: a gain that is not positive and finite, a wrong shape, or kinf_factor outside (0, 1).
     """
     shapes = {"k_rho": (), "k_nu": (), "k0": (), "kinf_factor": (), "k": (3,), "K_omega": (3,), "K_R": (3,)}
     values = dict(k_rho=k_rho, k_nu=k_nu, k0=k0, kinf_factor=kinf_factor, k=k, K_omega=K_omega, K_R=K_R)
@@ -70,25 +74,31 @@ def state_feedback_gains(k_rho, k_nu, k0, kinf_factor, k, K_omega, K_R, k_int=No
         if value is not None:
             shapes[name], values[name] = (), value
     if (k_c is None) != (k_cv is None):
-        raise ValueError(f"a formation's coupling takes both gains k_c and k_cv, got k_c = {k_c}, k_cv = {k_cv}")
+        raise JaxquadError(f"a formation's coupling takes both gains k_c and k_cv, got k_c = {k_c}, k_cv = {k_cv}")
     out = checked_gains({n: (values[n], shape) for n, shape in shapes.items()}, "(4.11)-(4.29)")
     return StateFeedbackGains(**out)
 
 
 TABLE_4_2 = {"k_rho": 1.8, "k_nu": 1.0, "k0": 10.0}
 """Table 4.2 (Section 6.1 flies k0 = 1)."""
-ATTITUDE_4_32 = {"k": [0.9, 1.0, 1.1], "K_omega": 30.0, "K_R": 70.0}
+ATTITUDE_4_32: dict[str, Any] = {"k": [0.9, 1.0, 1.1], "K_omega": 30.0, "K_R": 70.0}
 """(4.32): k, and K_omega, K_R as factors on the inertia J."""
 
 
 def thesis_gain_values(J) -> dict:
     """Table 4.2 with (4.32) for the inertia diagonal J, as plain values (the scenario defaults of the state kind)."""
     J = np.asarray(J, dtype=np.float64)
-    return {**TABLE_4_2, "k": list(ATTITUDE_4_32["k"]), "K_omega": (ATTITUDE_4_32["K_omega"] * J).tolist(),
-            "K_R": (ATTITUDE_4_32["K_R"] * J).tolist()}  # fmt: skip
+    return {
+        **TABLE_4_2,
+        "k": list(ATTITUDE_4_32["k"]),
+        "K_omega": (ATTITUDE_4_32["K_omega"] * J).tolist(),
+        "K_R": (ATTITUDE_4_32["K_R"] * J).tolist(),
+    }
 
 
-def thesis_gains(k0: float = 10.0, saturation: str = "joint", model: QuadrotorModel | None = None) -> StateFeedbackGains:
+def thesis_gains(
+    k0: float = 10.0, saturation: str = "joint", model: QuadrotorModel | None = None
+) -> StateFeedbackGains:
     """Table 4.2 (k_rho = 1.8, k_nu = 1, k0 = 10) with (4.32): k = (0.9, 1, 1.1), K_omega = 30 J, K_R = 70 J.
 
     Section 6.1 uses k0 = 1. J is the diagonal of the model's inertia (default: the thesis' Mambo).
@@ -97,7 +107,7 @@ def thesis_gains(k0: float = 10.0, saturation: str = "joint", model: QuadrotorMo
     return state_feedback_gains(**values, kinf_factor=DEFAULT_KINF_FACTOR[saturation])
 
 
-class StateFeedbackTerms(eqx.Module):
+class StateFeedbackLaw(eqx.Module):
     """Every intermediate quantity of the state-feedback law at one instant (for diagnostics and metrics)."""
 
     ref: ReferenceState
@@ -123,6 +133,10 @@ class StateFeedbackTerms(eqx.Module):
     """Rate error (4.25)/(4.26) omega_e = omega - R^T R_r omega_r - R_e^T omega_d [rad/s]."""
     tau: Array
     """Torque [N m] that makes J omega_e' equal (4.29) on the nominal model."""
+
+
+StateFeedbackTerms = StateFeedbackLaw
+"""The name before issue 37."""
 
 
 class ErrorState(eqx.Module):
@@ -160,44 +174,46 @@ class StateFeedback(Controller):
 
     def __check_init__(self):
         if self.saturation not in SATURATIONS:
-            raise ValueError(f"unknown saturation {self.saturation!r}; choose one of {SATURATIONS}")
+            raise JaxquadError(f"unknown saturation {self.saturation!r}; choose one of {SATURATIONS}")
         check_integral(self.integral, self.integral_limit)
 
-    def init(self, gains, model, reference, measurement) -> Array:
+    def init(self, args: ControlArgs, y: Measurement) -> Array:
         """The controller state at t0: xi = 0, or without integral action an empty array (so that solvers can carry
         it)."""
-        return integral_start(self.integral, measurement.rho.dtype)
+        return integral_start(self.integral, y.rho.dtype)
 
-    def thrust_vector(self, gains, model: QuadrotorModel, reference: Reference, rho_e, nu_e, f_r, xi=None,
-                      coupling: Coupling | None = None):  # fmt: skip
+    def thrust_vector(self, args: ControlArgs, rho_e, nu_e, f_r, xi=None, coupling: Coupling | None = None):
         """(u, f_r e3 + m u): the virtual control (4.11)/(4.12), with k_int xi where there is integral action and a
         formation's coupling terms where there are neighbours, and the thrust vector whose norm is f (4.17)."""
-        kinf = k_inf(gains.kinf_factor, reference.f_min, model.m)
-        terms = None if coupling is None else coupling_terms(coupling, gains.k_c, gains.k_cv, rho_e, nu_e)
-        u = virtual_control(self.saturation, gains.k_rho, gains.k_nu, gains.k0, kinf, rho_e, nu_e,
-                            integral_term(xi, gains.k_int), terms)  # fmt: skip
+        gains, model = args.gains, args.model
+        kinf = k_inf(gains.kinf_factor, args.reference.f_min, model.m)
+        coupled = None if coupling is None else coupling_terms(coupling, gains.k_c, gains.k_cv, rho_e, nu_e)
+        u = virtual_control(
+            self.saturation, *pd_terms(gains, rho_e, nu_e, integral_term(xi, gains.k_int), coupled), gains.k0, kinf
+        )
         return u, f_r * E3.astype(u.dtype) + model.m * u
 
-    def thrust_at(self, gains, model: QuadrotorModel, reference: Reference, z: ErrorState):
+    def thrust_at(self, args: ControlArgs, z: ErrorState):
         """thrust_vector at an error state: (u, f_r e3 + m u) with its integral and coupling."""
-        return self.thrust_vector(gains, model, reference, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)
+        return self.thrust_vector(args, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)
 
     def integral_state(self, c: Array | None) -> Array | None:
         """The integral xi in the controller state c; None without integral action (c is then empty, not read)."""
         return None if self.integral == "none" else c
 
-    def error_flow(self, gains, model: QuadrotorModel, reference: Reference, ref: ReferenceState, Q, omega):
+    def error_flow(self, args: ControlArgs, ref: ReferenceState, Q, omega):
         """z -> z': the nominal error dynamics (4.5) under this controller's own thrust, with the actual thrust
         direction q3 = Q e3, q3' = Q S(omega) e3 - S(omega_r) q3, and the reference's omega_r', f_r'' at this instant.
 
         f_d'' needs q3' but never q3'', so Q and omega enter q3' as the measured values: omega' never matters (the
         torque does not feed its own feed-forward), and the tests check this chain against Appendix A.
         """
+        model = args.model
         e3 = E3.astype(ref.f_r.dtype)
         q3_rate_body = Q @ jnp.cross(omega, e3)  # Q S(omega) e3
 
         def flow(z: ErrorState) -> ErrorState:
-            f = jnp.linalg.norm(self.thrust_at(gains, model, reference, z)[1])
+            f = jnp.linalg.norm(self.thrust_at(args, z)[1])
             return ErrorState(
                 rho_e=-jnp.cross(z.omega_r, z.rho_e) + z.nu_e,
                 nu_e=-jnp.cross(z.omega_r, z.nu_e) + (f / model.m) * z.q3 - (z.f_r / model.m) * e3,
@@ -211,13 +227,14 @@ class StateFeedback(Controller):
 
         return flow
 
-    def desired_rotation(self, gains, model, reference, z: ErrorState) -> Array:
+    def desired_rotation(self, args: ControlArgs, z: ErrorState) -> Array:
         """(4.19)/(4.20): R_d = (3.11) with r replaced by f_d = (f_r e3 + m u)/f."""
-        F = self.thrust_at(gains, model, reference, z)[1]
+        F = self.thrust_at(args, z)[1]
         return minimal_rotation(F / jnp.linalg.norm(F))
 
-    def error_state(self, ref: ReferenceState, y: Measurement, xi: Array | None = None,
-                    coupling: Coupling | None = None) -> ErrorState:  # fmt: skip
+    def error_state(
+        self, ref: ReferenceState, y: Measurement, xi: Array | None = None, coupling: Coupling | None = None
+    ) -> ErrorState:
         """(4.4), the thrust axis Q e3, the integral xi (None without integral action) and a formation's coupling
         (None alone) at a measurement."""
         return ErrorState(
@@ -231,57 +248,82 @@ class StateFeedback(Controller):
             coupling=coupling,
         )
 
-    def terms(self, gains: StateFeedbackGains, model: QuadrotorModel, reference: Reference, y: Measurement,
-              c: Array | None = None) -> StateFeedbackTerms:  # fmt: skip
+    def law(self, args: ControlArgs, y: Measurement, c: Array | None = None) -> StateFeedbackLaw:
         """All quantities of the control law at one measurement and state c (xi; without integral action the empty
         state, not read)."""
-        return self.terms_at(gains, model, reference, reference_state(reference.path, model, y.t), y, c)
+        return self.law_at(args, reference_state(args.reference.path, args.model, y.t), y, c)
 
-    def thrust_rate(self, gains, model, reference, ref: ReferenceState, y: Measurement, c, coupling: Coupling):
+    def thrust_rate(self, args: ControlArgs, ref: ReferenceState, y: Measurement, c, coupling: Coupling):
         """(f, f'): the thrust (4.17) and its derivative along the error flow (4.5), at the reference state ref (what
         a formation member tells its neighbours, jaxquad.control.formation)."""
         z = self.error_state(ref, y, self.integral_state(c), coupling)
-        thrust = lambda z_: jnp.linalg.norm(self.thrust_at(gains, model, reference, z_)[1])  # noqa: E731
-        return flow_derivatives(thrust, z, self.error_flow(gains, model, reference, ref, ref.R_r.T @ y.R, y.omega), 1)
+        thrust = lambda z_: jnp.linalg.norm(self.thrust_at(args, z_)[1])  # noqa: E731
+        return flow_derivatives(thrust, z, self.error_flow(args, ref, ref.R_r.T @ y.R, y.omega), 1)
 
-    def terms_at(self, gains: StateFeedbackGains, model: QuadrotorModel, reference: Reference, ref: ReferenceState,
-                 y: Measurement, c: Array | None = None, coupling: Coupling | None = None) -> StateFeedbackTerms:  # fmt: skip
-        """terms at the reference state ref (computed once by the caller), with a formation's coupling if given."""
+    def law_at(
+        self,
+        args: ControlArgs,
+        ref: ReferenceState,
+        y: Measurement,
+        c: Array | None = None,
+        coupling: Coupling | None = None,
+    ) -> StateFeedbackLaw:
+        """law at the reference state ref (computed once by the caller), with a formation's coupling if given."""
+        gains = args.gains
         z = self.error_state(ref, y, self.integral_state(c), coupling)
         Q = ref.R_r.T @ y.R
-        u, F = self.thrust_at(gains, model, reference, z)
+        u, F = self.thrust_at(args, z)
         f = jnp.linalg.norm(F)
         R_d, dR_d, ddR_d = flow_derivatives(
-            lambda z_: self.desired_rotation(gains, model, reference, z_),
+            lambda z_: self.desired_rotation(args, z_),
             z,
-            self.error_flow(gains, model, reference, ref, Q, y.omega),
+            self.error_flow(args, ref, Q, y.omega),
             2,
         )
         omega_d = vee(R_d.T @ dR_d)
         omega_d_dot = vee(R_d.T @ ddR_d)  # R_d'^T R_d' is symmetric: vee drops it
         R_e = R_d.T @ Q
         omega_e = y.omega - Q.T @ ref.omega_r - R_e.T @ omega_d
-        J, w = model.J, y.omega
+        J, w = args.model.J, y.omega
         J_omega_e_dot = -gains.K_omega * omega_e + gains.K_R * attitude_restoring_term(gains.k, R_e)  # (4.29)
         # tau = (4.29) - S(J w) w - J S(w) Q^T omega_r + J Q^T omega_r' - J S(omega_e) R_e^T omega_d + J R_e^T omega_d'
         Re_omega_d = R_e.T @ omega_d
         tau = (
             J_omega_e_dot
             - jnp.cross(J @ w, w)
-            + J @ (Q.T @ ref.omega_r_dot + R_e.T @ omega_d_dot - jnp.cross(w, Q.T @ ref.omega_r) - jnp.cross(omega_e, Re_omega_d))
+            + J
+            @ (
+                Q.T @ ref.omega_r_dot
+                + R_e.T @ omega_d_dot
+                - jnp.cross(w, Q.T @ ref.omega_r)
+                - jnp.cross(omega_e, Re_omega_d)
+            )
         )
-        return StateFeedbackTerms(
-            ref=ref, rho_e=z.rho_e, nu_e=z.nu_e, u=u, f=f, f_d=F / f, R_d=R_d, omega_d=omega_d,
-            omega_d_dot=omega_d_dot, R_e=R_e, omega_e=omega_e, tau=tau,
-        )  # fmt: skip
+        return StateFeedbackLaw(
+            ref=ref,
+            rho_e=z.rho_e,
+            nu_e=z.nu_e,
+            u=u,
+            f=f,
+            f_d=F / f,
+            R_d=R_d,
+            omega_d=omega_d,
+            omega_d_dot=omega_d_dot,
+            R_e=R_e,
+            omega_e=omega_e,
+            tau=tau,
+        )
 
-    def tracking_errors(self, terms: StateFeedbackTerms, y: Measurement) -> TrackingErrors:
+    def tracking_errors(self, law: StateFeedbackLaw, y: Measurement) -> TrackingErrors:
         """The errors of (4.3) and the commands."""
-        t = terms
-        return TrackingErrors(rho_e=t.rho_e, nu_e=t.nu_e, R_e=t.R_e, omega_e=t.omega_e, f=t.f, tau=t.tau)
+        return TrackingErrors(rho_e=law.rho_e, nu_e=law.nu_e, R_e=law.R_e, omega_e=law.omega_e, f=law.f, tau=law.tau)
 
-    def commands(self, terms: StateFeedbackTerms, c: Array):
-        """(f, tau, xi'): without integral action the state is empty, and so is its rate."""
+    def outputs(self, law: StateFeedbackLaw) -> tuple[Array, Array]:
+        """(f, tau): the thrust (4.17) and the torque (4.29)."""
+        return law.f, law.tau
+
+    def state_rate(self, law: StateFeedbackLaw, c: Array) -> Array:
+        """xi' (jaxquad.control.integral); without integral action the state is empty, and so is its rate."""
         if self.integral == "none":
-            return terms.f, terms.tau, jnp.zeros_like(c)
-        return terms.f, terms.tau, integral_rate(self.integral, c, terms.rho_e, self.integral_limit)
+            return jnp.zeros_like(c)
+        return integral_rate(self.integral, c, law.rho_e, self.integral_limit)

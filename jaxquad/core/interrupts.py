@@ -34,8 +34,10 @@ def catching_ctrl_c() -> Iterator[None]:
     stays ignored, and a handler of someone else's (a notebook's kernel) stays in place.
     """
     global _requested
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:  # fmt: skip
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
         yield
         return
     _requested, hook = False, sys.unraisablehook
@@ -55,7 +57,8 @@ def catching_ctrl_c() -> Iterator[None]:
 
 
 def stop_if_interrupted() -> None:
-    """Raise KeyboardInterrupt if a Ctrl-C came under catching_ctrl_c() since the last call (one a callback swallowed)."""
+    """Raise KeyboardInterrupt if a Ctrl-C came under catching_ctrl_c() since the last call (one a callback
+    swallowed)."""
     global _requested
     if _requested:
         _requested = False

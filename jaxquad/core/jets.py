@@ -61,8 +61,10 @@ def _taylor(fn: Callable[[Any], Any], x: Any, series: list[list[jax.Array]]) -> 
 
     primals, terms = _jet(flat, leaves, series)
     k = len(series[0]) if series else 0
-    return (jax.tree.unflatten(out_tree[0], primals),
-            *(jax.tree.unflatten(out_tree[0], [t[j] for t in terms]) for j in range(k)))  # fmt: skip
+    return (
+        jax.tree.unflatten(out_tree[0], primals),
+        *(jax.tree.unflatten(out_tree[0], [t[j] for t in terms]) for j in range(k)),
+    )
 
 
 def taylor_flow_derivatives(fn: Callable[[Any], Any], x: Any, flow: Callable[[Any], Any], order: int) -> tuple:
@@ -72,7 +74,7 @@ def taylor_flow_derivatives(fn: Callable[[Any], Any], x: Any, flow: Callable[[An
     series: list[list[jax.Array]] = [[] for _ in leaves]
     for k in range(order):
         rate = jax.tree.leaves(flow(x)) if k == 0 else jax.tree.leaves(_taylor(flow, x, series)[k])
-        for s, leaf, r in zip(series, leaves, rate):
+        for s, leaf, r in zip(series, leaves, rate, strict=True):
             s.append(jnp.broadcast_to(r, jnp.shape(leaf)).astype(jnp.result_type(leaf)))
     return _taylor(fn, x, series)
 

@@ -14,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxquad.core.errors import JaxquadError
+
 BATCH = "batch"
 
 
@@ -35,10 +37,12 @@ def join_processes(coordinator: str, num_processes, process_id) -> None:
     """jax.distributed.initialize for one of num_processes processes (one per host, or several on one host): after it
     jax.devices() holds every process's devices and batch_mesh spans them. CPU devices exchange results over gloo."""
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(coordinator_address=coordinator, num_processes=int(num_processes), process_id=int(process_id))
+    jax.distributed.initialize(
+        coordinator_address=coordinator, num_processes=int(num_processes), process_id=int(process_id)
+    )
 
 
-def batch_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+def batch_mesh(devices: Sequence[jax.Device] | np.ndarray | None = None) -> Mesh:
     """A 1-D mesh over the given devices (default: all devices, of every process)."""
     return Mesh(np.asarray(devices if devices is not None else jax.devices()), (BATCH,))
 
@@ -70,12 +74,12 @@ def _pad(x: jax.Array, n: int) -> jax.Array:
 
 def batch_size(args, in_axes) -> int:
     """The common leading-axis length of every batched leaf; ValueError if they disagree or none is batched."""
-    sizes = set()
+    sizes: set[int] = set()
     for a, ax in zip(args, in_axes, strict=True):
         if ax is not None:
             sizes.update(leaf.shape[0] for leaf in jax.tree.leaves(a))
     if len(sizes) != 1:
-        raise ValueError(f"batched inputs must share one leading batch size, got sizes {sorted(sizes)}")
+        raise JaxquadError(f"batched inputs must share one leading batch size, got sizes {sorted(sizes)}")
     return sizes.pop()
 
 
@@ -107,7 +111,7 @@ def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = 
     One member on one device is called as it is, with no vmap. Call it under jax.jit.
     """
     if chunk < 1:
-        raise ValueError(f"chunk must be a positive number of batch members, got {chunk}")
+        raise JaxquadError(f"chunk must be a positive number of batch members, got {chunk}")
     mesh = mesh or batch_mesh()
     B = batch_size(args, in_axes)
     if B < mesh.devices.size and jax.process_count() == 1:
@@ -117,9 +121,9 @@ def sharded_vmap(fn: Callable, args: tuple, in_axes: tuple, mesh: Mesh | None = 
 
     def call(members):
         it = iter(members)
-        return fn(*(next(it) if ax is not None else a for a, ax in zip(args, in_axes)))
+        return fn(*(next(it) if ax is not None else a for a, ax in zip(args, in_axes, strict=True)))
 
-    batched = tuple(a for a, ax in zip(args, in_axes) if ax is not None)
+    batched = tuple(a for a, ax in zip(args, in_axes, strict=True) if ax is not None)
     if B == 1 and n_dev == 1:
         return jax.tree.map(lambda leaf: leaf[None], call(jax.tree.map(lambda leaf: leaf[0], batched)))
     per_device = -(-B // n_dev)

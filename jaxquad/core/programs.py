@@ -97,8 +97,12 @@ def _in_memory(fn, args, kwargs):
     return fn(*args, **kwargs)
 
 
-def compile_program(fn: Callable, args: tuple, kwargs: dict | None = None, folder: str | os.PathLike | None = None,
-                    ) -> Compiled:  # fmt: skip
+def compile_program(
+    fn: Callable,
+    args: tuple,
+    kwargs: dict | None = None,
+    folder: str | os.PathLike | None = None,
+) -> Compiled:
     """fn(*args, **kwargs) compiled: loaded from `folder` if an entry of the same key is there, else traced (and saved
     there if folder is given). Arrays in fn (a pytree, e.g. an equinox module's method), args and kwargs are the
     program's inputs; every other leaf is static, and functions among them must be jaxquad's own to be saved.
@@ -164,10 +168,12 @@ def _spread(leaves: list, n: int) -> list:
 def _compile_here(fn, args, kwargs, cache: str) -> Compiled:
     """fn compiled in this process only (jit's in-memory cache)."""
     t0 = time.perf_counter()
-    lowered = _in_memory.lower(fn, args, kwargs)
+    lowered = _in_memory.lower(fn, args, kwargs)  # type: ignore[attr-defined]  # equinox's _JitWrapper has .lower
     t1 = time.perf_counter()
     compiled = lowered.compile()
-    return Compiled(compiled, (fn, args, kwargs), ProgramTiming(t1 - t0, 0.0, time.perf_counter() - t1, "traced", cache))
+    return Compiled(
+        compiled, (fn, args, kwargs), ProgramTiming(t1 - t0, 0.0, time.perf_counter() - t1, "traced", cache)
+    )
 
 
 def _flat_call(executable, in_tree, static, out_tree) -> Callable:
@@ -179,8 +185,10 @@ def _flat_call(executable, in_tree, static, out_tree) -> Callable:
         leaves, tree = jax.tree.flatten(dynamic)
         other_leaves, other_tree = jax.tree.flatten(other)
         if tree != in_tree or other_tree != static_tree or other_leaves != static_leaves:
-            raise ValueError("this program was compiled for arguments of another structure or static value; "
-                             "compile it for these (compile_program)")  # fmt: skip
+            raise ValueError(
+                "this program was compiled for arguments of another structure or static value; "
+                "compile it for these (compile_program)"
+            )
         leaves = jax.device_put(tuple(leaves), tuple(executable.input_shardings[0]))
         return jax.tree.unflatten(out_tree, executable(*leaves))
 
@@ -268,9 +276,9 @@ def _settings() -> dict:
 
     devices = jax.devices()
     return {
-        "x64": bool(jax.config.jax_enable_x64),
-        "rank_promotion": jax.config.jax_numpy_rank_promotion,
-        "matmul_precision": str(jax.config.jax_default_matmul_precision),
+        "x64": bool(jax.config.jax_enable_x64),  # type: ignore[attr-defined]  # jax Config: dynamic flag attributes
+        "rank_promotion": jax.config.jax_numpy_rank_promotion,  # type: ignore[attr-defined]
+        "matmul_precision": str(jax.config.jax_default_matmul_precision),  # type: ignore[attr-defined]
         "eqx_on_error": EQX_ON_ERROR,
         "devices": [f"{d.platform}:{d.device_kind}" for d in devices],
         "processes": jax.process_count(),

@@ -10,6 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
+
 Array = jax.Array
 
 
@@ -22,16 +24,12 @@ def skew(a: Array) -> Array:
     """S(a) of (2.10): the 3x3 matrix with S(a) b = a x b."""
     a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2]
     z = jnp.zeros_like(a1)
-    return jnp.stack(
-        [jnp.stack([z, -a3, a2], -1), jnp.stack([a3, z, -a1], -1), jnp.stack([-a2, a1, z], -1)], -2
-    )
+    return jnp.stack([jnp.stack([z, -a3, a2], -1), jnp.stack([a3, z, -a1], -1), jnp.stack([-a2, a1, z], -1)], -2)
 
 
 def vee(M: Array) -> Array:
     """vee = S^-1 applied to the skew-symmetric part of M: vee(S(a)) = a."""
-    return 0.5 * jnp.stack(
-        [M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1
-    )
+    return 0.5 * jnp.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
 
 
 def safe_norm(x: Array, axis: int = -1) -> Array:
@@ -59,9 +57,7 @@ def to_quaternion(R: Array) -> Array:
     r = R
     t = r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]
     # 4 * (squared component) candidates: the largest is >= 1, so its square root is far from 0.
-    cand = jnp.stack(
-        [1 + t, 1 + 2 * r[..., 0, 0] - t, 1 + 2 * r[..., 1, 1] - t, 1 + 2 * r[..., 2, 2] - t], -1
-    )
+    cand = jnp.stack([1 + t, 1 + 2 * r[..., 0, 0] - t, 1 + 2 * r[..., 1, 1] - t, 1 + 2 * r[..., 2, 2] - t], -1)
     s = 2.0 * jnp.sqrt(jnp.maximum(cand, 0.25))
     d21, d02, d10 = r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]
     s01, s02, s12 = r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1]
@@ -75,7 +71,8 @@ def to_quaternion(R: Array) -> Array:
 
 
 def log(R: Array) -> Array:
-    """theta with exp(S(theta)) = R and ||theta|| in [0, pi]; finite with finite gradients at the identity and near pi."""
+    """theta with exp(S(theta)) = R and ||theta|| in [0, pi]; finite with finite gradients at the identity and near
+    pi."""
     q = to_quaternion(R)
     w, v = q[..., 0], q[..., 1:]
     n2 = jnp.sum(v * v, axis=-1)
@@ -105,7 +102,8 @@ def orthonormality_defect(R: Array) -> Array:
 
 
 def newton_schulz(R: Array) -> Array:
-    """One Newton-Schulz step R (3 I - R^T R) / 2 towards the polar factor of R (keeps fixed-step integrators on SO(3))."""
+    """One Newton-Schulz step R (3 I - R^T R) / 2 towards the polar factor of R (keeps fixed-step integrators on
+    SO(3))."""
     return 0.5 * R @ (3.0 * jnp.eye(3, dtype=R.dtype) - jnp.swapaxes(R, -1, -2) @ R)
 
 
@@ -147,11 +145,11 @@ def check_rotation(R, name: str = "R", tol: float = 1e-6) -> np.ndarray:
     """Return R as a float64 (3, 3) array, or raise ValueError naming the defect if it is not on SO(3)."""
     R = np.asarray(R, dtype=np.float64)
     if R.shape != (3, 3):
-        raise ValueError(f"{name} must be a 3x3 matrix, got shape {R.shape}")
+        raise JaxquadError(f"{name} must be a 3x3 matrix, got shape {R.shape}")
     defect = float(np.linalg.norm(R.T @ R - np.eye(3)))
     det = float(np.linalg.det(R))
     if not np.isfinite(defect) or defect > tol or det < 0:
-        raise ValueError(
+        raise JaxquadError(
             f"{name} is not a rotation matrix: ||{name}^T {name} - I||_F = {defect:.3g}, det = {det:.6g} "
             f"(need < {tol:g} and det = +1). Give an orthonormal matrix, Euler angles, or project it with "
             f"jaxquad.so3.project."

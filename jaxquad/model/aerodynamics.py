@@ -17,6 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.model.turbulence import Turbulence, draw_gusts, gust_at
 
 Array = jax.Array
@@ -48,7 +49,7 @@ def wind_at(aero: Aerodynamics, t: Array | None) -> Array:
     if aero.turbulence is None:
         return aero.wind
     if t is None:
-        raise ValueError("a turbulent wind needs the time t")
+        raise JaxquadError("a turbulent wind needs the time t")
     return aero.wind + gust_at(aero.turbulence, t)
 
 

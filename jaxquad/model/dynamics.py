@@ -34,8 +34,11 @@ class PlantState(eqx.Module):
     """Rotor speeds, (4,) [rad/s], where the plant's motors lag their command (jaxquad.model.propulsion); else None."""
 
 
-def plant_vector_field(model: QuadrotorModel, x: PlantState, f: Array, tau: Array, t: Array | None = None) -> PlantState:
-    """(3.24): rho' = R nu, nu' = -S(omega) nu + g R^T e3 - (f/m) e3, R' = R S(omega), J omega' = S(J omega) omega + tau.
+def plant_vector_field(
+    model: QuadrotorModel, x: PlantState, f: Array, tau: Array, t: Array | None = None
+) -> PlantState:
+    """(3.24): rho' = R nu, nu' = -S(omega) nu + g R^T e3 - (f/m) e3, R' = R S(omega),
+    J omega' = S(J omega) omega + tau.
 
     Args:
         model: mass, inertia, gravity of the plant, its air (model.aero: drag and wind add aerodynamic_force / m to
@@ -55,12 +58,17 @@ def plant_vector_field(model: QuadrotorModel, x: PlantState, f: Array, tau: Arra
         nu_dot = -jnp.cross(x.omega, x.nu) + model.g * (x.R.T @ e3) - (f / model.m) * e3
     else:
         p = model.propulsion
+        assert v_air is not None  # computed above for a plant with propulsion
         w_c = speed_command(p, f, tau)
-        w = x.w if p.lag else w_c
-        w_dot = motor_rate(p, x.w, w_c) if p.lag else None
+        if p.lag:
+            assert x.w is not None  # a plant whose motors lag carries its rotor speeds
+            w, w_dot = x.w, motor_rate(p, x.w, w_c)
+        else:
+            w = w_c
         F, tau = rotor_wrench(p, w, v_air, x.omega)
         nu_dot = -jnp.cross(x.omega, x.nu) + model.g * (x.R.T @ e3) + F / model.m
     if model.aero is not None:
+        assert v_air is not None  # computed above for a plant with aerodynamics
         nu_dot = nu_dot + aerodynamic_force(model.aero, v_air) / model.m
     return PlantState(
         rho=rho_dot,

@@ -2,7 +2,7 @@
 run once per sample on the sensor readings. It turns readings into the Measurement a controller takes.
 
 Constants: asbQuadcopter's tasks/estimatorVars.m (docs/model.md section 8). The filter coefficients are those
-MATLAB designs from the stated specifications; tests/test_estimators.py recomputes them with scipy.signal.
+MATLAB designs from the stated specifications; tests/test_sensors.py recomputes them with scipy.signal.
 Readings of the Simulink model that the parameter list leaves open are marked "reading" in the docstrings.
 """
 
@@ -20,21 +20,33 @@ from jaxquad.model.sensors import Measurement, SensorModel, SensorReadings
 Array = jax.Array
 
 ACCEL_FIR = (
-    (0.02640772492323808, 0.14053136276241623, 0.33306091231434565, 0.33306091231434565, 0.14053136276241623,
-     0.02640772492323808),
+    (
+        0.02640772492323808,
+        0.14053136276241623,
+        0.33306091231434565,
+        0.33306091231434565,
+        0.14053136276241623,
+        0.02640772492323808,
+    ),
     (1.0,),
-)  # fmt: skip
+)
 """designfilt('lowpassfir', 'FilterOrder', 5, 'CutoffFrequency', 0.1): Hamming-window FIR (scipy firwin(6, 0.1))."""
 GYRO_CHEBY2 = (
-    (0.28212412246252067, 1.2725392917168599, 2.4208439774454447, 2.4208439774454438, 1.2725392917168596,
-     0.2821241224625206),
+    (
+        0.28212412246252067,
+        1.2725392917168599,
+        2.4208439774454447,
+        2.4208439774454438,
+        1.2725392917168596,
+        0.2821241224625206,
+    ),
     (1.0, 2.2287149173647673, 2.5244618916938624, 1.5772531712757025, 0.5410224068298176, 0.07956239608550092),
-)  # fmt: skip
+)
 """cheby2(5, 40, 0.8): the gyro prefilter."""
 ALTITUDE_BUTTER = (
     (3.7568380197512637e-06, 1.1270514059253792e-05, 1.1270514059253792e-05, 3.7568380197512637e-06),
     (1.0, -2.9371707284498907, 2.8762997234793315, -0.939098940325283),
-)  # fmt: skip
+)
 """butter(3, 0.01): the sonar's low-pass, against which its outliers are gated."""
 SONAR_GATE = 0.4
 """deltaSonarToFilteredThreshold [m]: a sonar reading this far from its low-passed value is an outlier."""
@@ -105,7 +117,7 @@ class KalmanFilter(eqx.Module):
         return self.A @ (P - M @ self.C @ P) @ self.A.T + self.G @ self.Q @ self.G.T
 
 
-def mambo_kalman_filters(Ts: float) -> dict[str, KalmanFilter]:
+def mambo_kalman_filters(Ts: float | Array) -> dict[str, KalmanFilter]:
     """estimatorVars.m: altitude (z, z') from sonar/pressure, horizontal velocity from optical flow and horizontal
     position (its vision update is off in the Mambo model, so it integrates the velocity)."""
     Ts = jnp.asarray(Ts)
@@ -113,12 +125,17 @@ def mambo_kalman_filters(Ts: float) -> dict[str, KalmanFilter]:
     one, zero = jnp.ones_like(Ts), jnp.zeros_like(Ts)
     I2 = jnp.eye(2, dtype=Ts.dtype)
     return {
-        "altitude": KalmanFilter(A=jnp.stack([jnp.stack([one, Ts]), jnp.stack([zero, one])]),
-                                 B=jnp.stack([zero, Ts])[:, None], C=f([[1, 0]]), G=f([[0], [1]]),
-                                 Q=f([[0.0005]]), R=f([[0.1]])),
+        "altitude": KalmanFilter(
+            A=jnp.stack([jnp.stack([one, Ts]), jnp.stack([zero, one])]),
+            B=jnp.stack([zero, Ts])[:, None],
+            C=f([[1, 0]]),
+            G=f([[0], [1]]),
+            Q=f([[0.0005]]),
+            R=f([[0.1]]),
+        ),
         "velocity": KalmanFilter(A=I2, B=Ts * I2, C=I2, G=I2, Q=0.09 * I2, R=5 * I2),
         "position": KalmanFilter(A=I2, B=Ts * I2, C=I2, G=0.1 * I2, Q=0.001 * I2, R=0.3 * I2),
-    }  # fmt: skip
+    }
 
 
 KF_P0 = 10.0
@@ -126,7 +143,8 @@ KF_P0 = 10.0
 
 
 def euler_rates(euler: Array, omega: Array) -> Array:
-    """(2.5) with cos(phi)/cos(theta) in the last row (docs/model.md section 9.1): (phi', theta', psi') from the body rate."""
+    """(2.5) with cos(phi)/cos(theta) in the last row (docs/model.md section 9.1): (phi', theta', psi') from the body
+    rate."""
     phi, theta = euler[0], euler[1]
     sf, cf, tt, ct = jnp.sin(phi), jnp.cos(phi), jnp.tan(theta), jnp.cos(theta)
     p, q, r = omega
@@ -138,7 +156,9 @@ def accel_tilt(a: Array) -> Array:
     return jnp.stack([jnp.arctan2(-a[1], -a[2]), jnp.arctan2(a[0], jnp.sqrt(a[1] ** 2 + a[2] ** 2))])
 
 
-def complementary_filter(euler: Array, gyro: Array, accel: Array, Ts: float, g: Array) -> tuple[Array, Array]:
+def complementary_filter(
+    euler: Array, gyro: Array, accel: Array, Ts: float | Array, g: float | Array
+) -> tuple[Array, Array]:
     """(3.23): integrate the Euler rates of the gyro over Ts; where | |a| - g | < ACCEL_GATE g, blend roll and pitch
     with the accelerometer's tilt, weight ACCEL_WEIGHT. Returns (euler', whether the accelerometer was used)."""
     predicted = euler + Ts * euler_rates(euler, gyro)
@@ -202,16 +222,19 @@ class MamboEstimator(eqx.Module):
             return jax.lax.fori_loop(0, samples, lambda i, P: f.covariance_step(P, f.innovation_gain(P)), P)
 
         return eqx.tree_at(
-            lambda e: (e.altitude_P, e.velocity_P), s,
+            lambda e: (e.altitude_P, e.velocity_P),
+            s,
             (settle(kf["altitude"], s.altitude_P), settle(kf["velocity"], s.velocity_P)),
-        )  # fmt: skip
+        )
 
     def imu(self, readings: SensorReadings) -> tuple[Array, Array]:
         """The IMU readings with the calibrated bias removed and the scale factors undone (inverseIMUGain)."""
         cal = self.calibration
         return (readings.accel - cal.accel_bias) / cal.accel_scale, (readings.gyro - cal.gyro_bias) / cal.gyro_scale
 
-    def update(self, s: MamboEstimatorState, readings: SensorReadings, t: Array) -> tuple[Measurement, MamboEstimatorState]:
+    def update(
+        self, s: MamboEstimatorState, readings: SensorReadings, t: Array
+    ) -> tuple[Measurement, MamboEstimatorState]:
         """One sample: prefilters, attitude, altitude, velocity, position; returns what the controller measures."""
         cal, Ts = self.calibration, self.Ts
         kf = mambo_kalman_filters(Ts)
@@ -245,7 +268,14 @@ class MamboEstimator(eqx.Module):
         rho_dot = jnp.concatenate([velocity_now, altitude_now[1:]])
         y = Measurement(t=t, rho=rho, nu=R.T @ rho_dot, R=R, omega=omega)  # nu from (3.1), as in Sec. 4
         return y, MamboEstimatorState(
-            accel_filter=accel_z, gyro_filter=gyro_z, sonar_filter=sonar_z, euler=euler,
-            altitude=altitude, altitude_P=altitude_P, velocity=velocity, velocity_P=velocity_P, position=position,
+            accel_filter=accel_z,
+            gyro_filter=gyro_z,
+            sonar_filter=sonar_z,
+            euler=euler,
+            altitude=altitude,
+            altitude_P=altitude_P,
+            velocity=velocity,
+            velocity_P=velocity_P,
+            position=position,
             position_P=position_P,
-        )  # fmt: skip
+        )

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.jets import time_derivatives
 from jaxquad.model.dynamics import thrust_direction_and_magnitude
 from jaxquad.model.params import QuadrotorModel
@@ -34,15 +35,16 @@ MARGIN = 1e-6
 
 
 class Extremes(NamedTuple):
-    """The minima over the horizon that decide feasibility, and where they are."""
+    """The minima over the horizon that decide feasibility, and where they are: arrays from a path's closed forms,
+    floats from a sampled grid."""
 
-    f_min: float
+    f_min: float | Array
     """min f_r [N]."""
-    t_f: float
+    t_f: float | Array
     """Where f_r is smallest [s]."""
-    tilt_min: float
+    tilt_min: float | Array
     """min (1 + r33), r33 = (R_r)_33 = e3' R_r e3: 0 is upside down."""
-    t_tilt: float
+    t_tilt: float | Array
     """Where 1 + r33 is smallest [s]."""
     t_not_finite: float | None
     """The first sampled time at which the path or its derivatives are not finite; None if there is none."""
@@ -117,7 +119,7 @@ def _grid(path, model: QuadrotorModel, horizon: float) -> tuple[np.ndarray, tupl
         if counts == previous and max(counts) <= n // 16:  # stable, and at least 16 samples between minima
             return ts, samples
         if 2 * n > LARGEST_GRID:
-            raise ValueError(
+            raise JaxquadError(
                 f"the path's thrust or attitude still gains minima at {n} samples over [0, {horizon:g}] s (it "
                 f"oscillates faster than the grid resolves); shorten the horizon or smooth the path"
             )
@@ -130,10 +132,10 @@ def sampled_extremes(path, model: QuadrotorModel, horizon: float) -> Extremes:
     if not finite.all():
         i = int(np.argmin(finite))
         return Extremes(math.nan, math.nan, math.nan, math.nan, float(ts[i]))
-    brackets = [(i, j, k) for k, slope in enumerate((df, dtilt)) for i, j in zip(*_minima_brackets(slope))]
+    brackets = [(i, j, k) for k, slope in enumerate((df, dtilt)) for i, j in zip(*_minima_brackets(slope), strict=True)]
     times, candidates = ts, [(f, tilt)]
     if brackets:
-        first, last, which = (np.array(a) for a in zip(*brackets))
+        first, last, which = (np.array(a) for a in zip(*brackets, strict=True))
         (lo, m), (hi, _), (kind, _) = _padded(ts[first]), _padded(ts[last]), _padded(which)
         t_star = np.asarray(_refine(path, model, jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(kind)))[:m]
         padded, n = _padded(t_star)

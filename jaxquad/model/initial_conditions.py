@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.core import so3
+from jaxquad.core.keys import check, declared, integer, key, positive_integer, spread
 from jaxquad.model.dynamics import PlantState
 
 SPREADS = ("position", "velocity", "attitude", "rate")
@@ -20,29 +21,20 @@ SPREADS = ("position", "velocity", "attitude", "rate")
 
 @dataclasses.dataclass(frozen=True)
 class BatchSpec:
-    """How many initial states, from which seed, and the spreads around the nominal one (scenario [batch])."""
+    """How many initial states, from which seed, and the spreads around the nominal one; each field declares its
+    [batch] key (jaxquad.core.keys)."""
 
-    size: int
-    seed: int = 0
-    position: float = 0.0
-    """Radius of the ball of position offsets [m]."""
-    velocity: float = 0.0
-    """Radius of the ball of velocity offsets [m/s]."""
-    attitude: float = 0.0
-    """Largest rotation angle of R exp(S(theta)) [rad]."""
-    rate: float = 0.0
-    """Radius of the ball of body-rate offsets [rad/s]."""
+    size: int = key(type="integer", check=positive_integer, doc="Number of initial conditions (required).")
+    seed: int = key(0, type="integer", check=integer, doc="Seed of the draws (jax.random).")
+    position: float = key(0.0, unit="m", check=spread, doc="Radius of the ball of position offsets.")
+    velocity: float = key(0.0, unit="m/s", check=spread, doc="Radius of the ball of velocity offsets.")
+    attitude: float = key(0.0, unit="rad", check=spread, doc="Attitudes R exp(S(theta)) with ||theta|| up to it.")
+    rate: float = key(0.0, unit="rad/s", check=spread, doc="Radius of the ball of body-rate offsets.")
 
     def __post_init__(self):
-        if isinstance(self.size, bool) or not isinstance(self.size, int) or self.size < 1:
-            raise ValueError(f"batch size must be a positive integer, got {self.size!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ValueError(f"batch seed must be an integer, got {self.seed!r}")
+        check(declared(BatchSpec), "batch", vars(self))
         for name in SPREADS:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v < float("inf"):
-                raise ValueError(f"batch {name} is a spread and must be >= 0 and finite, got {v!r}")
-            object.__setattr__(self, name, float(v))
+            object.__setattr__(self, name, float(getattr(self, name)))
 
     @property
     def spreads(self) -> tuple[float, float, float, float]:
@@ -69,7 +61,9 @@ def perturb(nominal: PlantState, offsets: jax.Array, spreads: jax.Array) -> Plan
     """One initial state: rho + s_p d_p, nu + s_v d_v, R exp(S(s_a d_a)), omega + s_w d_w, for the unit offsets
     d (4, 3) and the spreads s (4,)."""
     d = offsets * jnp.asarray(spreads, offsets.dtype)[:, None]
-    return PlantState(rho=nominal.rho + d[0], nu=nominal.nu + d[1], R=nominal.R @ so3.exp(d[2]), omega=nominal.omega + d[3])
+    return PlantState(
+        rho=nominal.rho + d[0], nu=nominal.nu + d[1], R=nominal.R @ so3.exp(d[2]), omega=nominal.omega + d[3]
+    )
 
 
 def sample_initial_states(nominal: PlantState, spec: BatchSpec) -> PlantState:
@@ -77,13 +71,3 @@ def sample_initial_states(nominal: PlantState, spec: BatchSpec) -> PlantState:
     spec.seed."""
     offsets = unit_offsets(spec.seed, spec.size, nominal.rho.dtype)
     return jax.vmap(perturb, (None, 0, None))(nominal, offsets, jnp.asarray(spec.spreads, nominal.rho.dtype))
-
-
-def sample_formation_states(nominal: PlantState, spec: BatchSpec) -> PlantState:
-    """spec.size formations around nominal (a leading drone axis N): every drone of every member perturbed on its own
-    (the offsets of sample_initial_states for spec.size * N members); leading axes (member, drone)."""
-    n, dtype = nominal.rho.shape[0], nominal.rho.dtype
-    offsets = unit_offsets(spec.seed, spec.size * n, dtype)
-    offsets = offsets.reshape(spec.size, n, *offsets.shape[1:])
-    spreads = jnp.asarray(spec.spreads, dtype)
-    return jax.vmap(jax.vmap(perturb, (0, 0, None)), (None, 0, None))(nominal, offsets, spreads)

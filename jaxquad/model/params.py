@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.propulsion import Propulsion
 
@@ -41,28 +44,29 @@ def make_model(m: float, J, g: float) -> QuadrotorModel:
     """A QuadrotorModel from numbers; J is a (3,) diagonal or a (3, 3) symmetric positive definite matrix.
 
     Raises:
-        ValueError: a non-positive mass or gravity, or an inertia that is not symmetric positive definite.
+        JaxquadError: a non-positive mass or gravity, or an inertia that is not symmetric positive definite.
     """
     J = np.asarray(J, dtype=np.float64)
     if J.shape == (3,):
         J = np.diag(J)
     if J.shape != (3, 3):
-        raise ValueError(f"inertia must have shape (3,) or (3, 3), got {J.shape}")
+        raise JaxquadError(f"inertia must have shape (3,) or (3, 3), got {J.shape}")
     if not float(m) > 0:
-        raise ValueError(f"mass must be positive, got m = {m} kg")
+        raise JaxquadError(f"mass must be positive, got m = {m} kg")
     if not float(g) > 0:
-        raise ValueError(f"gravity must be positive (NED, +e3 down), got g = {g} m/s^2")
+        raise JaxquadError(f"gravity must be positive (NED, +e3 down), got g = {g} m/s^2")
     if not np.allclose(J, J.T) or np.any(np.linalg.eigvalsh(J) <= 0):
-        raise ValueError(f"inertia must be symmetric positive definite, got J = {J.tolist()} kg m^2")
+        raise JaxquadError(f"inertia must be symmetric positive definite, got J = {J.tolist()} kg m^2")
     return QuadrotorModel(
         m=jnp.asarray(float(m)), J=jnp.asarray(J), g=jnp.asarray(float(g)), J_inv=jnp.asarray(np.linalg.inv(J))
     )
 
 
-MAMBO_THESIS = dict(m=0.063, J=(5.83e-5, 7.17e-5, 1.0e-4), g=9.81)
-"""The Mambo as the thesis gives it (Sec. 3.4): m = 0.063 kg, J = diag(5.83e-5, 7.17e-5, 1e-4) kg m^2, g = 9.81 m/s^2."""
+MAMBO_THESIS: dict[str, Any] = dict(m=0.063, J=(5.83e-5, 7.17e-5, 1.0e-4), g=9.81)
+"""The Mambo as the thesis gives it (Sec. 3.4): m = 0.063 kg, J = diag(5.83e-5, 7.17e-5, 1e-4) kg m^2,
+g = 9.81 m/s^2."""
 
-MAMBO_SIMULINK = dict(m=0.063, J=(5.82857e-5, 7.16914e-5, 1.0e-4), g=9.81)
+MAMBO_SIMULINK: dict[str, Any] = dict(m=0.063, J=(5.82857e-5, 7.16914e-5, 1.0e-4), g=9.81)
 """The Mambo of MathWorks' asbQuadcopter model files (tasks/vehicleVars.m); the thesis rounds J to 3 digits."""
 
 
@@ -70,5 +74,5 @@ def mambo(source: str = "thesis") -> QuadrotorModel:
     """The Parrot Mambo: source "thesis" (the default, used by every thesis scenario) or "simulink"."""
     presets = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}
     if source not in presets:
-        raise ValueError(f"unknown Mambo parameter source {source!r}; choose one of {sorted(presets)}")
+        raise JaxquadError(f"unknown Mambo parameter source {source!r}; choose one of {sorted(presets)}")
     return make_model(**presets[source])

@@ -2,11 +2,12 @@
 a first-order motor lag.
 
 The commanded (f, tau) is mixed to rotor thrust commands T_c = M^-1 [f; tau] (jaxquad.model.rotors' X layout),
-limited smoothly to the thrusts of the motor commands 10 to 500 (the block's saturation), and taken to the rotor speed command w_c = sqrt(T_c / b) (the block's command to
-w^2). With a motor lag the rotor speeds are plant states, w' = (w_c - w) / tau_m (RotorPy's motor model); without,
-w = w_c. Rotor i at D_i = (x_i, y_i, h) in body axes gives the thrust b w_i^2 along its tip-path plane, its drag
-torque s_i k w_i^2 about body z, and the moment D_i x F_i of its thrust. With flapping off the thrust is along -z and
-the wrench is M T, the mixer's: the rigid body (3.24) with ideal rotors in range.
+limited smoothly to the thrusts of the motor commands 10 to 500 (the block's saturation), and taken to the rotor speed
+command w_c = sqrt(T_c / b) (the block's command to w^2). With a motor lag the rotor speeds are plant states,
+w' = (w_c - w) / tau_m (RotorPy's motor model); without, w = w_c. Rotor i at D_i = (x_i, y_i, h) in body axes gives
+the thrust b w_i^2 along its tip-path plane, its drag torque s_i k w_i^2 about body z, and the moment D_i x F_i of its
+thrust. With flapping off the thrust is along -z and the wrench is M T, the mixer's: the rigid body (3.24) with ideal
+rotors in range.
 
 Blade flapping (Prouty; Pounds, Mahony and Corke 2010; the block's and Corke's Robotics Toolbox form): the rotor
 hub's velocity relative to the air V_i = v_air + omega x D_i, the advance ratio mu = ||V_i,xy|| / (w R) and the inflow
@@ -27,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.model.rotors import (
     AIR_DENSITY,
     ARM,
@@ -90,15 +92,20 @@ def mambo_propulsion(motor_time_constant: float = 0.0, blade_flapping: bool = Fa
     """The Mambo's rotors (jaxquad.model.rotors' constants) with a motor lag of motor_time_constant [s] (0: none)
     and, if blade_flapping, the rotor block's flapping."""
     if not motor_time_constant >= 0:
-        raise ValueError(f"motor_time_constant must be >= 0 s, got {motor_time_constant}")
+        raise JaxquadError(f"motor_time_constant must be >= 0 s, got {motor_time_constant}")
     xy = ARM * np.sqrt(2.0) / 2.0 * np.asarray(LAYOUT)
     positions = np.concatenate([xy, np.full((4, 1), ROTOR_HEIGHT)], axis=1)
     f64 = lambda v: jnp.asarray(np.asarray(v, dtype=np.float64))  # noqa: E731
     flapping = Flapping(lock=f64(LOCK_NUMBER), pitch=f64(8.0 / 3.0 * THETA_0 + 2.0 * THETA_1), radius=f64(RADIUS))
-    return Propulsion(rotors=mambo_rotors(), b=f64(THRUST_COEFFICIENT),
-                      min_thrust=f64(COMMAND_RANGE[0] * COMMAND_TO_W2 * THRUST_COEFFICIENT), positions=f64(positions),
-                      time_constant=f64(motor_time_constant), flapping=flapping if blade_flapping else None,
-                      lag=motor_time_constant > 0)  # fmt: skip
+    return Propulsion(
+        rotors=mambo_rotors(),
+        b=f64(THRUST_COEFFICIENT),
+        min_thrust=f64(COMMAND_RANGE[0] * COMMAND_TO_W2 * THRUST_COEFFICIENT),
+        positions=f64(positions),
+        time_constant=f64(motor_time_constant),
+        flapping=flapping if blade_flapping else None,
+        lag=motor_time_constant > 0,
+    )
 
 
 def speed_command(p: Propulsion, f: Array, tau: Array) -> Array:

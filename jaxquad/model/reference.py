@@ -13,6 +13,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.jets import flow_derivatives, time_derivatives
 from jaxquad.core.so3 import skew, vee
 from jaxquad.model.dynamics import thrust_direction_and_magnitude
@@ -22,12 +23,13 @@ from jaxquad.model.params import QuadrotorModel
 Array = jax.Array
 
 
-class InfeasiblePathError(ValueError):
+class InfeasiblePathError(JaxquadError):
     """The path asks for a thrust the quadrotor cannot give (f_r <= 0, or upside down: r33 <= -1)."""
 
 
 class Circle(eqx.Module):
-    """rho_r = [cx + a cos(w t), cy + a sin(w t), z_sign (h + b sin(w t))] [m]; (3.8) is a = b = w = 1, h = 1.5, z_sign = -1."""
+    """rho_r = [cx + a cos(w t), cy + a sin(w t), z_sign (h + b sin(w t))] [m]; (3.8) is a = b = w = 1, h = 1.5,
+    z_sign = -1."""
 
     center: Array
     """(cx, cy) [m]."""
@@ -175,13 +177,16 @@ def offset_path(base, offset, g: float) -> OffsetPath:
     return OffsetPath(base=base, offset=jnp.asarray(offset, dtype=jnp.float64), g=jnp.asarray(float(g)))
 
 
-Path = Circle | Hover | Lemniscate | UserPath | OffsetPath
+PathFunction = Circle | Hover | Lemniscate | UserPath | OffsetPath
+"""Any path rho_r(t) a reference is built from (not pathlib's Path)."""
+Path = PathFunction
+"""The name before issue 37."""
 
 
 _closed_form_extremes = jax.jit(lambda path, model, horizon: path.extremes(model, horizon))
 
 
-def extremes(path: Path, model: QuadrotorModel, horizon: float) -> Extremes:
+def extremes(path: PathFunction, model: QuadrotorModel, horizon: float) -> Extremes:
     """The path's extremes over [0, horizon]: a user path's from its grid (host-side), the closed forms as one
     compiled program (run op by op, their few dozen operations would each compile on a command's first call)."""
     if isinstance(path, UserPath | OffsetPath):
@@ -189,7 +194,7 @@ def extremes(path: Path, model: QuadrotorModel, horizon: float) -> Extremes:
     return _closed_form_extremes(path, model, horizon)
 
 
-def thrust_min(path: Path, model: QuadrotorModel, horizon: float) -> Array:
+def thrust_min(path: PathFunction, model: QuadrotorModel, horizon: float) -> Array | float:
     """f_min = min over [0, horizon] of f_r [N] (for k_inf, (4.14)/(4.15))."""
     return extremes(path, model, horizon).f_min
 
@@ -197,7 +202,7 @@ def thrust_min(path: Path, model: QuadrotorModel, horizon: float) -> Array:
 def circle(center=(0.0, 0.0), radius=1.0, rate=1.0, altitude=1.5, z_amplitude=1.0, z_sign=-1.0) -> Circle:
     """The circle family; the defaults are the thesis' path (3.8)."""
     if float(z_sign) not in (-1.0, 1.0):
-        raise ValueError(f"z_sign must be -1 or +1, got {z_sign}")
+        raise JaxquadError(f"z_sign must be -1 or +1, got {z_sign}")
     f = lambda v: jnp.asarray(v, dtype=jnp.float64)  # noqa: E731
     return Circle(f(center), f(radius), f(rate), f(altitude), f(z_amplitude), f(z_sign))
 
@@ -214,7 +219,7 @@ def lemniscate(center=(0.0, 0.0), radius=1.0, rate=0.5, altitude=1.5, z_sign=-1.
 class Reference(eqx.Module):
     """What a tracking controller is given of the task: the path, and f_min = min_t f_r for k_inf (4.14)/(4.15)."""
 
-    path: Path
+    path: PathFunction
     f_min: Array
     """min over the horizon of f_r [N]."""
     horizon: float = eqx.field(static=True)
@@ -224,8 +229,9 @@ class Reference(eqx.Module):
         """Raise ValueError unless a flight of `duration` seconds stays within the horizon (the two are given apart:
         make_reference's horizon and Simulation.duration)."""
         if duration > self.horizon * (1.0 + 1e-12):
-            raise ValueError(
-                f"the flight lasts {duration} s but its reference was checked and f_min taken over [0, {self.horizon}] s "
+            raise JaxquadError(
+                f"the flight lasts {duration} s but its reference was checked and f_min taken over "
+                f"[0, {self.horizon}] s "
                 f"only: build it with make_reference(path, model, horizon={duration}) (or load the scenario with "
                 f"simulation.duration = {duration})"
             )
@@ -278,14 +284,14 @@ class ReferenceState(eqx.Module):
         return self.R_r.T @ (self.rho_r_dot - R @ nu)
 
 
-def reference_kinematics(path: Path, model: QuadrotorModel, t: Array) -> tuple[Array, Array, Array, Array]:
+def reference_kinematics(path: PathFunction, model: QuadrotorModel, t: Array) -> tuple[Array, Array, Array, Array]:
     """(rho_r, rho_r', R_r, f_r) at t: the part of the reference that the virtual control needs."""
     p0, p1, p2 = time_derivatives(path.position, t, 2)
     r, f_r = thrust_direction_and_magnitude(model, p2)
     return p0, p1, minimal_rotation(r), f_r
 
 
-def reference_state(path: Path, model: QuadrotorModel, t: Array) -> ReferenceState:
+def reference_state(path: PathFunction, model: QuadrotorModel, t: Array) -> ReferenceState:
     """The reference state (3.9)-(3.15) at time t.
 
     rho_r and its first four derivatives come from nested jax.jvp in t. R_r and f_r depend on t only through
@@ -316,7 +322,7 @@ def reference_torque(model: QuadrotorModel, ref: ReferenceState) -> Array:
     return model.J @ ref.omega_r_dot - skew(model.J @ ref.omega_r) @ ref.omega_r
 
 
-def check_feasible(path: Path, model: QuadrotorModel, horizon: float) -> Extremes:
+def check_feasible(path: PathFunction, model: QuadrotorModel, horizon: float) -> Extremes:
     """Raise InfeasiblePathError unless f_r > 0 and r33 > -1 at every t in [0, horizon] (from the path's extremes:
     closed forms, or a grid that resolves its minima); else return those extremes.
 
@@ -324,7 +330,7 @@ def check_feasible(path: Path, model: QuadrotorModel, horizon: float) -> Extreme
     """
     out = jax.eval_shape(path.position, jnp.zeros(()))
     if out.shape != (3,):
-        raise ValueError(f"the path must return a position of shape (3,) for a scalar t, got shape {out.shape}")
+        raise JaxquadError(f"the path must return a position of shape (3,) for a scalar t, got shape {out.shape}")
     ex = extremes(path, model, horizon)
     f_min, t_f, tilt, t_tilt = (float(v) for v in ex[:4])
     if ex.t_not_finite is not None or not (math.isfinite(f_min) and math.isfinite(tilt)):
@@ -343,7 +349,7 @@ def check_feasible(path: Path, model: QuadrotorModel, horizon: float) -> Extreme
     return ex
 
 
-def make_reference(path: Path, model: QuadrotorModel, horizon: float) -> Reference:
+def make_reference(path: PathFunction, model: QuadrotorModel, horizon: float) -> Reference:
     """Check the path over [0, horizon] and pair it with f_min (for k_inf of (4.14)/(4.15)).
 
     Raises:

@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
+
 Array = jax.Array
 
 ARM = 0.0624
@@ -56,7 +58,7 @@ class Rotors(eqx.Module):
 def mambo_rotors(arm: float = ARM, max_thrust: float = MAX_THRUST, smoothing_fraction: float = 0.01) -> Rotors:
     """The Mambo's rotors; corners of the smooth saturation `smoothing_fraction` of max_thrust wide."""
     if not (arm > 0 and max_thrust > 0 and smoothing_fraction > 0):
-        raise ValueError(
+        raise JaxquadError(
             f"arm, max_thrust and smoothing_fraction must be positive, got {arm}, {max_thrust}, {smoothing_fraction}"
         )
     xy = arm * np.sqrt(2.0) / 2.0

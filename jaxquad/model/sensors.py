@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.model.dynamics import E3, PlantState, plant_vector_field
 from jaxquad.model.params import QuadrotorModel
 
@@ -43,14 +44,6 @@ class Measurement(eqx.Module):
 def exact_measurement(t: Array, x: PlantState) -> Measurement:
     """The ideal sensor: the controller measures the plant state exactly."""
     return Measurement(t=t, rho=x.rho, nu=x.nu, R=x.R, omega=x.omega)
-
-
-def timed_per_drone(y: Measurement, drones: int) -> Measurement:
-    """A formation's measurement with its time given per drone (as each drone's estimator stamps it), from one
-    taken at one time for all; y itself for one drone (drones = 0)."""
-    if not drones:
-        return y
-    return Measurement(t=jnp.broadcast_to(y.t, (drones,)), rho=y.rho, nu=y.nu, R=y.R, omega=y.omega)
 
 
 class SensorModel(eqx.Module):
@@ -85,14 +78,15 @@ class SensorModel(eqx.Module):
 
     def noise_scaled(self, factor) -> SensorModel:
         """This model with the accelerometer and gyro noise sigmas times factor."""
-        return eqx.tree_at(lambda s: (s.accel_sigma, s.gyro_sigma), self,
-                           (self.accel_sigma * factor, self.gyro_sigma * factor))  # fmt: skip
+        return eqx.tree_at(
+            lambda s: (s.accel_sigma, s.gyro_sigma), self, (self.accel_sigma * factor, self.gyro_sigma * factor)
+        )
 
 
 def mambo_sensors(Ts: float = 0.005) -> SensorModel:
     """The Mambo's sensors at sample time Ts [s] (the noise sigmas scale as 1/sqrt(Ts))."""
     if not Ts > 0:
-        raise ValueError(f"sample time Ts must be positive, got {Ts}")
+        raise JaxquadError(f"sample time Ts must be positive, got {Ts}")
     cal = SENSOR_CALIBRATION
     g = 9.81
     f64 = lambda v: jnp.asarray(np.asarray(v, dtype=np.float64))  # noqa: E731
@@ -117,25 +111,25 @@ def sensor_model(Ts: float = 0.005, *, noise_scale: float = 1.0, **overrides) ->
     """mambo_sensors(Ts) with the noise sigmas times noise_scale and any field replaced by keyword.
 
     Raises:
-        ValueError: a negative sigma or noise_scale, a non-positive scale factor or limit, or an unknown field.
+        JaxquadError: a negative sigma or noise_scale, a non-positive scale factor or limit, or an unknown field.
     """
     if not noise_scale >= 0:
-        raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
+        raise JaxquadError(f"noise_scale must be >= 0, got {noise_scale}")
     base = mambo_sensors(Ts).noise_scaled(noise_scale)
     fields = {f: getattr(base, f) for f in SensorModel.__dataclass_fields__}
     for key, value in overrides.items():
         if key not in fields:
-            raise ValueError(f"unknown sensor constant {key!r}; choose from {sorted(fields)}")
+            raise JaxquadError(f"unknown sensor constant {key!r}; choose from {sorted(fields)}")
         a = np.asarray(value, dtype=np.float64)
         if a.shape not in ((), tuple(fields[key].shape)):
-            raise ValueError(f"sensor constant {key} must have shape {tuple(fields[key].shape)}, got {a.shape}")
+            raise JaxquadError(f"sensor constant {key} must have shape {tuple(fields[key].shape)}, got {a.shape}")
         fields[key] = jnp.broadcast_to(jnp.asarray(a), fields[key].shape)
     for key in ("accel_sigma", "gyro_sigma"):
         if np.any(np.asarray(fields[key]) < 0):
-            raise ValueError(f"noise sigma {key} must be >= 0, got {np.asarray(fields[key]).tolist()}")
+            raise JaxquadError(f"noise sigma {key} must be >= 0, got {np.asarray(fields[key]).tolist()}")
     for key in ("accel_scale", "gyro_scale", "accel_limit", "gyro_limit", "pressure_gain"):
         if np.any(np.asarray(fields[key]) <= 0):
-            raise ValueError(f"sensor constant {key} must be positive, got {np.asarray(fields[key]).tolist()}")
+            raise JaxquadError(f"sensor constant {key} must be positive, got {np.asarray(fields[key]).tolist()}")
     return SensorModel(**fields)
 
 
@@ -161,9 +155,11 @@ def specific_force(plant: QuadrotorModel, x: PlantState, f: Array, tau: Array, t
     return dx.nu + jnp.cross(x.omega, x.nu) - plant.g * (x.R.T @ E3.astype(x.nu.dtype))
 
 
-def read_sensors(sensors: SensorModel, plant: QuadrotorModel, t: Array, x: PlantState, f: Array, tau: Array,
-                 key: Array) -> SensorReadings:  # fmt: skip
-    """Every sensor at time t and state x under the thrust f and torque tau acting on the plant; `key` draws this sample's noise.
+def read_sensors(
+    sensors: SensorModel, plant: QuadrotorModel, t: Array, x: PlantState, f: Array, tau: Array, key: Array
+) -> SensorReadings:
+    """Every sensor at time t and state x under the thrust f and torque tau acting on the plant; `key` draws this
+    sample's noise.
 
     (3.18) A_meas = sat(A_SFCC (A_b - g) + A_bias + noise); (3.21) omega_meas = sat(omega_SFCC omega + omega_bias +
     noise); (3.22) flow = gain [u + 0.8 q h, v - 0.8 p h, w] with h = -z; sonar max(h, floor); pressure gain z + bias.

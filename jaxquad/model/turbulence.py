@@ -12,8 +12,8 @@ its right, the vertical axis down. Each filter is sampled exactly on the grid t_
 Gauss-Markov chain x_{k+1} = Phi x_k + n_k with Phi = exp(A GUST_STEP) and the covariance of n_k that keeps the
 stationary covariance P (A P + P A^T + B q B^T = 0), Q = P - Phi P Phi^T, from a stationary start. So every gust
 component has the variance sigma^2 exactly, whatever GUST_STEP is. Between grid points the gust is the Catmull-Rom
-cubic through the samples. The draw is a pure function of (key, sigma, L, w_mean): batchable per member and differentiable in sigma
-and L.
+cubic through the samples. The draw is a pure function of (key, sigma, L, w_mean): batchable per member and
+differentiable in sigma and L.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jaxquad.core.errors import JaxquadError
 
 Array = jax.Array
 
@@ -113,7 +115,7 @@ def gust_at(turbulence: Turbulence, t: Array) -> Array:
     """The gust at time t [m/s]: the Catmull-Rom cubic through the grid samples (through every sample, with a
     continuous first derivative, so that an adaptive solver meets no kink at the grid points; held past the ends)."""
     if turbulence.gusts is None:
-        raise ValueError("the turbulence has not been drawn for this run (jaxquad.model.turbulence.draw_gusts)")
+        raise JaxquadError("the turbulence has not been drawn for this run (jaxquad.model.turbulence.draw_gusts)")
     g = turbulence.gusts
     n = g.shape[0]
     s = jnp.clip(t / GUST_STEP, 0.0, n - 1.0)

@@ -18,46 +18,104 @@ from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation
 Array = jax.Array
 
 
-def batch_rollout(loop: Loop, params: LoopParams, x0: PlantState, keys: Array | None = None, c0: Any = None,
-                  params_batched: bool = False, keep_states: bool = False, observer: Observer | None = None) -> Rollout:  # fmt: skip
+def batch_rollout(
+    loop: Loop,
+    params: LoopParams,
+    x0: PlantState,
+    *,
+    keys: Array | None = None,
+    c0: Any = None,
+    params_batched: bool = False,
+    keep_states: bool = False,
+    observer: Observer | None = None,
+) -> Rollout:
     """A batch of runs of `loop` (traceable; jit it at the edge): x0, and keys and c0 if given, carry a leading batch
     axis; params too if params_batched."""
     axis = lambda leaf: None if leaf is None else 0  # noqa: E731
+    fly = lambda p, x, k, c: rollout(loop, p, x, c0=c, key=k, keep_states=keep_states, observer=observer)  # noqa: E731
     if params_batched:
-        fn = lambda p, x, k, c: rollout(loop, p, x, c, k, keep_states, observer)  # noqa: E731
-        return sharded_vmap(fn, (params, x0, keys, c0), (0, 0, axis(keys), axis(c0)))
+        return sharded_vmap(fly, (params, x0, keys, c0), (0, 0, axis(keys), axis(c0)))
 
     def fn(own, shared, x, k, c):
-        return rollout(loop, LoopParams.join(own, shared), x, c, k, keep_states, observer)
+        return fly(LoopParams.join(own, shared), x, k, c)
 
     return sharded_vmap(fn, (*params.split(x0.rho.shape[0]), x0, keys, c0), (0, None, 0, axis(keys), axis(c0)))
 
 
 @eqx.filter_jit
-def run_batch(loop: Loop, params: LoopParams, x0: PlantState, keys: Array | None = None, c0: Any = None,
-              params_batched: bool = False, keep_states: bool = False, observer: Observer | None = None) -> Rollout:  # fmt: skip
-    """batch_rollout, jit-compiled (the compiled program is reused for equal shapes and settings)."""
-    return batch_rollout(loop, params, x0, keys, c0, params_batched, keep_states, observer)
+def run_batch(
+    loop: Loop,
+    params: LoopParams,
+    x0: PlantState,
+    keys: Array | None = None,
+    *,
+    c0: Any = None,
+    params_batched: bool = False,
+    keep_states: bool = False,
+    observer: Observer | None = None,
+) -> Rollout:
+    """batch_rollout, jit-compiled (the compiled program is reused for equal shapes and settings); keys positional,
+    as Scenario.rollout_arguments gives them."""
+    return batch_rollout(
+        loop, params, x0, keys=keys, c0=c0, params_batched=params_batched, keep_states=keep_states, observer=observer
+    )
 
 
 @eqx.filter_jit
-def simulate(controller, sim: Simulation, params: LoopParams, x0: PlantState, c0: Any = None,
-             observer: Observer | None = None) -> Rollout:  # fmt: skip
+def simulate(
+    controller, sim: Simulation, params: LoopParams, x0: PlantState, *, c0: Any = None, observer: Observer | None = None
+) -> Rollout:
     """One continuous-time rollout, jit-compiled."""
-    return rollout(make_loop(controller, sim), params, x0, c0, observer=observer)
+    return rollout(make_loop(controller, sim), params, x0, c0=c0, observer=observer)
 
 
 @eqx.filter_jit
-def simulate_batch(controller, sim: Simulation, params: LoopParams, x0: PlantState, params_batched: bool = False,
-                   keep_states: bool = False, c0: Any = None, observer: Observer | None = None) -> Rollout:  # fmt: skip
+def simulate_batch(
+    controller,
+    sim: Simulation,
+    params: LoopParams,
+    x0: PlantState,
+    *,
+    params_batched: bool = False,
+    keep_states: bool = False,
+    c0: Any = None,
+    observer: Observer | None = None,
+) -> Rollout:
     """A batch of continuous-time rollouts (batch_rollout), jit-compiled."""
-    return batch_rollout(make_loop(controller, sim), params, x0, None, c0, params_batched, keep_states, observer)
+    return batch_rollout(
+        make_loop(controller, sim),
+        params,
+        x0,
+        c0=c0,
+        params_batched=params_batched,
+        keep_states=keep_states,
+        observer=observer,
+    )
 
 
 @eqx.filter_jit
-def simulate_sampled_batch(controller, sim: Simulation, sampling: Sampling, params: LoopParams, hardware: Hardware,
-                           x0: PlantState, keys: Array, params_batched: bool = False, keep_states: bool = False,
-                           c0: Any = None, observer: Observer | None = None) -> Rollout:  # fmt: skip
+def simulate_sampled_batch(
+    controller,
+    sim: Simulation,
+    sampling: Sampling,
+    params: LoopParams,
+    hardware: Hardware,
+    x0: PlantState,
+    keys: Array,
+    *,
+    params_batched: bool = False,
+    keep_states: bool = False,
+    c0: Any = None,
+    observer: Observer | None = None,
+) -> Rollout:
     """A batch of sampled-data runs (one noise stream per member in keys; batch_rollout), jit-compiled."""
-    return batch_rollout(make_loop(controller, sim, sampling, hardware), params, x0, keys, c0, params_batched,
-                         keep_states, observer)  # fmt: skip
+    return batch_rollout(
+        make_loop(controller, sim, sampling, hardware),
+        params,
+        x0,
+        keys=keys,
+        c0=c0,
+        params_batched=params_batched,
+        keep_states=keep_states,
+        observer=observer,
+    )

@@ -9,8 +9,16 @@ import jax.numpy as jnp
 
 from jaxquad.model.dynamics import plant_vector_field, with_rotor_state
 from jaxquad.model.sensors import exact_measurement
-from jaxquad.sim.integrators import FIXED_STEP_SOLVERS, fixed_step_method, fixed_steps, solve_adaptive
-from jaxquad.sim.loop import Loop, Observation, escape_guard, project_plant
+from jaxquad.sim.integrators import fixed_step_method, fixed_steps, solve_adaptive
+from jaxquad.sim.loop import (
+    Anchored,
+    FixedIntervalLoop,
+    Observation,
+    VectorFieldLoop,
+    control_args,
+    escape_guard,
+    project_plant,
+)
 from jaxquad.sim.settings import LoopParams
 
 Array = jax.Array
@@ -22,24 +30,41 @@ def closed_loop_field(controller, params: LoopParams):
     it at every stage) then reuses its traced jaxpr and JAX's cached jvp of it instead of re-interpreting the field
     each time (kvaerno5 on thesis-6.2: tracing 21.5 -> 10.0 s)."""
     plant = jax.vmap(plant_vector_field, (0, 0, 0, 0, None)) if controller.drones else plant_vector_field
+    args = control_args(params)
 
-    def field(t, state, args=None):
+    def field(t, state, _=None):
         x, c = state
-        f, tau, dc = controller(params.gains, params.model, params.reference, exact_measurement(t, x), c)
+        f, tau, dc = controller(args, exact_measurement(t, x), c)
         return plant(params.plant, x, f, tau, t), dc
 
     return jax.jit(field)
 
 
-class ContinuousLoop(Loop):
-    """Plant and controller as one ODE. Carry: ((x, c), prepared), `prepared` what a fixed-step solver refreshes once
-    per output interval (ROS2's Jacobian; nothing for RK4). A state that escapes sim.escape_bound freezes: its field
-    is zero there and it is not projected."""
+class ContinuousTime(VectorFieldLoop):
+    """Plant and controller as one ODE (abstract: the solver's loop below gives its trajectory). A state that escapes
+    sim.escape_bound freezes: its field is zero there (and a fixed-step solver does not project it)."""
 
     def _field(self, params: LoopParams, anchor):
         field = closed_loop_field(self.controller, params)
         at_rest = lambda z: jax.tree.map(jnp.zeros_like, z)  # noqa: E731
-        return lambda t, y, args=None: escape_guard(lambda z: field(t, z), anchor, self.sim.escape_bound, at_rest)(y)
+        return lambda t, y, _=None: escape_guard(lambda z: field(t, z), anchor, self.sim.escape_bound, at_rest)(y)
+
+    def _start(self, params: LoopParams, x0, c0):
+        """(x0 with its rotor state, c0 or controller.init at t = 0)."""
+        x0 = self.each(with_rotor_state)(params.plant, x0)
+        if c0 is None:
+            c0 = self.controller.init(control_args(params), exact_measurement(jnp.zeros((), x0.rho.dtype), x0))
+        return x0, c0
+
+    def rate(self, params, t, obs, law):
+        f, tau = self.controller.outputs(law)
+        dx = self.each(plant_vector_field, (0, 0, 0, 0, None))(params.plant, obs.x, f, tau, t)
+        return dx, self.controller.state_rate(law, obs.c)
+
+
+class ContinuousLoop(ContinuousTime, FixedIntervalLoop):
+    """The ODE under a fixed-step solver (RK4, ROS2). Carry: Anchored(((x, c), prepared), (x0, c0)), `prepared` what
+    the solver refreshes once per output interval (ROS2's Jacobian; nothing for RK4)."""
 
     def _method(self, params: LoopParams, y0):
         field = self._field(params, y0)
@@ -48,50 +73,47 @@ class ContinuousLoop(Loop):
         return fixed_step_method(self.sim.solver, field, y0, self.sim.dt, self.sim.stiff_states)
 
     def init(self, params, x0, c0, key):
-        x0 = self.each(with_rotor_state)(params.plant, x0)
-        if c0 is None:
-            c0 = self.controller.init(params.gains, params.model, params.reference,
-                                      exact_measurement(jnp.zeros((), x0.rho.dtype), x0))  # fmt: skip
-        y0 = (x0, c0)
-        if self.sim.solver not in FIXED_STEP_SOLVERS:
-            return y0, ()
+        y0 = self._start(params, x0, c0)
         # step refreshes what the solver prepares at the first output interval (i % jacobian_every == 0 at i = 0), so
         # the start holds zeros of its shape: preparing here too would put a second copy of it in the program.
         prepare, _ = self._method(params, y0)
-        shapes = jax.eval_shape(prepare, jnp.zeros((), x0.rho.dtype), y0)
-        return y0, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        shapes = jax.eval_shape(prepare, jnp.zeros((), y0[0].rho.dtype), y0)
+        return Anchored(state=(y0, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)), anchor=y0)
 
-    def step(self, params, start, carry, i):
-        sim, (y0, _) = self.sim, start
-        y, prepared = carry
+    def step(self, params, carry, i):
+        sim, y0 = self.sim, carry.anchor
+        y, prepared = carry.state
         prepare, step = self._method(params, y0)
         t_out = jnp.asarray(i, y0[0].rho.dtype) * sim.output_dt
         prepared = jax.lax.cond(i % sim.jacobian_every == 0, lambda: prepare(t_out, y), lambda: prepared)
-        project = escape_guard(lambda z: (self.each(project_plant)(z[0]), self.controller.project(z[1])), y0, sim.escape_bound,
-                               lambda z: z)  # fmt: skip
-        return fixed_steps(step, y, prepared, t_out, sim.steps_per_output, sim.dt, project), prepared
+        project = escape_guard(
+            lambda z: (self.each(project_plant)(z[0]), self.controller.project(z[1])), y0, sim.escape_bound, lambda z: z
+        )
+        return Anchored(
+            state=(fixed_steps(step, y, prepared, t_out, sim.steps_per_output, sim.dt, project), prepared), anchor=y0
+        )
 
     def observe(self, carry):
-        (x, c), _ = carry
+        (x, c), _ = carry.state
         return Observation(x=x, c=c)
 
     def steps_taken(self, last):
         return jnp.asarray(self.sim.steps_per_output * (self.sim.n_outputs - 1))
 
-    @property
-    def is_vector_field(self) -> bool:
-        return True
 
-    def rate(self, params, t, obs, terms):
-        f, tau, dc = self.controller.commands(terms, obs.c)
-        return self.each(plant_vector_field, (0, 0, 0, 0, None))(params.plant, obs.x, f, tau, t), dc
+class AdaptiveLoop(ContinuousTime):
+    """The ODE under an adaptive diffrax solver over the whole horizon, saved at the output times. Carry:
+    Anchored((x, c), (x0, c0))."""
 
-    def trajectory(self, params, start):
-        if self.sim.solver in FIXED_STEP_SOLVERS:
-            return super().trajectory(params, start)
-        y0, _ = start
-        sim = self.sim
+    def init(self, params, x0, c0, key):
+        y0 = self._start(params, x0, c0)
+        return Anchored(state=y0, anchor=y0)
+
+    def trajectory(self, params, carry0):
+        sim, y0 = self.sim, carry0.anchor
         ts = sim.ts.astype(y0[0].rho.dtype)
-        (xs, cs), failed, steps = solve_adaptive(sim.solver, self._field(params, y0), y0, ts, sim.rtol, sim.atol,
-                                                 sim.max_steps)  # fmt: skip
-        return Observation(x=xs, c=cs), None, failed, steps
+        (xs, cs), failed, steps = solve_adaptive(
+            sim.solver, self._field(params, y0), carry0.state, ts, sim.rtol, sim.atol, sim.max_steps
+        )
+        last = Anchored(state=jax.tree.map(lambda a: a[-1], (xs, cs)), anchor=y0)
+        return Observation(x=xs, c=cs), last, failed, steps

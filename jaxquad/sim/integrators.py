@@ -3,8 +3,9 @@ that projects onto SO(3) between steps, and the 'exact' step of a controller sta
 
 Adaptive: "dopri5", the explicit Dormand-Prince pair of MATLAB's ode45; "kvaerno5" and "kvaerno3", L-stable ESDIRK
 methods for stiff loops (the output-feedback gains are stiff: docs/model.md section 9.7), all diffrax with a PID
-step-size controller on rtol and atol. Fixed step: "rk4", the classical Runge-Kutta method, and "ros2", the two-stage L-stable Rosenbrock-W method of Verwer, Spee, Blom and Hundsdorfer (SIAM J. Sci. Comput. 20,
-1999), at a fixed step, for stiff loops:
+step-size controller on rtol and atol. Fixed step: "rk4", the classical Runge-Kutta method, and "ros2", the two-stage
+L-stable Rosenbrock-W method of Verwer, Spee, Blom and Hundsdorfer (SIAM J. Sci. Comput. 20, 1999), at a fixed step,
+for stiff loops:
 
     (I - gamma h A) k1 = f(t, y)
     (I - gamma h A) k2 = f(t + h, y + h k1) - 2 k1
@@ -92,7 +93,8 @@ def _inverse_jvp(primals, tangents):
 def stiff_indices(y0, names) -> np.ndarray:
     """Flat indices (in ravel_pytree order) of the leaves of y0 whose attribute name or dict key is in names ('all':
     every leaf)."""
-    indices, start = [], 0
+    indices: list[int] = []
+    start = 0
     for path, leaf in jax.tree_util.tree_flatten_with_path(y0)[0]:
         size = int(np.size(leaf))
         name = getattr(path[-1], "name", getattr(path[-1], "key", None)) if path else None  # attribute or dict key
@@ -226,26 +228,29 @@ def solve_adaptive(solver: str, field, y0, ts: Array, rtol: float, atol: float, 
     return jax.vmap(unravel)(sol.ys), sol.result != diffrax.RESULTS.successful, sol.stats["num_steps"]
 
 
-def exact_step(rate, t: Array, c, dc, Ts: float):
+def exact_step(rate, t: Array, c, dc, Ts: float | Array):
     """The 'exact' step of a controller state over Ts with its measurement held: every (3, 3) leaf R moves by
     R exp(Ts vee(R^T R')); the other leaves v together by v + Ts phi1(Ts A) v', A = dv'/dv, with
     phi1(Z) = Z^-1 (e^Z - I) from one matrix exponential (exact for their linear parts)."""
     leaves, treedef = jax.tree.flatten(c)
-    is_rotation = [leaf.shape == (3, 3) for leaf in leaves]
+    is_rotation = [leaf.shape == (3, 3) for leaf in leaves]  # the convention: a (3, 3) leaf of c is a rotation (R_hat)
     rates = jax.tree.leaves(dc)
-    vectors, unravel = ravel_pytree([leaf for leaf, r in zip(leaves, is_rotation) if not r])
+    vectors, unravel = ravel_pytree([leaf for leaf, r in zip(leaves, is_rotation, strict=True) if not r])
 
     def vector_rate(v):
         it = iter(unravel(v))
-        full = treedef.unflatten([leaf if r else next(it) for leaf, r in zip(leaves, is_rotation)])
-        return ravel_pytree([d for d, r in zip(jax.tree.leaves(rate(t, full)), is_rotation) if not r])[0]
+        full = treedef.unflatten([leaf if r else next(it) for leaf, r in zip(leaves, is_rotation, strict=True)])
+        return ravel_pytree([d for d, r in zip(jax.tree.leaves(rate(t, full)), is_rotation, strict=True) if not r])[0]
 
     n = vectors.shape[0]
     if n:
-        v_dot = ravel_pytree([d for d, r in zip(rates, is_rotation) if not r])[0]
+        v_dot = ravel_pytree([d for d, r in zip(rates, is_rotation, strict=True) if not r])[0]
         A = jax.jacfwd(vector_rate)(vectors)
         M = jnp.zeros((n + 1, n + 1), vectors.dtype).at[:n, :n].set(Ts * A).at[:n, n].set(Ts * v_dot)
         vectors = vectors + jax.scipy.linalg.expm(M)[:n, n]
     it = iter(unravel(vectors))
-    out = [leaf @ so3_exp(Ts * vee(leaf.T @ d)) if r else next(it) for leaf, d, r in zip(leaves, rates, is_rotation)]
-    return treedef.unflatten(out)
+    out = [
+        leaf @ so3_exp(Ts * vee(leaf.T @ d)) if r else next(it)
+        for leaf, d, r in zip(leaves, rates, is_rotation, strict=True)
+    ]
+    return treedef.unflatten(out)  # type: ignore[attr-defined]  # jax's PyTreeDef alias is no type to mypy

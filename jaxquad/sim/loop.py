@@ -1,9 +1,11 @@
-"""The closed-loop contract: a loop is an (init, step, observe) triple of pure functions on its carry, continuous
-(jaxquad.sim.continuous) or sampled (jaxquad.sim.sampled), run by the one rollout driver (jaxquad.sim.rollout).
+"""The closed-loop contract, in the style of diffrax's AbstractSolver: a loop is `init` (its carry at t = 0) and
+`trajectory` (its observations at the output times and its last carry), continuous (jaxquad.sim.continuous) or
+sampled (jaxquad.sim.sampled), run by the one rollout driver (jaxquad.sim.rollout).
 
-The driver asks the loop for its carry at t = 0 (init), for its observations at every output time (trajectory: by
-default a time scan of `step` from one output time to the next, each observed) and whether its solver failed; it
-does the rest (escape detection, tracking errors, series, metrics) the same way for every loop. A new plant or
+The driver asks the loop for its carry at t = 0 (init), for its observations at every output time and whether its
+solver failed (trajectory); it does the rest (escape detection, tracking errors, series, metrics) the same way for
+every loop. A FixedIntervalLoop's trajectory is the time scan of its `step` from one output time to the next, each
+carry observed; a VectorFieldLoop is one vector field, whose `rate` an observer's V' is taken along. A new plant or
 controller state is a change of the loop's carry alone.
 """
 
@@ -16,7 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from jaxquad.control.base import Controller
+from jaxquad.control.base import ControlArgs, Controller
 from jaxquad.core.parallel import varying_with
 from jaxquad.core.so3 import newton_schulz
 from jaxquad.model.dynamics import PlantState
@@ -37,8 +39,16 @@ class Observation(eqx.Module):
     """What the controller last measured (the sampled-data loop), or None where it measures x exactly."""
 
 
+class Anchored(eqx.Module):
+    """A loop's carry: its state and the escape guard's anchor, a valid state (the one at t = 0) that escape_guard
+    evaluates an escaped state's step at. The anchor travels unchanged."""
+
+    state: Any
+    anchor: Any
+
+
 class Loop(eqx.Module):
-    """A closed loop of a controller and the plant (3.24) (abstract)."""
+    """A closed loop of a controller and the plant (3.24) (abstract): init and trajectory."""
 
     controller: Controller
     sim: Simulation = eqx.field(static=True)
@@ -49,17 +59,9 @@ class Loop(eqx.Module):
         key draws the loop's noise, if it has any."""
 
     @abc.abstractmethod
-    def step(self, params: LoopParams, start: Any, carry: Any, i: Array) -> Any:
-        """The carry one output interval on, from output time i; `start` (the carry at t = 0) is the valid state that
-        escape_guard evaluates an escaped carry's step at."""
-
-    @abc.abstractmethod
-    def observe(self, carry: Any) -> Observation:
-        """The observation at the carry's time."""
-
-    @abc.abstractmethod
-    def steps_taken(self, last: Any) -> Array:
-        """Solver steps (or samples) of the whole run, from the last carry of the time scan."""
+    def trajectory(self, params: LoopParams, carry0: Any) -> tuple[Observation, Any, Array, Array]:
+        """(observations at sim.ts with a leading time axis, the carry at the final time (init's structure), solver
+        failed, solver steps or samples taken) from init's carry."""
 
     def extras(self, last: Any) -> dict[str, Array]:
         """Rollout fields beyond the common ones, from the last carry (e.g. the rotors' saturated fraction)."""
@@ -74,28 +76,51 @@ class Loop(eqx.Module):
         """per_drone for this loop's controller."""
         return per_drone(self.drones, fn, in_axes)
 
-    @property
-    def is_vector_field(self) -> bool:
-        """Whether the loop is one vector field, so that rate gives d/dt (x, c) (not the sampled-data loop)."""
-        return False
 
-    def rate(self, params: LoopParams, t: Array, obs: Observation, terms: Any) -> tuple:
-        """d/dt (x, c) at an observation at time t, from the control law's evaluation there (terms): the direction along which
-        an observer's V' is taken. Only where is_vector_field."""
-        raise NotImplementedError(f"{type(self).__name__} is not one vector field: it has no rate")
+class FixedIntervalLoop(Loop):
+    """A loop advanced one output interval at a time (abstract): its trajectory is the time scan of step, each carry
+    observed. Its carry is an Anchored."""
 
-    def trajectory(self, params: LoopParams, start: Any) -> tuple[Observation, Any, Array, Array]:
-        """(observations at sim.ts with a leading time axis, the last carry, solver failed, steps taken): the time
-        scan of step."""
+    @abc.abstractmethod
+    def step(self, params: LoopParams, carry: Anchored, i: Array) -> Anchored:
+        """The carry one output interval on, from output time i (its anchor as it was)."""
 
-        def interval(carry, i):
-            carry = self.step(params, start, carry, i)
-            return carry, self.observe(carry)
+    @abc.abstractmethod
+    def observe(self, carry: Anchored) -> Observation:
+        """The observation at the carry's time."""
 
-        last, obs = jax.lax.scan(interval, varying_with(start, start), jnp.arange(self.sim.n_outputs - 1))
-        first = self.observe(start)
+    @abc.abstractmethod
+    def steps_taken(self, last: Any) -> Array:
+        """Solver steps (or samples) of the whole run, from the last carry."""
+
+    def trajectory(self, params, carry0):
+        # The anchor reaches step in its carry but stays out of the scan's carry, which holds the state alone: carried
+        # through the scan, it changes how XLA fuses the reverse pass, and the gradients' last bits with it.
+        anchor = carry0.anchor
+
+        def interval(state, i):
+            carry = self.step(params, Anchored(state=state, anchor=anchor), i)
+            return carry.state, self.observe(carry)
+
+        last, obs = jax.lax.scan(interval, varying_with(carry0.state, carry0.state), jnp.arange(self.sim.n_outputs - 1))
+        first = self.observe(carry0)
         obs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, obs)
+        last = Anchored(state=last, anchor=anchor)
         return obs, last, jnp.asarray(False), self.steps_taken(last)
+
+
+class VectorFieldLoop(Loop):
+    """A loop that is one vector field d/dt (x, c) (abstract marker, as diffrax's AbstractAdaptiveSolver): an
+    observer's V_* get their time derivative along its rate (jaxquad.sim.rollout)."""
+
+    @abc.abstractmethod
+    def rate(self, params: LoopParams, t: Array, obs: Observation, law: Any) -> tuple:
+        """d/dt (x, c) at an observation at time t, from the control law's evaluation there (law)."""
+
+
+def control_args(params: LoopParams) -> ControlArgs:
+    """What the controller is given of a loop's numbers: its gains, its model and the reference (never the plant)."""
+    return ControlArgs(gains=params.gains, model=params.model, reference=params.reference)
 
 
 def per_drone(drones: int, fn, in_axes=0):
@@ -126,5 +151,5 @@ def escape_guard(fn, anchor, bound: float, otherwise, watched=lambda y: y):
 
 
 def project_plant(x: PlantState) -> PlantState:
-    """The plant state with one Newton-Schulz step R <- R (3 I - R^T R) / 2 towards SO(3)."""
+    """The plant state with one Newton-Schulz step R <- R (3 I - R^T R) / 2 towards SO(3) (x.R the one rotation)."""
     return PlantState(rho=x.rho, nu=x.nu, R=newton_schulz(x.R), omega=x.omega, w=x.w)

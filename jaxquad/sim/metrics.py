@@ -119,10 +119,16 @@ def pooled(m: Metrics) -> Metrics:
     and final errors, the largest of the largest errors, defects and settling times; settled if every drone is,
     diverged if any is."""
     mean, top = lambda a: jnp.mean(a, axis=-1), lambda a: jnp.max(a, axis=-1)  # noqa: E731
-    return Metrics(mean_position_error=mean(m.mean_position_error), settling_time=top(m.settling_time),
-                   settled=jnp.all(m.settled, axis=-1), final_position_error=mean(m.final_position_error),
-                   max_position_error=top(m.max_position_error), mean_error_measure=mean(m.mean_error_measure),
-                   max_rotation_defect=top(m.max_rotation_defect), diverged=jnp.any(m.diverged, axis=-1))  # fmt: skip
+    return Metrics(
+        mean_position_error=mean(m.mean_position_error),
+        settling_time=top(m.settling_time),
+        settled=jnp.all(m.settled, axis=-1),
+        final_position_error=mean(m.final_position_error),
+        max_position_error=top(m.max_position_error),
+        mean_error_measure=mean(m.mean_error_measure),
+        max_rotation_defect=top(m.max_rotation_defect),
+        diverged=jnp.any(m.diverged, axis=-1),
+    )
 
 
 class FormationMetrics(eqx.Module):
@@ -154,9 +160,15 @@ def formation_metrics(ts: Array, rho: Array, rho_r: Array) -> FormationMetrics:
     distance = jnp.min(jnp.linalg.norm(rho[:, i] - rho[:, j], axis=-1), axis=1)
     t_settle, settled = settling_time(ts, error, scale=jnp.max(error))
     k = jnp.argmin(distance)
-    return FormationMetrics(formation_error=error, mean_formation_error=time_average(ts, error),
-                            final_formation_error=error[-1], formation_settling_time=t_settle, formation_settled=settled,
-                            min_distance=distance[k], min_distance_time=ts[k])  # fmt: skip
+    return FormationMetrics(
+        formation_error=error,
+        mean_formation_error=time_average(ts, error),
+        final_formation_error=error[-1],
+        formation_settling_time=t_settle,
+        formation_settled=settled,
+        min_distance=distance[k],
+        min_distance_time=ts[k],
+    )
 
 
 def over_survivors(values, diverged, stat=np.mean) -> float | None:

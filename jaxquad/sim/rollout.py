@@ -21,8 +21,9 @@ from jaxquad.control.base import has_state
 from jaxquad.model.aerodynamics import with_gusts
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.sensors import Measurement, exact_measurement
-from jaxquad.sim.continuous import ContinuousLoop
-from jaxquad.sim.loop import Loop, escaped
+from jaxquad.sim.continuous import AdaptiveLoop, ContinuousLoop
+from jaxquad.sim.integrators import FIXED_STEP_SOLVERS
+from jaxquad.sim.loop import Loop, VectorFieldLoop, control_args, escaped
 from jaxquad.sim.metrics import FormationMetrics, Metrics, Series, formation_metrics, series_at, summarize
 from jaxquad.sim.sampled import SampledLoop
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation
@@ -30,8 +31,8 @@ from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation
 Array = jax.Array
 
 Observer = Callable[..., dict]
-"""observer(controller, params, y, c, terms) -> {name: scalar}: y the true state as a Measurement, terms the control
-law's evaluation there."""
+"""observer(controller, params, y, c, law) -> {name: scalar}: y the true state as a Measurement, law the control
+law's evaluation there (controller.law)."""
 
 
 class Rollout(eqx.Module):
@@ -65,26 +66,41 @@ def with_drawn_gusts(params: LoopParams, duration: float) -> LoopParams:
     turbulence's key, so every call draws the same); unchanged without gusts."""
     if params.plant.aero is None or params.plant.aero.turbulence is None:
         return params
-    return dataclasses.replace(params, plant=dataclasses.replace(params.plant, aero=with_gusts(params.plant.aero, duration)))
+    return dataclasses.replace(
+        params, plant=dataclasses.replace(params.plant, aero=with_gusts(params.plant.aero, duration))
+    )
 
 
 def on_mean_wind(params: LoopParams) -> LoopParams:
     """params with the plant's gusts left out (the mean wind alone): where a loop is linearised about a point."""
     if params.plant.aero is None or params.plant.aero.turbulence is None:
         return params
-    return dataclasses.replace(params, plant=dataclasses.replace(params.plant, aero=dataclasses.replace(params.plant.aero, turbulence=None)))
+    return dataclasses.replace(
+        params, plant=dataclasses.replace(params.plant, aero=dataclasses.replace(params.plant.aero, turbulence=None))
+    )
 
 
 def make_loop(controller, sim: Simulation, sampling: Sampling | None = None, hardware: Hardware | None = None) -> Loop:
     """The closed loop of these settings: the sampled-data loop with `sampling` (and its hardware), else the
-    continuous-time one."""
+    continuous-time one under its fixed-step or adaptive solver."""
     if sampling is None:
-        return ContinuousLoop(controller=controller, sim=sim)
+        if sim.solver in FIXED_STEP_SOLVERS:
+            return ContinuousLoop(controller=controller, sim=sim)
+        return AdaptiveLoop(controller=controller, sim=sim)
+    assert hardware is not None, "the sampled-data loop needs its hardware (jaxquad.sim.settings.mambo_hardware)"
     return SampledLoop(controller=controller, sim=sim, sampling=sampling, hardware=hardware)
 
 
-def rollout(loop: Loop, params: LoopParams, x0: PlantState, c0: Any = None, key: Array | None = None,
-            keep_states: bool = True, observer: Observer | None = None) -> Rollout:  # fmt: skip
+def rollout(
+    loop: Loop,
+    params: LoopParams,
+    x0: PlantState,
+    *,
+    c0: Any = None,
+    key: Array | None = None,
+    keep_states: bool = True,
+    observer: Observer | None = None,
+) -> Rollout:
     """One run of `loop` from x0 (and controller state c0, by default controller.init) over [0, sim.duration].
 
     Pure and traceable (jit, vmap and grad it at the edge). key draws the loop's noise (the sampled-data loop with
@@ -94,25 +110,26 @@ def rollout(loop: Loop, params: LoopParams, x0: PlantState, c0: Any = None, key:
     sim, controller = loop.sim, loop.controller
     params.reference.check_covers(sim.duration)
     params = with_drawn_gusts(params, sim.duration)
-    start = loop.init(params, x0, c0, key)
-    obs, last, failed, steps = loop.trajectory(params, start)
+    carry0 = loop.init(params, x0, c0, key)
+    obs, last, failed, steps = loop.trajectory(params, carry0)
     failed = failed | jnp.any(jax.vmap(lambda x, c: escaped((x, c), sim.escape_bound))(obs.x, obs.c))
     ts = sim.ts.astype(x0.rho.dtype)
-    g, m, r = params.gains, params.model, params.reference
+    args = control_args(params)
 
     def evaluate(t, x, c):
         y = exact_measurement(t, x)
-        terms = controller.terms(g, m, r, y, c)
-        return (controller.tracking_errors(terms, y), ({} if observer is None else observer(controller, params, y, c, terms))), terms
+        law = controller.law(args, y, c)
+        diag = {} if observer is None else observer(controller, params, y, c, law)
+        return (controller.tracking_errors(law, y), diag), law
 
     def at(t, o):
-        if observer is None or not loop.is_vector_field:
+        if observer is None or not isinstance(loop, VectorFieldLoop):
             (err, diag), _ = evaluate(t, o.x, o.c)
         else:  # the observer's V_* along the loop: evaluate once, linearised, then its tangent along the loop's rate
-            ((err, diag), terms), tangent = jax.linearize(evaluate, t, o.x, o.c)
-            (_, rates), _ = tangent(jnp.ones_like(t), *loop.rate(params, t, o, terms))
+            ((err, diag), law), tangent = jax.linearize(evaluate, t, o.x, o.c)
+            (_, rates), _ = tangent(jnp.ones_like(t), *loop.rate(params, t, o, law))
             diag |= {"d" + k: v for k, v in rates.items() if k.startswith("V_")}
-        return loop.each(series_at)(err, o.x.R), diag, loop.each(lambda p: p.position(t))(r.path)
+        return loop.each(series_at)(err, o.x.R), diag, loop.each(lambda p: p.position(t))(args.reference.path)
 
     series, diag, rho_r = jax.vmap(at)(ts, obs)
     formation = None
@@ -121,8 +138,20 @@ def rollout(loop: Loop, params: LoopParams, x0: PlantState, c0: Any = None, key:
         formation = formation_metrics(ts, obs.x.rho, rho_r)
     else:
         metrics = summarize(ts, series, failed, sim.divergence_bound)
+    xs: PlantState | None
     xs, cs, ys = obs.x, (obs.c if has_state(obs.c) else None), obs.y
     if not keep_states:
         xs, cs, rho_r, ys = None, None, None, None
-    return Rollout(ts=ts, series=series, metrics=metrics, diagnostics=diag, x=xs, controller_state=cs, rho_r=rho_r,
-                   num_steps=steps, measured=ys, formation=formation, **loop.extras(last))  # fmt: skip
+    return Rollout(
+        ts=ts,
+        series=series,
+        metrics=metrics,
+        diagnostics=diag,
+        x=xs,
+        controller_state=cs,
+        rho_r=rho_r,
+        num_steps=steps,
+        measured=ys,
+        formation=formation,
+        **loop.extras(last),
+    )

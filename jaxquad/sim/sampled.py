@@ -19,9 +19,17 @@ from jaxquad.control.base import has_state
 from jaxquad.model.dynamics import PlantState, plant_vector_field, with_rotor_state
 from jaxquad.model.estimators import MamboEstimator
 from jaxquad.model.rotors import apply_rotors
-from jaxquad.model.sensors import Measurement, exact_measurement, read_sensors, timed_per_drone
+from jaxquad.model.sensors import Measurement, exact_measurement, read_sensors
 from jaxquad.sim.integrators import exact_step, rk4_step
-from jaxquad.sim.loop import Loop, Observation, escape_guard, per_drone, project_plant
+from jaxquad.sim.loop import (
+    Anchored,
+    FixedIntervalLoop,
+    Observation,
+    control_args,
+    escape_guard,
+    per_drone,
+    project_plant,
+)
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling
 
 Array = jax.Array
@@ -52,14 +60,16 @@ class Carry(eqx.Module):
 def controller_rate(controller, params: LoopParams, y: Measurement):
     """(t, c) -> c': the controller's state derivative with the measurement y held."""
 
+    args = control_args(params)
+
     def rate(t, c):
         y_t = Measurement(t=t, rho=y.rho, nu=y.nu, R=y.R, omega=y.omega)
-        return controller(params.gains, params.model, params.reference, y_t, c)[2]
+        return controller(args, y_t, c)[2]
 
     return rate
 
 
-def advance_controller(controller, integrator: str, params: LoopParams, y: Measurement, c, dc, Ts: float):
+def advance_controller(controller, integrator: str, params: LoopParams, y: Measurement, c, dc, Ts: float | Array):
     """The controller state one sample on, from c and its rate dc at y."""
     if not has_state(c):
         return c  # state feedback
@@ -71,16 +81,17 @@ def advance_controller(controller, integrator: str, params: LoopParams, y: Measu
     return exact_step(rate, y.t, c, dc, Ts)
 
 
-def initial_carry(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, x0: PlantState, key: Array,
-                  c0: Any = None) -> Carry:  # fmt: skip
+def initial_carry(
+    controller, sampling: Sampling, params: LoopParams, hardware: Hardware, x0: PlantState, key: Array, c0: Any = None
+) -> Carry:
     """The loop at t = 0 (the drone at rest: the ground holds its weight), with the key of the samples' noise; a
     formation's drones each with their own sensors and estimator (a leading drone axis, noise keys folded by drone)."""
     dtype = x0.rho.dtype
     each = lambda fn: per_drone(controller.drones, fn)  # noqa: E731
     x0 = each(with_rotor_state)(params.plant, x0)
-    y0 = timed_per_drone(exact_measurement(jnp.zeros((), dtype), x0), controller.drones)
+    y0 = each(lambda x: exact_measurement(jnp.zeros((), dtype), x))(x0)  # a formation's: stamped per drone
     if c0 is None:
-        c0 = controller.init(params.gains, params.model, params.reference, y0)
+        c0 = controller.init(control_args(params), y0)
     f0 = jnp.asarray(params.plant.m * params.plant.g, dtype)
     tau0 = jnp.zeros((*f0.shape, 3), dtype)
     empty = jnp.zeros((0,), dtype)
@@ -91,8 +102,17 @@ def initial_carry(controller, sampling: Sampling, params: LoopParams, hardware: 
         read = lambda plant, x, f, tau, k: read_sensors(hardware.sensors, plant, jnp.zeros((), dtype), x, f, tau, k)  # noqa: E731
         pending0 = each(read)(params.plant, x0, f0, tau0, drone_keys(key0, controller.drones))
         est0 = each(estimator.init)(pending0, x0.rho, x0.R)
-    return Carry(x=x0, c=c0, estimator=est0, pending=pending0, f=f0, tau=tau0, y=y0,
-                 saturated=jnp.zeros(f0.shape, jnp.int32), key=key)  # fmt: skip
+    return Carry(
+        x=x0,
+        c=c0,
+        estimator=est0,
+        pending=pending0,
+        f=f0,
+        tau=tau0,
+        y=y0,
+        saturated=jnp.zeros(f0.shape, jnp.int32),
+        key=key,
+    )
 
 
 def drone_keys(key: Array, drones: int) -> Array:
@@ -106,33 +126,43 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
     estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts)
     h = Ts / sampling.plant_substeps
     each = lambda fn: per_drone(controller.drones, fn)  # noqa: E731
+    args = control_args(params)
 
     def sample(carry: Carry, k) -> Carry:
         t = k * Ts
         x = carry.x
         if sampling.sensors == "mambo":
             read = lambda plant, x_, f_, tau_, key: read_sensors(hardware.sensors, plant, t, x_, f_, tau_, key)  # noqa: E731
-            r = each(read)(params.plant, x, carry.f, carry.tau, drone_keys(jax.random.fold_in(carry.key, k), controller.drones))
-            y, est = each(lambda e, p: estimator.update(e, p, t))(carry.estimator, carry.pending)  # last sample's readings: one late
+            r = each(read)(
+                params.plant, x, carry.f, carry.tau, drone_keys(jax.random.fold_in(carry.key, k), controller.drones)
+            )
+            # last sample's readings: one late
+            y, est = each(lambda e, p: estimator.update(e, p, t))(carry.estimator, carry.pending)
             pending = r
         else:
-            y, est, pending = timed_per_drone(exact_measurement(t, x), controller.drones), carry.estimator, carry.pending
-        f, tau, dc = controller(params.gains, params.model, params.reference, y, carry.c)
+            y, est, pending = each(lambda x_: exact_measurement(t, x_))(x), carry.estimator, carry.pending
+        f, tau, dc = controller(args, y, carry.c)
         c = advance_controller(controller, sampling.controller_integrator, params, y, carry.c, dc, Ts)
         out = jnp.zeros(jnp.shape(f), bool)
         if sampling.rotors:
             f, tau, out = each(lambda f_, tau_: apply_rotors(hardware.rotors, f_, tau_))(f, tau)
-        field = lambda s, z: each(lambda p, z_, f_, tau_: plant_vector_field(p, z_, f_, tau_, s))(params.plant, z, f, tau)  # noqa: E731
-        x = jax.lax.fori_loop(0, sampling.plant_substeps, lambda i, z: each(project_plant)(rk4_step(field, t + i * h, z, h)), x)
-        return Carry(x=x, c=c, estimator=est, pending=pending, f=f, tau=tau, y=y, saturated=carry.saturated + out,
-                     key=carry.key)  # fmt: skip
+
+        def field(s, z):
+            return each(lambda p, z_, f_, tau_: plant_vector_field(p, z_, f_, tau_, s))(params.plant, z, f, tau)
+
+        x = jax.lax.fori_loop(
+            0, sampling.plant_substeps, lambda i, z: each(project_plant)(rk4_step(field, t + i * h, z, h)), x
+        )
+        return Carry(
+            x=x, c=c, estimator=est, pending=pending, f=f, tau=tau, y=y, saturated=carry.saturated + out, key=carry.key
+        )
 
     return sample
 
 
-class SampledLoop(Loop):
-    """The sampled-data loop (module docstring); carry: Carry. num_steps counts samples. The tracking errors and
-    metrics are those of the true state; the observation's y is what the controller used."""
+class SampledLoop(FixedIntervalLoop):
+    """The sampled-data loop (module docstring); carry: Anchored(Carry, the Carry at t = 0). num_steps counts samples.
+    The tracking errors and metrics are those of the true state; the observation's y is what the controller used."""
 
     sampling: Sampling = eqx.field(static=True)
     hardware: Hardware
@@ -143,27 +173,31 @@ class SampledLoop(Loop):
         return self.sampling.samples_per(self.sim.output_dt, "output_dt")
 
     def init(self, params, x0, c0, key):
-        self.samples_per_output  # output_dt and duration whole numbers of samples, else a ValueError naming them
+        _ = self.samples_per_output  # output_dt and duration whole numbers of samples, else a ValueError naming them
         self.sampling.samples_per(self.sim.duration, "duration")
         if key is None:
             key = jax.random.key(0)
-        return initial_carry(self.controller, self.sampling, params, self.hardware, x0, key, c0)
+        carry0 = initial_carry(self.controller, self.sampling, params, self.hardware, x0, key, c0)
+        return Anchored(state=carry0, anchor=carry0)
 
-    def step(self, params, start, carry, i):
+    def step(self, params, carry, i):
+        start = carry.anchor
         Ts = jnp.asarray(self.sampling.Ts, start.x.rho.dtype)
         sample = sample_step(self.controller, self.sampling, params, self.hardware, Ts)
 
         def one(cy: Carry, k) -> Carry:  # an escaped (x, c) stays where it is
-            return escape_guard(lambda z: sample(z, k), start, self.sim.escape_bound, lambda z: z,
-                                watched=lambda z: (z.x, z.c))(cy)  # fmt: skip
+            return escape_guard(
+                lambda z: sample(z, k), start, self.sim.escape_bound, lambda z: z, watched=lambda z: (z.x, z.c)
+            )(cy)
 
         if self.sim.checkpoint_steps:  # reverse mode recomputes each sample instead of storing its intermediates
             one = jax.checkpoint(one, prevent_cse=False)  # inside the time loop CSE cannot undo the recompute
         per_output = self.samples_per_output
-        return jax.lax.fori_loop(0, per_output, lambda j, cy: one(cy, i * per_output + j), carry)
+        state = jax.lax.fori_loop(0, per_output, lambda j, cy: one(cy, i * per_output + j), carry.state)
+        return Anchored(state=state, anchor=start)
 
     def observe(self, carry):
-        return Observation(x=carry.x, c=carry.c, y=carry.y)
+        return Observation(x=carry.state.x, c=carry.state.c, y=carry.state.y)
 
     def steps_taken(self, last):
         return jnp.asarray((self.sim.n_outputs - 1) * self.samples_per_output)
@@ -171,4 +205,4 @@ class SampledLoop(Loop):
     def extras(self, last):
         if not self.sampling.rotors:
             return {}
-        return {"rotor_saturation": last.saturated / self.steps_taken(last)}
+        return {"rotor_saturation": last.state.saturated / self.steps_taken(last)}

@@ -12,6 +12,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from jaxquad.core.errors import JaxquadError
+from jaxquad.core.keys import key
 from jaxquad.core.parallel import per_member
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.model.reference import Reference
@@ -40,69 +42,98 @@ SENSOR_KINDS = ("ideal", "mambo")
 
 @dataclasses.dataclass(frozen=True)
 class Simulation:
-    """Static settings of a rollout (part of the compiled program: changing one recompiles)."""
+    """Static settings of a rollout (part of the compiled program: changing one recompiles); each field declares its
+    [simulation] key (jaxquad.core.keys), __post_init__ checks them together."""
 
-    duration: float = 30.0
-    """End time [s]; the run starts at t = 0."""
-    output_dt: float = 0.01
-    """Spacing of the saved samples [s]; metrics are computed on them."""
-    solver: str = "dopri5"
-    """'dopri5' (adaptive explicit), 'kvaerno5' or 'kvaerno3' (adaptive implicit, for stiff loops), or at the fixed step
-    dt, with R and the controller's rotations projected back onto SO(3) after each step: 'rk4' (explicit) or 'ros2'
-    (linearly implicit in stiff_states, for stiff loops: jaxquad.sim.integrators)."""
-    rtol: float = 1e-8
-    """Relative tolerance of the adaptive solver."""
-    atol: float = 1e-10
-    """Absolute tolerance of the adaptive solver."""
-    dt: float = 0.005
-    """Step of the fixed-step solver [s]; must divide output_dt."""
-    stiff_states: tuple[str, ...] | str = ("omega", "omega_hat")
-    """ROS2: the state leaves (by name, in the plant's or the controller's state) whose Jacobian columns it computes
-    and treats implicitly; the rest it treats explicitly. 'all' for the whole Jacobian."""
-    jacobian_dt: float = 0.1
-    """Time between ROS2's Jacobian refreshes [s], rounded to a whole number (at least one) of output_dt."""
-    checkpoint_steps: bool = True
-    """Reverse mode through fixed steps: rk4 and ros2 recompute each evaluation of the closed-loop field
-    (jax.checkpoint) from its stored input, the sampled loop each sample from its start, instead of storing every
-    intermediate; less memory and, measured, faster value_and_grad and compile (benchmarks/tuning.py)."""
-    max_steps: int = 1_000_000
-    """Step budget of the adaptive solver; a run that needs more is reported as diverged."""
-    divergence_bound: float = 100.0
-    """A run whose position error exceeds this [m] is reported as diverged."""
-    escape_bound: float = 1e4
-    """A state entry beyond this magnitude (or non-finite) freezes the run where it is (jaxquad.sim.loop.escape_guard), reported as
-    diverged (SI units: 10 km, 10 km/s, 1e4 rad/s)."""
+    duration: float = key(
+        30.0, unit="s", doc="End time; the run starts at t = 0. The path is checked and f_min taken over it."
+    )
+    output_dt: float = key(
+        0.01, unit="s", doc="Spacing of the saved samples; metrics are computed on them. Must divide duration."
+    )
+    solver: str = key(
+        "dopri5",
+        type="string",
+        doc='"dopri5" (adaptive explicit, ode45\'s method), "kvaerno5" | '
+        '"kvaerno3" (adaptive implicit), "rk4" (fixed step dt), "ros2" (fixed step, linearly implicit in '
+        "stiff_states); the fixed-step solvers project R and the controller's rotations back onto SO(3) "
+        "after each step (jaxquad.sim.integrators).",
+    )
+    rtol: float = key(
+        1e-8, doc="Relative tolerance of the adaptive solvers; at least 1e-14 (float64 resolves no less)."
+    )
+    atol: float = key(1e-10, doc="Absolute tolerance of the adaptive solvers; at least 1e-20.")
+    dt: float = key(0.005, unit="s", doc="Step of rk4 and ros2; must divide output_dt.")
+    stiff_states: tuple[str, ...] | str = key(
+        ("omega", "omega_hat"),
+        type='list of strings | "all"',
+        doc="ros2: the state leaves (by name, of the plant's or the controller's "
+        "state) treated implicitly (their Jacobian columns), the rest "
+        'explicitly; "all": the whole Jacobian.',
+    )
+    jacobian_dt: float = key(
+        0.1,
+        unit="s",
+        doc="ros2: time between Jacobian refreshes, rounded to a whole number (at least one) of output_dt.",
+    )
+    checkpoint_steps: bool = key(
+        True,
+        type="boolean",
+        doc="Reverse mode through fixed steps: rk4 and ros2 recompute "
+        "each evaluation of the field, the sampled loop each sample (jax.checkpoint), instead "
+        "of storing their intermediates: less memory and, measured, faster gradients and "
+        "compiles (benchmarks/tuning.py).",
+    )
+    max_steps: int = key(
+        1_000_000,
+        type="integer",
+        doc="Step budget of the adaptive solvers, at most 1e8; a run that needs more is reported as diverged.",
+    )
+    divergence_bound: float = key(100.0, unit="m", doc="A run whose position error exceeds it is reported as diverged.")
+    escape_bound: float = key(
+        1e4,
+        unit="SI",
+        doc="A state entry beyond it (or non-finite) freezes the run there "
+        "(jaxquad.sim.loop.escape_guard), reported as diverged (10 km, 10 km/s, 1e4 "
+        "rad/s).",
+    )
 
     def __post_init__(self):
         if self.stiff_states != "all":
             names = (self.stiff_states,) if isinstance(self.stiff_states, str) else self.stiff_states
             if not all(isinstance(n, str) for n in names):
-                raise ValueError(f"stiff_states must be 'all' or state leaf names, got {self.stiff_states!r}")
+                raise JaxquadError(f"stiff_states must be 'all' or state leaf names, got {self.stiff_states!r}")
             object.__setattr__(self, "stiff_states", tuple(names))  # hashable: part of the compiled program
         if self.solver not in SOLVERS:
-            raise ValueError(f"unknown solver {self.solver!r}; choose one of {SOLVERS}")
+            raise JaxquadError(f"unknown solver {self.solver!r}; choose one of {SOLVERS}")
         for name in ("duration", "output_dt", "rtol", "atol", "dt", "jacobian_dt", "divergence_bound", "escape_bound"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and 0 < value < math.inf):
-                raise ValueError(f"simulation {name} must be a positive, finite number, got {value!r}")
+                raise JaxquadError(f"simulation {name} must be a positive, finite number, got {value!r}")
         if self.rtol < RTOL_MIN or self.atol < ATOL_MIN:
-            raise ValueError(f"simulation rtol = {self.rtol:g}, atol = {self.atol:g}: below rtol {RTOL_MIN:g} or atol "
-                             f"{ATOL_MIN:g} float64 cannot meet the tolerance, and the adaptive solver would shrink its "
-                             f"step until max_steps; raise them")  # fmt: skip
+            raise JaxquadError(
+                f"simulation rtol = {self.rtol:g}, atol = {self.atol:g}: below rtol {RTOL_MIN:g} or atol "
+                f"{ATOL_MIN:g} float64 cannot meet the tolerance, and the adaptive solver would shrink its "
+                f"step until max_steps; raise them"
+            )
         if not (isinstance(self.max_steps, int) and 1 <= self.max_steps <= MAX_STEPS):
-            raise ValueError(f"simulation max_steps must be an integer from 1 to {MAX_STEPS:.0e}, got {self.max_steps!r}")
+            raise JaxquadError(
+                f"simulation max_steps must be an integer from 1 to {MAX_STEPS:.0e}, got {self.max_steps!r}"
+            )
         if self.output_dt > self.duration:
-            raise ValueError(f"output_dt = {self.output_dt} s exceeds the duration {self.duration} s")
+            raise JaxquadError(f"output_dt = {self.output_dt} s exceeds the duration {self.duration} s")
         n = self.duration / self.output_dt
         if not n <= MAX_OUTPUTS:
-            raise ValueError(f"duration / output_dt = {n:.3g} output samples, more than {MAX_OUTPUTS:.0e}; raise "
-                             f"output_dt or shorten the duration")  # fmt: skip
+            raise JaxquadError(
+                f"duration / output_dt = {n:.3g} output samples, more than {MAX_OUTPUTS:.0e}; raise "
+                f"output_dt or shorten the duration"
+            )
         if abs(n - round(n)) > 1e-9 * n:
-            raise ValueError(f"duration {self.duration} s is not a whole number of output_dt = {self.output_dt} s")
+            raise JaxquadError(f"duration {self.duration} s is not a whole number of output_dt = {self.output_dt} s")
         if self.solver in FIXED_STEP_SOLVERS:
             k = self.output_dt / self.dt
             if abs(k - round(k)) > 1e-9 * k or round(k) < 1:
-                raise ValueError(
+                raise JaxquadError(
                     f"output_dt = {self.output_dt} s is not a whole number of {self.solver} steps dt = {self.dt} s; "
                     f"choose dt = output_dt / n"
                 )
@@ -162,41 +193,52 @@ class LoopParams(eqx.Module):
 
 @dataclasses.dataclass(frozen=True)
 class Sampling:
-    """Static settings of the sampled-data loop ([sampling] in a scenario)."""
+    """Static settings of the sampled-data loop; each field declares its [sampling] key (jaxquad.core.keys),
+    __post_init__ checks them together."""
 
-    Ts: float = 0.005
-    """Sample time of sensors, estimator and controller [s]."""
-    plant_substeps: int = 4
-    """RK4 steps of the plant per sample."""
-    controller_integrator: str = "euler"
-    """'euler', 'rk4' or 'exact' (module docstring)."""
-    sensors: str = "ideal"
-    """'ideal' or 'mambo' (SENSOR_KINDS)."""
-    rotors: bool = False
-    """Mix (f, tau) to the four rotors and limit each to [0, max thrust] (jaxquad.model.rotors)."""
-    noise_scale: float = 1.0
-    """Factor on the Mambo's sensor noise sigmas (0: noise-free Mambo sensors)."""
+    Ts: float = key(0.005, unit="s", doc="Sample time of sensors, estimator and controller (the Mambo: 5 ms).")
+    plant_substeps: int = key(4, type="integer", doc="RK4 plant steps per sample (or give plant_dt).")
+    controller_integrator: str = key(
+        "euler",
+        type="string",
+        doc='"euler" (the Simulink model), "rk4", or "exact" '
+        "(exp map on SO(3) for R_hat, exponential Rosenbrock-Euler for the "
+        "rest).",
+    )
+    sensors: str = key(
+        "ideal",
+        type="string",
+        doc='"ideal": the exact state each sample; "mambo": the Mambo\'s sensors, one sample late, and its estimator.',
+    )
+    rotors: bool = key(
+        False,
+        type="boolean",
+        doc="Mix (f, tau) to the four rotors, each limited to [0, 0.3266 N] (jaxquad.model.rotors).",
+    )
+    noise_scale: float = key(1.0, doc="Factor on the Mambo's sensor noise sigmas (0: noise-free).")
 
     def __post_init__(self):
         if not (isinstance(self.Ts, int | float) and self.Ts > 0):
-            raise ValueError(f"sampling Ts must be a positive number of seconds, got {self.Ts!r}")
+            raise JaxquadError(f"sampling Ts must be a positive number of seconds, got {self.Ts!r}")
         if not (isinstance(self.plant_substeps, int) and self.plant_substeps >= 1):
-            raise ValueError(
+            raise JaxquadError(
                 f"plant_substeps = {self.plant_substeps!r}: Ts must be a whole number (>= 1) of plant steps; "
                 f"give an integer"
             )
         if self.controller_integrator not in INTEGRATORS:
-            raise ValueError(f"unknown controller_integrator {self.controller_integrator!r}; choose one of {INTEGRATORS}")
+            raise JaxquadError(
+                f"unknown controller_integrator {self.controller_integrator!r}; choose one of {INTEGRATORS}"
+            )
         if self.sensors not in SENSOR_KINDS:
-            raise ValueError(f"unknown sensors {self.sensors!r}; choose one of {SENSOR_KINDS}")
+            raise JaxquadError(f"unknown sensors {self.sensors!r}; choose one of {SENSOR_KINDS}")
         if not self.noise_scale >= 0:
-            raise ValueError(f"noise_scale must be >= 0, got {self.noise_scale}")
+            raise JaxquadError(f"noise_scale must be >= 0, got {self.noise_scale}")
 
     def samples_per(self, interval: float, name: str) -> int:
         """interval / Ts as an integer, or a ValueError naming the interval."""
         n = interval / self.Ts
         if abs(n - round(n)) > 1e-9 * max(n, 1.0) or round(n) < 1:
-            raise ValueError(f"{name} = {interval} s is not a whole number of samples Ts = {self.Ts} s")
+            raise JaxquadError(f"{name} = {interval} s is not a whole number of samples Ts = {self.Ts} s")
         return round(n)
 
 
@@ -204,7 +246,7 @@ def plant_steps(Ts: float, plant_dt: float) -> int:
     """Ts / plant_dt as an integer number of plant steps, or a ValueError naming both."""
     n = Ts / plant_dt
     if not plant_dt > 0 or abs(n - round(n)) > 1e-9 * max(n, 1.0) or round(n) < 1:
-        raise ValueError(f"Ts = {Ts} s is not a whole number of plant steps plant_dt = {plant_dt} s")
+        raise JaxquadError(f"Ts = {Ts} s is not a whole number of plant steps plant_dt = {plant_dt} s")
     return round(n)
 
 

@@ -1,2 +1,4 @@
-"""Layer 5, studies over many rollouts: gradient tuning (tuning) and gain/path/start sweeps (sweep). They take built
-objects (controller, loop, parameters), never configuration files. Imports the layers below."""
+"""Layer 5, studies over many rollouts: gain tuning (tuning: adam and the gradient-free searches behind one driver),
+gain/path/start sweeps (sweep), the convergence study (convergence), the sample-time study (sample_time) and the
+saturation comparison's sweep (compare). They take a built problem (problem.Problem), never a configuration file.
+Imports the layers below."""

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.files import atomic
 
 
@@ -31,21 +32,23 @@ def load(path: str | os.PathLike, fingerprint: str, what: str, missing: str, for
     """The arrays saved at path by a run with this fingerprint.
 
     Raises:
-        ValueError: no file (`missing` says what to do), a file that is not a readable .npz of plain arrays, or one
+        JaxquadError: no file (`missing` says what to do), a file that is not a readable .npz of plain arrays, or one
             written with other settings (`foreign` says what to do). Each message names the file.
     """
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"--resume: no {what} at {path}; {missing}")
+        raise JaxquadError(f"--resume: no {what} at {path}; {missing}")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except (OSError, EOFError, ValueError, zipfile.BadZipFile) as e:
-        raise ValueError(f"{path} is not a readable {what} ({type(e).__name__}: {e}); delete it and start afresh "
-                         "without --resume") from None  # fmt: skip
+        raise JaxquadError(
+            f"{path} is not a readable {what} ({type(e).__name__}: {e}); delete it and start afresh without --resume"
+        ) from None
     if "fingerprint" not in data:
-        raise ValueError(f"{path} is not a jaxquad {what} (it has no fingerprint); delete it and start afresh without "
-                         "--resume")  # fmt: skip
+        raise JaxquadError(
+            f"{path} is not a jaxquad {what} (it has no fingerprint); delete it and start afresh without --resume"
+        )
     if str(data["fingerprint"]) != fingerprint:
-        raise ValueError(f"--resume: {path} {foreign}")
+        raise JaxquadError(f"--resume: {path} {foreign}")
     return data

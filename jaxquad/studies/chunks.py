@@ -10,15 +10,26 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.core.parallel import gather
 from jaxquad.core.programs import compile_program
 from jaxquad.studies import checkpoints
 
 
-def fly_in_chunks(fn: Callable, arguments: Callable[[int], tuple[np.ndarray, tuple]], total: int, chunk: int,
-                  results: dict[str, np.ndarray], out: str | None, fingerprint: str, resume: bool, what: str,
-                  name: str, progress: bool) -> dict:  # fmt: skip
+def fly_in_chunks(
+    fn: Callable,
+    arguments: Callable[[int], tuple[np.ndarray, tuple]],
+    total: int,
+    chunk: int,
+    results: dict[str, np.ndarray],
+    out: str | None,
+    fingerprint: str,
+    resume: bool,
+    what: str,
+    name: str,
+    progress: bool,
+) -> dict:
     """Fill results[k][i] for every rollout i < total, chunk by chunk, and return the timing.
 
     arguments(c) gives chunk c's rollout indices (chunk of them; the last chunk wraps round, so that every chunk
@@ -28,25 +39,33 @@ def fly_in_chunks(fn: Callable, arguments: Callable[[int], tuple[np.ndarray, tup
     `name` its scenario (in the progress bar).
 
     Raises:
-        ValueError: resume without out, or a progress file that is missing, unreadable, incomplete or another run's.
+        JaxquadError: resume without out, or a progress file that is missing, unreadable, incomplete or another run's.
     """
     from tqdm.auto import tqdm
 
     if resume and out is None:
-        raise ValueError("resume continues from OUT/progress.npz: give the folder of the interrupted run as out")
+        raise JaxquadError("resume continues from OUT/progress.npz: give the folder of the interrupted run as out")
     n_chunks = -(-total // chunk)
     path = None if out is None else Path(out) / "progress.npz"
     done = 0
     if resume:
-        saved = checkpoints.load(path, fingerprint, "progress file", f"run without --resume to start the {what}",
-                                 f"belongs to another {what} (its scenario or settings differ)")  # fmt: skip
+        assert path is not None  # out is given when resuming (checked above)
+        saved = checkpoints.load(
+            path,
+            fingerprint,
+            "progress file",
+            f"run without --resume to start the {what}",
+            f"belongs to another {what} (its scenario or settings differ)",
+        )
         try:
             done = int(saved["chunks_done"])
             for k in results:
                 results[k][...] = saved[k]
         except (KeyError, ValueError) as e:
-            raise ValueError(f"the progress file {path} is incomplete ({type(e).__name__}: {e}); delete it and start "
-                             "afresh without --resume") from None  # fmt: skip
+            raise JaxquadError(
+                f"the progress file {path} is incomplete ({type(e).__name__}: {e}); delete it and start "
+                "afresh without --resume"
+            ) from None
     program = compile_program(fn, arguments(done)[1]) if done < n_chunks else None
     writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
     t0 = time.perf_counter()
@@ -54,6 +73,7 @@ def fly_in_chunks(fn: Callable, arguments: Callable[[int], tuple[np.ndarray, tup
     for c in range(done, n_chunks):
         stop_if_interrupted()
         flat, args = arguments(c)
+        assert program is not None  # compiled whenever a chunk is left (done < n_chunks)
         m = gather(program.run(args))
         n = min(chunk, total - c * chunk)
         for k in results:
@@ -62,5 +82,8 @@ def fly_in_chunks(fn: Callable, arguments: Callable[[int], tuple[np.ndarray, tup
             checkpoints.save(path, fingerprint, chunks_done=c + 1, **results)
         bar.update(1)
     bar.close()
-    return {"compile_s": 0.0 if program is None else program.timing.compile_s, "run_s": time.perf_counter() - t0,
-            "chunks_this_session": n_chunks - done}  # fmt: skip
+    return {
+        "compile_s": 0.0 if program is None else program.timing.compile_s,
+        "run_s": time.perf_counter() - t0,
+        "chunks_this_session": n_chunks - done,
+    }

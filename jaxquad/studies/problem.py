@@ -6,32 +6,59 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import jax
 
+from jaxquad.core.keys import Key
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec
 from jaxquad.sim.loop import Loop
 from jaxquad.sim.settings import LoopParams, Sampling, Simulation
 
+if TYPE_CHECKING:  # the studies import this module: their settings are named for the type checker alone
+    from jaxquad.studies.sweep import SweepSpec
+    from jaxquad.studies.tuning.config import TuningConfig
+
 
 class Problem(Protocol):
-    """A closed loop to fly, its numbers and its starts, with the study sections that came with it."""
+    """A closed loop to fly, its numbers and its starts, with the study sections that came with it. Its members are
+    read-only (properties), so that a frozen dataclass (Scenario) is one."""
 
-    name: str
-    resolved: dict
-    """The settings as plain values (what a study's output records and its checkpoints fingerprint)."""
-    controller: Any
-    params: LoopParams
-    initial: PlantState
-    """The nominal initial plant state."""
-    controller_initial: Any
-    """The controller's start where it has state and it is given (None: controller.init)."""
-    simulation: Simulation
-    sampling: Sampling | None
-    batch: BatchSpec | None
-    """How initial states are drawn around `initial` (None: the nominal start alone)."""
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def resolved(self) -> dict:
+        """The settings as plain values (what a study's output records and its checkpoints fingerprint)."""
+        ...
+
+    @property
+    def controller(self) -> Any: ...
+
+    @property
+    def params(self) -> LoopParams: ...
+
+    @property
+    def initial(self) -> PlantState:
+        """The nominal initial plant state."""
+        ...
+
+    @property
+    def controller_initial(self) -> Any:
+        """The controller's start where it has state and it is given (None: controller.init)."""
+        ...
+
+    @property
+    def simulation(self) -> Simulation: ...
+
+    @property
+    def sampling(self) -> Sampling | None: ...
+
+    @property
+    def batch(self) -> BatchSpec | None:
+        """How initial states are drawn around `initial` (None: the nominal start alone)."""
+        ...
 
     @property
     def loop(self) -> Loop: ...
@@ -40,11 +67,11 @@ class Problem(Protocol):
         """One noise key per batch member."""
         ...
 
-    def tuning(self, overrides: dict | None = None) -> Any:
+    def tuning(self, overrides: dict | None = None) -> TuningConfig:
         """The checked [tuning] settings (a TuningConfig) with overrides over them."""
         ...
 
-    def sweep(self, section: dict | None = None) -> Any:
+    def sweep(self, section: dict | None = None) -> SweepSpec:
         """The checked [sweep] settings (a SweepSpec), `section` instead of the problem's own if given."""
         ...
 
@@ -67,3 +94,6 @@ class Section:
     """Whether the resolved scenario records the section with every default filled in (else as given)."""
     names: Callable[[], dict[str, dict[str, tuple[str, ...]]]] = lambda: {}
     """{sub-table: {variant: names it accepts}}, variant a controller or trajectory kind, or "" for all."""
+    keys: dict[str, Key] = dataclasses.field(default_factory=dict)
+    """The keys as the study declares them (jaxquad.core.keys), the source of their documentation; empty:
+    jaxquad.app.keys describes them."""

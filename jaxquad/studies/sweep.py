@@ -33,7 +33,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.files import atomic
+from jaxquad.core.keys import Key
 from jaxquad.core.parallel import batch_mesh, sharded_vmap
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.feasibility import MARGIN
@@ -48,7 +50,7 @@ from jaxquad.model.reference import (
     thrust_min,
 )
 from jaxquad.model.sensors import exact_measurement
-from jaxquad.sim.loop import Loop
+from jaxquad.sim.loop import Loop, control_args
 from jaxquad.sim.metrics import over_survivors, pooled
 from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams
@@ -61,19 +63,35 @@ SWEEP_DEFAULTS = {"kind": "grid", "chunk": 4096, "points": 64, "seed": 0, "gains
 KINDS = ("grid", "random")
 DIAGONALS = ("K_omega", "K_R", "C_omega")
 """Names whose sweep value is a factor on the scenario's diagonal."""
-TRAJECTORY_PARAMETERS = {
-    "circle": {"radius": ("radius", None, "nonnegative"), "rate": ("rate", None, "positive"),
-               "altitude": ("altitude", None, "finite"), "z_amplitude": ("z_amplitude", None, "nonnegative"),
-               "center_x": ("center", 0, "finite"), "center_y": ("center", 1, "finite")},
-    "lemniscate": {"radius": ("radius", None, "nonnegative"), "rate": ("rate", None, "positive"),
-                   "altitude": ("altitude", None, "finite"), "center_x": ("center", 0, "finite"),
-                   "center_y": ("center", 1, "finite")},
-    "hover": {"position_x": ("point", 0, "finite"), "position_y": ("point", 1, "finite"),
-              "position_z": ("point", 2, "finite")},
-}  # fmt: skip
+TRAJECTORY_PARAMETERS: dict[str, dict[str, tuple[str, int | None, str]]] = {
+    "circle": {
+        "radius": ("radius", None, "nonnegative"),
+        "rate": ("rate", None, "positive"),
+        "altitude": ("altitude", None, "finite"),
+        "z_amplitude": ("z_amplitude", None, "nonnegative"),
+        "center_x": ("center", 0, "finite"),
+        "center_y": ("center", 1, "finite"),
+    },
+    "lemniscate": {
+        "radius": ("radius", None, "nonnegative"),
+        "rate": ("rate", None, "positive"),
+        "altitude": ("altitude", None, "finite"),
+        "center_x": ("center", 0, "finite"),
+        "center_y": ("center", 1, "finite"),
+    },
+    "hover": {
+        "position_x": ("point", 0, "finite"),
+        "position_y": ("point", 1, "finite"),
+        "position_z": ("point", 2, "finite"),
+    },
+}
 """[sweep.trajectory] names by [trajectory] kind: (the path's field, its entry or None, the values allowed)."""
-PATH_KINDS = {Circle: "circle", Lemniscate: "lemniscate", Hover: "hover"}
-BOUNDS = {"positive": (lambda v: v > 0, "> 0"), "nonnegative": (lambda v: v >= 0, ">= 0"), "finite": (lambda v: True, "finite")}
+PATH_KINDS: dict[type, str] = {Circle: "circle", Lemniscate: "lemniscate", Hover: "hover"}
+BOUNDS = {
+    "positive": (lambda v: v > 0, "> 0"),
+    "nonnegative": (lambda v: v >= 0, ">= 0"),
+    "finite": (lambda v: True, "finite"),
+}
 PREFIXES = {"trajectory": "trajectory.", "initial": "initial."}
 PERCENTILES = (50, 90)
 METRICS = ("mean_position_error", "settling_time", "max_position_error")
@@ -86,7 +104,7 @@ def columns(names: tuple[str, ...], group: str) -> tuple[tuple[int, str], ...]:
     if group == "gains":
         return tuple((i, n) for i, n in enumerate(names) if "." not in n)
     prefix = PREFIXES[group]
-    return tuple((i, n[len(prefix):]) for i, n in enumerate(names) if n.startswith(prefix))
+    return tuple((i, n[len(prefix) :]) for i, n in enumerate(names) if n.startswith(prefix))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,67 +124,83 @@ def _axis(table: str, name: str, value, kind: str, bound: str, rng, points: int)
     if kind == "grid":
         v = np.asarray(value, dtype=np.float64).ravel()
         if v.size == 0:
-            raise ValueError(f"[sweep.{table}] {name} = [] is an empty grid axis: give at least one value")
+            raise JaxquadError(f"[sweep.{table}] {name} = [] is an empty grid axis: give at least one value")
     else:
         if not (isinstance(value, dict) and {"low", "high"} <= set(value) and set(value) <= {"low", "high", "log"}):
-            raise ValueError(f"[sweep.{table}] {name} must be {{low = ..., high = ..., log = true|false}} for a random "
-                             f"sweep, got {value!r}")  # fmt: skip
+            raise JaxquadError(
+                f"[sweep.{table}] {name} must be {{low = ..., high = ..., log = true|false}} for a random "
+                f"sweep, got {value!r}"
+            )
         lo, hi, log = float(value["low"]), float(value["high"]), bool(value.get("log", False))
         if not (lo <= hi and (lo > 0 or not log)):
-            raise ValueError(f"[sweep.{table}] {name}: need low <= high (and low > 0 with log = true), got low = {lo}, "
-                             f"high = {hi}")  # fmt: skip
+            raise JaxquadError(
+                f"[sweep.{table}] {name}: need low <= high (and low > 0 with log = true), got low = {lo}, high = {hi}"
+            )
         u = rng.uniform(size=points)
         v = lo * (hi / lo) ** u if log else lo + (hi - lo) * u
     bad = v[~(np.isfinite(v) & ok(v))]
     if bad.size:
-        raise ValueError(f"[sweep.{table}] {name} = {bad[0]:g}: every value must be {wanted}"
-                         + (" (gains are positive and finite)" if table == "gains" else ""))  # fmt: skip
+        raise JaxquadError(
+            f"[sweep.{table}] {name} = {bad[0]:g}: every value must be {wanted}"
+            + (" (gains are positive and finite)" if table == "gains" else "")
+        )
     return v
 
 
-def sweep_spec(section: dict, controller: dict, trajectory_kind: str = "circle", batch: bool = True,
-               formation: bool = False) -> SweepSpec:  # fmt: skip
+def sweep_spec(
+    section: dict, controller: dict, trajectory_kind: str = "circle", batch: bool = True, formation: bool = False
+) -> SweepSpec:
     """SweepSpec from a [sweep] table, for a scenario of the given resolved [controller] and trajectory kind, with or
     without a [batch] (whose spreads [sweep.initial] sweeps), a formation or one drone.
 
     Raises:
-        ValueError: an unknown key, gain or parameter, an empty sweep or grid axis, a value out of range, a bad
+        JaxquadError: an unknown key, gain or parameter, an empty sweep or grid axis, a value out of range, a bad
             range, chunk or points < 1.
     """
     unknown = sorted(set(section) - set(SWEEP_DEFAULTS))
     if unknown:
-        raise ValueError(f"unknown key(s) {unknown} in [sweep]; allowed: {sorted(SWEEP_DEFAULTS)}")
+        raise JaxquadError(f"unknown key(s) {unknown} in [sweep]; allowed: {sorted(SWEEP_DEFAULTS)}")
     s = {**SWEEP_DEFAULTS, **section}
     if s["kind"] not in KINDS:
-        raise ValueError(f"[sweep] kind = {s['kind']!r} is unknown; choose one of {KINDS}")
+        raise JaxquadError(f"[sweep] kind = {s['kind']!r} is unknown; choose one of {KINDS}")
     for key in ("chunk", "points"):
         if not (isinstance(s[key], int) and s[key] >= 1):
-            raise ValueError(f"[sweep] {key} must be a positive integer, got {s[key]!r}")
+            raise JaxquadError(f"[sweep] {key} must be a positive integer, got {s[key]!r}")
     for table in ("gains", "trajectory", "initial"):
         if not isinstance(s[table], dict):
-            raise ValueError(f"[sweep.{table}] must be a table of names and values, got {s[table]!r}")
+            raise JaxquadError(f"[sweep.{table}] must be a table of names and values, got {s[table]!r}")
     if not (s["gains"] or s["trajectory"] or s["initial"]):
-        raise ValueError("[sweep.gains] is empty (and so are [sweep.trajectory] and [sweep.initial]): give at least "
-                         "one name and its values, e.g. k_rho = [1.0, 1.8]")  # fmt: skip
+        raise JaxquadError(
+            "[sweep.gains] is empty (and so are [sweep.trajectory] and [sweep.initial]): give at least "
+            "one name and its values, e.g. k_rho = [1.0, 1.8]"
+        )
     for name in s["gains"]:
         if name not in tunable(controller, formation):
-            raise ValueError(f"unknown gain {name!r} in [sweep.gains] for controller kind {controller['kind']!r}"
-                             + (" (k_int needs [controller] integral)" if name == "k_int" else "")
-                             + (" (it couples a formation: it needs [formation])" if name in COUPLING_GAINS else "")
-                             + f"; sweepable: {list(tunable(controller, formation))}")  # fmt: skip
+            raise JaxquadError(
+                f"unknown gain {name!r} in [sweep.gains] for controller kind {controller['kind']!r}"
+                + (" (k_int needs [controller] integral)" if name == "k_int" else "")
+                + (" (it couples a formation: it needs [formation])" if name in COUPLING_GAINS else "")
+                + f"; sweepable: {list(tunable(controller, formation))}"
+            )
     if formation and s["trajectory"]:
-        raise ValueError("[sweep.trajectory] moves one drone's path; a formation's drones each fly their own offset "
-                         "path: sweep gains or [sweep.initial] instead")  # fmt: skip
+        raise JaxquadError(
+            "[sweep.trajectory] moves one drone's path; a formation's drones each fly their own offset "
+            "path: sweep gains or [sweep.initial] instead"
+        )
     allowed = TRAJECTORY_PARAMETERS[trajectory_kind]
     for name in s["trajectory"]:
         if name not in allowed:
-            raise ValueError(f"unknown parameter {name!r} in [sweep.trajectory] for [trajectory] kind "
-                             f"{trajectory_kind!r}; sweepable: {list(allowed)}")  # fmt: skip
+            raise JaxquadError(
+                f"unknown parameter {name!r} in [sweep.trajectory] for [trajectory] kind "
+                f"{trajectory_kind!r}; sweepable: {list(allowed)}"
+            )
     for name in s["initial"]:
         if name not in SPREADS:
-            raise ValueError(f"unknown parameter {name!r} in [sweep.initial]; sweepable: the [batch] spreads {list(SPREADS)}")
+            raise JaxquadError(
+                f"unknown parameter {name!r} in [sweep.initial]; sweepable: the [batch] spreads {list(SPREADS)}"
+            )
     if s["initial"] and not batch:
-        raise ValueError("[sweep.initial] sweeps the spreads of [batch]: add a [batch] section (size = ...)")
+        raise JaxquadError("[sweep.initial] sweeps the spreads of [batch]: add a [batch] section (size = ...)")
     entries = [("gains", n, n, "positive") for n in expand(s["gains"], controller, formation)]
     entries += [("trajectory", n, PREFIXES["trajectory"] + n, allowed[n][2]) for n in s["trajectory"]]
     entries += [("initial", n, PREFIXES["initial"] + n, "nonnegative") for n in s["initial"]]
@@ -177,28 +211,49 @@ def sweep_spec(section: dict, controller: dict, trajectory_kind: str = "circle",
 
 
 def _check_section(given: dict, resolved: dict) -> SweepSpec:
-    return sweep_spec(given, resolved["controller"], resolved["trajectory"]["kind"], batch="batch" in resolved,
-                      formation="formation" in resolved)  # fmt: skip
+    return sweep_spec(
+        given,
+        resolved["controller"],
+        resolved["trajectory"]["kind"],
+        batch="batch" in resolved,
+        formation="formation" in resolved,
+    )
 
 
 SECTION = Section(
-    defaults=SWEEP_DEFAULTS, check=_check_section, fill_defaults=False,
-    names=lambda: {"gains": {kind: tunable({"kind": kind, "integral": "position"}) for kind in TUNABLE}
-                   | {"formation": COUPLING_GAINS},
-                   "trajectory": {k: tuple(v) for k, v in TRAJECTORY_PARAMETERS.items()}, "initial": {"": SPREADS}},
-)  # fmt: skip
-"""[sweep] as the configuration sees it (jaxquad.app.schema): recorded as given, its sub-tables' names by kind."""
+    defaults=SWEEP_DEFAULTS,
+    check=_check_section,
+    fill_defaults=False,
+    names=lambda: {
+        "gains": {kind: tunable({"kind": kind, "integral": "position"}) for kind in TUNABLE}
+        | {"formation": COUPLING_GAINS},
+        "trajectory": {k: tuple(v) for k, v in TRAJECTORY_PARAMETERS.items()},
+        "initial": {"": SPREADS},
+    },
+    keys={
+        name: Key(default=SWEEP_DEFAULTS[name], type=type_, doc=doc)
+        for name, (type_, doc) in {
+            "kind": ("string", '"grid" (the product of all axes) | "random" (`points` draws of all ranges).'),
+            "chunk": ("integer", "Rollouts per compiled call: memory stays bounded whatever the sweep's size."),
+            "points": ("integer", 'kind = "random": number of points.'),
+            "seed": ("integer", 'kind = "random": seed of the draws.'),
+        }.items()
+    },
+)
+"""[sweep] as the configuration sees it (jaxquad.app.schema): recorded as given, its sub-tables' names by kind, its
+keys' meanings (sweep_spec checks them; the sub-tables' names are described in jaxquad.app.keys)."""
 
 
 def with_gains(gains, names: tuple[str, ...], row: jax.Array):
     """gains with each gain name of names set to its value in row (a diagonal scaled by it); other columns ignored."""
     updates: dict[str, Any] = {}
-    for name, v in zip(names, row):
+    for name, v in zip(names, row, strict=True):
         if "." in name:
             continue
         if name in ELEMENTS:
             field, i = ELEMENTS[name]
-            updates[field] = updates.get(field, getattr(gains, field)).at[..., i].set(v)  # every drone's, in a formation
+            # every drone's, in a formation
+            updates[field] = updates.get(field, getattr(gains, field)).at[..., i].set(v)
         elif name in DIAGONALS:
             updates[name] = gain_value(gains, name) * v
         else:
@@ -227,21 +282,23 @@ def with_point(params: LoopParams, names: tuple[str, ...], row: jax.Array, horiz
     if trajectory:
         path = with_path(reference.path, trajectory, row)
         reference = Reference(path=path, f_min=jnp.asarray(thrust_min(path, params.model, horizon)), horizon=horizon)
-    return LoopParams(gains=with_gains(params.gains, names, row), plant=params.plant, model=params.model,
-                      reference=reference)  # fmt: skip
+    return LoopParams(
+        gains=with_gains(params.gains, names, row), plant=params.plant, model=params.model, reference=reference
+    )
 
 
 def check_points(scenario: Problem, spec: SweepSpec) -> None:
     """Every point flyable: L3 > 2 L2 / L1 where an observer gain is swept (Sec. 5.2), and a feasible path (f_r > 0,
     r33 > -1 over the horizon, as check_feasible) where a trajectory parameter is; else a ValueError naming the
     point."""
-    gains, name = scenario.params.gains, lambda row: dict(zip(spec.names, row.tolist()))  # noqa: E731
+    gains, name = scenario.params.gains, lambda row: dict(zip(spec.names, row.tolist(), strict=True))  # noqa: E731
     if {"L1", "L2", "L3"} & set(spec.names):
         for row in spec.values:
             L1, L2, L3 = np.asarray(with_gains(gains, spec.names, jnp.asarray(row)).L)
             if not L3 > 2 * L2 / L1:
-                raise ValueError(f"the point {name(row)} violates L3 > 2 L2 / L1 ({L3:g} <= {2 * L2 / L1:g}); narrow "
-                                 "the L ranges")  # fmt: skip
+                raise JaxquadError(
+                    f"the point {name(row)} violates L3 > 2 L2 / L1 ({L3:g} <= {2 * L2 / L1:g}); narrow the L ranges"
+                )
     trajectory = columns(spec.names, "trajectory")
     if not trajectory:
         return
@@ -292,15 +349,17 @@ def sweep_chunk(base: SweepBase, names: tuple[str, ...], rows, offsets, keys, me
         x = base.loop.each(perturb, (0, 0, None))(base.nominal, offset, spreads_at(base.spreads, names, row))
         c = c0
         if c0 is not None and new_path:  # build()'s estimator start, for this point's path
-            c = controller.init(p.gains, p.model, p.reference, exact_measurement(jnp.zeros(()), base.nominal))
+            c = controller.init(control_args(p), exact_measurement(jnp.zeros(()), base.nominal))
             if base.c0_given:
                 given = base.c0_given
                 c = eqx.tree_at(lambda e: [getattr(e, k) for k in given], c, [getattr(c0, k) for k in given])
-        r = rollout(base.loop, p, x, c, key, keep_states=False)
+        r = rollout(base.loop, p, x, c0=c, key=key, keep_states=False)
         if r.formation is None:
             return {k: getattr(r.metrics, k) for k in (*METRICS, "diverged")}
         m = pooled(r.metrics)  # a formation's drones pooled, and its own measures
-        return {k: getattr(m, k) for k in (*METRICS, "diverged")} | {k: getattr(r.formation, k) for k in FORMATION_METRICS}
+        return {k: getattr(m, k) for k in (*METRICS, "diverged")} | {
+            k: getattr(r.formation, k) for k in FORMATION_METRICS
+        }
 
     return sharded_vmap(one, (rows, offsets, keys), (0, 0, None if keys is None else 0), mesh=mesh)
 
@@ -316,13 +375,23 @@ def sweep_base(scenario: Problem) -> SweepBase:
     dtype = scenario.initial.rho.dtype
     spreads = jnp.asarray(scenario.batch.spreads if scenario.batch else (0.0,) * len(SPREADS), dtype)
     c0 = scenario.controller_initial
-    given = () if c0 is None else tuple(f.name for f in dataclasses.fields(c0) if f.name in scenario.resolved["initial"])
-    return SweepBase(loop=scenario.loop, params=scenario.params, nominal=scenario.initial, spreads=spreads, c0=c0,
-                     c0_given=given)  # fmt: skip
+    given = (
+        () if c0 is None else tuple(f.name for f in dataclasses.fields(c0) if f.name in scenario.resolved["initial"])
+    )
+    return SweepBase(
+        loop=scenario.loop, params=scenario.params, nominal=scenario.initial, spreads=spreads, c0=c0, c0_given=given
+    )
 
 
-def sweep(scenario: Problem, spec: SweepSpec | dict | None = None, out: str | None = None, resume: bool = False,
-          progress: bool = True, devices: int | None = None) -> dict:  # fmt: skip
+def sweep(
+    scenario: Problem,
+    spec: SweepSpec | dict | None = None,
+    *,
+    out: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    devices: int | None = None,
+) -> dict:
     """Run a sweep of scenario from Python: spec is a [sweep] table as a dict (the same keys and checks as in a
     scenario file), a SweepSpec, or None for the scenario's own [sweep]. Returns what sweep.json holds (run_sweep).
 
@@ -334,8 +403,14 @@ def sweep(scenario: Problem, spec: SweepSpec | dict | None = None, out: str | No
     return run_sweep(scenario, spec, out, resume=resume, progress=progress, devices=devices)
 
 
-def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool = False, progress: bool = True,
-              devices: int | None = None) -> dict:  # fmt: skip
+def run_sweep(
+    scenario: Problem,
+    spec: SweepSpec,
+    out: str | None,
+    resume: bool = False,
+    progress: bool = True,
+    devices: int | None = None,
+) -> dict:
     """Fly every (point, member) pair, chunk by chunk, each chunk split over the first `devices` JAX devices
     (default: all, of every process after jax.distributed); progress (per-rollout metrics, chunks done) is saved to
     OUT/progress.npz after each chunk (out = None: nowhere), and `resume` continues from it. Returns the per-point
@@ -344,8 +419,11 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
     B = 1 if scenario.batch is None else scenario.batch.size
     dtype = scenario.initial.rho.dtype
     n = scenario.controller.drones  # a formation's drones are each moved on their own
-    offsets_all = (unit_offsets(scenario.batch.seed, B * max(n, 1), dtype) if scenario.batch
-                   else jnp.zeros((max(n, 1), len(SPREADS), 3), dtype))  # fmt: skip
+    offsets_all = (
+        unit_offsets(scenario.batch.seed, B * max(n, 1), dtype)
+        if scenario.batch
+        else jnp.zeros((max(n, 1), len(SPREADS), 3), dtype)
+    )
     if n:
         offsets_all = offsets_all.reshape(-1, n, len(SPREADS), 3)
     keys_all = None if scenario.sampling is None else scenario.noise_keys()
@@ -356,7 +434,7 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
     base = sweep_base(scenario)
     available = jax.devices()  # every process's, once jax.distributed is initialised
     if devices is not None and not 1 <= devices <= len(available):
-        raise ValueError(f"devices = {devices}: there are {len(available)} JAX devices; choose 1 to {len(available)}")
+        raise JaxquadError(f"devices = {devices}: there are {len(available)} JAX devices; choose 1 to {len(available)}")
     mesh = batch_mesh(available[:devices])
 
     def chunk_arguments(c):
@@ -365,8 +443,19 @@ def run_sweep(scenario: Problem, spec: SweepSpec, out: str | None, resume: bool 
         keys = None if keys_all is None else keys_all[member]
         return flat, (base, spec.names, jnp.asarray(spec.values[point]), offsets_all[member], keys, mesh)
 
-    timing = fly_in_chunks(sweep_chunk, chunk_arguments, total, chunk, results, out,
-                           _fingerprint(scenario.resolved, spec, chunk), resume, "sweep", scenario.name, progress)
+    timing = fly_in_chunks(
+        sweep_chunk,
+        chunk_arguments,
+        total,
+        chunk,
+        results,
+        out,
+        _fingerprint(scenario.resolved, spec, chunk),
+        resume,
+        "sweep",
+        scenario.name,
+        progress,
+    )
     return point_rows(scenario, spec, results, B) | {"timing": timing}
 
 
@@ -392,12 +481,22 @@ def point_rows(scenario, spec: SweepSpec, results: dict, B: int) -> dict:
     for p, values in enumerate(spec.values):
         sl = slice(p * B, (p + 1) * B)
         d = results["diverged"][sl]
-        row = {"point": p, **dict(zip(spec.names, values.tolist())), "members": B, "diverged": int(np.sum(d))}
+        row = {
+            "point": p,
+            **dict(zip(spec.names, values.tolist(), strict=True)),
+            "members": B,
+            "diverged": int(np.sum(d)),
+        }
         for k in (k for k in (*METRICS, *FORMATION_METRICS) if k in results):
             row |= {f"{k}_{s}": over_survivors(results[k][sl], d, f) for s, f in stats.items()}
         rows.append(row)
-    return {"scenario": scenario.resolved | {"name": scenario.name}, "names": list(spec.names), "kind": spec.kind,
-            "base_point": base_point(scenario, spec), "points": rows}  # fmt: skip
+    return {
+        "scenario": scenario.resolved | {"name": scenario.name},
+        "names": list(spec.names),
+        "kind": spec.kind,
+        "base_point": base_point(scenario, spec),
+        "points": rows,
+    }
 
 
 def best_point(doc: dict) -> dict | None:
@@ -414,4 +513,7 @@ def write_table(doc: dict, path: str) -> None:
     with atomic(path) as fh:
         fh.write(",".join(cols) + "\n")
         for r in rows:
-            fh.write(",".join("" if r[c] is None else f"{r[c]:.10g}" if isinstance(r[c], float) else str(r[c]) for c in cols) + "\n")
+            fh.write(
+                ",".join("" if r[c] is None else f"{r[c]:.10g}" if isinstance(r[c], float) else str(r[c]) for c in cols)
+                + "\n"
+            )

@@ -23,6 +23,7 @@ from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.reference import reference_state
 from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.loop import control_args
 from jaxquad.studies.convergence.study import (
     EQUILIBRIA,
     OUTCOMES,
@@ -44,11 +45,11 @@ NEAR = 0.1
 FAILURE_CLASSES = {
     "near an undesired equilibrium": f"the end's R_e lies within {NEAR} rad of a rotation by pi about e1, e2 or e3",
     "inverted, position runs off": "not converged, more than pi/2 from R_e = I at the start: the thrust points down "
-                                   "for a while and the position error grows past what the horizon brings back",
+    "for a while and the position error grows past what the horizon brings back",
     "slow translational recovery": "not converged, attitude error below pi/2: the position error is still in its "
-                                   "saturated recovery at the horizon",
+    "saturated recovery at the horizon",
     "slowest converging": "still converged: the search raised its late error but found no failure",
-}  # fmt: skip
+}
 """How the end of a search is classed, in this order."""
 FLIPS = np.stack([np.diag(d) for d in ((1.0, -1.0, -1.0), (-1.0, 1.0, -1.0), (-1.0, -1.0, 1.0))])
 
@@ -100,13 +101,13 @@ def initial_attitude_error(base: ConvergenceBase, start: Start, radii, theta: di
 
     def one(start, theta):
         y = exact_measurement(jnp.zeros(()), _moved(start, radii, theta))
-        return ctrl.errors(p.gains, p.model, p.reference, y, ctrl.init(p.gains, p.model, p.reference, y)).R_e
+        return ctrl.errors(control_args(p), y, ctrl.init(control_args(p), y)).R_e
 
     return jax.vmap(one)(start, theta)
 
 
 @eqx.filter_jit
-def evaluate(base: ConvergenceBase, start: Start, radii, theta: dict, keys):
+def start_outcome(base: ConvergenceBase, start: Start, radii, theta: dict, keys):
     """J, RESULTS and the gradient of J at theta for every search (a gradient that is not finite: zero, flagged)."""
 
     def one(start, th, key):
@@ -117,7 +118,9 @@ def evaluate(base: ConvergenceBase, start: Start, radii, theta: dict, keys):
     return jax.vmap(one, in_axes=(0, 0, None if keys is None else 0))(start, theta, keys)
 
 
-def search(base: ConvergenceBase, spec: ConvergenceSpec, starts: tuple, keys, steps: int = STEPS) -> list[dict]:
+def gradient_search(
+    base: ConvergenceBase, spec: ConvergenceSpec, starts: tuple, keys, steps: int = STEPS
+) -> list[dict]:
     """Gradient ascent with backtracking from K starts (error tuples (K, ...) as error_starts gives them; keys (K,)
     or None): each search steps STEP along its normalised gradient, keeps a step that raises J (and lengthens the
     next by GROW), and otherwise stays and halves it. One report per search: its start and its end."""
@@ -125,7 +128,7 @@ def search(base: ConvergenceBase, spec: ConvergenceSpec, starts: tuple, keys, st
     K, dtype = start.rho_r.shape[0], start.rho_r.dtype
     radii = jnp.asarray([spec.position, spec.velocity, spec.rate], dtype)
     theta = {k: np.zeros((K, 3)) for k in ("phi", "d_rho", "d_v", "d_omega")}
-    here = jax.tree.map(np.asarray, evaluate(base, start, radii, theta, keys))
+    here = jax.tree.map(np.asarray, start_outcome(base, start, radii, theta, keys))
     first, eta, nonfinite, history = (theta, *here), np.full(K, STEP), np.asarray(here[3], int), [here[0]]
     for _ in range(steps):
         stop_if_interrupted()
@@ -133,29 +136,36 @@ def search(base: ConvergenceBase, spec: ConvergenceSpec, starts: tuple, keys, st
         norm = np.sqrt(sum(np.sum(v**2, axis=1) for v in g.values()))
         direction = {k: v / np.where(norm > 0, norm, 1.0)[:, None] for k, v in g.items()}
         proposal = {k: theta[k] + eta[:, None] * direction[k] for k in theta}
-        there = jax.tree.map(np.asarray, evaluate(base, start, radii, proposal, keys))
+        there = jax.tree.map(np.asarray, start_outcome(base, start, radii, proposal, keys))
         nonfinite += there[3]
         up = there[0] > J
-        pick = lambda new, old: np.where(up.reshape((-1,) + (1,) * (np.ndim(new) - 1)), new, old)  # noqa: E731
+        pick = lambda new, old, up=up: np.where(up.reshape((-1,) + (1,) * (np.ndim(new) - 1)), new, old)  # noqa: E731
         theta, here = jax.tree.map(pick, proposal, theta), jax.tree.map(pick, there, here)
         eta = np.where(up, GROW * eta, 0.5 * eta)
         history.append(here[0])
-    R_e = {name: np.asarray(initial_attitude_error(base, start, radii, th)) for name, th in
-           (("start", first[0]), ("end", theta))}  # fmt: skip
+    R_e = {
+        name: np.asarray(initial_attitude_error(base, start, radii, th))
+        for name, th in (("start", first[0]), ("end", theta))
+    }
     ends = {"theta": theta, "J": here[0], "results": here[1]}
     starts_ = {"theta": first[0], "J": first[1], "results": first[2]}
-    history = np.stack(history, axis=1)
-    return [_report(k, starts_, ends, R_e, history[k], int(nonfinite[k])) for k in range(K)]
+    stacked = np.stack(history, axis=1)
+    return [_report(k, starts_, ends, R_e, stacked[k], int(nonfinite[k])) for k in range(K)]
 
 
 def _state(s: dict, R_e: np.ndarray, k: int) -> dict:
     res = {name: v[k] for name, v in s["results"].items()}
-    return {"J": float(s["J"][k]), "outcome": OUTCOMES[int(outcome(res))],
-            **{n: (bool(res[n]) if n in ("converged", "diverged") else float(res[n])) for n in RESULTS},
-            "move": {n: v[k].tolist() for n, v in s["theta"].items()},
-            "R_e_rotation_vector": np.asarray(so3.log(jnp.asarray(R_e[k]))).tolist(),
-            "distance_to_equilibria": {e: float(np.asarray(so3.rotation_angle(jnp.asarray(F.T @ R_e[k]))))
-                                       for e, F in zip(EQUILIBRIA, FLIPS)}}  # fmt: skip
+    return {
+        "J": float(s["J"][k]),
+        "outcome": OUTCOMES[int(outcome(res))],
+        **{n: (bool(res[n]) if n in ("converged", "diverged") else float(res[n])) for n in RESULTS},
+        "move": {n: v[k].tolist() for n, v in s["theta"].items()},
+        "R_e_rotation_vector": np.asarray(so3.log(jnp.asarray(R_e[k]))).tolist(),
+        "distance_to_equilibria": {
+            e: float(np.asarray(so3.rotation_angle(jnp.asarray(F.T @ R_e[k]))))
+            for e, F in zip(EQUILIBRIA, FLIPS, strict=True)
+        },
+    }
 
 
 def _report(k: int, first: dict, best: dict, R_e: dict, history: np.ndarray, nonfinite: int) -> dict:
@@ -167,9 +177,15 @@ def _report(k: int, first: dict, best: dict, R_e: dict, history: np.ndarray, non
         kind = "inverted, position runs off" if end["initial_angle"] > np.pi / 2 else "slow translational recovery"
     else:
         kind = "slowest converging"
-    return {"start": start, "end": end, "J_history": history.tolist(), "nonfinite_gradients": nonfinite,
-            "nearest_equilibrium": nearest, "distance_to_nearest": end["distance_to_equilibria"][nearest],
-            "failure_class": kind}  # fmt: skip
+    return {
+        "start": start,
+        "end": end,
+        "J_history": history.tolist(),
+        "nonfinite_gradients": nonfinite,
+        "nearest_equilibrium": nearest,
+        "distance_to_nearest": end["distance_to_equilibria"][nearest],
+        "failure_class": kind,
+    }
 
 
 def worst_starts(doc: dict, K: int) -> np.ndarray:

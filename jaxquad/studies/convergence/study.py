@@ -22,6 +22,8 @@ for a start at an undesired equilibrium, how long the closed loop held it there.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -29,22 +31,35 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.core import so3
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.files import atomic
+from jaxquad.core.keys import Key
 from jaxquad.core.parallel import batch_mesh, sharded_vmap
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import ball
 from jaxquad.model.reference import reference_state
 from jaxquad.model.sensors import exact_measurement
-from jaxquad.sim.loop import Loop
+from jaxquad.sim.loop import Loop, control_args
 from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams
 from jaxquad.studies import checkpoints
 from jaxquad.studies.chunks import fly_in_chunks
 from jaxquad.studies.problem import Problem, Section
 
-CONVERGENCE_DEFAULTS = {"samples": 100_000, "seed": 0, "position": 1.0, "velocity": 1.0, "rate": 1.0,
-                        "stratified": 0.1, "perturbation": 1e-3, "tolerance": 0.01, "relative_tolerance": 0.01,
-                        "attitude_tolerance": 1e-3, "window": 0.1, "chunk": 4096}  # fmt: skip
+CONVERGENCE_DEFAULTS: dict[str, Any] = {
+    "samples": 100_000,
+    "seed": 0,
+    "position": 1.0,
+    "velocity": 1.0,
+    "rate": 1.0,
+    "stratified": 0.1,
+    "perturbation": 1e-3,
+    "tolerance": 0.01,
+    "relative_tolerance": 0.01,
+    "attitude_tolerance": 1e-3,
+    "window": 0.1,
+    "chunk": 4096,
+}
 CRITERION_KEYS = ("tolerance", "relative_tolerance", "attitude_tolerance", "window")
 """The [convergence] keys of the criterion (the others decide the starts)."""
 EQUILIBRIA = ("pi about e1", "pi about e2", "pi about e3")
@@ -53,8 +68,17 @@ PERTURBED = 8
 CLASSES = (*EQUILIBRIA, *(f"near {e}" for e in EQUILIBRIA), "stratified", "haar")
 """Each start's class, by index (the `kind` of a start)."""
 OUTCOMES = ("converged", "diverged", "undecided")
-RESULTS = ("initial_position_error", "initial_angle", "final_position_error", "final_angle", "max_position_error",
-           "time_to_converge", "time_at_start_angle", "converged", "diverged")  # fmt: skip
+RESULTS = (
+    "initial_position_error",
+    "initial_angle",
+    "final_position_error",
+    "final_angle",
+    "max_position_error",
+    "time_to_converge",
+    "time_at_start_angle",
+    "converged",
+    "diverged",
+)
 """What each start's rollout reports (per-start arrays of the progress file)."""
 PERCENTILES = (50, 90, 99)
 ANGLE_BINS = 12
@@ -99,21 +123,25 @@ class ConvergenceSpec:
 
     def criterion(self) -> dict:
         """The convergence criterion, in words and numbers (the output's `criterion`)."""
-        return {"rule": "converged: over the last `window` of the horizon, the position error stays within "
-                        "max(tolerance, relative_tolerance x its initial value) and the attitude error angle "
-                        "||log R_e|| within attitude_tolerance; diverged: the rollout's divergence test; else "
-                        "undecided. time_to_converge: the first output time from which the run stays in the band.",
-                "tolerance_m": self.tolerance, "relative_tolerance": self.relative_tolerance,
-                "attitude_tolerance_rad": self.attitude_tolerance, "window": self.window}  # fmt: skip
+        return {
+            "rule": "converged: over the last `window` of the horizon, the position error stays within "
+            "max(tolerance, relative_tolerance x its initial value) and the attitude error angle "
+            "||log R_e|| within attitude_tolerance; diverged: the rollout's divergence test; else "
+            "undecided. time_to_converge: the first output time from which the run stays in the band.",
+            "tolerance_m": self.tolerance,
+            "relative_tolerance": self.relative_tolerance,
+            "attitude_tolerance_rad": self.attitude_tolerance,
+            "window": self.window,
+        }
 
 
 def _positive(name: str, value, integer: bool = False, upper: float | None = None):
     kind = int if integer else (int, float)
     if isinstance(value, bool) or not isinstance(value, kind) or not (0 < value < float("inf")):
         what = "a positive integer" if integer else "a positive, finite number"
-        raise ValueError(f"[convergence] {name} must be {what}, got {value!r}")
+        raise JaxquadError(f"[convergence] {name} must be {what}, got {value!r}")
     if upper is not None and not value <= upper:
-        raise ValueError(f"[convergence] {name} must be at most {upper}, got {value!r}")
+        raise JaxquadError(f"[convergence] {name} must be at most {upper}, got {value!r}")
     return value
 
 
@@ -121,35 +149,72 @@ def convergence_spec(section: dict) -> ConvergenceSpec:
     """ConvergenceSpec from a [convergence] table (CONVERGENCE_DEFAULTS where absent).
 
     Raises:
-        ValueError: an unknown key, or a value out of range (named, with what it must be).
+        JaxquadError: an unknown key, or a value out of range (named, with what it must be).
     """
     unknown = sorted(set(section) - set(CONVERGENCE_DEFAULTS))
     if unknown:
-        raise ValueError(f"unknown key(s) {unknown} in [convergence]; allowed: {sorted(CONVERGENCE_DEFAULTS)}")
+        raise JaxquadError(f"unknown key(s) {unknown} in [convergence]; allowed: {sorted(CONVERGENCE_DEFAULTS)}")
     s = {**CONVERGENCE_DEFAULTS, **section}
     special = len(EQUILIBRIA) * (1 + PERTURBED)
     if isinstance(s["samples"], bool) or not isinstance(s["samples"], int) or s["samples"] <= special:
-        raise ValueError(f"[convergence] samples must be an integer above {special} (the {special} starts at and "
-                         f"near the undesired equilibria come first), got {s['samples']!r}")  # fmt: skip
+        raise JaxquadError(
+            f"[convergence] samples must be an integer above {special} (the {special} starts at and "
+            f"near the undesired equilibria come first), got {s['samples']!r}"
+        )
     if isinstance(s["seed"], bool) or not isinstance(s["seed"], int):
-        raise ValueError(f"[convergence] seed must be an integer, got {s['seed']!r}")
+        raise JaxquadError(f"[convergence] seed must be an integer, got {s['seed']!r}")
     for name in ("position", "velocity", "rate"):
         v = s[name]
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v < float("inf"):
-            raise ValueError(f"[convergence] {name} is a radius and must be >= 0 and finite, got {v!r}")
+            raise JaxquadError(f"[convergence] {name} is a radius and must be >= 0 and finite, got {v!r}")
     stratified = s["stratified"]
     if isinstance(stratified, bool) or not isinstance(stratified, int | float) or not 0.0 <= stratified <= 1.0:
-        raise ValueError(f"[convergence] stratified is a fraction of the samples, from 0 to 1, got {stratified!r}")
+        raise JaxquadError(f"[convergence] stratified is a fraction of the samples, from 0 to 1, got {stratified!r}")
     _positive("perturbation", s["perturbation"], upper=0.5)
     for name in ("tolerance", "relative_tolerance", "attitude_tolerance"):
         _positive(name, s[name])
     _positive("window", s["window"], upper=1.0)
     _positive("chunk", s["chunk"], integer=True)
-    return ConvergenceSpec(**{k: (float(v) if isinstance(CONVERGENCE_DEFAULTS[k], float) else v) for k, v in s.items()})
+    values: dict[str, Any] = {k: (float(v) if isinstance(CONVERGENCE_DEFAULTS[k], float) else v) for k, v in s.items()}
+    return ConvergenceSpec(**values)
 
 
-SECTION = Section(defaults=CONVERGENCE_DEFAULTS, check=lambda given, resolved: convergence_spec(given))
-"""[convergence] as the configuration sees it (jaxquad.app.schema)."""
+SECTION = Section(
+    defaults=CONVERGENCE_DEFAULTS,
+    check=lambda given, resolved: convergence_spec(given),
+    keys={
+        name: Key(default=CONVERGENCE_DEFAULTS[name], type=type_, unit=unit, doc=doc)
+        for name, (type_, unit, doc) in {
+            "samples": (
+                "integer",
+                "",
+                "Starts flown (> 27: the undesired equilibria and the 24 starts near them come first).",
+            ),
+            "seed": ("integer", "", "Seed of the random starts."),
+            "position": ("number", "m", "Radius of the ball of position errors."),
+            "velocity": ("number", "m/s", "Radius of the ball of velocity errors."),
+            "rate": ("number", "rad/s", "Radius of the ball of rate errors omega_e."),
+            "stratified": (
+                "number",
+                "",
+                "Fraction of the starts whose attitude-error angles are evenly spaced from 0 to "
+                "pi (the rest: uniform on SO(3)).",
+            ),
+            "perturbation": ("number", "rad", "How far the starts near each undesired equilibrium are turned from it."),
+            "tolerance": ("number", "m", "Floor of the position band of the convergence criterion."),
+            "relative_tolerance": ("number", "", "Position band as a fraction of the initial position error."),
+            "attitude_tolerance": ("number", "rad", "Band of the attitude error angle ||log R_e||."),
+            "window": (
+                "number",
+                "",
+                "Fraction of the horizon, at its end, over which a converged start stays in the band.",
+            ),
+            "chunk": ("integer", "", "Starts per compiled call: memory stays bounded whatever the number of samples."),
+        }.items()
+    },
+)
+"""[convergence] as the configuration sees it (jaxquad.app.schema): its keys' defaults and meanings (convergence_spec
+checks them)."""
 
 
 def _rotations_by(angles: jax.Array, key) -> jax.Array:
@@ -163,30 +228,45 @@ def haar(key, n: int, dtype=jnp.float64) -> jax.Array:
     """n rotations uniform on SO(3) (the Haar measure): unit quaternions uniform on S^3, as matrices."""
     q = jax.random.normal(key, (n, 4), dtype)
     w, x, y, z = (q / jnp.linalg.norm(q, axis=1, keepdims=True)).T
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)  # fmt: skip
+    return jnp.stack(
+        [
+            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
 
 
-def error_starts(spec: ConvergenceSpec, dtype=jnp.float64) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, np.ndarray]:
+def error_starts(
+    spec: ConvergenceSpec, dtype=jnp.float64
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, np.ndarray]:
     """The starts as errors: (R_e (N, 3, 3), position offsets (N, 3) [m], velocity offsets (N, 3) [m/s], omega_e
     (N, 3) [rad/s], class index (N,)), reproducible from spec.seed (see the module's docstring for the order)."""
     N, n_strat = spec.samples, spec.n_stratified
     k = jax.random.split(jax.random.PRNGKey(spec.seed), 6)
     flips = jnp.stack([jnp.diag(jnp.asarray(d, dtype)) for d in ((1, -1, -1), (-1, 1, -1), (-1, -1, 1))])
-    near = flips[:, None] @ _rotations_by(jnp.full(3 * PERTURBED, spec.perturbation, dtype), k[0]).reshape(3, PERTURBED, 3, 3)
+    near = flips[:, None] @ _rotations_by(jnp.full(3 * PERTURBED, spec.perturbation, dtype), k[0]).reshape(
+        3, PERTURBED, 3, 3
+    )
     strat = _rotations_by(jnp.linspace(0.0, jnp.pi, n_strat, dtype=dtype), k[1])
     n_haar = N - spec.special - n_strat
     R_e = jnp.concatenate([flips, near.reshape(-1, 3, 3), strat, haar(k[2], n_haar, dtype)])
-    kind = np.concatenate([np.arange(3), np.repeat(np.arange(3, 6), PERTURBED), np.full(n_strat, 6), np.full(n_haar, 7)])
+    kind = np.concatenate(
+        [np.arange(3), np.repeat(np.arange(3, 6), PERTURBED), np.full(n_strat, 6), np.full(n_haar, 7)]
+    )
     # the equilibria and their neighbours have no other error: the neighbours differ from them by the turn alone
     pure = jnp.arange(N) < spec.special
-    offsets = [jnp.where(pure[:, None], 0.0, jnp.concatenate([jnp.zeros((len(EQUILIBRIA), 3), dtype),
-                                                              ball(key, N - len(EQUILIBRIA), radius, dtype)]))
-               for key, radius in zip(k[3:6], (spec.position, spec.velocity, spec.rate))]  # fmt: skip
-    return R_e, *offsets, kind
+    offsets = [
+        jnp.where(
+            pure[:, None],
+            0.0,
+            jnp.concatenate([jnp.zeros((len(EQUILIBRIA), 3), dtype), ball(key, N - len(EQUILIBRIA), radius, dtype)]),
+        )
+        for key, radius in zip(k[3:6], (spec.position, spec.velocity, spec.rate), strict=True)
+    ]
+    d_rho, d_v, omega_e = offsets
+    return R_e, d_rho, d_v, omega_e, kind
 
 
 def plant_start(controller, params: LoopParams, R_e, d_rho, d_v, omega_e) -> PlantState:
@@ -206,8 +286,8 @@ def plant_start(controller, params: LoopParams, R_e, d_rho, d_v, omega_e) -> Pla
         R = ref.R_r @ Q
         x = PlantState(rho=rho, nu=R.T @ velocity, R=R, omega=omega)
         y = exact_measurement(jnp.zeros((), R.dtype), x)
-        c = controller.init(params.gains, params.model, params.reference, y)
-        return controller.errors(params.gains, params.model, params.reference, y, c)
+        args = control_args(params)
+        return controller.errors(args, y, controller.init(args, y))
 
     zero = jnp.zeros(3, R_e.dtype)
     M = errors(jnp.eye(3, dtype=R_e.dtype), zero).R_e  # R_d^T or R_d
@@ -216,8 +296,9 @@ def plant_start(controller, params: LoopParams, R_e, d_rho, d_v, omega_e) -> Pla
     Q = jnp.where(miss(Q_a) <= miss(Q_b), Q_a, Q_b)
     at_rest = errors(Q, zero).omega_e  # omega_e(omega) = at_rest + s omega with s = +1 or -1
     up, down = omega_e - at_rest, at_rest - omega_e
-    omega = jnp.where(jnp.sum((errors(Q, up).omega_e - omega_e) ** 2) <= jnp.sum((errors(Q, down).omega_e - omega_e) ** 2),
-                      up, down)  # fmt: skip
+    omega = jnp.where(
+        jnp.sum((errors(Q, up).omega_e - omega_e) ** 2) <= jnp.sum((errors(Q, down).omega_e - omega_e) ** 2), up, down
+    )
     R = ref.R_r @ Q
     return PlantState(rho=rho, nu=R.T @ velocity, R=R, omega=omega)
 
@@ -241,7 +322,7 @@ def fly(base: ConvergenceBase, R_e, d_rho, d_v, omega_e, key):
 
 def fly_from(base: ConvergenceBase, x0: PlantState, key):
     """(the rollout, its RESULTS) of one start given by its plant state: the criterion read from the series."""
-    r = rollout(base.loop, base.params, x0, None, key, keep_states=False)
+    r = rollout(base.loop, base.params, x0, key=key, keep_states=False)
     ts, s = r.ts, r.series
     band = jnp.maximum(base.tolerance, base.relative_tolerance * s.position_error[0])
     inside = (s.position_error <= band) & (s.angle_R_e <= base.attitude_tolerance)
@@ -250,12 +331,17 @@ def fly_from(base: ConvergenceBase, x0: PlantState, key):
     stays = outside_last + 1 < ts.shape[0]
     converged = stays & (since <= ts[-1] - base.window * (ts[-1] - ts[0])) & ~r.metrics.diverged
     left = jnp.abs(s.angle_R_e - s.angle_R_e[0]) > base.perturbation
-    return r, {"initial_position_error": s.position_error[0], "initial_angle": s.angle_R_e[0],
-               "time_at_start_angle": jnp.where(jnp.any(left), ts[jnp.argmax(left)], ts[-1]),
-               "final_position_error": s.position_error[-1], "final_angle": s.angle_R_e[-1],
-               "max_position_error": r.metrics.max_position_error,
-               "time_to_converge": jnp.where(converged, since, jnp.nan), "converged": converged,
-               "diverged": r.metrics.diverged}  # fmt: skip
+    return r, {
+        "initial_position_error": s.position_error[0],
+        "initial_angle": s.angle_R_e[0],
+        "time_at_start_angle": jnp.where(jnp.any(left), ts[jnp.argmax(left)], ts[-1]),
+        "final_position_error": s.position_error[-1],
+        "final_angle": s.angle_R_e[-1],
+        "max_position_error": r.metrics.max_position_error,
+        "time_to_converge": jnp.where(converged, since, jnp.nan),
+        "converged": converged,
+        "diverged": r.metrics.diverged,
+    }
 
 
 @eqx.filter_jit
@@ -267,9 +353,15 @@ def convergence_chunk(base: ConvergenceBase, R_e, d_rho, d_v, omega_e, keys, mes
 
 
 def convergence_base(problem: Problem, spec: ConvergenceSpec) -> ConvergenceBase:
-    return ConvergenceBase(loop=problem.loop, params=problem.params, tolerance=spec.tolerance,
-                           relative_tolerance=spec.relative_tolerance, attitude_tolerance=spec.attitude_tolerance,
-                           window=spec.window, perturbation=spec.perturbation)  # fmt: skip
+    return ConvergenceBase(
+        loop=problem.loop,
+        params=problem.params,
+        tolerance=spec.tolerance,
+        relative_tolerance=spec.relative_tolerance,
+        attitude_tolerance=spec.attitude_tolerance,
+        window=spec.window,
+        perturbation=spec.perturbation,
+    )
 
 
 def noise_keys(problem: Problem, n: int) -> jax.Array | None:
@@ -284,8 +376,9 @@ def _fingerprint(resolved: dict, spec: ConvergenceSpec, chunk: int) -> str:
     return checkpoints.fingerprint(settings)[:16]
 
 
-def run_convergence(problem: Problem, spec: ConvergenceSpec, out: str | None = None, resume: bool = False,
-                    progress: bool = True) -> dict:  # fmt: skip
+def run_convergence(
+    problem: Problem, spec: ConvergenceSpec, out: str | None = None, resume: bool = False, progress: bool = True
+) -> dict:
     """Fly every start of spec over the problem's horizon, in chunks (progress to OUT/progress.npz after each;
     `resume` continues from it), and return the study's document (summarize)."""
     dtype = problem.initial.rho.dtype
@@ -302,11 +395,25 @@ def run_convergence(problem: Problem, spec: ConvergenceSpec, out: str | None = N
         keys = None if keys_all is None else keys_all[flat]
         return flat, (base, R_e[flat], d_rho[flat], d_v[flat], omega_e[flat], keys, mesh)
 
-    timing = fly_in_chunks(convergence_chunk, chunk_arguments, N, chunk, results, out,
-                           _fingerprint(problem.resolved, spec, chunk), resume, "convergence study", problem.name,
-                           progress)  # fmt: skip
-    starts = {"R_e_rotation_vector": np.asarray(jax.vmap(so3.log)(R_e)), "position_offset": np.asarray(d_rho),
-              "velocity_offset": np.asarray(d_v), "omega_e": np.asarray(omega_e)}  # fmt: skip
+    timing = fly_in_chunks(
+        convergence_chunk,
+        chunk_arguments,
+        N,
+        chunk,
+        results,
+        out,
+        _fingerprint(problem.resolved, spec, chunk),
+        resume,
+        "convergence study",
+        problem.name,
+        progress,
+    )
+    starts = {
+        "R_e_rotation_vector": np.asarray(jax.vmap(so3.log)(R_e)),
+        "position_offset": np.asarray(d_rho),
+        "velocity_offset": np.asarray(d_v),
+        "omega_e": np.asarray(omega_e),
+    }
     doc = summarize(problem, spec, results, kind, starts)
     flown = min(timing["chunks_this_session"] * chunk, N)
     doc["timing"] = timing | {"starts_per_second": flown / timing["run_s"] if flown else None}
@@ -318,7 +425,7 @@ def outcome(results: dict) -> np.ndarray:
     return np.where(results["diverged"], 1, np.where(results["converged"], 0, 2))
 
 
-def _percentiles(t: np.ndarray) -> dict[str, float | None]:
+def _percentiles(t: np.ndarray) -> Mapping[str, float | None]:
     t = t[np.isfinite(t)]
     if not t.size:
         return {f"p{q}": None for q in PERCENTILES} | {"max": None}
@@ -327,12 +434,19 @@ def _percentiles(t: np.ndarray) -> dict[str, float | None]:
 
 def _bins(values: np.ndarray, edges: np.ndarray, outcomes: np.ndarray, times: np.ndarray, name: str) -> list[dict]:
     rows = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         inside = (values >= lo) & ((values < hi) | (hi == edges[-1]) & (values <= hi))
         n = int(inside.sum())
         fractions = {o: (float(np.mean(outcomes[inside] == i)) if n else None) for i, o in enumerate(OUTCOMES)}
-        rows.append({f"{name}_low": float(lo), f"{name}_high": float(hi), "samples": n, "fractions": fractions,
-                     "time_to_converge": _percentiles(times[inside])})  # fmt: skip
+        rows.append(
+            {
+                f"{name}_low": float(lo),
+                f"{name}_high": float(hi),
+                "samples": n,
+                "fractions": fractions,
+                "time_to_converge": _percentiles(times[inside]),
+            }
+        )
     return rows
 
 
@@ -345,9 +459,13 @@ def summarize(problem: Problem, spec: ConvergenceSpec, results: dict, kind: np.n
     p_edges = np.linspace(0.0, max(float(np.max(position)), 1e-12), POSITION_BINS + 1)
 
     def start(i: int) -> dict:
-        return {"index": int(i), "class": CLASSES[kind[i]], "outcome": OUTCOMES[o[i]],
-                **{k: float(results[k][i]) if k not in ("converged", "diverged") else bool(results[k][i]) for k in RESULTS},
-                **{k: v[i].tolist() for k, v in starts.items()}}  # fmt: skip
+        return {
+            "index": int(i),
+            "class": CLASSES[kind[i]],
+            "outcome": OUTCOMES[o[i]],
+            **{k: float(results[k][i]) if k not in ("converged", "diverged") else bool(results[k][i]) for k in RESULTS},
+            **{k: v[i].tolist() for k, v in starts.items()},
+        }
 
     # the worst: not converged first, then the slowest, then the largest final error
     final = np.nan_to_num(results["final_position_error"], nan=np.inf)  # a non-finite end is the worst of all
@@ -355,10 +473,18 @@ def summarize(problem: Problem, spec: ConvergenceSpec, results: dict, kind: np.n
     equilibria = []
     for e, name in enumerate(EQUILIBRIA):
         near = np.flatnonzero(kind == len(EQUILIBRIA) + e)
-        equilibria.append({"equilibrium": name, "start": start(e), "near": {
-            "samples": int(near.size), "outcomes": {out: int(np.sum(o[near] == i)) for i, out in enumerate(OUTCOMES)},
-            "attitude_converged": int(np.sum(results["final_angle"][near] <= spec.attitude_tolerance)),
-            "largest_position_error_m": float(np.max(results["max_position_error"][near]))}})  # fmt: skip
+        equilibria.append(
+            {
+                "equilibrium": name,
+                "start": start(e),
+                "near": {
+                    "samples": int(near.size),
+                    "outcomes": {out: int(np.sum(o[near] == i)) for i, out in enumerate(OUTCOMES)},
+                    "attitude_converged": int(np.sum(results["final_angle"][near] <= spec.attitude_tolerance)),
+                    "largest_position_error_m": float(np.max(results["max_position_error"][near])),
+                },
+            }
+        )
     return {
         "scenario": problem.resolved | {"name": problem.name},
         "samples": spec.samples,
@@ -369,8 +495,9 @@ def summarize(problem: Problem, spec: ConvergenceSpec, results: dict, kind: np.n
         "time_to_converge": _percentiles(t),
         "by_attitude_angle": _bins(angle, np.linspace(0.0, np.pi, ANGLE_BINS + 1), o, t, "angle"),
         "by_position_error": _bins(position, p_edges, o, t, "position_error"),
-        "by_class": {c: {out: int(np.sum(o[kind == k] == i)) for i, out in enumerate(OUTCOMES)}
-                     for k, c in enumerate(CLASSES)},  # fmt: skip
+        "by_class": {
+            c: {out: int(np.sum(o[kind == k] == i)) for i, out in enumerate(OUTCOMES)} for k, c in enumerate(CLASSES)
+        },
         "equilibria": equilibria,
         "worst": [start(i) for i in order[:WORST]],
         "per_start": {"class": kind, "outcome": o, **results},

@@ -26,7 +26,28 @@ evaluate = evaluate_members
 """The former name of evaluate_members (kept for existing code)."""
 
 __all__ = [
-    "GROUPS", "MEMBER_METRICS", "METHODS", "SCHEDULES", "TUNABLE", "TUNING_DEFAULTS", "Checkpoint", "GainMap", "Method",
-    "Objective", "Outcome", "TuningBatch", "TuningConfig", "TuningResult", "draw_batch", "evaluate", "evaluate_members",
-    "gain_table", "make_objective", "make_optimizer", "observer_gains", "settling_surrogate", "tune", "tuning_config",
-]  # fmt: skip
+    "GROUPS",
+    "MEMBER_METRICS",
+    "METHODS",
+    "SCHEDULES",
+    "TUNABLE",
+    "TUNING_DEFAULTS",
+    "Checkpoint",
+    "GainMap",
+    "Method",
+    "Objective",
+    "Outcome",
+    "TuningBatch",
+    "TuningConfig",
+    "TuningResult",
+    "draw_batch",
+    "evaluate",
+    "evaluate_members",
+    "gain_table",
+    "make_objective",
+    "make_optimizer",
+    "observer_gains",
+    "settling_surrogate",
+    "tune",
+    "tuning_config",
+]

@@ -81,14 +81,24 @@ class Adam(Method):
 
     def update(self, state, step):
         theta, opt_state, per_member, grad_norm, feasible = self.program.run(
-            (self.objective, self.settings, *state, self.batches.train(step)))
+            (self.objective, self.settings, *state, self.batches.train(step))
+        )
         train = batch_figures(per_member)
         flown = [{k: train[k] for k in ("objective", "true_objective", "diverged")}]
-        postfix = {"loss": f"{train['objective']:.4g}", "err": train["mean_position_error"], "diverged": train["diverged"]}
+        postfix = {
+            "loss": f"{train['objective']:.4g}",
+            "err": train["mean_position_error"],
+            "diverged": train["diverged"],
+        }
         return (theta, opt_state), Outcome(
-            train=train, feasible=bool(feasible), objectives=train["objective"], flown=flown, rollouts=self.cfg.batch,
-            fields={"grad_norm": float(grad_norm) if np.isfinite(grad_norm) else None}, postfix=postfix,
-        )  # fmt: skip
+            train=train,
+            feasible=bool(feasible),
+            objectives=train["objective"],
+            flown=flown,
+            rollouts=self.cfg.batch,
+            fields={"grad_norm": float(grad_norm) if np.isfinite(grad_norm) else None},
+            postfix=postfix,
+        )
 
     def theta(self, state) -> dict:
         return state[0]

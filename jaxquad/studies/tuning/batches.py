@@ -13,8 +13,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from jaxquad.control.formation import sample_formation_states
 from jaxquad.model.aerodynamics import Aerodynamics
-from jaxquad.model.initial_conditions import BatchSpec, sample_formation_states, sample_initial_states
+from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.model.propulsion import Propulsion
 from jaxquad.model.turbulence import Turbulence
@@ -74,28 +75,12 @@ def _random_plant(p: QuadrotorModel, cfg: TuningConfig, key: Array, k_m: Array, 
     scale = 1.0 + jax.random.uniform(k_J, (size, 3), p.J.dtype, -cfg.inertia, cfg.inertia)
     J = p.J[None] * scale[:, :, None] ** 0.5 * scale[:, None, :] ** 0.5
     return QuadrotorModel(
-        m=m, J=J, g=jnp.broadcast_to(p.g, (size,)), J_inv=jnp.linalg.inv(J),
+        m=m,
+        J=J,
+        g=jnp.broadcast_to(p.g, (size,)),
+        J_inv=jnp.linalg.inv(J),
         aero=None if p.aero is None else random_air(p.aero, cfg, key, size),
         propulsion=None if p.propulsion is None else random_propulsion(p.propulsion, cfg, key, size),
-    )  # fmt: skip
-
-
-def _controller_starts(scenario, size, k_att, k_rate, cfg):  # TODO(contract): controller.batch_start
-    from jaxquad.control.output_feedback import EstimatorState, OutputFeedback
-    from jaxquad.core import so3
-    from jaxquad.model.initial_conditions import ball
-
-    if not isinstance(scenario.controller, OutputFeedback):
-        return None
-    c = scenario.controller_initial
-    dt = c.R_hat.dtype
-    return EstimatorState(
-        rho_e_hat=jnp.broadcast_to(c.rho_e_hat, (size, 3)),
-        nu_e_hat=jnp.broadcast_to(c.nu_e_hat, (size, 3)),
-        z=jnp.broadcast_to(c.z, (size, 3)),
-        R_hat=c.R_hat[None] @ so3.exp(ball(k_att, size, cfg.estimator_attitude, dt)),
-        omega_hat=c.omega_hat[None] + ball(k_rate, size, cfg.estimator_rate, dt),
-        xi=None if c.xi is None else jnp.broadcast_to(c.xi, (size, 3)),
     )
 
 
@@ -104,12 +89,15 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
     configuration randomises the plant (mass, inertia, drag, wind, motor lag, gust intensity) or the plant has gusts
     (each member its own), per-member noise keys for the sampled-data loop and noise factors if it randomises the
     sensor noise; reproducible from seed."""
-    spec = BatchSpec(size=size, seed=seed, position=cfg.position, velocity=cfg.velocity, attitude=cfg.attitude,
-                     rate=cfg.rate)  # fmt: skip
+    spec = BatchSpec(
+        size=size, seed=seed, position=cfg.position, velocity=cfg.velocity, attitude=cfg.attitude, rate=cfg.rate
+    )
     x0 = (sample_formation_states if scenario.controller.drones else sample_initial_states)(scenario.initial, spec)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
     k_att, k_rate, k_m, k_J = jax.random.split(key, 4)
-    c0 = _controller_starts(scenario, size, k_att, k_rate, cfg)
+    c0 = scenario.controller.batch_start(
+        scenario.controller_initial, size, k_att, k_rate, cfg.estimator_attitude, cfg.estimator_rate
+    )
     p = scenario.params.plant
     turbulent = p.aero is not None and p.aero.turbulence is not None
     randomised = cfg.mass > 0 or cfg.inertia > 0 or cfg.drag > 0 or cfg.wind > 0 or cfg.motor_time_constant > 0

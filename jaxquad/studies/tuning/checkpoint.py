@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.studies import checkpoints
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
@@ -43,32 +44,51 @@ class Checkpoint:
         self.fingerprint = fingerprint
 
     def save(self, history: list[dict], evaluations: list[dict], arrays: dict[str, np.ndarray]) -> None:
-        checkpoints.save(self.path, self.fingerprint, step=len(history), history=json.dumps(history),
-                         evaluations=json.dumps(evaluations), **arrays)  # fmt: skip
+        checkpoints.save(
+            self.path,
+            self.fingerprint,
+            step=len(history),
+            history=json.dumps(history),
+            evaluations=json.dumps(evaluations),
+            **arrays,
+        )
 
     def load(self) -> Saved:
         """The saved run (a checkpoint of an earlier version without evaluations: one per step's training record).
 
         Raises:
-            ValueError: no checkpoint at the path, one written by a different scenario or [tuning] section, or an
+            JaxquadError: no checkpoint at the path, one written by a different scenario or [tuning] section, or an
                 incomplete one.
         """
-        z = checkpoints.load(self.path, self.fingerprint, "checkpoint", "run without --resume to start, or pass --checkpoint",
-                             "was written by a different scenario or [tuning] section; resume with the same settings, "
-                             "or start afresh without --resume")  # fmt: skip
+        z = checkpoints.load(
+            self.path,
+            self.fingerprint,
+            "checkpoint",
+            "run without --resume to start, or pass --checkpoint",
+            "was written by a different scenario or [tuning] section; resume with the same settings, "
+            "or start afresh without --resume",
+        )
         try:
             history = json.loads(str(z["history"]))
             if "evaluations" in z:
                 evaluations = json.loads(str(z["evaluations"]))
             else:
-                evaluations = [{"evaluation": i, "step": r["step"], "rollouts": r["rollouts"], "wall_s": r["wall_s"],
-                                **{k: r["train"][k] for k in ("objective", "true_objective", "diverged")}}
-                               for i, r in enumerate(h for h in history if "train" in h)]  # fmt: skip
+                evaluations = [
+                    {
+                        "evaluation": i,
+                        "step": r["step"],
+                        "rollouts": r["rollouts"],
+                        "wall_s": r["wall_s"],
+                        **{k: r["train"][k] for k in ("objective", "true_objective", "diverged")},
+                    }
+                    for i, r in enumerate(h for h in history if "train" in h)
+                ]
             arrays = {k: v for k, v in z.items() if k not in ("fingerprint", "step", "history", "evaluations")}
             return Saved(int(z["step"]), history, evaluations, arrays)
         except (KeyError, ValueError) as e:
             raise self.incomplete(e) from None
 
-    def incomplete(self, e: Exception) -> ValueError:
-        return ValueError(f"the checkpoint {self.path} is incomplete ({e}); delete it and start afresh without "
-                          "--resume")  # fmt: skip
+    def incomplete(self, e: Exception) -> JaxquadError:
+        return JaxquadError(
+            f"the checkpoint {self.path} is incomplete ({e}); delete it and start afresh without --resume"
+        )

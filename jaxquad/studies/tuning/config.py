@@ -1,233 +1,282 @@
-"""The [tuning] section of a scenario: which gains, the objective's weights, the method, its budget and the batches."""
+"""The [tuning] section of a scenario: which gains, the objective's weights, the method, its budget and the batches.
+TuningConfig declares every key (jaxquad.core.keys): its default, type, unit, meaning and check."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
+from jaxquad.core.errors import JaxquadError
+from jaxquad.core.keys import (
+    Key,
+    boolean,
+    check,
+    choice,
+    declared,
+    defaults,
+    derived,
+    every,
+    is_integer,
+    is_number,
+    key,
+    non_negative,
+    non_negative_integer,
+    positive,
+    positive_integer,
+    relative_spread,
+    rule,
+)
 from jaxquad.studies.problem import Section
 from jaxquad.studies.tuning.gain_map import expand, tunable
 
 METHODS = ("adam", "cmaes", "bo", "random")
-"""'adam': gradient descent through the rollouts (loop.py); 'cmaes', 'bo', 'random': gradient-free search (search.py)."""
+"""'adam': gradient descent through the rollouts (loop.py); 'cmaes', 'bo', 'random': gradient-free search
+(search.py)."""
 
 OBJECTIVES = ("surrogate", "true")
-"""What a method minimises: the smooth settling surrogate, or the true 2 % settling time (gradient-free methods only)."""
+"""What a method minimises: the smooth settling surrogate, or the true 2 % settling time (gradient-free methods
+only)."""
 
 SCHEDULES = ("constant", "cosine")
 """'constant': the learning rate throughout; 'cosine': cosine decay from it to a tenth of it over the run."""
 
-TUNING_DEFAULTS = {
-    "tune": None,
-    "freeze": [],
-    "method": "adam",
-    "objective": "surrogate",
-    "budget_rollouts": None,
-    "budget_seconds": None,
-    "population": 16,
-    "box": 2.0,
-    "sigma": 0.5,
-    "steps": 60,
-    "batch": 32,
-    "validation_batch": 64,
-    "seed": 0,
-    "validation_seed": 1,
-    "resample": False,
-    "learning_rate": 0.05,
-    "schedule": "cosine",
-    "clip_norm": 1.0,
-    "settling_weight": 0.01,
-    "settling_width": 0.25,
-    "divergence_penalty": 10.0,
-    "checkpoint_every": 10,
-    "validate_every": 10,
-    "position": 0.5,
-    "velocity": 0.2,
-    "attitude": 0.3,
-    "rate": 0.5,
-    "estimator_attitude": 0.0,
-    "estimator_rate": 0.0,
-    "mass": 0.0,
-    "inertia": 0.0,
-    "noise": 0.0,
-    "drag": 0.0,
-    "wind": 0.0,
-    "motor_time_constant": 0.0,
-    "turbulence": 0.0,
-    "formation_weight": 0.0,
-}
-"""Every [tuning] key with its default (tune = None: every tunable gain, gain_map.tunable)."""
 PLANT_SPREADS = ("mass", "inertia", "noise", "drag", "wind", "motor_time_constant", "turbulence")
 """The [tuning] keys of domain randomisation: each member's plant (and sensor noise) drawn around the scenario's."""
+
+_names = rule(
+    lambda v: v is None or isinstance(v, list | tuple) and all(isinstance(n, str) for n in v),
+    "{key} must be a list of gain names, got {value!r}",
+)
 
 
 @dataclasses.dataclass(frozen=True)
 class TuningConfig:
-    """A checked [tuning] section (TUNING_DEFAULTS documents the keys; the fields say what each does)."""
+    """A checked [tuning] section: each field declares its key (tuned: the keys tune and freeze)."""
 
-    tuned: tuple[str, ...]
+    tuned: tuple[str, ...] = derived(
+        tune=Key(
+            default=None,
+            type="list of strings",
+            check=_names,
+            doc='Gains to tune (default: every tunable gain of the kind; the groups "L" and "k" expand).',
+        ),
+        freeze=Key(default=[], type="list of strings", check=_names, doc="Gains left as they are."),
+    )
     """The tuned names (tune, minus freeze), in TUNABLE order."""
-    method: str
-    """METHODS."""
-    objective: str
-    """OBJECTIVES: J's settling term is w times the surrogate, or w times the true settling time."""
-    budget_rollouts: int | None
-    """Stop before the iteration that would fly more training rollouts than this (None: steps decide)."""
-    budget_seconds: float | None
-    """Stop after the iteration that reaches this much training wall time [s], validation and compiling excluded
-    (None: steps decide). A run it stops depends on the machine's speed, so it is not reproducible."""
-    population: int
-    """Candidates per iteration of cmaes and random (one batched rollout of population x batch members); the initial
-    random design of bo."""
-    box: float
-    """The gradient-free search space: every theta entry in [-box, box], each gain within exp(+-box) of its start."""
-    sigma: float
-    """CMA-ES' initial step size, in theta."""
-    steps: int
-    """Iterations: adam steps, cmaes generations, random rounds, bo suggestions after the initial design."""
-    batch: int
-    """Training initial conditions per step."""
-    validation_batch: int
-    """Validation initial conditions (drawn with validation_seed, never trained on)."""
-    seed: int
-    """Seed of the training batch."""
-    validation_seed: int
-    """Seed of the validation batch; must differ from seed."""
-    resample: bool
-    """Draw a fresh training batch every step (seed and step number fix it) instead of one for the whole run (adam
-    only: the gradient-free methods rank candidates on one batch)."""
-    learning_rate: float
-    """Adam's step size on theta (a relative change of each gain: gain_map)."""
-    schedule: str
-    """SCHEDULES."""
-    clip_norm: float
-    """Gradients are clipped to this global norm before adam (optax.clip_by_global_norm)."""
-    settling_weight: float
-    """w [m/s] in J = mean position error + w (settling surrogate)."""
-    settling_width: float
-    """Smoothing of the settling surrogate, in ln(e / band) (objective.settling_surrogate)."""
-    divergence_penalty: float
-    """J of a diverged member [m] (no gradient flows from it)."""
-    checkpoint_every: int
-    """Steps between checkpoints (and one at the end and on interruption)."""
-    validate_every: int
-    """Steps between validation evaluations (and at the start and the end)."""
-    position: float
-    """Initial position offsets: a ball of this radius around [initial] rho [m]."""
-    velocity: float
-    """Initial velocity offsets, a ball [m/s]."""
-    attitude: float
-    """Initial attitudes R exp(S(theta)) with ||theta|| up to this [rad]."""
-    rate: float
-    """Initial rate offsets, a ball [rad/s]."""
-    estimator_attitude: float
-    """Output feedback: R_hat(0) exp(S(theta)) with ||theta|| up to this [rad], beside the mismatch the position,
-    velocity and attitude offsets already make."""
-    estimator_rate: float
-    """Output feedback: omega_hat(0) offsets, a ball [rad/s]."""
-    mass: float
-    """Domain randomisation: each member's plant mass m (1 + u), u uniform in [-mass, mass] (controller keeps m)."""
-    inertia: float
-    """Domain randomisation: each diagonal entry of the plant's J times (1 + u), u uniform in [-inertia, inertia]."""
-    noise: float
-    """Domain randomisation of the sampled-data loop with Mambo sensors: each member's accelerometer and gyro noise
-    sigmas times (1 + u), u uniform in [-noise, noise] (the estimator keeps its nominal calibration)."""
-    drag: float
-    """Domain randomisation: each member's [plant] rotor_drag and body_drag times (1 + u), u uniform in [-drag, drag]."""
-    wind: float
-    """Domain randomisation: each member's wind is [wind] velocity plus a horizontal wind uniform in a disc of this
-    radius [m/s]."""
-    motor_time_constant: float
-    """Domain randomisation: each member's [plant] motor_time_constant times (1 + u), u uniform in [-it, it]."""
-    turbulence: float
-    """Domain randomisation: each member's [wind] intensity times (1 + u), u uniform in [-it, it] (each member
-    flies its own gusts in any case)."""
-    formation_weight: float
-    """A formation's J: the mean over its drones of theirs plus formation_weight times its time-averaged formation
-    error (jaxquad.sim.metrics.FormationMetrics) [-]."""
+    method: str = key(
+        "adam",
+        type="string",
+        check=choice(METHODS, " (--method)"),
+        doc='"adam" (gradient descent through the rollouts) | "cmaes" | "bo" (Bayesian optimisation) | "random".',
+    )
+    objective: str = key(
+        "surrogate",
+        type="string",
+        check=choice(OBJECTIVES),
+        doc='"surrogate" (w times the smooth settling surrogate) | "true" (w times the true 2 % '
+        "settling time; gradient-free methods only).",
+    )
+    budget_rollouts: int | None = key(
+        None,
+        type="integer",
+        check=rule(
+            lambda v: v is None or is_integer(v) and v >= 1,
+            "{key} must be a positive integer (rollouts), got {value!r}",
+        ),
+        doc="Stop before the iteration that would fly more training rollouts than this (default: none, steps decide).",
+    )
+    budget_seconds: float | None = key(
+        None,
+        unit="s",
+        check=rule(
+            lambda v: v is None or is_number(v) and 0 < v < math.inf,
+            "{key} must be positive and finite (seconds), got {value!r}",
+        ),
+        doc="Stop after the iteration that reaches this much training time, validation and compiling excluded "
+        "(default: none); it depends on the machine's speed, so a run it stops is not reproducible.",
+    )
+    population: int = key(
+        16,
+        type="integer",
+        check=rule(
+            lambda v: is_integer(v) and v >= 2,
+            "{key} must be an integer >= 2 (a search compares candidates), got {value!r}",
+        ),
+        doc="cmaes, random: candidates per step, flown as one batch; bo: its initial design.",
+    )
+    box: float = key(
+        2.0,
+        check=every(
+            positive, rule(lambda v: v <= 20, "{key} = {value!r} lets a gain grow by exp({value}); keep box <= 20")
+        ),
+        doc="Gradient-free search space: theta = ln(gain / starting gain) in [-box, box], box <= 20.",
+    )
+    sigma: float = key(0.5, check=positive, doc="CMA-ES' initial step size in theta.")
+    steps: int = key(
+        60,
+        type="integer",
+        check=positive_integer,
+        doc="Iterations: adam steps, cmaes generations, random rounds, bo suggestions.",
+    )
+    batch: int = key(32, type="integer", check=positive_integer, doc="Training initial conditions per step.")
+    validation_batch: int = key(
+        64,
+        type="integer",
+        check=positive_integer,
+        doc="Validation initial conditions (drawn with validation_seed), never trained on.",
+    )
+    seed: int = key(
+        0, type="integer", check=non_negative_integer, doc="Seed of the training batch and of a gradient-free search."
+    )
+    validation_seed: int = key(
+        1, type="integer", check=non_negative_integer, doc="Seed of the validation batch; must differ from seed."
+    )
+    resample: bool = key(
+        False,
+        type="boolean",
+        check=boolean,
+        doc="A fresh training batch every step (fixed by seed and step); adam only (the gradient-free "
+        "methods rank their candidates on one batch).",
+    )
+    learning_rate: float = key(0.05, check=positive, doc="Adam's step on theta = ln(gain / starting gain).")
+    schedule: str = key(
+        "cosine", type="string", check=choice(SCHEDULES), doc='"cosine" (decay to a tenth) | "constant".'
+    )
+    clip_norm: float = key(1.0, check=positive, doc="optax.clip_by_global_norm before adam.")
+    settling_weight: float = key(0.01, unit="m/s", check=non_negative, doc="w in J = mean ||rho - rho_r|| + w S.")
+    settling_width: float = key(0.25, check=positive, doc="Smoothing of the settling surrogate S, in ln(e / band).")
+    divergence_penalty: float = key(
+        10.0, unit="m", check=non_negative, doc="J of a diverged member (no gradient flows from it)."
+    )
+    checkpoint_every: int = key(
+        10,
+        type="integer",
+        check=positive_integer,
+        doc="Steps between checkpoints (and one at the end and on interruption).",
+    )
+    validate_every: int = key(
+        10,
+        type="integer",
+        check=positive_integer,
+        doc="Steps between validation evaluations (and at the start and the end).",
+    )
+    position: float = key(0.5, unit="m", check=non_negative, doc="Initial conditions around [initial]: position ball.")
+    velocity: float = key(0.2, unit="m/s", check=non_negative, doc="Velocity ball.")
+    attitude: float = key(0.3, unit="rad", check=non_negative, doc="R exp(S(theta)), ||theta|| up to it.")
+    rate: float = key(0.5, unit="rad/s", check=non_negative, doc="Rate ball.")
+    estimator_attitude: float = key(
+        0.0,
+        unit="rad",
+        check=non_negative,
+        doc="Output feedback: R_hat(0) exp(S(theta)) beyond the mismatch the offsets already make.",
+    )
+    estimator_rate: float = key(0.0, unit="rad/s", check=non_negative, doc="Output feedback: omega_hat(0) ball.")
+    mass: float = key(
+        0.0,
+        check=relative_spread,
+        doc="Domain randomisation of the plant: m (1 + u), u in [-mass, mass]; the controller keeps its model.",
+    )
+    inertia: float = key(0.0, check=relative_spread, doc="Each J_ii (1 + u), u in [-inertia, inertia].")
+    noise: float = key(
+        0.0,
+        check=relative_spread,
+        doc='[sampling] sensors = "mambo": accelerometer and gyro noise sigmas (1 + u) per member, u in '
+        "[-noise, noise] (the estimator keeps its calibration).",
+    )
+    drag: float = key(
+        0.0,
+        check=relative_spread,
+        doc="Each member's [plant] rotor_drag and body_drag times (1 + u), u in [-drag, drag]; needs a drag.",
+    )
+    wind: float = key(
+        0.0,
+        unit="m/s",
+        check=non_negative,
+        doc="Each member's wind: [wind] velocity plus a horizontal wind uniform in a disc of this "
+        "radius; needs a drag.",
+    )
+    motor_time_constant: float = key(
+        0.0,
+        check=relative_spread,
+        doc="Each member's [plant] motor_time_constant times (1 + u), u in [-it, it]; needs a motor lag.",
+    )
+    turbulence: float = key(
+        0.0,
+        check=relative_spread,
+        doc="Each member's [wind] intensity times (1 + u), u in [-it, it]; needs [wind] kind = "
+        '"turbulence" (each member flies its own gusts in any case).',
+    )
+    formation_weight: float = key(
+        0.0,
+        check=non_negative,
+        doc="A formation's J: the mean of its drones' J plus formation_weight times its "
+        "time-averaged formation error; needs [formation].",
+    )
+
+
+TUNING_KEYS = declared(TuningConfig)
+"""Every [tuning] key, as TuningConfig declares it."""
+TUNING_DEFAULTS = defaults(TUNING_KEYS)
+"""Every [tuning] key with its default (tune = None: every tunable gain, gain_map.tunable)."""
 
 
 def tuning_config(section: dict, controller: dict, formation: bool = False) -> TuningConfig:
     """A checked TuningConfig from a [tuning] table (missing keys take TUNING_DEFAULTS) under a resolved [controller],
-    of a formation or one drone.
+    of a formation or one drone: each key's own check, then those across keys.
 
     Raises:
-        ValueError: an unknown key, an unknown gain name, nothing left to tune, a non-positive learning rate, batch,
-            step count or interval, a negative spread or weight, equal training and validation seeds.
+        JaxquadError: an unknown key, a value its key refuses (TuningConfig), an unknown gain name, nothing left to
+            tune, equal training and validation seeds, or keys that do not go together (the message names them).
     """
     unknown = sorted(set(section) - set(TUNING_DEFAULTS))
     if unknown:
-        raise ValueError(f"unknown key(s) {unknown} in [tuning]; allowed: {sorted(TUNING_DEFAULTS)}")
+        raise JaxquadError(f"unknown key(s) {unknown} in [tuning]; allowed: {sorted(TUNING_DEFAULTS)}")
     v = {**TUNING_DEFAULTS, **section}
-    for key in ("tune", "freeze"):
-        if v[key] is not None and not (isinstance(v[key], list | tuple) and all(isinstance(n, str) for n in v[key])):
-            raise ValueError(f"[tuning] {key} must be a list of gain names, got {v[key]!r}")
+    check(TUNING_KEYS, "[tuning]", v)
     tune = expand(tunable(controller, formation) if v["tune"] is None else v["tune"], controller, formation)
     freeze = expand(v["freeze"], controller, formation)
     tuned = tuple(n for n in tune if n not in freeze)
     if not tuned:
-        raise ValueError(
+        raise JaxquadError(
             f"nothing left to tune: tune = {list(tune)} minus freeze = {list(freeze)} is empty; "
             f"tunable for controller kind {controller['kind']!r}: {list(tunable(controller, formation))}"
         )
-    for key in ("steps", "batch", "validation_batch", "checkpoint_every", "validate_every"):
-        if not (isinstance(v[key], int) and not isinstance(v[key], bool) and v[key] >= 1):
-            raise ValueError(f"[tuning] {key} must be a positive integer, got {v[key]!r}")
-    for key in ("seed", "validation_seed"):
-        if not (isinstance(v[key], int) and not isinstance(v[key], bool) and v[key] >= 0):
-            raise ValueError(f"[tuning] {key} must be a non-negative integer, got {v[key]!r}")
     if v["seed"] == v["validation_seed"]:
-        raise ValueError(f"[tuning] seed and validation_seed are both {v['seed']}: validation needs its own draws")
-    for key in ("learning_rate", "clip_norm", "settling_width", "box", "sigma"):
-        if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 < v[key] < math.inf):
-            raise ValueError(f"[tuning] {key} must be positive and finite, got {v[key]!r}")
+        raise JaxquadError(f"[tuning] seed and validation_seed are both {v['seed']}: validation needs its own draws")
     if v["formation_weight"] and not formation:
-        raise ValueError(f"[tuning] formation_weight = {v['formation_weight']!r} weighs a formation's error: it needs "
-                         "a [formation] section")  # fmt: skip
+        raise JaxquadError(
+            f"[tuning] formation_weight = {v['formation_weight']!r} weighs a formation's error: it needs "
+            "a [formation] section"
+        )
     if formation and any(v[k] for k in PLANT_SPREADS):
         spread = next(k for k in PLANT_SPREADS if v[k])
-        raise ValueError(f"[tuning] {spread} = {v[spread]!r}: a formation's drones keep their own plants; domain "
-                         "randomisation of formations is not supported, set it to 0")  # fmt: skip
-    for key in ("settling_weight", "formation_weight", "divergence_penalty", "position", "velocity", "attitude", "rate",
-                "estimator_attitude", "estimator_rate", *PLANT_SPREADS):  # fmt: skip
-        if isinstance(v[key], bool) or not (isinstance(v[key], int | float) and 0 <= v[key] < math.inf):
-            raise ValueError(f"[tuning] {key} must be >= 0 and finite, got {v[key]!r}")
-    for key in ("mass", "inertia", "noise", "drag", "motor_time_constant", "turbulence"):
-        if not v[key] < 1:
-            raise ValueError(f"[tuning] {key} is a relative spread and must be < 1 (a positive factor), got {v[key]!r}")
+        raise JaxquadError(
+            f"[tuning] {spread} = {v[spread]!r}: a formation's drones keep their own plants; domain "
+            "randomisation of formations is not supported, set it to 0"
+        )
     if controller["kind"] == "state" and (v["estimator_attitude"] or v["estimator_rate"]):
-        raise ValueError("[tuning] estimator_attitude and estimator_rate apply to output feedback only")
-    if v["method"] not in METHODS:
-        raise ValueError(f"[tuning] method = {v['method']!r} is unknown; choose one of {METHODS} (--method)")
-    if v["objective"] not in OBJECTIVES:
-        raise ValueError(f"[tuning] objective = {v['objective']!r} is unknown; choose one of {OBJECTIVES}")
+        raise JaxquadError("[tuning] estimator_attitude and estimator_rate apply to output feedback only")
     if v["method"] == "adam" and v["objective"] == "true":
-        raise ValueError("[tuning] objective = 'true' has no gradient (the settling time is piecewise constant in the "
-                         "gains); adam needs 'surrogate', or choose method cmaes, bo or random")  # fmt: skip
-    if v["method"] != "adam" and v["resample"] is True:
-        raise ValueError(f"[tuning] resample = true applies to adam; method {v['method']!r} ranks its candidates on "
-                         "one training batch: set resample = false")  # fmt: skip
-    if v["budget_rollouts"] is not None and not (isinstance(v["budget_rollouts"], int)
-                                                 and not isinstance(v["budget_rollouts"], bool)
-                                                 and v["budget_rollouts"] >= 1):  # fmt: skip
-        raise ValueError(f"[tuning] budget_rollouts must be a positive integer (rollouts), got {v['budget_rollouts']!r}")
-    if v["budget_seconds"] is not None and (isinstance(v["budget_seconds"], bool) or not (
-            isinstance(v["budget_seconds"], int | float) and 0 < v["budget_seconds"] < math.inf)):  # fmt: skip
-        raise ValueError(f"[tuning] budget_seconds must be positive and finite (seconds), got {v['budget_seconds']!r}")
-    if not (isinstance(v["population"], int) and not isinstance(v["population"], bool) and v["population"] >= 2):
-        raise ValueError(f"[tuning] population must be an integer >= 2 (a search compares candidates), "
-                         f"got {v['population']!r}")  # fmt: skip
-    if not v["box"] <= 20:
-        raise ValueError(f"[tuning] box = {v['box']!r} lets a gain grow by exp({v['box']}); keep box <= 20")
-    if v["schedule"] not in SCHEDULES:
-        raise ValueError(f"[tuning] schedule = {v['schedule']!r} is unknown; choose one of {SCHEDULES}")
-    if not isinstance(v["resample"], bool):
-        raise ValueError(f"[tuning] resample must be true or false, got {v['resample']!r}")
-    fields = {f.name for f in dataclasses.fields(TuningConfig)} - {"tuned"}
-    floats = {k for k in fields if isinstance(TUNING_DEFAULTS[k], float)} | {"budget_seconds"}
-    return TuningConfig(tuned=tuned, **{k: (float(v[k]) if k in floats and v[k] is not None else v[k]) for k in fields})
+        raise JaxquadError(
+            "[tuning] objective = 'true' has no gradient (the settling time is piecewise constant in the "
+            "gains); adam needs 'surrogate', or choose method cmaes, bo or random"
+        )
+    if v["method"] != "adam" and v["resample"]:
+        raise JaxquadError(
+            f"[tuning] resample = true applies to adam; method {v['method']!r} ranks its candidates on "
+            "one training batch: set resample = false"
+        )
+    fields = [f.name for f in dataclasses.fields(TuningConfig) if f.name != "tuned"]
+    values: dict[str, Any] = {
+        k: float(v[k]) if TUNING_KEYS[k].type == "number" and v[k] is not None else v[k] for k in fields
+    }
+    return TuningConfig(tuned=tuned, **values)
 
 
-SECTION = Section(defaults=TUNING_DEFAULTS,
-                  check=lambda given, resolved: tuning_config(given, resolved["controller"], "formation" in resolved))
+SECTION = Section(
+    defaults=TUNING_DEFAULTS,
+    keys=TUNING_KEYS,
+    check=lambda given, resolved: tuning_config(given, resolved["controller"], "formation" in resolved),
+)
 """[tuning] as the configuration sees it (jaxquad.app.schema)."""

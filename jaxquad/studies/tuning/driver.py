@@ -11,6 +11,7 @@ import os
 import time
 from collections.abc import Callable
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.interrupts import stop_if_interrupted
 from jaxquad.core.parallel import replicated
 from jaxquad.core.programs import compile_program
@@ -29,10 +30,15 @@ METHOD_CLASSES: dict[str, type[Method]] = {"adam": Adam, "cmaes": Search, "bo": 
 
 
 def run(
-    scenario: Problem, cfg: TuningConfig, *, checkpoint: str | os.PathLike | None = None, resume: bool = False,
-    progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
+    scenario: Problem,
+    cfg: TuningConfig,
+    *,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    on_step: Callable[[int, dict], None] | None = None,
     program_folder: str | os.PathLike | None = None,
-) -> TuningResult:  # fmt: skip
+) -> TuningResult:
     """Tune by cfg.method for cfg.steps steps or its budget (jaxquad.studies.tuning.tune's contract)."""
     from tqdm.auto import tqdm
 
@@ -43,7 +49,7 @@ def run(
     state, history, evaluations = method.init(), [], []
     if resume:
         if ckpt is None:
-            raise ValueError("resume needs a checkpoint path")
+            raise JaxquadError("resume needs a checkpoint path")
         saved = ckpt.load()
         try:
             state = method.restore(saved.arrays, ckpt.path)
@@ -57,8 +63,9 @@ def run(
     t_start = time.perf_counter()
     validation = Validation(validate, batches.validation, validate.run((objective, theta0, batches.validation)))
     spent = Spent.of(history)
-    bar = tqdm(total=cfg.steps, initial=start, desc=f"tune {scenario.name}{method.label}", disable=not progress,
-               unit="step")  # fmt: skip
+    bar = tqdm(
+        total=cfg.steps, initial=start, desc=f"tune {scenario.name}{method.label}", disable=not progress, unit="step"
+    )
     try:
         for step in range(start, cfg.steps):
             stop_if_interrupted()
@@ -75,8 +82,16 @@ def run(
             next_state, outcome = method.update(state, step)
             record |= {**outcome.fields, "train": outcome.train}
             spent.add(record, outcome.rollouts, time.perf_counter() - t0, outcome.feasible, outcome.objectives)
-            flown = [{"evaluation": len(evaluations) + i, "step": step, "rollouts": record["rollouts"],
-                      "wall_s": record["wall_s"], **candidate} for i, candidate in enumerate(outcome.flown)]  # fmt: skip
+            flown = [
+                {
+                    "evaluation": len(evaluations) + i,
+                    "step": step,
+                    "rollouts": record["rollouts"],
+                    "wall_s": record["wall_s"],
+                    **candidate,
+                }
+                for i, candidate in enumerate(outcome.flown)
+            ]
             state, history, evaluations = next_state, [*history, record], [*evaluations, *flown]  # the step, whole
             bar.update(1)
             bar.set_postfix(outcome.postfix)
@@ -92,6 +107,13 @@ def run(
         bar.close()
     if ckpt is not None:
         ckpt.save(history, evaluations, method.arrays(state))
-    trained = Trained(theta=method.theta(state), history=history, evaluations=evaluations, spent=spent,
-                      skipped_updates=method.skipped_updates(state), start=start, programs=programs)  # fmt: skip
+    trained = Trained(
+        theta=method.theta(state),
+        history=history,
+        evaluations=evaluations,
+        spent=spent,
+        skipped_updates=method.skipped_updates(state),
+        start=start,
+        programs=programs,
+    )
     return TuningResult.of(scenario, cfg, objective, trained, validation, t_start)

@@ -12,11 +12,12 @@ import time
 import jax
 import numpy as np
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.programs import compile_program
 from jaxquad.studies.problem import Problem
+from jaxquad.studies.tuning.batches import draw_batch
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import gain_table
-from jaxquad.studies.tuning.batches import draw_batch
 from jaxquad.studies.tuning.objective import make_objective, per_member_metrics
 from jaxquad.studies.tuning.result import batch_figures
 
@@ -35,9 +36,11 @@ def evaluate_gains(scenarios: dict[str, Problem], cfg: TuningConfig, program_fol
     first = objectives[names[0]]
     structure = jax.tree.structure(first)
     for n, o in objectives.items():
-        if jax.tree.structure(o) != structure:
-            raise ValueError(f"{n} is not {names[0]} with other gains (its controller or loop differs): evaluate "
-                             "flies one scenario with several gain sets")  # fmt: skip
+        if jax.tree.structure(o) != structure:  # type: ignore[operator]  # jax's PyTreeDef alias is no type to mypy
+            raise JaxquadError(
+                f"{n} is not {names[0]} with other gains (its controller or loop differs): evaluate "
+                "flies one scenario with several gain sets"
+            )
     program = compile_program(per_member_metrics, (first, first.gain_map.theta0(), validation), folder=program_folder)
     t0 = time.perf_counter()
     per_member = {n: jax.device_get(program.run((o, o.gain_map.theta0(), validation))) for n, o in objectives.items()}

@@ -1,4 +1,5 @@
-"""Unconstrained parameters theta <-> controller gains: every gain the map produces meets its conditions by construction.
+"""Unconstrained parameters theta <-> controller gains: every gain the map produces meets its conditions by
+construction.
 
 optax sees theta, a dict {name: array} with theta = 0 at the starting gains. A positive gain is g = g0 exp(theta)
 (a step in theta is a relative change of the gain, whatever its size: K_omega ~ 1e-3 N m s beside k_rho ~ 1). The
@@ -15,6 +16,7 @@ import numpy as np
 
 from jaxquad.control.output_feedback import OutputFeedbackGains
 from jaxquad.control.state_feedback import StateFeedbackGains
+from jaxquad.core.errors import JaxquadError
 
 Array = jax.Array
 
@@ -48,20 +50,21 @@ def expand(names, controller: dict, formation: bool = False) -> tuple[str, ...]:
     """Names with the shorthands L, k expanded, checked against tunable(controller, formation), in that order.
 
     Raises:
-        ValueError: an unknown name (the message lists the tunable ones).
+        JaxquadError: an unknown name (the message lists the tunable ones).
     """
     allowed, kind = tunable(controller, formation), controller["kind"]
-    out = set()
+    out: set[str] = set()
     for name in names:
         members = GROUPS.get(name, (name,))
         unknown = [m for m in members if m not in allowed]
         if unknown == [INTEGRAL_GAIN]:
-            raise ValueError(f"gain {INTEGRAL_GAIN!r} needs integral action: set [controller] integral = 'altitude' "
-                             "or 'position'")  # fmt: skip
+            raise JaxquadError(
+                f"gain {INTEGRAL_GAIN!r} needs integral action: set [controller] integral = 'altitude' or 'position'"
+            )
         if len(unknown) == 1 and unknown[0] in COUPLING_GAINS:
-            raise ValueError(f"gain {unknown[0]!r} couples a formation's drones: it needs a [formation] section")
+            raise JaxquadError(f"gain {unknown[0]!r} couples a formation's drones: it needs a [formation] section")
         if unknown:
-            raise ValueError(
+            raise JaxquadError(
                 f"unknown gain {name!r} for controller kind {kind!r}; tunable: {list(allowed)} (or the groups "
                 f"{[g for g in GROUPS if set(GROUPS[g]) <= set(allowed)]})"
             )
@@ -114,7 +117,7 @@ class GainMap(eqx.Module):
 
     def __check_init__(self):
         if not self.tuned:
-            raise ValueError("nothing left to tune: every gain is frozen; name at least one in [tuning] tune")
+            raise JaxquadError("nothing left to tune: every gain is frozen; name at least one in [tuning] tune")
 
     def theta0(self) -> dict[str, Array]:
         """theta at the starting gains: zeros shaped like each tuned value."""
@@ -131,6 +134,7 @@ class GainMap(eqx.Module):
         if {"k1", "k2", "k3"} & set(self.tuned):
             fields["k"] = g.k * jnp.exp(jnp.stack([theta.get(n, jnp.zeros((), g.k.dtype)) for n in ("k1", "k2", "k3")]))
         if {"L1", "L2", "L3"} & set(self.tuned):
+            assert isinstance(g, OutputFeedbackGains)  # observer gains are tunable under output feedback only
             fields["L"] = observer_gains(g.L, theta, self.tuned)
         return eqx.tree_at(lambda gg: [getattr(gg, f) for f in fields], g, list(fields.values()))
 
@@ -147,6 +151,10 @@ def gains_feasible(gains) -> Array:
 
 
 def gain_table(gains) -> dict[str, float | list[float]]:
-    """The gains as [gains] keys of a scenario file (k_inf's factor lives under [controller]): paste-able TOML values."""
-    return {name: np.asarray(getattr(gains, name)).tolist() for name in gains.__dataclass_fields__
-            if name != "kinf_factor" and getattr(gains, name) is not None}  # fmt: skip
+    """The gains as [gains] keys of a scenario file (k_inf's factor lives under [controller]): paste-able TOML
+    values."""
+    return {
+        name: np.asarray(getattr(gains, name)).tolist()
+        for name in gains.__dataclass_fields__
+        if name != "kinf_factor" and getattr(gains, name) is not None
+    }

@@ -84,7 +84,7 @@ class Method(abc.ABC):
 
         Raises:
             KeyError: arrays that are not this method's (the driver calls the checkpoint incomplete).
-            ValueError: a state that cannot be restored, naming where and the fix.
+            JaxquadError: a state that cannot be restored, naming where and the fix.
         """
 
     def rollouts(self, state: Any) -> int:

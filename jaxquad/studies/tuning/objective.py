@@ -2,9 +2,9 @@
 
 Per member: J = mean ||rho - rho_r|| + w S, with S a smooth surrogate of the 2 % settling time (settling_surrogate);
 the true objective, with the true settling time in place of S, is reported beside it (and is what a gradient-free
-method minimises with [tuning] objective = "true"). A member that diverged scores the finite divergence_penalty instead,
-with zero gradient (its rollout is frozen at finite values: jaxquad.sim.loop.escape_guard), so it never turns the batch's
-gradient into NaN. The loss is the batch mean of J.
+method minimises with [tuning] objective = "true"). A member that diverged scores the finite divergence_penalty
+instead, with zero gradient (its rollout is frozen at finite values: jaxquad.sim.loop.escape_guard), so it never turns
+the batch's gradient into NaN. The loss is the batch mean of J.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from jaxquad.model.params import QuadrotorModel
 from jaxquad.sim.loop import Loop
 from jaxquad.sim.metrics import pooled, time_average
 from jaxquad.sim.rollout import rollout
+from jaxquad.sim.sampled import SampledLoop
 from jaxquad.sim.settings import LoopParams, Sampling
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
@@ -28,8 +29,15 @@ from jaxquad.studies.tuning.gain_map import GainMap, gains_feasible
 
 Array = jax.Array
 
-MEMBER_METRICS = ("objective", "true_objective", "mean_position_error", "settling_time", "settling_surrogate",
-                  "max_position_error", "diverged")  # fmt: skip
+MEMBER_METRICS = (
+    "objective",
+    "true_objective",
+    "mean_position_error",
+    "settling_time",
+    "settling_surrogate",
+    "max_position_error",
+    "diverged",
+)
 """What the objective reports per member (and, averaged, per batch)."""
 
 
@@ -87,23 +95,37 @@ class Objective(eqx.Module):
         """The sampled-data loop's settings, or None for the continuous-time loop."""
         return getattr(self.loop, "sampling", None)
 
-    def member(self, gains, x0: PlantState, c0, plant: QuadrotorModel | None, key: Array | None,
-               noise_scale: Array | None = None) -> dict[str, Array]:  # fmt: skip
+    def member(
+        self,
+        gains,
+        x0: PlantState,
+        c0,
+        plant: QuadrotorModel | None,
+        key: Array | None,
+        noise_scale: Array | None = None,
+    ) -> dict[str, Array]:
         """The metrics of one member's rollout (MEMBER_METRICS); key draws its sensor noise in the sampled loop, with
         the sigmas times noise_scale if given."""
-        params = LoopParams(gains=gains, plant=self.params.plant if plant is None else plant, model=self.params.model,
-                            reference=self.params.reference)  # fmt: skip
+        params = LoopParams(
+            gains=gains,
+            plant=self.params.plant if plant is None else plant,
+            model=self.params.model,
+            reference=self.params.reference,
+        )
         loop = self.loop
         if noise_scale is not None:
+            assert isinstance(loop, SampledLoop)  # [tuning] noise needs the sampled-data loop's Mambo sensors
             loop = eqx.tree_at(lambda lp: lp.hardware.sensors, loop, loop.hardware.sensors.noise_scaled(noise_scale))
-        run = rollout(loop, params, x0, c0, key, keep_states=False)
+        run = rollout(loop, params, x0, c0=c0, key=key, keep_states=False)
         m = run.metrics
         if run.formation is None:
             surrogate = settling_surrogate(run.ts, run.series.position_error, width=self.settling_width)
             raw = m.mean_position_error + self.settling_weight * surrogate
             true = m.mean_position_error + self.settling_weight * m.settling_time
         else:  # the mean over the drones of their J, and the weighted formation error
-            surrogate = jax.vmap(lambda e: settling_surrogate(run.ts, e, width=self.settling_width), 1)(run.series.position_error)
+            surrogate = jax.vmap(lambda e: settling_surrogate(run.ts, e, width=self.settling_width), 1)(
+                run.series.position_error
+            )
             shape = self.formation_weight * run.formation.mean_formation_error
             raw = jnp.mean(m.mean_position_error + self.settling_weight * surrogate) + shape
             true = jnp.mean(m.mean_position_error + self.settling_weight * m.settling_time) + shape
@@ -133,17 +155,24 @@ class Objective(eqx.Module):
         gains = jax.vmap(self.gain_map)(thetas)
         P, B = jax.tree.leaves(thetas)[0].shape[0], batch.size
         tile = lambda tree: jax.tree.map(lambda a: jnp.tile(a, (P,) + (1,) * (a.ndim - 1)), tree)  # noqa: E731
-        flat = TuningBatch(x0=tile(batch.x0), c0=tile(batch.c0), plant=tile(batch.plant), keys=tile(batch.keys),
-                           noise_scale=tile(batch.noise_scale))  # fmt: skip
+        flat = TuningBatch(
+            x0=tile(batch.x0),
+            c0=tile(batch.c0),
+            plant=tile(batch.plant),
+            keys=tile(batch.keys),
+            noise_scale=tile(batch.noise_scale),
+        )
         metrics = self._fly(jax.tree.map(lambda a: jnp.repeat(a, B, axis=0), gains), flat)
         return jax.vmap(gains_feasible)(gains), jax.tree.map(lambda a: a.reshape(P, B), metrics)
 
     def _fly(self, gains, batch: TuningBatch) -> dict[str, Array]:
         """Per-member metrics with per-member gains (leading axis: member)."""
         optional = lambda leaf: None if leaf is None else 0  # noqa: E731
-        return sharded_vmap(self.member, (gains, batch.x0, batch.c0, batch.plant, batch.keys, batch.noise_scale),
-                            (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys),
-                             optional(batch.noise_scale)))  # fmt: skip
+        return sharded_vmap(
+            self.member,
+            (gains, batch.x0, batch.c0, batch.plant, batch.keys, batch.noise_scale),
+            (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys), optional(batch.noise_scale)),
+        )
 
     def __call__(self, theta: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
         """(the batch mean of J, per-member metrics)."""
@@ -154,11 +183,14 @@ class Objective(eqx.Module):
 def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
     """The objective of a scenario's loop under a [tuning] section: its tuned gains, weights and penalty."""
     return Objective(
-        loop=scenario.loop, params=scenario.params,
+        loop=scenario.loop,
+        params=scenario.params,
         gain_map=GainMap(initial=scenario.params.gains, tuned=cfg.tuned, drones=scenario.controller.drones),
-        settling_weight=cfg.settling_weight, settling_width=cfg.settling_width,
-        divergence_penalty=cfg.divergence_penalty, formation_weight=cfg.formation_weight,
-    )  # fmt: skip
+        settling_weight=cfg.settling_weight,
+        settling_width=cfg.settling_width,
+        divergence_penalty=cfg.divergence_penalty,
+        formation_weight=cfg.formation_weight,
+    )
 
 
 def per_member_metrics(objective: Objective, theta: dict, batch: TuningBatch) -> dict:

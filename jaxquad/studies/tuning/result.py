@@ -50,8 +50,13 @@ class Spent:
         if not trained:
             return cls()
         last = trained[-1]
-        return cls(rollouts=last["rollouts"], seconds=last["wall_s"], candidates=sum(r["candidates"] for r in trained),
-                   infeasible=sum(r["infeasible"] for r in trained), nan=sum(r["nan"] for r in trained))  # fmt: skip
+        return cls(
+            rollouts=last["rollouts"],
+            seconds=last["wall_s"],
+            candidates=sum(r["candidates"] for r in trained),
+            infeasible=sum(r["infeasible"] for r in trained),
+            nan=sum(r["nan"] for r in trained),
+        )
 
     def stop(self, cfg: TuningConfig, next_rollouts: int) -> bool:
         """Whether the budget forbids the next iteration, of next_rollouts rollouts (and why, in stopped_by)."""
@@ -70,8 +75,13 @@ class Spent:
         objectives = np.atleast_1d(np.asarray(objectives))
         self.rollouts += rollouts
         self.seconds += seconds
-        record |= {"rollouts": self.rollouts, "wall_s": self.seconds, "candidates": int(feasible.size),
-                   "infeasible": int(np.sum(~feasible)), "nan": int(np.sum(np.isnan(objectives)))}  # fmt: skip
+        record |= {
+            "rollouts": self.rollouts,
+            "wall_s": self.seconds,
+            "candidates": int(feasible.size),
+            "infeasible": int(np.sum(~feasible)),
+            "nan": int(np.sum(np.isnan(objectives))),
+        }
         self.candidates += record["candidates"]
         self.infeasible += record["infeasible"]
         self.nan += record["nan"]
@@ -80,8 +90,13 @@ class Spent:
         return {"candidates": self.candidates, "infeasible": self.infeasible, "nan": self.nan}
 
     def budget(self, cfg: TuningConfig) -> dict:
-        return {"budget_rollouts": cfg.budget_rollouts, "budget_seconds": cfg.budget_seconds, "rollouts": self.rollouts,
-                "seconds": self.seconds, "stopped_by": self.stopped_by}  # fmt: skip
+        return {
+            "budget_rollouts": cfg.budget_rollouts,
+            "budget_seconds": cfg.budget_seconds,
+            "rollouts": self.rollouts,
+            "seconds": self.seconds,
+            "stopped_by": self.stopped_by,
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,8 +159,15 @@ class TuningResult:
     "budget_rollouts", "budget_seconds" or the method's own reason}."""
 
     @classmethod
-    def of(cls, scenario: Problem, cfg: TuningConfig, objective: Objective, trained: Trained, validation: Validation,
-           t_start: float) -> TuningResult:  # fmt: skip
+    def of(
+        cls,
+        scenario: Problem,
+        cfg: TuningConfig,
+        objective: Objective,
+        trained: Trained,
+        validation: Validation,
+        t_start: float,
+    ) -> TuningResult:
         """The result at the tuned theta: its validation beside the start's, the history closed by it, the timing of
         the training and validation programs since t_start."""
         tuned = validation.members(objective, trained.theta)
@@ -160,11 +182,17 @@ class TuningResult:
             history=[*trained.history, {"step": steps, "validation": summary["tuned"]}],
             validation=summary,
             skipped_updates=trained.skipped_updates,
-            timing={"wall_s": time.perf_counter() - t_start, "steps_this_session": steps - trained.start,
-                    "devices": len(jax.devices()), "compile_s": sum(p.timing.compile_s for p in programs.values()),
-                    "programs": {name: p.timing.as_dict() for name, p in programs.items()}},  # fmt: skip
-            per_member={k: {n: np.asarray(v[n]).tolist() for n in MEMBER_METRICS} for k, v in
-                        (("initial", validation.initial), ("tuned", tuned))},  # fmt: skip
+            timing={
+                "wall_s": time.perf_counter() - t_start,
+                "steps_this_session": steps - trained.start,
+                "devices": len(jax.devices()),
+                "compile_s": sum(p.timing.compile_s for p in programs.values()),
+                "programs": {name: p.timing.as_dict() for name, p in programs.items()},
+            },
+            per_member={
+                k: {n: np.asarray(v[n]).tolist() for n in MEMBER_METRICS}
+                for k, v in (("initial", validation.initial), ("tuned", tuned))
+            },
             method=cfg.method,
             evaluations=trained.evaluations,
             proposals=trained.spent.proposals(),

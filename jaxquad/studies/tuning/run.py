@@ -12,10 +12,15 @@ from jaxquad.studies.tuning.result import TuningResult
 
 
 def tune(
-    scenario: Problem, cfg: TuningConfig | dict | None = None, *, checkpoint: str | os.PathLike | None = None,
-    resume: bool = False, progress: bool = True, on_step: Callable[[int, dict], None] | None = None,
+    scenario: Problem,
+    cfg: TuningConfig | dict | None = None,
+    *,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    on_step: Callable[[int, dict], None] | None = None,
     program_folder: str | os.PathLike | None = None,
-) -> TuningResult:  # fmt: skip
+) -> TuningResult:
     """Tune the scenario's gains by cfg; checkpoint every cfg.checkpoint_every steps (and when interrupted).
 
     cfg: a TuningConfig, or a dict of [tuning] keys laid over the scenario's own [tuning] (None: that section as it
@@ -26,5 +31,12 @@ def tune(
     """
     if not isinstance(cfg, TuningConfig):
         cfg = scenario.tuning(cfg)
-    return driver.run(scenario, cfg, checkpoint=checkpoint, resume=resume, progress=progress, on_step=on_step,
-                      program_folder=program_folder)  # fmt: skip
+    return driver.run(
+        scenario,
+        cfg,
+        checkpoint=checkpoint,
+        resume=resume,
+        progress=progress,
+        on_step=on_step,
+        program_folder=program_folder,
+    )

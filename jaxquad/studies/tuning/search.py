@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.parallel import replicated
 from jaxquad.core.programs import Compiled, compile_program
 from jaxquad.studies.tuning.config import TuningConfig
@@ -65,8 +66,14 @@ class CMAES:
         import cma
 
         rng = np.random.default_rng(cfg.seed)
-        options = {"popsize": cfg.population, "bounds": [-cfg.box, cfg.box], "seed": np.nan, "verbose": -9,
-                   "randn": lambda *shape: rng.standard_normal(shape), "tolflatfitness": 10**9}  # fmt: skip
+        options = {
+            "popsize": cfg.population,
+            "bounds": [-cfg.box, cfg.box],
+            "seed": np.nan,
+            "verbose": -9,
+            "randn": lambda *shape: rng.standard_normal(shape),
+            "tolflatfitness": 10**9,
+        }
         self.es = cma.CMAEvolutionStrategy(np.zeros(d), cfg.sigma, options)
         self.es.inject([np.zeros(d)], force=True)
 
@@ -92,8 +99,13 @@ class BayesOpt:
         from bayes_opt import BayesianOptimization
 
         self.names = [f"theta{i:03d}" for i in range(d)]
-        self.bo = BayesianOptimization(f=None, pbounds={n: (-cfg.box, cfg.box) for n in self.names},
-                                       random_state=cfg.seed, verbose=0, allow_duplicate_points=True)  # fmt: skip
+        self.bo = BayesianOptimization(
+            f=None,
+            pbounds={n: (-cfg.box, cfg.box) for n in self.names},
+            random_state=cfg.seed,
+            verbose=0,
+            allow_duplicate_points=True,
+        )
         rng = np.random.default_rng(cfg.seed)
         self.design = rng.uniform(-cfg.box, cfg.box, (cfg.population, d))
         self.design[0] = 0.0
@@ -110,16 +122,18 @@ class BayesOpt:
         return np.asarray([[suggestion[n] for n in self.names]], dtype=np.float64)
 
     def tell(self, X: np.ndarray, f: np.ndarray) -> None:
-        for x, fx in zip(X, f):
-            self.bo.register(params=dict(zip(self.names, x.tolist())), target=-float(fx))  # it maximises
+        for x, fx in zip(X, f, strict=True):
+            self.bo.register(params=dict(zip(self.names, x.tolist(), strict=True)), target=-float(fx))  # it maximises
 
     def stopped(self) -> str | None:
         return None
 
 
 PROPOSERS: dict[str, Callable[[int, TuningConfig], RandomSearch | CMAES | BayesOpt]] = {
-    "cmaes": CMAES, "bo": BayesOpt, "random": RandomSearch,
-}  # fmt: skip
+    "cmaes": CMAES,
+    "bo": BayesOpt,
+    "random": RandomSearch,
+}
 """[tuning] method -> its proposer (ask: candidates as rows of flat theta; tell: their values; size: rows next)."""
 
 
@@ -152,7 +166,8 @@ class Search(Method):
         self.theta0 = objective.gain_map.theta0()
         self.flat0, self.unravel = ravel_pytree(self.theta0)
         self.proposer = PROPOSERS[cfg.method](int(self.flat0.size), cfg)
-        self.width = cfg.population if cfg.method != "bo" else 1  # rows per program call: a generation, or one suggestion
+        # rows per program call: a generation, or one suggestion
+        self.width = cfg.population if cfg.method != "bo" else 1
         self.key = "objective" if cfg.objective == "surrogate" else "true_objective"
 
     def _rows(self, X) -> dict:
@@ -175,25 +190,38 @@ class Search(Method):
 
     def update(self, state: Trail, step: int):
         X = self.proposer.ask()
-        feasible, metrics = [], []
+        oks, parts = [], []
         for i in range(0, len(X), self.width):
-            ok, m = self.program.run((self.objective, self._rows(X[i:i + self.width]), self.batches.train(step)))
-            feasible.append(np.asarray(ok))
-            metrics.append(jax.device_get(m))
-        feasible = np.concatenate(feasible)
-        metrics = {k: np.concatenate([m[k] for m in metrics]) for k in MEMBER_METRICS}
+            ok, m = self.program.run((self.objective, self._rows(X[i : i + self.width]), self.batches.train(step)))
+            oks.append(np.asarray(ok))
+            parts.append(jax.device_get(m))
+        feasible = np.concatenate(oks)
+        metrics = {k: np.concatenate([m[k] for m in parts]) for k in MEMBER_METRICS}
         means = {k: np.mean(metrics[k], axis=1) for k in ("objective", "true_objective")}
         f = np.where(np.isnan(means[self.key]), self.cfg.divergence_penalty, means[self.key])
         self.proposer.tell(X, f)
         j = int(np.argmin(f))
         best = state.best if state.f and min(state.f) <= f[j] else {k: v[j] for k, v in metrics.items()}
+        assert best is not None  # a trail that has flown a step holds its best candidate's metrics
         state = state.extended(X, f, best)
-        flown = [{"objective": float(means["objective"][i]), "true_objective": float(means["true_objective"][i]),
-                  "diverged": int(np.sum(metrics["diverged"][i])), "theta": X[i].tolist()} for i in range(len(X))]  # fmt: skip
+        flown = [
+            {
+                "objective": float(means["objective"][i]),
+                "true_objective": float(means["true_objective"][i]),
+                "diverged": int(np.sum(metrics["diverged"][i])),
+                "theta": X[i].tolist(),
+            }
+            for i in range(len(X))
+        ]
         train = batch_figures(best)
-        return state, Outcome(train=train, feasible=feasible, objectives=means[self.key], flown=flown,
-                              rollouts=len(X) * self.cfg.batch,
-                              postfix={"best": f"{min(state.f):.4g}", "err": train["mean_position_error"]})  # fmt: skip
+        return state, Outcome(
+            train=train,
+            feasible=feasible,
+            objectives=means[self.key],
+            flown=flown,
+            rollouts=len(X) * self.cfg.batch,
+            postfix={"best": f"{min(state.f):.4g}", "err": train["mean_position_error"]},
+        )
 
     def theta(self, state: Trail) -> dict:
         if not state.f:
@@ -202,13 +230,17 @@ class Search(Method):
 
     def arrays(self, state: Trail) -> dict[str, np.ndarray]:
         arrays = {f"best/{k}": np.asarray(v) for k, v in (state.best or {}).items()}
-        return arrays | {"X": np.asarray(state.X, np.float64).reshape(len(state.X), -1),
-                         "f": np.asarray(state.f, np.float64), "sizes": np.asarray(state.sizes, np.int64)}  # fmt: skip
+        return arrays | {
+            "X": np.asarray(state.X, np.float64).reshape(len(state.X), -1),
+            "f": np.asarray(state.f, np.float64),
+            "sizes": np.asarray(state.sizes, np.int64),
+        }
 
     def restore(self, arrays, where) -> Trail:
         best = {k: arrays[f"best/{k}"] for k in MEMBER_METRICS} if "best/objective" in arrays else None
-        state = Trail(tuple(arrays["X"]), tuple(float(v) for v in arrays["f"]), tuple(int(n) for n in arrays["sizes"]),
-                      best)  # fmt: skip
+        state = Trail(
+            tuple(arrays["X"]), tuple(float(v) for v in arrays["f"]), tuple(int(n) for n in arrays["sizes"]), best
+        )
         self._replay(state, where)
         return state
 
@@ -218,8 +250,10 @@ class Search(Method):
         done = 0
         for n in state.sizes:
             asked = self.proposer.ask()
-            if asked.shape != (n, len(state.X[0])) or not np.array_equal(asked, np.asarray(state.X[done:done + n])):
-                raise ValueError(f"the checkpoint {where} does not replay: the method proposes other candidates than "
-                                 "it saved (another library version?); start afresh without --resume")  # fmt: skip
-            self.proposer.tell(asked, np.asarray(state.f[done:done + n]))
+            if asked.shape != (n, len(state.X[0])) or not np.array_equal(asked, np.asarray(state.X[done : done + n])):
+                raise JaxquadError(
+                    f"the checkpoint {where} does not replay: the method proposes other candidates than "
+                    "it saved (another library version?); start afresh without --resume"
+                )
+            self.proposer.tell(asked, np.asarray(state.f[done : done + n]))
             done += n
