@@ -230,10 +230,10 @@ def test_the_adversarial_search_only_climbs_and_its_gradient_is_right(study):
     rng = np.random.default_rng(0)
     theta = {k: 0.01 * rng.standard_normal((2, 3)) for k in ("phi", "d_rho", "d_v", "d_omega")}
     d = {k: rng.standard_normal((2, 3)) for k in theta}
-    J, _, g, _ = adv_module.evaluate(base, start, radii, theta, None)
+    J, _, g, _ = adv_module.start_outcome(base, start, radii, theta, None)
     h = 1e-6
     plus, minus = ({k: theta[k] + s * h * d[k] for k in theta} for s in (1, -1))
-    J_plus, J_minus = (adv_module.evaluate(base, start, radii, th, None)[0] for th in (plus, minus))
+    J_plus, J_minus = (adv_module.start_outcome(base, start, radii, th, None)[0] for th in (plus, minus))
     fd = (np.asarray(J_plus) - np.asarray(J_minus)) / (2 * h)
     np.testing.assert_allclose(sum(np.sum(np.asarray(g[k]) * d[k], axis=1) for k in d), fd, rtol=1e-5)
 
