@@ -19,7 +19,7 @@ from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import gains_feasible
 from jaxquad.studies.tuning.method import Method, Outcome
 from jaxquad.studies.tuning.objective import Objective, TuningBatch
-from jaxquad.studies.tuning.result import batch_figures
+from jaxquad.studies.tuning.result import batch_figures, candidate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +84,7 @@ class Adam(Method):
             (self.objective, self.settings, *state, self.batches.train(step))
         )
         train = batch_figures(per_member)
-        flown = [{k: train[k] for k in ("objective", "true_objective", "diverged")}]
+        flown = [candidate(train)]
         postfix = {
             "loss": f"{train['objective']:.4g}",
             "err": train["mean_position_error"],

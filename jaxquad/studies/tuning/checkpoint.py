@@ -15,6 +15,7 @@ from jaxquad.core.errors import JaxquadError
 from jaxquad.studies import checkpoints
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.result import candidate, evaluations_of
 
 
 def fingerprint(scenario: Problem, cfg: TuningConfig) -> str:
@@ -73,16 +74,8 @@ class Checkpoint:
             if "evaluations" in z:
                 evaluations = json.loads(str(z["evaluations"]))
             else:
-                evaluations = [
-                    {
-                        "evaluation": i,
-                        "step": r["step"],
-                        "rollouts": r["rollouts"],
-                        "wall_s": r["wall_s"],
-                        **{k: r["train"][k] for k in ("objective", "true_objective", "diverged")},
-                    }
-                    for i, r in enumerate(h for h in history if "train" in h)
-                ]
+                trained = [r for r in history if "train" in r]  # adam's: one candidate a step
+                evaluations = [e for i, r in enumerate(trained) for e in evaluations_of(i, r, [candidate(r["train"])])]
             arrays = {k: v for k, v in z.items() if k not in ("fingerprint", "step", "history", "evaluations")}
             return Saved(int(z["step"]), history, evaluations, arrays)
         except (KeyError, ValueError) as e:

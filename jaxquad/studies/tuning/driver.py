@@ -22,7 +22,7 @@ from jaxquad.studies.tuning.checkpoint import Checkpoint, fingerprint
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.method import Method
 from jaxquad.studies.tuning.objective import make_objective, per_member_metrics
-from jaxquad.studies.tuning.result import Spent, Trained, TuningResult, Validation, batch_figures
+from jaxquad.studies.tuning.result import Spent, Trained, TuningResult, Validation, batch_figures, evaluations_of
 from jaxquad.studies.tuning.search import Search
 
 METHOD_CLASSES: dict[str, type[Method]] = {"adam": Adam, "cmaes": Search, "bo": Search, "random": Search}
@@ -82,16 +82,7 @@ def run(
             next_state, outcome = method.update(state, step)
             record |= {**outcome.fields, "train": outcome.train}
             spent.add(record, outcome.rollouts, time.perf_counter() - t0, outcome.feasible, outcome.objectives)
-            flown = [
-                {
-                    "evaluation": len(evaluations) + i,
-                    "step": step,
-                    "rollouts": record["rollouts"],
-                    "wall_s": record["wall_s"],
-                    **candidate,
-                }
-                for i, candidate in enumerate(outcome.flown)
-            ]
+            flown = evaluations_of(len(evaluations), record, outcome.flown)
             state, history, evaluations = next_state, [*history, record], [*evaluations, *flown]  # the step, whole
             bar.update(1)
             bar.set_postfix(outcome.postfix)

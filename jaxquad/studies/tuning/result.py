@@ -33,6 +33,26 @@ def batch_figures(per_member: dict) -> dict:
     }
 
 
+def candidate(figures: dict) -> dict:
+    """A candidate's fields of an evaluation record, from its batch figures."""
+    return {k: figures[k] for k in ("objective", "true_objective", "diverged")}
+
+
+def evaluations_of(first: int, record: dict, flown: list[dict]) -> list[dict]:
+    """A step's candidates as evaluation records numbered from first: {"evaluation", "step", "rollouts", "wall_s"}
+    (of the step's record, after Spent.add) and each candidate's own fields."""
+    return [
+        {
+            "evaluation": first + i,
+            "step": record["step"],
+            "rollouts": record["rollouts"],
+            "wall_s": record["wall_s"],
+            **c,
+        }
+        for i, c in enumerate(flown)
+    ]
+
+
 @dataclasses.dataclass
 class Spent:
     """What a run has spent on training so far (restored from its history on resume), and whether its budget is up."""
