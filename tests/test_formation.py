@@ -116,7 +116,7 @@ def test_graph_none_is_every_drone_alone_in_the_5ms_loop_and_each_has_its_own_no
     for scale, differ in ((0.0, False), (1.0, True)):
         sc = load("formation-3", [*over, f"sampling.noise_scale={scale}"])
         first = initial_carry(
-            sc.controller, sc.sampling, sc.params, sc.hardware, sc.initial, sc.noise_keys()[0]
+            sc.controller, sc.sampling, sc.params, sc.hardware, sc.initial, sc.noise_keys()[0], fleet=sc.fleet
         ).pending
         for reading in (first.accel, first.gyro):
             r = np.asarray(reading)

@@ -93,7 +93,7 @@ def _simulate(args) -> int:
     check_memory(
         f"simulate {scenario.name} with a batch of {scenario.members}",
         scenario.members,
-        rollout_numbers(scenario.simulation, keep_states, scenario.controller.drones),
+        rollout_numbers(scenario.simulation, keep_states, scenario.fleet.size),
         "reduce [batch] size or the duration, raise "
         "output_dt, or fly the starts in chunks with `jaxquad sweep` ([sweep] chunk)",
     )
@@ -130,10 +130,10 @@ def _simulate(args) -> int:
 
 def _one_drone(scenario, what: str) -> None:
     """A JaxquadError for work that studies one drone's closed loop, asked of a formation."""
-    if scenario.controller.drones:
+    if scenario.fleet.size:
         raise JaxquadError(
             f"{what} studies one drone's closed loop; {scenario.name} flies a formation of "
-            f"{scenario.controller.drones} drones: drop its [formation] section"
+            f"{scenario.fleet.size} drones: drop its [formation] section"
         )
 
 
@@ -179,7 +179,7 @@ def _tune(args) -> int:
         check_memory(
             f"tune {scenario.name}: the training batch of {cfg.batch}",
             cfg.batch,
-            gradient_numbers(sim, scenario.sampling, scenario.controller.drones),
+            gradient_numbers(sim, scenario.sampling, scenario.fleet.size),
             "reduce [tuning] batch (--batch) or the duration",
         )
     else:
@@ -187,13 +187,13 @@ def _tune(args) -> int:
         check_memory(
             f"tune {scenario.name}: {width} candidates x the training batch of {cfg.batch}",
             width * cfg.batch,
-            rollout_numbers(sim, False, scenario.controller.drones),
+            rollout_numbers(sim, False, scenario.fleet.size),
             "reduce [tuning] population or batch (--batch), or the duration",
         )
     check_memory(
         f"tune {scenario.name}: the validation batch of {cfg.validation_batch}",
         cfg.validation_batch,
-        rollout_numbers(sim, False, scenario.controller.drones),
+        rollout_numbers(sim, False, scenario.fleet.size),
         "reduce [tuning] validation_batch or the duration",
     )
     budget = "".join(
@@ -412,7 +412,7 @@ def _sweep(args) -> int:
     check_memory(
         f"sweep {scenario.name}: a chunk of {chunk} rollouts",
         chunk,
-        rollout_numbers(scenario.simulation, False, scenario.controller.drones),
+        rollout_numbers(scenario.simulation, False, scenario.fleet.size),
         "lower [sweep] chunk",
     )
     print(

@@ -44,6 +44,7 @@ from jaxquad.model.reference import (
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.model.turbulence import Turbulence
 from jaxquad.sim.batch import run_batch
+from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.loop import Loop, control_args
 from jaxquad.sim.rollout import make_loop
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation, mambo_hardware
@@ -72,6 +73,8 @@ class Scenario:
     """The sampled-data loop of [sampling] (None: continuous time)."""
     hardware: Hardware | None = None
     """Sensors, estimator calibration and rotors of the sampled-data loop."""
+    fleet: Fleet = ONE
+    """The drones flown: one, or [formation]'s N."""
 
     def sweep(self, section: dict | None = None) -> SweepSpec:
         """The [sweep] section checked: section (a dict of [sweep] keys) if given, else the scenario's own.
@@ -112,7 +115,7 @@ class Scenario:
     @property
     def loop(self) -> Loop:
         """The closed loop: the sampled-data loop with [sampling], else the continuous-time one (make_loop)."""
-        return make_loop(self.controller, self.simulation, self.sampling, self.hardware)
+        return make_loop(self.controller, self.simulation, self.sampling, self.hardware, fleet=self.fleet)
 
     def rollout_arguments(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None) -> tuple:
         """The positional arguments of jaxquad.sim.batch.batch_rollout that fly the batch x0 with params on this loop
@@ -177,7 +180,7 @@ class Scenario:
         """The batch of initial states drawn around [initial] (a batch of one without [batch])."""
         if self.batch is None:
             return jax.tree.map(lambda a: a[None], self.initial)
-        if self.controller.drones:
+        if self.fleet.size:
             return sample_formation_states(self.initial, self.batch)
         return sample_initial_states(self.initial, self.batch)
 
@@ -427,6 +430,7 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         batch=batch,
         sampling=sampling,
         hardware=hardware,
+        fleet=Fleet(resolved["formation"]["drones"]) if "formation" in resolved else ONE,
     )
 
 

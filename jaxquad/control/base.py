@@ -109,12 +109,6 @@ class Controller(eqx.Module):
         (jaxquad.analysis.lyapunov)."""
         return None
 
-    @property
-    def drones(self) -> int:
-        """The number of drones of a formation (jaxquad.control.formation), whose states and commands carry a
-        leading drone axis; 0 for one drone."""
-        return 0
-
     def __call__(self, args: ControlArgs, y: Measurement, c) -> tuple[Array, Array, Any]:
         """(f, tau, c'): the commands and the state's rate at a measurement, from one evaluation of the law."""
         law = self.law(args, y, c)

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 
 from jaxquad.model.dynamics import plant_vector_field, with_rotor_state
 from jaxquad.model.sensors import exact_measurement
+from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.integrators import fixed_step_method, fixed_steps, solve_adaptive
 from jaxquad.sim.loop import (
     Anchored,
@@ -24,12 +25,12 @@ from jaxquad.sim.settings import LoopParams
 Array = jax.Array
 
 
-def closed_loop_field(controller, params: LoopParams):
+def closed_loop_field(controller, params: LoopParams, fleet: Fleet = ONE):
     """The closed-loop vector field (t, (x, c)) -> (x', c') of plant (3.24) and controller (every drone's plant, for
     a formation), as one jitted function: a solver that transforms it again and again (the implicit methods linearise
     it at every stage) then reuses its traced jaxpr and JAX's cached jvp of it instead of re-interpreting the field
     each time (kvaerno5 on thesis-6.2: tracing 21.5 -> 10.0 s)."""
-    plant = jax.vmap(plant_vector_field, (0, 0, 0, 0, None)) if controller.drones else plant_vector_field
+    plant = fleet.each(plant_vector_field, (0, 0, 0, 0, None))
     args = control_args(params)
 
     def field(t, state, _=None):
@@ -45,20 +46,20 @@ class ContinuousTime(VectorFieldLoop):
     sim.escape_bound freezes: its field is zero there (and a fixed-step solver does not project it)."""
 
     def _field(self, params: LoopParams, anchor):
-        field = closed_loop_field(self.controller, params)
+        field = closed_loop_field(self.controller, params, self.fleet)
         at_rest = lambda z: jax.tree.map(jnp.zeros_like, z)  # noqa: E731
         return lambda t, y, _=None: escape_guard(lambda z: field(t, z), anchor, self.sim.escape_bound, at_rest)(y)
 
     def _start(self, params: LoopParams, x0, c0):
         """(x0 with its rotor state, c0 or controller.init at t = 0)."""
-        x0 = self.each(with_rotor_state)(params.plant, x0)
+        x0 = self.fleet.each(with_rotor_state)(params.plant, x0)
         if c0 is None:
             c0 = self.controller.init(control_args(params), exact_measurement(jnp.zeros((), x0.rho.dtype), x0))
         return x0, c0
 
     def rate(self, params, t, obs, law):
         f, tau = self.controller.outputs(law)
-        dx = self.each(plant_vector_field, (0, 0, 0, 0, None))(params.plant, obs.x, f, tau, t)
+        dx = self.fleet.each(plant_vector_field, (0, 0, 0, 0, None))(params.plant, obs.x, f, tau, t)
         return dx, self.controller.state_rate(law, obs.c)
 
 
@@ -86,9 +87,8 @@ class ContinuousLoop(ContinuousTime, FixedIntervalLoop):
         prepare, step = self._method(params, y0)
         t_out = jnp.asarray(i, y0[0].rho.dtype) * sim.output_dt
         prepared = jax.lax.cond(i % sim.jacobian_every == 0, lambda: prepare(t_out, y), lambda: prepared)
-        project = escape_guard(
-            lambda z: (self.each(project_plant)(z[0]), self.controller.project(z[1])), y0, sim.escape_bound, lambda z: z
-        )
+        projected = lambda z: (self.fleet.each(project_plant)(z[0]), self.controller.project(z[1]))  # noqa: E731
+        project = escape_guard(projected, y0, sim.escape_bound, lambda z: z)
         return Anchored(
             state=(fixed_steps(step, y, prepared, t_out, sim.steps_per_output, sim.dt, project), prepared), anchor=y0
         )

@@ -23,6 +23,7 @@ from jaxquad.core.parallel import varying_with
 from jaxquad.core.so3 import newton_schulz
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.sensors import Measurement
+from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.settings import LoopParams, Simulation
 
 Array = jax.Array
@@ -52,6 +53,8 @@ class Loop(eqx.Module):
 
     controller: Controller
     sim: Simulation = eqx.field(static=True)
+    fleet: Fleet = eqx.field(default=ONE, kw_only=True)
+    """The drones the controller steers (one, or a formation's N on a leading axis)."""
 
     @abc.abstractmethod
     def init(self, params: LoopParams, x0: PlantState, c0: Any, key: Array | None) -> Any:
@@ -66,15 +69,6 @@ class Loop(eqx.Module):
     def extras(self, last: Any) -> dict[str, Array]:
         """Rollout fields beyond the common ones, from the last carry (e.g. the rotors' saturated fraction)."""
         return {}
-
-    @property
-    def drones(self) -> int:
-        """The formation's size (the plant state and the commands carry a leading drone axis), 0 for one drone."""
-        return self.controller.drones
-
-    def each(self, fn, in_axes=0):
-        """per_drone for this loop's controller."""
-        return per_drone(self.drones, fn, in_axes)
 
 
 class FixedIntervalLoop(Loop):
@@ -121,12 +115,6 @@ class VectorFieldLoop(Loop):
 def control_args(params: LoopParams) -> ControlArgs:
     """What the controller is given of a loop's numbers: its gains, its model and the reference (never the plant)."""
     return ControlArgs(gains=params.gains, model=params.model, reference=params.reference)
-
-
-def per_drone(drones: int, fn, in_axes=0):
-    """fn vmapped over the drone axis of a formation of `drones` (in_axes as jax.vmap's); fn itself for one drone
-    (drones = 0)."""
-    return jax.vmap(fn, in_axes=in_axes) if drones else fn
 
 
 def escaped(state, bound: float) -> Array:

@@ -22,6 +22,7 @@ from jaxquad.model.aerodynamics import with_gusts
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.sensors import Measurement, exact_measurement
 from jaxquad.sim.continuous import AdaptiveLoop, ContinuousLoop
+from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.integrators import FIXED_STEP_SOLVERS
 from jaxquad.sim.loop import Loop, VectorFieldLoop, control_args, escaped
 from jaxquad.sim.metrics import FormationMetrics, Metrics, Series, formation_metrics, series_at, summarize
@@ -80,15 +81,23 @@ def on_mean_wind(params: LoopParams) -> LoopParams:
     )
 
 
-def make_loop(controller, sim: Simulation, sampling: Sampling | None = None, hardware: Hardware | None = None) -> Loop:
-    """The closed loop of these settings: the sampled-data loop with `sampling` (and its hardware), else the
-    continuous-time one under its fixed-step or adaptive solver."""
+def make_loop(
+    controller,
+    sim: Simulation,
+    sampling: Sampling | None = None,
+    hardware: Hardware | None = None,
+    *,
+    fleet: Fleet = ONE,
+) -> Loop:
+    """The closed loop of these settings flying `fleet` (one drone by default; a formation's N under its
+    FormationController): the sampled-data loop with `sampling` (and its hardware), else the continuous-time one
+    under its fixed-step or adaptive solver."""
     if sampling is None:
         if sim.solver in FIXED_STEP_SOLVERS:
-            return ContinuousLoop(controller=controller, sim=sim)
-        return AdaptiveLoop(controller=controller, sim=sim)
+            return ContinuousLoop(controller=controller, sim=sim, fleet=fleet)
+        return AdaptiveLoop(controller=controller, sim=sim, fleet=fleet)
     assert hardware is not None, "the sampled-data loop needs its hardware (jaxquad.sim.settings.mambo_hardware)"
-    return SampledLoop(controller=controller, sim=sim, sampling=sampling, hardware=hardware)
+    return SampledLoop(controller=controller, sim=sim, fleet=fleet, sampling=sampling, hardware=hardware)
 
 
 def rollout(
@@ -129,11 +138,12 @@ def rollout(
             ((err, diag), law), tangent = jax.linearize(evaluate, t, o.x, o.c)
             (_, rates), _ = tangent(jnp.ones_like(t), *loop.rate(params, t, o, law))
             diag |= {"d" + k: v for k, v in rates.items() if k.startswith("V_")}
-        return loop.each(series_at)(err, o.x.R), diag, loop.each(lambda p: p.position(t))(args.reference.path)
+        each = loop.fleet.each
+        return each(series_at)(err, o.x.R), diag, each(lambda p: p.position(t))(args.reference.path)
 
     series, diag, rho_r = jax.vmap(at)(ts, obs)
     formation = None
-    if loop.drones:  # every drone's metrics, and the formation's
+    if loop.fleet.size:  # every drone's metrics, and the formation's
         metrics = jax.vmap(summarize, (None, 1, None, None))(ts, series, failed, sim.divergence_bound)
         formation = formation_metrics(ts, obs.x.rho, rho_r)
     else:

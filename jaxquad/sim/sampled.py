@@ -20,6 +20,7 @@ from jaxquad.model.dynamics import PlantState, plant_vector_field, with_rotor_st
 from jaxquad.model.estimators import MamboEstimator
 from jaxquad.model.rotors import apply_rotors
 from jaxquad.model.sensors import Measurement, exact_measurement, read_sensors
+from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.integrators import exact_step, rk4_step
 from jaxquad.sim.loop import (
     Anchored,
@@ -27,7 +28,6 @@ from jaxquad.sim.loop import (
     Observation,
     control_args,
     escape_guard,
-    per_drone,
     project_plant,
 )
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling
@@ -82,12 +82,19 @@ def advance_controller(controller, integrator: str, params: LoopParams, y: Measu
 
 
 def initial_carry(
-    controller, sampling: Sampling, params: LoopParams, hardware: Hardware, x0: PlantState, key: Array, c0: Any = None
+    controller,
+    sampling: Sampling,
+    params: LoopParams,
+    hardware: Hardware,
+    x0: PlantState,
+    key: Array,
+    c0: Any = None,
+    fleet: Fleet = ONE,
 ) -> Carry:
     """The loop at t = 0 (the drone at rest: the ground holds its weight), with the key of the samples' noise; a
     formation's drones each with their own sensors and estimator (a leading drone axis, noise keys folded by drone)."""
     dtype = x0.rho.dtype
-    each = lambda fn: per_drone(controller.drones, fn)  # noqa: E731
+    each = fleet.each
     x0 = each(with_rotor_state)(params.plant, x0)
     y0 = each(lambda x: exact_measurement(jnp.zeros((), dtype), x))(x0)  # a formation's: stamped per drone
     if c0 is None:
@@ -100,7 +107,7 @@ def initial_carry(
         key, key0 = jax.random.split(key)
         estimator = MamboEstimator(calibration=hardware.calibration, Ts=jnp.asarray(sampling.Ts, dtype))
         read = lambda plant, x, f, tau, k: read_sensors(hardware.sensors, plant, jnp.zeros((), dtype), x, f, tau, k)  # noqa: E731
-        pending0 = each(read)(params.plant, x0, f0, tau0, drone_keys(key0, controller.drones))
+        pending0 = each(read)(params.plant, x0, f0, tau0, fleet.keys(key0))
         est0 = each(estimator.init)(pending0, x0.rho, x0.R)
     return Carry(
         x=x0,
@@ -115,17 +122,12 @@ def initial_carry(
     )
 
 
-def drone_keys(key: Array, drones: int) -> Array:
-    """One noise key per drone of a formation (fold_in by drone index); the key itself for one drone."""
-    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(drones)) if drones else key
-
-
-def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts: Array):
+def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts: Array, fleet: Fleet = ONE):
     """(carry, k) -> carry one sample later: sensors at t = k Ts, estimator, controller, its integrator, rotors, and
     the plant under the held (f, tau). Ts is an argument (not sampling.Ts) so that a study can vmap over it."""
     estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts)
     h = Ts / sampling.plant_substeps
-    each = lambda fn: per_drone(controller.drones, fn)  # noqa: E731
+    each = fleet.each
     args = control_args(params)
 
     def sample(carry: Carry, k) -> Carry:
@@ -133,9 +135,7 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
         x = carry.x
         if sampling.sensors == "mambo":
             read = lambda plant, x_, f_, tau_, key: read_sensors(hardware.sensors, plant, t, x_, f_, tau_, key)  # noqa: E731
-            r = each(read)(
-                params.plant, x, carry.f, carry.tau, drone_keys(jax.random.fold_in(carry.key, k), controller.drones)
-            )
+            r = each(read)(params.plant, x, carry.f, carry.tau, fleet.keys(jax.random.fold_in(carry.key, k)))
             # last sample's readings: one late
             y, est = each(lambda e, p: estimator.update(e, p, t))(carry.estimator, carry.pending)
             pending = r
@@ -177,13 +177,13 @@ class SampledLoop(FixedIntervalLoop):
         self.sampling.samples_per(self.sim.duration, "duration")
         if key is None:
             key = jax.random.key(0)
-        carry0 = initial_carry(self.controller, self.sampling, params, self.hardware, x0, key, c0)
+        carry0 = initial_carry(self.controller, self.sampling, params, self.hardware, x0, key, c0, self.fleet)
         return Anchored(state=carry0, anchor=carry0)
 
     def step(self, params, carry, i):
         start = carry.anchor
         Ts = jnp.asarray(self.sampling.Ts, start.x.rho.dtype)
-        sample = sample_step(self.controller, self.sampling, params, self.hardware, Ts)
+        sample = sample_step(self.controller, self.sampling, params, self.hardware, Ts, self.fleet)
 
         def one(cy: Carry, k) -> Carry:  # an escaped (x, c) stays where it is
             return escape_guard(

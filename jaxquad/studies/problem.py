@@ -13,6 +13,7 @@ import jax
 from jaxquad.core.keys import Key
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec
+from jaxquad.sim.fleet import Fleet
 from jaxquad.sim.loop import Loop
 from jaxquad.sim.settings import LoopParams, Sampling, Simulation
 
@@ -62,6 +63,11 @@ class Problem(Protocol):
 
     @property
     def loop(self) -> Loop: ...
+
+    @property
+    def fleet(self) -> Fleet:
+        """The drones flown: one, or a formation's N (their states on a leading drone axis)."""
+        ...
 
     def noise_keys(self) -> jax.Array:
         """One noise key per batch member."""

@@ -346,7 +346,7 @@ def sweep_chunk(base: SweepBase, names: tuple[str, ...], rows, offsets, keys, me
 
     def one(row, offset, key):
         p = with_point(base.params, names, row, base.loop.sim.duration)
-        x = base.loop.each(perturb, (0, 0, None))(base.nominal, offset, spreads_at(base.spreads, names, row))
+        x = base.loop.fleet.each(perturb, (0, 0, None))(base.nominal, offset, spreads_at(base.spreads, names, row))
         c = c0
         if c0 is not None and new_path:  # build()'s estimator start, for this point's path
             c = controller.init(control_args(p), exact_measurement(jnp.zeros(()), base.nominal))
@@ -418,7 +418,7 @@ def run_sweep(
     check_points(scenario, spec)
     B = 1 if scenario.batch is None else scenario.batch.size
     dtype = scenario.initial.rho.dtype
-    n = scenario.controller.drones  # a formation's drones are each moved on their own
+    n = scenario.fleet.size  # a formation's drones are each moved on their own
     offsets_all = (
         unit_offsets(scenario.batch.seed, B * max(n, 1), dtype)
         if scenario.batch

@@ -92,7 +92,7 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
     spec = BatchSpec(
         size=size, seed=seed, position=cfg.position, velocity=cfg.velocity, attitude=cfg.attitude, rate=cfg.rate
     )
-    x0 = (sample_formation_states if scenario.controller.drones else sample_initial_states)(scenario.initial, spec)
+    x0 = (sample_formation_states if scenario.fleet.size else sample_initial_states)(scenario.initial, spec)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 7)
     k_att, k_rate, k_m, k_J = jax.random.split(key, 4)
     c0 = scenario.controller.batch_start(

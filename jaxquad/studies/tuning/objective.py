@@ -185,7 +185,7 @@ def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
     return Objective(
         loop=scenario.loop,
         params=scenario.params,
-        gain_map=GainMap(initial=scenario.params.gains, tuned=cfg.tuned, drones=scenario.controller.drones),
+        gain_map=GainMap(initial=scenario.params.gains, tuned=cfg.tuned, drones=scenario.fleet.size),
         settling_weight=cfg.settling_weight,
         settling_width=cfg.settling_width,
         divergence_penalty=cfg.divergence_penalty,
