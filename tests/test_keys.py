@@ -11,6 +11,8 @@ from jaxquad.app.schema import ScenarioError, resolve
 from jaxquad.core.keys import Key
 from jaxquad.model.initial_conditions import BatchSpec
 from jaxquad.sim.settings import Sampling, Simulation
+from jaxquad.studies.convergence.study import CONVERGENCE_DEFAULTS, CONVERGENCE_KEYS, ConvergenceSpec, convergence_spec
+from jaxquad.studies.sweep import SWEEP_DEFAULTS, SWEEP_KEYS, TABLES, sweep_spec
 from jaxquad.studies.tuning.config import TUNING_DEFAULTS, TUNING_KEYS, TuningConfig, tuning_config
 
 TYPES = ("number", "integer", "boolean", "string", "list of strings")
@@ -186,3 +188,77 @@ def test_batch_spec_runs_its_fields_checks():
             BatchSpec(**kwargs)
         assert str(e.value) == message
     assert BatchSpec(size=2, position=1).position == 1.0 and type(BatchSpec(size=2, position=1).position) is float
+
+
+CONVERGENCE_FIELDS = dataclasses.fields(ConvergenceSpec)
+
+
+def test_every_convergence_field_declares_its_key_and_default():
+    assert list(CONVERGENCE_KEYS) == [f.name for f in CONVERGENCE_FIELDS]
+    assert CONVERGENCE_DEFAULTS == {f.name: f.default for f in CONVERGENCE_FIELDS}
+    assert schema.DECLARED["convergence"] == CONVERGENCE_KEYS
+    for name, k in CONVERGENCE_KEYS.items():
+        assert k.doc.strip().endswith(".") and k.type in TYPES and callable(k.check), name
+    spec = convergence_spec({})  # the defaults pass their own checks and become the settings
+    assert all(type(getattr(spec, f.name)) is type(f.default) for f in CONVERGENCE_FIELDS)
+    assert type(convergence_spec({"position": 2}).position) is float
+
+
+@pytest.mark.parametrize(
+    "section,message",
+    [
+        (
+            {"samples": 27},
+            "[convergence] samples must be an integer above 27 (the 27 starts at and near the undesired "
+            "equilibria come first), got 27",
+        ),
+        ({"seed": True}, "[convergence] seed must be an integer, got True"),
+        ({"position": math.inf}, "[convergence] position is a radius and must be >= 0 and finite, got inf"),
+        ({"rate": -1}, "[convergence] rate is a radius and must be >= 0 and finite, got -1"),
+        ({"stratified": 1.5}, "[convergence] stratified is a fraction of the samples, from 0 to 1, got 1.5"),
+        ({"perturbation": 0.0}, "[convergence] perturbation must be a positive, finite number, got 0.0"),
+        ({"perturbation": 0.6}, "[convergence] perturbation must be at most 0.5, got 0.6"),
+        ({"tolerance": math.nan}, "[convergence] tolerance must be a positive, finite number, got nan"),
+        ({"window": 2}, "[convergence] window must be at most 1.0, got 2"),
+        ({"chunk": 1.0}, "[convergence] chunk must be a positive integer, got 1.0"),
+        ({"chunk": 0, "window": 5, "samples": 3}, "[convergence] samples must be an integer above 27"),
+        ({"sample": 3}, "unknown key(s) ['sample'] in [convergence]; allowed: "),
+    ],
+)
+def test_a_bad_convergence_value_is_refused_in_todays_words(section, message):
+    with pytest.raises(ValueError) as e:
+        convergence_spec(section)
+    assert str(e.value).startswith(message) and "\n" not in str(e.value)
+
+
+def test_every_sweep_key_and_sub_table_is_declared():
+    assert list(SWEEP_KEYS) == ["kind", "chunk", "points", "seed", "gains", "trajectory", "initial"]
+    assert SWEEP_DEFAULTS == {"kind": "grid", "chunk": 4096, "points": 64, "seed": 0, **{t: {} for t in TABLES}}
+    assert schema.DECLARED["sweep"] == {n: SWEEP_KEYS[n] for n in ("kind", "chunk", "points", "seed")}
+    for table in TABLES:  # a sub-table's doc describes its section
+        assert keys.SECTIONS[f"sweep.{table}"] == SWEEP_KEYS[table].doc
+    assert f"## [sweep.gains]\n\n{SWEEP_KEYS['gains'].doc}\n" in keys.markdown()
+
+
+@pytest.mark.parametrize(
+    "section,message",
+    [
+        ({"kind": "latin"}, "[sweep] kind = 'latin' is unknown; choose one of ('grid', 'random')"),
+        ({"chunk": 0}, "[sweep] chunk must be a positive integer, got 0"),
+        ({"points": True}, "[sweep] points must be a positive integer, got True"),
+        ({"seed": 1.5}, "[sweep] seed must be a non-negative integer, got 1.5"),
+        ({"seed": -1}, "[sweep] seed must be a non-negative integer, got -1"),
+        ({"gains": [1.0]}, "[sweep.gains] must be a table of names and values, got [1.0]"),
+        ({"trajectory": 2, "initial": 3}, "[sweep.trajectory] must be a table of names and values, got 2"),
+        ({"chunk": 0, "points": 0, "gains": 1}, "[sweep] chunk must be a positive integer, got 0"),
+        (
+            {"gains": {}},
+            "[sweep.gains] is empty (and so are [sweep.trajectory] and [sweep.initial]): give at least one name "
+            "and its values, e.g. k_rho = [1.0, 1.8]",
+        ),
+    ],
+)
+def test_a_bad_sweep_value_is_refused_in_one_line(section, message):
+    with pytest.raises(ValueError) as e:
+        sweep_spec({"gains": {"k_rho": [1.0]}, **section}, STATE)
+    assert str(e.value) == message

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 
-from jaxquad.app.schema import DECLARED, NO_DEFAULT, schema
+from jaxquad.app.schema import DECLARED, NO_DEFAULT, SUBTABLES, schema
 
 SECTIONS = {
     "": "Top-level keys of a scenario file.",
@@ -30,17 +30,12 @@ SECTIONS = {
     "at t = 0 and its criterion (docs/convergence.md).",
     "sweep": "Optional: a grid or random set of points (`jaxquad sweep`, `jaxquad.sweep`); at least one of the "
     "sub-tables below must name something.",
-    "sweep.gains": "Gains to sweep: a list of values (grid) or {low, high, log} (random). A diagonal (K_omega, K_R, "
-    "C_omega) sweeps a factor on the scenario's diagonal; every other name sets the value.",
-    "sweep.trajectory": "Scalars of [trajectory] to sweep (table columns `trajectory.NAME`); each point is checked "
-    "for feasibility and gets its own f_min.",
     "formation": "Optional: present, the scenario flies N drones on one path, each on its offset and under its own "
     "state feedback, coupled on a communication graph (docs/model.md, Formations).",
     "formation.drone": "Optional [[formation.drone]] tables, none or one per drone, in drone order: each drone's own "
     "numbers (the rest as the scenario's).",
-    "sweep.initial": "Spreads of [batch] to sweep (columns `initial.NAME`); needs a [batch].",
-}
-"""One line per section."""
+} | {section: k.doc for section, k in SUBTABLES.items()}
+"""One line per section (a declared sub-table's: its Key's doc, jaxquad.app.schema.SUBTABLES)."""
 
 _V3 = "3 numbers"
 KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {

@@ -208,9 +208,22 @@ DECLARED: dict[str, dict[str, Key]] = {
     "wind": WIND_KEYS | TURBULENCE_KEYS,
     "batch": declared(BatchSpec),
     "sampling": declared(Sampling) | SAMPLING_OWN,
-    **{section: study.keys for section, study in STUDY_SECTIONS.items() if study.keys},
+    **{
+        section: {name: k for name, k in study.keys.items() if not isinstance(k.default, dict)}
+        for section, study in STUDY_SECTIONS.items()
+        if study.keys
+    },
 }
-"""The sections declared key by key (jaxquad.core.keys): the source of their keys' documentation (jaxquad.app.keys)."""
+"""The sections declared key by key (jaxquad.core.keys): the source of their keys' documentation (jaxquad.app.keys),
+but for the studies' sub-tables (SUBTABLES)."""
+SUBTABLES: dict[str, Key] = {
+    f"{section}.{name}": k
+    for section, study in STUDY_SECTIONS.items()
+    for name, k in study.keys.items()
+    if isinstance(k.default, dict)
+}
+"""A study's keys whose default is a table ([sweep] gains), by the section each makes ("sweep.gains"): the source of
+that section's description."""
 
 NO_DEFAULT = "(none)"
 """schema()'s default of a key that is absent unless given (an optional key, or a required one: [batch] size)."""

@@ -35,7 +35,19 @@ import numpy as np
 
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.files import atomic
-from jaxquad.core.keys import Key
+from jaxquad.core.keys import (
+    Check,
+    Key,
+    check,
+    choice,
+    declared,
+    defaults,
+    derived,
+    key,
+    non_negative_integer,
+    positive_integer,
+    rule,
+)
 from jaxquad.core.parallel import batch_mesh, sharded_vmap
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.feasibility import MARGIN
@@ -59,8 +71,9 @@ from jaxquad.studies.chunks import fly_in_chunks
 from jaxquad.studies.problem import Problem, Section
 from jaxquad.studies.tuning.gain_map import COUPLING_GAINS, ELEMENTS, TUNABLE, expand, gain_value, tunable
 
-SWEEP_DEFAULTS = {"kind": "grid", "chunk": 4096, "points": 64, "seed": 0, "gains": {}, "trajectory": {}, "initial": {}}
 KINDS = ("grid", "random")
+TABLES = ("gains", "trajectory", "initial")
+"""[sweep]'s sub-tables, each of names and their values."""
 DIAGONALS = ("K_omega", "K_R", "C_omega")
 """Names whose sweep value is a factor on the scenario's diagonal."""
 TRAJECTORY_PARAMETERS: dict[str, dict[str, tuple[str, int | None, str]]] = {
@@ -118,6 +131,61 @@ class SweepSpec:
     chunk: int
 
 
+def _table(name: str) -> Check:
+    """A check: a table (the message names it [sweep.NAME])."""
+    return rule(lambda v: isinstance(v, dict), f"[sweep.{name}] must be a table of names and values, got {{value!r}}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SweepSettings:
+    """The [sweep] keys, declared (jaxquad.core.keys): each field its own, `tables` the sub-tables. Never built:
+    sweep_spec checks a [sweep] table against the declaration and builds a SweepSpec."""
+
+    kind: str = key(
+        "grid",
+        type="string",
+        check=choice(KINDS),
+        doc='"grid" (the product of all axes) | "random" (`points` draws of all ranges).',
+    )
+    chunk: int = key(
+        4096,
+        type="integer",
+        check=positive_integer,
+        doc="Rollouts per compiled call: memory stays bounded whatever the sweep's size.",
+    )
+    points: int = key(64, type="integer", check=positive_integer, doc='kind = "random": number of points.')
+    seed: int = key(0, type="integer", check=non_negative_integer, doc='kind = "random": seed of the draws.')
+    tables: dict[str, dict] = derived(
+        gains=Key(
+            default={},
+            type="table",
+            check=_table("gains"),
+            doc="Gains to sweep: a list of values (grid) or {low, high, log} (random). A diagonal (K_omega, K_R, "
+            "C_omega) sweeps a factor on the scenario's diagonal; every other name sets the value.",
+        ),
+        trajectory=Key(
+            default={},
+            type="table",
+            check=_table("trajectory"),
+            doc="Scalars of [trajectory] to sweep (table columns `trajectory.NAME`); each point is checked for "
+            "feasibility and gets its own f_min.",
+        ),
+        initial=Key(
+            default={},
+            type="table",
+            check=_table("initial"),
+            doc="Spreads of [batch] to sweep (columns `initial.NAME`); needs a [batch].",
+        ),
+    )
+    """The sub-tables (TABLES), each {name: its values or range}."""
+
+
+SWEEP_KEYS = declared(SweepSettings)
+"""Every [sweep] key, as SweepSettings declares it (the sub-tables' descriptions are those of their sections)."""
+SWEEP_DEFAULTS = defaults(SWEEP_KEYS)
+"""Every [sweep] key with its default (a sub-table: empty)."""
+
+
 def _axis(table: str, name: str, value, kind: str, bound: str, rng, points: int) -> np.ndarray:
     """The values of one swept name: a grid axis, or `points` random draws from its range; checked against bound."""
     ok, wanted = BOUNDS[bound]
@@ -151,25 +219,19 @@ def sweep_spec(
     section: dict, controller: dict, trajectory_kind: str = "circle", batch: bool = True, formation: bool = False
 ) -> SweepSpec:
     """SweepSpec from a [sweep] table, for a scenario of the given resolved [controller] and trajectory kind, with or
-    without a [batch] (whose spreads [sweep.initial] sweeps), a formation or one drone.
+    without a [batch] (whose spreads [sweep.initial] sweeps), a formation or one drone: each key's own check
+    (SweepSettings), then those of the sub-tables' names and values.
 
     Raises:
-        JaxquadError: an unknown key, gain or parameter, an empty sweep or grid axis, a value out of range, a bad
-            range, chunk or points < 1.
+        JaxquadError: an unknown key, gain or parameter, a value its key refuses (SweepSettings), an empty sweep or
+            grid axis, a value out of range or a bad range.
     """
     unknown = sorted(set(section) - set(SWEEP_DEFAULTS))
     if unknown:
         raise JaxquadError(f"unknown key(s) {unknown} in [sweep]; allowed: {sorted(SWEEP_DEFAULTS)}")
     s = {**SWEEP_DEFAULTS, **section}
-    if s["kind"] not in KINDS:
-        raise JaxquadError(f"[sweep] kind = {s['kind']!r} is unknown; choose one of {KINDS}")
-    for key in ("chunk", "points"):
-        if not (isinstance(s[key], int) and s[key] >= 1):
-            raise JaxquadError(f"[sweep] {key} must be a positive integer, got {s[key]!r}")
-    for table in ("gains", "trajectory", "initial"):
-        if not isinstance(s[table], dict):
-            raise JaxquadError(f"[sweep.{table}] must be a table of names and values, got {s[table]!r}")
-    if not (s["gains"] or s["trajectory"] or s["initial"]):
+    check(SWEEP_KEYS, "[sweep]", s)
+    if not any(s[table] for table in TABLES):
         raise JaxquadError(
             "[sweep.gains] is empty (and so are [sweep.trajectory] and [sweep.initial]): give at least "
             "one name and its values, e.g. k_rho = [1.0, 1.8]"
@@ -230,18 +292,10 @@ SECTION = Section(
         "trajectory": {k: tuple(v) for k, v in TRAJECTORY_PARAMETERS.items()},
         "initial": {"": SPREADS},
     },
-    keys={
-        name: Key(default=SWEEP_DEFAULTS[name], type=type_, doc=doc)
-        for name, (type_, doc) in {
-            "kind": ("string", '"grid" (the product of all axes) | "random" (`points` draws of all ranges).'),
-            "chunk": ("integer", "Rollouts per compiled call: memory stays bounded whatever the sweep's size."),
-            "points": ("integer", 'kind = "random": number of points.'),
-            "seed": ("integer", 'kind = "random": seed of the draws.'),
-        }.items()
-    },
+    keys=SWEEP_KEYS,
 )
-"""[sweep] as the configuration sees it (jaxquad.app.schema): recorded as given, its sub-tables' names by kind, its
-keys' meanings (sweep_spec checks them; the sub-tables' names are described in jaxquad.app.keys)."""
+"""[sweep] as the configuration sees it (jaxquad.app.schema): recorded as given, its keys and its sub-tables' names
+by kind (described in jaxquad.app.keys)."""
 
 
 def with_gains(gains, names: tuple[str, ...], row: jax.Array):

@@ -22,6 +22,7 @@ for a start at an undesired equilibrium, how long the closed loop held it there.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -33,7 +34,19 @@ import numpy as np
 from jaxquad.core import so3
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.files import atomic
-from jaxquad.core.keys import Key
+from jaxquad.core.keys import (
+    Check,
+    check,
+    declared,
+    defaults,
+    every,
+    integer,
+    is_integer,
+    is_number,
+    key,
+    positive_integer,
+    rule,
+)
 from jaxquad.core.parallel import batch_mesh, sharded_vmap
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import ball
@@ -46,25 +59,13 @@ from jaxquad.studies import checkpoints
 from jaxquad.studies.chunks import fly_in_chunks
 from jaxquad.studies.problem import Problem, Section
 
-CONVERGENCE_DEFAULTS: dict[str, Any] = {
-    "samples": 100_000,
-    "seed": 0,
-    "position": 1.0,
-    "velocity": 1.0,
-    "rate": 1.0,
-    "stratified": 0.1,
-    "perturbation": 1e-3,
-    "tolerance": 0.01,
-    "relative_tolerance": 0.01,
-    "attitude_tolerance": 1e-3,
-    "window": 0.1,
-    "chunk": 4096,
-}
 CRITERION_KEYS = ("tolerance", "relative_tolerance", "attitude_tolerance", "window")
 """The [convergence] keys of the criterion (the others decide the starts)."""
 EQUILIBRIA = ("pi about e1", "pi about e2", "pi about e3")
 PERTURBED = 8
 """Perturbed starts per equilibrium."""
+SPECIAL = len(EQUILIBRIA) * (1 + PERTURBED)
+"""The starts at and near the undesired equilibria, which come first."""
 CLASSES = (*EQUILIBRIA, *(f"near {e}" for e in EQUILIBRIA), "stratified", "haar")
 """Each start's class, by index (the `kind` of a start)."""
 OUTCOMES = ("converged", "diverged", "undecided")
@@ -85,37 +86,74 @@ ANGLE_BINS = 12
 POSITION_BINS = 10
 WORST = 20
 
+_positive = rule(lambda v: is_number(v) and 0 < v < math.inf, "{key} must be a positive, finite number, got {value!r}")
+_radius = rule(
+    lambda v: is_number(v) and 0 <= v < math.inf, "{key} is a radius and must be >= 0 and finite, got {value!r}"
+)
+
+
+def _at_most(upper: float) -> Check:
+    """A check: a positive, finite number up to upper."""
+    return every(_positive, rule(lambda v: v <= upper, f"{{key}} must be at most {upper}, got {{value!r}}"))
+
 
 @dataclasses.dataclass(frozen=True)
 class ConvergenceSpec:
-    """A checked [convergence] section."""
+    """A checked [convergence] section: each field declares its key (jaxquad.core.keys)."""
 
-    samples: int
-    seed: int
-    position: float
-    """Radius of the ball of position errors [m]."""
-    velocity: float
-    """Radius of the ball of velocity errors [m/s]."""
-    rate: float
-    """Radius of the ball of rate errors omega_e [rad/s]."""
-    stratified: float
-    """The fraction of the samples in the stratified set."""
-    perturbation: float
-    """How far the starts near an equilibrium are turned from it [rad]."""
-    tolerance: float
-    """Position band floor [m]."""
-    relative_tolerance: float
-    """Position band as a fraction of the initial position error."""
-    attitude_tolerance: float
-    """Attitude band [rad]."""
-    window: float
-    """The fraction of the horizon at its end over which a converged run stays in the band."""
-    chunk: int
+    samples: int = key(
+        100_000,
+        type="integer",
+        check=rule(
+            lambda v: is_integer(v) and v > SPECIAL,
+            f"{{key}} must be an integer above {SPECIAL} (the {SPECIAL} starts at and near the undesired "
+            "equilibria come first), got {value!r}",
+        ),
+        doc="Starts flown (> 27: the undesired equilibria and the 24 starts near them come first).",
+    )
+    seed: int = key(0, type="integer", check=integer, doc="Seed of the random starts.")
+    position: float = key(1.0, unit="m", check=_radius, doc="Radius of the ball of position errors.")
+    velocity: float = key(1.0, unit="m/s", check=_radius, doc="Radius of the ball of velocity errors.")
+    rate: float = key(1.0, unit="rad/s", check=_radius, doc="Radius of the ball of rate errors omega_e.")
+    stratified: float = key(
+        0.1,
+        check=rule(
+            lambda v: is_number(v) and 0 <= v <= 1, "{key} is a fraction of the samples, from 0 to 1, got {value!r}"
+        ),
+        doc="Fraction of the starts whose attitude-error angles are evenly spaced from 0 to pi (the rest: uniform "
+        "on SO(3)).",
+    )
+    perturbation: float = key(
+        1e-3,
+        unit="rad",
+        check=_at_most(0.5),
+        doc="How far the starts near each undesired equilibrium are turned from it.",
+    )
+    tolerance: float = key(
+        0.01, unit="m", check=_positive, doc="Floor of the position band of the convergence criterion."
+    )
+    relative_tolerance: float = key(
+        0.01, check=_positive, doc="Position band as a fraction of the initial position error."
+    )
+    attitude_tolerance: float = key(
+        1e-3, unit="rad", check=_positive, doc="Band of the attitude error angle ||log R_e||."
+    )
+    window: float = key(
+        0.1,
+        check=_at_most(1.0),
+        doc="Fraction of the horizon, at its end, over which a converged start stays in the band.",
+    )
+    chunk: int = key(
+        4096,
+        type="integer",
+        check=positive_integer,
+        doc="Starts per compiled call: memory stays bounded whatever the number of samples.",
+    )
 
     @property
     def special(self) -> int:
-        """The equilibria and the starts near them."""
-        return len(EQUILIBRIA) * (1 + PERTURBED)
+        """The equilibria and the starts near them (SPECIAL)."""
+        return SPECIAL
 
     @property
     def n_stratified(self) -> int:
@@ -135,18 +173,14 @@ class ConvergenceSpec:
         }
 
 
-def _positive(name: str, value, integer: bool = False, upper: float | None = None):
-    kind = int if integer else (int, float)
-    if isinstance(value, bool) or not isinstance(value, kind) or not (0 < value < float("inf")):
-        what = "a positive integer" if integer else "a positive, finite number"
-        raise JaxquadError(f"[convergence] {name} must be {what}, got {value!r}")
-    if upper is not None and not value <= upper:
-        raise JaxquadError(f"[convergence] {name} must be at most {upper}, got {value!r}")
-    return value
+CONVERGENCE_KEYS = declared(ConvergenceSpec)
+"""Every [convergence] key, as ConvergenceSpec declares it."""
+CONVERGENCE_DEFAULTS = defaults(CONVERGENCE_KEYS)
+"""Every [convergence] key with its default."""
 
 
 def convergence_spec(section: dict) -> ConvergenceSpec:
-    """ConvergenceSpec from a [convergence] table (CONVERGENCE_DEFAULTS where absent).
+    """ConvergenceSpec from a [convergence] table (CONVERGENCE_DEFAULTS where absent): each key's own check.
 
     Raises:
         JaxquadError: an unknown key, or a value out of range (named, with what it must be).
@@ -155,66 +189,15 @@ def convergence_spec(section: dict) -> ConvergenceSpec:
     if unknown:
         raise JaxquadError(f"unknown key(s) {unknown} in [convergence]; allowed: {sorted(CONVERGENCE_DEFAULTS)}")
     s = {**CONVERGENCE_DEFAULTS, **section}
-    special = len(EQUILIBRIA) * (1 + PERTURBED)
-    if isinstance(s["samples"], bool) or not isinstance(s["samples"], int) or s["samples"] <= special:
-        raise JaxquadError(
-            f"[convergence] samples must be an integer above {special} (the {special} starts at and "
-            f"near the undesired equilibria come first), got {s['samples']!r}"
-        )
-    if isinstance(s["seed"], bool) or not isinstance(s["seed"], int):
-        raise JaxquadError(f"[convergence] seed must be an integer, got {s['seed']!r}")
-    for name in ("position", "velocity", "rate"):
-        v = s[name]
-        if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v < float("inf"):
-            raise JaxquadError(f"[convergence] {name} is a radius and must be >= 0 and finite, got {v!r}")
-    stratified = s["stratified"]
-    if isinstance(stratified, bool) or not isinstance(stratified, int | float) or not 0.0 <= stratified <= 1.0:
-        raise JaxquadError(f"[convergence] stratified is a fraction of the samples, from 0 to 1, got {stratified!r}")
-    _positive("perturbation", s["perturbation"], upper=0.5)
-    for name in ("tolerance", "relative_tolerance", "attitude_tolerance"):
-        _positive(name, s[name])
-    _positive("window", s["window"], upper=1.0)
-    _positive("chunk", s["chunk"], integer=True)
-    values: dict[str, Any] = {k: (float(v) if isinstance(CONVERGENCE_DEFAULTS[k], float) else v) for k, v in s.items()}
+    check(CONVERGENCE_KEYS, "[convergence]", s)
+    values: dict[str, Any] = {k: float(v) if CONVERGENCE_KEYS[k].type == "number" else v for k, v in s.items()}
     return ConvergenceSpec(**values)
 
 
 SECTION = Section(
-    defaults=CONVERGENCE_DEFAULTS,
-    check=lambda given, resolved: convergence_spec(given),
-    keys={
-        name: Key(default=CONVERGENCE_DEFAULTS[name], type=type_, unit=unit, doc=doc)
-        for name, (type_, unit, doc) in {
-            "samples": (
-                "integer",
-                "",
-                "Starts flown (> 27: the undesired equilibria and the 24 starts near them come first).",
-            ),
-            "seed": ("integer", "", "Seed of the random starts."),
-            "position": ("number", "m", "Radius of the ball of position errors."),
-            "velocity": ("number", "m/s", "Radius of the ball of velocity errors."),
-            "rate": ("number", "rad/s", "Radius of the ball of rate errors omega_e."),
-            "stratified": (
-                "number",
-                "",
-                "Fraction of the starts whose attitude-error angles are evenly spaced from 0 to "
-                "pi (the rest: uniform on SO(3)).",
-            ),
-            "perturbation": ("number", "rad", "How far the starts near each undesired equilibrium are turned from it."),
-            "tolerance": ("number", "m", "Floor of the position band of the convergence criterion."),
-            "relative_tolerance": ("number", "", "Position band as a fraction of the initial position error."),
-            "attitude_tolerance": ("number", "rad", "Band of the attitude error angle ||log R_e||."),
-            "window": (
-                "number",
-                "",
-                "Fraction of the horizon, at its end, over which a converged start stays in the band.",
-            ),
-            "chunk": ("integer", "", "Starts per compiled call: memory stays bounded whatever the number of samples."),
-        }.items()
-    },
+    defaults=CONVERGENCE_DEFAULTS, keys=CONVERGENCE_KEYS, check=lambda given, resolved: convergence_spec(given)
 )
-"""[convergence] as the configuration sees it (jaxquad.app.schema): its keys' defaults and meanings (convergence_spec
-checks them)."""
+"""[convergence] as the configuration sees it (jaxquad.app.schema)."""
 
 
 def _rotations_by(angles: jax.Array, key) -> jax.Array:
