@@ -160,6 +160,7 @@ def _tune(args) -> int:
     from jaxquad.app.scenario import load
     from jaxquad.app.tuning_report import comparison_flights, gains_table, nominal_validation, to_json, validation_table
     from jaxquad.studies.tuning import tune
+    from jaxquad.studies.tuning.lm import DAMPINGS, theta_entries
 
     scenario = load(args.scenario, args.set)
     overrides = {
@@ -175,11 +176,19 @@ def _tune(args) -> int:
     )
     _check_outputs({"--json": args.json, "--checkpoint": checkpoint}, {"--plot": args.plot})
     sim = scenario.simulation
-    if cfg.method == "adam":
+    if cfg.method in ("adam", "lbfgs"):
         check_memory(
             f"tune {scenario.name}: the training batch of {cfg.batch}",
             cfg.batch,
             gradient_numbers(sim, scenario.sampling, scenario.fleet.size),
+            "reduce [tuning] batch (--batch) or the duration",
+        )
+    elif cfg.method == "lm":
+        width = max(len(DAMPINGS), 1 + theta_entries(scenario, cfg))  # its trials, or theta's tangents
+        check_memory(
+            f"tune {scenario.name}: {width} trials or tangents x the training batch of {cfg.batch}",
+            width * cfg.batch,
+            rollout_numbers(sim, False, scenario.fleet.size),
             "reduce [tuning] batch (--batch) or the duration",
         )
     else:
@@ -203,7 +212,9 @@ def _tune(args) -> int:
     )
     what = (
         "steps"
-        if cfg.method == "adam"
+        if cfg.method in ("adam", "lbfgs")
+        else f"steps of {len(DAMPINGS)} trial dampings"
+        if cfg.method == "lm"
         else f"steps of population {cfg.population}"
         if cfg.method != "bo"
         else f"suggestions after {cfg.population} initial points"
@@ -605,7 +616,7 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--method",
         metavar="METHOD",
-        help="adam (gradient descent, the default), cmaes, bo or random "
+        help="adam (gradient descent, the default), lm (Levenberg-Marquardt), lbfgs, cmaes, bo or random "
         "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)",
     )
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")

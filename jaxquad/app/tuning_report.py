@@ -19,6 +19,8 @@ from jaxquad.studies.tuning.result import TuningResult
 
 VALIDATION_KEYS = (
     "objective",
+    "objective_cvar",
+    "objective_worst",
     "true_objective",
     "mean_position_error",
     "settling_time",
@@ -74,6 +76,9 @@ def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict
         "evaluations": result.evaluations,
         "proposals": result.proposals,
         "budget": result.budget,
+        "best_step": result.selection["best_step"],
+        "validations": result.selection["validations"],
+        "selection": result.selection,
     }
 
 

@@ -83,7 +83,7 @@ class Adam(Method):
         theta, opt_state, per_member, grad_norm, feasible = self.program.run(
             (self.objective, self.settings, *state, self.batches.train(step))
         )
-        train = batch_figures(per_member)
+        train = batch_figures(per_member, self.cfg.risk_alpha)
         flown = [candidate(train)]
         postfix = {
             "loss": f"{train['objective']:.4g}",

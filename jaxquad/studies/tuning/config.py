@@ -30,13 +30,23 @@ from jaxquad.core.keys import (
 from jaxquad.studies.problem import Section
 from jaxquad.studies.tuning.gain_map import expand, tunable
 
-METHODS = ("adam", "cmaes", "bo", "random")
-"""'adam': gradient descent through the rollouts (loop.py); 'cmaes', 'bo', 'random': gradient-free search
-(search.py)."""
+METHODS = ("adam", "cmaes", "bo", "random", "lm", "lbfgs")
+"""'adam': gradient descent through the rollouts (adam.py); 'cmaes', 'bo', 'random': gradient-free search
+(search.py); 'lm': Levenberg-Marquardt on the objective's residuals (lm.py); 'lbfgs': L-BFGS with a line search
+(lbfgs.py)."""
+GRADIENT_METHODS = ("adam", "lm", "lbfgs")
+"""The methods that follow the objective's derivatives through the rollouts."""
 
 OBJECTIVES = ("surrogate", "true")
 """What a method minimises: the smooth settling surrogate, or the true 2 % settling time (gradient-free methods
 only)."""
+
+RISKS = ("mean", "cvar", "worst")
+"""How a batch's member objectives J_i are summed up into what a method minimises and the run selects by: their mean,
+their CVaR at risk_alpha (the mean of the worst risk_alpha share of the members, risk_measure), or their largest."""
+
+SELECTIONS = ("best", "last")
+"""Which gains a run returns: the best validated set, or the last iterate."""
 
 SCHEDULES = ("constant", "cosine")
 """'constant': the learning rate throughout; 'cosine': cosine decay from it to a tenth of it over the run."""
@@ -68,7 +78,8 @@ class TuningConfig:
         "adam",
         type="string",
         check=choice(METHODS, " (--method)"),
-        doc='"adam" (gradient descent through the rollouts) | "cmaes" | "bo" (Bayesian optimisation) | "random".',
+        doc='"adam" (gradient descent through the rollouts) | "lm" (Levenberg-Marquardt on the residuals) | "lbfgs" '
+        '(L-BFGS, line search) | "cmaes" | "bo" (Bayesian optimisation) | "random".',
     )
     objective: str = key(
         "surrogate",
@@ -160,6 +171,39 @@ class TuningConfig:
         type="integer",
         check=positive_integer,
         doc="Steps between validation evaluations (and at the start and the end).",
+    )
+    select: str = key(
+        "best",
+        type="string",
+        check=choice(SELECTIONS),
+        doc='"best": the validated gain set whose validation figure (by risk) is least, never worse than the '
+        "start's (the JSON's best_step says which) | \"last\": the last iterate.",
+    )
+    risk: str = key(
+        "mean",
+        type="string",
+        check=choice(RISKS),
+        doc='What a method minimises and the run selects by, of the members\' J: "mean" | "cvar" (the mean '
+        'of the worst risk_alpha share) | "worst" (the largest).',
+    )
+    risk_alpha: float = key(
+        0.1,
+        check=rule(
+            lambda v: is_number(v) and 0 < v <= 1,
+            "{key} = {value!r} must be in (0, 1]: the share of the worst members whose mean CVaR is (1 is the mean)",
+        ),
+        doc="The share of the members, the worst first, whose mean J is the CVaR (reported beside the mean "
+        "whatever risk is).",
+    )
+    patience: int | None = key(
+        None,
+        type="integer",
+        check=rule(
+            lambda v: v is None or is_integer(v) and v >= 1,
+            "{key} = {value!r} must be an integer >= 1 (validations without improvement before the run "
+            "stops), or absent for no early stop",
+        ),
+        doc="Stop once this many validations in a row have not improved on the best (default: none).",
     )
     position: float = key(0.5, unit="m", check=non_negative, doc="Initial conditions around [initial]: position ball.")
     velocity: float = key(0.2, unit="m/s", check=non_negative, doc="Velocity ball.")
@@ -257,15 +301,21 @@ def tuning_config(section: dict, controller: dict, formation: bool = False) -> T
         )
     if controller["kind"] == "state" and (v["estimator_attitude"] or v["estimator_rate"]):
         raise JaxquadError("[tuning] estimator_attitude and estimator_rate apply to output feedback only")
-    if v["method"] == "adam" and v["objective"] == "true":
+    if v["method"] in GRADIENT_METHODS and v["objective"] == "true":
         raise JaxquadError(
             "[tuning] objective = 'true' has no gradient (the settling time is piecewise constant in the "
-            "gains); adam needs 'surrogate', or choose method cmaes, bo or random"
+            f"gains); {v['method']} needs 'surrogate', or choose method cmaes, bo or random"
         )
-    if v["method"] != "adam" and v["resample"]:
+    if v["method"] not in ("adam", "lm") and v["resample"]:
         raise JaxquadError(
-            f"[tuning] resample = true applies to adam; method {v['method']!r} ranks its candidates on "
+            f"[tuning] resample = true applies to adam and lm; method {v['method']!r} compares its points on "
             "one training batch: set resample = false"
+        )
+    if v["method"] == "lm" and (v["risk"] != "mean" or formation):
+        why = f"risk = {v['risk']!r} is no sum of squares" if v["risk"] != "mean" else "a formation's J is not"
+        raise JaxquadError(
+            f"[tuning] method = 'lm' needs the objective as a sum of squares of residuals, and {why} "
+            "(lm has the residual form of one drone's mean J): choose risk = 'mean', or method lbfgs or adam"
         )
     fields = [f.name for f in dataclasses.fields(TuningConfig) if f.name != "tuned"]
     values: dict[str, Any] = {

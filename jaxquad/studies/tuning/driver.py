@@ -20,12 +20,22 @@ from jaxquad.studies.tuning.adam import Adam
 from jaxquad.studies.tuning.batches import Batches
 from jaxquad.studies.tuning.checkpoint import Checkpoint, fingerprint
 from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.lbfgs import Lbfgs
+from jaxquad.studies.tuning.lm import LevenbergMarquardt
 from jaxquad.studies.tuning.method import Method
 from jaxquad.studies.tuning.objective import make_objective, per_member_metrics
 from jaxquad.studies.tuning.result import Spent, Trained, TuningResult, Validation, batch_figures, evaluations_of
 from jaxquad.studies.tuning.search import Search
+from jaxquad.studies.tuning.selection import Selection
 
-METHOD_CLASSES: dict[str, type[Method]] = {"adam": Adam, "cmaes": Search, "bo": Search, "random": Search}
+METHOD_CLASSES: dict[str, type[Method]] = {
+    "adam": Adam,
+    "cmaes": Search,
+    "bo": Search,
+    "random": Search,
+    "lm": LevenbergMarquardt,
+    "lbfgs": Lbfgs,
+}
 """[tuning] method -> the Method that runs it."""
 
 
@@ -46,7 +56,7 @@ def run(
     batches = Batches.of(scenario, cfg)
     method = METHOD_CLASSES[cfg.method](objective, cfg, batches)
     ckpt = Checkpoint(checkpoint, fingerprint(scenario, cfg)) if checkpoint is not None else None
-    state, history, evaluations = method.init(), [], []
+    state, history, evaluations, saved = method.init(), [], [], None
     if resume:
         if ckpt is None:
             raise JaxquadError("resume needs a checkpoint path")
@@ -62,6 +72,14 @@ def run(
     validate = compile_program(per_member_metrics, (objective, theta0, batches.validation), folder=program_folder)
     t_start = time.perf_counter()
     validation = Validation(validate, batches.validation, validate.run((objective, theta0, batches.validation)))
+    figures = lambda members: batch_figures(members, cfg.risk_alpha)  # noqa: E731
+    initial = figures(validation.initial)
+    selection = (
+        Selection.start(cfg, theta0, initial)
+        if saved is None
+        else Selection.resumed(cfg, theta0, initial, history, saved.arrays)
+    )
+    last: tuple[int, dict] | None = None  # the latest validation: (steps done, per-member metrics)
     spent = Spent.of(history)
     bar = tqdm(
         total=cfg.steps, initial=start, desc=f"tune {scenario.name}{method.label}", disable=not progress, unit="step"
@@ -77,7 +95,13 @@ def run(
                 break
             record: dict = {"step": step, **method.record(step)}
             if step % cfg.validate_every == 0:
-                record["validation"] = batch_figures(validation.members(objective, method.theta(state)))
+                last = (step, validation.members(objective, method.theta(state)))
+                record["validation"] = figures(last[1])
+                if step > 0:  # step 0's is the start's
+                    selection.offer(step, method.theta(state), record["validation"])
+                if selection.patience_out(cfg):
+                    spent.stopped_by = "patience"
+                    break
             t0 = time.perf_counter()
             next_state, outcome = method.update(state, step)
             record |= {**outcome.fields, "train": outcome.train}
@@ -87,19 +111,28 @@ def run(
             bar.update(1)
             bar.set_postfix(outcome.postfix)
             if ckpt is not None and len(history) % cfg.checkpoint_every == 0:
-                ckpt.save(history, evaluations, method.arrays(state))
+                ckpt.save(history, evaluations, method.arrays(state) | selection.arrays())
             if on_step is not None:
                 on_step(step, record)
     except KeyboardInterrupt:
         if ckpt is not None:
-            ckpt.save(history, evaluations, method.arrays(state))
+            ckpt.save(history, evaluations, method.arrays(state) | selection.arrays())
         raise
     finally:
         bar.close()
     if ckpt is not None:
-        ckpt.save(history, evaluations, method.arrays(state))
+        ckpt.save(history, evaluations, method.arrays(state) | selection.arrays())
+    steps = len(history)
+    final = last[1] if last is not None and last[0] == steps else validation.members(objective, method.theta(state))
+    if last is None or last[0] != steps:
+        selection.offer(steps, method.theta(state), figures(final))
+    theta = selection.theta if cfg.select == "best" else method.theta(state)
+    tuned = final if cfg.select == "last" or selection.step == steps else validation.members(objective, theta)
     trained = Trained(
-        theta=method.theta(state),
+        theta=theta,
+        final=figures(final),
+        tuned=tuned,
+        selection=selection.as_dict(cfg),
         history=history,
         evaluations=evaluations,
         spent=spent,

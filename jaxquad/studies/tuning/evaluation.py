@@ -46,7 +46,7 @@ def evaluate_gains(scenarios: dict[str, Problem], cfg: TuningConfig, program_fol
     per_member = {n: jax.device_get(program.run((o, o.gain_map.theta0(), validation))) for n, o in objectives.items()}
     return {
         "gains": {n: gain_table(s.params.gains) for n, s in scenarios.items()},
-        "validation": {n: batch_figures(m) for n, m in per_member.items()},
+        "validation": {n: batch_figures(m, cfg.risk_alpha) for n, m in per_member.items()},
         "per_member": {n: {k: np.asarray(v).tolist() for k, v in m.items()} for n, m in per_member.items()},
         "timing": {"compile_s": program.timing.compile_s, "run_s": time.perf_counter() - t0},
     }

@@ -4,16 +4,19 @@ Per member: J = mean ||rho - rho_r|| + w S, with S a smooth surrogate of the 2 %
 the true objective, with the true settling time in place of S, is reported beside it (and is what a gradient-free
 method minimises with [tuning] objective = "true"). A member that diverged scores the finite divergence_penalty
 instead, with zero gradient (its rollout is frozen at finite values: jaxquad.sim.loop.escape_guard), so it never turns
-the batch's gradient into NaN. The loss is the batch mean of J.
+the batch's gradient into NaN. The loss is the batch mean of J, or its CVaR or its largest ([tuning] risk).
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxquad.core.parallel import per_member, sharded_vmap
 from jaxquad.model.dynamics import PlantState
@@ -41,6 +44,26 @@ MEMBER_METRICS = (
 """What the objective reports per member (and, averaged, per batch)."""
 
 
+def cvar(J, alpha: float):
+    """The conditional value at risk of the member objectives J (last axis: member): the mean of the worst
+    ceil(alpha B) of the B members (alpha = 1: the mean; alpha -> 0: the largest). numpy in, numpy out; a JAX
+    array in, a differentiable JAX array out."""
+    xp = np if isinstance(J, np.ndarray) else jnp
+    k = max(1, math.ceil(alpha * J.shape[-1] - 1e-9))  # the guard: 0.1 * 30 is 3.0000000000000004
+    return xp.mean(-xp.sort(-J, axis=-1)[..., :k], axis=-1)
+
+
+def risk_measure(J, risk: str, alpha: float):
+    """What a batch's member objectives J (last axis: member) sum up to under [tuning] risk: their mean, their CVaR
+    at alpha, or their largest (numpy or JAX, as cvar)."""
+    xp = np if isinstance(J, np.ndarray) else jnp
+    if risk == "mean":
+        return xp.mean(J, axis=-1)
+    if risk == "cvar":
+        return cvar(J, alpha)
+    return xp.max(J, axis=-1)
+
+
 def settling_surrogate(ts: Array, e: Array, fraction: float = 0.02, width: float = 0.25) -> Array:
     """The time the error spends outside the 2 % band, smoothed: integral of sigmoid(ln(e / (fraction e(0))) / width).
 
@@ -52,6 +75,18 @@ def settling_surrogate(ts: Array, e: Array, fraction: float = 0.02, width: float
     tiny = jnp.finfo(e.dtype).tiny
     outside = jax.nn.sigmoid(jnp.log((e + tiny) / (band + tiny)) / width)
     return time_average(ts, outside) * (ts[-1] - ts[0])
+
+
+def residual_form(ts: Array, e: Array, settling: Array) -> Array:
+    """J = time_average(ts, e) + settling as a sum of squares: r_k = sqrt(c_k e_k) with c_k the trapezoid weights of
+    the time average, and r_S = sqrt(settling) (w S, the weighted surrogate). sum r^2 is J exactly, but for the
+    floor RESIDUAL_FLOOR under each square, which keeps the square roots' derivatives finite where e is 0."""
+    c = jnp.diff(ts, prepend=ts[0]) / 2 + jnp.diff(ts, append=ts[-1]) / 2
+    return jnp.sqrt(jnp.concatenate([c * e / (ts[-1] - ts[0]), settling[None]]) + RESIDUAL_FLOOR)
+
+
+RESIDUAL_FLOOR = 1e-24
+"""[m] under each residual's square (residual_form): sum r^2 is J within (T + 1) 1e-24."""
 
 
 class TuningBatch(eqx.Module):
@@ -89,6 +124,10 @@ class Objective(eqx.Module):
     """J of a member that diverged [m]."""
     formation_weight: float = eqx.field(static=True, default=0.0)
     """A formation's weight on its time-averaged formation error beside its drones' mean J [-]."""
+    risk: str = eqx.field(static=True, default="mean")
+    """How the members' J sum up into the loss (risk_measure)."""
+    risk_alpha: float = eqx.field(static=True, default=0.1)
+    """The CVaR's share of the worst members."""
 
     @property
     def sampling(self) -> Sampling | None:
@@ -103,9 +142,10 @@ class Objective(eqx.Module):
         plant: QuadrotorModel | None,
         key: Array | None,
         noise_scale: Array | None = None,
+        residuals: bool = False,
     ) -> dict[str, Array]:
         """The metrics of one member's rollout (MEMBER_METRICS); key draws its sensor noise in the sampled loop, with
-        the sigmas times noise_scale if given."""
+        the sigmas times noise_scale if given. With residuals, also its "residuals" (residual_form)."""
         params = LoopParams(
             gains=gains,
             plant=self.params.plant if plant is None else plant,
@@ -131,7 +171,13 @@ class Objective(eqx.Module):
             true = jnp.mean(m.mean_position_error + self.settling_weight * m.settling_time) + shape
             m, surrogate = pooled(m), jnp.max(surrogate)
         penalty = jnp.asarray(self.divergence_penalty, raw.dtype)
-        return {
+        extra = {}
+        if residuals:
+            assert run.formation is None  # lm refuses formations (jaxquad.studies.tuning.config)
+            r = residual_form(run.ts, run.series.position_error, self.settling_weight * surrogate)
+            diverged = jnp.zeros_like(r).at[0].set(jnp.sqrt(penalty))
+            extra["residuals"] = jnp.where(m.diverged, diverged, r)
+        return extra | {
             "objective": jnp.where(m.diverged, penalty, raw),
             "true_objective": jnp.where(m.diverged, penalty, jax.lax.stop_gradient(true)),
             "mean_position_error": m.mean_position_error,
@@ -149,6 +195,13 @@ class Objective(eqx.Module):
         """
         return self._fly(per_member(self.gain_map(theta), batch.size), batch)
 
+    def residuals(self, theta: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
+        """(r, per-member metrics): the batch's residuals, flat, whose sum of squares is the batch mean of J
+        (residual_form of each member, over sqrt(B)); lm's."""
+        metrics = self._fly(per_member(self.gain_map(theta), batch.size), batch, residuals=True)
+        r = metrics.pop("residuals")
+        return r.reshape(-1) / jnp.sqrt(jnp.asarray(batch.size, r.dtype)), metrics
+
     def population(self, thetas: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
         """(whether each candidate's gains meet their conditions (P,), per-member metrics (P, B)) of P candidates
         (thetas: leading axis P) on the same batch: P x B members in one batched rollout, split over all devices."""
@@ -165,19 +218,19 @@ class Objective(eqx.Module):
         metrics = self._fly(jax.tree.map(lambda a: jnp.repeat(a, B, axis=0), gains), flat)
         return jax.vmap(gains_feasible)(gains), jax.tree.map(lambda a: a.reshape(P, B), metrics)
 
-    def _fly(self, gains, batch: TuningBatch) -> dict[str, Array]:
-        """Per-member metrics with per-member gains (leading axis: member)."""
+    def _fly(self, gains, batch: TuningBatch, residuals: bool = False) -> dict[str, Array]:
+        """Per-member metrics with per-member gains (leading axis: member), with their residuals if asked."""
         optional = lambda leaf: None if leaf is None else 0  # noqa: E731
         return sharded_vmap(
-            self.member,
+            functools.partial(self.member, residuals=residuals) if residuals else self.member,
             (gains, batch.x0, batch.c0, batch.plant, batch.keys, batch.noise_scale),
             (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys), optional(batch.noise_scale)),
         )
 
     def __call__(self, theta: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
-        """(the batch mean of J, per-member metrics)."""
+        """(the batch's J summed up by risk (by default their mean), per-member metrics)."""
         per_member = self.members(theta, batch)
-        return jnp.mean(per_member["objective"]), per_member
+        return risk_measure(per_member["objective"], self.risk, self.risk_alpha), per_member
 
 
 def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
@@ -190,6 +243,8 @@ def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
         settling_width=cfg.settling_width,
         divergence_penalty=cfg.divergence_penalty,
         formation_weight=cfg.formation_weight,
+        risk=cfg.risk,
+        risk_alpha=cfg.risk_alpha,
     )
 
 

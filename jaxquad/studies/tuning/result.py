@@ -14,16 +14,21 @@ from jaxquad.sim.metrics import over_survivors
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import gain_table
-from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch
+from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch, cvar
+
+RISK_FIGURES = {"mean": "objective", "cvar": "objective_cvar", "worst": "objective_worst"}
+"""[tuning] risk -> the batch figure it is (batch_figures)."""
 
 
-def batch_figures(per_member: dict) -> dict:
-    """Batch figures: the mean objective over all members; position error, settling times and largest error over the
-    members that did not diverge; the diverged count."""
+def batch_figures(per_member: dict, alpha: float) -> dict:
+    """Batch figures: the mean objective over all members, their CVaR at alpha and their largest; position error,
+    settling times and largest error over the members that did not diverge; the diverged count."""
     m = {k: np.asarray(v) for k, v in per_member.items()}
     d = m["diverged"]
     return {
         "objective": float(np.mean(m["objective"])),
+        "objective_cvar": float(cvar(m["objective"], alpha)),
+        "objective_worst": float(np.max(m["objective"])),
         "true_objective": float(np.mean(m["true_objective"])),
         "mean_position_error": over_survivors(m["mean_position_error"], d),
         "settling_time": over_survivors(m["settling_time"], d),
@@ -134,9 +139,17 @@ class Validation:
 
 @dataclasses.dataclass(frozen=True)
 class Trained:
-    """What the training steps left: the tuned theta, the step records, the candidates flown, the budget spent."""
+    """What the training steps left: the returned theta and its validation, the last iterate's validation, the step
+    records, the candidates flown, the budget spent."""
 
     theta: dict
+    """The returned theta ([tuning] select: the best validated, or the last iterate)."""
+    final: dict
+    """The last iterate's validation figures (the history's closing record)."""
+    tuned: dict
+    """Per-member validation metrics at theta."""
+    selection: dict
+    """How theta was chosen (Selection.as_dict)."""
     history: list[dict]
     evaluations: list[dict]
     spent: Spent
@@ -176,7 +189,10 @@ class TuningResult:
     with a NaN objective}."""
     budget: dict = dataclasses.field(default_factory=dict)
     """{"budget_rollouts", "budget_seconds" (as configured), "rollouts", "seconds" (spent), "stopped_by": "steps",
-    "budget_rollouts", "budget_seconds" or the method's own reason}."""
+    "budget_rollouts", "budget_seconds", "patience" or the method's own reason}."""
+    selection: dict = dataclasses.field(default_factory=dict)
+    """{"select", "risk", "figure" (the validation figure compared), "best_step" (the step whose gains theta is),
+    "best_value", "validations" (made, the start's and the end's included), "patience"}."""
 
     @classmethod
     def of(
@@ -188,10 +204,13 @@ class TuningResult:
         validation: Validation,
         t_start: float,
     ) -> TuningResult:
-        """The result at the tuned theta: its validation beside the start's, the history closed by it, the timing of
-        the training and validation programs since t_start."""
-        tuned = validation.members(objective, trained.theta)
-        summary = {"initial": batch_figures(validation.initial), "tuned": batch_figures(tuned)}
+        """The result at the returned theta: its validation beside the start's, the history closed by the last
+        iterate's validation, the timing of the training and validation programs since t_start."""
+        tuned = trained.tuned
+        summary = {
+            "initial": batch_figures(validation.initial, cfg.risk_alpha),
+            "tuned": batch_figures(tuned, cfg.risk_alpha),
+        }
         programs = {**trained.programs, "validation": validation.program}
         steps = len(trained.history)
         return cls(
@@ -199,7 +218,7 @@ class TuningResult:
             steps_done=steps,
             initial_gains=gain_table(scenario.params.gains),
             tuned_gains=gain_table(objective.gain_map(trained.theta)),
-            history=[*trained.history, {"step": steps, "validation": summary["tuned"]}],
+            history=[*trained.history, {"step": steps, "validation": trained.final}],
             validation=summary,
             skipped_updates=trained.skipped_updates,
             timing={
@@ -217,4 +236,5 @@ class TuningResult:
             evaluations=trained.evaluations,
             proposals=trained.spent.proposals(),
             budget=trained.spent.budget(cfg),
+            selection=trained.selection,
         )

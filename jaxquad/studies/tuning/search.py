@@ -30,7 +30,7 @@ from jaxquad.core.parallel import replicated
 from jaxquad.core.programs import Compiled, compile_program
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.method import Method, Outcome
-from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch
+from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch, risk_measure
 from jaxquad.studies.tuning.result import batch_figures
 
 
@@ -198,7 +198,8 @@ class Search(Method):
         feasible = np.concatenate(oks)
         metrics = {k: np.concatenate([m[k] for m in parts]) for k in MEMBER_METRICS}
         means = {k: np.mean(metrics[k], axis=1) for k in ("objective", "true_objective")}
-        f = np.where(np.isnan(means[self.key]), self.cfg.divergence_penalty, means[self.key])
+        ranked = risk_measure(np.asarray(metrics[self.key]), self.cfg.risk, self.cfg.risk_alpha)
+        f = np.where(np.isnan(ranked), self.cfg.divergence_penalty, ranked)
         self.proposer.tell(X, f)
         j = int(np.argmin(f))
         best = state.best if state.f and min(state.f) <= f[j] else {k: v[j] for k, v in metrics.items()}
@@ -213,11 +214,11 @@ class Search(Method):
             }
             for i in range(len(X))
         ]
-        train = batch_figures(best)
+        train = batch_figures(best, self.cfg.risk_alpha)
         return state, Outcome(
             train=train,
             feasible=feasible,
-            objectives=means[self.key],
+            objectives=ranked,
             flown=flown,
             rollouts=len(X) * self.cfg.batch,
             postfix={"best": f"{min(state.f):.4g}", "err": train["mean_position_error"]},
