@@ -20,6 +20,7 @@ OUT = os.path.join(HERE, "..", "docs", "benchmarks.md")
 TITLES = {
     "rollout": "Closed-loop rollouts against scipy (`rollout.py`)",
     "tuning": "The tuning step (`tuning.py`)",
+    "gradients": "Gradients through the tuning rollouts: cost and quality against the horizon (`gradients.py`)",
     "sampled": "The 5 ms sampled-data loop (`sampled.py`)",
     "sweep": "Sweep throughput (`sweep.py`)",
     "rotorpy": "RotorPy, the peer simulator (`rotorpy_peer.py`)",
@@ -74,8 +75,11 @@ def provenance(doc: dict) -> str:
 
 
 def tuner_verdicts(doc: dict) -> list[str]:
-    """What the tuners' benchmark shows, in sentences: per preset, whether adam reaches CMA-ES' final validation
-    objective in at most a third of CMA-ES' training time, and which method is best at adam's time and at the end."""
+    """What the tuners' benchmark shows, in sentences: per preset and budget, whether the default method's claim
+    holds, and which method is best there (a document of the earlier design, adam's time against 3 times it for
+    CMA-ES: whether adam reaches CMA-ES' final objective in a third of its time)."""
+    if "budgets_s" in doc:
+        return _budget_verdicts(doc)
     lines = []
     for c in doc.get("claims", []):
         k, n = c["adam_reaches_cmaes_final_in_a_third_of_its_time"], c["seeds"]
@@ -105,6 +109,35 @@ def tuner_verdicts(doc: dict) -> list[str]:
     return lines
 
 
+def _budget_verdicts(doc: dict) -> list[str]:
+    """tuner_verdicts of a document of equal budgets (benchmarks/tuners.py)."""
+    lines = []
+    for c in doc.get("claims", []):
+        figures = "; ".join(
+            f"{k.removesuffix('_mean')} {v:.4g}" if isinstance(v, float) else f"{k} {_fmt(v)}"
+            for k, v in c.items()
+            if k.endswith(("_mean", "_range", "_to_target"))
+        )
+        rows = [r for r in doc.get("summary", []) if r["preset"] == c["preset"] and r["budget_s"] == c["budget_s"]]
+        key = "objective_mean" if c["counting"] == "training time" else "with_compile_mean"
+        best = min(rows, key=lambda r: r[key]) if rows else None
+        lines.append(
+            f"* **{c['preset']}**, {c['budget_s']:g} s of {c['counting']}: {c['claim']}: "
+            f"{'holds' if c['holds'] else 'does not hold'} ({figures}; {c['seeds']} seeds)"
+            + (f"; the best there is {best['method']} ({best[key]:.4g})." if best else ".")
+        )
+    worse = sum(r["worse_than_start"] for r in doc.get("summary", []) if r["budget_s"] == max(doc["budgets_s"]))
+    if lines:
+        lines += [
+            "",
+            f"Runs that returned gains worse on validation than the start's: {worse}. The curves, the incumbent's "
+            "validation objective against training time and rollouts with the seeds' range: "
+            "[tuning/results/tuners.png](../tuning/results/tuners.png).",
+            "",
+        ]
+    return lines
+
+
 def section(name: str, doc: dict) -> list[str]:
     """One benchmark's document: its provenance, its settings, then each list of rows as a table."""
     lines = [f"## {TITLES.get(name, name)}", "", provenance(doc), ""]
@@ -124,8 +157,8 @@ def section(name: str, doc: dict) -> list[str]:
 
 
 def key_figures(results: dict) -> dict[str, float]:
-    """The figures compared from run to run, by label: jaxquad's rates and compile times, the tuning step, the
-    sampled loop and the sweeps."""
+    """The figures compared from run to run, by label: jaxquad's rates and compile times, the tuning step, the cost
+    of a gradient, the sampled loop and the sweeps."""
     bench, out = results.get("benchmarks", {}), {}
     for r in bench.get("rollout", {}).get("rows", []):
         if r["peer"].startswith("jaxquad"):
@@ -141,6 +174,10 @@ def key_figures(results: dict) -> dict[str, float]:
         out[f"{label}: step s"] = r["step_s"]
         out[f"{label}: value_and_grad / forward"] = r["grad_over_forward"]
         out[f"{label}: step compile s"] = r["step_compile_s"]
+    for r in bench.get("gradients", {}).get("cost", []):
+        label = f"gradients {r['preset']} B={r['batch']} {r['horizon_s']:g} s"
+        out[f"{label}: value_and_grad s per member"] = r["value_and_grad_s_per_member"]
+        out[f"{label}: value_and_grad / forward"] = r["value_and_grad_over_forward"]
     for r in bench.get("sampled", {}).get("throughput", []):
         plant = "" if r.get("plant", "rigid") == "rigid" else f", {r['plant']} plant"
         label = f"sampled {r['sensors']} sensors{plant} B={r['batch']}"
@@ -280,7 +317,12 @@ def headline(results: dict) -> str:
     tuners = bench.get("tuners", {})
     verdict = next((line for line in tuner_verdicts(tuners) if line.startswith("* **tune-sf**")), None)
     if verdict and not results.get("quick"):
-        lines.append(verdict.split(". At adam")[0].replace("* **tune-sf**:", "* Tuners, tune-sf:") + f" {link}.")
+        if "budgets_s" in tuners:  # the claim at the largest budget, compile counted
+            last = f"* **tune-sf**, {max(tuners['budgets_s']):g} s of training and compile time"
+            verdict = next(line for line in tuner_verdicts(tuners) if line.startswith(last))
+            lines.append(verdict.replace("* **tune-sf**,", "* Tuners, tune-sf,").removesuffix(".") + f" {link}.")
+        else:
+            lines.append(verdict.split(". At adam")[0].replace("* **tune-sf**:", "* Tuners, tune-sf:") + f" {link}.")
     if lines:
         lines.append(f"* {provenance(results)}")
     return "\n".join(lines)

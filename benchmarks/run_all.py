@@ -10,8 +10,8 @@ Each benchmark runs in a process of its own (a process that compiles every bench
 mappings: vm.max_map_count) and writes its JSON beside the results file; --resume reuses those written by an
 earlier, interrupted run instead of running them again.
 
-    python benchmarks/run_all.py [--quick] [--peers] [--peer-duration S] [--only rollout tuning sampled sweep compile
-                                 jets convergence tuners formation]
+    python benchmarks/run_all.py [--quick] [--peers] [--peer-duration S] [--only rollout tuning gradients sampled sweep
+                                 compile jets convergence tuners formation]
                                  [--resume] [--out benchmarks/results.json]
 """
 
@@ -24,7 +24,18 @@ import subprocess
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SCRIPTS = ("rollout", "tuning", "sampled", "sweep", "compile", "jets", "convergence", "tuners", "formation")
+SCRIPTS = (
+    "rollout",
+    "tuning",
+    "gradients",
+    "sampled",
+    "sweep",
+    "compile",
+    "jets",
+    "convergence",
+    "tuners",
+    "formation",
+)
 PEER_ENV = os.path.join(HERE, ".peers")
 PEER_PACKAGES = ("torch==2.13.0", "rotorpy==3.0.0", "roma==1.8.0", "torchdiffeq==0.2.5")
 """RotorPy 3.0.0 imports roma and torchdiffeq without requiring them: they are installed beside it."""

@@ -1,17 +1,21 @@
-"""The tuners side by side: adam against CMA-ES, Bayesian optimisation and random search (`jaxquad tune --method`),
-on the tuning presets, several training seeds each, the same held-out validation batch for all.
+"""The tuners side by side at equal training wall time: every method of `jaxquad tune --method` on tune-sf, tune-of,
+tune-of-5ms and tune-sf-robust, several training seeds each, the same held-out validation batch for all.
 
-Per preset and seed, adam runs as `jaxquad tune PRESET` does (its steps); its training wall time T sets the others'
-budget: 3 T for CMA-ES and T for Bayesian optimisation and random search, so that the curves answer both "which is
-best at adam's wall time" and "does adam reach CMA-ES's final objective in a third of CMA-ES's time". A fifth run,
-cmaes-true, gives CMA-ES 3 T on the true objective (the true settling time in place of the surrogate). Training time
-excludes validation and compiling (compile times are reported beside). Every run validates its incumbent every few
-steps: the curves of validation objective against training rollouts and wall time come from those points; they are
-plotted in tuning/results/tuners.png and kept beside --out as tuners-curves.json.
+Each (preset, method, seed) runs once, with budget_seconds the largest budget (180 s by default) and select = "best".
+Its figure at a budget b is the incumbent it held then: the least validation objective among its validations up to
+b s of training, the start's included (what it would have returned had its budget been b, but for the step in flight
+at b). Every budget is read twice: over training time alone, and with the run's compile time counted inside it
+(the incumbent at b - compile_s), because a user waits for the compile too. Training time excludes validation.
 
-    python benchmarks/tuners.py [--quick] [--presets tune-sf tune-of tune-of-5ms] [--seeds 0 2 3] [--factor 3]
-                                [--others-factor 1] [--add] [--summarize]
-                                [--out benchmarks/results/tuners.json] [--plot tuning/results/tuners.png]
+Per preset and budget, the summary gives each method's mean validation objective with the seeds' range, the claim
+the issue asks for is stated whichever way it falls (the default method at or below CMA-ES), and on every row
+whether the method returned gains worse on validation than the start's. The curves (validation objective against
+training time and rollouts, mean and seed band) go to tuning/results/tuners.png, their points beside --out as
+tuners-curves.json.
+
+    python benchmarks/tuners.py [--quick] [--presets tune-sf tune-of tune-of-5ms tune-sf-robust] [--seeds 0 2 3]
+                                [--methods adam lm lbfgs cmaes random] [--budgets 60 180] [--default METHOD] [--add]
+                                [--summarize] [--out benchmarks/results/tuners.json] [--plot tuning/results/tuners.png]
 """
 
 from __future__ import annotations
@@ -27,12 +31,15 @@ import numpy as np
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
 from jaxquad.app.scenario import load
 from jaxquad.studies.tuning import tune
+from jaxquad.studies.tuning.config import TUNING_DEFAULTS
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import write_results  # noqa: E402
 
 RUNS = {
     "adam": ("adam", "surrogate"),
+    "lm": ("lm", "surrogate"),
+    "lbfgs": ("lbfgs", "surrogate"),
     "cmaes": ("cmaes", "surrogate"),
     "bo": ("bo", "surrogate"),
     "random": ("random", "surrogate"),
@@ -40,11 +47,12 @@ RUNS = {
 }
 """Each run's label: ([tuning] method, objective). cmaes-true minimises the true objective (the true 2 % settling
 time in place of the surrogate), which no gradient can."""
-METHODS = tuple(RUNS)
-SEARCHES = ("cmaes", "bo", "random")
-"""The gradient-free runs on adam's objective, whose best result the others are timed against."""
-VALIDATE_EVERY = {"adam": 5, "cmaes": 2, "random": 2, "bo": 5}
-"""Steps between validations: about every 5 % of a run (a CMA-ES generation flies population x batch rollouts)."""
+METHODS = ("adam", "lm", "lbfgs", "cmaes", "random")
+"""The runs by default."""
+PRESETS = ("tune-sf", "tune-of", "tune-of-5ms", "tune-sf-robust")
+VALIDATE_EVERY = {"adam": 5, "lm": 2, "lbfgs": 2, "cmaes": 2, "random": 2, "bo": 5}
+"""Steps between validations: a few seconds of training each (a CMA-ES generation flies population x batch
+rollouts, an lm step 5 x batch and the Jacobian's tangents)."""
 QUICK = [
     "simulation.solver='rk4'",
     "simulation.dt=0.02",
@@ -53,32 +61,34 @@ QUICK = [
     "tuning.batch=2",
     "tuning.validation_batch=2",
     "tuning.population=3",
-    "tuning.steps=3",
 ]
 """--quick: thesis-4.2 as tests/test_tuners.py flies it, so that a test run compiles nothing new for it."""
 
 
 def curve(result) -> list[dict]:
-    """(training rollouts, training seconds, validation objective, true objective) at every validation of the run:
-    each validation comes before its step, so it counts what the steps before it spent."""
+    """(training rollouts, training seconds, validation figures) at every validation of the run: each validation
+    comes before its step, so it counts what the steps before it spent; the last is the last iterate's."""
     points, rollouts, seconds = [], 0, 0.0
     for r in result.history:
         if "validation" in r:
+            v = r["validation"]
             points.append(
                 {
                     "rollouts": rollouts,
                     "wall_s": seconds,
-                    "objective": r["validation"]["objective"],
-                    "true_objective": r["validation"]["true_objective"],
+                    "objective": v["objective"],
+                    "true_objective": v["true_objective"],
+                    "max_position_error": v["max_position_error"],
                 }
             )
         rollouts, seconds = r.get("rollouts", rollouts), r.get("wall_s", seconds)
     return points
 
 
-def at(points: list[dict], wall_s: float, key: str = "objective") -> float:
-    """The validation figure of the last point at or before wall_s (the incumbent a user would have then)."""
-    return [p[key] for p in points if p["wall_s"] <= wall_s + 1e-9][-1]
+def incumbent(points: list[dict], wall_s: float) -> dict:
+    """The best validated point at or before wall_s of training (the start's where wall_s <= 0): what select =
+    "best" returns there."""
+    return min((p for p in points if p["wall_s"] <= max(wall_s, 0.0) + 1e-9), key=lambda p: p["objective"])
 
 
 def reached(points: list[dict], target: float) -> float | None:
@@ -86,15 +96,19 @@ def reached(points: list[dict], target: float) -> float | None:
     return next((p["wall_s"] for p in points if p["objective"] <= target), None)
 
 
-def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float | None) -> dict:
+def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float) -> dict:
     sc = load(preset, extra)
     method, objective = RUNS[label]
-    section = {"method": method, "objective": objective, "seed": seed, "validate_every": VALIDATE_EVERY[method]}
-    if budget_s is not None:
-        section |= {"steps": 10**6, "budget_seconds": budget_s}
+    section = {
+        "method": method,
+        "objective": objective,
+        "seed": seed,
+        "validate_every": VALIDATE_EVERY[method],
+        "steps": 10**6,
+        "budget_seconds": budget_s,
+    }
     t0 = time.perf_counter()
     result = tune(sc, section, progress=False)
-    points = curve(result)
     v = result.validation
     return {
         "preset": preset,
@@ -109,89 +123,105 @@ def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float | 
         "start_objective": v["initial"]["objective"],
         "final_objective": v["tuned"]["objective"],
         "final_true_objective": v["tuned"]["true_objective"],
+        "start_max_position_error": v["initial"]["max_position_error"],
+        "final_max_position_error": v["tuned"]["max_position_error"],
         "final_diverged": v["tuned"]["diverged"],
+        "best_step": result.selection["best_step"],
+        "validations": result.selection["validations"],
+        "worse_than_start": v["tuned"]["objective"] > v["initial"]["objective"],
         "candidates": result.proposals["candidates"],
         "infeasible": result.proposals["infeasible"],
         "nan": result.proposals["nan"],
-        "curve": points,
+        "curve": curve(result),
     }
 
 
-def summarize(runs: list[dict], factor: float) -> tuple[list[dict], list[dict]]:
-    """Per preset and method: the validation objective at adam's wall time and at the end, mean and spread over the
-    seeds, the time to reach the best gradient-free result; per preset: the claim about adam and CMA-ES."""
+def _spread(values: list[float]) -> dict:
+    return {"mean": float(np.mean(values)), "min": float(min(values)), "max": float(max(values))}
+
+
+def summarize(runs: list[dict], budgets: list[float], default: str) -> tuple[list[dict], list[dict]]:
+    """Per preset, method and budget: the validation objective of the incumbent over training time alone and with
+    the compile counted, mean and range over the seeds; per preset and budget, the claims about the default method
+    and CMA-ES."""
     rows, claims = [], []
     for preset in dict.fromkeys(r["preset"] for r in runs):
         mine = [r for r in runs if r["preset"] == preset]
         seeds = sorted({r["seed"] for r in mine})
         get = {(r["method"], r["seed"]): r for r in mine}
-        T = {s: get["adam", s]["train_s"] for s in seeds}
-        best_free = {s: min(get[m, s]["final_objective"] for m in SEARCHES if (m, s) in get) for s in seeds}
-        for m in METHODS:
-            if not all((m, s) in get for s in seeds):
-                continue
-            equal = [at(get[m, s]["curve"], T[s]) if m != "adam" else get[m, s]["final_objective"] for s in seeds]
-            final = [get[m, s]["final_objective"] for s in seeds]
-            true = [get[m, s]["final_true_objective"] for s in seeds]
-            times = [
-                reached(
-                    get[m, s]["curve"] + [{"wall_s": get[m, s]["train_s"], "objective": get[m, s]["final_objective"]}],
-                    best_free[s],
+        methods = [m for m in dict.fromkeys(r["method"] for r in mine) if all((m, s) in get for s in seeds)]
+        figure: dict = {}
+        for m in methods:
+            for b in budgets:
+                train = [incumbent(get[m, s]["curve"], b)["objective"] for s in seeds]
+                counted = [incumbent(get[m, s]["curve"], b - get[m, s]["compile_s"])["objective"] for s in seeds]
+                figure[m, b] = (_spread(train), _spread(counted))
+                rows.append(
+                    {
+                        "preset": preset,
+                        "method": m,
+                        "budget_s": b,
+                        "seeds": len(seeds),
+                        "objective_mean": figure[m, b][0]["mean"],
+                        "objective_min": figure[m, b][0]["min"],
+                        "objective_max": figure[m, b][0]["max"],
+                        "with_compile_mean": figure[m, b][1]["mean"],
+                        "with_compile_min": figure[m, b][1]["min"],
+                        "with_compile_max": figure[m, b][1]["max"],
+                        "compile_s_mean": float(np.mean([get[m, s]["compile_s"] for s in seeds])),
+                        "start_objective": float(np.mean([get[m, s]["start_objective"] for s in seeds])),
+                        "worse_than_start": sum(get[m, s]["worse_than_start"] for s in seeds),
+                        "infeasible": sum(get[m, s]["infeasible"] for s in seeds),
+                        "nan": sum(get[m, s]["nan"] for s in seeds),
+                    }
                 )
-                for s in seeds
-            ]
-            rows.append(
-                {
-                    "preset": preset,
-                    "method": m,
-                    "seeds": len(seeds),
-                    "objective_at_adam_time_mean": float(np.mean(equal)),
-                    "objective_at_adam_time_min": min(equal),
-                    "objective_at_adam_time_max": max(equal),
-                    "final_objective_mean": float(np.mean(final)),
-                    "final_objective_min": min(final),
-                    "final_objective_max": max(final),
-                    "final_true_objective_mean": float(np.mean(true)),
-                    "train_s_mean": float(np.mean([get[m, s]["train_s"] for s in seeds])),
-                    "rollouts_mean": float(np.mean([get[m, s]["rollouts"] for s in seeds])),
-                    "compile_s_first": max(get[m, s]["compile_s"] for s in seeds),
-                    "s_to_best_gradient_free": None if None in times else float(np.mean(times)),
-                    "reached_best_gradient_free": sum(t is not None for t in times),
-                    "infeasible": sum(get[m, s]["infeasible"] for s in seeds),
-                    "nan": sum(get[m, s]["nan"] for s in seeds),
-                }
-            )
-        if all(("cmaes", s) in get for s in seeds):
-            wins = [
-                get["adam", s]["final_objective"] <= get["cmaes", s]["final_objective"]
-                and get["adam", s]["train_s"] <= get["cmaes", s]["train_s"] / 3 + 1e-9
-                for s in seeds
-            ]
-            claims.append(
-                {
-                    "preset": preset,
-                    "seeds": len(seeds),
-                    "cmaes_budget": f"{factor:g} x adam's time",
-                    "adam_reaches_cmaes_final_in_a_third_of_its_time": sum(wins),
-                    "adam_final_mean": float(np.mean([get["adam", s]["final_objective"] for s in seeds])),
-                    "cmaes_final_mean": float(np.mean([get["cmaes", s]["final_objective"] for s in seeds])),
-                    "adam_train_s_mean": float(np.mean(list(T.values()))),
-                    "cmaes_train_s_mean": float(np.mean([get["cmaes", s]["train_s"] for s in seeds])),
-                }
-            )
+        if default not in methods or "cmaes" not in methods:
+            continue
+        for b in budgets:
+            for counted, name in ((0, "training time"), (1, "training and compile time")):
+                d, c = figure[default, b][counted], figure["cmaes", b][counted]
+                claims.append(
+                    {
+                        "preset": preset,
+                        "budget_s": b,
+                        "counting": name,
+                        "seeds": len(seeds),
+                        "claim": f"{default} at or below CMA-ES",
+                        "holds": d["mean"] <= c["mean"],
+                        f"{default}_mean": d["mean"],
+                        f"{default}_range": [d["min"], d["max"]],
+                        "cmaes_mean": c["mean"],
+                        "cmaes_range": [c["min"], c["max"]],
+                    }
+                )
+        b_max, b_min = max(budgets), min(budgets)
+        target = figure["cmaes", b_max][0]["mean"]
+        times = [reached(get[default, s]["curve"], target) for s in seeds]
+        claims.append(
+            {
+                "preset": preset,
+                "budget_s": b_min,
+                "counting": "training time",
+                "seeds": len(seeds),
+                "claim": f"{default} reaches CMA-ES' {b_max:g}-s objective within {b_min:g} s",
+                "holds": all(t is not None and t <= b_min for t in times),
+                f"{default}_s_to_target": times,
+                "cmaes_mean": target,
+            }
+        )
     return rows, claims
 
 
 def plot(runs: list[dict], path: str) -> None:
-    """Validation objective against training wall time and against training rollouts, per preset: the mean over
-    the seeds as a line (each run's incumbent held between its validations), the seeds' range as a band."""
+    """The incumbent's validation objective against training wall time and against training rollouts, per preset:
+    the mean over the seeds as a line, the seeds' range as a band."""
     from matplotlib.figure import Figure
 
     presets = list(dict.fromkeys(r["preset"] for r in runs))
     fig = Figure(figsize=(11, 3.8 * len(presets)))
     axes = fig.subplots(len(presets), 2, squeeze=False)
     for row, preset in zip(axes, presets, strict=True):
-        for i, m in enumerate(METHODS):
+        for i, m in enumerate(dict.fromkeys(r["method"] for r in runs)):
             mine = [r for r in runs if r["preset"] == preset and r["method"] == m]
             if not mine:
                 continue
@@ -199,11 +229,9 @@ def plot(runs: list[dict], path: str) -> None:
                 grid = np.linspace(0, max(r["train_s" if x == "wall_s" else "rollouts"] for r in mine), 200)
                 ys = []
                 for r in mine:
-                    pts = r["curve"] + [
-                        {x: r["train_s" if x == "wall_s" else "rollouts"], "objective": r["final_objective"]}
-                    ]
-                    xs, vs = np.array([p[x] for p in pts]), np.array([p["objective"] for p in pts])
-                    ys.append(vs[np.clip(np.searchsorted(xs, grid, side="right") - 1, 0, len(vs) - 1)])
+                    xs = np.array([p[x] for p in r["curve"]])
+                    best = np.minimum.accumulate([p["objective"] for p in r["curve"]])
+                    ys.append(best[np.clip(np.searchsorted(xs, grid, side="right") - 1, 0, len(best) - 1)])
                 ys = np.array(ys)
                 ax.plot(grid, ys.mean(0), color=f"C{i}", label=m)
                 ax.fill_between(grid, ys.min(0), ys.max(0), color=f"C{i}", alpha=0.2)
@@ -212,6 +240,7 @@ def plot(runs: list[dict], path: str) -> None:
         row[1].set_xscale("symlog", linthresh=100)
         for ax in row:
             ax.set_ylabel(f"{preset}: validation objective [m]")
+            ax.set_yscale("log")
             ax.grid(alpha=0.3)
         row[0].legend()
     fig.tight_layout()
@@ -225,8 +254,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true", help="toy sizes (a smoke test): thesis-4.2, 2-s flights, 2 seeds")
     ap.add_argument("--presets", nargs="+", default=None)
     ap.add_argument("--seeds", nargs="+", type=int, default=None, help="training seeds (validation keeps seed 1)")
-    ap.add_argument("--factor", type=float, default=3.0, help="CMA-ES' budget in multiples of adam's training time")
-    ap.add_argument("--others-factor", type=float, default=1.0, help="bo's and random's budget, likewise")
+    ap.add_argument("--methods", nargs="+", default=None, choices=tuple(RUNS))
+    ap.add_argument("--budgets", nargs="+", type=float, default=None, help="training wall-time budgets [s]")
+    ap.add_argument(
+        "--default",
+        default=TUNING_DEFAULTS["method"],
+        help="the method the claims are about (default: tune's default method)",
+    )
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "tuners.json"))
     ap.add_argument(
         "--plot",
@@ -237,31 +271,32 @@ def main(argv=None) -> dict:
     ap.add_argument(
         "--add",
         action="store_true",
-        help="keep the runs already in --out (and its curves file) of other presets, and summarise them with these",
+        help="keep the runs already in --out (and its curves file) that this run does not repeat, and summarise "
+        "them with these",
     )
     ap.add_argument("--summarize", action="store_true", help="fly nothing: summarise and plot the runs in --out again")
     args = ap.parse_args(argv)
     if args.summarize:
-        args.add, args.presets = True, ["(none)"]
-    presets = args.presets or (["thesis-4.2"] if args.quick else ["tune-sf", "tune-of", "tune-of-5ms"])
+        args.add = True
+    presets = args.presets or (["thesis-4.2"] if args.quick else list(PRESETS))
     seeds = args.seeds or ([0, 2] if args.quick else [0, 2, 3])
+    methods = args.methods or list(METHODS)
+    budgets = sorted(args.budgets or ([0.5, 1.0] if args.quick else [60.0, 180.0]))
     extra = QUICK if args.quick else []
-    runs, adam_s = [], 0.0
+    runs = []
     print(
-        f"{'preset':<12} {'method':<7} {'seed':>4} {'steps':>6} {'rollouts':>9} {'train s':>8} {'compile s':>9} "
-        f"{'start':>8} {'final':>8} {'true':>8} {'infeas':>6} {'nan':>4}"
+        f"{'preset':<14} {'method':<7} {'seed':>4} {'steps':>6} {'rollouts':>9} {'train s':>8} {'compile s':>9} "
+        f"{'start':>8} {'final':>8} {'best step':>9} {'infeas':>6} {'nan':>4}"
     )
     for preset in presets if not args.summarize else []:
         for seed in seeds:
-            for m in METHODS:
-                factor = args.factor if RUNS[m][0] == "cmaes" else args.others_factor
-                r = fly(preset, m, seed, extra, None if m == "adam" else factor * adam_s)
-                adam_s = r["train_s"] if m == "adam" else adam_s
+            for m in methods:
+                r = fly(preset, m, seed, extra, max(budgets))
                 runs.append(r)
                 print(
-                    f"{preset:<12} {m:<7} {seed:>4} {r['steps']:>6} {r['rollouts']:>9} {r['train_s']:>8.1f} "
+                    f"{preset:<14} {m:<7} {seed:>4} {r['steps']:>6} {r['rollouts']:>9} {r['train_s']:>8.1f} "
                     f"{r['compile_s']:>9.1f} {r['start_objective']:>8.4f} {r['final_objective']:>8.4f} "
-                    f"{r['final_true_objective']:>8.4f} {r['infeasible']:>6} {r['nan']:>4}",
+                    f"{r['best_step']:>9} {r['infeasible']:>6} {r['nan']:>4}",
                     flush=True,
                 )
     curves_path = os.path.splitext(args.out)[0] + "-curves.json"
@@ -271,29 +306,25 @@ def main(argv=None) -> dict:
                 json.load(fh)["runs"],
                 {(c["preset"], c["method"], c["seed"]): c["points"] for c in json.load(gh)["curves"]},
             )
+        done = {(r["preset"], r["method"], r["seed"]) for r in runs}
         runs = [
-            {**r, "curve": points[r["preset"], r["method"], r["seed"]]} for r in kept if r["preset"] not in presets
+            {**r, "curve": points[r["preset"], r["method"], r["seed"]]}
+            for r in kept
+            if (r["preset"], r["method"], r["seed"]) not in done
         ] + runs
-    rows, claims = summarize(runs, args.factor)
+    rows, claims = summarize(runs, budgets, args.default)
     for c in claims:
-        k = c["adam_reaches_cmaes_final_in_a_third_of_its_time"]
-        verdict = (
-            "does"
-            if k == c["seeds"]
-            else "does not"
-            if k == 0
-            else f"does in {k} of {c['seeds']} seeds and does not otherwise"
-        )
+        figures = ", ".join(f"{k} {v}" for k, v in c.items() if k.endswith(("_mean", "_range", "_to_target")))
         print(
-            f"{c['preset']}: adam {verdict} reach CMA-ES's final objective in a third of CMA-ES's time "
-            f"({c['adam_reaches_cmaes_final_in_a_third_of_its_time']} of {c['seeds']} seeds; "
-            f"adam {c['adam_final_mean']:.4f} "
-            f"in {c['adam_train_s_mean']:.0f} s, CMA-ES {c['cmaes_final_mean']:.4f} in {c['cmaes_train_s_mean']:.0f} s)"
+            f"{c['preset']} at {c['budget_s']:g} s of {c['counting']}: {c['claim']}: "
+            f"{'holds' if c['holds'] else 'does not hold'} ({c['seeds']} seeds; {figures})"
         )
+    worse = [f"{r['preset']} {r['method']} seed {r['seed']}" for r in runs if r["worse_than_start"]]
+    print(f"runs that returned gains worse on validation than the start's: {worse or 'none'}")
     doc = {
         "benchmark": "tuners",
-        "cmaes_factor": args.factor,
-        "others_factor": args.others_factor,
+        "budgets_s": budgets,
+        "default": args.default,
         "validation_seed": 1,
         "summary": rows,
         "claims": claims,

@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import os
+import sys
 
 import pytest
 
@@ -12,6 +13,7 @@ def _script(name: str):
     path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", f"{name}.py")
     spec = importlib.util.spec_from_file_location(f"{name}_benchmark", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # where dataclasses look up a module's annotations
     spec.loader.exec_module(module)
     return module
 
@@ -112,21 +114,31 @@ def test_jets_benchmark_quick(tmp_path):
 
 
 def test_tuners_benchmark_quick(tmp_path):
-    """Every method on two seeds of the short thesis-4.2 loop: the runs, the summary, the claim and the curves."""
+    """Every method on two seeds of the short thesis-4.2 loop at two budgets: the runs, the summary at each budget
+    (over training time, and with the compile counted), the claims and the curves."""
     module = _script("tuners")
     out = tmp_path / "tuners.json"
-    module.main(["--quick", "--out", str(out)])
+    module.main(["--quick", "--default", "lm", "--out", str(out)])
     doc = json.loads(out.read_text())
     assert {(r["method"], r["seed"]) for r in doc["runs"]} == {(m, s) for m in module.METHODS for s in (0, 2)}
     assert all(r["infeasible"] == 0 and r["nan"] == 0 and r["candidates"] > 0 for r in doc["runs"])
-    cmaes = [r for r in doc["runs"] if r["method"] == "cmaes"]
-    assert all(r["stopped_by"] in ("budget_seconds", "cmaes: tolx") for r in cmaes)
-    (claim,) = doc["claims"]
-    assert claim["seeds"] == 2 and 0 <= claim["adam_reaches_cmaes_final_in_a_third_of_its_time"] <= 2
-    assert {r["method"] for r in doc["summary"]} == set(module.METHODS)
+    assert all(r["stopped_by"] in ("budget_seconds", "cmaes: tolx") and not r["worse_than_start"] for r in doc["runs"])
+    rows = {(r["method"], r["budget_s"]): r for r in doc["summary"]}
+    assert set(rows) == {(m, b) for m in module.METHODS for b in (0.5, 1.0)}
+    for (m, _), r in rows.items():  # the incumbent only improves with time; counting the compile can only delay it
+        assert rows[m, 1.0]["objective_mean"] <= rows[m, 0.5]["objective_mean"] <= r["start_objective"]
+        assert r["objective_mean"] <= r["with_compile_mean"] <= r["start_objective"]
+    assert [(c["budget_s"], c["counting"]) for c in doc["claims"]] == [
+        (0.5, "training time"),
+        (0.5, "training and compile time"),
+        (1.0, "training time"),
+        (1.0, "training and compile time"),
+        (0.5, "training time"),
+    ]
+    assert all(isinstance(c["holds"], bool) and c["seeds"] == 2 for c in doc["claims"])
     assert (tmp_path / "tuners.png").stat().st_size > 10_000 and (tmp_path / "tuners-curves.json").exists()
     text = "\n".join(_script("report").tuner_verdicts(doc))
-    assert "* **thesis-4.2**: adam" in text and "Infeasible proposals: 0; NaN objectives: 0." in text
+    assert "* **thesis-4.2**, 0.5 s of training time: lm at or below CMA-ES" in text
 
 
 @pytest.mark.slow
@@ -142,3 +154,16 @@ def test_formation_benchmark_quick(tmp_path):
     ]
     assert all(r["diverged"] == 0 and r["sim_s_per_wall_s"] > 0 and r["compile_s"] > 0 for r in rows)
     assert rows[0]["drone_sim_s_per_wall_s"] == 4 * rows[0]["sim_s_per_wall_s"] and rows[0]["mean_formation_error"] > 0
+
+
+def test_gradients_benchmark_quick(tmp_path):
+    """The gradient's cost against a forward pass and its quality on the short thesis-4.2 loop: it agrees with
+    central differences and predicts the descent of a small step."""
+    out = tmp_path / "gradients.json"
+    _script("gradients").main(["--quick", "--out", str(out)])
+    doc = json.loads(out.read_text())
+    (cost,) = doc["cost"]
+    assert cost["value_and_grad_s"] > 0 and cost["forward_s"] > 0 and cost["value_and_grad_over_forward"] > 1
+    (quality,) = doc["quality"]
+    assert quality["cos_fd"] > 0.99 and 0.5 <= quality["descent_ratio_0.001"] <= 2.0
+    assert doc["verdicts"]

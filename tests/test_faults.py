@@ -213,7 +213,7 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
     "unknown tuning method": (
         ["tune", "tune-sf", "--method", "nelder-mead"],
         2,
-        r"method = 'nelder-mead' is unknown; choose one of \('adam', 'cmaes', 'bo', 'random'\)",
+        r"method = 'nelder-mead' is unknown; choose one of \('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs'\)",
     ),
     "zero rollout budget": (
         ["tune", "tune-sf", "--method", "cmaes", "--set", "tuning.budget_rollouts=0"],

@@ -38,6 +38,8 @@ DAMPINGS = (0.1, 1.0, 10.0, 100.0)
 """The trial dampings of a step, as multiples of mu."""
 MU0 = 1e-2
 """The first step's mu."""
+DIAGONAL_FLOOR = 1e-2
+"""D's entries are at least this times their mean: a gain the residuals hardly feel is not sent far."""
 MAX_STEP = 1.0
 """The longest step in theta (2-norm): a factor e on a gain."""
 
@@ -56,7 +58,7 @@ def lm_step(objective: Objective, theta: dict, mu, batch: TuningBatch):
     J = jnp.mean(per_member["objective"])
     g = A.T @ r
     H = A.T @ A
-    D = jnp.maximum(jnp.diag(H), 1e-12 * jnp.max(jnp.diag(H)) + jnp.finfo(H.dtype).tiny)
+    D = jnp.maximum(jnp.diag(H), DIAGONAL_FLOOR * jnp.mean(jnp.diag(H)) + jnp.finfo(H.dtype).tiny)
     mus = mu * jnp.asarray(DAMPINGS, flat.dtype)
 
     def trial(m):
