@@ -41,9 +41,10 @@ def provenance() -> dict:
     }
 
 
-def write_results(doc: dict, path: str) -> None:
-    """Write a benchmark's JSON document with its provenance, atomically (a failed write keeps the old file)."""
-    doc = {**doc, **provenance()}
+def write_results(doc: dict, path: str, stamp: bool = True) -> None:
+    """Write a benchmark's JSON document with its provenance (stamp: this run's; else the document's own),
+    atomically (a failed write keeps the old file)."""
+    doc = {**doc, **provenance()} if stamp else doc
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", dir=folder, suffix=".tmp", delete=False) as fh:

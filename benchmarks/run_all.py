@@ -12,7 +12,7 @@ earlier, interrupted run instead of running them again.
 
     python benchmarks/run_all.py [--quick] [--peers] [--peer-duration S] [--only rollout tuning gradients sampled sweep
                                  compile jets convergence tuners formation]
-                                 [--resume] [--out benchmarks/results.json]
+                                 [--resume] [--update] [--out benchmarks/results.json]
 """
 
 from __future__ import annotations
@@ -166,6 +166,12 @@ def main(argv=None) -> dict:
         action="store_true",
         help="reuse each benchmark's JSON that an earlier run of the same size wrote, run the others",
     )
+    ap.add_argument(
+        "--update",
+        action="store_true",
+        help="replace only the benchmarks run (--only) in --out, keeping its others and its comparison with the "
+        "run before",
+    )
     ap.add_argument("--out", default=os.path.join(HERE, "results.json"))
     ap.add_argument(
         "--note", default="", help="what changed since the previous results file (shown beside its figures)"
@@ -173,7 +179,13 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     out_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), "results")
     os.makedirs(out_dir, exist_ok=True)
-    results = {}
+    kept: dict = {}
+    if args.update and os.path.exists(args.out):
+        with open(args.out) as fh:
+            kept = json.load(fh)
+        if kept.get("quick") != args.quick:
+            raise SystemExit(f"--update: {args.out} holds a {'quick' if kept.get('quick') else 'full'} run; match it")
+    results = dict(kept.get("benchmarks", {}))
     runs = {name: lambda out, name=name: benchmark(name, args.quick, out) for name in args.only}
     if args.peers:
         runs["rotorpy"] = lambda out: rotorpy(args.quick, out, args.peer_duration)
@@ -194,12 +206,15 @@ def main(argv=None) -> dict:
 
     rows = comparison(results)
     doc = {"quick": args.quick, "benchmarks": results, "comparison": rows}
-    if not args.quick and os.path.exists(args.out):  # the run this one replaces, kept beside it
+    if args.update:  # the whole file's provenance stays the full run's; each benchmark carries its own
+        doc |= {k: kept[k] for k in ("previous", "date", "machine", "device", "device_count", "jax") if k in kept}
+        doc["updated"] = [*kept.get("updated", []), {**common.provenance(), "benchmarks": args.only}]
+    elif not args.quick and os.path.exists(args.out):  # the run this one replaces, kept beside it
         with open(args.out) as fh:
             old = json.load(fh)
         if not old.get("quick"):
             doc["previous"] = {"date": old.get("date"), "note": args.note, "figures": report.key_figures(old)}
-    common.write_results(doc, args.out)
+    common.write_results(doc, args.out, stamp=not (args.update and kept))
     device = common.device_description()
     md = markdown(rows, device, results.get("sweep", {}).get("rows", []))
     with open(os.path.splitext(args.out)[0] + ".md", "w") as fh:

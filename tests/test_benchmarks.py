@@ -90,6 +90,14 @@ def test_run_all_composes_the_results(composed):
         "A quick (smoke-test) run" in text and "## The 5 ms sampled-data loop" in text and "## Sweep throughput" in text
     )
     assert f"({results['device_count']} devices)" in text and results["date"] in text
+    # --update replaces the benchmarks run and keeps the others, the file's provenance and its comparison
+    updated = module.main(["--quick", "--only", "sampled", "--resume", "--update", "--out", str(out)])
+    again = json.loads(out.read_text())
+    assert set(updated["benchmarks"]) == {"sampled", "sweep"} and again["date"] == results["date"]
+    assert (
+        again["updated"][-1]["benchmarks"] == ["sampled"]
+        and again["benchmarks"]["sweep"] == results["benchmarks"]["sweep"]
+    )
 
 
 def test_compile_benchmark_quick(tmp_path):
