@@ -9,15 +9,13 @@ import dataclasses
 import os
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxquad.core.parallel import replicated
 from jaxquad.core.programs import Compiled, compile_program
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import gains_feasible
-from jaxquad.studies.tuning.method import Method, Outcome
+from jaxquad.studies.tuning.method import IterateMethod, Outcome
 from jaxquad.studies.tuning.objective import Objective, TuningBatch
 from jaxquad.studies.tuning.result import batch_figures, candidate
 
@@ -57,7 +55,7 @@ def train_step(objective: Objective, settings: OptimizerSettings, theta: dict, o
     return optax.apply_updates(theta, updates), opt_state, per_member, optax.tree.norm(grads), feasible
 
 
-class Adam(Method):
+class Adam(IterateMethod):
     """adam on theta; its state is (theta, optimiser state), placed on every device as the update returns them."""
 
     def __init__(self, objective, cfg, batches):
@@ -65,7 +63,6 @@ class Adam(Method):
         self.settings = OptimizerSettings.of(cfg)
         self.optimizer = make_optimizer(self.settings)
         self.schedule = learning_rate(self.settings)
-        self.theta0 = objective.gain_map.theta0()
 
     def compile(self, program_folder: str | os.PathLike | None, start: int) -> dict[str, Compiled]:
         theta, opt_state = self.init()
@@ -73,8 +70,8 @@ class Adam(Method):
         self.program = compile_program(train_step, args, folder=program_folder)
         return {"update": self.program}
 
-    def init(self):
-        return replicated((self.theta0, self.optimizer.init(self.theta0)))
+    def beside0(self):
+        return self.optimizer.init(self.theta0)
 
     def record(self, step: int) -> dict:
         return {"learning_rate": float(self.schedule(step))}
@@ -100,19 +97,5 @@ class Adam(Method):
             postfix=postfix,
         )
 
-    def theta(self, state) -> dict:
-        return state[0]
-
     def skipped_updates(self, state) -> int:
         return int(state[1].total_notfinite)
-
-    def arrays(self, state) -> dict[str, np.ndarray]:
-        theta, opt_state = state
-        arrays = {f"theta/{k}": np.asarray(v) for k, v in theta.items()}
-        return arrays | {f"opt/{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(opt_state))}
-
-    def restore(self, arrays, where):
-        theta = {k: jnp.asarray(arrays[f"theta/{k}"]) for k in self.theta0}
-        leaves, treedef = jax.tree.flatten(self.optimizer.init(self.theta0))
-        opt_state = jax.tree.unflatten(treedef, [jnp.asarray(arrays[f"opt/{i}"]) for i in range(len(leaves))])
-        return replicated((theta, opt_state))

@@ -81,6 +81,11 @@ def run(
     )
     last: tuple[int, dict] | None = None  # the latest validation: (steps done, per-member metrics)
     spent = Spent.of(history)
+
+    def save() -> None:
+        if ckpt is not None:
+            ckpt.save(history, evaluations, method.arrays(state) | selection.arrays())
+
     bar = tqdm(
         total=cfg.steps, initial=start, desc=f"tune {scenario.name}{method.label}", disable=not progress, unit="step"
     )
@@ -94,8 +99,8 @@ def run(
             if spent.stop(cfg, method.rollouts(state)):
                 break
             record: dict = {"step": step, **method.record(step)}
-            if step % cfg.validate_every == 0:
-                last = (step, validation.members(objective, method.theta(state)))
+            if step % cfg.validate_every == 0:  # step 0's gains are the start's, validated already
+                last = (step, validation.initial if step == 0 else validation.members(objective, method.theta(state)))
                 record["validation"] = figures(last[1])
                 if step > 0:  # step 0's is the start's
                     selection.offer(step, method.theta(state), record["validation"])
@@ -110,24 +115,25 @@ def run(
             state, history, evaluations = next_state, [*history, record], [*evaluations, *flown]  # the step, whole
             bar.update(1)
             bar.set_postfix(outcome.postfix)
-            if ckpt is not None and len(history) % cfg.checkpoint_every == 0:
-                ckpt.save(history, evaluations, method.arrays(state) | selection.arrays())
+            if len(history) % cfg.checkpoint_every == 0:
+                save()
             if on_step is not None:
                 on_step(step, record)
     except KeyboardInterrupt:
-        if ckpt is not None:
-            ckpt.save(history, evaluations, method.arrays(state) | selection.arrays())
+        save()
         raise
     finally:
         bar.close()
-    if ckpt is not None:
-        ckpt.save(history, evaluations, method.arrays(state) | selection.arrays())
+    save()
     steps = len(history)
     final = last[1] if last is not None and last[0] == steps else validation.members(objective, method.theta(state))
     if last is None or last[0] != steps:
         selection.offer(steps, method.theta(state), figures(final))
     theta = selection.theta if cfg.select == "best" else method.theta(state)
-    tuned = final if cfg.select == "last" or selection.step == steps else validation.members(objective, theta)
+    if cfg.select == "last" or selection.step == steps:
+        tuned = final
+    else:
+        tuned = validation.initial if selection.step == 0 else validation.members(objective, theta)
     trained = Trained(
         theta=theta,
         final=figures(final),

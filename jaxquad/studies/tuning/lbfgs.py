@@ -7,15 +7,12 @@ from __future__ import annotations
 
 import os
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxquad.core.parallel import replicated
 from jaxquad.core.programs import Compiled, compile_program
 from jaxquad.studies.tuning.gain_map import gains_feasible
-from jaxquad.studies.tuning.method import Method, Outcome
+from jaxquad.studies.tuning.method import IterateMethod, Outcome
 from jaxquad.studies.tuning.objective import Objective, TuningBatch
 from jaxquad.studies.tuning.result import batch_figures, candidate
 
@@ -38,14 +35,13 @@ def lbfgs_step(objective: Objective, theta: dict, opt_state, batch: TuningBatch)
     return optax.apply_updates(theta, updates), opt_state, per_member, optax.tree.norm(grad), feasible
 
 
-class Lbfgs(Method):
+class Lbfgs(IterateMethod):
     """lbfgs (module docstring)."""
 
     label = " (lbfgs)"
 
     def __init__(self, objective, cfg, batches):
         super().__init__(objective, cfg, batches)
-        self.theta0 = objective.gain_map.theta0()
         self.optimizer = make_lbfgs()
 
     def compile(self, program_folder: str | os.PathLike | None, start: int) -> dict[str, Compiled]:
@@ -53,8 +49,8 @@ class Lbfgs(Method):
         self.program = compile_program(lbfgs_step, args, folder=program_folder)
         return {"update": self.program}
 
-    def init(self):
-        return replicated((self.theta0, self.optimizer.init(self.theta0)))
+    def beside0(self):
+        return self.optimizer.init(self.theta0)
 
     def update(self, state, step):
         theta, opt_state, per_member, grad_norm, feasible = self.program.run(
@@ -74,17 +70,3 @@ class Lbfgs(Method):
             },
             postfix={"loss": f"{train['objective']:.4g}", "err": train["mean_position_error"]},
         )
-
-    def theta(self, state) -> dict:
-        return state[0]
-
-    def arrays(self, state) -> dict[str, np.ndarray]:
-        theta, opt_state = state
-        arrays = {f"theta/{k}": np.asarray(v) for k, v in theta.items()}
-        return arrays | {f"opt/{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(opt_state))}
-
-    def restore(self, arrays, where):
-        theta = {k: jnp.asarray(arrays[f"theta/{k}"]) for k in self.theta0}
-        leaves, treedef = jax.tree.flatten(self.optimizer.init(self.theta0))
-        opt_state = jax.tree.unflatten(treedef, [jnp.asarray(arrays[f"opt/{i}"]) for i in range(len(leaves))])
-        return replicated((theta, opt_state))

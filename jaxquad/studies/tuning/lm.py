@@ -9,7 +9,7 @@ would need one pass per residual, thousands), and solves the damped normal equat
 for TRIALS damping values mu_j = mu * DAMPINGS[j] at once; the trial points fly as one batched population on the same
 batch, and the best is accepted where it lowers J (mu then shrinks to a third of its mu_j), else theta stays and mu
 grows tenfold past the largest trial. A step is capped at MAX_STEP in theta = ln(gain / starting gain). The state is
-(theta, mu), so a checkpoint holds two arrays and resumes exactly.
+(theta, mu), so a checkpoint holds theta and mu and resumes exactly.
 
 Written here rather than taken from optimistix.LevenbergMarquardt: the driver steps a method one update at a time,
 checkpoints its state as plain arrays and flies every trial of a step as one batched population; optimistix's solver
@@ -25,12 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from jaxquad.core.parallel import replicated
 from jaxquad.core.programs import Compiled, compile_program
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import gains_feasible
-from jaxquad.studies.tuning.method import Method, Outcome
+from jaxquad.studies.tuning.method import IterateMethod, Outcome
 from jaxquad.studies.tuning.objective import Objective, TuningBatch, make_objective
 from jaxquad.studies.tuning.result import batch_figures, candidate
 
@@ -82,23 +81,18 @@ def theta_entries(scenario: Problem, cfg: TuningConfig) -> int:
     return int(ravel_pytree(make_objective(scenario, cfg).gain_map.theta0())[0].size)
 
 
-class LevenbergMarquardt(Method):
-    """lm (module docstring); its state is (theta, mu), placed on every device as the step returns them."""
+class LevenbergMarquardt(IterateMethod):
+    """lm (module docstring); beside theta its state holds mu."""
 
     label = " (lm)"
-
-    def __init__(self, objective, cfg, batches):
-        super().__init__(objective, cfg, batches)
-        self.theta0 = objective.gain_map.theta0()
 
     def compile(self, program_folder: str | os.PathLike | None, start: int) -> dict[str, Compiled]:
         args = (self.objective, *self.init(), self.batches.train(start))
         self.program = compile_program(lm_step, args, folder=program_folder)
         return {"update": self.program}
 
-    def init(self):
-        flat, _ = ravel_pytree(self.theta0)
-        return replicated((self.theta0, jnp.asarray(MU0, flat.dtype)))
+    def beside0(self):
+        return jnp.asarray(MU0, ravel_pytree(self.theta0)[0].dtype)
 
     def rollouts(self, state) -> int:
         return (1 + len(DAMPINGS)) * self.cfg.batch
@@ -127,14 +121,3 @@ class LevenbergMarquardt(Method):
                 "err": train["mean_position_error"],
             },
         )
-
-    def theta(self, state) -> dict:
-        return state[0]
-
-    def arrays(self, state) -> dict[str, np.ndarray]:
-        theta, mu = state
-        return {f"theta/{k}": np.asarray(v) for k, v in theta.items()} | {"mu": np.asarray(mu)}
-
-    def restore(self, arrays, where):
-        theta = {k: jnp.asarray(arrays[f"theta/{k}"]) for k in self.theta0}
-        return replicated((theta, jnp.asarray(arrays["mu"])))

@@ -21,8 +21,11 @@ import dataclasses
 import os
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.parallel import replicated
 from jaxquad.core.programs import Compiled
 from jaxquad.studies.tuning.batches import Batches
 from jaxquad.studies.tuning.config import TuningConfig
@@ -102,3 +105,34 @@ class Method(abc.ABC):
     def skipped_updates(self, state: Any) -> int:
         """Updates the method skipped (adam: gradients that were not finite)."""
         return 0
+
+
+class IterateMethod(Method):
+    """A method that moves one iterate theta (adam, lm, lbfgs): its state is (theta, its own pytree of arrays beside
+    it, e.g. an optax state), placed on every device as its update returns them; checkpointed as "theta/NAME" and
+    "opt/I", the I-th leaf of that pytree."""
+
+    def __init__(self, objective: Objective, cfg: TuningConfig, batches: Batches):
+        super().__init__(objective, cfg, batches)
+        self.theta0 = objective.gain_map.theta0()
+
+    @abc.abstractmethod
+    def beside0(self) -> Any:
+        """The pytree beside theta at the starting gains."""
+
+    def init(self):
+        return replicated((self.theta0, self.beside0()))
+
+    def theta(self, state) -> dict:
+        return state[0]
+
+    def arrays(self, state) -> dict[str, np.ndarray]:
+        theta, beside = state
+        arrays = {f"theta/{k}": np.asarray(v) for k, v in theta.items()}
+        return arrays | {f"opt/{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(beside))}
+
+    def restore(self, arrays, where):
+        theta = {k: jnp.asarray(arrays[f"theta/{k}"]) for k in self.theta0}
+        leaves, treedef = jax.tree.flatten(self.beside0())
+        beside = jax.tree.unflatten(treedef, [jnp.asarray(arrays[f"opt/{i}"]) for i in range(len(leaves))])
+        return replicated((theta, beside))

@@ -14,6 +14,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.parallel import replicated
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.result import RISK_FIGURES
 
@@ -59,7 +60,7 @@ class Selection:
             if "validation" in record and record["step"] > 0:
                 selection.offer(record["step"], theta0, record["validation"])
         if selection.step and f"select/{next(iter(theta0))}" in arrays:
-            selection.theta = {k: jnp.asarray(arrays[f"select/{k}"]) for k in theta0}
+            selection.theta = replicated({k: jnp.asarray(arrays[f"select/{k}"]) for k in theta0})
         elif selection.step:
             selection.value, selection.step = initial[selection.figure], 0
         return selection
