@@ -109,15 +109,21 @@ def tuner_verdicts(doc: dict) -> list[str]:
     return lines
 
 
+def _claim_figure(k: str, v) -> str:
+    """One figure of a tuners claim: a mean, a seeds' range (min to max) or the seconds each seed took to a target."""
+    if k.endswith("_range"):
+        return f"{k.removesuffix('_range')} range {v[0]:.4g} to {v[1]:.4g}"
+    if k.endswith("_to_target"):
+        times = ", ".join("never" if t is None else f"{t:.0f} s" for t in v)
+        return f"{k.removesuffix('_s_to_target')} reached it after {times}"
+    return f"{k.removesuffix('_mean')} {v:.4g}"
+
+
 def _budget_verdicts(doc: dict) -> list[str]:
     """tuner_verdicts of a document of equal budgets (benchmarks/tuners.py)."""
     lines = []
     for c in doc.get("claims", []):
-        figures = "; ".join(
-            f"{k.removesuffix('_mean')} {v:.4g}" if isinstance(v, float) else f"{k} {_fmt(v)}"
-            for k, v in c.items()
-            if k.endswith(("_mean", "_range", "_to_target"))
-        )
+        figures = "; ".join(_claim_figure(k, v) for k, v in c.items() if k.endswith(("_mean", "_range", "_to_target")))
         rows = [r for r in doc.get("summary", []) if r["preset"] == c["preset"] and r["budget_s"] == c["budget_s"]]
         key = "objective_mean" if c["counting"] == "training time" else "with_compile_mean"
         best = min(rows, key=lambda r: r[key]) if rows else None
@@ -317,10 +323,19 @@ def headline(results: dict) -> str:
     tuners = bench.get("tuners", {})
     verdict = next((line for line in tuner_verdicts(tuners) if line.startswith("* **tune-sf**")), None)
     if verdict and not results.get("quick"):
-        if "budgets_s" in tuners:  # the claim at the largest budget, compile counted
-            last = f"* **tune-sf**, {max(tuners['budgets_s']):g} s of training and compile time"
-            verdict = next(line for line in tuner_verdicts(tuners) if line.startswith(last))
-            lines.append(verdict.replace("* **tune-sf**,", "* Tuners, tune-sf,").removesuffix(".") + f" {link}.")
+        if "budgets_s" in tuners:  # the claims at the largest budget, compile counted
+            b = max(tuners["budgets_s"])
+            at = [c for c in tuners["claims"] if c["budget_s"] == b and c["counting"] == "training and compile time"]
+            mean = lambda c: c[next(k for k in c if k.endswith("_mean"))]  # noqa: E731  (the default's, first)
+            each = "; ".join(
+                f"{c['preset']}: {c['claim'].split(' at or below')[0]} {mean(c):.4g} against {c['cmaes_mean']:.4g}"
+                for c in at
+            )
+            lines.append(
+                f"* Tuners at {b:g} s of training and compile time, {min(c['seeds'] for c in at)} seed(s): the "
+                f"default method at or below CMA-ES on {sum(c['holds'] for c in at)} of {len(at)} presets ({each}) "
+                f"{link}."
+            )
         else:
             lines.append(verdict.split(". At adam")[0].replace("* **tune-sf**:", "* Tuners, tune-sf:") + f" {link}.")
     if lines:

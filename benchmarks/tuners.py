@@ -3,9 +3,13 @@ tune-of-5ms and tune-sf-robust, several training seeds each, the same held-out v
 
 Each (preset, method, seed) runs once, with budget_seconds the largest budget (180 s by default) and select = "best".
 Its figure at a budget b is the incumbent it held then: the least validation objective among its validations up to
-b s of training, the start's included (what it would have returned had its budget been b, but for the step in flight
-at b). Every budget is read twice: over training time alone, and with the run's compile time counted inside it
-(the incumbent at b - compile_s), because a user waits for the compile too. Training time excludes validation.
+b s of training, the start's included (what it would have returned had its budget been b, but for the step in
+flight at b; at the budget it flew, what it returned). A method whose steps depend on its budget (PER_BUDGET:
+hybrid switches from CMA-ES to lm at a share of it) runs once per budget instead, and each budget is read from its
+own run. On a preset with [tuning] max_error (tune-sf-robust: "start"), only validated sets within the bound count,
+as select = "best" returns them. Every budget is read twice: over training time alone, and with the run's compile
+time counted inside it (the incumbent at b - compile_s), because a user waits for the compile too. Training time
+excludes validation.
 
 Per preset and budget, the summary gives each method's mean validation objective with the seeds' range, the claim
 the issue asks for is stated whichever way it falls (the default method at or below CMA-ES), and on every row
@@ -14,7 +18,8 @@ training time and rollouts, mean and seed band) go to tuning/results/tuners.png,
 tuners-curves.json.
 
     python benchmarks/tuners.py [--quick] [--presets tune-sf tune-of tune-of-5ms tune-sf-robust] [--seeds 0 2 3]
-                                [--methods adam lm lbfgs cmaes random] [--budgets 60 180] [--default METHOD] [--add]
+                                [--methods adam lm lbfgs hybrid cmaes random] [--budgets 60 180] [--default METHOD]
+                                [--add]
                                 [--summarize] [--out benchmarks/results/tuners.json] [--plot tuning/results/tuners.png]
 """
 
@@ -22,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -31,26 +37,30 @@ import numpy as np
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
 from jaxquad.app.scenario import load
 from jaxquad.studies.tuning import tune
-from jaxquad.studies.tuning.config import TUNING_DEFAULTS
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import write_results  # noqa: E402
 
 RUNS = {
-    "adam": ("adam", "surrogate"),
-    "lm": ("lm", "surrogate"),
-    "lbfgs": ("lbfgs", "surrogate"),
-    "cmaes": ("cmaes", "surrogate"),
-    "bo": ("bo", "surrogate"),
-    "random": ("random", "surrogate"),
-    "cmaes-true": ("cmaes", "true"),
+    "adam": {"method": "adam"},
+    "adam-b128": {"method": "adam", "batch": 128},
+    "lm": {"method": "lm"},
+    "lbfgs": {"method": "lbfgs"},
+    "hybrid": {"method": "hybrid"},
+    "cmaes": {"method": "cmaes"},
+    "bo": {"method": "bo"},
+    "random": {"method": "random"},
+    "cmaes-true": {"method": "cmaes", "objective": "true"},
 }
-"""Each run's label: ([tuning] method, objective). cmaes-true minimises the true objective (the true 2 % settling
-time in place of the surrogate), which no gradient can."""
-METHODS = ("adam", "lm", "lbfgs", "cmaes", "random")
+"""Each run's label: its [tuning] settings over the preset's. adam-b128 is adam on a training batch of 128 (the
+gradient benchmark's cost per member falls about fivefold from 16 to 512); cmaes-true minimises the true objective
+(the true 2 % settling time in place of the surrogate), which no gradient can."""
+METHODS = ("adam", "lm", "lbfgs", "hybrid", "cmaes", "random")
 """The runs by default."""
+PER_BUDGET = ("hybrid",)
+"""Methods flown once per budget: what they do depends on the budget itself."""
 PRESETS = ("tune-sf", "tune-of", "tune-of-5ms", "tune-sf-robust")
-VALIDATE_EVERY = {"adam": 5, "lm": 2, "lbfgs": 2, "cmaes": 2, "random": 2, "bo": 5}
+VALIDATE_EVERY = {"adam": 5, "lm": 2, "lbfgs": 2, "hybrid": 2, "cmaes": 2, "random": 2, "bo": 5}
 """Steps between validations: a few seconds of training each (a CMA-ES generation flies population x batch
 rollouts, an lm step 5 x batch and the Jacobian's tangents)."""
 QUICK = [
@@ -85,25 +95,27 @@ def curve(result) -> list[dict]:
     return points
 
 
-def incumbent(points: list[dict], wall_s: float) -> dict:
-    """The best validated point at or before wall_s of training (the start's where wall_s <= 0): what select =
-    "best" returns there."""
-    return min((p for p in points if p["wall_s"] <= max(wall_s, 0.0) + 1e-9), key=lambda p: p["objective"])
+def incumbent(points: list[dict], wall_s: float, bound: float | None = None) -> dict:
+    """The best validated point at or before wall_s of training (the start's where wall_s <= 0), of those whose
+    largest error is within the run's [tuning] max_error bound if it had one: what select = "best" returns there."""
+    kept = [p for p in points[1:] if bound is None or p["max_position_error"] <= bound]
+    return min((p for p in points[:1] + kept if p["wall_s"] <= max(wall_s, 0.0) + 1e-9), key=lambda p: p["objective"])
 
 
-def reached(points: list[dict], target: float) -> float | None:
-    """The first training time at which the validation objective is at or below target (None: never)."""
-    return next((p["wall_s"] for p in points if p["objective"] <= target), None)
+def reached(points: list[dict], target: float, bound: float | None = None) -> float | None:
+    """The first training time at which the validation objective is at or below target, within the run's max_error
+    bound if it had one (None: never)."""
+    ok = lambda p: p["objective"] <= target and (bound is None or p["max_position_error"] <= bound)  # noqa: E731
+    return next((p["wall_s"] for p in points if ok(p)), None)
 
 
 def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float) -> dict:
+    """One tuning run of budget_s seconds of training, and what the summary reads of it."""
     sc = load(preset, extra)
-    method, objective = RUNS[label]
     section = {
-        "method": method,
-        "objective": objective,
+        **RUNS[label],
         "seed": seed,
-        "validate_every": VALIDATE_EVERY[method],
+        "validate_every": VALIDATE_EVERY[RUNS[label]["method"]],
         "steps": 10**6,
         "budget_seconds": budget_s,
     }
@@ -114,6 +126,7 @@ def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float) -
         "preset": preset,
         "method": label,
         "seed": seed,
+        "budget_s": budget_s,
         "steps": result.steps_done,
         "rollouts": result.budget["rollouts"],
         "train_s": result.budget["seconds"],
@@ -140,46 +153,88 @@ def _spread(values: list[float]) -> dict:
     return {"mean": float(np.mean(values)), "min": float(min(values)), "max": float(max(values))}
 
 
-def summarize(runs: list[dict], budgets: list[float], default: str) -> tuple[list[dict], list[dict]]:
+FLOWN_BUDGET = 180.0
+"""The budget of runs recorded before budget_s was (every method then flew the largest budget, 180 s)."""
+
+
+def key(r: dict) -> tuple:
+    """A run's identity: (preset, method, seed, the budget it flew)."""
+    return r["preset"], r["method"], r["seed"], r.get("budget_s", FLOWN_BUDGET)
+
+
+def run_for(runs: dict, method: str, seed: int, b: float) -> dict | None:
+    """The run of (method, seed) that answers budget b: the one of least flown budget at or above b."""
+    fits = [r for (m, s, flown), r in runs.items() if m == method and s == seed and flown >= b - 1e-9]
+    return min(fits, key=lambda r: r.get("budget_s", FLOWN_BUDGET)) if fits else None
+
+
+def until(r: dict, b: float) -> float:
+    """The training time up to which a run's validations count at budget b: all of them where b is the budget it
+    flew (what it returned, the step in flight at b included, as the budget stops a run after that step), else b."""
+    return math.inf if abs(r.get("budget_s", FLOWN_BUDGET) - b) < 1e-9 else b
+
+
+def bound(r: dict, max_error) -> float | None:
+    """The largest validation error [m] a run's returned set may have under its preset's [tuning] max_error."""
+    return r["start_max_position_error"] if max_error == "start" else max_error
+
+
+def figure(flown: dict, m: str, b: float, seeds: list[int], max_error) -> tuple[dict, dict, dict]:
+    """Method m at budget b over the seeds, of the runs flown ((method, seed, budget) -> run): the incumbent's
+    objective over training time and with the compile counted (mean and range), and the runs by seed."""
+    get = {s: run_for(flown, m, s, b) for s in seeds}
+    train = [incumbent(get[s]["curve"], until(get[s], b), bound(get[s], max_error))["objective"] for s in seeds]
+    counted = [
+        incumbent(get[s]["curve"], b - get[s]["compile_s"], bound(get[s], max_error))["objective"] for s in seeds
+    ]
+    return _spread(train), _spread(counted), get
+
+
+def summarize(runs: list[dict], budgets: list[float], presets: dict[str, tuple]) -> tuple[list[dict], list[dict]]:
     """Per preset, method and budget: the validation objective of the incumbent over training time alone and with
-    the compile counted, mean and range over the seeds; per preset and budget, the claims about the default method
-    and CMA-ES."""
+    the compile counted, within the preset's max_error bound, mean and range over the seeds the method has flown;
+    per preset and budget, the claims about its default method and CMA-ES over the seeds both have flown (presets:
+    preset -> (default method, max_error))."""
     rows, claims = [], []
     for preset in dict.fromkeys(r["preset"] for r in runs):
+        default, max_error = presets[preset]
         mine = [r for r in runs if r["preset"] == preset]
-        seeds = sorted({r["seed"] for r in mine})
-        get = {(r["method"], r["seed"]): r for r in mine}
-        methods = [m for m in dict.fromkeys(r["method"] for r in mine) if all((m, s) in get for s in seeds)]
-        figure: dict = {}
-        for m in methods:
-            for b in budgets:
-                train = [incumbent(get[m, s]["curve"], b)["objective"] for s in seeds]
-                counted = [incumbent(get[m, s]["curve"], b - get[m, s]["compile_s"])["objective"] for s in seeds]
-                figure[m, b] = (_spread(train), _spread(counted))
+        flown = {key(r)[1:]: r for r in mine}
+        seeds_of = {
+            m: [s for s in sorted({r["seed"] for r in mine}) if all(run_for(flown, m, s, b) for b in budgets)]
+            for m in dict.fromkeys(r["method"] for r in mine)
+        }
+
+        for m, seeds in seeds_of.items():
+            for b in budgets if seeds else []:
+                train, counted, get = figure(flown, m, b, seeds, max_error)
                 rows.append(
                     {
                         "preset": preset,
                         "method": m,
                         "budget_s": b,
                         "seeds": len(seeds),
-                        "objective_mean": figure[m, b][0]["mean"],
-                        "objective_min": figure[m, b][0]["min"],
-                        "objective_max": figure[m, b][0]["max"],
-                        "with_compile_mean": figure[m, b][1]["mean"],
-                        "with_compile_min": figure[m, b][1]["min"],
-                        "with_compile_max": figure[m, b][1]["max"],
-                        "compile_s_mean": float(np.mean([get[m, s]["compile_s"] for s in seeds])),
-                        "start_objective": float(np.mean([get[m, s]["start_objective"] for s in seeds])),
-                        "worse_than_start": sum(get[m, s]["worse_than_start"] for s in seeds),
-                        "infeasible": sum(get[m, s]["infeasible"] for s in seeds),
-                        "nan": sum(get[m, s]["nan"] for s in seeds),
+                        "seed_list": seeds,
+                        "objective_mean": train["mean"],
+                        "objective_min": train["min"],
+                        "objective_max": train["max"],
+                        "with_compile_mean": counted["mean"],
+                        "with_compile_min": counted["min"],
+                        "with_compile_max": counted["max"],
+                        "compile_s_mean": float(np.mean([get[s]["compile_s"] for s in seeds])),
+                        "start_objective": float(np.mean([get[s]["start_objective"] for s in seeds])),
+                        "worse_than_start": sum(get[s]["worse_than_start"] for s in seeds),
+                        "infeasible": sum(get[s]["infeasible"] for s in seeds),
+                        "nan": sum(get[s]["nan"] for s in seeds),
                     }
                 )
-        if default not in methods or "cmaes" not in methods:
+        seeds = [s for s in seeds_of.get(default, []) if s in seeds_of.get("cmaes", [])]
+        if not seeds:
             continue
         for b in budgets:
-            for counted, name in ((0, "training time"), (1, "training and compile time")):
-                d, c = figure[default, b][counted], figure["cmaes", b][counted]
+            for counting, name in ((0, "training time"), (1, "training and compile time")):
+                d = figure(flown, default, b, seeds, max_error)[counting]
+                c = figure(flown, "cmaes", b, seeds, max_error)[counting]
                 claims.append(
                     {
                         "preset": preset,
@@ -195,8 +250,9 @@ def summarize(runs: list[dict], budgets: list[float], default: str) -> tuple[lis
                     }
                 )
         b_max, b_min = max(budgets), min(budgets)
-        target = figure["cmaes", b_max][0]["mean"]
-        times = [reached(get[default, s]["curve"], target) for s in seeds]
+        target = figure(flown, "cmaes", b_max, seeds, max_error)[0]["mean"]
+        fastest = [run_for(flown, default, s, b_min) for s in seeds]
+        times = [reached(r["curve"], target, bound(r, max_error)) for r in fastest]
         claims.append(
             {
                 "preset": preset,
@@ -212,11 +268,17 @@ def summarize(runs: list[dict], budgets: list[float], default: str) -> tuple[lis
     return rows, claims
 
 
-def plot(runs: list[dict], path: str) -> None:
-    """The incumbent's validation objective against training wall time and against training rollouts, per preset:
-    the mean over the seeds as a line, the seeds' range as a band."""
+def plot(runs: list[dict], path: str, max_errors: dict) -> None:
+    """The incumbent's validation objective (within the preset's max_error bound, max_errors: preset -> it) against
+    training wall time and against training rollouts, per preset: the mean over the seeds as a line, the seeds'
+    range as a band."""
     from matplotlib.figure import Figure
 
+    largest = {}
+    for r in runs:  # a PER_BUDGET method's curve: its run of the largest budget
+        if key(r)[:3] not in largest or key(r)[3] > key(largest[key(r)[:3]])[3]:
+            largest[key(r)[:3]] = r
+    runs = list(largest.values())
     presets = list(dict.fromkeys(r["preset"] for r in runs))
     fig = Figure(figsize=(11, 3.8 * len(presets)))
     axes = fig.subplots(len(presets), 2, squeeze=False)
@@ -230,7 +292,13 @@ def plot(runs: list[dict], path: str) -> None:
                 ys = []
                 for r in mine:
                     xs = np.array([p[x] for p in r["curve"]])
-                    best = np.minimum.accumulate([p["objective"] for p in r["curve"]])
+                    limit = bound(r, max_errors.get(preset))
+                    best = np.minimum.accumulate(
+                        [
+                            p["objective"] if i == 0 or limit is None or p["max_position_error"] <= limit else np.inf
+                            for i, p in enumerate(r["curve"])
+                        ]
+                    )
                     ys.append(best[np.clip(np.searchsorted(xs, grid, side="right") - 1, 0, len(best) - 1)])
                 ys = np.array(ys)
                 ax.plot(grid, ys.mean(0), color=f"C{i}", label=m)
@@ -258,8 +326,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--budgets", nargs="+", type=float, default=None, help="training wall-time budgets [s]")
     ap.add_argument(
         "--default",
-        default=TUNING_DEFAULTS["method"],
-        help="the method the claims are about (default: tune's default method)",
+        default=None,
+        help="the method the claims are about (default: each preset's, as `jaxquad tune PRESET` chooses it)",
     )
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "tuners.json"))
     ap.add_argument(
@@ -285,16 +353,16 @@ def main(argv=None) -> dict:
     extra = QUICK if args.quick else []
     runs = []
     print(
-        f"{'preset':<14} {'method':<7} {'seed':>4} {'steps':>6} {'rollouts':>9} {'train s':>8} {'compile s':>9} "
+        f"{'preset':<14} {'method':<9} {'seed':>4} {'steps':>6} {'rollouts':>9} {'train s':>8} {'compile s':>9} "
         f"{'start':>8} {'final':>8} {'best step':>9} {'infeas':>6} {'nan':>4}"
     )
     for preset in presets if not args.summarize else []:
         for seed in seeds:
-            for m in methods:
-                r = fly(preset, m, seed, extra, max(budgets))
+            for m, b in [(x, b) for x in methods for b in (budgets if x in PER_BUDGET else [budgets[-1]])]:
+                r = fly(preset, m, seed, extra, b)
                 runs.append(r)
                 print(
-                    f"{preset:<14} {m:<7} {seed:>4} {r['steps']:>6} {r['rollouts']:>9} {r['train_s']:>8.1f} "
+                    f"{preset:<14} {m:<9} {seed:>4} {r['steps']:>6} {r['rollouts']:>9} {r['train_s']:>8.1f} "
                     f"{r['compile_s']:>9.1f} {r['start_objective']:>8.4f} {r['final_objective']:>8.4f} "
                     f"{r['best_step']:>9} {r['infeasible']:>6} {r['nan']:>4}",
                     flush=True,
@@ -304,15 +372,13 @@ def main(argv=None) -> dict:
         with open(args.out) as fh, open(curves_path) as gh:
             kept, points = (
                 json.load(fh)["runs"],
-                {(c["preset"], c["method"], c["seed"]): c["points"] for c in json.load(gh)["curves"]},
+                {key(c): c["points"] for c in json.load(gh)["curves"]},
             )
-        done = {(r["preset"], r["method"], r["seed"]) for r in runs}
-        runs = [
-            {**r, "curve": points[r["preset"], r["method"], r["seed"]]}
-            for r in kept
-            if (r["preset"], r["method"], r["seed"]) not in done
-        ] + runs
-    rows, claims = summarize(runs, budgets, args.default)
+        done = {key(r) for r in runs}
+        runs = [{**r, "curve": points[key(r)]} for r in kept if key(r) not in done] + runs
+    settings = {p: load(p, extra).tuning() for p in dict.fromkeys(r["preset"] for r in runs)}
+    defaults = {p: args.default or cfg.method for p, cfg in settings.items()}
+    rows, claims = summarize(runs, budgets, {p: (defaults[p], cfg.max_error) for p, cfg in settings.items()})
     for c in claims:
         figures = ", ".join(f"{k} {v}" for k, v in c.items() if k.endswith(("_mean", "_range", "_to_target")))
         print(
@@ -324,17 +390,24 @@ def main(argv=None) -> dict:
     doc = {
         "benchmark": "tuners",
         "budgets_s": budgets,
-        "default": args.default,
+        "default": defaults,
         "validation_seed": 1,
         "summary": rows,
         "claims": claims,
         "runs": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
     }
     write_results(doc, args.out)
-    curves = [{"preset": r["preset"], "method": r["method"], "seed": r["seed"], "points": r["curve"]} for r in runs]
+    curves = [
+        {"preset": r["preset"], "method": r["method"], "seed": r["seed"], "budget_s": key(r)[3], "points": r["curve"]}
+        for r in runs
+    ]
     write_results({"benchmark": "tuners curves", "curves": curves}, curves_path)
     default = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tuning", "results", "tuners.png")
-    plot(runs, args.plot or (os.path.splitext(args.out)[0] + ".png" if args.quick else default))
+    plot(
+        runs,
+        args.plot or (os.path.splitext(args.out)[0] + ".png" if args.quick else default),
+        {p: cfg.max_error for p, cfg in settings.items()},
+    )
     return doc
 
 

@@ -128,13 +128,18 @@ def test_tuners_benchmark_quick(tmp_path):
     out = tmp_path / "tuners.json"
     module.main(["--quick", "--default", "lm", "--out", str(out)])
     doc = json.loads(out.read_text())
-    assert {(r["method"], r["seed"]) for r in doc["runs"]} == {(m, s) for m in module.METHODS for s in (0, 2)}
+    flown = {
+        (m, s, b) for m in module.METHODS for s in (0, 2) for b in ((0.5, 1.0) if m in module.PER_BUDGET else [1.0])
+    }
+    assert {(r["method"], r["seed"], r["budget_s"]) for r in doc["runs"]} == flown
     assert all(r["infeasible"] == 0 and r["nan"] == 0 and r["candidates"] > 0 for r in doc["runs"])
     assert all(r["stopped_by"] in ("budget_seconds", "cmaes: tolx") and not r["worse_than_start"] for r in doc["runs"])
     rows = {(r["method"], r["budget_s"]): r for r in doc["summary"]}
     assert set(rows) == {(m, b) for m in module.METHODS for b in (0.5, 1.0)}
     for (m, _), r in rows.items():  # the incumbent only improves with time; counting the compile can only delay it
-        assert rows[m, 1.0]["objective_mean"] <= rows[m, 0.5]["objective_mean"] <= r["start_objective"]
+        if m not in module.PER_BUDGET:  # (whose budgets are read from runs of their own)
+            assert rows[m, 1.0]["objective_mean"] <= rows[m, 0.5]["objective_mean"]
+        assert rows[m, 0.5]["objective_mean"] <= r["start_objective"]
         assert r["objective_mean"] <= r["with_compile_mean"] <= r["start_objective"]
     assert [(c["budget_s"], c["counting"]) for c in doc["claims"]] == [
         (0.5, "training time"),

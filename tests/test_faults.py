@@ -213,7 +213,8 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
     "unknown tuning method": (
         ["tune", "tune-sf", "--method", "nelder-mead"],
         2,
-        r"method = 'nelder-mead' is unknown; choose one of \('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs'\)",
+        r"method = 'nelder-mead' is unknown; choose one of "
+        r"\('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs', 'hybrid'\)",
     ),
     "zero rollout budget": (
         ["tune", "tune-sf", "--method", "cmaes", "--set", "tuning.budget_rollouts=0"],

@@ -1,5 +1,5 @@
-"""The gradient tuners beside adam (lm, lbfgs) and the safeguards of every method: the residual form of J, the risk
-measures, the best validated set, patience, determinism, resume and bad input."""
+"""The gradient tuners beside adam (lm, lbfgs, hybrid) and the safeguards of every method: the residual form of J,
+the risk measures, the best validated set, patience, determinism, resume and bad input."""
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +15,14 @@ SHORT_SF = ["simulation.solver='rk4'", "simulation.dt=0.02", "simulation.duratio
 """tests/test_tuning.py's short state-feedback loop, so that the files share compiled rollouts."""
 
 SMALL = {"steps": 3, "batch": 2, "validation_batch": 2, "validate_every": 1}
+HYBRID = {**SMALL, "method": "hybrid", "steps": 4, "population": 3, "search_share": 0.5}
+"""Two CMA-ES generations (as tests/test_tuners.py flies them: population 3, batch 2), then two lm steps of the best
+two candidates."""
+
+
+def flown(run) -> list:
+    """What each step of a run flew and validated (its records without their timings)."""
+    return [(h.get("phase"), h.get("train"), h.get("validation"), h.get("accepted")) for h in run.history]
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +32,9 @@ def scenario():
 
 @pytest.fixture(scope="module")
 def runs(scenario):
-    """lm and lbfgs, each twice with the same seed."""
-    return {m: [tune(scenario, {**SMALL, "method": m}, progress=False) for _ in range(2)] for m in ("lm", "lbfgs")}
+    """lm, lbfgs and hybrid, each twice with the same seed."""
+    settings = {"lm": {**SMALL, "method": "lm"}, "lbfgs": {**SMALL, "method": "lbfgs"}, "hybrid": HYBRID}
+    return {m: [tune(scenario, cfg, progress=False) for _ in range(2)] for m, cfg in settings.items()}
 
 
 def test_the_residuals_square_up_to_the_objective_and_their_jacobian_is_the_difference_quotient(scenario):
@@ -58,7 +67,7 @@ def test_cvar_is_the_mean_of_the_worst_share_in_numpy_and_in_jax():
     np.testing.assert_array_equal(np.asarray(g[0]), np.where(J[0] >= 4.0, 0.5, 0.0))
 
 
-@pytest.mark.parametrize("method", ["lm", "lbfgs"])
+@pytest.mark.parametrize("method", ["lm", "lbfgs", "hybrid"])
 def test_a_gradient_tuner_is_deterministic_and_never_worse_than_its_start(runs, method):
     first, again = runs[method]
     assert first.method == method
@@ -66,11 +75,12 @@ def test_a_gradient_tuner_is_deterministic_and_never_worse_than_its_start(runs, 
         np.testing.assert_array_equal(np.asarray(first.theta[k]), np.asarray(again.theta[k]))
     v = first.validation
     assert v["tuned"]["objective"] <= v["initial"]["objective"]
-    assert first.selection["validations"] == 4  # the start, after steps 1 and 2, and at the end
+    steps = first.steps_done
+    assert first.selection["validations"] == steps + 1  # the start, after each step but the last, and at the end
     best = first.selection["best_step"]
     if best:
         assert first.selection["best_value"] == pytest.approx(v["tuned"]["objective"], rel=1e-12)
-    assert first.history[-1]["step"] == 3 and "validation" in first.history[-1]
+    assert first.history[-1]["step"] == steps and "validation" in first.history[-1]
 
 
 def test_lm_lowers_the_training_objective_at_every_accepted_step(runs):
@@ -80,6 +90,23 @@ def test_lm_lowers_the_training_objective_at_every_accepted_step(runs):
     for r, nxt in zip(history, train[1:], strict=False):
         assert (nxt < r["train"]["objective"]) if r["accepted"] >= 0 else nxt == r["train"]["objective"]
     assert any(r["accepted"] >= 0 for r in history)
+
+
+def test_hybrid_searches_its_share_of_the_budget_then_polishes_the_best_candidates_by_lm(runs):
+    """Steps 0 and 1 (share 0, 1/4) are CMA-ES generations; from share 1/2 on, lm steps of the two best candidates
+    flown, whose training J never rises (lm accepts only a trial that lowers it) and starts from the search's best."""
+    r = runs["hybrid"][0]
+    steps = r.history[:-1]
+    assert [s["phase"] for s in steps] == ["search", "search", "polish", "polish"]
+    assert all(len(s["accepted"]) == 2 and len(s["trials"]) == 2 and len(s["trials"][0]) == 4 for s in steps[2:])
+    searched = [e for e in r.evaluations if e["step"] < 2]
+    polished = [e for e in r.evaluations if e["step"] >= 2]
+    assert len(searched) == 6 and len(polished) == 4  # 2 generations of 3; 2 candidates at each lm step
+    first_two = sorted(e["objective"] for e in searched)[:2]
+    np.testing.assert_allclose(sorted(e["objective"] for e in polished[:2]), first_two, rtol=1e-12)
+    for a, b in zip(polished[:2], polished[2:], strict=True):
+        assert b["objective"] <= a["objective"]
+    assert steps[2]["rollouts"] - steps[1]["rollouts"] == 2 * 5 * 2  # 2 candidates x (1 + 4 trials) x batch 2
 
 
 def test_select_best_returns_the_start_where_every_step_made_it_worse(scenario):
@@ -93,6 +120,33 @@ def test_select_best_returns_the_start_where_every_step_made_it_worse(scenario):
     assert best.validation["tuned"] == best.validation["initial"]
     assert best.tuned_gains == best.initial_gains
     assert last.tuned_gains != last.initial_gains
+
+
+def test_max_error_keeps_no_set_whose_largest_validation_error_is_over_the_bound():
+    """Selection with max_error = "start": a set better by the mean J but straying further than the start is
+    counted and passed over; a better set within the bound is kept."""
+    from jaxquad.studies.tuning.selection import Selection
+
+    cfg = load("thesis-4.2").tuning({"max_error": "start"})
+    sel = Selection.start(cfg, {"k0": 0.0}, {"objective": 1.0, "max_position_error": 2.0})
+    sel.offer(1, {"k0": 1.0}, {"objective": 0.5, "max_position_error": 2.5})
+    assert (sel.step, sel.value, sel.over, sel.since) == (0, 1.0, 1, 1)
+    sel.offer(2, {"k0": 2.0}, {"objective": 0.8, "max_position_error": 2.0})
+    assert (sel.step, sel.value, sel.theta, sel.since) == (2, 0.8, {"k0": 2.0}, 0)
+    sel.offer(3, {"k0": 3.0}, {"objective": 0.9, "max_position_error": 0.1})  # within the bound, not better
+    d = sel.as_dict(cfg)
+    assert (d["best_step"], d["validations"], d["max_error"], d["over_max_error"]) == (2, 4, 2.0, 1)
+
+
+def test_a_bound_no_validated_set_meets_returns_the_start(scenario, runs):
+    """lm as in `runs`, with a bound of 1 nm: every validated set is passed over, and the start is returned."""
+    r = tune(scenario, {**SMALL, "method": "lm", "max_error": 1e-9}, progress=False)
+    assert r.selection["best_step"] == 0 and r.selection["max_error"] == 1e-9
+    start = r.validation["initial"]["objective"]
+    better = [h for h in r.history if h["step"] > 0 and h.get("validation", {}).get("objective", start) < start]
+    assert better and r.selection["over_max_error"] == len(better)
+    assert r.validation["tuned"] == r.validation["initial"]
+    assert flown(r) == flown(runs["lm"][0])  # the bound chooses among the validated sets, it changes no step
 
 
 def test_patience_stops_a_run_whose_validation_stops_improving(scenario):
@@ -117,6 +171,23 @@ def test_an_interrupted_lm_run_resumes_to_the_same_gains(scenario, runs, tmp_pat
     assert resumed.selection == whole.selection
 
 
+def test_an_interrupted_hybrid_run_resumes_to_the_same_gains_from_its_polish_phase(
+    scenario, runs, tmp_path, swallowed_ctrl_c
+):
+    def stop(step, record):
+        if step == 2:  # the first lm step done: the checkpoint holds the polished candidates
+            swallowed_ctrl_c()
+
+    cfg = {**HYBRID, "checkpoint_every": 1}
+    with pytest.raises(KeyboardInterrupt):
+        tune(scenario, cfg, checkpoint=tmp_path / "hybrid.npz", progress=False, on_step=stop)
+    resumed = tune(scenario, cfg, checkpoint=tmp_path / "hybrid.npz", resume=True, progress=False)
+    whole = runs["hybrid"][0]
+    for k in whole.theta:
+        np.testing.assert_array_equal(np.asarray(resumed.theta[k]), np.asarray(whole.theta[k]))
+    assert resumed.selection == whole.selection and flown(resumed) == flown(whole)
+
+
 @pytest.mark.parametrize(
     "preset, tuning, message",
     [
@@ -127,6 +198,15 @@ def test_an_interrupted_lm_run_resumes_to_the_same_gains(scenario, runs, tmp_pat
         ("thesis-4.2", {"select": "first"}, "select = 'first' is unknown"),
         ("thesis-4.2", {"method": "lm", "risk": "cvar"}, "lm.* needs the objective as a sum of squares"),
         ("formation-3", {"method": "lm"}, "a formation's J is not"),
+        ("thesis-4.2", {"method": "hybrid", "risk": "worst"}, "hybrid.* needs the objective as a sum of squares"),
+        ("formation-3", {"method": "hybrid"}, "a formation's J is not"),
+        ("thesis-4.2", {"method": "hybrid", "polish": 5, "population": 4}, "polish = 5 is more than population = 4"),
+        ("thesis-4.2", {"search_share": 1.0}, r"search_share = 1.0 must be in \(0, 1\)"),
+        ("thesis-4.2", {"polish": 0}, "polish must be a positive integer"),
+        ("thesis-4.2", {"method": "hybrid", "resample": True}, "resample = true applies to adam and lm"),
+        ("thesis-4.2", {"max_error": -1.0}, 'max_error = -1.0 must be a positive number of metres or "start"'),
+        ("thesis-4.2", {"max_error": "begin"}, "max_error = 'begin' must be a positive number"),
+        ("thesis-4.2", {"max_error": "start", "select": "last"}, "select = 'last' returns the last iterate"),
         ("thesis-4.2", {"method": "lbfgs", "objective": "true"}, "lbfgs needs 'surrogate'"),
         ("thesis-4.2", {"method": "lbfgs", "resample": True}, "resample = true applies to adam and lm"),
     ],

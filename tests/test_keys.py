@@ -15,7 +15,7 @@ from jaxquad.studies.convergence.study import CONVERGENCE_DEFAULTS, CONVERGENCE_
 from jaxquad.studies.sweep import SWEEP_DEFAULTS, SWEEP_KEYS, TABLES, sweep_spec
 from jaxquad.studies.tuning.config import TUNING_DEFAULTS, TUNING_KEYS, TuningConfig, tuning_config
 
-TYPES = ("number", "integer", "boolean", "string", "list of strings")
+TYPES = ("number", "integer", "boolean", "string", "list of strings", 'number or "start"')
 STATE = {"kind": "state", "integral": "none"}
 OUTPUT = {"kind": "output", "integral": "none"}
 FIELDS = [f for f in dataclasses.fields(TuningConfig) if f.name != "tuned"]
@@ -38,8 +38,37 @@ def test_tuning_defaults_are_the_fields_defaults():
     assert TUNING_DEFAULTS == {"tune": None, "freeze": [], **fields}
     assert list(TUNING_DEFAULTS) == ["tune", "freeze", *fields]
     cfg = tuning_config({}, STATE)  # the defaults pass their own checks and become the settings
-    assert {name: getattr(cfg, name) for name in fields} == fields
-    assert all(type(getattr(cfg, f.name)) is type(f.default) for f in FIELDS)
+    assert {name: getattr(cfg, name) for name in fields} == fields | {"method": "adam"}  # method: default_method
+    assert all(type(getattr(cfg, f.name)) is type(f.default) for f in FIELDS if f.name != "method")
+
+
+@pytest.mark.parametrize(
+    "controller, section, formation, method",
+    [
+        (STATE, {}, False, "adam"),
+        (OUTPUT, {}, False, "hybrid"),
+        (STATE, {"mass": 0.1}, False, "hybrid"),
+        (STATE, {"wind": 1.0, "risk": "cvar"}, False, "adam"),
+        (OUTPUT, {"resample": True}, False, "adam"),
+        (OUTPUT, {}, True, "adam"),
+        (OUTPUT, {"method": "cmaes"}, False, "cmaes"),
+    ],
+)
+def test_the_default_method_is_hybrid_on_rough_problems_lm_applies_to_and_adam_elsewhere(
+    controller, section, formation, method
+):
+    assert tuning_config(section, controller, formation).method == method
+
+
+def test_each_tuning_preset_gets_the_method_its_kind_of_problem_calls_for():
+    from jaxquad import load
+
+    assert {p: load(p).tuning().method for p in ("tune-sf", "tune-of", "tune-of-5ms", "tune-sf-robust")} == {
+        "tune-sf": "adam",
+        "tune-of": "hybrid",
+        "tune-of-5ms": "hybrid",
+        "tune-sf-robust": "hybrid",
+    }
 
 
 WRONG = "neither"
@@ -60,8 +89,8 @@ def test_every_tuning_key_checks_its_value(name):
         (
             "method",
             "sgd",
-            "[tuning] method = 'sgd' is unknown; choose one of ('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs') "
-            "(--method)",
+            "[tuning] method = 'sgd' is unknown; choose one of ('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs', "
+            "'hybrid') (--method)",
         ),
         ("objective", "x", "[tuning] objective = 'x' is unknown; choose one of ('surrogate', 'true')"),
         ("budget_rollouts", 0, "[tuning] budget_rollouts must be a positive integer (rollouts), got 0"),

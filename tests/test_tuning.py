@@ -271,11 +271,11 @@ def test_tuning_cuts_the_state_feedback_validation_objective_by_30_percent(tmp_p
 
 @pytest.mark.slow
 def test_tuning_cuts_the_output_feedback_validation_objective_by_30_percent():
-    """tune-of from the thesis gains (Table 5.2, (5.26)) in continuous time, through the stiff loop's ROS2, at a
-    quarter of its steps and half its batches (the full preset: -76.0 %, tuning/README.md). Most of its time is the
+    """adam on tune-of from the thesis gains (Table 5.2, (5.26)) in continuous time, through the stiff loop's ROS2, at
+    a quarter of its steps and half its batches (the full preset: -76.0 %, tuning/README.md). Most of its time is the
     update step's compile (about 40 s alone)."""
     s = load("tune-of")
-    cfg = s.tuning({"steps": 10, "batch": 8, "validation_batch": 16})
+    cfg = s.tuning({"method": "adam", "steps": 10, "batch": 8, "validation_batch": 16})
     result = tune(s, cfg, progress=False)
     v = result.validation
     assert v["tuned"]["diverged"] == 0 and v["initial"]["diverged"] == 0

@@ -183,10 +183,13 @@ def _tune(args) -> int:
             gradient_numbers(sim, scenario.sampling, scenario.fleet.size),
             "reduce [tuning] batch (--batch) or the duration",
         )
-    elif cfg.method == "lm":
-        width = max(len(DAMPINGS), 1 + theta_entries(scenario, cfg))  # its trials, or theta's tangents
+    elif cfg.method in ("lm", "hybrid"):
+        polish = cfg.polish if cfg.method == "hybrid" else 1
+        width = polish * max(len(DAMPINGS), 1 + theta_entries(scenario, cfg))  # its trials, or theta's tangents
+        if cfg.method == "hybrid":
+            width = max(width, cfg.population)
         check_memory(
-            f"tune {scenario.name}: {width} trials or tangents x the training batch of {cfg.batch}",
+            f"tune {scenario.name}: {width} candidates, trials or tangents x the training batch of {cfg.batch}",
             width * cfg.batch,
             rollout_numbers(sim, False, scenario.fleet.size),
             "reduce [tuning] batch (--batch) or the duration",
@@ -215,6 +218,8 @@ def _tune(args) -> int:
         if cfg.method in ("adam", "lbfgs")
         else f"steps of {len(DAMPINGS)} trial dampings"
         if cfg.method == "lm"
+        else f"steps (population {cfg.population}, then {cfg.polish} polished by lm after {cfg.search_share:.0%})"
+        if cfg.method == "hybrid"
         else f"steps of population {cfg.population}"
         if cfg.method != "bo"
         else f"suggestions after {cfg.population} initial points"
@@ -616,7 +621,8 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--method",
         metavar="METHOD",
-        help="adam (gradient descent, the default), lm (Levenberg-Marquardt), lbfgs, cmaes, bo or random "
+        help="adam (gradient descent), lm (Levenberg-Marquardt), lbfgs, hybrid (cmaes, then lm), cmaes, bo or "
+        "random; default: hybrid for one drone under output feedback or on randomised plants, else adam "
         "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)",
     )
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")

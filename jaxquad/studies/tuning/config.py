@@ -30,11 +30,11 @@ from jaxquad.core.keys import (
 from jaxquad.studies.problem import Section
 from jaxquad.studies.tuning.gain_map import expand, tunable
 
-METHODS = ("adam", "cmaes", "bo", "random", "lm", "lbfgs")
+METHODS = ("adam", "cmaes", "bo", "random", "lm", "lbfgs", "hybrid")
 """'adam': gradient descent through the rollouts (adam.py); 'cmaes', 'bo', 'random': gradient-free search
 (search.py); 'lm': Levenberg-Marquardt on the objective's residuals (lm.py); 'lbfgs': L-BFGS with a line search
-(lbfgs.py)."""
-GRADIENT_METHODS = ("adam", "lm", "lbfgs")
+(lbfgs.py); 'hybrid': CMA-ES, then lm from its best candidates (hybrid.py)."""
+GRADIENT_METHODS = ("adam", "lm", "lbfgs", "hybrid")
 """The methods that follow the objective's derivatives through the rollouts."""
 
 OBJECTIVES = ("surrogate", "true")
@@ -75,11 +75,17 @@ class TuningConfig:
     )
     """The tuned names (tune, minus freeze), in TUNABLE order."""
     method: str = key(
-        "adam",
+        None,
         type="string",
-        check=choice(METHODS, " (--method)"),
-        doc='"adam" (gradient descent through the rollouts) | "lm" (Levenberg-Marquardt on the residuals) | "lbfgs" '
-        '(L-BFGS, line search) | "cmaes" | "bo" (Bayesian optimisation) | "random".',
+        check=rule(
+            lambda v: v is None or v in METHODS,
+            "{key} = {value!r} is unknown; choose one of " + str(METHODS) + " (--method)",
+        ),
+        doc='Default: by the problem (default_method): "hybrid" for one drone under output feedback or on '
+        'randomised plants, with risk = "mean"; "adam" elsewhere. '
+        '"adam" (gradient descent through the rollouts) | "lm" (Levenberg-Marquardt on the residuals) | "lbfgs" '
+        '(L-BFGS, line search) | "hybrid" (cmaes, then lm from its best candidates) | "cmaes" | "bo" (Bayesian '
+        'optimisation) | "random".',
     )
     objective: str = key(
         "surrogate",
@@ -124,6 +130,21 @@ class TuningConfig:
         doc="Gradient-free search space: theta = ln(gain / starting gain) in [-box, box], box <= 20.",
     )
     sigma: float = key(0.5, check=positive, doc="CMA-ES' initial step size in theta.")
+    search_share: float = key(
+        0.3,
+        check=rule(
+            lambda v: is_number(v) and 0 < v < 1,
+            "{key} = {value!r} must be in (0, 1): the share of the budget hybrid searches with CMA-ES before lm",
+        ),
+        doc="hybrid: the share of the budget (of steps, budget_rollouts or budget_seconds, whichever is furthest "
+        "along) searched by CMA-ES before lm polishes its best candidates.",
+    )
+    polish: int = key(
+        2,
+        type="integer",
+        check=positive_integer,
+        doc="hybrid: CMA-ES' best candidates that lm polishes, side by side in one program (at most population).",
+    )
     steps: int = key(
         60,
         type="integer",
@@ -178,6 +199,18 @@ class TuningConfig:
         check=choice(SELECTIONS),
         doc='"best": the validated gain set whose validation figure (by risk) is least, never worse than the '
         "start's (the JSON's best_step says which) | \"last\": the last iterate.",
+    )
+    max_error: float | str | None = key(
+        None,
+        type='number or "start"',
+        unit="m",
+        check=rule(
+            lambda v: v is None or v == "start" or is_number(v) and 0 < v < math.inf,
+            '{key} = {value!r} must be a positive number of metres or "start" (the start\'s largest validation '
+            "error), or absent for no bound",
+        ),
+        doc='select = "best": keep only validated sets whose largest validation position error is at most this '
+        '(or "start": the start\'s), so that no member strays further than it did (default: no bound).',
     )
     risk: str = key(
         "mean",
@@ -265,6 +298,16 @@ TUNING_DEFAULTS = defaults(TUNING_KEYS)
 """Every [tuning] key with its default (tune = None: every tunable gain, gain_map.tunable)."""
 
 
+def default_method(controller: dict, formation: bool, section: dict) -> str:
+    """[tuning] method where a section names none (docs/tuning.md, "Which tuner"): "hybrid" where lm applies (one
+    drone, risk = "mean", no resample) and the landscape is rough (output feedback, or randomised plants), where it
+    beat CMA-ES at equal wall time; "adam" elsewhere (state feedback on its own plant, where every method reached
+    the same objective and adam's steps are the cheapest; formations; the other risks)."""
+    rough = controller["kind"] == "output" or any(section[k] for k in PLANT_SPREADS)
+    lm_applies = not formation and section["risk"] == "mean" and not section["resample"]
+    return "hybrid" if rough and lm_applies else "adam"
+
+
 def tuning_config(section: dict, controller: dict, formation: bool = False) -> TuningConfig:
     """A checked TuningConfig from a [tuning] table (missing keys take TUNING_DEFAULTS) under a resolved [controller],
     of a formation or one drone: each key's own check, then those across keys.
@@ -278,6 +321,8 @@ def tuning_config(section: dict, controller: dict, formation: bool = False) -> T
         raise JaxquadError(f"unknown key(s) {unknown} in [tuning]; allowed: {sorted(TUNING_DEFAULTS)}")
     v = {**TUNING_DEFAULTS, **section}
     check(TUNING_KEYS, "[tuning]", v)
+    if v["method"] is None:
+        v["method"] = default_method(controller, formation, v)
     tune = expand(tunable(controller, formation) if v["tune"] is None else v["tune"], controller, formation)
     freeze = expand(v["freeze"], controller, formation)
     tuned = tuple(n for n in tune if n not in freeze)
@@ -311,11 +356,21 @@ def tuning_config(section: dict, controller: dict, formation: bool = False) -> T
             f"[tuning] resample = true applies to adam and lm; method {v['method']!r} compares its points on "
             "one training batch: set resample = false"
         )
-    if v["method"] == "lm" and (v["risk"] != "mean" or formation):
+    if v["method"] in ("lm", "hybrid") and (v["risk"] != "mean" or formation):
         why = f"risk = {v['risk']!r} is no sum of squares" if v["risk"] != "mean" else "a formation's J is not"
         raise JaxquadError(
-            f"[tuning] method = 'lm' needs the objective as a sum of squares of residuals, and {why} "
-            "(lm has the residual form of one drone's mean J): choose risk = 'mean', or method lbfgs or adam"
+            f"[tuning] method = {v['method']!r} needs the objective as a sum of squares of residuals, and {why} "
+            "(lm has the residual form of one drone's mean J): choose risk = 'mean', or method lbfgs, adam or cmaes"
+        )
+    if v["max_error"] is not None and v["select"] != "best":
+        raise JaxquadError(
+            f"[tuning] max_error = {v['max_error']!r} bounds the validated sets select = 'best' chooses from; "
+            f"select = {v['select']!r} returns the last iterate: set select = 'best' or leave max_error out"
+        )
+    if v["method"] == "hybrid" and v["polish"] > v["population"]:
+        raise JaxquadError(
+            f"[tuning] polish = {v['polish']} is more than population = {v['population']}: hybrid polishes "
+            "candidates of CMA-ES' generations; set polish <= population"
         )
     fields = [f.name for f in dataclasses.fields(TuningConfig) if f.name != "tuned"]
     values: dict[str, Any] = {

@@ -20,6 +20,7 @@ from jaxquad.studies.tuning.adam import Adam
 from jaxquad.studies.tuning.batches import Batches
 from jaxquad.studies.tuning.checkpoint import Checkpoint, fingerprint
 from jaxquad.studies.tuning.config import TuningConfig
+from jaxquad.studies.tuning.hybrid import Hybrid
 from jaxquad.studies.tuning.lbfgs import Lbfgs
 from jaxquad.studies.tuning.lm import LevenbergMarquardt
 from jaxquad.studies.tuning.method import Method
@@ -35,6 +36,7 @@ METHOD_CLASSES: dict[str, type[Method]] = {
     "random": Search,
     "lm": LevenbergMarquardt,
     "lbfgs": Lbfgs,
+    "hybrid": Hybrid,
 }
 """[tuning] method -> the Method that runs it."""
 
@@ -92,6 +94,7 @@ def run(
     try:
         for step in range(start, cfg.steps):
             stop_if_interrupted()
+            state = method.moved_on(state, spent.share(cfg, step))
             reason = method.stopped(state)
             if reason is not None:
                 spent.stopped_by = reason

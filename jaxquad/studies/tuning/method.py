@@ -8,6 +8,7 @@ records, checkpoints, interruption and the result.
     class Method:
         def compile(self, program_folder) -> dict[str, Compiled]   # the training programs, by name
         def init(self) -> State
+        def moved_on(self, state, share) -> State                   # optional: a change of phase
         def update(self, state, step) -> tuple[State, Outcome]
         def theta(self, state) -> dict                              # the gains the run would return now
         def arrays(self, state) -> dict[str, np.ndarray]
@@ -93,6 +94,11 @@ class Method(abc.ABC):
     def rollouts(self, state: Any) -> int:
         """Training rollouts the next step flies (the budget's unit)."""
         return self.cfg.batch
+
+    def moved_on(self, state: Any, share: float) -> Any:
+        """The state to step from, once `share` of the run's budget is spent (Spent.share): hybrid changes phase
+        here; every other method goes on as it is."""
+        return state
 
     def stopped(self, state: Any) -> str | None:
         """The method's own reason to stop before the next step (e.g. CMA-ES' tolerances), or None."""

@@ -93,6 +93,16 @@ class Spent:
             return False
         return True
 
+    def share(self, cfg: TuningConfig, step: int) -> float:
+        """The share of the budget spent before step `step`: of the steps, budget_rollouts or budget_seconds,
+        whichever is furthest along."""
+        shares = [step / cfg.steps]
+        if cfg.budget_rollouts is not None:
+            shares.append(self.rollouts / cfg.budget_rollouts)
+        if cfg.budget_seconds is not None:
+            shares.append(self.seconds / cfg.budget_seconds)
+        return max(shares)
+
     def add(self, record: dict, rollouts: int, seconds: float, feasible, objectives) -> None:
         """Count an iteration of rollouts rollouts and seconds of training into record: "rollouts" and "wall_s"
         (cumulative), "candidates", "infeasible" and "nan" (this iteration's)."""

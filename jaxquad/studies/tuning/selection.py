@@ -4,12 +4,15 @@ Every method's run validates its gains at the start, every validate_every steps 
 Selection keeps the set whose validation figure under [tuning] risk (the batch's mean J, CVaR or largest) is least,
 the start's among them, so that select = "best" never returns gains worse on validation than the start's; a later
 set replaces the kept one only where it is strictly better. patience stops the run once that many validations in a
-row have not improved on the kept set.
+row have not improved on the kept set. With [tuning] max_error, a set whose largest validation position error is
+above the bound (a number, or the start's own) is not kept however good its figure, so that no member strays
+further than the bound.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax.numpy as jnp
 import numpy as np
@@ -31,21 +34,30 @@ class Selection:
     validations: int = 1
     since: int = 0
     """Validations since the kept set's, none of them better."""
+    bound: float = math.inf
+    """[tuning] max_error [m]: a set whose largest validation error is above it is not kept."""
+    over: int = 0
+    """Validated sets better by the figure than the kept one at the time, but over the bound."""
 
     @classmethod
     def start(cls, cfg: TuningConfig, theta0: dict, figures: dict) -> Selection:
-        """The start as the kept set, from its validation figures."""
+        """The start as the kept set, from its validation figures (the kept set whatever the bound)."""
         figure = RISK_FIGURES[cfg.risk]
-        return cls(figure=figure, value=figures[figure], step=0, theta=theta0)
+        limit = cfg.max_error
+        bound = figures["max_position_error"] if limit == "start" else math.inf if limit is None else float(limit)
+        return cls(figure=figure, value=figures[figure], step=0, theta=theta0, bound=bound)
 
     def offer(self, step: int, theta: dict, figures: dict) -> None:
-        """Count the validation of theta after `step` steps, and keep theta where it is strictly better."""
+        """Count the validation of theta after `step` steps, and keep theta where it is strictly better and within
+        the bound."""
         self.validations += 1
         value = figures[self.figure]
-        if np.isfinite(value) and value < self.value:
+        better = bool(np.isfinite(value) and value < self.value)
+        if better and figures["max_position_error"] <= self.bound:
             self.value, self.step, self.theta, self.since = value, step, theta, 0
-        else:
-            self.since += 1
+            return
+        self.over += better
+        self.since += 1
 
     def patience_out(self, cfg: TuningConfig) -> bool:
         """Whether [tuning] patience validations in a row have not improved on the kept set."""
@@ -79,4 +91,6 @@ class Selection:
             "best_value": self.value,
             "validations": self.validations,
             "patience": cfg.patience,
+            "max_error": None if math.isinf(self.bound) else self.bound,
+            "over_max_error": self.over,
         }
