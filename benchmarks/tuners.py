@@ -4,7 +4,7 @@ tune-of-5ms and tune-sf-robust, several training seeds each, the same held-out v
 Each (preset, method, seed) runs once, with budget_seconds the largest budget (180 s by default) and select = "best".
 Its figure at a budget b is the incumbent it held then: the least validation objective among its validations up to
 b s of training, the start's included (what it would have returned had its budget been b, but for the step in
-flight at b; at the budget it flew, what it returned). A method whose steps depend on its budget (PER_BUDGET:
+flight at b, which no method's reading counts). A method whose steps depend on its budget (PER_BUDGET:
 hybrid switches from CMA-ES to lm at a share of it) runs once per budget instead, and each budget is read from its
 own run. On a preset with [tuning] max_error (tune-sf-robust: "start"), only validated sets within the bound count,
 as select = "best" returns them. Every budget is read twice: over training time alone, and with the run's compile
@@ -89,23 +89,33 @@ def curve(result) -> list[dict]:
                     "objective": v["objective"],
                     "true_objective": v["true_objective"],
                     "max_position_error": v["max_position_error"],
+                    "diverged": v["diverged"],
                 }
             )
         rollouts, seconds = r.get("rollouts", rollouts), r.get("wall_s", seconds)
     return points
 
 
+def within(point: dict, bound: float | None, start: dict) -> bool:
+    """Whether a validation is within the bound (None: no bound), as Selection keeps it: its largest error (over
+    the members that did not diverge; None: all did) at most the bound, and no more members diverged than at the
+    start (curves recorded before "diverged": none)."""
+    largest = point["max_position_error"]
+    diverged = point.get("diverged", 0) <= start.get("diverged", 0)
+    return bound is None or (largest is not None and largest <= bound and diverged)
+
+
 def incumbent(points: list[dict], wall_s: float, bound: float | None = None) -> dict:
     """The best validated point at or before wall_s of training (the start's where wall_s <= 0), of those whose
     largest error is within the run's [tuning] max_error bound if it had one: what select = "best" returns there."""
-    kept = [p for p in points[1:] if bound is None or p["max_position_error"] <= bound]
+    kept = [p for p in points[1:] if within(p, bound, points[0])]
     return min((p for p in points[:1] + kept if p["wall_s"] <= max(wall_s, 0.0) + 1e-9), key=lambda p: p["objective"])
 
 
 def reached(points: list[dict], target: float, bound: float | None = None) -> float | None:
     """The first training time at which the validation objective is at or below target, within the run's max_error
     bound if it had one (None: never)."""
-    ok = lambda p: p["objective"] <= target and (bound is None or p["max_position_error"] <= bound)  # noqa: E731
+    ok = lambda p: p["objective"] <= target and within(p, bound, points[0])  # noqa: E731
     return next((p["wall_s"] for p in points if ok(p)), None)
 
 
@@ -163,27 +173,29 @@ def key(r: dict) -> tuple:
 
 
 def run_for(runs: dict, method: str, seed: int, b: float) -> dict | None:
-    """The run of (method, seed) that answers budget b: the one of least flown budget at or above b."""
-    fits = [r for (m, s, flown), r in runs.items() if m == method and s == seed and flown >= b - 1e-9]
+    """The run of (method, seed) that answers budget b: the one of least flown budget at or above b (for a
+    PER_BUDGET method, the one flown at b)."""
+    fits = [
+        r
+        for (m, s, flown), r in runs.items()
+        if m == method and s == seed and (abs(flown - b) < 1e-9 if m in PER_BUDGET else flown >= b - 1e-9)
+    ]
     return min(fits, key=lambda r: r.get("budget_s", FLOWN_BUDGET)) if fits else None
-
-
-def until(r: dict, b: float) -> float:
-    """The training time up to which a run's validations count at budget b: all of them where b is the budget it
-    flew (what it returned, the step in flight at b included, as the budget stops a run after that step), else b."""
-    return math.inf if abs(r.get("budget_s", FLOWN_BUDGET) - b) < 1e-9 else b
 
 
 def bound(r: dict, max_error) -> float | None:
     """The largest validation error [m] a run's returned set may have under its preset's [tuning] max_error."""
-    return r["start_max_position_error"] if max_error == "start" else max_error
+    if max_error != "start":
+        return max_error
+    start = r["start_max_position_error"]
+    return math.inf if start is None else start  # a start whose every member diverged bounds nothing
 
 
 def figure(flown: dict, m: str, b: float, seeds: list[int], max_error) -> tuple[dict, dict, dict]:
     """Method m at budget b over the seeds, of the runs flown ((method, seed, budget) -> run): the incumbent's
     objective over training time and with the compile counted (mean and range), and the runs by seed."""
     get = {s: run_for(flown, m, s, b) for s in seeds}
-    train = [incumbent(get[s]["curve"], until(get[s], b), bound(get[s], max_error))["objective"] for s in seeds]
+    train = [incumbent(get[s]["curve"], b, bound(get[s], max_error))["objective"] for s in seeds]
     counted = [
         incumbent(get[s]["curve"], b - get[s]["compile_s"], bound(get[s], max_error))["objective"] for s in seeds
     ]
@@ -295,7 +307,7 @@ def plot(runs: list[dict], path: str, max_errors: dict) -> None:
                     limit = bound(r, max_errors.get(preset))
                     best = np.minimum.accumulate(
                         [
-                            p["objective"] if i == 0 or limit is None or p["max_position_error"] <= limit else np.inf
+                            p["objective"] if i == 0 or within(p, limit, r["curve"][0]) else np.inf
                             for i, p in enumerate(r["curve"])
                         ]
                     )

@@ -123,19 +123,23 @@ def test_select_best_returns_the_start_where_every_step_made_it_worse(scenario):
 
 
 def test_max_error_keeps_no_set_whose_largest_validation_error_is_over_the_bound():
-    """Selection with max_error = "start": a set better by the mean J but straying further than the start is
-    counted and passed over; a better set within the bound is kept."""
+    """Selection with max_error = "start": a set better by the mean J but straying further than the start, or with
+    a member diverged where the start had none, is counted and passed over; a better set within the bound is
+    kept."""
     from jaxquad.studies.tuning.selection import Selection
 
     cfg = load("thesis-4.2").tuning({"max_error": "start"})
-    sel = Selection.start(cfg, {"k0": 0.0}, {"objective": 1.0, "max_position_error": 2.0})
-    sel.offer(1, {"k0": 1.0}, {"objective": 0.5, "max_position_error": 2.5})
+    sel = Selection.start(cfg, {"k0": 0.0}, {"objective": 1.0, "max_position_error": 2.0, "diverged": 0})
+    sel.offer(1, {"k0": 1.0}, {"objective": 0.5, "max_position_error": 2.5, "diverged": 0})
     assert (sel.step, sel.value, sel.over, sel.since) == (0, 1.0, 1, 1)
-    sel.offer(2, {"k0": 2.0}, {"objective": 0.8, "max_position_error": 2.0})
-    assert (sel.step, sel.value, sel.theta, sel.since) == (2, 0.8, {"k0": 2.0}, 0)
-    sel.offer(3, {"k0": 3.0}, {"objective": 0.9, "max_position_error": 0.1})  # within the bound, not better
+    sel.offer(2, {"k0": 1.5}, {"objective": 0.6, "max_position_error": 1.0, "diverged": 1})  # a member diverged
+    sel.offer(3, {"k0": 1.7}, {"objective": 0.4, "max_position_error": None, "diverged": 2})  # every member did
+    assert (sel.step, sel.over, sel.since) == (0, 3, 3)
+    sel.offer(4, {"k0": 2.0}, {"objective": 0.8, "max_position_error": 2.0, "diverged": 0})
+    assert (sel.step, sel.value, sel.theta, sel.since) == (4, 0.8, {"k0": 2.0}, 0)
+    sel.offer(5, {"k0": 3.0}, {"objective": 0.9, "max_position_error": 0.1, "diverged": 0})  # within, not better
     d = sel.as_dict(cfg)
-    assert (d["best_step"], d["validations"], d["max_error"], d["over_max_error"]) == (2, 4, 2.0, 1)
+    assert (d["best_step"], d["validations"], d["max_error"], d["over_max_error"]) == (4, 6, 2.0, 3)
 
 
 def test_a_bound_no_validated_set_meets_returns_the_start(scenario, runs):

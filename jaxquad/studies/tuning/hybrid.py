@@ -46,7 +46,8 @@ class Polished:
 
     @property
     def best(self) -> int:
-        return int(np.argmin(self.J))
+        """The candidate of least J (one whose J is NaN never)."""
+        return int(np.argmin(np.where(np.isnan(self.J), np.inf, self.J)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +114,7 @@ class Hybrid(Method):
         figures = [
             batch_figures({k: v[i] for k, v in per_member.items()}, self.cfg.risk_alpha) for i in range(len(J_now))
         ]
-        best = int(np.argmin(J_now))
+        best = int(np.argmin(np.where(np.isnan(J_now), np.inf, J_now)))
         flat = np.asarray(jax.vmap(lambda th: ravel_pytree(th)[0])(p.thetas))
         finite = lambda v: float(v) if np.isfinite(v) else None  # noqa: E731
         outcome = Outcome(

@@ -5,8 +5,8 @@ Selection keeps the set whose validation figure under [tuning] risk (the batch's
 the start's among them, so that select = "best" never returns gains worse on validation than the start's; a later
 set replaces the kept one only where it is strictly better. patience stops the run once that many validations in a
 row have not improved on the kept set. With [tuning] max_error, a set whose largest validation position error is
-above the bound (a number, or the start's own) is not kept however good its figure, so that no member strays
-further than the bound.
+above the bound (a number, or the start's own), or with more diverged validation members than the start's, is not
+kept however good its figure, so that no member strays further than the bound.
 """
 
 from __future__ import annotations
@@ -20,6 +20,12 @@ import numpy as np
 from jaxquad.core.parallel import replicated
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.result import RISK_FIGURES
+
+
+def largest_error(figures: dict) -> float:
+    """A validation's largest position error over the members that did not diverge (inf where every one did)."""
+    value = figures["max_position_error"]
+    return math.inf if value is None else float(value)
 
 
 @dataclasses.dataclass
@@ -36,6 +42,8 @@ class Selection:
     """Validations since the kept set's, none of them better."""
     bound: float = math.inf
     """[tuning] max_error [m]: a set whose largest validation error is above it is not kept."""
+    diverged: float = math.inf
+    """With a bound, a set with more diverged validation members than the start's is not kept either."""
     over: int = 0
     """Validated sets better by the figure than the kept one at the time, but over the bound."""
 
@@ -44,8 +52,9 @@ class Selection:
         """The start as the kept set, from its validation figures (the kept set whatever the bound)."""
         figure = RISK_FIGURES[cfg.risk]
         limit = cfg.max_error
-        bound = figures["max_position_error"] if limit == "start" else math.inf if limit is None else float(limit)
-        return cls(figure=figure, value=figures[figure], step=0, theta=theta0, bound=bound)
+        bound = largest_error(figures) if limit == "start" else math.inf if limit is None else float(limit)
+        diverged = math.inf if limit is None else figures["diverged"]
+        return cls(figure=figure, value=figures[figure], step=0, theta=theta0, bound=bound, diverged=diverged)
 
     def offer(self, step: int, theta: dict, figures: dict) -> None:
         """Count the validation of theta after `step` steps, and keep theta where it is strictly better and within
@@ -53,7 +62,7 @@ class Selection:
         self.validations += 1
         value = figures[self.figure]
         better = bool(np.isfinite(value) and value < self.value)
-        if better and figures["max_position_error"] <= self.bound:
+        if better and largest_error(figures) <= self.bound and figures["diverged"] <= self.diverged:
             self.value, self.step, self.theta, self.since = value, step, theta, 0
             return
         self.over += better
