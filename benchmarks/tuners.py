@@ -4,7 +4,8 @@ tune-of-5ms and tune-sf-robust, several training seeds each, the same held-out v
 Each (preset, method, seed) runs once, with budget_seconds the largest budget (180 s by default) and select = "best".
 Its figure at a budget b is the incumbent it held then: the least validation objective among its validations up to
 b s of training, the start's included (what it would have returned had its budget been b, but for the step in
-flight at b, which no method's reading counts). A method whose steps depend on its budget (PER_BUDGET:
+flight at b, which no method's reading counts); at the largest budget, which every run flew, what it
+returned. A method whose steps depend on its budget (PER_BUDGET:
 hybrid switches from CMA-ES to lm at a share of it) runs once per budget instead, and each budget is read from its
 own run. On a preset with [tuning] max_error (tune-sf-robust: "start"), only validated sets within the bound count,
 as select = "best" returns them. Every budget is read twice: over training time alone, and with the run's compile
@@ -32,6 +33,7 @@ import os
 import sys
 import time
 
+import jax
 import numpy as np
 
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
@@ -120,7 +122,10 @@ def reached(points: list[dict], target: float, bound: float | None = None) -> fl
 
 
 def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float) -> dict:
-    """One tuning run of budget_s seconds of training, and what the summary reads of it."""
+    """One tuning run of budget_s seconds of training, and what the summary reads of it. JAX's in-process caches
+    are cleared first, so that every run compiles its programs as a user's first command does (a run after another
+    of the same shapes would otherwise find them compiled, and its compile time counted as none)."""
+    jax.clear_caches()
     sc = load(preset, extra)
     section = {
         **RUNS[label],
@@ -191,11 +196,14 @@ def bound(r: dict, max_error) -> float | None:
     return math.inf if start is None else start  # a start whose every member diverged bounds nothing
 
 
-def figure(flown: dict, m: str, b: float, seeds: list[int], max_error) -> tuple[dict, dict, dict]:
+def figure(flown: dict, m: str, b: float, seeds: list[int], max_error, whole: bool) -> tuple[dict, dict, dict]:
     """Method m at budget b over the seeds, of the runs flown ((method, seed, budget) -> run): the incumbent's
-    objective over training time and with the compile counted (mean and range), and the runs by seed."""
+    objective over training time and with the compile counted (mean and range), and the runs by seed. With whole
+    (b is the largest budget, which every method flew) the training-time reading is what each run returned, its
+    last step and final validation included; below it, every reading stops at b."""
     get = {s: run_for(flown, m, s, b) for s in seeds}
-    train = [incumbent(get[s]["curve"], b, bound(get[s], max_error))["objective"] for s in seeds]
+    until = math.inf if whole else b
+    train = [incumbent(get[s]["curve"], until, bound(get[s], max_error))["objective"] for s in seeds]
     counted = [
         incumbent(get[s]["curve"], b - get[s]["compile_s"], bound(get[s], max_error))["objective"] for s in seeds
     ]
@@ -219,7 +227,7 @@ def summarize(runs: list[dict], budgets: list[float], presets: dict[str, tuple])
 
         for m, seeds in seeds_of.items():
             for b in budgets if seeds else []:
-                train, counted, get = figure(flown, m, b, seeds, max_error)
+                train, counted, get = figure(flown, m, b, seeds, max_error, b == max(budgets))
                 rows.append(
                     {
                         "preset": preset,
@@ -245,8 +253,8 @@ def summarize(runs: list[dict], budgets: list[float], presets: dict[str, tuple])
             continue
         for b in budgets:
             for counting, name in ((0, "training time"), (1, "training and compile time")):
-                d = figure(flown, default, b, seeds, max_error)[counting]
-                c = figure(flown, "cmaes", b, seeds, max_error)[counting]
+                d = figure(flown, default, b, seeds, max_error, b == max(budgets))[counting]
+                c = figure(flown, "cmaes", b, seeds, max_error, b == max(budgets))[counting]
                 claims.append(
                     {
                         "preset": preset,
@@ -262,7 +270,7 @@ def summarize(runs: list[dict], budgets: list[float], presets: dict[str, tuple])
                     }
                 )
         b_max, b_min = max(budgets), min(budgets)
-        target = figure(flown, "cmaes", b_max, seeds, max_error)[0]["mean"]
+        target = figure(flown, "cmaes", b_max, seeds, max_error, True)[0]["mean"]
         fastest = [run_for(flown, default, s, b_min) for s in seeds]
         times = [reached(r["curve"], target, bound(r, max_error)) for r in fastest]
         claims.append(

@@ -47,14 +47,15 @@ def test_tuning_defaults_are_the_fields_defaults():
     [
         (STATE, {}, False, "adam"),
         (OUTPUT, {}, False, "hybrid"),
-        (STATE, {"mass": 0.1}, False, "hybrid"),
-        (STATE, {"wind": 1.0, "risk": "cvar"}, False, "adam"),
+        (STATE, {"mass": 0.1}, False, "cmaes"),
+        (OUTPUT, {"wind": 1.0, "risk": "cvar"}, False, "cmaes"),
+        (OUTPUT, {"risk": "worst"}, False, "adam"),
         (OUTPUT, {"resample": True}, False, "adam"),
         (OUTPUT, {}, True, "adam"),
         (OUTPUT, {"method": "cmaes"}, False, "cmaes"),
     ],
 )
-def test_the_default_method_is_hybrid_on_rough_problems_lm_applies_to_and_adam_elsewhere(
+def test_the_default_method_is_cmaes_on_random_plants_hybrid_under_output_feedback_and_adam_elsewhere(
     controller, section, formation, method
 ):
     assert tuning_config(section, controller, formation).method == method
@@ -67,7 +68,7 @@ def test_each_tuning_preset_gets_the_method_its_kind_of_problem_calls_for():
         "tune-sf": "adam",
         "tune-of": "hybrid",
         "tune-of-5ms": "hybrid",
-        "tune-sf-robust": "hybrid",
+        "tune-sf-robust": "cmaes",
     }
 
 

@@ -622,7 +622,7 @@ def parser() -> argparse.ArgumentParser:
         "--method",
         metavar="METHOD",
         help="adam (gradient descent), lm (Levenberg-Marquardt), lbfgs, hybrid (cmaes, then lm), cmaes, bo or "
-        "random; default: hybrid for one drone under output feedback or on randomised plants, else adam "
+        "random; default: cmaes on randomised plants, hybrid for one drone under output feedback, else adam "
         "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)",
     )
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")

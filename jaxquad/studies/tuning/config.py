@@ -81,8 +81,8 @@ class TuningConfig:
             lambda v: v is None or v in METHODS,
             "{key} = {value!r} is unknown; choose one of " + str(METHODS) + " (--method)",
         ),
-        doc='Default: by the problem (default_method): "hybrid" for one drone under output feedback or on '
-        'randomised plants, with risk = "mean"; "adam" elsewhere. '
+        doc='Default: by the problem (default_method): "cmaes" on randomised plants, "hybrid" for one drone under '
+        'output feedback with risk = "mean", "adam" elsewhere. '
         '"adam" (gradient descent through the rollouts) | "lm" (Levenberg-Marquardt on the residuals) | "lbfgs" '
         '(L-BFGS, line search) | "hybrid" (cmaes, then lm from its best candidates) | "cmaes" | "bo" (Bayesian '
         'optimisation) | "random".',
@@ -299,13 +299,17 @@ TUNING_DEFAULTS = defaults(TUNING_KEYS)
 
 
 def default_method(controller: dict, formation: bool, section: dict) -> str:
-    """[tuning] method where a section names none (docs/tuning.md, "Which tuner"): "hybrid" where lm applies (one
-    drone, risk = "mean", no resample) and the landscape is rough (output feedback, or randomised plants), where it
-    beat CMA-ES at equal wall time; "adam" elsewhere (state feedback on its own plant, where every method reached
-    the same objective and adam's steps are the cheapest; formations; the other risks)."""
-    rough = controller["kind"] == "output" or any(section[k] for k in PLANT_SPREADS)
-    lm_applies = not formation and section["risk"] == "mean" and not section["resample"]
-    return "hybrid" if rough and lm_applies else "adam"
+    """[tuning] method where a section names none (docs/tuning.md, "Which tuner"), by where each won at equal
+    wall time: "cmaes" on randomised plants (lm over-fits the training plants), "hybrid" under output feedback
+    where lm applies (one drone, risk = "mean"), "adam" elsewhere (state feedback on its own plant, where every
+    method reached the same objective and adam's steps are the cheapest; formations; the other risks); adam too
+    with resample, which only adam and lm take."""
+    if section["resample"]:
+        return "adam"
+    if any(section[k] for k in PLANT_SPREADS):
+        return "cmaes"
+    lm_applies = not formation and section["risk"] == "mean"
+    return "hybrid" if controller["kind"] == "output" and lm_applies else "adam"
 
 
 def tuning_config(section: dict, controller: dict, formation: bool = False) -> TuningConfig:
