@@ -18,6 +18,8 @@ SMALL = {"steps": 3, "batch": 2, "validation_batch": 2, "validate_every": 1}
 HYBRID = {**SMALL, "method": "hybrid", "steps": 4, "population": 3, "search_share": 0.5}
 """Two CMA-ES generations (as tests/test_tuners.py flies them: population 3, batch 2), then two lm steps of the best
 two candidates."""
+SETTINGS = {"lm": {**SMALL, "method": "lm"}, "lbfgs": {**SMALL, "method": "lbfgs"}, "hybrid": HYBRID}
+"""The runs of each gradient tuner that the tests share."""
 
 
 def flown(run) -> list:
@@ -33,8 +35,7 @@ def scenario():
 @pytest.fixture(scope="module")
 def runs(scenario):
     """lm, lbfgs and hybrid, each twice with the same seed."""
-    settings = {"lm": {**SMALL, "method": "lm"}, "lbfgs": {**SMALL, "method": "lbfgs"}, "hybrid": HYBRID}
-    return {m: [tune(scenario, cfg, progress=False) for _ in range(2)] for m, cfg in settings.items()}
+    return {m: [tune(scenario, cfg, progress=False) for _ in range(2)] for m, cfg in SETTINGS.items()}
 
 
 def test_the_residuals_square_up_to_the_objective_and_their_jacobian_is_the_difference_quotient(scenario):
@@ -160,33 +161,20 @@ def test_patience_stops_a_run_whose_validation_stops_improving(scenario):
     assert r.steps_done == 1 and r.selection["best_step"] == 0
 
 
-def test_an_interrupted_lm_run_resumes_to_the_same_gains(scenario, runs, tmp_path, swallowed_ctrl_c):
+@pytest.mark.parametrize("method, after", [("lm", 1), ("hybrid", 2)])
+def test_an_interrupted_run_resumes_to_the_same_gains(scenario, runs, tmp_path, swallowed_ctrl_c, method, after):
+    """Stopped after step `after` (hybrid: its first lm step, so that the checkpoint holds the polished candidates),
+    then resumed: the same gains, selection and steps as the whole run."""
+
     def stop(step, record):
-        if step == 1:
+        if step == after:
             swallowed_ctrl_c()
 
-    cfg = {**SMALL, "method": "lm", "checkpoint_every": 1}
+    cfg = {**SETTINGS[method], "checkpoint_every": 1}
     with pytest.raises(KeyboardInterrupt):
-        tune(scenario, cfg, checkpoint=tmp_path / "lm.npz", progress=False, on_step=stop)
-    resumed = tune(scenario, cfg, checkpoint=tmp_path / "lm.npz", resume=True, progress=False)
-    whole = runs["lm"][0]
-    for k in whole.theta:
-        np.testing.assert_array_equal(np.asarray(resumed.theta[k]), np.asarray(whole.theta[k]))
-    assert resumed.selection == whole.selection
-
-
-def test_an_interrupted_hybrid_run_resumes_to_the_same_gains_from_its_polish_phase(
-    scenario, runs, tmp_path, swallowed_ctrl_c
-):
-    def stop(step, record):
-        if step == 2:  # the first lm step done: the checkpoint holds the polished candidates
-            swallowed_ctrl_c()
-
-    cfg = {**HYBRID, "checkpoint_every": 1}
-    with pytest.raises(KeyboardInterrupt):
-        tune(scenario, cfg, checkpoint=tmp_path / "hybrid.npz", progress=False, on_step=stop)
-    resumed = tune(scenario, cfg, checkpoint=tmp_path / "hybrid.npz", resume=True, progress=False)
-    whole = runs["hybrid"][0]
+        tune(scenario, cfg, checkpoint=tmp_path / f"{method}.npz", progress=False, on_step=stop)
+    resumed = tune(scenario, cfg, checkpoint=tmp_path / f"{method}.npz", resume=True, progress=False)
+    whole = runs[method][0]
     for k in whole.theta:
         np.testing.assert_array_equal(np.asarray(resumed.theta[k]), np.asarray(whole.theta[k]))
     assert resumed.selection == whole.selection and flown(resumed) == flown(whole)
