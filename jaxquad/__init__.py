@@ -11,45 +11,48 @@ import os
 # equinox's default.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 
-from jaxquad.runtime import configure  # noqa: E402
+from jaxquad.core.interrupts import starting  # noqa: E402  (the standard library only)
 
-configure()
+with starting():
+    from jaxquad.runtime import configure  # noqa: E402
 
-from jaxquad.app.presets import PRESETS  # noqa: E402
-from jaxquad.app.report import ScenarioRun, run_scenario  # noqa: E402
-from jaxquad.app.scenario import Scenario, load  # noqa: E402
-from jaxquad.app.schema import ScenarioError  # noqa: E402
-from jaxquad.control.output_feedback import (  # noqa: E402
-    EstimatorState,
-    OutputFeedback,
-    OutputFeedbackGains,
-    output_feedback_gains,
-    thesis_output_gains,
-)
-from jaxquad.control.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains, thesis_gains  # noqa: E402
-from jaxquad.core import so3  # noqa: E402
-from jaxquad.core.errors import JaxquadError  # noqa: E402
-from jaxquad.core.parallel import replicated, use_all_cpu_cores  # noqa: E402
-from jaxquad.model.dynamics import PlantState, plant_vector_field  # noqa: E402
-from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states  # noqa: E402
-from jaxquad.model.params import QuadrotorModel, make_model, mambo  # noqa: E402
-from jaxquad.model.reference import (  # noqa: E402
-    InfeasiblePathError,
-    Reference,
-    UserPath,
-    circle,
-    hover,
-    lemniscate,
-    make_reference,
-    reference_state,
-)
-from jaxquad.model.sensors import Measurement  # noqa: E402
-from jaxquad.sim.batch import simulate, simulate_batch, simulate_sampled_batch  # noqa: E402
-from jaxquad.sim.rollout import Rollout, rollout  # noqa: E402
-from jaxquad.sim.settings import LoopParams, Sampling, Simulation  # noqa: E402
-from jaxquad.studies.convergence import convergence  # noqa: E402
-from jaxquad.studies.sweep import sweep  # noqa: E402
-from jaxquad.studies.tuning import TuningResult, tune  # noqa: E402
+    configure()
+
+    from jaxquad.app.presets import PRESETS  # noqa: E402
+    from jaxquad.app.report import ScenarioRun, run_scenario  # noqa: E402
+    from jaxquad.app.scenario import Scenario, load  # noqa: E402
+    from jaxquad.app.schema import ScenarioError  # noqa: E402
+    from jaxquad.control.output_feedback import (  # noqa: E402
+        EstimatorState,
+        OutputFeedback,
+        OutputFeedbackGains,
+        output_feedback_gains,
+        thesis_output_gains,
+    )
+    from jaxquad.control.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains, thesis_gains  # noqa: E402
+    from jaxquad.core import so3  # noqa: E402
+    from jaxquad.core.errors import JaxquadError  # noqa: E402
+    from jaxquad.core.parallel import replicated, use_all_cpu_cores  # noqa: E402
+    from jaxquad.model.dynamics import PlantState, plant_vector_field  # noqa: E402
+    from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states  # noqa: E402
+    from jaxquad.model.params import QuadrotorModel, make_model, mambo  # noqa: E402
+    from jaxquad.model.reference import (  # noqa: E402
+        InfeasiblePathError,
+        Reference,
+        UserPath,
+        circle,
+        hover,
+        lemniscate,
+        make_reference,
+        reference_state,
+    )
+    from jaxquad.model.sensors import Measurement  # noqa: E402
+    from jaxquad.sim.batch import simulate, simulate_batch, simulate_sampled_batch  # noqa: E402
+    from jaxquad.sim.rollout import Rollout, rollout  # noqa: E402
+    from jaxquad.sim.settings import LoopParams, Sampling, Simulation  # noqa: E402
+    from jaxquad.studies.convergence import convergence  # noqa: E402
+    from jaxquad.studies.sweep import sweep  # noqa: E402
+    from jaxquad.studies.tuning import TuningResult, tune  # noqa: E402
 
 _PLOTTING = (
     "plot_run",

@@ -21,7 +21,7 @@ import warnings
 
 import jax
 
-from jaxquad.core.errors import JaxquadError
+from jaxquad.core.errors import JaxquadError, cut
 from jaxquad.core.parallel import join_processes, use_all_cpu_cores
 
 
@@ -32,7 +32,7 @@ def _env_int(name: str) -> int | None:
     try:
         return int(value)
     except ValueError:
-        raise JaxquadError(f"{name}={value!r} must be a whole number (e.g. {name}=2)") from None
+        raise JaxquadError(f"{name}={cut(value)!r} must be a whole number (e.g. {name}=2), or unset it") from None
 
 
 def configure(
@@ -63,10 +63,16 @@ def configure(
                 f"joining the processes at {coordinator} needs num_processes and process_id (or "
                 "JAXQUAD_NUM_PROCESSES and JAXQUAD_PROCESS_ID)"
             )
+        if n_proc < 1 or not 0 <= index < n_proc:
+            raise JaxquadError(
+                f"process_id {index} of {n_proc} processes (JAXQUAD_PROCESS_ID, JAXQUAD_NUM_PROCESSES): give at "
+                f"least 1 process, and each an id from 0 to the count - 1"
+            )
         join_processes(coordinator, n_proc, index)
     wanted = cpu_devices if cpu_devices is not None else _env_int("JAXQUAD_CPU_DEVICES")
     if wanted is not None and wanted < 1:
-        raise JaxquadError(f"cpu_devices = {wanted}: give at least 1 (or leave it unset for one per core)")
+        name = "cpu_devices" if cpu_devices is not None else "JAXQUAD_CPU_DEVICES"
+        raise JaxquadError(f"{name} = {wanted}: give at least 1 (or leave it unset for one CPU device per core)")
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return
     if not use_all_cpu_cores(wanted):

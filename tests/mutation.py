@@ -49,8 +49,11 @@ TESTS = {
         "tests/test_lyapunov.py",
     ],
     "jaxquad/sim/integrators.py": ["tests/test_rosenbrock.py", "tests/test_simulate.py", "tests/test_sampled.py"],
-    "jaxquad/sim/metrics.py": ["tests/test_simulate.py", "tests/test_thesis_scenarios.py"],
+    "jaxquad/sim/metrics.py": ["tests/test_simulate.py", "tests/test_thesis_scenarios.py", "tests/test_formation.py"],
     "jaxquad/sim/sampled.py": ["tests/test_sampled.py"],
+    "jaxquad/sim/arguments.py": ["tests/test_faults.py", "tests/test_api.py"],
+    "jaxquad/studies/tuning/objective.py": ["tests/test_tuners.py", "tests/test_tuning.py"],
+    "jaxquad/studies/tuning/search.py": ["tests/test_tuners.py"],
 }
 """Each numerical module and the test files of the fast tier that cover it."""
 

@@ -163,11 +163,19 @@ def test_no_module_below_control_names_drones_or_formations():
     assert below and not {n: ids for n, ids in named.items() if ids}
 
 
+SPEAKS = {
+    "jaxquad.core.interrupts": "the command line's one line when it is interrupted while it starts (before app/ can "
+    "be imported) and from the signal handler while a compile holds the interrupt"
+}
+"""The modules below app/ that write to the terminal, and why nothing else can."""
+
+
 def test_only_app_prints():
-    """Output to the terminal is app/'s: below it a module returns what it found (progress bars aside)."""
+    """Output to the terminal is app/'s: below it a module returns what it found (progress bars aside), but for
+    SPEAKS."""
     printing = []
     for name, path in modules().items():
-        if layer(name) == LAYERS.index("app") and name.split(".")[1] == "app":
+        if layer(name) == LAYERS.index("app") and name.split(".")[1] == "app" or name in SPEAKS:
             continue
         for node in ast.walk(ast.parse(path.read_text())):
             func = node.func if isinstance(node, ast.Call) else None

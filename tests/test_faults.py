@@ -193,7 +193,7 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
     "compare with a foreign JSON": (
         ["study", "convergence", "convergence-sf", "--compare", "{tmp}/not-tune.json"],
         2,
-        r"not-tune.json is not the JSON of `jaxquad tune` \(it has no tuned_gains\)",
+        r"not-tune.json is not the JSON of `jaxquad tune` \(it has no tuned_gains",
     ),
     "compare with the other kind's gains": (
         ["study", "convergence", "convergence-sf", "--compare", "{tmp}/tune-of.json"],
@@ -568,3 +568,487 @@ def test_an_interrupted_or_killed_sweep_resumes_to_the_same_numbers(tmp_path, si
     sc = load(str(toml))
     whole = run_sweep(sc, sc.sweep(), None, progress=False)
     assert resumed["points"] == json.loads(json.dumps(finite(whole["points"])))
+
+
+SHORT_SF = ["simulation.solver='rk4'", "simulation.dt=0.02", "simulation.duration=2.0", "simulation.output_dt=0.04"]
+"""tests/test_tuning.py's short state-feedback loop (the same compiled programs)."""
+
+
+# --- Interrupts: Ctrl-C and SIGTERM at every moment of a tune end with the truth, checked against the disk. ---
+
+INTERRUPTED_TUNE = [
+    "tune",
+    "thesis-4.2",
+    *[a for kv in SHORT_SF for a in ("--set", kv)],
+    *("--set", "tuning.validation_batch=2", "--set", "tuning.checkpoint_every=1", "--set", "tuning.validate_every=2"),
+    *("--steps", "4", "--batch", "2"),
+]
+"""tests/test_tuning.py's CLI tune (the same compiled programs): 4 steps, a checkpoint after each, a validation every
+2. Compiled.run is called for the start's validation (1), step 0 (2), step 1 (3), the validation at step 2 (4), step 2
+(5), step 3 (6) and the final validation (7)."""
+
+
+def _steps_on_disk(path) -> int | None:
+    if not path.exists():
+        return None
+    with np.load(path) as z:
+        return int(z["step"])
+
+
+@pytest.fixture
+def ctrl_c():
+    """Ctrl-C and SIGTERM as an interactive shell has them (a test process may inherit SIGINT ignored)."""
+    import signal
+
+    previous = {
+        s: signal.signal(s, d)
+        for s, d in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL))
+    }
+    mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+MOMENTS = {  # moment: (what to wrap, at which call, steps the checkpoint then holds (None: no file), stderr says)
+    "the cold compile": ("jaxquad.core.programs._compile_here", 1, None, r"nothing was saved yet"),
+    "the start's validation": ("jaxquad.core.programs.Compiled.run", 1, None, r"nothing was saved yet"),
+    "the first step": ("jaxquad.core.programs.Compiled.run", 2, 0, r"0 steps saved in .*--resume"),
+    "a later step": ("jaxquad.core.programs.Compiled.run", 5, 2, r"2 steps saved in .*--resume"),
+    "a validation": ("jaxquad.core.programs.Compiled.run", 4, 2, r"2 steps saved in .*--resume"),
+    "a checkpoint write": ("jaxquad.studies.tuning.checkpoint.Checkpoint.save", 2, 2, r"2 steps saved in"),
+    "the final validation": ("jaxquad.core.programs.Compiled.run", 7, 4, r"4 steps saved in .*--resume"),
+    "the JSON write": ("jaxquad.app.cli._write_json", 1, 4, r"the tuning is done and saved whole in .*--resume"),
+    "the figures": ("jaxquad.app.plotting.save_figure", 1, 4, r"the tuning is done and saved whole"),
+}
+
+
+@pytest.mark.parametrize("moment", MOMENTS)
+def test_an_interrupt_at_any_moment_of_a_tune_says_what_the_disk_holds(tmp_path, monkeypatch, capsys, ctrl_c, moment):
+    """A Ctrl-C sent (signal.raise_signal, as a terminal sends it) inside the call named: exit 130 and one line that
+    is true of the files: no checkpoint before the first step, else the steps it holds; the JSON whole or absent.
+    During a compile or a checkpoint write the interrupt waits for its end (jaxquad.core.interrupts.deferred)."""
+    import importlib
+    import signal
+
+    target, at, steps, says = MOMENTS[moment]
+    module_name, _, attr = target.rpartition(".")
+    try:
+        owner = importlib.import_module(module_name)
+    except ModuleNotFoundError:  # a method: module.Class.name
+        module_name, _, cls = module_name.rpartition(".")
+        owner = getattr(importlib.import_module(module_name), cls)
+    original, calls = getattr(owner, attr), []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == at:
+            signal.raise_signal(signal.SIGINT)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(owner, attr, interrupted)
+    checkpoint, out = tmp_path / "run.npz", tmp_path / "run.json"
+    outputs = ["--json", str(out)] + (["--plot", str(tmp_path / "p")] if moment == "the figures" else [])
+    code = main([*INTERRUPTED_TUNE, "--checkpoint", str(checkpoint), *outputs])
+    err = capsys.readouterr().err
+    assert code == 130 and len(calls) >= at, (code, len(calls), err)
+    assert "Traceback" not in err and re.search(says, err), err
+    assert _steps_on_disk(checkpoint) == steps, err
+    if moment in ("the cold compile", "a checkpoint write"):
+        assert "stopping once the" in err, err
+    if out.exists():  # written whole, or not at all
+        assert moment == "the figures" and json.loads(out.read_text())["tuned_gains"]
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_sigterm_is_an_interrupt_that_exits_143(tmp_path, capsys, ctrl_c, monkeypatch):
+    import signal
+
+    import jaxquad.studies.tuning.checkpoint as ck
+
+    original = ck.Checkpoint.save
+
+    def terminated(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(ck.Checkpoint, "save", terminated)
+    checkpoint = tmp_path / "run.npz"
+    assert main([*INTERRUPTED_TUNE, "--checkpoint", str(checkpoint)]) == 143
+    err = capsys.readouterr().err
+    assert re.search(r"interrupted \(SIGTERM\): 1 step saved in .*run.npz", err), err
+    assert _steps_on_disk(checkpoint) == 1
+
+
+def _jaxquad_process(argv, env=None, unset=(), **kwargs):
+    """`jaxquad ARGV` as a child with Ctrl-C as a shell gives it (see _sweep_until_progress), the variables of env
+    set and those of unset removed."""
+    import subprocess
+    import sys
+
+    start = (
+        "import runpy, signal, sys; signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM}); "
+        "signal.signal(signal.SIGINT, signal.default_int_handler); signal.signal(signal.SIGTERM, signal.SIG_DFL); "
+        "sys.argv[0] = 'jaxquad'; runpy.run_module('jaxquad', run_name='__main__')"
+    )
+    return subprocess.Popen(
+        [sys.executable, "-c", start, *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={
+            k: v
+            for k, v in (os.environ | {"JAXQUAD_PROGRAM_DIR": "off", "PYTHONUNBUFFERED": "1"} | (env or {})).items()
+            if k not in unset
+        },
+        **kwargs,
+    )
+
+
+def test_ctrl_c_during_a_cold_compile_never_crashes(tmp_path):
+    """A real Ctrl-C into a process compiling from nothing (no caches): it waits for the compile, then ends with
+    status 130, never by SIGSEGV, saying that nothing was saved, and no checkpoint is there."""
+    import signal
+    import time
+
+    checkpoint = tmp_path / "c.npz"
+    p = _jaxquad_process([*INTERRUPTED_TUNE, "--checkpoint", str(checkpoint)], env={"JAXQUAD_CACHE_DIR": "off"})
+    line = p.stdout.readline()  # "tuning ...": the scenario is built, the compile begins
+    assert line.startswith("tuning "), (line, p.stderr.read() if p.poll() is not None else "")
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    code, err = p.wait(timeout=300), p.stderr.read()
+    assert code == 130, (code, err)
+    assert re.search(r"nothing was saved yet", err) and "Traceback" not in err, err
+    assert not checkpoint.exists()
+
+
+def test_an_interrupt_while_starting_is_one_line():
+    """Ctrl-C while `import jaxquad` runs (raised here from inside the import of one of its modules)."""
+    import subprocess
+    import sys
+
+    start = (
+        "import importlib.abc, signal, sys\n"
+        "class Finder(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path, target=None):\n"
+        "        if name == 'jaxquad.app.presets': signal.raise_signal(signal.SIGINT)\n"
+        "sys.meta_path.insert(0, Finder()); signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+        "sys.argv[0] = 'jaxquad'; import runpy; runpy.run_module('jaxquad', run_name='__main__')\n"
+    )
+    p = subprocess.run([sys.executable, "-c", start, "presets"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 130, p
+    assert p.stderr.strip() == "jaxquad: interrupted (Ctrl-C) while starting; nothing was run or saved", p.stderr
+
+
+# --- Exports check what they write: every gain set evaluate refuses, export refuses. ---
+
+BAD_GAINS = {  # name: how a tune JSON's tuned_gains is damaged, and what the message names
+    "a NaN gain": (lambda g: g.update(k_rho=float("nan")), r"k_rho must be positive and finite"),
+    "an infinite gain": (lambda g: g.update(k0=float("inf")), r"k0 must be positive and finite"),
+    "a negative gain": (lambda g: g.update(k_nu=-1.0), r"k_nu must be positive"),
+    "k of two entries": (lambda g: g.update(k=[1.0, 2.0]), r"gain k must have shape \(3,\)"),
+    "an unknown gain": (lambda g: g.update(k_p=1.0), r"unknown key\(s\) \['k_p'\]"),
+    "a string": (lambda g: g.update(k_rho="fast"), r"k_rho = 'fast' must be a number"),
+    "a null gain": (lambda g: g.update(k_rho=None), r"k_rho = None must be a number"),
+    "the other controller's gains": (lambda g: g.update(L=[1.0, 1.0, 3.0]), r"unknown key\(s\) \['L'\]"),
+}
+
+
+@pytest.fixture(scope="module")
+def tune_json(tmp_path_factory):
+    """A state-feedback tune JSON of thesis-4.2's own gains, as `jaxquad tune` writes it."""
+    from jaxquad.app.scenario import load
+
+    sc = load("thesis-4.2")
+    doc = {
+        "scenario": {k: v for k, v in sc.resolved.items() if k != "tuning"} | {"name": sc.name},
+        "tuned_gains": dict(sc.resolved["gains"]),
+        "method": "adam",
+    }
+    path = tmp_path_factory.mktemp("tune-json") / "good.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize("damage", BAD_GAINS)
+def test_export_refuses_every_gain_set_evaluate_refuses(tmp_path, capsys, tune_json, damage):
+    change, says = BAD_GAINS[damage]
+    doc = json.loads(tune_json.read_text())
+    change(doc["tuned_gains"])
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc, allow_nan=True))
+    assert main(["evaluate", str(bad), "thesis-4.2"]) == 2
+    evaluate_err = capsys.readouterr().err
+    assert main(["export", str(bad), "--toml", str(tmp_path / "g.toml"), "--matlab", str(tmp_path / "g.m")]) == 2
+    err = capsys.readouterr().err
+    assert re.search(says, err) and str(bad) in err and "Traceback" not in err, err
+    assert "error: " in evaluate_err and "Traceback" not in evaluate_err, evaluate_err
+    assert sorted(os.listdir(tmp_path)) == ["bad.json"]  # nothing written
+
+
+def test_export_refuses_a_missing_gain_and_writes_a_whole_set(tmp_path, capsys, tune_json):
+    doc = json.loads(tune_json.read_text())
+    del doc["tuned_gains"]["k_nu"]
+    (tmp_path / "short.json").write_text(json.dumps(doc))
+    assert main(["export", str(tmp_path / "short.json"), "--toml", str(tmp_path / "g.toml")]) == 2
+    assert "tuned_gains has no k_nu" in capsys.readouterr().err
+    assert main(["export", str(tune_json), "--toml", str(tmp_path / "g.toml")]) == 0
+    assert "k_nu = " in (tmp_path / "g.toml").read_text()
+
+
+# --- Caches never stop a run: one warning line, and the run goes on uncached. ---
+
+TINY = ["--set", "simulation.duration=0.5", "--set", "simulation.solver='rk4'", "--set", "simulation.dt=0.05"]
+TINY += ["--set", "simulation.output_dt=0.05"]
+
+
+@pytest.mark.parametrize("fault", ["HOME a file", "HOME on a read-only file system", "JAXQUAD_PROGRAM_DIR a file"])
+def test_a_cache_that_cannot_be_used_warns_once_and_the_run_goes_on(tmp_path, fault):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("not a folder")
+    env = {
+        "HOME a file": {"HOME": str(a_file), "JAXQUAD_PROGRAM_DIR": "off"},
+        "HOME on a read-only file system": {"HOME": "/proc", "JAXQUAD_PROGRAM_DIR": "off"},  # even root cannot
+        "JAXQUAD_PROGRAM_DIR a file": {"JAXQUAD_PROGRAM_DIR": str(a_file), "JAXQUAD_CACHE_DIR": str(tmp_path / "x")},
+    }[fault]
+    unset = {"JAXQUAD_CACHE_DIR", "JAXQUAD_PROGRAM_DIR"} - set(env)
+    p = _jaxquad_process(["simulate", "thesis-4.2", *TINY], env=env, unset=unset)
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    warnings = [line for line in err.splitlines() if line.startswith("jaxquad: warning:")]
+    variable = "JAXQUAD_PROGRAM_DIR" if "PROGRAM" in fault else "JAXQUAD_CACHE_DIR"
+    assert len(warnings) == 1 and variable in warnings[0] and "goes on without" in warnings[0], err
+    assert "Traceback" not in err and "UserWarning" not in err, err
+
+
+def test_a_truncated_xla_cache_entry_is_rewritten(tmp_path):
+    """An entry cut to half its bytes: one warning line, the run's numbers unchanged, and the entry whole again
+    (the next run reads it without a word)."""
+    env = {"JAXQUAD_CACHE_DIR": str(tmp_path / "xla"), "JAXQUAD_PROGRAM_DIR": "off"}
+    argv = ["simulate", "thesis-4.2", *TINY, "--json", str(tmp_path / "r.json")]
+
+    def run():
+        p = _jaxquad_process(argv, env=env)
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+        return json.loads((tmp_path / "r.json").read_text())["metrics"], err
+
+    first, _ = run()
+    entries = sorted((tmp_path / "xla").glob("*-cache"))
+    assert entries
+    sizes = {e: e.stat().st_size for e in entries}
+    for e in entries:
+        e.write_bytes(e.read_bytes()[: sizes[e] // 2])
+    second, err = run()
+    assert second == first
+    warnings = [line for line in err.splitlines() if "warning" in line.lower()]
+    assert len(warnings) == 1 and "damaged entry of the XLA cache" in warnings[0] and "UserWarning" not in err, err
+    assert all(e.stat().st_size > sizes[e] // 2 for e in entries)  # written whole again
+    third, err = run()
+    assert third == first and "warning" not in err.lower(), err
+
+
+# --- Environment variables are checked in one line. ---
+
+
+@pytest.mark.parametrize(
+    "env, says",
+    [
+        ({"JAXQUAD_CPU_DEVICES": "abc"}, r"JAXQUAD_CPU_DEVICES='abc' must be a whole number"),
+        ({"JAXQUAD_CPU_DEVICES": "0"}, r"JAXQUAD_CPU_DEVICES = 0: give at least 1"),
+        ({"JAXQUAD_COORDINATOR": "localhost:1234"}, r"needs num_processes and process_id"),
+        (
+            {"JAXQUAD_COORDINATOR": "localhost:1234", "JAXQUAD_NUM_PROCESSES": "2", "JAXQUAD_PROCESS_ID": "5"},
+            r"process_id 5 of 2 processes",
+        ),
+    ],
+)
+def test_a_bad_environment_variable_is_one_line(env, says):
+    p = _jaxquad_process(["presets"], env=env)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 2 and re.fullmatch(rf"jaxquad: error: .*{says}.*\n", err), err
+
+
+# --- Progress is never reset silently. ---
+
+
+@pytest.mark.parametrize("verb", ["sweep", "study convergence"])
+def test_a_folder_with_progress_is_refused_without_resume_and_keeps_its_bytes(tmp_path, capsys, verb):
+    (tmp_path / "s.toml").write_text(SWEEP)
+    progress = tmp_path / "out" / "progress.npz"
+    progress.parent.mkdir()
+    progress.write_bytes(b"112 chunks of yesterday")
+    argv = ["sweep", str(tmp_path / "s.toml")] if verb == "sweep" else ["study", "convergence", "thesis-6.1"]
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert re.search(r"progress.npz holds the progress of an earlier .*--resume.*--overwrite.*another folder", err)
+    assert progress.read_bytes() == b"112 chunks of yesterday"
+
+
+def test_overwrite_starts_a_sweep_afresh(tmp_path, capsys):
+    (tmp_path / "s.toml").write_text(SWEEP)
+    progress = tmp_path / "out" / "progress.npz"
+    progress.parent.mkdir()
+    progress.write_bytes(b"not even a zip file")
+    assert main(["sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "out"), "--overwrite"]) == 0
+    assert json.loads((tmp_path / "out" / "sweep.json").read_text())["points"]
+
+
+# --- The Python API checks its arguments at its edge: a JaxquadError naming the argument, no frame inside JAX. ---
+
+
+def _no_jax_frames(excinfo):
+    """No frame of JAX's or equinox's, but equinox's binding of a module's method (LoopParams.with_gains)."""
+    frames = [str(entry.path) for entry in excinfo.traceback]
+    inside = [f for f in frames if f"{os.sep}jax{os.sep}" in f or ("equinox" in f and not f.endswith("_prebuilt.py"))]
+    assert not inside, frames
+
+
+@pytest.fixture(scope="module")
+def loop():
+    from jaxquad.app.scenario import load
+
+    return load("thesis-4.2", [*SHORT_SF, "batch.size=2"])
+
+
+def _batched(x, dtype=None):
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda a: jnp.stack([a, a]).astype(dtype or a.dtype), x)
+
+
+API_FAULTS = {  # name: (call on the loop, what the message says)
+    "with_gains(dict)": (lambda sc: sc.params.with_gains({"k_rho": 1.0}), r"gains: expected StateFeedbackGains"),
+    "with_gains(None)": (lambda sc: sc.params.with_gains(None), r"got NoneType"),
+    "with_gains(the other controller's)": (
+        lambda sc: sc.params.with_gains(__import__("jaxquad").thesis_output_gains()),
+        r"expected StateFeedbackGains .* got OutputFeedbackGains",
+    ),
+    "with_gains(k of 2)": (
+        lambda sc: sc.params.with_gains(
+            type(sc.params.gains)(**{**vars(sc.params.gains), "k": __import__("jax").numpy.ones(2)})
+        ),
+        r"gains.k has shape \(2,\), the loop's has \(3,\)",
+    ),
+    "simulate_batch(one start)": (
+        lambda sc: __import__("jaxquad").simulate_batch(sc.controller, sc.simulation, sc.params, sc.initial),
+        r"x0.rho has shape \(3,\); expected \(B, 3\)",
+    ),
+    "simulate_batch(float32)": (
+        lambda sc: __import__("jaxquad").simulate_batch(
+            sc.controller, sc.simulation, sc.params, _batched(sc.initial, "float32")
+        ),
+        r"x0.rho is float32; the loop runs in float64",
+    ),
+    "simulate(R = 0)": (
+        lambda sc: __import__("jaxquad").simulate(
+            sc.controller, sc.simulation, sc.params, __import__("dataclasses").replace(sc.initial, R=0 * sc.initial.R)
+        ),
+        r"x0.R is not a rotation",
+    ),
+    "tune(a preset's name)": (lambda sc: __import__("jaxquad").tune("tune-sf"), r"tune: expected a scenario"),
+    "tune(cfg a list)": (lambda sc: __import__("jaxquad").tune(sc, ["steps=3"]), r"cfg is a \[tuning\] dict"),
+    "sweep(None)": (lambda sc: __import__("jaxquad").sweep(None), r"sweep: expected a scenario .* got NoneType"),
+    "convergence(a dict)": (lambda sc: __import__("jaxquad").convergence({}), r"convergence: expected a scenario"),
+    "run_scenario(a number)": (lambda sc: __import__("jaxquad").run_scenario(42), r"run_scenario: expected a scen"),
+    "simulate(params a dict)": (
+        lambda sc: __import__("jaxquad").simulate(sc.controller, sc.simulation, {}, sc.initial),
+        r"params: expected LoopParams",
+    ),
+}
+
+
+@pytest.mark.parametrize("fault", API_FAULTS)
+def test_a_bad_argument_of_the_python_api_is_named_before_jax_sees_it(loop, fault):
+    call, says = API_FAULTS[fault]
+    with pytest.raises(JaxquadError, match=says) as excinfo:
+        call(loop)
+    _no_jax_frames(excinfo)
+
+
+@pytest.mark.parametrize(
+    "plot, argument, says",
+    [
+        ("plot_sweep", {}, r"not the document of jaxquad sweep: it has no 'kind'"),
+        ("plot_convergence", [1, 2], r"expected the document of jaxquad study convergence .* got list"),
+        ("plot_run", {"rollout": None}, r"plot_run draws a ScenarioRun .* got dict"),
+        ("plot_sample_time", None, r"got NoneType"),
+    ],
+)
+def test_a_plot_function_given_the_wrong_object_says_what_it_draws(plot, argument, says):
+    import jaxquad
+
+    with pytest.raises(JaxquadError, match=says):
+        getattr(jaxquad, plot)(argument)
+
+
+# --- Messages name the thing and the fix. ---
+
+
+def test_messages_name_the_thing_and_the_fix(tmp_path, capsys):
+    import jaxquad
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and re.fullmatch(r"jaxquad \S+\n", capsys.readouterr().out)
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes("\ufeff[trajectory]\nradius = 0.5\n".encode())
+    assert jaxquad.load(str(bom)).resolved["trajectory"]["radius"] == 0.5
+    assert jaxquad.load("thesis-4.2", "gains.k0=2.0").resolved["gains"]["k0"] == 2.0  # one string: one override
+    with pytest.raises(JaxquadError, match=r"the key 'gains.' has an empty part"):
+        jaxquad.load("thesis-4.2", ["gains.=2"])
+    with pytest.raises(JaxquadError) as long:
+        jaxquad.load("thesis-4.2", ["x" * 20000])
+    assert len(str(long.value)) < 200 and "20002 characters" in str(long.value)
+    (tmp_path / "no-scenario.json").write_text('{"tuned_gains": {"k_rho": 1.0}}')
+    assert main(["export", str(tmp_path / "no-scenario.json"), "--toml", str(tmp_path / "g.toml")]) == 2
+    assert "it has no scenario table" in capsys.readouterr().err
+    assert main(["simulate", "thesis-4.2", "--set", "trajectory.rate=0"]) == 2
+    assert "rate = 0 must be > 0" in capsys.readouterr().err
+
+
+# --- Every constraint docs/scenarios.md states is refused. ---
+
+STATED = re.compile(r"\(> ?0\)|\(>= ?0\)|at least \d|at least 1e|must divide|must differ|in \(0, 1\)|<= ?\d")
+"""The phrases by which docs/scenarios.md states a constraint on a key's value."""
+CONSTRAINTS = {  # "section.key": (an override that breaks it, what the refusal says)
+    "trajectory.rate": ("trajectory.rate=0", r"rate = 0 must be > 0"),
+    "trajectory.radius": ("trajectory.radius=-0.5", r"radius = -0.5 must be >= 0"),
+    "trajectory.z_amplitude": ("trajectory.z_amplitude=-1.0", r"z_amplitude = -1.0 must be >= 0"),
+    "controller.kinf_factor": ("controller.kinf_factor=1.0", r"kinf_factor"),
+    "simulation.rtol": ("simulation.rtol=1e-16", r"rtol"),
+    "simulation.atol": ("simulation.atol=1e-22", r"atol"),
+    "simulation.dt": ("simulation.dt=0.003", r"dt"),  # with rk4 (base below): the adaptive solver has no step
+    "formation.drones": ("formation.drones=1", r"drones"),
+    "tuning.box": ("tuning.box=25.0", r"box"),
+    "tuning.validation_seed": ("tuning.validation_seed=0", r"validation_seed"),
+}
+
+
+def _stated_constraints() -> set[str]:
+    text = open(os.path.join(os.path.dirname(__file__), "..", "docs", "scenarios.md"), encoding="utf-8").read()
+    found, section = set(), None
+    for line in text.splitlines():
+        if line.startswith("## ["):
+            section = line[4:].rstrip("]")
+        elif line.startswith("| `") and section and STATED.search(line.split("|")[-2]) and "rounded" not in line:
+            found.add(f"{section}.{line.split('`')[1]}")
+    return found
+
+
+def test_every_constraint_the_docs_state_is_refused():
+    """The keys whose meaning in docs/scenarios.md states a constraint are exactly those of CONSTRAINTS (a new one
+    needs its case), and each broken one is refused by the scenario and its [tuning] section, as every verb loads
+    them."""
+    from jaxquad.app.scenario import load
+
+    assert _stated_constraints() == set(CONSTRAINTS)
+    for name, (override, says) in CONSTRAINTS.items():
+        base = {"formation.drones": ["formation.drones=3"], "simulation.dt": ["simulation.solver='rk4'"]}.get(name, [])
+        with pytest.raises(JaxquadError, match=says):
+            load("thesis-4.2", [*base, override]).tuning()

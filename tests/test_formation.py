@@ -318,3 +318,27 @@ def test_an_infeasible_drone_is_named():
         r"path: r33 = -1 <= -1 at t = 1.0472 s",
     ):
         load("formation-3", [*over, "formation.offsets=[[0.0, 0.0, 0.0], [0.0, 0.0, -8.0], [0.3, 0.0, 0.0]]"])
+
+
+def test_the_formation_error_is_the_mean_over_pairs_for_four_drones():
+    """formation_metrics against a loop over the six pairs of four drones written out here: the mean over pairs
+    of ||(rho_i - rho_j) - (rho_r,i - rho_r,j)|| (a sum, or one pair, would differ), its time average by the
+    trapezoid rule, and the least distance between two drones."""
+    from jaxquad.sim.metrics import formation_metrics
+
+    rng = np.random.default_rng(4)
+    ts = np.linspace(0.0, 2.0, 9)
+    rho, rho_r = rng.normal(size=(9, 4, 3)), rng.normal(size=(9, 4, 3))
+    pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
+    error = np.array(
+        [
+            np.mean([np.linalg.norm((r[i] - r[j]) - (q[i] - q[j])) for i, j in pairs])
+            for r, q in zip(rho, rho_r, strict=True)
+        ]
+    )
+    distance = np.array([min(np.linalg.norm(r[i] - r[j]) for i, j in pairs) for r in rho])
+    m = formation_metrics(jnp.asarray(ts), jnp.asarray(rho), jnp.asarray(rho_r))
+    np.testing.assert_allclose(m.formation_error, error, rtol=1e-13)
+    np.testing.assert_allclose(m.mean_formation_error, np.trapezoid(error, ts) / 2.0, rtol=1e-13)
+    assert float(m.min_distance) == pytest.approx(distance.min(), rel=1e-13)
+    assert float(m.min_distance_time) == ts[np.argmin(distance)]

@@ -188,3 +188,35 @@ def test_two_directions_that_are_not_parallel_are_enough():
     OutputFeedback(directions=[[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
     with pytest.raises(ValueError, match="all parallel"):
         OutputFeedback(directions=[[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])
+
+
+def test_the_translational_observer_is_5_5_with_distinct_L1_L2_L3():
+    """(5.5a)-(5.5c) written out with numpy, against translational_filter, at a random filter state with
+    L = (1.3, 2.1, 5.0): every gain distinct, so that swapping two of them shows (the thesis' L = (1, 1, 3) cannot)."""
+    import equinox as eqx
+
+    from jaxquad.control.output_feedback import THESIS_OUTPUT_GAINS, FilterState, output_feedback_gains
+
+    s = load("thesis-6.2")
+    L = np.array([1.3, 2.1, 5.0])
+    gains = output_feedback_gains(**{**THESIS_OUTPUT_GAINS, "L": L.tolist()}, kinf_factor=0.9)
+    args = ControlArgs(gains, s.params.model, s.params.reference)
+    rng = np.random.default_rng(11)
+    v = {name: rng.normal(size=3) for name in ("rho_e_hat", "nu_e_hat", "z", "rho_e", "omega_r")}
+    q3 = rng.normal(size=3)
+    fs = FilterState(
+        **{k: jnp.asarray(x) for k, x in v.items()},
+        q3=jnp.asarray(q3 / np.linalg.norm(q3)),
+        f_r=jnp.asarray(0.6),
+        f_r_dot=jnp.asarray(0.1),
+    )
+    ctrl = eqx.tree_at(lambda c: c.actual_nuhat_input, s.controller, jnp.asarray(False))  # (5.5b) with u
+    rho_dot, nu_dot, z_dot = ctrl.translational_filter(args, fs, fs.omega_r)
+    u = np.asarray(ctrl.virtual_control(args, fs.rho_e_hat, fs.nu_e_hat))
+    S = lambda w, x: np.cross(w, x)  # noqa: E731  S(w) x
+    w = v["omega_r"]
+    np.testing.assert_allclose(rho_dot, -S(w, v["rho_e_hat"]) + v["nu_e_hat"] + L[0] * v["z"], rtol=1e-13)
+    np.testing.assert_allclose(nu_dot, -S(w, v["nu_e_hat"]) + u + L[1] * v["z"], rtol=1e-13)
+    np.testing.assert_allclose(
+        z_dot, -S(w, v["z"]) - (L[0] + L[2]) * v["z"] + (L[0] + L[2]) * (v["rho_e"] - v["rho_e_hat"]), rtol=1e-13
+    )

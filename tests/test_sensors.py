@@ -211,3 +211,21 @@ def test_rotor_constants_and_mixing():
     assert out and float(tau[2]) < 2e-3
     T_delivered = np.linalg.solve(np.asarray(rotors.mixer), np.concatenate([[float(f)], np.asarray(tau)]))
     assert np.all(T_delivered > -1e-3 * MAX_THRUST) and np.all(T_delivered < MAX_THRUST * 1.001)
+
+
+def test_every_kalman_filter_starts_at_p0_10_identity():
+    """estimatorVars.m's P0 = 10 of the three filters, as the estimator's start holds it (the Riccati test above
+    converges from any P0, so it cannot see this), and the first altitude gain it gives: P0 C^T (C P0 C^T + R)^-1
+    with P0 = 10 I, written out."""
+    from jaxquad.model.estimators import MamboEstimator
+
+    sensors = noiseless()
+    x = state()
+    readings = read_sensors(sensors, PLANT, T0, x, jnp.asarray(0.6), jnp.zeros(3), jax.random.PRNGKey(0))
+    s = MamboEstimator(calibration=sensors, Ts=jnp.asarray(TS)).init(readings, x.rho, x.R)
+    for P in (s.altitude_P, s.velocity_P, s.position_P):
+        np.testing.assert_array_equal(np.asarray(P), 10.0 * np.eye(2))
+    kf = mambo_kalman_filters(TS)["altitude"]
+    C, R = np.asarray(kf.C), np.asarray(kf.R)
+    expected = 10.0 * C.T @ np.linalg.inv(C @ (10.0 * np.eye(2)) @ C.T + R)
+    np.testing.assert_allclose(np.asarray(kf.innovation_gain(s.altitude_P)), expected, rtol=1e-14)

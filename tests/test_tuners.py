@@ -187,3 +187,35 @@ def test_cli_tune_method_writes_the_json_contract(tmp_path):
 def test_bad_tuner_input_is_refused_with_the_reason(tuning, message):
     with pytest.raises((ValueError, ScenarioError), match=message):
         load("thesis-4.2").tuning(tuning)
+
+
+def test_cma_es_starts_at_the_start_with_the_configured_step(scenario):
+    """The search's first generation: the start itself (theta = 0) injected, then sigma times the seed's own
+    standard normals (pycma scales them by its initial diagonal, within 1e-4), inside the box: a step other than
+    [tuning] sigma would show."""
+    from jaxquad.studies.tuning.search import CMAES
+
+    cfg = scenario.tuning({**SMALL, "population": 6})
+    first = CMAES(4, cfg).ask()
+    assert first.shape == (6, 4) and np.array_equal(first[0], np.zeros(4))
+    z = np.random.default_rng(cfg.seed).standard_normal((5, 4))
+    np.testing.assert_allclose(first[1:], cfg.sigma * z, rtol=1e-4)
+    assert np.all(np.abs(first) <= cfg.box)
+
+
+def test_the_objective_is_the_mean_error_plus_w_times_the_surrogate_written_out(scenario):
+    """J of one member against its rollout flown by the public API and J written out here with numpy: the
+    trapezoid time average of ||rho - rho_r||, plus settling_weight times the integral of
+    sigmoid(ln(e / (0.02 e(0))) / width) (a mutated weight, band or width in the objective would differ)."""
+    import jaxquad
+
+    cfg = scenario.tuning({**SMALL, "settling_weight": 0.3})
+    objective, batch = make_objective(scenario, cfg), draw_batch(scenario, cfg, 2, cfg.seed)
+    J = np.asarray(evaluate(objective, objective.gain_map.theta0(), batch)["objective"])
+    run = jaxquad.simulate_batch(scenario.controller, scenario.simulation, scenario.params, batch.x0)
+    t = np.asarray(run.ts[0])  # every member's output times
+    for member in range(2):
+        e = np.asarray(run.series.position_error[member])
+        outside = 1.0 / (1.0 + np.exp(-np.log(e / (0.02 * e[0])) / cfg.settling_width))
+        written = np.trapezoid(e, t) / (t[-1] - t[0]) + 0.3 * np.trapezoid(outside, t)
+        assert J[member] == pytest.approx(written, rel=1e-10)

@@ -7,37 +7,26 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import jax
 
-from jaxquad.core.errors import JaxquadError
-from jaxquad.core.interrupts import catching_ctrl_c
+from jaxquad.core.caches import enable_xla_cache, program_folder
+from jaxquad.core.errors import JaxquadError, JaxquadWarning
+from jaxquad.core.interrupts import Interrupted, catching_ctrl_c, exit_status, interrupt_name, leave_at_once
 from jaxquad.sim.settings import INTEGRATORS, SENSOR_KINDS
 
-
-def _enable_compilation_cache() -> None:
-    """Reuse compiled programs across invocations (JAX's persistent cache; JAXQUAD_CACHE_DIR overrides the place,
-    JAXQUAD_CACHE_DIR=off turns it off)."""
-    cache = os.environ.get("JAXQUAD_CACHE_DIR", str(Path.home() / ".cache" / "jaxquad" / "xla"))
-    if cache == "off":
-        return
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
-def _program_folder() -> str | None:
-    """Where lowered programs are kept across invocations (jaxquad.core.programs): JAXQUAD_PROGRAM_DIR, by default
-    ~/.cache/jaxquad/programs; None (trace every time) with JAXQUAD_PROGRAM_DIR=off or JAXQUAD_CACHE_DIR=off."""
-    folder = os.environ.get("JAXQUAD_PROGRAM_DIR", str(Path.home() / ".cache" / "jaxquad" / "programs"))
-    return None if "off" in (folder, os.environ.get("JAXQUAD_CACHE_DIR")) else folder
+FREE_SPACE = 16 * 2**20
+"""The free space an output folder must have [bytes]: more than a run's JSON, CSV, figures and checkpoint take."""
 
 
 def _writable_folder(folder: Path, what: str) -> None:
-    """JaxquadError unless folder exists as a writable folder or can be made one."""
+    """JaxquadError unless folder exists as a writable folder or can be made one, on a disk with FREE_SPACE free."""
     existing = next(p for p in (folder, *folder.parents) if p.exists())
     if not existing.is_dir():
         raise JaxquadError(f"{what}: {existing} is a file, so {folder} cannot be a folder; choose another path")
@@ -48,6 +37,12 @@ def _writable_folder(folder: Path, what: str) -> None:
         raise JaxquadError(
             f"{what}: the folder {existing} is not writable ({e.strerror}); choose another path"
         ) from None
+    free = shutil.disk_usage(existing).free
+    if free < FREE_SPACE:
+        raise JaxquadError(
+            f"{what}: the disk of {existing} has {free} bytes free, less than the {FREE_SPACE // 2**20} MiB an "
+            "output may need; free some space or choose another path"
+        )
 
 
 def _check_outputs(files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None) -> None:
@@ -106,7 +101,7 @@ def _simulate(args) -> int:
         print(altitude_summary(doc))
         plot = lambda plotting: plotting.plot_altitude(doc)  # noqa: E731
     else:
-        run = run_scenario(scenario, keep_states=keep_states, program_folder=_program_folder())
+        run = run_scenario(scenario, keep_states=keep_states, program_folder=program_folder())
         doc = to_json(run)
         print(summary_table(doc))
         if args.stiffness:
@@ -149,16 +144,15 @@ def _stiffness(run) -> list[dict]:
 
 
 def _interrupted(what: str) -> int:
-    """Ctrl-C's exit status, 130, after a line saying what was kept and how to go on."""
-    print(f"\ninterrupted: {what}", file=sys.stderr)
-    return 130
+    """The interrupt's exit status (130 for Ctrl-C, 143 for SIGTERM), after a line saying what was kept and how to
+    go on."""
+    print(f"\ninterrupted ({interrupt_name()}): {what}", file=sys.stderr)
+    return exit_status()
 
 
 def _tune(args) -> int:
     from jaxquad.app.limits import check_memory, gradient_numbers, rollout_numbers
-    from jaxquad.app.plotting import plot_tuning, save_figure
     from jaxquad.app.scenario import load
-    from jaxquad.app.tuning_report import comparison_flights, gains_table, nominal_validation, to_json, validation_table
     from jaxquad.studies.tuning import tune
     from jaxquad.studies.tuning.lm import DAMPINGS, theta_entries
 
@@ -229,11 +223,25 @@ def _tune(args) -> int:
         f"{what}{budget}, batch {cfg.batch}, validation {cfg.validation_batch}; checkpoint {checkpoint}"
     )
     try:
-        result = tune(scenario, cfg, checkpoint=checkpoint, resume=args.resume, program_folder=_program_folder())
+        result = tune(scenario, cfg, checkpoint=checkpoint, resume=args.resume, program_folder=program_folder())
+    except Interrupted as e:
+        return _interrupted(e.what)
+    try:
+        return _tune_report(args, scenario, cfg, result)
     except KeyboardInterrupt:
-        return _interrupted(f"progress saved in {checkpoint}; run the same command with --resume to continue")
+        return _interrupted(
+            f"the tuning is done and saved whole in {checkpoint} (the files written above are whole); run the same "
+            "command with --resume to write its results without tuning again"
+        )
+
+
+def _tune_report(args, scenario, cfg, result) -> int:
+    """The tables, JSON and figures of a finished tuning run."""
+    from jaxquad.app.plotting import plot_tuning, save_figure
+    from jaxquad.app.tuning_report import comparison_flights, gains_table, nominal_validation, to_json, validation_table
+
     doc = to_json(result, scenario, cfg)
-    nominal = nominal_validation(scenario, cfg, result, program_folder=_program_folder())
+    nominal = nominal_validation(scenario, cfg, result, program_folder=program_folder())
     if nominal is not None:
         doc["nominal_validation"] = nominal
     print(gains_table(doc))
@@ -349,17 +357,20 @@ def _study_convergence(args) -> int:
     )
     try:
         doc = convergence_study(
-            scenario, spec, out, targets=targets, adversarial=args.adversarial or 0, resume=args.resume, say=print
+            scenario,
+            spec,
+            out,
+            targets=targets,
+            adversarial=args.adversarial or 0,
+            resume=args.resume,
+            say=print,
+            overwrite=args.overwrite,
         )
     except Interrupted as e:
         return _interrupted(
-            {
-                "study": f"the chunks done are saved in {out}/progress.npz; "
-                "run the same command with --resume to continue",
-                "compare": f"the chunks done are saved under {out}; run the same command with --resume to continue",
-                "adversarial": f"the study is saved in {out}/progress.npz (--resume skips it); "
-                "the search keeps nothing",
-            }[e.part]
+            f"the study is saved in {out}/progress.npz (--resume skips it); the search keeps nothing"
+            if e.part == "adversarial"
+            else f"{e.what}{' (the study of the base before it is saved too)' if e.part == 'compare' else ''}"
         )
     if jax.process_index() != 0:
         return 0
@@ -437,11 +448,9 @@ def _sweep(args) -> int:
     )
     t0 = time.perf_counter()
     try:
-        doc = run_sweep(scenario, spec, out, resume=args.resume, devices=args.devices)
-    except KeyboardInterrupt:
-        return _interrupted(
-            f"the chunks done are saved in {out}/progress.npz; run the same command with --resume to continue"
-        )
+        doc = run_sweep(scenario, spec, out, resume=args.resume, devices=args.devices, overwrite=args.overwrite)
+    except Interrupted as e:
+        return _interrupted(e.what)
     doc["wall_s"] = time.perf_counter() - t0
     if jax.process_index() != 0:
         return 0  # one of several processes (JAXQUAD_COORDINATOR): the first one writes the results
@@ -516,7 +525,7 @@ def _evaluate(args) -> int:
         f"the gains of {args.gains} beside {base.name}'s own, on {cfg.validation_batch} validation starts (seed "
         f"{cfg.validation_seed}; {spread or 'no spread'})"
     )
-    doc = evaluate_gains({"scenario": base, "evaluated": other}, cfg, program_folder=_program_folder())
+    doc = evaluate_gains({"scenario": base, "evaluated": other}, cfg, program_folder=program_folder())
     print(evaluation_table(doc))
     print(
         f"compile {doc['timing']['compile_s']:.1f} s, {2 * cfg.validation_batch} rollouts in "
@@ -576,8 +585,18 @@ def _shared(set_example: str | None = None) -> argparse.ArgumentParser:
     return p
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jaxquad")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "(not installed)"
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxquad", description=__doc__, parents=[_shared()])
+    p.add_argument("--version", action="version", version=f"jaxquad {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser(
         "simulate",
@@ -727,6 +746,9 @@ def parser() -> argparse.ArgumentParser:
         "and report the differences start by start",
     )
     sc.add_argument("--resume", action="store_true", help="continue an interrupted study from DIR/progress.npz")
+    sc.add_argument(
+        "--overwrite", action="store_true", help="delete the progress of an earlier study in DIR and start afresh"
+    )
     sc.set_defaults(run=_study_convergence)
     sw = sub.add_parser(
         "sweep",
@@ -737,6 +759,9 @@ def parser() -> argparse.ArgumentParser:
     sw.add_argument("scenario", help="a scenario TOML file with a [sweep] section")
     sw.add_argument("--out", metavar="DIR", help="folder for sweep.json, sweep.csv, sweep.png (default out/sweep/NAME)")
     sw.add_argument("--resume", action="store_true", help="continue an interrupted sweep from DIR/progress.npz")
+    sw.add_argument(
+        "--overwrite", action="store_true", help="delete the progress of an earlier sweep in DIR and start afresh"
+    )
     sw.add_argument(
         "--devices",
         type=int,
@@ -780,11 +805,14 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command of argv (default: sys.argv[1:]) and return its exit status. An interrupt ends a process
+    started from the shell at once (jaxquad.core.interrupts.leave_at_once) once its message is out."""
     args = parser().parse_args(argv)
-    _enable_compilation_cache()
     try:
-        with catching_ctrl_c():
-            return args.run(args)
+        with catching_ctrl_c(), warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning
+            enable_xla_cache()
+            status = args.run(args)
     except Exception as e:
         if getattr(args, "debug", False):
             raise
@@ -792,8 +820,19 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # commands that save progress (tune, sweep) say where themselves
         if getattr(args, "debug", False):
             raise
-        print("\njaxquad: interrupted", file=sys.stderr)
-        return 130
+        print(f"\njaxquad: interrupted ({interrupt_name()}); the files written above are whole", file=sys.stderr)
+        status = exit_status()
+    if argv is None and status in (130, 143):
+        leave_at_once(status)
+    return status
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A JaxquadWarning as one line on stderr (`jaxquad: warning: ...`); any other warning as Python shows it."""
+    if issubclass(category, JaxquadWarning):
+        print(f"jaxquad: warning: {message}", file=sys.stderr)
+    else:
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
 
 
 def _report(e: Exception) -> int:

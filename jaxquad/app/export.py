@@ -18,26 +18,56 @@ DIAGONALS = ("K_omega", "K_R", "C_omega")
 
 
 def read_tune_json(path: str) -> dict:
-    """The JSON of `jaxquad tune`.
+    """The JSON of `jaxquad tune`, its tuned gains checked as the [gains] of the scenario it was tuned on
+    (checked_gains).
 
     Raises:
-        JaxquadError: a file that cannot be read or is not such a JSON (the message names it).
+        JaxquadError: a file that cannot be read, is not such a JSON, or holds gains that scenario does not take
+            (the message names the file and the key).
     """
     try:
         with open(path, encoding="utf-8") as fh:
             doc = json.load(fh)
     except (OSError, ValueError) as e:
         raise JaxquadError(f"{path} is not a readable JSON file ({type(e).__name__}: {e})") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("tuned_gains"), dict) or "scenario" not in doc:
+    from jaxquad.app.scenario import missing_tables
+
+    missing = missing_tables(doc)
+    if missing:
         raise JaxquadError(
-            f"{path} is not the JSON of `jaxquad tune` (it has no tuned_gains): export reads a tune output"
+            f"{path} is not the JSON of `jaxquad tune` (it has no {' and no '.join(missing)} table): export reads "
+            "a tune output"
         )
     if isinstance(doc["scenario"], dict) and "formation" in doc["scenario"]:
         raise JaxquadError(
             f"{path} holds a formation's gains, one set per drone: export writes one drone's; take each "
             "drone's from tuned_gains (per-drone lists) into its [[formation.drone]] gains"
         )
+    checked_gains(doc, path)
     return doc
+
+
+def checked_gains(doc: dict, path: str) -> None:
+    """Check a tune JSON's tuned_gains as `jaxquad evaluate` does: as the [gains] of the scenario the JSON was tuned
+    on (its `scenario`, with the same schema), every gain that scenario takes present.
+
+    Raises:
+        JaxquadError: a gain missing, unknown to the controller kind, misshapen, not finite or not positive.
+    """
+    from jaxquad.app.scenario import load
+
+    scenario = {k: v for k, v in doc["scenario"].items() if k != "name"}
+    gains, wanted = doc["tuned_gains"], scenario.get("gains", {})
+    missing = [k for k in wanted if k not in gains]
+    if missing:
+        raise JaxquadError(
+            f"{path}: tuned_gains has no {missing[0]}, which its {scenario.get('controller', {}).get('kind')!r} "
+            f"controller needs; export writes every gain (take the file `jaxquad tune` wrote)"
+        )
+    try:
+        load({**scenario, "gains": {**wanted, **gains}})
+    except JaxquadError as e:
+        raise JaxquadError(f"{path}: tuned_gains cannot be flown: {e}") from None
 
 
 def _number(x: float) -> str:

@@ -50,10 +50,10 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
     "trajectory": {
         "kind": ("string", "", '"circle" (3.8) | "hover" | "lemniscate".'),
         "center": ("2 numbers", "m", "Centre (c_x, c_y) of the path."),
-        "radius": ("number", "m", "Radius a of the circle, half-width of the lemniscate."),
+        "radius": ("number", "m", "Radius a of the circle, half-width of the lemniscate (>= 0)."),
         "rate": ("number", "rad/s", "Angular rate w of the path parameter (> 0)."),
         "altitude": ("number", "m", "Altitude h above the origin."),
-        "z_amplitude": ("number", "m", "Amplitude b of the altitude oscillation h + b sin(w t)."),
+        "z_amplitude": ("number", "m", "Amplitude b of the altitude oscillation h + b sin(w t) (>= 0)."),
         "z_sign": ("number", "", "-1: the printed (3.8), flying above the origin (NED); +1 reproduces Table 4.1."),
         "position": (_V3, "m", "Hover point, NED."),
     },

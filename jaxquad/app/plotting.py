@@ -15,6 +15,20 @@ from jaxquad.core.errors import JaxquadError
 from jaxquad.core.files import atomic
 
 
+def _document(doc, what: str, keys: tuple[str, ...]) -> None:
+    """JaxquadError unless doc is the JSON document `what` writes, holding keys (a plot function's check)."""
+    if not isinstance(doc, dict):
+        raise JaxquadError(f"expected the document of {what} (a dict, as its JSON holds), got {type(doc).__name__}")
+    missing = [k for k in keys if k not in doc]
+    if missing:
+        raise JaxquadError(f"this is not the document of {what}: it has no {missing[0]!r}")
+
+
+def _run(run, what: str) -> None:
+    if not isinstance(run, ScenarioRun):
+        raise JaxquadError(f"{what} draws a ScenarioRun (jaxquad.run_scenario(...)), got {type(run).__name__}")
+
+
 def save_figure(fig: Figure, path: str, dpi: int = 120) -> str:
     """Write fig as a PNG at path, atomically (creating its folder); returns the path."""
     with atomic(path, "wb") as fh:
@@ -25,6 +39,7 @@ def save_figure(fig: Figure, path: str, dpi: int = 120) -> str:
 def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
     """Per axis rho_r against rho (first member), and ||rho_e||, (4.3), ||log R_e||, ||omega_e|| over time for up to
     max_members members; a formation's run as plot_formation."""
+    _run(run, "plot_run")
     r = run.rollout
     if r.formation is not None:
         return plot_formation(run)
@@ -69,6 +84,7 @@ def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
 def plot_formation(run: ScenarioRun) -> Figure:
     """A formation's first member: every drone's path against its reference in 3-D (NED drawn with up as up), and
     over time the formation error, every drone's ||rho - rho_r|| and the least distance between two drones."""
+    _run(run, "plot_formation")
     r, f = run.rollout, run.scenario.resolved["formation"]
     ts = np.asarray(r.ts[0])
     fig = Figure(figsize=(14, 6.5))
@@ -117,6 +133,7 @@ def animate_top_view(run: ScenarioRun, path: str, fps: int = 15, seconds_per_fra
     """A top view (north up, east right) of the first member's drones and references flying, written to path as GIF
     (Pillow) or MP4 (ffmpeg) by its suffix; returns path, or None (with the reason printed) where that writer is
     missing. Needs the run's states (keep_states)."""
+    _run(run, "animate_top_view")
     from matplotlib import animation
 
     suffix = str(path).rsplit(".", 1)[-1].lower()
@@ -171,6 +188,9 @@ def animate_top_view(run: ScenarioRun, path: str, fps: int = 15, seconds_per_fra
 
 def plot_altitude(doc: dict) -> Figure:
     """A reduced altitude run (Figs. 5.1, 5.2, B.1): errors against estimates, V (5.9), -(B.1)."""
+    _document(
+        doc, "a reduced altitude run (jaxquad simulate, loop = 'altitude')", ("t", "diagnostics", "position_error")
+    )
     t, d = np.asarray(doc["t"]), doc["diagnostics"]
     fig = Figure(figsize=(16, 3.8))
     axes = fig.subplots(1, 4)
@@ -194,6 +214,7 @@ def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
     """{"loss": training and validation objective per step, "trajectories": reference against the first validation
     member's position per axis, starting and tuned gains, "errors": ||rho - rho_r|| of the first validation members,
     before and after} (the CLI saves them as NAME.png)."""
+    _document(doc, "jaxquad tune", ("history", "validation"))
     loss = Figure(figsize=(8, 4.5))
     ax = loss.subplots()
     train = [(r["step"], r["train"]["objective"]) for r in doc["history"] if "train" in r]
@@ -239,6 +260,7 @@ def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
 def plot_sample_time(doc: dict) -> Figure:
     """`jaxquad study sample-time`: the spectral radius of the one-sample map against Ts, one line per
     (controller integrator, sensors), with the stability limit 1 and the Mambo's 5 ms marked."""
+    _document(doc, "jaxquad study sample-time", ("grid", "results", "stability_tol"))
     fig = Figure(figsize=(8, 5))
     ax = fig.subplots()
     grid = np.asarray(doc["grid"])
@@ -264,6 +286,7 @@ def plot_sweep(doc: dict, metric: str = "mean_position_error_mean") -> Figure:
     """A sweep: a heatmap of `metric` for a 2-D grid (the scenario's own values starred), parallel
     coordinates for three or more swept names, otherwise the points over the two names (or against the one),
     coloured by it; diverged members counted in red."""
+    _document(doc, "jaxquad sweep", ("kind", "names", "points", "base_point"))
     names, rows = doc["names"], doc["points"]
     if len(names) >= 3:
         return _plot_parallel(doc, metric)
@@ -364,6 +387,7 @@ def _plot_parallel(doc: dict, metric: str) -> Figure:
 def plot_saturation_comparison(doc: dict) -> Figure:
     """Per gain point, the separate variant's batch-mean position error and settling time against the
     joint one's (below the diagonal: separate wins)."""
+    _document(doc, "jaxquad compare-saturation", ("points",))
     fig = Figure(figsize=(11, 5))
     axes = fig.subplots(1, 2)
     for ax, key, unit in zip(axes, ("mean_position_error", "settling_time"), ("m", "s"), strict=True):
@@ -397,6 +421,7 @@ def plot_convergence(doc: dict) -> Figure:
     """`jaxquad study convergence`: the convergence map over (initial attitude-error angle, initial position error),
     coloured by time to converge, with the diverged and undecided starts marked; and the distribution of the time
     to converge."""
+    _document(doc, "jaxquad study convergence", ("fractions", "per_start", "time_to_converge"))
     s = doc["per_start"]
     angle, position, t, outcome = (
         np.asarray(s[k]) for k in ("initial_angle", "initial_position_error", "time_to_converge", "outcome")

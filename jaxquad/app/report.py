@@ -23,6 +23,7 @@ from jaxquad.sim.loop import Loop, control_args
 from jaxquad.sim.metrics import over_survivors, pooled
 from jaxquad.sim.rollout import Rollout
 from jaxquad.sim.settings import LoopParams
+from jaxquad.studies.problem import check_problem
 
 
 @dataclasses.dataclass
@@ -49,6 +50,7 @@ def run_scenario(scenario: Scenario, keep_states: bool = True, program_folder: s
     program_folder: where lowered programs are kept across processes (jaxquad.core.programs); a later process that
     flies the same program (any values, same shapes and settings) loads it instead of tracing it. None: trace here.
     """
+    check_problem(scenario, "run_scenario")
     compiled = compile_program(*scenario_program(scenario, keep_states), program_folder)
     t0 = time.perf_counter()
     rollout, errors = compiled()

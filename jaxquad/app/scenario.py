@@ -26,6 +26,7 @@ from jaxquad.control.output_feedback import (
 )
 from jaxquad.control.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains
 from jaxquad.core import so3
+from jaxquad.core.errors import cut
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
@@ -471,14 +472,20 @@ def _build_formation(resolved: dict, drone: StateFeedback, path, sim: Simulation
 
 
 def _parse_override(item: str) -> tuple[list[str], Any]:
-    if "=" not in item:
-        raise ScenarioError(f"--set takes section.key=value, got {item!r}")
+    if not isinstance(item, str) or "=" not in item:
+        raise ScenarioError(f"--set takes section.key=value, e.g. gains.k0=2.0; got {cut(repr(item))}")
     key, value = item.split("=", 1)
+    keys = key.strip().split(".")
+    if not all(k.strip() for k in keys):
+        raise ScenarioError(
+            f"--set {cut(repr(item))}: the key {key.strip()!r} has an empty part; write section.key=value, e.g. "
+            "gains.k0=2.0"
+        )
     try:
         parsed = tomllib.loads(f"v = {value}")["v"]
     except tomllib.TOMLDecodeError:
         parsed = value  # a bare word: a string
-    return key.strip().split("."), parsed
+    return [k.strip() for k in keys], parsed
 
 
 def _plain(value):
@@ -506,7 +513,7 @@ def read_toml(source: str | os.PathLike) -> dict:
             f"{str(source)!r} is neither a preset nor a file; presets: {sorted(PRESETS)} (see `jaxquad presets`)"
         )
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark is read past
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{source}: {e}") from None
     except UnicodeDecodeError as e:
@@ -517,7 +524,7 @@ def read_toml(source: str | os.PathLike) -> dict:
 
 def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
     """A preset by name, a TOML file by path, or a dict with a TOML file's sections and keys (the same checks and
-    defaults), with optional 'section.key=value' overrides (TOML values).
+    defaults), with optional 'section.key=value' overrides (TOML values; one string is taken as one override).
 
     Raises:
         ScenarioError: an unknown preset or file, a TOML syntax error, or any bad key or value.
@@ -534,15 +541,22 @@ def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Sce
     else:
         raw = read_toml(source)
         name = raw.get("name", FilePath(source).stem)
+    if isinstance(overrides, str):
+        overrides = (overrides,)
     for item in overrides:
         keys, value = _parse_override(item)
         node = raw
         for k in keys[:-1]:
             node = node.setdefault(k, {})
             if not isinstance(node, dict):
-                raise ScenarioError(f"--set {item!r}: {k} is not a section")
+                raise ScenarioError(f"--set {cut(repr(item))}: {k} is not a section")
         node[keys[-1]] = value
     return build(resolve(raw), name=name)
+
+
+def missing_tables(doc) -> list[str]:
+    """The tables a `jaxquad tune` JSON must hold (tuned_gains, scenario) that doc lacks."""
+    return [k for k in ("tuned_gains", "scenario") if not (isinstance(doc, dict) and isinstance(doc.get(k), dict))]
 
 
 def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], gains_file: str) -> Scenario:
@@ -574,8 +588,11 @@ def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], 
                 doc = json.load(fh)
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise ScenarioError(f"{gains_file} is not a readable JSON file ({type(e).__name__}: {e})") from None
-        if not isinstance(doc, dict) or not isinstance(doc.get("tuned_gains"), dict):
-            raise ScenarioError(f"{gains_file} is not the JSON of `jaxquad tune` (it has no tuned_gains)")
+        missing = missing_tables(doc)
+        if missing:
+            raise ScenarioError(
+                f"{gains_file} is not the JSON of `jaxquad tune` (it has no {' and no '.join(missing)} table)"
+            )
         scenario = doc.get("scenario")
         controller = scenario.get("controller") if isinstance(scenario, dict) else None
         kind = controller.get("kind") if isinstance(controller, dict) else None

@@ -16,7 +16,8 @@ from typing import IO
 @contextlib.contextmanager
 def atomic(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     """A file handle whose content replaces path when the block ends without an exception (its folder is created);
-    on an exception the temporary file is removed and path is left as it was."""
+    on an exception the temporary file is removed and path is left as it was. An OSError of the write (a full disk)
+    names path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -28,6 +29,12 @@ def atomic(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
         with os.fdopen(fd, mode) as fh:
             yield fh
         os.replace(tmp, path)
+    except OSError as e:  # a full disk names the file asked for
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if e.filename not in (None, tmp):
+            raise
+        raise type(e)(e.errno, e.strerror, str(path)) from None
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)

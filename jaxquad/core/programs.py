@@ -38,7 +38,9 @@ from pathlib import Path
 import equinox as eqx
 import jax
 
+from jaxquad.core.caches import warn_once
 from jaxquad.core.files import atomic
+from jaxquad.core.interrupts import deferred
 from jaxquad.core.parallel import batch_mesh, replicated
 
 FORMAT = b"jaxquad-program 1\n"
@@ -97,6 +99,7 @@ def _in_memory(fn, args, kwargs):
     return fn(*args, **kwargs)
 
 
+@deferred()
 def compile_program(
     fn: Callable,
     args: tuple,
@@ -108,7 +111,8 @@ def compile_program(
     program's inputs; every other leaf is static, and functions among them must be jaxquad's own to be saved.
 
     Without a folder (or with arguments that cannot be saved) the program is kept in this process only, by jit's
-    own cache, so that a second call with the same structure and static values compiles nothing.
+    own cache, so that a second call with the same structure and static values compiles nothing. An interrupt
+    during the compile is raised when it ends (jaxquad.core.interrupts.deferred).
     """
     kwargs = kwargs or {}
     if folder is None:
@@ -149,7 +153,10 @@ def compile_program(
     except Exception as e:  # a program jax.export cannot serialise is compiled here, never a crash
         return _compile_here(fn, args, kwargs, f"not saved: jax.export refused it ({type(e).__name__}: {str(e)[:120]})")
     t1 = time.perf_counter()
-    _write(path, key, exported, out_trees[0])
+    try:
+        _write(path, key, exported, out_trees[0])
+    except OSError as e:  # the folder is a cache: a run goes on without it
+        warn_once("JAXQUAD_PROGRAM_DIR", f"the program folder {folder} cannot be written ({e.strerror or e})")
     t2 = time.perf_counter()
     executable = jax.jit(exported.call).lower(*_spread(leaves, exported.nr_devices)).compile()
     timing = ProgramTiming(t1 - t0, 0.0, time.perf_counter() - t2, "traced", cache)

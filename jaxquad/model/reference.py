@@ -12,6 +12,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.jets import flow_derivatives, time_derivatives
@@ -199,10 +200,31 @@ def thrust_min(path: PathFunction, model: QuadrotorModel, horizon: float) -> Arr
     return extremes(path, model, horizon).f_min
 
 
-def circle(center=(0.0, 0.0), radius=1.0, rate=1.0, altitude=1.5, z_amplitude=1.0, z_sign=-1.0) -> Circle:
-    """The circle family; the defaults are the thesis' path (3.8)."""
+def _check_path(center, radius, rate, altitude, z_sign, z_amplitude=0.0) -> None:
+    """A path's numbers as docs/scenarios.md states them: rate > 0, radius and z_amplitude >= 0, all finite, z_sign
+    -1 or +1 (traced values pass unchecked: a sweep checks its own)."""
+    values = {"center": center, "radius": radius, "rate": rate, "altitude": altitude, "z_amplitude": z_amplitude}
+    if any(isinstance(v, jax.core.Tracer) for v in (*values.values(), z_sign)):
+        return
+    for name, v in values.items():
+        if not np.all(np.isfinite(np.asarray(v, dtype=float))):
+            raise JaxquadError(f"[trajectory] {name} = {v!r} must be finite")
+    if not float(rate) > 0:
+        raise JaxquadError(f"[trajectory] rate = {rate!r} must be > 0 [rad/s]: the path parameter must advance")
+    for name in ("radius", "z_amplitude"):
+        if float(values[name]) < 0:
+            raise JaxquadError(f"[trajectory] {name} = {values[name]!r} must be >= 0 [m]")
     if float(z_sign) not in (-1.0, 1.0):
         raise JaxquadError(f"z_sign must be -1 or +1, got {z_sign}")
+
+
+def circle(center=(0.0, 0.0), radius=1.0, rate=1.0, altitude=1.5, z_amplitude=1.0, z_sign=-1.0) -> Circle:
+    """The circle family; the defaults are the thesis' path (3.8).
+
+    Raises:
+        JaxquadError: rate <= 0, radius or z_amplitude < 0, a number that is not finite, or z_sign not +-1.
+    """
+    _check_path(center, radius, rate, altitude, z_sign, z_amplitude)
     f = lambda v: jnp.asarray(v, dtype=jnp.float64)  # noqa: E731
     return Circle(f(center), f(radius), f(rate), f(altitude), f(z_amplitude), f(z_sign))
 
@@ -212,6 +234,8 @@ def hover(point=(0.0, 0.0, -1.0)) -> Hover:
 
 
 def lemniscate(center=(0.0, 0.0), radius=1.0, rate=0.5, altitude=1.5, z_sign=-1.0) -> Lemniscate:
+    """The figure-eight family (checked as circle is)."""
+    _check_path(center, radius, rate, altitude, z_sign)
     f = lambda v: jnp.asarray(v, dtype=jnp.float64)  # noqa: E731
     return Lemniscate(f(center), f(radius), f(rate), f(altitude), f(z_sign))
 

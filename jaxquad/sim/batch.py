@@ -4,13 +4,19 @@ respect to them takes the fast path."""
 
 from __future__ import annotations
 
+import functools
+import inspect
+from collections.abc import Callable
 from typing import Any
 
 import equinox as eqx
 import jax
 
+from jaxquad.control.formation import FormationController
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.parallel import sharded_vmap
 from jaxquad.model.dynamics import PlantState
+from jaxquad.sim.arguments import check_gains, check_states
 from jaxquad.sim.loop import Loop
 from jaxquad.sim.rollout import Observer, Rollout, make_loop, rollout
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling, Simulation
@@ -61,14 +67,60 @@ def run_batch(
     )
 
 
+def _checked(controller, params: LoopParams, x0: PlantState, batched: bool, params_batched: bool = False) -> None:
+    """The public functions' arguments, checked before anything is traced (jaxquad.sim.arguments)."""
+    if not isinstance(params, LoopParams):
+        raise JaxquadError(
+            f"params: expected LoopParams (a scenario's .params, or LoopParams(gains=, plant=, model=, reference=)), "
+            f"got {type(params).__name__}"
+        )
+    drones = int(controller.A.shape[0]) if isinstance(controller, FormationController) else 0
+    check_states(x0, batched, drones)
+    if params_batched and batched:
+        return
+    check_gains(params.gains, params.gains, "params.gains")
+
+
+def _edge(batched: bool) -> Callable:
+    """The public function of a jitted one: its controller, params and x0 checked (_checked) before the call and
+    before `.lower(...)`, so that a wrong argument is named before JAX traces anything."""
+
+    def wrap(jitted):
+        signature = inspect.signature(jitted)
+
+        def check(args, kwargs) -> None:
+            a = signature.bind(*args, **kwargs).arguments
+            _checked(a["controller"], a["params"], a["x0"], batched, bool(a.get("params_batched", False)))
+
+        @functools.wraps(jitted)
+        def call(*args, **kwargs):
+            check(args, kwargs)
+            return jitted(*args, **kwargs)
+
+        def lower(*args, **kwargs):
+            check(args, kwargs)
+            return jitted.lower(*args, **kwargs)
+
+        call.lower = lower  # type: ignore[attr-defined]
+        return call
+
+    return wrap
+
+
+@_edge(batched=False)
 @eqx.filter_jit
 def simulate(
     controller, sim: Simulation, params: LoopParams, x0: PlantState, *, c0: Any = None, observer: Observer | None = None
 ) -> Rollout:
-    """One continuous-time rollout, jit-compiled."""
+    """One continuous-time rollout, jit-compiled.
+
+    Raises:
+        JaxquadError: params that are not LoopParams, or x0 not one start of float64 arrays with R on SO(3).
+    """
     return rollout(make_loop(controller, sim), params, x0, c0=c0, observer=observer)
 
 
+@_edge(batched=True)
 @eqx.filter_jit
 def simulate_batch(
     controller,
@@ -81,7 +133,11 @@ def simulate_batch(
     c0: Any = None,
     observer: Observer | None = None,
 ) -> Rollout:
-    """A batch of continuous-time rollouts (batch_rollout), jit-compiled."""
+    """A batch of continuous-time rollouts (batch_rollout), jit-compiled.
+
+    Raises:
+        JaxquadError: params that are not LoopParams, or x0 not a batch of float64 starts with R on SO(3).
+    """
     return batch_rollout(
         make_loop(controller, sim),
         params,
@@ -93,6 +149,7 @@ def simulate_batch(
     )
 
 
+@_edge(batched=True)
 @eqx.filter_jit
 def simulate_sampled_batch(
     controller,
@@ -108,7 +165,11 @@ def simulate_sampled_batch(
     c0: Any = None,
     observer: Observer | None = None,
 ) -> Rollout:
-    """A batch of sampled-data runs (one noise stream per member in keys; batch_rollout), jit-compiled."""
+    """A batch of sampled-data runs (one noise stream per member in keys; batch_rollout), jit-compiled.
+
+    Raises:
+        JaxquadError: params that are not LoopParams, or x0 not a batch of float64 starts with R on SO(3).
+    """
     return batch_rollout(
         make_loop(controller, sim, sampling, hardware),
         params,

@@ -19,6 +19,7 @@ from jaxquad.model.params import QuadrotorModel
 from jaxquad.model.reference import Reference
 from jaxquad.model.rotors import Rotors, mambo_rotors
 from jaxquad.model.sensors import SensorModel, mambo_sensors, sensor_model
+from jaxquad.sim.arguments import check_gains
 from jaxquad.sim.integrators import FIXED_STEP_SOLVERS, SOLVERS
 
 Array = jax.Array
@@ -170,7 +171,13 @@ class LoopParams(eqx.Module):
     """The path to track and its f_min."""
 
     def with_gains(self, gains) -> LoopParams:
-        """The same loop with other gains (e.g. under jax.grad)."""
+        """The same loop with other gains (e.g. under jax.grad).
+
+        Raises:
+            JaxquadError: gains of another type than the loop's (a dict, None, the other controller's), or of other
+                shapes (jaxquad.sim.arguments.check_gains).
+        """
+        check_gains(gains, self.gains)
         return dataclasses.replace(self, gains=gains)
 
     def split(self, n: int) -> tuple[tuple, tuple]:

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from jaxquad.core.errors import JaxquadError
-from jaxquad.core.interrupts import stop_if_interrupted
+from jaxquad.core.interrupts import Interrupted, deferred, stop_if_interrupted
 from jaxquad.core.parallel import gather
 from jaxquad.core.programs import compile_program
 from jaxquad.studies import checkpoints
@@ -29,6 +29,7 @@ def fly_in_chunks(
     what: str,
     name: str,
     progress: bool,
+    overwrite: bool = False,
 ) -> dict:
     """Fill results[k][i] for every rollout i < total, chunk by chunk, and return the timing.
 
@@ -36,10 +37,13 @@ def fly_in_chunks(
     has the same shapes and the same program) and fn's arguments; fn returns {k: (chunk,) array} for every key of
     results. After each chunk the results so far go to OUT/progress.npz (out = None: nowhere), from process 0 alone;
     `resume` starts from that file, which must carry this fingerprint. `what` is the kind of study (in messages),
-    `name` its scenario (in the progress bar).
+    `name` its scenario (in the progress bar). Progress is never thrown away unasked: a progress file already in
+    out is refused unless `resume` continues from it or `overwrite` deletes it first.
 
     Raises:
-        JaxquadError: resume without out, or a progress file that is missing, unreadable, incomplete or another run's.
+        JaxquadError: resume without out, a progress file that is missing, unreadable, incomplete or another run's,
+            or one there without resume or overwrite.
+        Interrupted: Ctrl-C or SIGTERM, saying how many chunks the progress file holds.
     """
     from tqdm.auto import tqdm
 
@@ -48,6 +52,13 @@ def fly_in_chunks(
     n_chunks = -(-total // chunk)
     path = None if out is None else Path(out) / "progress.npz"
     done = 0
+    if path is not None and path.exists() and not resume:
+        if not overwrite:
+            raise JaxquadError(
+                f"{path} holds the progress of an earlier {what}: continue it with --resume, start afresh with "
+                f"--overwrite (which deletes it), or give another folder"
+            )
+        path.unlink()
     if resume:
         assert path is not None  # out is given when resuming (checked above)
         saved = checkpoints.load(
@@ -66,22 +77,36 @@ def fly_in_chunks(
                 f"the progress file {path} is incomplete ({type(e).__name__}: {e}); delete it and start "
                 "afresh without --resume"
             ) from None
-    program = compile_program(fn, arguments(done)[1]) if done < n_chunks else None
-    writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
-    t0 = time.perf_counter()
-    bar = tqdm(total=n_chunks, initial=done, desc=f"{what} {name}", unit="chunk", disable=not progress)
-    for c in range(done, n_chunks):
-        stop_if_interrupted()
-        flat, args = arguments(c)
-        assert program is not None  # compiled whenever a chunk is left (done < n_chunks)
-        m = gather(program.run(args))
-        n = min(chunk, total - c * chunk)
-        for k in results:
-            results[k][flat[:n]] = np.asarray(m[k])[:n]
-        if writer and path is not None:
-            checkpoints.save(path, fingerprint, chunks_done=c + 1, **results)
-        bar.update(1)
-    bar.close()
+    saved_chunks = done if resume else None
+    try:
+        program = compile_program(fn, arguments(done)[1]) if done < n_chunks else None
+        writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
+        t0 = time.perf_counter()
+        bar = tqdm(total=n_chunks, initial=done, desc=f"{what} {name}", unit="chunk", disable=not progress)
+        for c in range(done, n_chunks):
+            stop_if_interrupted()
+            flat, args = arguments(c)
+            assert program is not None  # compiled whenever a chunk is left (done < n_chunks)
+            m = gather(program.run(args))
+            n = min(chunk, total - c * chunk)
+            for k in results:
+                results[k][flat[:n]] = np.asarray(m[k])[:n]
+            if writer and path is not None:
+                with deferred("progress write"):
+                    checkpoints.save(path, fingerprint, chunks_done=c + 1, **results)
+                    saved_chunks = c + 1
+            bar.update(1)
+        bar.close()
+    except KeyboardInterrupt:
+        if path is None:
+            raise Interrupted(f"nothing was saved (the {what} was given no folder)") from None
+        if saved_chunks is None:
+            raise Interrupted(
+                f"nothing was saved yet (it stopped before its first chunk); {path} was not written"
+            ) from None
+        raise Interrupted(
+            f"{saved_chunks} of {n_chunks} chunks saved in {path}; run the same command with --resume to continue"
+        ) from None
     return {
         "compile_s": 0.0 if program is None else program.timing.compile_s,
         "run_s": time.perf_counter() - t0,

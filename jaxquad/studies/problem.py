@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import jax
 
+from jaxquad.core.errors import JaxquadError
 from jaxquad.core.keys import Key
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec
@@ -103,3 +104,12 @@ class Section:
     keys: dict[str, Key] = dataclasses.field(default_factory=dict)
     """The keys as the study declares them (jaxquad.core.keys), the source of their documentation; empty:
     jaxquad.app.keys describes them."""
+
+
+def check_problem(problem, where: str) -> None:
+    """JaxquadError unless problem is a built scenario (a Problem: jaxquad.load(...) gives one), for the public
+    entry points of the studies."""
+    if not all(hasattr(problem, a) for a in ("name", "controller", "params", "simulation", "tuning", "sweep")):
+        raise JaxquadError(
+            f"{where}: expected a scenario (jaxquad.load(PRESET or FILE.toml)), got {type(problem).__name__}"
+        )

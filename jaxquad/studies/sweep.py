@@ -68,7 +68,7 @@ from jaxquad.sim.rollout import rollout
 from jaxquad.sim.settings import LoopParams
 from jaxquad.studies import checkpoints
 from jaxquad.studies.chunks import fly_in_chunks
-from jaxquad.studies.problem import Problem, Section
+from jaxquad.studies.problem import Problem, Section, check_problem
 from jaxquad.studies.tuning.gain_map import COUPLING_GAINS, ELEMENTS, TUNABLE, expand, gain_value, tunable
 
 KINDS = ("grid", "random")
@@ -445,6 +445,7 @@ def sweep(
     resume: bool = False,
     progress: bool = True,
     devices: int | None = None,
+    overwrite: bool = False,
 ) -> dict:
     """Run a sweep of scenario from Python: spec is a [sweep] table as a dict (the same keys and checks as in a
     scenario file), a SweepSpec, or None for the scenario's own [sweep]. Returns what sweep.json holds (run_sweep).
@@ -452,9 +453,10 @@ def sweep(
     Raises:
         ScenarioError: a bad [sweep] key or value, or no [sweep] anywhere.
     """
+    check_problem(scenario, "sweep")
     if not isinstance(spec, SweepSpec):
         spec = scenario.sweep(spec)
-    return run_sweep(scenario, spec, out, resume=resume, progress=progress, devices=devices)
+    return run_sweep(scenario, spec, out, resume=resume, progress=progress, devices=devices, overwrite=overwrite)
 
 
 def run_sweep(
@@ -464,11 +466,12 @@ def run_sweep(
     resume: bool = False,
     progress: bool = True,
     devices: int | None = None,
+    overwrite: bool = False,
 ) -> dict:
     """Fly every (point, member) pair, chunk by chunk, each chunk split over the first `devices` JAX devices
     (default: all, of every process after jax.distributed); progress (per-rollout metrics, chunks done) is saved to
-    OUT/progress.npz after each chunk (out = None: nowhere), and `resume` continues from it. Returns the per-point
-    summary document."""
+    OUT/progress.npz after each chunk (out = None: nowhere), and `resume` continues from it (`overwrite` deletes it
+    first; without either, a progress file there is refused). Returns the per-point summary document."""
     check_points(scenario, spec)
     B = 1 if scenario.batch is None else scenario.batch.size
     dtype = scenario.initial.rho.dtype
@@ -509,6 +512,7 @@ def run_sweep(
         "sweep",
         scenario.name,
         progress,
+        overwrite,
     )
     return point_rows(scenario, spec, results, B) | {"timing": timing}
 

@@ -23,17 +23,18 @@ from jaxquad.studies.convergence.study import (
     noise_keys,
     run_convergence,
 )
-from jaxquad.studies.problem import Problem
+from jaxquad.studies.problem import Problem, check_problem
 
 
 class Interrupted(KeyboardInterrupt):
     """Ctrl-C inside convergence_study. `part` says what was running: "study" (the base's starts, whose chunks done
     are saved in out/progress.npz), "compare" (a target's, saved in out/compare-N/progress.npz) or "adversarial" (the
-    search, which keeps nothing; the study before it is saved)."""
+    search, which keeps nothing; the study before it is saved). `what` is the chunks' own account of their progress
+    file, where they gave one (jaxquad.core.interrupts.Interrupted)."""
 
-    def __init__(self, part: str):
+    def __init__(self, part: str, what: str | None = None):
         super().__init__(part)
-        self.part = part
+        self.part, self.what = part, what
 
 
 @contextmanager
@@ -42,7 +43,7 @@ def _part(part: str) -> Iterator[None]:
     try:
         yield
     except KeyboardInterrupt as e:
-        raise Interrupted(part) from e
+        raise Interrupted(part, getattr(e, "what", None)) from e
 
 
 def _silent(line: str) -> None:
@@ -59,18 +60,20 @@ def convergence_study(
     resume: bool = False,
     progress: bool = True,
     say: Callable[[str], None] = _silent,
+    overwrite: bool = False,
 ) -> dict:
     """The study of problem's starts (progress in out/progress.npz); then the same starts flown by each target with
     its spec (criterion_of), in out/compare-N, and compared start by start (the document's `compare`); then, with
     adversarial = K, the search from its K worst starts (`adversarial`). resume continues from the progress files
-    there are; say gets a line as each part after the first begins. Returns the document, with its `wall_s`.
+    there are (`overwrite` deletes them first); say gets a line as each part after the first begins. Returns the
+    document, with its `wall_s`.
 
     Raises:
         Interrupted: Ctrl-C, with the part that was running.
     """
     t0 = time.perf_counter()
     with _part("study"):
-        doc = run_convergence(problem, spec, out, resume=resume, progress=progress)
+        doc = run_convergence(problem, spec, out, resume=resume, progress=progress, overwrite=overwrite)
     others = []
     for i, (target, target_spec) in enumerate(targets):
         say(f"the same starts flown by {target.name}")
@@ -78,7 +81,11 @@ def convergence_study(
         # resumed only where an interrupted run reached this target
         started = folder is not None and (Path(folder) / "progress.npz").exists()
         with _part("compare"):
-            others.append(run_convergence(target, target_spec, folder, resume=resume and started, progress=progress))
+            others.append(
+                run_convergence(
+                    target, target_spec, folder, resume=resume and started, progress=progress, overwrite=overwrite
+                )
+            )
     if targets:
         doc["compare"] = [compare(doc, other, target.name) for (target, _), other in zip(targets, others, strict=True)]
     if adversarial:
@@ -96,12 +103,20 @@ def convergence(
     resume: bool = False,
     progress: bool = True,
     adversarial_searches: int = 0,
+    overwrite: bool = False,
 ) -> dict:
     """The convergence study of problem from Python: section is a [convergence] table (its keys and checks as in a
     scenario file) over the problem's own; with adversarial_searches = K, then the search from its K worst starts.
     Returns the study's document, whose `per_start` holds every start's arrays."""
+    check_problem(problem, "convergence")
     return convergence_study(
-        problem, problem.convergence(section), out, adversarial=adversarial_searches, resume=resume, progress=progress
+        problem,
+        problem.convergence(section),
+        out,
+        adversarial=adversarial_searches,
+        resume=resume,
+        progress=progress,
+        overwrite=overwrite,
     )
 
 

@@ -360,10 +360,15 @@ def _fingerprint(resolved: dict, spec: ConvergenceSpec, chunk: int) -> str:
 
 
 def run_convergence(
-    problem: Problem, spec: ConvergenceSpec, out: str | None = None, resume: bool = False, progress: bool = True
+    problem: Problem,
+    spec: ConvergenceSpec,
+    out: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    overwrite: bool = False,
 ) -> dict:
     """Fly every start of spec over the problem's horizon, in chunks (progress to OUT/progress.npz after each;
-    `resume` continues from it), and return the study's document (summarize)."""
+    `resume` continues from it, `overwrite` deletes it first), and return the study's document (summarize)."""
     dtype = problem.initial.rho.dtype
     R_e, d_rho, d_v, omega_e, kind = error_starts(spec, dtype)
     N = spec.samples
@@ -390,6 +395,7 @@ def run_convergence(
         "convergence study",
         problem.name,
         progress,
+        overwrite,
     )
     starts = {
         "R_e_rotation_vector": np.asarray(jax.vmap(so3.log)(R_e)),

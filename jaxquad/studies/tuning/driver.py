@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 
 from jaxquad.core.errors import JaxquadError
-from jaxquad.core.interrupts import stop_if_interrupted
+from jaxquad.core.interrupts import Interrupted, deferred, stop_if_interrupted
 from jaxquad.core.parallel import replicated
 from jaxquad.core.programs import compile_program
 from jaxquad.studies.problem import Problem
@@ -51,23 +51,92 @@ def run(
     on_step: Callable[[int, dict], None] | None = None,
     program_folder: str | os.PathLike | None = None,
 ) -> TuningResult:
-    """Tune by cfg.method for cfg.steps steps or its budget (jaxquad.studies.tuning.tune's contract)."""
+    """Tune by cfg.method for cfg.steps steps or its budget (jaxquad.studies.tuning.tune's contract).
+
+    Raises:
+        Interrupted: Ctrl-C or SIGTERM, with what the checkpoint keeps (the whole steps done, or nothing yet).
+    """
+    ckpt = Checkpoint(checkpoint, fingerprint(scenario, cfg)) if checkpoint is not None else None
+    disk = _OnDisk(ckpt, resume)
+    try:
+        objective = make_objective(scenario, cfg)
+        batches = Batches.of(scenario, cfg)
+        method = METHOD_CLASSES[cfg.method](objective, cfg, batches)
+        state, history, evaluations, saved = method.init(), [], [], None
+        if resume:
+            if ckpt is None:
+                raise JaxquadError("resume needs a checkpoint path")
+            saved = ckpt.load()
+            try:
+                state = method.restore(saved.arrays, ckpt.path)
+            except KeyError as e:
+                raise ckpt.incomplete(e) from None
+            history, evaluations = saved.history, saved.evaluations
+            disk.steps = len(history)
+        return _steps(
+            scenario,
+            cfg,
+            objective,
+            batches,
+            method,
+            disk,
+            state,
+            history,
+            evaluations,
+            saved,
+            progress,
+            on_step,
+            program_folder,
+        )
+    except KeyboardInterrupt:
+        raise Interrupted(disk.kept()) from None
+
+
+class _OnDisk:
+    """The checkpoint and the steps it holds: written whole (an interrupt during the write waits for its end), and
+    told truthfully after an interrupt."""
+
+    def __init__(self, ckpt: Checkpoint | None, resume: bool):
+        self.ckpt, self.resume = ckpt, resume
+        self.steps: int | None = None
+        """The steps the checkpoint holds, once known (read on resume, or written here)."""
+
+    def save(self, history: list[dict], evaluations: list[dict], arrays: dict) -> None:
+        if self.ckpt is not None:
+            with deferred("checkpoint write"):
+                self.ckpt.save(history, evaluations, arrays)
+                self.steps = len(history)
+
+    def kept(self) -> str:
+        """What is kept, as a sentence true of the disk."""
+        if self.ckpt is None:
+            return "nothing was saved (no checkpoint was given)"
+        if self.steps is None and self.resume:
+            return f"nothing new was saved; {self.ckpt.path} is as it was (run the same command to continue)"
+        if self.steps is None:
+            return f"nothing was saved yet (it stopped before its first step); {self.ckpt.path} was not written"
+        steps = f"{self.steps} step{'' if self.steps == 1 else 's'}"
+        return f"{steps} saved in {self.ckpt.path}; run the same command with --resume to continue"
+
+
+def _steps(
+    scenario,
+    cfg,
+    objective,
+    batches,
+    method,
+    disk,
+    state,
+    history,
+    evaluations,
+    saved,
+    progress,
+    on_step,
+    program_folder,
+) -> TuningResult:
+    """run's compile, validation and steps from the state given."""
     from tqdm.auto import tqdm
 
-    objective = make_objective(scenario, cfg)
-    batches = Batches.of(scenario, cfg)
-    method = METHOD_CLASSES[cfg.method](objective, cfg, batches)
-    ckpt = Checkpoint(checkpoint, fingerprint(scenario, cfg)) if checkpoint is not None else None
-    state, history, evaluations, saved = method.init(), [], [], None
-    if resume:
-        if ckpt is None:
-            raise JaxquadError("resume needs a checkpoint path")
-        saved = ckpt.load()
-        try:
-            state = method.restore(saved.arrays, ckpt.path)
-        except KeyError as e:
-            raise ckpt.incomplete(e) from None
-        history, evaluations = saved.history, saved.evaluations
     start = len(history)
     theta0 = replicated(objective.gain_map.theta0())
     programs = method.compile(program_folder, start)
@@ -85,8 +154,7 @@ def run(
     spent = Spent.of(history)
 
     def save() -> None:
-        if ckpt is not None:
-            ckpt.save(history, evaluations, method.arrays(state) | selection.arrays())
+        disk.save(history, evaluations, method.arrays(state) | selection.arrays())
 
     bar = tqdm(
         total=cfg.steps, initial=start, desc=f"tune {scenario.name}{method.label}", disable=not progress, unit="step"

@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 
-from jaxquad.studies.problem import Problem
+from jaxquad.core.errors import JaxquadError
+from jaxquad.studies.problem import Problem, check_problem
 from jaxquad.studies.tuning import driver
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.result import TuningResult
@@ -29,6 +30,9 @@ def tune(
     and propagates: resume=True continues from it and ends where an uninterrupted run ends). program_folder: where
     the compiled programs are kept across processes (jaxquad.core.programs; None: compiled in this process only).
     """
+    check_problem(scenario, "tune")
+    if not isinstance(cfg, TuningConfig | dict | None):
+        raise JaxquadError(f"tune: cfg is a [tuning] dict or a TuningConfig, got {type(cfg).__name__}")
     if not isinstance(cfg, TuningConfig):
         cfg = scenario.tuning(cfg)
     return driver.run(
