@@ -121,11 +121,13 @@ def reached(points: list[dict], target: float, bound: float | None = None) -> fl
     return next((p["wall_s"] for p in points if ok(p)), None)
 
 
-def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float) -> dict:
-    """One tuning run of budget_s seconds of training, and what the summary reads of it. JAX's in-process caches
-    are cleared first, so that every run compiles its programs as a user's first command does (a run after another
-    of the same shapes would otherwise find them compiled, and its compile time counted as none)."""
-    jax.clear_caches()
+def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float, cold: bool = True) -> dict:
+    """One tuning run of budget_s seconds of training, and what the summary reads of it. cold: JAX's in-process
+    caches are cleared first, so that every run compiles its programs as a user's first command does (a run after
+    another of the same shapes would otherwise find them compiled, and its compile time counted as none); --quick,
+    a smoke test, keeps them."""
+    if cold:
+        jax.clear_caches()
     sc = load(preset, extra)
     section = {
         **RUNS[label],
@@ -269,6 +271,8 @@ def summarize(runs: list[dict], budgets: list[float], presets: dict[str, tuple])
                         "cmaes_range": [c["min"], c["max"]],
                     }
                 )
+        if default == "cmaes":  # the speed claim compares a method with CMA-ES: none to make where it is CMA-ES
+            continue
         b_max, b_min = max(budgets), min(budgets)
         target = figure(flown, "cmaes", b_max, seeds, max_error, True)[0]["mean"]
         fastest = [run_for(flown, default, s, b_min) for s in seeds]
@@ -379,7 +383,7 @@ def main(argv=None) -> dict:
     for preset in presets if not args.summarize else []:
         for seed in seeds:
             for m, b in [(x, b) for x in methods for b in (budgets if x in PER_BUDGET else [budgets[-1]])]:
-                r = fly(preset, m, seed, extra, b)
+                r = fly(preset, m, seed, extra, b, cold=not args.quick)
                 runs.append(r)
                 print(
                     f"{preset:<14} {m:<9} {seed:>4} {r['steps']:>6} {r['rollouts']:>9} {r['train_s']:>8.1f} "

@@ -1052,3 +1052,16 @@ def test_every_constraint_the_docs_state_is_refused():
         base = {"formation.drones": ["formation.drones=3"], "simulation.dt": ["simulation.solver='rk4'"]}.get(name, [])
         with pytest.raises(JaxquadError, match=says):
             load("thesis-4.2", [*base, override]).tuning()
+
+
+def test_a_refused_resume_names_the_key_that_differs_and_a_new_description_resumes(tmp_path, capsys):
+    (tmp_path / "s.toml").write_text(SWEEP)
+    out = ["--out", str(tmp_path / "out")]
+    assert main(["sweep", str(tmp_path / "s.toml"), *out]) == 0
+    (tmp_path / "s.toml").write_text('description = "the same sweep, described"\n' + SWEEP)
+    assert main(["sweep", str(tmp_path / "s.toml"), *out, "--resume"]) == 0  # free text decides no number
+    (tmp_path / "s.toml").write_text(SWEEP.replace("duration = 1.0", "duration = 0.5"))
+    capsys.readouterr()
+    assert main(["sweep", str(tmp_path / "s.toml"), *out, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "it differs in scenario.simulation.duration: 1.0 there, 0.5 here" in err and "without --resume" in err, err

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -824,6 +825,9 @@ def main(argv: list[str] | None = None) -> int:
         status = exit_status()
     if argv is None and status in (130, 143):
         leave_at_once(status)
+    if argv is None:  # the work is done and written: a Ctrl-C during the interpreter's teardown changes nothing
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
     return status
 
 

@@ -12,20 +12,35 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxquad.core.errors import JaxquadError
+from jaxquad.core.errors import JaxquadError, cut
 from jaxquad.core.files import atomic
+
+_SETTINGS: dict[str, str] = {}
+"""fingerprint -> the settings it hashes (as JSON), for the files saved under it and the refusals of others."""
 
 
 def fingerprint(settings: dict, *arrays: np.ndarray) -> str:
-    """A hash of settings (JSON, keys sorted; non-JSON values by str) and of the arrays' bytes."""
-    doc = json.dumps(settings, sort_keys=True, default=str).encode()
-    return hashlib.sha256(doc + b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()
+    """A hash of settings (JSON, keys sorted; non-JSON values by str; the scenario's free-text description left out)
+    and of the arrays' bytes."""
+    if isinstance(settings.get("scenario"), dict) and "description" in settings["scenario"]:
+        settings = settings | {"scenario": {k: v for k, v in settings["scenario"].items() if k != "description"}}
+    doc = json.dumps(settings, sort_keys=True, default=str)
+    digest = hashlib.sha256(doc.encode() + b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()
+    _SETTINGS[digest] = doc
+    return digest
+
+
+def _settings_of(fingerprint: str) -> str | None:
+    """The settings behind a fingerprint made in this process (or a prefix of one)."""
+    return next((doc for digest, doc in _SETTINGS.items() if digest.startswith(fingerprint)), None)
 
 
 def save(path: str | os.PathLike, fingerprint: str, **arrays) -> None:
-    """Write the arrays and the fingerprint to path (a temporary file renamed into place when complete)."""
+    """Write the arrays, the fingerprint and the settings it hashes to path (a temporary file renamed into place
+    when complete)."""
+    settings = _settings_of(fingerprint)
     with atomic(Path(path), "wb") as fh:
-        np.savez(fh, fingerprint=fingerprint, **arrays)
+        np.savez(fh, fingerprint=fingerprint, **({} if settings is None else {"settings": settings}), **arrays)
 
 
 def load(path: str | os.PathLike, fingerprint: str, what: str, missing: str, foreign: str) -> dict[str, np.ndarray]:
@@ -50,5 +65,29 @@ def load(path: str | os.PathLike, fingerprint: str, what: str, missing: str, for
             f"{path} is not a jaxquad {what} (it has no fingerprint); delete it and start afresh without --resume"
         )
     if str(data["fingerprint"]) != fingerprint:
-        raise JaxquadError(f"--resume: {path} {foreign}")
+        raise JaxquadError(f"--resume: {path} {foreign}{_difference(data.get('settings'), _settings_of(fingerprint))}")
+    data.pop("settings", None)
     return data
+
+
+def _flat(value, prefix: str = "") -> dict[str, object]:
+    if isinstance(value, dict):
+        return {k: v for key, item in value.items() for k, v in _flat(item, f"{prefix}{key}.").items()}
+    return {prefix.rstrip("."): value}
+
+
+def _difference(saved, here: str | None) -> str:
+    """Where the saved settings and this run's differ (the first few keys), as a clause of a refusal."""
+    if saved is None or here is None:
+        return ""
+    a, b = _flat(json.loads(str(saved))), _flat(json.loads(here))
+    keys = sorted(k for k in a.keys() | b.keys() if a.get(k, "(unset)") != b.get(k, "(unset)"))
+    if not keys:
+        return ""
+    shown = "; ".join(
+        f"{k}: {cut(a.get(k, '(unset)'), 40)} there, {cut(b.get(k, '(unset)'), 40)} here" for k in keys[:3]
+    )
+    more = f" and {len(keys) - 3} more" if len(keys) > 3 else ""
+    return (
+        f" (it differs in {shown}{more}): run with the settings it was written with, or start afresh without --resume"
+    )
