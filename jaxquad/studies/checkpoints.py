@@ -39,8 +39,11 @@ def save(path: str | os.PathLike, fingerprint: str, **arrays) -> None:
     """Write the arrays, the fingerprint and the settings it hashes to path (a temporary file renamed into place
     when complete)."""
     settings = _settings_of(fingerprint)
+    payload: dict[str, object] = {"fingerprint": fingerprint, **arrays}
+    if settings is not None:
+        payload["settings"] = settings
     with atomic(Path(path), "wb") as fh:
-        np.savez(fh, fingerprint=fingerprint, **({} if settings is None else {"settings": settings}), **arrays)
+        np.savez(fh, **payload)  # type: ignore[arg-type]  # savez's keywords are the arrays
 
 
 def load(path: str | os.PathLike, fingerprint: str, what: str, missing: str, foreign: str) -> dict[str, np.ndarray]:
