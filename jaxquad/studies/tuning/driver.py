@@ -59,35 +59,7 @@ def run(
     ckpt = Checkpoint(checkpoint, fingerprint(scenario, cfg)) if checkpoint is not None else None
     disk = _OnDisk(ckpt, resume)
     try:
-        objective = make_objective(scenario, cfg)
-        batches = Batches.of(scenario, cfg)
-        method = METHOD_CLASSES[cfg.method](objective, cfg, batches)
-        state, history, evaluations, saved = method.init(), [], [], None
-        if resume:
-            if ckpt is None:
-                raise JaxquadError("resume needs a checkpoint path")
-            saved = ckpt.load()
-            try:
-                state = method.restore(saved.arrays, ckpt.path)
-            except KeyError as e:
-                raise ckpt.incomplete(e) from None
-            history, evaluations = saved.history, saved.evaluations
-            disk.steps = len(history)
-        return _steps(
-            scenario,
-            cfg,
-            objective,
-            batches,
-            method,
-            disk,
-            state,
-            history,
-            evaluations,
-            saved,
-            progress,
-            on_step,
-            program_folder,
-        )
+        return _run(scenario, cfg, disk, resume, progress, on_step, program_folder)
     except KeyboardInterrupt:
         raise Interrupted(disk.kept()) from None
 
@@ -119,24 +91,26 @@ class _OnDisk:
         return f"{steps} saved in {self.ckpt.path}; run the same command with --resume to continue"
 
 
-def _steps(
-    scenario,
-    cfg,
-    objective,
-    batches,
-    method,
-    disk,
-    state,
-    history,
-    evaluations,
-    saved,
-    progress,
-    on_step,
-    program_folder,
-) -> TuningResult:
-    """run's compile, validation and steps from the state given."""
+def _run(scenario, cfg, disk: _OnDisk, resume, progress, on_step, program_folder) -> TuningResult:
+    """run's work, its checkpoint in disk: the method and its state (resumed from disk if asked), the compile, the
+    validation and the steps."""
     from tqdm.auto import tqdm
 
+    ckpt = disk.ckpt
+    objective = make_objective(scenario, cfg)
+    batches = Batches.of(scenario, cfg)
+    method = METHOD_CLASSES[cfg.method](objective, cfg, batches)
+    state, history, evaluations, saved = method.init(), [], [], None
+    if resume:
+        if ckpt is None:
+            raise JaxquadError("resume needs a checkpoint path")
+        saved = ckpt.load()
+        try:
+            state = method.restore(saved.arrays, ckpt.path)
+        except KeyError as e:
+            raise ckpt.incomplete(e) from None
+        history, evaluations = saved.history, saved.evaluations
+        disk.steps = len(history)
     start = len(history)
     theta0 = replicated(objective.gain_map.theta0())
     programs = method.compile(program_folder, start)
