@@ -2,13 +2,16 @@
 
     .venv/bin/python -m tests.mutation [--per-module N] [--seed S] [--modules PATH ...] [--json OUT.json]
     .venv/bin/python -m tests.mutation --rerun OUT.json --json AGAIN.json   # the survivors, after new tests
+    .venv/bin/python -m tests.mutation --hand HAND.json ...                  # also mutants written by hand
 
 Each mutant changes one operator or constant inside a function body of a numerical module (+ and -, * and /, a
 comparison's boundary or direction, a unary minus dropped, a number changed), never a docstring, a message, a
-`raise` or an `assert`. The mutated module is written into a scratch clone of the working tree, and the tests that
-cover it (TESTS) run there with `-m "not slow" -x`. A mutant is caught when they fail, survives when they pass, and
-times out past --timeout seconds (counted as caught: the tests did not pass). Prints a table as it goes and writes
-the survivors with their source lines, so each can be judged equivalent or not. Not part of the suite: a run over a
+`raise` or an `assert`. A hand-made mutant (--hand: a JSON list of {"module", "old", "new"}, `old` a fragment found
+once in the module) replaces `old` by `new` anywhere, module constants included. The mutated module is written into
+a scratch clone of the working tree, and the tests that cover it (TESTS) run there with `-m "not slow" -x`. A mutant
+is caught when they fail, survives when they pass, and times out past --timeout seconds (counted as caught: the
+tests did not pass). Prints a table as it goes and writes the survivors with their source lines, so each can be
+judged equivalent or not. Not part of the suite: a run over a
 few dozen mutants takes the better part of an hour on 2 cores.
 """
 
@@ -160,6 +163,16 @@ def run_tests(clone: Path, tests: list[str], timeout: float, cache: str, workers
     return ("survived" if p.returncode == 0 else "caught"), time.perf_counter() - t0
 
 
+def _by_hand(h: dict, original: str) -> tuple:
+    """The task of a hand-made mutant {"module", "old", "new"}: `old` must occur exactly once in the module."""
+    if original.count(h["old"]) != 1:
+        raise SystemExit(f"{h['module']}: {h['old']!r} occurs {original.count(h['old'])} times; it must occur once")
+    line = next(x.strip() for x in original.splitlines() if h["old"] in x)
+    what = f"by hand: {h['old']} -> {h['new']}"
+    keys = {"old": h["old"], "new": h["new"]}
+    return h["module"], original, original.replace(h["old"], h["new"]), what, line, keys
+
+
 def _clone(to: Path) -> Path:
     shutil.copytree(ROOT, to, ignore=shutil.ignore_patterns(".git", ".venv", "out", "__pycache__", ".peers"))
     return to
@@ -174,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="mutants tested at once, each in a clone of its own")
     ap.add_argument("--json", default="out/mutation.json")
     ap.add_argument("--rerun", metavar="OUT.json", help="test again the survivors of an earlier run (after new tests)")
+    ap.add_argument("--hand", metavar="HAND.json", help='also these hand-made mutants: [{"module", "old", "new"}]')
     ap.add_argument(
         "--skip-baseline",
         action="store_true",
@@ -186,37 +200,40 @@ def main(argv: list[str] | None = None) -> int:
     clones = queue.Queue()
     for j in range(args.jobs):
         clones.put(_clone(scratch / f"tree{j}"))
-    tasks = []
+    tasks = []  # (module, original source, mutated source, the mutant described, its source line, row keys)
+
+    def drawn(module: str, original: str, index: int, what: str) -> tuple:
+        line = original.splitlines()[int(what.split()[1].rstrip(":")) - 1].strip()
+        return module, original, mutate(original, index), what, line, {}
+
     if args.rerun:
-        survivors = [r for r in json.loads(Path(args.rerun).read_text())["rows"] if r["outcome"] == "survived"]
-        for r in survivors:
+        for r in json.loads(Path(args.rerun).read_text())["rows"]:
             original = (ROOT / r["module"]).read_text()
-            tasks += [(r["module"], original, i, what) for i, what in candidates(original) if what == r["mutant"]]
+            if r["outcome"] == "survived" and "old" in r:
+                tasks.append(_by_hand(r, original))
+            elif r["outcome"] == "survived":
+                tasks += [
+                    drawn(r["module"], original, i, what) for i, what in candidates(original) if what == r["mutant"]
+                ]
     for module in [] if args.rerun else args.modules:
         original = (ROOT / module).read_text()
         sites = candidates(original)
         tasks += [
-            (module, original, i, what) for i, what in sorted(rng.sample(sites, min(args.per_module, len(sites))))
+            drawn(module, original, i, what) for i, what in sorted(rng.sample(sites, min(args.per_module, len(sites))))
         ]
+    for h in json.loads(Path(args.hand).read_text()) if args.hand else []:
+        tasks.append(_by_hand(h, (ROOT / h["module"]).read_text()))
 
     def attempt(task) -> dict:
-        module, original, index, what = task
+        module, original, mutated, what, line, keys = task
         clone = clones.get()
         try:
-            (clone / module).write_text(mutate(original, index))
+            (clone / module).write_text(mutated)
             outcome, seconds = run_tests(clone, TESTS[module], args.timeout, cache)
         finally:
             (clone / module).write_text(original)
             clones.put(clone)
-        line = original.splitlines()[int(what.split()[1].rstrip(":")) - 1].strip()
-        row = {
-            "module": module,
-            "mutant": what,
-            "index": index,
-            "source": line,
-            "outcome": outcome,
-            "s": round(seconds, 1),
-        }
+        row = {"module": module, "mutant": what, "source": line, "outcome": outcome, "s": round(seconds, 1), **keys}
         print(f"{outcome:8s} {seconds:6.0f} s  {module} {what}  | {line[:70]}", flush=True)
         return row
 

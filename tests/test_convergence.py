@@ -80,16 +80,21 @@ def test_every_start_has_the_errors_it_claims(preset):
     np.testing.assert_allclose(stratified, np.linspace(0.0, np.pi, spec.n_stratified), atol=1e-7)
 
 
-def _criterion(ts, position, angle, diverged, spec):
+CRITERION = {"tolerance": 0.01, "relative_tolerance": 0.01, "attitude_tolerance": 1e-3, "window": 0.1}
+"""The default criterion as docs/scenarios.md states it: inside max(0.01 m, 1 % of the initial position error) and
+1e-3 rad from some time on, and that time in the first 90 % of the horizon."""
+
+
+def _criterion(ts, position, angle, diverged):
     """The criterion read independently from a flight's series (numpy, sample by sample)."""
-    band = max(spec.tolerance, spec.relative_tolerance * position[0])
-    inside = (position <= band) & (angle <= spec.attitude_tolerance)
+    band = max(CRITERION["tolerance"], CRITERION["relative_tolerance"] * position[0])
+    inside = (position <= band) & (angle <= CRITERION["attitude_tolerance"])
     since = None
     for i in range(len(ts)):
         if inside[i:].all():
             since = ts[i]
             break
-    converged = since is not None and since <= ts[-1] - spec.window * (ts[-1] - ts[0]) and not diverged
+    converged = since is not None and since <= ts[-1] - CRITERION["window"] * (ts[-1] - ts[0]) and not diverged
     return ("diverged" if diverged else "converged" if converged else "undecided"), (since if converged else None)
 
 
@@ -99,6 +104,7 @@ def test_outcomes_agree_with_simulate_flying_each_start(study):
     converge, and so the same counts."""
     sc, doc = study
     spec = sc.convergence(SMALL)
+    assert {k: getattr(spec, k) for k in CRITERION} == CRITERION
     R_e, d_rho, d_v, omega_e, _ = cv.error_starts(spec)
     x0 = jax.jit(jax.vmap(lambda *a: cv.plant_start(sc.controller, sc.params, *a)))(R_e, d_rho, d_v, omega_e)
     s = doc["per_start"]
@@ -109,7 +115,7 @@ def test_outcomes_agree_with_simulate_flying_each_start(study):
         run = run_scenario(load("convergence-sf", SHORT + initial))
         r = run.rollout
         ts, position, angle = (np.asarray(a[0]) for a in (r.ts, r.series.position_error, r.series.angle_R_e))
-        outcome, since = _criterion(ts, position, angle, bool(r.metrics.diverged[0]), spec)
+        outcome, since = _criterion(ts, position, angle, bool(r.metrics.diverged[0]))
         assert outcome == cv.OUTCOMES[s["outcome"][i]], (i, outcome)
         counts[outcome] += 1
         assert (since is None and np.isnan(s["time_to_converge"][i])) or since == pytest.approx(

@@ -1054,6 +1054,62 @@ def test_every_constraint_the_docs_state_is_refused():
             load("thesis-4.2", [*base, override]).tuning()
 
 
+VERBS = {  # verb: its argv before the overrides; {sweep} and {tmp} are the test's own files
+    "simulate": ["simulate", "thesis-4.2"],
+    "tune": ["tune", "thesis-4.2", "--checkpoint", "{tmp}/t.npz"],
+    "evaluate": ["evaluate", "thesis-4.2", "thesis-4.2"],
+    "sweep": ["sweep", "{sweep}", "--out", "{tmp}/sweep"],
+    "study convergence": ["study", "convergence", "thesis-4.2", "--out", "{tmp}/map"],
+    "study sample-time": ["study", "sample-time", "thesis-4.2"],
+    "compare-saturation": ["compare-saturation", "{file}", "--out", "{tmp}/saturation"],  # a file: it has no --set
+}
+
+
+@pytest.mark.parametrize("verb", VERBS)
+def test_every_verb_refuses_every_stated_constraint_before_any_work(verb, tmp_path, capsys):
+    """Each verb's command line, given each broken constraint of CONSTRAINTS, exits 2 with the refusal and writes
+    nothing."""
+    (tmp_path / "sweep.toml").write_text(SWEEP)
+    for name, (override, says) in CONSTRAINTS.items():
+        base = {"formation.drones": ["formation.drones=3"], "simulation.dt": ["simulation.solver='rk4'"]}.get(name, [])
+        overrides = [*base, override]
+        file = tmp_path / "broken.toml"
+        last = {o.split("=")[0]: o for o in overrides}.values()  # a later --set of a key wins
+        tables = "".join(
+            f"[{section}]\n" + "".join(o.split(".", 1)[1] + "\n" for o in last if o.startswith(section + "."))
+            for section in dict.fromkeys(o.split(".")[0] for o in last)
+        )
+        file.write_text("[sweep.gains]\nk_rho = [1.0, 2.0]\n" + tables)
+        argv = [a.format(tmp=tmp_path / "out", sweep=tmp_path / "sweep.toml", file=file) for a in VERBS[verb]]
+        if verb != "compare-saturation":
+            argv += [a for o in overrides for a in ("--set", o)]
+        assert main(argv) == 2, (verb, override)
+        err = capsys.readouterr().err
+        assert re.search(says, err), (verb, override, err)
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_disk_without_room_for_the_estimated_outputs_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    """Any output needs FREE_SPACE; a sweep also needs room for its estimated tables and progress (1,000 points x
+    1,000 starts x 6 numbers x 33 bytes: 189 MiB), so a 100 MiB disk is refused for it."""
+    import shutil
+
+    import jaxquad.app.cli
+
+    free = {"bytes": 2**20}
+    monkeypatch.setattr(jaxquad.app.cli.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(0, 0, free["bytes"]))
+    assert main(["simulate", "thesis-4.2", "--json", str(tmp_path / "r.json")]) == 2
+    err = capsys.readouterr().err
+    assert re.search(r"--json \S+r\.json: the disk of \S+ has 1 MiB free, less than the 16 MiB;", err), err
+    free["bytes"] = 100 * 2**20
+    grid = "[batch]\nsize = 1000\n[sweep.gains]\nk_rho = [" + ", ".join(f"{1 + i / 1000}" for i in range(1000)) + "]\n"
+    (tmp_path / "big.toml").write_text(grid)
+    assert main(["sweep", str(tmp_path / "big.toml"), "--out", str(tmp_path / "big")]) == 2
+    err = capsys.readouterr().err
+    assert re.search(r"has 100 MiB free, less than the 16 MiB and the 18\d MiB its tables and progress take", err), err
+    assert not (tmp_path / "big").exists()
+
+
 def test_a_refused_resume_names_the_key_that_differs_and_a_new_description_resumes(tmp_path, capsys):
     (tmp_path / "s.toml").write_text(SWEEP)
     out = ["--out", str(tmp_path / "out")]

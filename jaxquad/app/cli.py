@@ -23,11 +23,13 @@ from jaxquad.core.interrupts import Interrupted, catching_ctrl_c, exit_status, i
 from jaxquad.sim.settings import INTEGRATORS, SENSOR_KINDS
 
 FREE_SPACE = 16 * 2**20
-"""The free space an output folder must have [bytes]: more than a run's JSON, CSV, figures and checkpoint take."""
+"""The free space an output folder must have besides its estimated outputs [bytes]: more than a run's JSON,
+figures and checkpoint take."""
 
 
-def _writable_folder(folder: Path, what: str) -> None:
-    """JaxquadError unless folder exists as a writable folder or can be made one, on a disk with FREE_SPACE free."""
+def _writable_folder(folder: Path, what: str, need: int = 0) -> None:
+    """JaxquadError unless folder exists as a writable folder or can be made one, on a disk with FREE_SPACE and
+    `need` (the outputs' estimated size, jaxquad.app.limits.output_bytes) bytes free."""
     existing = next(p for p in (folder, *folder.parents) if p.exists())
     if not existing.is_dir():
         raise JaxquadError(f"{what}: {existing} is a file, so {folder} cannot be a folder; choose another path")
@@ -39,15 +41,23 @@ def _writable_folder(folder: Path, what: str) -> None:
             f"{what}: the folder {existing} is not writable ({e.strerror}); choose another path"
         ) from None
     free = shutil.disk_usage(existing).free
-    if free < FREE_SPACE:
+    if free < FREE_SPACE + need:
+        outputs = _size(FREE_SPACE) + (f" and the {_size(need)} its tables and progress take" if need else "")
         raise JaxquadError(
-            f"{what}: the disk of {existing} has {free} bytes free, less than the {FREE_SPACE // 2**20} MiB an "
-            "output may need; free some space or choose another path"
+            f"{what}: the disk of {existing} has {_size(free)} free, less than the {outputs}; free some space or "
+            "choose another path"
         )
 
 
-def _check_outputs(files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None) -> None:
-    """Before any work: every output file ({flag: path}) can be written as a file, every output folder as a folder.
+def _size(n: int) -> str:
+    return f"{n / 2**30:.3g} GiB" if n >= 2**30 else f"{n / 2**20:.3g} MiB"
+
+
+def _check_outputs(
+    files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None, need: int = 0
+) -> None:
+    """Before any work: every output file ({flag: path}) can be written as a file, every output folder as a folder,
+    each folder's disk with room for `need` bytes of estimated outputs besides FREE_SPACE.
 
     Raises:
         JaxquadError: a file path that is a folder, a folder path that is a file, or a place that cannot be written.
@@ -62,7 +72,7 @@ def _check_outputs(files: dict[str, str | None] | None = None, folders: dict[str
             _writable_folder(Path(path).absolute().parent, f"{flag} {path}")
     for flag, path in (folders or {}).items():
         if path:
-            _writable_folder(Path(path).absolute(), f"{flag} {path}")
+            _writable_folder(Path(path).absolute(), f"{flag} {path}", need)
 
 
 def _write_json(doc: dict, path: str | None) -> None:
@@ -313,10 +323,17 @@ def _study_sample_time(args) -> int:
 
 
 def _study_convergence(args) -> int:
-    from jaxquad.app.limits import check_memory, gradient_numbers, rollout_numbers
+    from jaxquad.app.limits import check_memory, gradient_numbers, output_bytes, rollout_numbers
     from jaxquad.app.plotting import plot_convergence, save_figure
     from jaxquad.app.scenario import load, load_with_gains
-    from jaxquad.studies.convergence import OUTCOMES, Interrupted, convergence_study, criterion_of, write_starts
+    from jaxquad.studies.convergence import (
+        OUTCOMES,
+        RESULTS,
+        Interrupted,
+        convergence_study,
+        criterion_of,
+        write_starts,
+    )
 
     overrides = list(args.set)
     if args.horizon is not None:
@@ -337,7 +354,6 @@ def _study_convergence(args) -> int:
     targets = [(t, criterion_of(t, spec)) for t in compared]  # each by its own criterion (checked before any work)
     out = args.out or f"out/convergence/{scenario.name}"
     json_path, plot_path = args.json or f"{out}/convergence.json", args.plot or f"{out}/convergence.png"
-    _check_outputs({"--json": json_path, "--plot": plot_path}, {"--out": out})
     chunk = min(spec.chunk, spec.samples)
     check_memory(
         f"study convergence {scenario.name}: a chunk of {chunk} starts",
@@ -352,6 +368,8 @@ def _study_convergence(args) -> int:
             gradient_numbers(scenario.simulation, scenario.sampling),
             "lower --adversarial",
         )
+    need = output_bytes(spec.samples * (1 + len(targets)), len(RESULTS) + 2)  # per start: class, outcome, RESULTS
+    _check_outputs({"--json": json_path, "--plot": plot_path}, {"--out": out}, need)
     print(
         f"convergence of {scenario.name}: {spec.samples} starts over {scenario.simulation.duration:g} s in chunks "
         f"of {chunk}; progress in {out}/progress.npz"
@@ -426,16 +444,18 @@ def _study_convergence(args) -> int:
 
 
 def _sweep(args) -> int:
-    from jaxquad.app.limits import check_memory, rollout_numbers
+    from jaxquad.app.limits import check_memory, output_bytes, rollout_numbers
     from jaxquad.app.plotting import plot_sweep, save_figure
     from jaxquad.app.scenario import load
-    from jaxquad.studies.sweep import best_point, run_sweep, write_table
+    from jaxquad.studies.sweep import FORMATION_METRICS, METRICS, best_point, run_sweep, write_table
 
     scenario = load(args.scenario, args.set)
     spec = scenario.sweep()
     out = args.out or f"out/sweep/{scenario.name}"
-    _check_outputs(folders={"--out": out})
     B = scenario.members
+    _check_outputs(
+        folders={"--out": out}, need=output_bytes(spec.values.shape[0] * B, len(METRICS + FORMATION_METRICS) + 1)
+    )
     chunk = min(spec.chunk, spec.values.shape[0] * B)
     check_memory(
         f"sweep {scenario.name}: a chunk of {chunk} rollouts",

@@ -12,7 +12,7 @@ from typing import Any
 
 from jaxquad.app.presets import PRESETS
 from jaxquad.app.report import run_scenario
-from jaxquad.app.scenario import build, load, read_toml
+from jaxquad.app.scenario import ScenarioError, build, load, read_toml
 from jaxquad.app.schema import merge, resolve
 from jaxquad.control.saturation import SATURATIONS
 from jaxquad.studies.compare import sweep_comparison
@@ -73,8 +73,18 @@ def thesis_comparison(output: bool = False) -> list[dict]:
 
 def comparison_scenarios(source: str | None) -> dict:
     """{saturation: the sweep scenario of that variant}, built (and so checked) before anything flies: `source` a
-    TOML file with [sweep] and [batch], None DEFAULT_SWEEP, "output" DEFAULT_OUTPUT_SWEEP."""
+    TOML file with [sweep] and [batch], None DEFAULT_SWEEP, "output" DEFAULT_OUTPUT_SWEEP.
+
+    Raises:
+        ScenarioError: the file sets [controller] saturation or kinf_factor (each variant has its own), or a bad key.
+    """
     raw = DEFAULT_SWEEP if source is None else DEFAULT_OUTPUT_SWEEP if source == "output" else read_toml(source)
+    fixed = sorted(set(raw.get("controller", {})) & {"saturation", "kinf_factor"})
+    if fixed:
+        raise ScenarioError(
+            f"{source} sets [controller] {' and '.join(fixed)}, which compare-saturation sets itself (each variant "
+            "with its own default k_inf, (4.14)/(4.15)): remove it from the file"
+        )
     scenarios = {saturation: _scenario(raw, saturation) for saturation in SATURATIONS}
     for scenario in scenarios.values():
         scenario.sweep()

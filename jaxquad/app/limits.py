@@ -24,6 +24,8 @@ BYTES = 8
 """float64."""
 SHARE = 0.8
 """The most of the free memory a command may plan to fill."""
+TEXT_BYTES = 25
+"""A number written as text in a CSV or JSON table, with its separator (17 significant digits, sign and exponent)."""
 
 
 def free_bytes() -> int | None:
@@ -62,6 +64,12 @@ def gradient_numbers(simulation: Simulation, sampling: Sampling | None, drones: 
     return rollout_numbers(simulation, False, drones) + max(drones, 1) * STEP_NUMBERS * solver_steps(
         simulation, sampling
     )
+
+
+def output_bytes(rows: int, numbers_per_row: int) -> int:
+    """The bytes a study's files may take for `rows` rollouts of numbers_per_row numbers each, every number kept
+    twice: in its progress file (float64) and in its CSV or JSON table (text)."""
+    return rows * numbers_per_row * (BYTES + TEXT_BYTES)
 
 
 def check_memory(what: str, members: int, numbers_per_member: int, fix: str, free: int | None = None) -> None:
