@@ -88,3 +88,50 @@ def test_reduced_altitude_preset(tmp_path, capsys, thesis_reference):
     assert png.stat().st_size > 10_000
     assert main(["simulate", "thesis-5.2", "--stiffness"]) == 2
     assert "full closed loop" in capsys.readouterr().err
+
+
+def test_show_prints_a_scenario_that_reads_back_to_itself_and_files_extend_presets_and_files(tmp_path, capsys):
+    """`show` of every preset, as given and --resolved, is TOML that resolves to the preset's own scenario; a file
+    that extends a file that extends a preset is that preset with both files' keys laid over it, table by table; a
+    cycle and an unknown base are refused by name."""
+    import tomllib
+
+    from jaxquad.app.presets import PRESETS
+    from jaxquad.app.scenario import load
+    from jaxquad.app.schema import resolve
+
+    for name, (_, raw) in PRESETS.items():
+        for flags in ([], ["--resolved"]):
+            assert main(["show", name, *flags]) == 0
+            shown = tomllib.loads(capsys.readouterr().out)
+            assert shown.pop("description") == PRESETS[name][0]
+            assert resolve(shown) == resolve(raw), (name, flags)
+    (tmp_path / "a.toml").write_text('extends = "thesis-6.1"\n[trajectory]\nradius = 0.7\n[gains]\nk_nu = 1.5\n')
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "b.toml").write_text('extends = "../a.toml"\n[gains]\nk_rho = 2.0\n')
+    b = load(str(tmp_path / "sub" / "b.toml")).resolved
+    expected = load("thesis-6.1", ["trajectory.radius=0.7", "gains.k_nu=1.5", "gains.k_rho=2.0"]).resolved
+    assert b == expected and b["gains"]["k0"] == 1.0  # thesis-6.1's own k0 kept under the files'
+    assert main(["show", str(tmp_path / "sub" / "b.toml"), "--set", "gains.k0=3.0"]) == 0
+    assert tomllib.loads(capsys.readouterr().out)["gains"] == {"k0": 3.0, "k_nu": 1.5, "k_rho": 2.0}
+    (tmp_path / "a.toml").write_text('extends = "sub/b.toml"\n')
+    assert main(["show", str(tmp_path / "a.toml")]) == 2
+    assert "leads back to" in capsys.readouterr().err
+    (tmp_path / "c.toml").write_text('extends = "thesis-9.9"\n')
+    assert main(["simulate", str(tmp_path / "c.toml")]) == 2
+    assert "extends = 'thesis-9.9' is neither a preset nor a file" in capsys.readouterr().err
+    assert main(["show", "thesis-4.2", "--set", "gains.k0=-1"]) == 2  # checked as the flying verbs check it
+
+
+def test_a_batch_that_does_not_settle_says_so():
+    """Two starts of thesis-6.1 over 2 s: neither is within 2 % by the end, so the settling time is null (not the
+    horizon), per member too, and the summary says so with the count."""
+    from jaxquad import load
+    from jaxquad.app.report import run_scenario, summary_table, to_json
+
+    short = ["simulation.duration=2.0", "simulation.solver='rk4'", "simulation.dt=0.01", "simulation.output_dt=0.05"]
+    doc = to_json(run_scenario(load("thesis-6.1", [*short, "batch.size=2"])))
+    m = doc["metrics"]
+    assert m["settled"] == 0 and m["settling_time"] is None and m["per_member"]["settling_time"] == [None, None]
+    assert m["mean_position_error"] > 0.1  # the other means are still over every member
+    assert "not settled (none of 2 within 2 % by the end)" in summary_table(doc)

@@ -96,14 +96,23 @@ def test_evaluate_flies_both_gain_sets_on_the_validation_batch(tmp_path, capsys)
         assert main(["evaluate", gains, "tune-sf", *sum((["--set", s] for s in SHORT), []), "--json", str(path)]) == 0
         out[gains] = json.loads(path.read_text())
     printed = capsys.readouterr().out
-    assert "validation starts (seed 1; position 0.5, velocity 0.2, attitude 0.3, rate 0.5)" in printed
-    assert "mean_position_error" in printed
+    held_out = "starts of seed 2 (held out: the tuning trained on seed 0, validated on 1; position 0.5, velocity 0.2"
+    assert held_out in printed and "mean_position_error" in printed
     a, b = out.values()
     assert a["validation"] == b["validation"] and a["gains"]["evaluated"] == TUNED
+    assert a["held_out"] and a["tuning"]["validation_seed"] == 2
+    own = tmp_path / "own.json"
+    assert (
+        main(["evaluate", src, "tune-sf", *sum((["--set", s] for s in SHORT), []), "--seed", "1", "--json", str(own)])
+        == 0
+    )
+    assert "starts of seed 1 (the tuning's validation draws;" in capsys.readouterr().out
+    own_doc = json.loads(own.read_text())
+    assert not own_doc["held_out"] and own_doc["validation"] != a["validation"]
     assert a["gains"]["scenario"]["k_int"] == 0.5 and set(a) >= {"scenario", "gains_file", "tuning", "per_member"}
     base = load("tune-sf", SHORT)
     cfg = base.tuning()
-    x0 = jax.tree.map(lambda leaf: leaf[0], draw_batch(base, cfg, 4, cfg.validation_seed).x0)
+    x0 = jax.tree.map(lambda leaf: leaf[0], draw_batch(base, cfg, 4, 2).x0)  # the held-out seed
     for column, sc in (("scenario", base), ("evaluated", load_with_gains("tune-sf", SHORT, src))):
         r = simulate(sc.controller, sc.simulation, sc.params, x0)
         assert a["per_member"][column]["mean_position_error"][0] == pytest.approx(

@@ -64,3 +64,27 @@ def test_the_scaled_attitude_gains_are_30_J():
     J = np.asarray(MAMBO_THESIS["J"])
     assert gains["K_omega"] == (30.0 * J).tolist() and gains["C_omega"] == (30.0 * J).tolist()
     assert gains["k"] == pytest.approx((1.8e-3 * np.array([2.0, 3.0, 4.0])).tolist(), rel=1e-15)
+
+
+def test_the_default_attitude_gains_follow_the_inertia_the_controller_knows():
+    """(4.32) on [model]'s J: 30 J and 70 J of a Crazyflie 2.1's inertia (written out), a gain that [gains] gives
+    kept as given, output feedback's (5.26) untouched, and on the thesis' J the Table 4.2 values (1.749e-3, 2.151e-3,
+    3e-3 and 4.081e-3, 5.019e-3, 7e-3), as every state-feedback Mambo preset flies them."""
+    from jaxquad.control.output_feedback import THESIS_OUTPUT_GAINS
+
+    crazyflie = {"inertia": [1.4e-5, 1.4e-5, 2.17e-5], "mass": 0.027}
+    g = resolve({"model": crazyflie})["gains"]
+    np.testing.assert_allclose(g["K_omega"], [4.2e-4, 4.2e-4, 6.51e-4], rtol=1e-15)
+    np.testing.assert_allclose(g["K_R"], [9.8e-4, 9.8e-4, 1.519e-3], rtol=1e-15)
+    given = resolve({"model": crazyflie, "gains": {"K_R": [1.0, 2.0, 3.0]}})["gains"]
+    assert given["K_R"] == [1.0, 2.0, 3.0] and given["K_omega"] == g["K_omega"]
+    output = resolve({"model": crazyflie, "controller": {"kind": "output"}})["gains"]
+    assert output["K_omega"] == list(THESIS_OUTPUT_GAINS["K_omega"])
+    mambo = resolve({})["gains"]
+    np.testing.assert_allclose(mambo["K_omega"], [1.749e-3, 2.151e-3, 3e-3], rtol=1e-15)
+    np.testing.assert_allclose(mambo["K_R"], [4.081e-3, 5.019e-3, 7e-3], rtol=1e-15)
+    for name, (_, raw) in PRESETS.items():
+        r = resolve(raw)
+        if r["controller"]["kind"] == "state" and "formation" not in r and "model" not in raw:
+            for key in ("K_omega", "K_R"):
+                assert r["gains"][key] == raw.get("gains", {}).get(key, mambo[key]), (name, key)

@@ -1,4 +1,4 @@
-"""The command line: `jaxquad simulate | tune | study sample-time | study convergence (PRESET | FILE.toml)`,
+"""The command line: `jaxquad simulate | tune | study sample-time | study convergence | show (PRESET | FILE.toml)`,
 `jaxquad evaluate GAINS (PRESET | FILE.toml)`, `jaxquad export TUNE.json`, `jaxquad sweep FILE.toml`,
 `jaxquad compare-saturation [FILE.toml]`, `jaxquad presets`, `jaxquad reproduce` (docs/cli.md). It parses, calls
 and prints."""
@@ -265,7 +265,8 @@ def _tune_report(args, scenario, cfg, result) -> int:
     print(
         f"{p['candidates']} gain sets flown, {p['infeasible']} infeasible, {p['nan']} with a NaN objective; "
         f"{b['rollouts']} training rollouts in {b['seconds']:.1f} s (stopped by {b['stopped_by']}); skipped updates "
-        f"(non-finite gradient): {result.skipped_updates}; {result.timing['wall_s']:.0f} s in all"
+        f"(non-finite gradient): {result.skipped_updates}; {result.timing['compile_s']:.0f} s compiling, then "
+        f"{result.timing['wall_s']:.0f} s tuning and validating"
     )
     _write_json(doc, args.json)
     if args.plot:
@@ -524,13 +525,18 @@ def _evaluate(args) -> int:
     from jaxquad.app.scenario import load, load_with_gains
     from jaxquad.app.tuning_report import evaluation_table
     from jaxquad.studies.tuning.config import PLANT_SPREADS
-    from jaxquad.studies.tuning.evaluation import evaluate_gains
+    from jaxquad.studies.tuning.evaluation import evaluate_gains, held_out_seed
 
     _check_outputs({"--json": args.json})
+    if args.seed is not None and (isinstance(args.seed, bool) or args.seed < 0):
+        raise JaxquadError(f"--seed {args.seed} must be an integer >= 0 (or leave it out: held-out starts)")
     base = load(args.scenario, args.set)
     _one_drone(base, "evaluate")
     other = load_with_gains(args.scenario, args.set, args.gains)
-    cfg = base.tuning()
+    tuned = base.tuning()
+    seed = held_out_seed(tuned) if args.seed is None else args.seed
+    cfg = dataclasses.replace(tuned, validation_seed=seed)
+    flown = {tuned.seed: "the tuning's training draws", tuned.validation_seed: "the tuning's validation draws"}
     check_memory(
         f"evaluate on {base.name}: the validation batch of {cfg.validation_batch}",
         cfg.validation_batch,
@@ -542,9 +548,10 @@ def _evaluate(args) -> int:
         for k in ("position", "velocity", "attitude", "rate", *PLANT_SPREADS)
         if getattr(cfg, k)
     )
+    which = flown.get(seed, f"held out: the tuning trained on seed {tuned.seed}, validated on {tuned.validation_seed}")
     print(
-        f"the gains of {args.gains} beside {base.name}'s own, on {cfg.validation_batch} validation starts (seed "
-        f"{cfg.validation_seed}; {spread or 'no spread'})"
+        f"the gains of {args.gains} beside {base.name}'s own, on {cfg.validation_batch} starts of seed {seed} "
+        f"({which}; {spread or 'no spread'})"
     )
     doc = evaluate_gains({"scenario": base, "evaluated": other}, cfg, program_folder=program_folder())
     print(evaluation_table(doc))
@@ -557,6 +564,7 @@ def _evaluate(args) -> int:
             "scenario": base.resolved | {"name": base.name},
             "gains_file": args.gains,
             "tuning": dataclasses.asdict(cfg),
+            "held_out": seed not in flown,
             **doc,
         },
         args.json,
@@ -585,6 +593,19 @@ def _presets(args) -> int:
     w = max(map(len, PRESETS))
     for name, (description, _) in PRESETS.items():
         print(f"{name:<{w}}  {description}")
+    return 0
+
+
+def _show(args) -> int:
+    from jaxquad.app.presets import PRESETS
+    from jaxquad.app.scenario import load, raw_scenario
+    from jaxquad.app.schema import resolve
+    from jaxquad.app.toml_text import toml_text
+
+    raw, name = raw_scenario(args.scenario, args.set)
+    load(args.scenario, args.set)  # every key and value checked, as the verbs that fly it check them
+    described = {"description": PRESETS[args.scenario][0]} if args.scenario in PRESETS else {}
+    print(toml_text(described | (resolve(raw) if args.resolved else raw)), end="")
     return 0
 
 
@@ -683,8 +704,15 @@ def parser() -> argparse.ArgumentParser:
     ev.add_argument("gains", metavar="GAINS", help="the JSON of `jaxquad tune`, or a TOML file with a [gains] table")
     ev.add_argument(
         "scenario",
-        help="a preset or a scenario TOML file: its [tuning] validation batch (validation_batch "
-        "starts from validation_seed, with its spreads and randomised plants) is flown",
+        help="a preset or a scenario TOML file: validation_batch starts of its [tuning], with its spreads and "
+        "randomised plants, are flown",
+    )
+    ev.add_argument(
+        "--seed",
+        type=int,
+        metavar="S",
+        help="the starts' seed (default: held out, the first after [tuning] validation_seed that is not its seed; "
+        "give validation_seed to fly the tuning's own validation draws)",
     )
     ev.add_argument("--json", metavar="OUT.json", help="write both gain sets, their figures and per-start metrics")
     ev.set_defaults(run=_evaluate)
@@ -817,6 +845,14 @@ def parser() -> argparse.ArgumentParser:
     )
     cs.set_defaults(run=_compare_saturation)
     sub.add_parser("presets", parents=[_shared()], help="list the built-in scenarios").set_defaults(run=_presets)
+    sh = sub.add_parser(
+        "show",
+        parents=[_shared("--set gains.k0=1")],
+        help="print a scenario as TOML: a preset's keys (or a file's, over what it extends), checked",
+    )
+    sh.add_argument("scenario", help="a preset (see `jaxquad presets`) or a scenario TOML file")
+    sh.add_argument("--resolved", action="store_true", help="every key, the defaults filled in")
+    sh.set_defaults(run=_show)
     r = sub.add_parser(
         "reproduce", parents=[_shared()], help="regenerate the thesis' figures and a report of its claims beside ours"
     )

@@ -16,7 +16,8 @@ SECTIONS = {
     "trajectory": "The reference path rho_r(t) (3.7)-(3.16), NED. Its keys depend on `kind`.",
     "controller": "Which controller flies the drone and its variants.",
     "gains": "The controller's gains, SI units; diagonal matrices as 3-vectors. Defaults: Table 4.2 with (4.32) for "
-    "state feedback, Table 5.2 and (5.26) for output feedback.",
+    "state feedback (K_omega = 30 J and K_R = 70 J on [model]'s own J, so that they follow a new inertia), Table 5.2 "
+    "and (5.26) for output feedback.",
     "initial": "The drone's state at t = 0 and, for output feedback, the estimator's.",
     "simulation": "The rollout: horizon, solver and output grid (part of the compiled program).",
     "model": "The controller's nominal model of the vehicle (and the plant's, unless [plant] says otherwise).",
@@ -46,6 +47,12 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
             "The scenario's name in outputs and plots (default: the file's stem, or `scenario` for a dict).",
         ),
         "description": ("string", "", "Free text, kept in the resolved scenario."),
+        "extends": (
+            "string",
+            "",
+            "A file only: the preset, or the scenario file (a path relative to this one), whose keys this file's "
+            "are laid over, table by table (`jaxquad show FILE.toml` prints the result).",
+        ),
     },
     "trajectory": {
         "kind": ("string", "", '"circle" (3.8) | "hover" | "lemniscate".'),

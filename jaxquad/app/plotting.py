@@ -220,7 +220,7 @@ def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
     train = [(r["step"], r["train"]["objective"]) for r in doc["history"] if "train" in r]
     val = [(r["step"], r["validation"]["objective"]) for r in doc["history"] if "validation" in r]
     ax.plot(*zip(*train, strict=True), label="training batch")
-    ax.plot(*zip(*val, strict=True), "o-", label="validation batch")
+    ax.plot(*zip(*val, strict=True), "o", label="validation batch (at the steps it was flown)")  # no line between
     ax.set_xlabel("step")
     ax.set_ylabel("objective: mean ||rho - rho_r|| + w S [m]")
     ax.set_title(f"tuning {doc['scenario'].get('name', '')}".strip())
@@ -319,11 +319,12 @@ def plot_sweep(doc: dict, metric: str = "mean_position_error_mean") -> Figure:
         x = np.array([r[names[0]] for r in rows])
         y = np.array([r[names[1]] for r in rows]) if len(names) > 1 else value
         im = ax.scatter(x, y, c=value, s=30)
-        ax.plot(
-            [base[names[0]]], [base[names[1]] if len(names) > 1 else np.nanmin(value)], "k*", ms=14, label="scenario"
-        )
-    ax.set_xlabel(names[0])
-    ax.set_ylabel(names[1] if len(names) > 1 else metric)
+        if len(names) > 1:
+            ax.plot([base[names[0]]], [base[names[1]]], "k*", ms=14, label="scenario")
+        else:  # the scenario's own value of the one name; its metric was not flown unless it is a point
+            ax.axvline(base[names[0]], color="k", ls="--", label=f"scenario ({base[names[0]]:.3g})")
+    ax.set_xlabel(_swept_label(names[0]))
+    ax.set_ylabel(_swept_label(names[1]) if len(names) > 1 else _metric_label(metric))
     fig.colorbar(im, ax=ax, label=_metric_label(metric))
     ax.set_title(f"{doc['scenario']['name']}: {len(rows)} points x {rows[0]['members']} starts (red: diverged)")
     ax.legend(loc="upper right", fontsize=8)
@@ -333,6 +334,19 @@ def plot_sweep(doc: dict, metric: str = "mean_position_error_mean") -> Figure:
 
 def _metric_label(metric: str) -> str:
     return metric.replace("_", " ") + (" [s]" if metric.startswith("settling") else " [m]")
+
+
+def _swept_label(name: str) -> str:
+    """A swept name with its unit from the key reference (jaxquad.app.keys): a gain, an entry of k or L (k1, L2),
+    a diagonal's factor, "trajectory.NAME" or "initial.NAME" (a start spread)."""
+    from jaxquad.app.keys import KEY_DOCS
+
+    if name in ("K_omega", "K_R", "C_omega"):
+        return f"{name} (factor on the scenario's)"
+    section, key = ("sweep." + name.split(".")[0], name.split(".")[1]) if "." in name else ("gains", name)
+    entry = KEY_DOCS.get(section, {}).get(key) or KEY_DOCS["gains"].get(key.rstrip("123"))
+    unit = entry[1] if entry else ""
+    return f"{name} [{unit}]" if unit else name
 
 
 def _plot_parallel(doc: dict, metric: str) -> Figure:

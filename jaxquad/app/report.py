@@ -111,19 +111,23 @@ def _finite_or_none(x: float):
 
 
 def batch_metrics(rollout: Rollout) -> dict:
-    """Batch means of the metrics over the members that did not diverge, with the per-member lists beside them (a
-    formation's drones pooled per member: jaxquad.sim.metrics.pooled)."""
+    """Batch means of the metrics over the members that did not diverge (the settling time's over those that
+    settled; None where none did), with the per-member lists beside them (a member's settling time None where it did
+    not settle; a formation's drones pooled per member: jaxquad.sim.metrics.pooled)."""
     m = rollout.metrics if rollout.formation is None else pooled(rollout.metrics)
     ok = ~np.asarray(m.diverged)
+    settled = np.asarray(m.settled) & ok
     out: dict = {}
     for k in METRIC_KEYS:
-        mean = over_survivors(getattr(m, k), m.diverged)
+        mean = over_survivors(getattr(m, k), ~settled if k == "settling_time" else m.diverged)
         out[k] = None if mean is None else _finite_or_none(mean)
-    out["settled"] = int(np.sum(np.asarray(m.settled) & ok))
+    out["settled"] = int(np.sum(settled))
     out["diverged"] = int(np.sum(~ok))
     out["per_member"] = {
         k: [_finite_or_none(float(x)) for x in np.asarray(getattr(m, k), dtype=np.float64)] for k in METRIC_KEYS
     }
+    times = out["per_member"]["settling_time"]
+    out["per_member"]["settling_time"] = [t if s else None for t, s in zip(times, settled, strict=True)]
     out["per_member"]["settled"] = np.asarray(m.settled).tolist()
     out["per_member"]["diverged"] = np.asarray(m.diverged).tolist()
     return out
@@ -269,7 +273,7 @@ def summary_table(doc: dict) -> str:
         ("controller", _controller_line(doc["scenario"]["controller"])),
         ("batch size", f"{t['batch_size']} ({m['diverged']} diverged, {m['settled']} settled)"),
         ("mean position error", _fmt(m["mean_position_error"], "m")),
-        ("settling time (2 %)", _fmt(m["settling_time"], "s")),
+        ("settling time (2 %)", _settling(m, t["batch_size"])),
         ("final position error", _fmt(m["final_position_error"], "m")),
         ("largest position error", _fmt(m["max_position_error"], "m")),
         ("mean error measure (4.3)", _fmt(m["mean_error_measure"], "")),
@@ -305,6 +309,13 @@ def _controller_line(c: dict) -> str:
     if c["kind"] == "output":
         return f"output feedback, torque {c['torque']}, nu_e_hat input {c['nuhat_input']}"
     return f"state feedback, saturation {c['saturation']}"
+
+
+def _settling(m: dict, members: int) -> str:
+    """The settling time of a batch_metrics table as a summary states it: over the members that settled."""
+    if m["settling_time"] is None:
+        return f"not settled (none of {members} within 2 % by the end)"
+    return _fmt(m["settling_time"], "s") + ("" if m["settled"] == members else f" (mean of the {m['settled']} settled)")
 
 
 def _fmt(x, unit: str) -> str:

@@ -16,7 +16,7 @@ import numpy as np
 
 from jaxquad.analysis.error_systems import AltitudeErrorState
 from jaxquad.app.presets import PRESETS
-from jaxquad.app.schema import ESTIMATOR_KEYS, STUDY_SECTIONS, ScenarioError, checked_vector, resolve
+from jaxquad.app.schema import ESTIMATOR_KEYS, STUDY_SECTIONS, ScenarioError, checked_vector, merge, resolve
 from jaxquad.control.formation import FormationController, adjacency, sample_formation_states
 from jaxquad.control.output_feedback import (
     EstimatorState,
@@ -499,13 +499,38 @@ def _plain(value):
     return value
 
 
-def read_toml(source: str | os.PathLike) -> dict:
-    """A scenario file's sections and keys.
+def read_toml(source: str | os.PathLike, seen: tuple[FilePath, ...] = ()) -> dict:
+    """A scenario file's sections and keys, laid over those of the preset or file its `extends` names (a file path
+    relative to this file's folder; `seen`: the files extending it, so that a cycle is refused).
 
     Raises:
-        ScenarioError: not a file (nor a preset), a folder, not UTF-8 text, or a TOML syntax error.
+        ScenarioError: not a file (nor a preset), a folder, not UTF-8 text, a TOML syntax error, or an `extends`
+            that names no preset or file, or leads back to this file.
     """
     path = FilePath(source)
+    doc = _read_file(source, path)
+    base = doc.pop("extends", None)
+    if base is None:
+        return doc
+    if not isinstance(base, str) or not base:
+        raise ScenarioError(f"{source}: extends = {cut(repr(base))} must name a preset or a scenario file")
+    if base in PRESETS:
+        return merge(copy.deepcopy(PRESETS[base][1]), doc)
+    under = path.parent / base
+    chain = (*seen, path.resolve())
+    if under.resolve() in chain:
+        raise ScenarioError(
+            f"{source}: extends = {base!r} leads back to {under} ({' -> '.join(map(str, chain))}); break the cycle"
+        )
+    if not under.is_file():
+        raise ScenarioError(
+            f"{source}: extends = {base!r} is neither a preset nor a file ({under}); presets: {sorted(PRESETS)}"
+        )
+    return merge(read_toml(under, chain), doc)
+
+
+def _read_file(source: str | os.PathLike, path: FilePath) -> dict:
+    """The TOML file's own sections and keys (read_toml's errors)."""
     if path.is_dir():
         raise ScenarioError(f"{source} is a folder; give a scenario TOML file or a preset (see `jaxquad presets`)")
     if not path.is_file():
@@ -529,6 +554,17 @@ def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Sce
     Raises:
         ScenarioError: an unknown preset or file, a TOML syntax error, or any bad key or value.
     """
+    raw, name = raw_scenario(source, overrides)
+    return build(resolve(raw), name=name)
+
+
+def raw_scenario(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> tuple[dict, str]:
+    """(the sections and keys, the name) of load's scenario before defaults and checks: a preset's keys that differ
+    from the defaults, or a file's over what it extends, with the overrides applied (`jaxquad show`).
+
+    Raises:
+        ScenarioError: an unknown preset or file, a TOML syntax error, or a bad override.
+    """
     if isinstance(source, dict):
         raw = _plain(source)
         name = raw.get("name", "scenario")
@@ -551,7 +587,7 @@ def load(source: str | dict, overrides: list[str] | tuple[str, ...] = ()) -> Sce
             if not isinstance(node, dict):
                 raise ScenarioError(f"--set {cut(repr(item))}: {k} is not a section")
         node[keys[-1]] = value
-    return build(resolve(raw), name=name)
+    return raw, name
 
 
 def missing_tables(doc) -> list[str]:

@@ -233,7 +233,9 @@ def schema() -> dict[str, dict[str, dict[str, Any]]]:
     """Every key a scenario accepts: {section: {key: {variant: default}}}, from the same tables resolve() checks
     against. variant is "" where the default holds throughout, else the controller kind ("state", "output") or the
     trajectory kind it belongs to. Top-level keys are in section "" and sub-tables of [sweep] in "sweep.NAME"."""
-    out: dict[str, dict[str, dict[str, Any]]] = {"": {"name": {"": NO_DEFAULT}, "description": {"": NO_DEFAULT}}}
+    out: dict[str, dict[str, dict[str, Any]]] = {
+        "": {key: {"": NO_DEFAULT} for key in ("name", "description", "extends")}  # extends: read_toml's
+    }
 
     def add(section, key, default, variant=""):
         out.setdefault(section, {}).setdefault(key, {})[variant] = default
@@ -493,6 +495,16 @@ def _resolve_formation(raw: dict, out: dict) -> dict:
     return res
 
 
+def _attitude_gains_of_own_inertia(given: dict, out: dict) -> None:
+    """(4.32)'s K_omega = 30 J and K_R = 70 J on the inertia the controller knows ([model]: its inertia, else its
+    source's), wherever [gains] does not give them; the thesis' J gives Table 4.2's values bit for bit."""
+    nominal = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}.get(out["model"]["source"], MAMBO_THESIS)
+    J = checked_vector("[model] inertia", out["model"].get("inertia", list(nominal["J"])), (3,)).tolist()
+    for key in ("K_omega", "K_R"):
+        if key not in given:
+            out["gains"][key] = [ATTITUDE_4_32[key] * j for j in J]
+
+
 def resolve(raw: dict) -> dict:
     """Fill in defaults and check every key; returns plain values only (TOML/JSON-compatible)."""
     if not isinstance(raw, dict):
@@ -544,7 +556,9 @@ def resolve(raw: dict) -> dict:
                 raise ScenarioError(f"[controller] {key} = {ctrl[key]!r} is unknown; choose one of {choices}")
     ctrl.setdefault("kinf_factor", DEFAULT_KINF_FACTOR[ctrl["saturation"]])
     if "formation" in raw:
-        out["gains"] = COUPLING_GAINS | out["gains"]
+        out["gains"] = COUPLING_GAINS | out["gains"]  # each drone's K_omega, K_R follow its own J (_resolve_formation)
+    elif kind == "state":
+        _attitude_gains_of_own_inertia(raw.get("gains", {}), out)
     _check_integral(ctrl, out["gains"])
     _check_wind(out["wind"])
     ini = out["initial"]

@@ -82,7 +82,9 @@ def fly_in_chunks(
         program = compile_program(fn, arguments(done)[1]) if done < n_chunks else None
         writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
         t0 = time.perf_counter()
-        bar = tqdm(total=n_chunks, initial=done, desc=f"{what} {name}", unit="chunk", disable=not progress)
+        bar = tqdm(
+            total=n_chunks, initial=done, desc=f"{what} {name}", unit="chunk", disable=None if progress else True
+        )
         for c in range(done, n_chunks):
             stop_if_interrupted()
             flat, args = arguments(c)

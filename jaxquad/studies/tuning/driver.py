@@ -131,7 +131,11 @@ def _run(scenario, cfg, disk: _OnDisk, resume, progress, on_step, program_folder
         disk.save(history, evaluations, method.arrays(state) | selection.arrays())
 
     bar = tqdm(
-        total=cfg.steps, initial=start, desc=f"tune {scenario.name}{method.label}", disable=not progress, unit="step"
+        total=cfg.steps,
+        initial=start,
+        desc=f"tune {scenario.name}{method.label}",
+        disable=None if progress else True,
+        unit="step",
     )
     try:
         for step in range(start, cfg.steps):

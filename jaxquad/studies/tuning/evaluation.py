@@ -22,6 +22,13 @@ from jaxquad.studies.tuning.objective import make_objective, per_member_metrics
 from jaxquad.studies.tuning.result import batch_figures
 
 
+def held_out_seed(cfg: TuningConfig) -> int:
+    """The seed of starts (and plants) the tuning neither trained nor validated on: the first after
+    validation_seed that is not seed (a resampled step's seed is a random 31-bit number, jaxquad.studies.tuning
+    .batches.step_seed)."""
+    return next(s for s in range(cfg.validation_seed + 1, cfg.validation_seed + 3) if s != cfg.seed)
+
+
 def evaluate_gains(scenarios: dict[str, Problem], cfg: TuningConfig, program_folder: str | None = None) -> dict:
     """{"gains", "validation", "per_member"} keyed like `scenarios` (the same scenario with different gains), each
     flown on the first one's validation batch under cfg, and "timing" {"compile_s", "run_s"}.
