@@ -55,8 +55,16 @@ TESTS = {
     "jaxquad/sim/metrics.py": ["tests/test_simulate.py", "tests/test_thesis_scenarios.py", "tests/test_formation.py"],
     "jaxquad/sim/sampled.py": ["tests/test_sampled.py"],
     "jaxquad/sim/arguments.py": ["tests/test_faults.py", "tests/test_api.py"],
-    "jaxquad/studies/tuning/objective.py": ["tests/test_tuners.py", "tests/test_tuning.py"],
+    "jaxquad/studies/tuning/objective.py": [
+        "tests/test_tuners.py",
+        "tests/test_tuning.py",
+        "tests/test_gradient_tuners.py",
+        "tests/test_formation.py",
+    ],
     "jaxquad/studies/tuning/search.py": ["tests/test_tuners.py"],
+    "jaxquad/studies/tuning/lm.py": ["tests/test_gradient_tuners.py"],
+    "jaxquad/studies/tuning/selection.py": ["tests/test_gradient_tuners.py"],
+    "jaxquad/studies/tuning/gain_map.py": ["tests/test_tuning.py", "tests/test_tuners.py"],
 }
 """Each numerical module and the test files of the fast tier that cover it."""
 

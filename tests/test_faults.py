@@ -971,6 +971,22 @@ def test_a_bad_argument_of_the_python_api_is_named_before_jax_sees_it(loop, faul
     _no_jax_frames(excinfo)
 
 
+def test_a_formation_s_start_of_the_wrong_drone_count_is_named():
+    """simulate (one start) and simulate_batch of a 3-drone formation given 2 drones' states: the drone axis named."""
+    import jax
+
+    import jaxquad
+    from jaxquad.app.scenario import load
+
+    sc = load("formation-3", SHORT_SF)
+    two = jax.tree.map(lambda a: a[:2], sc.initial)  # (3, ...) per drone -> 2 drones
+    with pytest.raises(JaxquadError, match=r"x0.rho has shape \(2, 3\); expected \(3, 3\)") as excinfo:
+        jaxquad.simulate(sc.controller, sc.simulation, sc.params, two)
+    _no_jax_frames(excinfo)
+    with pytest.raises(JaxquadError, match=r"x0.rho has shape \(1, 2, 3\); expected \(B, 3, 3\)"):
+        jaxquad.simulate_batch(sc.controller, sc.simulation, sc.params, jax.tree.map(lambda a: a[None], two))
+
+
 @pytest.mark.parametrize(
     "plot, argument, says",
     [
@@ -1114,6 +1130,7 @@ def test_a_refused_resume_names_the_key_that_differs_and_a_new_description_resum
     (tmp_path / "s.toml").write_text(SWEEP)
     out = ["--out", str(tmp_path / "out")]
     assert main(["sweep", str(tmp_path / "s.toml"), *out]) == 0
+    assert "%|" not in capsys.readouterr().err  # stderr is not a terminal here: no progress bar
     (tmp_path / "s.toml").write_text('description = "the same sweep, described"\n' + SWEEP)
     assert main(["sweep", str(tmp_path / "s.toml"), *out, "--resume"]) == 0  # free text decides no number
     (tmp_path / "s.toml").write_text(SWEEP.replace("duration = 1.0", "duration = 0.5"))

@@ -206,3 +206,46 @@ def test_an_interrupted_run_resumes_to_the_same_gains(scenario, runs, tmp_path, 
 def test_bad_safeguard_and_method_input_is_refused_with_the_reason(preset, tuning, message):
     with pytest.raises(ScenarioError, match=message):
         load(preset).tuning(tuning)
+
+
+def test_lm_s_first_step_is_the_damped_gauss_newton_step_written_out(scenario, runs):
+    """Step 0 of the lm run, redone in numpy from the residuals' Jacobian at the start: H = A^T A, g = A^T r,
+    D = max(diag H, 1e-2 mean diag H), trial dampings mu0 x (0.1, 1, 10, 100) with mu0 = 1e-2, each step
+    -(H + m D)^-1 g cut to length 1, and the trials' batch-mean J are those the run recorded."""
+    cfg = scenario.tuning(SETTINGS["lm"])
+    objective, batch = make_objective(scenario, cfg), draw_batch(scenario, cfg, cfg.batch, cfg.seed)
+    flat, unravel = jax.flatten_util.ravel_pytree(objective.gain_map.theta0())
+    A = np.asarray(jax.jit(jax.jacfwd(lambda f: objective.residuals(unravel(f), batch)[0]))(flat))
+    r = np.asarray(objective.residuals(unravel(flat), batch)[0])
+    H, g = A.T @ A, A.T @ r
+    D = np.diag(np.maximum(np.diag(H), 1e-2 * np.mean(np.diag(H))))
+    J = jax.jit(lambda f: objective(unravel(f), batch)[0])
+    first = runs["lm"][0].history[0]
+    assert first["damping"] == pytest.approx(1e-2, rel=1e-15) and first["grad_norm"] == pytest.approx(
+        2 * np.linalg.norm(g), rel=1e-10
+    )
+    for m, recorded in zip(1e-2 * np.array([0.1, 1.0, 10.0, 100.0]), first["trials"], strict=True):
+        delta = -np.linalg.solve(H + m * D, g)
+        step = flat + min(1.0, 1.0 / np.linalg.norm(delta)) * delta
+        assert recorded == pytest.approx(float(J(step)), rel=1e-9), m
+
+
+def test_the_kept_set_changes_only_for_a_strictly_better_validation_within_the_bound():
+    """Selection by hand: a tie keeps the earlier set, a worse one counts towards patience, and with max_error =
+    "start" a better set whose largest error exceeds the start's is counted over the bound and not kept."""
+    from jaxquad.studies.tuning.selection import Selection
+
+    def figures(value, largest=1.0, diverged=0):
+        return {"objective": value, "max_position_error": largest, "diverged": diverged}
+
+    cfg = load("thesis-4.2").tuning({"patience": 2})
+    s = Selection.start(cfg, {"k_rho": 0.0}, figures(1.0))
+    for step, value in ((1, 0.5), (2, 0.5), (3, 0.6)):
+        s.offer(step, {"k_rho": float(step)}, figures(value))
+    assert (s.step, s.value, s.theta, s.since, s.validations) == (1, 0.5, {"k_rho": 1.0}, 2, 4)
+    assert s.patience_out(cfg) and not Selection.start(cfg, {}, figures(1.0)).patience_out(cfg)
+    bounded = Selection.start(load("thesis-4.2").tuning({"max_error": "start"}), {"k_rho": 0.0}, figures(1.0, 2.0))
+    bounded.offer(1, {"k_rho": 1.0}, figures(0.4, largest=2.5))
+    bounded.offer(2, {"k_rho": 2.0}, figures(0.7, largest=1.5))
+    bounded.offer(3, {"k_rho": 3.0}, figures(0.3, largest=1.0, diverged=1))
+    assert (bounded.step, bounded.value, bounded.over) == (2, 0.7, 2)

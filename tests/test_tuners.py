@@ -219,3 +219,30 @@ def test_the_objective_is_the_mean_error_plus_w_times_the_surrogate_written_out(
         outside = 1.0 / (1.0 + np.exp(-np.log(e / (0.02 * e[0])) / cfg.settling_width))
         written = np.trapezoid(e, t) / (t[-1] - t[0]) + 0.3 * np.trapezoid(outside, t)
         assert J[member] == pytest.approx(written, rel=1e-10)
+
+
+def test_the_observer_gain_map_written_out_and_the_condition_at_its_edge():
+    """observer_gains at theta != 0 in each of its three cases, against the formulas of its docstring written out
+    with distinct L1, L2, L3, each keeping L3 > 2 L2 / L1; gains_feasible on either side of that edge."""
+    import dataclasses
+
+    from jaxquad.control.output_feedback import THESIS_OUTPUT_GAINS, output_feedback_gains
+    from jaxquad.studies.tuning.gain_map import gains_feasible, observer_gains
+
+    L0 = np.array([1.3, 2.1, 5.0])
+    a, b, c = 0.3, -0.4, 0.7
+    theta = {"L1": jnp.asarray(a), "L2": jnp.asarray(b), "L3": jnp.asarray(c)}
+    L1, L2 = 1.3 * np.exp(a), 2.1 * np.exp(b)
+    cases = {
+        ("L1", "L2", "L3"): [L1, L2, 2 * L2 / L1 + (5.0 - 2 * 2.1 / 1.3) * np.exp(c)],
+        ("L1", "L2"): [L1, 0.5 * L1 * 5.0 / (1 + np.exp(-(b + np.log(4.2 / 6.5 / (1 - 4.2 / 6.5))))), 5.0],
+        ("L1",): [2 * 2.1 / 5.0 + (1.3 - 2 * 2.1 / 5.0) * np.exp(a), 2.1, 5.0],
+    }
+    for tuned, expected in cases.items():
+        got = np.asarray(observer_gains(jnp.asarray(L0), {n: theta[n] for n in tuned}, tuned))
+        np.testing.assert_allclose(got, expected, rtol=1e-14, err_msg=str(tuned))
+        assert got[2] > 2 * got[1] / got[0]
+    gains = output_feedback_gains(**{**THESIS_OUTPUT_GAINS, "kinf_factor": 0.9, "L": list(L0)})
+    edge = 2 * 2.1 / 1.3
+    for L3, ok in ((edge * (1 + 1e-9), True), (edge * (1 - 1e-9), False)):
+        assert bool(gains_feasible(dataclasses.replace(gains, L=jnp.asarray([1.3, 2.1, L3])))) is ok, L3
