@@ -212,16 +212,18 @@ def main(argv: list[str] | None = None) -> int:
 
     def drawn(module: str, original: str, index: int, what: str) -> tuple:
         line = original.splitlines()[int(what.split()[1].rstrip(":")) - 1].strip()
-        return module, original, mutate(original, index), what, line, {}
+        return module, original, mutate(original, index), what, line, {"index": index}
 
     if args.rerun:
         for r in json.loads(Path(args.rerun).read_text())["rows"]:
             original = (ROOT / r["module"]).read_text()
             if r["outcome"] == "survived" and "old" in r:
                 tasks.append(_by_hand(r, original))
-            elif r["outcome"] == "survived":
+            elif r["outcome"] == "survived":  # the site by its index (two sites of a line may read alike)
                 tasks += [
-                    drawn(r["module"], original, i, what) for i, what in candidates(original) if what == r["mutant"]
+                    drawn(r["module"], original, i, what)
+                    for i, what in candidates(original)
+                    if what == r["mutant"] and r.get("index", i) == i
                 ]
     for module in [] if args.rerun else args.modules:
         original = (ROOT / module).read_text()

@@ -228,6 +228,16 @@ def test_lm_s_first_step_is_the_damped_gauss_newton_step_written_out(scenario, r
         delta = -np.linalg.solve(H + m * D, g)
         step = flat + min(1.0, 1.0 / np.linalg.norm(delta)) * delta
         assert recorded == pytest.approx(float(J(step)), rel=1e-9), m
+    # mu so large that every trial is the start to rounding: none lowers J, so none is accepted (-1), theta stays
+    # and mu grows tenfold past the largest trial's; the program is the run's own (jit's cache)
+    from jaxquad.core.programs import compile_program
+    from jaxquad.studies.tuning.lm import lm_step
+
+    theta0, big = objective.gain_map.theta0(), jnp.asarray(1e30)
+    out = compile_program(lm_step, (objective, theta0, big, batch)).run((objective, theta0, big, batch))
+    theta, mu, _, _, accepted, _, _ = out
+    assert int(accepted) == -1 and float(mu) == pytest.approx(1e30 * 100.0 * 10.0, rel=1e-15)
+    assert all(np.array_equal(np.asarray(theta[k]), np.asarray(theta0[k])) for k in theta0)
 
 
 def test_the_kept_set_changes_only_for_a_strictly_better_validation_within_the_bound():
