@@ -113,6 +113,7 @@ def test_f_min_and_k_inf():
         (circle(radius=0.01, rate=3.5, z_amplitude=1.1, z_sign=1.0), 10.4),  # q = g + c sin dips near 0: r33 near -1
         (circle(radius=1.3, rate=1.2, z_amplitude=0.6), 1.2),  # w horizon < pi/2: the minimum is at the horizon's end
         (circle(radius=0.7, rate=2.4, z_amplitude=0.9, z_sign=1.0), 1.6),  # pi < w horizon < 3 pi/2
+        (circle(radius=0.7, rate=2.4, z_amplitude=2.5, z_sign=1.0), 1.6),  # the same with q's least 0.52 m/s^2
         (lemniscate(radius=0.9, rate=2.9), 6.2),
         (lemniscate(radius=1.9, rate=1.5), 0.5),  # w horizon < pi/2: F's minimum at the end, its maximum inside
     ],
@@ -170,3 +171,14 @@ def test_a_path_the_grid_cannot_resolve_is_refused(monkeypatch):
     shake = UserPath(lambda t: jnp.stack([jnp.cos(t), jnp.sin(t), -1.5 - 2e-5 * jnp.sin(w * t)]))
     with pytest.raises(ValueError, match=r"still gains minima at 8192 samples over \[0, 30\] s"):
         make_reference(shake, mambo(), 30.0)
+
+
+def test_a_reference_refuses_a_flight_longer_than_its_horizon():
+    """check_covers: the horizon itself and a rounding error past it pass; 1 % past it is refused, naming the fix."""
+    ref = make_reference(circle(), mambo(), 10.0)
+    ref.check_covers(10.0)
+    ref.check_covers(10.0 * (1 + 1e-13))
+    from jaxquad.core.errors import JaxquadError
+
+    with pytest.raises(JaxquadError, match=r"make_reference\(path, model, horizon=10.1\)"):
+        ref.check_covers(10.1)

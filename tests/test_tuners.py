@@ -246,3 +246,23 @@ def test_the_observer_gain_map_written_out_and_the_condition_at_its_edge():
     edge = 2 * 2.1 / 1.3
     for L3, ok in ((edge * (1 + 1e-9), True), (edge * (1 - 1e-9), False)):
         assert bool(gains_feasible(dataclasses.replace(gains, L=jnp.asarray([1.3, 2.1, L3])))) is ok, L3
+
+
+def test_each_member_of_a_randomised_batch_flies_its_own_start_and_plant():
+    """Three members with their own masses and inertias (a batch size that no other axis has): the batch's metrics
+    are, member by member, those of each flown alone."""
+    from jaxquad.studies.tuning.objective import per_member
+
+    sc = load("thesis-4.2", SHORT_SF)
+    cfg = sc.tuning({"mass": 0.2, "inertia": 0.2, "batch": 3})
+    objective, batch = make_objective(sc, cfg), draw_batch(sc, cfg, 3, 5)
+    assert batch.plant is not None and len(set(np.asarray(batch.plant.m).tolist())) == 3
+    theta = objective.gain_map.theta0()
+    together = jax.jit(lambda o, t, b: o.members(t, b))(objective, theta, batch)
+    gains = per_member(objective.gain_map(theta), 3)
+    alone = jax.jit(lambda o, g, x0, plant: o.member(g, x0, None, plant, None))
+    for i in range(3):
+        one = jax.tree.map(lambda a: a[i], (gains, batch.x0, batch.plant))  # noqa: B023
+        got = alone(objective, *one)
+        for k in ("objective", "mean_position_error", "settling_time"):
+            np.testing.assert_allclose(float(together[k][i]), float(got[k]), rtol=1e-12, err_msg=f"{k} of {i}")
