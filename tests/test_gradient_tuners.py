@@ -259,3 +259,14 @@ def test_the_kept_set_changes_only_for_a_strictly_better_validation_within_the_b
     bounded.offer(2, {"k_rho": 2.0}, figures(0.7, largest=1.5))
     bounded.offer(3, {"k_rho": 3.0}, figures(0.3, largest=1.0, diverged=1))
     assert (bounded.step, bounded.value, bounded.over) == (2, 0.7, 2)
+
+
+def test_theta_entries_counts_the_columns_of_lm_s_jacobian():
+    """The tuned entries, counted by hand: thesis-4.2's default names (3 scalars, k1-k3, two diagonals: 12),
+    k_rho and K_R (4), and thesis-6.2's (3 scalars, L1-L3, k1-k3, K_omega, C_omega, c_R, c_omega: 17)."""
+    from jaxquad.studies.tuning.lm import theta_entries
+
+    sc, of = load("thesis-4.2"), load("thesis-6.2")
+    assert theta_entries(sc, sc.tuning({"method": "lm"})) == 3 + 3 + 3 + 3
+    assert theta_entries(sc, sc.tuning({"method": "lm", "tune": ["k_rho", "K_R"]})) == 1 + 3
+    assert theta_entries(of, of.tuning({"method": "lm"})) == 3 + 3 + 3 + 3 + 3 + 1 + 1
