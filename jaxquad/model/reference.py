@@ -70,12 +70,12 @@ class Circle(eqx.Module):
         t_lo = jnp.where(theta >= 1.5 * jnp.pi, 1.5 * jnp.pi / w, jnp.where(jnp.sin(theta) < 0.0, horizon, 0.0))
         rising = c >= 0.0
         q_lo, t_q_lo = jnp.where(rising, model.g + c * s_lo, model.g + c * s_hi), jnp.where(rising, t_lo, t_hi)
-        q_hi, t_q_hi = jnp.where(rising, model.g + c * s_hi, model.g + c * s_lo), jnp.where(rising, t_hi, t_lo)
-        distance = jnp.maximum(jnp.maximum(q_lo, -q_hi), 0.0)  # of 0 from [q_lo, q_hi]: 0 where q crosses zero
+        # q's largest is at least q(0) = g > 0, so 0 lies above [q_lo, q_hi] or inside it, never below
+        distance = jnp.maximum(q_lo, 0.0)  # of 0 from [q_lo, q_hi]: 0 where q crosses zero
         c_abs = jnp.where(c != 0.0, jnp.abs(c), 1.0)
         crossing = jnp.arcsin(jnp.minimum(model.g / c_abs, 1.0))  # the first w t with q = 0 (when it has one)
         t_cross = jnp.where(rising, jnp.pi + crossing, crossing) / w
-        t_f = jnp.where(q_lo > 0.0, t_q_lo, jnp.where(q_hi < 0.0, t_q_hi, t_cross))
+        t_f = jnp.where(q_lo > 0.0, t_q_lo, t_cross)
         norm = jnp.sqrt(A**2 + q_lo**2)
         tilt = jnp.where(norm > 0.0, 1.0 + q_lo / jnp.where(norm > 0.0, norm, 1.0), 0.0)
         return Extremes(model.m * jnp.sqrt(A**2 + distance**2), t_f, tilt, t_q_lo, None)
