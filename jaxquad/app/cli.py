@@ -528,7 +528,7 @@ def _evaluate(args) -> int:
     from jaxquad.studies.tuning.evaluation import evaluate_gains, held_out_seed
 
     _check_outputs({"--json": args.json})
-    if args.seed is not None and (isinstance(args.seed, bool) or args.seed < 0):
+    if args.seed is not None and args.seed < 0:
         raise JaxquadError(f"--seed {args.seed} must be an integer >= 0 (or leave it out: held-out starts)")
     base = load(args.scenario, args.set)
     _one_drone(base, "evaluate")
@@ -598,14 +598,15 @@ def _presets(args) -> int:
 
 def _show(args) -> int:
     from jaxquad.app.presets import PRESETS
-    from jaxquad.app.scenario import load, raw_scenario
+    from jaxquad.app.scenario import build, raw_scenario
     from jaxquad.app.schema import resolve
     from jaxquad.app.toml_text import toml_text
 
     raw, name = raw_scenario(args.scenario, args.set)
-    load(args.scenario, args.set)  # every key and value checked, as the verbs that fly it check them
+    resolved = resolve(raw)
+    build(resolved, name=name)  # every key and value checked, as load checks them for the verbs that fly it
     described = {"description": PRESETS[args.scenario][0]} if args.scenario in PRESETS else {}
-    print(toml_text(described | (resolve(raw) if args.resolved else raw)), end="")
+    print(toml_text(described | (resolved if args.resolved else raw)), end="")
     return 0
 
 

@@ -30,7 +30,7 @@ from jaxquad.core.errors import cut
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
-from jaxquad.model.params import MAMBO_SIMULINK, MAMBO_THESIS, QuadrotorModel, make_model
+from jaxquad.model.params import MAMBO_SOURCES, MAMBO_THESIS, QuadrotorModel, make_model
 from jaxquad.model.propulsion import MAX_ROTOR_SPEED, mambo_propulsion
 from jaxquad.model.reference import (
     InfeasiblePathError,
@@ -206,10 +206,9 @@ def _vector(section: str, key: str, value, shape) -> np.ndarray:
 def _model(section: str, spec: dict, base: dict) -> tuple[QuadrotorModel, dict]:
     """The model of [model] or [plant], and its numbers (a [plant] without source starts from the nominal model)."""
     source = spec.get("source", "thesis")
-    presets = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}
-    if source not in presets:
-        raise ScenarioError(f"[{section}] source = {source!r} is unknown; choose one of {sorted(presets)}")
-    vals = dict(presets[source]) if "source" in spec else dict(base)
+    if source not in MAMBO_SOURCES:
+        raise ScenarioError(f"[{section}] source = {source!r} is unknown; choose one of {sorted(MAMBO_SOURCES)}")
+    vals = dict(MAMBO_SOURCES[source]) if "source" in spec else dict(base)
     for key, name in (("mass", "m"), ("inertia", "J"), ("gravity", "g")):
         if key in spec:
             vals[name] = spec[key]

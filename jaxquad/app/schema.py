@@ -21,7 +21,7 @@ from jaxquad.control.state_feedback import ATTITUDE_4_32, thesis_gain_values
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.keys import MISSING, Key, check, choice, declared, defaults, is_integer, is_number, rule
 from jaxquad.model.initial_conditions import BatchSpec
-from jaxquad.model.params import MAMBO_SIMULINK, MAMBO_THESIS
+from jaxquad.model.params import MAMBO_SOURCES, MAMBO_THESIS
 from jaxquad.model.reference import circle, hover, lemniscate
 from jaxquad.sim.settings import Sampling, Simulation, plant_steps
 from jaxquad.studies import convergence, sweep
@@ -436,23 +436,18 @@ def _resolve_formation(raw: dict, out: dict) -> dict:
         raise ScenarioError(
             "[convergence] studies one drone's closed loop; a formation has none: drop [convergence] or [formation]"
         )
-    nominal = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}.get(out["model"]["source"], MAMBO_THESIS)
-    m0 = out["model"].get("mass", nominal["m"])
+    m0 = out["model"].get("mass", MAMBO_SOURCES.get(out["model"]["source"], MAMBO_THESIS)["m"])
     _check_mass("[model] mass", m0)
-    J0 = checked_vector(
-        "[model] inertia (a formation's drones scale its diagonal)",
-        out["model"].get("inertia", list(nominal["J"])),
-        (3,),
-    ).tolist()
+    J0 = _model_inertia(out["model"], "[model] inertia (a formation's drones scale its diagonal)")
     res["drone"] = []
     for i in range(n):
         t = drones[i] if drones else {}
         where = f"[[formation.drone]] {i}"
         _check_keys(f"formation.drone {i}", t, set(DRONE_KEYS))
         if "source" in t:
-            if t["source"] not in ("thesis", "simulink"):
+            if t["source"] not in MAMBO_SOURCES:
                 raise ScenarioError(f"{where}: source = {t['source']!r} is unknown; choose 'thesis' or 'simulink'")
-            src = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}[t["source"]]
+            src = MAMBO_SOURCES[t["source"]]
             m_base, J_base = src["m"], list(src["J"])
         else:
             m_base, J_base = m0, J0
@@ -463,10 +458,7 @@ def _resolve_formation(raw: dict, out: dict) -> dict:
             if "inertia" in t
             else [j * m / m_base for j in J_base]
         )
-        gains = dict(out["gains"])
-        for key, factor in (("K_omega", ATTITUDE_4_32["K_omega"]), ("K_R", ATTITUDE_4_32["K_R"])):
-            if key not in given_gains:
-                gains[key] = [factor * j for j in J]
+        gains = dict(out["gains"]) | _attitude_gains(J, given_gains)
         own = t.get("gains", {})
         if not isinstance(own, dict):
             raise ScenarioError(f"{where}: gains must be a table of gains, got {own!r}")
@@ -495,14 +487,16 @@ def _resolve_formation(raw: dict, out: dict) -> dict:
     return res
 
 
-def _attitude_gains_of_own_inertia(given: dict, out: dict) -> None:
-    """(4.32)'s K_omega = 30 J and K_R = 70 J on the inertia the controller knows ([model]: its inertia, else its
-    source's), wherever [gains] does not give them; the thesis' J gives Table 4.2's values bit for bit."""
-    nominal = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}.get(out["model"]["source"], MAMBO_THESIS)
-    J = checked_vector("[model] inertia", out["model"].get("inertia", list(nominal["J"])), (3,)).tolist()
-    for key in ("K_omega", "K_R"):
-        if key not in given:
-            out["gains"][key] = [ATTITUDE_4_32[key] * j for j in J]
+def _model_inertia(model: dict, where: str) -> list[float]:
+    """The inertia diagonal the controller knows: [model] inertia, else its source's (checked; `where` names it)."""
+    nominal = MAMBO_SOURCES.get(model["source"], MAMBO_THESIS)  # an unknown source is refused when the model is built
+    return checked_vector(where, model.get("inertia", list(nominal["J"])), (3,)).tolist()
+
+
+def _attitude_gains(J: list[float], given: dict) -> dict[str, list[float]]:
+    """(4.32)'s K_omega = 30 J and K_R = 70 J on the inertia diagonal J, those of them that [gains] (given) does not
+    name; the thesis' J gives Table 4.2's values bit for bit."""
+    return {key: [ATTITUDE_4_32[key] * j for j in J] for key in ("K_omega", "K_R") if key not in given}
 
 
 def resolve(raw: dict) -> dict:
@@ -558,7 +552,7 @@ def resolve(raw: dict) -> dict:
     if "formation" in raw:
         out["gains"] = COUPLING_GAINS | out["gains"]  # each drone's K_omega, K_R follow its own J (_resolve_formation)
     elif kind == "state":
-        _attitude_gains_of_own_inertia(raw.get("gains", {}), out)
+        out["gains"] |= _attitude_gains(_model_inertia(out["model"], "[model] inertia"), raw.get("gains", {}))
     _check_integral(ctrl, out["gains"])
     _check_wind(out["wind"])
     ini = out["initial"]

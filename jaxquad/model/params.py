@@ -70,9 +70,12 @@ MAMBO_SIMULINK: dict[str, Any] = dict(m=0.063, J=(5.82857e-5, 7.16914e-5, 1.0e-4
 """The Mambo of MathWorks' asbQuadcopter model files (tasks/vehicleVars.m); the thesis rounds J to 3 digits."""
 
 
+MAMBO_SOURCES: dict[str, dict[str, Any]] = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}
+"""The Mambo's numbers by [model] source."""
+
+
 def mambo(source: str = "thesis") -> QuadrotorModel:
     """The Parrot Mambo: source "thesis" (the default, used by every thesis scenario) or "simulink"."""
-    presets = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}
-    if source not in presets:
-        raise JaxquadError(f"unknown Mambo parameter source {source!r}; choose one of {sorted(presets)}")
-    return make_model(**presets[source])
+    if source not in MAMBO_SOURCES:
+        raise JaxquadError(f"unknown Mambo parameter source {source!r}; choose one of {sorted(MAMBO_SOURCES)}")
+    return make_model(**MAMBO_SOURCES[source])
