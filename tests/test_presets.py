@@ -37,6 +37,7 @@ def test_every_file_is_a_preset_with_a_description():
             "batch",
             "convergence",
             "formation",
+            "vehicle",
         }
 
 
@@ -86,5 +87,7 @@ def test_the_default_attitude_gains_follow_the_inertia_the_controller_knows():
     for name, (_, raw) in PRESETS.items():
         r = resolve(raw)
         if r["controller"]["kind"] == "state" and "formation" not in r and "model" not in raw:
+            own = mambo if r["vehicle"]["name"] == "mambo" else {"K_omega": g["K_omega"], "K_R": g["K_R"]}
             for key in ("K_omega", "K_R"):
-                assert r["gains"][key] == raw.get("gains", {}).get(key, mambo[key]), (name, key)
+                assert r["gains"][key] == raw.get("gains", {}).get(key, own[key]), (name, key)
+    assert resolve(PRESETS["crazyflie-circle"][1])["gains"]["K_omega"] == g["K_omega"]  # its own J, by its vehicle

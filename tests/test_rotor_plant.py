@@ -22,7 +22,7 @@ from jaxquad.model.propulsion import (
     ROTOR_HEIGHT,
     THETA_0,
     THETA_1,
-    mambo_propulsion,
+    propulsion,
     rotor_wrench,
     speed_command,
 )
@@ -66,7 +66,7 @@ def simulink_rotor_block(w, D, Vb, pqr):
 def test_the_rotor_wrench_is_the_simulink_block():
     """Four rotors at distinct speeds, a drone moving and turning: the sum of the block's four outputs, with the
     block's rotor order, positions and signed speeds (w_i = d_i |w_i|, d = [1, -1, 1, -1]), to 1e-12."""
-    p = mambo_propulsion(blade_flapping=True)
+    p = propulsion(blade_flapping=True)
     xy = ARM * np.sqrt(2) / 2
     # the block's rotors: front-left (d = +1), front-right (-1), rear-right (+1), rear-left (-1); jaxquad's order is
     # front-right, rear-right, rear-left, front-left with spin s = (1, -1, 1, -1) exerting s kappa T about z
@@ -99,15 +99,15 @@ def test_without_flapping_the_rotors_deliver_the_command_and_hover_has_finite_de
         omega=jnp.array([0.3, -0.5, 0.2]),
     )
     f, tau = jnp.asarray(0.7), jnp.array([2e-4, -1e-4, 3e-5])  # every rotor inside its range
-    rotors = dataclasses.replace(plant, propulsion=mambo_propulsion())
+    rotors = dataclasses.replace(plant, propulsion=propulsion())
     a, b = plant_vector_field(plant, x, f, tau), plant_vector_field(rotors, x, f, tau)
     for name in ("rho", "nu", "R", "omega"):
         np.testing.assert_allclose(np.asarray(getattr(b, name)), np.asarray(getattr(a, name)), rtol=1e-12, atol=1e-14)
     # flapping at hover (no hub air speed, no rate) leaves the thrust vertical; its derivatives there are finite
-    flap = mambo_propulsion(blade_flapping=True)
+    flap = propulsion(blade_flapping=True)
     w = speed_command(flap, f, tau)
     F, M = rotor_wrench(flap, w, jnp.zeros(3), jnp.zeros(3))
-    F0, M0 = rotor_wrench(mambo_propulsion(), w, jnp.zeros(3), jnp.zeros(3))
+    F0, M0 = rotor_wrench(propulsion(), w, jnp.zeros(3), jnp.zeros(3))
     np.testing.assert_allclose(np.asarray(F), np.asarray(F0), rtol=1e-14, atol=1e-17)
     np.testing.assert_allclose(np.asarray(M), np.asarray(M0), rtol=1e-12, atol=1e-18)
     jac = jax.jacfwd(lambda v, o: rotor_wrench(flap, w, v, o), argnums=(0, 1))(jnp.zeros(3), jnp.zeros(3))
@@ -121,7 +121,7 @@ def test_without_flapping_the_rotors_deliver_the_command_and_hover_has_finite_de
 
 def test_the_motor_lag_is_first_order_and_starts_at_the_weight():
     """w' = (w_c - w) / tau_m, exactly, and the rotor speeds at t = 0 carry the plant's weight with no torque."""
-    plant = dataclasses.replace(mambo(), propulsion=mambo_propulsion(motor_time_constant=0.02))
+    plant = dataclasses.replace(mambo(), propulsion=propulsion(motor_time_constant=0.02))
     x = with_rotor_state(plant, PlantState(rho=jnp.zeros(3), nu=jnp.zeros(3), R=jnp.eye(3), omega=jnp.zeros(3)))
     T = plant.propulsion.b * x.w**2
     np.testing.assert_allclose(np.asarray(plant.propulsion.rotors.mixer @ T), [0.063 * 9.81, 0, 0, 0], atol=1e-15)

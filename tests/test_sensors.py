@@ -21,7 +21,8 @@ from jaxquad.model.estimators import (
     mambo_kalman_filters,
 )
 from jaxquad.model.params import mambo
-from jaxquad.model.rotors import MAX_THRUST, TORQUE_TO_THRUST, apply_rotors, mambo_rotors
+from jaxquad.model.rotors import MAX_THRUST, TORQUE_TO_THRUST, apply_rotors, make_rotors
+from jaxquad.model.vehicle import MAMBO, vehicle
 from jaxquad.model.sensors import mambo_sensors, read_sensors, sensor_model, specific_force
 
 PLANT = mambo()
@@ -195,13 +196,15 @@ def test_gyro_saturates_at_the_simulink_limit():
 
 def test_rotor_constants_and_mixing():
     assert MAX_THRUST == pytest.approx(0.3266, rel=1e-3)
-    for bad in ({"arm": 0.0}, {"max_thrust": 0.0}, {"smoothing_fraction": 0.0}):  # each must be > 0, 0 included
-        with pytest.raises(ValueError, match="must be positive"):
-            mambo_rotors(**bad)
+    for bad in ({"arm": 0.0}, {"max_rotor_thrust": 0.0}):  # each must be > 0, 0 included
+        with pytest.raises(ValueError, match="must be a positive"):
+            vehicle("mambo", **bad)
+    with pytest.raises(ValueError, match="must be positive"):
+        make_rotors(MAMBO.positions, MAMBO.spin, TORQUE_TO_THRUST, MAX_THRUST, smoothing_fraction=0.0)
     # Each rotor sits ARM = 0.0624 m from the centre: its thrust's roll and pitch arms (-y_i, x_i) have that length.
-    np.testing.assert_allclose(np.linalg.norm(np.asarray(mambo_rotors().mixer)[1:3], axis=0), 0.0624, rtol=1e-15)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(MAMBO.rotors().mixer)[1:3], axis=0), 0.0624, rtol=1e-15)
     assert TORQUE_TO_THRUST == pytest.approx(2.41e-3, rel=2e-3)
-    rotors = mambo_rotors()
+    rotors = MAMBO.rotors()
     T = np.linalg.solve(np.asarray(rotors.mixer), [0.063 * 9.81, 0, 0, 0])
     np.testing.assert_allclose(T, 0.063 * 9.81 / 4)  # hover: four equal thrusts of 0.1545 N
     f, tau, out = apply_rotors(rotors, jnp.asarray(0.7), jnp.array([2e-3, -1e-3, 1e-4]))

@@ -112,6 +112,10 @@ def test_a_member_is_settled_or_diverged_never_both():
             )
         },
         rotation_defect=jnp.zeros_like(ts),
+        tau=jnp.zeros((ts.shape[0], 3)),
+        position_offset=jnp.zeros((ts.shape[0], 3)),
+        rotor_thrust=jnp.zeros((ts.shape[0], 4)),
+        at_rotor_limit=jnp.zeros_like(ts),
     )
     ok, failed = summarize(ts, series, jnp.array(False), 100.0), summarize(ts, series, jnp.array(True), 100.0)
     assert (
@@ -141,13 +145,19 @@ def test_fixed_steps_advance_the_time_of_each_substep():
 def test_metrics_of_a_known_series():
     """summarize on e(t) = exp(-t) over [0, 10] (1001 samples): the mean is (1 - e^-10) / 10 (trapezoidal error
     ~1e-6), the 2 % settling time ln 50 (linear interpolation between samples 0.01 apart), the final error e(10), the
-    largest e(0) = 1; a run past the divergence bound is diverged and never settled."""
+    largest e(0) = 1; a run past the divergence bound is diverged and never settled. The effort by hand: f = 0.6 +
+    0.1 sin(2 pi t) has RMS sqrt(0.36 + 0.005) over whole periods and peak 0.7; tau = (a sin, 0, -a) has RMS
+    (a / sqrt 2, 0, a) and peak (a, 0, a); a rotor out of range on [2, 3.5] s is 1.5 s at a limit. The offset
+    e(t) = e0 cos(t) exp(-t / 2) passes zero and turns back at tan t = -1/2: overshoot -cos(t*) exp(-t*/2) = 0.2344."""
     import dataclasses
 
     from jaxquad.sim.metrics import Series, summarize
 
     ts = jnp.linspace(0.0, 10.0, 1001)
     e = jnp.exp(-ts)
+    a = 2e-3
+    e0 = jnp.array([0.3, -0.4, 1.2])
+    limit = ((ts >= 2.0) & (ts <= 3.5)).astype(ts.dtype)
     s = Series(
         position_error=e,
         error_measure=2 * e,
@@ -155,11 +165,22 @@ def test_metrics_of_a_known_series():
         nu_e_norm=e,
         angle_R_e=0 * e,
         omega_e_norm=0 * e,
-        f=0 * e + 0.6,
+        f=0.6 + 0.1 * jnp.sin(2 * jnp.pi * ts),
         tau_norm=0 * e,
         rotation_defect=0 * e,
+        tau=jnp.stack([a * jnp.sin(2 * jnp.pi * ts), 0 * ts, -a + 0 * ts], axis=1),
+        position_offset=(jnp.cos(ts) * jnp.exp(-ts / 2))[:, None] * e0,
+        rotor_thrust=jnp.stack([0.1 + 0.05 * limit, 0.1 + 0 * ts, 0.2 + 0 * ts, 0.1 + 0 * ts], axis=1),
+        at_rotor_limit=limit,
     )
     m = summarize(ts, s, jnp.asarray(False), 100.0)
+    t_star = np.pi - np.arctan(0.5)
+    assert float(m.overshoot) == pytest.approx(-np.cos(t_star) * np.exp(-t_star / 2), rel=1e-4)
+    assert float(m.rms_thrust) == pytest.approx(np.sqrt(0.36 + 0.005), rel=1e-6)
+    assert float(m.peak_thrust) == pytest.approx(0.7, rel=1e-9)
+    np.testing.assert_allclose(np.asarray(m.rms_torque), [a / np.sqrt(2), 0.0, a], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(m.peak_torque), [a, 0.0, a], rtol=1e-9)
+    assert float(m.peak_rotor_thrust) == pytest.approx(0.2) and float(m.time_at_rotor_limits) == pytest.approx(1.5)
     assert float(m.mean_position_error) == pytest.approx((1 - np.exp(-10.0)) / 10.0, rel=1e-5)
     assert float(m.mean_error_measure) == pytest.approx(2 * (1 - np.exp(-10.0)) / 10.0, rel=1e-5)
     assert float(m.settling_time) == pytest.approx(np.log(50.0), abs=1e-4) and bool(m.settled)

@@ -103,7 +103,15 @@ METRIC_KEYS = (
     "max_position_error",
     "mean_error_measure",
     "max_rotation_defect",
+    "overshoot",
+    "rms_thrust",
+    "peak_thrust",
+    "peak_rotor_thrust",
+    "time_at_rotor_limits",
 )
+"""The scalar metrics a batch_metrics table holds (jaxquad.sim.metrics.Metrics)."""
+AXIS_METRIC_KEYS = ("rms_torque", "peak_torque")
+"""The per-axis metrics, each [x, y, z]."""
 
 
 def _finite_or_none(x: float):
@@ -112,7 +120,7 @@ def _finite_or_none(x: float):
 
 def batch_metrics(rollout: Rollout) -> dict:
     """Batch means of the metrics over the members that did not diverge (the settling time's over those that
-    settled; None where none did), with the per-member lists beside them (a member's settling time None where it did
+    settled; None where none did; the per-axis torques as [x, y, z]), with the per-member lists beside them (a member's settling time None where it did
     not settle; a formation's drones pooled per member: jaxquad.sim.metrics.pooled)."""
     m = rollout.metrics if rollout.formation is None else pooled(rollout.metrics)
     ok = ~np.asarray(m.diverged)
@@ -121,10 +129,16 @@ def batch_metrics(rollout: Rollout) -> dict:
     for k in METRIC_KEYS:
         mean = over_survivors(getattr(m, k), ~settled if k == "settling_time" else m.diverged)
         out[k] = None if mean is None else _finite_or_none(mean)
+    for k in AXIS_METRIC_KEYS:
+        v = np.asarray(getattr(m, k), dtype=np.float64)
+        out[k] = [_finite_or_none(float(x)) for x in np.mean(v[ok], axis=0)] if ok.any() else None
     out["settled"] = int(np.sum(settled))
     out["diverged"] = int(np.sum(~ok))
     out["per_member"] = {
         k: [_finite_or_none(float(x)) for x in np.asarray(getattr(m, k), dtype=np.float64)] for k in METRIC_KEYS
+    } | {
+        k: [[_finite_or_none(float(x)) for x in row] for row in np.asarray(getattr(m, k), dtype=np.float64)]
+        for k in AXIS_METRIC_KEYS
     }
     times = out["per_member"]["settling_time"]
     out["per_member"]["settling_time"] = [t if s else None for t, s in zip(times, settled, strict=True)]
@@ -278,6 +292,7 @@ def summary_table(doc: dict) -> str:
         ("largest position error", _fmt(m["max_position_error"], "m")),
         ("mean error measure (4.3)", _fmt(m["mean_error_measure"], "")),
         ("largest ||R^T R - I||", _fmt(m["max_rotation_defect"], "")),
+        *_effort_rows(m, doc["scenario"]["vehicle"]),
         ("solver", f"{t['solver']}, {t['solver_steps_max']} steps"),
         ("compile / run", f"{t['compile_s']:.2f} s{_program_line(t.get('program'))} / {t['run_s']:.3f} s"),
         ("simulated s per wall s", f"{t['sim_seconds_per_wall_second']:.0f}"),
@@ -295,6 +310,25 @@ def summary_table(doc: dict) -> str:
         )
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def _effort_rows(m: dict, vehicle: dict) -> list[tuple[str, str]]:
+    """The overshoot and effort lines of a summary: RMS and peak thrust and torques, and the rotors against the
+    vehicle's limit."""
+    if m["rms_thrust"] is None:
+        return []
+    axes = lambda v: "(" + ", ".join(f"{x:.3g}" for x in v) + ") N m"  # noqa: E731
+    return [
+        ("overshoot", f"{100.0 * m['overshoot']:.3g} % of the start's offset"),
+        ("thrust RMS / peak", f"{m['rms_thrust']:.4g} / {m['peak_thrust']:.4g} N"),
+        ("torque RMS (x, y, z)", axes(m["rms_torque"])),
+        ("torque peak (x, y, z)", axes(m["peak_torque"])),
+        (
+            "rotor thrust peak",
+            f"{m['peak_rotor_thrust']:.4g} N of {vehicle['max_rotor_thrust']:.4g} N ({vehicle['name']}); "
+            f"{m['time_at_rotor_limits']:.3g} s at a limit",
+        ),
+    ]
 
 
 def _program_line(p: dict | None) -> str:

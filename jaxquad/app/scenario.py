@@ -30,8 +30,8 @@ from jaxquad.core.errors import cut
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
-from jaxquad.model.params import MAMBO_SOURCES, MAMBO_THESIS, QuadrotorModel, make_model
-from jaxquad.model.propulsion import MAX_ROTOR_SPEED, mambo_propulsion
+from jaxquad.model.params import MAMBO_THESIS, MODEL_SOURCES, QuadrotorModel, make_model
+from jaxquad.model.propulsion import propulsion
 from jaxquad.model.reference import (
     InfeasiblePathError,
     Reference,
@@ -44,6 +44,7 @@ from jaxquad.model.reference import (
 )
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.model.turbulence import Turbulence
+from jaxquad.model.vehicle import VEHICLES, Vehicle
 from jaxquad.sim.batch import run_batch
 from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.loop import Loop, control_args
@@ -76,6 +77,8 @@ class Scenario:
     """Sensors, estimator calibration and rotors of the sampled-data loop."""
     fleet: Fleet = ONE
     """The drones flown: one, or [formation]'s N."""
+    vehicle: Vehicle = VEHICLES["mambo"]
+    """[vehicle]: the rotors and their limits (jaxquad.model.vehicle)."""
 
     def sweep(self, section: dict | None = None) -> SweepSpec:
         """The [sweep] section checked: section (a dict of [sweep] keys) if given, else the scenario's own.
@@ -116,7 +119,9 @@ class Scenario:
     @property
     def loop(self) -> Loop:
         """The closed loop: the sampled-data loop with [sampling], else the continuous-time one (make_loop)."""
-        return make_loop(self.controller, self.simulation, self.sampling, self.hardware, fleet=self.fleet)
+        return make_loop(
+            self.controller, self.simulation, self.sampling, self.hardware, fleet=self.fleet, rotors=self.vehicle.rotors()
+        )
 
     def rollout_arguments(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None) -> tuple:
         """The positional arguments of jaxquad.sim.batch.batch_rollout that fly the batch x0 with params on this loop
@@ -206,9 +211,9 @@ def _vector(section: str, key: str, value, shape) -> np.ndarray:
 def _model(section: str, spec: dict, base: dict) -> tuple[QuadrotorModel, dict]:
     """The model of [model] or [plant], and its numbers (a [plant] without source starts from the nominal model)."""
     source = spec.get("source", "thesis")
-    if source not in MAMBO_SOURCES:
-        raise ScenarioError(f"[{section}] source = {source!r} is unknown; choose one of {sorted(MAMBO_SOURCES)}")
-    vals = dict(MAMBO_SOURCES[source]) if "source" in spec else dict(base)
+    if source not in MODEL_SOURCES:
+        raise ScenarioError(f"[{section}] source = {source!r} is unknown; choose one of {sorted(MODEL_SOURCES)}")
+    vals = dict(MODEL_SOURCES[source]) if "source" in spec else dict(base)
     for key, name in (("mass", "m"), ("inertia", "J"), ("gravity", "g")):
         if key in spec:
             vals[name] = spec[key]
@@ -270,21 +275,33 @@ def check_lag_step(sim: Simulation, sampling: Sampling | None, tau_m: float, whe
         )
 
 
-def _with_propulsion(plant: QuadrotorModel, spec: dict) -> QuadrotorModel:
-    """The plant with its rotors (jaxquad.model.propulsion) where [plant] gives a motor lag or blade flapping;
-    unchanged (ideal rotors) otherwise.
+def motor_time_constant(resolved: dict) -> float:
+    """The plant's motor lag tau_m [s]: [plant] motor_time_constant, else the vehicle's."""
+    return resolved["plant"].get("motor_time_constant", resolved["vehicle"]["motor_time_constant"])
+
+
+def _with_propulsion(plant: QuadrotorModel, resolved: dict, vehicle: Vehicle) -> QuadrotorModel:
+    """The plant with the vehicle's rotors (jaxquad.model.propulsion) where it has a motor lag (the vehicle's, or
+    [plant]'s), blade flapping or rotor_limits; unchanged (ideal rotors) otherwise.
 
     Raises:
-        ScenarioError: a motor_time_constant that is not a number >= 0, or a blade_flapping that is not a boolean.
+        ScenarioError: a motor_time_constant that is not a number >= 0, a blade_flapping or rotor_limits that is not a
+            boolean, or flapping on a vehicle without its blade constants.
     """
-    tau_m, flapping = spec.get("motor_time_constant", 0.0), spec.get("blade_flapping", False)
+    spec = resolved["plant"]
+    tau_m, flapping = motor_time_constant(resolved), spec.get("blade_flapping", False)
+    limits = spec.get("rotor_limits", False)
     if not (_numbers(tau_m) and np.ndim(tau_m) == 0 and 0 <= tau_m < np.inf):
         raise ScenarioError(f"[plant] motor_time_constant = {tau_m!r} must be a number >= 0 [s] (0: no motor lag)")
-    if not isinstance(flapping, bool):
-        raise ScenarioError(f"[plant] blade_flapping = {flapping!r} must be true or false")
-    if tau_m == 0 and not flapping:
+    for key, value in (("blade_flapping", flapping), ("rotor_limits", limits)):
+        if not isinstance(value, bool):
+            raise ScenarioError(f"[plant] {key} = {value!r} must be true or false")
+    if tau_m == 0 and not flapping and not limits:
         return plant
-    return dataclasses.replace(plant, propulsion=mambo_propulsion(float(tau_m), flapping))
+    try:
+        return dataclasses.replace(plant, propulsion=propulsion(vehicle, float(tau_m), flapping))
+    except ValueError as e:
+        raise ScenarioError(f"[plant] {e}") from None
 
 
 def _initial_state(ini: dict) -> PlantState:
@@ -357,9 +374,10 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
                 f"[simulation] stiff_states: unknown state name(s) {unknown}; choose among "
                 f'{sorted(known)}, or give "all"'
             )
+    vehicle = _vehicle(resolved["vehicle"])
     model, nominal = _model("model", resolved["model"], MAMBO_THESIS)
     plant, _ = _model("plant", resolved["plant"], nominal)
-    plant = _with_propulsion(_with_air(plant, resolved["plant"], resolved["wind"]), resolved["plant"])
+    plant = _with_propulsion(_with_air(plant, resolved["plant"], resolved["wind"]), resolved, vehicle)
     g = resolved["gains"]
     ctrl = resolved["controller"]
     for section, values in (("gains", g), ("trajectory", resolved["trajectory"])):
@@ -388,9 +406,9 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
     initial = _initial_state(resolved["initial"])
     if "formation" in resolved:
         assert isinstance(controller, StateFeedback)  # [formation] requires [controller] kind = 'state' (schema)
-        controller, params, initial = _build_formation(resolved, controller, path, sim, initial)
+        controller, params, initial = _build_formation(resolved, controller, path, sim, initial, vehicle)
     else:
-        reference: Reference = make_reference(path, model, sim.duration)
+        reference: Reference = make_reference(path, model, sim.duration, vehicle.max_total_thrust)
         params = LoopParams(gains=gains, plant=plant, model=model, reference=reference)
     batch = None
     if "batch" in resolved:
@@ -410,13 +428,15 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
                 sampling.samples_per(getattr(sim, interval), f"[simulation] {interval}")
         except (TypeError, ValueError) as e:
             raise ScenarioError(f"[sampling] {e}") from None
-        hardware = mambo_hardware(sampling)
+        hardware = mambo_hardware(sampling, vehicle.rotors())
     if plant.propulsion is not None and plant.propulsion.lag:
-        check_lag_step(sim, sampling, resolved["plant"]["motor_time_constant"], "[plant] motor_time_constant")
-        if sim.escape_bound <= MAX_ROTOR_SPEED:  # the rotor speeds are plant states: the escape guard watches them
+        where = "[plant]" if "motor_time_constant" in resolved["plant"] else f"[vehicle] {vehicle.name}'s"
+        check_lag_step(sim, sampling, motor_time_constant(resolved), f"{where} motor_time_constant")
+        top = vehicle.max_rotor_speed
+        if sim.escape_bound <= top:  # the rotor speeds are plant states: the escape guard watches them
             raise ScenarioError(
                 f"[simulation] escape_bound = {sim.escape_bound:g} would take the lagged rotor speeds "
-                f"(up to {MAX_ROTOR_SPEED:.0f} rad/s) for an escape: raise it above that"
+                f"(up to {top:.0f} rad/s) for an escape: raise it above that"
             )
     return Scenario(
         name=name,
@@ -431,14 +451,23 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         sampling=sampling,
         hardware=hardware,
         fleet=Fleet(resolved["formation"]["drones"]) if "formation" in resolved else ONE,
+        vehicle=vehicle,
     )
+
+
+def _vehicle(spec: dict) -> Vehicle:
+    """The Vehicle of a resolved [vehicle] (checked by resolve)."""
+    return Vehicle(source=VEHICLES[spec["name"]].source, **{k: tuple(v) if isinstance(v, list) else v
+                                                            for k, v in spec.items()})
 
 
 def _stack(trees):
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
 
 
-def _build_formation(resolved: dict, drone: StateFeedback, path, sim: Simulation, initial: PlantState):
+def _build_formation(
+    resolved: dict, drone: StateFeedback, path, sim: Simulation, initial: PlantState, vehicle: Vehicle
+):
     """(the FormationController, the drones' stacked LoopParams, their stacked start) of a resolved [formation]:
     drone i flies the path moved by its offset (jaxquad.model.reference.OffsetPath) with its own model, plant,
     gains and start.
@@ -456,9 +485,9 @@ def _build_formation(resolved: dict, drone: StateFeedback, path, sim: Simulation
         except (ValueError, TypeError) as e:
             raise ScenarioError(f"[[formation.drone]] {i}: {e}") from None
         models.append(model)
-        plants.append(_with_propulsion(_with_air(model, resolved["plant"], resolved["wind"]), resolved["plant"]))
+        plants.append(_with_propulsion(_with_air(model, resolved["plant"], resolved["wind"]), resolved, vehicle))
         try:
-            references.append(make_reference(offset_path(path, d, g), model, sim.duration))
+            references.append(make_reference(offset_path(path, d, g), model, sim.duration, vehicle.max_total_thrust))
         except InfeasiblePathError as e:
             raise InfeasiblePathError(f"drone {i} (offset {d}, mass {spec['mass']} kg): {e}") from None
         starts.append(

@@ -8,6 +8,7 @@ sections a study reads ([tuning], [sweep]) are the studies' own: each declares i
 from __future__ import annotations
 
 import copy
+import dataclasses
 import inspect
 from typing import Any
 
@@ -21,8 +22,9 @@ from jaxquad.control.state_feedback import ATTITUDE_4_32, thesis_gain_values
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.keys import MISSING, Key, check, choice, declared, defaults, is_integer, is_number, rule
 from jaxquad.model.initial_conditions import BatchSpec
-from jaxquad.model.params import MAMBO_SOURCES, MAMBO_THESIS
+from jaxquad.model.params import MAMBO_THESIS, MODEL_SOURCES
 from jaxquad.model.reference import circle, hover, lemniscate
+from jaxquad.model.vehicle import VEHICLES, Vehicle, vehicle
 from jaxquad.sim.settings import Sampling, Simulation, plant_steps
 from jaxquad.studies import convergence, sweep
 from jaxquad.studies.problem import Section
@@ -112,6 +114,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "model": {"source": "thesis"},
     "plant": {},
     "wind": defaults(WIND_KEYS),
+    "vehicle": {"name": "mambo"},
 }
 """Every section and key a scenario may hold, with its default ([batch] is optional and has its own keys; [gains],
 the solver and some [controller] and [initial] keys depend on the controller kind: KIND_DEFAULTS). The keys of
@@ -160,9 +163,11 @@ OPTIONAL_KEYS = {
         "body_drag",
         "motor_time_constant",
         "blade_flapping",
+        "rotor_limits",
     },
     "wind": set(TURBULENCE_KEYS),
     "simulation": set(SIMULATION) - set(DEFAULTS["simulation"]),
+    "vehicle": {f.name for f in dataclasses.fields(Vehicle)} - {"name", "source"},
 }
 SAMPLING_OWN = {
     "seed": Key(default=0, type="integer", doc="Seed of the noise streams, one jax.random key per batch member."),
@@ -244,7 +249,7 @@ def schema() -> dict[str, dict[str, dict[str, Any]]]:
     for kind, keys in TRAJECTORY_KINDS.items():
         for key, default in keys.items():
             add("trajectory", key, default, kind)
-    for section in ("controller", "gains", "initial", "simulation", "model", "plant", "wind"):
+    for section in ("controller", "gains", "initial", "simulation", "model", "plant", "wind", "vehicle"):
         for key, default in DEFAULTS[section].items():
             add(section, key, default)
         for kind in CONTROLLER_KINDS:
@@ -436,7 +441,7 @@ def _resolve_formation(raw: dict, out: dict) -> dict:
         raise ScenarioError(
             "[convergence] studies one drone's closed loop; a formation has none: drop [convergence] or [formation]"
         )
-    m0 = out["model"].get("mass", MAMBO_SOURCES.get(out["model"]["source"], MAMBO_THESIS)["m"])
+    m0 = out["model"].get("mass", _source(out["model"])["m"])
     _check_mass("[model] mass", m0)
     J0 = _model_inertia(out["model"], "[model] inertia (a formation's drones scale its diagonal)")
     res["drone"] = []
@@ -445,9 +450,11 @@ def _resolve_formation(raw: dict, out: dict) -> dict:
         where = f"[[formation.drone]] {i}"
         _check_keys(f"formation.drone {i}", t, set(DRONE_KEYS))
         if "source" in t:
-            if t["source"] not in MAMBO_SOURCES:
-                raise ScenarioError(f"{where}: source = {t['source']!r} is unknown; choose 'thesis' or 'simulink'")
-            src = MAMBO_SOURCES[t["source"]]
+            if t["source"] not in MODEL_SOURCES:
+                raise ScenarioError(
+                    f"{where}: source = {t['source']!r} is unknown; choose one of {sorted(MODEL_SOURCES)}"
+                )
+            src = MODEL_SOURCES[t["source"]]
             m_base, J_base = src["m"], list(src["J"])
         else:
             m_base, J_base = m0, J0
@@ -487,10 +494,31 @@ def _resolve_formation(raw: dict, out: dict) -> dict:
     return res
 
 
+def _source(model: dict) -> dict[str, Any]:
+    """The numbers of [model]'s source (checked)."""
+    if model["source"] not in MODEL_SOURCES:
+        raise ScenarioError(f"[model] source = {model['source']!r} is unknown; choose one of {sorted(MODEL_SOURCES)}")
+    return MODEL_SOURCES[model["source"]]
+
+
 def _model_inertia(model: dict, where: str) -> list[float]:
     """The inertia diagonal the controller knows: [model] inertia, else its source's (checked; `where` names it)."""
-    nominal = MAMBO_SOURCES.get(model["source"], MAMBO_THESIS)  # an unknown source is refused when the model is built
-    return checked_vector(where, model.get("inertia", list(nominal["J"])), (3,)).tolist()
+    return checked_vector(where, model.get("inertia", list(_source(model)["J"])), (3,)).tolist()
+
+
+def _resolve_vehicle(given: dict) -> dict:
+    """[vehicle]: the named preset (jaxquad.model.vehicle.VEHICLES) with the keys given over it, every key filled in
+    and checked (Vehicle's own checks)."""
+    name = given.get("name", DEFAULTS["vehicle"]["name"])
+    if name not in VEHICLES:
+        raise ScenarioError(f"[vehicle] name = {name!r} is unknown; choose one of {sorted(VEHICLES)}")
+    _check_keys("vehicle", given, {"name"} | OPTIONAL_KEYS["vehicle"])
+    try:
+        v = vehicle(name, **{k: tuple(x) if isinstance(x, list) else x for k, x in given.items() if k != "name"})
+    except JaxquadError as e:
+        raise ScenarioError(str(e)) from None
+    return {"name": name} | {k: list(x) if isinstance(x, tuple) else x for k, x in dataclasses.asdict(v).items()
+                             if k not in ("name", "source")}
 
 
 def _attitude_gains(J: list[float], given: dict) -> dict[str, list[float]]:
@@ -510,6 +538,9 @@ def resolve(raw: dict) -> dict:
     for section, given in raw.items():
         if section in DEFAULTS and not isinstance(given, dict):
             raise ScenarioError(f"[{section}] must be a table, got {given!r}")
+    out["vehicle"] = _resolve_vehicle(raw.get("vehicle", {}))
+    if "source" not in raw.get("model", {}):  # the vehicle's nominal mass and inertia
+        out["model"]["source"] = VEHICLES[out["vehicle"]["name"]].source
     traj = out["trajectory"]
     kind = traj.get("kind")
     if kind not in TRAJECTORY_KINDS:

@@ -14,7 +14,7 @@ from jaxquad.sim.settings import LoopParams
 from jaxquad.studies.tuning.batches import draw_batch
 from jaxquad.studies.tuning.config import PLANT_SPREADS, TuningConfig
 from jaxquad.studies.tuning.evaluation import evaluate_gains
-from jaxquad.studies.tuning.objective import make_objective
+from jaxquad.studies.tuning.objective import EFFORT_METRICS, make_objective
 from jaxquad.studies.tuning.result import TuningResult
 
 VALIDATION_KEYS = (
@@ -26,7 +26,9 @@ VALIDATION_KEYS = (
     "settling_time",
     "max_position_error",
     "diverged",
+    *EFFORT_METRICS,
 )
+"""The rows of the validation tables (the effort metrics where the document has them)."""
 NOMINAL_SPREADS = tuple(k for k in PLANT_SPREADS if k != "noise")
 """The [tuning] spreads of the plant (the sensor noise is the loop's, and stays)."""
 
@@ -104,6 +106,8 @@ def validation_table(doc: dict, key: str = "validation") -> str:
     v = doc[key]
     rows = [("validation" if key == "validation" else "nominal plant", "start", "tuned", "change")]
     for k in VALIDATION_KEYS:
+        if k not in v["initial"]:
+            continue
         a, b = v["initial"][k], v["tuned"][k]
         change = f"{100.0 * (b - a) / a:+.1f} %" if isinstance(a, float) and isinstance(b, float) and a else "-"
         rows.append((k, _fmt(a), _fmt(b), change))
@@ -119,6 +123,8 @@ def evaluation_table(doc: dict) -> str:
     rows += [(k, _fmt(a), _fmt(g["evaluated"].get(k))) for k, a in g["scenario"].items()]
     rows += [("", "", ""), ("validation", "scenario", "evaluated")]
     for k in VALIDATION_KEYS:
+        if k not in v["scenario"]:
+            continue
         a, b = v["scenario"][k], v["evaluated"][k]
         change = f" ({100.0 * (b - a) / a:+.1f} %)" if isinstance(a, float) and isinstance(b, float) and a else ""
         rows.append((k, _fmt(a), _fmt(b) + change))

@@ -1,10 +1,12 @@
-"""Whether a path can be flown over [0, horizon]: f_r > 0 (3.10) and r33 > -1 (3.11) at every t, and f_min.
+"""Whether a path can be flown over [0, horizon]: f_r > 0 (3.10) and r33 > -1 (3.11) at every t, f_r within what
+the vehicle's rotors give, and f_min.
 
 The circle, the lemniscate and hover have closed forms (their `extremes` methods, jaxquad.model.reference). Any other
 path is sampled here, on a grid that cannot skip a minimum: the grid is doubled until the number of sampled minima of
 f_r and of 1 + r33 stops changing and at least 16 samples separate them (so that it resolves the path's own
 oscillations), and every sampled minimum is then refined by bisection on the time derivative. A feature narrower than
-the grid that adds no sampled minimum could still be missed; the closed forms have no such gap. Host-side: this runs
+the grid that adds no sampled minimum could still be missed; the closed forms have no such gap. f_r's maxima are found
+the same way, as the minima of -f_r. Host-side: this runs
 once, before a flight is compiled.
 """
 
@@ -48,6 +50,10 @@ class Extremes(NamedTuple):
     """Where 1 + r33 is smallest [s]."""
     t_not_finite: float | None
     """The first sampled time at which the path or its derivatives are not finite; None if there is none."""
+    f_max: float | Array
+    """max f_r [N]."""
+    t_f_max: float | Array
+    """Where f_r is largest [s]."""
 
 
 def _thrust_and_tilt(path, model: QuadrotorModel, t: Array) -> tuple[Array, Array, Array]:
@@ -72,12 +78,12 @@ def _samples(path, model: QuadrotorModel, ts: Array) -> tuple[Array, Array, Arra
 
 @jax.jit
 def _refine(path, model: QuadrotorModel, lo: Array, hi: Array, which: Array) -> Array:
-    """The times in [lo, hi] where the derivative of f_r (which = 0) or of 1 + r33 (which = 1) changes sign from
-    negative to positive, by bisection: one per bracket."""
+    """The times in [lo, hi] where the derivative of f_r (which = 0), of 1 + r33 (which = 1) or of -f_r (which = 2)
+    changes sign from negative to positive, by bisection: one per bracket."""
 
     def slope(t, k):
         tangents = jax.jvp(lambda s: _thrust_and_tilt(path, model, s)[:2], (t,), (jnp.ones_like(t),))[1]
-        return jnp.where(k == 0, tangents[0], tangents[1])
+        return jnp.where(k == 0, tangents[0], jnp.where(k == 1, tangents[1], -tangents[0]))
 
     def step(_, bracket):
         a, b = bracket
@@ -131,8 +137,9 @@ def sampled_extremes(path, model: QuadrotorModel, horizon: float) -> Extremes:
     ts, (f, df, tilt, dtilt, finite) = _grid(path, model, float(horizon))
     if not finite.all():
         i = int(np.argmin(finite))
-        return Extremes(math.nan, math.nan, math.nan, math.nan, float(ts[i]))
-    brackets = [(i, j, k) for k, slope in enumerate((df, dtilt)) for i, j in zip(*_minima_brackets(slope), strict=True)]
+        return Extremes(math.nan, math.nan, math.nan, math.nan, float(ts[i]), math.nan, math.nan)
+    slopes = (df, dtilt, -df)
+    brackets = [(i, j, k) for k, slope in enumerate(slopes) for i, j in zip(*_minima_brackets(slope), strict=True)]
     times, candidates = ts, [(f, tilt)]
     if brackets:
         first, last, which = (np.array(a) for a in zip(*brackets, strict=True))
@@ -144,5 +151,7 @@ def sampled_extremes(path, model: QuadrotorModel, horizon: float) -> Extremes:
         candidates.append((f_star[ok], tilt_star[ok]))
     f_all = np.concatenate([c[0] for c in candidates])
     tilt_all = np.concatenate([c[1] for c in candidates])
-    i, j = int(np.argmin(f_all)), int(np.argmin(tilt_all))
-    return Extremes(float(f_all[i]), float(times[i]), float(tilt_all[j]), float(times[j]), None)
+    i, j, k = int(np.argmin(f_all)), int(np.argmin(tilt_all)), int(np.argmax(f_all))
+    return Extremes(
+        float(f_all[i]), float(times[i]), float(tilt_all[j]), float(times[j]), None, float(f_all[k]), float(times[k])
+    )

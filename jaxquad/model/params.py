@@ -1,4 +1,5 @@
-"""Rigid-body parameters of the quadrotor: the Parrot Mambo preset, with a unit and a source on every field."""
+"""Rigid-body parameters of the quadrotor: the Parrot Mambo and the Crazyflie 2.1 presets, with a unit and a source on
+every field."""
 
 from __future__ import annotations
 
@@ -70,8 +71,14 @@ MAMBO_SIMULINK: dict[str, Any] = dict(m=0.063, J=(5.82857e-5, 7.16914e-5, 1.0e-4
 """The Mambo of MathWorks' asbQuadcopter model files (tasks/vehicleVars.m); the thesis rounds J to 3 digits."""
 
 
+CRAZYFLIE_2_1: dict[str, Any] = dict(m=0.027, J=(1.4e-5, 1.4e-5, 2.17e-5), g=9.81)
+"""The Bitcraze Crazyflie 2.1: 27 g (Bitcraze's datasheet), J = diag(1.4e-5, 1.4e-5, 2.17e-5) kg m^2 (Foerster's
+2015 identification of the Crazyflie 2.0, 1.395e-5, 1.436e-5 and 2.173e-5, rounded)."""
+
 MAMBO_SOURCES: dict[str, dict[str, Any]] = {"thesis": MAMBO_THESIS, "simulink": MAMBO_SIMULINK}
 """The Mambo's numbers by [model] source."""
+MODEL_SOURCES: dict[str, dict[str, Any]] = MAMBO_SOURCES | {"crazyflie-2.1": CRAZYFLIE_2_1}
+"""Every [model] and [plant] source: the Mambo's and the Crazyflie's (a [vehicle]'s default source)."""
 
 
 def mambo(source: str = "thesis") -> QuadrotorModel:

@@ -1,9 +1,10 @@
 """The plant's rotors (the controller does not know them): the asbQuadcopter rotor block, with blade flapping, and
 a first-order motor lag.
 
-The commanded (f, tau) is mixed to rotor thrust commands T_c = M^-1 [f; tau] (jaxquad.model.rotors' X layout),
-limited smoothly to the thrusts of the motor commands 10 to 500 (the block's saturation), and taken to the rotor speed
-command w_c = sqrt(T_c / b) (the block's command to w^2). With a motor lag the rotor speeds are plant states,
+The commanded (f, tau) is mixed to rotor thrust commands T_c = M^-1 [f; tau] (the vehicle's layout,
+jaxquad.model.vehicle), limited smoothly to the vehicle's [min_rotor_thrust, max_rotor_thrust] (on the Mambo the
+block's saturation of the motor commands 10 to 500), and taken to the rotor speed command w_c = sqrt(T_c / b) (the
+block's command to w^2). With a motor lag the rotor speeds are plant states,
 w' = (w_c - w) / tau_m (RotorPy's motor model); without, w = w_c. Rotor i at D_i = (x_i, y_i, h) in body axes gives
 the thrust b w_i^2 along its tip-path plane, its drag torque s_i k w_i^2 about body z, and the moment D_i x F_i of its
 thrust. With flapping off the thrust is along -z and the wrench is M T, the mixer's: the rigid body (3.24) with ideal
@@ -29,18 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.core.errors import JaxquadError
-from jaxquad.model.rotors import (
-    AIR_DENSITY,
-    ARM,
-    COMMAND_RANGE,
-    COMMAND_TO_W2,
-    LAYOUT,
-    RADIUS,
-    THRUST_COEFFICIENT,
-    Rotors,
-    mambo_rotors,
-    smooth_clip,
-)
+from jaxquad.model.rotors import AIR_DENSITY, RADIUS, Rotors, smooth_clip
+from jaxquad.model.vehicle import MAMBO, Vehicle
 
 Array = jax.Array
 
@@ -52,8 +43,6 @@ THETA_1 = np.deg2rad(6.8) - THETA_0
 """Blade twist theta_1 = theta_tip - theta_0 [rad] (Rotor.thetaTip 6.8 deg)."""
 LIFT_SLOPE, CHORD, BLADE_MASS = 5.5, 0.008, 3.75e-4
 """Blade lift slope a [1/rad], chord c [m] and mass [kg] (Rotor.a, Rotor.chord, Rotor.bladeMass)."""
-MAX_ROTOR_SPEED = float(np.sqrt(COMMAND_RANGE[1] * COMMAND_TO_W2))
-"""The rotor speed of the highest motor command [rad/s] (2631)."""
 LOCK_NUMBER = AIR_DENSITY * LIFT_SLOPE * CHORD * RADIUS**4 / (BLADE_MASS * RADIUS**2 / 4.0)
 """gamma = rho a c R^4 / I_b with I_b = m_b R^2 / 4 (Rotor.lock; hub inertia 0): 0.605."""
 
@@ -88,19 +77,27 @@ class Propulsion(eqx.Module):
     """Whether the rotor speeds lag their command (plant state w)."""
 
 
-def mambo_propulsion(motor_time_constant: float = 0.0, blade_flapping: bool = False) -> Propulsion:
-    """The Mambo's rotors (jaxquad.model.rotors' constants) with a motor lag of motor_time_constant [s] (0: none)
-    and, if blade_flapping, the rotor block's flapping."""
+def propulsion(vehicle: Vehicle = MAMBO, motor_time_constant: float = 0.0, blade_flapping: bool = False) -> Propulsion:
+    """The vehicle's rotors (jaxquad.model.vehicle) with a motor lag of motor_time_constant [s] (0: none) and, if
+    blade_flapping, the rotor block's flapping (the Mambo's blades only).
+
+    Raises:
+        JaxquadError: a negative time constant, or flapping on a vehicle whose blades are not the Mambo's.
+    """
     if not motor_time_constant >= 0:
         raise JaxquadError(f"motor_time_constant must be >= 0 s, got {motor_time_constant}")
-    xy = ARM * np.sqrt(2.0) / 2.0 * np.asarray(LAYOUT)
-    positions = np.concatenate([xy, np.full((4, 1), ROTOR_HEIGHT)], axis=1)
+    if blade_flapping and vehicle.name != MAMBO.name:
+        raise JaxquadError(
+            f"blade_flapping needs the blade constants (Lock number, pitch, radius), known here for the Mambo only, "
+            f"not the {vehicle.name}: set [plant] blade_flapping = false"
+        )
+    positions = np.concatenate([vehicle.positions, np.full((4, 1), ROTOR_HEIGHT)], axis=1)
     f64 = lambda v: jnp.asarray(np.asarray(v, dtype=np.float64))  # noqa: E731
     flapping = Flapping(lock=f64(LOCK_NUMBER), pitch=f64(8.0 / 3.0 * THETA_0 + 2.0 * THETA_1), radius=f64(RADIUS))
     return Propulsion(
-        rotors=mambo_rotors(),
-        b=f64(THRUST_COEFFICIENT),
-        min_thrust=f64(COMMAND_RANGE[0] * COMMAND_TO_W2 * THRUST_COEFFICIENT),
+        rotors=vehicle.rotors(),
+        b=f64(vehicle.thrust_coefficient),
+        min_thrust=f64(vehicle.min_rotor_thrust),
         positions=f64(positions),
         time_constant=f64(motor_time_constant),
         flapping=flapping if blade_flapping else None,

@@ -57,8 +57,9 @@ class Circle(eqx.Module):
 
     def extremes(self, model: QuadrotorModel, horizon: float) -> Extremes:
         """Closed forms over [0, horizon]. g e3 - rho_r'' = [A cos, A sin, q] with A = a w^2 and q = g + c sin(w t),
-        c = z_sign b w^2: f_r = m sqrt(A^2 + q^2) and r33 = q / sqrt(A^2 + q^2), which grows with q. So both follow
-        from the range [q_lo, q_hi] of q, that is of sin(w t) over [0, w horizon]."""
+        c = z_sign b w^2: f_r = m sqrt(A^2 + q^2) and r33 = q / sqrt(A^2 + q^2), which grows with q. So all three
+        follow from the range [q_lo, q_hi] of q, that is of sin(w t) over [0, w horizon]: f_r's largest is at the end
+        of that range farther from 0."""
         w = self.rate
         w2 = w**2
         A = self.radius * w2
@@ -78,7 +79,12 @@ class Circle(eqx.Module):
         t_f = jnp.where(q_lo > 0.0, t_q_lo, t_cross)
         norm = jnp.sqrt(A**2 + q_lo**2)
         tilt = jnp.where(norm > 0.0, 1.0 + q_lo / jnp.where(norm > 0.0, norm, 1.0), 0.0)
-        return Extremes(model.m * jnp.sqrt(A**2 + distance**2), t_f, tilt, t_q_lo, None)
+        q_hi, t_q_hi = jnp.where(rising, model.g + c * s_hi, model.g + c * s_lo), jnp.where(rising, t_hi, t_lo)
+        top = jnp.abs(q_hi) >= jnp.abs(q_lo)
+        f_max = model.m * jnp.sqrt(A**2 + jnp.where(top, q_hi, q_lo) ** 2)
+        return Extremes(
+            model.m * jnp.sqrt(A**2 + distance**2), t_f, tilt, t_q_lo, None, f_max, jnp.where(top, t_q_hi, t_q_lo)
+        )
 
 
 class Hover(eqx.Module):
@@ -92,7 +98,9 @@ class Hover(eqx.Module):
 
     def extremes(self, model: QuadrotorModel, horizon: float) -> Extremes:
         """f_r = m g and r33 = 1 at every t."""
-        return Extremes(model.m * model.g, jnp.zeros(()), jnp.full((), 2.0), jnp.zeros(()), None)
+        return Extremes(
+            model.m * model.g, jnp.zeros(()), jnp.full((), 2.0), jnp.zeros(()), None, model.m * model.g, jnp.zeros(())
+        )
 
 
 class Lemniscate(eqx.Module):
@@ -123,19 +131,22 @@ class Lemniscate(eqx.Module):
         """Closed forms over [0, horizon]. With A = a w^2 and u = sin^2(w t), ||rho_r''||^2 = A^2 F(u) with
         F(u) = cos^2 (1 + 16 sin^2) = (1 - u)(1 + 16 u): f_r = m sqrt(g^2 + A^2 F), r33 = g / sqrt(g^2 + A^2 F) > 0.
         F is concave in u, and u runs over [0, u_end], u_end = sin^2(min(w horizon, pi/2)): F's minimum is at an end
-        (0 at w t = pi/2), its maximum 289/64 at u = 15/32 or at u_end."""
+        (0 at w t = pi/2), its maximum 289/64 at u = 15/32 or at u_end: f_r is largest, and r33 smallest, there."""
         A = self.radius * self.rate**2
         theta = jnp.minimum(self.rate * horizon, 0.5 * jnp.pi)
         u_end = jnp.sin(theta) ** 2
         F = lambda u: (1.0 - u) * (1.0 + 16.0 * u)  # noqa: E731
         F_min = jnp.minimum(1.0, F(u_end))
         u_max = jnp.minimum(u_end, 15.0 / 32.0)
+        t_max = jnp.arcsin(jnp.sqrt(u_max)) / self.rate
         return Extremes(
             model.m * jnp.sqrt(model.g**2 + A**2 * F_min),
             jnp.where(F(u_end) < 1.0, theta / self.rate, 0.0),
             1.0 + model.g / jnp.sqrt(model.g**2 + A**2 * F(u_max)),
-            jnp.arcsin(jnp.sqrt(u_max)) / self.rate,
+            t_max,
             None,
+            model.m * jnp.sqrt(model.g**2 + A**2 * F(u_max)),
+            t_max,
         )
 
 
@@ -346,9 +357,12 @@ def reference_torque(model: QuadrotorModel, ref: ReferenceState) -> Array:
     return model.J @ ref.omega_r_dot - skew(model.J @ ref.omega_r) @ ref.omega_r
 
 
-def check_feasible(path: PathFunction, model: QuadrotorModel, horizon: float) -> Extremes:
+def check_feasible(
+    path: PathFunction, model: QuadrotorModel, horizon: float, max_thrust: float | None = None
+) -> Extremes:
     """Raise InfeasiblePathError unless f_r > 0 and r33 > -1 at every t in [0, horizon] (from the path's extremes:
-    closed forms, or a grid that resolves its minima); else return those extremes.
+    closed forms, or a grid that resolves its extremes), and f_r < max_thrust [N] where given (the vehicle's four
+    rotors together, jaxquad.model.vehicle.Vehicle.max_total_thrust); else return those extremes.
 
     Also raises ValueError if the path does not return a finite NED position of shape (3,).
     """
@@ -370,14 +384,24 @@ def check_feasible(path: PathFunction, model: QuadrotorModel, horizon: float) ->
             f"infeasible path: r33 = {tilt - 1.0:.6g} <= -1 at t = {t_tilt:.6g} s (a descent faster than free fall "
             f"needs the drone upside down, where (3.11) is singular). Slow the path's descent below g."
         )
+    f_max = float(ex.f_max)
+    if max_thrust is not None and f_max >= (1.0 - MARGIN) * max_thrust:
+        raise InfeasiblePathError(
+            f"infeasible path: f_r = {f_max:.4g} N at t = {float(ex.t_f_max):.6g} s, more than the vehicle's four "
+            f"rotors give together ({max_thrust:.4g} N, {max_thrust / float(model.m * model.g):.3g} times the "
+            f"weight {float(model.m * model.g):.4g} N). Slow the path down or shrink it."
+        )
     return ex
 
 
-def make_reference(path: PathFunction, model: QuadrotorModel, horizon: float) -> Reference:
-    """Check the path over [0, horizon] and pair it with f_min (for k_inf of (4.14)/(4.15)).
+def make_reference(
+    path: PathFunction, model: QuadrotorModel, horizon: float, max_thrust: float | None = None
+) -> Reference:
+    """Check the path over [0, horizon] (against the vehicle's max_thrust [N] where given) and pair it with f_min
+    (for k_inf of (4.14)/(4.15)).
 
     Raises:
-        InfeasiblePathError: f_r <= 0 or r33 <= -1 somewhere on the horizon.
+        InfeasiblePathError: f_r <= 0, r33 <= -1 or f_r >= max_thrust somewhere on the horizon.
     """
-    f_min = check_feasible(path, model, horizon).f_min
+    f_min = check_feasible(path, model, horizon, max_thrust).f_min
     return Reference(path=path, f_min=jnp.asarray(f_min), horizon=float(horizon))

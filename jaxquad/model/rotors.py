@@ -1,4 +1,5 @@
-"""The Mambo's four rotors: (f, tau) mixed to rotor thrusts in its X layout, each limited to what a rotor gives.
+"""A quadrotor's four rotors: (f, tau) mixed to rotor thrusts, each limited to what a rotor gives; and the Mambo's
+rotor constants (jaxquad.model.vehicle.MAMBO is made of them).
 
 Constants: asbQuadcopter's tasks/vehicleVars.m (docs/model.md section 8): arm d = 0.0624 m, rotor radius
 0.033 m, Ct = 0.0107, Cq = Ct sqrt(Ct / 2), motor command 10..500 times commandToW2Gain 13840.8.
@@ -55,16 +56,15 @@ class Rotors(eqx.Module):
     """Width of the smooth saturation's corners [N]."""
 
 
-def mambo_rotors(arm: float = ARM, max_thrust: float = MAX_THRUST, smoothing_fraction: float = 0.01) -> Rotors:
-    """The Mambo's rotors; corners of the smooth saturation `smoothing_fraction` of max_thrust wide."""
-    if not (arm > 0 and max_thrust > 0 and smoothing_fraction > 0):
-        raise JaxquadError(
-            f"arm, max_thrust and smoothing_fraction must be positive, got {arm}, {max_thrust}, {smoothing_fraction}"
-        )
-    xy = arm * np.sqrt(2.0) / 2.0
-    pos = xy * np.asarray(LAYOUT)
+def make_rotors(positions, spin, torque_to_thrust: float, max_thrust: float, smoothing_fraction: float = 0.01) -> Rotors:
+    """The mixer of rotors at `positions` (4, 2) [m] (body x, y) spinning `spin` (+-1 each), with drag torque
+    torque_to_thrust per newton [m] and limits [0, max_thrust] [N]; the smooth saturation's corners
+    smoothing_fraction of max_thrust wide (jaxquad.model.vehicle.Vehicle.rotors)."""
+    if not smoothing_fraction > 0:
+        raise JaxquadError(f"smoothing_fraction must be positive, got {smoothing_fraction}")
+    pos = np.asarray(positions, dtype=np.float64)
     # Thrust T_i along -z at (x_i, y_i, 0): torque (x_i, y_i, 0) x (0, 0, -T_i) = (-y_i T_i, x_i T_i, 0).
-    mixer = np.stack([np.ones(4), -pos[:, 1], pos[:, 0], TORQUE_TO_THRUST * np.asarray(DIRECTIONS)])
+    mixer = np.stack([np.ones(4), -pos[:, 1], pos[:, 0], torque_to_thrust * np.asarray(spin, dtype=np.float64)])
     f64 = lambda v: jnp.asarray(np.asarray(v, dtype=np.float64))  # noqa: E731
     return Rotors(mixer=f64(mixer), max_thrust=f64(max_thrust), smoothing=f64(smoothing_fraction * max_thrust))
 

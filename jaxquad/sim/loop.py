@@ -22,7 +22,9 @@ from jaxquad.control.base import ControlArgs, Controller
 from jaxquad.core.parallel import varying_with
 from jaxquad.core.so3 import newton_schulz
 from jaxquad.model.dynamics import PlantState
+from jaxquad.model.rotors import Rotors
 from jaxquad.model.sensors import Measurement
+from jaxquad.model.vehicle import MAMBO
 from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.settings import LoopParams, Simulation
 
@@ -55,6 +57,9 @@ class Loop(eqx.Module):
     sim: Simulation = eqx.field(static=True)
     fleet: Fleet = eqx.field(default=ONE, kw_only=True)
     """The drones the controller steers (one, or a formation's N on a leading axis)."""
+    rotors: Rotors = eqx.field(default_factory=MAMBO.rotors, kw_only=True)
+    """The vehicle's rotors, whose limits the effort metrics count against (jaxquad.sim.metrics); the sampled loop
+    limits its commands by hardware.rotors."""
 
     @abc.abstractmethod
     def init(self, params: LoopParams, x0: PlantState, c0: Any, key: Array | None) -> Any:

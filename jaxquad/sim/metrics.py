@@ -1,4 +1,6 @@
-"""Tracking metrics: the error measure (4.3), the time-averaged position error, the 2 % settling time, SO(3) drift."""
+"""Tracking metrics: the error measure (4.3), the time-averaged position error, the 2 % settling time, overshoot,
+SO(3) drift, and the control effort: RMS and peak thrust and torques, the rotor thrusts and the time at their
+limits."""
 
 from __future__ import annotations
 
@@ -9,12 +11,14 @@ import numpy as np
 
 from jaxquad.control.base import TrackingErrors
 from jaxquad.core.so3 import orthonormality_defect, rotation_angle
+from jaxquad.model.rotors import Rotors
 
 Array = jax.Array
 
 
 class Series(eqx.Module):
-    """Scalar time series of one rollout, each (T,)."""
+    """Time series of one rollout, each (T,) but for the vectors tau (T, 3), position_offset (T, 3) and
+    rotor_thrust (T, 4); a formation's carry a drone axis after the time axis."""
 
     position_error: Array
     """||rho - rho_r|| [m]."""
@@ -31,10 +35,21 @@ class Series(eqx.Module):
     """||tau|| [N m]."""
     rotation_defect: Array
     """||R^T R - I||_F of the simulated attitude."""
+    tau: Array
+    """The commanded torque (tau_x, tau_y, tau_z) in body axes [N m]."""
+    position_offset: Array
+    """rho - rho_r in the inertial frame (NED) [m]."""
+    rotor_thrust: Array
+    """The rotor thrusts T = M^-1 [f; tau] that the command asks of the vehicle's four rotors [N] (before any
+    limit)."""
+    at_rotor_limit: Array
+    """1 where a commanded rotor thrust lies outside [0, max_rotor_thrust], else 0."""
 
 
-def series_at(err: TrackingErrors, R: Array) -> Series:
-    """The Series entries at one instant, from the controller's errors and the simulated attitude R."""
+def series_at(err: TrackingErrors, R: Array, position_offset: Array, rotors: Rotors) -> Series:
+    """The Series entries at one instant, from the controller's errors, the simulated attitude R, rho - rho_r and
+    the vehicle's rotors (jaxquad.model.rotors)."""
+    T = jnp.linalg.solve(rotors.mixer, jnp.concatenate([err.f[None], err.tau]))
     rho_e_norm = jnp.linalg.norm(err.rho_e)
     nu_e_norm = jnp.linalg.norm(err.nu_e)
     angle = rotation_angle(err.R_e)
@@ -49,6 +64,10 @@ def series_at(err: TrackingErrors, R: Array) -> Series:
         f=err.f,
         tau_norm=jnp.linalg.norm(err.tau),
         rotation_defect=orthonormality_defect(R),
+        tau=err.tau,
+        position_offset=position_offset,
+        rotor_thrust=T,
+        at_rotor_limit=jnp.any((T < 0.0) | (T > rotors.max_thrust)).astype(T.dtype),
     )
 
 
@@ -93,6 +112,31 @@ class Metrics(eqx.Module):
     """Largest ||R^T R - I||_F over the run."""
     diverged: Array
     """The solver failed, a state became non-finite, or the position error left the divergence bound."""
+    overshoot: Array
+    """How far the drone passes the reference along its start's offset e0 = rho(0) - rho_r(0), as a fraction of
+    ||e0||: max over t of max(0, -e(t) . e0) / ||e0||^2 with e = rho - rho_r (a step response's overshoot; 0 for a
+    start on the path) [-]."""
+    rms_thrust: Array
+    """sqrt of the time average of f^2 [N]."""
+    peak_thrust: Array
+    """Largest f [N]."""
+    rms_torque: Array
+    """(3,): sqrt of the time average of tau_i^2 per body axis [N m]."""
+    peak_torque: Array
+    """(3,): largest |tau_i| per body axis [N m]."""
+    peak_rotor_thrust: Array
+    """Largest commanded rotor thrust [N] (against the vehicle's max_rotor_thrust)."""
+    time_at_rotor_limits: Array
+    """Time during which a commanded rotor thrust lies outside [0, max_rotor_thrust] [s] (trapezoidal on the output
+    samples)."""
+
+
+def overshoot(s: Series) -> Array:
+    """Metrics.overshoot from the series' position_offset (T, 3)."""
+    e0 = s.position_offset[0]
+    scale = jnp.dot(e0, e0)
+    passed = jnp.max(jnp.maximum(-(s.position_offset @ e0), 0.0))
+    return jnp.where(scale > 0.0, passed / jnp.where(scale > 0.0, scale, 1.0), 0.0)
 
 
 def summarize(ts: Array, s: Series, solver_failed: Array, divergence_bound: float) -> Metrics:
@@ -111,15 +155,30 @@ def summarize(ts: Array, s: Series, solver_failed: Array, divergence_bound: floa
         mean_error_measure=time_average(ts, s.error_measure),
         max_rotation_defect=jnp.max(s.rotation_defect),
         diverged=diverged,
+        overshoot=overshoot(s),
+        rms_thrust=jnp.sqrt(time_average(ts, s.f**2)),
+        peak_thrust=jnp.max(s.f),
+        rms_torque=jnp.sqrt(jax.vmap(lambda x: time_average(ts, x**2), 1)(s.tau)),
+        peak_torque=jnp.max(jnp.abs(s.tau), axis=0),
+        peak_rotor_thrust=jnp.max(s.rotor_thrust),
+        time_at_rotor_limits=jnp.trapezoid(s.at_rotor_limit, ts),
     )
 
 
 def pooled(m: Metrics) -> Metrics:
     """A formation's drone metrics (a trailing drone axis) pooled into one member's: the means of the time-averaged
-    and final errors, the largest of the largest errors, defects and settling times; settled if every drone is,
-    diverged if any is."""
+    and final errors, the RMS efforts and the overshoots, the largest of the largest errors, defects, settling times,
+    peak efforts and times at the rotor limits; settled if every drone is, diverged if any is. The per-axis torques
+    keep their axis last (the drone axis before it)."""
     mean, top = lambda a: jnp.mean(a, axis=-1), lambda a: jnp.max(a, axis=-1)  # noqa: E731
     return Metrics(
+        overshoot=mean(m.overshoot),
+        rms_thrust=mean(m.rms_thrust),
+        peak_thrust=top(m.peak_thrust),
+        rms_torque=jnp.mean(m.rms_torque, axis=-2),
+        peak_torque=jnp.max(m.peak_torque, axis=-2),
+        peak_rotor_thrust=top(m.peak_rotor_thrust),
+        time_at_rotor_limits=top(m.time_at_rotor_limits),
         mean_position_error=mean(m.mean_position_error),
         settling_time=top(m.settling_time),
         settled=jnp.all(m.settled, axis=-1),

@@ -20,7 +20,9 @@ import jax.numpy as jnp
 from jaxquad.control.base import has_state
 from jaxquad.model.aerodynamics import with_gusts
 from jaxquad.model.dynamics import PlantState
+from jaxquad.model.rotors import Rotors
 from jaxquad.model.sensors import Measurement, exact_measurement
+from jaxquad.model.vehicle import MAMBO
 from jaxquad.sim.continuous import AdaptiveLoop, ContinuousLoop
 from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.integrators import FIXED_STEP_SOLVERS
@@ -88,16 +90,20 @@ def make_loop(
     hardware: Hardware | None = None,
     *,
     fleet: Fleet = ONE,
+    rotors: Rotors | None = None,
 ) -> Loop:
     """The closed loop of these settings flying `fleet` (one drone by default; a formation's N under its
     FormationController): the sampled-data loop with `sampling` (and its hardware), else the continuous-time one
-    under its fixed-step or adaptive solver."""
+    under its fixed-step or adaptive solver. rotors: the vehicle's, for the effort metrics (default: the sampled
+    loop's hardware.rotors, else the Mambo's)."""
+    if rotors is None:
+        rotors = MAMBO.rotors() if hardware is None else hardware.rotors
     if sampling is None:
         if sim.solver in FIXED_STEP_SOLVERS:
-            return ContinuousLoop(controller=controller, sim=sim, fleet=fleet)
-        return AdaptiveLoop(controller=controller, sim=sim, fleet=fleet)
+            return ContinuousLoop(controller=controller, sim=sim, fleet=fleet, rotors=rotors)
+        return AdaptiveLoop(controller=controller, sim=sim, fleet=fleet, rotors=rotors)
     assert hardware is not None, "the sampled-data loop needs its hardware (jaxquad.sim.settings.mambo_hardware)"
-    return SampledLoop(controller=controller, sim=sim, fleet=fleet, sampling=sampling, hardware=hardware)
+    return SampledLoop(controller=controller, sim=sim, fleet=fleet, sampling=sampling, hardware=hardware, rotors=rotors)
 
 
 def rollout(
@@ -139,7 +145,8 @@ def rollout(
             (_, rates), _ = tangent(jnp.ones_like(t), *loop.rate(params, t, o, law))
             diag |= {"d" + k: v for k, v in rates.items() if k.startswith("V_")}
         each = loop.fleet.each
-        return each(series_at)(err, o.x.R), diag, each(lambda p: p.position(t))(args.reference.path)
+        rho_r = each(lambda p: p.position(t))(args.reference.path)
+        return each(series_at, (0, 0, 0, None))(err, o.x.R, o.x.rho - rho_r, loop.rotors), diag, rho_r
 
     series, diag, rho_r = jax.vmap(at)(ts, obs)
     formation = None

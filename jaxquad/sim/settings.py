@@ -17,8 +17,9 @@ from jaxquad.core.keys import key
 from jaxquad.core.parallel import per_member
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.model.reference import Reference
-from jaxquad.model.rotors import Rotors, mambo_rotors
+from jaxquad.model.rotors import Rotors
 from jaxquad.model.sensors import SensorModel, mambo_sensors, sensor_model
+from jaxquad.model.vehicle import MAMBO
 from jaxquad.sim.arguments import check_gains
 from jaxquad.sim.integrators import FIXED_STEP_SOLVERS, SOLVERS
 
@@ -220,7 +221,8 @@ class Sampling:
     rotors: bool = key(
         False,
         type="boolean",
-        doc="Mix (f, tau) to the four rotors, each limited to [0, 0.3266 N] (jaxquad.model.rotors).",
+        doc="Mix (f, tau) to the four rotors, each limited to [0, max_rotor_thrust] of [vehicle] (the "
+        "Mambo: 0.3266 N; jaxquad.model.rotors).",
     )
     noise_scale: float = key(1.0, doc="Factor on the Mambo's sensor noise sigmas (0: noise-free).")
 
@@ -266,7 +268,10 @@ class Hardware(eqx.Module):
     rotors: Rotors
 
 
-def mambo_hardware(sampling: Sampling) -> Hardware:
-    """The Mambo's sensors (noise scaled by sampling.noise_scale) and rotors, the estimator calibrated exactly."""
+def mambo_hardware(sampling: Sampling, rotors: Rotors | None = None) -> Hardware:
+    """The Mambo's sensors (noise scaled by sampling.noise_scale), the estimator calibrated exactly, and the vehicle's
+    rotors (default the Mambo's; jaxquad.model.vehicle)."""
     sensors = sensor_model(sampling.Ts, noise_scale=sampling.noise_scale)
-    return Hardware(sensors=sensors, calibration=mambo_sensors(sampling.Ts), rotors=mambo_rotors())
+    return Hardware(
+        sensors=sensors, calibration=mambo_sensors(sampling.Ts), rotors=MAMBO.rotors() if rotors is None else rotors
+    )

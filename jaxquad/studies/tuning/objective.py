@@ -42,6 +42,17 @@ MEMBER_METRICS = (
     "diverged",
 )
 """What the objective reports per member (and, averaged, per batch)."""
+EFFORT_METRICS = (
+    "overshoot",
+    "rms_thrust",
+    "peak_thrust",
+    "rms_torque",
+    "peak_torque",
+    "peak_rotor_thrust",
+    "time_at_rotor_limits",
+)
+"""The engineer's metrics it reports beside them (jaxquad.sim.metrics.Metrics; rms_torque and peak_torque per axis):
+the validation's tables show them."""
 
 
 def cvar(J, alpha: float):
@@ -185,7 +196,7 @@ class Objective(eqx.Module):
             "settling_surrogate": surrogate,
             "max_position_error": m.max_position_error,
             "diverged": m.diverged,
-        }
+        } | {k: getattr(m, k) for k in EFFORT_METRICS}
 
     def members(self, theta: dict[str, Array], batch: TuningBatch) -> dict[str, Array]:
         """Per-member metrics, the batch split over all devices (parallel.sharded_vmap).

@@ -14,7 +14,7 @@ from jaxquad.sim.metrics import over_survivors
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import gain_table
-from jaxquad.studies.tuning.objective import MEMBER_METRICS, Objective, TuningBatch, cvar
+from jaxquad.studies.tuning.objective import EFFORT_METRICS, MEMBER_METRICS, Objective, TuningBatch, cvar
 
 RISK_FIGURES = {"mean": "objective", "cvar": "objective_cvar", "worst": "objective_worst"}
 """[tuning] risk -> the batch figure it is (batch_figures)."""
@@ -22,7 +22,8 @@ RISK_FIGURES = {"mean": "objective", "cvar": "objective_cvar", "worst": "objecti
 
 def batch_figures(per_member: dict, alpha: float) -> dict:
     """Batch figures: the mean objective over all members, their CVaR at alpha and their largest; position error,
-    settling times and largest error over the members that did not diverge; the diverged count."""
+    settling times, largest error and the effort metrics (EFFORT_METRICS) over the members that did not diverge;
+    the diverged count."""
     m = {k: np.asarray(v) for k, v in per_member.items()}
     d = m["diverged"]
     return {
@@ -35,7 +36,15 @@ def batch_figures(per_member: dict, alpha: float) -> dict:
         "settling_surrogate": over_survivors(m["settling_surrogate"], d),
         "max_position_error": over_survivors(m["max_position_error"], d, np.max),
         "diverged": int(np.sum(d)),
-    }
+    } | {k: _effort(m[k], d) for k in EFFORT_METRICS if k in m}
+
+
+def _effort(values: np.ndarray, diverged: np.ndarray):
+    """An effort metric's mean over the members that did not diverge (per axis for the torques); None if all did."""
+    v = values[~diverged.astype(bool)]
+    if not v.size:
+        return None
+    return np.mean(v, axis=0).tolist() if v.ndim > 1 else float(np.mean(v))
 
 
 def candidate(figures: dict) -> dict:
@@ -239,7 +248,7 @@ class TuningResult:
                 "programs": {name: p.timing.as_dict() for name, p in programs.items()},
             },
             per_member={
-                k: {n: np.asarray(v[n]).tolist() for n in MEMBER_METRICS}
+                k: {n: np.asarray(v[n]).tolist() for n in (*MEMBER_METRICS, *EFFORT_METRICS) if n in v}
                 for k, v in (("initial", validation.initial), ("tuned", tuned))
             },
             method=cfg.method,
