@@ -28,19 +28,24 @@ from jaxquad.studies.problem import check_problem
 
 @dataclasses.dataclass
 class ScenarioRun:
+    """What run_scenario returns: the scenario's batch flown, and the time it took."""
+
     scenario: Scenario
+    """The scenario flown."""
     rollout: Rollout
-    """Batched rollout (leading axis: batch member; a single run is a batch of one)."""
+    """Batched rollout (leading axis: batch member; a single run is a batch of one): ts (B, T), a series (B, T)."""
     initial_errors: TrackingErrors
     """The tracking errors at t = 0 from the nominal start ([initial])."""
     compile_s: float
-    """Everything before the first result: trace, lower and compile, or load a saved program and compile."""
+    """Everything before the first result [s]: trace, lower and compile, or load a saved program and compile."""
     run_s: float
+    """The compiled program's run [s]."""
     program: ProgramTiming | None = None
     """Where compile_s went, and whether the program was loaded from the program folder."""
 
     @property
     def batch_size(self) -> int:
+        """B, the members flown."""
         return int(self.rollout.metrics.diverged.shape[0])
 
 

@@ -59,17 +59,23 @@ class Scenario:
     """A resolved, checked scenario: everything a rollout needs."""
 
     name: str
+    """The preset's name, else the scenario's `name` key (without one: a file's stem, a dict's "scenario")."""
     resolved: dict
     """The scenario as plain values with every default filled in (what a JSON output records)."""
     controller: StateFeedback | OutputFeedback | FormationController
+    """[controller]'s controller (a formation's FormationController over its drones)."""
     params: LoopParams
+    """Gains, plant, nominal model and reference (a formation's: a leading drone axis on each)."""
     initial: PlantState
+    """The nominal start, [initial] (a formation's: a leading drone axis)."""
     controller_initial: EstimatorState | None
     """The output-feedback estimator at t = 0 (None for state feedback)."""
     altitude_initial: AltitudeErrorState | None
     """The reduced altitude system's start, for [controller] loop = 'altitude' (None otherwise)."""
     simulation: Simulation
+    """[simulation]."""
     batch: BatchSpec | None
+    """[batch] (None: one run from initial)."""
     sampling: Sampling | None = None
     """The sampled-data loop of [sampling] (None: continuous time)."""
     hardware: Hardware | None = None

@@ -143,6 +143,7 @@ class UserPath(eqx.Module):
     """Any four times differentiable user function t -> rho_r(t) (NED, (3,) [m]), written in jax.numpy."""
 
     fn: Callable[[Array], Array] = eqx.field(static=True)
+    """t -> rho_r(t) (static: part of the compiled program)."""
 
     def position(self, t: Array) -> Array:
         return self.fn(t)
@@ -230,6 +231,7 @@ def circle(center=(0.0, 0.0), radius=1.0, rate=1.0, altitude=1.5, z_amplitude=1.
 
 
 def hover(point=(0.0, 0.0, -1.0)) -> Hover:
+    """Hovering at point, NED (3,) [m] (the default: 1 m above the origin)."""
     return Hover(jnp.asarray(point, dtype=jnp.float64))
 
 
@@ -244,6 +246,7 @@ class Reference(eqx.Module):
     """What a tracking controller is given of the task: the path, and f_min = min_t f_r for k_inf (4.14)/(4.15)."""
 
     path: PathFunction
+    """The path rho_r(t): a Circle, Hover, Lemniscate, UserPath or OffsetPath."""
     f_min: Array
     """min over the horizon of f_r [N]."""
     horizon: float = eqx.field(static=True)

@@ -14,17 +14,20 @@ Array = jax.Array
 
 
 class Series(eqx.Module):
-    """Scalar time series of one rollout, each (T,)."""
+    """Scalar time series of one rollout at its output times, each (T,) (Rollout.series)."""
 
     position_error: Array
     """||rho - rho_r|| [m]."""
     error_measure: Array
     """(4.3): ||rho_e|| + ||nu_e|| + ||log R_e|| + ||omega_e||."""
     rho_e_norm: Array
+    """||rho_e|| (4.4) [m]."""
     nu_e_norm: Array
+    """||nu_e|| (4.4) [m/s]."""
     angle_R_e: Array
     """||log R_e|| [rad] (the rotation angle, MATLAB's norm(logm(R_e)))."""
     omega_e_norm: Array
+    """||omega_e|| [rad/s]."""
     f: Array
     """Thrust [N]."""
     tau_norm: Array
@@ -75,7 +78,7 @@ def settling_time(ts: Array, err: Array, fraction: float = 0.02, scale: Array | 
 
 
 class Metrics(eqx.Module):
-    """Summary of one rollout."""
+    """Summary of one rollout, each field a scalar (Rollout.metrics)."""
 
     mean_position_error: Array
     """Time average of ||rho - rho_r|| over the run [m]."""

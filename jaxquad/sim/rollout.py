@@ -37,26 +37,31 @@ law's evaluation there (controller.law)."""
 
 
 class Rollout(eqx.Module):
-    """Result of one rollout (leading batch axis on every leaf for a batch)."""
+    """Result of one rollout (leading batch axis B on every leaf for a batch: ts (B, T), a metric (B,))."""
 
     ts: Array
-    """Sample times (T,) [s]."""
+    """Output times (T,) [s]: 0, output_dt, ..., duration."""
     series: Series
+    """The tracking series at ts, each (T,) (jaxquad.sim.metrics.Series)."""
     metrics: Metrics
+    """The run's summary, each a scalar (jaxquad.sim.metrics.Metrics)."""
     diagnostics: dict
-    """The observer's series at ts, each (T,) (empty without an observer)."""
+    """The observer's series at ts, each (T,) (empty without an observer): output feedback's V_5_9, B_1, V_5_27,
+    B_2 and estimation errors (jaxquad.analysis.lyapunov.diagnostics), and dV_* along a continuous loop."""
     x: PlantState | None
-    """Plant states at ts (leading axis T), if kept."""
+    """Plant states at ts (leading axis T: rho (T, 3) [m], R (T, 3, 3), ...), if kept."""
     controller_state: Any
-    """Controller states at ts, if kept (None for a controller without state)."""
+    """Controller states at ts (leading axis T), if kept (None for a controller without state)."""
     rho_r: Array | None
     """Reference positions at ts (T, 3) [m], if kept."""
     num_steps: Array
-    """Solver steps taken (samples, for the sampled-data loop)."""
+    """Solver steps taken over the run, a scalar (samples, for the sampled-data loop)."""
     measured: Measurement | None = None
-    """Sampled-data loop: what the controller measured at the last sample before each of ts, if kept."""
+    """Sampled-data loop: what the controller measured at the last sample before each of ts (leading axis T), if
+    kept."""
     rotor_saturation: Array | None = None
-    """Sampled-data loop with rotors: the fraction of samples at which a rotor command was out of its range."""
+    """Sampled-data loop: the fraction of samples at which a rotor command was out of its range, a scalar (0
+    without [sampling] rotors)."""
     formation: FormationMetrics | None = None
     """A formation's own measures (jaxquad.sim.metrics.formation_metrics), None for one drone. A formation's
     series, metrics, states and reference carry a drone axis (after the time axis where there is one)."""

@@ -151,10 +151,12 @@ class Simulation:
 
     @property
     def n_outputs(self) -> int:
+        """T, the output samples: duration / output_dt + 1."""
         return round(self.duration / self.output_dt) + 1
 
     @property
     def ts(self) -> Array:
+        """The output times (T,) [s]: 0, output_dt, ..., duration."""
         return jnp.arange(self.n_outputs) * self.output_dt
 
 

@@ -448,7 +448,10 @@ def sweep(
     overwrite: bool = False,
 ) -> dict:
     """Run a sweep of scenario from Python: spec is a [sweep] table as a dict (the same keys and checks as in a
-    scenario file), a SweepSpec, or None for the scenario's own [sweep]. Returns what sweep.json holds (run_sweep).
+    scenario file), a SweepSpec, or None for the scenario's own [sweep]. Returns what sweep.json holds (run_sweep):
+    {"scenario" (resolved), "names" (the swept columns), "kind", "base_point" (the scenario's own value of each
+    column), "points" (one row per point: "point", each column's value, "members", "diverged", and METRIC_mean,
+    METRIC_max, METRIC_p50 and METRIC_p90 of each metric over the members that did not diverge), "timing"}.
 
     Raises:
         ScenarioError: a bad [sweep] key or value, or no [sweep] anywhere.

@@ -107,7 +107,11 @@ def convergence(
 ) -> dict:
     """The convergence study of problem from Python: section is a [convergence] table (its keys and checks as in a
     scenario file) over the problem's own; with adversarial_searches = K, then the search from its K worst starts.
-    Returns the study's document, whose `per_start` holds every start's arrays."""
+    Returns the study's document (study.summarize): "counts" and "fractions" of each outcome (OUTCOMES),
+    "time_to_converge" percentiles [s], the starts "by_attitude_angle", "by_position_error" and "by_class", the
+    "equilibria", the "worst" starts, "per_start" (every start's arrays, each (samples,): its class, outcome and
+    RESULTS), "scenario", "samples", "settings", "criterion", "timing", "wall_s", and "adversarial" with
+    adversarial_searches."""
     check_problem(problem, "convergence")
     return convergence_study(
         problem,

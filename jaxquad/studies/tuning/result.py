@@ -175,9 +175,13 @@ class TuningResult:
     """What a finished (or interrupted) run has: the gains, the history, validation before and after."""
 
     theta: dict
+    """The returned parameters {tuned name: array}, 0 at the starting gains (jaxquad.studies.tuning.gain_map)."""
     steps_done: int
+    """Training steps in the history (an earlier session's included, on resume)."""
     initial_gains: dict
+    """The starting gains as [gains] keys {name: number or list} (gain_map.gain_table)."""
     tuned_gains: dict
+    """The gains at theta, as [gains] keys."""
     history: list[dict]
     """One record per step: {"step", "train": batch_figures(...), "rollouts", "wall_s", ...} (adam adds
     "learning_rate" and "grad_norm"), with "validation" at the start, every validate_every steps and at the end."""
@@ -186,6 +190,8 @@ class TuningResult:
     skipped_updates: int
     """Updates skipped because their gradient was not finite (optax.apply_if_finite)."""
     timing: dict
+    """{"wall_s", "steps_this_session", "devices", "compile_s" (every program's), "programs": {name:
+    ProgramTiming.as_dict()}}, times [s]."""
     per_member: dict
     """Per-member validation metrics {"initial": {...}, "tuned": {...}} (lists)."""
     method: str = "adam"
