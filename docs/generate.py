@@ -1,9 +1,10 @@
-"""Regenerate the generated documents: docs/scenarios.md from the scenario schema in code (jaxquad.app.keys), and
-docs/benchmarks.md and the README's headline figures from benchmarks/results.json (benchmarks/report.py).
+"""Regenerate the generated documents: docs/scenarios.md from the scenario schema in code (jaxquad.app.keys),
+docs/api.md from the docstrings of the public API (docs/api.py), and docs/benchmarks.md and the README's headline
+figures from benchmarks/results.json (benchmarks/report.py).
 
     python docs/generate.py [--check]
 
---check writes nothing and exits 1 if either document is out of date (the tests run it).
+--check writes nothing and exits 1 if any document is out of date (the tests run it).
 """
 
 from __future__ import annotations
@@ -19,11 +20,22 @@ DOCS = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(DOCS)
 
 
-def _benchmark_report():
-    spec = importlib.util.spec_from_file_location("benchmark_report", os.path.join(ROOT, "benchmarks", "report.py"))
+def _load(name: str, path: str):
+    """The module at path, registered as name (dataclasses look their module up in sys.modules)."""
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def _benchmark_report():
+    return _load("benchmark_report", os.path.join(ROOT, "benchmarks", "report.py"))
+
+
+def api():
+    """docs/api.py, the API reference's generator."""
+    return _load("docs_api", os.path.join(DOCS, "api.py"))
 
 
 HEADLINE = re.compile(r"(<!-- headline:start[^\n]*-->\n).*?(<!-- headline:end -->)", re.S)
@@ -46,6 +58,7 @@ def documents() -> dict[str, str]:
     readme = HEADLINE.sub(lambda m: m.group(1) + (headline + "\n" if headline else "") + m.group(2), readme)
     return {
         os.path.join(DOCS, "scenarios.md"): markdown(),
+        os.path.join(DOCS, "api.md"): api().markdown(),
         os.path.join(DOCS, "benchmarks.md"): report.markdown(results),
         readme_path: readme,
     }

@@ -1,6 +1,7 @@
 """The documentation stands alone and cannot drift: generated documents are current, every scenario key is
 described, links resolve, nothing names a file outside the repository, and the README stays short."""
 
+import dataclasses
 import os
 import re
 import subprocess
@@ -24,15 +25,59 @@ def _tracked() -> list[str]:
     return [f for f in out if os.path.isfile(os.path.join(ROOT, f))]
 
 
-def test_generated_documents_are_current():
+def _generate():
+    """docs/generate.py as a module."""
     from importlib.util import module_from_spec, spec_from_file_location
 
     spec = spec_from_file_location("docs_generate", os.path.join(ROOT, "docs", "generate.py"))
     generate = module_from_spec(spec)
     spec.loader.exec_module(generate)
-    for path, text in generate.documents().items():
+    return generate
+
+
+def test_generated_documents_are_current():
+    for path, text in _generate().documents().items():
         with open(path) as fh:
             assert fh.read() == text, f"{os.path.relpath(path, ROOT)} is out of date: run python docs/generate.py"
+
+
+def _api_reference() -> str:
+    with open(os.path.join(ROOT, "docs", "api.md")) as fh:
+        return fh.read()
+
+
+def new_function():
+    """A public function the package does not have."""
+
+
+def test_every_public_name_is_in_the_api_reference(monkeypatch):
+    import jaxquad
+    from jaxquad.sim.metrics import Metrics, Series
+
+    api, text = _generate().api(), _api_reference()
+    assert api.missing(text) == []
+    documented = {name for name, _ in api.expected()}
+    assert {f"jaxquad.{n}" for n in jaxquad.__all__} <= documented
+    for title, cls in [
+        ("jaxquad.Rollout", jaxquad.Rollout),
+        ("jaxquad.ScenarioRun", jaxquad.ScenarioRun),
+        ("jaxquad.TuningResult", jaxquad.TuningResult),
+        ("jaxquad.sim.metrics.Series", Series),
+        ("jaxquad.sim.metrics.Metrics", Metrics),
+    ]:
+        assert {f"{title}.{f.name}" for f in dataclasses.fields(cls)} <= documented
+    # ... and a name, a field or a new export missing from the text is caught
+    assert api.missing(text.replace("#### `jaxquad.sweep`\n", "")) == ["jaxquad.sweep"]
+    assert api.missing(re.sub(r"^- `ts`: .*\n", "", text, count=1, flags=re.M)) == ["jaxquad.Rollout.ts"]
+    monkeypatch.setattr(jaxquad, "new_function", new_function, raising=False)
+    monkeypatch.setattr(jaxquad, "__all__", [*jaxquad.__all__, "new_function"])
+    assert api.missing(text) == ["jaxquad.new_function"]
+
+
+def test_the_result_objects_document_their_fields():
+    """Every documented function and class has a docstring, and every field of a result object one (its shape and
+    unit)."""
+    assert _generate().api().undocumented() == []
 
 
 def test_every_scenario_key_is_described(monkeypatch):
