@@ -47,6 +47,7 @@ with starting():
         reference_state,
     )
     from jaxquad.model.sensors import Measurement  # noqa: E402
+    from jaxquad.model.vehicle import VEHICLES, Vehicle, vehicle  # noqa: E402
     from jaxquad.sim.batch import simulate, simulate_batch, simulate_sampled_batch  # noqa: E402
     from jaxquad.sim.rollout import Rollout, rollout  # noqa: E402
     from jaxquad.sim.settings import LoopParams, Sampling, Simulation  # noqa: E402
@@ -101,6 +102,8 @@ __all__ = [
     "StateFeedbackGains",
     "TuningResult",
     "UserPath",
+    "VEHICLES",
+    "Vehicle",
     "circle",
     "configure",
     "convergence",
@@ -127,5 +130,6 @@ __all__ = [
     "thesis_output_gains",
     "tune",
     "use_all_cpu_cores",
+    "vehicle",
     *_PLOTTING,
 ]

@@ -7,10 +7,11 @@ import pytest
 
 from jaxquad.core import so3
 from jaxquad.core.jets import time_derivatives
-from jaxquad.model.params import mambo
+from jaxquad.model.params import make_model, mambo
 from jaxquad.model.reference import (
     InfeasiblePathError,
     UserPath,
+    check_feasible,
     circle,
     hover,
     lemniscate,
@@ -130,6 +131,37 @@ def test_closed_form_extremes_equal_the_sampled_ones(path, horizon):
     np.testing.assert_allclose(float(f_r), float(closed.f_min), rtol=1e-12)
     _, _, R_r, _ = reference_kinematics(path, model, closed.t_tilt)
     np.testing.assert_allclose(1.0 + float(R_r[2, 2]), float(closed.tilt_min), rtol=1e-12)
+    np.testing.assert_allclose(float(closed.f_max), sampled.f_max, rtol=1e-12)  # the maxima, likewise
+    assert 0.0 <= float(closed.t_f_max) <= horizon
+    np.testing.assert_allclose(float(reference_kinematics(path, model, closed.t_f_max)[3]), sampled.f_max, rtol=1e-12)
+
+
+def test_a_path_beyond_the_vehicles_thrust_is_refused_with_the_figures():
+    """Feasibility counts the four rotors' total thrust (jaxquad.model.vehicle): the Crazyflie's 4 x 0.14375 N =
+    0.575 N, 2.17 times its weight. A lemniscate's largest f_r is m sqrt(g^2 + (289/64) A^2), A = a w^2 (its closed
+    form): with a = 1 m, w = 2.3 rad/s, 0.027 sqrt(9.81^2 + 4.5156 x 2.3^4) = 0.4029 N flies; w = 3 rad/s needs
+    0.5803 N and is refused, naming the figure, where and the limit. f_r / m depends on the path alone, so the Mambo
+    (2.11 times its weight, against the Crazyflie's 2.17) is refused there too, with its own figures."""
+    from jaxquad.app.scenario import load
+    from jaxquad.model.vehicle import CRAZYFLIE, MAMBO
+
+    assert CRAZYFLIE.max_total_thrust == pytest.approx(0.575) and MAMBO.max_total_thrust == pytest.approx(1.30657, 1e-5)
+    crazyflie = make_model(0.027, [1.4e-5, 1.4e-5, 2.17e-5], 9.81)
+    need = lambda w: 0.027 * np.sqrt(9.81**2 + 289 / 64 * w**4)  # noqa: E731
+    ok = check_feasible(lemniscate(rate=2.3), crazyflie, 10.0, CRAZYFLIE.max_total_thrust)
+    np.testing.assert_allclose(float(ok.f_max), need(2.3), rtol=1e-12)
+    with pytest.raises(
+        InfeasiblePathError,
+        match=r"f_r = 0\.5803 N at t = 0\.25\d* s, more than the vehicle's four rotors "
+        r"give together \(0\.575 N, 2\.17 times the weight 0\.2649 N\)",
+    ):
+        check_feasible(lemniscate(rate=3.0), crazyflie, 10.0, CRAZYFLIE.max_total_thrust)
+    fast = {"trajectory": {"kind": "lemniscate", "rate": 3.0}, "simulation": {"duration": 5.0}}
+    with pytest.raises(InfeasiblePathError, match=r"f_r = 0\.5803 N .*\(0\.575 N, 2\.17 times"):
+        load(fast | {"vehicle": {"name": "crazyflie-2.1"}})
+    with pytest.raises(InfeasiblePathError, match=r"f_r = 1\.354 N .*\(1\.307 N, 2\.11 times the weight 0\.618 N\)"):
+        load(fast)
+    assert load(fast | {"trajectory": {"kind": "lemniscate", "rate": 2.3}}).vehicle == MAMBO
 
 
 def test_feasibility_cannot_be_aliased():

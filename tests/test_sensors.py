@@ -22,8 +22,8 @@ from jaxquad.model.estimators import (
 )
 from jaxquad.model.params import mambo
 from jaxquad.model.rotors import MAX_THRUST, TORQUE_TO_THRUST, apply_rotors, make_rotors
-from jaxquad.model.vehicle import MAMBO, vehicle
 from jaxquad.model.sensors import mambo_sensors, read_sensors, sensor_model, specific_force
+from jaxquad.model.vehicle import MAMBO, vehicle
 
 PLANT = mambo()
 T0 = jnp.zeros(())

@@ -147,7 +147,8 @@ def test_metrics_of_a_known_series():
     ~1e-6), the 2 % settling time ln 50 (linear interpolation between samples 0.01 apart), the final error e(10), the
     largest e(0) = 1; a run past the divergence bound is diverged and never settled. The effort by hand: f = 0.6 +
     0.1 sin(2 pi t) has RMS sqrt(0.36 + 0.005) over whole periods and peak 0.7; tau = (a sin, 0, -a) has RMS
-    (a / sqrt 2, 0, a) and peak (a, 0, a); a rotor out of range on [2, 3.5] s is 1.5 s at a limit. The offset
+    (a / sqrt 2, 0, a) and peak (a, 0, a); a rotor out of range at the 151 samples of [2, 3.5] s is 151 x 0.01 =
+    1.51 s at a limit (the trapezoid of the indicator: each interior sample counts its 0.01 s). The offset
     e(t) = e0 cos(t) exp(-t / 2) passes zero and turns back at tan t = -1/2: overshoot -cos(t*) exp(-t*/2) = 0.2344."""
     import dataclasses
 
@@ -169,7 +170,7 @@ def test_metrics_of_a_known_series():
         tau_norm=0 * e,
         rotation_defect=0 * e,
         tau=jnp.stack([a * jnp.sin(2 * jnp.pi * ts), 0 * ts, -a + 0 * ts], axis=1),
-        position_offset=(jnp.cos(ts) * jnp.exp(-ts / 2))[:, None] * e0,
+        position_offset=jnp.outer(jnp.cos(ts) * jnp.exp(-ts / 2), e0),
         rotor_thrust=jnp.stack([0.1 + 0.05 * limit, 0.1 + 0 * ts, 0.2 + 0 * ts, 0.1 + 0 * ts], axis=1),
         at_rotor_limit=limit,
     )
@@ -180,7 +181,7 @@ def test_metrics_of_a_known_series():
     assert float(m.peak_thrust) == pytest.approx(0.7, rel=1e-9)
     np.testing.assert_allclose(np.asarray(m.rms_torque), [a / np.sqrt(2), 0.0, a], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(m.peak_torque), [a, 0.0, a], rtol=1e-9)
-    assert float(m.peak_rotor_thrust) == pytest.approx(0.2) and float(m.time_at_rotor_limits) == pytest.approx(1.5)
+    assert float(m.peak_rotor_thrust) == pytest.approx(0.2) and float(m.time_at_rotor_limits) == pytest.approx(1.51)
     assert float(m.mean_position_error) == pytest.approx((1 - np.exp(-10.0)) / 10.0, rel=1e-5)
     assert float(m.mean_error_measure) == pytest.approx(2 * (1 - np.exp(-10.0)) / 10.0, rel=1e-5)
     assert float(m.settling_time) == pytest.approx(np.log(50.0), abs=1e-4) and bool(m.settled)

@@ -24,6 +24,10 @@ SECTIONS = {
     "plant": "Optional: a simulated vehicle that differs from the controller's model. Without `source`, each key "
     "changes the nominal model's value; drag and rotor dynamics are the plant's alone.",
     "wind": "The air the plant flies in (the controller does not know it): still, a constant wind, or Dryden gusts.",
+    "vehicle": "The quadrotor's rotors and airframe (docs/model.md section 14): a preset by `name`, any key replacing "
+    "its value. It gives [model]'s default source (the nominal mass and inertia), the rotors of the sampled loop and "
+    "of the plant's rotor block, and the limits that feasibility and the effort metrics count; every key defaults to "
+    "the named vehicle's (the table shows the Mambo's).",
     "batch": "Optional: `size` initial conditions drawn around [initial] (unit-ball offsets scaled by the spreads).",
     "sampling": "Optional: present, the run is the Mambo's sampled-data flight loop instead of continuous time.",
     "tuning": "Optional: gradient-based gain tuning (`jaxquad tune`, `jaxquad.tune`).",
@@ -164,14 +168,15 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
             "string",
             "",
             '"thesis": m = 0.063 kg, J = diag(5.83e-5, 7.17e-5, 1e-4) as printed (Sec. 3.4); '
-            '"simulink": the asbQuadcopter model\'s J.',
+            '"simulink": the asbQuadcopter model\'s J; "crazyflie-2.1": 0.027 kg, diag(1.4e-5, 1.4e-5, 2.17e-5). '
+            "Default: [vehicle]'s (the Mambo's \"thesis\").",
         ),
         "mass": ("number", "kg", "m, replacing the source's."),
         "inertia": (_V3, "kg m^2", "diag(J), replacing the source's."),
         "gravity": ("number", "m/s^2", "g, replacing the source's."),
     },
     "plant": {
-        "source": ("string", "", 'Start from "thesis" or "simulink" instead of the nominal model.'),
+        "source": ("string", "", 'Start from "thesis", "simulink" or "crazyflie-2.1" instead of the nominal model.'),
         "mass": ("number", "kg", "The simulated m."),
         "inertia": (_V3, "kg m^2", "The simulated diag(J)."),
         "gravity": ("number", "m/s^2", "The simulated g."),
@@ -192,7 +197,42 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
             "boolean",
             "",
             "The Simulink rotor block's blade flapping (its thrust tilts with the hub's "
-            "air speed and the body rates); default false.",
+            "air speed and the body rates; the Mambo's blades only); default false.",
+        ),
+        "rotor_limits": (
+            "boolean",
+            "",
+            "The plant's rotors deliver at most what [vehicle]'s give: each commanded rotor thrust limited smoothly to "
+            "[min_rotor_thrust, max_rotor_thrust] (as the sampled loop's rotors do); default false, on anyway with a "
+            "motor lag or flapping.",
+        ),
+    },
+    "vehicle": {
+        "name": (
+            "string",
+            "",
+            '"mambo" (asbQuadcopter\'s vehicleVars.m) or "crazyflie-2.1" (docs/model.md section 14).',
+        ),
+        "arm": ("number", "m", "d, centre to rotor."),
+        "layout": ("string", "", '"x" (rotors at d (+-1, +-1) / sqrt 2) or "+" (front, right, rear, left).'),
+        "spin": (
+            "4 numbers",
+            "",
+            "s_i = +-1 per rotor in the layout's order (two of each): rotor i's drag torque is s_i kappa T_i about "
+            "body z (down).",
+        ),
+        "thrust_coefficient": ("number", "N/(rad/s)^2", "b: a rotor's thrust b w^2 (for rotor speeds)."),
+        "torque_to_thrust": ("number", "m", "kappa = k / b: a rotor's drag torque per newton of its thrust."),
+        "min_rotor_thrust": ("number", "N", "A rotor's least thrust (the plant's rotor block)."),
+        "max_rotor_thrust": (
+            "number",
+            "N",
+            "A rotor's largest thrust (top speed sqrt(max / b)); four of them bound the path's f_r.",
+        ),
+        "motor_time_constant": (
+            "number",
+            "s",
+            "tau_m of the motor lag, which the plant flies unless [plant] gives its own (0: instant rotors).",
         ),
     },
     "formation": {

@@ -37,15 +37,20 @@ def save_figure(fig: Figure, path: str, dpi: int = 120) -> str:
 
 
 def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
-    """Per axis rho_r against rho (first member), and ||rho_e||, (4.3), ||log R_e||, ||omega_e|| over time for up to
-    max_members members; a formation's run as plot_formation."""
+    """Per axis rho_r against rho (first member); ||rho_e||, (4.3), ||log R_e||, ||omega_e|| over time for up to
+    max_members members; the x-y view of the path (first member); and the control effort: the thrust f, the torques
+    and the four rotor thrusts the command asks for against the vehicle's limits, the time at them named. A
+    formation's run as plot_formation."""
     _run(run, "plot_run")
     r = run.rollout
     if r.formation is not None:
         return plot_formation(run)
     ts = np.asarray(r.ts[0])
-    fig = Figure(figsize=(12, 10))
-    axes = fig.subplots(4, 2, sharex=True)
+    fig = Figure(figsize=(17, 10))
+    grid = fig.add_gridspec(4, 3)
+    axes = np.array([[fig.add_subplot(grid[i, j]) for j in range(2)] for i in range(4)])
+    for ax in axes[1:, :].ravel():
+        ax.sharex(axes[0, 0])
     if r.x is not None:
         assert r.rho_r is not None  # kept with the states
         rho, rho_r = np.asarray(r.x.rho[0]), np.asarray(r.rho_r[0])
@@ -58,6 +63,16 @@ def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
             ax.set_ylabel(f"{label} [m]")
             ax.grid(alpha=0.3)
         axes[0, 0].legend(loc="upper right")
+        top = fig.add_subplot(grid[0:2, 2])
+        top.plot(rho_r[:, 1], rho_r[:, 0], "k--", label="reference")
+        top.plot(rho[:, 1], rho[:, 0], label="drone")
+        top.plot(rho[0, 1], rho[0, 0], "o", color="C0", label="start")
+        top.set_xlabel("y east [m]")
+        top.set_ylabel("x north [m]")
+        top.set_aspect("equal", adjustable="datalim")
+        top.set_title("x-y view (north up)")
+        top.legend(loc="upper right", fontsize=8)
+        top.grid(alpha=0.3)
     axes[3, 0].plot(ts, np.asarray(r.series.f[0]))
     axes[3, 0].set_ylabel("thrust f [N]")
     axes[3, 0].set_xlabel("time [s]")
@@ -76,9 +91,35 @@ def plot_run(run: ScenarioRun, max_members: int = 32) -> Figure:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, which="both")
     axes[3, 1].set_xlabel("time [s]")
+    _effort(fig.add_subplot(grid[2, 2], sharex=axes[0, 0]), fig.add_subplot(grid[3, 2], sharex=axes[0, 0]), run)
     fig.suptitle(f"{run.scenario.name}: {run.batch_size} run(s), {run.scenario.simulation.solver}")
     fig.tight_layout()
     return fig
+
+
+def _effort(torques, rotors, run: ScenarioRun) -> None:
+    """The first member's torques and commanded rotor thrusts against [0, max_rotor_thrust]."""
+    r, v = run.rollout, run.scenario.vehicle
+    ts = np.asarray(r.ts[0])
+    tau = np.asarray(r.series.tau[0])
+    for i, axis in enumerate("xyz"):
+        torques.plot(ts, tau[:, i], lw=0.9, label=f"tau_{axis}")
+    torques.set_ylabel("torque [N m]")
+    torques.legend(loc="upper right", fontsize=8, ncol=3)
+    torques.grid(alpha=0.3)
+    T = np.asarray(r.series.rotor_thrust[0])
+    for i in range(4):
+        rotors.plot(ts, T[:, i], lw=0.9, label=f"rotor {i + 1}")
+    for limit in (0.0, v.max_rotor_thrust):
+        rotors.axhline(limit, color="r", ls=":", lw=1.0)
+    at = float(np.asarray(r.metrics.time_at_rotor_limits)[0])
+    rotors.set_title(
+        f"commanded rotor thrusts ({v.name}: 0 to {v.max_rotor_thrust:.4g} N; {at:.3g} s outside)", fontsize=9
+    )
+    rotors.set_ylabel("rotor thrust [N]")
+    rotors.set_xlabel("time [s]")
+    rotors.legend(loc="upper right", fontsize=8, ncol=4)
+    rotors.grid(alpha=0.3)
 
 
 def plot_formation(run: ScenarioRun) -> Figure:
@@ -322,6 +363,7 @@ def plot_sweep(doc: dict, metric: str = "mean_position_error_mean") -> Figure:
         if len(names) > 1:
             ax.plot([base[names[0]]], [base[names[1]]], "k*", ms=14, label="scenario")
         else:  # the scenario's own value of the one name; its metric was not flown unless it is a point
+            _bands(ax, rows, names[0], metric)
             ax.axvline(base[names[0]], color="k", ls="--", label=f"scenario ({base[names[0]]:.3g})")
     ax.set_xlabel(_swept_label(names[0]))
     ax.set_ylabel(_swept_label(names[1]) if len(names) > 1 else _metric_label(metric))
@@ -330,6 +372,19 @@ def plot_sweep(doc: dict, metric: str = "mean_position_error_mean") -> Figure:
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def _bands(ax, rows: list[dict], name: str, metric: str) -> None:
+    """Over a 1-D sweep, the batch's median (p50) of the metric and the band up to its p90, point by point (the
+    starts that did not diverge)."""
+    stem = metric.rsplit("_", 1)[0]
+    if f"{stem}_p50" not in rows[0]:
+        return
+    order = sorted((r for r in rows if r[f"{stem}_p50"] is not None), key=lambda r: r[name])
+    x = np.array([r[name] for r in order])
+    p50, p90 = (np.array([r[f"{stem}_{q}"] for r in order]) for q in ("p50", "p90"))
+    ax.fill_between(x, p50, p90, color="C0", alpha=0.2, label="p50 to p90 over the starts")
+    ax.plot(x, p50, "-", color="C0", lw=1.0, label="p50")
 
 
 def _metric_label(metric: str) -> str:

@@ -125,8 +125,9 @@ def _finite_or_none(x: float):
 
 def batch_metrics(rollout: Rollout) -> dict:
     """Batch means of the metrics over the members that did not diverge (the settling time's over those that
-    settled; None where none did; the per-axis torques as [x, y, z]), with the per-member lists beside them (a member's settling time None where it did
-    not settle; a formation's drones pooled per member: jaxquad.sim.metrics.pooled)."""
+    settled; None where none did; the per-axis torques as [x, y, z]), with the per-member lists beside them (a
+    member's settling time None where it did not settle; a formation's drones pooled per member:
+    jaxquad.sim.metrics.pooled)."""
     m = rollout.metrics if rollout.formation is None else pooled(rollout.metrics)
     ok = ~np.asarray(m.diverged)
     settled = np.asarray(m.settled) & ok

@@ -126,7 +126,12 @@ class Scenario:
     def loop(self) -> Loop:
         """The closed loop: the sampled-data loop with [sampling], else the continuous-time one (make_loop)."""
         return make_loop(
-            self.controller, self.simulation, self.sampling, self.hardware, fleet=self.fleet, rotors=self.vehicle.rotors()
+            self.controller,
+            self.simulation,
+            self.sampling,
+            self.hardware,
+            fleet=self.fleet,
+            rotors=self.vehicle.rotors(),
         )
 
     def rollout_arguments(self, params: LoopParams, x0: PlantState, keys: jax.Array | None = None) -> tuple:
@@ -463,8 +468,8 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
 
 def _vehicle(spec: dict) -> Vehicle:
     """The Vehicle of a resolved [vehicle] (checked by resolve)."""
-    return Vehicle(source=VEHICLES[spec["name"]].source, **{k: tuple(v) if isinstance(v, list) else v
-                                                            for k, v in spec.items()})
+    values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}
+    return Vehicle(source=VEHICLES[spec["name"]].source, **values)
 
 
 def _stack(trees):

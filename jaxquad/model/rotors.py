@@ -56,7 +56,9 @@ class Rotors(eqx.Module):
     """Width of the smooth saturation's corners [N]."""
 
 
-def make_rotors(positions, spin, torque_to_thrust: float, max_thrust: float, smoothing_fraction: float = 0.01) -> Rotors:
+def make_rotors(
+    positions, spin, torque_to_thrust: float, max_thrust: float, smoothing_fraction: float = 0.01
+) -> Rotors:
     """The mixer of rotors at `positions` (4, 2) [m] (body x, y) spinning `spin` (+-1 each), with drag torque
     torque_to_thrust per newton [m] and limits [0, max_thrust] [N]; the smooth saturation's corners
     smoothing_fraction of max_thrust wide (jaxquad.model.vehicle.Vehicle.rotors)."""

@@ -1,7 +1,7 @@
 """A quadrotor's airframe and rotors: arm, layout, spin directions, rotor coefficients and limits, motor lag; the
 Mambo and the Crazyflie 2.1 as presets.
 
-A Vehicle is host-side data (scenario files give it as [vehicle], docs/model.md section 13). It makes the rotors of
+A Vehicle is host-side data (scenario files give it as [vehicle], docs/model.md section 14). It makes the rotors of
 the sampled loop (jaxquad.model.rotors), the plant's rotor block (jaxquad.model.propulsion) and the thrust limits that
 feasibility and the effort metrics count. Its nominal mass and inertia are a [model] source (jaxquad.model.params).
 """
@@ -90,8 +90,9 @@ class Vehicle:
 
     def rotors(self, smoothing_fraction: float = 0.01) -> mambo.Rotors:
         """The mixer and limits of jaxquad.model.rotors."""
-        return mambo.make_rotors(self.positions, self.spin, self.torque_to_thrust, self.max_rotor_thrust,
-                                 smoothing_fraction)
+        return mambo.make_rotors(
+            self.positions, self.spin, self.torque_to_thrust, self.max_rotor_thrust, smoothing_fraction
+        )
 
 
 MAMBO = Vehicle(
@@ -123,7 +124,7 @@ CRAZYFLIE = Vehicle(
     max_rotor_thrust=CRAZYFLIE_THRUST_COEFFICIENT * 2500.0**2,
     motor_time_constant=0.005,
 )
-"""The Bitcraze Crazyflie 2.1 (docs/model.md section 13): arm 46 mm (92 mm motor to motor), X layout; b = 2.3e-8
+"""The Bitcraze Crazyflie 2.1 (docs/model.md section 14): arm 46 mm (92 mm motor to motor), X layout; b = 2.3e-8
 N/(rad/s)^2, k = 7.8e-10 N m/(rad/s)^2, rotor speeds 0 to 2500 rad/s (0.144 N a rotor) and tau_m = 5 ms, RotorPy's
 crazyflie_params (Folk et al. 2023), which cites Foerster's 2015 identification of the Crazyflie 2.0."""
 

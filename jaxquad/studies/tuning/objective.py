@@ -188,15 +188,19 @@ class Objective(eqx.Module):
             r = residual_form(run.ts, run.series.position_error, self.settling_weight * surrogate)
             diverged = jnp.zeros_like(r).at[0].set(jnp.sqrt(penalty))
             extra["residuals"] = jnp.where(m.diverged, diverged, r)
-        return extra | {
-            "objective": jnp.where(m.diverged, penalty, raw),
-            "true_objective": jnp.where(m.diverged, penalty, jax.lax.stop_gradient(true)),
-            "mean_position_error": m.mean_position_error,
-            "settling_time": m.settling_time,
-            "settling_surrogate": surrogate,
-            "max_position_error": m.max_position_error,
-            "diverged": m.diverged,
-        } | {k: getattr(m, k) for k in EFFORT_METRICS}
+        return (
+            extra
+            | {
+                "objective": jnp.where(m.diverged, penalty, raw),
+                "true_objective": jnp.where(m.diverged, penalty, jax.lax.stop_gradient(true)),
+                "mean_position_error": m.mean_position_error,
+                "settling_time": m.settling_time,
+                "settling_surrogate": surrogate,
+                "max_position_error": m.max_position_error,
+                "diverged": m.diverged,
+            }
+            | {k: getattr(m, k) for k in EFFORT_METRICS}
+        )
 
     def members(self, theta: dict[str, Array], batch: TuningBatch) -> dict[str, Array]:
         """Per-member metrics, the batch split over all devices (parallel.sharded_vmap).
@@ -227,7 +231,7 @@ class Objective(eqx.Module):
             noise_scale=tile(batch.noise_scale),
         )
         metrics = self._fly(jax.tree.map(lambda a: jnp.repeat(a, B, axis=0), gains), flat)
-        return jax.vmap(gains_feasible)(gains), jax.tree.map(lambda a: a.reshape(P, B), metrics)
+        return jax.vmap(gains_feasible)(gains), jax.tree.map(lambda a: a.reshape(P, B, *a.shape[1:]), metrics)
 
     def _fly(self, gains, batch: TuningBatch, residuals: bool = False) -> dict[str, Array]:
         """Per-member metrics with per-member gains (leading axis: member), with their residuals if asked."""
