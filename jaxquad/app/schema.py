@@ -517,11 +517,7 @@ def _resolve_vehicle(given: dict) -> dict:
         v = vehicle(name, **{k: tuple(x) if isinstance(x, list) else x for k, x in given.items() if k != "name"})
     except JaxquadError as e:
         raise ScenarioError(str(e)) from None
-    return {"name": name} | {
-        k: list(x) if isinstance(x, tuple) else x
-        for k, x in dataclasses.asdict(v).items()
-        if k not in ("name", "source")
-    }
+    return v.table()
 
 
 def _attitude_gains(J: list[float], given: dict) -> dict[str, list[float]]:

@@ -88,6 +88,11 @@ class Vehicle:
         """sqrt(max_rotor_thrust / b) [rad/s]."""
         return float(np.sqrt(self.max_rotor_thrust / self.thrust_coefficient))
 
+    def table(self) -> dict:
+        """The vehicle as resolved [vehicle] keys (plain values: the spin as a list)."""
+        values = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return {"name": self.name} | {k: v for k, v in values.items() if k not in ("name", "source")}
+
     def rotors(self, smoothing_fraction: float = 0.01) -> mambo.Rotors:
         """The mixer and limits of jaxquad.model.rotors."""
         return mambo.make_rotors(

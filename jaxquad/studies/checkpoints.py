@@ -14,16 +14,24 @@ import numpy as np
 
 from jaxquad.core.errors import JaxquadError, cut
 from jaxquad.core.files import atomic
+from jaxquad.model.vehicle import MAMBO
 
 _SETTINGS: dict[str, str] = {}
 """fingerprint -> the settings it hashes (as JSON), for the files saved under it and the refusals of others."""
+_MAMBO = MAMBO.table()
+"""The default [vehicle], as a resolved scenario holds it."""
 
 
 def fingerprint(settings: dict, *arrays: np.ndarray) -> str:
-    """A hash of settings (JSON, keys sorted; non-JSON values by str; the scenario's free-text description left out)
+    """A hash of settings (JSON, keys sorted; non-JSON values by str; the scenario's free-text description left out,
+    and its [vehicle] where it is the Mambo's, so that a checkpoint written before [vehicle] existed still resumes)
     and of the arrays' bytes."""
-    if isinstance(settings.get("scenario"), dict) and "description" in settings["scenario"]:
-        settings = settings | {"scenario": {k: v for k, v in settings["scenario"].items() if k != "description"}}
+    scenario = settings.get("scenario")
+    if isinstance(scenario, dict) and ("description" in scenario or scenario.get("vehicle") == _MAMBO):
+        kept = {k: v for k, v in scenario.items() if k != "description"}
+        if kept.get("vehicle") == _MAMBO:
+            del kept["vehicle"]
+        settings = settings | {"scenario": kept}
     doc = json.dumps(settings, sort_keys=True, default=str)
     digest = hashlib.sha256(doc.encode() + b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()
     _SETTINGS[digest] = doc

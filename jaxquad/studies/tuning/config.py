@@ -290,6 +290,12 @@ class TuningConfig:
         doc="A formation's J: the mean of its drones' J plus formation_weight times its "
         "time-averaged formation error; needs [formation].",
     )
+    per_drone: bool = key(
+        False,
+        type="boolean",
+        doc="A formation: tune each drone's gains apart (the tuned names times N parameters, the coupling gains "
+        "shared) instead of one factor on every drone's; needs [formation].",
+    )
 
 
 TUNING_KEYS = declared(TuningConfig)
@@ -341,6 +347,11 @@ def tuning_config(section: dict, controller: dict, formation: bool = False) -> T
         raise JaxquadError(
             f"[tuning] formation_weight = {v['formation_weight']!r} weighs a formation's error: it needs "
             "a [formation] section"
+        )
+    if v["per_drone"] and not formation:
+        raise JaxquadError(
+            "[tuning] per_drone = true tunes each drone of a formation apart: it needs a [formation] section "
+            "(one drone has one gain set already)"
         )
     if formation and any(v[k] for k in PLANT_SPREADS):
         spread = next(k for k in PLANT_SPREADS if v[k])

@@ -114,6 +114,9 @@ class GainMap(eqx.Module):
     """The tuned names, in TUNABLE order."""
     drones: int = eqx.field(static=True, default=0)
     """A formation's size: theta then scales every drone's gain by one factor (0: one drone)."""
+    per_drone: bool = eqx.field(static=True, default=False)
+    """A formation's gains tuned drone by drone: theta of each tuned name but the coupling gains has the drone axis
+    ([tuning] per_drone)."""
 
     def __check_init__(self):
         if not self.tuned:
@@ -121,8 +124,10 @@ class GainMap(eqx.Module):
 
     def theta0(self) -> dict[str, Array]:
         """theta at the starting gains: zeros shaped like each tuned value."""
-        one = (lambda a: a[0]) if self.drones else (lambda a: a)  # noqa: E731
-        return {n: jnp.zeros_like(one(gain_value(self.initial, n))) for n in self.tuned}
+        def one(name, a):
+            return a if not self.drones or (self.per_drone and name not in COUPLING_GAINS) else a[0]
+
+        return {n: jnp.zeros_like(one(n, gain_value(self.initial, n))) for n in self.tuned}
 
     def __call__(self, theta: dict[str, Array]):
         g = self.initial
@@ -132,7 +137,8 @@ class GainMap(eqx.Module):
                 continue
             fields[name] = getattr(g, name) * jnp.exp(theta[name])
         if {"k1", "k2", "k3"} & set(self.tuned):
-            fields["k"] = g.k * jnp.exp(jnp.stack([theta.get(n, jnp.zeros((), g.k.dtype)) for n in ("k1", "k2", "k3")]))
+            zero = jnp.zeros(g.k.shape[:-1] if self.per_drone else (), g.k.dtype)
+            fields["k"] = g.k * jnp.exp(jnp.stack([theta.get(n, zero) for n in ("k1", "k2", "k3")], axis=-1))
         if {"L1", "L2", "L3"} & set(self.tuned):
             assert isinstance(g, OutputFeedbackGains)  # observer gains are tunable under output feedback only
             fields["L"] = observer_gains(g.L, theta, self.tuned)

@@ -253,7 +253,9 @@ def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
     return Objective(
         loop=scenario.loop,
         params=scenario.params,
-        gain_map=GainMap(initial=scenario.params.gains, tuned=cfg.tuned, drones=scenario.fleet.size),
+        gain_map=GainMap(
+            initial=scenario.params.gains, tuned=cfg.tuned, drones=scenario.fleet.size, per_drone=cfg.per_drone
+        ),
         settling_weight=cfg.settling_weight,
         settling_width=cfg.settling_width,
         divergence_penalty=cfg.divergence_penalty,
