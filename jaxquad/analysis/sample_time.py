@@ -1,8 +1,8 @@
 """How large may Ts be? The sampled-data loop linearised over one sample, on the reference, for a grid of Ts.
 
 The one-sample map carry_k -> carry_{k+1} (jaxquad.sim.sampled.sample_step) is differentiated by jax.jacfwd at the
-reference state at t = 0, with the controller and estimator started on it, noise off. Rotations are perturbed as
-R exp(S(delta)) and read back as vee of the skew part of R_0^T R, so SO(3) adds no spurious directions. The loop is
+reference state at t = 0, with the controller and estimator started on it, noise off, in the local coordinates of
+jaxquad.analysis.tangent (rotations perturbed as R exp(S(delta))), so SO(3) adds no spurious directions. The loop is
 stable at Ts when every eigenvalue of that Jacobian lies in the closed unit disc (to STABILITY_TOL): the Mambo's
 estimator has modes at exactly 1 (dead-reckoned x, y and yaw, and the covariance of its position filter, which no
 measurement updates). One compiled program per (integrator, sensors) serves the whole grid (vmap over Ts).
@@ -19,14 +19,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.analysis.tangent import floating, map_jacobian
 from jaxquad.core.programs import compile_program
-from jaxquad.core.so3 import exp as so3_exp
-from jaxquad.core.so3 import vee
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.estimators import MamboEstimator
 from jaxquad.model.reference import reference_state
 from jaxquad.sim.rollout import on_mean_wind
-from jaxquad.sim.sampled import Carry, initial_carry, sample_step
+from jaxquad.sim.sampled import initial_carry, sample_step
 from jaxquad.sim.settings import Hardware, LoopParams, Sampling, mambo_hardware
 
 Array = jax.Array
@@ -37,65 +36,41 @@ STABILITY_TOL = 1e-7
 """A loop is stable if its largest eigenvalue modulus is at most 1 + STABILITY_TOL."""
 
 
-def reference_point(params: LoopParams) -> PlantState:
-    """The plant state on the reference at t = 0."""
-    ref = reference_state(params.reference.path, params.model, jnp.zeros(()))
+def reference_point(params: LoopParams, t=0.0) -> PlantState:
+    """The plant state on the reference at time t (default t = 0)."""
+    ref = reference_state(params.reference.path, params.model, jnp.asarray(t, params.reference.f_min.dtype))
     return PlantState(rho=ref.rho_r, nu=ref.R_r.T @ ref.rho_r_dot, R=ref.R_r, omega=ref.omega_r)
 
 
-def _is_rotation(leaf) -> bool:
-    return leaf.shape == (3, 3)
+def carry_leaf(path, leaf) -> bool:
+    """The carry's leaves that get local coordinates (jaxquad.analysis.tangent): the floating ones but the Kalman
+    covariances (a gain schedule that no state feeds); the integer sample counter and the key are held."""
+    return floating(path, leaf) and not getattr(path[-1], "name", "").endswith("_P")
 
 
-def _is_covariance(path) -> bool:
-    return getattr(path[-1], "name", "").endswith("_P")
-
-
-def tangent_jacobian(step, carry: Carry) -> Array:
-    """d step / d carry in local coordinates: rotations by their body-frame rotation vector; the integer sample
-    counter and the Kalman covariances (a gain schedule that no state feeds) left out."""
-    paths, treedef = jax.tree_util.tree_flatten_with_path(carry)
-    leaves = [leaf for _, leaf in paths]
-    active = [jnp.issubdtype(leaf.dtype, jnp.floating) and not _is_covariance(path) for path, leaf in paths]
-    sizes = [3 if _is_rotation(leaf) else leaf.size for leaf, a in zip(leaves, active, strict=True) if a]
-    splits = np.cumsum(sizes)[:-1]
-
-    def perturb(delta):
-        parts = iter(jnp.split(delta, splits))
-        out = []
-        for leaf, a in zip(leaves, active, strict=True):
-            if not a:
-                out.append(leaf)
-            elif _is_rotation(leaf):
-                out.append(leaf @ so3_exp(next(parts)))
-            else:
-                out.append(leaf + next(parts).reshape(leaf.shape))
-        return treedef.unflatten(out)
-
-    nominal = jax.tree.leaves(step(carry))
-
-    def coordinates(new):
-        out = []
-        for leaf, ref, a in zip(jax.tree.leaves(new), nominal, active, strict=True):
-            if a:
-                out.append(vee(0.5 * (ref.T @ leaf - leaf.T @ ref)) if _is_rotation(leaf) else (leaf - ref).ravel())
-        return jnp.concatenate(out)
-
-    return jax.jacfwd(lambda d: coordinates(step(perturb(d))))(jnp.zeros(int(sum(sizes)), leaves[0].dtype))
+def reference_carry(
+    controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts: Array, x0=None, c0=None
+):
+    """The sampled loop's carry on the reference: initial_carry at x0 (default: reference_point at t = 0) with the
+    controller state c0 (default: its init there), the Mambo estimator's Kalman gains at their steady state rather
+    than at P0."""
+    carry = initial_carry(
+        controller, sampling, params, hardware, reference_point(params) if x0 is None else x0, jax.random.key(0), c0
+    )
+    if sampling.sensors == "mambo":
+        estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts)
+        carry = eqx.tree_at(lambda c: c.estimator, carry, estimator.settled(carry.estimator))
+    return carry
 
 
 def _jacobians(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts_grid: Array) -> Array:
     """one_sample_jacobians' program (compiled once per controller, settings and grid length; params are its
     inputs)."""
-    x_ref = reference_point(params)
 
     def at(Ts):
-        carry = initial_carry(controller, sampling, params, hardware, x_ref, jax.random.key(0))
-        if sampling.sensors == "mambo":  # the Kalman gains at their steady state, not at P0
-            estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts)
-            carry = eqx.tree_at(lambda c: c.estimator, carry, estimator.settled(carry.estimator))
+        carry = reference_carry(controller, sampling, params, hardware, Ts)
         step = sample_step(controller, sampling, params, hardware, Ts)
-        return tangent_jacobian(lambda c: step(c, 0), carry)
+        return map_jacobian(lambda c, _: step(c, 0), carry, jnp.zeros((0,), Ts.dtype), carry_leaf)
 
     return jax.vmap(at)(Ts_grid)
 

@@ -1,4 +1,5 @@
-"""The command line: `jaxquad simulate | tune | study sample-time | study convergence | show (PRESET | FILE.toml)`,
+"""The command line: `jaxquad simulate | tune | study sample-time | study convergence | study linear | show
+(PRESET | FILE.toml)`,
 `jaxquad evaluate GAINS (PRESET | FILE.toml)`, `jaxquad export TUNE.json`, `jaxquad sweep FILE.toml`,
 `jaxquad compare-saturation [FILE.toml]`, `jaxquad presets`, `jaxquad reproduce` (docs/cli.md). It parses, calls
 and prints."""
@@ -320,6 +321,72 @@ def _study_sample_time(args) -> int:
     _write_json(doc, args.json)
     if args.plot:
         print(f"wrote {save_figure(plot_sample_time(doc), args.plot)}")
+    return 0
+
+
+def _times(text: str, duration: float) -> list[float]:
+    """--at's times: comma-separated numbers of seconds in [0, duration].
+
+    Raises:
+        JaxquadError: an empty item, one that is not a finite number, or one outside [0, duration].
+    """
+    times = []
+    for item in text.split(","):
+        try:
+            t = float(item)
+        except ValueError:
+            raise JaxquadError(
+                f"--at {text}: {item.strip()!r} is not a number of seconds; give times as t1,t2,... (e.g. --at 0,2.5)"
+            ) from None
+        if not 0.0 <= t <= duration:  # NaN fails too
+            raise JaxquadError(
+                f"--at {text}: {item.strip()} s is outside the scenario's flight [0, {duration:g}] s; choose times "
+                "in it (or raise simulation.duration)"
+            )
+        times.append(t)
+    return times
+
+
+def _study_linear(args) -> int:
+    from jaxquad.app.plotting import plot_bode, plot_poles, save_figure
+    from jaxquad.app.scenario import load
+    from jaxquad.app.tables import linear_table
+    from jaxquad.studies.linear import study
+
+    _check_outputs({"--json": args.json}, {"--plot": args.plot})
+    scenario = load(args.scenario, args.set)
+    _one_drone(scenario, "study linear")
+    if scenario.altitude_initial is not None:
+        raise JaxquadError(
+            "study linear analyses the full closed loop; this scenario has [controller] loop = 'altitude'"
+        )
+    times = None if args.at is None else _times(args.at, scenario.simulation.duration)
+    if scenario.batch is not None:
+        print("the study linearises on the reference: [batch] is ignored")
+    where = "at hover (the path's point at t = 0)" if times is None else f"on the path at t = {args.at} s"
+    sampled = "" if scenario.sampling is None else " and the sampled loop of [sampling]"
+    print(
+        f"linear study of {scenario.name} ({scenario.resolved['controller']['kind']} feedback) {where}: the "
+        f"continuous loop{sampled} linearised by jax.jacfwd, broken at each plant input for its margins"
+    )
+    t0 = time.perf_counter()
+    doc = study(
+        scenario.controller,
+        scenario.params,
+        times=times,
+        sampling=scenario.sampling,
+        progress=lambda row: print(linear_table(row), flush=True),
+    )
+    doc |= {
+        "scenario": scenario.resolved | {"name": scenario.name},
+        "wall_s": time.perf_counter() - t0,
+        "title": f"{scenario.name}: closed loop linearised {'at hover' if times is None else 'on the path'}",
+    }
+    print(f"{doc['wall_s']:.0f} s")
+    _write_json(doc, args.json)
+    if args.plot:
+        print(f"wrote {save_figure(plot_poles(doc), f'{args.plot}/poles.png')}")
+        print(f"wrote {save_figure(plot_bode(doc), f'{args.plot}/bode.png')}")
     return 0
 
 
@@ -754,6 +821,23 @@ def parser() -> argparse.ArgumentParser:
         help="sensor models to study (default: both)",
     )
     sst.set_defaults(run=_study_sample_time)
+    sl = st.add_parser(
+        "linear",
+        parents=[_shared("--set gains.k0=10")],
+        help="linearise the closed loop on the reference (at hover, or on the path at given times): poles with "
+        "damping and natural frequency, gain, phase and delay margins at each plant input, the set-point "
+        "bandwidth; with [sampling] the sampled loop's discrete poles and margins too",
+    )
+    sl.add_argument("scenario", help="a preset or a scenario TOML file (one drone)")
+    sl.add_argument(
+        "--at",
+        metavar="T1,T2,...",
+        help="linearise on the scenario's own path at these times [s], time frozen (default: at hover at the "
+        "path's point at t = 0)",
+    )
+    sl.add_argument("--json", metavar="OUT.json", help="write the study: poles, margins, bandwidths, Bode data")
+    sl.add_argument("--plot", metavar="DIR", help="write poles.png (pole map) and bode.png (margins marked) into DIR")
+    sl.set_defaults(run=_study_linear)
     sc = st.add_parser(
         "convergence",
         parents=[_shared("--set convergence.position=2.0")],

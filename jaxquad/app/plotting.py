@@ -485,3 +485,91 @@ def plot_convergence(doc: dict) -> Figure:
         axes[2].grid(alpha=0.3)
     fig.tight_layout()
     return fig
+
+
+def plot_poles(doc: dict) -> Figure:
+    """`jaxquad study linear`: the continuous loop's poles in the s-plane (symmetric-log axes, one colour per
+    operating point) and, with [sampling], the sampled loop's poles in the z-plane with the unit circle."""
+    _document(doc, "jaxquad study linear", ("operating_points", "channels"))
+    points = doc["operating_points"]
+    sampled = any("sampled" in p for p in points)
+    fig = Figure(figsize=(13 if sampled else 7, 5.5))
+    axes = fig.subplots(1, 2, squeeze=False)[0] if sampled else [fig.subplots()]
+    ax = axes[0]
+    for i, p in enumerate(points):
+        s = np.array([[q["re"], q["im"]] for q in p["continuous"]["poles"]])
+        ax.scatter(s[:, 0], s[:, 1], marker="x", color=f"C{i % 10}", label=p["label"])
+    ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.axvline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("Re s [1/s] (symmetric log)")
+    ax.set_ylabel("Im s [rad/s] (symmetric log)")
+    ax.set_title("continuous loop: poles")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    if sampled:
+        ax = axes[1]
+        theta = np.linspace(0.0, 2.0 * np.pi, 361)
+        ax.plot(np.cos(theta), np.sin(theta), "k-", lw=0.8)
+        for i, p in enumerate(points):
+            if "sampled" in p:
+                z = np.array([q["z"] for q in p["sampled"]["poles"]])
+                ax.scatter(z[:, 0], z[:, 1], marker="o", facecolors="none", color=f"C{i % 10}", label=p["label"])
+        ax.set_aspect("equal")
+        ax.set_xlabel("Re z")
+        ax.set_ylabel("Im z")
+        ax.set_title(f"sampled loop (Ts = {points[0]['sampled']['Ts']:g} s): poles z")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(doc.get("title", "closed loop linearised on the reference"))
+    fig.tight_layout()
+    return fig
+
+
+def plot_bode(doc: dict) -> Figure:
+    """`jaxquad study linear`: the Bode plot of L_i(jw), the loop broken at each plant input (one column each),
+    every operating point's continuous loop (solid) and sampled loop (dashed, to the Nyquist frequency), with the
+    margins marked: at a gain crossover a segment from the phase down to -180 deg (the phase margin), at a phase
+    crossover a segment from the magnitude up to 0 dB (the gain margin)."""
+    _document(doc, "jaxquad study linear", ("operating_points", "channels"))
+    channels = doc["channels"]
+    fig = Figure(figsize=(4.2 * len(channels), 7))
+    axes = fig.subplots(2, len(channels), sharex="col")
+    for i, p in enumerate(doc["operating_points"]):
+        for part, style in (("continuous", "-"), ("sampled", "--")):
+            if part not in p:
+                continue
+            bode = p[part]["bode"]
+            w = np.asarray(bode["frequency"])
+            for j, name in enumerate(channels):
+                mag, phase = np.asarray(bode[name]["magnitude_db"]), np.asarray(bode[name]["phase_deg"])
+                m = p[part]["margins"][name]
+                label = (
+                    f"{p['label']}, {part}: PM {_margin_text(m['phase_margin_deg'], 3)} deg, "
+                    f"GM {_margin_text(m['gain_margin_db'], 3)} dB, DM {_margin_text(m['delay_margin_s'], 3)} s"
+                )
+                axes[0, j].semilogx(w, mag, style, color=f"C{i % 10}", lw=1, label=label)
+                axes[1, j].semilogx(w, phase, style, color=f"C{i % 10}", lw=1)
+                if m["gain_crossover"] is not None:
+                    wc = m["gain_crossover"]
+                    at = np.interp(np.log(wc), np.log(w), phase)
+                    axes[1, j].plot([wc, wc], [at, at - m["phase_margin_deg"]], ":", color=f"C{i % 10}", marker=".")
+                if m["phase_crossover"] is not None:
+                    wp = m["phase_crossover"]
+                    axes[0, j].plot([wp, wp], [-m["gain_margin_db"], 0.0], ":", color=f"C{i % 10}", marker=".")
+    for j, name in enumerate(channels):
+        axes[0, j].axhline(0.0, color="k", lw=0.8)
+        axes[0, j].set_title(f"loop broken at {name}")
+        axes[0, j].set_ylabel("|L(jw)| [dB]")
+        axes[0, j].legend(fontsize=6, loc="lower left")
+        axes[1, j].set_ylabel("arg L(jw) [deg]")
+        axes[1, j].set_xlabel("w [rad/s]")
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3, which="both")
+    fig.suptitle(doc.get("title", "closed loop linearised on the reference") + ": L = -K P, broken at each input")
+    fig.tight_layout()
+    return fig
+
+
+def _margin_text(v, digits: int) -> str:
+    return "inf" if v is None else f"{v:.{digits}g}"
