@@ -109,7 +109,7 @@ def _commands(f: Array, tau: Array) -> Array:
 
 
 def _continuous(controller, params: LoopParams, t: Array) -> dict[str, Array]:
-    """The Jacobians of the continuous loop at operating_point(t) (continuous_model's program)."""
+    """The Jacobians of the continuous loop at operating_point(t) (continuous_models' program)."""
     args = control_args(params)
     x0, c0 = operating_point(controller, params, t)
     y_chart, c_chart = Chart(_measured(x0)), Chart(c0)
