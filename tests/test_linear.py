@@ -142,7 +142,7 @@ def _scipy_margins(A, b, c) -> dict:
     return {"gain": gain, "pm": pm, "phase": phase, "gm": gm}
 
 
-@pytest.mark.filterwarnings("ignore::scipy.signal.BadCoefficients")  # freqresp's zeros of the loop's 1e-10 terms
+@pytest.mark.filterwarnings("ignore::scipy.signal.BadCoefficients")  # its zeros: a polynomial with ~0 leading terms
 def test_margins_agree_with_scipy_signal(pd):
     """Every channel's gain and phase crossovers, phase margin, delay margin and gain (reduction) margins against
     scipy.signal on the same L_i; the thrust loop also against its closed form L_f = k0 (k_nu s + k_rho) / s^2 (z
