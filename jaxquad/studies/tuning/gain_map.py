@@ -124,6 +124,7 @@ class GainMap(eqx.Module):
 
     def theta0(self) -> dict[str, Array]:
         """theta at the starting gains: zeros shaped like each tuned value."""
+
         def one(name, a):
             return a if not self.drones or (self.per_drone and name not in COUPLING_GAINS) else a[0]
 
