@@ -322,6 +322,36 @@ def test_coupling_keys_need_a_formation():
         load("thesis-6.1", ["tuning.tune=['k_c']"])
 
 
+def test_per_drone_tuning_gives_each_drone_its_own_parameters():
+    """[tuning] per_drone: theta has the drone axis on every tuned name but the coupling gains (formation-distinct-16:
+    16 drones), theta = 0 gives the starting gains exactly, and a step on drone 5's k_rho and k2 changes drone 5's
+    gains alone (one factor otherwise moves all 16); without a formation it is refused."""
+    from jaxquad.studies.tuning import GainMap
+
+    sc = load("formation-distinct-16")
+    cfg = sc.tuning({"per_drone": True})
+    gm = GainMap(initial=sc.params.gains, tuned=cfg.tuned, drones=16, per_drone=True)
+    theta = gm.theta0()
+    assert theta["k_rho"].shape == (16,) and theta["K_omega"].shape == (16, 3) and theta["k_c"].shape == ()
+    assert sum(np.size(v) for v in theta.values()) == 10 * 16 + 2
+    same = gm(theta)
+    for name in ("k_rho", "k", "K_omega", "k_c"):
+        np.testing.assert_array_equal(np.asarray(getattr(same, name)), np.asarray(getattr(sc.params.gains, name)))
+    step = theta | {"k_rho": theta["k_rho"].at[5].set(0.1), "k2": theta["k2"].at[5].set(-0.2)}
+    moved = gm(step)
+    dk_rho = np.asarray(moved.k_rho) / np.asarray(sc.params.gains.k_rho)
+    dk = np.asarray(moved.k) / np.asarray(sc.params.gains.k)
+    np.testing.assert_allclose(dk_rho, np.where(np.arange(16) == 5, np.exp(0.1), 1.0), rtol=1e-15)
+    np.testing.assert_allclose(dk[:, 1], np.where(np.arange(16) == 5, np.exp(-0.2), 1.0), rtol=1e-15)
+    np.testing.assert_array_equal(dk[:, [0, 2]], 1.0)
+    shared = GainMap(initial=sc.params.gains, tuned=cfg.tuned, drones=16)
+    assert shared.theta0()["k_rho"].shape == () and np.all(
+        np.asarray(shared(shared.theta0() | {"k_rho": 0.1}).k_rho) / np.asarray(sc.params.gains.k_rho) > 1.1
+    )
+    with pytest.raises(ScenarioError, match=r"per_drone = true tunes each drone of a formation apart: it needs"):
+        load("thesis-6.1", ["tuning.per_drone=true"])
+
+
 def test_an_infeasible_drone_is_named():
     """On the lemniscate [a cos wt, (a/2) sin 2wt, -h] the base path crosses its centre at w t = pi/2 without
     acceleration, and R_r e3 = r, the thrust direction, bends there with r3'' = -|rho_r'''|^2 / g^2 = -17 a^2 w^6 / g^2.

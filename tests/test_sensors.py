@@ -11,9 +11,9 @@ from jaxquad.core.so3 import exp, from_euler, to_euler
 from jaxquad.model.dynamics import E3, PlantState
 from jaxquad.model.estimators import (
     ACCEL_FIR,
-    ACCEL_WEIGHT,
     ALTITUDE_BUTTER,
     GYRO_CHEBY2,
+    MAMBO_VALUES,
     accel_tilt,
     complementary_filter,
     euler_rates,
@@ -145,14 +145,14 @@ def test_complementary_filter_recovers_a_static_tilt():
     tilt = jnp.array([0.12, -0.07, 0.3])
     a = -9.81 * from_euler(*tilt).T @ E3
     np.testing.assert_allclose(np.asarray(accel_tilt(a)), np.asarray(tilt[:2]), rtol=1e-14)
-    assert ACCEL_WEIGHT == 0.001
+    assert MAMBO_VALUES["accel_weight"] == 0.001
 
     def step(euler, _):
         return complementary_filter(euler, jnp.zeros(3), a, TS, 9.81)[0], None
 
     N = 1000  # (1 - w)^N = 0.368: a weight of 2 w would give 0.135
     euler, _ = jax.lax.scan(step, jnp.array([0.0, 0.0, 0.3]), None, length=N)
-    expected = np.asarray(tilt[:2]) * (1.0 - (1.0 - ACCEL_WEIGHT) ** N)
+    expected = np.asarray(tilt[:2]) * (1.0 - (1.0 - MAMBO_VALUES["accel_weight"]) ** N)
     np.testing.assert_allclose(np.asarray(euler[:2]), expected, rtol=1e-12)
     assert float(euler[2]) == 0.3  # the accelerometer says nothing of yaw
     # Outside the gate (| |a| - g | >= 0.002 g) the accelerometer is ignored: the tilt stays where it is.

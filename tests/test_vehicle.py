@@ -123,3 +123,70 @@ def test_the_crazyflie_preset_flies_and_tunes(tmp_path, capsys):
     assert tuned["diverged"] == 0 and 0 < tuned["peak_rotor_thrust"] < CRAZYFLIE.max_rotor_thrust
     assert len(tuned["rms_torque"]) == 3 and doc["scenario"]["vehicle"]["name"] == "crazyflie-2.1"
     assert "rms_thrust" in capsys.readouterr().out
+
+
+# The end states of two Mambo presets over 0.5 s, recorded from the version before [vehicle] and [estimator] (commit
+# 0a281b5, this machine's CPU): the 5 ms loop with the Mambo's sensors, noise, estimator and rotors, and the plant's
+# rotor block with flapping and its motor lag under turbulence. On this machine they are equal bit for bit; the test
+# allows 1e-13 (relative) for another CPU's XLA code.
+RECORDED = {
+    "mambo-6.1": (
+        ["simulation.duration=0.5", "sampling.rotors=true"],
+        [0.016972719101324706, 0.059447223290609676, -0.3666119405136049],
+        [0.04200715359478329, 0.06713416743916414, -0.004322566094654967],
+    ),
+    "mambo-real-6.1": (
+        ["simulation.duration=0.5"],
+        [0.008284801326162054, 0.042236402481163, -0.335537394401742],
+        [0.047168555768902526, 0.06257922999108345, -0.003901670661577558],
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(RECORDED))
+def test_the_mambo_presets_fly_as_before_the_vehicle_and_estimator_keys(name):
+    sets, rho, omega = RECORDED[name]
+    r = run_scenario(load(name, sets), keep_states=True).rollout
+    np.testing.assert_allclose(np.asarray(r.x.rho)[0, -1], rho, rtol=1e-13, atol=1e-16)
+    np.testing.assert_allclose(np.asarray(r.x.omega)[0, -1], omega, rtol=1e-13, atol=1e-16)
+
+
+def test_estimator_keys_default_to_the_mambo_and_are_checked():
+    """[estimator] is filled in with estimatorVars.m's values wherever the Mambo's estimator runs, absent elsewhere;
+    a value replaces its constant in the built hardware; bad keys and values are refused by name."""
+    from jaxquad.model.estimators import MAMBO_VALUES
+
+    assert load("mambo-6.1").resolved["estimator"] == MAMBO_VALUES and "estimator" not in load("thesis-6.1").resolved
+    hw = load("mambo-6.1", ["estimator.velocity_process_noise=0.2"]).hardware
+    assert float(hw.estimator.velocity_process_noise) == 0.2 and float(hw.estimator.accel_weight) == 0.001
+    for sets, message in (
+        (["estimator.accel_weight=1.0"], r"\[estimator\] accel_weight = 1.0 must be in \(0, 1\)"),
+        (["estimator.velocity_measurement_noise=-5.0"], r"velocity_measurement_noise = -5.0 must be a positive"),
+        (["estimator.gain=1.0"], r"unknown key\(s\) \['gain'\] in \[estimator\]"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            load("mambo-6.1", sets)
+    with pytest.raises(ValueError, match=r"only the sampled loop with \[sampling\] sensors = 'mambo' runs"):
+        load("thesis-6.1", ["estimator.accel_weight=0.01"])
+    with pytest.raises(ValueError, match=r"'accel_weight' is a constant of the Mambo's estimator: tuning it needs"):
+        load("thesis-6.1", ["tuning.tune=['k_rho', 'accel_weight']"])
+
+
+def test_the_estimator_map_keeps_its_constants_in_range():
+    """theta = 0 gives the constants exactly; a covariance is c0 exp(theta); accel_weight stays in (0, 1] (to an ulp)
+    however far theta goes, and the default tune list leaves the estimator alone."""
+    from jaxquad.studies.tuning import make_objective
+
+    sc = load("mambo-6.1")
+    assert not set(sc.tuning().tuned) & {"accel_weight", "velocity_process_noise"}
+    cfg = sc.tuning({"tune": ["k_rho", "accel_weight", "velocity_process_noise"]})
+    gm = make_objective(sc, cfg).gain_map
+    theta = gm.theta0()
+    assert set(theta) == {"k_rho", "accel_weight", "velocity_process_noise"}
+    same = gm.estimator_constants(theta)
+    assert float(same.accel_weight) == 0.001 and float(same.velocity_process_noise) == 0.09
+    for t in (-50.0, 50.0):
+        c = gm.estimator_constants(theta | {"accel_weight": t, "velocity_process_noise": 2.0})
+        assert 0.0 < float(c.accel_weight) <= 1.0 + 1e-15 and float(c.velocity_process_noise) == pytest.approx(
+            0.09 * np.exp(2)
+        )

@@ -58,7 +58,7 @@ def reference_carry(
         controller, sampling, params, hardware, reference_point(params) if x0 is None else x0, jax.random.key(0), c0
     )
     if sampling.sensors == "mambo":
-        estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts)
+        estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts, constants=hardware.estimator)
         carry = eqx.tree_at(lambda c: c.estimator, carry, estimator.settled(carry.estimator))
     return carry
 

@@ -30,6 +30,8 @@ SECTIONS = {
     "the named vehicle's (the table shows the Mambo's).",
     "batch": "Optional: `size` initial conditions drawn around [initial] (unit-ball offsets scaled by the spreads).",
     "sampling": "Optional: present, the run is the Mambo's sampled-data flight loop instead of continuous time.",
+    "estimator": 'Optional, with [sampling] sensors = "mambo" (filled in there): the Mambo estimator\'s constants '
+    "(estimatorVars.m; docs/sampled-loop.md), each tunable by naming it in [tuning] tune.",
     "tuning": "Optional: gradient-based gain tuning (`jaxquad tune`, `jaxquad.tune`).",
     "convergence": "Optional: the convergence study (`jaxquad study convergence`): its starts around the reference "
     "at t = 0 and its criterion (docs/convergence.md).",
@@ -205,6 +207,19 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
             "The plant's rotors deliver at most what [vehicle]'s give: each commanded rotor thrust limited smoothly to "
             "[min_rotor_thrust, max_rotor_thrust] (as the sampled loop's rotors do); default false, on anyway with a "
             "motor lag or flapping.",
+        ),
+    },
+    "estimator": {
+        "accel_weight": ("number", "", "w of the complementary filter (3.23), in (0, 1): the accelerometer's share."),
+        "altitude_process_noise": ("number", "(m/s^2)^2", "Q of the altitude Kalman filter."),
+        "altitude_measurement_noise": ("number", "m^2", "R of the altitude Kalman filter (sonar or barometer)."),
+        "velocity_process_noise": ("number", "(m/s^2)^2", "Q of the horizontal velocity filter, per axis."),
+        "velocity_measurement_noise": ("number", "(m/s)^2", "R of the horizontal velocity filter (optical flow)."),
+        "position_process_noise": ("number", "(m/s)^2", "Q of the horizontal position filter (through G = 0.1 I)."),
+        "position_measurement_noise": (
+            "number",
+            "m^2",
+            "R of the horizontal position filter (no effect: its vision update is off in the Mambo model).",
         ),
     },
     "vehicle": {

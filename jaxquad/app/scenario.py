@@ -29,6 +29,7 @@ from jaxquad.core import so3
 from jaxquad.core.errors import cut
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
+from jaxquad.model.estimators import estimator_constants
 from jaxquad.model.initial_conditions import BatchSpec, sample_initial_states
 from jaxquad.model.params import MAMBO_THESIS, MODEL_SOURCES, QuadrotorModel, make_model
 from jaxquad.model.propulsion import propulsion
@@ -439,7 +440,8 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
                 sampling.samples_per(getattr(sim, interval), f"[simulation] {interval}")
         except (TypeError, ValueError) as e:
             raise ScenarioError(f"[sampling] {e}") from None
-        hardware = mambo_hardware(sampling, vehicle.rotors())
+        estimator = estimator_constants(**resolved["estimator"]) if "estimator" in resolved else None
+        hardware = mambo_hardware(sampling, vehicle.rotors(), estimator)
     if plant.propulsion is not None and plant.propulsion.lag:
         where = "[plant]" if "motor_time_constant" in resolved["plant"] else f"[vehicle] {vehicle.name}'s"
         check_lag_step(sim, sampling, motor_time_constant(resolved), f"{where} motor_time_constant")

@@ -21,6 +21,7 @@ from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS
 from jaxquad.control.state_feedback import ATTITUDE_4_32, thesis_gain_values
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.keys import MISSING, Key, check, choice, declared, defaults, is_integer, is_number, rule
+from jaxquad.model.estimators import MAMBO_VALUES as MAMBO_ESTIMATOR
 from jaxquad.model.initial_conditions import BatchSpec
 from jaxquad.model.params import MAMBO_THESIS, MODEL_SOURCES
 from jaxquad.model.reference import circle, hover, lemniscate
@@ -266,6 +267,8 @@ def schema() -> dict[str, dict[str, dict[str, Any]]]:
     for key, default in SAMPLING_KEYS.items():
         add("sampling", key, default)
     add("sampling", "plant_dt", NO_DEFAULT)
+    for key, default in MAMBO_ESTIMATOR.items():
+        add("estimator", key, default)
     for key, default in FORMATION_KEYS.items():
         if key != "drone":
             add("formation", key, NO_DEFAULT if default is None else default)
@@ -506,6 +509,33 @@ def _model_inertia(model: dict, where: str) -> list[float]:
     return checked_vector(where, model.get("inertia", list(_source(model)["J"])), (3,)).tolist()
 
 
+def _resolve_estimator(given, sampling: dict | None) -> dict | None:
+    """[estimator]: the Mambo estimator's constants (jaxquad.model.estimators.MAMBO_VALUES with the given keys over
+    them), filled in wherever the loop runs that estimator ([sampling] sensors = "mambo"), else None.
+
+    Raises:
+        ScenarioError: [estimator] without the Mambo's sensors, an unknown key, or a value that is not a positive
+            finite number (accel_weight: in (0, 1)).
+    """
+    mambo = sampling is not None and sampling["sensors"] == "mambo"
+    if given is None:
+        return dict(MAMBO_ESTIMATOR) if mambo else None
+    if not isinstance(given, dict):
+        raise ScenarioError(f"[estimator] must be a table, got {given!r}")
+    if not mambo:
+        raise ScenarioError(
+            "[estimator] sets the Mambo estimator's constants, and only the sampled loop with [sampling] sensors = "
+            "'mambo' runs that estimator: add it, or drop [estimator]"
+        )
+    _check_keys("estimator", given, set(MAMBO_ESTIMATOR))
+    for key, value in given.items():
+        top = 1.0 if key == "accel_weight" else float("inf")
+        if not (isinstance(value, int | float) and not isinstance(value, bool) and 0 < value < top):
+            what = "in (0, 1)" if key == "accel_weight" else "a positive, finite number (a noise covariance)"
+            raise ScenarioError(f"[estimator] {key} = {value!r} must be {what}")
+    return dict(MAMBO_ESTIMATOR) | {k: float(v) for k, v in given.items()}
+
+
 def _resolve_vehicle(given: dict) -> dict:
     """[vehicle]: the named preset (jaxquad.model.vehicle.VEHICLES) with the keys given over it, every key filled in
     and checked (Vehicle's own checks)."""
@@ -531,7 +561,9 @@ def resolve(raw: dict) -> dict:
     if not isinstance(raw, dict):
         raise ScenarioError(f"a scenario is a table of sections, got {type(raw).__name__}")
     _check_keys(
-        "scenario", raw, set(DEFAULTS) | {"batch", "sampling", "formation", *STUDY_SECTIONS, "name", "description"}
+        "scenario",
+        raw,
+        set(DEFAULTS) | {"batch", "sampling", "estimator", "formation", *STUDY_SECTIONS, "name", "description"},
     )
     out = merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
     for section, given in raw.items():
@@ -609,6 +641,9 @@ def resolve(raw: dict) -> dict:
                 out["sampling"]["plant_substeps"] = plant_steps(out["sampling"]["Ts"], smp["plant_dt"])
             except (TypeError, ValueError) as e:
                 raise ScenarioError(f"[sampling] {e}") from None
+    estimator = _resolve_estimator(raw.get("estimator"), out.get("sampling"))
+    if estimator is not None:
+        out["estimator"] = estimator
     if "formation" in raw:
         out["formation"] = _resolve_formation(raw, out)
     for section, study in STUDY_SECTIONS.items():

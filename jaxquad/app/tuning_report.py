@@ -70,6 +70,7 @@ def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict
         "tuning": dataclasses.asdict(cfg),
         "initial_gains": result.initial_gains,
         "tuned_gains": result.tuned_gains,
+        **({} if result.estimator is None else {"estimator": result.estimator}),
         "validation": result.validation,
         "history": result.history,
         "skipped_updates": result.skipped_updates,
@@ -96,6 +97,9 @@ def gains_table(doc: dict) -> str:
     rows = [("gain", "start", "tuned")] + [
         (k, _fmt(v), _fmt(doc["tuned_gains"][k])) for k, v in doc["initial_gains"].items()
     ]
+    if "estimator" in doc:  # the estimator's tuned constants, [estimator] keys
+        e = doc["estimator"]
+        rows += [(f"estimator.{k}", _fmt(v), _fmt(e["tuned"][k])) for k, v in e["initial"].items()]
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     return "\n".join(f"{a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}" for a, b, c in rows)
 

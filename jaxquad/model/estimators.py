@@ -53,12 +53,53 @@ SONAR_GATE = 0.4
 
 ACCEL_GATE = 0.002
 """gyroAngleUpdateAccThreshold: the accelerometer corrects roll and pitch only if | |a| - g | < 0.002 g."""
-ACCEL_WEIGHT = 0.001
-"""gyroAngleUpdateAccWeight: its weight w in (1 - w) gyro + w accelerometer (3.23)."""
 FLOW_MIN_ALTITUDE = 0.4
 """opticalFlowZMax = -0.4 m: the optical flow updates the velocity only above 0.4 m."""
 ACCEL_INPUT_GAIN = 0.2
 """accelerationInputGain: the velocity filter's input is 0.2 times the measured horizontal acceleration."""
+
+
+class EstimatorConstants(eqx.Module):
+    """The estimator's tunable constants ([estimator] keys; defaults MAMBO_ESTIMATOR, estimatorVars.m): the
+    complementary filter's accelerometer weight and the Kalman filters' noise covariances (each a scalar times the
+    identity of its block)."""
+
+    accel_weight: Array
+    """w of (3.23) in (0, 1) [-]."""
+    altitude_process_noise: Array
+    """Q of the altitude filter (the vertical acceleration's) [(m/s^2)^2]."""
+    altitude_measurement_noise: Array
+    """R of the altitude filter (sonar or barometer) [m^2]."""
+    velocity_process_noise: Array
+    """Q of the horizontal velocity filter, per axis [(m/s^2)^2]."""
+    velocity_measurement_noise: Array
+    """R of the horizontal velocity filter (optical flow), per axis [(m/s)^2]."""
+    position_process_noise: Array
+    """Q of the horizontal position filter, per axis (its noise enters through G = 0.1 I) [(m/s)^2]."""
+    position_measurement_noise: Array
+    """R of the horizontal position filter, per axis (unused: its vision update is off in the Mambo model) [m^2]."""
+
+
+def estimator_constants(**values: float) -> EstimatorConstants:
+    """EstimatorConstants of float64 scalars."""
+    return EstimatorConstants(**{k: jnp.asarray(float(v)) for k, v in values.items()})
+
+
+MAMBO_VALUES = {
+    "accel_weight": 0.001,
+    "altitude_process_noise": 0.0005,
+    "altitude_measurement_noise": 0.1,
+    "velocity_process_noise": 0.09,
+    "velocity_measurement_noise": 5.0,
+    "position_process_noise": 0.001,
+    "position_measurement_noise": 0.3,
+}
+"""estimatorVars.m's values: gyroAngleUpdateAccWeight and the Kalman filters' Q and R."""
+
+
+def mambo_estimator() -> EstimatorConstants:
+    """The Mambo's estimator constants (MAMBO_VALUES)."""
+    return estimator_constants(**MAMBO_VALUES)
 
 
 class Filter(eqx.Module):
@@ -117,24 +158,35 @@ class KalmanFilter(eqx.Module):
         return self.A @ (P - M @ self.C @ P) @ self.A.T + self.G @ self.Q @ self.G.T
 
 
-def mambo_kalman_filters(Ts: float | Array) -> dict[str, KalmanFilter]:
+def mambo_kalman_filters(Ts: float | Array, c: EstimatorConstants | None = None) -> dict[str, KalmanFilter]:
     """estimatorVars.m: altitude (z, z') from sonar/pressure, horizontal velocity from optical flow and horizontal
-    position (its vision update is off in the Mambo model, so it integrates the velocity)."""
+    position (its vision update is off in the Mambo model, so it integrates the velocity); noise covariances from c
+    (default the Mambo's)."""
+    c = mambo_estimator() if c is None else c
     Ts = jnp.asarray(Ts)
     f = lambda v: jnp.asarray(v, dtype=Ts.dtype)  # noqa: E731
     one, zero = jnp.ones_like(Ts), jnp.zeros_like(Ts)
-    I2 = jnp.eye(2, dtype=Ts.dtype)
+    I1, I2 = jnp.ones((1, 1), dtype=Ts.dtype), jnp.eye(2, dtype=Ts.dtype)
     return {
         "altitude": KalmanFilter(
             A=jnp.stack([jnp.stack([one, Ts]), jnp.stack([zero, one])]),
             B=jnp.stack([zero, Ts])[:, None],
             C=f([[1, 0]]),
             G=f([[0], [1]]),
-            Q=f([[0.0005]]),
-            R=f([[0.1]]),
+            Q=c.altitude_process_noise * I1,
+            R=c.altitude_measurement_noise * I1,
         ),
-        "velocity": KalmanFilter(A=I2, B=Ts * I2, C=I2, G=I2, Q=0.09 * I2, R=5 * I2),
-        "position": KalmanFilter(A=I2, B=Ts * I2, C=I2, G=0.1 * I2, Q=0.001 * I2, R=0.3 * I2),
+        "velocity": KalmanFilter(
+            A=I2, B=Ts * I2, C=I2, G=I2, Q=c.velocity_process_noise * I2, R=c.velocity_measurement_noise * I2
+        ),
+        "position": KalmanFilter(
+            A=I2,
+            B=Ts * I2,
+            C=I2,
+            G=0.1 * I2,
+            Q=c.position_process_noise * I2,
+            R=c.position_measurement_noise * I2,
+        ),
     }
 
 
@@ -157,13 +209,19 @@ def accel_tilt(a: Array) -> Array:
 
 
 def complementary_filter(
-    euler: Array, gyro: Array, accel: Array, Ts: float | Array, g: float | Array
+    euler: Array,
+    gyro: Array,
+    accel: Array,
+    Ts: float | Array,
+    g: float | Array,
+    weight: float | Array = MAMBO_VALUES["accel_weight"],
 ) -> tuple[Array, Array]:
     """(3.23): integrate the Euler rates of the gyro over Ts; where | |a| - g | < ACCEL_GATE g, blend roll and pitch
-    with the accelerometer's tilt, weight ACCEL_WEIGHT. Returns (euler', whether the accelerometer was used)."""
+    with the accelerometer's tilt, weight w (EstimatorConstants.accel_weight, the Mambo's 0.001). Returns (euler',
+    whether the accelerometer was used)."""
     predicted = euler + Ts * euler_rates(euler, gyro)
     use = jnp.abs(jnp.linalg.norm(accel) - g) < ACCEL_GATE * g
-    w = jnp.where(use, ACCEL_WEIGHT, 0.0)
+    w = jnp.where(use, weight, 0.0)
     tilt = (1.0 - w) * predicted[:2] + w * accel_tilt(accel)
     return jnp.concatenate([tilt, predicted[2:]]), use
 
@@ -193,6 +251,8 @@ class MamboEstimator(eqx.Module):
     calibration: SensorModel
     Ts: Array
     """Sample time [s] (an array, so that a study may vmap over it)."""
+    constants: EstimatorConstants = eqx.field(default_factory=mambo_estimator)
+    """The filter weight and noise covariances ([estimator])."""
     g: float = eqx.field(static=True, default=9.81)
 
     def init(self, readings: SensorReadings, rho: Array, R: Array) -> MamboEstimatorState:
@@ -216,7 +276,7 @@ class MamboEstimator(eqx.Module):
     def settled(self, s: MamboEstimatorState, samples: int = 4000) -> MamboEstimatorState:
         """s with the altitude and velocity covariances run `samples` Riccati steps with every update taken (their
         steady state; the position filter, never updated, keeps its P)."""
-        kf = mambo_kalman_filters(self.Ts)
+        kf = mambo_kalman_filters(self.Ts, self.constants)
 
         def settle(f: KalmanFilter, P):
             return jax.lax.fori_loop(0, samples, lambda i, P: f.covariance_step(P, f.innovation_gain(P)), P)
@@ -237,12 +297,12 @@ class MamboEstimator(eqx.Module):
     ) -> tuple[Measurement, MamboEstimatorState]:
         """One sample: prefilters, attitude, altitude, velocity, position; returns what the controller measures."""
         cal, Ts = self.calibration, self.Ts
-        kf = mambo_kalman_filters(Ts)
+        kf = mambo_kalman_filters(Ts, self.constants)
         accel_raw, gyro_raw = self.imu(readings)
         accel, accel_z = make_filter(ACCEL_FIR).step(s.accel_filter, accel_raw)
         omega, gyro_z = make_filter(GYRO_CHEBY2).step(s.gyro_filter, gyro_raw)
         sonar, sonar_z = make_filter(ALTITUDE_BUTTER).step(s.sonar_filter, readings.sonar[None])
-        euler, _ = complementary_filter(s.euler, omega, accel, Ts, self.g)
+        euler, _ = complementary_filter(s.euler, omega, accel, Ts, self.g, self.constants.accel_weight)
         R = from_euler(*euler)
         # Inertial acceleration from the specific force: R a + g e3 (zero at rest).
         a_inertial = R @ accel + self.g * E3.astype(accel.dtype)

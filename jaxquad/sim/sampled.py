@@ -105,7 +105,9 @@ def initial_carry(
     est0, pending0 = empty, empty
     if sampling.sensors == "mambo":
         key, key0 = jax.random.split(key)
-        estimator = MamboEstimator(calibration=hardware.calibration, Ts=jnp.asarray(sampling.Ts, dtype))
+        estimator = MamboEstimator(
+            calibration=hardware.calibration, Ts=jnp.asarray(sampling.Ts, dtype), constants=hardware.estimator
+        )
         read = lambda plant, x, f, tau, k: read_sensors(hardware.sensors, plant, jnp.zeros((), dtype), x, f, tau, k)  # noqa: E731
         pending0 = each(read)(params.plant, x0, f0, tau0, fleet.keys(key0))
         est0 = each(estimator.init)(pending0, x0.rho, x0.R)
@@ -125,7 +127,7 @@ def initial_carry(
 def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Hardware, Ts: Array, fleet: Fleet = ONE):
     """(carry, k) -> carry one sample later: sensors at t = k Ts, estimator, controller, its integrator, rotors, and
     the plant under the held (f, tau). Ts is an argument (not sampling.Ts) so that a study can vmap over it."""
-    estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts)
+    estimator = MamboEstimator(calibration=hardware.calibration, Ts=Ts, constants=hardware.estimator)
     h = Ts / sampling.plant_substeps
     each = fleet.each
     args = control_args(params)

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.keys import key
 from jaxquad.core.parallel import per_member
+from jaxquad.model.estimators import EstimatorConstants, mambo_estimator
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.model.reference import Reference
 from jaxquad.model.rotors import Rotors
@@ -268,12 +269,20 @@ class Hardware(eqx.Module):
     calibration: SensorModel
     """The sensor constants the estimator assumes (by default the true ones)."""
     rotors: Rotors
+    estimator: EstimatorConstants = eqx.field(default_factory=mambo_estimator)
+    """The estimator's filter weight and noise covariances ([estimator]; the Mambo's by default)."""
 
 
-def mambo_hardware(sampling: Sampling, rotors: Rotors | None = None) -> Hardware:
-    """The Mambo's sensors (noise scaled by sampling.noise_scale), the estimator calibrated exactly, and the vehicle's
-    rotors (default the Mambo's; jaxquad.model.vehicle)."""
+def mambo_hardware(
+    sampling: Sampling, rotors: Rotors | None = None, estimator: EstimatorConstants | None = None
+) -> Hardware:
+    """The Mambo's sensors (noise scaled by sampling.noise_scale), the estimator calibrated exactly with its constants
+    (default the Mambo's, jaxquad.model.estimators), and the vehicle's rotors (default the Mambo's;
+    jaxquad.model.vehicle)."""
     sensors = sensor_model(sampling.Ts, noise_scale=sampling.noise_scale)
     return Hardware(
-        sensors=sensors, calibration=mambo_sensors(sampling.Ts), rotors=MAMBO.rotors() if rotors is None else rotors
+        sensors=sensors,
+        calibration=mambo_sensors(sampling.Ts),
+        rotors=MAMBO.rotors() if rotors is None else rotors,
+        estimator=mambo_estimator() if estimator is None else estimator,
     )

@@ -14,6 +14,7 @@ import numpy as np
 
 from jaxquad.core.errors import JaxquadError, cut
 from jaxquad.core.files import atomic
+from jaxquad.model.estimators import MAMBO_VALUES as MAMBO_ESTIMATOR
 from jaxquad.model.vehicle import MAMBO
 
 _SETTINGS: dict[str, str] = {}
@@ -24,13 +25,12 @@ _MAMBO = MAMBO.table()
 
 def fingerprint(settings: dict, *arrays: np.ndarray) -> str:
     """A hash of settings (JSON, keys sorted; non-JSON values by str; the scenario's free-text description left out,
-    and its [vehicle] where it is the Mambo's, so that a checkpoint written before [vehicle] existed still resumes)
-    and of the arrays' bytes."""
+    and its [vehicle] and [estimator] where they are the Mambo's, so that a checkpoint written before those sections
+    existed still resumes) and of the arrays' bytes."""
     scenario = settings.get("scenario")
-    if isinstance(scenario, dict) and ("description" in scenario or scenario.get("vehicle") == _MAMBO):
-        kept = {k: v for k, v in scenario.items() if k != "description"}
-        if kept.get("vehicle") == _MAMBO:
-            del kept["vehicle"]
+    if isinstance(scenario, dict):
+        defaults = {"vehicle": _MAMBO, "estimator": MAMBO_ESTIMATOR}
+        kept = {k: v for k, v in scenario.items() if k != "description" and not (k in defaults and v == defaults[k])}
         settings = settings | {"scenario": kept}
     doc = json.dumps(settings, sort_keys=True, default=str)
     digest = hashlib.sha256(doc.encode() + b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest()

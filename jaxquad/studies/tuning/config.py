@@ -318,9 +318,10 @@ def default_method(controller: dict, formation: bool, section: dict) -> str:
     return "hybrid" if controller["kind"] == "output" and lm_applies else "adam"
 
 
-def tuning_config(section: dict, controller: dict, formation: bool = False) -> TuningConfig:
+def tuning_config(section: dict, controller: dict, formation: bool = False, estimator: bool = False) -> TuningConfig:
     """A checked TuningConfig from a [tuning] table (missing keys take TUNING_DEFAULTS) under a resolved [controller],
-    of a formation or one drone: each key's own check, then those across keys.
+    of a formation or one drone, whose loop runs the Mambo's estimator or not: each key's own check, then those across
+    keys.
 
     Raises:
         JaxquadError: an unknown key, a value its key refuses (TuningConfig), an unknown gain name, nothing left to
@@ -333,8 +334,8 @@ def tuning_config(section: dict, controller: dict, formation: bool = False) -> T
     check(TUNING_KEYS, "[tuning]", v)
     if v["method"] is None:
         v["method"] = default_method(controller, formation, v)
-    tune = expand(tunable(controller, formation) if v["tune"] is None else v["tune"], controller, formation)
-    freeze = expand(v["freeze"], controller, formation)
+    tune = expand(tunable(controller, formation) if v["tune"] is None else v["tune"], controller, formation, estimator)
+    freeze = expand(v["freeze"], controller, formation, estimator)
     tuned = tuple(n for n in tune if n not in freeze)
     if not tuned:
         raise JaxquadError(
@@ -397,6 +398,8 @@ def tuning_config(section: dict, controller: dict, formation: bool = False) -> T
 SECTION = Section(
     defaults=TUNING_DEFAULTS,
     keys=TUNING_KEYS,
-    check=lambda given, resolved: tuning_config(given, resolved["controller"], "formation" in resolved),
+    check=lambda given, resolved: tuning_config(
+        given, resolved["controller"], "formation" in resolved, "estimator" in resolved
+    ),
 )
 """[tuning] as the configuration sees it (jaxquad.app.schema)."""

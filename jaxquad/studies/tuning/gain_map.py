@@ -17,6 +17,7 @@ import numpy as np
 from jaxquad.control.output_feedback import OutputFeedbackGains
 from jaxquad.control.state_feedback import StateFeedbackGains
 from jaxquad.core.errors import JaxquadError
+from jaxquad.model.estimators import MAMBO_VALUES, EstimatorConstants
 
 Array = jax.Array
 
@@ -31,6 +32,10 @@ INTEGRAL_GAIN = "k_int"
 COUPLING_GAINS = ("k_c", "k_cv")
 """A formation's coupling gains (jaxquad.control.coupling): tunable where the scenario has a [formation]."""
 
+ESTIMATOR_NAMES = tuple(MAMBO_VALUES)
+"""The Mambo estimator's constants ([estimator]): tunable where the loop runs that estimator, each positive through
+the exp map and accel_weight in (0, 1) through the logistic one (estimator_constants)."""
+
 GROUPS = {"L": ("L1", "L2", "L3"), "k": ("k1", "k2", "k3")}
 """Shorthands accepted in `tune` and `freeze`."""
 
@@ -38,25 +43,33 @@ ELEMENTS = {"L1": ("L", 0), "L2": ("L", 1), "L3": ("L", 2), "k1": ("k", 0), "k2"
 """Names that are one entry of a gain vector: (field, index)."""
 
 
-def tunable(controller: dict, formation: bool = False) -> tuple[str, ...]:
+def tunable(controller: dict, formation: bool = False, estimator: bool = False) -> tuple[str, ...]:
     """The names a tuning run or a sweep may change under a resolved [controller]: TUNABLE[kind], then k_int where
-    there is integral action, then k_c, k_cv in a formation."""
+    there is integral action, then k_c, k_cv in a formation, then the estimator's constants where the loop runs the
+    Mambo's estimator (named only: a tune without a list takes the gains alone)."""
     names = TUNABLE[controller["kind"]]
     names = names + (INTEGRAL_GAIN,) if controller.get("integral", "none") != "none" else names
-    return names + COUPLING_GAINS if formation else names
+    names = names + COUPLING_GAINS if formation else names
+    return names + ESTIMATOR_NAMES if estimator else names
 
 
-def expand(names, controller: dict, formation: bool = False) -> tuple[str, ...]:
-    """Names with the shorthands L, k expanded, checked against tunable(controller, formation), in that order.
+def expand(names, controller: dict, formation: bool = False, estimator: bool = False) -> tuple[str, ...]:
+    """Names with the shorthands L, k expanded, checked against tunable(controller, formation, estimator), in that
+    order.
 
     Raises:
         JaxquadError: an unknown name (the message lists the tunable ones).
     """
-    allowed, kind = tunable(controller, formation), controller["kind"]
+    allowed, kind = tunable(controller, formation, estimator), controller["kind"]
     out: set[str] = set()
     for name in names:
         members = GROUPS.get(name, (name,))
         unknown = [m for m in members if m not in allowed]
+        if len(unknown) == 1 and unknown[0] in ESTIMATOR_NAMES:
+            raise JaxquadError(
+                f"{unknown[0]!r} is a constant of the Mambo's estimator: tuning it needs the sampled loop with "
+                "[sampling] sensors = 'mambo'"
+            )
         if unknown == [INTEGRAL_GAIN]:
             raise JaxquadError(
                 f"gain {INTEGRAL_GAIN!r} needs integral action: set [controller] integral = 'altitude' or 'position'"
@@ -117,6 +130,8 @@ class GainMap(eqx.Module):
     per_drone: bool = eqx.field(static=True, default=False)
     """A formation's gains tuned drone by drone: theta of each tuned name but the coupling gains has the drone axis
     ([tuning] per_drone)."""
+    estimator: EstimatorConstants | None = None
+    """The estimator's constants at theta = 0, where the tuned names include some (ESTIMATOR_NAMES)."""
 
     def __check_init__(self):
         if not self.tuned:
@@ -128,12 +143,37 @@ class GainMap(eqx.Module):
         def one(name, a):
             return a if not self.drones or (self.per_drone and name not in COUPLING_GAINS) else a[0]
 
-        return {n: jnp.zeros_like(one(n, gain_value(self.initial, n))) for n in self.tuned}
+        theta = {n: jnp.zeros_like(one(n, gain_value(self.initial, n))) for n in self.gains}
+        if self.estimator is not None:
+            theta |= {n: jnp.zeros_like(getattr(self.estimator, n)) for n in self.tuned if n in ESTIMATOR_NAMES}
+        return theta
+
+    @property
+    def gains(self) -> tuple[str, ...]:
+        """The tuned names that are controller gains (the rest: the estimator's constants)."""
+        return tuple(n for n in self.tuned if n not in ESTIMATOR_NAMES)
+
+    def estimator_constants(self, theta: dict[str, Array]) -> EstimatorConstants | None:
+        """The estimator's constants at theta: c0 exp(theta_c) for a noise covariance, and for accel_weight
+        w0 sigmoid(theta_w + l) / sigmoid(l) with l = logit(w0), which is w0 exactly at theta = 0 and stays in (0, 1]
+        (to rounding: w0 / sigmoid(l) is 1 within an ulp); None where none is tuned."""
+        if self.estimator is None:
+            return None
+        c = self.estimator
+        values = {}
+        for name in self.tuned:
+            if name == "accel_weight":
+                w0 = c.accel_weight
+                logit = jnp.log(w0 / (1.0 - w0))
+                values[name] = w0 * jax.nn.sigmoid(theta[name] + logit) / jax.nn.sigmoid(logit)
+            elif name in ESTIMATOR_NAMES:
+                values[name] = getattr(c, name) * jnp.exp(theta[name])
+        return eqx.tree_at(lambda e: [getattr(e, n) for n in values], c, list(values.values()))
 
     def __call__(self, theta: dict[str, Array]):
         g = self.initial
         fields = {}
-        for name in self.tuned:
+        for name in self.gains:
             if name in ELEMENTS or name not in theta:
                 continue
             fields[name] = getattr(g, name) * jnp.exp(theta[name])

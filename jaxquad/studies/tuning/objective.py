@@ -20,6 +20,7 @@ import numpy as np
 
 from jaxquad.core.parallel import per_member, sharded_vmap
 from jaxquad.model.dynamics import PlantState
+from jaxquad.model.estimators import EstimatorConstants
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.sim.loop import Loop
 from jaxquad.sim.metrics import pooled, time_average
@@ -28,7 +29,7 @@ from jaxquad.sim.sampled import SampledLoop
 from jaxquad.sim.settings import LoopParams, Sampling
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
-from jaxquad.studies.tuning.gain_map import GainMap, gains_feasible
+from jaxquad.studies.tuning.gain_map import ESTIMATOR_NAMES, GainMap, gains_feasible
 
 Array = jax.Array
 
@@ -153,10 +154,12 @@ class Objective(eqx.Module):
         plant: QuadrotorModel | None,
         key: Array | None,
         noise_scale: Array | None = None,
+        estimator: EstimatorConstants | None = None,
         residuals: bool = False,
     ) -> dict[str, Array]:
         """The metrics of one member's rollout (MEMBER_METRICS); key draws its sensor noise in the sampled loop, with
-        the sigmas times noise_scale if given. With residuals, also its "residuals" (residual_form)."""
+        the sigmas times noise_scale if given, and estimator replaces its estimator's constants if given. With
+        residuals, also its "residuals" (residual_form)."""
         params = LoopParams(
             gains=gains,
             plant=self.params.plant if plant is None else plant,
@@ -167,6 +170,9 @@ class Objective(eqx.Module):
         if noise_scale is not None:
             assert isinstance(loop, SampledLoop)  # [tuning] noise needs the sampled-data loop's Mambo sensors
             loop = eqx.tree_at(lambda lp: lp.hardware.sensors, loop, loop.hardware.sensors.noise_scaled(noise_scale))
+        if estimator is not None:
+            assert isinstance(loop, SampledLoop)  # the estimator's constants are tunable with the Mambo's sensors only
+            loop = eqx.tree_at(lambda lp: lp.hardware.estimator, loop, estimator)
         run = rollout(loop, params, x0, c0=c0, key=key, keep_states=False)
         m = run.metrics
         if run.formation is None:
@@ -208,12 +214,13 @@ class Objective(eqx.Module):
         Every member gets its own copy of the gains: their cotangents then add up once, after the rollouts, instead
         of across the devices at every solver step (which made value_and_grad ten times slower on 2 devices).
         """
-        return self._fly(per_member(self.gain_map(theta), batch.size), batch)
+        return self._fly(per_member(self.gain_map(theta), batch.size), batch, self.gain_map.estimator_constants(theta))
 
     def residuals(self, theta: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
         """(r, per-member metrics): the batch's residuals, flat, whose sum of squares is the batch mean of J
         (residual_form of each member, over sqrt(B)); lm's."""
-        metrics = self._fly(per_member(self.gain_map(theta), batch.size), batch, residuals=True)
+        estimator = self.gain_map.estimator_constants(theta)
+        metrics = self._fly(per_member(self.gain_map(theta), batch.size), batch, estimator, residuals=True)
         r = metrics.pop("residuals")
         return r.reshape(-1) / jnp.sqrt(jnp.asarray(batch.size, r.dtype)), metrics
 
@@ -230,16 +237,34 @@ class Objective(eqx.Module):
             keys=tile(batch.keys),
             noise_scale=tile(batch.noise_scale),
         )
-        metrics = self._fly(jax.tree.map(lambda a: jnp.repeat(a, B, axis=0), gains), flat)
+        repeat = lambda tree: jax.tree.map(lambda a: jnp.repeat(a, B, axis=0), tree)  # noqa: E731
+        estimator = jax.vmap(self.gain_map.estimator_constants)(thetas) if self.gain_map.estimator is not None else None
+        metrics = self._fly(repeat(gains), flat, None if estimator is None else repeat(estimator), shared=False)
         return jax.vmap(gains_feasible)(gains), jax.tree.map(lambda a: a.reshape(P, B, *a.shape[1:]), metrics)
 
-    def _fly(self, gains, batch: TuningBatch, residuals: bool = False) -> dict[str, Array]:
-        """Per-member metrics with per-member gains (leading axis: member), with their residuals if asked."""
+    def _fly(
+        self,
+        gains,
+        batch: TuningBatch,
+        estimator: EstimatorConstants | None = None,
+        residuals: bool = False,
+        shared: bool = True,
+    ) -> dict[str, Array]:
+        """Per-member metrics with per-member gains (leading axis: member), with their residuals if asked; estimator
+        the constants every member's estimator runs with (shared), or each member's (not shared: a leading axis)."""
         optional = lambda leaf: None if leaf is None else 0  # noqa: E731
         return sharded_vmap(
             functools.partial(self.member, residuals=residuals) if residuals else self.member,
-            (gains, batch.x0, batch.c0, batch.plant, batch.keys, batch.noise_scale),
-            (0, 0, optional(batch.c0), optional(batch.plant), optional(batch.keys), optional(batch.noise_scale)),
+            (gains, batch.x0, batch.c0, batch.plant, batch.keys, batch.noise_scale, estimator),
+            (
+                0,
+                0,
+                optional(batch.c0),
+                optional(batch.plant),
+                optional(batch.keys),
+                optional(batch.noise_scale),
+                None if shared else optional(estimator),
+            ),
         )
 
     def __call__(self, theta: dict[str, Array], batch: TuningBatch) -> tuple[Array, dict[str, Array]]:
@@ -249,12 +274,20 @@ class Objective(eqx.Module):
 
 
 def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
-    """The objective of a scenario's loop under a [tuning] section: its tuned gains, weights and penalty."""
+    """The objective of a scenario's loop under a [tuning] section: its tuned gains (and estimator constants),
+    weights and penalty."""
+    loop = scenario.loop
     return Objective(
-        loop=scenario.loop,
+        loop=loop,
         params=scenario.params,
         gain_map=GainMap(
-            initial=scenario.params.gains, tuned=cfg.tuned, drones=scenario.fleet.size, per_drone=cfg.per_drone
+            initial=scenario.params.gains,
+            tuned=cfg.tuned,
+            drones=scenario.fleet.size,
+            per_drone=cfg.per_drone,
+            estimator=loop.hardware.estimator
+            if isinstance(loop, SampledLoop) and set(cfg.tuned) & set(ESTIMATOR_NAMES)
+            else None,
         ),
         settling_weight=cfg.settling_weight,
         settling_width=cfg.settling_width,

@@ -205,6 +205,9 @@ class TuningResult:
     """Per-member validation metrics {"initial": {...}, "tuned": {...}} (lists)."""
     method: str = "adam"
     """[tuning] method."""
+    estimator: dict | None = None
+    """{"initial": {...}, "tuned": {...}}: the estimator's constants as [estimator] keys at the start and at theta,
+    where some are tuned; None otherwise."""
     evaluations: list[dict] = dataclasses.field(default_factory=list)
     """One record per candidate flown on the training batch: {"evaluation", "step", "rollouts", "wall_s",
     "objective", "true_objective", "diverged"} (and its "theta" for a search), rollouts and wall_s cumulative
@@ -258,8 +261,18 @@ class TuningResult:
                 for k, v in (("initial", validation.initial), ("tuned", tuned))
             },
             method=cfg.method,
+            estimator=_estimator_tables(objective, trained.theta),
             evaluations=trained.evaluations,
             proposals=trained.spent.proposals(),
             budget=trained.spent.budget(cfg),
             selection=trained.selection,
         )
+
+
+def _estimator_tables(objective: Objective, theta: dict) -> dict | None:
+    """TuningResult.estimator: the estimator's constants as [estimator] keys, at theta = 0 and at theta."""
+    gm = objective.gain_map
+    if gm.estimator is None:
+        return None
+    table = lambda c: {f.name: float(getattr(c, f.name)) for f in dataclasses.fields(c)}  # noqa: E731
+    return {"initial": table(gm.estimator), "tuned": table(gm.estimator_constants(theta))}
