@@ -1043,7 +1043,14 @@ CONSTRAINTS = {  # "section.key": (an override that breaks it, what the refusal 
     "formation.drones": ("formation.drones=1", r"drones"),
     "tuning.box": ("tuning.box=25.0", r"box"),
     "tuning.validation_seed": ("tuning.validation_seed=0", r"validation_seed"),
+    "estimator.accel_weight": ("estimator.accel_weight=1.0", r"accel_weight = 1.0 must be in \(0, 1\)"),
 }
+BASES = {
+    "formation.drones": ["formation.drones=3"],
+    "simulation.dt": ["simulation.solver='rk4'"],
+    "estimator.accel_weight": ["sampling.sensors='mambo'"],
+}
+"""What each constraint's scenario needs for the key to exist."""
 
 
 def _stated_constraints() -> set[str]:
@@ -1065,7 +1072,7 @@ def test_every_constraint_the_docs_state_is_refused():
 
     assert _stated_constraints() == set(CONSTRAINTS)
     for name, (override, says) in CONSTRAINTS.items():
-        base = {"formation.drones": ["formation.drones=3"], "simulation.dt": ["simulation.solver='rk4'"]}.get(name, [])
+        base = BASES.get(name, [])
         with pytest.raises(JaxquadError, match=says):
             load("thesis-4.2", [*base, override]).tuning()
 
@@ -1087,7 +1094,7 @@ def test_every_verb_refuses_every_stated_constraint_before_any_work(verb, tmp_pa
     nothing."""
     (tmp_path / "sweep.toml").write_text(SWEEP)
     for name, (override, says) in CONSTRAINTS.items():
-        base = {"formation.drones": ["formation.drones=3"], "simulation.dt": ["simulation.solver='rk4'"]}.get(name, [])
+        base = BASES.get(name, [])
         overrides = [*base, override]
         file = tmp_path / "broken.toml"
         last = {o.split("=")[0]: o for o in overrides}.values()  # a later --set of a key wins

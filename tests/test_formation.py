@@ -333,7 +333,7 @@ def test_per_drone_tuning_gives_each_drone_its_own_parameters():
     gm = GainMap(initial=sc.params.gains, tuned=cfg.tuned, drones=16, per_drone=True)
     theta = gm.theta0()
     assert theta["k_rho"].shape == (16,) and theta["K_omega"].shape == (16, 3) and theta["k_c"].shape == ()
-    assert sum(np.size(v) for v in theta.values()) == 10 * 16 + 2
+    assert sum(np.size(v) for v in theta.values()) == 12 * 16 + 2  # k_rho, k_nu, k0, k (3), K_omega, K_R (3 each)
     same = gm(theta)
     for name in ("k_rho", "k", "K_omega", "k_c"):
         np.testing.assert_array_equal(np.asarray(getattr(same, name)), np.asarray(getattr(sc.params.gains, name)))

@@ -15,7 +15,7 @@ from jaxquad.studies.convergence.study import CONVERGENCE_DEFAULTS, CONVERGENCE_
 from jaxquad.studies.sweep import SWEEP_DEFAULTS, SWEEP_KEYS, TABLES, sweep_spec
 from jaxquad.studies.tuning.config import TUNING_DEFAULTS, TUNING_KEYS, TuningConfig, tuning_config
 
-TYPES = ("number", "integer", "boolean", "string", "list of strings", 'number or "start"')
+TYPES = ("number", "integer", "boolean", "string", "list of strings", 'number or "start"', "table")
 STATE = {"kind": "state", "integral": "none"}
 OUTPUT = {"kind": "output", "integral": "none"}
 FIELDS = [f for f in dataclasses.fields(TuningConfig) if f.name != "tuned"]

@@ -254,7 +254,8 @@ def plot_altitude(doc: dict) -> Figure:
 def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
     """{"loss": training and validation objective per step, "trajectories": reference against the first validation
     member's position per axis, starting and tuned gains, "errors": ||rho - rho_r|| of the first validation members,
-    before and after} (the CLI saves them as NAME.png)."""
+    before and after, and with a gain schedule "schedule": each scheduled gain against time} (the CLI saves them as
+    NAME.png)."""
     _document(doc, "jaxquad tune", ("history", "validation"))
     loss = Figure(figsize=(8, 4.5))
     ax = loss.subplots()
@@ -295,7 +296,42 @@ def plot_tuning(doc: dict, flights: dict) -> dict[str, Figure]:
     ax.set_ylabel("||rho - rho_r|| [m]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2)
-    return {"loss": loss, "trajectories": trajectories, "errors": errors}
+    out = {"loss": loss, "trajectories": trajectories, "errors": errors}
+    if "gain_schedule" in doc:
+        out["schedule"] = _plot_schedule(doc, float(ts[-1]))
+    return out
+
+
+def _plot_schedule(doc: dict, duration: float) -> Figure:
+    """Each scheduled gain against time over the flight: the tuned spline through its knots (dots), beside the
+    starting constant."""
+    import jax.numpy as jnp
+
+    from jaxquad.control.schedule import spline
+
+    sch = doc["gain_schedule"]
+    names = list(sch["values"])
+    fig = Figure(figsize=(9, 2.6 * len(names)))
+    axes = np.atleast_1d(fig.subplots(len(names), 1, sharex=True))
+    t = np.linspace(0.0, duration, 801)
+    for ax, n in zip(axes, names, strict=True):
+        g0, v = doc["initial_gains"][n], np.asarray(sch["values"][n])
+        y = jnp.asarray(np.log(v / g0))
+        s = np.asarray(spline(y - y[0], jnp.asarray(t), jnp.asarray(sch["span_s"]), sch["periodic"]))
+        ax.plot(t, g0 * np.exp(float(y[0]) + s), color="C1", label="tuned schedule")
+        knots = np.asarray(sch["knot_times_s"])
+        for k in range(int(np.ceil(duration / sch["span_s"])) if sch["periodic"] else 1):
+            shown = knots + k * sch["span_s"]
+            ax.plot(
+                shown[shown <= duration], v[shown <= duration], "o", color="C1", ms=4, label="knots" if k == 0 else None
+            )
+        ax.axhline(g0, color="C0", ls="--", label="starting gain")
+        ax.set_ylabel(n)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(f"gain schedule over the {sch['over']} ({len(v)} knots, span {sch['span_s']:.4g} s)")
+    axes[-1].set_xlabel("time [s]")
+    return fig
 
 
 def plot_sample_time(doc: dict) -> Figure:

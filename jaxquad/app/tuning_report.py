@@ -71,6 +71,7 @@ def to_json(result: TuningResult, scenario: Scenario, cfg: TuningConfig) -> dict
         "initial_gains": result.initial_gains,
         "tuned_gains": result.tuned_gains,
         **({} if result.estimator is None else {"estimator": result.estimator}),
+        **({} if result.gain_schedule is None else {"gain_schedule": result.gain_schedule}),
         "validation": result.validation,
         "history": result.history,
         "skipped_updates": result.skipped_updates,
@@ -97,6 +98,9 @@ def gains_table(doc: dict) -> str:
     rows = [("gain", "start", "tuned")] + [
         (k, _fmt(v), _fmt(doc["tuned_gains"][k])) for k, v in doc["initial_gains"].items()
     ]
+    if "gain_schedule" in doc:  # a scheduled gain's range over its knots
+        for n, v in doc["gain_schedule"]["values"].items():
+            rows.append((f"{n} schedule", "", f"{min(v):.4g} to {max(v):.4g} over {len(v)} knots"))
     if "estimator" in doc:  # the estimator's tuned constants, [estimator] keys
         e = doc["estimator"]
         rows += [(f"estimator.{k}", _fmt(v), _fmt(e["tuned"][k])) for k, v in e["initial"].items()]
@@ -113,7 +117,7 @@ def validation_table(doc: dict, key: str = "validation") -> str:
         if k not in v["initial"]:
             continue
         a, b = v["initial"][k], v["tuned"][k]
-        change = f"{100.0 * (b - a) / a:+.1f} %" if isinstance(a, float) and isinstance(b, float) and a else "-"
+        change = f"{100.0 * (b - a) / a:+.1f} %" if isinstance(a, float) and isinstance(b, float) and a > 1e-9 else "-"
         rows.append((k, _fmt(a), _fmt(b), change))
     w = [max(len(r[i]) for r in rows) for i in range(4)]
     return "\n".join(f"{r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]:>{w[3]}}" for r in rows)
@@ -130,7 +134,9 @@ def evaluation_table(doc: dict) -> str:
         if k not in v["scenario"]:
             continue
         a, b = v["scenario"][k], v["evaluated"][k]
-        change = f" ({100.0 * (b - a) / a:+.1f} %)" if isinstance(a, float) and isinstance(b, float) and a else ""
+        change = (
+            f" ({100.0 * (b - a) / a:+.1f} %)" if isinstance(a, float) and isinstance(b, float) and a > 1e-9 else ""
+        )
         rows.append((k, _fmt(a), _fmt(b) + change))
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     return "\n".join(f"{a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}".rstrip() for a, b, c in rows)

@@ -7,6 +7,7 @@ derivatives by jax.jvp of the controller's own R_d along its own nominal model (
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import equinox as eqx
@@ -24,6 +25,7 @@ from jaxquad.control.integral import (
     integral_term,
 )
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, pd_terms, virtual_control
+from jaxquad.control.schedule import GainSchedule
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import vee
@@ -58,6 +60,16 @@ class StateFeedbackGains(eqx.Module):
     """Formation coupling on the neighbours' position errors [1/s^2] (jaxquad.control.coupling); None alone."""
     k_cv: Array | None = None
     """Formation coupling on the neighbours' velocity errors [1/s]; None alone."""
+    schedule: GainSchedule | None = None
+    """Factors on some of the gains along the flight (jaxquad.control.schedule); None: constant gains."""
+
+    def at(self, t: Array) -> StateFeedbackGains:
+        """The gains at time t: each scheduled gain times its factor (the gains themselves without a schedule)."""
+        if self.schedule is None:
+            return self
+        factors = self.schedule.factors(t)
+        scaled: dict[str, Any] = {n: getattr(self, n) * f for n, f in factors.items()}
+        return dataclasses.replace(self, schedule=None, **scaled)
 
 
 def state_feedback_gains(
@@ -75,7 +87,7 @@ def state_feedback_gains(
             shapes[name], values[name] = (), value
     if (k_c is None) != (k_cv is None):
         raise JaxquadError(f"a formation's coupling takes both gains k_c and k_cv, got k_c = {k_c}, k_cv = {k_cv}")
-    out = checked_gains({n: (values[n], shape) for n, shape in shapes.items()}, "(4.11)-(4.29)")
+    out: dict[str, Any] = checked_gains({n: (values[n], shape) for n, shape in shapes.items()}, "(4.11)-(4.29)")
     return StateFeedbackGains(**out)
 
 
@@ -159,6 +171,8 @@ class ErrorState(eqx.Module):
     """Integral of rho_e (jaxquad.control.integral) [m s]; None without integral action."""
     coupling: Coupling | None = None
     """A formation member's view of its neighbours (jaxquad.control.coupling); None for a drone alone."""
+    t: Array | None = None
+    """Time [s], along which scheduled gains change (t' = 1); None where the gains are constant."""
 
 
 class StateFeedback(Controller):
@@ -182,10 +196,13 @@ class StateFeedback(Controller):
         it)."""
         return integral_start(self.integral, y.rho.dtype)
 
-    def thrust_vector(self, args: ControlArgs, rho_e, nu_e, f_r, xi=None, coupling: Coupling | None = None):
+    def thrust_vector(
+        self, args: ControlArgs, rho_e, nu_e, f_r, xi=None, coupling: Coupling | None = None, t: Array | None = None
+    ):
         """(u, f_r e3 + m u): the virtual control (4.11)/(4.12), with k_int xi where there is integral action and a
-        formation's coupling terms where there are neighbours, and the thrust vector whose norm is f (4.17)."""
-        gains, model = args.gains, args.model
+        formation's coupling terms where there are neighbours, and the thrust vector whose norm is f (4.17); with a
+        gain schedule, the gains at time t."""
+        gains, model = (args.gains if t is None else args.gains.at(t)), args.model
         kinf = k_inf(gains.kinf_factor, args.reference.f_min, model.m)
         coupled = None if coupling is None else coupling_terms(coupling, gains.k_c, gains.k_cv, rho_e, nu_e)
         u = virtual_control(
@@ -195,7 +212,7 @@ class StateFeedback(Controller):
 
     def thrust_at(self, args: ControlArgs, z: ErrorState):
         """thrust_vector at an error state: (u, f_r e3 + m u) with its integral and coupling."""
-        return self.thrust_vector(args, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling)
+        return self.thrust_vector(args, z.rho_e, z.nu_e, z.f_r, z.xi, z.coupling, z.t)
 
     def integral_state(self, c: Array | None) -> Array | None:
         """The integral xi in the controller state c; None without integral action (c is then empty, not read)."""
@@ -223,6 +240,7 @@ class StateFeedback(Controller):
                 f_r_dot=ref.f_r_ddot,
                 xi=None if z.xi is None else integral_rate(self.integral, z.xi, z.rho_e, self.integral_limit),
                 coupling=None if z.coupling is None else coupling_flow(z.coupling, z.omega_r),
+                t=None if z.t is None else jnp.ones_like(z.t),
             )
 
         return flow
@@ -233,10 +251,15 @@ class StateFeedback(Controller):
         return minimal_rotation(F / jnp.linalg.norm(F))
 
     def error_state(
-        self, ref: ReferenceState, y: Measurement, xi: Array | None = None, coupling: Coupling | None = None
+        self,
+        ref: ReferenceState,
+        y: Measurement,
+        xi: Array | None = None,
+        coupling: Coupling | None = None,
+        scheduled: bool = False,
     ) -> ErrorState:
-        """(4.4), the thrust axis Q e3, the integral xi (None without integral action) and a formation's coupling
-        (None alone) at a measurement."""
+        """(4.4), the thrust axis Q e3, the integral xi (None without integral action), a formation's coupling
+        (None alone) and, for scheduled gains, the time at a measurement."""
         return ErrorState(
             rho_e=ref.position_error(y.rho),
             nu_e=ref.velocity_error(y.R, y.nu),
@@ -246,6 +269,7 @@ class StateFeedback(Controller):
             f_r_dot=ref.f_r_dot,
             xi=xi,
             coupling=coupling,
+            t=y.t if scheduled else None,
         )
 
     def law(self, args: ControlArgs, y: Measurement, c: Array | None = None) -> StateFeedbackLaw:
@@ -256,7 +280,7 @@ class StateFeedback(Controller):
     def thrust_rate(self, args: ControlArgs, ref: ReferenceState, y: Measurement, c, coupling: Coupling):
         """(f, f'): the thrust (4.17) and its derivative along the error flow (4.5), at the reference state ref (what
         a formation member tells its neighbours, jaxquad.control.formation)."""
-        z = self.error_state(ref, y, self.integral_state(c), coupling)
+        z = self.error_state(ref, y, self.integral_state(c), coupling, _scheduled(args))
         thrust = lambda z_: jnp.linalg.norm(self.thrust_at(args, z_)[1])  # noqa: E731
         return flow_derivatives(thrust, z, self.error_flow(args, ref, ref.R_r.T @ y.R, y.omega), 1)
 
@@ -269,8 +293,8 @@ class StateFeedback(Controller):
         coupling: Coupling | None = None,
     ) -> StateFeedbackLaw:
         """law at the reference state ref (computed once by the caller), with a formation's coupling if given."""
-        gains = args.gains
-        z = self.error_state(ref, y, self.integral_state(c), coupling)
+        gains = args.gains.at(y.t)
+        z = self.error_state(ref, y, self.integral_state(c), coupling, _scheduled(args))
         Q = ref.R_r.T @ y.R
         u, F = self.thrust_at(args, z)
         f = jnp.linalg.norm(F)
@@ -327,3 +351,8 @@ class StateFeedback(Controller):
         if self.integral == "none":
             return jnp.zeros_like(c)
         return integral_rate(self.integral, c, law.rho_e, self.integral_limit)
+
+
+def _scheduled(args: ControlArgs) -> bool:
+    """Whether the gains change along the flight (a schedule), so that the error state carries the time."""
+    return getattr(args.gains, "schedule", None) is not None

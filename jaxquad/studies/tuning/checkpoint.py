@@ -22,8 +22,8 @@ def fingerprint(scenario: Problem, cfg: TuningConfig) -> str:
     """A hash of everything that decides the run's numbers (the resolved scenario with [tuning]), for resume. The
     budgets and patience decide only where a run stops (a run they stopped resumes with larger ones), select only
     which validated set it returns; risk, risk_alpha, max_error (the kept set is in the checkpoint), hybrid's
-    search_share and polish, and per_drone enter where they are set, so that a checkpoint written before they
-    existed still resumes."""
+    search_share and polish, per_drone and gain_schedule enter where they are set, so that a checkpoint written
+    before they existed still resumes."""
     stops = ("budget_rollouts", "budget_seconds", "patience", "select")
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in stops}
     if cfg.risk == "mean":
@@ -36,6 +36,8 @@ def fingerprint(scenario: Problem, cfg: TuningConfig) -> str:
         del settings["search_share"], settings["polish"]
     if not cfg.per_drone:
         del settings["per_drone"]
+    if cfg.gain_schedule is None:
+        del settings["gain_schedule"]
     scenario_only = {k: v for k, v in scenario.resolved.items() if k != "tuning"}
     return checkpoints.fingerprint({"scenario": scenario_only, "tuning": settings})
 

@@ -69,7 +69,8 @@ class TuningConfig:
             default=None,
             type="list of strings",
             check=_names,
-            doc='Gains to tune (default: every tunable gain of the kind; the groups "L" and "k" expand).',
+            doc='Gains to tune (default: every tunable gain of the kind; the groups "L" and "k" expand), and '
+            "[estimator] keys where the loop runs the Mambo's estimator (only when named).",
         ),
         freeze=Key(default=[], type="list of strings", check=_names, doc="Gains left as they are."),
     )
@@ -174,6 +175,14 @@ class TuningConfig:
     learning_rate: float = key(0.05, check=positive, doc="Adam's step on theta = ln(gain / starting gain).")
     schedule: str = key(
         "cosine", type="string", check=choice(SCHEDULES), doc='"cosine" (decay to a tenth) | "constant".'
+    )
+    gain_schedule: dict | None = key(
+        None,
+        type="table",
+        check=rule(lambda v: v is None or isinstance(v, dict), "{key} must be a table, got {value!r}"),
+        doc='{gains = ["k_rho", "k_nu", "k0"], knots = K, over = "phase" | "time"}: each named gain times exp of a '
+        "cubic spline through K knots (theta), periodic over the path's period or natural over the horizon "
+        "(jaxquad.control.schedule); state feedback, one drone.",
     )
     clip_norm: float = key(1.0, check=positive, doc="optax.clip_by_global_norm before adam.")
     settling_weight: float = key(0.01, unit="m/s", check=non_negative, doc="w in J = mean ||rho - rho_r|| + w S.")
@@ -293,6 +302,7 @@ class TuningConfig:
     per_drone: bool = key(
         False,
         type="boolean",
+        check=boolean,
         doc="A formation: tune each drone's gains apart (the tuned names times N parameters, the coupling gains "
         "shared) instead of one factor on every drone's; needs [formation].",
     )
@@ -342,6 +352,8 @@ def tuning_config(section: dict, controller: dict, formation: bool = False, esti
             f"nothing left to tune: tune = {list(tune)} minus freeze = {list(freeze)} is empty; "
             f"tunable for controller kind {controller['kind']!r}: {list(tunable(controller, formation))}"
         )
+    if v["gain_schedule"] is not None:
+        _check_gain_schedule(v["gain_schedule"], tuned, controller, formation)
     if v["seed"] == v["validation_seed"]:
         raise JaxquadError(f"[tuning] seed and validation_seed are both {v['seed']}: validation needs its own draws")
     if v["formation_weight"] and not formation:
@@ -393,6 +405,35 @@ def tuning_config(section: dict, controller: dict, formation: bool = False, esti
         k: float(v[k]) if TUNING_KEYS[k].type == "number" and v[k] is not None else v[k] for k in fields
     }
     return TuningConfig(tuned=tuned, **values)
+
+
+SCHEDULABLE = ("k_rho", "k_nu", "k0", "k_int")
+"""The gains a [tuning] gain_schedule may schedule: the translational law's scalars (4.11)-(4.13)."""
+
+
+def _check_gain_schedule(spec: dict, tuned: tuple[str, ...], controller: dict, formation: bool) -> None:
+    """[tuning] gain_schedule: known keys, gains among the tuned SCHEDULABLE, knots an integer >= 1, over a choice.
+
+    Raises:
+        JaxquadError: the first key that is wrong (the message names it and the fix).
+    """
+    unknown = sorted(set(spec) - {"gains", "knots", "over"})
+    if unknown:
+        raise JaxquadError(f"[tuning] gain_schedule: unknown key(s) {unknown}; allowed: gains, knots, over")
+    if controller["kind"] != "state" or formation:
+        raise JaxquadError("[tuning] gain_schedule schedules one drone's state-feedback gains: drop it here")
+    gains, knots, over = spec.get("gains"), spec.get("knots"), spec.get("over", "phase")
+    if not (isinstance(gains, list) and gains and all(isinstance(g, str) for g in gains)):
+        raise JaxquadError(f"[tuning] gain_schedule gains = {gains!r} must be a list of gain names, e.g. ['k_rho']")
+    for g in gains:
+        if g not in SCHEDULABLE:
+            raise JaxquadError(f"[tuning] gain_schedule: {g!r} cannot be scheduled; choose among {SCHEDULABLE}")
+        if g not in tuned:
+            raise JaxquadError(f"[tuning] gain_schedule: {g!r} is not tuned: add it to [tuning] tune")
+    if not (isinstance(knots, int) and not isinstance(knots, bool) and knots >= 1):
+        raise JaxquadError(f"[tuning] gain_schedule knots = {knots!r} must be an integer >= 1 (1: a constant)")
+    if over not in ("phase", "time"):
+        raise JaxquadError(f"[tuning] gain_schedule over = {over!r} is unknown; choose one of ('phase', 'time')")
 
 
 SECTION = Section(

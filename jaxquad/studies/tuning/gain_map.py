@@ -9,12 +9,16 @@ kinf_factor f_min / m with kinf_factor < 1 fixed, so the thrust stays positive (
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.output_feedback import OutputFeedbackGains
+from jaxquad.control.schedule import GainSchedule
 from jaxquad.control.state_feedback import StateFeedbackGains
 from jaxquad.core.errors import JaxquadError
 from jaxquad.model.estimators import MAMBO_VALUES, EstimatorConstants
@@ -132,6 +136,9 @@ class GainMap(eqx.Module):
     ([tuning] per_drone)."""
     estimator: EstimatorConstants | None = None
     """The estimator's constants at theta = 0, where the tuned names include some (ESTIMATOR_NAMES)."""
+    schedule: GainSchedule | None = None
+    """The gain schedule at theta = 0 (every knot 0: its gains' factors are 1); theta of a scheduled name is its
+    knots ([tuning] gain_schedule)."""
 
     def __check_init__(self):
         if not self.tuned:
@@ -144,6 +151,8 @@ class GainMap(eqx.Module):
             return a if not self.drones or (self.per_drone and name not in COUPLING_GAINS) else a[0]
 
         theta = {n: jnp.zeros_like(one(n, gain_value(self.initial, n))) for n in self.gains}
+        if self.schedule is not None:
+            theta |= {n: jnp.zeros_like(y) for n, y in self.schedule.knots.items()}
         if self.estimator is not None:
             theta |= {n: jnp.zeros_like(getattr(self.estimator, n)) for n in self.tuned if n in ESTIMATOR_NAMES}
         return theta
@@ -172,26 +181,38 @@ class GainMap(eqx.Module):
 
     def __call__(self, theta: dict[str, Array]):
         g = self.initial
-        fields = {}
+        fields: dict[str, Any] = {}
+        scheduled = {} if self.schedule is None else self.schedule.knots
+        if scheduled:
+            assert self.schedule is not None
+            fields["schedule"] = dataclasses.replace(self.schedule, knots={n: theta[n] for n in scheduled})
         for name in self.gains:
-            if name in ELEMENTS or name not in theta:
+            if name in ELEMENTS or name not in theta or name in scheduled:
                 continue
-            fields[name] = getattr(g, name) * jnp.exp(theta[name])
+            g_n = getattr(g, name)
+            fields[name] = g_n * jnp.broadcast_to(
+                jnp.exp(theta[name]), g_n.shape
+            )  # a formation: one factor, or each drone's
         if {"k1", "k2", "k3"} & set(self.tuned):
             zero = jnp.zeros(g.k.shape[:-1] if self.per_drone else (), g.k.dtype)
-            fields["k"] = g.k * jnp.exp(jnp.stack([theta.get(n, zero) for n in ("k1", "k2", "k3")], axis=-1))
+            factor = jnp.exp(jnp.stack([theta.get(n, zero) for n in ("k1", "k2", "k3")], axis=-1))
+            fields["k"] = g.k * jnp.broadcast_to(factor, g.k.shape)
         if {"L1", "L2", "L3"} & set(self.tuned):
             assert isinstance(g, OutputFeedbackGains)  # observer gains are tunable under output feedback only
             fields["L"] = observer_gains(g.L, theta, self.tuned)
-        return eqx.tree_at(lambda gg: [getattr(gg, f) for f in fields], g, list(fields.values()))
+        return dataclasses.replace(g, **fields)
 
 
 def gains_feasible(gains) -> Array:
     """Whether gains meet the conditions the checked constructors demand (state_feedback_gains,
     output_feedback_gains): every entry positive and finite, kinf_factor < 1, and L3 > 2 L2 / L1 where there is an
-    observer. The map gives such gains for every finite theta; this counts what a search proposed."""
-    leaves = [jnp.ravel(getattr(gains, n)) for n in gains.__dataclass_fields__ if getattr(gains, n) is not None]
+    observer. The map gives such gains for every finite theta; this counts what a search proposed. A schedule's knots
+    are log factors: any finite value is feasible."""
+    fields = [n for n in gains.__dataclass_fields__ if getattr(gains, n) is not None and n != "schedule"]
+    leaves = [jnp.ravel(getattr(gains, n)) for n in fields]
     ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x) & (x > 0)) for x in leaves])) & jnp.all(gains.kinf_factor < 1)
+    if getattr(gains, "schedule", None) is not None:
+        ok = ok & jnp.all(jnp.stack([jnp.all(jnp.isfinite(y)) for y in gains.schedule.knots.values()]))
     if hasattr(gains, "L"):
         ok = ok & (gains.L[2] > 2.0 * gains.L[1] / gains.L[0])
     return ok
@@ -203,5 +224,5 @@ def gain_table(gains) -> dict[str, float | list[float]]:
     return {
         name: np.asarray(getattr(gains, name)).tolist()
         for name in gains.__dataclass_fields__
-        if name != "kinf_factor" and getattr(gains, name) is not None
+        if name not in ("kinf_factor", "schedule") and getattr(gains, name) is not None
     }

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.control.schedule import GainSchedule, schedule_span
 from jaxquad.core.parallel import per_member, sharded_vmap
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.estimators import EstimatorConstants
@@ -288,6 +289,7 @@ def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
             estimator=loop.hardware.estimator
             if isinstance(loop, SampledLoop) and set(cfg.tuned) & set(ESTIMATOR_NAMES)
             else None,
+            schedule=None if cfg.gain_schedule is None else schedule_template(cfg.gain_schedule, scenario.params),
         ),
         settling_weight=cfg.settling_weight,
         settling_width=cfg.settling_width,
@@ -295,6 +297,19 @@ def make_objective(scenario: Problem, cfg: TuningConfig) -> Objective:
         formation_weight=cfg.formation_weight,
         risk=cfg.risk,
         risk_alpha=cfg.risk_alpha,
+    )
+
+
+def schedule_template(spec: dict, params: LoopParams) -> GainSchedule:
+    """The GainSchedule of a [tuning] gain_schedule at theta = 0: K zero knots per scheduled gain, over the path's
+    period or the horizon (jaxquad.control.schedule)."""
+    over = spec.get("over", "phase")
+    span = schedule_span(over, params.reference.path, params.reference.horizon)
+    dtype = params.model.m.dtype
+    return GainSchedule(
+        knots={n: jnp.zeros(spec["knots"], dtype) for n in spec["gains"]},
+        span=jnp.asarray(span, dtype),
+        periodic=over == "phase",
     )
 
 

@@ -208,6 +208,9 @@ class TuningResult:
     estimator: dict | None = None
     """{"initial": {...}, "tuned": {...}}: the estimator's constants as [estimator] keys at the start and at theta,
     where some are tuned; None otherwise."""
+    gain_schedule: dict | None = None
+    """A [tuning] gain_schedule's result: {"over", "periodic", "span_s", "knot_times_s", "values": {gain: the gain at
+    each knot}} (the tuned_gains entry of a scheduled gain is its value before the factor); None without one."""
     evaluations: list[dict] = dataclasses.field(default_factory=list)
     """One record per candidate flown on the training batch: {"evaluation", "step", "rollouts", "wall_s",
     "objective", "true_objective", "diverged"} (and its "theta" for a search), rollouts and wall_s cumulative
@@ -262,6 +265,7 @@ class TuningResult:
             },
             method=cfg.method,
             estimator=_estimator_tables(objective, trained.theta),
+            gain_schedule=_schedule_table(objective, trained.theta),
             evaluations=trained.evaluations,
             proposals=trained.spent.proposals(),
             budget=trained.spent.budget(cfg),
@@ -276,3 +280,21 @@ def _estimator_tables(objective: Objective, theta: dict) -> dict | None:
         return None
     table = lambda c: {f.name: float(getattr(c, f.name)) for f in dataclasses.fields(c)}  # noqa: E731
     return {"initial": table(gm.estimator), "tuned": table(gm.estimator_constants(theta))}
+
+
+def _schedule_table(objective: Objective, theta: dict) -> dict | None:
+    """TuningResult.gain_schedule: each scheduled gain's value at its knots, g0 exp(theta_j), and where they are."""
+    sch = objective.gain_map.schedule
+    if sch is None:
+        return None
+    span = float(sch.span)
+    K = next(iter(sch.knots.values())).shape[0]
+    times = np.arange(K) * span / K if sch.periodic else np.linspace(0.0, span, K)
+    g0 = objective.gain_map.initial
+    return {
+        "over": "phase" if sch.periodic else "time",
+        "periodic": sch.periodic,
+        "span_s": span,
+        "knot_times_s": times.tolist(),
+        "values": {n: (float(getattr(g0, n)) * np.exp(np.asarray(theta[n]))).tolist() for n in sch.knots},
+    }
