@@ -140,3 +140,27 @@ def _toml(d: dict) -> str:
         value = repr(v).replace("'", '"') if not isinstance(v, list) else "[" + ", ".join(f'"{x}"' for x in v) + "]"
         parts.append(f"{k} = {value}")
     return "{" + ", ".join(parts) + "}"
+
+
+def test_what_does_not_read_a_schedule_yet_refuses_it(tmp_path):
+    """evaluate and export fly or write constant gains: a tune JSON with a gain schedule is refused by both (rather
+    than misreported), one with tuned estimator constants by export, while evaluate flies those constants."""
+    import json
+
+    from jaxquad.app.export import read_tune_json
+    from jaxquad.app.scenario import load_with_gains
+    from jaxquad.studies.tuning.gain_map import gain_table
+
+    sc = load("mambo-6.1")
+    base = {"scenario": sc.resolved | {"name": sc.name}, "tuned_gains": gain_table(sc.params.gains)}
+    schedule = {"over": "phase", "values": {"k_rho": [1.8, 2.0]}}
+    estimator = {"initial": {"velocity_process_noise": 0.09}, "tuned": {"velocity_process_noise": 0.2}}
+    for name, extra in (("schedule", {"gain_schedule": schedule}), ("estimator", {"estimator": estimator})):
+        (tmp_path / f"{name}.json").write_text(json.dumps(base | extra))
+    with pytest.raises(ValueError, match=r"holds a gain schedule \(k_rho\), which evaluate does not fly yet"):
+        load_with_gains("mambo-6.1", [], str(tmp_path / "schedule.json"))
+    for name in ("schedule", "estimator"):
+        with pytest.raises(ValueError, match=r"which export does not write yet"):
+            read_tune_json(str(tmp_path / f"{name}.json"))
+    flown = load_with_gains("mambo-6.1", [], str(tmp_path / "estimator.json"))
+    assert flown.resolved["estimator"]["velocity_process_noise"] == 0.2

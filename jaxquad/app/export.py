@@ -43,6 +43,15 @@ def read_tune_json(path: str) -> dict:
             f"{path} holds a formation's gains, one set per drone: export writes one drone's; take each "
             "drone's from tuned_gains (per-drone lists) into its [[formation.drone]] gains"
         )
+    for key, what in (
+        ("gain_schedule", "a gain schedule (its knots: the JSON's gain_schedule)"),
+        ("estimator", "tuned estimator constants (the JSON's estimator)"),
+    ):
+        if key in doc:
+            raise JaxquadError(
+                f"{path} holds {what}, which export does not write yet: its constant gains alone would misreport "
+                "the run; export a tune of the gains alone"
+            )
     checked_gains(doc, path)
     return doc
 

@@ -638,11 +638,12 @@ def missing_tables(doc) -> list[str]:
 
 def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], gains_file: str) -> Scenario:
     """load(source, overrides) with its [gains] replaced by those of gains_file: the tuned gains of a `jaxquad tune`
-    JSON, or the [gains] table of a TOML file (a scenario file, or what `jaxquad export --toml` writes).
+    JSON (and its tuned [estimator] constants, where it tuned some), or the [gains] table of a TOML file (a scenario
+    file, or what `jaxquad export --toml` writes).
 
     Raises:
-        ScenarioError: a file that is neither, a tune JSON tuned for the other controller kind, or a gain the
-            scenario does not take.
+        ScenarioError: a file that is neither, a tune JSON tuned for the other controller kind or with a gain
+            schedule, or a gain the scenario does not take.
     """
     import json
     import tomllib
@@ -678,6 +679,14 @@ def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], 
                 f"{gains_file} holds gains tuned for {kind!r} feedback, but {base.name} flies "
                 f"{base.resolved['controller']['kind']!r} feedback"
             )
+        if "gain_schedule" in doc:
+            raise ScenarioError(
+                f"{gains_file} holds a gain schedule ({', '.join(doc['gain_schedule']['values'])}), which evaluate "
+                "does not fly yet: its constant tuned_gains would misreport it; evaluate a tune without "
+                "[tuning] gain_schedule"
+            )
         gains = doc["tuned_gains"]
+        estimator = doc.get("estimator", {}).get("tuned", {})  # the estimator's constants where they were tuned
+        overrides = [*overrides, *(f"estimator.{k}={json.dumps(v)}" for k, v in estimator.items())]
     tuned = load(source, [*overrides, *(f"gains.{k}={json.dumps(v)}" for k, v in gains.items())])
     return dataclasses.replace(tuned, name=f"{base.name} with the gains of {FilePath(gains_file).name}")
