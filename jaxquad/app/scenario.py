@@ -45,7 +45,7 @@ from jaxquad.model.reference import (
 )
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.model.turbulence import Turbulence
-from jaxquad.model.vehicle import VEHICLES, Vehicle
+from jaxquad.model.vehicle import VEHICLES, Vehicle, vehicle
 from jaxquad.sim.batch import run_batch
 from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.loop import Loop, control_args
@@ -469,9 +469,8 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
 
 
 def _vehicle(spec: dict) -> Vehicle:
-    """The Vehicle of a resolved [vehicle] (checked by resolve)."""
-    values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}
-    return Vehicle(source=VEHICLES[spec["name"]].source, **values)
+    """The Vehicle of a resolved [vehicle] (checked by resolve): its preset with every key given."""
+    return vehicle(spec["name"], **{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items() if k != "name"})
 
 
 def _stack(trees):

@@ -50,6 +50,8 @@ class Rotors(eqx.Module):
 
     mixer: Array
     """(4, 4): [f, tau_x, tau_y, tau_z] = mixer @ T for rotor thrusts T [N]."""
+    mixer_inverse: Array
+    """mixer^-1, computed once (numpy) for the effort metrics, which read T at every output sample."""
     max_thrust: Array
     """Upper limit of each rotor [N] (the lower is 0)."""
     smoothing: Array
@@ -68,7 +70,12 @@ def make_rotors(
     # Thrust T_i along -z at (x_i, y_i, 0): torque (x_i, y_i, 0) x (0, 0, -T_i) = (-y_i T_i, x_i T_i, 0).
     mixer = np.stack([np.ones(4), -pos[:, 1], pos[:, 0], torque_to_thrust * np.asarray(spin, dtype=np.float64)])
     f64 = lambda v: jnp.asarray(np.asarray(v, dtype=np.float64))  # noqa: E731
-    return Rotors(mixer=f64(mixer), max_thrust=f64(max_thrust), smoothing=f64(smoothing_fraction * max_thrust))
+    return Rotors(
+        mixer=f64(mixer),
+        mixer_inverse=f64(np.linalg.inv(mixer)),
+        max_thrust=f64(max_thrust),
+        smoothing=f64(smoothing_fraction * max_thrust),
+    )
 
 
 def smooth_clip(T: Array, upper: Array, width: Array) -> Array:

@@ -52,7 +52,7 @@ class Series(eqx.Module):
 def series_at(err: TrackingErrors, R: Array, position_offset: Array, rotors: Rotors) -> Series:
     """The Series entries at one instant, from the controller's errors, the simulated attitude R, rho - rho_r and
     the vehicle's rotors (jaxquad.model.rotors)."""
-    T = jnp.linalg.solve(rotors.mixer, jnp.concatenate([err.f[None], err.tau]))
+    T = rotors.mixer_inverse @ jnp.concatenate([err.f[None], err.tau])
     rho_e_norm = jnp.linalg.norm(err.rho_e)
     nu_e_norm = jnp.linalg.norm(err.nu_e)
     angle = rotation_angle(err.R_e)
