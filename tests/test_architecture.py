@@ -7,7 +7,7 @@ import pathlib
 import pytest
 
 PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "jaxquad"
-LAYERS = ("core", "model", "control", "sim", "analysis", "studies", "app")
+LAYERS = ("core", "model", "control", "sim", "analysis", "identification", "studies", "app")
 """From the bottom up: a module may import its own layer and the ones before it."""
 TOP = {"runtime": 0, "__init__": len(LAYERS), "__main__": len(LAYERS)}
 """The modules directly in jaxquad/ and the layer each counts as."""

@@ -38,6 +38,7 @@ def test_every_file_is_a_preset_with_a_description():
             "convergence",
             "formation",
             "vehicle",
+            "excitation",
         }
 
 

@@ -1,7 +1,8 @@
 """The command line: `jaxquad simulate | tune | study sample-time | study convergence | study linear | show
 (PRESET | FILE.toml)`,
 `jaxquad evaluate GAINS (PRESET | FILE.toml)`, `jaxquad export TUNE.json`, `jaxquad sweep FILE.toml`,
-`jaxquad compare-saturation [FILE.toml]`, `jaxquad presets`, `jaxquad reproduce` (docs/cli.md). It parses, calls
+`jaxquad compare-saturation [FILE.toml]`, `jaxquad identify LOG.csv ... --fit NAMES --out DIR`, `jaxquad presets`,
+`jaxquad reproduce` (docs/cli.md). It parses, calls
 and prints."""
 
 from __future__ import annotations
@@ -90,7 +91,9 @@ def _simulate(args) -> int:
     from jaxquad.app.report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
     from jaxquad.app.scenario import load
 
-    _check_outputs({"--json": args.json, "--plot": args.plot, "--animation": args.animation})
+    _check_outputs({"--json": args.json, "--plot": args.plot, "--animation": args.animation, "--log": args.log})
+    if args.log and not args.log.lower().endswith(".csv"):
+        raise JaxquadError(f"--log {args.log}: a flight log is written as CSV; name it .csv")
     if args.animation and not args.animation.lower().endswith((".gif", ".mp4")):
         raise JaxquadError(f"--animation {args.animation}: an animation is written as .gif or .mp4; name it so")
     scenario = load(args.scenario, args.set)
@@ -104,6 +107,10 @@ def _simulate(args) -> int:
         "reduce [batch] size or the duration, raise "
         "output_dt, or fly the starts in chunks with `jaxquad sweep` ([sweep] chunk)",
     )
+    if args.log and scenario.sampling is None:
+        raise JaxquadError(
+            f"--log records the sampled loop's samples; {scenario.name} has no [sampling] section: add one"
+        )
     if scenario.altitude_initial is not None:  # [controller] loop = 'altitude': the reduced system of Sec. 5.2
         if args.stiffness:
             raise JaxquadError(
@@ -120,6 +127,11 @@ def _simulate(args) -> int:
             doc["stiffness"] = _stiffness(run)
         plot = lambda plotting: plotting.plot_run(run)  # noqa: E731
     _write_json(doc, args.json)
+    if args.log:
+        from jaxquad.identification.log import write_log
+        from jaxquad.identification.recording import record_flight
+
+        print(f"wrote {write_log(args.log, *record_flight(scenario))}")
     if args.plot:  # matplotlib is imported only when a figure is asked for
         from jaxquad.app import plotting
 
@@ -132,6 +144,34 @@ def _simulate(args) -> int:
         written = animate_top_view(run, args.animation)
         if written:
             print(f"wrote {written}")
+    return 0
+
+
+def _identify(args) -> int:
+    from jaxquad.app.identify import identify, read_logs, summary, write_outputs
+    from jaxquad.app.scenario import load
+
+    _check_outputs(folders={"--out": args.out})
+    if not args.window > 0:
+        raise JaxquadError(f"--window {args.window:g}: a window is a positive time [s]")
+    logs, holdout = read_logs(args.logs), read_logs(args.holdout)
+    for log in logs + holdout:
+        if log.skipped:
+            print(f"{log.name}: skipped {log.skipped} rows with a NaN")
+    scenario = load(args.scenario)
+    _one_drone(scenario, "identify")
+    ident = identify(
+        logs,
+        args.fit.split(","),
+        scenario,
+        signals=args.signals.split(",") if args.signals else None,
+        window=args.window,
+        holdout=holdout,
+        progress=lambda p, i, cost, lam: print(f"pass {p}, iteration {i}: chi^2/2 = {cost:.6g} (lambda {lam:.2g})"),
+    )
+    print(summary(ident))
+    for path in write_outputs(ident, args.out):
+        print(f"wrote {path}")
     return 0
 
 
@@ -733,7 +773,45 @@ def parser() -> argparse.ArgumentParser:
         help="print the closed-loop eigenvalues, fastest time constant, the largest stable forward-Euler and RK4 "
         "steps and ROS2's spectral radius at [simulation] dt, at the start and the end of the run (also into --json)",
     )
+    s.add_argument(
+        "--log",
+        metavar="OUT.csv",
+        help="write the flight's log, a row per sample of the sampled loop: its commands, sensor readings, estimator "
+        "output and a motion-capture pose (docs/identification.md; the input of `jaxquad identify`)",
+    )
     s.set_defaults(run=_simulate)
+    idf = sub.add_parser(
+        "identify",
+        parents=[_shared()],
+        help="fit the plant to flight logs: parameters with standard errors, what the logs do not fix, "
+        "held-out prediction (docs/identification.md)",
+    )
+    idf.add_argument("logs", nargs="+", metavar="LOG.csv", help="flight logs (docs/identification.md)")
+    idf.add_argument(
+        "--fit",
+        required=True,
+        metavar="NAMES",
+        help="comma-separated: mass, inertia, thrust_coefficient, torque_to_thrust, motor_time_constant, rotor_drag, "
+        "body_drag, rotor_height, gyro_bias, accel_bias, gyro_scale, accel_scale",
+    )
+    idf.add_argument(
+        "--scenario",
+        default="mambo-real-6.1",
+        metavar="PRESET|FILE.toml",
+        help="whose [plant], [vehicle] and sensors the fit starts from (default mambo-real-6.1)",
+    )
+    idf.add_argument(
+        "--signals",
+        metavar="NAMES",
+        help="comma-separated measured groups to fit: position, attitude, gyro, accel, flow, altitude "
+        "(default: the first four the logs have)",
+    )
+    idf.add_argument("--window", type=float, default=0.5, metavar="S", help="prediction window [s] (default 0.5)")
+    idf.add_argument("--holdout", nargs="+", default=[], metavar="LOG.csv", help="logs to predict, not fit")
+    idf.add_argument(
+        "--out", required=True, metavar="DIR", help="write identified.toml, identification.json, residuals.png"
+    )
+    idf.set_defaults(run=_identify)
     t = sub.add_parser(
         "tune",
         parents=[_shared("--set tuning.learning_rate=0.02")],

@@ -32,6 +32,9 @@ SECTIONS = {
     "sampling": "Optional: present, the run is the Mambo's sampled-data flight loop instead of continuous time.",
     "estimator": 'Optional, with [sampling] sensors = "mambo" (filled in there): the Mambo estimator\'s constants '
     "(estimatorVars.m; docs/sampled-loop.md), each tunable by naming it in [tuning] tune.",
+    "excitation": "Optional, with [sampling]: an identification experiment's random-phase multisines, added to the "
+    "controller's thrust and torques before the rotors, so that a logged flight (`jaxquad simulate --log`) moves "
+    "every axis (docs/identification.md).",
     "tuning": "Optional: gradient-based gain tuning (`jaxquad tune`, `jaxquad.tune`).",
     "convergence": "Optional: the convergence study (`jaxquad study convergence`): its starts around the reference "
     "at t = 0 and its criterion (docs/convergence.md).",
@@ -221,6 +224,13 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
             "m^2",
             "R of the horizontal position filter (no effect: its vision update is off in the Mambo model).",
         ),
+    },
+    "excitation": {
+        "thrust": ("number", "N", "RMS of the multisine on the thrust f."),
+        "torque": (_V3, "N m", "RMS of the multisines on tau_x, tau_y, tau_z (tau_z: a yaw sweep)."),
+        "band": ("2 numbers", "Hz", "[f_lo, f_hi]: the components' frequencies, spaced logarithmically."),
+        "components": ("integer", "", "Frequencies per channel."),
+        "seed": ("integer", "", "Seed of the random phases (one draw per channel)."),
     },
     "vehicle": {
         "name": (

@@ -47,6 +47,7 @@ from jaxquad.model.sensors import exact_measurement
 from jaxquad.model.turbulence import Turbulence
 from jaxquad.model.vehicle import VEHICLES, Vehicle, vehicle
 from jaxquad.sim.batch import run_batch
+from jaxquad.sim.excitation import excitation
 from jaxquad.sim.fleet import ONE, Fleet
 from jaxquad.sim.loop import Loop, control_args
 from jaxquad.sim.rollout import make_loop
@@ -441,7 +442,8 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         except (TypeError, ValueError) as e:
             raise ScenarioError(f"[sampling] {e}") from None
         estimator = estimator_constants(**resolved["estimator"]) if "estimator" in resolved else None
-        hardware = mambo_hardware(sampling, vehicle.rotors(), estimator)
+        experiment = excitation(**resolved["excitation"]) if "excitation" in resolved else None
+        hardware = mambo_hardware(sampling, vehicle.rotors(), estimator, experiment)
     if plant.propulsion is not None and plant.propulsion.lag:
         where = "[plant]" if "motor_time_constant" in resolved["plant"] else f"[vehicle] {vehicle.name}'s"
         check_lag_step(sim, sampling, motor_time_constant(resolved), f"{where} motor_time_constant")

@@ -26,6 +26,7 @@ from jaxquad.model.initial_conditions import BatchSpec
 from jaxquad.model.params import MAMBO_THESIS, MODEL_SOURCES
 from jaxquad.model.reference import circle, hover, lemniscate
 from jaxquad.model.vehicle import VEHICLES, Vehicle, vehicle
+from jaxquad.sim.excitation import excitation
 from jaxquad.sim.settings import Sampling, Simulation, plant_steps
 from jaxquad.studies import convergence, sweep
 from jaxquad.studies.problem import Section
@@ -176,6 +177,15 @@ SAMPLING_OWN = {
 }
 """[sampling] keys beside Sampling's: the seed of the noise streams (the scenario's), and plant_dt (absent unless
 given: resolve turns it into plant_substeps)."""
+EXCITATION_KEYS: dict[str, Any] = {
+    "thrust": 0.0,
+    "torque": [0.0, 0.0, 0.0],
+    "band": [0.2, 5.0],
+    "components": 16,
+    "seed": 0,
+}
+"""[excitation] (optional, with [sampling]; filled in where present): an identification experiment's multisines on
+the commands (jaxquad.sim.excitation): RMS thrust [N] and torques [N m], their band [Hz], components and phase seed."""
 SAMPLING_KEYS = defaults(declared(Sampling)) | {"seed": SAMPLING_OWN["seed"].default}
 """[sampling] (optional; present, the run is the sampled-data flight loop of jaxquad.sim.sampled): the keys filled in
 and their defaults, Sampling's and the seed."""
@@ -269,6 +279,8 @@ def schema() -> dict[str, dict[str, dict[str, Any]]]:
     add("sampling", "plant_dt", NO_DEFAULT)
     for key, default in MAMBO_ESTIMATOR.items():
         add("estimator", key, default)
+    for key, default in EXCITATION_KEYS.items():
+        add("excitation", key, default)
     for key, default in FORMATION_KEYS.items():
         if key != "drone":
             add("formation", key, NO_DEFAULT if default is None else default)
@@ -536,6 +548,33 @@ def _resolve_estimator(given, sampling: dict | None) -> dict | None:
     return dict(MAMBO_ESTIMATOR) | {k: float(v) for k, v in given.items()}
 
 
+def _resolve_excitation(raw: dict, out: dict) -> dict:
+    """[excitation]: EXCITATION_KEYS with the given keys over them, checked by jaxquad.sim.excitation.excitation.
+
+    Raises:
+        ScenarioError: [excitation] without [sampling] (the multisines enter the flight software) or with
+            [formation], an unknown key, or a value the multisines refuse.
+    """
+    given = raw["excitation"]
+    if not isinstance(given, dict):
+        raise ScenarioError(f"[excitation] must be a table, got {given!r}")
+    if "sampling" not in out:
+        raise ScenarioError(
+            "[excitation] adds its multisines in the flight software of the sampled loop: add a [sampling] section"
+        )
+    if "formation" in raw:
+        raise ScenarioError("[excitation] excites one drone's flight; drop it, or [formation]")
+    _check_keys("excitation", given, set(EXCITATION_KEYS))
+    values = EXCITATION_KEYS | given
+    if not isinstance(values["seed"], int) or isinstance(values["seed"], bool):
+        raise ScenarioError(f"[excitation] seed = {values['seed']!r} must be an integer")
+    try:
+        excitation(**values)
+    except (TypeError, ValueError) as e:
+        raise ScenarioError(f"[{str(e).replace('excitation ', 'excitation] ', 1)}") from None
+    return copy.deepcopy(values)
+
+
 def _resolve_vehicle(given: dict) -> dict:
     """[vehicle]: the named preset (jaxquad.model.vehicle.VEHICLES) with the keys given over it, every key filled in
     and checked (Vehicle's own checks)."""
@@ -563,7 +602,8 @@ def resolve(raw: dict) -> dict:
     _check_keys(
         "scenario",
         raw,
-        set(DEFAULTS) | {"batch", "sampling", "estimator", "formation", *STUDY_SECTIONS, "name", "description"},
+        set(DEFAULTS)
+        | {"batch", "sampling", "estimator", "excitation", "formation", *STUDY_SECTIONS, "name", "description"},
     )
     out = merge(DEFAULTS, {k: v for k, v in raw.items() if k in DEFAULTS})
     for section, given in raw.items():
@@ -644,6 +684,8 @@ def resolve(raw: dict) -> dict:
     estimator = _resolve_estimator(raw.get("estimator"), out.get("sampling"))
     if estimator is not None:
         out["estimator"] = estimator
+    if "excitation" in raw:
+        out["excitation"] = _resolve_excitation(raw, out)
     if "formation" in raw:
         out["formation"] = _resolve_formation(raw, out)
     for section, study in STUDY_SECTIONS.items():

@@ -35,7 +35,7 @@ class PlantState(eqx.Module):
 
 
 def plant_vector_field(
-    model: QuadrotorModel, x: PlantState, f: Array, tau: Array, t: Array | None = None
+    model: QuadrotorModel, x: PlantState, f: Array, tau: Array, t: Array | None = None, w_c: Array | None = None
 ) -> PlantState:
     """(3.24): rho' = R nu, nu' = -S(omega) nu + g R^T e3 - (f/m) e3, R' = R S(omega),
     J omega' = S(J omega) omega + tau.
@@ -48,6 +48,8 @@ def plant_vector_field(
         f: total thrust [N], acting along -e3 in body axes (commanded, where the plant has propulsion).
         tau: torque in body axes, (3,) [N m].
         t: the time [s]; needed only in a turbulent wind.
+        w_c: the rotor speed command (4,) [rad/s] in place of (f, tau) (a plant with propulsion only; a flight
+            log's motor commands, jaxquad.identification).
     """
     e3 = E3.astype(x.nu.dtype)
     Jw = model.J @ x.omega
@@ -59,7 +61,7 @@ def plant_vector_field(
     else:
         p = model.propulsion
         assert v_air is not None  # computed above for a plant with propulsion
-        w_c = speed_command(p, f, tau)
+        w_c = speed_command(p, f, tau) if w_c is None else w_c
         if p.lag:
             assert x.w is not None  # a plant whose motors lag carries its rotor speeds
             w, w_dot = x.w, motor_rate(p, x.w, w_c)

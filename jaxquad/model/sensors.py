@@ -148,10 +148,12 @@ class SensorReadings(eqx.Module):
     """Barometer gain * z + bias [Pa]."""
 
 
-def specific_force(plant: QuadrotorModel, x: PlantState, f: Array, tau: Array, t: Array | None = None) -> Array:
+def specific_force(
+    plant: QuadrotorModel, x: PlantState, f: Array, tau: Array, t: Array | None = None, w_c: Array | None = None
+) -> Array:
     """(3.20) A_b - g in body axes: the body-axes inertial acceleration nu' + omega x nu minus R^T g e3 [m/s^2] (t:
-    the time, needed in a turbulent wind only)."""
-    dx = plant_vector_field(plant, x, f, tau, t)
+    the time, needed in a turbulent wind only; w_c: rotor speed commands in place of (f, tau), plant_vector_field)."""
+    dx = plant_vector_field(plant, x, f, tau, t, w_c)
     return dx.nu + jnp.cross(x.omega, x.nu) - plant.g * (x.R.T @ E3.astype(x.nu.dtype))
 
 

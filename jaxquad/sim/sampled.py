@@ -145,6 +145,9 @@ def sample_step(controller, sampling: Sampling, params: LoopParams, hardware: Ha
             y, est, pending = each(lambda x_: exact_measurement(t, x_))(x), carry.estimator, carry.pending
         f, tau, dc = controller(args, y, carry.c)
         c = advance_controller(controller, sampling.controller_integrator, params, y, carry.c, dc, Ts)
+        if hardware.excitation is not None:  # an identification experiment's multisines, on top of the law's command
+            df, dtau = hardware.excitation.at(t)
+            f, tau = f + df, tau + dtau
         out = jnp.zeros(jnp.shape(f), bool)
         if sampling.rotors:
             f, tau, out = each(lambda f_, tau_: apply_rotors(hardware.rotors, f_, tau_))(f, tau)

@@ -22,6 +22,7 @@ from jaxquad.model.rotors import Rotors
 from jaxquad.model.sensors import SensorModel, mambo_sensors, sensor_model
 from jaxquad.model.vehicle import MAMBO
 from jaxquad.sim.arguments import check_gains
+from jaxquad.sim.excitation import Excitation
 from jaxquad.sim.integrators import FIXED_STEP_SOLVERS, SOLVERS
 
 Array = jax.Array
@@ -271,18 +272,24 @@ class Hardware(eqx.Module):
     rotors: Rotors
     estimator: EstimatorConstants = eqx.field(default_factory=mambo_estimator)
     """The estimator's filter weight and noise covariances ([estimator]; the Mambo's by default)."""
+    excitation: Excitation | None = None
+    """Multisines added to the commands before the rotors ([excitation], jaxquad.sim.excitation), or None."""
 
 
 def mambo_hardware(
-    sampling: Sampling, rotors: Rotors | None = None, estimator: EstimatorConstants | None = None
+    sampling: Sampling,
+    rotors: Rotors | None = None,
+    estimator: EstimatorConstants | None = None,
+    excitation: Excitation | None = None,
 ) -> Hardware:
     """The Mambo's sensors (noise scaled by sampling.noise_scale), the estimator calibrated exactly with its constants
-    (default the Mambo's, jaxquad.model.estimators), and the vehicle's rotors (default the Mambo's;
-    jaxquad.model.vehicle)."""
+    (default the Mambo's, jaxquad.model.estimators), the vehicle's rotors (default the Mambo's;
+    jaxquad.model.vehicle) and an identification experiment's excitation (default none)."""
     sensors = sensor_model(sampling.Ts, noise_scale=sampling.noise_scale)
     return Hardware(
         sensors=sensors,
         calibration=mambo_sensors(sampling.Ts),
         rotors=MAMBO.rotors() if rotors is None else rotors,
         estimator=mambo_estimator() if estimator is None else estimator,
+        excitation=excitation,
     )

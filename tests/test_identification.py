@@ -1,0 +1,224 @@
+"""jaxquad identify: the log format and its refusals, and the fit on logs simulated here from plants whose truth the
+tests draw (a fixed seed): recovery within its standard errors, the directions a log does not excite, and held-out
+prediction against the starting plant's."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxquad.app.identify import identify
+from jaxquad.app.scenario import load
+from jaxquad.core.errors import JaxquadError
+from jaxquad.identification.log import UNITS, check_log, read_log, write_log
+from jaxquad.identification.recording import POSE_NOISE
+
+PRESET = "mambo-real-excited"
+FIT = "mass,inertia,thrust_coefficient,torque_to_thrust,motor_time_constant,rotor_drag,gyro_bias,accel_bias"
+
+
+def _truth(seed: int) -> dict[str, np.ndarray]:
+    """Plant parameters drawn around the preset's: each within +-15 % (the thrust coefficient +-10 %)."""
+    rng = np.random.default_rng(seed)
+    base = load(PRESET)
+    J = np.diag(np.asarray(base.params.plant.J))
+    return {
+        "mass": 0.063 * rng.uniform(0.85, 1.15),
+        "inertia": J * rng.uniform(0.85, 1.15, 3),
+        "motor_time_constant": 0.02 * rng.uniform(0.85, 1.15),
+        "rotor_drag": np.array([0.0154, 0.0154, 0.0113]) * rng.uniform(0.85, 1.15, 3),
+        "thrust_coefficient": base.vehicle.thrust_coefficient * rng.uniform(0.9, 1.1),
+        "torque_to_thrust": base.vehicle.torque_to_thrust * rng.uniform(0.85, 1.15),
+    }
+
+
+def _sets(truth: dict, *extra: str) -> list[str]:
+    def toml(v):
+        v = np.atleast_1d(v)
+        return repr(float(v[0])) if v.size == 1 else "[" + ", ".join(repr(float(x)) for x in v) + "]"
+
+    plant = [f"plant.{k}={toml(truth[k])}" for k in ("mass", "inertia", "motor_time_constant", "rotor_drag")]
+    vehicle = [f"vehicle.{k}={toml(truth[k])}" for k in ("thrust_coefficient", "torque_to_thrust")]
+    return [*plant, *vehicle, *extra]
+
+
+def _env() -> dict:
+    """XLA's default optimisation for the commands (tests/conftest.py): their flights and fits outweigh their
+    compiles."""
+    from tests.conftest import TEST_OPTIMIZATION
+
+    return {**os.environ, "XLA_FLAGS": os.environ["XLA_FLAGS"].replace(TEST_OPTIMIZATION, "").strip()}
+
+
+def _jaxquad(*args) -> None:
+    subprocess.run([sys.executable, "-m", "jaxquad", *map(str, args)], check=True, capture_output=True, env=_env())
+
+
+def _log(folder, name: str, sets: list[str]):
+    path = folder / f"{name}.csv"
+    _jaxquad("simulate", PRESET, *(a for s in sets for a in ("--set", s)), "--log", path)
+    return path
+
+
+def _identify(folder, logs, *extra) -> dict:
+    _jaxquad("identify", *logs, "--fit", FIT, "--scenario", PRESET, "--out", folder / "out", *extra)
+    return json.loads((folder / "out" / "identification.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return _truth(42)
+
+
+@pytest.fixture(scope="module")
+def recovery(tmp_path_factory, truth):
+    """A 30 s excited flight of the drawn plant, fitted from the preset's nominal plant by `jaxquad identify`, a
+    second flight held out."""
+    folder = tmp_path_factory.mktemp("recovery")
+    fitted = _log(folder, "flight", _sets(truth))
+    held = _log(folder, "held", _sets(truth, "sampling.seed=7", "excitation.seed=7", "simulation.duration=10.0"))
+    return _identify(folder, [fitted], "--holdout", held)
+
+
+def _name(scalar: str) -> tuple[str, int]:
+    """(parameter, component) of a scalar's name: 'inertia_y' -> ('inertia', 1)."""
+    if scalar[-2:] in ("_x", "_y", "_z"):
+        return scalar[:-2], "xyz".index(scalar[-1])
+    return scalar, 0
+
+
+def _true(truth: dict, scalar: str, start: float) -> float:
+    base, k = _name(scalar)
+    return float(np.atleast_1d(truth[base])[k]) if base in truth else start  # the sensors: the preset's
+
+
+def test_recovery_within_three_standard_errors(recovery, truth):
+    rows = {r["name"]: r for r in recovery["parameters"]}
+    far = 0
+    for name, row in rows.items():
+        if row["identified"]:
+            true = _true(truth, name, row["start"])
+            assert abs(row["value"] - true) <= 3 * row["standard_error"], (row, true)
+            if abs(row["start"] - true) > 5 * row["standard_error"]:  # the fit went most of the way from its start
+                assert abs(row["value"] - true) < abs(row["start"] - true) / 5, row
+                far += 1
+    # under rotor-speed commands only ratios to the mass reach the sensors: one open direction, along m, J, b, D
+    (open_,) = recovery["open_directions"]
+    assert {"mass", "thrust_coefficient", "inertia_x", "inertia_y", "inertia_z"} <= set(open_["entries"])
+    names = set()
+    for c in open_["fixed_combinations"]:
+        top, bottom = c["name"].split(" / ")
+        true = _true(truth, top, rows[top]["start"]) / _true(truth, bottom, rows[bottom]["start"])
+        start = rows[top]["start"] / rows[bottom]["start"]
+        assert abs(np.log(c["value"] / true)) <= 3 * c["relative_se"], (c, true)
+        if abs(np.log(start / true)) > 5 * c["relative_se"]:
+            assert abs(np.log(c["value"] / true)) < abs(np.log(start / true)) / 5, c
+            far += 1
+        names.add(c["name"])
+    assert "thrust_coefficient / mass" in names and "inertia_z / mass" in names
+    assert far >= 5  # of the 9 plant quantities, those whose draw put the start more than 5 errors off
+    assert recovery["converged"]
+
+
+def test_noise_estimates_match_the_simulated_sensors(recovery):
+    from jaxquad.model.sensors import mambo_sensors
+
+    s = mambo_sensors(0.005)
+    sigma = recovery["noise_sigma"]
+    np.testing.assert_allclose(sigma["gyro"], np.asarray(s.gyro_sigma), rtol=0.1)
+    np.testing.assert_allclose(sigma["accel"], np.asarray(s.accel_sigma), rtol=0.1)
+    np.testing.assert_allclose(sigma["position"], POSE_NOISE[0], rtol=0.1)
+
+
+def test_the_identified_plant_predicts_a_held_out_flight_better(recovery):
+    (held,) = recovery["holdout"]
+    for g in recovery["signals"]:
+        nominal, fitted = np.asarray(held["nominal_rms"][g]), np.asarray(held["identified_rms"][g])
+        # per signal, over its channels (a channel at the noise floor, such as accel_y here, moves by 1e-4 either way)
+        assert np.sqrt(np.mean(fitted**2)) < 0.9 * np.sqrt(np.mean(nominal**2)), (g, nominal, fitted)
+    # the rates and the specific force carry the plant: there the starting plant's error is several times the noise
+    for g in ("gyro", "accel"):
+        assert np.max(np.asarray(held["nominal_rms"][g]) / np.asarray(held["identified_rms"][g])) > 2.0
+
+
+def test_a_hover_without_yaw_leaves_the_drag_and_the_yaw_axis_open(tmp_path, truth):
+    """Hovering without yaw torque: no air speed (drag), no yaw motion (J_zz, kappa)."""
+    hover = _log(
+        tmp_path,
+        "hover",
+        _sets(truth, "simulation.duration=8.0", "excitation.torque=[2e-4, 2e-4, 0.0]", 'trajectory.kind="hover"'),
+    )
+    doc = _identify(tmp_path, [hover])
+    loose = {n for d in doc["open_directions"] for n in d["entries"]}
+    assert {"rotor_drag_x", "rotor_drag_y", "rotor_drag_z"} <= loose
+    assert "inertia_z" in loose or "torque_to_thrust" in loose
+    rows = {r["name"]: r for r in doc["parameters"]}
+    assert rows["motor_time_constant"]["identified"]  # the thrust's multisine still shows the lag
+
+
+def _columns(n: int = 400, dt: float = 0.005) -> dict:
+    t = np.arange(n) * dt
+    cols = {"t": t, **{f"motor_{i}": np.full(n, 1900.0) for i in range(1, 5)}}
+    cols |= {c: np.zeros(n) for c in ("x", "y", "z", "roll", "pitch", "yaw", "gyro_x", "gyro_y", "gyro_z")}
+    cols |= {"accel_x": np.zeros(n), "accel_y": np.zeros(n), "accel_z": np.full(n, -9.81)}
+    return cols
+
+
+def test_a_written_log_reads_back_with_its_units(tmp_path):
+    cols = _columns()
+    path = write_log(tmp_path / "a.csv", cols["t"], {k: v for k, v in cols.items() if k != "t"})
+    header = path.read_text().splitlines()[0].split(",")
+    assert header[0] == "t [s]" and f"gyro_x [{UNITS['gyro_x']}]" in header
+    log = read_log(path)
+    assert log.groups == ("motors", "position", "attitude", "gyro", "accel")
+    assert log.dt == pytest.approx(0.005) and log.skipped == 0 and log.segments == ((0, 400),)
+
+
+def test_nan_rows_are_skipped_counted_and_split_the_log():
+    cols = _columns()
+    cols["gyro_x"][[100, 101, 250]] = np.nan
+    log = check_log(cols)
+    assert log.skipped == 3 and log.segments == ((0, 100), (100, 248), (248, 397))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda c: c["t"].__setitem__(5, c["t"][4]), "time repeats at t = 0.02"),
+        (lambda c: c["t"].__setitem__(5, 0.0), "time goes back"),
+        (lambda c: c["t"].__setitem__(slice(200, None), c["t"][200:] + 0.001), "sample time varies"),
+        (lambda c: c.__setitem__("t", c["t"] * 1000.0), "milliseconds"),
+        (lambda c: c.pop("motor_3"), "motor_3 missing"),
+        (lambda c: [c.pop(f"motor_{i}") for i in range(1, 5)], "no commands"),
+        (lambda c: c.__setitem__("thrust", c["t"]), "unknown column 'thrust'"),
+        (lambda c: c.__setitem__("roll", np.full(400, 12.0)), "look like degrees"),
+        (lambda c: c.__setitem__("gyro_z", np.full(400, 90.0)), "look like deg/s"),
+        (lambda c: c.__setitem__("accel_z", np.full(400, -1.0)), "units of g"),
+        (lambda c: [c.__setitem__(k, np.full(400, np.nan)) for k in ("x",)], "fewer than two rows"),
+    ],
+)
+def test_a_bad_log_is_refused_with_the_fix(change, message):
+    cols = _columns()
+    change(cols)
+    with pytest.raises(JaxquadError, match=message):
+        check_log(cols)
+
+
+def test_a_bad_file_is_refused(tmp_path):
+    cols = _columns(50)
+    good = write_log(tmp_path / "g.csv", cols["t"], {k: v for k, v in cols.items() if k != "t"})
+    text = good.read_text()
+    (tmp_path / "deg.csv").write_text(text.replace("gyro_x [rad/s]", "gyro_x [deg/s]"))
+    with pytest.raises(JaxquadError, match=r"gyro_x is in \[deg/s\]; jaxquad reads it in \[rad/s\]"):
+        read_log(tmp_path / "deg.csv")
+    (tmp_path / "word.csv").write_text(text.replace("\n0,", "\nzero,", 1))
+    with pytest.raises(JaxquadError, match="row 2, column t: 'zero' is not a number"):
+        read_log(tmp_path / "word.csv")
+    with pytest.raises(JaxquadError, match="no such file"):
+        read_log(tmp_path / "none.csv")
+    short = read_log(good)  # 50 rows at 5 ms: 0.25 s, less than a 0.5 s window
+    with pytest.raises(JaxquadError, match="a window needs 101 rows"):
+        identify([short], ["mass"], load(PRESET))
