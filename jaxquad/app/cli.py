@@ -107,10 +107,10 @@ def _simulate(args) -> int:
         "reduce [batch] size or the duration, raise "
         "output_dt, or fly the starts in chunks with `jaxquad sweep` ([sweep] chunk)",
     )
-    if args.log and scenario.sampling is None:
-        raise JaxquadError(
-            f"--log records the sampled loop's samples; {scenario.name} has no [sampling] section: add one"
-        )
+    if args.log:
+        from jaxquad.identification.recording import check_recordable
+
+        check_recordable(scenario)
     if scenario.altitude_initial is not None:  # [controller] loop = 'altitude': the reduced system of Sec. 5.2
         if args.stiffness:
             raise JaxquadError(
@@ -316,6 +316,14 @@ def _tune_report(args, scenario, cfg, result) -> int:
     return 0
 
 
+def _finish_study(doc: dict, scenario, t0: float, title: str, json_path: str | None) -> None:
+    """A study's document completed with its scenario, wall time since t0 and title; the time printed and the
+    document written where --json says."""
+    doc |= {"scenario": scenario.resolved | {"name": scenario.name}, "wall_s": time.perf_counter() - t0, "title": title}
+    print(f"{doc['wall_s']:.0f} s")
+    _write_json(doc, json_path)
+
+
 def _study_sample_time(args) -> int:
     from jaxquad.app.plotting import plot_sample_time, save_figure
     from jaxquad.app.scenario import load
@@ -352,13 +360,7 @@ def _study_sample_time(args) -> int:
             "the rows above are all this study keeps (it saves no progress: each row takes seconds); "
             "narrow it with --integrators and --sensors"
         )
-    doc |= {
-        "scenario": scenario.resolved | {"name": scenario.name},
-        "wall_s": time.perf_counter() - t0,
-        "title": f"{scenario.name}: one-sample map on the reference",
-    }
-    print(f"{doc['wall_s']:.0f} s")
-    _write_json(doc, args.json)
+    _finish_study(doc, scenario, t0, f"{scenario.name}: one-sample map on the reference", args.json)
     if args.plot:
         print(f"wrote {save_figure(plot_sample_time(doc), args.plot)}")
     return 0
@@ -417,13 +419,8 @@ def _study_linear(args) -> int:
         sampling=scenario.sampling,
         progress=lambda row: print(linear_table(row), flush=True),
     )
-    doc |= {
-        "scenario": scenario.resolved | {"name": scenario.name},
-        "wall_s": time.perf_counter() - t0,
-        "title": f"{scenario.name}: closed loop linearised {'at hover' if times is None else 'on the path'}",
-    }
-    print(f"{doc['wall_s']:.0f} s")
-    _write_json(doc, args.json)
+    title = f"{scenario.name}: closed loop linearised {'at hover' if times is None else 'on the path'}"
+    _finish_study(doc, scenario, t0, title, args.json)
     if args.plot:
         print(f"wrote {save_figure(plot_poles(doc), f'{args.plot}/poles.png')}")
         print(f"wrote {save_figure(plot_bode(doc), f'{args.plot}/bode.png')}")

@@ -116,29 +116,36 @@ def identify(
 
 
 def parameter_table(ident: Identification) -> list[dict]:
-    """A row per fitted scalar: start and fitted value, standard error (relative for a positive parameter)."""
-    spec, res, unc = ident.spec, ident.result, ident.uncertainty
-    u0 = spec.u0()
-    rows, i = [], 0
+    """A row per fitted scalar: what it is, start and fitted value, standard error (also relative for a positive
+    parameter)."""
+    spec, unc = ident.spec, ident.uncertainty
+    fitted, start = spec.values(jnp.asarray(ident.result.u)), spec.values(jnp.asarray(spec.u0()))
+    rows: list[dict] = []
     for n in spec.names:
         p = PARAMETERS[n]
-        for _ in range(p.size):
-            value = np.exp(res.u[i]) if p.positive else p.typical * res.u[i]
-            start = np.exp(u0[i]) if p.positive else p.typical * u0[i]
-            se = unc.standard_error[i]
+        for k in range(p.size):
+            i = len(rows)
+            value, se = float(fitted[n][k]), unc.standard_error[i]
             rows.append(
                 {
                     "name": ident.names[i],
+                    "meaning": p.doc,
                     "unit": p.unit,
-                    "start": float(start),
-                    "value": float(value),
+                    "start": float(start[n][k]),
+                    "value": value,
                     "standard_error": None if np.isnan(se) else float(se * (value if p.positive else p.typical)),
                     "relative_se": None if np.isnan(se) or not p.positive else float(se),
                     "identified": not bool(np.isnan(se)),
                 }
             )
-            i += 1
     return rows
+
+
+def _error_text(row: dict) -> str:
+    """A row's standard error as printed: relative for a positive parameter, else in its unit."""
+    if row["relative_se"] is not None:
+        return f"{100 * row['relative_se']:.2g} %"
+    return f"{row['standard_error']:.3g}"
 
 
 def summary(ident: Identification) -> str:
@@ -146,16 +153,13 @@ def summary(ident: Identification) -> str:
     res = ident.result
     lines = [
         f"fitted {len(ident.names)} parameters to {len(ident.logs)} log(s) "
-        f"({sum(len(log.t) for log in ident.logs)} rows, {int(ident.model.spec.lag) * 4 + 12} start states in each of "
+        f"({sum(len(log.t) for log in ident.logs)} rows, {F.start_size(ident.spec)} start states in each of "
         f"{res.eta.shape[0]} windows) with {', '.join(ident.model.signals)}: {res.iterations} iterations"
         + ("" if res.converged else " (stopped at the iteration limit)"),
         f"{'parameter':<24}{'start':>14}{'fitted':>14}{'std. error':>14}",
     ]
     for r in parameter_table(ident):
-        if r["identified"]:
-            se = f"{100 * r['relative_se']:.2g} %" if r["relative_se"] is not None else f"{r['standard_error']:.3g}"
-        else:
-            se = "not alone"
+        se = _error_text(r) if r["identified"] else "not alone"
         lines.append(f"{r['name']:<24}{r['start']:>14.6g}{r['value']:>14.6g}{se:>14}")
     for d in ident.uncertainty.open_directions:
         lines.append("warning: " + describe(d))
@@ -213,11 +217,7 @@ def plant_toml(ident: Identification) -> str:
             return "  # not fitted: the starting plant's"
         if not all(r["identified"] for r in rows):
             return "  # not identified alone (identification.json: open_directions)"
-        ses = [
-            f"{100 * r['relative_se']:.2g} %" if r["relative_se"] is not None else f"{r['standard_error']:.3g}"
-            for r in rows
-        ]
-        return "  # +- " + ", ".join(ses)
+        return "  # +- " + ", ".join(_error_text(r) for r in rows)
 
     def fmt(a):
         a = np.asarray(a).reshape(-1)
@@ -279,5 +279,5 @@ def residual_figure(ident: Identification):
 
 
 def read_logs(paths) -> list[FlightLog]:
-    """The logs at `paths` (CSV, or the MAT-files of jaxquad.identification.mat)."""
+    """The CSV logs at `paths` (jaxquad.identification.log)."""
     return [read_log(p) for p in paths]

@@ -73,10 +73,6 @@ class Windows(eqx.Module):
     """(W,) the index of the log a window belongs to."""
 
 
-def _central(x: np.ndarray, dt: float) -> np.ndarray:
-    return np.gradient(x, dt, axis=0)
-
-
 def windows(logs: list[FlightLog], L: int, signals: tuple[str, ...], spec: PlantSpec, motors: bool) -> Windows:
     """The logs cut into windows of L steps inside each segment (the remainder of a segment dropped), with start
     guesses: the pose, else the estimator's, the gyro's rate corrected by the starting sensor constants, the velocity
@@ -105,23 +101,23 @@ def windows(logs: list[FlightLog], L: int, signals: tuple[str, ...], spec: Plant
             omega = (log.group("gyro") - s0["gyro_bias"]) / s0["gyro_scale"]
         else:
             omega = np.zeros((len(log.t), 3))
-        if "motors" in log.groups and motors:
-            w_prev = c
-        else:
-            w_prev = None
+        w_prev = c if motors else None  # the rotor speeds commanded by the row before a window's start
+        measured = {g: R if g == "attitude" else log.group(g) for g in signals}
+        height = log.group("altitude")[:, 0] if "altitude" in log.groups else None
+        flow = log.group("flow") if "flow" in log.groups else None
         made = 0
         for a, b in log.segments:
             vel = None
             if pos is not None and b - a > 2:
-                vel = np.einsum("nji,nj->ni", R[a:b], _central(pos[a:b], dt))
+                vel = np.einsum("nji,nj->ni", R[a:b], np.gradient(pos[a:b], dt, axis=0))
             for s in range(a, b - L, L):
                 cmds.append(c[s : s + L])
                 for g in signals:
-                    meas[g].append(R[s + 1 : s + L + 1] if g == "attitude" else log.group(g)[s + 1 : s + L + 1])
+                    meas[g].append(measured[g][s + 1 : s + L + 1])
                 rho = pos[s] if pos is not None else np.zeros(3)
-                if "altitude" in log.groups and pos is None:
-                    rho = np.array([0.0, 0.0, -log.group("altitude")[s, 0]])
-                nu = vel[s - a] if vel is not None else (log.group("flow")[s] if "flow" in log.groups else np.zeros(3))
+                if height is not None and pos is None:
+                    rho = np.array([0.0, 0.0, -height[s]])
+                nu = vel[s - a] if vel is not None else (flow[s] if flow is not None else np.zeros(3))
                 w = w_prev[max(s - 1, a)] if w_prev is not None else None
                 starts.append((rho, nu, R[s], omega[s], w))
                 t0s.append(log.t[s])
@@ -129,8 +125,8 @@ def windows(logs: list[FlightLog], L: int, signals: tuple[str, ...], spec: Plant
                 made += 1
         if not made:
             raise JaxquadError(
-                f"log {log.name}: {len(log.t)} rows ({len(log.t) * log.dt:.3g} s) in its longest stretch "
-                f"{max(b - a for a, b in log.segments)} rows; a window needs {L + 1} rows ({L * log.dt:.3g} s): "
+                f"log {log.name}: {len(log.t)} rows ({len(log.t) * log.dt:.3g} s), its longest stretch without a "
+                f"skipped row {max(b - a for a, b in log.segments)}; a window needs {L + 1} rows ({L * log.dt:.3g} s): "
                 "give a longer log or a shorter --window"
             )
     f64 = lambda v: jnp.asarray(np.asarray(v, dtype=np.float64))  # noqa: E731
@@ -138,7 +134,7 @@ def windows(logs: list[FlightLog], L: int, signals: tuple[str, ...], spec: Plant
     if spec.lag:
         if starts[0][4] is not None:
             w0 = f64([s[4] for s in starts])
-        else:  # wrench commands: the speeds the starting rotors are commanded by the previous row
+        else:  # wrench commands: the speeds the starting rotors are commanded by each window's first row
             p = spec.plant(spec.values(jnp.asarray(spec.u0())))
             prev = f64([cm[0] for cm in cmds])
             rotors = p.propulsion
@@ -335,22 +331,17 @@ def fit(
             if drop <= STOP_DROP:
                 converged = True
                 break
+        e = err_fn(jnp.asarray(u), jnp.asarray(eta), *args())
+        e = {g: np.asarray(e[g]).reshape(W, -1, widths[g]) for g in model.signals}
+        rms = {g: np.sqrt(np.mean(e[g].reshape(-1, widths[g]) ** 2, axis=0)) for g in model.signals}
         if est:  # re-estimate each channel's sigma from the residuals (dof-corrected), then fit again
-            e = err_fn(jnp.asarray(u), jnp.asarray(eta), *args())
-            n_res = sum(int(np.prod(e[g].shape)) for g in model.signals)
-            dof = p + W * ns
-            correction = np.sqrt(n_res / max(n_res - dof, 1))
-            sig = {
-                g: np.maximum(
-                    np.sqrt(np.mean(np.asarray(e[g]).reshape(-1, widths[g]) ** 2, axis=0)) * correction, NOISE_FLOOR
-                )
-                for g in model.signals
-            }
-    A, B, C, *_ = (np.asarray(a) for a in normal(jnp.asarray(u), jnp.asarray(eta), *args(), sig))
-    fisher = _reduced(A, B, C, 0.0) if p else np.zeros((0, 0))
-    e = err_fn(jnp.asarray(u), jnp.asarray(eta), *args())
-    e = {g: np.asarray(e[g]).reshape(W, -1, widths[g]) for g in model.signals}
-    rms = {g: np.sqrt(np.mean(e[g].reshape(-1, widths[g]) ** 2, axis=0)) for g in model.signals}
+            n_res = sum(e[g].size for g in model.signals)
+            correction = np.sqrt(n_res / max(n_res - (p + W * ns), 1))
+            sig = {g: np.maximum(rms[g] * correction, NOISE_FLOOR) for g in model.signals}
+    fisher = np.zeros((0, 0))
+    if p:  # the Fisher information at the optimum, weighted by the last sigmas
+        A, B, C, *_ = (np.asarray(a) for a in normal(jnp.asarray(u), jnp.asarray(eta), *args(), sig))
+        fisher = _reduced(A, B, C, 0.0)
     return FitResult(
         u=u,
         eta=eta,
@@ -399,26 +390,24 @@ def _compiled(model: Model, fixed: bool, shapes: tuple, tree):
     return normal.lower(*full).compile(), costs.lower(*full).compile(), errors.lower(*full[:5]).compile()
 
 
+def _damped(C, lam):
+    """Each window's C with lam times its diagonal added (Marquardt's scaling)."""
+    return C + lam * np.einsum("wii->wi", C)[:, :, None] * np.eye(C.shape[-1])
+
+
 def _reduced(A, B, C, lam):
-    """Sum over windows of A - B C^-1 B^T (C damped by lam on its diagonal)."""
-    Cd = C + lam * np.einsum("wii->wi", C)[:, :, None] * np.eye(C.shape[-1])
-    X = np.linalg.solve(Cd, np.swapaxes(B, 1, 2))  # (W, ns, p)
-    return np.sum(A - B @ X, axis=0)
+    """Sum over windows of A - B C^-1 B^T (C damped by lam): the parameters' system with the starts eliminated."""
+    return np.sum(A - B @ np.linalg.solve(_damped(C, lam), np.swapaxes(B, 1, 2)), axis=0)
 
 
 def _lm_step(A, B, C, gu, gs, lam, p):
     """The damped Gauss-Newton step (du, deta) by the Schur complement of the starts (Marquardt's diagonal
     scaling)."""
-    ns = C.shape[-1]
-    Cd = C + lam * np.einsum("wii->wi", C)[:, :, None] * np.eye(ns)
+    Cd = _damped(C, lam)
     Cinv_gs = np.linalg.solve(Cd, gs[..., None])[..., 0]  # (W, ns)
-    if p:
-        Asum = np.sum(A, axis=0)
-        S = Asum + lam * np.diag(np.diag(Asum)) - np.sum(B @ np.linalg.solve(Cd, np.swapaxes(B, 1, 2)), axis=0)
-        rhs = -(np.sum(gu, axis=0) - np.einsum("wpk,wk->p", B, Cinv_gs))
-        du = np.linalg.solve(S, rhs)
-        deta = -np.linalg.solve(Cd, (gs + np.einsum("wpk,p->wk", B, du))[..., None])[..., 0]
-    else:
-        du = np.zeros(0)
-        deta = -Cinv_gs
+    if not p:
+        return np.zeros(0), -Cinv_gs
+    S = _reduced(A, B, C, lam) + lam * np.diag(np.diag(np.sum(A, axis=0)))
+    du = np.linalg.solve(S, -(np.sum(gu, axis=0) - np.einsum("wpk,wk->p", B, Cinv_gs)))
+    deta = -np.linalg.solve(Cd, (gs + np.einsum("wpk,p->wk", B, du))[..., None])[..., 0]
     return du, deta

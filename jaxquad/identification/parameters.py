@@ -105,10 +105,6 @@ class PlantSpec:
     lag: bool
     """Whether the rotor speeds lag their command (a state of each window)."""
 
-    @property
-    def size(self) -> int:
-        return sum(PARAMETERS[n].size for n in self.names)
-
     def u0(self) -> np.ndarray:
         """The starting coordinates."""
         return np.concatenate([to_u(n, self.start[n]) for n in self.names]) if self.names else np.zeros(0)
@@ -175,6 +171,7 @@ def plant_spec(plant: QuadrotorModel, vehicle: Vehicle, sensors: SensorModel, na
     if np.any(np.abs(J - np.diag(np.diag(J))) > 0):
         raise JaxquadError("identify fits a diagonal inertia; the starting plant's J has products of inertia")
     p = plant.propulsion
+    rotors = p if p is not None else propulsion(vehicle)  # where the rotor plane sits (flapping's h)
     aero = plant.aero
     given: dict[str, Any] = {
         "mass": [float(plant.m)],
@@ -184,9 +181,7 @@ def plant_spec(plant: QuadrotorModel, vehicle: Vehicle, sensors: SensorModel, na
         "motor_time_constant": [0.0 if p is None or not p.lag else float(p.time_constant)],
         "rotor_drag": np.zeros(3) if aero is None else np.asarray(aero.rotor_drag),
         "body_drag": np.zeros(3) if aero is None else np.asarray(aero.body_drag),
-        "rotor_height": [
-            -float(np.asarray(propulsion(vehicle).positions)[0, 2]) if p is None else -float(p.positions[0, 2])
-        ],
+        "rotor_height": [-float(rotors.positions[0, 2])],
         "gyro_bias": np.asarray(sensors.gyro_bias),
         "accel_bias": np.asarray(sensors.accel_bias),
         "gyro_scale": np.asarray(sensors.gyro_scale),

@@ -21,22 +21,27 @@ POSE_NOISE = (1e-3, 1e-3)
 n of that sigma per axis), about what a marker-based system reports for a small drone."""
 
 
-def record_flight(scenario, pose_noise: tuple[float, float] = POSE_NOISE) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """(t, columns) of the scenario's flight, one row per sample of its sampled loop (the nominal start, the first
-    noise key): commands f, tau and motor_1..4 (the rotor speeds the plant's rotors are commanded), the pose with
-    motion-capture noise, and with the Mambo's sensors their readings and the estimator's pose.
-
-    Raises:
-        JaxquadError: a scenario without [sampling] or with [formation], or
-            a flight that left the finite numbers.
-    """
+def check_recordable(scenario) -> None:
+    """A JaxquadError unless record_flight can log the scenario: a sampled loop of one drone."""
     if scenario.sampling is None:
         raise JaxquadError(
             f"--log records the sampled loop's samples; {scenario.name} has no [sampling] section: add one"
         )
     if scenario.fleet.size:
         raise JaxquadError(f"--log records one drone's flight; {scenario.name} flies a formation")
+
+
+def record_flight(scenario, pose_noise: tuple[float, float] = POSE_NOISE) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(t, columns) of the scenario's flight, one row per sample of its sampled loop (the nominal start, the first
+    noise key): commands f, tau and motor_1..4 (the rotor speeds the plant's rotors are commanded), the pose with
+    motion-capture noise, and with the Mambo's sensors their readings and the estimator's pose.
+
+    Raises:
+        JaxquadError: a scenario check_recordable refuses, or a flight that left the finite numbers.
+    """
+    check_recordable(scenario)
     sampling = scenario.sampling
+    assert sampling is not None  # checked above
     params = with_drawn_gusts(scenario.params, scenario.simulation.duration)
     n = sampling.samples_per(scenario.simulation.duration, "[simulation] duration")
     key = scenario.noise_keys()[0]
