@@ -222,3 +222,20 @@ def test_a_bad_file_is_refused(tmp_path):
     short = read_log(good)  # 50 rows at 5 ms: 0.25 s, less than a 0.5 s window
     with pytest.raises(JaxquadError, match="a window needs 101 rows"):
         identify([short], ["mass"], load(PRESET))
+
+
+def test_an_open_direction_forms_ratios_of_positive_parameters_only():
+    """A direction along log m, log b and a bias' linear coordinate: b / m is fixed, and the bias enters no ratio."""
+    from jaxquad.identification.fisher import uncertainty
+
+    J = 100.0 * np.array([[1.0, -1.0, 0.0], [0.0, 1.0, -1.0]])  # (1, 1, 1) / sqrt 3 moves nothing
+    u = np.array([np.log(0.063), np.log(4.7e-8), 3.37])
+    unc = uncertainty(J.T @ J, ["mass", "thrust_coefficient", "accel_bias_z"], u, np.array([True, True, False]))
+    (open_,) = unc.open_directions
+    assert set(open_["entries"]) == {"mass", "thrust_coefficient", "accel_bias_z"}
+    (ratio,) = open_["fixed_combinations"]
+    assert ratio["name"] == "thrust_coefficient / mass"
+    assert ratio["value"] == pytest.approx(4.7e-8 / 0.063, rel=1e-12)
+    # log b - log m = -(J's first row) . u / 100: a measurement of unit noise, scaled; its error is 1 / 100
+    assert ratio["relative_se"] == pytest.approx(0.01, rel=1e-9)
+    assert np.all(np.isnan(unc.standard_error))

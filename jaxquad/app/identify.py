@@ -15,7 +15,13 @@ from jaxquad.core.errors import JaxquadError
 from jaxquad.identification import fit as F
 from jaxquad.identification.fisher import Uncertainty, describe, uncertainty
 from jaxquad.identification.log import FlightLog, read_log
-from jaxquad.identification.parameters import PARAMETERS, PlantSpec, component_names, plant_spec
+from jaxquad.identification.parameters import (
+    PARAMETERS,
+    PlantSpec,
+    component_names,
+    plant_spec,
+    positive_components,
+)
 from jaxquad.model.sensors import mambo_sensors
 
 DEFAULT_WINDOW = 0.5
@@ -87,7 +93,7 @@ def identify(
     data = F.windows(logs, L, signals, spec, motors)
     result = F.fit(model, data, progress=progress)
     names = component_names(spec.names)
-    unc = uncertainty(result.fisher, names, result.u)
+    unc = uncertainty(result.fisher, names, result.u, positive_components(spec.names))
     held = []
     for log in holdout or []:
         d = F.windows([log], L, signals, spec, motors)

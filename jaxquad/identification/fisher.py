@@ -6,7 +6,7 @@ residuals with each window's start marginalised (jaxquad.identification.fit). An
 1 / sqrt(lambda) > UNIDENTIFIED is a direction the logs leave open: moving along it changes no prediction by more
 than its noise. The covariance is the pseudo-inverse over the directions that are fixed, so a parameter that loads on
 an open direction has no standard error of its own. What is fixed there is each combination orthogonal to the open
-direction: with r the first-named of v's largest entries, parameter i's combination
+direction: with r the first-named of v's largest positive entries, positive parameter i's combination
 log theta_i - (v_i / v_r) log theta_r, a ratio theta_i / theta_r where v_i = v_r (mass and thrust coefficient
 under rotor-speed commands: only b / m moves the accelerometer).
 """
@@ -39,8 +39,10 @@ class Uncertainty:
     """Each open direction: its standard error in u, its entries by name, the combinations it leaves fixed."""
 
 
-def uncertainty(fisher: np.ndarray, names: list[str], u: np.ndarray) -> Uncertainty:
-    """The standard errors, correlations and open directions of a fit at u with Fisher information `fisher`."""
+def uncertainty(fisher: np.ndarray, names: list[str], u: np.ndarray, positive: np.ndarray) -> Uncertainty:
+    """The standard errors, correlations and open directions of a fit at u with Fisher information `fisher`;
+    `positive` marks the scalars fitted as logarithms, the only ones a ratio can be formed of (a bias' coordinate is
+    linear)."""
     F = 0.5 * (fisher + fisher.T)
     lam, V = np.linalg.eigh(F)
     top = max(float(lam[-1]) if lam.size else 1.0, 1e-300)
@@ -54,10 +56,13 @@ def uncertainty(fisher: np.ndarray, names: list[str], u: np.ndarray) -> Uncertai
     directions = []
     for k in np.flatnonzero(~fixed):
         v = V[:, k]
-        r = int(np.flatnonzero(np.abs(v) >= 0.8 * np.max(np.abs(v)))[0])  # among the largest, the first named
         entries = {names[i]: float(v[i]) for i in np.flatnonzero(np.abs(v) > LOADED)}
+        ratios = np.flatnonzero((np.abs(v) > LOADED) & positive)
         combos = []
-        for i in np.flatnonzero(np.abs(v) > LOADED):
+        if ratios.size:  # among the largest positive entries, the first named
+            w = np.abs(v[ratios])
+            r = int(ratios[np.flatnonzero(w >= 0.8 * w.max())[0]])
+        for i in ratios:
             if i == r:
                 continue
             a = v[i] / v[r]

@@ -68,6 +68,11 @@ def component_names(names: tuple[str, ...]) -> list[str]:
     return out
 
 
+def positive_components(names: tuple[str, ...]) -> np.ndarray:
+    """Whether each scalar of component_names(names) is fitted as a logarithm."""
+    return np.array([PARAMETERS[n].positive for n in names for _ in range(PARAMETERS[n].size)], dtype=bool)
+
+
 def check_names(names, flapping: bool) -> tuple[str, ...]:
     """The --fit names, checked, in PARAMETERS' order.
 
