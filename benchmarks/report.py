@@ -29,6 +29,8 @@ TITLES = {
     "convergence": "The convergence study (`convergence.py`)",
     "tuners": "The tuners side by side (`tuners.py`)",
     "formation": "Formations (`formation.py`)",
+    "identification": "Identification: calibration of the standard errors, and tuning on the identified plant "
+    "(`identification.py`)",
 }
 PROVENANCE = ("date", "machine", "device", "device_count", "jax")
 """What common.provenance() adds to every document."""

@@ -11,7 +11,7 @@ mappings: vm.max_map_count) and writes its JSON beside the results file; --resum
 earlier, interrupted run instead of running them again.
 
     python benchmarks/run_all.py [--quick] [--peers] [--peer-duration S] [--only rollout tuning gradients sampled sweep
-                                 compile jets convergence tuners formation]
+                                 compile jets convergence tuners formation identification]
                                  [--resume] [--update] [--out benchmarks/results.json]
 """
 
@@ -35,6 +35,7 @@ SCRIPTS = (
     "convergence",
     "tuners",
     "formation",
+    "identification",
 )
 PEER_ENV = os.path.join(HERE, ".peers")
 PEER_PACKAGES = ("torch==2.13.0", "rotorpy==3.0.0", "roma==1.8.0", "torchdiffeq==0.2.5")

@@ -40,9 +40,7 @@ def _sets(truth: dict, *extra: str) -> list[str]:
         v = np.atleast_1d(v)
         return repr(float(v[0])) if v.size == 1 else "[" + ", ".join(repr(float(x)) for x in v) + "]"
 
-    plant = [f"plant.{k}={toml(truth[k])}" for k in ("mass", "inertia", "motor_time_constant", "rotor_drag")]
-    vehicle = [f"vehicle.{k}={toml(truth[k])}" for k in ("thrust_coefficient", "torque_to_thrust")]
-    return [*plant, *vehicle, *extra]
+    return [*(f"plant.{k}={toml(v)}" for k, v in truth.items()), *extra]  # the commands keep [vehicle]'s b, kappa
 
 
 def _env() -> dict:
@@ -74,13 +72,20 @@ def truth():
 
 
 @pytest.fixture(scope="module")
-def recovery(tmp_path_factory, truth):
-    """A 30 s excited flight of the drawn plant, fitted from the preset's nominal plant by `jaxquad identify`, a
-    second flight held out."""
+def recovery_folder(tmp_path_factory, truth):
+    """A 30 s excited flight of the drawn plant, fitted from the preset's nominal plant by `jaxquad identify` (its
+    outputs in out/), a second flight held out."""
     folder = tmp_path_factory.mktemp("recovery")
     fitted = _log(folder, "flight", _sets(truth))
     held = _log(folder, "held", _sets(truth, "sampling.seed=7", "excitation.seed=7", "simulation.duration=10.0"))
-    return _identify(folder, [fitted], "--holdout", held)
+    _identify(folder, [fitted], "--holdout", held)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def recovery(recovery_folder):
+    """identification.json of recovery_folder's fit."""
+    return json.loads((recovery_folder / "out" / "identification.json").read_text())
 
 
 def _name(scalar: str) -> tuple[str, int]:
@@ -239,3 +244,103 @@ def test_an_open_direction_forms_ratios_of_positive_parameters_only():
     # log b - log m = -(J's first row) . u / 100: a measurement of unit noise, scaled; its error is 1 / 100
     assert ratio["relative_se"] == pytest.approx(0.01, rel=1e-9)
     assert np.all(np.isnan(unc.standard_error))
+
+
+IDENTIFIED = {
+    "mass": 0.07,
+    "inertia": [6.0e-5, 7.5e-5, 1.1e-4],
+    "motor_time_constant": 0.03,
+    "rotor_drag": [0.02, 0.02, 0.015],
+    "blade_flapping": False,
+    "rotor_limits": True,
+    "thrust_coefficient": 4.5e-8,
+    "torque_to_thrust": 0.0026,
+}
+PRIOR_NAMES = ["mass", "inertia_x", "inertia_z", "thrust_coefficient", "motor_time_constant", "gyro_bias_x"]
+
+
+def _identified(folder, covariance=None):
+    """An identify output folder: identified.toml of IDENTIFIED and, given a covariance, identification.json."""
+    folder.mkdir(parents=True, exist_ok=True)
+    text = "[plant]\n" + "".join(
+        f"{k} = {str(v).lower() if isinstance(v, bool) else v}\n" for k, v in IDENTIFIED.items()
+    )
+    (folder / "identified.toml").write_text(text)
+    if covariance is not None:
+        doc = {"covariance": {"names": PRIOR_NAMES, "matrix": np.asarray(covariance).tolist()}}
+        (folder / "identification.json").write_text(json.dumps(doc))
+    return folder / "identified.toml"
+
+
+def test_plant_from_tunes_on_the_identified_plant_drawn_by_its_covariance(tmp_path):
+    """[tuning] plant_from: identified.toml's [plant] replaces the scenario's, a path in a file is read from the
+    file's folder, and the members' log-parameters have the fit's covariance times plant_sigmas^2 (the sensors'
+    entries left out); their sample covariance is checked entry by entry against its own sampling error."""
+    from jaxquad.studies.tuning.batches import draw_batch
+
+    A = np.random.default_rng(5).normal(size=(6, 6))
+    C = 0.03**2 * (A @ A.T / 6 + 0.2 * np.eye(6))
+    _identified(tmp_path / "ident", C)
+    (tmp_path / "runs").mkdir()
+    scenario_file = tmp_path / "runs" / "s.toml"
+    scenario_file.write_text(
+        'extends = "tune-sf"\n[simulation]\ndt = 0.005\n[tuning]\nplant_from = "../ident/identified.toml"\n'
+        "plant_sigmas = 2.0\n"
+    )
+    sc = load(str(scenario_file))
+    plant = sc.params.plant
+    assert float(plant.m) == 0.07 and float(plant.propulsion.b) == 4.5e-8
+    assert float(plant.propulsion.b_command) == sc.vehicle.thrust_coefficient  # the commands keep the vehicle's
+    assert sc.plant_prior.names == tuple(PRIOR_NAMES[:-1])
+    cfg = sc.tuning()
+    assert cfg.method == "cmaes"  # a randomised plant
+    N = 4000
+    drawn = draw_batch(sc, cfg, N, seed=3).plant
+    logs = np.stack(
+        [
+            np.log(np.asarray(drawn.m) / 0.07),
+            np.log(np.asarray(drawn.J[:, 0, 0]) / 6.0e-5),
+            np.log(np.asarray(drawn.J[:, 2, 2]) / 1.1e-4),
+            np.log(np.asarray(drawn.propulsion.b) / 4.5e-8),
+            np.log(np.asarray(drawn.propulsion.time_constant) / 0.03),
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(np.asarray(drawn.J[:, 1, 1]), 7.5e-5, rtol=1e-14)  # not fitted: not drawn
+    want = 4.0 * C[:5, :5]
+    err = np.sqrt((np.outer(np.diag(want), np.diag(want)) + want**2) / N)
+    assert np.all(np.abs(np.cov(logs.T) - want) <= 5 * err)
+    assert np.all(np.abs(logs.mean(axis=0)) <= 5 * np.sqrt(np.diag(want) / N))
+    # plant_sigmas = 0: the identified plant for every member, and no covariance needed
+    alone = load(str(scenario_file), ["tuning.plant_sigmas=0.0"])
+    assert alone.plant_prior is None and draw_batch(alone, alone.tuning(), 4, seed=3).plant is None
+
+
+@pytest.mark.parametrize(
+    "sets, message",
+    [
+        (["tuning.plant_from='nowhere/identified.toml'"], "is not a file"),
+        (["tuning.plant_from='{bare}'"], "identification.json is missing"),
+        (["tuning.plant_from='{full}'", "tuning.mass=0.2"], "set mass to 0"),
+    ],
+)
+def test_plant_from_refusals_name_the_value_and_the_fix(tmp_path, sets, message):
+    bare = _identified(tmp_path / "bare")
+    full = _identified(tmp_path / "full", 1e-4 * np.eye(6))
+    sets = [s.format(bare=bare, full=full) for s in sets]
+    with pytest.raises(JaxquadError, match=message):
+        load("tune-sf", ["simulation.dt=0.005", *sets]).tuning()
+
+
+def test_identify_writes_a_plant_that_plant_from_reads(recovery_folder):
+    doc = json.loads((recovery_folder / "out" / "identification.json").read_text())
+    rows = {r["name"]: r for r in doc["parameters"]}
+    path = recovery_folder / "out" / "identified.toml"
+    sc = load("tune-sf", ["simulation.dt=0.005", f"tuning.plant_from='{path}'"])
+    p = sc.params.plant
+    assert float(p.m) == pytest.approx(rows["mass"]["value"], rel=1e-14)
+    assert float(p.propulsion.b) == pytest.approx(rows["thrust_coefficient"]["value"], rel=1e-14)
+    assert float(p.propulsion.time_constant) == pytest.approx(rows["motor_time_constant"]["value"], rel=1e-14)
+    # the prior's spread is the fit's: the mass moves along the open direction only through the fixed directions
+    se = dict(zip(sc.plant_prior.names, sc.plant_prior.standard_errors, strict=True))
+    assert se["motor_time_constant"] == pytest.approx(rows["motor_time_constant"]["relative_se"], rel=1e-9)

@@ -119,6 +119,24 @@ def test_without_flapping_the_rotors_deliver_the_command_and_hover_has_finite_de
     assert float(Fl[1]) < 0 and float(Fl[1]) == pytest.approx(float(Ff[0]), rel=1e-12)
 
 
+def test_the_rotors_own_constants_act_while_the_commands_keep_the_vehicles():
+    """[plant] thrust_coefficient and torque_to_thrust: the speed command keeps the vehicle's b_c and kappa_c, the
+    rotors give b w^2 and kappa b w^2, so a command (f, tau) delivers (b / b_c) (f, tau_x, tau_y) and
+    (b kappa) / (b_c kappa_c) tau_z."""
+    flat = ["plant.blade_flapping=false"]
+    p0 = load("mambo-real-6.1", flat).params.plant.propulsion
+    b, kappa = 4.0e-8, 0.003
+    p = load("mambo-real-6.1", [*flat, f"plant.thrust_coefficient={b}", f"plant.torque_to_thrust={kappa}"])
+    p = p.params.plant.propulsion
+    f, tau = jnp.asarray(0.6), jnp.array([2e-4, -1e-4, 3e-5])  # every rotor inside its range
+    w = speed_command(p, f, tau)
+    np.testing.assert_array_equal(np.asarray(w), np.asarray(speed_command(p0, f, tau)))
+    F, M = rotor_wrench(p, w, jnp.zeros(3), jnp.zeros(3))
+    r, k = b / float(p0.b), kappa / float(p0.mixer[3, 0])
+    np.testing.assert_allclose(np.asarray(F), [0.0, 0.0, -r * 0.6], rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(np.asarray(M), r * np.asarray(tau) * [1.0, 1.0, k], rtol=1e-10)
+
+
 def test_the_motor_lag_is_first_order_and_starts_at_the_weight():
     """w' = (w_c - w) / tau_m, exactly, and the rotor speeds at t = 0 carry the plant's weight with no torque."""
     plant = dataclasses.replace(mambo(), propulsion=propulsion(motor_time_constant=0.02))

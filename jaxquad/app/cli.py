@@ -8,6 +8,7 @@ and prints."""
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import signal
@@ -208,7 +209,8 @@ def _tune(args) -> int:
     from jaxquad.studies.tuning import tune
     from jaxquad.studies.tuning.lm import DAMPINGS, theta_entries
 
-    scenario = load(args.scenario, args.set)
+    plant_from = [f"tuning.plant_from={json.dumps(args.plant_from)}"] if args.plant_from else []
+    scenario = load(args.scenario, [*args.set, *plant_from])
     overrides = {
         k: v
         for k, v in (("steps", args.steps), ("batch", args.batch), ("seed", args.seed), ("method", args.method))
@@ -828,6 +830,12 @@ def parser() -> argparse.ArgumentParser:
         help="adam (gradient descent), lm (Levenberg-Marquardt), lbfgs, hybrid (cmaes, then lm), cmaes, bo or "
         "random; default: cmaes on randomised plants, hybrid for one drone under output feedback, else adam "
         "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)",
+    )
+    t.add_argument(
+        "--plant-from",
+        metavar="DIR/identified.toml",
+        help="tune on the plant `jaxquad identify` fitted, each member's drawn by its standard errors "
+        "([tuning] plant_from, plant_sigmas)",
     )
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
     t.add_argument(

@@ -200,6 +200,11 @@ def document(ident: Identification) -> dict:
             "names": ident.names,
             "matrix": [[None if np.isnan(x) else float(x) for x in row] for row in unc.correlation],
         },
+        "covariance": {
+            "names": ident.names,
+            "matrix": unc.covariance.tolist(),
+            "coordinates": "u: the logarithm of a positive parameter, a bias over its typical scale",
+        },
         "open_directions": unc.open_directions,
         "noise_sigma": {g: v.tolist() for g, v in res.sigma.items()},
         "fit_rms": {g: v.tolist() for g, v in res.rms.items()},
@@ -211,8 +216,8 @@ def document(ident: Identification) -> dict:
 
 
 def plant_toml(ident: Identification) -> str:
-    """identified.toml: the plant block (and the vehicle's rotor coefficients) at the fitted values, the standard
-    errors in comments; a scenario file can extend it or copy its sections."""
+    """identified.toml: the [plant] block at the fitted values (the rotors' own coefficients among them), the standard
+    errors in comments; `[tuning] plant_from` reads it, and a scenario can copy it."""
     spec, res = ident.spec, ident.result
     v = {k: np.asarray(a) for k, a in spec.values(jnp.asarray(res.u)).items()}
     table = {r["name"]: r for r in parameter_table(ident)}
@@ -232,6 +237,7 @@ def plant_toml(ident: Identification) -> str:
     flapping = spec.base.propulsion is not None and spec.base.propulsion.flapping is not None
     lines = [
         f"# jaxquad identify: fitted to {', '.join(log.name for log in ident.logs)}",
+        "# thrust_coefficient and torque_to_thrust are the rotors' own; the speed commands keep [vehicle]'s",
         "[plant]",
         f"mass = {fmt(v['mass'])}{note('mass')}",
         f"inertia = {fmt(v['inertia'])}{note('inertia')}",
@@ -239,9 +245,7 @@ def plant_toml(ident: Identification) -> str:
         f"rotor_drag = {fmt(v['rotor_drag'])}{note('rotor_drag')}",
         f"body_drag = {fmt(v['body_drag'])}{note('body_drag')}",
         f"blade_flapping = {'true' if flapping else 'false'}",
-        "",
-        "[vehicle]",
-        f'name = "{spec.vehicle.name}"',
+        "rotor_limits = true",
         f"thrust_coefficient = {fmt(v['thrust_coefficient'])}{note('thrust_coefficient')}",
         f"torque_to_thrust = {fmt(v['torque_to_thrust'])}{note('torque_to_thrust')}",
     ]

@@ -211,6 +211,18 @@ KEY_DOCS: dict[str, dict[str, tuple[str, str, str]]] = {
             "[min_rotor_thrust, max_rotor_thrust] (as the sampled loop's rotors do); default false, on anyway with a "
             "motor lag or flapping.",
         ),
+        "thrust_coefficient": (
+            "number",
+            "N/(rad/s)^2",
+            "The plant's rotors' own b (an identified plant, `jaxquad identify`); the rotor speed commands keep "
+            "[vehicle]'s. Default [vehicle]'s; needs a motor lag, flapping or rotor_limits.",
+        ),
+        "torque_to_thrust": (
+            "number",
+            "m",
+            "The plant's rotors' own kappa, the drag torque per thrust; the commands keep [vehicle]'s. Default "
+            "[vehicle]'s; needs a motor lag, flapping or rotor_limits.",
+        ),
     },
     "estimator": {
         "accel_weight": ("number", "", "w of the complementary filter (3.23), in (0, 1): the accelerometer's share."),

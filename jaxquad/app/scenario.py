@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.analysis.error_systems import AltitudeErrorState
+from jaxquad.app.identified import anchor, read_prior, with_identified_plant
 from jaxquad.app.presets import PRESETS
 from jaxquad.app.schema import ESTIMATOR_KEYS, STUDY_SECTIONS, ScenarioError, checked_vector, merge, resolve
 from jaxquad.control.formation import FormationController, adjacency, sample_formation_states
@@ -27,6 +28,7 @@ from jaxquad.control.output_feedback import (
 from jaxquad.control.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains
 from jaxquad.core import so3
 from jaxquad.core.errors import cut
+from jaxquad.identification.prior import PlantPrior
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.estimators import estimator_constants
@@ -87,6 +89,8 @@ class Scenario:
     """The drones flown: one, or [formation]'s N."""
     vehicle: Vehicle = VEHICLES["mambo"]
     """[vehicle]: the rotors and their limits (jaxquad.model.vehicle)."""
+    plant_prior: PlantPrior | None = None
+    """[tuning] plant_from's spread of the identified plant (None: no identified plant, or plant_sigmas = 0)."""
 
     def sweep(self, section: dict | None = None) -> SweepSpec:
         """The [sweep] section checked: section (a dict of [sweep] keys) if given, else the scenario's own.
@@ -295,11 +299,13 @@ def motor_time_constant(resolved: dict) -> float:
 
 def _with_propulsion(plant: QuadrotorModel, resolved: dict, vehicle: Vehicle) -> QuadrotorModel:
     """The plant with the vehicle's rotors (jaxquad.model.propulsion) where it has a motor lag (the vehicle's, or
-    [plant]'s), blade flapping or rotor_limits; unchanged (ideal rotors) otherwise.
+    [plant]'s), blade flapping or rotor_limits, the rotors' own thrust_coefficient and torque_to_thrust where [plant]
+    gives them (the commands keep the vehicle's); unchanged (ideal rotors) otherwise.
 
     Raises:
         ScenarioError: a motor_time_constant that is not a number >= 0, a blade_flapping or rotor_limits that is not a
-            boolean, or flapping on a vehicle without its blade constants.
+            boolean, flapping on a vehicle without its blade constants, or rotor constants that are not positive or
+            have no modelled rotors.
     """
     spec = resolved["plant"]
     tau_m, flapping = motor_time_constant(resolved), spec.get("blade_flapping", False)
@@ -309,12 +315,27 @@ def _with_propulsion(plant: QuadrotorModel, resolved: dict, vehicle: Vehicle) ->
     for key, value in (("blade_flapping", flapping), ("rotor_limits", limits)):
         if not isinstance(value, bool):
             raise ScenarioError(f"[plant] {key} = {value!r} must be true or false")
+    own = {k: spec[k] for k in ("thrust_coefficient", "torque_to_thrust") if k in spec}
+    for key, value in own.items():
+        if not (_numbers(value) and np.ndim(value) == 0 and 0 < value < np.inf):
+            raise ScenarioError(f"[plant] {key} = {value!r} must be a number > 0")
     if tau_m == 0 and not flapping and not limits:
+        if own:
+            raise ScenarioError(
+                f"[plant] {', '.join(own)}: the plant's own rotor constants act through modelled rotors; give "
+                "[plant] motor_time_constant > 0, blade_flapping = true or rotor_limits = true"
+            )
         return plant
     try:
-        return dataclasses.replace(plant, propulsion=propulsion(vehicle, float(tau_m), flapping))
+        p = propulsion(vehicle, float(tau_m), flapping)
     except ValueError as e:
         raise ScenarioError(f"[plant] {e}") from None
+    if "thrust_coefficient" in own:
+        p = dataclasses.replace(p, b=jnp.asarray(float(own["thrust_coefficient"])))
+    if "torque_to_thrust" in own:
+        spin = jnp.asarray(np.asarray(vehicle.spin, dtype=np.float64))
+        p = dataclasses.replace(p, mixer=p.mixer.at[3].set(float(own["torque_to_thrust"]) * spin))
+    return dataclasses.replace(plant, propulsion=p)
 
 
 def _initial_state(ini: dict) -> PlantState:
@@ -453,6 +474,10 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
                 f"[simulation] escape_bound = {sim.escape_bound:g} would take the lagged rotor speeds "
                 f"(up to {top:.0f} rad/s) for an escape: raise it above that"
             )
+    identified = resolved.get("tuning", {})
+    prior = None
+    if identified.get("plant_from") and identified.get("plant_sigmas", 1.0) > 0:
+        prior = read_prior(identified["plant_from"])
     return Scenario(
         name=name,
         resolved=resolved,
@@ -467,6 +492,7 @@ def build(resolved: dict, name: str = "scenario") -> Scenario:
         hardware=hardware,
         fleet=Fleet(resolved["formation"]["drones"]) if "formation" in resolved else ONE,
         vehicle=vehicle,
+        plant_prior=prior,
     )
 
 
@@ -618,6 +644,7 @@ def raw_scenario(source: str | dict, overrides: list[str] | tuple[str, ...] = ()
         raw, name = copy.deepcopy(PRESETS[source][1]), source
     else:
         raw = read_toml(source)
+        anchor(raw, FilePath(source).parent)
         name = raw.get("name", FilePath(source).stem)
     if isinstance(overrides, str):
         overrides = (overrides,)
@@ -629,7 +656,7 @@ def raw_scenario(source: str | dict, overrides: list[str] | tuple[str, ...] = ()
             if not isinstance(node, dict):
                 raise ScenarioError(f"--set {cut(repr(item))}: {k} is not a section")
         node[keys[-1]] = value
-    return raw, name
+    return with_identified_plant(raw), name
 
 
 def missing_tables(doc) -> list[str]:

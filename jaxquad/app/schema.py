@@ -166,6 +166,8 @@ OPTIONAL_KEYS = {
         "motor_time_constant",
         "blade_flapping",
         "rotor_limits",
+        "thrust_coefficient",
+        "torque_to_thrust",
     },
     "wind": set(TURBULENCE_KEYS),
     "simulation": set(SIMULATION) - set(DEFAULTS["simulation"]),

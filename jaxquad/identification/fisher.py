@@ -72,6 +72,7 @@ def uncertainty(fisher: np.ndarray, names: list[str], u: np.ndarray, positive: n
             combos.append(
                 {
                     "name": _combination(names[i], names[r], a),
+                    "terms": {names[i]: 1.0, names[r]: float(-a)},
                     "log_value": value,
                     "value": float(np.exp(value)),
                     "relative_se": float(np.sqrt(max(c @ cov @ c, 0.0))),

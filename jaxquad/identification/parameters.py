@@ -18,7 +18,6 @@ from jaxquad.core.errors import JaxquadError
 from jaxquad.model.aerodynamics import Aerodynamics
 from jaxquad.model.params import QuadrotorModel
 from jaxquad.model.propulsion import Propulsion, propulsion
-from jaxquad.model.rotors import Rotors
 from jaxquad.model.sensors import SensorModel
 from jaxquad.model.vehicle import Vehicle
 
@@ -135,17 +134,12 @@ class PlantSpec:
         )
         p0 = base.propulsion if base.propulsion is not None else propulsion(self.vehicle)
         spin = jnp.asarray(np.asarray(self.vehicle.spin, dtype=np.float64))
-        mixer = p0.rotors.mixer.at[3].set(v["torque_to_thrust"][0] * spin)
-        rotors = Rotors(
-            mixer=mixer,
-            mixer_inverse=jnp.linalg.inv(mixer),
-            max_thrust=p0.rotors.max_thrust,
-            smoothing=p0.rotors.smoothing,
-        )
         positions = p0.positions.at[:, 2].set(-v["rotor_height"][0])
         prop = Propulsion(
-            rotors=rotors,
+            rotors=p0.rotors,  # the command side keeps the vehicle's constants
+            b_command=p0.b_command,
             b=v["thrust_coefficient"][0],
+            mixer=p0.mixer.at[3].set(v["torque_to_thrust"][0] * spin),
             min_thrust=p0.min_thrust,
             positions=positions,
             time_constant=v["motor_time_constant"][0],
@@ -155,6 +149,11 @@ class PlantSpec:
         return QuadrotorModel(
             m=v["mass"][0], J=jnp.diag(J), g=base.g, J_inv=jnp.diag(1.0 / J), aero=aero, propulsion=prop
         )
+
+
+def _torque_to_thrust(p: Propulsion, vehicle: Vehicle) -> float:
+    """The rotors' own kappa: their mixer's yaw row over the spin directions."""
+    return float(np.asarray(p.mixer[3]) @ np.asarray(vehicle.spin, dtype=np.float64) / 4.0)
 
 
 def to_u(name: str, value) -> np.ndarray:
@@ -182,7 +181,7 @@ def plant_spec(plant: QuadrotorModel, vehicle: Vehicle, sensors: SensorModel, na
         "mass": [float(plant.m)],
         "inertia": np.diag(J),
         "thrust_coefficient": [vehicle.thrust_coefficient if p is None else float(p.b)],
-        "torque_to_thrust": [vehicle.torque_to_thrust],
+        "torque_to_thrust": [vehicle.torque_to_thrust if p is None else _torque_to_thrust(p, vehicle)],
         "motor_time_constant": [0.0 if p is None or not p.lag else float(p.time_constant)],
         "rotor_drag": np.zeros(3) if aero is None else np.asarray(aero.rotor_drag),
         "body_drag": np.zeros(3) if aero is None else np.asarray(aero.body_drag),

@@ -1,14 +1,15 @@
 """The plant's rotors (the controller does not know them): the asbQuadcopter rotor block, with blade flapping, and
 a first-order motor lag.
 
-The commanded (f, tau) is mixed to rotor thrust commands T_c = M^-1 [f; tau] (the vehicle's layout,
-jaxquad.model.vehicle), limited smoothly to the vehicle's [min_rotor_thrust, max_rotor_thrust] (on the Mambo the
-block's saturation of the motor commands 10 to 500), and taken to the rotor speed command w_c = sqrt(T_c / b) (the
-block's command to w^2). With a motor lag the rotor speeds are plant states,
-w' = (w_c - w) / tau_m (RotorPy's motor model); without, w = w_c. Rotor i at D_i = (x_i, y_i, h) in body axes gives
-the thrust b w_i^2 along its tip-path plane, its drag torque s_i k w_i^2 about body z, and the moment D_i x F_i of its
-thrust. With flapping off the thrust is along -z and the wrench is M T, the mixer's: the rigid body (3.24) with ideal
-rotors in range.
+The commanded (f, tau) is mixed to rotor thrust commands T_c = M_c^-1 [f; tau] (the vehicle's layout and constants,
+jaxquad.model.vehicle: what the flight software assumes), limited smoothly to the vehicle's
+[min_rotor_thrust, max_rotor_thrust] (on the Mambo the block's saturation of the motor commands 10 to 500), and taken
+to the rotor speed command w_c = sqrt(T_c / b_c) (the block's command to w^2). With a motor lag the rotor speeds are
+plant states, w' = (w_c - w) / tau_m (RotorPy's motor model); without, w = w_c. Rotor i at D_i = (x_i, y_i, h) in body
+axes gives the thrust b w_i^2 along its tip-path plane, its drag torque s_i k w_i^2 about body z, and the moment
+D_i x F_i of its thrust. With flapping off the thrust is along -z and the wrench is M T, the rotors' own mixer M: the
+rigid body (3.24) with ideal rotors in range. The rotors' own b and M (their torque-to-thrust ratio) may differ from
+the b_c and M_c the commands assume (an identified plant, jaxquad.identification); by default they are the same.
 
 Blade flapping (Prouty; Pounds, Mahony and Corke 2010; the block's and Corke's Robotics Toolbox form): the rotor
 hub's velocity relative to the air V_i = v_air + omega x D_i, the advance ratio mu = ||V_i,xy|| / (w R) and the inflow
@@ -59,12 +60,17 @@ class Flapping(eqx.Module):
 
 
 class Propulsion(eqx.Module):
-    """The plant's four rotors: mixer and limits, thrust coefficient, positions, and optionally the motor lag and the
-    blade flapping."""
+    """The plant's four rotors: the command side's mixer, limits and thrust coefficient, the rotors' own, their
+    positions, and optionally the motor lag and the blade flapping."""
 
     rotors: Rotors
+    """The command side: M_c, its inverse and the thrust limits (the vehicle's)."""
+    b_command: Array
+    """b_c: the thrust per squared rotor speed that the speed command assumes [N/(rad/s)^2]."""
     b: Array
-    """Thrust per squared rotor speed [N/(rad/s)^2]."""
+    """b: the rotors' own thrust per squared rotor speed [N/(rad/s)^2]."""
+    mixer: Array
+    """M, (4, 4): the rotors' own map from rotor thrusts to (f, tau) (its last row their torque-to-thrust ratio)."""
     min_thrust: Array
     """The thrust of the lowest motor command [N] (the upper limit is rotors.max_thrust)."""
     positions: Array
@@ -94,9 +100,12 @@ def propulsion(vehicle: Vehicle = MAMBO, motor_time_constant: float = 0.0, blade
     positions = np.concatenate([vehicle.positions, np.full((4, 1), ROTOR_HEIGHT)], axis=1)
     f64 = lambda v: jnp.asarray(np.asarray(v, dtype=np.float64))  # noqa: E731
     flapping = Flapping(lock=f64(LOCK_NUMBER), pitch=f64(8.0 / 3.0 * THETA_0 + 2.0 * THETA_1), radius=f64(RADIUS))
+    rotors = vehicle.rotors()
     return Propulsion(
-        rotors=vehicle.rotors(),
+        rotors=rotors,
+        b_command=f64(vehicle.thrust_coefficient),
         b=f64(vehicle.thrust_coefficient),
+        mixer=rotors.mixer,
         min_thrust=f64(vehicle.min_rotor_thrust),
         positions=f64(positions),
         time_constant=f64(motor_time_constant),
@@ -106,14 +115,16 @@ def propulsion(vehicle: Vehicle = MAMBO, motor_time_constant: float = 0.0, blade
 
 
 def speed_command(p: Propulsion, f: Array, tau: Array) -> Array:
-    """w_c, (4,): the rotor speeds that deliver (f, tau), each rotor's thrust limited smoothly to
-    [min_thrust, max_thrust] [rad/s]."""
+    """w_c, (4,): the rotor speeds that the command side takes to deliver (f, tau) (M_c, b_c), each rotor's thrust
+    limited smoothly to [min_thrust, max_thrust] [rad/s]."""
     T = jnp.linalg.solve(p.rotors.mixer, jnp.concatenate([f[None], tau])) - p.min_thrust
-    return jnp.sqrt((p.min_thrust + smooth_clip(T, p.rotors.max_thrust - p.min_thrust, p.rotors.smoothing)) / p.b)
+    T_c = p.min_thrust + smooth_clip(T, p.rotors.max_thrust - p.min_thrust, p.rotors.smoothing)
+    return jnp.sqrt(T_c / p.b_command)
 
 
 def hover_speeds(p: Propulsion, weight: Array) -> Array:
-    """The rotor speeds that carry `weight` [N] with no torque (a drone resting on the ground) [rad/s]."""
+    """The rotor speeds commanded for `weight` [N] with no torque, the motor lag's rest (a drone resting on the
+    ground) [rad/s]."""
     return speed_command(p, weight, jnp.zeros(3, weight.dtype))
 
 
@@ -138,9 +149,9 @@ def rotor_wrench(p: Propulsion, w: Array, v_air: Array, omega: Array) -> tuple[A
     and omega its rate (both used by the flapping only)."""
     T = p.b * w**2
     if p.flapping is None:
-        wrench = p.rotors.mixer @ T
+        wrench = p.mixer @ T
         return jnp.concatenate([jnp.zeros(2, T.dtype), -wrench[:1]]), wrench[1:]
     F = T[:, None] * _thrust_directions(p.flapping, p.positions, w, v_air, omega)
-    drag = p.rotors.mixer[3] @ T  # s_i kappa T_i = s_i k w_i^2 about body z
+    drag = p.mixer[3] @ T  # s_i kappa T_i = s_i k w_i^2 about body z
     tau = jnp.sum(jnp.cross(p.positions, F), axis=0) + jnp.concatenate([jnp.zeros(2, T.dtype), drag[None]])
     return jnp.sum(F, axis=0), tau

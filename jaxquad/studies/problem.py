@@ -12,6 +12,7 @@ import jax
 
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.keys import Key
+from jaxquad.identification.prior import PlantPrior
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec
 from jaxquad.sim.fleet import Fleet
@@ -68,6 +69,11 @@ class Problem(Protocol):
     @property
     def fleet(self) -> Fleet:
         """The drones flown: one, or a formation's N (their states on a leading drone axis)."""
+        ...
+
+    @property
+    def plant_prior(self) -> PlantPrior | None:
+        """The spread of an identified plant that tuning draws its members' plants from ([tuning] plant_from)."""
         ...
 
     def noise_keys(self) -> jax.Array:

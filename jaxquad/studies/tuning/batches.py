@@ -3,7 +3,7 @@ each member's own plant, air and sensor noise, all reproducible from a seed.
 
 The fold-in salts keep the draws apart: 7 for the initial offsets' key split (estimator attitude and rate, mass,
 inertia), 11 for the sampled loop's noise streams, 13 for the noise factors, and within the plant's key 17 (drag), 19
-(wind), 23 (gust intensity), 29 (motor lag) and 31 (each member's gust key).
+(wind), 23 (gust intensity), 29 (motor lag), 31 (each member's gust key) and 37 (an identified plant's draws).
 """
 
 from __future__ import annotations
@@ -86,9 +86,9 @@ def _random_plant(p: QuadrotorModel, cfg: TuningConfig, key: Array, k_m: Array, 
 
 def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> TuningBatch:
     """size initial conditions around the scenario's [initial] (and estimator start), with per-member plants if the
-    configuration randomises the plant (mass, inertia, drag, wind, motor lag, gust intensity) or the plant has gusts
-    (each member its own), per-member noise keys for the sampled-data loop and noise factors if it randomises the
-    sensor noise; reproducible from seed."""
+    configuration randomises the plant (mass, inertia, drag, wind, motor lag, gust intensity, an identified plant's
+    spread: plant_from) or the plant has gusts (each member its own), per-member noise keys for the sampled-data
+    loop and noise factors if it randomises the sensor noise; reproducible from seed."""
     spec = BatchSpec(
         size=size, seed=seed, position=cfg.position, velocity=cfg.velocity, attitude=cfg.attitude, rate=cfg.rate
     )
@@ -100,8 +100,11 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
     )
     p = scenario.params.plant
     turbulent = p.aero is not None and p.aero.turbulence is not None
+    prior = scenario.plant_prior if cfg.plant_sigmas > 0 else None
     randomised = cfg.mass > 0 or cfg.inertia > 0 or cfg.drag > 0 or cfg.wind > 0 or cfg.motor_time_constant > 0
-    plant = _random_plant(p, cfg, key, k_m, k_J, size) if randomised or turbulent else None
+    plant = _random_plant(p, cfg, key, k_m, k_J, size) if randomised or turbulent or prior else None
+    if prior is not None:
+        plant = prior.draw(plant, jax.random.fold_in(key, 37), size, cfg.plant_sigmas)
     keys = noise_scale = None
     if scenario.sampling is not None:
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 11), size)

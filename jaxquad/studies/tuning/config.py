@@ -293,6 +293,22 @@ class TuningConfig:
         doc="Each member's [wind] intensity times (1 + u), u in [-it, it]; needs [wind] kind = "
         '"turbulence" (each member flies its own gusts in any case).',
     )
+    plant_from: str | None = key(
+        None,
+        type="string",
+        check=rule(
+            lambda v: v is None or isinstance(v, str) and bool(v),
+            "{key} = {value!r} must name the identified.toml of `jaxquad identify --out DIR`",
+        ),
+        doc="An identified plant (DIR/identified.toml of `jaxquad identify`; in a file, relative to its folder): its "
+        "[plant] keys replace the scenario's, and each member's plant is drawn from the fit's covariance "
+        "(identification.json beside it) instead of the relative spreads (docs/identification.md).",
+    )
+    plant_sigmas: float = key(
+        1.0,
+        check=non_negative,
+        doc="With plant_from: the draws' spread in the fit's standard errors (0: every member the identified plant).",
+    )
     formation_weight: float = key(
         0.0,
         check=non_negative,
@@ -322,7 +338,7 @@ def default_method(controller: dict, formation: bool, section: dict) -> str:
     with resample, which only adam and lm take."""
     if section["resample"]:
         return "adam"
-    if any(section[k] for k in PLANT_SPREADS):
+    if any(section[k] for k in PLANT_SPREADS) or section["plant_from"] and section["plant_sigmas"]:
         return "cmaes"
     lm_applies = not formation and section["risk"] == "mean"
     return "hybrid" if controller["kind"] == "output" and lm_applies else "adam"
@@ -372,6 +388,18 @@ def tuning_config(section: dict, controller: dict, formation: bool = False, esti
             f"[tuning] {spread} = {v[spread]!r}: a formation's drones keep their own plants; domain "
             "randomisation of formations is not supported, set it to 0"
         )
+    if v["plant_from"] is not None:
+        if formation:
+            raise JaxquadError(
+                f"[tuning] plant_from = {v['plant_from']!r}: a formation's drones keep their own plants; identify "
+                "and tune one drone"
+            )
+        fixed = [k for k in ("mass", "inertia", "drag", "motor_time_constant") if v[k]]
+        if fixed:
+            raise JaxquadError(
+                f"[tuning] plant_from spreads the identified plant by its standard errors: set {', '.join(fixed)} "
+                "to 0 (plant_sigmas scales the spread)"
+            )
     if controller["kind"] == "state" and (v["estimator_attitude"] or v["estimator_rate"]):
         raise JaxquadError("[tuning] estimator_attitude and estimator_rate apply to output feedback only")
     if v["method"] in GRADIENT_METHODS and v["objective"] == "true":
