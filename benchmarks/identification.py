@@ -6,17 +6,17 @@ mambo-real-excited for `--duration` s (30 s: the issue's recovery logs) under `-
 motion-capture noise, excitation phases), each log fitted from the preset's nominal plant. For every identified
 scalar, and every ratio an open direction leaves fixed (thrust_coefficient / mass, ...), z = (fit - truth) / SE in the
 fit's coordinates (logarithms; a bias in its unit). The standard errors are calibrated when |z| <= 2 in about 95 % of
-fits; the issue asks at least 85 %.
+fits; at least 85 % is the target.
 
 Sim to real: TRUTH flown 60 s (seed 0) is identified, with a 20 s log of another seed held out. tune-sf's gains are
 then tuned, by adam with the same steps, batches and seeds, on three plants in the same continuous-time loop (10 s
-flights, RK4 at 5 ms, the motor lag's step): the controller's rigid-body model (tune-sf as it is), the nominal rich plant (mambo-real-6.1's
-estimates: 20 ms lag, blade flapping, its drag) and the identified plant ([tuning] plant_from, draws spread by the
-fit's standard errors). Each tuned set, and the starting gains, are flown on TRUTH's plant on held-out starts
-(`jaxquad evaluate`), and the validation objective is compared.
+flights, RK4 at 5 ms, the motor lag's step): the controller's rigid-body model (tune-sf as it is), the nominal rich
+plant (mambo-real-6.1's estimates: 20 ms lag, blade flapping, its drag) and the identified plant ([tuning]
+plant_from, draws spread by the fit's standard errors). Each tuned set, and the starting gains, are flown on
+TRUTH's plant on held-out starts (`jaxquad evaluate`), and the validation objective is compared.
 
     python benchmarks/identification.py [--quick] [--seeds 20] [--duration 30] [--skip-tuning]
-                                        [--out benchmarks/results/identification.json] [--plot DIR]
+                                        [--out benchmarks/results/identification.json] [--plot tuning/results]
 """
 
 from __future__ import annotations
@@ -190,8 +190,11 @@ def sim_to_real(folder: Path, tune_args: list[str]) -> dict:
         tune_s = time.perf_counter() - t1
         _jaxquad("evaluate", folder / f"{name}.json", truth, "--json", folder / f"{name}-on-truth.json")
         ev = json.loads((folder / f"{name}-on-truth.json").read_text())["validation"]
+        own = json.loads((folder / f"{name}.json").read_text())["validation"]
         out["tunings"][label] = {
             "tune_s": tune_s,
+            "start_on_own": own["initial"]["objective"],
+            "tuned_on_own": own["tuned"]["objective"],
             "start_on_truth": ev["scenario"]["objective"],
             "tuned_on_truth": ev["evaluated"]["objective"],
             "tuned_mean_position_error": ev["evaluated"]["mean_position_error"],
@@ -224,28 +227,60 @@ def figure(cal: dict, path: str) -> str:
     return save_figure(fig, path, dpi=110)
 
 
+def sim_to_real_figure(rows: list[dict], path: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxquad.app.plotting import save_figure
+
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    x = np.arange(len(rows))
+    ax.bar(x - 0.2, [r["tuned_on_own"] for r in rows], 0.4, label="on the plant tuned on")
+    ax.bar(x + 0.2, [r["tuned_on_truth"] for r in rows], 0.4, label='on the "real" plant')
+    ax.axhline(rows[0]["start_on_truth"], color="k", lw=0.8, ls="--", label='starting gains on the "real" plant')
+    ax.set_xticks(x, [r["tuned_on"] for r in rows])
+    ax.set_yscale("log")
+    ax.set_ylabel("validation objective")
+    ax.set_title("gains tuned on each plant, flown on the truth")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path, dpi=110)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="3 seeds of 10 s, a 5-step tuning")
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--skip-tuning", action="store_true", help="the calibration alone")
+    ap.add_argument(
+        "--skip-calibration", action="store_true", help="the sim-to-real part alone, keeping --out's calibration"
+    )
     ap.add_argument("--out", default="benchmarks/results/identification.json")
-    ap.add_argument("--plot", default="benchmarks/results", metavar="DIR")
+    ap.add_argument("--plot", default="tuning/results", metavar="DIR", help="where the figures go (tracked)")
     args = ap.parse_args(argv)
     seeds, duration = (3, 10.0) if args.quick else (args.seeds, args.duration)
     tune_args = ["--method", "adam", "--steps", "5" if args.quick else "40"]
     doc: dict = {"benchmark": "identification", "preset": PRESET, "fit": list(FIT + FIT_SENSORS), "truth": TRUTH}
-    cal = calibration(seeds, duration)
-    doc |= {k: cal[k] for k in ("seeds", "duration_s", "within_2se", "within_3se", "fit_s_mean")}
-    doc["calibration"] = cal["rows"]
-    print("\n".join(table(cal["rows"])))
-    print(
-        f"all: {100 * cal['within_2se']:.1f} % within 2 SE, {100 * cal['within_3se']:.1f} % within 3 SE; "
-        f"a fit {cal['fit_s_mean']:.1f} s"
-    )
     os.makedirs(args.plot, exist_ok=True)
-    doc["figures"] = [figure(cal, os.path.join(args.plot, "identification_calibration.png"))]
+    if args.skip_calibration:
+        with open(args.out) as fh:
+            earlier = json.load(fh)
+        doc |= {k: earlier[k] for k in ("seeds", "duration_s", "within_2se", "within_3se", "fit_s_mean", "calibration")}
+        doc["figures"] = earlier["figures"][:1]
+    else:
+        cal = calibration(seeds, duration)
+        doc |= {k: cal[k] for k in ("seeds", "duration_s", "within_2se", "within_3se", "fit_s_mean")}
+        doc["calibration"] = cal["rows"]
+        print("\n".join(table(cal["rows"])))
+        print(
+            f"all: {100 * cal['within_2se']:.1f} % within 2 SE, {100 * cal['within_3se']:.1f} % within 3 SE; "
+            f"a fit {cal['fit_s_mean']:.1f} s"
+        )
+        doc["figures"] = [figure(cal, os.path.join(args.plot, "identification-calibration.png"))]
+        write_results({"benchmark": "identification z", "z": cal["z"]}, args.out.replace(".json", "-z.json"))
     if not args.skip_tuning:
         with tempfile.TemporaryDirectory() as tmp:
             s2r = sim_to_real(Path(tmp), tune_args)
@@ -256,8 +291,8 @@ def main(argv=None) -> None:
         ]
         doc["sim_to_real"] = [{"tuned_on": k, **v} for k, v in s2r["tunings"].items()]
         print("\n".join(table(doc["sim_to_real"])))
+        doc["figures"].append(sim_to_real_figure(doc["sim_to_real"], os.path.join(args.plot, "sim-to-real.png")))
     write_results(doc, args.out)
-    write_results({"benchmark": "identification z", "z": cal["z"]}, args.out.replace(".json", "-z.json"))
 
 
 if __name__ == "__main__":
