@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxquad.app.identify import identify
+from jaxquad.app.identify import identify, parameter_table
 from jaxquad.app.scenario import load
 from jaxquad.core.errors import JaxquadError
 from jaxquad.identification.log import UNITS, check_log, read_log, write_log
@@ -344,3 +344,57 @@ def test_identify_writes_a_plant_that_plant_from_reads(recovery_folder):
     # the prior's spread is the fit's: the mass moves along the open direction only through the fixed directions
     se = dict(zip(sc.plant_prior.names, sc.plant_prior.standard_errors, strict=True))
     assert se["motor_time_constant"] == pytest.approx(rows["motor_time_constant"]["relative_se"], rel=1e-9)
+
+
+def test_a_command_delay_is_fitted(recovery_folder, truth):
+    """The recovery flight's first 10 s with its motor columns moved two rows earlier: the rotors act on each logged
+    command two samples (10 ms) late. A fit of command_delay finds it within 3 standard errors and to a fifth of a
+    sample, with the motor lag still within 3 of its truth."""
+    log = read_log(recovery_folder / "flight.csv")
+    n = 2000
+    cols = {k: v[:n] for k, v in log.columns.items()}
+    for i in range(1, 5):
+        cols[f"motor_{i}"] = log.columns[f"motor_{i}"][2 : n + 2]
+    late = check_log({"t": log.t[:n], **cols}, name="late")
+    ident = identify([late], [*FIT.split(","), "command_delay"], load(PRESET))
+    rows = {r["name"]: r for r in parameter_table(ident)}
+    d = rows["command_delay"]
+    assert abs(d["value"] - 0.01) <= 3 * d["standard_error"] and d["standard_error"] < 1e-3, d
+    lag = rows["motor_time_constant"]
+    assert abs(lag["value"] - truth["motor_time_constant"]) <= 3 * lag["standard_error"], lag
+
+
+def test_a_mat_file_reads_as_its_columns(tmp_path):
+    import scipy.io
+
+    cols = _columns()
+    scipy.io.savemat(tmp_path / "a.mat", {**cols, "notes": "flown indoors"})  # other variables are ignored
+    log = read_log(tmp_path / "a.mat")
+    assert log.groups == ("motors", "position", "attitude", "gyro", "accel") and log.name == "a"
+    np.testing.assert_array_equal(log.columns["accel_z"], cols["accel_z"])
+
+
+@pytest.mark.parametrize(
+    "variables, message",
+    [
+        ({"time": np.arange(10.0), "rpm": np.ones(10)}, r"none of its variables \['rpm', 'time'\]"),
+        (None, "not a MAT-file"),
+        ("matrix", "must be a numeric vector"),
+        ("short", "differ in length"),
+    ],
+)
+def test_bad_mat_files_are_refused_naming_what_was_found(tmp_path, variables, message):
+    import scipy.io
+
+    path = tmp_path / "b.mat"
+    cols = _columns()
+    if variables is None:
+        path.write_text("t,motor_1\n0,1\n")
+    elif variables == "matrix":
+        scipy.io.savemat(path, {**cols, "gyro_x": np.ones((400, 2))})
+    elif variables == "short":
+        scipy.io.savemat(path, {**cols, "gyro_x": np.zeros(399)})
+    else:
+        scipy.io.savemat(path, variables)
+    with pytest.raises(JaxquadError, match=message):
+        read_log(path)

@@ -785,13 +785,13 @@ def parser() -> argparse.ArgumentParser:
         help="fit the plant to flight logs: parameters with standard errors, what the logs do not fix, "
         "held-out prediction (docs/identification.md)",
     )
-    idf.add_argument("logs", nargs="+", metavar="LOG.csv", help="flight logs (docs/identification.md)")
+    idf.add_argument("logs", nargs="+", metavar="LOG.csv", help="flight logs, CSV or MAT (docs/identification.md)")
     idf.add_argument(
         "--fit",
         required=True,
         metavar="NAMES",
         help="comma-separated: mass, inertia, thrust_coefficient, torque_to_thrust, motor_time_constant, rotor_drag, "
-        "body_drag, rotor_height, gyro_bias, accel_bias, gyro_scale, accel_scale",
+        "body_drag, rotor_height, command_delay, gyro_bias, accel_bias, gyro_scale, accel_scale",
     )
     idf.add_argument(
         "--scenario",

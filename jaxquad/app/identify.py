@@ -90,13 +90,13 @@ def identify(
     spec = plant_spec(scenario.params.plant, scenario.vehicle, sensors, list(fit_names))
     substeps = scenario.sampling.plant_substeps if scenario.sampling is not None else 4
     model = F.Model(spec=spec, signals=signals, motors=motors, dt=dt, substeps=substeps)
-    data = F.windows(logs, L, signals, spec, motors)
+    data = F.windows(logs, L, signals, spec, motors, model.history)
     result = F.fit(model, data, progress=progress)
     names = component_names(spec.names)
     unc = uncertainty(result.fisher, names, result.u, positive_components(spec.names))
     held = []
     for log in holdout or []:
-        d = F.windows([log], L, signals, spec, motors)
+        d = F.windows([log], L, signals, spec, motors, model.history)
         nominal = F.fit(model, d, sigma=result.sigma, u0=spec.u0(), fixed=True)
         fitted = F.fit(model, d, sigma=result.sigma, u0=result.u, fixed=True)
         held.append(
@@ -249,6 +249,9 @@ def plant_toml(ident: Identification) -> str:
         f"thrust_coefficient = {fmt(v['thrust_coefficient'])}{note('thrust_coefficient')}",
         f"torque_to_thrust = {fmt(v['torque_to_thrust'])}{note('torque_to_thrust')}",
     ]
+    if "command_delay" in spec.names:  # no scenario key: the loop's own delay is its sample
+        error = note("command_delay").removeprefix("  # ")
+        lines.append(f"# command_delay = {fmt(v['command_delay'])} s ({error}): the commands' delay to the rotors")
     return "\n".join(lines) + "\n"
 
 

@@ -54,6 +54,9 @@ signal sees (x, y and yaw without a pose)."""
 STOP_DROP = 1e-3
 """The fit stops when an iteration lowers the cost (half the weighted sum of squares, chi^2 / 2) by less: a change of
 chi^2 that moves no estimate by a noticeable fraction of its standard error."""
+MAX_DELAY = 0.05
+"""The longest command delay a fit of command_delay can reach [s]: each window carries the commands of that long
+before it."""
 UNIDENTIFIED = 0.1
 """A direction of u whose standard error exceeds it (10 % for a positive parameter) is reported as not identified."""
 
@@ -62,7 +65,8 @@ class Windows(eqx.Module):
     """W windows of L samples, stacked."""
 
     commands: Array
-    """(W, L, 4): the command acting over each step (motor speeds [rad/s] or f, tau)."""
+    """(W, H + L, 4): the command acting over each step (motor speeds [rad/s] or f, tau), after the H commands
+    before the window (Model.history; at a segment's start its first row repeated)."""
     measured: dict
     """group -> (W, L, width) the measurements at the end of each step (attitude: (W, L, 3, 3) rotations)."""
     start: PlantState
@@ -73,10 +77,13 @@ class Windows(eqx.Module):
     """(W,) the index of the log a window belongs to."""
 
 
-def windows(logs: list[FlightLog], L: int, signals: tuple[str, ...], spec: PlantSpec, motors: bool) -> Windows:
-    """The logs cut into windows of L steps inside each segment (the remainder of a segment dropped), with start
-    guesses: the pose, else the estimator's, the gyro's rate corrected by the starting sensor constants, the velocity
-    from the differenced position (else the optical flow), and rotor speeds from the previous command.
+def windows(
+    logs: list[FlightLog], L: int, signals: tuple[str, ...], spec: PlantSpec, motors: bool, history: int = 0
+) -> Windows:
+    """The logs cut into windows of L steps inside each segment (the remainder of a segment dropped), each with the
+    `history` commands before it, with start guesses: the pose, else the estimator's, the gyro's rate corrected by
+    the starting sensor constants, the velocity from the differenced position (else the optical flow), and rotor
+    speeds from the previous command.
 
     Raises:
         JaxquadError: a log shorter than one window.
@@ -111,7 +118,7 @@ def windows(logs: list[FlightLog], L: int, signals: tuple[str, ...], spec: Plant
             if pos is not None and b - a > 2:
                 vel = np.einsum("nji,nj->ni", R[a:b], np.gradient(pos[a:b], dt, axis=0))
             for s in range(a, b - L, L):
-                cmds.append(c[s : s + L])
+                cmds.append(c[np.maximum(np.arange(s - history, s + L), a)])
                 for g in signals:
                     meas[g].append(measured[g][s + 1 : s + L + 1])
                 rho = pos[s] if pos is not None else np.zeros(3)
@@ -136,7 +143,7 @@ def windows(logs: list[FlightLog], L: int, signals: tuple[str, ...], spec: Plant
             w0 = f64([s[4] for s in starts])
         else:  # wrench commands: the speeds the starting rotors are commanded by each window's first row
             p = spec.plant(spec.values(jnp.asarray(spec.u0())))
-            prev = f64([cm[0] for cm in cmds])
+            prev = f64([cm[history] for cm in cmds])
             rotors = p.propulsion
             assert rotors is not None  # PlantSpec.plant always models the rotors
             w0 = jax.vmap(lambda u: speed_command(rotors, u[0], u[1:]))(prev)
@@ -184,10 +191,30 @@ class Model:
     dt: float
     substeps: int
 
+    @property
+    def history(self) -> int:
+        """H: the commands before each window that a fitted command delay may reach (0 without one)."""
+        return int(np.ceil(MAX_DELAY / self.dt)) + 1 if "command_delay" in self.spec.names else 0
+
+    def delayed(self, d: Array, commands: Array) -> Array:
+        """(L, 4): the commands as the rotors feel them, u(t - d) averaged over each step. With d = (n + a) dt that is
+        (1 - a) c_{k-n} + a c_{k-n-1} (d up to MAX_DELAY; `commands` holds the H before the window first)."""
+        H = self.history
+        s = jnp.clip(d / self.dt, 0.0, H - 1.0)
+        n = jnp.minimum(jnp.floor(s), H - 2.0)
+        a = s - n
+        L = commands.shape[0] - H
+        i = (H - n).astype(jnp.int32)
+        now = jax.lax.dynamic_slice_in_dim(commands, i, L)
+        before = jax.lax.dynamic_slice_in_dim(commands, i - 1, L)
+        return (1.0 - a) * now + a * before
+
     def predict(self, u: Array, guess: PlantState, eta: Array, commands: Array) -> tuple[dict, PlantState]:
         """(group -> (L, ...) predicted measurements, the states at the end of each step)."""
         v = self.spec.values(u)
         plant = self.spec.plant(v)
+        if self.history:
+            commands = self.delayed(v["command_delay"][0], commands)
         sensors = self.spec.sensors
         h = self.dt / self.substeps
 

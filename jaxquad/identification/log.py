@@ -19,6 +19,9 @@ a stated unit must be the one below. Columns come in groups, each whole or absen
 Row k's commands act from t_k to t_{k+1} (zero-order hold); its readings are taken at t_k, the accelerometer's under
 the command of row k - 1 (the one acting up to t_k). Rows with a NaN are skipped and counted, and a skipped row
 splits the log there.
+
+A MAT-file (MATLAB's `save`, format 7 or earlier) holds the same columns as variables of those names, each a vector
+of one length, in the units above (`save('flight.mat', 't', 'motor_1', ..., '-v7')`); other variables are ignored.
 """
 
 from __future__ import annotations
@@ -100,17 +103,53 @@ def _header(cell: str, path: str) -> tuple[str, str | None]:
     return name.strip(), rest[:-1].strip()
 
 
+def read_mat(path: Path) -> FlightLog:
+    """The log in a MAT-file (module docstring), checked.
+
+    Raises:
+        JaxquadError: not a MAT-file, one of format 7.3 (HDF5), none of the columns among its variables, a column
+            that is not a numeric vector or of another length than t, and every check of check_log.
+    """
+    import scipy.io
+
+    try:
+        doc = scipy.io.loadmat(str(path), squeeze_me=True)
+    except NotImplementedError:
+        raise JaxquadError(f"log {path}: a MAT-file of format 7.3 (HDF5); save it with -v7") from None
+    except (ValueError, TypeError, OSError) as e:
+        raise JaxquadError(f"log {path}: not a MAT-file that scipy.io.loadmat reads ({e})") from None
+    found = sorted(k for k in doc if not k.startswith("__"))
+    names = [n for n in UNITS if n in doc]
+    if not names:
+        raise JaxquadError(
+            f"log {path}: none of its variables {found} is a log column; save the columns of docs/identification.md "
+            f"under their names ({', '.join(UNITS)}), each a vector in its unit"
+        )
+    columns = {}
+    for n in names:
+        v = np.asarray(doc[n])
+        if v.ndim != 1 or not np.issubdtype(v.dtype, np.number):
+            raise JaxquadError(f"log {path}: variable {n} is {v.dtype} of shape {v.shape}; it must be a numeric vector")
+        columns[n] = v.astype(np.float64)
+    lengths = {n: len(v) for n, v in columns.items()}
+    if len(set(lengths.values())) > 1:
+        raise JaxquadError(f"log {path}: the columns differ in length {lengths}; every one needs a value per sample")
+    return check_log(columns, path.stem, str(path))
+
+
 def read_log(path: str | Path) -> FlightLog:
-    """The log at `path` (CSV, module docstring), checked.
+    """The log at `path` (CSV, or a MAT-file by its .mat suffix: read_mat), checked.
 
     Raises:
         JaxquadError: a missing file, a header without t or without a whole command group, an unknown or repeated
-            column, a stated unit other than the documented one, a value that is not a number, and every check of
-            check_log (time stamps, magnitudes, length).
+            column, a stated unit other than the documented one, a value that is not a number, read_mat's refusals,
+            and every check of check_log (time stamps, magnitudes, length).
     """
     path = Path(path)
     if not path.is_file():
         raise JaxquadError(f"log {path}: no such file")
+    if path.suffix.lower() == ".mat":
+        return read_mat(path)
     with path.open(newline="") as fh:
         rows = list(csv.reader(fh))
     if not rows:

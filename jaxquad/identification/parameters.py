@@ -46,13 +46,14 @@ PARAMETERS: dict[str, Parameter] = {
     "rotor_drag": Parameter(3, "N s/m", True, doc="[plant] rotor_drag D"),
     "body_drag": Parameter(3, "N s^2/m^2", True, doc="[plant] body_drag c_D"),
     "rotor_height": Parameter(1, "m", True, doc="-h: the rotor plane's height above the centre of mass (flapping)"),
+    "command_delay": Parameter(1, "s", True, doc="the delay d from a logged command to the rotors acting on it"),
     "gyro_bias": Parameter(3, "rad/s", False, 0.01, "the gyroscope's bias omega_bias (3.21)"),
     "accel_bias": Parameter(3, "m/s^2", False, 0.1, "the accelerometer's bias A_bias (3.18)"),
     "gyro_scale": Parameter(3, "-", True, doc="the gyroscope's scale factors omega_SFCC (3.21)"),
     "accel_scale": Parameter(3, "-", True, doc="the accelerometer's scale factors A_SFCC (3.18)"),
 }
 """Everything --fit may name."""
-STARTS = {"motor_time_constant": 0.02, "rotor_drag": 1e-3, "body_drag": 1e-4}
+STARTS = {"motor_time_constant": 0.02, "rotor_drag": 1e-3, "body_drag": 1e-4, "command_delay": 2.5e-3}
 """Where a positive parameter that the starting plant lacks (no lag, no drag) starts [its unit]."""
 COMPONENTS = {3: ("x", "y", "z")}
 """The names of a vector parameter's components."""
@@ -186,6 +187,7 @@ def plant_spec(plant: QuadrotorModel, vehicle: Vehicle, sensors: SensorModel, na
         "rotor_drag": np.zeros(3) if aero is None else np.asarray(aero.rotor_drag),
         "body_drag": np.zeros(3) if aero is None else np.asarray(aero.body_drag),
         "rotor_height": [-float(rotors.positions[0, 2])],
+        "command_delay": [0.0],
         "gyro_bias": np.asarray(sensors.gyro_bias),
         "accel_bias": np.asarray(sensors.accel_bias),
         "gyro_scale": np.asarray(sensors.gyro_scale),
