@@ -48,8 +48,8 @@ def with_identified_plant(raw: dict) -> dict:
     plant = doc.get("plant")
     if not isinstance(plant, dict):
         raise ScenarioError(f"[tuning] plant_from = {path!r} has no [plant] table (is it identify's identified.toml?)")
-    own = raw.get("plant") if isinstance(raw.get("plant"), dict) else {}
-    return {**raw, "plant": {**own, **plant}}
+    own = raw.get("plant")
+    return {**raw, "plant": {**(own if isinstance(own, dict) else {}), **plant}}
 
 
 def read_prior(path: str) -> PlantPrior:

@@ -116,7 +116,7 @@ def read_mat(path: Path) -> FlightLog:
         doc = scipy.io.loadmat(str(path), squeeze_me=True)
     except NotImplementedError:
         raise JaxquadError(f"log {path}: a MAT-file of format 7.3 (HDF5); save it with -v7") from None
-    except (ValueError, TypeError, OSError) as e:
+    except (scipy.io.matlab.MatReadError, ValueError, TypeError, OSError) as e:
         raise JaxquadError(f"log {path}: not a MAT-file that scipy.io.loadmat reads ({e})") from None
     found = sorted(k for k in doc if not k.startswith("__"))
     names = [n for n in UNITS if n in doc]

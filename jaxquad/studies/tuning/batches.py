@@ -103,7 +103,7 @@ def draw_batch(scenario: Problem, cfg: TuningConfig, size: int, seed: int) -> Tu
     prior = scenario.plant_prior if cfg.plant_sigmas > 0 else None
     randomised = cfg.mass > 0 or cfg.inertia > 0 or cfg.drag > 0 or cfg.wind > 0 or cfg.motor_time_constant > 0
     plant = _random_plant(p, cfg, key, k_m, k_J, size) if randomised or turbulent or prior else None
-    if prior is not None:
+    if prior is not None and plant is not None:
         plant = prior.draw(plant, jax.random.fold_in(key, 37), size, cfg.plant_sigmas)
     keys = noise_scale = None
     if scenario.sampling is not None:
