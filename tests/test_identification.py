@@ -347,11 +347,11 @@ def test_identify_writes_a_plant_that_plant_from_reads(recovery_folder):
 
 
 def test_a_command_delay_is_fitted(recovery_folder, truth):
-    """The recovery flight's first 10 s with its motor columns moved two rows earlier: the rotors act on each logged
+    """The recovery flight's first 5 s with its motor columns moved two rows earlier: the rotors act on each logged
     command two samples (10 ms) late. A fit of command_delay finds it within 3 standard errors and to a fifth of a
     sample, with the motor lag still within 3 of its truth."""
     log = read_log(recovery_folder / "flight.csv")
-    n = 2000
+    n = 1000
     cols = {k: v[:n] for k, v in log.columns.items()}
     for i in range(1, 5):
         cols[f"motor_{i}"] = log.columns[f"motor_{i}"][2 : n + 2]

@@ -297,7 +297,7 @@ class TuningConfig:
         None,
         type="string",
         check=rule(
-            lambda v: v is None or isinstance(v, str) and bool(v),
+            lambda v: v is None or isinstance(v, str) and v.endswith(".toml"),
             "{key} = {value!r} must name the identified.toml of `jaxquad identify --out DIR`",
         ),
         doc="An identified plant (DIR/identified.toml of `jaxquad identify`; in a file, relative to its folder): its "
