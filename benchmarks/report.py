@@ -31,6 +31,7 @@ TITLES = {
     "formation": "Formations (`formation.py`)",
     "identification": "Identification: calibration of the standard errors, and tuning on the identified plant "
     "(`identification.py`)",
+    "field": "The closed-loop vector field, part by part (`field.py`)",
 }
 PROVENANCE = ("date", "machine", "device", "device_count", "jax")
 """What common.provenance() adds to every document."""

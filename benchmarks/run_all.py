@@ -11,7 +11,8 @@ mappings: vm.max_map_count) and writes its JSON beside the results file; --resum
 earlier, interrupted run instead of running them again.
 
     python benchmarks/run_all.py [--quick] [--peers] [--peer-duration S] [--only rollout tuning gradients sampled sweep
-                                 compile jets convergence tuners formation identification]
+                                 compile jets convergence tuners formation identification
+                                 field]
                                  [--resume] [--update] [--out benchmarks/results.json]
 """
 
@@ -36,6 +37,7 @@ SCRIPTS = (
     "tuners",
     "formation",
     "identification",
+    "field",
 )
 PEER_ENV = os.path.join(HERE, ".peers")
 PEER_PACKAGES = ("torch==2.13.0", "rotorpy==3.0.0", "roma==1.8.0", "torchdiffeq==0.2.5")

@@ -121,6 +121,16 @@ def test_jets_benchmark_quick(tmp_path):
     assert all(r["stablehlo_ops"] > 100 and r["compile_s"] > 0 and r["ns_per_member_evaluation"] > 0 for r in rows)
 
 
+def test_field_benchmark_quick(tmp_path):
+    """Every part of the closed-loop field timed inside its loop, with the compiled program's counts."""
+    module = _script("field")
+    out = tmp_path / "field.json"
+    rows = module.main(["--quick", "--out", str(out)])
+    assert [r["part"] for r in rows] == ["field", "field, own t", "reference", "law", "plant"]
+    assert all(r["us_per_member"] > 0 and r["hlo_instructions"] > r["fusions"] > 0 for r in rows)
+    assert json.loads(out.read_text())["rows"] == rows
+
+
 def test_tuners_benchmark_quick(tmp_path):
     """Every method on two seeds of the short thesis-4.2 loop at two budgets: the runs, the summary at each budget
     (over training time, and with the compile counted), the claims and the curves."""
