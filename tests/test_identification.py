@@ -398,3 +398,12 @@ def test_bad_mat_files_are_refused_naming_what_was_found(tmp_path, variables, me
         scipy.io.savemat(path, variables)
     with pytest.raises(JaxquadError, match=message):
         read_log(path)
+
+
+def test_tune_plant_from_reads_the_identified_plant(tmp_path, capsys):
+    """`tune --plant-from` is [tuning] plant_from: a path that is no file is refused before any work, naming it."""
+    from jaxquad.app.cli import main
+
+    assert main(["tune", "tune-sf", "--plant-from", str(tmp_path / "none" / "identified.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "[tuning] plant_from" in err and "none/identified.toml" in err and "is not a file" in err
