@@ -142,9 +142,9 @@ def _toml(d: dict) -> str:
     return "{" + ", ".join(parts) + "}"
 
 
-def test_what_does_not_read_a_schedule_yet_refuses_it(tmp_path):
-    """evaluate and export fly or write constant gains: a tune JSON with a gain schedule is refused by both (rather
-    than misreported), one with tuned estimator constants by export, while evaluate flies those constants."""
+def test_export_refuses_what_it_does_not_write_and_evaluate_flies_it(tmp_path):
+    """export writes constant gains: a tune JSON with a gain schedule or tuned estimator constants is refused (rather
+    than misreported), while evaluate flies both."""
     import json
 
     from jaxquad.app.export import read_tune_json
@@ -153,14 +153,43 @@ def test_what_does_not_read_a_schedule_yet_refuses_it(tmp_path):
 
     sc = load("mambo-6.1")
     base = {"scenario": sc.resolved | {"name": sc.name}, "tuned_gains": gain_table(sc.params.gains)}
-    schedule = {"over": "phase", "values": {"k_rho": [1.8, 2.0]}}
+    schedule = {"over": "phase", "periodic": True, "span_s": 2 * np.pi, "values": {"k_rho": [1.8, 2.0]}}
     estimator = {"initial": {"velocity_process_noise": 0.09}, "tuned": {"velocity_process_noise": 0.2}}
     for name, extra in (("schedule", {"gain_schedule": schedule}), ("estimator", {"estimator": estimator})):
         (tmp_path / f"{name}.json").write_text(json.dumps(base | extra))
-    with pytest.raises(ValueError, match=r"holds a gain schedule \(k_rho\), which evaluate does not fly yet"):
-        load_with_gains("mambo-6.1", [], str(tmp_path / "schedule.json"))
     for name in ("schedule", "estimator"):
         with pytest.raises(ValueError, match=r"which export does not write yet"):
             read_tune_json(str(tmp_path / f"{name}.json"))
+    gains = load_with_gains("mambo-6.1", [], str(tmp_path / "schedule.json")).params.gains
+    np.testing.assert_allclose(float(gains.at(jnp.asarray(np.pi)).k_rho), 2.0, rtol=1e-14)  # the second knot
     flown = load_with_gains("mambo-6.1", [], str(tmp_path / "estimator.json"))
     assert flown.resolved["estimator"]["velocity_process_noise"] == 0.2
+
+
+def test_a_tuned_schedule_flies_again_from_its_json(scheduled, tmp_path):
+    """The tune JSON's gain_schedule (each gain's values at its knots) read back by evaluate and simulate --gains
+    gives the gains the tuning flew at every instant, to rounding."""
+    import json
+
+    from jaxquad.app.scenario import load_with_gains
+    from jaxquad.studies.tuning.gain_map import gain_table
+    from jaxquad.studies.tuning.result import _schedule_table
+
+    sc, obj, _ = scheduled
+    theta = obj.gain_map.theta0() | {
+        "k_rho": jnp.linspace(-0.3, 0.4, 5),
+        "k_nu": jnp.asarray([0.1, -0.2, 0.3, 0.0, 0.2]),
+        "k0": jnp.linspace(0.2, -0.1, 5),
+    }
+    gains = obj.gain_map(theta)
+    doc = {
+        "scenario": sc.resolved | {"name": sc.name},
+        "tuned_gains": gain_table(gains),
+        "gain_schedule": _schedule_table(obj, theta),
+    }
+    (tmp_path / "tune.json").write_text(json.dumps(doc))
+    flown = load_with_gains("tune-sf", ["simulation.duration=4.0"], str(tmp_path / "tune.json")).params.gains
+    for t in np.linspace(0.0, 7.0, 15):
+        a, b = gains.at(jnp.asarray(t)), flown.at(jnp.asarray(t))
+        for n in ("k_rho", "k_nu", "k0", "K_R", "K_omega"):
+            np.testing.assert_allclose(np.asarray(getattr(b, n)), np.asarray(getattr(a, n)), rtol=1e-13)

@@ -90,14 +90,14 @@ def _write_json(doc: dict, path: str | None) -> None:
 def _simulate(args) -> int:
     from jaxquad.app.limits import check_memory, rollout_numbers
     from jaxquad.app.report import altitude_document, altitude_summary, run_scenario, summary_table, to_json
-    from jaxquad.app.scenario import load
+    from jaxquad.app.scenario import load, load_with_gains
 
     _check_outputs({"--json": args.json, "--plot": args.plot, "--animation": args.animation, "--log": args.log})
     if args.log and not args.log.lower().endswith(".csv"):
         raise JaxquadError(f"--log {args.log}: a flight log is written as CSV; name it .csv")
     if args.animation and not args.animation.lower().endswith((".gif", ".mp4")):
         raise JaxquadError(f"--animation {args.animation}: an animation is written as .gif or .mp4; name it so")
-    scenario = load(args.scenario, args.set)
+    scenario = load_with_gains(args.scenario, args.set, args.gains) if args.gains else load(args.scenario, args.set)
     if args.stiffness:
         _one_drone(scenario, "--stiffness")
     keep_states = args.plot is not None or args.stiffness or args.animation is not None
@@ -753,6 +753,12 @@ def parser() -> argparse.ArgumentParser:
         help="run a scenario (a preset name or a TOML file) and print its metrics",
     )
     s.add_argument("scenario", help="a preset (see `jaxquad presets`) or a scenario TOML file")
+    s.add_argument(
+        "--gains",
+        metavar="GAINS",
+        help="fly these gains: the JSON of `jaxquad tune` (its gain schedule and estimator constants included) or a "
+        "TOML file with a [gains] table",
+    )
     s.add_argument("--json", metavar="OUT.json", help="write the run as JSON")
     s.add_argument(
         "--plot",

@@ -25,6 +25,7 @@ from jaxquad.control.output_feedback import (
     OutputFeedbackGains,
     output_feedback_gains,
 )
+from jaxquad.control.schedule import GainSchedule
 from jaxquad.control.state_feedback import StateFeedback, StateFeedbackGains, state_feedback_gains
 from jaxquad.core import so3
 from jaxquad.core.errors import cut
@@ -666,12 +667,12 @@ def missing_tables(doc) -> list[str]:
 
 def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], gains_file: str) -> Scenario:
     """load(source, overrides) with its [gains] replaced by those of gains_file: the tuned gains of a `jaxquad tune`
-    JSON (and its tuned [estimator] constants, where it tuned some), or the [gains] table of a TOML file (a scenario
-    file, or what `jaxquad export --toml` writes).
+    JSON (its gain schedule and its tuned [estimator] constants, where it has them), or the [gains] table of a TOML
+    file (a scenario file, or what `jaxquad export --toml` writes).
 
     Raises:
-        ScenarioError: a file that is neither, a tune JSON tuned for the other controller kind or with a gain
-            schedule, or a gain the scenario does not take.
+        ScenarioError: a file that is neither, a tune JSON tuned for the other controller kind, a gain schedule
+            _schedule_of refuses, or a gain the scenario does not take.
     """
     import json
     import tomllib
@@ -707,14 +708,33 @@ def load_with_gains(source: str | dict, overrides: list[str] | tuple[str, ...], 
                 f"{gains_file} holds gains tuned for {kind!r} feedback, but {base.name} flies "
                 f"{base.resolved['controller']['kind']!r} feedback"
             )
-        if "gain_schedule" in doc:
-            raise ScenarioError(
-                f"{gains_file} holds a gain schedule ({', '.join(doc['gain_schedule']['values'])}), which evaluate "
-                "does not fly yet: its constant tuned_gains would misreport it; evaluate a tune without "
-                "[tuning] gain_schedule"
-            )
         gains = doc["tuned_gains"]
         estimator = doc.get("estimator", {}).get("tuned", {})  # the estimator's constants where they were tuned
         overrides = [*overrides, *(f"estimator.{k}={json.dumps(v)}" for k, v in estimator.items())]
     tuned = load(source, [*overrides, *(f"gains.{k}={json.dumps(v)}" for k, v in gains.items())])
+    if FilePath(gains_file).suffix != ".toml" and "gain_schedule" in doc:
+        scheduled = dataclasses.replace(tuned.params.gains, schedule=_schedule_of(doc, tuned, gains_file))
+        tuned = dataclasses.replace(tuned, params=dataclasses.replace(tuned.params, gains=scheduled))
     return dataclasses.replace(tuned, name=f"{base.name} with the gains of {FilePath(gains_file).name}")
+
+
+def _schedule_of(doc: dict, scenario: Scenario, gains_file: str) -> GainSchedule:
+    """The GainSchedule of a tune JSON's gain_schedule on the scenario's constant gains: each scheduled gain's knots
+    log(value_j / gain), so that gains.at(t) passes through the tuned values at the knots (jaxquad.control.schedule).
+
+    Raises:
+        ScenarioError: a schedule on output-feedback gains, or one that is not the table tune writes.
+    """
+    sch = doc["gain_schedule"]
+    gains = scenario.params.gains
+    if not isinstance(gains, StateFeedbackGains) or scenario.fleet.size:
+        raise ScenarioError(f"{gains_file} holds a gain schedule: it schedules one drone's state-feedback gains")
+    try:
+        values = {n: np.asarray(v, dtype=np.float64) for n, v in sch["values"].items()}
+        knots = {n: jnp.log(jnp.asarray(v) / getattr(gains, n)) for n, v in values.items()}
+        span, periodic = float(sch["span_s"]), bool(sch["periodic"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ScenarioError(f"{gains_file}: gain_schedule is not the table `jaxquad tune` writes ({e})") from None
+    if not all(v.ndim == 1 and v.size >= 1 and np.all(v > 0) for v in values.values()) or not span > 0:
+        raise ScenarioError(f"{gains_file}: gain_schedule needs positive knot values of each gain and a span > 0")
+    return GainSchedule(knots=knots, span=jnp.asarray(span), periodic=periodic)
