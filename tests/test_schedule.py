@@ -143,8 +143,8 @@ def _toml(d: dict) -> str:
 
 
 def test_export_refuses_what_it_does_not_write_and_evaluate_flies_it(tmp_path):
-    """export writes constant gains: a tune JSON with a gain schedule or tuned estimator constants is refused (rather
-    than misreported), while evaluate flies both."""
+    """export writes no estimator constants: a tune JSON with them is refused (rather than misreported), while
+    evaluate flies them, and a gain schedule too."""
     import json
 
     from jaxquad.app.export import read_tune_json
@@ -157,9 +157,8 @@ def test_export_refuses_what_it_does_not_write_and_evaluate_flies_it(tmp_path):
     estimator = {"initial": {"velocity_process_noise": 0.09}, "tuned": {"velocity_process_noise": 0.2}}
     for name, extra in (("schedule", {"gain_schedule": schedule}), ("estimator", {"estimator": estimator})):
         (tmp_path / f"{name}.json").write_text(json.dumps(base | extra))
-    for name in ("schedule", "estimator"):
-        with pytest.raises(ValueError, match=r"which export does not write yet"):
-            read_tune_json(str(tmp_path / f"{name}.json"))
+    with pytest.raises(ValueError, match=r"which export does not write yet"):
+        read_tune_json(str(tmp_path / "estimator.json"))
     gains = load_with_gains("mambo-6.1", [], str(tmp_path / "schedule.json")).params.gains
     np.testing.assert_allclose(float(gains.at(jnp.asarray(np.pi)).k_rho), 2.0, rtol=1e-14)  # the second knot
     flown = load_with_gains("mambo-6.1", [], str(tmp_path / "estimator.json"))
@@ -193,3 +192,29 @@ def test_a_tuned_schedule_flies_again_from_its_json(scheduled, tmp_path):
         a, b = gains.at(jnp.asarray(t)), flown.at(jnp.asarray(t))
         for n in ("k_rho", "k_nu", "k0", "K_R", "K_omega"):
             np.testing.assert_allclose(np.asarray(getattr(b, n)), np.asarray(getattr(a, n)), rtol=1e-13)
+
+
+def test_the_matlab_export_of_a_schedule_is_the_spline_of_the_log_knots(scheduled):
+    """export --matlab writes each scheduled gain's knot table and NAME_at(t) = exp(csape(knot times, log values)):
+    that recipe, rebuilt with scipy's CubicSpline of the same end conditions (periodic over the circle's period),
+    is the gains the tuning flies (to 1e-12), and --toml refuses a schedule."""
+    from jaxquad.app.export import gains_toml, matlab_script
+    from jaxquad.studies.tuning.gain_map import gain_table
+    from jaxquad.studies.tuning.result import _schedule_table
+
+    sc, obj, _ = scheduled
+    theta = obj.gain_map.theta0() | {"k_rho": jnp.linspace(-0.3, 0.4, 5), "k0": jnp.asarray([0.1, -0.2, 0.3, 0.0, 0.2])}
+    gains = obj.gain_map(theta)
+    sch = _schedule_table(obj, theta)
+    doc = {"scenario": sc.resolved | {"name": sc.name}, "tuned_gains": gain_table(gains), "gain_schedule": sch}
+    text = matlab_script(doc)
+    assert "k_rho_pp = csape([k_rho_knot_t " in text and "'periodic');" in text and "k0_at = @(t)" in text
+    span, knots = sch["span_s"], np.asarray(sch["knot_times_s"])
+    for name in ("k_rho", "k0"):
+        v = np.log(np.asarray(sch["values"][name]))
+        S = CubicSpline(np.append(knots, span), np.append(v, v[0]), bc_type="periodic")
+        for t in np.linspace(0.0, 2.5 * span, 11):
+            flown = float(getattr(gains.at(jnp.asarray(t)), name))
+            np.testing.assert_allclose(np.exp(S(t % span)), flown, rtol=1e-12)
+    with pytest.raises(ValueError, match="no \\[gains\\] key holds"):
+        gains_toml(doc)

@@ -43,15 +43,11 @@ def read_tune_json(path: str) -> dict:
             f"{path} holds a formation's gains, one set per drone: export writes one drone's; take each "
             "drone's from tuned_gains (per-drone lists) into its [[formation.drone]] gains"
         )
-    for key, what in (
-        ("gain_schedule", "a gain schedule (its knots: the JSON's gain_schedule)"),
-        ("estimator", "tuned estimator constants (the JSON's estimator)"),
-    ):
-        if key in doc:
-            raise JaxquadError(
-                f"{path} holds {what}, which export does not write yet: its constant gains alone would misreport "
-                "the run; export a tune of the gains alone"
-            )
+    if "estimator" in doc:
+        raise JaxquadError(
+            f"{path} holds tuned estimator constants (the JSON's estimator), which export does not write yet: its "
+            "gains alone would misreport the run; export a tune of the gains alone"
+        )
     checked_gains(doc, path)
     return doc
 
@@ -120,6 +116,7 @@ def matlab_script(doc: dict) -> str:
     ]
     for name, value in doc["tuned_gains"].items():
         lines.append(f"{name} = {_matlab_value(name, value)};")
+    lines += _schedule_lines(doc)
     ctrl = doc["scenario"]["controller"]
     if "kinf_factor" in ctrl:
         lines.append(f"kinf_factor = {_number(ctrl['kinf_factor'])};  % k_inf = kinf_factor f_min / m (4.14)")
@@ -128,8 +125,49 @@ def matlab_script(doc: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _schedule_lines(doc: dict) -> list[str]:
+    """A gain schedule as knot tables and, per gain, NAME_at(t): the gain at time t. The schedule is
+    g(t) = exp(S(t)), S the cubic spline through the logarithms of the knot values (periodic over the path's period,
+    or natural over the horizon: jaxquad.control.schedule), which csape (Curve Fitting Toolbox) builds with the same
+    end conditions."""
+    sch = doc.get("gain_schedule")
+    if sch is None:
+        return []
+    span = _number(sch["span_s"])
+    lines = [
+        "",
+        f"% Gain schedule over the {sch['over']} (span {span} s): NAME_at(t) is the gain at time t, the cubic spline",
+        "% through log(NAME_knots) at NAME_knot_t, exponentiated; NAME above is the gain before its schedule.",
+    ]
+    for name, values in sch["values"].items():
+        lines += [
+            f"{name}_knot_t = [{' '.join(_number(t) for t in sch['knot_times_s'])}];",
+            f"{name}_knots = [{' '.join(_number(v) for v in values)}];",
+        ]
+        if sch["periodic"]:
+            lines += [
+                f"{name}_pp = csape([{name}_knot_t {span}], log([{name}_knots {name}_knots(1)]), 'periodic');",
+                f"{name}_at = @(t) exp(ppval({name}_pp, mod(t, {span})));",
+            ]
+        else:
+            lines += [
+                f"{name}_pp = csape({name}_knot_t, log({name}_knots), 'variational');",
+                f"{name}_at = @(t) exp(ppval({name}_pp, min(max(t, 0), {span})));",
+            ]
+    return lines
+
+
 def gains_toml(doc: dict) -> str:
-    """A [gains] block of the tuned gains, for a scenario file (or `jaxquad evaluate`)."""
+    """A [gains] block of the tuned gains, for a scenario file (or `jaxquad evaluate`).
+
+    Raises:
+        JaxquadError: a tune with a gain schedule, which no [gains] key holds.
+    """
+    if "gain_schedule" in doc:
+        raise JaxquadError(
+            "the tune holds a gain schedule, which no [gains] key holds: write --matlab (its knot tables), or fly the "
+            "tune JSON itself with `jaxquad evaluate` or `jaxquad simulate --gains`"
+        )
     lines = [
         "# Gains tuned by jaxquad (`jaxquad tune`), exported by `jaxquad export`.",
         *(f"# {line}" for line in _summary_lines(doc)),
