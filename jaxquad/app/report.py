@@ -106,6 +106,7 @@ METRIC_KEYS = (
     "settling_time",
     "final_position_error",
     "max_position_error",
+    "xy_drift",
     "mean_error_measure",
     "max_rotation_defect",
     "overshoot",

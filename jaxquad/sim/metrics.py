@@ -109,6 +109,9 @@ class Metrics(eqx.Module):
     """||rho - rho_r|| at the end [m]."""
     max_position_error: Array
     """Largest ||rho - rho_r|| [m]."""
+    xy_drift: Array
+    """The horizontal error ||(rho - rho_r)_xy|| at the end [m]: where the loop flies an estimate whose x, y drift
+    (the Mambo's position filter has no measurement), the drift it has left the drone with."""
     mean_error_measure: Array
     """Time average of (4.3)."""
     max_rotation_defect: Array
@@ -155,6 +158,7 @@ def summarize(ts: Array, s: Series, solver_failed: Array, divergence_bound: floa
         settled=settled,
         final_position_error=s.position_error[-1],
         max_position_error=max_err,
+        xy_drift=jnp.linalg.norm(s.position_offset[-1, :2]),
         mean_error_measure=time_average(ts, s.error_measure),
         max_rotation_defect=jnp.max(s.rotation_defect),
         diverged=diverged,
@@ -170,9 +174,9 @@ def summarize(ts: Array, s: Series, solver_failed: Array, divergence_bound: floa
 
 def pooled(m: Metrics) -> Metrics:
     """A formation's drone metrics (a trailing drone axis) pooled into one member's: the means of the time-averaged
-    and final errors, the RMS efforts and the overshoots, the largest of the largest errors, defects, settling times,
-    peak efforts and times at the rotor limits; settled if every drone is, diverged if any is. The per-axis torques
-    keep their axis last (the drone axis before it)."""
+    and final errors (the x-y drifts among them), the RMS efforts and the overshoots, the largest of the largest
+    errors, defects, settling times, peak efforts and times at the rotor limits; settled if every drone is, diverged
+    if any is. The per-axis torques keep their axis last (the drone axis before it)."""
     mean, top = lambda a: jnp.mean(a, axis=-1), lambda a: jnp.max(a, axis=-1)  # noqa: E731
     return Metrics(
         overshoot=mean(m.overshoot),
@@ -187,6 +191,7 @@ def pooled(m: Metrics) -> Metrics:
         settled=jnp.all(m.settled, axis=-1),
         final_position_error=mean(m.final_position_error),
         max_position_error=top(m.max_position_error),
+        xy_drift=mean(m.xy_drift),
         mean_error_measure=mean(m.mean_error_measure),
         max_rotation_defect=top(m.max_rotation_defect),
         diverged=jnp.any(m.diverged, axis=-1),

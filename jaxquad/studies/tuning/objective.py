@@ -52,9 +52,10 @@ EFFORT_METRICS = (
     "peak_torque",
     "peak_rotor_thrust",
     "time_at_rotor_limits",
+    "xy_drift",
 )
 """The engineer's metrics it reports beside them (jaxquad.sim.metrics.Metrics; rms_torque and peak_torque per axis):
-the validation's tables show them."""
+the efforts and, last, the horizontal drift at the end; the validation's tables show them."""
 
 
 def cvar(J, alpha: float):
