@@ -93,10 +93,18 @@ def _fmt(v) -> str:
     return "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def _comparable(a, b) -> bool:
+FLOORS = {"xy_drift": 1e-3}
+"""Below these (in the metric's unit) both values are rounding, and no relative change is shown: a continuous-time
+loop's x-y drift of 1e-8 m growing to 7e-8 m is not +380 %."""
+
+
+def _comparable(a, b, key: str = "") -> bool:
     """Whether a relative change from a to b means something: two numbers, a positive and not below a thousandth of
-    b (an overshoot of 5e-8 growing to 6e-3 is a change from nothing, not of 12,000,000 %)."""
-    return isinstance(a, float) and isinstance(b, float) and a > 0 and a >= 1e-3 * abs(b)
+    b (an overshoot of 5e-8 growing to 6e-3 is a change from nothing, not of 12,000,000 %), and not both below the
+    metric's floor (FLOORS)."""
+    if not (isinstance(a, float) and isinstance(b, float)) or max(abs(a), abs(b)) < FLOORS.get(key, 0.0):
+        return False
+    return a > 0 and a >= 1e-3 * abs(b)
 
 
 def gains_table(doc: dict) -> str:
@@ -123,7 +131,7 @@ def validation_table(doc: dict, key: str = "validation") -> str:
         if k not in v["initial"]:
             continue
         a, b = v["initial"][k], v["tuned"][k]
-        change = f"{100.0 * (b - a) / a:+.1f} %" if _comparable(a, b) else "-"
+        change = f"{100.0 * (b - a) / a:+.1f} %" if _comparable(a, b, k) else "-"
         rows.append((k, _fmt(a), _fmt(b), change))
     w = [max(len(r[i]) for r in rows) for i in range(4)]
     return "\n".join(f"{r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]:>{w[3]}}" for r in rows)
@@ -140,7 +148,7 @@ def evaluation_table(doc: dict) -> str:
         if k not in v["scenario"]:
             continue
         a, b = v["scenario"][k], v["evaluated"][k]
-        change = f" ({100.0 * (b - a) / a:+.1f} %)" if _comparable(a, b) else ""
+        change = f" ({100.0 * (b - a) / a:+.1f} %)" if _comparable(a, b, k) else ""
         rows.append((k, _fmt(a), _fmt(b) + change))
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     return "\n".join(f"{a:<{w[0]}}  {b:>{w[1]}}  {c:>{w[2]}}".rstrip() for a, b, c in rows)
