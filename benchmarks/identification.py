@@ -2,7 +2,7 @@
 gains tuned on the identified plant carry over to the "real" one better than gains tuned on the nominal plant.
 
 Calibration: one true plant (TRUTH, every fitted parameter off the preset's estimate by 5 to 50 %), flown in
-mambo-real-excited for `--duration` s (30 s: the issue's recovery logs) under `--seeds` noise seeds (sensor noise,
+mambo-real-excited for `--duration` s (30 s, as the recovery test's logs) under `--seeds` noise seeds (sensor noise,
 motion-capture noise, excitation phases), each log fitted from the preset's nominal plant. For every identified
 scalar, and every ratio an open direction leaves fixed (thrust_coefficient / mass, ...), z = (fit - truth) / SE in the
 fit's coordinates (logarithms; a bias in its unit). The standard errors are calibrated when |z| <= 2 in about 95 % of
