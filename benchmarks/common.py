@@ -1,4 +1,5 @@
-"""What every benchmark script shares: best-of timing, the device description and the results file."""
+"""What every benchmark script shares: best-of timing, a pytree cast to a dtype, the device description and the
+results file."""
 
 from __future__ import annotations
 
@@ -10,6 +11,12 @@ import tempfile
 import time
 
 import jax
+import jax.numpy as jnp
+
+
+def cast(tree, dtype):
+    """Every floating leaf of tree (arrays or Python numbers) in dtype; the other leaves as they are."""
+    return jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(jnp.result_type(a), jnp.floating) else a, tree)
 
 
 def time_best(fn, repeats: int) -> float:

@@ -39,12 +39,8 @@ from jaxquad.sim.continuous import closed_loop_field
 from jaxquad.sim.loop import control_args
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
-from common import time_best, write_results  # noqa: E402
+from common import cast, time_best, write_results  # noqa: E402
 from report import table  # noqa: E402
-
-
-def cast(tree, dtype):
-    return jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(jnp.result_type(a), jnp.floating) else a, tree)
 
 
 def hlo_counts(compiled) -> dict:

@@ -34,7 +34,7 @@ from jaxquad.sim.continuous import closed_loop_field
 from jaxquad.sim.settings import Simulation
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
-from common import time_best, write_results  # noqa: E402
+from common import cast, time_best, write_results  # noqa: E402
 
 THESIS_MEAN = {"thesis-6.1": 0.12749785576214617, "thesis-6.2": 0.3429712214511762}
 """Reference mean position errors (scipy RK45 and Radau, rtol 1e-8: tests/data/thesis_reference.json)."""
@@ -50,10 +50,6 @@ MODES = {
         "float32": dict(solver="rk4", dt=0.025, output_dt=0.1),
     },
 }
-
-
-def cast(tree, dtype):
-    return jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
 
 
 def batch_of_initial_states(scenario, B: int):
