@@ -19,6 +19,14 @@ def cast(tree, dtype):
     return jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(jnp.result_type(a), jnp.floating) else a, tree)
 
 
+def save_figure(fig, path: str) -> None:
+    """A matplotlib figure laid out and written as PNG at path (its folder made if missing)."""
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=100)
+    print(f"wrote {path}")
+
+
 def time_best(fn, repeats: int) -> float:
     """The shortest wall time of `repeats` calls of fn (its result waited for) [s]."""
     best = float("inf")

@@ -32,6 +32,7 @@ TITLES = {
     "identification": "Identification: calibration of the standard errors, and tuning on the identified plant "
     "(`identification.py`)",
     "field": "The closed-loop vector field, part by part (`field.py`)",
+    "ladder": "The scaling ladder: gradient methods against CMA-ES and sep-CMA-ES as d grows (`ladder.py`)",
 }
 PROVENANCE = ("date", "machine", "device", "device_count", "jax")
 """What common.provenance() adds to every document."""

@@ -1,9 +1,9 @@
 """Closed-loop rollout throughput: simulated seconds per wall second and solver steps per second against batch size.
 
 State feedback: thesis-6.1 ((3.8), k0 = 1), 30 s, member 0 from the thesis' initial state and the others drawn around
-it. Modes: adaptive Dormand-Prince (diffrax Dopri5) and fixed-step RK4, in float64 and float32; the batch split over
-all CPU cores as JAX devices. In the same run: scipy.integrate.solve_ivp (RK45, same tolerances) on the same vector
-field, one trajectory at a time.
+it. Modes: adaptive Dormand-Prince (diffrax Dopri5) and fixed-step RK4, in float64 and float32 ([simulation] dtype;
+dopri5 at rtol 1e-5 in float32); the batch split over all CPU cores as JAX devices. In the same run:
+scipy.integrate.solve_ivp (RK45, same tolerances) on the same vector field, one trajectory at a time.
 Output feedback: thesis-6.2 (stiff: docs/model.md section 9.7), ROS2 at 5 ms (jaxquad.sim.integrators, the default) at
 B = 1, 64, 1024 and the adaptive implicit diffrax Kvaerno5 at B = 1, 8, against scipy's Radau and LSODA over 30 s and
 RK45 over a shorter span (its ~2e6 right-hand-side evaluations for 30 s take minutes), all on the same vector field;
@@ -17,6 +17,7 @@ Compile time is measured apart; run times are the best of repeats.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import os
 import sys
@@ -29,12 +30,13 @@ import numpy as np
 
 import jaxquad
 from jaxquad.app.scenario import load
+from jaxquad.core.programs import narrowed
 from jaxquad.sim.batch import simulate_batch
 from jaxquad.sim.continuous import closed_loop_field
 from jaxquad.sim.settings import Simulation
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
-from common import cast, time_best, write_results  # noqa: E402
+from common import time_best, write_results  # noqa: E402
 
 THESIS_MEAN = {"thesis-6.1": 0.12749785576214617, "thesis-6.2": 0.3429712214511762}
 """Reference mean position errors (scipy RK45 and Radau, rtol 1e-8: tests/data/thesis_reference.json)."""
@@ -61,16 +63,18 @@ def batch_of_initial_states(scenario, B: int):
 
 def bench_jaxquad(mode: str, dtype: str, B: int, duration: float, repeats: int) -> dict:
     scenario = load("thesis-6.1")
-    sim = Simulation(duration=duration, **MODES[mode][dtype])
+    sim = Simulation(duration=duration, dtype=dtype, **MODES[mode][dtype])  # float32: [simulation] dtype
     dt = jnp.float64 if dtype == "float64" else jnp.float32
-    params = cast(scenario.params, dt)
-    x0 = cast(batch_of_initial_states(scenario, B), dt)
-    args = (scenario.controller, sim, params, x0)
+    args = (scenario.controller, sim, scenario.params, batch_of_initial_states(scenario, B))
     t0 = time.perf_counter()
     compiled = simulate_batch.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(*args))
-    run_s = time_best(lambda: compiled(*args), repeats)
+    # an AOT-compiled float32 program runs under the setting it was lowered in (simulate_batch narrows its
+    # arguments and turns 64-bit types off around its own calls and its lowering), on narrowed arguments
+    with contextlib.nullcontext() if dtype == "float64" else jax.enable_x64(False):
+        args = args if dtype == "float64" else narrowed(args)
+        out = jax.block_until_ready(compiled(*args))
+        run_s = time_best(lambda: compiled(*args), repeats)
     assert out.series.position_error.dtype == dt, "a silent dtype promotion"
     steps = float(np.sum(np.asarray(out.num_steps)))
     mean0 = float(out.metrics.mean_position_error[0])

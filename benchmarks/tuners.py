@@ -41,7 +41,7 @@ from jaxquad.app.scenario import load
 from jaxquad.studies.tuning import tune
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
-from common import write_results  # noqa: E402
+from common import save_figure, write_results  # noqa: E402
 
 RUNS = {
     "adam": {"method": "adam"},
@@ -335,10 +335,7 @@ def plot(runs: list[dict], path: str, max_errors: dict) -> None:
             ax.set_yscale("log")
             ax.grid(alpha=0.3)
         row[0].legend()
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=100)
-    print(f"wrote {path}")
+    save_figure(fig, path)
 
 
 def main(argv=None) -> dict:

@@ -165,6 +165,26 @@ def test_tuners_benchmark_quick(tmp_path):
 
 
 @pytest.mark.slow
+def test_ladder_benchmark_quick(tmp_path):
+    """One rung (two knots per scheduled gain: d = 15) of a gradient method and a CMA-ES variant: the dimension, a
+    row per method, the rung's claim, the crossover, the curves and the figure; --add keeps the runs it does not
+    repeat."""
+    module = _script("ladder")
+    out = tmp_path / "ladder.json"
+    module.main(["--quick", "--knots", "2", "--methods", "adam", "sep-cmaes", "--seeds", "0", "--out", str(out)])
+    doc = json.loads(out.read_text())
+    assert [(r["knots"], r["d"], r["method"]) for r in doc["summary"]] == [(2, 15, "adam"), (2, 15, "sep-cmaes")]
+    assert all(r["objective_max"] <= r["start_objective"] for r in doc["summary"])
+    assert [(c["d"], c["gradient"], c["cma"]) for c in doc["claims"]] == [(15, "adam", "sep-cmaes")]
+    assert all(isinstance(c[k], bool) for c in doc["claims"] for k in ("holds", "cma_improved"))
+    assert doc["crossover_d"] in (None, 15) and (tmp_path / "ladder.png").stat().st_size > 10_000
+    module.main(["--quick", "--knots", "2", "--methods", "sep-cmaes", "--seeds", "0", "--out", str(out), "--add"])
+    again = json.loads(out.read_text())
+    assert [(r["knots"], r["method"]) for r in again["runs"]] == [(r["knots"], r["method"]) for r in doc["runs"]]
+    assert len(json.loads((tmp_path / "ladder-curves.json").read_text())["curves"]) == 2
+
+
+@pytest.mark.slow
 def test_formation_benchmark_quick(tmp_path):
     """Formations of four against the same drones alone, in one run."""
     module = _script("formation")

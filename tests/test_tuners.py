@@ -1,6 +1,7 @@
 """The gradient-free tuners beside adam: the batched population equals single flights, feasibility and NaN counts,
 determinism, budgets, resume by replay, the true objective, the JSON and bad input."""
 
+import dataclasses
 import json
 
 import jax
@@ -14,7 +15,7 @@ from jaxquad.app.scenario import ScenarioError
 from jaxquad.control.output_feedback import thesis_output_gains
 from jaxquad.studies.tuning import draw_batch, evaluate, make_objective, tune
 from jaxquad.studies.tuning.gain_map import gains_feasible
-from jaxquad.studies.tuning.search import population_metrics
+from jaxquad.studies.tuning.search import CMAES, population_metrics
 
 SHORT_SF = ["simulation.solver='rk4'", "simulation.dt=0.02", "simulation.duration=2.0", "simulation.output_dt=0.04"]
 """tests/test_tuning.py's short state-feedback loop, so that the two files share compiled rollouts."""
@@ -33,7 +34,7 @@ def runs(scenario):
     """Each gradient-free method run twice with the same seed, and once with another."""
     return {
         m: [tune(scenario, {**SMALL, "method": m, **extra}, progress=False) for extra in ({}, {}, {"seed": 5})]
-        for m in ("cmaes", "bo", "random")
+        for m in ("cmaes", "sep-cmaes", "bo", "random")
     }
 
 
@@ -71,7 +72,7 @@ def test_gains_feasible_flags_each_violated_condition():
         assert not bool(gains_feasible(bad)), field
 
 
-@pytest.mark.parametrize("method", ["cmaes", "bo", "random"])
+@pytest.mark.parametrize("method", ["cmaes", "sep-cmaes", "bo", "random"])
 def test_a_search_is_feasible_deterministic_and_never_worse_than_its_start(runs, method):
     first, again, other = runs[method]
     assert first.method == method
@@ -85,6 +86,17 @@ def test_a_search_is_feasible_deterministic_and_never_worse_than_its_start(runs,
     train = [r["train"]["objective"] for r in first.history if "train" in r]
     assert train == sorted(train, reverse=True) and train[-1] == min(e["objective"] for e in first.evaluations)
     assert train[-1] <= first.evaluations[0]["objective"]
+
+
+def test_sep_cmaes_learns_a_diagonal_covariance_and_proposes_apart_from_cmaes(scenario, runs):
+    """sep-cmaes: pycma's CMA_diagonal (the full sampler never built), and proposals of its own under the seed that
+    cmaes flew."""
+    cfg = scenario.tuning({**SMALL, "method": "sep-cmaes"})
+    sep, full = CMAES(12, cfg), CMAES(12, dataclasses.replace(cfg, method="cmaes"))
+    assert sep.es.opts["CMA_diagonal"] is True and full.es.opts["CMA_diagonal"] is False
+    assert type(full.es.sm).__name__ == "GaussFullSampler" and type(sep.es.sm).__name__ != "GaussFullSampler"
+    a, b = runs["sep-cmaes"][0].evaluations, runs["cmaes"][0].evaluations
+    assert a[-1]["theta"] != b[-1]["theta"]
 
 
 def test_cmaes_population_is_one_program_of_population_times_batch(runs):

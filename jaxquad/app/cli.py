@@ -833,8 +833,9 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--method",
         metavar="METHOD",
-        help="adam (gradient descent), lm (Levenberg-Marquardt), lbfgs, hybrid (cmaes, then lm), cmaes, bo or "
-        "random; default: cmaes on randomised plants, hybrid for one drone under output feedback, else adam "
+        help="adam (gradient descent), lm (Levenberg-Marquardt), lbfgs, hybrid (cmaes, then lm), cmaes, sep-cmaes "
+        "(diagonal CMA-ES), bo or random; default: cmaes on randomised plants, hybrid for one drone under output "
+        "feedback, else adam "
         "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)",
     )
     t.add_argument(

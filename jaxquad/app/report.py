@@ -56,7 +56,9 @@ def run_scenario(scenario: Scenario, keep_states: bool = True, program_folder: s
     flies the same program (any values, same shapes and settings) loads it instead of tracing it. None: trace here.
     """
     check_problem(scenario, "run_scenario")
-    compiled = compile_program(*scenario_program(scenario, keep_states), program_folder)
+    compiled = compile_program(
+        *scenario_program(scenario, keep_states), program_folder, dtype=scenario.simulation.dtype
+    )
     t0 = time.perf_counter()
     rollout, errors = compiled()
     run_s = time.perf_counter() - t0

@@ -55,7 +55,7 @@ def spline(y: Array, x: Array, span: Array, periodic: bool) -> Array:
     K = y.shape[-1]
     if K == 1:
         return jnp.zeros_like(x)
-    m = jnp.asarray(_curvature(K, periodic), y.dtype) @ y
+    A = jnp.asarray(_curvature(K, periodic), y.dtype)
     if periodic:
         h = span / K
         s = jnp.mod(x, span) / h
@@ -69,7 +69,8 @@ def spline(y: Array, x: Array, span: Array, periodic: bool) -> Array:
     u = s - i
     i, j = i.astype(jnp.int32), j.astype(jnp.int32)
     v = 1.0 - u
-    return v * y[i] + u * y[j] + (v**3 - v) * m[i] + (u**3 - u) * m[j]
+    m_i, m_j = A[i] @ y, A[j] @ y  # the two curvatures the segment uses: O(K) per evaluation, not A @ y's O(K^2)
+    return v * y[i] + u * y[j] + (v**3 - v) * m_i + (u**3 - u) * m_j
 
 
 class GainSchedule(eqx.Module):

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
+import numpy as np
 
 from jaxquad.core.caches import warn_once
 from jaxquad.core.files import atomic
@@ -77,8 +78,8 @@ class Compiled:
     """A compiled program of one function, bound to the arguments it was compiled for: call it to run on them, or run
     it on others of the same structure, shapes and static values."""
 
-    def __init__(self, call: Callable, bound: tuple, timing: ProgramTiming):
-        self._call, self._bound, self.timing = call, bound, timing
+    def __init__(self, call: Callable, bound: tuple, timing: ProgramTiming, x64: bool = True):
+        self._call, self._bound, self.timing, self.x64 = call, bound, timing, x64
 
     def __call__(self):
         """The program's result on the arguments it was compiled for (waited for)."""
@@ -91,7 +92,24 @@ class Compiled:
         Raises:
             ValueError: arguments of another structure or static value than those compiled for.
         """
-        return jax.block_until_ready(self._call(self._bound[0], args, kwargs or {}))
+        if self.x64:
+            return jax.block_until_ready(self._call(self._bound[0], args, kwargs or {}))
+        with jax.enable_x64(False):
+            args, kwargs = narrowed((args, kwargs or {}))
+            return jax.block_until_ready(self._call(self._bound[0], args, kwargs))
+
+
+def narrowed(tree):
+    """tree with its 64-bit arrays narrowed to 32 bits (float64 to float32, int64 to int32, complex128 to
+    complex64): what a float32 program takes. Other leaves are kept."""
+    wide = {"float64": np.float32, "int64": np.int32, "uint64": np.uint32, "complex128": np.complex64}
+
+    def narrow(a):
+        if isinstance(a, jax.Array | np.ndarray) and str(a.dtype) in wide:  # a PRNG key's dtype is kept
+            return a.astype(wide[str(a.dtype)])
+        return a
+
+    return jax.tree.map(narrow, tree)
 
 
 @eqx.filter_jit
@@ -105,16 +123,30 @@ def compile_program(
     args: tuple,
     kwargs: dict | None = None,
     folder: str | os.PathLike | None = None,
+    dtype: str = "float64",
 ) -> Compiled:
     """fn(*args, **kwargs) compiled: loaded from `folder` if an entry of the same key is there, else traced (and saved
     there if folder is given). Arrays in fn (a pytree, e.g. an equinox module's method), args and kwargs are the
     program's inputs; every other leaf is static, and functions among them must be jaxquad's own to be saved.
+
+    dtype "float32" ([simulation] dtype) traces and runs the program with JAX's 64-bit types off, on its inputs
+    narrowed (narrowed), so that every constant and intermediate is 32-bit too; its results are float32.
 
     Without a folder (or with arguments that cannot be saved) the program is kept in this process only, by jit's
     own cache, so that a second call with the same structure and static values compiles nothing. An interrupt
     during the compile is raised when it ends (jaxquad.core.interrupts.deferred).
     """
     kwargs = kwargs or {}
+    if dtype == "float32":
+        with jax.enable_x64(False):
+            fn, args, kwargs = narrowed((fn, args, kwargs))
+            c = _compile_program(fn, args, kwargs, folder)
+        return Compiled(c._call, c._bound, c.timing, x64=False)
+    return _compile_program(fn, args, kwargs, folder)
+
+
+def _compile_program(fn: Callable, args: tuple, kwargs: dict, folder: str | os.PathLike | None) -> Compiled:
+    """compile_program under the 64-bit setting in force."""
     if folder is None:
         return _compile_here(fn, args, kwargs, "off")
     if jax.process_count() > 1:

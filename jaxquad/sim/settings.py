@@ -29,6 +29,10 @@ Array = jax.Array
 
 RTOL_MIN = 1e-14
 """The smallest relative tolerance: about 50 float64 roundings (eps = 2.2e-16)."""
+RTOL_MIN_FLOAT32 = 1e-5
+"""The smallest relative tolerance in float32: about 80 float32 roundings (eps = 1.2e-7)."""
+DTYPES = ("float64", "float32")
+"""[simulation] dtype: the floating type a rollout computes in (jaxquad.core.programs.compile_program)."""
 ATOL_MIN = 1e-20
 """The smallest absolute tolerance (positions and rates far below it are rounding noise in float64)."""
 MAX_STEPS = 10**8
@@ -101,6 +105,13 @@ class Simulation:
         "(jaxquad.sim.loop.escape_guard), reported as diverged (10 km, 10 km/s, 1e4 "
         "rad/s).",
     )
+    dtype: str = key(
+        "float64",
+        type="string",
+        doc='"float64" (the accuracy reference: every comparison with the thesis and scipy) | "float32" (sweeps, '
+        "CMA-ES populations, the convergence map: position errors and settling times within 1e-4 relative of "
+        "float64's on the thesis scenarios, tests/test_float32.py); float32 needs rtol >= 1e-5.",
+    )
 
     def __post_init__(self):
         if self.stiff_states != "all":
@@ -110,6 +121,8 @@ class Simulation:
             object.__setattr__(self, "stiff_states", tuple(names))  # hashable: part of the compiled program
         if self.solver not in SOLVERS:
             raise JaxquadError(f"unknown solver {self.solver!r}; choose one of {SOLVERS}")
+        if self.dtype not in DTYPES:
+            raise JaxquadError(f"simulation dtype = {self.dtype!r} is unknown; choose one of {DTYPES}")
         for name in ("duration", "output_dt", "rtol", "atol", "dt", "jacobian_dt", "divergence_bound", "escape_bound"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and 0 < value < math.inf):
@@ -119,6 +132,12 @@ class Simulation:
                 f"simulation rtol = {self.rtol:g}, atol = {self.atol:g}: below rtol {RTOL_MIN:g} or atol "
                 f"{ATOL_MIN:g} float64 cannot meet the tolerance, and the adaptive solver would shrink its "
                 f"step until max_steps; raise them"
+            )
+        if self.dtype == "float32" and self.solver not in FIXED_STEP_SOLVERS and self.rtol < RTOL_MIN_FLOAT32:
+            raise JaxquadError(
+                f"simulation rtol = {self.rtol:g} with dtype = 'float32': float32 cannot meet a relative tolerance "
+                f"below {RTOL_MIN_FLOAT32:g} (eps = 1.2e-7), and {self.solver} would shrink its step until "
+                f"max_steps; set rtol >= {RTOL_MIN_FLOAT32:g} (and atol to match), or solver = 'rk4'"
             )
         if not (isinstance(self.max_steps, int) and 1 <= self.max_steps <= MAX_STEPS):
             raise JaxquadError(

@@ -30,6 +30,7 @@ def fly_in_chunks(
     name: str,
     progress: bool,
     overwrite: bool = False,
+    dtype: str = "float64",
 ) -> dict:
     """Fill results[k][i] for every rollout i < total, chunk by chunk, and return the timing.
 
@@ -38,7 +39,8 @@ def fly_in_chunks(
     results. After each chunk the results so far go to OUT/progress.npz (out = None: nowhere), from process 0 alone;
     `resume` starts from that file, which must carry this fingerprint. `what` is the kind of study (in messages),
     `name` its scenario (in the progress bar). Progress is never thrown away unasked: a progress file already in
-    out is refused unless `resume` continues from it or `overwrite` deletes it first.
+    out is refused unless `resume` continues from it or `overwrite` deletes it first. dtype: the floating type fn
+    computes in ([simulation] dtype; compile_program).
 
     Raises:
         JaxquadError: resume without out, a progress file that is missing, unreadable, incomplete or another run's,
@@ -79,7 +81,7 @@ def fly_in_chunks(
             ) from None
     saved_chunks = done if resume else None
     try:
-        program = compile_program(fn, arguments(done)[1]) if done < n_chunks else None
+        program = compile_program(fn, arguments(done)[1], dtype=dtype) if done < n_chunks else None
         writer = jax.process_index() == 0  # one process writes the progress file (a shared folder across hosts)
         t0 = time.perf_counter()
         bar = tqdm(

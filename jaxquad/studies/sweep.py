@@ -516,6 +516,7 @@ def run_sweep(
         scenario.name,
         progress,
         overwrite,
+        dtype=scenario.simulation.dtype,
     )
     return point_rows(scenario, spec, results, B) | {"timing": timing}
 

@@ -396,6 +396,7 @@ def run_convergence(
         problem.name,
         progress,
         overwrite,
+        dtype=problem.simulation.dtype,
     )
     starts = {
         "R_e_rotation_vector": np.asarray(jax.vmap(so3.log)(R_e)),

@@ -67,7 +67,7 @@ class Adam(IterateMethod):
     def compile(self, program_folder: str | os.PathLike | None, start: int) -> dict[str, Compiled]:
         theta, opt_state = self.init()
         args = (self.objective, self.settings, theta, opt_state, self.batches.train(start))
-        self.program = compile_program(train_step, args, folder=program_folder)
+        self.program = compile_program(train_step, args, folder=program_folder, dtype=self.objective.dtype)
         return {"update": self.program}
 
     def beside0(self):

@@ -30,9 +30,9 @@ from jaxquad.core.keys import (
 from jaxquad.studies.problem import Section
 from jaxquad.studies.tuning.gain_map import expand, tunable
 
-METHODS = ("adam", "cmaes", "bo", "random", "lm", "lbfgs", "hybrid")
-"""'adam': gradient descent through the rollouts (adam.py); 'cmaes', 'bo', 'random': gradient-free search
-(search.py); 'lm': Levenberg-Marquardt on the objective's residuals (lm.py); 'lbfgs': L-BFGS with a line search
+METHODS = ("adam", "cmaes", "bo", "random", "lm", "lbfgs", "hybrid", "sep-cmaes")
+"""'adam': gradient descent through the rollouts (adam.py); 'cmaes', 'sep-cmaes', 'bo', 'random': gradient-free
+search (search.py); 'lm': Levenberg-Marquardt on the objective's residuals (lm.py); 'lbfgs': L-BFGS with a line search
 (lbfgs.py); 'hybrid': CMA-ES, then lm from its best candidates (hybrid.py)."""
 GRADIENT_METHODS = ("adam", "lm", "lbfgs", "hybrid")
 """The methods that follow the objective's derivatives through the rollouts."""
@@ -85,8 +85,8 @@ class TuningConfig:
         doc='Default: by the problem (default_method): "cmaes" on randomised plants, "hybrid" for one drone under '
         'output feedback with risk = "mean", "adam" elsewhere. '
         '"adam" (gradient descent through the rollouts) | "lm" (Levenberg-Marquardt on the residuals) | "lbfgs" '
-        '(L-BFGS, line search) | "hybrid" (cmaes, then lm from its best candidates) | "cmaes" | "bo" (Bayesian '
-        'optimisation) | "random".',
+        '(L-BFGS, line search) | "hybrid" (cmaes, then lm from its best candidates) | "cmaes" | "sep-cmaes" (CMA-ES '
+        'with a diagonal covariance, for hundreds of gains) | "bo" (Bayesian optimisation) | "random".',
     )
     objective: str = key(
         "surrogate",
@@ -405,7 +405,7 @@ def tuning_config(section: dict, controller: dict, formation: bool = False, esti
     if v["method"] in GRADIENT_METHODS and v["objective"] == "true":
         raise JaxquadError(
             "[tuning] objective = 'true' has no gradient (the settling time is piecewise constant in the "
-            f"gains); {v['method']} needs 'surrogate', or choose method cmaes, bo or random"
+            f"gains); {v['method']} needs 'surrogate', or choose method cmaes, sep-cmaes, bo or random"
         )
     if v["method"] not in ("adam", "lm") and v["resample"]:
         raise JaxquadError(

@@ -32,6 +32,7 @@ from jaxquad.studies.tuning.selection import Selection
 METHOD_CLASSES: dict[str, type[Method]] = {
     "adam": Adam,
     "cmaes": Search,
+    "sep-cmaes": Search,
     "bo": Search,
     "random": Search,
     "lm": LevenbergMarquardt,
@@ -114,7 +115,9 @@ def _run(scenario, cfg, disk: _OnDisk, resume, progress, on_step, program_folder
     start = len(history)
     theta0 = replicated(objective.gain_map.theta0())
     programs = method.compile(program_folder, start)
-    validate = compile_program(per_member_metrics, (objective, theta0, batches.validation), folder=program_folder)
+    validate = compile_program(
+        per_member_metrics, (objective, theta0, batches.validation), folder=program_folder, dtype=objective.dtype
+    )
     t_start = time.perf_counter()
     validation = Validation(validate, batches.validation, validate.run((objective, theta0, batches.validation)))
     figures = lambda members: batch_figures(members, cfg.risk_alpha)  # noqa: E731

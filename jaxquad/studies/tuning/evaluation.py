@@ -48,7 +48,9 @@ def evaluate_gains(scenarios: dict[str, Problem], cfg: TuningConfig, program_fol
                 f"{n} is not {names[0]} with other gains (its controller or loop differs): evaluate "
                 "flies one scenario with several gain sets"
             )
-    program = compile_program(per_member_metrics, (first, first.gain_map.theta0(), validation), folder=program_folder)
+    program = compile_program(
+        per_member_metrics, (first, first.gain_map.theta0(), validation), folder=program_folder, dtype=first.dtype
+    )
     t0 = time.perf_counter()
     per_member = {n: jax.device_get(program.run((o, o.gain_map.theta0(), validation))) for n, o in objectives.items()}
     return {

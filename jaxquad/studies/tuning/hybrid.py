@@ -71,7 +71,7 @@ class Hybrid(Method):
         programs = self.search.compile(program_folder, start)
         starts = self._polished(np.zeros((self.cfg.polish, self.search.flat0.size)), np.zeros(self.cfg.polish))
         args = (self.objective, starts.thetas, starts.mus, self.batches.train(start))
-        self.program = compile_program(polish_step, args, folder=program_folder)
+        self.program = compile_program(polish_step, args, folder=program_folder, dtype=self.objective.dtype)
         return programs | {"polish": self.program}
 
     def _polished(self, X: np.ndarray, J: np.ndarray) -> Polished:

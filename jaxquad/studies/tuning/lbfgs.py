@@ -46,7 +46,7 @@ class Lbfgs(IterateMethod):
 
     def compile(self, program_folder: str | os.PathLike | None, start: int) -> dict[str, Compiled]:
         args = (self.objective, *self.init(), self.batches.train(start))
-        self.program = compile_program(lbfgs_step, args, folder=program_folder)
+        self.program = compile_program(lbfgs_step, args, folder=program_folder, dtype=self.objective.dtype)
         return {"update": self.program}
 
     def beside0(self):

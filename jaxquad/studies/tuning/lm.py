@@ -88,7 +88,7 @@ class LevenbergMarquardt(IterateMethod):
 
     def compile(self, program_folder: str | os.PathLike | None, start: int) -> dict[str, Compiled]:
         args = (self.objective, *self.init(), self.batches.train(start))
-        self.program = compile_program(lm_step, args, folder=program_folder)
+        self.program = compile_program(lm_step, args, folder=program_folder, dtype=self.objective.dtype)
         return {"update": self.program}
 
     def beside0(self):

@@ -148,6 +148,11 @@ class Objective(eqx.Module):
         """The sampled-data loop's settings, or None for the continuous-time loop."""
         return getattr(self.loop, "sampling", None)
 
+    @property
+    def dtype(self) -> str:
+        """The floating type its programs compute in ([simulation] dtype; compile_program)."""
+        return self.loop.sim.dtype
+
     def member(
         self,
         gains,

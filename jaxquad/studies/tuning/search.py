@@ -9,6 +9,8 @@ budget are those of adam's run. A checkpoint holds every candidate and its value
 
 - cmaes: pycma's CMA-ES (Hansen), mean 0 (the starting gains, also flown as one candidate of the first generation),
   step sigma, population P, the box as its bounds, its normal draws from the seed;
+- sep-cmaes: the same with a diagonal covariance (pycma's CMA_diagonal; Ros and Hansen 2008): d numbers to learn
+  rather than d (d + 1) / 2, the fair gradient-free baseline when theta has hundreds of entries;
 - bo: bayesian-optimization's Gaussian process (Matern 5/2) with its default acquisition (upper confidence bound,
   kappa = 2.576): an initial design of P points (the start and P - 1 uniform draws), then one suggestion per step;
 - random: P uniform draws in the box per step (the start among the first).
@@ -60,7 +62,8 @@ class RandomSearch:
 
 
 class CMAES:
-    """pycma's CMAEvolutionStrategy: mean 0, step sigma, popsize P, bounds [-box, box], normal draws from the seed."""
+    """pycma's CMAEvolutionStrategy: mean 0, step sigma, popsize P, bounds [-box, box], normal draws from the seed;
+    a diagonal covariance throughout for method sep-cmaes."""
 
     def __init__(self, d: int, cfg: TuningConfig):
         import cma
@@ -73,6 +76,7 @@ class CMAES:
             "verbose": -9,
             "randn": lambda *shape: rng.standard_normal(shape),
             "tolflatfitness": 10**9,
+            "CMA_diagonal": cfg.method == "sep-cmaes",
         }
         self.es = cma.CMAEvolutionStrategy(np.zeros(d), cfg.sigma, options)
         self.es.inject([np.zeros(d)], force=True)
@@ -131,6 +135,7 @@ class BayesOpt:
 
 PROPOSERS: dict[str, Callable[[int, TuningConfig], RandomSearch | CMAES | BayesOpt]] = {
     "cmaes": CMAES,
+    "sep-cmaes": CMAES,
     "bo": BayesOpt,
     "random": RandomSearch,
 }
@@ -175,7 +180,7 @@ class Search(Method):
 
     def compile(self, program_folder: str | os.PathLike | None, start: int) -> dict[str, Compiled]:
         args = (self.objective, self._rows(np.zeros((self.width, self.flat0.size))), self.batches.train(start))
-        self.program = compile_program(population_metrics, args, folder=program_folder)
+        self.program = compile_program(population_metrics, args, folder=program_folder, dtype=self.objective.dtype)
         return {"population": self.program}
 
     def init(self) -> Trail:
