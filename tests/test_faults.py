@@ -214,7 +214,7 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
         ["tune", "tune-sf", "--method", "nelder-mead"],
         2,
         r"method = 'nelder-mead' is unknown; choose one of "
-        r"\('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs', 'hybrid'\)",
+        r"\('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs', 'hybrid', 'sep-cmaes'\)",
     ),
     "zero rollout budget": (
         ["tune", "tune-sf", "--method", "cmaes", "--set", "tuning.budget_rollouts=0"],
@@ -239,7 +239,7 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
     "adam on the true objective": (
         ["tune", "tune-sf", "--set", "tuning.objective='true'"],
         2,
-        r"adam needs 'surrogate', or choose method cmaes, bo or random",
+        r"adam needs 'surrogate', or choose method cmaes, sep-cmaes, bo or random",
     ),
     "negative learning rate": (
         ["tune", "tune-sf", "--set", "tuning.learning_rate=-1"],
