@@ -17,7 +17,6 @@ Compile time is measured apart; run times are the best of repeats.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import functools
 import os
 import sys
@@ -30,7 +29,7 @@ import numpy as np
 
 import jaxquad
 from jaxquad.app.scenario import load
-from jaxquad.core.programs import narrowed
+from jaxquad.core.programs import in_dtype
 from jaxquad.sim.batch import simulate_batch
 from jaxquad.sim.continuous import closed_loop_field
 from jaxquad.sim.settings import Simulation
@@ -69,12 +68,10 @@ def bench_jaxquad(mode: str, dtype: str, B: int, duration: float, repeats: int) 
     t0 = time.perf_counter()
     compiled = simulate_batch.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    # an AOT-compiled float32 program runs under the setting it was lowered in (simulate_batch narrows its
-    # arguments and turns 64-bit types off around its own calls and its lowering), on narrowed arguments
-    with contextlib.nullcontext() if dtype == "float64" else jax.enable_x64(False):
-        args = args if dtype == "float64" else narrowed(args)
-        out = jax.block_until_ready(compiled(*args))
-        run_s = time_best(lambda: compiled(*args), repeats)
+    # an AOT-compiled float32 program runs under the setting it was lowered in, on narrowed arguments (in_dtype, as
+    # simulate_batch's own calls and lowering do)
+    out = jax.block_until_ready(in_dtype(dtype, compiled, args))
+    run_s = time_best(lambda: in_dtype(dtype, compiled, args), repeats)
     assert out.series.position_error.dtype == dt, "a silent dtype promotion"
     steps = float(np.sum(np.asarray(out.num_steps)))
     mean0 = float(out.metrics.mean_position_error[0])

@@ -78,8 +78,8 @@ class Compiled:
     """A compiled program of one function, bound to the arguments it was compiled for: call it to run on them, or run
     it on others of the same structure, shapes and static values."""
 
-    def __init__(self, call: Callable, bound: tuple, timing: ProgramTiming, x64: bool = True):
-        self._call, self._bound, self.timing, self.x64 = call, bound, timing, x64
+    def __init__(self, call: Callable, bound: tuple, timing: ProgramTiming, dtype: str = "float64"):
+        self._call, self._bound, self.timing, self.dtype = call, bound, timing, dtype
 
     def __call__(self):
         """The program's result on the arguments it was compiled for (waited for)."""
@@ -92,11 +92,7 @@ class Compiled:
         Raises:
             ValueError: arguments of another structure or static value than those compiled for.
         """
-        if self.x64:
-            return jax.block_until_ready(self._call(self._bound[0], args, kwargs or {}))
-        with jax.enable_x64(False):
-            args, kwargs = narrowed((args, kwargs or {}))
-            return jax.block_until_ready(self._call(self._bound[0], args, kwargs))
+        return jax.block_until_ready(in_dtype(self.dtype, self._call, (self._bound[0], args, kwargs or {})))
 
 
 def narrowed(tree):
@@ -110,6 +106,16 @@ def narrowed(tree):
         return a
 
     return jax.tree.map(narrow, tree)
+
+
+def in_dtype(dtype: str, f: Callable, args: tuple, kwargs: dict | None = None):
+    """f(*args, **kwargs) in a [simulation] dtype: as it is for "float64"; for "float32" with JAX's 64-bit types
+    off, on its arguments narrowed (narrowed), so that whatever f traces or runs is 32-bit throughout."""
+    if dtype == "float64":
+        return f(*args, **(kwargs or {}))
+    with jax.enable_x64(False):
+        args, kwargs = narrowed((args, kwargs or {}))
+        return f(*args, **kwargs)
 
 
 @eqx.filter_jit
@@ -130,19 +136,14 @@ def compile_program(
     program's inputs; every other leaf is static, and functions among them must be jaxquad's own to be saved.
 
     dtype "float32" ([simulation] dtype) traces and runs the program with JAX's 64-bit types off, on its inputs
-    narrowed (narrowed), so that every constant and intermediate is 32-bit too; its results are float32.
+    narrowed (in_dtype), so that every constant and intermediate is 32-bit too; its results are float32.
 
     Without a folder (or with arguments that cannot be saved) the program is kept in this process only, by jit's
     own cache, so that a second call with the same structure and static values compiles nothing. An interrupt
     during the compile is raised when it ends (jaxquad.core.interrupts.deferred).
     """
-    kwargs = kwargs or {}
-    if dtype == "float32":
-        with jax.enable_x64(False):
-            fn, args, kwargs = narrowed((fn, args, kwargs))
-            c = _compile_program(fn, args, kwargs, folder)
-        return Compiled(c._call, c._bound, c.timing, x64=False)
-    return _compile_program(fn, args, kwargs, folder)
+    c = in_dtype(dtype, _compile_program, (fn, args, kwargs or {}, folder))
+    return Compiled(c._call, c._bound, c.timing, dtype)
 
 
 def _compile_program(fn: Callable, args: tuple, kwargs: dict, folder: str | os.PathLike | None) -> Compiled:

@@ -15,7 +15,7 @@ import jax
 from jaxquad.control.formation import FormationController
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.parallel import sharded_vmap
-from jaxquad.core.programs import narrowed
+from jaxquad.core.programs import in_dtype
 from jaxquad.model.dynamics import PlantState
 from jaxquad.sim.arguments import check_gains, check_states
 from jaxquad.sim.loop import Loop
@@ -85,7 +85,7 @@ def _checked(controller, params: LoopParams, x0: PlantState, batched: bool, para
 def _edge(batched: bool) -> Callable:
     """The public function of a jitted one: its controller, params and x0 checked (_checked) before the call and
     before `.lower(...)`, so that a wrong argument is named before JAX traces anything; with [simulation] dtype
-    float32, traced and run on its arguments narrowed with JAX's 64-bit types off (compile_program)."""
+    float32, traced and run on its arguments narrowed with JAX's 64-bit types off (in_dtype)."""
 
     def wrap(jitted):
         signature = inspect.signature(jitted)
@@ -93,11 +93,7 @@ def _edge(batched: bool) -> Callable:
         def edge(method, args, kwargs):
             a = signature.bind(*args, **kwargs).arguments
             _checked(a["controller"], a["params"], a["x0"], batched, bool(a.get("params_batched", False)))
-            if a["sim"].dtype == "float64":
-                return method(*args, **kwargs)
-            with jax.enable_x64(False):
-                args, kwargs = narrowed((args, kwargs))
-                return method(*args, **kwargs)
+            return in_dtype(a["sim"].dtype, method, args, kwargs)
 
         @functools.wraps(jitted)
         def call(*args, **kwargs):
