@@ -33,6 +33,7 @@ TITLES = {
     "(`identification.py`)",
     "field": "The closed-loop vector field, part by part (`field.py`)",
     "ladder": "The scaling ladder: gradient methods against CMA-ES and sep-CMA-ES as d grows (`ladder.py`)",
+    "parametrization": "What a larger θ buys: schedules, each drone's gains, the estimator (`parametrization.py`)",
 }
 PROVENANCE = ("date", "machine", "device", "device_count", "jax")
 """What common.provenance() adds to every document."""

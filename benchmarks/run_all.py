@@ -12,7 +12,7 @@ earlier, interrupted run instead of running them again.
 
     python benchmarks/run_all.py [--quick] [--peers] [--peer-duration S] [--only rollout tuning gradients sampled sweep
                                  compile jets convergence tuners formation identification
-                                 field ladder]
+                                 field ladder parametrization]
                                  [--resume] [--update] [--out benchmarks/results.json]
 """
 
@@ -39,6 +39,7 @@ SCRIPTS = (
     "identification",
     "field",
     "ladder",
+    "parametrization",
 )
 PEER_ENV = os.path.join(HERE, ".peers")
 PEER_PACKAGES = ("torch==2.13.0", "rotorpy==3.0.0", "roma==1.8.0", "torchdiffeq==0.2.5")

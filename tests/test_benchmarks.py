@@ -210,3 +210,23 @@ def test_gradients_benchmark_quick(tmp_path):
     (quality,) = doc["quality"]
     assert quality["cos_fd"] > 0.99 and 0.5 <= quality["descent_ratio_0.001"] <= 2.0
     assert doc["verdicts"]
+
+
+@pytest.mark.slow
+def test_parametrization_benchmark_quick(tmp_path):
+    """The circle's pair (a schedule of 2 knots against constant gains, 2 adam steps): both sides from the same start
+    on the same validation batch, their dimensions, the claim, the curves and the figure."""
+    out = tmp_path / "parametrization.json"
+    doc = _script("parametrization").main(["--quick", "--out", str(out)])
+    assert json.loads(out.read_text())["claims"] == json.loads(json.dumps(doc["claims"]))
+    rows = doc["summary"]
+    assert [(r["case"], r["side"], r["d"]) for r in rows] == [
+        ("circle", "constant gains", 12),
+        ("circle", "schedule, 2 knots", 15),
+    ]
+    assert rows[0]["start_objective"] == rows[1]["start_objective"]
+    assert all(r["tuned_objective"] <= r["start_objective"] and r["steps"] == 2 for r in rows)
+    (claim,) = doc["claims"]
+    assert claim["holds"] == (rows[1]["tuned_objective"] <= rows[0]["tuned_objective"])
+    assert len(json.loads((tmp_path / "parametrization-curves.json").read_text())["curves"]) == 2
+    assert (tmp_path / "parametrization.png").stat().st_size > 10_000

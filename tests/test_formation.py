@@ -179,31 +179,34 @@ def test_coupling_lowers_the_formation_error_of_distinct_drones():
 def test_the_formation_objective_gradient_in_k_c_and_k_cv_matches_central_differences():
     """The formation objective is, per member, the mean over the drones of their J (trapezoid mean error + w times
     the settling surrogate) plus formation_weight times the time-averaged formation error, written out here in numpy
-    from each member's own rollout; its gradient in the coupling gains matches central differences."""
+    from each member's own rollout; its gradient in the coupling gains matches central differences. Each member's
+    mean_formation_error, which the validation reports, is the same time average."""
     from jaxquad.studies.tuning.objective import settling_surrogate
 
     sc = load("formation-distinct-4", [*RK4, "simulation.duration=2.0"])
     cfg = sc.tuning({"tune": ["k_c", "k_cv"], "formation_weight": 1.0, "batch": 2})
     objective, batch = make_objective(sc, cfg), draw_batch(sc, cfg, 2, 0)
-    value_and_grad = jax.jit(jax.value_and_grad(lambda theta: objective(theta, batch)[0]))  # one program for all
+    value_and_grad = jax.jit(jax.value_and_grad(lambda theta: objective(theta, batch), has_aux=True))  # one program
     theta = objective.gain_map.theta0()
-    J, grad = value_and_grad(theta)
+    (J, members), grad = value_and_grad(theta)
 
     def average(ts, y):
         return np.trapezoid(np.asarray(y), np.asarray(ts), axis=0) / float(ts[-1] - ts[0])
 
-    by_hand = []
+    by_hand, formation = [], []
     for b in range(2):
         run = rollout(objective.loop, objective.params, drone(batch.x0, b), keep_states=False)
         e = run.series.position_error
         S = [float(settling_surrogate(run.ts, e[:, i], width=objective.settling_width)) for i in range(e.shape[1])]
         drones = average(run.ts, e) + cfg.settling_weight * np.asarray(S)
-        by_hand.append(np.mean(drones) + cfg.formation_weight * average(run.ts, run.formation.formation_error))
-    assert e.shape[1] == 4
+        formation.append(average(run.ts, run.formation.formation_error))
+        by_hand.append(np.mean(drones) + cfg.formation_weight * formation[-1])
+    assert e.shape[1] == 4 and min(formation) > 1e-3
     np.testing.assert_allclose(float(J), np.mean(by_hand), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(members["mean_formation_error"]), formation, rtol=1e-12)
     h = 1e-5
     for name in ("k_c", "k_cv"):
-        up, down = (value_and_grad({**theta, name: theta[name] + s})[0] for s in (h, -h))
+        up, down = (value_and_grad({**theta, name: theta[name] + s})[0][0] for s in (h, -h))
         assert np.isfinite(float(grad[name])) and abs(float(grad[name])) > 1e-4
         np.testing.assert_allclose(float(grad[name]), float((up - down) / (2 * h)), rtol=1e-6)
 

@@ -56,6 +56,9 @@ EFFORT_METRICS = (
 )
 """The engineer's metrics it reports beside them (jaxquad.sim.metrics.Metrics; rms_torque and peak_torque per axis):
 the efforts and, last, the horizontal drift at the end; the validation's tables show them."""
+FORMATION_METRICS = ("mean_formation_error",)
+"""A formation's own figure beside them: its time-averaged formation error (jaxquad.sim.metrics.FormationMetrics),
+the objective's formation term without its weight."""
 
 
 def cvar(J, alpha: float):
@@ -181,7 +184,7 @@ class Objective(eqx.Module):
             assert isinstance(loop, SampledLoop)  # the estimator's constants are tunable with the Mambo's sensors only
             loop = eqx.tree_at(lambda lp: lp.hardware.estimator, loop, estimator)
         run = rollout(loop, params, x0, c0=c0, key=key, keep_states=False)
-        m = run.metrics
+        m, extra = run.metrics, {}
         if run.formation is None:
             surrogate = settling_surrogate(run.ts, run.series.position_error, width=self.settling_width)
             raw = m.mean_position_error + self.settling_weight * surrogate
@@ -191,11 +194,11 @@ class Objective(eqx.Module):
                 run.series.position_error
             )
             shape = self.formation_weight * run.formation.mean_formation_error
+            extra["mean_formation_error"] = run.formation.mean_formation_error
             raw = jnp.mean(m.mean_position_error + self.settling_weight * surrogate) + shape
             true = jnp.mean(m.mean_position_error + self.settling_weight * m.settling_time) + shape
             m, surrogate = pooled(m), jnp.max(surrogate)
         penalty = jnp.asarray(self.divergence_penalty, raw.dtype)
-        extra = {}
         if residuals:
             assert run.formation is None  # lm refuses formations (jaxquad.studies.tuning.config)
             r = residual_form(run.ts, run.series.position_error, self.settling_weight * surrogate)
