@@ -1,5 +1,5 @@
-"""What every benchmark script shares: best-of timing, a pytree cast to a dtype, the device description and the
-results file."""
+"""What every benchmark script shares: best-of timing, a pytree cast to a dtype, a tuning problem's dimension, the
+device description and the results file."""
 
 from __future__ import annotations
 
@@ -25,6 +25,14 @@ def save_figure(fig, path: str) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=100)
     print(f"wrote {path}")
+
+
+def dimension(scenario, section: dict) -> int:
+    """d of a tuning problem: the entries of theta that `tune` moves on the scenario under the [tuning] section."""
+    from jaxquad.studies.tuning import make_objective
+
+    theta = make_objective(scenario, scenario.tuning(section)).gain_map.theta0()
+    return int(sum(jnp.size(x) for x in jax.tree.leaves(theta)))
 
 
 def time_best(fn, repeats: int) -> float:

@@ -42,11 +42,11 @@ import numpy as np
 
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
 from jaxquad.app.scenario import load
-from jaxquad.studies.tuning import make_objective, tune
+from jaxquad.studies.tuning import tune
 from jaxquad.studies.tuning.config import GRADIENT_METHODS
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
-from common import save_figure, write_results  # noqa: E402
+from common import dimension, save_figure, write_results  # noqa: E402
 from parametrization import ESTIMATOR, FORMATION  # noqa: E402
 from tuners import QUICK, VALIDATE_EVERY, curve, incumbent, reached  # noqa: E402
 
@@ -120,7 +120,7 @@ def fly(rung: str, method: str, seed: int, budget_s: float, extra: list[str], co
         "rung": rung,
         "preset": preset,
         "knots": None if rung in PROBLEMS else int(rung.removeprefix("knots-")),
-        "d": int(sum(np.size(x) for x in jax.tree.leaves(make_objective(sc, sc.tuning(cfg)).gain_map.theta0()))),
+        "d": dimension(sc, cfg),
         "method": method,
         "seed": seed,
         "budget_s": budget_s,

@@ -35,10 +35,10 @@ import numpy as np
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
 from jaxquad.app.scenario import load
 from jaxquad.app.tuning_report import FLOORS
-from jaxquad.studies.tuning import make_objective, tune
+from jaxquad.studies.tuning import tune
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
-from common import save_figure, write_results  # noqa: E402
+from common import dimension, save_figure, write_results  # noqa: E402
 from tuners import QUICK, curve  # noqa: E402
 
 SCHEDULE = {"gains": ["k_rho", "k_nu", "k0"], "knots": 16, "over": "phase"}
@@ -106,14 +106,12 @@ def fly(case: str, side: int, quick: bool) -> dict:
     t0 = time.perf_counter()
     result = tune(sc, section, progress=False)
     v = result.validation
-    obj = make_objective(sc, sc.tuning(section))
     return {
         "case": case,
         "preset": preset,
-        "overrides": extra,
         "side": SIDES[kind][side]
         + (f", {section['gain_schedule']['knots']} knots" if "gain_schedule" in section else ""),
-        "d": int(sum(np.size(x) for x in jax.tree.leaves(obj.gain_map.theta0()))),
+        "d": dimension(sc, section),
         "steps": result.steps_done,
         "train_s": result.budget["seconds"],
         "compile_s": result.timing["compile_s"],
@@ -212,7 +210,7 @@ def main(argv=None) -> dict:
         "method": "adam",
         "seed": 0,
         "validation_seed": 1,
-        "summary": [{k: v for k, v in r.items() if k not in ("curve", "overrides")} for r in runs],
+        "summary": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
         "claims": found,
     }
     write_results(doc, args.out)
