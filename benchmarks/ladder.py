@@ -48,7 +48,7 @@ from jaxquad.studies.tuning.config import GRADIENT_METHODS
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import dimension, save_figure, write_results  # noqa: E402
 from parametrization import ESTIMATOR, FORMATION  # noqa: E402
-from tuners import QUICK, VALIDATE_EVERY, curve, incumbent, reached  # noqa: E402
+from tuners import QUICK, VALIDATE_EVERY, curve, incumbent, reached, spent  # noqa: E402
 
 PRESET = "tune-sf"
 SCHEDULED = ("k_rho", "k_nu", "k0")
@@ -74,6 +74,11 @@ def family_rung(knots: int) -> str:
     return f"knots-{knots}"
 
 
+def knots_of(rung: str) -> int | None:
+    """The family rung's K (None: a problem)."""
+    return None if rung in PROBLEMS else int(rung.removeprefix("knots-"))
+
+
 def rung_of(r: dict) -> str:
     """A run's, row's or claim's rung (documents written before the problems name the family's by knots alone)."""
     return r.get("rung") or family_rung(r["knots"])
@@ -86,7 +91,7 @@ def rung_problem(rung: str, extra: list[str]) -> tuple[str, list[str], dict]:
         if rung == "estimator":
             settings = {**settings, "tune": [*load(preset, own).tuning({}).tuned, *ESTIMATOR]}
         return preset, own, settings
-    knots = int(rung.removeprefix("knots-"))
+    knots = knots_of(rung)
     return (
         PRESET,
         extra,
@@ -115,20 +120,17 @@ def fly(rung: str, method: str, seed: int, budget_s: float, extra: list[str], co
     cfg = section(method, seed, budget_s, settings)
     t0 = time.perf_counter()
     result = tune(sc, cfg, progress=False)
-    v = result.validation
+    used, v = spent(result, t0), result.validation
     return {
         "rung": rung,
         "preset": preset,
-        "knots": None if rung in PROBLEMS else int(rung.removeprefix("knots-")),
+        "knots": knots_of(rung),
         "d": dimension(sc, cfg),
         "method": method,
         "seed": seed,
         "budget_s": budget_s,
-        "steps": result.steps_done,
-        "rollouts": result.budget["rollouts"],
-        "train_s": result.budget["seconds"],
-        "compile_s": result.timing["compile_s"] if cold else None,
-        "command_s": time.perf_counter() - t0,
+        **used,
+        "compile_s": used["compile_s"] if cold else None,
         "start_objective": v["initial"]["objective"],
         "final_objective": v["tuned"]["objective"],
         "worse_than_start": v["tuned"]["objective"] > v["initial"]["objective"],
@@ -286,7 +288,7 @@ def merged(runs: list[dict], out: str, curves_path: str, budget: float) -> tuple
 
 def order(rung: str) -> tuple:
     """The family by K, then the problems."""
-    return (1, list(PROBLEMS).index(rung)) if rung in PROBLEMS else (0, int(rung.removeprefix("knots-")))
+    return (1, list(PROBLEMS).index(rung)) if rung in PROBLEMS else (0, knots_of(rung))
 
 
 def main(argv=None) -> dict:

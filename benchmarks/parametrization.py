@@ -39,7 +39,7 @@ from jaxquad.studies.tuning import tune
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
 from common import dimension, save_figure, write_results  # noqa: E402
-from tuners import QUICK, curve  # noqa: E402
+from tuners import QUICK, curve, spent  # noqa: E402
 
 SCHEDULE = {"gains": ["k_rho", "k_nu", "k0"], "knots": 16, "over": "phase"}
 ESTIMATOR = (
@@ -105,17 +105,14 @@ def fly(case: str, side: int, quick: bool) -> dict:
         jax.clear_caches()  # every side compiles as a user's first command does
     t0 = time.perf_counter()
     result = tune(sc, section, progress=False)
-    v = result.validation
+    used, v = spent(result, t0), result.validation
     return {
         "case": case,
         "preset": preset,
         "side": SIDES[kind][side]
         + (f", {section['gain_schedule']['knots']} knots" if "gain_schedule" in section else ""),
         "d": dimension(sc, section),
-        "steps": result.steps_done,
-        "train_s": result.budget["seconds"],
-        "compile_s": result.timing["compile_s"],
-        "command_s": time.perf_counter() - t0,
+        **used,
         **{f"start_{k}": v["initial"].get(k) for k in FIGURES if k in v["initial"]},
         **{f"tuned_{k}": v["tuned"].get(k) for k in FIGURES if k in v["tuned"]},
         "best_step": result.selection["best_step"],

@@ -138,17 +138,13 @@ def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float, c
     }
     t0 = time.perf_counter()
     result = tune(sc, section, progress=False)
-    v = result.validation
+    used, v = spent(result, t0), result.validation
     return {
         "preset": preset,
         "method": label,
         "seed": seed,
         "budget_s": budget_s,
-        "steps": result.steps_done,
-        "rollouts": result.budget["rollouts"],
-        "train_s": result.budget["seconds"],
-        "compile_s": result.timing["compile_s"],
-        "command_s": time.perf_counter() - t0,
+        **used,
         "stopped_by": result.budget["stopped_by"],
         "start_objective": v["initial"]["objective"],
         "final_objective": v["tuned"]["objective"],
@@ -163,6 +159,18 @@ def fly(preset: str, label: str, seed: int, extra: list[str], budget_s: float, c
         "infeasible": result.proposals["infeasible"],
         "nan": result.proposals["nan"],
         "curve": curve(result),
+    }
+
+
+def spent(result, t0: float) -> dict:
+    """What a tuning run spent: its steps, training rollouts and seconds, its compile seconds, and the command's
+    wall time since t0 (perf_counter)."""
+    return {
+        "steps": result.steps_done,
+        "rollouts": result.budget["rollouts"],
+        "train_s": result.budget["seconds"],
+        "compile_s": result.timing["compile_s"],
+        "command_s": time.perf_counter() - t0,
     }
 
 

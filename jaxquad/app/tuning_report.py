@@ -14,7 +14,7 @@ from jaxquad.sim.settings import LoopParams
 from jaxquad.studies.tuning.batches import draw_batch
 from jaxquad.studies.tuning.config import PLANT_SPREADS, TuningConfig
 from jaxquad.studies.tuning.evaluation import evaluate_gains
-from jaxquad.studies.tuning.objective import EFFORT_METRICS, FORMATION_METRICS, make_objective
+from jaxquad.studies.tuning.objective import REPORTED_METRICS, make_objective
 from jaxquad.studies.tuning.result import TuningResult
 
 VALIDATION_KEYS = (
@@ -26,8 +26,7 @@ VALIDATION_KEYS = (
     "settling_time",
     "max_position_error",
     "diverged",
-    *EFFORT_METRICS,
-    *FORMATION_METRICS,
+    *REPORTED_METRICS,
 )
 """The rows of the validation tables (the effort metrics and a formation's error where the document has them)."""
 NOMINAL_SPREADS = tuple(k for k in PLANT_SPREADS if k != "noise")

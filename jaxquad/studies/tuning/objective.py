@@ -56,9 +56,12 @@ EFFORT_METRICS = (
 )
 """The engineer's metrics it reports beside them (jaxquad.sim.metrics.Metrics; rms_torque and peak_torque per axis):
 the efforts and, last, the horizontal drift at the end; the validation's tables show them."""
-FORMATION_METRICS = ("mean_formation_error",)
-"""A formation's own figure beside them: its time-averaged formation error (jaxquad.sim.metrics.FormationMetrics),
-the objective's formation term without its weight."""
+FORMATION_FIGURES = ("mean_formation_error",)
+"""A formation's own figures beside them (jaxquad.sim.metrics.FormationMetrics): its time-averaged formation error,
+the objective's formation term without its weight. Not the sweep's min_distance (jaxquad.studies.sweep
+.FORMATION_METRICS), whose batch mean would mean nothing."""
+REPORTED_METRICS = (*EFFORT_METRICS, *FORMATION_FIGURES)
+"""What a validation reports beside MEMBER_METRICS, those of them that its run has."""
 
 
 def cvar(J, alpha: float):
@@ -194,7 +197,7 @@ class Objective(eqx.Module):
                 run.series.position_error
             )
             shape = self.formation_weight * run.formation.mean_formation_error
-            extra["mean_formation_error"] = run.formation.mean_formation_error
+            extra = {k: getattr(run.formation, k) for k in FORMATION_FIGURES}
             raw = jnp.mean(m.mean_position_error + self.settling_weight * surrogate) + shape
             true = jnp.mean(m.mean_position_error + self.settling_weight * m.settling_time) + shape
             m, surrogate = pooled(m), jnp.max(surrogate)

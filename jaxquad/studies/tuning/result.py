@@ -14,14 +14,7 @@ from jaxquad.sim.metrics import over_survivors
 from jaxquad.studies.problem import Problem
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.gain_map import gain_table
-from jaxquad.studies.tuning.objective import (
-    EFFORT_METRICS,
-    FORMATION_METRICS,
-    MEMBER_METRICS,
-    Objective,
-    TuningBatch,
-    cvar,
-)
+from jaxquad.studies.tuning.objective import MEMBER_METRICS, REPORTED_METRICS, Objective, TuningBatch, cvar
 
 RISK_FIGURES = {"mean": "objective", "cvar": "objective_cvar", "worst": "objective_worst"}
 """[tuning] risk -> the batch figure it is (batch_figures)."""
@@ -29,8 +22,8 @@ RISK_FIGURES = {"mean": "objective", "cvar": "objective_cvar", "worst": "objecti
 
 def batch_figures(per_member: dict, alpha: float) -> dict:
     """Batch figures: the mean objective over all members, their CVaR at alpha and their largest; position error,
-    settling times, largest error, the effort metrics (EFFORT_METRICS) and a formation's error (FORMATION_METRICS)
-    over the members that did not diverge; the diverged count."""
+    settling times, largest error, the effort metrics and a formation's error (REPORTED_METRICS, those present) over
+    the members that did not diverge; the diverged count."""
     m = {k: np.asarray(v) for k, v in per_member.items()}
     d = m["diverged"]
     return {
@@ -43,7 +36,7 @@ def batch_figures(per_member: dict, alpha: float) -> dict:
         "settling_surrogate": over_survivors(m["settling_surrogate"], d),
         "max_position_error": over_survivors(m["max_position_error"], d, np.max),
         "diverged": int(np.sum(d)),
-    } | {k: _effort(m[k], d) for k in (*EFFORT_METRICS, *FORMATION_METRICS) if k in m}
+    } | {k: _effort(m[k], d) for k in REPORTED_METRICS if k in m}
 
 
 def _effort(values: np.ndarray, diverged: np.ndarray):
@@ -267,11 +260,7 @@ class TuningResult:
                 "programs": {name: p.timing.as_dict() for name, p in programs.items()},
             },
             per_member={
-                k: {
-                    n: np.asarray(v[n]).tolist()
-                    for n in (*MEMBER_METRICS, *EFFORT_METRICS, *FORMATION_METRICS)
-                    if n in v
-                }
+                k: {n: np.asarray(v[n]).tolist() for n in (*MEMBER_METRICS, *REPORTED_METRICS) if n in v}
                 for k, v in (("initial", validation.initial), ("tuned", tuned))
             },
             method=cfg.method,
