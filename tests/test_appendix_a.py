@@ -11,7 +11,7 @@ from jaxquad.core import so3
 from jaxquad.core.jets import flow_derivatives, time_derivatives
 from jaxquad.model.dynamics import thrust_direction_and_magnitude
 from jaxquad.model.params import mambo
-from jaxquad.model.reference import Circle, Reference, reference_state, thrust_min
+from jaxquad.model.reference import Circle, Reference, minimal_rotation, reference_state, thrust_min
 from jaxquad.model.sensors import Measurement
 
 from . import appendix_a
@@ -175,7 +175,7 @@ def test_plant_coordinate_chain_agrees_for_any_omega_dot():
         return ctrl.error_state(reference_state(reference.path, model, y_.t), y_)
 
     def R_d(y_):
-        return ctrl.desired_rotation(ControlArgs(gains, model, reference), error_state(y_))
+        return minimal_rotation(ctrl.desired_direction(ControlArgs(gains, model, reference), error_state(y_)))
 
     def rates(omega_dot):
         def flow(y_):

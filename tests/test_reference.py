@@ -16,6 +16,8 @@ from jaxquad.model.reference import (
     hover,
     lemniscate,
     make_reference,
+    minimal_rotation,
+    minimal_rotation_rates,
     reference_kinematics,
     reference_state,
     reference_torque,
@@ -83,6 +85,28 @@ def test_omega_r_is_3_14_and_vee_of_R_r_dot(path):
     g, m, J = float(model.g), float(model.m), np.asarray(model.J)
     np.testing.assert_allclose(p2, g * np.eye(3)[2] - R_r[:, :, 2] * ref.f_r[:, None] / m, atol=1e-13)
     np.testing.assert_allclose(tau, ref.omega_r_dot @ J.T - np.cross(ref.omega_r @ J.T, ref.omega_r), atol=1e-18)
+
+
+def test_minimal_rotation_rates_equal_nested_jvps_through_R():
+    """(3.14), (3.15) in closed form against their autodiff oracle, vee(R^T R') and vee(R^T R'') by nested jvps
+    through the nine entries of R(b(t)) = (3.11), on 200 random unit-vector jets b = F/|F| (tilts up to 80 degrees)."""
+    rng = np.random.default_rng(3)
+    F0 = rng.normal(size=(200, 3)) * [1.0, 1.0, 0.3] + [0.0, 0.0, 1.0]
+    F0[:, 2] = np.maximum(F0[:, 2], 0.18 * np.linalg.norm(F0[:, :2], axis=1))
+    F1, F2 = rng.normal(size=(200, 3)) * 3.0, rng.normal(size=(200, 3)) * 10.0
+
+    @jax.jit
+    @jax.vmap
+    def both(F0, F1, F2):
+        b_of = lambda t: (lambda F: F / jnp.linalg.norm(F))(F0 + t * F1 + 0.5 * t * t * F2)  # noqa: E731
+        b, b1, b2 = time_derivatives(b_of, jnp.zeros(()), 2)
+        R, dR, ddR = time_derivatives(lambda t: minimal_rotation(b_of(t)), jnp.zeros(()), 2)
+        return minimal_rotation_rates(b, b1, b2), (so3.vee(R.T @ dR), so3.vee(R.T @ ddR))
+
+    (omega, omega_dot), (oracle, oracle_dot) = both(*map(jnp.asarray, (F0, F1, F2)))
+    assert float(jnp.max(jnp.abs(oracle_dot))) > 10.0  # the draws exercise the second derivative
+    np.testing.assert_allclose(omega, oracle, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(oracle))))
+    np.testing.assert_allclose(omega_dot, oracle_dot, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(oracle_dot))))
 
 
 def test_reference_state_at_t0_matches_reference_values(thesis_reference):

@@ -3,7 +3,8 @@
 Translation (5.3)-(5.8): a saturated PD on the estimates rho_e_hat, nu_e_hat of a double-filtered observer.
 Attitude (5.12)-(5.24): a combined controller/observer on SO(3) whose estimates R_hat, omega_hat track Q = R_r^T R and
 w = omega - Q^T omega_r; the torque (5.22) uses omega_hat, never the gyro directly.
-omega_d and omega_d' are total time derivatives by jax.jvp of R_d along the estimator ODE the controller integrates.
+omega_d and omega_d' follow by (4.22), (4.30) from f_d' and f_d'', total time derivatives by jax.jvp of f_d along the
+estimator ODE the controller integrates.
 Optionally with integral action on the measured position error (jaxquad.control.integral).
 Readings of the thesis follow docs/model.md sections 5 and 9.
 """
@@ -29,10 +30,10 @@ from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, 
 from jaxquad.core import so3
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.jets import flow_derivatives
-from jaxquad.core.so3 import newton_schulz, skew, vee
+from jaxquad.core.so3 import newton_schulz, skew
 from jaxquad.model.dynamics import E3
 from jaxquad.model.initial_conditions import ball
-from jaxquad.model.reference import ReferenceState, minimal_rotation, reference_state
+from jaxquad.model.reference import ReferenceState, minimal_rotation, minimal_rotation_rates, reference_state
 from jaxquad.model.sensors import Measurement
 
 Array = jax.Array
@@ -352,10 +353,10 @@ class OutputFeedback(Controller):
 
         return flow
 
-    def desired_rotation(self, args: ControlArgs, s: FilterState) -> Array:
-        """(4.19)/(4.20) with u from the estimates: R_d = (3.11) of f_d = (f_r e3 + m u)/f."""
+    def desired_direction(self, args: ControlArgs, s: FilterState) -> Array:
+        """(4.19) with u from the estimates: f_d = (f_r e3 + m u)/f, whose (3.11) is R_d (4.20)."""
         F = self._thrust_vector(args, s)[1]
-        return minimal_rotation(F / jnp.linalg.norm(F))
+        return F / jnp.linalg.norm(F)
 
     def law(self, args: ControlArgs, y: Measurement, c: EstimatorState | None = None) -> OutputFeedbackLaw:
         """All quantities of the control law from a measurement (rho, R, omega; y.nu is never read)."""
@@ -378,14 +379,11 @@ class OutputFeedback(Controller):
         )
         u, F = self._thrust_vector(args, s)
         f = jnp.linalg.norm(F)
-        R_d, dR_d, ddR_d = flow_derivatives(
-            lambda s_: self.desired_rotation(args, s_),
-            s,
-            self.filter_flow(args, ref, Q, y.omega),
-            2,
+        f_d, f_d_dot, f_d_ddot = flow_derivatives(
+            lambda s_: self.desired_direction(args, s_), s, self.filter_flow(args, ref, Q, y.omega), 2
         )
-        omega_d = vee(R_d.T @ dR_d)
-        omega_d_dot = vee(R_d.T @ ddR_d)
+        R_d = minimal_rotation(f_d)
+        omega_d, omega_d_dot = minimal_rotation_rates(f_d, f_d_dot, f_d_ddot)  # (4.22), (4.30)
         J = model.J
         V = self.directions.astype(Q.dtype)  # rows v_i
         R_e = R_d @ Q.T  # (5.12)

@@ -2,7 +2,8 @@
 optionally with integral action on the position error (jaxquad.control.integral).
 
 The feed-forward omega_d, omega_d' needs f_d' and f_d'' (Appendix A, (A.3)-(A.19)); here they are total time
-derivatives by jax.jvp of the controller's own R_d along its own nominal model (3.24) evaluated at what it measures.
+derivatives by jax.jvp of the controller's own f_d along its own nominal model (3.24) evaluated at what it measures,
+and omega_d, omega_d' follow from them in closed form, (4.22) and (4.30).
 """
 
 from __future__ import annotations
@@ -28,10 +29,9 @@ from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, 
 from jaxquad.control.schedule import GainSchedule
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.jets import flow_derivatives
-from jaxquad.core.so3 import vee
 from jaxquad.model.dynamics import E3
 from jaxquad.model.params import QuadrotorModel, mambo
-from jaxquad.model.reference import ReferenceState, minimal_rotation, reference_state
+from jaxquad.model.reference import ReferenceState, minimal_rotation, minimal_rotation_rates, reference_state
 from jaxquad.model.sensors import Measurement
 
 Array = jax.Array
@@ -245,10 +245,10 @@ class StateFeedback(Controller):
 
         return flow
 
-    def desired_rotation(self, args: ControlArgs, z: ErrorState) -> Array:
-        """(4.19)/(4.20): R_d = (3.11) with r replaced by f_d = (f_r e3 + m u)/f."""
+    def desired_direction(self, args: ControlArgs, z: ErrorState) -> Array:
+        """(4.19): f_d = (f_r e3 + m u)/f, the unit vector whose (3.11) is R_d (4.20)."""
         F = self.thrust_at(args, z)[1]
-        return minimal_rotation(F / jnp.linalg.norm(F))
+        return F / jnp.linalg.norm(F)
 
     def error_state(
         self,
@@ -298,14 +298,11 @@ class StateFeedback(Controller):
         Q = ref.R_r.T @ y.R
         u, F = self.thrust_at(args, z)
         f = jnp.linalg.norm(F)
-        R_d, dR_d, ddR_d = flow_derivatives(
-            lambda z_: self.desired_rotation(args, z_),
-            z,
-            self.error_flow(args, ref, Q, y.omega),
-            2,
+        f_d, f_d_dot, f_d_ddot = flow_derivatives(
+            lambda z_: self.desired_direction(args, z_), z, self.error_flow(args, ref, Q, y.omega), 2
         )
-        omega_d = vee(R_d.T @ dR_d)
-        omega_d_dot = vee(R_d.T @ ddR_d)  # R_d'^T R_d' is symmetric: vee drops it
+        R_d = minimal_rotation(f_d)
+        omega_d, omega_d_dot = minimal_rotation_rates(f_d, f_d_dot, f_d_ddot)  # (4.22), (4.30)
         R_e = R_d.T @ Q
         omega_e = y.omega - Q.T @ ref.omega_r - R_e.T @ omega_d
         J, w = args.model.J, y.omega
@@ -329,7 +326,7 @@ class StateFeedback(Controller):
             nu_e=z.nu_e,
             u=u,
             f=f,
-            f_d=F / f,
+            f_d=f_d,
             R_d=R_d,
             omega_d=omega_d,
             omega_d_dot=omega_d_dot,

@@ -16,7 +16,7 @@ import numpy as np
 
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.jets import flow_derivatives, time_derivatives
-from jaxquad.core.so3 import skew, vee
+from jaxquad.core.so3 import skew
 from jaxquad.model.dynamics import thrust_direction_and_magnitude
 from jaxquad.model.feasibility import MARGIN, Extremes, sampled_extremes
 from jaxquad.model.params import QuadrotorModel
@@ -288,6 +288,24 @@ def minimal_rotation(b: Array) -> Array:
     )
 
 
+def minimal_rotation_rates(b: Array, b_dot: Array, b_ddot: Array) -> tuple[Array, Array]:
+    """(3.14), (3.15): omega = vee(R^T R') and omega' of R = (3.11) along a unit vector's jet (b, b', b''), in closed
+    form (as (4.22), (4.30) with b = f_d). The same numbers as nested jvps through R's nine entries (to rounding;
+    tests/test_reference.py), at about half the field's cost (docs/architecture.md, the field)."""
+    q = 1.0 + b[2]
+    omega = jnp.stack(
+        [-b_dot[1] + b[1] * b_dot[2] / q, b_dot[0] - b[0] * b_dot[2] / q, (b[1] * b_dot[0] - b[0] * b_dot[1]) / q]
+    )
+    omega_dot = jnp.stack(
+        [
+            -b_ddot[1] + (b_dot[1] * b_dot[2] + b[1] * b_ddot[2]) / q - b[1] * b_dot[2] ** 2 / q**2,
+            b_ddot[0] - (b_dot[0] * b_dot[2] + b[0] * b_ddot[2]) / q + b[0] * b_dot[2] ** 2 / q**2,
+            (b[1] * b_ddot[0] - b[0] * b_ddot[1]) / q - (b[1] * b_dot[0] - b[0] * b_dot[1]) * b_dot[2] / q**2,
+        ]
+    )
+    return omega, omega_dot
+
+
 class ReferenceState(eqx.Module):
     """The reference trajectory at one time: (3.7)-(3.15), all derivatives by autodiff."""
 
@@ -332,23 +350,20 @@ def reference_kinematics(path: PathFunction, model: QuadrotorModel, t: Array) ->
 def reference_state(path: PathFunction, model: QuadrotorModel, t: Array) -> ReferenceState:
     """The reference state (3.9)-(3.15) at time t.
 
-    rho_r and its first four derivatives come from nested jax.jvp in t. R_r and f_r depend on t only through
-    p2 = rho_r'', so their first two derivatives are jvps along (p2, p3)' = (p3, p4).
+    rho_r and its first four derivatives come from nested jax.jvp in t. r and f_r depend on t only through
+    p2 = rho_r'', so their first two derivatives are jvps along (p2, p3)' = (p3, p4); omega_r and omega_r' follow from
+    r's by (3.14), (3.15).
     """
     p0, p1, p2, p3, p4 = time_derivatives(path.position, t, 4)
-
-    def attitude_and_thrust(jet):
-        r, f_r = thrust_direction_and_magnitude(model, jet[0])
-        return minimal_rotation(r), f_r
-
-    (R_r, f_r), (dR, df), (ddR, ddf) = flow_derivatives(attitude_and_thrust, (p2, p3), lambda jet: (jet[1], p4), 2)
+    direction_and_thrust = lambda jet: thrust_direction_and_magnitude(model, jet[0])  # noqa: E731
+    (r, f_r), (dr, df), (ddr, ddf) = flow_derivatives(direction_and_thrust, (p2, p3), lambda jet: (jet[1], p4), 2)
+    omega_r, omega_r_dot = minimal_rotation_rates(r, dr, ddr)
     return ReferenceState(
         rho_r=p0,
         rho_r_dot=p1,
-        R_r=R_r,
-        omega_r=vee(R_r.T @ dR),
-        # S(omega_r') = R_r'^T R_r' + R_r^T R_r''; the first term is symmetric, so vee keeps only the second.
-        omega_r_dot=vee(R_r.T @ ddR),
+        R_r=minimal_rotation(r),
+        omega_r=omega_r,
+        omega_r_dot=omega_r_dot,
         f_r=f_r,
         f_r_dot=df,
         f_r_ddot=ddf,
