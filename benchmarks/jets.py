@@ -119,7 +119,7 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--quick", action="store_true", help="a smoke test: state feedback only, few evaluations")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "jets.json"))
     args = ap.parse_args(argv)
-    scenarios = ("thesis-6.1",) if args.quick else ("thesis-6.1", "thesis-6.2")
+    scenarios = ("thesis-6.1-pid",) if args.quick else ("thesis-6.1-pid", "thesis-6.2")  # each law's jvp chain
     B, evaluations, repeats = (8, 10, 1) if args.quick else (256, 2000, 3)
     rows = []
     for scenario in scenarios:

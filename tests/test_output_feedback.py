@@ -220,3 +220,60 @@ def test_the_translational_observer_is_5_5_with_distinct_L1_L2_L3():
     np.testing.assert_allclose(
         z_dot, -S(w, v["z"]) - (L[0] + L[2]) * v["z"] + (L[0] + L[2]) * (v["rho_e"] - v["rho_e_hat"]), rtol=1e-13
     )
+
+
+@pytest.mark.parametrize("overrides", [[], ["controller.saturation='separate'"], ["controller.nuhat_input='actual'"]])
+def test_the_closed_form_chain_equals_nested_jvps(overrides):
+    """The law's closed-form chain along (5.5) (jaxquad.control.chain) against its autodiff oracle at 32 random
+    states and estimates: u, f and f_d by nested jvps of desired_direction along filter_flow (the path integral
+    action takes), R_d's jets by nested jvps through the nine entries of (3.11), omega_d = vee(R_d^T R_d'),
+    omega_d' = vee(R_d^T R_d''): equal to 1e-12 (relative), for each saturation and each nu_e_hat input."""
+    from jaxquad.control.output_feedback import FilterState
+    from jaxquad.core.jets import flow_derivatives
+    from jaxquad.model.dynamics import PlantState
+    from jaxquad.model.reference import minimal_rotation, reference_state
+
+    s = load("thesis-6.2", overrides)
+    p, ctrl = s.params, s.controller
+    args = ControlArgs(p.gains, p.model, p.reference)
+    rng = np.random.default_rng(11)
+    c0 = s.controller_initial
+
+    def draw():
+        x = PlantState(
+            rho=jnp.asarray(rng.normal(size=3)),
+            nu=jnp.asarray(0.5 * rng.normal(size=3)),
+            R=so3.exp(jnp.asarray(0.5 * rng.normal(size=3))),
+            omega=jnp.asarray(rng.normal(size=3)),
+        )
+        c = jax.tree.map(lambda a: a + 0.3 * rng.normal(size=a.shape) if a.shape == (3,) else a, c0)
+        return jnp.asarray(rng.uniform(0.0, 30.0)), x, c
+
+    def both(t, x, c):
+        y = exact_measurement(t, x)
+        ref = reference_state(p.reference.path, p.model, t)
+        Q = ref.R_r.T @ y.R
+        st = FilterState(
+            rho_e_hat=c.rho_e_hat,
+            nu_e_hat=c.nu_e_hat,
+            z=c.z,
+            rho_e=ref.position_error(y.rho),
+            q3=Q[:, 2],
+            omega_r=ref.omega_r,
+            f_r=ref.f_r,
+            f_r_dot=ref.f_r_dot,
+        )
+        flow = ctrl.filter_flow(args, ref, Q, y.omega)
+        u, F = ctrl._thrust_vector(args, st)
+        Rd, dRd, ddRd = flow_derivatives(lambda s_: minimal_rotation(ctrl.desired_direction(args, s_)), st, flow, 2)
+        oracle = dict(u=u, f=jnp.linalg.norm(F), R_d=Rd, omega_d=so3.vee(Rd.T @ dRd), omega_d_dot=so3.vee(Rd.T @ ddRd))
+        law = ctrl.law(args, y, c)
+        return {k: getattr(law, k) for k in oracle}, oracle
+
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    law, oracle = jax.jit(jax.vmap(both))(*(stack(list(v)) for v in zip(*[draw() for _ in range(32)], strict=True)))
+    assert float(jnp.max(jnp.abs(oracle["omega_d_dot"]))) > 1.0  # the draws exercise the second derivative
+    for key, want in oracle.items():
+        err = np.linalg.norm(np.asarray(law[key] - want).reshape(32, -1), axis=1)
+        rel = err / np.maximum(np.linalg.norm(np.asarray(want).reshape(32, -1), axis=1), 1.0)
+        assert rel.max() < 1e-12, f"{key}: the closed form and the nested jvps differ by {rel.max():.3g} (relative)"

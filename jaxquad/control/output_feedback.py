@@ -3,8 +3,8 @@
 Translation (5.3)-(5.8): a saturated PD on the estimates rho_e_hat, nu_e_hat of a double-filtered observer.
 Attitude (5.12)-(5.24): a combined controller/observer on SO(3) whose estimates R_hat, omega_hat track Q = R_r^T R and
 w = omega - Q^T omega_r; the torque (5.22) uses omega_hat, never the gyro directly.
-omega_d and omega_d' follow by (4.22), (4.30) from f_d' and f_d'', total time derivatives by jax.jvp of f_d along the
-estimator ODE the controller integrates.
+omega_d and omega_d' follow by (4.22), (4.30) from f_d' and f_d'', total time derivatives of f_d along the estimator ODE
+the controller integrates: in closed form for the PD law (jaxquad.control.chain), by jax.jvp with integral action.
 Optionally with integral action on the measured position error (jaxquad.control.integral).
 Readings of the thesis follow docs/model.md sections 5 and 9.
 """
@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import ControlArgs, Controller, TrackingErrors, checked_gains
+from jaxquad.control.chain import filter_direction_jet
 from jaxquad.control.integral import (
     DEFAULT_INTEGRAL_LIMIT,
     check_integral,
@@ -377,11 +378,15 @@ class OutputFeedback(Controller):
             f_r_dot=ref.f_r_dot,
             xi=c.xi,
         )
-        u, F = self._thrust_vector(args, s)
-        f = jnp.linalg.norm(F)
-        f_d, f_d_dot, f_d_ddot = flow_derivatives(
-            lambda s_: self.desired_direction(args, s_), s, self.filter_flow(args, ref, Q, y.omega), 2
-        )
+        if c.xi is None:  # the PD law: Appendix A by hand
+            chain = filter_direction_jet(self.separate_saturation, self.actual_nuhat_input, args, ref, s, Q, y.omega)
+            u, f, (f_d, f_d_dot, f_d_ddot) = chain
+        else:
+            u, F = self._thrust_vector(args, s)
+            f = jnp.linalg.norm(F)
+            f_d, f_d_dot, f_d_ddot = flow_derivatives(
+                lambda s_: self.desired_direction(args, s_), s, self.filter_flow(args, ref, Q, y.omega), 2
+            )
         R_d = minimal_rotation(f_d)
         omega_d, omega_d_dot = minimal_rotation_rates(f_d, f_d_dot, f_d_ddot)  # (4.22), (4.30)
         J = model.J

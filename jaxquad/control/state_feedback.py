@@ -1,9 +1,10 @@
 """The state-feedback tracking controller of Section 4: thrust (4.17), desired attitude (4.19)-(4.22), torque (4.29),
 optionally with integral action on the position error (jaxquad.control.integral).
 
-The feed-forward omega_d, omega_d' needs f_d' and f_d'' (Appendix A, (A.3)-(A.19)); here they are total time
-derivatives by jax.jvp of the controller's own f_d along its own nominal model (3.24) evaluated at what it measures,
-and omega_d, omega_d' follow from them in closed form, (4.22) and (4.30).
+The feed-forward omega_d, omega_d' needs f_d' and f_d'' (Appendix A, (A.3)-(A.19)): total time derivatives of the
+controller's own f_d along its own nominal model (3.24) evaluated at what it measures. The PD law takes them in
+closed form (jaxquad.control.chain); with integral action, a formation's coupling or scheduled gains they come by
+jax.jvp, and omega_d, omega_d' follow from them by (4.22) and (4.30).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import ControlArgs, Controller, TrackingErrors, attitude_restoring_term, checked_gains
+from jaxquad.control.chain import error_direction_jet
 from jaxquad.control.coupling import Coupling, coupling_flow, coupling_terms
 from jaxquad.control.integral import (
     DEFAULT_INTEGRAL_LIMIT,
@@ -296,11 +298,15 @@ class StateFeedback(Controller):
         gains = args.gains.at(y.t)
         z = self.error_state(ref, y, self.integral_state(c), coupling, _scheduled(args))
         Q = ref.R_r.T @ y.R
-        u, F = self.thrust_at(args, z)
-        f = jnp.linalg.norm(F)
-        f_d, f_d_dot, f_d_ddot = flow_derivatives(
-            lambda z_: self.desired_direction(args, z_), z, self.error_flow(args, ref, Q, y.omega), 2
-        )
+        if self.integral == "none" and coupling is None and not _scheduled(args):  # the PD law: Appendix A by hand
+            chain = error_direction_jet(self.saturation, args, ref, z.rho_e, z.nu_e, Q, y.omega)
+            u, f, (f_d, f_d_dot, f_d_ddot) = chain
+        else:
+            u, F = self.thrust_at(args, z)
+            f = jnp.linalg.norm(F)
+            f_d, f_d_dot, f_d_ddot = flow_derivatives(
+                lambda z_: self.desired_direction(args, z_), z, self.error_flow(args, ref, Q, y.omega), 2
+            )
         R_d = minimal_rotation(f_d)
         omega_d, omega_d_dot = minimal_rotation_rates(f_d, f_d_dot, f_d_ddot)  # (4.22), (4.30)
         R_e = R_d.T @ Q

@@ -15,9 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.core.errors import JaxquadError
-from jaxquad.core.jets import flow_derivatives, time_derivatives
+from jaxquad.core.jets import time_derivatives
 from jaxquad.core.so3 import skew
-from jaxquad.model.dynamics import thrust_direction_and_magnitude
+from jaxquad.model.dynamics import E3, thrust_direction_and_magnitude
 from jaxquad.model.feasibility import MARGIN, Extremes, sampled_extremes
 from jaxquad.model.params import QuadrotorModel
 
@@ -288,6 +288,17 @@ def minimal_rotation(b: Array) -> Array:
     )
 
 
+def unit_vector_jet(B: Array, B_dot: Array, B_ddot: Array) -> tuple[Array, ...]:
+    """(b, b', b'', n, n', n''): b = B/n and n = ||B|| along B's jet, in closed form, (A.1)/(A.2) for r, (A.18)/(A.19)
+    for f_d; n, n', n'' give f_r and its derivatives (A.15)/(A.16) and the thrust's (A.17)."""
+    n = jnp.linalg.norm(B)
+    b = B / n
+    n_dot = jnp.dot(b, B_dot)
+    n_ddot = (jnp.dot(B_dot, B_dot) + jnp.dot(B, B_ddot) - n_dot**2) / n
+    b_dot = (B_dot - b * n_dot) / n
+    return b, b_dot, (B_ddot - 2.0 * b_dot * n_dot - b * n_ddot) / n, n, n_dot, n_ddot
+
+
 def minimal_rotation_rates(b: Array, b_dot: Array, b_ddot: Array) -> tuple[Array, Array]:
     """(3.14), (3.15): omega = vee(R^T R') and omega' of R = (3.11) along a unit vector's jet (b, b', b''), in closed
     form (as (4.22), (4.30) with b = f_d). The same numbers as nested jvps through R's nine entries (to rounding;
@@ -350,13 +361,13 @@ def reference_kinematics(path: PathFunction, model: QuadrotorModel, t: Array) ->
 def reference_state(path: PathFunction, model: QuadrotorModel, t: Array) -> ReferenceState:
     """The reference state (3.9)-(3.15) at time t.
 
-    rho_r and its first four derivatives come from nested jax.jvp in t. r and f_r depend on t only through
-    p2 = rho_r'', so their first two derivatives are jvps along (p2, p3)' = (p3, p4); omega_r and omega_r' follow from
-    r's by (3.14), (3.15).
+    rho_r and its first four derivatives come from nested jax.jvp in t. r and f_r/m are the direction and the norm of
+    B = g e3 - p2, so their derivatives follow from B' = -p3, B'' = -p4 in closed form (3.12), (A.1)/(A.2),
+    (A.15)/(A.16), and omega_r, omega_r' from r's by (3.14), (3.15).
     """
     p0, p1, p2, p3, p4 = time_derivatives(path.position, t, 4)
-    direction_and_thrust = lambda jet: thrust_direction_and_magnitude(model, jet[0])  # noqa: E731
-    (r, f_r), (dr, df), (ddr, ddf) = flow_derivatives(direction_and_thrust, (p2, p3), lambda jet: (jet[1], p4), 2)
+    r, dr, ddr, n, dn, ddn = unit_vector_jet(model.g * E3.astype(p2.dtype) - p2, -p3, -p4)
+    f_r, df, ddf = model.m * n, model.m * dn, model.m * ddn
     omega_r, omega_r_dot = minimal_rotation_rates(r, dr, ddr)
     return ReferenceState(
         rho_r=p0,
