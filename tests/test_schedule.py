@@ -50,8 +50,9 @@ def scheduled():
 
 def test_equal_knots_fly_the_constant_gain(scheduled):
     """Every knot at c is the constant factor e^c: the batch flies the constant tune's theta = c to rounding (on this
-    machine the objective is equal bit for bit and the members' errors within 6e-17 m; XLA contracts multiply-adds
-    differently once the gains carry a time derivative, so not every bit is kept)."""
+    machine the objective within one ulp, the members' mean errors within 6e-17 m and their settling surrogates within
+    5e-15: constant gains take Appendix A's closed form, a schedule the nested jvps that carry the gains' own time
+    derivatives, so not every bit is kept)."""
     sc, obj, constant = scheduled
     batch = draw_batch(sc, sc.tuning(), 4, 0)
     c = {"k_rho": 0.3, "k_nu": -0.2, "k0": 0.1}

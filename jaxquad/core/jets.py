@@ -1,9 +1,11 @@
 """Time derivatives along a flow, what Appendix A derives by hand: by nested forward-mode autodiff (jax.jvp), which
-the model and the controllers use, and by Taylor mode (jax.experimental.jet), its independent oracle.
+the model (the path's derivatives) and the controllers (their f_d chains with integral action, a formation's coupling
+or scheduled gains; the PD laws take Appendix A in closed form, jaxquad.control.chain) use, and by Taylor mode
+(jax.experimental.jet), its independent oracle.
 
-Nested jvp gives the smaller programs here: on each controller's whole law (the reference to 4th order, the omega_d
-chain to 2nd), Taylor mode lowers to 11-47 % more StableHLO, compiles in about the same time, and runs between 17 %
-faster and 19 % slower, forward and under reverse mode (benchmarks/jets.py measures both).
+Nested jvp gives the smaller programs here: on each controller's whole law with integral action (the path to 4th
+order, the f_d chain to 2nd), Taylor mode lowers to 20-77 % more StableHLO, compiles in about the same time or longer,
+and runs between 5 % faster and 47 % slower, forward and under reverse mode (benchmarks/jets.py measures both).
 """
 
 from __future__ import annotations

@@ -302,7 +302,7 @@ def unit_vector_jet(B: Array, B_dot: Array, B_ddot: Array) -> tuple[Array, ...]:
 def minimal_rotation_rates(b: Array, b_dot: Array, b_ddot: Array) -> tuple[Array, Array]:
     """(3.14), (3.15): omega = vee(R^T R') and omega' of R = (3.11) along a unit vector's jet (b, b', b''), in closed
     form (as (4.22), (4.30) with b = f_d). The same numbers as nested jvps through R's nine entries (to rounding;
-    tests/test_reference.py), at about half the field's cost (docs/architecture.md, the field)."""
+    tests/test_reference.py) with a fraction of their operations (docs/architecture.md, the field)."""
     q = 1.0 + b[2]
     omega = jnp.stack(
         [-b_dot[1] + b[1] * b_dot[2] / q, b_dot[0] - b[0] * b_dot[2] / q, (b[1] * b_dot[0] - b[0] * b_dot[1]) / q]
