@@ -1,8 +1,8 @@
 """The derivative chains by nested jvp (what jaxquad uses where a chain is autodiff) against Taylor mode
 (jax.experimental.jet, its oracle): program size, trace + lower and compile seconds, and run time per member evaluation
 of each controller's whole law (the path to 4th order, the f_d chain to 2nd), forward and under reverse mode (the
-gradient of the commands with respect to the gains), vmapped over a batch on one device. Each law flies with integral
-action, where its f_d chain is autodiff (the PD laws take Appendix A in closed form, jaxquad.control.chain).
+gradient of the commands with respect to the gains), vmapped over a batch on one device, on the output-feedback law with
+integral action, where its f_d chain is autodiff (SCENARIOS).
 
     python benchmarks/jets.py [--quick] [--out benchmarks/results/jets.json]
 """
@@ -59,12 +59,10 @@ def chains(mode: str):
             setattr(m, name, fn)
 
 
-SCENARIOS = {
-    "thesis-6.1-pid": ("thesis-6.1-pid", []),
-    "thesis-6.2 with integral action": ("thesis-6.2", ["controller.integral='position'", "gains.k_int=0.5"]),
-}
-"""Each law where its f_d chain is autodiff (integral action; the PD laws take Appendix A in closed form,
-jaxquad.control.chain): scenario name -> (preset, overrides)."""
+SCENARIOS = {"thesis-6.2 with integral action": ("thesis-6.2", ["controller.integral='position'", "gains.k_int=0.5"])}
+"""Where a law's f_d chain is autodiff, output feedback with integral action (the others take Appendix A in closed form,
+jaxquad.control.chain; state feedback in a formation, whose law does not fit this benchmark's single drone):
+scenario name -> (preset, overrides)."""
 
 
 def law(scenario: str):
@@ -125,10 +123,10 @@ def measure(scenario: str, mode: str, gradient: bool, B: int, evaluations: int, 
 
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="a smoke test: state feedback only, few evaluations")
+    ap.add_argument("--quick", action="store_true", help="a smoke test: a batch of 8, few evaluations")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "jets.json"))
     args = ap.parse_args(argv)
-    scenarios = ("thesis-6.1-pid",) if args.quick else tuple(SCENARIOS)
+    scenarios = tuple(SCENARIOS)
     B, evaluations, repeats = (8, 10, 1) if args.quick else (256, 2000, 3)
     rows = []
     for scenario in scenarios:

@@ -153,25 +153,29 @@ def test_autodiff_reproduces_appendix_a(saturation):
         assert rel.max() < 1e-12, f"{key}: autodiff and Appendix A differ by {rel.max():.3g} (relative)"
 
 
-@pytest.mark.parametrize("saturation", ["joint", "separate"])
-def test_the_closed_form_chain_equals_nested_jvps(saturation):
-    """The law's closed-form chain (jaxquad.control.chain) against its autodiff oracle on the random cases: u, f and
-    f_d by nested jvps of desired_direction along error_flow (the path integral action, coupling and schedules take),
-    R_d's jets by nested jvps through the nine entries of (3.11), and omega_d = vee(R_d^T R_d'),
-    omega_d' = vee(R_d^T R_d''): equal to 1e-12 (relative)."""
+@pytest.mark.parametrize(
+    "saturation, integral", [("joint", "none"), ("separate", "none"), ("joint", "position"), ("separate", "altitude")]
+)
+def test_the_closed_form_chain_equals_nested_jvps(saturation, integral):
+    """The law's closed-form chain (jaxquad.control.chain) against its autodiff oracle on the random cases, with and
+    without integral action (xi drawn growing and shrinking, k_int = 0.7): u, f and f_d by nested jvps of
+    desired_direction along error_flow (the path a formation's coupling takes), R_d's jets by nested jvps through the
+    nine entries of (3.11), and omega_d = vee(R_d^T R_d'), omega_d' = vee(R_d^T R_d''): equal to 1e-12 (relative)."""
     model = mambo()
-    ctrl = StateFeedback(saturation)
+    ctrl = StateFeedback(saturation, integral=integral, integral_limit=5.0)
+    k_int = None if integral == "none" else 0.7
 
-    def both(path, gains, f_min, y):
+    def both(path, gains, f_min, y, xi):
         args = ControlArgs(gains, model, Reference(path=path, f_min=f_min, horizon=30.0))
         ref = reference_state(path, model, y.t)
-        z, Q = ctrl.error_state(ref, y), ref.R_r.T @ y.R
+        xi = ctrl.integral_state(xi)
+        z, Q = ctrl.error_state(ref, y, xi), ref.R_r.T @ y.R
         flow = ctrl.error_flow(args, ref, Q, y.omega)
         u, F = ctrl.thrust_at(args, z)
         Rd, dRd, ddRd = flow_derivatives(lambda z_: minimal_rotation(ctrl.desired_direction(args, z_)), z, flow, 2)
         oracle = dict(u=u, f=jnp.linalg.norm(F), f_d=ctrl.desired_direction(args, z), R_d=Rd)
         oracle |= dict(omega_d=so3.vee(Rd.T @ dRd), omega_d_dot=so3.vee(Rd.T @ ddRd))
-        law = ctrl.law(args, y)
+        law = ctrl.law(args, y, xi)
         return {k: getattr(law, k) for k in oracle}, oracle
 
     cases = random_cases(2 if saturation == "joint" else 3, saturation)
@@ -180,10 +184,12 @@ def test_the_closed_form_chain_equals_nested_jvps(saturation):
         path = Circle(jnp.array([p["cx"], p["cy"]]), *(jnp.asarray(p[k]) for k in ("a", "w", "h", "b", "zs")))
         paths.append(path)
         f_mins.append(float(thrust_min(path, model, 30.0)))
-        gains.append(state_feedback_gains(k=(1.0, 1.0, 1.0), K_omega=(1.0, 1.0, 1.0), K_R=(1.0, 1.0, 1.0), **gn))
+        unit = (1.0, 1.0, 1.0)
+        gains.append(state_feedback_gains(k=unit, K_omega=unit, K_R=unit, k_int=k_int, **gn))
         ys.append(Measurement(**{k: jnp.asarray(v) for k, v in st.items()}))
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-    law, oracle = jax.jit(jax.vmap(both))(stack(paths), stack(gains), jnp.asarray(f_mins), stack(ys))
+    xi = jnp.asarray(np.random.default_rng(4).uniform(-4.0, 4.0, (N, 3)))
+    law, oracle = jax.jit(jax.vmap(both))(stack(paths), stack(gains), jnp.asarray(f_mins), stack(ys), xi)
     assert float(jnp.max(jnp.abs(oracle["omega_d_dot"]))) > 1.0  # the cases exercise the second derivative
     for key, want in oracle.items():
         err = np.linalg.norm(np.asarray(law[key] - want).reshape(N, -1), axis=1)
@@ -232,9 +238,8 @@ def test_plant_coordinate_chain_agrees_for_any_omega_dot():
         np.testing.assert_allclose(wd, terms.omega_d_dot, rtol=1e-12, atol=1e-14)
 
 
-@pytest.mark.parametrize(
-    "preset, overrides",  # each law where it takes the jvp chain: with integral action
-    [("thesis-6.1-pid", []), ("thesis-6.2", ["controller.integral='position'", "gains.k_int=0.5"])],
+@pytest.mark.parametrize(  # where a law takes the jvp chain: output feedback with integral action
+    "preset, overrides", [("thesis-6.2", ["controller.integral='position'", "gains.k_int=0.5"])]
 )
 def test_taylor_mode_reproduces_the_nested_jvp_chains(preset, overrides, monkeypatch):
     """The whole control law (reference to 4th order, omega_d chain to 2nd) with every chain by Taylor mode

@@ -11,6 +11,9 @@ from scipy.interpolate import CubicSpline
 
 from jaxquad.app.scenario import load
 from jaxquad.control.schedule import spline
+from jaxquad.core import so3
+from jaxquad.core.jets import flow_derivatives
+from jaxquad.model.reference import minimal_rotation, reference_state
 from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.loop import control_args
 from jaxquad.sim.rollout import rollout
@@ -51,8 +54,8 @@ def scheduled():
 def test_equal_knots_fly_the_constant_gain(scheduled):
     """Every knot at c is the constant factor e^c: the batch flies the constant tune's theta = c to rounding (on this
     machine the objective within one ulp, the members' mean errors within 6e-17 m and their settling surrogates within
-    5e-15: constant gains take Appendix A's closed form, a schedule the nested jvps that carry the gains' own time
-    derivatives, so not every bit is kept)."""
+    5e-15: the schedule's gains carry their own, here zero, time derivatives through Appendix A's closed form, and XLA
+    contracts the multiply-adds around those zero terms differently, so not every bit is kept)."""
     sc, obj, constant = scheduled
     batch = draw_batch(sc, sc.tuning(), 4, 0)
     c = {"k_rho": 0.3, "k_nu": -0.2, "k0": 0.1}
@@ -100,6 +103,20 @@ def test_the_feed_forward_is_the_derivative_of_R_d_along_the_flight(scheduled):
     np.testing.assert_allclose(richardson(omega_d)[inner], omega_d_dot[2:-2][inner], atol=1e-4)
     frozen = jax.jit(jax.vmap(lambda t, x: _frozen_omega_d(loop.controller, args, t, x)))(run.ts, run.x)
     assert np.max(np.abs(fd - np.asarray(frozen)[2:-2])[inner]) > 100 * gap
+    nested = jax.jit(jax.vmap(lambda t, x: _nested_omega_d(loop.controller, args, t, x)))(run.ts, run.x)
+    for closed, jvp in zip((omega_d, omega_d_dot), nested, strict=True):  # Appendix A's closed form: the jvps' numbers
+        np.testing.assert_allclose(closed, np.asarray(jvp), rtol=0, atol=1e-12 * np.max(np.abs(closed)))
+
+
+def _nested_omega_d(controller, args, t, x):
+    """(omega_d, omega_d') by nested jvps of R_d = (3.11) of f_d along the error flow that carries the time (the
+    scheduled gains move with it): the autodiff oracle of the law's closed form."""
+    y = exact_measurement(t, x)
+    ref = reference_state(args.reference.path, args.model, t)
+    z, Q = controller.error_state(ref, y, scheduled=True), ref.R_r.T @ y.R
+    R_d = lambda z_: minimal_rotation(controller.desired_direction(args, z_))  # noqa: E731
+    R, dR, ddR = flow_derivatives(R_d, z, controller.error_flow(args, ref, Q, y.omega), 2)
+    return so3.vee(R.T @ dR), so3.vee(R.T @ ddR)
 
 
 def _frozen_omega_d(controller, args, t, x):

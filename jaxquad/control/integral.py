@@ -59,3 +59,14 @@ def integral_rate(kind: str, xi: Array, rho_e: Array, limit: float) -> Array:
     grows = xi * rho_e > 0
     rate = jnp.where(grows, 1.0 - (xi / limit) ** 2, 1.0) * rho_e
     return rate * jnp.asarray([0.0, 0.0, 1.0], rate.dtype) if kind == "altitude" else rate
+
+
+def integral_rates(kind: str, xi: Array, rho_e: Array, rho_e_dot: Array, limit: float) -> tuple[Array, Array]:
+    """(xi', xi''): integral_rate and its time derivative along rho_e's jet, the gate's own rate -2 xi xi' / xi_max^2
+    while it grows (jaxquad.control.chain)."""
+    grows = xi * rho_e > 0
+    gate = jnp.where(grows, 1.0 - (xi / limit) ** 2, 1.0)
+    P = jnp.asarray([0.0, 0.0, 1.0] if kind == "altitude" else [1.0, 1.0, 1.0], xi.dtype)
+    xi_dot = integral_rate(kind, xi, rho_e, limit)
+    gate_dot = jnp.where(grows, -2.0 * xi * xi_dot / limit**2, 0.0)
+    return xi_dot, (gate_dot * rho_e + gate * rho_e_dot) * P

@@ -2,9 +2,9 @@
 optionally with integral action on the position error (jaxquad.control.integral).
 
 The feed-forward omega_d, omega_d' needs f_d' and f_d'' (Appendix A, (A.3)-(A.19)): total time derivatives of the
-controller's own f_d along its own nominal model (3.24) evaluated at what it measures. The PD law takes them in
-closed form (jaxquad.control.chain); with integral action, a formation's coupling or scheduled gains they come by
-jax.jvp, and omega_d, omega_d' follow from them by (4.22) and (4.30).
+controller's own f_d along its own nominal model (3.24) evaluated at what it measures. They are taken in closed form
+(jaxquad.control.chain), with integral action and scheduled gains too; in a formation, whose coupling terms move with
+the neighbours, by jax.jvp. omega_d, omega_d' follow from them by (4.22) and (4.30).
 """
 
 from __future__ import annotations
@@ -298,8 +298,10 @@ class StateFeedback(Controller):
         gains = args.gains.at(y.t)
         z = self.error_state(ref, y, self.integral_state(c), coupling, _scheduled(args))
         Q = ref.R_r.T @ y.R
-        if self.integral == "none" and coupling is None and not _scheduled(args):  # the PD law: Appendix A by hand
-            chain = error_direction_jet(self.saturation, args, ref, z.rho_e, z.nu_e, Q, y.omega)
+        if coupling is None:  # Appendix A by hand
+            chain = error_direction_jet(
+                self.saturation, args, ref, z.rho_e, z.nu_e, Q, y.omega, y.t, self.integral, z.xi, self.integral_limit
+            )
             u, f, (f_d, f_d_dot, f_d_ddot) = chain
         else:
             u, F = self.thrust_at(args, z)

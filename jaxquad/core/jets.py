@@ -1,6 +1,6 @@
 """Time derivatives along a flow, what Appendix A derives by hand: by nested forward-mode autodiff (jax.jvp), which
-the model (the path's derivatives) and the controllers (their f_d chains with integral action, a formation's coupling
-or scheduled gains; the PD laws take Appendix A in closed form, jaxquad.control.chain) use, and by Taylor mode
+the model (the path's derivatives) and the controllers (state feedback's f_d chain in a formation, output feedback's
+with integral action; elsewhere they take Appendix A in closed form, jaxquad.control.chain) use, and by Taylor mode
 (jax.experimental.jet), its independent oracle.
 
 Nested jvp gives the smaller programs here: on each controller's whole law with integral action (the path to 4th
