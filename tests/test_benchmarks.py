@@ -112,7 +112,7 @@ def test_compile_benchmark_quick(tmp_path):
 
 
 def test_jets_benchmark_quick(tmp_path):
-    """Both derivative chains measured on the state-feedback law, forward and under reverse mode."""
+    """Both derivative chains on the output-feedback law with integral action, forward and under reverse mode."""
     module = _script("jets")
     out = tmp_path / "jets.json"
     module.main(["--quick", "--out", str(out)])

@@ -3,9 +3,9 @@ the model (the path's derivatives) and the controllers (state feedback's f_d cha
 with integral action; elsewhere they take Appendix A in closed form, jaxquad.control.chain) use, and by Taylor mode
 (jax.experimental.jet), its independent oracle.
 
-Nested jvp gives the smaller programs here: on each controller's whole law with integral action (the path to 4th
-order, the f_d chain to 2nd), Taylor mode lowers to 20-77 % more StableHLO, compiles in about the same time or longer,
-and runs between 5 % faster and 47 % slower, forward and under reverse mode (benchmarks/jets.py measures both).
+Nested jvp gives the smaller programs here: on the output-feedback law with integral action (the path to 4th order,
+the f_d chain to 2nd), Taylor mode lowers to 20-63 % more StableHLO, compiles in about the same time or longer, and
+runs between 23 % faster and 24 % slower over two runs, forward and under reverse mode (benchmarks/jets.py).
 """
 
 from __future__ import annotations
