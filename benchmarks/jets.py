@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxquad.app.scenario import load
-from jaxquad.control import output_feedback, state_feedback
+from jaxquad.control import chain, state_feedback
 from jaxquad.control.base import ControlArgs
 from jaxquad.core import jets
 from jaxquad.model import reference
@@ -36,7 +36,7 @@ MODES = {
     "nested jvp": (jets.flow_derivatives, jets.time_derivatives),
     "taylor (jet)": (jets.taylor_flow_derivatives, jets.taylor_time_derivatives),
 }
-USERS = (reference, state_feedback, output_feedback)
+USERS = (reference, state_feedback, chain)
 """The modules that take the chains by name."""
 
 

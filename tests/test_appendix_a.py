@@ -15,6 +15,7 @@ from jaxquad.model.reference import Circle, Reference, minimal_rotation, referen
 from jaxquad.model.sensors import Measurement
 
 from . import appendix_a
+from .draws import random_plant_state, relative_gap
 
 N = 100
 
@@ -143,14 +144,8 @@ def test_autodiff_reproduces_appendix_a(saturation):
         stack(paths), stack(gains), jnp.asarray(f_mins), stack(ys)
     )
     for key in hand[0]:
-        a = np.asarray(auto[key])
-        h = np.stack([c[key] for c in hand])
-        err = np.linalg.norm((a - h).reshape(N, -1), axis=1)
-        scale = np.linalg.norm(h.reshape(N, -1), axis=1)
-        # Relative to the size of the quantity, with a floor of 1e-12 of the chain's typical magnitude (1) for
-        # entries that vanish (e.g. omega_r's third entry on a flat circle).
-        rel = err / np.maximum(scale, 1.0)
-        assert rel.max() < 1e-12, f"{key}: autodiff and Appendix A differ by {rel.max():.3g} (relative)"
+        rel = relative_gap(auto[key], np.stack([c[key] for c in hand]))
+        assert rel < 1e-12, f"{key}: autodiff and Appendix A differ by {rel:.3g} (relative)"
 
 
 @pytest.mark.parametrize(
@@ -192,9 +187,8 @@ def test_the_closed_form_chain_equals_nested_jvps(saturation, integral):
     law, oracle = jax.jit(jax.vmap(both))(stack(paths), stack(gains), jnp.asarray(f_mins), stack(ys), xi)
     assert float(jnp.max(jnp.abs(oracle["omega_d_dot"]))) > 1.0  # the cases exercise the second derivative
     for key, want in oracle.items():
-        err = np.linalg.norm(np.asarray(law[key] - want).reshape(N, -1), axis=1)
-        rel = err / np.maximum(np.linalg.norm(np.asarray(want).reshape(N, -1), axis=1), 1.0)
-        assert rel.max() < 1e-12, f"{key}: the closed form and the nested jvps differ by {rel.max():.3g} (relative)"
+        rel = relative_gap(law[key], want)
+        assert rel < 1e-12, f"{key}: the closed form and the nested jvps differ by {rel:.3g} (relative)"
 
 
 def test_plant_coordinate_chain_agrees_for_any_omega_dot():
@@ -245,10 +239,9 @@ def test_taylor_mode_reproduces_the_nested_jvp_chains(preset, overrides, monkeyp
     """The whole control law (reference to 4th order, omega_d chain to 2nd) with every chain by Taylor mode
     (jax.experimental.jet) instead of nested jax.jvp, at random states with omega != 0: the same to 1e-12."""
     from jaxquad import load
-    from jaxquad.control import output_feedback, state_feedback
+    from jaxquad.control import chain, state_feedback
     from jaxquad.core import jets
     from jaxquad.model import reference
-    from jaxquad.model.dynamics import PlantState
     from jaxquad.model.sensors import exact_measurement
 
     s = load(preset, overrides)
@@ -259,12 +252,7 @@ def test_taylor_mode_reproduces_the_nested_jvp_chains(preset, overrides, monkeyp
         c0 = s.controller.init(ControlArgs(p.gains, p.model, p.reference), exact_measurement(jnp.zeros(()), s.initial))
 
     def draw():
-        x = PlantState(
-            rho=jnp.asarray(rng.normal(size=3)),
-            nu=jnp.asarray(0.5 * rng.normal(size=3)),
-            R=so3.exp(jnp.asarray(0.5 * rng.normal(size=3))),
-            omega=jnp.asarray(rng.normal(size=3)),
-        )
+        x = random_plant_state(rng)
         c = jax.tree.map(
             lambda a: (
                 so3.exp(jnp.asarray(0.3 * rng.normal(size=3))) @ a
@@ -288,7 +276,7 @@ def test_taylor_mode_reproduces_the_nested_jvp_chains(preset, overrides, monkeyp
     def counted(fn):
         return lambda *a: calls.append(fn.__name__) or fn(*a)
 
-    for module in (reference, state_feedback, output_feedback):
+    for module in (reference, state_feedback, chain):
         for name, taylor in (
             ("flow_derivatives", jets.taylor_flow_derivatives),
             ("time_derivatives", jets.taylor_time_derivatives),

@@ -14,6 +14,7 @@ from jaxquad.model.sensors import exact_measurement
 from jaxquad.sim.continuous import closed_loop_field
 
 from .compiles import COMPILES
+from .draws import random_plant_state, relative_gap
 
 VARIANTS = {  # preset -> reference run
     "thesis-6.2": "of_circle",
@@ -230,7 +231,6 @@ def test_the_closed_form_chain_equals_nested_jvps(overrides):
     omega_d' = vee(R_d^T R_d''): equal to 1e-12 (relative), for each saturation and each nu_e_hat input."""
     from jaxquad.control.output_feedback import FilterState
     from jaxquad.core.jets import flow_derivatives
-    from jaxquad.model.dynamics import PlantState
     from jaxquad.model.reference import minimal_rotation, reference_state
 
     s = load("thesis-6.2", overrides)
@@ -240,12 +240,7 @@ def test_the_closed_form_chain_equals_nested_jvps(overrides):
     c0 = s.controller_initial
 
     def draw():
-        x = PlantState(
-            rho=jnp.asarray(rng.normal(size=3)),
-            nu=jnp.asarray(0.5 * rng.normal(size=3)),
-            R=so3.exp(jnp.asarray(0.5 * rng.normal(size=3))),
-            omega=jnp.asarray(rng.normal(size=3)),
-        )
+        x = random_plant_state(rng)
         c = jax.tree.map(lambda a: a + 0.3 * rng.normal(size=a.shape) if a.shape == (3,) else a, c0)
         return jnp.asarray(rng.uniform(0.0, 30.0)), x, c
 
@@ -274,6 +269,5 @@ def test_the_closed_form_chain_equals_nested_jvps(overrides):
     law, oracle = jax.jit(jax.vmap(both))(*(stack(list(v)) for v in zip(*[draw() for _ in range(32)], strict=True)))
     assert float(jnp.max(jnp.abs(oracle["omega_d_dot"]))) > 1.0  # the draws exercise the second derivative
     for key, want in oracle.items():
-        err = np.linalg.norm(np.asarray(law[key] - want).reshape(32, -1), axis=1)
-        rel = err / np.maximum(np.linalg.norm(np.asarray(want).reshape(32, -1), axis=1), 1.0)
-        assert rel.max() < 1e-12, f"{key}: the closed form and the nested jvps differ by {rel.max():.3g} (relative)"
+        rel = relative_gap(law[key], want)
+        assert rel < 1e-12, f"{key}: the closed form and the nested jvps differ by {rel:.3g} (relative)"

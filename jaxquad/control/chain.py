@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from jaxquad.control.integral import integral_rates
 from jaxquad.control.saturation import k_inf
-from jaxquad.core.jets import time_derivatives
+from jaxquad.core.jets import flow_derivatives, time_derivatives
 from jaxquad.model.dynamics import E3
 from jaxquad.model.reference import ReferenceState, unit_vector_jet
 
@@ -129,6 +129,13 @@ def error_direction_jet(
     _, u_dot, u_ddot = u_jet((rho_e, rho_e_dot, rho_e_ddot), (nu_e, nu_e_dot, nu_e_ddot), xi2)
     F_dot, F_ddot = ref.f_r_dot * e3 + m * u_dot, ref.f_r_ddot * e3 + m * u_ddot
     return u, f, unit_vector_jet(F, F_dot, F_ddot)[:3]  # (A.18)/(A.19)
+
+
+def nested_direction_jet(thrust, direction, state, flow):
+    """(u, f, (f_d, f_d', f_d'')) by nested jvps of f_d along flow, where no closed form applies: thrust(state) ->
+    (u, F), direction(state) -> f_d = F / ||F||, flow the law's own (4.5) or (5.5) with its extra states."""
+    u, F = thrust(state)
+    return u, jnp.linalg.norm(F), flow_derivatives(direction, state, flow, 2)
 
 
 def filter_direction_jet(saturation, actual, args, ref: ReferenceState, s, Q: Array, omega: Array):

@@ -54,19 +54,26 @@ def integral_term(xi: Array | None, k_int: Array | None) -> Array | None:
     return k_int * xi
 
 
+def _gate(xi: Array, rho_e: Array, limit: float) -> tuple[Array, Array]:
+    """(grows, the anti-windup gate of the module docstring): 1 - (xi / xi_max)^2 where an entry grows, else 1."""
+    grows = xi * rho_e > 0
+    return grows, jnp.where(grows, 1.0 - (xi / limit) ** 2, 1.0)
+
+
+def _projected(kind: str, v: Array) -> Array:
+    """P v: the z entry alone ('altitude') or all."""
+    return v * jnp.asarray([0.0, 0.0, 1.0], v.dtype) if kind == "altitude" else v
+
+
 def integral_rate(kind: str, xi: Array, rho_e: Array, limit: float) -> Array:
     """xi' = P rho_e with the anti-windup gate of the module docstring; P keeps the z entry ('altitude') or all."""
-    grows = xi * rho_e > 0
-    rate = jnp.where(grows, 1.0 - (xi / limit) ** 2, 1.0) * rho_e
-    return rate * jnp.asarray([0.0, 0.0, 1.0], rate.dtype) if kind == "altitude" else rate
+    return _projected(kind, _gate(xi, rho_e, limit)[1] * rho_e)
 
 
 def integral_rates(kind: str, xi: Array, rho_e: Array, rho_e_dot: Array, limit: float) -> tuple[Array, Array]:
     """(xi', xi''): integral_rate and its time derivative along rho_e's jet, the gate's own rate -2 xi xi' / xi_max^2
     while it grows (jaxquad.control.chain)."""
-    grows = xi * rho_e > 0
-    gate = jnp.where(grows, 1.0 - (xi / limit) ** 2, 1.0)
-    P = jnp.asarray([0.0, 0.0, 1.0] if kind == "altitude" else [1.0, 1.0, 1.0], xi.dtype)
-    xi_dot = integral_rate(kind, xi, rho_e, limit)
+    grows, gate = _gate(xi, rho_e, limit)
+    xi_dot = _projected(kind, gate * rho_e)
     gate_dot = jnp.where(grows, -2.0 * xi * xi_dot / limit**2, 0.0)
-    return xi_dot, (gate_dot * rho_e + gate * rho_e_dot) * P
+    return xi_dot, _projected(kind, gate_dot * rho_e + gate * rho_e_dot)

@@ -12,6 +12,7 @@ Readings of the thesis follow docs/model.md sections 5 and 9.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -19,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import ControlArgs, Controller, TrackingErrors, checked_gains
-from jaxquad.control.chain import filter_direction_jet
+from jaxquad.control.chain import filter_direction_jet, nested_direction_jet
 from jaxquad.control.integral import (
     DEFAULT_INTEGRAL_LIMIT,
     check_integral,
@@ -30,7 +31,6 @@ from jaxquad.control.integral import (
 from jaxquad.control.saturation import DEFAULT_KINF_FACTOR, SATURATIONS, k_inf, pd_terms, virtual_control
 from jaxquad.core import so3
 from jaxquad.core.errors import JaxquadError
-from jaxquad.core.jets import flow_derivatives
 from jaxquad.core.so3 import newton_schulz, skew
 from jaxquad.model.dynamics import E3
 from jaxquad.model.initial_conditions import ball
@@ -380,13 +380,10 @@ class OutputFeedback(Controller):
         )
         if c.xi is None:  # the PD law: Appendix A by hand
             chain = filter_direction_jet(self.separate_saturation, self.actual_nuhat_input, args, ref, s, Q, y.omega)
-            u, f, (f_d, f_d_dot, f_d_ddot) = chain
         else:
-            u, F = self._thrust_vector(args, s)
-            f = jnp.linalg.norm(F)
-            f_d, f_d_dot, f_d_ddot = flow_derivatives(
-                lambda s_: self.desired_direction(args, s_), s, self.filter_flow(args, ref, Q, y.omega), 2
-            )
+            thrust, direction = (functools.partial(fn, args) for fn in (self._thrust_vector, self.desired_direction))
+            chain = nested_direction_jet(thrust, direction, s, self.filter_flow(args, ref, Q, y.omega))
+        u, f, (f_d, f_d_dot, f_d_ddot) = chain
         R_d = minimal_rotation(f_d)
         omega_d, omega_d_dot = minimal_rotation_rates(f_d, f_d_dot, f_d_ddot)  # (4.22), (4.30)
         J = model.J

@@ -10,6 +10,7 @@ the neighbours, by jax.jvp. omega_d, omega_d' follow from them by (4.22) and (4.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import equinox as eqx
@@ -18,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxquad.control.base import ControlArgs, Controller, TrackingErrors, attitude_restoring_term, checked_gains
-from jaxquad.control.chain import error_direction_jet
+from jaxquad.control.chain import error_direction_jet, nested_direction_jet
 from jaxquad.control.coupling import Coupling, coupling_flow, coupling_terms
 from jaxquad.control.integral import (
     DEFAULT_INTEGRAL_LIMIT,
@@ -302,13 +303,10 @@ class StateFeedback(Controller):
             chain = error_direction_jet(
                 self.saturation, args, ref, z.rho_e, z.nu_e, Q, y.omega, y.t, self.integral, z.xi, self.integral_limit
             )
-            u, f, (f_d, f_d_dot, f_d_ddot) = chain
         else:
-            u, F = self.thrust_at(args, z)
-            f = jnp.linalg.norm(F)
-            f_d, f_d_dot, f_d_ddot = flow_derivatives(
-                lambda z_: self.desired_direction(args, z_), z, self.error_flow(args, ref, Q, y.omega), 2
-            )
+            thrust, direction = (functools.partial(fn, args) for fn in (self.thrust_at, self.desired_direction))
+            chain = nested_direction_jet(thrust, direction, z, self.error_flow(args, ref, Q, y.omega))
+        u, f, (f_d, f_d_dot, f_d_ddot) = chain
         R_d = minimal_rotation(f_d)
         omega_d, omega_d_dot = minimal_rotation_rates(f_d, f_d_dot, f_d_ddot)  # (4.22), (4.30)
         R_e = R_d.T @ Q
