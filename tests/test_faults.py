@@ -214,7 +214,7 @@ FAULTS = {  # name: (argv, exit status, what stderr must say); {tmp} is a folder
         ["tune", "tune-sf", "--method", "nelder-mead"],
         2,
         r"method = 'nelder-mead' is unknown; choose one of "
-        r"\('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs', 'hybrid', 'sep-cmaes'\)",
+        r"\('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs', 'hybrid', 'sep-cmaes', 'cmaes-grad'\)",
     ),
     "zero rollout budget": (
         ["tune", "tune-sf", "--method", "cmaes", "--set", "tuning.budget_rollouts=0"],
@@ -827,9 +827,12 @@ def test_a_cache_that_cannot_be_used_warns_once_and_the_run_goes_on(tmp_path, fa
 
 def test_a_truncated_xla_cache_entry_is_rewritten(tmp_path):
     """An entry cut to half its bytes: one warning line, the run's numbers unchanged, and the entry whole again
-    (the next run reads it without a word)."""
+    (the next run reads it without a word). The run is thesis-6.2's output feedback under ROS2, whose program
+    compiles in about 3 s at the tests' optimisation level: the cache keeps only programs that took over 1 s (a
+    short state-feedback run now compiles in 0.85 s and leaves no entry)."""
     env = {"JAXQUAD_CACHE_DIR": str(tmp_path / "xla"), "JAXQUAD_PROGRAM_DIR": "off"}
-    argv = ["simulate", "thesis-4.2", *TINY, "--json", str(tmp_path / "r.json")]
+    short = ["--set", "simulation.duration=0.5", "--set", "simulation.solver='ros2'", "--set", "simulation.dt=0.05"]
+    argv = ["simulate", "thesis-6.2", *short, "--set", "simulation.output_dt=0.05", "--json", str(tmp_path / "r.json")]
 
     def run():
         p = _jaxquad_process(argv, env=env)
