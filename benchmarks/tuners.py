@@ -49,6 +49,7 @@ RUNS = {
     "lm": {"method": "lm"},
     "lbfgs": {"method": "lbfgs"},
     "hybrid": {"method": "hybrid"},
+    "cmaes-grad": {"method": "cmaes-grad"},
     "cmaes": {"method": "cmaes"},
     "bo": {"method": "bo"},
     "random": {"method": "random"},

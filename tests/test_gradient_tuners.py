@@ -1,5 +1,5 @@
-"""The gradient tuners beside adam (lm, lbfgs, hybrid) and the safeguards of every method: the residual form of J,
-the risk measures, the best validated set, patience, determinism, resume and bad input."""
+"""The gradient tuners beside adam (lm, lbfgs, hybrid, cmaes-grad) and the safeguards of every method: the residual
+form of J, the risk measures, the best validated set, patience, determinism, resume and bad input."""
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +18,14 @@ SMALL = {"steps": 3, "batch": 2, "validation_batch": 2, "validate_every": 1}
 HYBRID = {**SMALL, "method": "hybrid", "steps": 4, "population": 3, "search_share": 0.5}
 """Two CMA-ES generations (as tests/test_tuners.py flies them: population 3, batch 2), then two lm steps of the best
 two candidates."""
-SETTINGS = {"lm": {**SMALL, "method": "lm"}, "lbfgs": {**SMALL, "method": "lbfgs"}, "hybrid": HYBRID}
+INJECTED = {**SMALL, "method": "cmaes-grad", "population": 3}
+"""Three CMA-ES generations of hybrid's shape, each with a gradient step injected."""
+SETTINGS = {
+    "lm": {**SMALL, "method": "lm"},
+    "lbfgs": {**SMALL, "method": "lbfgs"},
+    "hybrid": HYBRID,
+    "cmaes-grad": INJECTED,
+}
 """The runs of each gradient tuner that the tests share."""
 
 
@@ -34,7 +41,7 @@ def scenario():
 
 @pytest.fixture(scope="module")
 def runs(scenario):
-    """lm, lbfgs and hybrid, each twice with the same seed."""
+    """lm, lbfgs, hybrid and cmaes-grad, each twice with the same seed."""
     return {m: [tune(scenario, cfg, progress=False) for _ in range(2)] for m, cfg in SETTINGS.items()}
 
 
@@ -68,7 +75,7 @@ def test_cvar_is_the_mean_of_the_worst_share_in_numpy_and_in_jax():
     np.testing.assert_array_equal(np.asarray(g[0]), np.where(J[0] >= 4.0, 0.5, 0.0))
 
 
-@pytest.mark.parametrize("method", ["lm", "lbfgs", "hybrid"])
+@pytest.mark.parametrize("method", ["lm", "lbfgs", "hybrid", "cmaes-grad"])
 def test_a_gradient_tuner_is_deterministic_and_never_worse_than_its_start(runs, method):
     first, again = runs[method]
     assert first.method == method
@@ -108,6 +115,26 @@ def test_hybrid_searches_its_share_of_the_budget_then_polishes_the_best_candidat
     for a, b in zip(polished[:2], polished[2:], strict=True):
         assert b["objective"] <= a["objective"]
     assert steps[2]["rollouts"] - steps[1]["rollouts"] == 2 * 5 * 2  # 2 candidates x (1 + 4 trials) x batch 2
+
+
+def test_cmaes_grad_injects_a_step_against_the_gradient_into_each_generation(scenario, runs):
+    """Each generation's first candidate is the injected one. From the start (CMA-ES' mean 0, covariance I) it lies
+    along -g, g the training batch's gradient of J at the start: cosine above 0.999 with a central-difference g. Each
+    step flies its generation and the gradient's batch."""
+    r = runs["cmaes-grad"][0]
+    steps = r.history[:-1]
+    assert all(s["injected"] and s["grad_norm"] > 0 for s in steps)
+    assert steps[1]["rollouts"] - steps[0]["rollouts"] == (3 + 1) * 2  # population 3 and the gradient, batch 2
+    cfg = scenario.tuning(INJECTED)
+    objective, batch = make_objective(scenario, cfg), draw_batch(scenario, cfg, cfg.batch, cfg.seed)
+    flat0, unravel = jax.flatten_util.ravel_pytree(objective.gain_map.theta0())
+    J = jax.jit(lambda f: objective(unravel(f), batch)[0])
+    h = 1e-5
+    g = np.array([float(J(flat0.at[i].add(h)) - J(flat0.at[i].add(-h))) / (2 * h) for i in range(flat0.size)])
+    np.testing.assert_allclose(steps[0]["mean_objective"], float(J(flat0)), rtol=1e-12)
+    np.testing.assert_allclose(steps[0]["grad_norm"], np.linalg.norm(g), rtol=1e-5)
+    injected = np.asarray([e for e in r.evaluations if e["step"] == 0][0]["theta"])
+    assert injected @ -g / (np.linalg.norm(injected) * np.linalg.norm(g)) > 0.999
 
 
 def test_select_best_returns_the_start_where_every_step_made_it_worse(scenario):
@@ -161,7 +188,7 @@ def test_patience_stops_a_run_whose_validation_stops_improving(scenario):
     assert r.steps_done == 1 and r.selection["best_step"] == 0
 
 
-@pytest.mark.parametrize("method, after", [("lm", 1), ("hybrid", 2)])
+@pytest.mark.parametrize("method, after", [("lm", 1), ("hybrid", 2), ("cmaes-grad", 1)])
 def test_an_interrupted_run_resumes_to_the_same_gains(scenario, runs, tmp_path, swallowed_ctrl_c, method, after):
     """Stopped after step `after` (hybrid: its first lm step, so that the checkpoint holds the polished candidates),
     then resumed: the same gains, selection and steps as the whole run."""
@@ -196,6 +223,8 @@ def test_an_interrupted_run_resumes_to_the_same_gains(scenario, runs, tmp_path, 
         ("thesis-4.2", {"search_share": 1.0}, r"search_share = 1.0 must be in \(0, 1\)"),
         ("thesis-4.2", {"polish": 0}, "polish must be a positive integer"),
         ("thesis-4.2", {"method": "hybrid", "resample": True}, "resample = true applies to adam and lm"),
+        ("thesis-4.2", {"method": "cmaes-grad", "objective": "true"}, "cmaes-grad needs 'surrogate'"),
+        ("thesis-4.2", {"method": "cmaes-grad", "resample": True}, "resample = true applies to adam and lm"),
         ("thesis-4.2", {"max_error": -1.0}, 'max_error = -1.0 must be a positive number of metres or "start"'),
         ("thesis-4.2", {"max_error": "begin"}, "max_error = 'begin' must be a positive number"),
         ("thesis-4.2", {"max_error": "start", "select": "last"}, "select = 'last' returns the last iterate"),

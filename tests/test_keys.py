@@ -91,7 +91,7 @@ def test_every_tuning_key_checks_its_value(name):
             "method",
             "sgd",
             "[tuning] method = 'sgd' is unknown; choose one of ('adam', 'cmaes', 'bo', 'random', 'lm', 'lbfgs', "
-            "'hybrid', 'sep-cmaes') (--method)",
+            "'hybrid', 'sep-cmaes', 'cmaes-grad') (--method)",
         ),
         ("objective", "x", "[tuning] objective = 'x' is unknown; choose one of ('surrogate', 'true')"),
         ("budget_rollouts", 0, "[tuning] budget_rollouts must be a positive integer (rollouts), got 0"),

@@ -224,14 +224,14 @@ def _tune(args) -> int:
     )
     _check_outputs({"--json": args.json, "--checkpoint": checkpoint}, {"--plot": args.plot})
     sim = scenario.simulation
-    if cfg.method in ("adam", "lbfgs"):
+    if cfg.method in ("adam", "lbfgs", "cmaes-grad"):
         check_memory(
             f"tune {scenario.name}: the training batch of {cfg.batch}",
             cfg.batch,
             gradient_numbers(sim, scenario.sampling, scenario.fleet.size),
             "reduce [tuning] batch (--batch) or the duration",
         )
-    elif cfg.method in ("lm", "hybrid"):
+    if cfg.method in ("lm", "hybrid"):
         polish = cfg.polish if cfg.method == "hybrid" else 1
         width = polish * max(len(DAMPINGS), 1 + theta_entries(scenario, cfg))  # its trials, or theta's tangents
         if cfg.method == "hybrid":
@@ -242,7 +242,7 @@ def _tune(args) -> int:
             rollout_numbers(sim, False, scenario.fleet.size),
             "reduce [tuning] batch (--batch) or the duration",
         )
-    else:
+    elif cfg.method not in ("adam", "lbfgs"):  # a search's generations (cmaes-grad's beside its gradient)
         width = cfg.population if cfg.method != "bo" else 1
         check_memory(
             f"tune {scenario.name}: {width} candidates x the training batch of {cfg.batch}",
@@ -834,8 +834,8 @@ def parser() -> argparse.ArgumentParser:
         "--method",
         metavar="METHOD",
         help="adam (gradient descent), lm (Levenberg-Marquardt), lbfgs, hybrid (cmaes, then lm), cmaes, sep-cmaes "
-        "(diagonal CMA-ES), bo or random; default: cmaes on randomised plants, hybrid for one drone under output "
-        "feedback, else adam "
+        "(diagonal CMA-ES), cmaes-grad (cmaes with gradient steps injected), bo or random; default: cmaes on "
+        "randomised plants, hybrid for one drone under output feedback, else adam "
         "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)",
     )
     t.add_argument(

@@ -30,11 +30,12 @@ from jaxquad.core.keys import (
 from jaxquad.studies.problem import Section
 from jaxquad.studies.tuning.gain_map import expand, tunable
 
-METHODS = ("adam", "cmaes", "bo", "random", "lm", "lbfgs", "hybrid", "sep-cmaes")
+METHODS = ("adam", "cmaes", "bo", "random", "lm", "lbfgs", "hybrid", "sep-cmaes", "cmaes-grad")
 """'adam': gradient descent through the rollouts (adam.py); 'cmaes', 'sep-cmaes', 'bo', 'random': gradient-free
 search (search.py); 'lm': Levenberg-Marquardt on the objective's residuals (lm.py); 'lbfgs': L-BFGS with a line search
-(lbfgs.py); 'hybrid': CMA-ES, then lm from its best candidates (hybrid.py)."""
-GRADIENT_METHODS = ("adam", "lm", "lbfgs", "hybrid")
+(lbfgs.py); 'hybrid': CMA-ES, then lm from its best candidates (hybrid.py); 'cmaes-grad': CMA-ES with a gradient
+step injected into each generation (injection.py)."""
+GRADIENT_METHODS = ("adam", "lm", "lbfgs", "hybrid", "cmaes-grad")
 """The methods that follow the objective's derivatives through the rollouts."""
 
 OBJECTIVES = ("surrogate", "true")
@@ -86,7 +87,8 @@ class TuningConfig:
         'output feedback with risk = "mean", "adam" elsewhere. '
         '"adam" (gradient descent through the rollouts) | "lm" (Levenberg-Marquardt on the residuals) | "lbfgs" '
         '(L-BFGS, line search) | "hybrid" (cmaes, then lm from its best candidates) | "cmaes" | "sep-cmaes" (CMA-ES '
-        'with a diagonal covariance, for hundreds of gains) | "bo" (Bayesian optimisation) | "random".',
+        'with a diagonal covariance, for hundreds of gains) | "cmaes-grad" (cmaes with a gradient step injected into '
+        'each generation) | "bo" (Bayesian optimisation) | "random".',
     )
     objective: str = key(
         "surrogate",

@@ -21,6 +21,7 @@ from jaxquad.studies.tuning.batches import Batches
 from jaxquad.studies.tuning.checkpoint import Checkpoint, fingerprint
 from jaxquad.studies.tuning.config import TuningConfig
 from jaxquad.studies.tuning.hybrid import Hybrid
+from jaxquad.studies.tuning.injection import InjectedSearch
 from jaxquad.studies.tuning.lbfgs import Lbfgs
 from jaxquad.studies.tuning.lm import LevenbergMarquardt
 from jaxquad.studies.tuning.method import Method
@@ -38,6 +39,7 @@ METHOD_CLASSES: dict[str, type[Method]] = {
     "lm": LevenbergMarquardt,
     "lbfgs": Lbfgs,
     "hybrid": Hybrid,
+    "cmaes-grad": InjectedSearch,
 }
 """[tuning] method -> the Method that runs it."""
 

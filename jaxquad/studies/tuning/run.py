@@ -1,5 +1,5 @@
-"""`tune`: a run of the [tuning] section's method (adam, lm, lbfgs, hybrid, cmaes, sep-cmaes, bo or random) by the one
-driver."""
+"""`tune`: a run of the [tuning] section's method (adam, lm, lbfgs, hybrid, cmaes, sep-cmaes, cmaes-grad, bo or
+random) by the one driver."""
 
 from __future__ import annotations
 

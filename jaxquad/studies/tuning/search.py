@@ -243,18 +243,24 @@ class Search(Method):
         }
 
     def restore(self, arrays, where) -> Trail:
-        best = {k: arrays[f"best/{k}"] for k in MEMBER_METRICS} if "best/objective" in arrays else None
-        state = Trail(
-            tuple(arrays["X"]), tuple(float(v) for v in arrays["f"]), tuple(int(n) for n in arrays["sizes"]), best
-        )
-        self._replay(state, where)
+        state = self.trail_of(arrays)
+        self.replay(state, where)
         return state
 
-    def _replay(self, state: Trail, where) -> None:
-        """Bring the fresh proposer to the checkpoint's state: ask, check the rows are the saved ones, tell their
-        values."""
+    @staticmethod
+    def trail_of(arrays) -> Trail:
+        """The Trail that a checkpoint's arrays hold."""
+        best = {k: arrays[f"best/{k}"] for k in MEMBER_METRICS} if "best/objective" in arrays else None
+        return Trail(
+            tuple(arrays["X"]), tuple(float(v) for v in arrays["f"]), tuple(int(n) for n in arrays["sizes"]), best
+        )
+
+    def replay(self, state: Trail, where, before_ask: Callable[[int], None] = lambda step: None) -> None:
+        """Bring the fresh proposer to the checkpoint's state: for each step (before_ask(its index) first), ask,
+        check the rows are the saved ones, tell their values."""
         done = 0
-        for n in state.sizes:
+        for i, n in enumerate(state.sizes):
+            before_ask(i)
             asked = self.proposer.ask()
             if asked.shape != (n, len(state.X[0])) or not np.array_equal(asked, np.asarray(state.X[done : done + n])):
                 raise JaxquadError(
