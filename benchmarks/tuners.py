@@ -63,7 +63,7 @@ METHODS = ("adam", "lm", "lbfgs", "hybrid", "cmaes", "random")
 PER_BUDGET = ("hybrid",)
 """Methods flown once per budget: what they do depends on the budget itself."""
 PRESETS = ("tune-sf", "tune-of", "tune-of-5ms", "tune-sf-robust")
-VALIDATE_EVERY = {"adam": 5, "lm": 2, "lbfgs": 2, "hybrid": 2, "cmaes": 2, "random": 2, "bo": 5}
+VALIDATE_EVERY = {"adam": 5, "lm": 2, "lbfgs": 2, "hybrid": 2, "cmaes": 2, "cmaes-grad": 2, "random": 2, "bo": 5}
 """Steps between validations: a few seconds of training each (a CMA-ES generation flies population x batch
 rollouts, an lm step 5 x batch and the Jacobian's tangents)."""
 QUICK = [
