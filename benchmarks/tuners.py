@@ -207,25 +207,67 @@ def bound(r: dict, max_error) -> float | None:
     return math.inf if start is None else start  # a start whose every member diverged bounds nothing
 
 
+def reading(r: dict, b: float, whole: bool, max_error) -> tuple[float, float]:
+    """A run's incumbent objective at budget b, over training time and with its compile counted: read off its curve
+    (whole: what it returned, its last step and final validation included), or, for a kept run whose curve is gone,
+    from the readings it was written with (its "at")."""
+    if "curve" not in r:
+        return tuple(r["at"][f"{b:g}"])
+    limit = bound(r, max_error)
+    return (
+        incumbent(r["curve"], math.inf if whole else b, limit)["objective"],
+        incumbent(r["curve"], b - r["compile_s"], limit)["objective"],
+    )
+
+
+def readable(r: dict | None, budgets: list[float]) -> bool:
+    """Whether the summary can read a run at every budget: by its curve, or by the readings it was written with."""
+    return r is not None and ("curve" in r or all(f"{b:g}" in r.get("at", {}) for b in budgets))
+
+
 def figure(flown: dict, m: str, b: float, seeds: list[int], max_error, whole: bool) -> tuple[dict, dict, dict]:
     """Method m at budget b over the seeds, of the runs flown ((method, seed, budget) -> run): the incumbent's
     objective over training time and with the compile counted (mean and range), and the runs by seed. With whole
     (b is the largest budget, which every method flew) the training-time reading is what each run returned, its
     last step and final validation included; below it, every reading stops at b."""
     get = {s: run_for(flown, m, s, b) for s in seeds}
-    until = math.inf if whole else b
-    train = [incumbent(get[s]["curve"], until, bound(get[s], max_error))["objective"] for s in seeds]
-    counted = [
-        incumbent(get[s]["curve"], b - get[s]["compile_s"], bound(get[s], max_error))["objective"] for s in seeds
-    ]
-    return _spread(train), _spread(counted), get
+    train, counted = zip(*(reading(get[s], b, whole, max_error) for s in seeds), strict=True)
+    return _spread(list(train)), _spread(list(counted)), get
 
 
-def summarize(runs: list[dict], budgets: list[float], presets: dict[str, tuple]) -> tuple[list[dict], list[dict]]:
+def written_readings(runs: list[dict], budgets: list[float], max_errors: dict) -> None:
+    """Every run with its curve gains its readings at the budgets it answers ("at": budget -> [training time, with
+    the compile counted]), so that a later --add can summarise it once the curves file is gone."""
+    for r in runs:
+        if "curve" in r:
+            flown = key(r)[3]
+            r["at"] = {
+                f"{b:g}": list(reading(r, b, b == max(budgets), max_errors.get(r["preset"])))
+                for b in budgets
+                if (abs(b - flown) < 1e-9 if r["method"] in PER_BUDGET else b <= flown + 1e-9)
+            }
+
+
+def read_from_rows(runs: list[dict], rows: list[dict]) -> None:
+    """A kept run with neither its curve nor its readings, alone in a kept summary row of its method (seeds: one),
+    takes its readings from that row, which holds exactly its figures."""
+    for row in (x for x in rows if x["seeds"] == 1):
+        (seed,) = row["seed_list"]
+        for r in runs:
+            if (r["preset"], r["method"], r["seed"]) == (row["preset"], row["method"], seed) and "curve" not in r:
+                r.setdefault("at", {})[f"{row['budget_s']:g}"] = [row["objective_mean"], row["with_compile_mean"]]
+
+
+def summarize(
+    runs: list[dict], budgets: list[float], presets: dict[str, tuple], kept: dict | None = None
+) -> tuple[list[dict], list[dict]]:
     """Per preset, method and budget: the validation objective of the incumbent over training time alone and with
     the compile counted, within the preset's max_error bound, mean and range over the seeds the method has flown;
     per preset and budget, the claims about its default method and CMA-ES over the seeds both have flown (presets:
-    preset -> (default method, max_error))."""
+    preset -> (default method, max_error)). A method with a run that cannot be read (its curve gone, and no
+    readings written) keeps its rows of kept (a document of this script), and a preset whose default's or CMA-ES'
+    runs lack their curves keeps its claims there."""
+    kept = kept or {"summary": [], "claims": []}
     rows, claims = [], []
     for preset in dict.fromkeys(r["preset"] for r in runs):
         default, max_error = presets[preset]
@@ -236,7 +278,11 @@ def summarize(runs: list[dict], budgets: list[float], presets: dict[str, tuple])
             for m in dict.fromkeys(r["method"] for r in mine)
         }
 
+        curves = {m: all("curve" in r for r in mine if r["method"] == m) for m in seeds_of}
         for m, seeds in seeds_of.items():
+            if not all(readable(run_for(flown, m, s, b), budgets) for s in seeds for b in budgets):
+                rows += [x for x in kept["summary"] if (x["preset"], x["method"]) == (preset, m)]
+                continue
             for b in budgets if seeds else []:
                 train, counted, get = figure(flown, m, b, seeds, max_error, b == max(budgets))
                 rows.append(
@@ -260,6 +306,9 @@ def summarize(runs: list[dict], budgets: list[float], presets: dict[str, tuple])
                     }
                 )
         seeds = [s for s in seeds_of.get(default, []) if s in seeds_of.get("cmaes", [])]
+        if not (curves.get(default) and curves.get("cmaes")):
+            claims += [c for c in kept["claims"] if c["preset"] == preset]
+            continue
         if not seeds:
             continue
         for b in budgets:
@@ -347,6 +396,20 @@ def plot(runs: list[dict], path: str, max_errors: dict) -> None:
     save_figure(fig, path)
 
 
+def kept_document(out: str, quick: bool) -> dict:
+    """The runs --add keeps: --out's, or where it is absent (a fresh checkout: benchmarks/results/ is not kept),
+    the tuners section of benchmarks/results.json, whose runs carry no curves."""
+    if os.path.exists(out):
+        with open(out) as fh:
+            return json.load(fh)
+    results = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results.json")
+    with open(results) as fh:
+        doc = json.load(fh)
+    if doc.get("quick") != quick or "tuners" not in doc["benchmarks"]:
+        return {"runs": [], "summary": [], "claims": []}
+    return doc["benchmarks"]["tuners"]
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="toy sizes (a smoke test): thesis-4.2, 2-s flights, 2 seeds")
@@ -369,8 +432,8 @@ def main(argv=None) -> dict:
     ap.add_argument(
         "--add",
         action="store_true",
-        help="keep the runs already in --out (and its curves file) that this run does not repeat, and summarise "
-        "them with these",
+        help="keep the runs already in --out (and its curves file; where --out is absent, benchmarks/results.json's) "
+        "that this run does not repeat, and summarise them with these",
     )
     ap.add_argument("--summarize", action="store_true", help="fly nothing: summarise and plot the runs in --out again")
     args = ap.parse_args(argv)
@@ -398,17 +461,22 @@ def main(argv=None) -> dict:
                     flush=True,
                 )
     curves_path = os.path.splitext(args.out)[0] + "-curves.json"
-    if args.add and os.path.exists(args.out):
-        with open(args.out) as fh, open(curves_path) as gh:
-            kept, points = (
-                json.load(fh)["runs"],
-                {key(c): c["points"] for c in json.load(gh)["curves"]},
-            )
+    kept = None
+    if args.add:
+        kept = kept_document(args.out, args.quick)
+        points = {}
+        if os.path.exists(curves_path):
+            with open(curves_path) as fh:
+                points = {key(c): c["points"] for c in json.load(fh)["curves"]}
         done = {key(r) for r in runs}
-        runs = [{**r, "curve": points[key(r)]} for r in kept if key(r) not in done] + runs
+        old = [{**r, **({"curve": points[key(r)]} if key(r) in points else {})} for r in kept["runs"]]
+        read_from_rows(old, kept["summary"])
+        runs = [r for r in old if key(r) not in done] + runs
     settings = {p: load(p, extra).tuning() for p in dict.fromkeys(r["preset"] for r in runs)}
     defaults = {p: args.default or cfg.method for p, cfg in settings.items()}
-    rows, claims = summarize(runs, budgets, {p: (defaults[p], cfg.max_error) for p, cfg in settings.items()})
+    max_errors = {p: cfg.max_error for p, cfg in settings.items()}
+    rows, claims = summarize(runs, budgets, {p: (defaults[p], max_errors[p]) for p in settings}, kept)
+    written_readings(runs, budgets, max_errors)
     for c in claims:
         figures = ", ".join(f"{k} {v}" for k, v in c.items() if k.endswith(("_mean", "_range", "_to_target")))
         print(
@@ -430,14 +498,17 @@ def main(argv=None) -> dict:
     curves = [
         {"preset": r["preset"], "method": r["method"], "seed": r["seed"], "budget_s": key(r)[3], "points": r["curve"]}
         for r in runs
+        if "curve" in r
     ]
     write_results({"benchmark": "tuners curves", "curves": curves}, curves_path)
     default = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tuning", "results", "tuners.png")
-    plot(
-        runs,
-        args.plot or (os.path.splitext(args.out)[0] + ".png" if args.quick else default),
-        {p: cfg.max_error for p, cfg in settings.items()},
-    )
+    drawn = [r for r in runs if "curve" in r]  # a kept run whose curve is gone is summarised, not drawn
+    if drawn:
+        plot(
+            drawn,
+            args.plot or (os.path.splitext(args.out)[0] + ".png" if args.quick else default),
+            max_errors,
+        )
     return doc
 
 

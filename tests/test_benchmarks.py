@@ -162,6 +162,11 @@ def test_tuners_benchmark_quick(tmp_path):
     assert (tmp_path / "tuners.png").stat().st_size > 10_000 and (tmp_path / "tuners-curves.json").exists()
     text = "\n".join(_script("report").tuner_verdicts(doc))
     assert "* **thesis-4.2**, 0.5 s of training time: lm at or below CMA-ES" in text
+    (tmp_path / "tuners-curves.json").unlink()  # the curves gone: the runs are summarised from their readings
+    module.main(["--quick", "--default", "lm", "--summarize", "--out", str(out)])
+    again = json.loads(out.read_text())
+    assert again["summary"] == doc["summary"] and all(set(r["at"]) for r in again["runs"])
+    assert again["claims"] == doc["claims"]  # kept as they were: the speed claim needs the curves
 
 
 @pytest.mark.slow
