@@ -188,14 +188,16 @@ def key(r: dict) -> tuple:
     return r["preset"], r["method"], r["seed"], r.get("budget_s", FLOWN_BUDGET)
 
 
+def answers(method: str, flown: float, b: float) -> bool:
+    """Whether a run of the method, flown with budget `flown`, answers budget b: a PER_BUDGET method's run only its
+    own budget, any other's every budget up to its own."""
+    return abs(flown - b) < 1e-9 if method in PER_BUDGET else flown >= b - 1e-9
+
+
 def run_for(runs: dict, method: str, seed: int, b: float) -> dict | None:
     """The run of (method, seed) that answers budget b: the one of least flown budget at or above b (for a
     PER_BUDGET method, the one flown at b)."""
-    fits = [
-        r
-        for (m, s, flown), r in runs.items()
-        if m == method and s == seed and (abs(flown - b) < 1e-9 if m in PER_BUDGET else flown >= b - 1e-9)
-    ]
+    fits = [r for (m, s, flown), r in runs.items() if m == method and s == seed and answers(m, flown, b)]
     return min(fits, key=lambda r: r.get("budget_s", FLOWN_BUDGET)) if fits else None
 
 
@@ -240,11 +242,10 @@ def written_readings(runs: list[dict], budgets: list[float], max_errors: dict) -
     the compile counted]), so that a later --add can summarise it once the curves file is gone."""
     for r in runs:
         if "curve" in r:
-            flown = key(r)[3]
             r["at"] = {
                 f"{b:g}": list(reading(r, b, b == max(budgets), max_errors.get(r["preset"])))
                 for b in budgets
-                if (abs(b - flown) < 1e-9 if r["method"] in PER_BUDGET else b <= flown + 1e-9)
+                if answers(r["method"], key(r)[3], b)
             }
 
 
