@@ -41,7 +41,7 @@ from jaxquad.app.scenario import load
 from jaxquad.studies.tuning import tune
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
-from common import save_figure, write_results  # noqa: E402
+from common import provenance, save_figure, write_results  # noqa: E402
 
 RUNS = {
     "adam": {"method": "adam"},
@@ -264,10 +264,12 @@ def summarize(
 ) -> tuple[list[dict], list[dict]]:
     """Per preset, method and budget: the validation objective of the incumbent over training time alone and with
     the compile counted, within the preset's max_error bound, mean and range over the seeds the method has flown;
-    per preset and budget, the claims about its default method and CMA-ES over the seeds both have flown (presets:
-    preset -> (default method, max_error)). A method with a run that cannot be read (its curve gone, and no
-    readings written) keeps its rows of kept (a document of this script), and a preset whose default's or CMA-ES'
-    runs lack their curves keeps its claims there."""
+    per preset and budget, the claims about its default method and CMA-ES, from those rows where both have the same
+    seeds (presets: preset -> (default method, max_error)). A method with a run that cannot be read (its curve gone,
+    and no readings written) keeps its rows of kept (a document of this script); a preset whose two rows differ in
+    their seeds keeps kept's claims about the same default. The speed claim reads the default's runs at the
+    smallest budget: its time to CMA-ES' objective from a curve, and for a run whose curve is gone whether its
+    reading there is at or below it (its time then None)."""
     kept = kept or {"summary": [], "claims": []}
     rows, claims = [], []
     for preset in dict.fromkeys(r["preset"] for r in runs):
@@ -279,7 +281,6 @@ def summarize(
             for m in dict.fromkeys(r["method"] for r in mine)
         }
 
-        curves = {m: all("curve" in r for r in mine if r["method"] == m) for m in seeds_of}
         for m, seeds in seeds_of.items():
             if not all(readable(run_for(flown, m, s, b), budgets) for s in seeds for b in budgets):
                 rows += [x for x in kept["summary"] if (x["preset"], x["method"]) == (preset, m)]
@@ -306,36 +307,42 @@ def summarize(
                         "nan": sum(get[s]["nan"] for s in seeds),
                     }
                 )
-        seeds = [s for s in seeds_of.get(default, []) if s in seeds_of.get("cmaes", [])]
-        if not (curves.get(default) and curves.get("cmaes")):
-            claims += [c for c in kept["claims"] if c["preset"] == preset]
-            continue
-        if not seeds:
+        mine_rows = {(x["method"], x["budget_s"]): x for x in rows if x["preset"] == preset}
+        pair = [mine_rows.get((m, b)) for m in (default, "cmaes") for b in budgets]
+        seeds = pair[0]["seed_list"] if pair[0] else []
+        fastest = [run_for(flown, default, s, min(budgets)) for s in seeds]
+        if not seeds or any(x is None or x["seed_list"] != seeds for x in pair):
+            claims += [c for c in kept["claims"] if c["preset"] == preset and c["claim"].startswith(f"{default} ")]
             continue
         for b in budgets:
-            for counting, name in ((0, "training time"), (1, "training and compile time")):
-                d = figure(flown, default, b, seeds, max_error, b == max(budgets))[counting]
-                c = figure(flown, "cmaes", b, seeds, max_error, b == max(budgets))[counting]
+            for counting, field in (("training time", "objective"), ("training and compile time", "with_compile")):
+                d, c = mine_rows[(default, b)], mine_rows[("cmaes", b)]
                 claims.append(
                     {
                         "preset": preset,
                         "budget_s": b,
-                        "counting": name,
+                        "counting": counting,
                         "seeds": len(seeds),
                         "claim": f"{default} at or below CMA-ES",
-                        "holds": d["mean"] <= c["mean"],
-                        f"{default}_mean": d["mean"],
-                        f"{default}_range": [d["min"], d["max"]],
-                        "cmaes_mean": c["mean"],
-                        "cmaes_range": [c["min"], c["max"]],
+                        "holds": d[f"{field}_mean"] <= c[f"{field}_mean"],
+                        f"{default}_mean": d[f"{field}_mean"],
+                        f"{default}_range": [d[f"{field}_min"], d[f"{field}_max"]],
+                        "cmaes_mean": c[f"{field}_mean"],
+                        "cmaes_range": [c[f"{field}_min"], c[f"{field}_max"]],
                     }
                 )
         if default == "cmaes":  # the speed claim compares a method with CMA-ES: none to make where it is CMA-ES
             continue
+        if not all(readable(r, budgets) for r in fastest):
+            claims += [c for c in kept["claims"] if c["preset"] == preset and "reaches" in c["claim"]]
+            continue
         b_max, b_min = max(budgets), min(budgets)
-        target = figure(flown, "cmaes", b_max, seeds, max_error, True)[0]["mean"]
-        fastest = [run_for(flown, default, s, b_min) for s in seeds]
-        times = [reached(r["curve"], target, bound(r, max_error)) for r in fastest]
+        target = mine_rows[("cmaes", b_max)]["objective_mean"]
+        times = [reached(r["curve"], target, bound(r, max_error)) if "curve" in r else None for r in fastest]
+        within_b = [
+            t is not None and t <= b_min if "curve" in r else reading(r, b_min, b_min == b_max, max_error)[0] <= target
+            for r, t in zip(fastest, times, strict=True)
+        ]
         claims.append(
             {
                 "preset": preset,
@@ -343,8 +350,9 @@ def summarize(
                 "counting": "training time",
                 "seeds": len(seeds),
                 "claim": f"{default} reaches CMA-ES' {b_max:g}-s objective within {b_min:g} s",
-                "holds": all(t is not None and t <= b_min for t in times),
+                "holds": all(within_b),
                 f"{default}_s_to_target": times,
+                f"{default}_within": within_b,
                 "cmaes_mean": target,
             }
         )
@@ -495,7 +503,9 @@ def main(argv=None) -> dict:
         "claims": claims,
         "runs": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
     }
-    write_results(doc, args.out)
+    if args.summarize:  # nothing flown: the runs keep the provenance of the document they were flown for
+        doc |= {k: kept[k] for k in provenance() if k in kept}
+    write_results(doc, args.out, stamp=not (args.summarize and "date" in kept))
     curves = [
         {"preset": r["preset"], "method": r["method"], "seed": r["seed"], "budget_s": key(r)[3], "points": r["curve"]}
         for r in runs
@@ -504,12 +514,12 @@ def main(argv=None) -> dict:
     write_results({"benchmark": "tuners curves", "curves": curves}, curves_path)
     default = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tuning", "results", "tuners.png")
     drawn = [r for r in runs if "curve" in r]  # a kept run whose curve is gone is summarised, not drawn
+    path = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.quick else default)
+    if drawn and len(drawn) < len(runs) and not args.plot:  # a figure of some runs does not replace that of all
+        path = os.path.splitext(args.out)[0] + "-drawn.png"
+        print(f"{len(runs) - len(drawn)} runs have no curve: the {len(drawn)} others are drawn in {path}")
     if drawn:
-        plot(
-            drawn,
-            args.plot or (os.path.splitext(args.out)[0] + ".png" if args.quick else default),
-            max_errors,
-        )
+        plot(drawn, path, max_errors)
     return doc
 
 

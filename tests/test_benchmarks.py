@@ -166,7 +166,10 @@ def test_tuners_benchmark_quick(tmp_path):
     module.main(["--quick", "--default", "lm", "--summarize", "--out", str(out)])
     again = json.loads(out.read_text())
     assert again["summary"] == doc["summary"] and all(set(r["at"]) for r in again["runs"])
-    assert again["claims"] == doc["claims"]  # kept as they were: the speed claim needs the curves
+    assert again["claims"][:-1] == doc["claims"][:-1]  # from the summary's rows, which the readings reproduce
+    speed, before = again["claims"][-1], doc["claims"][-1]
+    assert speed["lm_within"] == before["lm_within"] and speed["holds"] == before["holds"] == all(speed["lm_within"])
+    assert speed["lm_s_to_target"] == [None, None]  # the times to the target are the curves'
 
 
 @pytest.mark.slow

@@ -47,6 +47,7 @@ def test_tuning_defaults_are_the_fields_defaults():
     [
         (STATE, {}, False, "adam"),
         (OUTPUT, {}, False, "hybrid"),
+        (OUTPUT, {}, "estimator", "lm"),
         (STATE, {"mass": 0.1}, False, "cmaes"),
         (OUTPUT, {"wind": 1.0, "risk": "cvar"}, False, "cmaes"),
         (OUTPUT, {"risk": "worst"}, False, "adam"),
@@ -55,10 +56,13 @@ def test_tuning_defaults_are_the_fields_defaults():
         (OUTPUT, {"method": "cmaes"}, False, "cmaes"),
     ],
 )
-def test_the_default_method_is_cmaes_on_random_plants_hybrid_under_output_feedback_and_adam_elsewhere(
+def test_the_default_method_is_cmaes_on_random_plants_lm_or_hybrid_under_output_feedback_and_adam_elsewhere(
     controller, section, formation, method
 ):
-    assert tuning_config(section, controller, formation).method == method
+    """formation: True (a formation), False (one drone) or "estimator" (one drone, in a loop with the Mambo's
+    estimator)."""
+    estimator = formation == "estimator"
+    assert tuning_config(section, controller, formation is True, estimator).method == method
 
 
 def test_each_tuning_preset_gets_the_method_its_kind_of_problem_calls_for():
@@ -67,7 +71,7 @@ def test_each_tuning_preset_gets_the_method_its_kind_of_problem_calls_for():
     assert {p: load(p).tuning().method for p in ("tune-sf", "tune-of", "tune-of-5ms", "tune-sf-robust")} == {
         "tune-sf": "adam",
         "tune-of": "hybrid",
-        "tune-of-5ms": "hybrid",
+        "tune-of-5ms": "lm",
         "tune-sf-robust": "cmaes",
     }
 

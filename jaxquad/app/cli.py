@@ -835,7 +835,8 @@ def parser() -> argparse.ArgumentParser:
         metavar="METHOD",
         help="adam (gradient descent), lm (Levenberg-Marquardt), lbfgs, hybrid (cmaes, then lm), cmaes, sep-cmaes "
         "(diagonal CMA-ES), cmaes-grad (cmaes with gradient steps injected), bo or random; default: cmaes on "
-        "randomised plants, hybrid for one drone under output feedback, else adam "
+        "randomised plants; for one drone under output feedback lm with the Mambo's estimator, else hybrid; "
+        "else adam "
         "([tuning] method; budgets: --set tuning.budget_seconds=60, tuning.budget_rollouts)",
     )
     t.add_argument(
