@@ -114,13 +114,23 @@ def tuner_verdicts(doc: dict) -> list[str]:
     return lines
 
 
-def _claim_figure(k: str, v) -> str:
-    """One figure of a tuners claim: a mean, a seeds' range (min to max) or the seconds each seed took to a target."""
+def _claim_figure(k: str, v, claim: dict) -> str:
+    """One figure of a tuners claim: a mean, a seeds' range (min to max) or the seconds each seed took to a target
+    (a seed without its curve: whether it reached it within the budget, from its reading there)."""
     if k.endswith("_range"):
         return f"{k.removesuffix('_range')} range {v[0]:.4g} to {v[1]:.4g}"
     if k.endswith("_to_target"):
-        times = ", ".join("never" if t is None else f"{t:.0f} s" for t in v)
-        return f"{k.removesuffix('_s_to_target')} reached it after {times}"
+        method = k.removesuffix("_s_to_target")
+        read = zip(claim.get(f"{method}_from_reading", [False] * len(v)), claim.get(f"{method}_within", v), strict=True)
+        times = ", ".join(
+            f"{'at most' if w else 'more than'} {claim['budget_s']:g} s (its curve gone)"
+            if r
+            else "never"
+            if t is None
+            else f"{t:.0f} s"
+            for t, (r, w) in zip(v, read, strict=True)
+        )
+        return f"{method} reached it after {times}"
     return f"{k.removesuffix('_mean')} {v:.4g}"
 
 
@@ -128,7 +138,8 @@ def _budget_verdicts(doc: dict) -> list[str]:
     """tuner_verdicts of a document of equal budgets (benchmarks/tuners.py)."""
     lines = []
     for c in doc.get("claims", []):
-        figures = "; ".join(_claim_figure(k, v) for k, v in c.items() if k.endswith(("_mean", "_range", "_to_target")))
+        shown = [(k, v) for k, v in c.items() if k.endswith(("_mean", "_range", "_to_target"))]
+        figures = "; ".join(_claim_figure(k, v, c) for k, v in shown)
         rows = [r for r in doc.get("summary", []) if r["preset"] == c["preset"] and r["budget_s"] == c["budget_s"]]
         key = "objective_mean" if c["counting"] == "training time" else "with_compile_mean"
         best = min(rows, key=lambda r: r[key]) if rows else None

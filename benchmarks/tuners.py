@@ -16,7 +16,8 @@ Per preset and budget, the summary gives each method's mean validation objective
 the issue asks for is stated whichever way it falls (the default method at or below CMA-ES), and on every row
 whether the method returned gains worse on validation than the start's. The curves (validation objective against
 training time and rollouts, mean and seed band) go to tuning/results/tuners.png, their points beside --out as
-tuners-curves.json.
+tuners-curves.json; where some runs' curves are gone (kept runs), the others are drawn beside --out instead
+(tuners-drawn.png), so that a figure of some runs does not replace that of all.
 
     python benchmarks/tuners.py [--quick] [--presets tune-sf tune-of tune-of-5ms tune-sf-robust] [--seeds 0 2 3]
                                 [--methods adam lm lbfgs hybrid cmaes random] [--budgets 60 180] [--default METHOD]
@@ -282,7 +283,7 @@ def summarize(
         }
 
         for m, seeds in seeds_of.items():
-            if not all(readable(run_for(flown, m, s, b), budgets) for s in seeds for b in budgets):
+            if not all(readable(run_for(flown, m, s, b), [b]) for s in seeds for b in budgets):
                 rows += [x for x in kept["summary"] if (x["preset"], x["method"]) == (preset, m)]
                 continue
             for b in budgets if seeds else []:
@@ -333,8 +334,9 @@ def summarize(
                 )
         if default == "cmaes":  # the speed claim compares a method with CMA-ES: none to make where it is CMA-ES
             continue
-        if not all(readable(r, budgets) for r in fastest):
-            claims += [c for c in kept["claims"] if c["preset"] == preset and "reaches" in c["claim"]]
+        if not all(readable(r, [min(budgets)]) for r in fastest):
+            speed = f"{default} reaches"
+            claims += [c for c in kept["claims"] if c["preset"] == preset and c["claim"].startswith(speed)]
             continue
         b_max, b_min = max(budgets), min(budgets)
         target = mine_rows[("cmaes", b_max)]["objective_mean"]
@@ -353,6 +355,7 @@ def summarize(
                 "holds": all(within_b),
                 f"{default}_s_to_target": times,
                 f"{default}_within": within_b,
+                f"{default}_from_reading": ["curve" not in r for r in fastest],
                 "cmaes_mean": target,
             }
         )
@@ -436,7 +439,7 @@ def main(argv=None) -> dict:
         "--plot",
         default=None,
         help="the curves as PNG (default: tuning/results/tuners.png, which "
-        "docs/benchmarks.md shows; with --quick, beside --out)",
+        "docs/benchmarks.md shows; with --quick, or where some runs' curves are gone, beside --out)",
     )
     ap.add_argument(
         "--add",

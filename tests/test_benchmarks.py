@@ -169,7 +169,7 @@ def test_tuners_benchmark_quick(tmp_path):
     assert again["claims"][:-1] == doc["claims"][:-1]  # from the summary's rows, which the readings reproduce
     speed, before = again["claims"][-1], doc["claims"][-1]
     assert speed["lm_within"] == before["lm_within"] and speed["holds"] == before["holds"] == all(speed["lm_within"])
-    assert speed["lm_s_to_target"] == [None, None]  # the times to the target are the curves'
+    assert speed["lm_s_to_target"] == [None, None] and speed["lm_from_reading"] == [True, True]  # times: curves'
 
 
 @pytest.mark.slow

@@ -337,10 +337,10 @@ def default_method(controller: dict, formation: bool, section: dict, estimator: 
     """[tuning] method where a section names none (docs/tuning.md, "Which tuner"), by where each won at equal
     wall time: "cmaes" on randomised plants (lm over-fits the training plants); under output feedback where lm applies
     (one drone, risk = "mean"), "lm" in a loop with the Mambo's estimator (the 5 ms loop, where lm alone was ahead at
-    60 s and with its compile counted at 180 s) and "hybrid" otherwise (continuous time, where lm's seeds end in
-    different basins and hybrid's search finds the better one first); "adam" elsewhere (state feedback on its own plant, where
-    every method reached the same objective and adam's steps are the cheapest; formations; the other risks); adam too
-    with resample, which only adam and lm take."""
+    60 s and with its compile counted at 180 s) and "hybrid" otherwise (in continuous time lm's seeds end in
+    different basins, and hybrid's search finds the better one first); "adam" elsewhere (state feedback on its own
+    plant, where every method reached the same objective and adam's steps are the cheapest; formations; the other
+    risks); adam too with resample, which only adam and lm take."""
     if section["resample"]:
         return "adam"
     if any(section[k] for k in PLANT_SPREADS) or section["plant_from"] and section["plant_sigmas"]:
