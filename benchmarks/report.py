@@ -114,6 +114,14 @@ def tuner_verdicts(doc: dict) -> list[str]:
     return lines
 
 
+def _time_to_target(t: float | None, from_reading: bool, within: bool, budget_s: float) -> str:
+    """One seed's time to a speed claim's target: its seconds, "never", or, for a seed read without its curve,
+    whether its reading at the budget was at the target."""
+    if from_reading:
+        return f"{'at most' if within else 'more than'} {budget_s:g} s (its curve gone)"
+    return "never" if t is None else f"{t:.0f} s"
+
+
 def _claim_figure(k: str, v, claim: dict) -> str:
     """One figure of a tuners claim: a mean, a seeds' range (min to max) or the seconds each seed took to a target
     (a seed without its curve: whether it reached it within the budget, from its reading there)."""
@@ -121,15 +129,9 @@ def _claim_figure(k: str, v, claim: dict) -> str:
         return f"{k.removesuffix('_range')} range {v[0]:.4g} to {v[1]:.4g}"
     if k.endswith("_to_target"):
         method = k.removesuffix("_s_to_target")
-        read = zip(claim.get(f"{method}_from_reading", [False] * len(v)), claim.get(f"{method}_within", v), strict=True)
-        times = ", ".join(
-            f"{'at most' if w else 'more than'} {claim['budget_s']:g} s (its curve gone)"
-            if r
-            else "never"
-            if t is None
-            else f"{t:.0f} s"
-            for t, (r, w) in zip(v, read, strict=True)
-        )
+        read = claim.get(f"{method}_from_reading", [False] * len(v))
+        within = claim.get(f"{method}_within", [None] * len(v))
+        times = ", ".join(_time_to_target(t, r, w, claim["budget_s"]) for t, r, w in zip(v, read, within, strict=True))
         return f"{method} reached it after {times}"
     return f"{k.removesuffix('_mean')} {v:.4g}"
 

@@ -311,7 +311,8 @@ def summarize(
         mine_rows = {(x["method"], x["budget_s"]): x for x in rows if x["preset"] == preset}
         pair = [mine_rows.get((m, b)) for m in (default, "cmaes") for b in budgets]
         seeds = pair[0]["seed_list"] if pair[0] else []
-        fastest = [run_for(flown, default, s, min(budgets)) for s in seeds]
+        b_max, b_min = max(budgets), min(budgets)
+        fastest = [run_for(flown, default, s, b_min) for s in seeds]
         if not seeds or any(x is None or x["seed_list"] != seeds for x in pair):
             claims += [c for c in kept["claims"] if c["preset"] == preset and c["claim"].startswith(f"{default} ")]
             continue
@@ -334,11 +335,10 @@ def summarize(
                 )
         if default == "cmaes":  # the speed claim compares a method with CMA-ES: none to make where it is CMA-ES
             continue
-        if not all(readable(r, [min(budgets)]) for r in fastest):
+        if not all(readable(r, [b_min]) for r in fastest):
             speed = f"{default} reaches"
             claims += [c for c in kept["claims"] if c["preset"] == preset and c["claim"].startswith(speed)]
             continue
-        b_max, b_min = max(budgets), min(budgets)
         target = mine_rows[("cmaes", b_max)]["objective_mean"]
         times = [reached(r["curve"], target, bound(r, max_error)) if "curve" in r else None for r in fastest]
         within_b = [
@@ -506,9 +506,11 @@ def main(argv=None) -> dict:
         "claims": claims,
         "runs": [{k: v for k, v in r.items() if k != "curve"} for r in runs],
     }
-    if args.summarize:  # nothing flown: the runs keep the provenance of the document they were flown for
+    # nothing flown: the runs keep the provenance they were flown with
+    kept_provenance = args.summarize and "date" in kept
+    if kept_provenance:
         doc |= {k: kept[k] for k in provenance() if k in kept}
-    write_results(doc, args.out, stamp=not (args.summarize and "date" in kept))
+    write_results(doc, args.out, stamp=not kept_provenance)
     curves = [
         {"preset": r["preset"], "method": r["method"], "seed": r["seed"], "budget_s": key(r)[3], "points": r["curve"]}
         for r in runs

@@ -43,26 +43,24 @@ def test_tuning_defaults_are_the_fields_defaults():
 
 
 @pytest.mark.parametrize(
-    "controller, section, formation, method",
+    "controller, section, formation, estimator, method",
     [
-        (STATE, {}, False, "adam"),
-        (OUTPUT, {}, False, "hybrid"),
-        (OUTPUT, {}, "estimator", "lm"),
-        (STATE, {"mass": 0.1}, False, "cmaes"),
-        (OUTPUT, {"wind": 1.0, "risk": "cvar"}, False, "cmaes"),
-        (OUTPUT, {"risk": "worst"}, False, "adam"),
-        (OUTPUT, {"resample": True}, False, "adam"),
-        (OUTPUT, {}, True, "adam"),
-        (OUTPUT, {"method": "cmaes"}, False, "cmaes"),
+        (STATE, {}, False, False, "adam"),
+        (OUTPUT, {}, False, False, "hybrid"),
+        (OUTPUT, {}, False, True, "lm"),
+        (STATE, {"mass": 0.1}, False, False, "cmaes"),
+        (OUTPUT, {"wind": 1.0, "risk": "cvar"}, False, False, "cmaes"),
+        (OUTPUT, {"risk": "worst"}, False, False, "adam"),
+        (OUTPUT, {"resample": True}, False, False, "adam"),
+        (OUTPUT, {}, True, False, "adam"),
+        (OUTPUT, {"method": "cmaes"}, False, False, "cmaes"),
     ],
 )
 def test_the_default_method_is_cmaes_on_random_plants_lm_or_hybrid_under_output_feedback_and_adam_elsewhere(
-    controller, section, formation, method
+    controller, section, formation, estimator, method
 ):
-    """formation: True (a formation), False (one drone) or "estimator" (one drone, in a loop with the Mambo's
-    estimator)."""
-    estimator = formation == "estimator"
-    assert tuning_config(section, controller, formation is True, estimator).method == method
+    """estimator: the loop runs the Mambo's estimator (the 5 ms loop)."""
+    assert tuning_config(section, controller, formation, estimator).method == method
 
 
 def test_each_tuning_preset_gets_the_method_its_kind_of_problem_calls_for():
