@@ -14,7 +14,7 @@ from jaxquad.app.identify import identify, parameter_table
 from jaxquad.app.scenario import load
 from jaxquad.core.errors import JaxquadError
 from jaxquad.identification.log import UNITS, check_log, read_log, write_log
-from jaxquad.identification.recording import POSE_NOISE
+from jaxquad.identification.recording import POSE_NOISE, record_flight
 
 PRESET = "mambo-real-excited"
 FIT = "mass,inertia,thrust_coefficient,torque_to_thrust,motor_time_constant,rotor_drag,gyro_bias,accel_bias"
@@ -55,9 +55,14 @@ def _jaxquad(*args) -> None:
     subprocess.run([sys.executable, "-m", "jaxquad", *map(str, args)], check=True, capture_output=True, env=_env())
 
 
-def _log(folder, name: str, sets: list[str]):
+def _log(folder, name: str, sets: list[str], command: bool = False):
+    """A flight log of PRESET with sets: recorded here, as `jaxquad simulate --log` records it (command: by that
+    command, in a process of its own, which also flies and reports the scenario first)."""
     path = folder / f"{name}.csv"
-    _jaxquad("simulate", PRESET, *(a for s in sets for a in ("--set", s)), "--log", path)
+    if command:
+        _jaxquad("simulate", PRESET, *(a for s in sets for a in ("--set", s)), "--log", path)
+    else:
+        write_log(path, *record_flight(load(PRESET, sets)))
     return path
 
 
@@ -155,6 +160,7 @@ def test_a_hover_without_yaw_leaves_the_drag_and_the_yaw_axis_open(tmp_path, tru
         tmp_path,
         "hover",
         _sets(truth, "simulation.duration=8.0", "excitation.torque=[2e-4, 2e-4, 0.0]", 'trajectory.kind="hover"'),
+        command=True,
     )
     doc = _identify(tmp_path, [hover])
     loose = {n for d in doc["open_directions"] for n in d["entries"]}

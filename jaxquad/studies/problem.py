@@ -12,7 +12,6 @@ import jax
 
 from jaxquad.core.errors import JaxquadError
 from jaxquad.core.keys import Key
-from jaxquad.identification.prior import PlantPrior
 from jaxquad.model.dynamics import PlantState
 from jaxquad.model.initial_conditions import BatchSpec
 from jaxquad.sim.fleet import Fleet
@@ -20,6 +19,7 @@ from jaxquad.sim.loop import Loop
 from jaxquad.sim.settings import LoopParams, Sampling, Simulation
 
 if TYPE_CHECKING:  # the studies import this module: their settings are named for the type checker alone
+    from jaxquad.identification.prior import PlantPrior
     from jaxquad.studies.sweep import SweepSpec
     from jaxquad.studies.tuning.config import TuningConfig
 

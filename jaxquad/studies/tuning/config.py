@@ -172,8 +172,8 @@ class TuningConfig:
         False,
         type="boolean",
         check=boolean,
-        doc="A fresh training batch every step (fixed by seed and step); adam only (the gradient-free "
-        "methods rank their candidates on one batch).",
+        doc="A fresh training batch every step (fixed by seed and step); adam and lm only (the other methods "
+        "compare their points on one batch).",
     )
     learning_rate: float = key(0.05, check=positive, doc="Adam's step on theta = ln(gain / starting gain).")
     schedule: str = key(
