@@ -13,8 +13,14 @@ stops predicting descent at the first horizon where the cosine falls below 0.9 o
 Batches are drawn as the tuner draws its first training batch (Batches); float64, the batch split over all CPU cores
 as JAX devices; the perturbed thetas fly together, vmapped.
 
+lm's step (jaxquad.studies.tuning.lm) on each quality preset at its own horizon and training batch: the residuals'
+forward pass, their Jacobian by forward mode (one tangent per entry of theta), the trial dampings flown as one
+population, and the whole step, each best of repeats and with its compile time: what an lm step costs where, against
+the forward evaluation it is made of.
+
     python benchmarks/gradients.py [--quick] [--cost-presets tune-sf] [--batch-sizes 16 32 128 512 2048]
                                    [--presets tune-sf tune-of tune-of-5ms] [--horizons 2 5 10 30]
+                                   [--lm-presets tune-sf tune-of tune-of-5ms]
                                    [--out benchmarks/results/gradients.json]
 """
 
@@ -35,7 +41,7 @@ from jax.flatten_util import ravel_pytree
 
 import jaxquad  # noqa: F401  (x64 and the CPU devices)
 from jaxquad.app.scenario import load
-from jaxquad.studies.tuning import Objective, TuningBatch, evaluate_members, make_objective
+from jaxquad.studies.tuning import Objective, TuningBatch, evaluate_members, lm, make_objective
 from jaxquad.studies.tuning.batches import Batches
 from jaxquad.studies.tuning.config import TuningConfig
 
@@ -116,6 +122,40 @@ def cost(preset: str, extra: tuple[str, ...], horizon: float, B: int, repeats: i
     }
 
 
+def lm_cost(preset: str, extra: tuple[str, ...], repeats: int, B: int | None = None) -> dict:
+    """lm's step on the preset's own training batch (or B members) and horizon, and its parts (the module
+    docstring), best of repeats."""
+    scenario = load(preset, list(extra))
+    cfg = scenario.tuning({"method": "lm"} if B is None else {"method": "lm", "batch": B})
+    objective = make_objective(scenario, cfg)
+    theta, batch = objective.gain_map.theta0(), Batches.of(scenario, cfg).train(0)
+    flat, unravel = ravel_pytree(theta)
+    trials = jnp.stack([flat] * len(lm.DAMPINGS))
+    mu = jnp.asarray(lm.MU0, flat.dtype)
+    parts = {
+        "forward": (eqx.filter_jit(lambda o, f, b: o.residuals(unravel(f), b)[0]), (objective, flat, batch)),
+        "jacobian": (
+            eqx.filter_jit(lambda o, f, b: jax.jacfwd(lambda g: o.residuals(unravel(g), b)[0])(f)),
+            (objective, flat, batch),
+        ),
+        "trials": (
+            eqx.filter_jit(lambda o, F, b: o.population(jax.vmap(unravel)(F), b)[1]["objective"]),
+            (objective, trials, batch),
+        ),
+        "step": (eqx.filter_jit(lm.lm_step), (objective, theta, mu, batch)),
+    }
+    row = {"preset": preset, "batch": cfg.batch, "horizon_s": scenario.simulation.duration, "theta_entries": flat.size}
+    for name, (fn, args) in parts.items():
+        t0 = time.perf_counter()
+        compiled = fn.lower(*args).compile()
+        row[f"{name}_compile_s"] = time.perf_counter() - t0
+        row[f"{name}_s"] = time_best(lambda compiled=compiled, args=args: compiled(*args), repeats)
+    row["residuals"] = int(parts["forward"][0](*parts["forward"][1]).size)
+    row["jacobian_over_forward"] = row["jacobian_s"] / row["forward_s"]
+    row["jacobian_share_of_step"] = row["jacobian_s"] / row["step_s"]
+    return row
+
+
 def cosine(a: np.ndarray, b: np.ndarray) -> float:
     return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
 
@@ -188,6 +228,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=None)
     ap.add_argument("--presets", nargs="+", default=None, help="the quality's loops")
     ap.add_argument("--horizons", type=float, nargs="+", default=None, help="the quality's horizons [s]")
+    ap.add_argument("--lm-presets", nargs="+", default=None, help="the loops of lm's step, each at its own batch")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "gradients.json"))
     args = ap.parse_args(argv)
     extra = tuple(QUICK) if args.quick else ()
@@ -197,6 +238,7 @@ def main(argv=None) -> dict:
     presets = args.presets or quick_presets or ["tune-sf", "tune-of", "tune-of-5ms"]
     horizons = args.horizons or ([2.0] if args.quick else [2.0, 5.0, 10.0, 30.0])
     B_quality = 2 if args.quick else QUALITY_BATCH
+    lm_presets = args.lm_presets or presets
 
     costs = []
     for preset in cost_presets:
@@ -212,6 +254,11 @@ def main(argv=None) -> dict:
             show(rows)
         verdicts.append(verdict([r for r in rows if r["preset"] == preset]))
     print()
+    lm_steps = []
+    for preset in lm_presets:
+        lm_steps.append(lm_cost(preset, extra, repeats=3, B=B_quality if args.quick else None))
+        show(lm_steps)
+    print()
     for v in verdicts:
         where = v["why"] if v["breaks_at_s"] is None else f"{v['breaks_at_s']:g} s ({v['why']})"
         print(f"{v['preset']}: the horizon at which the gradient stops predicting descent: {where}")
@@ -226,6 +273,7 @@ def main(argv=None) -> dict:
         "cost": costs,
         "quality": rows,
         "verdicts": verdicts,
+        "lm_step": lm_steps,
     }
     write_results(doc, args.out)
     return doc

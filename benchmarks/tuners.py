@@ -56,9 +56,9 @@ RUNS = {
     "random": {"method": "random"},
     "cmaes-true": {"method": "cmaes", "objective": "true"},
 }
-"""Each run's label: its [tuning] settings over the preset's. adam-b128 is adam on a training batch of 128 (the
-gradient benchmark's cost per member falls about fivefold from 16 to 512); cmaes-true minimises the true objective
-(the true 2 % settling time in place of the surrogate), which no gradient can."""
+"""Each run's label: its [tuning] settings over the preset's. adam-b128 is adam on a training batch of 128 (in the
+gradient benchmark a value_and_grad member costs 2.4 times less there than in a batch of 16); cmaes-true minimises
+the true objective (the true 2 % settling time in place of the surrogate), which no gradient can."""
 METHODS = ("adam", "lm", "lbfgs", "hybrid", "cmaes", "random")
 """The runs by default."""
 PER_BUDGET = ("hybrid",)

@@ -209,7 +209,7 @@ def test_formation_benchmark_quick(tmp_path):
 
 def test_gradients_benchmark_quick(tmp_path):
     """The gradient's cost against a forward pass and its quality on the short thesis-4.2 loop: it agrees with
-    central differences and predicts the descent of a small step."""
+    central differences and predicts the descent of a small step; lm's step and its parts, timed."""
     out = tmp_path / "gradients.json"
     _script("gradients").main(["--quick", "--out", str(out)])
     doc = json.loads(out.read_text())
@@ -218,6 +218,10 @@ def test_gradients_benchmark_quick(tmp_path):
     (quality,) = doc["quality"]
     assert quality["cos_fd"] > 0.99 and 0.5 <= quality["descent_ratio_0.001"] <= 2.0
     assert doc["verdicts"]
+    (step,) = doc["lm_step"]
+    assert step["batch"] == 2 and step["theta_entries"] == 12 and step["residuals"] % 2 == 0
+    assert all(step[f"{part}_s"] > 0 and step[f"{part}_compile_s"] > 0 for part in ("forward", "jacobian", "trials"))
+    assert step["jacobian_over_forward"] == step["jacobian_s"] / step["forward_s"] and step["step_s"] > 0
 
 
 @pytest.mark.slow
