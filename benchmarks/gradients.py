@@ -145,12 +145,13 @@ def lm_cost(preset: str, extra: tuple[str, ...], repeats: int, B: int | None = N
         "step": (eqx.filter_jit(lm.lm_step), (objective, theta, mu, batch)),
     }
     row = {"preset": preset, "batch": cfg.batch, "horizon_s": scenario.simulation.duration, "theta_entries": flat.size}
+    compiled = {}
     for name, (fn, args) in parts.items():
         t0 = time.perf_counter()
-        compiled = fn.lower(*args).compile()
+        compiled[name] = fn.lower(*args).compile()
         row[f"{name}_compile_s"] = time.perf_counter() - t0
-        row[f"{name}_s"] = time_best(lambda compiled=compiled, args=args: compiled(*args), repeats)
-    row["residuals"] = int(parts["forward"][0](*parts["forward"][1]).size)
+        row[f"{name}_s"] = time_best(lambda name=name, args=args: compiled[name](*args), repeats)
+    row["residuals"] = int(compiled["forward"](*parts["forward"][1]).size)
     row["jacobian_over_forward"] = row["jacobian_s"] / row["forward_s"]
     row["jacobian_share_of_step"] = row["jacobian_s"] / row["step_s"]
     return row
