@@ -132,10 +132,14 @@ def lm_cost(preset: str, extra: tuple[str, ...], repeats: int, B: int | None = N
     flat, unravel = ravel_pytree(theta)
     trials = jnp.stack([flat] * len(lm.DAMPINGS))
     mu = jnp.asarray(lm.MU0, flat.dtype)
+
+    def residuals(o, f, b):
+        return o.residuals(unravel(f), b)[0]
+
     parts = {
-        "forward": (eqx.filter_jit(lambda o, f, b: o.residuals(unravel(f), b)[0]), (objective, flat, batch)),
+        "forward": (eqx.filter_jit(residuals), (objective, flat, batch)),
         "jacobian": (
-            eqx.filter_jit(lambda o, f, b: jax.jacfwd(lambda g: o.residuals(unravel(g), b)[0])(f)),
+            eqx.filter_jit(lambda o, f, b: jax.jacfwd(lambda g: residuals(o, g, b))(f)),
             (objective, flat, batch),
         ),
         "trials": (
