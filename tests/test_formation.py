@@ -193,13 +193,13 @@ def test_the_formation_objective_gradient_in_k_c_and_k_cv_matches_central_differ
     def average(ts, y):
         return np.trapezoid(np.asarray(y), np.asarray(ts), axis=0) / float(ts[-1] - ts[0])
 
+    runs = run_batch(objective.loop, objective.params, batch.x0)  # each member's own rollout, in one program
     by_hand, formation = [], []
     for b in range(2):
-        run = rollout(objective.loop, objective.params, drone(batch.x0, b), keep_states=False)
-        e = run.series.position_error
-        S = [float(settling_surrogate(run.ts, e[:, i], width=objective.settling_width)) for i in range(e.shape[1])]
-        drones = average(run.ts, e) + cfg.settling_weight * np.asarray(S)
-        formation.append(average(run.ts, run.formation.formation_error))
+        ts, e = runs.ts[b], runs.series.position_error[b]
+        S = [float(settling_surrogate(ts, e[:, i], width=objective.settling_width)) for i in range(e.shape[1])]
+        drones = average(ts, e) + cfg.settling_weight * np.asarray(S)
+        formation.append(average(ts, runs.formation.formation_error[b]))
         by_hand.append(np.mean(drones) + cfg.formation_weight * formation[-1])
     assert e.shape[1] == 4 and min(formation) > 1e-3
     np.testing.assert_allclose(float(J), np.mean(by_hand), rtol=1e-12)
