@@ -26,7 +26,8 @@ tuning/results/ladder.png (the family) and tuning/results/ladder-problems.png.
 
 `--knots` or `--problems` with no values leaves that part out. `--add` keeps the runs of --out that this run does
 not repeat (same rung, method and seed); a rung this run does not fly keeps its rows and claims as they were, with
-or without its curves.
+or without its curves. Every run, row and claim carries the date its runs were flown (`date`; the runs of a document
+written before runs had dates take that document's).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from jaxquad.studies.tuning import tune
 from jaxquad.studies.tuning.config import GRADIENT_METHODS
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # the shared helpers beside this script
-from common import dimension, save_figure, write_results  # noqa: E402
+from common import dimension, provenance, save_figure, write_results  # noqa: E402
 from parametrization import ESTIMATOR, FORMATION  # noqa: E402
 from tuners import QUICK, VALIDATE_EVERY, curve, incumbent, reached, spent  # noqa: E402
 
@@ -131,6 +132,7 @@ def fly(rung: str, method: str, seed: int, budget_s: float, extra: list[str], co
         "budget_s": budget_s,
         **used,
         "compile_s": used["compile_s"] if cold else None,
+        "date": provenance()["date"],
         "start_objective": v["initial"]["objective"],
         "final_objective": v["tuned"]["objective"],
         "worse_than_start": v["tuned"]["objective"] > v["initial"]["objective"],
@@ -143,8 +145,15 @@ def ident(r: dict) -> tuple:
     return rung_of(r), r["method"], r["seed"]
 
 
+def flight_dates(runs: list[dict]) -> str:
+    """When runs were flown: their date, or the first and the last."""
+    dates = sorted({r["date"] for r in runs})
+    return dates[0] if len(dates) == 1 else f"{dates[0]} to {dates[-1]}"
+
+
 def summarize(runs: list[dict], budget_s: float) -> tuple[list[dict], list[dict]]:
-    """Per rung and method the incumbent's validation objective at the budget (mean, range); per rung the claim."""
+    """Per rung and method the incumbent's validation objective at the budget (mean, range); per rung the claim;
+    each with the date its runs were flown."""
     rows, claims = [], []
     for rung in dict.fromkeys(rung_of(r) for r in runs):
         mine = [r for r in runs if rung_of(r) == rung]
@@ -167,6 +176,7 @@ def summarize(runs: list[dict], budget_s: float) -> tuple[list[dict], list[dict]
                     "compile_s": compile_s[0] if compile_s else None,
                     "steps_mean": float(np.mean([r["steps"] for r in mine if r["method"] == m])),
                     "rollouts_mean": float(np.mean([r["rollouts"] for r in mine if r["method"] == m])),
+                    "date": flight_dates([r for r in mine if r["method"] == m]),
                 }
             )
         cmas = [m for m in CMA if m in final]
@@ -193,6 +203,7 @@ def summarize(runs: list[dict], budget_s: float) -> tuple[list[dict], list[dict]
                 "holds": all(t is not None and t <= SHARE * budget_s for t in times),
                 "cma_improved": target < mine[0]["start_objective"],
                 "gradient_at_or_below": final[grad] <= target,
+                "date": flight_dates([r for r in mine if r["method"] in (grad, cma)]),
             }
         )
     return rows, claims
@@ -279,7 +290,8 @@ def merged(runs: list[dict], out: str, curves_path: str, budget: float) -> tuple
     missing = [ident(r) for r in kept if rung_of(r) in flown and ident(r) not in points]
     if missing:
         raise SystemExit(f"--add: no curves of {missing} in {curves_path}: fly their rungs whole")
-    named = lambda r: {"rung": rung_of(r), "preset": r.get("preset", PRESET), **r}  # noqa: E731  (older documents)
+    # older documents: no rung or preset name, and no dates of their own (the document's)
+    named = lambda r: {"rung": rung_of(r), "preset": r.get("preset", PRESET), "date": old["date"], **r}  # noqa: E731
     kept = [{**named(r), "curve": points.get(ident(r))} for r in kept]
     rows = [named(r) for r in old["summary"] if rung_of(r) not in flown]
     claims = [named(c) for c in old["claims"] if rung_of(c) not in flown]

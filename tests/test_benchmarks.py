@@ -186,9 +186,20 @@ def test_ladder_benchmark_quick(tmp_path):
     assert [(c["d"], c["gradient"], c["cma"]) for c in doc["claims"]] == [(15, "adam", "sep-cmaes")]
     assert all(isinstance(c[k], bool) for c in doc["claims"] for k in ("holds", "cma_improved"))
     assert doc["crossover_d"] in (None, 15) and (tmp_path / "ladder.png").stat().st_size > 10_000
+    assert all(r["date"] <= doc["date"] for part in ("runs", "summary", "claims") for r in doc[part])  # flown first
+    # a document written before runs had dates: its runs take its own date, the runs flown now today's
+    old = "2000-01-01 00:00 UTC"
+    undated = {
+        **doc,
+        "date": old,
+        **{p: [{k: v for k, v in r.items() if k != "date"} for r in doc[p]] for p in ("runs", "summary", "claims")},
+    }
+    out.write_text(json.dumps(undated))
     module.main(["--quick", "--knots", "2", "--methods", "sep-cmaes", "--seeds", "0", "--out", str(out), "--add"])
     again = json.loads(out.read_text())
     assert [(r["knots"], r["method"]) for r in again["runs"]] == [(r["knots"], r["method"]) for r in doc["runs"]]
+    assert [r["date"] == old for r in again["runs"]] == [True, False]  # adam kept, sep-cmaes flown again
+    assert again["claims"][0]["date"] == f"{old} to {again['runs'][1]['date']}"
     assert len(json.loads((tmp_path / "ladder-curves.json").read_text())["curves"]) == 2
 
 
