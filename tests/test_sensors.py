@@ -19,6 +19,7 @@ from jaxquad.model.estimators import (
     euler_rates,
     make_filter,
     mambo_kalman_filters,
+    small_inverse,
 )
 from jaxquad.model.params import mambo
 from jaxquad.model.rotors import MAX_THRUST, TORQUE_TO_THRUST, apply_rotors, make_rotors
@@ -192,6 +193,16 @@ def test_kalman_filter_constants_are_estimatorvars():
 def test_gyro_saturates_at_the_simulink_limit():
     """sensorsVars' gyroLimits = [-10, 10] rad/s: the Mambo's gyro limit, by value."""
     np.testing.assert_array_equal(np.asarray(mambo_sensors(TS).gyro_limit), [10.0, 10.0, 10.0])
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_small_inverse_is_the_inverse(n):
+    """The filters' closed-form inverse (1 x 1, 2 x 2; a solve above) against numpy's, on a symmetric positive definite
+    matrix like an innovation covariance and on a non-symmetric one."""
+    rng = np.random.default_rng(n)
+    A = rng.normal(size=(n, n))
+    for S in (A @ A.T + 0.1 * np.eye(n), A + 3.0 * np.eye(n)):
+        np.testing.assert_allclose(np.asarray(small_inverse(jnp.asarray(S))), np.linalg.inv(S), rtol=1e-13, atol=1e-14)
 
 
 def test_rotor_constants_and_mixing():

@@ -132,6 +132,18 @@ def make_filter(ba) -> Filter:
     return Filter(b=jnp.asarray(b / a[0]), a=jnp.asarray(a / a[0]))
 
 
+def small_inverse(S: Array) -> Array:
+    """S^-1 of a 1 x 1 or 2 x 2 matrix in closed form (the adjugate over the determinant), a linear solve above. The
+    filters' innovation covariances are 1 x 1 and 2 x 2, and a solve costs a batched LAPACK LU per call on the CPU,
+    at every sample of every member."""
+    if S.shape == (1, 1):
+        return 1.0 / S
+    if S.shape == (2, 2):
+        adjugate = jnp.stack([jnp.stack([S[1, 1], -S[0, 1]]), jnp.stack([-S[1, 0], S[0, 0]])])
+        return adjugate / (S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0])
+    return jnp.linalg.solve(S, jnp.eye(S.shape[0], dtype=S.dtype))
+
+
 class KalmanFilter(eqx.Module):
     """x+ = A x + B u + G w, y = C x + v, E ww^T = Q, E vv^T = R: the discrete Kalman filter in current-estimator form
     (Simulink's ctrlSharedLib block): the output at sample n is x[n|n], the state carried is x[n+1|n], P[n+1|n]."""
@@ -151,7 +163,7 @@ class KalmanFilter(eqx.Module):
 
     def innovation_gain(self, P: Array) -> Array:
         """M = P C^T (C P C^T + R)^-1 for a predicted covariance P (P, R symmetric)."""
-        return jnp.linalg.solve(self.C @ P @ self.C.T + self.R, self.C @ P).T
+        return (small_inverse(self.C @ P @ self.C.T + self.R) @ (self.C @ P)).T
 
     def covariance_step(self, P: Array, M: Array) -> Array:
         """P[n+1|n] = A (P - M C P) A^T + G Q G^T: the Riccati recursion for the gain M used at sample n."""

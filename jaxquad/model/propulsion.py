@@ -117,7 +117,7 @@ def propulsion(vehicle: Vehicle = MAMBO, motor_time_constant: float = 0.0, blade
 def speed_command(p: Propulsion, f: Array, tau: Array) -> Array:
     """w_c, (4,): the rotor speeds that the command side takes to deliver (f, tau) (M_c, b_c), each rotor's thrust
     limited smoothly to [min_thrust, max_thrust] [rad/s]."""
-    T = jnp.linalg.solve(p.rotors.mixer, jnp.concatenate([f[None], tau])) - p.min_thrust
+    T = p.rotors.mixer_inverse @ jnp.concatenate([f[None], tau]) - p.min_thrust
     T_c = p.min_thrust + smooth_clip(T, p.rotors.max_thrust - p.min_thrust, p.rotors.smoothing)
     return jnp.sqrt(T_c / p.b_command)
 

@@ -51,7 +51,8 @@ class Rotors(eqx.Module):
     mixer: Array
     """(4, 4): [f, tau_x, tau_y, tau_z] = mixer @ T for rotor thrusts T [N]."""
     mixer_inverse: Array
-    """mixer^-1, computed once (numpy) for the effort metrics, which read T at every output sample."""
+    """mixer^-1, computed once (numpy): the rotor thrusts T of a wrench at every sample, evaluation and output sample
+    are one 4 x 4 product instead of a linear solve each (an LU factorisation per member and call on the CPU)."""
     max_thrust: Array
     """Upper limit of each rotor [N] (the lower is 0)."""
     smoothing: Array
@@ -85,7 +86,7 @@ def smooth_clip(T: Array, upper: Array, width: Array) -> Array:
 
 def apply_rotors(rotors: Rotors, f: Array, tau: Array) -> tuple[Array, Array, Array]:
     """(f, tau) the rotors actually deliver for the commanded (f, tau), and whether any rotor was out of its range."""
-    T = jnp.linalg.solve(rotors.mixer, jnp.concatenate([f[None], tau]))
+    T = rotors.mixer_inverse @ jnp.concatenate([f[None], tau])
     out = jnp.any((T < 0.0) | (T > rotors.max_thrust))
     w = rotors.mixer @ smooth_clip(T, rotors.max_thrust, rotors.smoothing)
     return w[0], w[1:], out
