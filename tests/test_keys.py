@@ -47,7 +47,7 @@ def test_tuning_defaults_are_the_fields_defaults():
     [
         (STATE, {}, False, False, "adam"),
         (OUTPUT, {}, False, False, "hybrid"),
-        (OUTPUT, {}, False, True, "lm"),
+        (OUTPUT, {}, False, True, "hybrid"),
         (STATE, {"mass": 0.1}, False, False, "cmaes"),
         (OUTPUT, {"wind": 1.0, "risk": "cvar"}, False, False, "cmaes"),
         (OUTPUT, {"risk": "worst"}, False, False, "adam"),
@@ -56,7 +56,7 @@ def test_tuning_defaults_are_the_fields_defaults():
         (OUTPUT, {"method": "cmaes"}, False, False, "cmaes"),
     ],
 )
-def test_the_default_method_is_cmaes_on_random_plants_lm_or_hybrid_under_output_feedback_and_adam_elsewhere(
+def test_the_default_method_is_cmaes_on_random_plants_hybrid_under_output_feedback_and_adam_elsewhere(
     controller, section, formation, estimator, method
 ):
     """estimator: the loop runs the Mambo's estimator (the 5 ms loop)."""
@@ -69,7 +69,7 @@ def test_each_tuning_preset_gets_the_method_its_kind_of_problem_calls_for():
     assert {p: load(p).tuning().method for p in ("tune-sf", "tune-of", "tune-of-5ms", "tune-sf-robust")} == {
         "tune-sf": "adam",
         "tune-of": "hybrid",
-        "tune-of-5ms": "lm",
+        "tune-of-5ms": "hybrid",
         "tune-sf-robust": "cmaes",
     }
 

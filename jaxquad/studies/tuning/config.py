@@ -83,9 +83,8 @@ class TuningConfig:
             lambda v: v is None or v in METHODS,
             "{key} = {value!r} is unknown; choose one of " + str(METHODS) + " (--method)",
         ),
-        doc='Default: by the problem (default_method): "cmaes" on randomised plants, "lm" for one drone under '
-        'output feedback with the Mambo\'s estimator, "hybrid" for one otherwise (both with risk = "mean"), "adam" '
-        "elsewhere. "
+        doc='Default: by the problem (default_method): "cmaes" on randomised plants, "hybrid" for one drone under '
+        'output feedback (with risk = "mean"), "adam" elsewhere. '
         '"adam" (gradient descent through the rollouts) | "lm" (Levenberg-Marquardt on the residuals) | "lbfgs" '
         '(L-BFGS, line search) | "hybrid" (cmaes, then lm from its best candidates) | "cmaes" | "sep-cmaes" (CMA-ES '
         'with a diagonal covariance, for hundreds of gains) | "cmaes-grad" (cmaes with a gradient step injected into '
@@ -333,22 +332,19 @@ TUNING_DEFAULTS = defaults(TUNING_KEYS)
 """Every [tuning] key with its default (tune = None: every tunable gain, gain_map.tunable)."""
 
 
-def default_method(controller: dict, formation: bool, section: dict, estimator: bool = False) -> str:
+def default_method(controller: dict, formation: bool, section: dict) -> str:
     """[tuning] method where a section names none (docs/tuning.md, "Which tuner"), by where each won at equal
-    wall time: "cmaes" on randomised plants (lm over-fits the training plants); under output feedback where lm applies
-    (one drone, risk = "mean"), "lm" in a loop with the Mambo's estimator (the 5 ms loop, where lm alone was ahead at
-    60 s and with its compile counted at 180 s) and "hybrid" otherwise (in continuous time lm's seeds end in
-    different basins, and hybrid's search finds the better one first); "adam" elsewhere (state feedback on its own
-    plant, where every method reached the same objective and adam's steps are the cheapest; formations; the other
-    risks); adam too with resample, which only adam and lm take."""
+    wall time: "cmaes" on randomised plants (lm over-fits the training plants); "hybrid" for one drone under output
+    feedback with risk = "mean" (lm alone ends in the basin its start leads to, on tune-of and in the 5 ms loop alike,
+    where hybrid's search finds a better one first); "adam" elsewhere (state feedback on its own plant, where every
+    method reached the same objective and adam's steps are the cheapest; formations; the other risks); adam too with
+    resample, which only adam and lm take."""
     if section["resample"]:
         return "adam"
     if any(section[k] for k in PLANT_SPREADS) or section["plant_from"] and section["plant_sigmas"]:
         return "cmaes"
     lm_applies = not formation and section["risk"] == "mean"
-    if controller["kind"] != "output" or not lm_applies:
-        return "adam"
-    return "lm" if estimator else "hybrid"
+    return "hybrid" if controller["kind"] == "output" and lm_applies else "adam"
 
 
 def tuning_config(section: dict, controller: dict, formation: bool = False, estimator: bool = False) -> TuningConfig:
@@ -366,7 +362,7 @@ def tuning_config(section: dict, controller: dict, formation: bool = False, esti
     v = {**TUNING_DEFAULTS, **section}
     check(TUNING_KEYS, "[tuning]", v)
     if v["method"] is None:
-        v["method"] = default_method(controller, formation, v, estimator)
+        v["method"] = default_method(controller, formation, v)
     tune = expand(tunable(controller, formation) if v["tune"] is None else v["tune"], controller, formation, estimator)
     freeze = expand(v["freeze"], controller, formation, estimator)
     tuned = tuple(n for n in tune if n not in freeze)
