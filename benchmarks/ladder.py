@@ -356,10 +356,11 @@ def main(argv=None) -> dict:
         runs, rows, claims = merged(runs, args.out, curves_path, budget)
     position = {m: i for i, m in enumerate(METHODS)}
     runs.sort(key=lambda r: (order(rung_of(r)), position.get(r["method"], len(position)), r["seed"]))
-    flown = {rung_of(r) for r in runs if r["curve"] is not None}
+    flown = {rung_of(r) for r in runs if r["curve"] is not None}  # summarised again: kept runs with curves too
     new_rows, new_claims = summarize([r for r in runs if rung_of(r) in flown], budget)
-    rows = sorted(rows + new_rows, key=lambda r: (order(rung_of(r)), position.get(r["method"], len(position))))
-    claims = sorted(claims + new_claims, key=lambda c: order(rung_of(c)))
+    rows = [r for r in rows if rung_of(r) not in flown] + new_rows
+    rows.sort(key=lambda r: (order(rung_of(r)), position.get(r["method"], len(position))))
+    claims = sorted([c for c in claims if rung_of(c) not in flown] + new_claims, key=lambda c: order(rung_of(c)))
     found = crossover(claims)
     for c in claims:
         print(

@@ -201,6 +201,9 @@ def test_ladder_benchmark_quick(tmp_path):
     assert [r["date"] == old for r in again["runs"]] == [True, False]  # adam kept, sep-cmaes flown again
     assert again["claims"][0]["date"] == f"{old} to {again['runs'][1]['date']}"
     assert len(json.loads((tmp_path / "ladder-curves.json").read_text())["curves"]) == 2
+    module.main(["--quick", "--knots", "--out", str(out), "--add"])  # flies nothing: the kept rung summarised once
+    once = json.loads(out.read_text())
+    assert [c["d"] for c in once["claims"]] == [15] and [r["method"] for r in once["summary"]] == ["adam", "sep-cmaes"]
 
 
 @pytest.mark.slow
