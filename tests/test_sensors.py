@@ -7,6 +7,7 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
+from jaxquad.core.linalg import small_inverse
 from jaxquad.core.so3 import exp, from_euler, to_euler
 from jaxquad.model.dynamics import E3, PlantState
 from jaxquad.model.estimators import (
@@ -19,7 +20,6 @@ from jaxquad.model.estimators import (
     euler_rates,
     make_filter,
     mambo_kalman_filters,
-    small_inverse,
 )
 from jaxquad.model.params import mambo
 from jaxquad.model.rotors import MAX_THRUST, TORQUE_TO_THRUST, apply_rotors, make_rotors
@@ -197,8 +197,8 @@ def test_gyro_saturates_at_the_simulink_limit():
 
 @pytest.mark.parametrize("n", [1, 2, 3])
 def test_small_inverse_is_the_inverse(n):
-    """The filters' closed-form inverse (1 x 1, 2 x 2; a solve above) against numpy's, on a symmetric positive definite
-    matrix like an innovation covariance and on a non-symmetric one."""
+    """The filters' closed-form inverse (1 x 1, 2 x 2; Gauss-Jordan above) against numpy's, on a symmetric positive
+    definite matrix like an innovation covariance and on a non-symmetric one."""
     rng = np.random.default_rng(n)
     A = rng.normal(size=(n, n))
     for S in (A @ A.T + 0.1 * np.eye(n), A + 3.0 * np.eye(n)):

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxquad.core.linalg import small_inverse
 from jaxquad.core.so3 import from_euler, to_euler
 from jaxquad.model.dynamics import E3
 from jaxquad.model.sensors import Measurement, SensorModel, SensorReadings
@@ -130,18 +131,6 @@ class Filter(eqx.Module):
 def make_filter(ba) -> Filter:
     b, a = (np.asarray(v, dtype=np.float64) for v in ba)
     return Filter(b=jnp.asarray(b / a[0]), a=jnp.asarray(a / a[0]))
-
-
-def small_inverse(S: Array) -> Array:
-    """S^-1 of a 1 x 1 or 2 x 2 matrix in closed form (the adjugate over the determinant), a linear solve above. The
-    filters' innovation covariances are 1 x 1 and 2 x 2, and a solve costs a batched LAPACK LU per call on the CPU,
-    at every sample of every member."""
-    if S.shape == (1, 1):
-        return 1.0 / S
-    if S.shape == (2, 2):
-        adjugate = jnp.stack([jnp.stack([S[1, 1], -S[0, 1]]), jnp.stack([-S[1, 0], S[0, 0]])])
-        return adjugate / (S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0])
-    return jnp.linalg.solve(S, jnp.eye(S.shape[0], dtype=S.dtype))
 
 
 class KalmanFilter(eqx.Module):

@@ -35,6 +35,7 @@ import numpy as np
 import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
+from jaxquad.core.linalg import inverse
 from jaxquad.core.parallel import varying_with
 from jaxquad.core.so3 import exp as so3_exp
 from jaxquad.core.so3 import vee
@@ -58,36 +59,6 @@ SOLVERS = (*ADAPTIVE_SOLVERS, *FIXED_STEP_SOLVERS)
 
 GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 """ROS2's gamma: the root of 2 gamma^2 - 4 gamma + 1 = 0 that makes the method L-stable."""
-
-
-@jax.custom_jvp
-def inverse(W: Array) -> Array:
-    """W^(-1) by Gauss-Jordan elimination with partial pivoting, in plain jnp operations.
-
-    Not jnp.linalg.inv: its batched LAPACK LU (lapack_dgetrf_ffi) deadlocks when two CPU devices call it at once
-    (jaxlib 0.10.2; tests/test_rosenbrock.py flies a sharded batch through it).
-    """
-    n = W.shape[-1]
-    if n == 0:
-        return W
-    rows = jnp.arange(n)
-
-    def eliminate(k, aug):
-        p = jnp.argmax(jnp.where(rows >= k, jnp.abs(aug[:, k]), -1.0))
-        is_k, is_p = (rows == k)[:, None], (rows == p)[:, None]
-        aug = jnp.where(is_k, aug[p][None, :], jnp.where(is_p, aug[k][None, :], aug))  # rows k and p exchanged
-        pivot_row = (aug[k] / aug[k, k])[None, :]
-        return jnp.where(is_k, pivot_row, aug - aug[:, k][:, None] * pivot_row)
-
-    aug = jax.lax.fori_loop(0, n, eliminate, jnp.concatenate([W, jnp.eye(n, dtype=W.dtype)], axis=1))
-    return aug[:, n:]
-
-
-@inverse.defjvp
-def _inverse_jvp(primals, tangents):
-    (W,), (dW,) = primals, tangents
-    M = inverse(W)
-    return M, -M @ dW @ M
 
 
 def stiff_indices(y0, names) -> np.ndarray:
