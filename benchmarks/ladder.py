@@ -275,8 +275,9 @@ def plot(runs: list[dict], rows: list[dict], path: str, family: bool) -> None:
 
 
 def merged(runs: list[dict], out: str, curves_path: str, budget: float) -> tuple[list, list, list]:
-    """--add: (runs, the rows and the claims of the rungs this run does not fly) with those of --out that this run
-    does not repeat; a rung this run flies must find the curves of its kept runs."""
+    """--add: (runs with those of --out that this run does not repeat, --out's rows, its claims); a rung this run
+    flies must find the curves of its kept runs. main summarises every rung whose runs have curves again, in place
+    of its kept rows and claims."""
     with open(out) as fh:
         old = json.load(fh)
     points = {}
@@ -293,9 +294,7 @@ def merged(runs: list[dict], out: str, curves_path: str, budget: float) -> tuple
     # older documents: no rung or preset name, and no dates of their own (the document's)
     named = lambda r: {"rung": rung_of(r), "preset": r.get("preset", PRESET), "date": old["date"], **r}  # noqa: E731
     kept = [{**named(r), "curve": points.get(ident(r))} for r in kept]
-    rows = [named(r) for r in old["summary"] if rung_of(r) not in flown]
-    claims = [named(c) for c in old["claims"] if rung_of(c) not in flown]
-    return kept + runs, rows, claims
+    return kept + runs, [named(r) for r in old["summary"]], [named(c) for c in old["claims"]]
 
 
 def order(rung: str) -> tuple:
@@ -356,7 +355,7 @@ def main(argv=None) -> dict:
         runs, rows, claims = merged(runs, args.out, curves_path, budget)
     position = {m: i for i, m in enumerate(METHODS)}
     runs.sort(key=lambda r: (order(rung_of(r)), position.get(r["method"], len(position)), r["seed"]))
-    flown = {rung_of(r) for r in runs if r["curve"] is not None}  # summarised again: kept runs with curves too
+    flown = {rung_of(r) for r in runs if r["curve"] is not None}  # these runs' rungs, and kept ones with curves
     new_rows, new_claims = summarize([r for r in runs if rung_of(r) in flown], budget)
     rows = [r for r in rows if rung_of(r) not in flown] + new_rows
     rows.sort(key=lambda r: (order(rung_of(r)), position.get(r["method"], len(position))))
